@@ -1,0 +1,85 @@
+"""Sparse reservoir matrices with a fixed in-degree, and their spectral radius.
+
+A reservoir of ``n`` units with in-degree ``d`` is stored as two ``(n, d)``
+tensors: ``cols[i, j]`` is the index of the ``j``-th unit feeding unit ``i`` and
+``vals[i, j]`` its weight, so
+
+    (W s)_i = sum_j vals[i, j] * s[cols[i, j]].
+
+Memory is ``O(n d)``, and the product is one gather and one reduction, which
+autograd and ``torch.func`` transforms handle like any dense op.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+import torch
+
+from ._validate import ESNConfigError
+
+#: Below this many units the spectral radius comes from a dense eigensolve
+#: (exact, O(n^3) but cheap); above it from ARPACK on the sparse matrix.
+DENSE_EIG_MAX_UNITS = 600
+
+#: A reservoir whose unscaled radius is below this is (numerically) nilpotent
+#: and cannot be rescaled to a requested radius.
+MIN_RAW_RADIUS = 1e-10
+
+
+def sample_fixed_indegree(n: int, degree: int, generator: torch.Generator) -> torch.Tensor:
+    """Distinct source indices for each of ``n`` rows: ``(n, degree)`` int64.
+
+    Self-connections are allowed (as in most ESN libraries); within a row no
+    source repeats, so each unit has exactly ``degree`` incoming weights.
+    """
+    if degree * 4 >= n:  # dense enough that a per-row permutation is cheap
+        return torch.rand(n, n, generator=generator).argsort(dim=1)[:, :degree].contiguous()
+    cols = torch.randint(0, n, (n, degree), generator=generator)
+    for _ in range(100):  # resample rows with a repeated source; few and shrinking
+        srt = cols.sort(dim=1).values
+        bad = (srt[:, 1:] == srt[:, :-1]).any(dim=1).nonzero().flatten()
+        if bad.numel() == 0:
+            return cols
+        cols[bad] = torch.randint(0, n, (bad.numel(), degree), generator=generator)
+    raise RuntimeError("could not draw distinct reservoir connections")  # pragma: no cover
+
+
+def to_scipy(cols: torch.Tensor, vals: torch.Tensor, n: int) -> scipy.sparse.csr_matrix:
+    """The reservoir as an ``(n, n)`` scipy CSR matrix (row i = inputs of unit i)."""
+    d = cols.shape[1]
+    rows = np.repeat(np.arange(n), d)
+    return scipy.sparse.csr_matrix(
+        (vals.detach().cpu().double().numpy().ravel(), (rows, cols.cpu().numpy().ravel())), shape=(n, n)
+    )
+
+
+def spectral_radius(cols: torch.Tensor, vals: torch.Tensor, n: int) -> float:
+    """Largest eigenvalue modulus of the reservoir matrix, computed, not assumed."""
+    mat = to_scipy(cols, vals, n)
+    if n <= DENSE_EIG_MAX_UNITS:
+        return float(np.abs(np.linalg.eigvals(mat.toarray())).max())
+    try:
+        ev = scipy.sparse.linalg.eigs(mat, k=1, which="LM", return_eigenvectors=False, tol=1e-10, maxiter=20 * n)
+        return float(np.abs(ev).max())
+    except scipy.sparse.linalg.ArpackNoConvergence as err:  # pragma: no cover - rare
+        if err.eigenvalues.size:
+            return float(np.abs(err.eigenvalues).max())
+        if n <= 5000:
+            return float(np.abs(np.linalg.eigvals(mat.toarray())).max())
+        raise
+
+
+def make_reservoir(
+    n: int, degree: int, radius: float, generator: torch.Generator, dtype: torch.dtype
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Draw ``(cols, vals)``: uniform(-1, 1) weights rescaled to spectral radius ``radius``."""
+    cols = sample_fixed_indegree(n, degree, generator)
+    vals = torch.rand(n, degree, generator=generator, dtype=torch.float64) * 2 - 1
+    raw = spectral_radius(cols, vals, n)
+    if raw < MIN_RAW_RADIUS:
+        raise ESNConfigError(
+            f"the drawn reservoir (n={n}, degree={degree}) has spectral radius {raw:.3g}, "
+            "too small to rescale; use another seed or a larger degree"
+        )
+    return cols, (vals * (radius / raw)).to(dtype)

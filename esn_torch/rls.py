@@ -1,0 +1,94 @@
+"""Recursive least squares for a linear readout, updated in place.
+
+With forgetting factor ``lam`` the readout ``W (O, F)`` and the inverse
+correlation ``P (F, F)`` follow, for each sample ``(phi, y)``:
+
+    g = P phi                    # (F,)
+    k = g / (lam + phi^T g)      # gain (F,)
+    W <- W + (y - W phi) k^T     # rank-one (O, F)
+    P <- (P - g g^T / (lam + phi^T g)) / lam
+
+The ``P`` update is written as ``P - h h^T`` with ``h = g / sqrt(lam + phi^T g)``,
+one in-place rank-one ``addr_``: ``h_i h_j == h_j h_i`` exactly in floating point,
+so a symmetric ``P`` stays bitwise symmetric and no ``F x F`` matrix is allocated.
+
+With ``lam = 1`` and ``P0 = I / beta``, RLS over samples equals the ridge
+solution on the same samples (the Woodbury identity); starting instead from
+``P0 = (G + beta I)^{-1}`` and the ridge readout of earlier data, it continues
+that ridge fit exactly.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ._validate import ESNConfigError
+
+
+class RLS(torch.nn.Module):
+    """Online least-squares updater of a readout owned by someone else.
+
+    Args:
+        n_features: feature dimension ``F``.
+        forgetting: ``lam`` in (0, 1]; 1 keeps all data, smaller forgets
+            geometrically (memory of about ``1 / (1 - lam)`` samples).
+        ridge: ``beta`` for the default ``P0 = I / beta``.
+
+    Shape:
+        ``update(weight (O, F), phi (F,), y (O,))`` -> prediction error ``(O,)``.
+    """
+
+    def __init__(self, n_features: int, *, forgetting: float = 1.0, ridge: float = 1e-4,
+                 dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> None:
+        super().__init__()
+        if not (0.0 < forgetting <= 1.0) or not math.isfinite(forgetting):
+            raise ESNConfigError(f"forgetting must be in (0, 1], got {forgetting!r}")
+        if not (ridge > 0 and math.isfinite(ridge)):
+            raise ESNConfigError(f"ridge must be a finite number > 0, got {ridge!r}")
+        self.n_features = n_features
+        self.forgetting = float(forgetting)
+        self.ridge = float(ridge)
+        self.register_buffer("P", torch.eye(n_features, dtype=dtype, device=device) / ridge)
+        self.updates = 0
+        self.skipped = 0
+
+    def extra_repr(self) -> str:
+        return f"n_features={self.n_features}, forgetting={self.forgetting}, ridge={self.ridge}"
+
+    @torch.no_grad()
+    def reset(self, P0: torch.Tensor | None = None) -> None:
+        """Set ``P`` to ``P0`` (symmetrised copy) or to ``I / beta``."""
+        if P0 is None:
+            self.P.copy_(torch.eye(self.n_features, dtype=self.P.dtype, device=self.P.device) / self.ridge)
+        else:
+            if P0.shape != self.P.shape:
+                raise ESNConfigError(f"P0 must have shape {tuple(self.P.shape)}, got {tuple(P0.shape)}")
+            self.P.copy_((P0 + P0.T) / 2)
+
+    @torch.no_grad()
+    def update(self, weight: torch.Tensor, phi: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """One RLS step on ``weight`` in place; returns the a-priori error ``y - W phi``.
+
+        A non-finite ``phi`` or ``y`` leaves ``weight`` and ``P`` untouched: the
+        step is skipped, counted in ``self.skipped``, and a NaN error returned.
+        """
+        F = self.n_features
+        if phi.shape != (F,) or y.dim() != 1 or weight.shape != (y.shape[0], F):
+            raise ESNConfigError(
+                f"expected weight (O, {F}), phi ({F},), y (O,); got {tuple(weight.shape)}, "
+                f"{tuple(phi.shape)}, {tuple(y.shape)}"
+            )
+        if not (bool(torch.isfinite(phi).all()) and bool(torch.isfinite(y).all())):
+            self.skipped += 1
+            return torch.full_like(y, float("nan"))
+        g = self.P @ phi                                  # (F,)
+        denom = self.forgetting + torch.dot(phi, g)       # ()
+        err = y - weight @ phi                            # (O,)
+        weight.addr_(err, g, alpha=float(1.0 / denom))    # W += err k^T
+        h = g / denom.sqrt()                              # (F,)
+        self.P.addr_(h, h, alpha=-1.0)                    # P -= h h^T
+        if self.forgetting != 1.0:
+            self.P.div_(self.forgetting)
+        self.updates += 1
+        return err

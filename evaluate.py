@@ -1,0 +1,121 @@
+"""Phase 3: nominal, compensated (online RLS) and oracle MPC in the closed loop.
+
+    python evaluate.py                    # the latest run of train.py
+    python evaluate.py --run-dir runs/physical-s0-...  --no-online
+
+Writes ``metrics.json`` and ``fig4_closed_loop.png`` into the run directory
+and logs per-step scalars, the figure and hparams to its TensorBoard logs.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+from mpc import plotting
+from mpc.checkpoint import CheckpointError, load_checkpoint
+from mpc.config import config_from_dict
+from mpc.pipeline import CONTROLLERS, build_esn, evaluate, recovered_fraction, scenario_for
+from mpc.runs import latest_run, write_json
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--run-dir", default=None, help="run directory of train.py (default: the latest)")
+    p.add_argument("--runs-root", default="runs", help="folder holding the LATEST marker")
+    p.add_argument("--online", action=argparse.BooleanOptionalAction, default=None,
+                   help="online RLS updates of the readout (default: as trained)")
+    p.add_argument("--forgetting", type=float, default=None, help="RLS forgetting factor (default: as trained)")
+    p.add_argument("--steps", type=int, default=None, help="closed-loop steps (default: as trained)")
+    return p.parse_args(argv)
+
+
+def load_run(run_dir: Path):
+    """Checkpoint -> (config, scenario, fitted ESN, phase-1 data); clear errors on any mismatch."""
+    ck = load_checkpoint(run_dir / "checkpoint.pt")
+    try:
+        cfg = config_from_dict(ck["config"])
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(f"checkpoint config does not fit this version: {err}") from err
+    sc = scenario_for(cfg)
+    Z, Y = ck["data"]["Z"], ck["data"]["Y"]
+    esn = build_esn(cfg, sc, Z)
+    fresh = {k: v.clone() for k, v in esn.state_dict().items()}
+    try:
+        esn.load_state_dict(ck["esn_state"], strict=True)
+    except RuntimeError as err:
+        raise CheckpointError(f"checkpoint ESN does not match its config {cfg.esn_kwargs()}: {err}") from err
+    for name in ("cols", "vals", "w_in", "bias"):
+        if not torch.equal(fresh[name], esn.state_dict()[name]):
+            raise CheckpointError(
+                f"checkpoint reservoir buffer {name!r} differs from the one its config (seed {cfg.seed}) draws: "
+                "it was written by another config or library version"
+            )
+    return cfg, sc, esn, Z, Y
+
+
+def main(argv=None) -> int:
+    ns = parse_args(argv)
+    run_dir = Path(ns.run_dir) if ns.run_dir else latest_run(Path(ns.runs_root))
+    cfg, sc, esn, Z, Y = load_run(run_dir)
+    overrides = {k: v for k, v in (("online", ns.online), ("forgetting", ns.forgetting), ("steps", ns.steps))
+                 if v is not None}
+    if overrides:
+        cfg = replace(cfg, **overrides)
+        sc = scenario_for(cfg)
+    torch.manual_seed(cfg.seed)
+    stats = esn.statistics(Z, Y, washout=cfg.washout)
+
+    writer = SummaryWriter(log_dir=str(run_dir / "tb"))
+    bar = tqdm(total=len(CONTROLLERS) * sc.steps, desc="closed loops", unit="step", leave=False)
+
+    def logger(name):
+        def log_step(k, rec):
+            bar.update(1)
+            writer.add_scalar(f"{name}/stage_cost", rec["stage_cost"], k)
+            writer.add_scalar(f"{name}/prediction_error", rec["prediction_error"], k)
+            for i, xi in enumerate(rec["x"]):
+                writer.add_scalar(f"{name}/x{i}", xi, k)
+            for i, ui in enumerate(rec["u"]):
+                writer.add_scalar(f"{name}/u{i}", ui, k)
+        return log_step
+
+    trajs = evaluate(cfg, sc, esn, stats, callbacks={n: logger(n) for n in CONTROLLERS})
+    bar.close()
+    metrics = {"scenario": cfg.scenario, "steps": sc.steps, "online": cfg.online, "run_dir": str(run_dir)}
+    metrics.update({name: tr.summary() for name, tr in trajs.items()})
+    J = {name: trajs[name].cost for name in CONTROLLERS}
+    metrics["recovered_fraction"] = recovered_fraction(J["nominal"], J["compensated"], J["oracle"])
+    write_json(run_dir / "metrics.json", metrics)
+
+    fig = plotting.fig4(trajs, sc.dt, title=f"{cfg.scenario}: closed loop on the true plant (Fig. 4)")
+    writer.add_figure("fig4_closed_loop", fig, close=False)
+    plotting.save(fig, run_dir / "fig4_closed_loop.png")
+    hparams = {k: v for k, v in asdict(cfg).items() if isinstance(v, (int, float, str, bool))}
+    final = {f"metrics/{n}_cost": J[n] for n in CONTROLLERS}
+    final["metrics/recovered_fraction"] = metrics["recovered_fraction"]
+    writer.add_hparams(hparams, final, run_name="hparams")
+    writer.close()
+
+    print(f"run directory: {run_dir}  (scenario {cfg.scenario}, {sc.steps} steps, online RLS {cfg.online})")
+    print(f"{'controller':<12} {'cost':>10} {'pred. rmse':>11} {'step ms':>8} {'update ms':>10}  final state")
+    for n in CONTROLLERS:
+        m = metrics[n]
+        upd = "-" if m["update_ms_median"] is None else f"{m['update_ms_median']:.2f}"
+        print(f"{n:<12} {m['cost']:>10.2f} {m['prediction_rmse']:>11.4f} {m['step_ms_median']:>8.2f} {upd:>10}  "
+              f"{np.round(m['final_state'], 4).tolist()}")
+    print(f"recovered fraction: {metrics['recovered_fraction']:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except CheckpointError as err:
+        sys.exit(f"evaluate.py: {err}")

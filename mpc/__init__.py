@@ -1,0 +1,13 @@
+"""mpc: dynamics models, plants, the MPC QP and controller, the closed loop, scenarios."""
+from .controller import MPCController
+from .errors import MPCConfigError, MPCShapeError, SolverFailure, UnknownScenarioError
+from .loop import Trajectory, run_closed_loop
+from .models import CompensatedModel, DynamicsModel, Linearization, LinearModel
+from .qp import MPCQP, MPCSettings
+from .scenarios import Scenario, get_scenario, register_scenario, scenario_names
+
+__all__ = [
+    "MPCController", "MPCConfigError", "MPCShapeError", "SolverFailure", "UnknownScenarioError",
+    "Trajectory", "run_closed_loop", "CompensatedModel", "DynamicsModel", "Linearization", "LinearModel",
+    "MPCQP", "MPCSettings", "Scenario", "get_scenario", "register_scenario", "scenario_names",
+]

@@ -1,0 +1,74 @@
+"""Run settings, one dataclass, each field with its one-line help, and the CLI parser built from it."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from dataclasses import dataclass, field, fields
+
+
+def _f(default, help: str, **kw):
+    return field(default=default, metadata={"help": help, **kw})
+
+
+@dataclass
+class ExperimentConfig:
+    """Everything that defines a training run; stored whole in the checkpoint."""
+
+    scenario: str = _f("physical", "scenario name (see mpc.scenario_names())")
+    seed: int = _f(0, "seed of the reservoir weights and of SGD")
+    horizon: int = _f(20, "MPC prediction horizon N")
+    steps: int = _f(0, "closed-loop steps; 0 = the scenario's own (100)")
+    reservoir_size: int = _f(300, "reservoir units N_r (the paper: 1500)")
+    degree: int = _f(3, "incoming connections per reservoir unit (the paper's 'sparsity = 3')")
+    spectral_radius: float = _f(1.0, "spectral radius of the reservoir matrix")
+    leak_rate: float = _f(0.4, "leak rate a in (0, 1]")
+    input_scaling: float = _f(1.0, "scale of the input weights (inputs are normalised to zero mean, unit std)")
+    bias_scaling: float = _f(0.2, "scale of the reservoir bias")
+    ridge: float = _f(1e-4, "ridge penalty beta of the readout")
+    washout: int = _f(10, "steps dropped at the start of each training sequence")
+    input_to_readout: bool = _f(True, "feed the (normalised) input straight to the readout too")
+    fit: str = _f("ridge", "readout fit: 'ridge' (closed form) or 'sgd' (Adam)", choices=("ridge", "sgd"))
+    sgd_epochs: int = _f(2000, "epochs of the SGD fit")
+    sgd_lr: float = _f(1e-2, "Adam learning rate of the SGD fit")
+    train_fraction: float = _f(0.7, "fraction of phase-1 steps fitted for the held-out check of Fig. 5")
+    forgetting: float = _f(1.0, "RLS forgetting factor in (0, 1] for the online updates")
+    online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop")
+    sqp_iters: int = _f(1, "QP solves per control step of nominal/compensated MPC (1 = real-time iteration)")
+    oracle_sqp_iters: int = _f(30, "most SQP iterations per step of the oracle")
+    oracle_sqp_tol: float = _f(1e-6, "the oracle iterates until its plan moves less than this")
+
+    def esn_kwargs(self) -> dict:
+        keys = ("reservoir_size", "degree", "spectral_radius", "leak_rate", "input_scaling", "bias_scaling",
+                "ridge", "input_to_readout", "seed")
+        return {k: getattr(self, k) for k in keys}
+
+
+def add_dataclass_args(parser: argparse.ArgumentParser, cls, *, skip: tuple[str, ...] = ()) -> None:
+    """One ``--kebab-name`` flag per field, typed from its default, help from its metadata."""
+    for f in fields(cls):
+        if f.name in skip:
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        kw = {"default": f.default, "help": f"{f.metadata.get('help', '')} (default: {f.default})"}
+        if isinstance(f.default, bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
+        else:
+            if "choices" in f.metadata:
+                kw["choices"] = f.metadata["choices"]
+            parser.add_argument(flag, type=type(f.default), **kw)
+
+
+def from_namespace(cls, ns: argparse.Namespace):
+    return cls(**{f.name: getattr(ns, f.name) for f in fields(cls) if hasattr(ns, f.name)})
+
+
+def config_from_dict(d: dict) -> ExperimentConfig:
+    """Rebuild a config, rejecting unknown keys (a checkpoint of another version)."""
+    names = {f.name for f in fields(ExperimentConfig)}
+    unknown = set(d) - names
+    if unknown:
+        raise ValueError(f"unknown config keys {sorted(unknown)}; expected a subset of {sorted(names)}")
+    return ExperimentConfig(**d)
+
+
+asdict = dataclasses.asdict

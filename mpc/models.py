@@ -1,0 +1,202 @@
+"""Dynamics models ``x_next = f(x, u)`` and their linearisation along a horizon.
+
+A model exposes a *stage function* ``stage(x, u, ctx) -> x_next`` on batched
+tensors ``x (..., n_x)``, ``u (..., n_u)``; ``ctx`` is per-stage context that
+the model carries along a predicted trajectory (the reservoir state of the
+compensated model), ``None`` for memoryless models.
+
+``linearize(x0, U)`` rolls the model out from ``x0`` under ``U (N, n_u)`` and
+returns, for every stage ``k``, the affine model
+
+    x_{k+1} ~= A_k x_k + B_k u_k + c_k,   c_k = f(x̄_k, ū_k) - A_k x̄_k - B_k ū_k,
+
+all ``N`` Jacobians from one batched ``torch.func`` call.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch.func import jacrev, vmap
+
+from esn_torch import ESN
+
+from .errors import MPCShapeError
+
+
+@dataclass
+class Linearization:
+    """Affine stage models along a rolled-out trajectory.
+
+    Shapes: ``x (N+1, n_x)``, ``u (N, n_u)``, ``A (N, n_x, n_x)``,
+    ``B (N, n_x, n_u)``, ``c (N, n_x)``.
+    """
+
+    x: torch.Tensor
+    u: torch.Tensor
+    A: torch.Tensor
+    B: torch.Tensor
+    c: torch.Tensor
+
+
+def _check_xu(model: "DynamicsModel", x: torch.Tensor, u: torch.Tensor) -> None:
+    if x.shape[-1] != model.n_x or u.shape[-1] != model.n_u:
+        raise MPCShapeError(
+            f"{type(model).__name__} expects x (..., {model.n_x}) and u (..., {model.n_u}), "
+            f"got {tuple(x.shape)} and {tuple(u.shape)}"
+        )
+
+
+class DynamicsModel:
+    """Base class: subclasses define ``n_x``, ``n_u`` and ``stage``."""
+
+    n_x: int
+    n_u: int
+
+    def stage(self, x: torch.Tensor, u: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
+        raise NotImplementedError
+
+    def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """One step from the model's live context: ``(..., n_x), (..., n_u) -> (..., n_x)``."""
+        _check_xu(self, x, u)
+        return self.stage(x, u, self.live_context())
+
+    # Memoryless by default; the compensated model overrides these three.
+    def live_context(self) -> torch.Tensor | None:
+        return None
+
+    def observe(self, x: torch.Tensor, u: torch.Tensor, x_next: torch.Tensor):
+        """Advance the live context after a real transition; returns learning data or ``None``."""
+        return None
+
+    def reset(self) -> None:
+        """Reset the live context to its initial value."""
+
+    def rollout(self, x0: torch.Tensor, U: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """States ``X (N+1, n_x)`` under ``U (N, n_u)`` and per-stage contexts (or ``None``)."""
+        xs = [x0]
+        for k in range(U.shape[0]):
+            xs.append(self.stage(xs[-1], U[k], None))
+        return torch.stack(xs), None
+
+    #: A memoryless model can be linearised at a guessed state trajectory
+    #: (multiple shooting: no sequential rollout); one with context cannot.
+    memoryless = True
+
+    def linearize(self, x0: torch.Tensor, U: torch.Tensor, X_guess: torch.Tensor | None = None) -> Linearization:
+        """Linearise every stage in one batched Jacobian call.
+
+        The points are the rollout from ``x0`` under ``U``, or, for a
+        memoryless model given ``X_guess (N+1, n_x)``, ``[x0, X_guess[1:]]``
+        (multiple shooting: the defects ``f(x̄_k, ū_k) - x̄_{k+1}`` go into
+        ``c_k`` and the QP closes them).
+        """
+        _check_xu(self, x0, U)
+        if X_guess is not None and self.memoryless:
+            X, ctx = torch.cat([x0[None], X_guess[1:].to(x0.dtype)]), None
+        else:
+            X, ctx = self.rollout(x0, U)
+
+        def f(x, u, c):
+            y = self.stage(x, u, c)
+            return y, y
+
+        jac = vmap(jacrev(f, argnums=(0, 1), has_aux=True), in_dims=(0, 0, None if ctx is None else 0))
+        (A, B), fx = jac(X[:-1], U, ctx)                                   # (N, nx, nx), (N, nx, nu), (N, nx)
+        c = fx - torch.einsum("kij,kj->ki", A, X[:-1]) - torch.einsum("kij,kj->ki", B, U)
+        return Linearization(X, U, A, B, c)
+
+
+class LinearModel(DynamicsModel):
+    """``x_next = A x + B u``, with ``A (n_x, n_x)`` and ``B (n_x, n_u)``."""
+
+    def __init__(self, A: torch.Tensor, B: torch.Tensor) -> None:
+        if A.dim() != 2 or A.shape[0] != A.shape[1] or B.dim() != 2 or B.shape[0] != A.shape[0]:
+            raise MPCShapeError(f"A must be (n_x, n_x) and B (n_x, n_u), got {tuple(A.shape)}, {tuple(B.shape)}")
+        self.A, self.B = A, B
+        self.n_x, self.n_u = B.shape
+
+    def stage(self, x, u, ctx=None):
+        return x @ self.A.T + u @ self.B.T
+
+    def linearize(self, x0, U, X_guess=None):
+        """Exact and cheap: the same ``(A, B)`` at every stage, ``c = 0``."""
+        _check_xu(self, x0, U)
+        X, _ = self.rollout(x0, U)
+        N = U.shape[0]
+        return Linearization(X, U, self.A.expand(N, -1, -1), self.B.expand(N, -1, -1), X.new_zeros(N, self.n_x))
+
+
+class CompensatedModel(DynamicsModel):
+    r"""``x_next = f_nom(x, u) + B_n d_esn(z)``, ``z = B_z [x; u]``.
+
+    ``d_esn`` is the ESN readout after the reservoir has taken ``z``: from
+    reservoir state ``s`` (the context),
+
+        s' = ESN.step(z, s),   d = W_out [1; s'; z~],
+
+    so along a prediction the reservoir state is carried from stage to stage,
+    starting from the *live* state that real measurements have driven. The
+    Jacobians ``A_k, B_k`` hold ``s_k`` fixed (the dependence of later
+    reservoir states on earlier predicted states is dropped, a first-order
+    approximation that keeps the QP at the plant's size).
+
+    The ESN learns ``pinv(B_n) mu`` with ``mu(k+1) = x(k+1) - f_nom(x(k), u(k))``
+    (:meth:`observe` returns the features and this target).
+
+    Args:
+        nominal: the linear nominal model.
+        esn: a network with ``input_size = n_z`` and ``output_size = n_d``.
+        B_n: ``(n_x, n_d)``, where the residual acts.
+        B_z: ``(n_z, n_x + n_u)``, what the ESN sees.
+    """
+
+    def __init__(self, nominal: LinearModel, esn: ESN, B_n: torch.Tensor, B_z: torch.Tensor) -> None:
+        self.nominal, self.esn = nominal, esn
+        self.n_x, self.n_u = nominal.n_x, nominal.n_u
+        if B_n.shape != (self.n_x, esn.output_size):
+            raise MPCShapeError(f"B_n must be ({self.n_x}, {esn.output_size}), got {tuple(B_n.shape)}")
+        if B_z.shape != (esn.input_size, self.n_x + self.n_u):
+            raise MPCShapeError(f"B_z must be ({esn.input_size}, {self.n_x + self.n_u}), got {tuple(B_z.shape)}")
+        self.B_n, self.B_z = B_n, B_z
+        self.B_n_pinv = torch.linalg.pinv(B_n)
+        self.memoryless = False
+        self.state = esn.initial_state()
+
+    def z(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return torch.cat([x, u], dim=-1) @ self.B_z.T                     # (..., n_z)
+
+    def residual(self, x, u, s) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(d, s')``: the learned residual and the next reservoir state."""
+        z = self.z(x, u)
+        s_next = self.esn.step(z, s)
+        return self.esn.readout(self.esn.features(s_next, z)), s_next
+
+    def stage(self, x, u, ctx=None):
+        s = self.state if ctx is None else ctx
+        d, _ = self.residual(x, u, s)
+        return self.nominal.stage(x, u) + d @ self.B_n.T
+
+    def live_context(self):
+        return self.state
+
+    def reset(self):
+        self.state = self.esn.initial_state()
+
+    def rollout(self, x0, U):
+        xs, ss = [x0], [self.state]
+        for k in range(U.shape[0]):
+            d, s_next = self.residual(xs[-1], U[k], ss[-1])
+            xs.append(self.nominal.stage(xs[-1], U[k]) + d @ self.B_n.T)
+            ss.append(s_next)
+        return torch.stack(xs), torch.stack(ss[:-1])                       # (N+1, nx), (N, N_r)
+
+    def target(self, x, u, x_next) -> torch.Tensor:
+        """What the ESN should output: ``pinv(B_n) (x_next - f_nom(x, u))``."""
+        return (x_next - self.nominal.stage(x, u)) @ self.B_n_pinv.T
+
+    def observe(self, x, u, x_next):
+        """Advance the live reservoir state with the real ``z``; return ``(phi, target)`` for RLS."""
+        z = self.z(x, u)
+        self.state = self.esn.step(z, self.state)
+        return self.esn.features(self.state, z), self.target(x, u, x_next)

@@ -1,0 +1,108 @@
+"""The paper's three phases as functions the scripts (and users) call.
+
+1. :func:`collect` - nominal MPC on the true plant, recording the transitions.
+2. :func:`residual_data`, :func:`build_esn`, :func:`fit_readout` - the ESN's
+   inputs ``z_k = B_z [x_k; u_k]`` and targets ``pinv(B_n) mu_{k+1}``, with
+   ``mu_{k+1} = x_{k+1} - f_nom(x_k, u_k)``, and the offline fit.
+3. :func:`make_controllers` / :func:`evaluate` - nominal, compensated (with
+   online RLS) and oracle controllers in the closed loop.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from esn_torch import ESN, RLS, Statistics
+
+from .config import ExperimentConfig
+from .controller import MPCController
+from .loop import Trajectory, run_closed_loop
+from .models import CompensatedModel
+from .scenarios import Scenario, get_scenario
+
+#: Floor on the per-input standard deviation used to normalise ESN inputs, so
+#: that an input that never moved in the training data is not blown up.
+MIN_INPUT_STD = 1e-6
+
+CONTROLLERS = ("nominal", "compensated", "oracle")
+
+
+def scenario_for(cfg: ExperimentConfig) -> Scenario:
+    return get_scenario(cfg.scenario, horizon=cfg.horizon, steps=cfg.steps or None)
+
+
+def collect(sc: Scenario, callback=None) -> Trajectory:
+    """Phase 1: nominal MPC on the true plant from the scenario's initial state."""
+    ctrl = MPCController(sc.nominal, sc.settings, sc.reference, terminal_model=sc.nominal)
+    return run_closed_loop(sc.plant, ctrl, sc.x0, sc.steps, callback=callback)
+
+
+def residual_data(sc: Scenario, traj: Trajectory) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(Z (T, n_z), Y (T, n_d))`` from a trajectory: ESN inputs and residual targets."""
+    X = torch.as_tensor(traj.x, dtype=torch.float64)
+    U = torch.as_tensor(traj.u, dtype=torch.float64)
+    Z = torch.cat([X[:-1], U], dim=-1) @ sc.B_z.T
+    mu = X[1:] - sc.nominal.stage(X[:-1], U)
+    return Z.contiguous(), (mu @ torch.linalg.pinv(sc.B_n).T).contiguous()
+
+
+def build_esn(cfg: ExperimentConfig, sc: Scenario, Z: torch.Tensor) -> ESN:
+    """An unfitted ESN for the scenario, inputs normalised by the statistics of ``Z``."""
+    kw = {**cfg.esn_kwargs(), **sc.esn_overrides}
+    esn = ESN(sc.n_z, sc.n_d, dtype=torch.float64, **kw)
+    esn.set_input_normalisation(Z.mean(0), Z.std(0).clamp_min(MIN_INPUT_STD))
+    return esn
+
+
+def fit_readout(cfg: ExperimentConfig, esn: ESN, Z: torch.Tensor, Y: torch.Tensor) -> Statistics:
+    """Phase 2: fit ``W_out`` on ``(Z, Y)``; returns the ridge statistics (for RLS)."""
+    if cfg.fit == "sgd":
+        esn.fit_sgd(Z, Y, washout=cfg.washout, epochs=cfg.sgd_epochs, lr=cfg.sgd_lr, seed=cfg.seed)
+        return esn.statistics(Z, Y, washout=cfg.washout)
+    return esn.fit(Z, Y, washout=cfg.washout)
+
+
+@dataclass
+class Controllers:
+    nominal: MPCController
+    compensated: MPCController
+    oracle: MPCController
+    rls: RLS | None
+
+
+def make_controllers(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | None) -> Controllers:
+    """The three controllers of the comparison, sharing settings and terminal weight."""
+    comp_model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z)
+    common = dict(terminal_model=sc.nominal)
+    rls = esn.make_rls(stats, forgetting=cfg.forgetting) if cfg.online else None
+    return Controllers(
+        nominal=MPCController(sc.nominal, sc.settings, sc.reference, sqp_iters=cfg.sqp_iters, **common),
+        compensated=MPCController(comp_model, sc.settings, sc.reference, sqp_iters=cfg.sqp_iters, **common),
+        oracle=MPCController(sc.plant, sc.settings, sc.reference, sqp_iters=cfg.oracle_sqp_iters,
+                             sqp_tol=cfg.oracle_sqp_tol, **common),
+        rls=rls,
+    )
+
+
+def recovered_fraction(nominal: float, compensated: float, oracle: float) -> float:
+    """``(J_nom - J_comp) / (J_nom - J_oracle)``: 1 = all of the gap closed, 0 = none."""
+    gap = nominal - oracle
+    return float("nan") if gap == 0 else (nominal - compensated) / gap
+
+
+def evaluate(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | None,
+             callbacks: dict | None = None, progress=None) -> dict[str, Trajectory]:
+    """Phase 3: the three closed loops from the scenario's initial state."""
+    ctrls = make_controllers(cfg, sc, esn, stats)
+    out = {}
+    for name in CONTROLLERS:
+        cb = (callbacks or {}).get(name)
+        if progress is not None:
+            progress.set_description(name)
+        rls = ctrls.rls if name == "compensated" else None
+        out[name] = run_closed_loop(sc.plant, getattr(ctrls, name), sc.x0, sc.steps, rls=rls, callback=cb)
+        if progress is not None:
+            progress.update(1)
+    return out

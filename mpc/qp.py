@@ -1,0 +1,207 @@
+"""The MPC quadratic program, built once with CVXPY parameters and re-solved.
+
+For a horizon ``N`` and affine stage models ``(A_k, B_k, c_k)``:
+
+    min  sum_{k<N} (x_k - r_k)' Q (x_k - r_k) + u_k' R u_k
+         + (x_N - r_N)' P_f (x_N - r_N)
+         + rho_1 sum(eps) + rho_2 ||eps||^2
+    s.t. x_0 = x̂,  x_{k+1} = A_k x_k + B_k u_k + c_k,
+         u_min <= u_k <= u_max                         (hard)
+         x_min - eps_k <= x_k <= x_max + eps_k, eps >= 0 (soft, k = 1..N)
+
+The model enters through three stacked parameters, ``A (n_x, N n_x)``,
+``B (n_x, N n_u)`` and ``c (n_x, N)``, plus ``x̂ (n_x,)`` and ``r (n_x, N+1)``;
+the problem is DPP, so CVXPY canonicalises it once and each solve only maps
+new parameter values to the solver's data. The L1 slack weight ``rho_1`` is
+an exact penalty: for ``rho_1`` above the constraints' multipliers the soft
+bounds hold whenever they can, and the QP is feasible whatever the state.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cvxpy as cp
+import numpy as np
+import scipy.linalg
+
+from .errors import MPCConfigError, MPCShapeError, SolverFailure
+
+#: Solver settings that make OSQP accurate enough to match a Riccati solution
+#: to ~1e-6 (polishing solves the active-set KKT system exactly).
+OSQP_DEFAULTS = {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 20000, "polish": True}
+
+#: Eigenvalue tolerance when checking that Q and P_f are PSD (relative to their norm).
+PSD_TOL = 1e-10
+
+
+def _sym_sqrt(M: np.ndarray, name: str, *, definite: bool) -> np.ndarray:
+    """Symmetric square root of a PSD (or PD) matrix, with a clear error otherwise."""
+    if M.ndim != 2 or M.shape[0] != M.shape[1]:
+        raise MPCShapeError(f"{name} must be square, got shape {M.shape}")
+    if not np.all(np.isfinite(M)):
+        raise MPCConfigError(f"{name} holds non-finite values")
+    if not np.allclose(M, M.T, atol=1e-12 * max(1.0, np.abs(M).max())):
+        raise MPCConfigError(f"{name} must be symmetric")
+    w, V = np.linalg.eigh(M)
+    lo = PSD_TOL * max(1.0, np.abs(w).max())
+    if (definite and w.min() <= lo) or w.min() < -lo:
+        kind = "positive definite" if definite else "positive semidefinite"
+        raise MPCConfigError(f"{name} must be {kind}; its smallest eigenvalue is {w.min():.3g}")
+    return (V * np.sqrt(np.clip(w, 0, None))) @ V.T
+
+
+def _bound(b, n: int, name: str) -> np.ndarray | None:
+    if b is None:
+        return None
+    arr = np.broadcast_to(np.asarray(b, dtype=float), (n,)).copy()
+    if np.isnan(arr).any():
+        raise MPCConfigError(f"{name} holds NaN")
+    return arr
+
+
+@dataclass
+class MPCSettings:
+    """Settings of the MPC problem.
+
+    ``terminal``: ``"Q"`` (``P_f = Q``), ``"dare"`` (the infinite-horizon LQR
+    cost of the nominal model, set by :meth:`resolve_terminal`) or a matrix.
+    Bounds are arrays of size ``n_u`` / ``n_x`` or scalars; ``None`` or
+    infinite entries mean no bound.
+    """
+
+    horizon: int = 20
+    Q: np.ndarray = field(default_factory=lambda: np.diag([1.0, 0.1]))
+    R: np.ndarray = field(default_factory=lambda: np.array([[0.1]]))
+    terminal: object = "Q"
+    u_min: object = None
+    u_max: object = None
+    x_min: object = None
+    x_max: object = None
+    slack_l1: float = 1e4
+    slack_l2: float = 1e2
+    solver: str = "OSQP"
+    solver_options: dict = field(default_factory=dict)
+
+
+def terminal_weight(settings: MPCSettings, A: np.ndarray | None = None, B: np.ndarray | None = None) -> np.ndarray:
+    """``P_f`` from ``settings.terminal``; ``"dare"`` needs the nominal ``A, B``."""
+    term = settings.terminal
+    if isinstance(term, str):
+        if term == "Q":
+            return np.asarray(settings.Q, dtype=float)
+        if term == "dare":
+            if A is None or B is None:
+                raise MPCConfigError("terminal='dare' needs the nominal A and B")
+            return scipy.linalg.solve_discrete_are(A, B, np.asarray(settings.Q, float), np.asarray(settings.R, float))
+        raise MPCConfigError(f"terminal must be 'Q', 'dare' or a matrix, got {term!r}")
+    return np.asarray(term, dtype=float)
+
+
+@dataclass
+class QPSolution:
+    """``u (N, n_u)``, ``x (N+1, n_x)``, ``slack`` max, solver status and wall time (s)."""
+
+    u: np.ndarray
+    x: np.ndarray
+    status: str
+    solve_time: float
+    max_slack: float = 0.0
+
+
+class MPCQP:
+    """The parameterised QP of the module docstring, for fixed sizes and weights.
+
+    Shape:
+        ``solve(A (N, n_x, n_x), B (N, n_x, n_u), c (N, n_x), x0 (n_x,), r (N+1, n_x) | (n_x,))``
+        -> :class:`QPSolution`.
+    """
+
+    def __init__(self, n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = None) -> None:
+        N = settings.horizon
+        if isinstance(N, bool) or not isinstance(N, int) or N < 1:
+            raise MPCConfigError(f"horizon must be an int >= 1, got {N!r}")
+        self.n_x, self.n_u, self.N, self.settings = n_x, n_u, N, settings
+        Q = np.asarray(settings.Q, float)
+        R = np.asarray(settings.R, float)
+        if Q.shape != (n_x, n_x) or R.shape != (n_u, n_u):
+            raise MPCShapeError(f"Q must be ({n_x}, {n_x}) and R ({n_u}, {n_u}), got {Q.shape}, {R.shape}")
+        P_f = terminal_weight(settings) if P_f is None else np.asarray(P_f, float)
+        if P_f.shape != (n_x, n_x):
+            raise MPCShapeError(f"terminal weight must be ({n_x}, {n_x}), got {P_f.shape}")
+        Qh, Rh, Ph = _sym_sqrt(Q, "Q", definite=False), _sym_sqrt(R, "R", definite=True), _sym_sqrt(P_f, "P_f", definite=False)
+        self.Q, self.R, self.P_f = Q, R, P_f
+        if settings.solver not in cp.installed_solvers():
+            raise MPCConfigError(f"solver {settings.solver!r} is not installed; have {cp.installed_solvers()}")
+        self.solver_options = dict(OSQP_DEFAULTS if settings.solver == "OSQP" else {})
+        self.solver_options.update(settings.solver_options)
+
+        x = cp.Variable((n_x, N + 1), name="x")
+        u = cp.Variable((n_u, N), name="u")
+        self.A = cp.Parameter((n_x, N * n_x), name="A")
+        self.B = cp.Parameter((n_x, N * n_u), name="B")
+        self.c = cp.Parameter((n_x, N), name="c")
+        self.x0 = cp.Parameter(n_x, name="x0")
+        self.r = cp.Parameter((n_x, N + 1), name="r")
+        cons = [x[:, 0] == self.x0]
+        for k in range(N):
+            Ak = self.A[:, k * n_x:(k + 1) * n_x]
+            Bk = self.B[:, k * n_u:(k + 1) * n_u]
+            cons.append(x[:, k + 1] == Ak @ x[:, k] + Bk @ u[:, k] + self.c[:, k])
+        err = x - self.r
+        cost = cp.sum_squares(Qh @ err[:, :N]) + cp.sum_squares(Ph @ err[:, N]) + cp.sum_squares(Rh @ u)
+
+        self.u_min, self.u_max = _bound(settings.u_min, n_u, "u_min"), _bound(settings.u_max, n_u, "u_max")
+        for bnd, sign in ((self.u_min, 1), (self.u_max, -1)):
+            if bnd is not None:
+                idx = np.flatnonzero(np.isfinite(bnd))
+                if idx.size:
+                    cons.append(sign * (u[idx, :] - bnd[idx, None]) >= 0)
+        if self.u_min is not None and self.u_max is not None and np.any(self.u_min > self.u_max):
+            raise MPCConfigError(f"u_min {self.u_min} exceeds u_max {self.u_max}")
+        self.x_min, self.x_max = _bound(settings.x_min, n_x, "x_min"), _bound(settings.x_max, n_x, "x_max")
+        self.slack = None
+        soft = [(b, s) for b, s in ((self.x_min, 1), (self.x_max, -1)) if b is not None and np.isfinite(b).any()]
+        if soft:
+            self.slack = cp.Variable((n_x, N), nonneg=True, name="slack")
+            for bnd, sign in soft:
+                idx = np.flatnonzero(np.isfinite(bnd))
+                cons.append(sign * (x[idx, 1:] - bnd[idx, None]) + self.slack[idx, :] >= 0)
+            cost = cost + settings.slack_l1 * cp.sum(self.slack) + settings.slack_l2 * cp.sum_squares(self.slack)
+        self.problem = cp.Problem(cp.Minimize(cost), cons)
+        assert self.problem.is_dpp(), "MPC QP must be DPP so that it is canonicalised once"
+        self._x, self._u = x, u
+        self.solves = 0
+
+    def assign(self, A: np.ndarray, B: np.ndarray, c: np.ndarray, x0: np.ndarray, r: np.ndarray) -> None:
+        """Write new parameter values (shapes as in the class docstring)."""
+        N, nx, nu = self.N, self.n_x, self.n_u
+        if A.shape != (N, nx, nx) or B.shape != (N, nx, nu) or c.shape != (N, nx) or x0.shape != (nx,):
+            raise MPCShapeError(
+                f"expected A ({N}, {nx}, {nx}), B ({N}, {nx}, {nu}), c ({N}, {nx}), x0 ({nx},); "
+                f"got {A.shape}, {B.shape}, {c.shape}, {x0.shape}"
+            )
+        r = np.broadcast_to(r, (N + 1, nx))
+        # (N, nx, nx) -> (nx, N*nx): column block k is A_k.
+        self.A.value = A.transpose(1, 0, 2).reshape(nx, N * nx)
+        self.B.value = B.transpose(1, 0, 2).reshape(nx, N * nu)
+        self.c.value = c.T
+        self.x0.value = x0
+        self.r.value = r.T
+
+    def solve(self, A, B, c, x0, r) -> QPSolution:
+        """Assign and solve; raises :class:`SolverFailure` when no usable solution comes back."""
+        self.assign(A, B, c, x0, r)
+        t0 = time.perf_counter()
+        try:
+            self.problem.solve(solver=self.settings.solver, warm_start=True, **self.solver_options)
+        except cp.error.SolverError as err:
+            raise SolverFailure(f"{self.settings.solver} failed: {err}") from err
+        elapsed = time.perf_counter() - t0
+        status = self.problem.status
+        u = self._u.value
+        if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or u is None or not np.all(np.isfinite(u)):
+            raise SolverFailure(f"{self.settings.solver} returned status {status!r}")
+        self.solves += 1
+        slack = 0.0 if self.slack is None else float(np.max(self.slack.value))
+        return QPSolution(u.T.copy(), self._x.value.T.copy(), status, elapsed, slack)

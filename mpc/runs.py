@@ -1,0 +1,43 @@
+"""Run directories: one per training run, never overwritten unless asked."""
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+from .checkpoint import atomic_write_bytes
+
+LATEST = "LATEST"
+
+
+class RunDirError(RuntimeError):
+    """A run directory that exists already, or a 'latest' run that cannot be found."""
+
+
+def new_run_dir(root: Path, name: str, explicit: str | None, overwrite: bool) -> Path:
+    """``explicit`` or ``root/<name>-<timestamp>``; refuses an existing non-empty one unless ``overwrite``."""
+    path = Path(explicit) if explicit else Path(root) / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if path.exists() and any(path.iterdir()) and not overwrite:
+        raise RunDirError(f"run directory {path} exists and is not empty; pass --overwrite or another --run-dir")
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def mark_latest(root: Path, run_dir: Path) -> None:
+    Path(root).mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(Path(root) / LATEST, (os.path.abspath(run_dir) + "\n").encode())
+
+
+def latest_run(root: Path) -> Path:
+    marker = Path(root) / LATEST
+    if not marker.is_file():
+        raise RunDirError(f"no {marker}: run train.py first or pass --run-dir")
+    path = Path(marker.read_text().strip())
+    if not path.is_dir():
+        raise RunDirError(f"{marker} points to {path}, which does not exist")
+    return path
+
+
+def write_json(path: Path, obj) -> None:
+    atomic_write_bytes(Path(path), (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
