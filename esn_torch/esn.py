@@ -302,7 +302,7 @@ class ESN(nn.Module):
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
-                total += float(loss) * idx.numel() / M
+                total += float(loss.detach()) * idx.numel() / M
             losses.append(total)
         with torch.no_grad():
             self.w_out.copy_(weight)

@@ -8,9 +8,12 @@ correlation ``P (F, F)`` follow, for each sample ``(phi, y)``:
     W <- W + (y - W phi) k^T     # rank-one (O, F)
     P <- (P - g g^T / (lam + phi^T g)) / lam
 
-The ``P`` update is written as ``P - h h^T`` with ``h = g / sqrt(lam + phi^T g)``,
-one in-place rank-one ``addr_``: ``h_i h_j == h_j h_i`` exactly in floating point,
-so a symmetric ``P`` stays bitwise symmetric and no ``F x F`` matrix is allocated.
+The ``P`` update is written as ``P - h h^T`` with ``h = g / sqrt(lam + phi^T g)``:
+the outer product goes into a preallocated ``F x F`` workspace and is
+subtracted in place, so no matrix is allocated per step, and since
+``h_i h_j == h_j h_i`` exactly in floating point a symmetric ``P`` stays
+bitwise symmetric (BLAS ``ger``/``addr_`` does not guarantee that: its
+vectorised body and scalar tail may round differently).
 
 With ``lam = 1`` and ``P0 = I / beta``, RLS over samples equals the ridge
 solution on the same samples (the Woodbury identity); starting instead from
@@ -50,6 +53,7 @@ class RLS(torch.nn.Module):
         self.forgetting = float(forgetting)
         self.ridge = float(ridge)
         self.register_buffer("P", torch.eye(n_features, dtype=dtype, device=device) / ridge)
+        self.register_buffer("_work", torch.empty_like(self.P), persistent=False)
         self.updates = 0
         self.skipped = 0
 
@@ -87,7 +91,8 @@ class RLS(torch.nn.Module):
         err = y - weight @ phi                            # (O,)
         weight.addr_(err, g, alpha=float(1.0 / denom))    # W += err k^T
         h = g / denom.sqrt()                              # (F,)
-        self.P.addr_(h, h, alpha=-1.0)                    # P -= h h^T
+        torch.outer(h, h, out=self._work)                 # (F, F), in the workspace
+        self.P.sub_(self._work)                           # P -= h h^T
         if self.forgetting != 1.0:
             self.P.div_(self.forgetting)
         self.updates += 1

@@ -29,7 +29,16 @@ from .errors import MPCConfigError, MPCShapeError, SolverFailure
 
 #: Solver settings that make OSQP accurate enough to match a Riccati solution
 #: to ~1e-6 (polishing solves the active-set KKT system exactly).
-OSQP_DEFAULTS = {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 20000, "polish": True}
+def _osqp_defaults() -> dict:
+    try:
+        import osqp
+        major = int(osqp.__version__.split(".")[0])
+    except (ImportError, ValueError, AttributeError):  # pragma: no cover
+        major = 1
+    return {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 20000, ("polishing" if major >= 1 else "polish"): True}
+
+
+OSQP_DEFAULTS = _osqp_defaults()
 
 #: Eigenvalue tolerance when checking that Q and P_f are PSD (relative to their norm).
 PSD_TOL = 1e-10

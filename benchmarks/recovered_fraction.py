@@ -1,0 +1,75 @@
+"""Recovered fraction over seeds, for the default settings and the paper's hyperparameters.
+
+    python benchmarks/recovered_fraction.py                         # physical, seeds 0-4
+    python benchmarks/recovered_fraction.py --scenario paper --seeds 0 1 2 3 4
+
+The nominal and oracle closed loops do not depend on the ESN seed, so they
+run once per scenario; phase 1, the fit and the compensated loop run per
+seed exactly as ``train.py`` + ``evaluate.py`` do (same library calls).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+
+import numpy as np
+from tqdm import tqdm
+
+from mpc.config import ExperimentConfig
+from mpc.loop import run_closed_loop
+from mpc.pipeline import (build_esn, collect, fit_readout, make_controllers, recovered_fraction, residual_data,
+                          scenario_for)
+
+CONFIGS = {
+    "default": {},
+    "paper": {"reservoir_size": 1500},                     # the paper: 1500 units, ridge 1e-4, degree 3, rho 1, a 0.4
+    "paper-offline": {"reservoir_size": 1500, "online": False},
+    "default-offline": {"online": False},
+    "default-washout0": {"washout": 0},
+    "default-washout0-offline": {"washout": 0, "online": False},
+}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenario", default="physical")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    p.add_argument("--configs", nargs="+", default=["default", "paper"], choices=sorted(CONFIGS))
+    p.add_argument("--json", default=None, help="write the results here")
+    ns = p.parse_args()
+    base = ExperimentConfig(scenario=ns.scenario)
+    sc = scenario_for(base)
+    traj = collect(sc)
+    Z, Y = residual_data(sc, traj)
+    esn0 = build_esn(base, sc, Z)
+    ctrls = make_controllers(base, sc, esn0, None)
+    t0 = time.perf_counter()
+    J_nom = run_closed_loop(sc.plant, ctrls.nominal, sc.x0, sc.steps).cost
+    J_orc = run_closed_loop(sc.plant, ctrls.oracle, sc.x0, sc.steps).cost
+    print(f"scenario {ns.scenario}: nominal {J_nom:.2f}, oracle {J_orc:.2f} "
+          f"(nominal/oracle = {J_nom / J_orc:.4f}; {time.perf_counter() - t0:.1f} s)")
+    results = {"scenario": ns.scenario, "nominal": J_nom, "oracle": J_orc, "configs": {}}
+    for name in ns.configs:
+        rows = []
+        for seed in tqdm(ns.seeds, desc=name, leave=False):
+            cfg = replace(base, seed=seed, **CONFIGS[name])
+            esn = build_esn(cfg, sc, Z)
+            stats = fit_readout(cfg, esn, Z, Y)
+            c = make_controllers(cfg, sc, esn, stats)
+            tr = run_closed_loop(sc.plant, c.compensated, sc.x0, sc.steps, rls=c.rls)
+            rows.append({"seed": seed, "cost": tr.cost, "recovered_fraction": recovered_fraction(J_nom, tr.cost, J_orc),
+                         "step_ms_median": float(np.median(tr.step_ms))})
+        rf = np.array([r["recovered_fraction"] for r in rows])
+        results["configs"][name] = {"overrides": CONFIGS[name], "runs": rows, "mean": float(rf.mean()),
+                                    "min": float(rf.min()), "std": float(rf.std())}
+        print(f"{name:<16} recovered fraction per seed {np.round(rf, 3).tolist()}  mean {rf.mean():.3f}  "
+              f"min {rf.min():.3f}  compensated cost mean {np.mean([r['cost'] for r in rows]):.2f}")
+    if ns.json:
+        with open(ns.json, "w") as fh:
+            json.dump(results, fh, indent=2)
+
+
+if __name__ == "__main__":
+    main()

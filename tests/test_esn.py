@@ -1,0 +1,195 @@
+"""ESN against independent references: lstsq ridge, dense eigenvalues, the Woodbury identity."""
+import numpy as np
+import pytest
+import torch
+
+from esn_torch import ESN, ESNConfigError, ESNShapeError, ESNValueError, Statistics, ridge_solve
+from esn_torch.reservoir import to_scipy
+
+from conftest import lti_data
+
+f64 = torch.float64
+
+
+def make(n=80, **kw):
+    kw.setdefault("dtype", f64)
+    return ESN(2, 2, n, **kw)
+
+
+def features_after_washout(esn, z, washout):
+    return esn.features(esn.run_reservoir(z), z)[washout:]
+
+
+def test_ridge_matches_lstsq_on_augmented_system():
+    esn = make(60, ridge=1e-2)
+    z, y = lti_data()
+    esn.fit(z, y, washout=10)
+    phi = features_after_washout(esn, z, 10)
+    F = phi.shape[1]
+    # min ||phi W^T - y||^2 + beta ||W||^2  ==  lstsq on [phi; sqrt(beta) I] vs [y; 0]
+    A = torch.cat([phi, (1e-2) ** 0.5 * torch.eye(F, dtype=f64)])
+    b = torch.cat([y[10:], torch.zeros(F, 2, dtype=f64)])
+    ref = torch.linalg.lstsq(A, b, driver="gelsd").solution.T
+    torch.testing.assert_close(esn.w_out, ref, rtol=1e-8, atol=1e-10)
+
+
+def test_several_sequences_equal_concatenation_with_washouts():
+    esn = make(50)
+    seqs = [lti_data(T, seed=s) for s, T in ((1, 60), (2, 90), (3, 45))]
+    stats = esn.statistics([z for z, _ in seqs], [y for _, y in seqs], washout=7)
+    phi = torch.cat([features_after_washout(esn, z, 7) for z, _ in seqs])
+    y = torch.cat([y[7:] for _, y in seqs])
+    torch.testing.assert_close(stats.gram, phi.T @ phi)
+    torch.testing.assert_close(stats.cross, phi.T @ y)
+    assert stats.count == 60 + 90 + 45 - 3 * 7
+
+
+def test_batched_sequences_equal_separate_runs():
+    esn = make(40)
+    (z1, y1), (z2, y2) = lti_data(50, seed=1), lti_data(50, seed=2)
+    zb, yb = torch.stack([z1, z2], 1), torch.stack([y1, y2], 1)          # (T, B, n)
+    a = esn.statistics(zb, yb, washout=5)
+    b = esn.statistics([z1, z2], [y1, y2], washout=5)
+    torch.testing.assert_close(a.gram, b.gram)
+    yhat, last = esn(zb)
+    assert yhat.shape == (50, 2, 2) and last.shape == (2, 40)
+
+
+def test_state_carried_across_calls_equals_one_call():
+    esn = make(30)
+    z, _ = lti_data(40)
+    full = esn.run_reservoir(z)
+    first = esn.run_reservoir(z[:17])
+    second = esn.run_reservoir(z[17:], first[-1])
+    torch.testing.assert_close(torch.cat([first, second]), full)
+
+
+def test_rls_forgetting_one_reproduces_ridge():
+    ridge = 1e-3
+    esn = make(40, ridge=ridge)
+    z, y = lti_data(150)
+    esn.fit(z, y, washout=10)
+    w_ridge = esn.w_out.clone()
+    phi = features_after_washout(esn, z, 10)
+    esn.w_out.zero_()
+    rls = esn.make_rls(forgetting=1.0, ridge=ridge)                      # P0 = I / ridge
+    for k in range(phi.shape[0]):
+        rls.update(esn.w_out, phi[k], y[10 + k])
+    torch.testing.assert_close(esn.w_out, w_ridge, rtol=1e-6, atol=1e-8)
+    assert torch.equal(rls.P, rls.P.T), "the in-place rank-one update must keep P exactly symmetric"
+
+
+def test_rls_continues_offline_ridge_fit():
+    esn = make(40)
+    z, y = lti_data(200)
+    stats = esn.fit(z[:120], y[:120], washout=10)
+    rls = esn.make_rls(stats)
+    # continue on the next 80 samples with the reservoir state carried over
+    states = esn.run_reservoir(z)
+    phi = esn.features(states, z)
+    for k in range(120, 200):
+        rls.update(esn.w_out, phi[k], y[k])
+    all_stats = Statistics.zeros(esn.n_features, 2, dtype=f64, device="cpu")
+    all_stats.add(phi[10:], y[10:])
+    torch.testing.assert_close(esn.w_out, ridge_solve(all_stats, esn.ridge), rtol=1e-5, atol=1e-7)
+
+
+def test_rls_with_forgetting_tracks_a_changed_target():
+    esn = make(30)
+    z, y = lti_data(400)
+    phi = esn.features(esn.run_reservoir(z), z)
+    w_true = torch.randn(2, esn.n_features, dtype=f64)
+    rls = esn.make_rls(forgetting=0.9)
+    for k in range(400):
+        target = phi[k] @ (w_true if k < 200 else -w_true).T
+        rls.update(esn.w_out, phi[k], target)
+    err = (phi[350:] @ esn.w_out.T - phi[350:] @ (-w_true).T).abs().max()
+    assert err < 1e-3
+
+
+def test_rls_skips_non_finite_samples():
+    esn = make(20)
+    rls = esn.make_rls()
+    w, P = esn.w_out.clone(), rls.P.clone()
+    phi = torch.ones(esn.n_features, dtype=f64)
+    err = rls.update(esn.w_out, phi, torch.tensor([float("nan"), 1.0], dtype=f64))
+    assert torch.isnan(err).all() and rls.skipped == 1 and rls.updates == 0
+    assert torch.equal(esn.w_out, w) and torch.equal(rls.P, P)
+
+
+@pytest.mark.parametrize("n,degree,radius", [(200, 3, 1.0), (150, 10, 0.7), (1200, 3, 1.25)])
+def test_spectral_radius_as_asked(n, degree, radius):
+    esn = ESN(1, 1, n, degree=degree, spectral_radius=radius, dtype=f64)
+    W = to_scipy(esn.cols, esn.vals, n).toarray()
+    assert np.abs(np.linalg.eigvals(W)).max() == pytest.approx(radius, rel=1e-7)
+
+
+def test_fixed_in_degree_and_linear_memory():
+    esn = ESN(3, 2, 500, degree=4)
+    assert esn.cols.shape == (500, 4) and esn.vals.shape == (500, 4)
+    assert all(len(set(row)) == 4 for row in esn.cols.tolist())
+    reservoir_numel = sum(b.numel() for n, b in esn.named_buffers() if n in ("cols", "vals"))
+    assert reservoir_numel == 2 * 500 * 4
+
+
+def test_seed_reproducibility():
+    a, b, c = make(60, seed=3), make(60, seed=3), make(60, seed=4)
+    for name in ("cols", "vals", "w_in", "bias"):
+        assert torch.equal(getattr(a, name), getattr(b, name))
+    assert not torch.equal(a.vals, c.vals)
+
+
+def test_buffers_not_parameters_and_repr():
+    esn = make(25, leak_rate=0.3)
+    assert list(esn.parameters()) == []
+    assert {"cols", "vals", "w_in", "bias", "w_out", "z_center", "z_scale"} <= set(esn.state_dict())
+    text = repr(esn)
+    assert "reservoir_size=25" in text and "leak_rate=0.3" in text
+
+
+def test_sgd_fit_approaches_ridge():
+    esn = make(20, ridge=1e-2)
+    z, y = lti_data(200)
+    esn.fit(z, y, washout=10)
+    ref = esn.w_out.clone()
+    ref_loss = float(((features_after_washout(esn, z, 10) @ ref.T - y[10:]) ** 2).mean())
+    esn.w_out.zero_()
+    losses = esn.fit_sgd(z, y, washout=10, epochs=400, lr=2e-2, batch_size=64)
+    sgd_loss = float(((features_after_washout(esn, z, 10) @ esn.w_out.T - y[10:]) ** 2).mean())
+    assert losses[-1] < losses[0]
+    assert sgd_loss < 1.1 * ref_loss + 1e-4
+
+
+def test_float32_and_unbatched_shapes():
+    esn = ESN(2, 3, 30, dtype=torch.float32)
+    z = torch.randn(12, 2)
+    y, last = esn(z)
+    assert y.shape == (12, 3) and last.shape == (30,) and y.dtype == torch.float32
+
+
+@pytest.mark.parametrize("kw,match", [
+    (dict(leak_rate=-0.1), "leak_rate"), (dict(leak_rate=1.5), "leak_rate"),
+    (dict(spectral_radius=0.0), "spectral_radius"), (dict(degree=31), "degree"),
+    (dict(ridge=-1.0), "ridge"), (dict(activation="relu6"), "activation"), (dict(reservoir_size=0), "reservoir_size"),
+])
+def test_bad_settings_raise(kw, match):
+    args = dict(reservoir_size=30)
+    args.update(kw)
+    with pytest.raises(ESNConfigError, match=match):
+        ESN(2, 2, **args)
+
+
+def test_bad_inputs_raise():
+    esn = make(20)
+    with pytest.raises(ESNShapeError, match="last dimension 2"):
+        esn(torch.randn(10, 3, dtype=f64))
+    with pytest.raises(ESNValueError, match="non-finite"):
+        esn(torch.tensor([[float("nan"), 0.0]], dtype=f64))
+    with pytest.raises(ESNShapeError, match="dtype"):
+        esn(torch.randn(10, 2, dtype=torch.float32))
+    with pytest.raises(ESNShapeError, match="washout"):
+        esn.fit(torch.randn(10, 2, dtype=f64), torch.randn(10, 2, dtype=f64), washout=10)
+    with pytest.raises(ESNShapeError, match="time and batch"):
+        esn.fit(torch.randn(10, 2, dtype=f64), torch.randn(9, 2, dtype=f64))
+    with pytest.raises(ESNShapeError, match="state must have shape"):
+        esn(torch.randn(10, 2, dtype=f64), torch.zeros(19, dtype=f64))

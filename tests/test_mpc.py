@@ -1,0 +1,203 @@
+"""MPC against independent references: Riccati, finite differences, a fresh QP, a second solver."""
+import numpy as np
+import pytest
+import torch
+
+from esn_torch import ESN
+from mpc import (CompensatedModel, DynamicsModel, LinearModel, MPCConfigError, MPCController, MPCQP, MPCSettings,
+                 MPCShapeError, SolverFailure, get_scenario, run_closed_loop)
+from mpc.plants import SpringDamper, euler_spring_damper
+
+f64 = torch.float64
+Q = np.diag([1.0, 0.1])
+R = np.array([[0.1]])
+
+
+def riccati_first_gain(A, B, Q, R, P_f, N):
+    """Finite-horizon LQR: u_0 = -K_0 x_0 from the backward Riccati recursion."""
+    P = P_f
+    for _ in range(N):
+        K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+        P = Q + A.T @ P @ (A - B @ K)
+    return K
+
+
+@pytest.mark.parametrize("solver", ["OSQP", "CLARABEL"])
+@pytest.mark.parametrize("terminal", ["Q", "dare"])
+def test_unconstrained_mpc_equals_riccati(solver, terminal):
+    lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    A, B = lin.A.numpy(), lin.B.numpy()
+    settings = MPCSettings(horizon=15, Q=Q, R=R, terminal=terminal, solver=solver)
+    ctrl = MPCController(lin, settings, np.zeros(2))
+    P_f = ctrl.qp.P_f
+    K = riccati_first_gain(A, B, Q, R, P_f, 15)
+    for x0 in ([10.0, 0.0], [-3.0, 4.0], [0.5, -7.0]):
+        ctrl.reset()
+        u = ctrl(torch.tensor(x0, dtype=f64)).numpy()
+        np.testing.assert_allclose(u, -K @ np.array(x0), atol=1e-6, rtol=1e-6)
+
+
+def test_reused_qp_matches_freshly_built_one():
+    rng = np.random.default_rng(0)
+    N, nx, nu = 8, 3, 2
+    settings = MPCSettings(horizon=N, Q=np.eye(3), R=0.5 * np.eye(2), u_min=-1.0, u_max=1.0,
+                           x_min=-2.0, x_max=2.0, solver="CLARABEL")
+    reused = MPCQP(nx, nu, settings)
+    for _ in range(4):
+        A = np.eye(nx) + 0.1 * rng.standard_normal((N, nx, nx))
+        B = rng.standard_normal((N, nx, nu))
+        c = 0.1 * rng.standard_normal((N, nx))
+        x0, r = rng.standard_normal(nx), 0.3 * rng.standard_normal((N + 1, nx))
+        a = reused.solve(A, B, c, x0, r)
+        b = MPCQP(nx, nu, settings).solve(A, B, c, x0, r)
+        np.testing.assert_allclose(a.u, b.u, atol=1e-6)
+        np.testing.assert_allclose(a.x, b.x, atol=1e-6)
+
+
+def test_osqp_and_clarabel_agree_with_active_bounds():
+    lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    N = 20
+    A = np.tile(lin.A.numpy(), (N, 1, 1))
+    B = np.tile(lin.B.numpy(), (N, 1, 1))
+    sols = {}
+    for solver in ("OSQP", "CLARABEL"):
+        s = MPCSettings(horizon=N, Q=Q, R=R, u_min=-15.0, u_max=15.0, x_min=[-np.inf, -4.0], x_max=[np.inf, 4.0],
+                        solver=solver)
+        sols[solver] = MPCQP(2, 1, s).solve(A, B, np.zeros((N, 2)), np.array([10.0, 0.0]), np.zeros(2))
+    np.testing.assert_allclose(sols["OSQP"].u, sols["CLARABEL"].u, atol=1e-4)
+    np.testing.assert_allclose(sols["OSQP"].x, sols["CLARABEL"].x, atol=1e-4)
+
+
+def test_input_bound_is_active_and_respected():
+    lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    free = MPCController(lin, MPCSettings(horizon=20), np.zeros(2))
+    u_free = free.qp.solve(*_lti(lin, 20), np.array([10.0, 0.0]), np.zeros(2)).u
+    bound = 0.5 * np.abs(u_free).max()
+    tight = MPCQP(2, 1, MPCSettings(horizon=20, u_min=-bound, u_max=bound, solver="CLARABEL"))
+    u = tight.solve(*_lti(lin, 20), np.array([10.0, 0.0]), np.zeros(2)).u
+    assert np.abs(u_free).max() > bound * 1.5, "the unconstrained plan must violate the bound"
+    assert np.abs(u).max() <= bound + 1e-7
+    assert np.isclose(np.abs(u).max(), bound, atol=1e-6), "the bound must be active"
+
+
+def test_soft_state_bound_is_active_and_slack_zero_when_feasible():
+    lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    A, B, c = _lti(lin, 20)
+    free = MPCQP(2, 1, MPCSettings(horizon=20, solver="CLARABEL")).solve(A, B, c, np.array([10.0, 0.0]), np.zeros(2))
+    vmax = 0.6 * np.abs(free.x[:, 1]).max()
+    soft = MPCQP(2, 1, MPCSettings(horizon=20, x_min=[-np.inf, -vmax], x_max=[np.inf, vmax], solver="CLARABEL"))
+    sol = soft.solve(A, B, c, np.array([10.0, 0.0]), np.zeros(2))
+    assert np.abs(free.x[:, 1]).max() > vmax * 1.5
+    assert np.abs(sol.x[1:, 1]).max() <= vmax + 1e-6 and sol.max_slack < 1e-6
+    assert np.isclose(np.abs(sol.x[1:, 1]).max(), vmax, atol=1e-5), "the state bound must be active"
+    # infeasible as a hard bound (velocity bound far below what the input can hold): slack, no failure
+    strict = MPCQP(2, 1, MPCSettings(horizon=20, u_min=-1, u_max=1, x_min=[-np.inf, -0.01], x_max=[np.inf, 0.01]))
+    sol = strict.solve(A, B, c, np.array([10.0, 0.0]), np.zeros(2))
+    assert sol.max_slack > 0.1
+
+
+def _lti(lin, N):
+    return np.tile(lin.A.numpy(), (N, 1, 1)), np.tile(lin.B.numpy(), (N, 1, 1)), np.zeros((N, 2))
+
+
+def finite_difference_jacobians(f, x, u, eps=1e-6):
+    A = torch.stack([(f(x + eps * e, u) - f(x - eps * e, u)) / (2 * eps) for e in torch.eye(len(x), dtype=f64)], 1)
+    B = torch.stack([(f(x, u + eps * e) - f(x, u - eps * e)) / (2 * eps) for e in torch.eye(len(u), dtype=f64)], 1)
+    return A, B
+
+
+def compensated_model(n=60, seed=0):
+    esn = ESN(3, 2, n, seed=seed, dtype=f64)
+    esn.w_out.copy_(0.1 * torch.randn(esn.w_out.shape, dtype=f64))
+    model = CompensatedModel(euler_spring_damper(1, 10, 0.5, 0.1), esn, torch.eye(2, dtype=f64), torch.eye(3, dtype=f64))
+    model.state = 0.3 * torch.randn(n, dtype=f64)
+    return model
+
+
+@pytest.mark.parametrize("which", ["plant", "compensated"])
+def test_jacobians_match_finite_differences(which):
+    model = SpringDamper() if which == "plant" else compensated_model()
+    g = torch.Generator().manual_seed(1)
+    x0 = torch.randn(2, generator=g, dtype=f64) * 3
+    U = torch.randn(6, 1, generator=g, dtype=f64) * 5
+    lin = model.linearize(x0, U)
+    X, ctx = model.rollout(x0, U)
+    torch.testing.assert_close(lin.x, X)
+    for k in range(6):
+        s = None if ctx is None else ctx[k]
+        f = lambda x, u: model.stage(x, u, s)
+        A_fd, B_fd = finite_difference_jacobians(f, X[k], U[k])
+        torch.testing.assert_close(lin.A[k], A_fd, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(lin.B[k], B_fd, rtol=1e-6, atol=1e-6)
+        # the affine model is exact at the linearisation point
+        torch.testing.assert_close(lin.A[k] @ X[k] + lin.B[k] @ U[k] + lin.c[k], f(X[k], U[k]))
+
+
+def test_compensated_stage_gradcheck():
+    model = compensated_model(30)
+    s = model.state
+    x = torch.randn(2, dtype=f64, requires_grad=True)
+    u = torch.randn(1, dtype=f64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x, u: model.stage(x, u, s), (x, u))
+
+
+def test_oracle_on_linear_plant_matches_nominal():
+    lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    settings = MPCSettings(horizon=10, u_min=-20, u_max=20)
+    a = run_closed_loop(lin, MPCController(lin, settings, np.zeros(2)), [10.0, 0.0], 20)
+
+    class Memoryless(LinearModel):  # the generic autograd path on a linear model
+        linearize = DynamicsModel.linearize
+
+    b = run_closed_loop(lin, MPCController(Memoryless(lin.A, lin.B), settings, np.zeros(2), sqp_iters=3,
+                                           terminal_model=lin), [10.0, 0.0], 20)
+    np.testing.assert_allclose(a.u, b.u, atol=1e-6)
+    assert a.prediction_rmse < 1e-12
+
+
+def test_solver_failure_falls_back_and_loop_goes_on(monkeypatch):
+    sc = get_scenario("physical", horizon=8, steps=12)
+    ctrl = MPCController(sc.nominal, sc.settings, sc.reference)
+    real = ctrl.qp.solve
+    calls = {"n": 0}
+
+    def flaky(*args):
+        calls["n"] += 1
+        if calls["n"] in (3, 4, 9):
+            raise SolverFailure("injected")
+        return real(*args)
+
+    monkeypatch.setattr(ctrl.qp, "solve", flaky)
+    traj = run_closed_loop(sc.plant, ctrl, sc.x0, 12)
+    assert traj.stats["solver_failures"] == 3 and traj.stats["fallbacks"] == 3
+    assert np.all(np.isfinite(traj.x)) and len(traj.u) == 12
+
+
+def test_bad_mpc_settings_raise():
+    with pytest.raises(MPCConfigError, match="horizon"):
+        MPCQP(2, 1, MPCSettings(horizon=0))
+    with pytest.raises(MPCConfigError, match="positive semidefinite"):
+        MPCQP(2, 1, MPCSettings(Q=np.diag([1.0, -0.1])))
+    with pytest.raises(MPCConfigError, match="positive definite"):
+        MPCQP(2, 1, MPCSettings(R=np.array([[0.0]])))
+    with pytest.raises(MPCShapeError, match="Q must be"):
+        MPCQP(3, 1, MPCSettings())
+    with pytest.raises(MPCConfigError, match="u_min"):
+        MPCQP(2, 1, MPCSettings(u_min=1.0, u_max=-1.0))
+    qp = MPCQP(2, 1, MPCSettings(horizon=5))
+    with pytest.raises(MPCShapeError, match="expected A"):
+        qp.solve(np.zeros((4, 2, 2)), np.zeros((5, 2, 1)), np.zeros((5, 2)), np.zeros(2), np.zeros(2))
+
+
+def test_unknown_scenario_lists_the_registered_ones():
+    with pytest.raises(KeyError, match="physical"):
+        get_scenario("nope")
+
+
+def test_paper_nominal_is_the_printed_matrix():
+    sc = get_scenario("paper")
+    np.testing.assert_allclose(sc.nominal.A.numpy(), [[1.0, 0.1], [0.0, 0.95]])
+    true_A = euler_spring_damper(1, 10, 0.5, 0.1).A
+    x = torch.tensor([2.0, -1.0], dtype=f64)
+    u = torch.tensor([0.5], dtype=f64)
+    torch.testing.assert_close(sc.plant.stage(x, u), true_A @ x + sc.nominal.B @ u)
