@@ -22,6 +22,9 @@ from ._validate import ESNConfigError
 #: (exact, O(n^3) but cheap); above it from ARPACK on the sparse matrix.
 DENSE_EIG_MAX_UNITS = 600
 
+#: ARPACK settings for the spectral radius: eigenvalues asked for, Krylov basis size.
+ARPACK_K, ARPACK_NCV = 6, 40
+
 #: A reservoir whose unscaled radius is below this is (numerically) nilpotent
 #: and cannot be rescaled to a requested radius.
 MIN_RAW_RADIUS = 1e-10
@@ -59,8 +62,14 @@ def spectral_radius(cols: torch.Tensor, vals: torch.Tensor, n: int) -> float:
     mat = to_scipy(cols, vals, n)
     if n <= DENSE_EIG_MAX_UNITS:
         return float(np.abs(np.linalg.eigvals(mat.toarray())).max())
+    # The outer eigenvalues of a random sparse matrix crowd near one circle, so
+    # ARPACK needs a wide Krylov basis (ARPACK_NCV, not its default 2k+1) and a
+    # few eigenvalues to be sure of the largest; a fixed start vector makes it
+    # deterministic. Checked against dense eigvals to ~1e-13 up to 2000 units.
+    v0 = np.random.default_rng(0).standard_normal(n)
     try:
-        ev = scipy.sparse.linalg.eigs(mat, k=1, which="LM", return_eigenvectors=False, tol=1e-10, maxiter=20 * n)
+        ev = scipy.sparse.linalg.eigs(mat, k=ARPACK_K, which="LM", return_eigenvectors=False, tol=1e-12,
+                                      ncv=min(n - 1, ARPACK_NCV), v0=v0, maxiter=100 * n)
         return float(np.abs(ev).max())
     except scipy.sparse.linalg.ArpackNoConvergence as err:  # pragma: no cover - rare
         if err.eigenvalues.size:

@@ -193,3 +193,11 @@ def test_bad_inputs_raise():
         esn.fit(torch.randn(10, 2, dtype=f64), torch.randn(9, 2, dtype=f64))
     with pytest.raises(ESNShapeError, match="state must have shape"):
         esn(torch.randn(10, 2, dtype=f64), torch.zeros(19, dtype=f64))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_spectral_radius_arpack_path_many_seeds(seed):
+    n = 700 + 100 * seed
+    esn = ESN(1, 1, n, degree=3, spectral_radius=0.9, seed=seed, dtype=f64)
+    W = to_scipy(esn.cols, esn.vals, n).toarray()
+    assert np.abs(np.linalg.eigvals(W)).max() == pytest.approx(0.9, rel=1e-7)
