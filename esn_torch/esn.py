@@ -110,8 +110,8 @@ class ESN(nn.Module):
         self.seed = seed
         dtype = dtype or torch.get_default_dtype()
         n, m = reservoir_size, input_size
-        self.register_buffer("cols", torch.zeros(n, degree, dtype=torch.long, device=device))
-        self.register_buffer("vals", torch.zeros(n, degree, dtype=dtype, device=device))
+        self.register_buffer("cols", torch.zeros(degree, n, dtype=torch.long, device=device))
+        self.register_buffer("vals", torch.zeros(degree, n, dtype=dtype, device=device))
         self.register_buffer("w_in", torch.zeros(n, m, dtype=dtype, device=device))
         self.register_buffer("bias", torch.zeros(n, dtype=dtype, device=device))
         self.register_buffer("z_center", torch.zeros(m, dtype=dtype, device=device))
@@ -174,11 +174,23 @@ class ESN(nn.Module):
     def normalise(self, z: torch.Tensor) -> torch.Tensor:
         return (z - self.z_center) / self.z_scale
 
-    def step(self, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """One leaky update: ``(..., n_in), (..., N_r) -> (..., N_r)``. Pure; no checks (hot path)."""
-        recur = (state[..., self.cols] * self.vals).sum(-1)                  # (..., N_r)
-        pre = recur + self.normalise(z) @ self.w_in.T + self.bias            # (..., N_r)
-        return state + self.leak_rate * (ACTIVATIONS[self.activation](pre) - state)
+    def drive(self, state: torch.Tensor) -> torch.Tensor:
+        """``W s + b``, the part of the pre-activation that does not depend on the input.
+
+        ``(..., N_r) -> (..., N_r)``; ``cols``/``vals`` are ``(degree, N_r)``.
+        """
+        src = state.index_select(-1, self.cols.flatten())                   # (..., d N_r)
+        src = src.unflatten(-1, self.cols.shape)                            # (..., d, N_r)
+        return (src * self.vals).sum(-2) + self.bias                         # (..., N_r)
+
+    def step(self, z: torch.Tensor, state: torch.Tensor, drive: torch.Tensor | None = None) -> torch.Tensor:
+        """One leaky update: ``(..., n_in), (..., N_r) -> (..., N_r)``. Pure; no checks (hot path).
+
+        ``drive``, if given, is ``self.drive(state)`` computed already.
+        """
+        drive = self.drive(state) if drive is None else drive
+        pre = drive + self.normalise(z) @ self.w_in.T                      # (..., N_r)
+        return torch.lerp(state, ACTIVATIONS[self.activation](pre), self.leak_rate)
 
     def features(self, state: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """``phi = [1; s; z~]``: ``(..., N_r), (..., n_in) -> (..., F)``."""

@@ -10,14 +10,15 @@ returns, for every stage ``k``, the affine model
 
     x_{k+1} ~= A_k x_k + B_k u_k + c_k,   c_k = f(x̄_k, ū_k) - A_k x̄_k - B_k ū_k,
 
-all ``N`` Jacobians from one batched ``torch.func`` call.
+all ``N`` Jacobians from one batched ``torch.func.jacrev`` call
+(:func:`stage_jacobians`).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import torch
-from torch.func import jacrev, vmap
+from torch.func import jacrev
 
 from esn_torch import ESN
 
@@ -59,12 +60,9 @@ class DynamicsModel:
     def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """One step from the model's live context: ``(..., n_x), (..., n_u) -> (..., n_x)``."""
         _check_xu(self, x, u)
-        return self.stage(x, u, self.live_context())
+        return self.stage(x, u, None)
 
-    # Memoryless by default; the compensated model overrides these three.
-    def live_context(self) -> torch.Tensor | None:
-        return None
-
+    # Memoryless by default; the compensated model overrides these two.
     def observe(self, x: torch.Tensor, u: torch.Tensor, x_next: torch.Tensor):
         """Advance the live context after a real transition; returns learning data or ``None``."""
         return None
@@ -96,15 +94,28 @@ class DynamicsModel:
             X, ctx = torch.cat([x0[None], X_guess[1:].to(x0.dtype)]), None
         else:
             X, ctx = self.rollout(x0, U)
-
-        def f(x, u, c):
-            y = self.stage(x, u, c)
-            return y, y
-
-        jac = vmap(jacrev(f, argnums=(0, 1), has_aux=True), in_dims=(0, 0, None if ctx is None else 0))
-        (A, B), fx = jac(X[:-1], U, ctx)                                   # (N, nx, nx), (N, nx, nu), (N, nx)
+        A, B, fx = stage_jacobians(self.stage, X[:-1], U, ctx)
         c = fx - torch.einsum("kij,kj->ki", A, X[:-1]) - torch.einsum("kij,kj->ki", B, U)
         return Linearization(X, U, A, B, c)
+
+
+def stage_jacobians(stage, X: torch.Tensor, U: torch.Tensor, ctx: torch.Tensor | None):
+    """``A_k = df/dx``, ``B_k = df/du`` and ``f`` at all ``N`` stages from one batched reverse pass.
+
+    ``stage`` acts on each leading index separately (the batching contract of
+    a stage function), so the Jacobian of ``sum_k f(x_k, u_k)`` with respect
+    to ``x_k`` is exactly ``df/dx`` at stage ``k``: one forward over the
+    ``(N, ...)`` batch and ``n_x`` vector-Jacobian products (vmapped into
+    one), instead of ``N`` separate Jacobians.
+
+    Shapes: ``X (N, n_x)``, ``U (N, n_u)`` -> ``A (N, n_x, n_x)``, ``B (N, n_x, n_u)``, ``f (N, n_x)``.
+    """
+    def summed(x, u):
+        y = stage(x, u, ctx)
+        return y.sum(0), y
+
+    (jx, ju), fx = jacrev(summed, argnums=(0, 1), has_aux=True)(X, U)      # (nx, N, nx), (nx, N, nu)
+    return jx.transpose(0, 1), ju.transpose(0, 1), fx
 
 
 class LinearModel(DynamicsModel):
@@ -166,30 +177,34 @@ class CompensatedModel(DynamicsModel):
     def z(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return torch.cat([x, u], dim=-1) @ self.B_z.T                     # (..., n_z)
 
-    def residual(self, x, u, s) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(d, s')``: the learned residual and the next reservoir state."""
+    def residual(self, x, u, s, drive=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(d, s')``: the learned residual and the next reservoir state (``drive = W s + b`` if known)."""
         z = self.z(x, u)
-        s_next = self.esn.step(z, s)
+        s_next = self.esn.step(z, s, drive)
         return self.esn.readout(self.esn.features(s_next, z)), s_next
 
     def stage(self, x, u, ctx=None):
-        s = self.state if ctx is None else ctx
-        d, _ = self.residual(x, u, s)
+        """``ctx``: ``[s, W s + b]`` (..., 2 N_r) from :meth:`rollout`, or ``None`` for the live state."""
+        if ctx is None:
+            s, drive = self.state, None
+        else:
+            s, drive = ctx.chunk(2, dim=-1)
+        d, _ = self.residual(x, u, s, drive)
         return self.nominal.stage(x, u) + d @ self.B_n.T
-
-    def live_context(self):
-        return self.state
 
     def reset(self):
         self.state = self.esn.initial_state()
 
     def rollout(self, x0, U):
-        xs, ss = [x0], [self.state]
+        """``X (N+1, n_x)`` and contexts ``[s_k, W s_k + b]`` ``(N, 2 N_r)``; the drive is kept so
+        that the batched Jacobian pass need not recompute the recurrent product."""
+        xs, ctx, s = [x0], [], self.state
         for k in range(U.shape[0]):
-            d, s_next = self.residual(xs[-1], U[k], ss[-1])
+            drive = self.esn.drive(s)
+            ctx.append(torch.cat([s, drive]))
+            d, s = self.residual(xs[-1], U[k], s, drive)
             xs.append(self.nominal.stage(xs[-1], U[k]) + d @ self.B_n.T)
-            ss.append(s_next)
-        return torch.stack(xs), torch.stack(ss[:-1])                       # (N+1, nx), (N, N_r)
+        return torch.stack(xs), torch.stack(ctx)
 
     def target(self, x, u, x_next) -> torch.Tensor:
         """What the ESN should output: ``pinv(B_n) (x_next - f_nom(x, u))``."""

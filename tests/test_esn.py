@@ -126,8 +126,8 @@ def test_spectral_radius_as_asked(n, degree, radius):
 
 def test_fixed_in_degree_and_linear_memory():
     esn = ESN(3, 2, 500, degree=4)
-    assert esn.cols.shape == (500, 4) and esn.vals.shape == (500, 4)
-    assert all(len(set(row)) == 4 for row in esn.cols.tolist())
+    assert esn.cols.shape == (4, 500) and esn.vals.shape == (4, 500)
+    assert all(len(set(row)) == 4 for row in esn.cols.T.tolist())
     reservoir_numel = sum(b.numel() for n, b in esn.named_buffers() if n in ("cols", "vals"))
     assert reservoir_numel == 2 * 500 * 4
 
@@ -201,3 +201,14 @@ def test_spectral_radius_arpack_path_many_seeds(seed):
     esn = ESN(1, 1, n, degree=3, spectral_radius=0.9, seed=seed, dtype=f64)
     W = to_scipy(esn.cols, esn.vals, n).toarray()
     assert np.abs(np.linalg.eigvals(W)).max() == pytest.approx(0.9, rel=1e-7)
+
+
+def test_step_matches_dense_reference_formula():
+    esn = make(70, leak_rate=0.3, bias_scaling=0.5)
+    esn.set_input_normalisation(torch.tensor([0.5, -1.0], dtype=f64), torch.tensor([2.0, 0.5], dtype=f64))
+    W = torch.as_tensor(to_scipy(esn.cols, esn.vals, 70).toarray())
+    s = torch.randn(4, 70, dtype=f64)
+    z = torch.randn(4, 2, dtype=f64)
+    zn = (z - torch.tensor([0.5, -1.0], dtype=f64)) / torch.tensor([2.0, 0.5], dtype=f64)
+    ref = (1 - 0.3) * s + 0.3 * torch.tanh(s @ W.T + zn @ esn.w_in.T + esn.bias)
+    torch.testing.assert_close(esn.step(z, s), ref)

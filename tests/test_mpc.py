@@ -135,10 +135,9 @@ def test_jacobians_match_finite_differences(which):
 
 def test_compensated_stage_gradcheck():
     model = compensated_model(30)
-    s = model.state
     x = torch.randn(2, dtype=f64, requires_grad=True)
     u = torch.randn(1, dtype=f64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda x, u: model.stage(x, u, s), (x, u))
+    assert torch.autograd.gradcheck(lambda x, u: model.stage(x, u), (x, u))     # from the live state
 
 
 def test_oracle_on_linear_plant_matches_nominal():
