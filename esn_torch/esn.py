@@ -174,22 +174,19 @@ class ESN(nn.Module):
     def normalise(self, z: torch.Tensor) -> torch.Tensor:
         return (z - self.z_center) / self.z_scale
 
-    def drive(self, state: torch.Tensor) -> torch.Tensor:
-        """``W s + b``, the part of the pre-activation that does not depend on the input.
-
-        ``(..., N_r) -> (..., N_r)``; ``cols``/``vals`` are ``(degree, N_r)``.
-        """
+    def recurrent(self, state: torch.Tensor) -> torch.Tensor:
+        """``W s``: ``(..., N_r) -> (..., N_r)``; ``cols``/``vals`` are ``(degree, N_r)``."""
         src = state.index_select(-1, self.cols.flatten())                   # (..., d N_r)
         src = src.unflatten(-1, self.cols.shape)                            # (..., d, N_r)
-        return (src * self.vals).sum(-2) + self.bias                         # (..., N_r)
+        return (src * self.vals).sum(-2)                                     # (..., N_r)
 
-    def step(self, z: torch.Tensor, state: torch.Tensor, drive: torch.Tensor | None = None) -> torch.Tensor:
+    def step(self, z: torch.Tensor, state: torch.Tensor, recur: torch.Tensor | None = None) -> torch.Tensor:
         """One leaky update: ``(..., n_in), (..., N_r) -> (..., N_r)``. Pure; no checks (hot path).
 
-        ``drive``, if given, is ``self.drive(state)`` computed already.
+        ``recur``, if given, is ``self.recurrent(state)`` computed already.
         """
-        drive = self.drive(state) if drive is None else drive
-        pre = drive + self.normalise(z) @ self.w_in.T                      # (..., N_r)
+        recur = self.recurrent(state) if recur is None else recur
+        pre = recur + self.bias + self.normalise(z) @ self.w_in.T            # (..., N_r)
         return torch.lerp(state, ACTIVATIONS[self.activation](pre), self.leak_rate)
 
     def features(self, state: torch.Tensor, z: torch.Tensor) -> torch.Tensor:

@@ -25,8 +25,14 @@ import torch
 from .errors import MPCConfigError, SolverFailure
 from .models import DynamicsModel, LinearModel, Linearization
 from .qp import MPCQP, MPCSettings, terminal_weight
+from .osqp_qp import OSQPQP
 
 log = logging.getLogger(__name__)
+
+
+def make_qp(n_x: int, n_u: int, settings: MPCSettings, P_f=None):
+    """The QP of ``settings.backend``: :class:`MPCQP` (CVXPY) or :class:`OSQPQP`."""
+    return (OSQPQP if settings.backend == "osqp" else MPCQP)(n_x, n_u, settings, P_f)
 
 
 class MPCController:
@@ -52,7 +58,7 @@ class MPCController:
         if qp is None:
             lin = terminal_model or (model if isinstance(model, LinearModel) else None)
             P_f = terminal_weight(settings, *(() if lin is None else (lin.A.numpy(), lin.B.numpy())))
-            qp = MPCQP(model.n_x, model.n_u, settings, P_f)
+            qp = make_qp(model.n_x, model.n_u, settings, P_f)
         self.qp = qp
         self.N = settings.horizon
         ref = np.asarray(reference, dtype=float)

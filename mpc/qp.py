@@ -76,7 +76,8 @@ class MPCSettings:
     ``terminal``: ``"Q"`` (``P_f = Q``), ``"dare"`` (the infinite-horizon LQR
     cost of the nominal model, set by :meth:`resolve_terminal`) or a matrix.
     Bounds are arrays of size ``n_u`` / ``n_x`` or scalars; ``None`` or
-    infinite entries mean no bound.
+    infinite entries mean no bound. ``backend`` picks the QP implementation
+    (:data:`BACKENDS`); ``solver`` the CVXPY solver of the ``"cvxpy"`` one.
     """
 
     horizon: int = 20
@@ -91,6 +92,12 @@ class MPCSettings:
     slack_l2: float = 1e2
     solver: str = "OSQP"
     solver_options: dict = field(default_factory=dict)
+    backend: str = "cvxpy"
+
+
+#: ``"cvxpy"``: the CVXPY-parameterised QP (any CVXPY solver); ``"osqp"``: the
+#: same QP assembled once and solved through OSQP's own interface (fast path).
+BACKENDS = ("cvxpy", "osqp")
 
 
 def terminal_weight(settings: MPCSettings, A: np.ndarray | None = None, B: np.ndarray | None = None) -> np.ndarray:
@@ -105,6 +112,31 @@ def terminal_weight(settings: MPCSettings, A: np.ndarray | None = None, B: np.nd
             return scipy.linalg.solve_discrete_are(A, B, np.asarray(settings.Q, float), np.asarray(settings.R, float))
         raise MPCConfigError(f"terminal must be 'Q', 'dare' or a matrix, got {term!r}")
     return np.asarray(term, dtype=float)
+
+
+def validate_weights(n_x: int, n_u: int, settings: MPCSettings, P_f) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Check horizon, ``Q`` (PSD), ``R`` (PD), ``P_f`` (PSD) and their shapes; return them as arrays."""
+    N = settings.horizon
+    if isinstance(N, bool) or not isinstance(N, int) or N < 1:
+        raise MPCConfigError(f"horizon must be an int >= 1, got {N!r}")
+    Q = np.asarray(settings.Q, float)
+    R = np.asarray(settings.R, float)
+    if Q.shape != (n_x, n_x) or R.shape != (n_u, n_u):
+        raise MPCShapeError(f"Q must be ({n_x}, {n_x}) and R ({n_u}, {n_u}), got {Q.shape}, {R.shape}")
+    P_f = terminal_weight(settings) if P_f is None else np.asarray(P_f, float)
+    if P_f.shape != (n_x, n_x):
+        raise MPCShapeError(f"terminal weight must be ({n_x}, {n_x}), got {P_f.shape}")
+    _sym_sqrt(Q, "Q", definite=False)
+    _sym_sqrt(R, "R", definite=True)
+    _sym_sqrt(P_f, "P_f", definite=False)
+    if settings.backend not in BACKENDS:
+        raise MPCConfigError(f"backend must be one of {BACKENDS}, got {settings.backend!r}")
+    return Q, R, P_f
+
+
+def osqp_settings(settings: MPCSettings) -> dict:
+    """OSQP options: the accurate defaults, then the user's ``solver_options``."""
+    return {**OSQP_DEFAULTS, "verbose": False, **settings.solver_options}
 
 
 @dataclass
@@ -128,22 +160,13 @@ class MPCQP:
 
     def __init__(self, n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = None) -> None:
         N = settings.horizon
-        if isinstance(N, bool) or not isinstance(N, int) or N < 1:
-            raise MPCConfigError(f"horizon must be an int >= 1, got {N!r}")
+        Q, R, P_f = validate_weights(n_x, n_u, settings, P_f)
         self.n_x, self.n_u, self.N, self.settings = n_x, n_u, N, settings
-        Q = np.asarray(settings.Q, float)
-        R = np.asarray(settings.R, float)
-        if Q.shape != (n_x, n_x) or R.shape != (n_u, n_u):
-            raise MPCShapeError(f"Q must be ({n_x}, {n_x}) and R ({n_u}, {n_u}), got {Q.shape}, {R.shape}")
-        P_f = terminal_weight(settings) if P_f is None else np.asarray(P_f, float)
-        if P_f.shape != (n_x, n_x):
-            raise MPCShapeError(f"terminal weight must be ({n_x}, {n_x}), got {P_f.shape}")
         Qh, Rh, Ph = _sym_sqrt(Q, "Q", definite=False), _sym_sqrt(R, "R", definite=True), _sym_sqrt(P_f, "P_f", definite=False)
         self.Q, self.R, self.P_f = Q, R, P_f
         if settings.solver not in cp.installed_solvers():
             raise MPCConfigError(f"solver {settings.solver!r} is not installed; have {cp.installed_solvers()}")
-        self.solver_options = dict(OSQP_DEFAULTS if settings.solver == "OSQP" else {})
-        self.solver_options.update(settings.solver_options)
+        self.solver_options = osqp_settings(settings) if settings.solver == "OSQP" else dict(settings.solver_options)
 
         x = cp.Variable((n_x, N + 1), name="x")
         u = cp.Variable((n_u, N), name="u")

@@ -200,3 +200,42 @@ def test_paper_nominal_is_the_printed_matrix():
     x = torch.tensor([2.0, -1.0], dtype=f64)
     u = torch.tensor([0.5], dtype=f64)
     torch.testing.assert_close(sc.plant.stage(x, u), true_A @ x + sc.nominal.B @ u)
+
+
+def _ltv_problem(seed, N=10, nx=2, nu=1):
+    rng = np.random.default_rng(seed)
+    A = np.eye(nx) + 0.1 * rng.standard_normal((N, nx, nx))
+    B = 0.3 * rng.standard_normal((N, nx, nu))
+    c = 0.2 * rng.standard_normal((N, nx))
+    return A, B, c, 5 * rng.standard_normal(nx), 0.5 * rng.standard_normal((N + 1, nx))
+
+
+@pytest.mark.parametrize("bounds", ["none", "input", "input+soft-state"])
+def test_osqp_fast_path_matches_cvxpy(bounds):
+    from mpc.osqp_qp import OSQPQP
+    kw = {"none": {}, "input": dict(u_min=-1.0, u_max=2.0),
+          "input+soft-state": dict(u_min=-1.0, u_max=2.0, x_min=[-np.inf, -1.5], x_max=[3.0, 1.5])}[bounds]
+    tight = dict(tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11, tol_ktratio=1e-9)
+    s_ref = MPCSettings(horizon=10, Q=np.diag([2.0, 0.5]), R=np.array([[0.3]]), terminal="Q", solver="CLARABEL",
+                        solver_options=tight, **kw)
+    s_fast = MPCSettings(horizon=10, Q=np.diag([2.0, 0.5]), R=np.array([[0.3]]), terminal="Q", backend="osqp", **kw)
+    ref, fast = MPCQP(2, 1, s_ref), OSQPQP(2, 1, s_fast)
+    active = 0
+    for seed in range(5):                                               # reused: new values every solve
+        prob = _ltv_problem(seed)
+        a, b = ref.solve(*prob), fast.solve(*prob)
+        np.testing.assert_allclose(b.u, a.u, atol=1e-6)
+        np.testing.assert_allclose(b.x, a.x, atol=1e-6)
+        active += int(np.any(np.isclose(a.u, -1.0, atol=1e-7) | np.isclose(a.u, 2.0, atol=1e-7)))
+    if bounds != "none":
+        assert active > 0, "some input bound must be active for the comparison to mean anything"
+
+
+def test_osqp_backend_in_the_closed_loop_matches_cvxpy():
+    sc = get_scenario("physical", horizon=10, steps=15)
+    model = compensated_model(40)
+    trajs = []
+    for backend in ("cvxpy", "osqp"):
+        settings = MPCSettings(horizon=10, u_min=-20.0, u_max=20.0, backend=backend)
+        trajs.append(run_closed_loop(sc.plant, MPCController(model, settings, sc.reference), sc.x0, 15))
+    np.testing.assert_allclose(trajs[0].u, trajs[1].u, atol=1e-5)

@@ -1,0 +1,142 @@
+"""The MPC QP of :mod:`mpc.qp`, assembled once as sparse matrices and solved by OSQP directly.
+
+The same problem as :class:`mpc.qp.MPCQP` (same cost, bounds and slack
+penalty), written in OSQP's form ``min 1/2 v'Pv + q'v  s.t.  l <= Av <= u``
+over ``v = [x_0 .. x_N, u_0 .. u_{N-1}, eps]`` (stage-major). The sparsity
+pattern of ``A`` is fixed at build time; each solve writes the stage models
+``A_k, B_k`` into the stored positions of its data array (``Ax``), the
+offsets ``c_k`` and the initial state into ``l = u``, and the reference into
+``q``, then calls ``update`` and ``solve``: no CVXPY canonicalisation and no
+re-factorisation of the pattern. OSQP warm-starts from the previous
+solution. Selected by ``MPCSettings(backend="osqp")``; the tests check it
+against the CVXPY path to 1e-6.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from .errors import MPCShapeError, SolverFailure
+from .qp import MPCSettings, QPSolution, _bound, osqp_settings, terminal_weight, validate_weights
+
+_SOLVED = ("solved", "solved inaccurate")
+
+
+class OSQPQP:
+    """Same interface as :class:`~mpc.qp.MPCQP`: ``solve(A, B, c, x0, r) -> QPSolution``."""
+
+    def __init__(self, n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = None) -> None:
+        N = settings.horizon
+        Q, R, P_f = validate_weights(n_x, n_u, settings, P_f)
+        self.n_x, self.n_u, self.N, self.settings = n_x, n_u, N, settings
+        self.Q, self.R, self.P_f = Q, R, P_f
+        self.u_min, self.u_max = _bound(settings.u_min, n_u, "u_min"), _bound(settings.u_max, n_u, "u_max")
+        self.x_min, self.x_max = _bound(settings.x_min, n_x, "x_min"), _bound(settings.x_max, n_x, "x_max")
+        inf = np.inf
+        lo_u = np.full(n_u, -inf) if self.u_min is None else self.u_min
+        hi_u = np.full(n_u, inf) if self.u_max is None else self.u_max
+        lo_x = np.full(n_x, -inf) if self.x_min is None else self.x_min
+        hi_x = np.full(n_x, inf) if self.x_max is None else self.x_max
+        ub = np.flatnonzero(np.isfinite(lo_u) | np.isfinite(hi_u))      # bounded inputs
+        sb = np.flatnonzero(np.isfinite(lo_x) | np.isfinite(hi_x))      # soft-bounded states
+        nX, nU, nS = (N + 1) * n_x, N * n_u, N * len(sb)
+        self.nX, self.nU, self.nS = nX, nU, nS
+        xi = lambda k: k * n_x + np.arange(n_x)
+        ui = lambda k: nX + k * n_u + np.arange(n_u)
+
+        # Cost: 1/2 v'Pv + q'v with P = 2 blkdiag(Q.., P_f, R.., l2 I), q = [-2 Q r_k.., -2 P_f r_N, 0, l1].
+        blocks = [Q] * N + [P_f] + [R] * N + ([settings.slack_l2 * np.eye(nS)] if nS else [])
+        self.P = sp.triu(2 * sp.block_diag(blocks, format="csc"), format="csc")
+        self.q = np.zeros(nX + nU + nS)
+        self.q[nX + nU:] = settings.slack_l1
+
+        rows, cols, vals, lo, hi = [], [], [], [], []
+        row = 0
+
+        def add(r, c, v):
+            rows.extend(r)
+            cols.extend(c)
+            vals.extend(v)
+
+        # x_0 = x̂
+        add(row + np.arange(n_x), xi(0), np.ones(n_x))
+        self.row_x0 = row + np.arange(n_x)
+        row += n_x
+        # x_{k+1} - A_k x_k - B_k u_k = c_k ; A_k/B_k entries recorded in coo order
+        self.row_dyn = row + np.arange(N * n_x)
+        a_pos, b_pos = [], []
+        for k in range(N):
+            r = row + k * n_x
+            add(r + np.arange(n_x), xi(k + 1), np.ones(n_x))
+            ii, jj = np.meshgrid(np.arange(n_x), np.arange(n_x), indexing="ij")
+            a_pos.append(len(vals) + np.arange(n_x * n_x))
+            add((r + ii).ravel(), xi(k)[jj.ravel()], np.ones(n_x * n_x))
+            ii, jj = np.meshgrid(np.arange(n_x), np.arange(n_u), indexing="ij")
+            b_pos.append(len(vals) + np.arange(n_x * n_u))
+            add((r + ii).ravel(), ui(k)[jj.ravel()], np.ones(n_x * n_u))
+        row += N * n_x
+        lo.append(np.zeros(n_x + N * n_x))
+        hi.append(np.zeros(n_x + N * n_x))
+        # hard input bounds
+        for k in range(N):
+            add(row + np.arange(len(ub)), ui(k)[ub], np.ones(len(ub)))
+            lo.append(lo_u[ub])
+            hi.append(hi_u[ub])
+            row += len(ub)
+        # soft state bounds on x_1..x_N: x + eps >= x_min, x - eps <= x_max, eps >= 0
+        for k in range(N):
+            eps = nX + nU + k * len(sb) + np.arange(len(sb))
+            for sign, low, high in ((1.0, lo_x[sb], np.full(len(sb), inf)), (-1.0, np.full(len(sb), -inf), hi_x[sb])):
+                add(np.repeat(row + np.arange(len(sb)), 2), np.stack([xi(k + 1)[sb], eps], 1).ravel(),
+                    np.tile([1.0, sign], len(sb)))
+                lo.append(low)
+                hi.append(high)
+                row += len(sb)
+        if nS:
+            add(row + np.arange(nS), nX + nU + np.arange(nS), np.ones(nS))
+            lo.append(np.zeros(nS))
+            hi.append(np.full(nS, inf))
+            row += nS
+        self.l, self.u = np.concatenate(lo), np.concatenate(hi)
+        ids = np.arange(1, len(vals) + 1, dtype=float)                   # tag each entry, find it in CSC order
+        tagged = sp.csc_matrix((ids, (rows, cols)), shape=(row, nX + nU + nS))
+        self.perm = tagged.data.astype(np.int64) - 1                      # csc position -> coo entry
+        self.coo_vals = np.asarray(vals, dtype=float)
+        self.a_pos, self.b_pos = np.concatenate(a_pos), np.concatenate(b_pos)
+        A = sp.csc_matrix((self.coo_vals[self.perm], tagged.indices, tagged.indptr), shape=tagged.shape)
+        self.solver = osqp.OSQP()
+        self.solver.setup(self.P, self.q, A, self.l, self.u, **osqp_settings(settings))
+        self.solves = 0
+
+    def solve(self, A, B, c, x0, r) -> QPSolution:
+        """Write the stage models into the stored pattern, update, solve."""
+        N, nx, nu = self.N, self.n_x, self.n_u
+        if A.shape != (N, nx, nx) or B.shape != (N, nx, nu) or c.shape != (N, nx) or x0.shape != (nx,):
+            raise MPCShapeError(
+                f"expected A ({N}, {nx}, {nx}), B ({N}, {nx}, {nu}), c ({N}, {nx}), x0 ({nx},); "
+                f"got {A.shape}, {B.shape}, {c.shape}, {x0.shape}"
+            )
+        r = np.broadcast_to(r, (N + 1, nx))
+        self.coo_vals[self.a_pos] = -A.ravel()
+        self.coo_vals[self.b_pos] = -B.ravel()
+        self.l[self.row_x0] = self.u[self.row_x0] = x0
+        self.l[self.row_dyn] = self.u[self.row_dyn] = c.ravel()
+        q = self.q
+        q[: N * nx] = -2 * (r[:N] @ self.Q).ravel()
+        q[N * nx: (N + 1) * nx] = -2 * r[N] @ self.P_f
+        t0 = time.perf_counter()
+        self.solver.update(q=q, l=self.l, u=self.u, Ax=self.coo_vals[self.perm])
+        res = self.solver.solve(raise_error=False)
+        elapsed = time.perf_counter() - t0
+        status = res.info.status
+        if status not in _SOLVED or res.x is None or not np.all(np.isfinite(res.x)):
+            raise SolverFailure(f"OSQP returned status {status!r}")
+        self.solves += 1
+        v = res.x
+        X = v[: self.nX].reshape(N + 1, nx)
+        U = v[self.nX: self.nX + self.nU].reshape(N, nu)
+        slack = float(v[self.nX + self.nU:].max()) if self.nS else 0.0
+        return QPSolution(U.copy(), X.copy(), status, elapsed, max(slack, 0.0))
