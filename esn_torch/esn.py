@@ -214,8 +214,10 @@ class ESN(nn.Module):
         T, B, _ = zb.shape
         s = self._start_state(state, B, unbatched)
         out = zb.new_empty(T, B, self.reservoir_size)
-        for t in range(T):
-            s = self.step(zb[t], s)                                          # (B, N_r)
+        inp = torch.addmm(self.bias, self.normalise(zb).reshape(T * B, -1), self.w_in.T).view(T, B, -1)
+        act, a = ACTIVATIONS[self.activation], self.leak_rate
+        for t in range(T):                      # the same update as step(), input part computed above
+            s = torch.lerp(s, act(self.recurrent(s) + inp[t]), a)           # (B, N_r)
             out[t] = s
         return out.squeeze(1) if unbatched else out
 
@@ -266,8 +268,10 @@ class ESN(nn.Module):
         for zb, yb in self._sequences(inputs, targets):
             if washout >= zb.shape[0]:
                 raise ESNShapeError(f"washout {washout} leaves no samples of a sequence of length {zb.shape[0]}")
-            phi = self.features(self.run_reservoir(zb), zb)[washout:]         # (T-w, B, F)
+            states = self.run_reservoir(zb)                                  # (T, B, N_r)
+            phi = self.features(states[washout:], zb[washout:])              # (T-w, B, F)
             stats.add(phi.reshape(-1, self.n_features), yb[washout:].reshape(-1, self.output_size))
+            stats.last_states.append(states[-1])
         return stats
 
     @torch.no_grad()

@@ -13,18 +13,22 @@ two agree exactly (see :mod:`esn_torch.rls`).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+import numpy as np
 import torch
+from scipy.linalg import blas
 
 
 @dataclass
 class Statistics:
-    """Running ``G = sum phi phi^T`` (F, F), ``C = sum phi y^T`` (F, O) and sample count."""
+    """Running ``G = sum phi phi^T`` (F, F), ``C = sum phi y^T`` (F, O), the sample count, and
+    the reservoir state at the end of each sequence (``(B, N_r)`` each), to carry on from."""
 
     gram: torch.Tensor
     cross: torch.Tensor
     count: int = 0
+    last_states: list = field(default_factory=list)
 
     @classmethod
     def zeros(cls, n_features: int, n_outputs: int, *, dtype: torch.dtype, device: torch.device) -> "Statistics":
@@ -35,9 +39,18 @@ class Statistics:
 
     def add(self, phi: torch.Tensor, y: torch.Tensor) -> None:
         """Accumulate samples ``phi (M, F)``, ``y (M, O)``."""
-        self.gram.addmm_(phi.T, phi)
+        self.gram.add_(gram(phi))
         self.cross.addmm_(phi.T, y)
         self.count += phi.shape[0]
+
+
+def gram(phi: torch.Tensor) -> torch.Tensor:
+    """``phi^T phi`` (F, F); on CPU float32/64 by BLAS ``syrk`` (half the flops of a matmul)."""
+    if phi.device.type != "cpu" or phi.dtype not in (torch.float32, torch.float64) or phi.requires_grad:
+        return phi.T @ phi
+    syrk = blas.dsyrk if phi.dtype == torch.float64 else blas.ssyrk
+    upper = torch.from_numpy(syrk(1.0, np.asfortranarray(phi.numpy()), trans=1))   # upper triangle filled
+    return upper + torch.triu(upper, 1).T
 
 
 def regularised(gram: torch.Tensor, ridge: float) -> torch.Tensor:

@@ -8,12 +8,13 @@ correlation ``P (F, F)`` follow, for each sample ``(phi, y)``:
     W <- W + (y - W phi) k^T     # rank-one (O, F)
     P <- (P - g g^T / (lam + phi^T g)) / lam
 
-The ``P`` update is written as ``P - h h^T`` with ``h = g / sqrt(lam + phi^T g)``:
-the outer product goes into a preallocated ``F x F`` workspace and is
-subtracted in place, so no matrix is allocated per step, and since
-``h_i h_j == h_j h_i`` exactly in floating point a symmetric ``P`` stays
-bitwise symmetric (BLAS ``ger``/``addr_`` does not guarantee that: its
-vectorised body and scalar tail may round differently).
+``P`` is symmetric, so only its lower triangle (row >= column) is kept up to
+date: on CPU in float32/float64 the update is BLAS ``symv`` (reads one
+triangle) and ``syr`` (a symmetric rank-one update of that triangle, in place,
+no allocation), about half the memory traffic of a full update. Elsewhere
+the full matrix is updated from ``h h^T``, ``h = g / sqrt(lam + phi^T g)``,
+through a preallocated workspace. :meth:`RLS.covariance` returns the full
+symmetric matrix, which is therefore exactly symmetric by construction.
 
 With ``lam = 1`` and ``P0 = I / beta``, RLS over samples equals the ridge
 solution on the same samples (the Woodbury identity); starting instead from
@@ -24,9 +25,13 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
+from scipy.linalg import blas
 
 from ._validate import ESNConfigError
+
+_BLAS = {torch.float64: (blas.dsymv, blas.dsyr), torch.float32: (blas.ssymv, blas.ssyr)}
 
 
 class RLS(torch.nn.Module):
@@ -53,7 +58,7 @@ class RLS(torch.nn.Module):
         self.forgetting = float(forgetting)
         self.ridge = float(ridge)
         self.register_buffer("P", torch.eye(n_features, dtype=dtype, device=device) / ridge)
-        self.register_buffer("_work", torch.empty_like(self.P), persistent=False)
+        self._work: torch.Tensor | None = None
         self.updates = 0
         self.skipped = 0
 
@@ -69,6 +74,17 @@ class RLS(torch.nn.Module):
             if P0.shape != self.P.shape:
                 raise ESNConfigError(f"P0 must have shape {tuple(self.P.shape)}, got {tuple(P0.shape)}")
             self.P.copy_((P0 + P0.T) / 2)
+
+    def covariance(self) -> torch.Tensor:
+        """The full symmetric ``P`` (from its maintained lower triangle)."""
+        low = torch.tril(self.P)
+        return low + torch.tril(self.P, -1).T
+
+    def _blas(self):
+        P = self.P
+        if P.device.type == "cpu" and P.dtype in _BLAS and P.is_contiguous():
+            return _BLAS[P.dtype]
+        return None
 
     @torch.no_grad()
     def update(self, weight: torch.Tensor, phi: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -86,13 +102,26 @@ class RLS(torch.nn.Module):
         if not (bool(torch.isfinite(phi).all()) and bool(torch.isfinite(y).all())):
             self.skipped += 1
             return torch.full_like(y, float("nan"))
-        g = self.P @ phi                                  # (F,)
-        denom = self.forgetting + torch.dot(phi, g)       # ()
-        err = y - weight @ phi                            # (O,)
-        weight.addr_(err, g, alpha=float(1.0 / denom))    # W += err k^T
-        h = g / denom.sqrt()                              # (F,)
-        torch.outer(h, h, out=self._work)                 # (F, F), in the workspace
-        self.P.sub_(self._work)                           # P -= h h^T
+        err = y - weight @ phi                                            # (O,)
+        kernels = self._blas()
+        if kernels is not None:
+            symv, syr = kernels
+            Pt = self.P.numpy().T                                          # F-order view; its upper = P's lower
+            g_np = symv(1.0, Pt, phi.detach().numpy(), lower=0)            # (F,) = P phi
+            g = torch.from_numpy(g_np)
+            denom = self.forgetting + float(torch.dot(phi, g))
+            out = syr(-1.0 / denom, g_np, lower=0, a=Pt, overwrite_a=1)   # P -= g g^T / denom (one triangle)
+            if not np.shares_memory(out, Pt):                              # pragma: no cover - BLAS copied
+                Pt[...] = out
+        else:
+            g = self.P @ phi                                               # (F,)
+            denom = self.forgetting + float(torch.dot(phi, g))
+            if self._work is None or self._work.shape != self.P.shape:
+                self._work = torch.empty_like(self.P)
+            h = g / math.sqrt(denom)
+            torch.outer(h, h, out=self._work)                              # (F, F), in the workspace
+            self.P.sub_(self._work)                                        # P -= h h^T
+        weight.addr_(err, g, alpha=1.0 / denom)                            # W += err k^T
         if self.forgetting != 1.0:
             self.P.div_(self.forgetting)
         self.updates += 1

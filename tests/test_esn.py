@@ -76,7 +76,12 @@ def test_rls_forgetting_one_reproduces_ridge():
     for k in range(phi.shape[0]):
         rls.update(esn.w_out, phi[k], y[10 + k])
     torch.testing.assert_close(esn.w_out, w_ridge, rtol=1e-6, atol=1e-8)
-    assert torch.equal(rls.P, rls.P.T), "the in-place rank-one update must keep P exactly symmetric"
+    cov = rls.covariance()
+    assert torch.equal(cov, cov.T)
+    # the maintained triangle equals the explicit inverse of the regularised Gram matrix
+    phi_all = phi
+    ref = torch.linalg.inv(phi_all.T @ phi_all + ridge * torch.eye(esn.n_features, dtype=f64))
+    torch.testing.assert_close(cov, ref, rtol=1e-6, atol=1e-6)
 
 
 def test_rls_continues_offline_ridge_fit():
@@ -115,6 +120,24 @@ def test_rls_skips_non_finite_samples():
     err = rls.update(esn.w_out, phi, torch.tensor([float("nan"), 1.0], dtype=f64))
     assert torch.isnan(err).all() and rls.skipped == 1 and rls.updates == 0
     assert torch.equal(esn.w_out, w) and torch.equal(rls.P, P)
+
+
+@pytest.mark.parametrize("path", ["blas", "generic"])
+def test_rls_blas_and_generic_paths_agree(path, monkeypatch):
+    esn = make(30)
+    z, y = lti_data(80)
+    phi = esn.features(esn.run_reservoir(z), z)
+    results = {}
+    for which in ("blas", "generic"):
+        rls = esn.make_rls(forgetting=0.98)
+        if which == "generic":
+            monkeypatch.setattr(rls, "_blas", lambda: None)
+        w = torch.zeros_like(esn.w_out)
+        for k in range(80):
+            rls.update(w, phi[k], y[k])
+        results[which] = (w, rls.covariance())
+    torch.testing.assert_close(results["blas"][0], results["generic"][0], rtol=1e-8, atol=1e-10)
+    torch.testing.assert_close(results["blas"][1], results["generic"][1], rtol=1e-8, atol=1e-10)
 
 
 @pytest.mark.parametrize("n,degree,radius", [(200, 3, 1.0), (150, 10, 0.7), (1200, 3, 1.25)])
@@ -212,3 +235,14 @@ def test_step_matches_dense_reference_formula():
     zn = (z - torch.tensor([0.5, -1.0], dtype=f64)) / torch.tensor([2.0, 0.5], dtype=f64)
     ref = (1 - 0.3) * s + 0.3 * torch.tanh(s @ W.T + zn @ esn.w_in.T + esn.bias)
     torch.testing.assert_close(esn.step(z, s), ref)
+
+
+def test_run_reservoir_equals_repeated_steps():
+    esn = make(50, leak_rate=0.7)
+    z = torch.randn(30, 3, 2, dtype=f64)
+    s = esn.initial_state(3)
+    ref = []
+    for t in range(30):
+        s = esn.step(z[t], s)
+        ref.append(s)
+    torch.testing.assert_close(esn.run_reservoir(z), torch.stack(ref))

@@ -1,0 +1,95 @@
+"""Control-step time split into its parts, for nominal and compensated MPC.
+
+    python benchmarks/control_step.py                 # sizes 100 500 1500 5000, horizons 10 20 50
+    python benchmarks/control_step.py --sizes 1500 --horizons 20
+
+Parts (medians over --reps, milliseconds): ``rollout`` of the model along the
+horizon (reservoir included), ``jacobians`` (one batched autograd pass),
+``assign`` (parameter values / OSQP vectors), ``solve``, ``extract`` (solution
+back to torch); ``step`` is the whole ``controller(x)`` call. References in the
+same run: the CVXPY QP alone (assign + solve + read back) and the same QP
+through OSQP's own interface with matrix updates (``OSQPQP.solve``).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from esn_torch import ESN
+from mpc import CompensatedModel, MPCController, MPCSettings, get_scenario
+from mpc.models import stage_jacobians
+
+
+def median_ms(fn, reps: int) -> float:
+    fn()
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts) * 1e3)
+
+
+def parts(model, ctrl, x, reps):
+    U = torch.zeros(ctrl.N, model.n_u, dtype=torch.float64)
+    out = {"rollout": median_ms(lambda: model.rollout(x, U), reps)}
+    X, ctx = model.rollout(x, U)
+    stage = model.stage
+    if isinstance(model, CompensatedModel):
+        f = model.fused()
+
+        def stage(xx, uu, c):
+            s, recur = c.chunk(2, dim=-1)
+            return model._fused_stage(f, torch.cat([xx, uu], dim=-1), s, recur)
+    out["jacobians"] = (median_ms(lambda: stage_jacobians(stage, X[:-1], U, ctx), reps)
+                        if not hasattr(model, "A") else 0.0)
+    lin = model.linearize(x, U)
+    A, B, c = (t.numpy() for t in (lin.A, lin.B, lin.c))
+    qp, x0, r = ctrl.qp, x.numpy(), np.zeros(model.n_x)
+    if hasattr(qp, "problem"):
+        out["assign"] = median_ms(lambda: qp.assign(A, B, c, x0, r), reps)
+        out["solve"] = median_ms(lambda: qp.problem.solve(solver=qp.settings.solver, warm_start=True,
+                                                          **qp.solver_options), reps)
+        out["extract"] = median_ms(lambda: (qp._u.value.T.copy(), qp._x.value.T.copy()), reps)
+    else:
+        out["assign+solve"] = median_ms(lambda: qp.solve(A, B, c, x0, r), reps)
+    out["qp_alone"] = median_ms(lambda: qp.solve(A, B, c, x0, r), reps)
+    ctrl.reset()
+    out["step"] = median_ms(lambda: ctrl(x), reps)
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sizes", type=int, nargs="+", default=[100, 500, 1500, 5000])
+    p.add_argument("--horizons", type=int, nargs="+", default=[10, 20, 50])
+    p.add_argument("--backends", nargs="+", default=["cvxpy", "osqp"])
+    p.add_argument("--reps", type=int, default=30)
+    ns = p.parse_args()
+    torch.set_num_threads(1)
+    sc = get_scenario("physical")
+    x = torch.tensor([10.0, 0.0], dtype=torch.float64)
+    cols = ["rollout", "jacobians", "assign", "solve", "extract", "assign+solve", "qp_alone", "step"]
+    print(f"{'backend':<7} {'model':<12} {'N_r':>5} {'N':>3} " + " ".join(f"{c:>12}" for c in cols) + "  step/QP")
+    for backend in ns.backends:
+        for N in ns.horizons:
+            settings = MPCSettings(horizon=N, Q=sc.settings.Q, R=sc.settings.R, u_min=-50.0, u_max=50.0,
+                                   backend=backend)
+            rows = [("nominal", 0, sc.nominal)]
+            for nr in ns.sizes:
+                esn = ESN(3, 2, nr, dtype=torch.float64)
+                esn.w_out.normal_(0, 0.01, generator=torch.Generator().manual_seed(0))
+                rows.append(("compensated", nr, CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z)))
+            for name, nr, model in rows:
+                ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal)
+                res = parts(model, ctrl, x, ns.reps)
+                cells = " ".join(f"{res[c]:>12.3f}" if c in res else f"{'-':>12}" for c in cols)
+                print(f"{backend:<7} {name:<12} {nr:>5} {N:>3} {cells}  {res['step'] / res['qp_alone']:.2f}",
+                      flush=True)
+
+
+if __name__ == "__main__":
+    main()
