@@ -22,7 +22,7 @@ from mpc import plotting
 from mpc.checkpoint import CheckpointError, load_checkpoint
 from mpc.config import config_from_dict
 from mpc.pipeline import CONTROLLERS, build_esn, evaluate, recovered_fraction, scenario_for
-from mpc.runs import latest_run, write_json
+from mpc.runs import RunDirError, latest_run, write_json
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -33,6 +33,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="online RLS updates of the readout (default: as trained)")
     p.add_argument("--forgetting", type=float, default=None, help="RLS forgetting factor (default: as trained)")
     p.add_argument("--steps", type=int, default=None, help="closed-loop steps (default: as trained)")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier metrics.json of this run")
     return p.parse_args(argv)
 
 
@@ -63,6 +64,8 @@ def load_run(run_dir: Path):
 def main(argv=None) -> int:
     ns = parse_args(argv)
     run_dir = Path(ns.run_dir) if ns.run_dir else latest_run(Path(ns.runs_root))
+    if (run_dir / "metrics.json").exists() and not ns.overwrite:
+        raise RunDirError(f"{run_dir / 'metrics.json'} exists; pass --overwrite to replace it")
     cfg, sc, esn, Z, Y = load_run(run_dir)
     overrides = {k: v for k, v in (("online", ns.online), ("forgetting", ns.forgetting), ("steps", ns.steps))
                  if v is not None}
@@ -86,9 +89,9 @@ def main(argv=None) -> int:
                 writer.add_scalar(f"{name}/u{i}", ui, k)
         return log_step
 
-    trajs = evaluate(cfg, sc, esn, stats, callbacks={n: logger(n) for n in CONTROLLERS})
+    trajs = evaluate(cfg, sc, esn, stats, Y, callbacks={n: logger(n) for n in CONTROLLERS})
     bar.close()
-    metrics = {"scenario": cfg.scenario, "steps": sc.steps, "online": cfg.online, "run_dir": str(run_dir)}
+    metrics = {"scenario": cfg.scenario, "steps": sc.steps, "online": cfg.online}
     metrics.update({name: tr.summary() for name, tr in trajs.items()})
     J = {name: trajs[name].cost for name in CONTROLLERS}
     metrics["recovered_fraction"] = recovered_fraction(J["nominal"], J["compensated"], J["oracle"])
@@ -117,5 +120,5 @@ def main(argv=None) -> int:
 if __name__ == "__main__":
     try:
         sys.exit(main())
-    except CheckpointError as err:
+    except (CheckpointError, RunDirError) as err:
         sys.exit(f"evaluate.py: {err}")

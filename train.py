@@ -25,7 +25,7 @@ from mpc import plotting, scenario_names
 from mpc.checkpoint import save_checkpoint
 from mpc.config import ExperimentConfig, add_dataclass_args, from_namespace
 from mpc.pipeline import build_esn, collect, fit_readout, residual_data, scenario_for
-from mpc.runs import mark_latest, new_run_dir, write_json
+from mpc.runs import RunDirError, mark_latest, new_run_dir, write_json
 
 
 def parse_args(argv=None) -> tuple[ExperimentConfig, argparse.Namespace]:
@@ -121,4 +121,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except RunDirError as err:
+        sys.exit(f"train.py: {err}")

@@ -57,7 +57,7 @@ def main() -> None:
             cfg = replace(base, seed=seed, **CONFIGS[name])
             esn = build_esn(cfg, sc, Z)
             stats = fit_readout(cfg, esn, Z, Y)
-            c = make_controllers(cfg, sc, esn, stats)
+            c = make_controllers(cfg, sc, esn, stats, Y)
             tr = run_closed_loop(sc.plant, c.compensated, sc.x0, sc.steps, rls=c.rls)
             rows.append({"seed": seed, "cost": tr.cost, "recovered_fraction": recovered_fraction(J_nom, tr.cost, J_orc),
                          "step_ms_median": float(np.median(tr.step_ms))})

@@ -42,21 +42,33 @@ class RLS(torch.nn.Module):
         forgetting: ``lam`` in (0, 1]; 1 keeps all data, smaller forgets
             geometrically (memory of about ``1 / (1 - lam)`` samples).
         ridge: ``beta`` for the default ``P0 = I / beta``.
+        max_trace: with forgetting, ``P`` grows as ``1 / lam^k`` in directions
+            the data do not excite (estimator wind-up); whenever its trace
+            exceeds ``max_trace`` (default ``F / beta``, the trace of
+            ``I / beta``) it is scaled back to it (counted in ``rescales``).
+            Without forgetting ``P`` only shrinks and this never acts.
 
     Shape:
         ``update(weight (O, F), phi (F,), y (O,))`` -> prediction error ``(O,)``.
     """
 
     def __init__(self, n_features: int, *, forgetting: float = 1.0, ridge: float = 1e-4,
+                 max_trace: float | None = None,
                  dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> None:
         super().__init__()
         if not (0.0 < forgetting <= 1.0) or not math.isfinite(forgetting):
             raise ESNConfigError(f"forgetting must be in (0, 1], got {forgetting!r}")
         if not (ridge > 0 and math.isfinite(ridge)):
             raise ESNConfigError(f"ridge must be a finite number > 0, got {ridge!r}")
+        if isinstance(n_features, bool) or not isinstance(n_features, int) or n_features < 1:
+            raise ESNConfigError(f"n_features must be an int >= 1, got {n_features!r}")
         self.n_features = n_features
         self.forgetting = float(forgetting)
         self.ridge = float(ridge)
+        self.max_trace = float(n_features / ridge if max_trace is None else max_trace)
+        if not (self.max_trace > 0 and math.isfinite(self.max_trace)):
+            raise ESNConfigError(f"max_trace must be a finite number > 0, got {max_trace!r}")
+        self.rescales = 0
         self.register_buffer("P", torch.eye(n_features, dtype=dtype, device=device) / ridge)
         self._work: torch.Tensor | None = None
         self.updates = 0
@@ -124,5 +136,9 @@ class RLS(torch.nn.Module):
         weight.addr_(err, g, alpha=1.0 / denom)                            # W += err k^T
         if self.forgetting != 1.0:
             self.P.div_(self.forgetting)
+            trace = float(self.P.diagonal().sum())
+            if trace > self.max_trace:                                     # no wind-up in unexcited directions
+                self.P.mul_(self.max_trace / trace)
+                self.rescales += 1
         self.updates += 1
         return err

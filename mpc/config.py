@@ -33,6 +33,8 @@ class ExperimentConfig:
     train_fraction: float = _f(0.7, "fraction of phase-1 steps fitted for the held-out check of Fig. 5")
     forgetting: float = _f(1.0, "RLS forgetting factor in (0, 1] for the online updates")
     online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop")
+    guard_factor: float = _f(5.0, "residual guard: soft bound at this many times the largest training residual "
+                                  "(0 = off)")
     sqp_iters: int = _f(1, "QP solves per control step of nominal/compensated MPC (1 = real-time iteration)")
     oracle_sqp_iters: int = _f(30, "most SQP iterations per step of the oracle")
     oracle_sqp_tol: float = _f(1e-6, "the oracle iterates until its plan moves less than this")

@@ -11,8 +11,15 @@ Each call ``u = controller(x)``:
 4. returns the first input of the plan.
 
 The torch/numpy crossing happens once per iteration, in :meth:`_solve_qp`.
-If the solver fails, the controller falls back to the shifted previous plan
-(counted in ``stats["fallbacks"]``) and the loop goes on.
+
+Nothing stops the loop: when a step yields no plan (the QP is infeasible,
+inaccurate or fails, the linearisation is not finite, or the measurement is
+not finite) the controller applies the shifted previous plan while it lasts
+(``N - 1`` steps), then the ``fallback`` controller (for the compensated
+controller: the nominal one), then a zero input clipped into the bounds. The
+events are counted in ``stats`` (``solver_failures``, ``fallbacks``,
+``fallback_controller``, ``nonfinite_measurements``) and logged as warnings.
+A failure in a later SQP iteration keeps the earlier iteration's plan.
 """
 from __future__ import annotations
 
@@ -22,7 +29,7 @@ import time
 import numpy as np
 import torch
 
-from .errors import MPCConfigError, SolverFailure
+from .errors import MPCConfigError, MPCShapeError, SolverFailure
 from .models import DynamicsModel, LinearModel, Linearization
 from .qp import MPCQP, MPCSettings, terminal_weight
 from .osqp_qp import OSQPQP
@@ -45,16 +52,19 @@ class MPCController:
         sqp_iters: QP solves per step (1 = real-time iteration).
         sqp_tol: stop iterating once ``max |U_new - U_old|`` falls below this.
         terminal_model: linear model for ``terminal='dare'`` (default: ``model`` if linear).
+        fallback: controller ``x -> u`` used when no plan is left (see below).
 
     Shape:
         ``controller(x (n_x,))`` -> ``u (n_u,)``, tensors of the model's dtype.
     """
 
     def __init__(self, model: DynamicsModel, settings: MPCSettings, reference, *, sqp_iters: int = 1,
-                 sqp_tol: float = 0.0, terminal_model: LinearModel | None = None, qp: MPCQP | None = None) -> None:
+                 sqp_tol: float = 0.0, terminal_model: LinearModel | None = None, qp: MPCQP | None = None,
+                 fallback=None) -> None:
         if isinstance(sqp_iters, bool) or not isinstance(sqp_iters, int) or sqp_iters < 1:
             raise MPCConfigError(f"sqp_iters must be an int >= 1, got {sqp_iters!r}")
         self.model, self.settings, self.sqp_iters, self.sqp_tol = model, settings, sqp_iters, float(sqp_tol)
+        self.fallback = fallback
         if qp is None:
             lin = terminal_model or (model if isinstance(model, LinearModel) else None)
             P_f = terminal_weight(settings, *(() if lin is None else (lin.A.numpy(), lin.B.numpy())))
@@ -73,8 +83,12 @@ class MPCController:
         self.plan = torch.zeros(self.N, self.model.n_u, dtype=torch.float64)
         self.states: torch.Tensor | None = None                            # predicted (N+1, n_x)
         self.k = 0
-        self.stats = {"solver_failures": 0, "fallbacks": 0, "qp_solves": 0, "sqp_iterations": []}
+        self.streak = self.N                                               # steps since the last good plan
+        self.stats = {"solver_failures": 0, "fallbacks": 0, "fallback_controller": 0,
+                      "nonfinite_measurements": 0, "qp_solves": 0, "sqp_iterations": []}
         self.last: Linearization | None = None
+        if self.fallback is not None and hasattr(self.fallback, "reset"):
+            self.fallback.reset()
 
     def _ref_window(self) -> np.ndarray:
         if self.reference.ndim == 1:
@@ -89,24 +103,69 @@ class MPCController:
         self.stats["qp_solves"] += 1
         return torch.from_numpy(sol.u), torch.from_numpy(sol.x)
 
+    def _safe_input(self, x: torch.Tensor) -> torch.Tensor:
+        """Zero input, clipped into the input bounds."""
+        u = np.zeros(self.model.n_u)
+        if self.qp.u_min is not None:
+            u = np.maximum(u, np.where(np.isfinite(self.qp.u_min), self.qp.u_min, -np.inf))
+        if self.qp.u_max is not None:
+            u = np.minimum(u, np.where(np.isfinite(self.qp.u_max), self.qp.u_max, np.inf))
+        return torch.as_tensor(u, dtype=torch.float64)
+
+    def _fall_back(self, x: torch.Tensor, shifted: torch.Tensor, why: str) -> torch.Tensor:
+        """No new plan this step: the shifted previous plan while it lasts, then the fallback
+        controller (if it can use ``x``), then a zero input clipped into the bounds."""
+        self.stats["fallbacks"] += 1
+        self.streak += 1
+        finite = bool(torch.isfinite(x).all())
+        if self.streak < self.N:
+            log.warning("step %d: %s; applying the shifted previous plan", self.k, why)
+            self.plan = shifted
+            return shifted[0].clone()
+        self.plan.zero_()
+        self.states = None
+        if self.fallback is not None and finite:
+            log.warning("step %d: %s; no plan left, applying the fallback controller", self.k, why)
+            self.stats["fallback_controller"] += 1
+            return torch.as_tensor(self.fallback(x), dtype=torch.float64).reshape(self.model.n_u)
+        log.warning("step %d: %s; no plan left, applying the safe input", self.k, why)
+        return self._safe_input(x)
+
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if not isinstance(x, torch.Tensor) or x.shape != (self.model.n_x,):
+            raise MPCShapeError(f"x must be a tensor of shape ({self.model.n_x},), got "
+                                f"{tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__}")
         U = torch.cat([self.plan[1:], self.plan[-1:]])                    # shifted plan (N, nu)
         X = None if self.states is None else torch.cat([self.states[1:], self.states[-1:]])
-        iters = 0
-        try:
-            for iters in range(1, self.sqp_iters + 1):
+        shifted = U
+        if not bool(torch.isfinite(x).all()):
+            self.stats["nonfinite_measurements"] += 1
+            u = self._fall_back(x, shifted, "non-finite measurement")
+            self.stats["sqp_iterations"].append(0)
+            self.k += 1
+            return u.to(x.dtype)
+        good, iters = False, 0
+        for iters in range(1, self.sqp_iters + 1):
+            try:
                 lin = self.model.linearize(x, U.to(x.dtype), X)
+                if not (bool(torch.isfinite(lin.A).all()) and bool(torch.isfinite(lin.B).all())
+                        and bool(torch.isfinite(lin.c).all())):
+                    raise SolverFailure("the model's linearisation is not finite")
                 U_new, X_new = self._solve_qp(lin, x)
-                moved = float((U_new - U).abs().max())
-                U, X = U_new, X_new
-                self.last = lin
-                if moved < self.sqp_tol:
-                    break
-        except SolverFailure as err:
-            self.stats["solver_failures"] += 1
-            self.stats["fallbacks"] += 1
-            log.warning("step %d: %s; applying the shifted previous plan", self.k, err)
+            except SolverFailure as err:
+                self.stats["solver_failures"] += 1
+                if not good:
+                    self.stats["sqp_iterations"].append(iters)
+                    self.k += 1
+                    return self._fall_back(x, shifted, str(err)).to(x.dtype)
+                log.warning("step %d: %s in SQP iteration %d; keeping iteration %d", self.k, err, iters, iters - 1)
+                break
+            moved = float((U_new - U).abs().max())
+            U, X, good = U_new, X_new, True
+            self.last = lin
+            if moved < self.sqp_tol:
+                break
         self.stats["sqp_iterations"].append(iters)
-        self.plan, self.states = U, X
+        self.plan, self.states, self.streak = U, X, 0
         self.k += 1
         return U[0].to(x.dtype).clone()

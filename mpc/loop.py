@@ -22,6 +22,7 @@ import torch
 from esn_torch import RLS
 
 from .controller import MPCController
+from .errors import MPCConfigError, MPCShapeError
 from .models import CompensatedModel, DynamicsModel
 
 
@@ -67,12 +68,20 @@ def stage_costs(x: np.ndarray, u: np.ndarray, r: np.ndarray, Q: np.ndarray, R: n
 
 
 def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: int, *,
-                    rls: RLS | None = None, callback=None) -> Trajectory:
+                    rls: RLS | None = None, callback=None, measure=None) -> Trajectory:
     """Run ``steps`` steps from ``x0``; ``rls`` (with a compensated model) learns online.
 
+    ``measure(k, x) -> y`` turns the true state into what the controller and
+    the learner see (default: ``y = x``; for sensor noise or injected faults).
     ``callback(k, record)`` is called after each step with a dict of that
     step's numbers (for logging); it must not change anything.
     """
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise MPCConfigError(f"steps must be an int >= 1, got {steps!r}")
+    x0 = np.asarray(x0, dtype=float)
+    if x0.shape != (plant.n_x,) or not np.all(np.isfinite(x0)):
+        raise MPCShapeError(f"x0 must be finite of shape ({plant.n_x},), got {x0.tolist()}")
+    measure = measure or (lambda k, x: x)
     model = controller.model
     if rls is not None and not isinstance(model, CompensatedModel):
         raise TypeError("online RLS needs the controller's model to be a CompensatedModel")
@@ -83,14 +92,16 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     xs, us, preds, step_ms, update_ms = [x], [], [], [], []
     ref = controller.reference if controller.reference.ndim == 1 else None
     Q, R = controller.qp.Q, controller.qp.R
+    y = measure(0, x)
     for k in range(steps):
         t0 = time.perf_counter()
-        u = controller(x)
+        u = controller(y)
         step_ms.append((time.perf_counter() - t0) * 1e3)
         with torch.no_grad():
-            x_pred = model(x, u)
+            x_pred = model(y, u)
             x_next = plant.stage(x, u)
-            learned = model.observe(x, u, x_next)
+            y_next = measure(k + 1, x_next)
+            learned = model.observe(y, u, y_next)
             if rls is not None and learned is not None:
                 t1 = time.perf_counter()
                 rls.update(model.esn.w_out, *learned)
@@ -100,10 +111,10 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
         xs.append(x_next)
         if callback is not None:
             r_k = ref if ref is not None else controller.reference[min(k, len(controller.reference) - 1)]
-            e = (x - torch.as_tensor(r_k)).numpy()
+            e = (x - torch.as_tensor(r_k)).numpy()                       # true state, not the measurement
             callback(k, {"x": x.numpy(), "u": u.numpy(), "stage_cost": float(e @ Q @ e + u.numpy() @ R @ u.numpy()),
                          "prediction_error": float(torch.linalg.norm(x_pred - x_next))})
-        x = x_next
+        x, y = x_next, y_next
     X = torch.stack(xs).numpy()
     U = torch.stack(us).numpy()
     r = ref if ref is not None else controller.reference[np.minimum(np.arange(steps), len(controller.reference) - 1)]
@@ -112,4 +123,6 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     if rls is not None:
         traj.stats["rls_updates"] = rls.updates
         traj.stats["rls_skipped"] = rls.skipped
+    if isinstance(model, CompensatedModel):
+        traj.stats.update(model.stats)
     return traj

@@ -21,7 +21,7 @@ import torch
 from esn_torch import ESN
 from esn_torch.esn import ACTIVATIONS
 
-from .errors import MPCShapeError
+from .errors import MPCConfigError, MPCShapeError
 
 
 @dataclass
@@ -148,9 +148,10 @@ class _Fused:
 
     W_xu: torch.Tensor   # (N_r, n_x + n_u)
     b_pre: torch.Tensor  # (N_r,)
-    M: torch.Tensor      # (n_x, n_x + n_u)
-    m0: torch.Tensor     # (n_x,)
-    G: torch.Tensor      # (n_x, N_r)
+    M: torch.Tensor      # (n_x, n_x + n_u)   nominal [A, B]
+    D: torch.Tensor      # (n_d, n_x + n_u)   readout of the input part
+    d0: torch.Tensor     # (n_d,)
+    G: torch.Tensor      # (n_d, N_r)         readout of the reservoir part
 
 
 class CompensatedModel(DynamicsModel):
@@ -159,7 +160,7 @@ class CompensatedModel(DynamicsModel):
     ``d_esn`` is the ESN readout after the reservoir has taken ``z``: from
     reservoir state ``s`` (the context),
 
-        s' = ESN.step(z, s),   d = W_out [1; s'; z~],
+        s' = ESN.step(z, s),   d_raw = W_out [1; s'; z~],   d = g(d_raw),
 
     so along a prediction the reservoir state is carried from stage to stage,
     starting from the *live* state that real measurements have driven. The
@@ -167,27 +168,48 @@ class CompensatedModel(DynamicsModel):
     reservoir states on earlier predicted states is dropped, a first-order
     approximation that keeps the QP at the plant's size).
 
+    **Guard.** Far outside its training data a readout extrapolates without
+    limit. With ``residual_bound = b`` (``(n_d,)``, > 0) the residual is
+    softly saturated, ``g(d) = b * tanh(d / b)``: equal to ``d`` to first order
+    for ``|d| << b``, smooth (so the Jacobians stay meaningful) and never
+    beyond ``b``; so the compensated model stays within ``b`` of the nominal
+    one whatever the ESN is asked. :func:`mpc.pipeline` sets ``b`` to
+    ``GUARD_FACTOR`` times the largest residual seen in training. ``None``
+    disables it (``g`` = identity).
+
     The ESN learns ``pinv(B_n) mu`` with ``mu(k+1) = x(k+1) - f_nom(x(k), u(k))``
-    (:meth:`observe` returns the features and this target).
+    (:meth:`observe` returns the features and this target). A non-finite
+    measurement never reaches the reservoir: :meth:`observe` then holds the
+    live state, counts it in ``stats["skipped_observations"]`` and returns
+    ``None``.
 
     Args:
         nominal: the linear nominal model.
         esn: a network with ``input_size = n_z`` and ``output_size = n_d``.
         B_n: ``(n_x, n_d)``, where the residual acts.
         B_z: ``(n_z, n_x + n_u)``, what the ESN sees.
+        residual_bound: ``(n_d,)`` soft bound on the residual, or ``None``.
     """
 
-    def __init__(self, nominal: LinearModel, esn: ESN, B_n: torch.Tensor, B_z: torch.Tensor) -> None:
+    def __init__(self, nominal: LinearModel, esn: ESN, B_n: torch.Tensor, B_z: torch.Tensor,
+                 residual_bound: torch.Tensor | None = None) -> None:
         self.nominal, self.esn = nominal, esn
         self.n_x, self.n_u = nominal.n_x, nominal.n_u
         if B_n.shape != (self.n_x, esn.output_size):
             raise MPCShapeError(f"B_n must be ({self.n_x}, {esn.output_size}), got {tuple(B_n.shape)}")
         if B_z.shape != (esn.input_size, self.n_x + self.n_u):
             raise MPCShapeError(f"B_z must be ({esn.input_size}, {self.n_x + self.n_u}), got {tuple(B_z.shape)}")
-        self.B_n, self.B_z = B_n, B_z
+        if residual_bound is not None:
+            residual_bound = torch.as_tensor(residual_bound, dtype=B_n.dtype)
+            if residual_bound.shape != (esn.output_size,) or not bool(
+                    (torch.isfinite(residual_bound) & (residual_bound > 0)).all()):
+                raise MPCConfigError(f"residual_bound must be ({esn.output_size},) finite and > 0, "
+                                     f"got {residual_bound.tolist()}")
+        self.B_n, self.B_z, self.residual_bound = B_n, B_z, residual_bound
         self.B_n_pinv = torch.linalg.pinv(B_n)
         self.memoryless = False
         self.state = esn.initial_state()
+        self.stats = {"skipped_observations": 0}
 
     def z(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return torch.cat([x, u], dim=-1) @ self.B_z.T                     # (..., n_z)
@@ -195,12 +217,13 @@ class CompensatedModel(DynamicsModel):
     def fused(self) -> _Fused:
         """The model's affine parts folded together, from the ESN's current buffers.
 
-        With ``xu = [x; u]``, ``z~ = D (B_z xu - c)`` (``D = diag(1/scale)``) and
+        With ``xu = [x; u]``, ``z~ = S (B_z xu - c)`` (``S = diag(1/scale)``) and
         ``W_out = [b_o, W_s, W_z]``:
 
-            pre    = W s + (W_in D B_z) xu + (b - W_in D c)
+            pre    = W s + (W_in S B_z) xu + (b - W_in S c)
             s'     = s + a (f(pre) - s)
-            x_next = ([A, B] + B_n W_z D B_z) xu + B_n (b_o - W_z D c) + (B_n W_s) s'
+            d_raw  = (W_z S B_z) xu + (b_o - W_z S c) + W_s s'
+            x_next = [A, B] xu + B_n g(d_raw)
 
         Recomputed per rollout (cheap), since RLS changes ``W_out`` between steps.
         """
@@ -209,17 +232,24 @@ class CompensatedModel(DynamicsModel):
         w_in = esn.w_in * gain                                            # (N_r, n_z)
         w_out = esn.w_out
         M = torch.cat([self.nominal.A, self.nominal.B], dim=1)            # (nx, nx+nu)
-        m0 = self.B_n @ w_out[:, 0]
+        d0 = w_out[:, 0]
+        D = M.new_zeros(esn.output_size, self.n_x + self.n_u)
         if esn.input_to_readout:
             w_z = w_out[:, 1 + nr:] * gain                                # (n_d, n_z)
-            M = M + self.B_n @ w_z @ self.B_z
-            m0 = m0 - self.B_n @ (w_z @ esn.z_center)
-        return _Fused(w_in @ self.B_z, esn.bias - w_in @ esn.z_center, M, m0, self.B_n @ w_out[:, 1:1 + nr])
+            D = w_z @ self.B_z
+            d0 = d0 - w_z @ esn.z_center
+        return _Fused(w_in @ self.B_z, esn.bias - w_in @ esn.z_center, M, D, d0, w_out[:, 1:1 + nr])
+
+    def guard(self, d: torch.Tensor) -> torch.Tensor:
+        """``b * tanh(d / b)``, or ``d`` when there is no bound."""
+        b = self.residual_bound
+        return d if b is None else b * torch.tanh(d / b)
 
     def _fused_stage(self, f: _Fused, xu, s, recur):
         pre = recur + f.b_pre + xu @ f.W_xu.T                             # (..., N_r)
         s_next = torch.lerp(s, ACTIVATIONS[self.esn.activation](pre), self.esn.leak_rate)
-        return xu @ f.M.T + f.m0 + s_next @ f.G.T                           # (..., n_x)
+        d = self.guard(xu @ f.D.T + f.d0 + s_next @ f.G.T)                 # (..., n_d)
+        return xu @ f.M.T + d @ self.B_n.T                                 # (..., n_x)
 
     def stage(self, x, u, ctx=None):
         """``ctx``: ``[s, W s]`` (..., 2 N_r) from :meth:`rollout`, or ``None`` for the live state."""
@@ -232,6 +262,7 @@ class CompensatedModel(DynamicsModel):
 
     def reset(self):
         self.state = self.esn.initial_state()
+        self.stats = {"skipped_observations": 0}
 
     def linearize(self, x0, U, X_guess=None):
         """Rollout, then all stage Jacobians by :func:`stage_jacobians` on the fused stage."""
@@ -258,7 +289,8 @@ class CompensatedModel(DynamicsModel):
             recur = self.esn.recurrent(s)                                  # (N_r,)
             ctx.append(torch.cat([s, recur]))
             s = torch.lerp(s, act(torch.addmv(f.b_pre, f.W_xu, xu).add_(recur)), a)
-            xs.append(torch.addmv(torch.addmv(f.m0, f.M, xu), f.G, s))
+            d = self.guard(torch.addmv(torch.addmv(f.d0, f.D, xu), f.G, s))
+            xs.append(torch.addmv(f.M @ xu, self.B_n, d))
         return torch.stack(xs), torch.stack(ctx)
 
     def target(self, x, u, x_next) -> torch.Tensor:
@@ -266,7 +298,14 @@ class CompensatedModel(DynamicsModel):
         return (x_next - self.nominal.stage(x, u)) @ self.B_n_pinv.T
 
     def observe(self, x, u, x_next):
-        """Advance the live reservoir state with the real ``z``; return ``(phi, target)`` for RLS."""
+        """Advance the live reservoir state with the real ``z``; return ``(phi, target)`` for RLS.
+
+        Non-finite ``x``, ``u`` or ``x_next``: the state is held and ``None`` returned.
+        """
+        if not (bool(torch.isfinite(x).all()) and bool(torch.isfinite(u).all())
+                and bool(torch.isfinite(x_next).all())):
+            self.stats["skipped_observations"] += 1
+            return None
         z = self.z(x, u)
         self.state = self.esn.step(z, self.state)
         return self.esn.features(self.state, z), self.target(x, u, x_next)

@@ -20,7 +20,7 @@ import osqp
 import scipy.sparse as sp
 
 from .errors import MPCShapeError, SolverFailure
-from .qp import MPCSettings, QPSolution, _bound, osqp_settings, terminal_weight, validate_weights
+from .qp import MPCSettings, QPSolution, _bound, check_plan, osqp_settings, validate_weights
 
 _SOLVED = ("solved", "solved inaccurate")
 
@@ -132,11 +132,12 @@ class OSQPQP:
         res = self.solver.solve(raise_error=False)
         elapsed = time.perf_counter() - t0
         status = res.info.status
-        if status not in _SOLVED or res.x is None or not np.all(np.isfinite(res.x)):
+        if status not in (_SOLVED if self.settings.accept_inaccurate else _SOLVED[:1]) or res.x is None:
             raise SolverFailure(f"OSQP returned status {status!r}")
-        self.solves += 1
         v = res.x
         X = v[: self.nX].reshape(N + 1, nx)
         U = v[self.nX: self.nX + self.nU].reshape(N, nu)
+        check_plan(U, self.u_min, self.u_max, "OSQP")
+        self.solves += 1
         slack = float(v[self.nX + self.nU:].max()) if self.nS else 0.0
         return QPSolution(U.copy(), X.copy(), status, elapsed, max(slack, 0.0))

@@ -72,14 +72,29 @@ class Controllers:
     rls: RLS | None
 
 
-def make_controllers(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | None) -> Controllers:
-    """The three controllers of the comparison, sharing settings and terminal weight."""
-    comp_model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z)
+def residual_bound(cfg: ExperimentConfig, Y: torch.Tensor) -> torch.Tensor | None:
+    """The guard's soft bound: ``guard_factor`` times the largest training residual, per output."""
+    if cfg.guard_factor <= 0:
+        return None
+    return cfg.guard_factor * Y.abs().amax(0).clamp_min(MIN_INPUT_STD)
+
+
+def make_controllers(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | None,
+                     Y: torch.Tensor | None = None) -> Controllers:
+    """The three controllers of the comparison, sharing settings and terminal weight.
+
+    The compensated controller falls back on the nominal one; ``Y`` (the
+    training targets) sets the compensated model's residual guard.
+    """
+    bound = None if Y is None else residual_bound(cfg, Y)
+    comp_model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=bound)
     common = dict(terminal_model=sc.nominal)
     rls = esn.make_rls(stats, forgetting=cfg.forgetting) if cfg.online else None
+    nominal_backup = MPCController(sc.nominal, sc.settings, sc.reference, **common)
     return Controllers(
         nominal=MPCController(sc.nominal, sc.settings, sc.reference, sqp_iters=cfg.sqp_iters, **common),
-        compensated=MPCController(comp_model, sc.settings, sc.reference, sqp_iters=cfg.sqp_iters, **common),
+        compensated=MPCController(comp_model, sc.settings, sc.reference, sqp_iters=cfg.sqp_iters,
+                                  fallback=nominal_backup, **common),
         oracle=MPCController(sc.plant, sc.settings, sc.reference, sqp_iters=cfg.oracle_sqp_iters,
                              sqp_tol=cfg.oracle_sqp_tol, **common),
         rls=rls,
@@ -92,10 +107,10 @@ def recovered_fraction(nominal: float, compensated: float, oracle: float) -> flo
     return float("nan") if gap == 0 else (nominal - compensated) / gap
 
 
-def evaluate(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | None,
+def evaluate(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | None, Y: torch.Tensor | None = None,
              callbacks: dict | None = None, progress=None) -> dict[str, Trajectory]:
     """Phase 3: the three closed loops from the scenario's initial state."""
-    ctrls = make_controllers(cfg, sc, esn, stats)
+    ctrls = make_controllers(cfg, sc, esn, stats, Y)
     out = {}
     for name in CONTROLLERS:
         cb = (callbacks or {}).get(name)

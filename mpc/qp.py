@@ -78,6 +78,8 @@ class MPCSettings:
     Bounds are arrays of size ``n_u`` / ``n_x`` or scalars; ``None`` or
     infinite entries mean no bound. ``backend`` picks the QP implementation
     (:data:`BACKENDS`); ``solver`` the CVXPY solver of the ``"cvxpy"`` one.
+    A solution the solver calls inaccurate counts as a failure (the controller
+    falls back) unless ``accept_inaccurate``.
     """
 
     horizon: int = 20
@@ -93,6 +95,7 @@ class MPCSettings:
     solver: str = "OSQP"
     solver_options: dict = field(default_factory=dict)
     backend: str = "cvxpy"
+    accept_inaccurate: bool = False
 
 
 #: ``"cvxpy"``: the CVXPY-parameterised QP (any CVXPY solver); ``"osqp"``: the
@@ -137,6 +140,19 @@ def validate_weights(n_x: int, n_u: int, settings: MPCSettings, P_f) -> tuple[np
 def osqp_settings(settings: MPCSettings) -> dict:
     """OSQP options: the accurate defaults, then the user's ``solver_options``."""
     return {**OSQP_DEFAULTS, "verbose": False, **settings.solver_options}
+
+
+#: Slack on the input bounds when checking a returned plan (solver tolerance is ~1e-7).
+BOUND_CHECK_TOL = 1e-5
+
+
+def check_plan(u: np.ndarray | None, u_min, u_max, name: str) -> None:
+    """Raise :class:`SolverFailure` unless ``u (N, n_u)`` is finite and within the bounds."""
+    if u is None or not np.all(np.isfinite(u)):
+        raise SolverFailure(f"{name} returned no finite plan")
+    scale = BOUND_CHECK_TOL * (1 + np.abs(u).max())
+    if (u_min is not None and np.any(u < u_min - scale)) or (u_max is not None and np.any(u > u_max + scale)):
+        raise SolverFailure(f"{name} returned a plan outside the input bounds")
 
 
 @dataclass
@@ -231,9 +247,11 @@ class MPCQP:
             raise SolverFailure(f"{self.settings.solver} failed: {err}") from err
         elapsed = time.perf_counter() - t0
         status = self.problem.status
-        u = self._u.value
-        if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or u is None or not np.all(np.isfinite(u)):
+        ok = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) if self.settings.accept_inaccurate else (cp.OPTIMAL,)
+        if status not in ok:
             raise SolverFailure(f"{self.settings.solver} returned status {status!r}")
+        u = None if self._u.value is None else self._u.value.T.copy()
+        check_plan(u, self.u_min, self.u_max, self.settings.solver)
         self.solves += 1
         slack = 0.0 if self.slack is None else float(np.max(self.slack.value))
-        return QPSolution(u.T.copy(), self._x.value.T.copy(), status, elapsed, slack)
+        return QPSolution(u, self._x.value.T.copy(), status, elapsed, slack)
