@@ -135,10 +135,14 @@ class RLS(torch.nn.Module):
             self.P.sub_(self._work)                                        # P -= h h^T
         weight.addr_(err, g, alpha=1.0 / denom)                            # W += err k^T
         if self.forgetting != 1.0:
-            self.P.div_(self.forgetting)
-            trace = float(self.P.diagonal().sum())
+            # On the BLAS path the scaling stays in numpy (single-threaded): a
+            # multi-threaded torch op right after an OpenBLAS call fights its
+            # spinning threads for the cores (measured: 6 ms instead of 40 us).
+            P = self.P.numpy() if kernels is not None else self.P
+            P *= 1.0 / self.forgetting
+            trace = float(P.diagonal().sum())
             if trace > self.max_trace:                                     # no wind-up in unexcited directions
-                self.P.mul_(self.max_trace / trace)
+                P *= self.max_trace / trace
                 self.rescales += 1
         self.updates += 1
         return err

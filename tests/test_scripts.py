@@ -113,3 +113,21 @@ def test_evaluate_rejects_a_checkpoint_from_another_config(trained, tmp_path):
         evaluate.load_run(other)
     res = run("evaluate.py", "--run-dir", str(other), cwd=cwd)
     assert res.returncode != 0 and "does not match" in res.stderr
+
+
+@pytest.mark.slow
+def test_evaluate_is_deterministic_and_does_not_overwrite(trained):
+    cwd, run_dir = trained
+    first = run_dir / "metrics.json"
+    if not first.exists():
+        assert run("evaluate.py", "--run-dir", str(run_dir), cwd=cwd).returncode == 0
+    before = json.loads(first.read_text())
+    res = run("evaluate.py", "--run-dir", str(run_dir), cwd=cwd)
+    assert res.returncode != 0 and "--overwrite" in res.stderr
+    assert run("evaluate.py", "--run-dir", str(run_dir), "--overwrite", cwd=cwd).returncode == 0
+    after = json.loads(first.read_text())
+
+    def strip(m):   # wall-clock timings are the only measurements that may differ
+        return {k: strip(v) if isinstance(v, dict) else v for k, v in m.items() if not k.endswith("_ms_median")}
+
+    assert strip(before) == strip(after)
