@@ -33,6 +33,11 @@ class ExperimentConfig:
     train_fraction: float = _f(0.7, "fraction of phase-1 steps fitted for the held-out check of Fig. 5")
     forgetting: float = _f(1.0, "RLS forgetting factor in (0, 1] for the online updates")
     online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop")
+    train_states: str = _f("x0", "phase-1 starts: 'x0' (the paper's) or 'all' (x0 and the scenario's train_x0)",
+                           choices=("x0", "all"))
+    backend: str = _f("cvxpy", "QP backend: 'cvxpy' (CVXPY Parameters) or 'osqp' (OSQP's own interface, faster)",
+                      choices=("cvxpy", "osqp"))
+    measurement_noise: float = _f(0.0, "Gaussian sensor noise, std as a fraction of each state's range")
     guard_factor: float = _f(5.0, "residual guard: soft bound at this many times the largest training residual "
                                   "(0 = off)")
     sqp_iters: int = _f(1, "QP solves per control step of nominal/compensated MPC (1 = real-time iteration)")

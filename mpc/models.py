@@ -123,23 +123,33 @@ def stage_jacobians(stage, X: torch.Tensor, U: torch.Tensor, ctx: torch.Tensor |
 
 
 class LinearModel(DynamicsModel):
-    """``x_next = A x + B u``, with ``A (n_x, n_x)`` and ``B (n_x, n_u)``."""
+    """``x_next = A x + B u + c``, with ``A (n_x, n_x)``, ``B (n_x, n_u)`` and offset ``c (n_x,)``.
 
-    def __init__(self, A: torch.Tensor, B: torch.Tensor) -> None:
+    The offset (default 0) makes it affine: a linearisation about an
+    operating point, ``f(x̄, ū) + A (x - x̄) + B (u - ū)``, has one.
+    """
+
+    def __init__(self, A: torch.Tensor, B: torch.Tensor, c: torch.Tensor | None = None) -> None:
         if A.dim() != 2 or A.shape[0] != A.shape[1] or B.dim() != 2 or B.shape[0] != A.shape[0]:
             raise MPCShapeError(f"A must be (n_x, n_x) and B (n_x, n_u), got {tuple(A.shape)}, {tuple(B.shape)}")
-        self.A, self.B = A, B
+        c = A.new_zeros(A.shape[0]) if c is None else c
+        if c.shape != (A.shape[0],):
+            raise MPCShapeError(f"c must be ({A.shape[0]},), got {tuple(c.shape)}")
+        for name, t in (("A", A), ("B", B), ("c", c)):
+            if not bool(torch.isfinite(t).all()):
+                raise MPCConfigError(f"{name} holds non-finite values")
+        self.A, self.B, self.c = A, B, c
         self.n_x, self.n_u = B.shape
 
     def stage(self, x, u, ctx=None):
-        return x @ self.A.T + u @ self.B.T
+        return x @ self.A.T + u @ self.B.T + self.c
 
     def linearize(self, x0, U, X_guess=None):
-        """Exact and cheap: the same ``(A, B)`` at every stage, ``c = 0``."""
+        """Exact and cheap: the same ``(A, B, c)`` at every stage."""
         _check_xu(self, x0, U)
         X, _ = self.rollout(x0, U)
         N = U.shape[0]
-        return Linearization(X, U, self.A.expand(N, -1, -1), self.B.expand(N, -1, -1), X.new_zeros(N, self.n_x))
+        return Linearization(X, U, self.A.expand(N, -1, -1), self.B.expand(N, -1, -1), self.c.expand(N, -1))
 
 
 @dataclass
@@ -149,6 +159,7 @@ class _Fused:
     W_xu: torch.Tensor   # (N_r, n_x + n_u)
     b_pre: torch.Tensor  # (N_r,)
     M: torch.Tensor      # (n_x, n_x + n_u)   nominal [A, B]
+    m0: torch.Tensor     # (n_x,)             nominal offset c
     D: torch.Tensor      # (n_d, n_x + n_u)   readout of the input part
     d0: torch.Tensor     # (n_d,)
     G: torch.Tensor      # (n_d, N_r)         readout of the reservoir part
@@ -223,7 +234,7 @@ class CompensatedModel(DynamicsModel):
             pre    = W s + (W_in S B_z) xu + (b - W_in S c)
             s'     = s + a (f(pre) - s)
             d_raw  = (W_z S B_z) xu + (b_o - W_z S c) + W_s s'
-            x_next = [A, B] xu + B_n g(d_raw)
+            x_next = [A, B] xu + c + B_n g(d_raw)
 
         Recomputed per rollout (cheap), since RLS changes ``W_out`` between steps.
         """
@@ -238,7 +249,8 @@ class CompensatedModel(DynamicsModel):
             w_z = w_out[:, 1 + nr:] * gain                                # (n_d, n_z)
             D = w_z @ self.B_z
             d0 = d0 - w_z @ esn.z_center
-        return _Fused(w_in @ self.B_z, esn.bias - w_in @ esn.z_center, M, D, d0, w_out[:, 1:1 + nr])
+        return _Fused(w_in @ self.B_z, esn.bias - w_in @ esn.z_center, M, self.nominal.c, D, d0,
+                      w_out[:, 1:1 + nr])
 
     def guard(self, d: torch.Tensor) -> torch.Tensor:
         """``b * tanh(d / b)``, or ``d`` when there is no bound."""
@@ -249,7 +261,7 @@ class CompensatedModel(DynamicsModel):
         pre = recur + f.b_pre + xu @ f.W_xu.T                             # (..., N_r)
         s_next = torch.lerp(s, ACTIVATIONS[self.esn.activation](pre), self.esn.leak_rate)
         d = self.guard(xu @ f.D.T + f.d0 + s_next @ f.G.T)                 # (..., n_d)
-        return xu @ f.M.T + d @ self.B_n.T                                 # (..., n_x)
+        return xu @ f.M.T + f.m0 + d @ self.B_n.T                          # (..., n_x)
 
     def stage(self, x, u, ctx=None):
         """``ctx``: ``[s, W s]`` (..., 2 N_r) from :meth:`rollout`, or ``None`` for the live state."""
@@ -290,7 +302,7 @@ class CompensatedModel(DynamicsModel):
             ctx.append(torch.cat([s, recur]))
             s = torch.lerp(s, act(torch.addmv(f.b_pre, f.W_xu, xu).add_(recur)), a)
             d = self.guard(torch.addmv(torch.addmv(f.d0, f.D, xu), f.G, s))
-            xs.append(torch.addmv(f.M @ xu, self.B_n, d))
+            xs.append(torch.addmv(torch.addmv(f.m0, f.M, xu), self.B_n, d))
         return torch.stack(xs), torch.stack(ctx)
 
     def target(self, x, u, x_next) -> torch.Tensor:

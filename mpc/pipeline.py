@@ -30,7 +30,8 @@ CONTROLLERS = ("nominal", "compensated", "oracle")
 
 
 def scenario_for(cfg: ExperimentConfig) -> Scenario:
-    return get_scenario(cfg.scenario, horizon=cfg.horizon, steps=cfg.steps or None)
+    return get_scenario(cfg.scenario, horizon=cfg.horizon, steps=cfg.steps or None, backend=cfg.backend,
+                        measurement_noise=cfg.measurement_noise or None)
 
 
 def collect(sc: Scenario, callback=None) -> Trajectory:

@@ -32,14 +32,7 @@ class SpringDamper(DynamicsModel):
         return torch.stack([v, force / self.m], dim=-1)
 
     def stage(self, x, u, ctx=None):
-        h = self.dt / self.substeps
-        for _ in range(self.substeps):
-            k1 = self.derivative(x, u)
-            k2 = self.derivative(x + 0.5 * h * k1, u)
-            k3 = self.derivative(x + 0.5 * h * k2, u)
-            k4 = self.derivative(x + h * k3, u)
-            x = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
-        return x
+        return rk4(self.derivative, x, u, self.dt, self.substeps)
 
 
 class AffineResidualPlant(DynamicsModel):
@@ -68,3 +61,105 @@ def euler_spring_damper(m: float, k: float, b: float, dt: float, *, paper_erratu
     A = torch.tensor([[1.0, dt], [a21, 1 - b / m * dt]], dtype=dtype)
     B = torch.tensor([[0.0], [dt / m]], dtype=dtype)
     return LinearModel(A, B)
+
+
+def rk4(derivative, x: torch.Tensor, u: torch.Tensor, dt: float, substeps: int) -> torch.Tensor:
+    """``substeps`` classical RK4 steps of ``x' = derivative(x, u)`` over ``dt`` (``u`` held)."""
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = derivative(x, u)
+        k2 = derivative(x + 0.5 * h * k1, u)
+        k3 = derivative(x + 0.5 * h * k2, u)
+        k4 = derivative(x + h * k3, u)
+        x = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+class Pendulum(DynamicsModel):
+    r"""Damped pendulum with Coulomb friction, torque input.
+
+        m l^2 th'' = u - m g l sin(th) - c th' - fc tanh(th' / w_c),
+
+    state ``[th, th']``, input ``[u]``, RK4 with ``substeps`` per ``dt``.
+    """
+
+    n_x, n_u = 2, 1
+
+    def __init__(self, m=1.0, l=1.0, g=9.81, c=0.5, fc=0.5, w_c=0.05, dt=0.05, substeps=5) -> None:
+        self.m, self.l, self.g, self.c, self.fc, self.w_c, self.dt, self.substeps = m, l, g, c, fc, w_c, dt, substeps
+
+    def derivative(self, x, u):
+        th, om = x[..., 0], x[..., 1]
+        torque = u[..., 0] - self.m * self.g * self.l * torch.sin(th) - self.c * om - self.fc * torch.tanh(om / self.w_c)
+        return torch.stack([om, torque / (self.m * self.l ** 2)], dim=-1)
+
+    def stage(self, x, u, ctx=None):
+        return rk4(self.derivative, x, u, self.dt, self.substeps)
+
+
+def pendulum_linearised(th_ref: float, m: float, l: float, g: float, dt: float, dtype=torch.float64) -> LinearModel:
+    """Forward Euler of the frictionless pendulum linearised at ``th_ref`` (affine: gravity's offset)."""
+    a = g / l * torch.cos(torch.tensor(th_ref, dtype=dtype))
+    off = g / l * (torch.sin(torch.tensor(th_ref, dtype=dtype)) - torch.cos(torch.tensor(th_ref, dtype=dtype)) * th_ref)
+    A = torch.tensor([[1.0, dt], [float(-dt * a), 1.0]], dtype=dtype)
+    B = torch.tensor([[0.0], [dt / (m * l ** 2)]], dtype=dtype)
+    return LinearModel(A, B, torch.tensor([0.0, float(-dt * off)], dtype=dtype))
+
+
+class TwoMass(DynamicsModel):
+    r"""Two masses, a wall spring on the first, a nonlinear coupling spring between them.
+
+    State ``[p1, d, v1, v2]`` with the stretch ``d = p2 - p1`` (so a bound on it is a state
+    bound), inputs ``[F1, F2]``:
+
+        m1 v1' = F1 - k1 p1 - b1 v1 + kc d + kc3 d^3 + bc (v2 - v1)
+        m2 v2' = F2 - kc d - kc3 d^3 - bc (v2 - v1)
+    """
+
+    n_x, n_u = 4, 2
+
+    def __init__(self, m1=1.0, m2=0.5, k1=4.0, kc=2.0, kc3=3.0, b1=0.2, bc=0.1, dt=0.05, substeps=5) -> None:
+        self.m1, self.m2, self.k1, self.kc, self.kc3, self.b1, self.bc = m1, m2, k1, kc, kc3, b1, bc
+        self.dt, self.substeps = dt, substeps
+
+    def derivative(self, x, u):
+        p1, d, v1, v2 = x.unbind(-1)
+        coupling = self.kc * d + self.kc3 * d ** 3 + self.bc * (v2 - v1)
+        a1 = (u[..., 0] - self.k1 * p1 - self.b1 * v1 + coupling) / self.m1
+        a2 = (u[..., 1] - coupling) / self.m2
+        return torch.stack([v1, v2 - v1, a1, a2], dim=-1)
+
+    def stage(self, x, u, ctx=None):
+        return rk4(self.derivative, x, u, self.dt, self.substeps)
+
+    def euler_linear(self, dtype=torch.float64) -> LinearModel:
+        """Forward Euler of the linear part (``kc3 = 0``): the practitioner's model."""
+        m1, m2, dt = self.m1, self.m2, self.dt
+        Ac = torch.tensor([
+            [0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, -1.0, 1.0],
+            [-self.k1 / m1, self.kc / m1, -(self.b1 + self.bc) / m1, self.bc / m1],
+            [0.0, -self.kc / m2, self.bc / m2, -self.bc / m2],
+        ], dtype=dtype)
+        Bc = torch.tensor([[0.0, 0.0], [0.0, 0.0], [1 / m1, 0.0], [0.0, 1 / m2]], dtype=dtype)
+        return LinearModel(torch.eye(4, dtype=dtype) + dt * Ac, dt * Bc)
+
+
+class Actuated(DynamicsModel):
+    r"""A plant behind an actuator with a dead zone and saturation (both smooth, so differentiable):
+
+        dz(u) = (softplus(beta (u - delta)) - softplus(beta (-u - delta))) / beta
+        a(u)  = u_sat tanh(dz(u) / u_sat)
+    """
+
+    def __init__(self, base: DynamicsModel, delta: float = 2.0, u_sat: float = 25.0, beta: float = 5.0) -> None:
+        self.base, self.delta, self.u_sat, self.beta = base, delta, u_sat, beta
+        self.n_x, self.n_u = base.n_x, base.n_u
+
+    def actuator(self, u: torch.Tensor) -> torch.Tensor:
+        sp = torch.nn.functional.softplus
+        dz = (sp(self.beta * (u - self.delta)) - sp(self.beta * (-u - self.delta))) / self.beta
+        return self.u_sat * torch.tanh(dz / self.u_sat)
+
+    def stage(self, x, u, ctx=None):
+        return self.base.stage(x, self.actuator(u))

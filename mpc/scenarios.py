@@ -11,21 +11,28 @@ reference and the number of steps. Add one with :func:`register_scenario`::
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
 import torch
 
-from .errors import UnknownScenarioError
+from .errors import MPCConfigError, UnknownScenarioError
 from .models import DynamicsModel, LinearModel
-from .plants import AffineResidualPlant, SpringDamper, euler_spring_damper
+from .plants import (Actuated, AffineResidualPlant, Pendulum, SpringDamper, TwoMass, euler_spring_damper,
+                     pendulum_linearised)
 from .qp import MPCSettings
 
 
 @dataclass
 class Scenario:
-    """One control problem. ``B_n (n_x, n_d)``, ``B_z (n_z, n_x + n_u)``."""
+    """One control problem. ``B_n (n_x, n_d)``, ``B_z (n_z, n_x + n_u)``.
+
+    ``train_x0`` are further initial states for phase-1 data, ``test_x0``
+    initial states that training never sees; ``state_range (n_x,)`` is each
+    state's typical range, the unit of ``measurement_noise`` and
+    ``process_noise`` (Gaussian standard deviations as fractions of it).
+    """
 
     name: str
     description: str
@@ -39,6 +46,19 @@ class Scenario:
     B_z: torch.Tensor
     dt: float = 0.1
     esn_overrides: dict = field(default_factory=dict)
+    train_x0: list = field(default_factory=list)
+    test_x0: list = field(default_factory=list)
+    state_range: np.ndarray | None = None
+    measurement_noise: float = 0.0
+    process_noise: float = 0.0
+
+    def training_states(self, which: str = "x0") -> list[np.ndarray]:
+        """``"x0"``: the initial state alone (the paper's protocol); ``"all"``: ``x0`` and ``train_x0``."""
+        if which == "x0":
+            return [np.asarray(self.x0, float)]
+        if which == "all":
+            return [np.asarray(self.x0, float)] + [np.asarray(x, float) for x in self.train_x0]
+        raise MPCConfigError(f"training states must be 'x0' or 'all', got {which!r}")
 
     @property
     def n_d(self) -> int:
@@ -66,8 +86,10 @@ def scenario_names() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = None) -> Scenario:
-    """Build the scenario ``name`` (optionally overriding horizon and steps)."""
+def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = None,
+                 measurement_noise: float | None = None, process_noise: float | None = None,
+                 backend: str | None = None) -> Scenario:
+    """Build the scenario ``name`` (optionally overriding horizon, steps, noise and QP backend)."""
     if name not in _REGISTRY:
         raise UnknownScenarioError(f"unknown scenario {name!r}; registered: {', '.join(scenario_names())}")
     sc = _REGISTRY[name]()
@@ -75,6 +97,15 @@ def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = N
         sc.settings.horizon = horizon
     if steps is not None:
         sc.steps = steps
+    for key, val in (("measurement_noise", measurement_noise), ("process_noise", process_noise)):
+        if val is not None:
+            if not (val >= 0 and np.isfinite(val)):
+                raise MPCConfigError(f"{key} must be a finite number >= 0, got {val!r}")
+            setattr(sc, key, float(val))
+    if (sc.measurement_noise or sc.process_noise) and sc.state_range is None:
+        raise MPCConfigError(f"scenario {name!r} has no state_range, so noise cannot be scaled")
+    if backend is not None:
+        sc.settings.backend = backend
     return sc
 
 
@@ -104,7 +135,18 @@ def physical() -> Scenario:
         steps=100,
         B_n=torch.eye(2, dtype=torch.float64),
         B_z=torch.eye(3, dtype=torch.float64),
+        train_x0=SPRING_TRAIN_X0,
+        test_x0=SPRING_TEST_X0,
+        state_range=SPRING_RANGE,
     )
+
+
+#: Further training starts and unseen test starts of the spring-damper scenarios, and the
+#: states' ranges (position about +-10, velocity about +-30 from these starts).
+SPRING_TRAIN_X0 = [np.array([-7.0, 4.0]), np.array([3.0, -12.0])]
+SPRING_TEST_X0 = [np.array(v) for v in ([8.0, 0.0], [-10.0, 0.0], [6.0, 5.0], [-6.0, -5.0], [4.0, -10.0],
+                                        [-8.0, 8.0], [9.0, 6.0], [-3.0, 12.0])]
+SPRING_RANGE = np.array([20.0, 60.0])
 
 
 def _missing_spring(x: torch.Tensor) -> torch.Tensor:
@@ -135,4 +177,80 @@ def paper() -> Scenario:
         steps=100,
         B_n=torch.eye(2, dtype=torch.float64),
         B_z=torch.eye(3, dtype=torch.float64),
+    )
+
+
+@register_scenario("deadzone")
+def deadzone() -> Scenario:
+    """The ``physical`` spring-damper behind an actuator with a dead zone (2 N) and saturation (30 N).
+
+    The dead zone is smoothed (``beta = 2``): with a sharper one (``beta = 5``)
+    the oracle's SQP stalls where the actuator's gradient vanishes and ends
+    costlier than the nominal controller (measured 1901.9 against 1823.1).
+    """
+    base = physical()
+    return replace(
+        base, name="deadzone",
+        description="physical plant behind a smooth dead zone (delta=2, beta=2) and saturation (30); "
+                    "nominal as physical",
+        plant=Actuated(base.plant, delta=2.0, u_sat=30.0, beta=2.0),
+    )
+
+
+PEND_REF = float(np.pi / 4)
+
+
+@register_scenario("pendulum")
+def pendulum() -> Scenario:
+    """Damped pendulum held at 45 degrees; the nominal model is its frictionless linearisation there,
+    with a mass 60 % too high (so the wrong input gain); torque bounded to +-10 (holding needs 6.9)."""
+    dt = 0.05
+    plant = Pendulum(m=1.0, l=1.0, g=9.81, c=0.5, fc=1.0, w_c=0.05, dt=dt, substeps=2)
+    return Scenario(
+        name="pendulum",
+        description="pendulum m=1, l=1, viscous 0.5 + Coulomb 1.0 friction, to 45 deg; nominal: linearised at "
+                    "45 deg, frictionless, m=1.6; |u| <= 10",
+        plant=plant,
+        nominal=pendulum_linearised(PEND_REF, m=1.6, l=1.0, g=9.81, dt=dt),
+        settings=MPCSettings(horizon=20, Q=np.diag([10.0, 0.5]), R=np.array([[0.01]]), u_min=-10.0, u_max=10.0),
+        x0=np.array([0.0, 0.0]),
+        reference=np.array([PEND_REF, 0.0]),
+        steps=100, dt=dt,
+        B_n=torch.eye(2, dtype=torch.float64),
+        B_z=torch.eye(3, dtype=torch.float64),
+        train_x0=[np.array([1.4, 0.0]), np.array([0.4, -2.0])],
+        test_x0=[np.array(v) for v in ([0.2, 0.0], [1.2, 0.0], [-0.3, 1.0], [0.9, -1.5], [0.5, 2.0],
+                                       [1.5, -0.5], [-0.5, 0.0], [0.1, -1.0])],
+        state_range=np.array([2.0, 6.0]),
+    )
+
+
+@register_scenario("two_mass")
+def two_mass() -> Scenario:
+    """Two masses coupled by a hardening spring; nominal: Euler of the linear part; |F| <= 6, soft |d| <= 0.8.
+
+    Not yet a useful benchmark: the nominal controller is within 0.5 % of the
+    oracle from ``x0`` (measured 226.03 against 225.23; a coupling of 10 or 20
+    d^3, or wrong masses in the nominal model, keep it under 1.5 %).
+    """
+    plant = TwoMass(dt=0.05, substeps=2)
+    return Scenario(
+        name="two_mass",
+        description="two masses (1, 0.5), wall spring 4, coupling 2 d + 3 d^3; state [p1, d=p2-p1, v1, v2]; "
+                    "nominal: Euler of the linear part; |F| <= 6, soft |d| <= 0.8",
+        plant=plant,
+        nominal=plant.euler_linear(),
+        settings=MPCSettings(horizon=20, Q=np.diag([5.0, 5.0, 0.1, 0.1]), R=0.05 * np.eye(2),
+                             u_min=-6.0, u_max=6.0, x_min=[-np.inf, -0.8, -np.inf, -np.inf],
+                             x_max=[np.inf, 0.8, np.inf, np.inf]),
+        x0=np.array([2.0, 0.6, 0.0, 0.0]),
+        reference=np.zeros(4),
+        steps=100, dt=0.05,
+        B_n=torch.eye(4, dtype=torch.float64),
+        B_z=torch.eye(6, dtype=torch.float64),
+        train_x0=[np.array([-1.5, -0.5, 0.0, 0.0]), np.array([1.0, 0.0, -2.0, 1.0])],
+        test_x0=[np.array(v) for v in ([1.5, 0.4, 0.0, 0.0], [-2.0, -0.6, 0.0, 0.0], [0.5, 0.7, 1.0, 0.0],
+                                       [-1.0, 0.3, 0.0, -1.5], [2.2, -0.3, -1.0, 1.0], [0.0, 0.6, 0.0, 0.0],
+                                       [-1.8, 0.0, 1.5, 1.5], [1.2, -0.7, 0.5, -0.5])],
+        state_range=np.array([4.0, 1.6, 6.0, 6.0]),
     )

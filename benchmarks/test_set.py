@@ -1,0 +1,42 @@
+"""Recovered fraction on each scenario's unseen test states, over seeds, in parallel processes.
+
+    python benchmarks/test_set.py --scenarios physical deadzone pendulum two_mass --seeds 0 1 2 3 4
+
+Training uses the scenario's training starts (``train_states='all'``); the
+QP goes through the OSQP backend (the same QP as CVXPY's, faster).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+from mpc.config import ExperimentConfig
+from mpc.montecarlo import run_jobs, summarise, test_jobs
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenarios", nargs="+", default=["physical", "deadzone", "pendulum", "two_mass"])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--json", default=None)
+    ns = p.parse_args()
+    jobs, table = [], {}
+    for name in ns.scenarios:
+        jobs += test_jobs(ExperimentConfig(scenario=name, train_states="all", backend="osqp"), ns.seeds)
+    results = run_jobs(jobs, max_workers=ns.workers)
+    print(f"{'scenario':<10} {'states':>6} {'seeds':>5} {'nominal':>9} {'compens.':>9} {'oracle':>9} "
+          f"{'recovered mean':>15} {'std':>6}")
+    for name in ns.scenarios:
+        t = summarise([r for r in results if r["scenario"] == name])
+        table[name] = t
+        print(f"{name:<10} {len(t['states']):>6} {t['seeds']:>5} {t['nominal_cost_mean']:>9.2f} "
+              f"{t['compensated_cost_mean']:>9.2f} {t['oracle_cost_mean']:>9.2f} "
+              f"{t['recovered_fraction_mean']:>15.3f} {t['recovered_fraction_std']:>6.3f}")
+    if ns.json:
+        with open(ns.json, "w") as fh:
+            json.dump(table, fh, indent=2)
+
+
+if __name__ == "__main__":
+    main()
