@@ -22,6 +22,7 @@ from mpc import plotting
 from mpc.checkpoint import CheckpointError, load_checkpoint
 from mpc.config import config_from_dict
 from mpc.pipeline import CONTROLLERS, build_esn, evaluate, recovered_fraction, scenario_for
+from mpc.montecarlo import jobs_for_test_set, run_jobs, summarise
 from mpc.runs import RunDirError, latest_run, write_json
 
 
@@ -34,6 +35,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--forgetting", type=float, default=None, help="RLS forgetting factor (default: as trained)")
     p.add_argument("--steps", type=int, default=None, help="closed-loop steps (default: as trained)")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier metrics.json of this run")
+    p.add_argument("--test", action="store_true",
+                   help="also evaluate on the scenario's unseen test states over --test-seeds (Monte Carlo)")
+    p.add_argument("--test-seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="ESN seeds of the test set")
+    p.add_argument("--workers", type=int, default=2, help="processes of the Monte Carlo runs")
     return p.parse_args(argv)
 
 
@@ -95,6 +100,13 @@ def main(argv=None) -> int:
     metrics.update({name: tr.summary() for name, tr in trajs.items()})
     J = {name: trajs[name].cost for name in CONTROLLERS}
     metrics["recovered_fraction"] = recovered_fraction(J["nominal"], J["compensated"], J["oracle"])
+    if ns.test:
+        results = run_jobs(jobs_for_test_set(cfg, ns.test_seeds), max_workers=ns.workers)
+        metrics["test"] = summarise(results)
+        fig = plotting.test_set(metrics["test"], title=f"{cfg.scenario}: unseen test states")
+        writer.add_figure("test_set", fig, close=False)
+        plotting.save(fig, run_dir / "test_set.png")
+        writer.add_scalar("test/recovered_fraction_mean", metrics["test"]["recovered_fraction_mean"], 0)
     write_json(run_dir / "metrics.json", metrics)
 
     fig = plotting.fig4(trajs, sc.dt, title=f"{cfg.scenario}: closed loop on the true plant (Fig. 4)")
@@ -114,6 +126,10 @@ def main(argv=None) -> int:
         print(f"{n:<12} {m['cost']:>10.2f} {m['prediction_rmse']:>11.4f} {m['step_ms_median']:>8.2f} {upd:>10}  "
               f"{np.round(m['final_state'], 4).tolist()}")
     print(f"recovered fraction: {metrics['recovered_fraction']:.3f}")
+    if ns.test:
+        t = metrics["test"]
+        print(f"test set ({len(t['states'])} unseen states x {t['seeds']} seeds): recovered fraction "
+              f"{t['recovered_fraction_mean']:.3f} +- {t['recovered_fraction_std']:.3f}")
     return 0
 
 

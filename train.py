@@ -24,7 +24,7 @@ import esn_torch
 from mpc import plotting, scenario_names
 from mpc.checkpoint import save_checkpoint
 from mpc.config import ExperimentConfig, add_dataclass_args, from_namespace
-from mpc.pipeline import build_esn, collect, fit_readout, residual_data, scenario_for
+from mpc.pipeline import build_esn, collect_all, fit_readout, scenario_for
 from mpc.runs import RunDirError, mark_latest, new_run_dir, write_json
 
 
@@ -65,9 +65,10 @@ def main(argv=None) -> int:
         for i, xi in enumerate(rec["x"]):
             writer.add_scalar(f"phase1/x{i}", xi, k)
 
-    traj = collect(sc, callback=log_step)
+    bar.total = sc.steps * len(sc.training_states(cfg.train_states))
+    trajs, Zs, Ys = collect_all(cfg, sc, callback=log_step)
     bar.close()
-    Z, Y = residual_data(sc, traj)
+    traj, Z, Y = trajs[0], Zs[0], Ys[0]                    # the x0 run: Fig. 5 and the summary
 
     # Held-out check (the paper's Fig. 5): fit on the first steps, predict the rest.
     T = Z.shape[0]
@@ -85,9 +86,9 @@ def main(argv=None) -> int:
     writer.add_figure("fig5_residual", fig, close=False)
     plotting.save(fig, run_dir / "fig5_residual.png")
 
-    # Phase 2: the readout on all phase-1 data.
-    esn = build_esn(cfg, sc, Z)
-    fit_readout(cfg, esn, Z, Y)
+    # Phase 2: the readout on all phase-1 data (one sequence per training start).
+    esn = build_esn(cfg, sc, Zs)
+    fit_readout(cfg, esn, Zs, Ys)
     with torch.no_grad():
         pred_all, _ = esn(Z)
     train_rmse = rmse(pred_all[cfg.washout:], Y[cfg.washout:])
@@ -108,7 +109,7 @@ def main(argv=None) -> int:
         run_dir / "checkpoint.pt",
         config=asdict(cfg),
         esn_state=esn.state_dict(),
-        data={"Z": Z, "Y": Y, "x": torch.as_tensor(traj.x), "u": torch.as_tensor(traj.u)},
+        data={"Z": Zs, "Y": Ys, "x": [torch.as_tensor(t.x) for t in trajs], "u": [torch.as_tensor(t.u) for t in trajs]},
         extra=summary,
     )
     write_json(run_dir / "train.json", {"config": asdict(cfg), "library_version": esn_torch.__version__, **summary})

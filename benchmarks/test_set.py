@@ -11,7 +11,7 @@ import argparse
 import json
 
 from mpc.config import ExperimentConfig
-from mpc.montecarlo import run_jobs, summarise, test_jobs
+from mpc.montecarlo import run_jobs, summarise, jobs_for_test_set
 
 
 def main() -> None:
@@ -23,7 +23,7 @@ def main() -> None:
     ns = p.parse_args()
     jobs, table = [], {}
     for name in ns.scenarios:
-        jobs += test_jobs(ExperimentConfig(scenario=name, train_states="all", backend="osqp"), ns.seeds)
+        jobs += jobs_for_test_set(ExperimentConfig(scenario=name, train_states="all", backend="osqp"), ns.seeds)
     results = run_jobs(jobs, max_workers=ns.workers)
     print(f"{'scenario':<10} {'states':>6} {'seeds':>5} {'nominal':>9} {'compens.':>9} {'oracle':>9} "
           f"{'recovered mean':>15} {'std':>6}")

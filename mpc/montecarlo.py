@@ -1,8 +1,8 @@
 """Monte Carlo evaluation on unseen initial states, over seeds and scenarios, in parallel.
 
 Jobs are plain picklable dataclasses run by :func:`run_job`; :func:`run_jobs`
-hands them to any :class:`concurrent.futures.Executor` (a
-``ProcessPoolExecutor`` by default). An engine that offers that interface
+hands them to any :class:`concurrent.futures.Executor` (by default a
+``ProcessPoolExecutor`` whose workers are spawned, not forked). An engine that offers that interface
 runs them on a cluster unchanged, for example Dask's
 ``distributed.Client().get_executor()`` or Ray's
 ``ray.util.multiprocessing``-backed executors: pass it as ``executor``.
@@ -16,12 +16,15 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import functools
+import multiprocessing as mp
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from .config import ExperimentConfig, config_from_dict
+from .controller import MPCController
 from .loop import run_closed_loop
 from .pipeline import build_esn, fit_readout, make_controllers, recovered_fraction, residual_data, scenario_for
 
@@ -43,7 +46,6 @@ def _phase1(config: tuple):
     """Phase-1 sequences (Z_i, Y_i) from each training state, nominal MPC."""
     cfg = config_from_dict(dict(config))
     sc = scenario_for(cfg)
-    from .controller import MPCController
     Zs, Ys = [], []
     for x0 in sc.training_states(cfg.train_states):
         ctrl = MPCController(sc.nominal, sc.settings, sc.reference, terminal_model=sc.nominal)
@@ -67,18 +69,20 @@ def run_job(job: Job) -> dict:
         return out
     Zs, Ys = _phase1(job.config)
     cfg = replace(cfg, seed=job.seed)
-    esn = build_esn(cfg, sc, __import__("torch").cat(Zs))
+    esn = build_esn(cfg, sc, torch.cat(Zs))
     stats = fit_readout(cfg, esn, Zs, Ys)
-    c = make_controllers(cfg, sc, esn, stats, __import__("torch").cat(Ys))
+    c = make_controllers(cfg, sc, esn, stats, torch.cat(Ys))
     out["compensated"] = run_closed_loop(sc.plant, c.compensated, x0, sc.steps, rls=c.rls).cost
     return out
 
 
-def test_jobs(cfg: ExperimentConfig, seeds) -> list[Job]:
+def jobs_for_test_set(cfg: ExperimentConfig, seeds, states=None) -> list[Job]:
+    """Jobs for the scenario's test states (all, or the indices ``states``) and ``seeds``."""
     sc = scenario_for(cfg)
     key = tuple(sorted(asdict(cfg).items()))
-    jobs = [Job("baseline", key, i) for i in range(len(sc.test_x0))]
-    jobs += [Job("compensated", key, i, s) for s in seeds for i in range(len(sc.test_x0))]
+    idx = range(len(sc.test_x0)) if states is None else states
+    jobs = [Job("baseline", key, i) for i in idx]
+    jobs += [Job("compensated", key, i, s) for s in seeds for i in idx]
     return jobs
 
 
@@ -86,7 +90,9 @@ def run_jobs(jobs: list[Job], executor: cf.Executor | None = None, max_workers: 
              progress: bool = True) -> list[dict]:
     """Run ``jobs`` on ``executor`` (default: a process pool), with a progress bar."""
     own = executor is None
-    executor = executor or cf.ProcessPoolExecutor(max_workers=max_workers)
+    # "spawn", not fork: a process forked after torch has started its OpenMP
+    # threads can deadlock on its first parallel op (seen here with evaluate.py --test).
+    executor = executor or cf.ProcessPoolExecutor(max_workers=max_workers, mp_context=mp.get_context("spawn"))
     try:
         futures = [executor.submit(run_job, j) for j in jobs]
         results = []

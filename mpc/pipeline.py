@@ -34,10 +34,22 @@ def scenario_for(cfg: ExperimentConfig) -> Scenario:
                         measurement_noise=cfg.measurement_noise or None)
 
 
-def collect(sc: Scenario, callback=None) -> Trajectory:
-    """Phase 1: nominal MPC on the true plant from the scenario's initial state."""
+def collect(sc: Scenario, callback=None, x0=None) -> Trajectory:
+    """Phase 1: nominal MPC on the true plant from ``x0`` (default: the scenario's initial state)."""
     ctrl = MPCController(sc.nominal, sc.settings, sc.reference, terminal_model=sc.nominal)
-    return run_closed_loop(sc.plant, ctrl, sc.x0, sc.steps, callback=callback)
+    return run_closed_loop(sc.plant, ctrl, sc.x0 if x0 is None else x0, sc.steps, callback=callback)
+
+
+def collect_all(cfg: ExperimentConfig, sc: Scenario, callback=None) -> tuple[list[Trajectory], list, list]:
+    """Phase 1 from every training start (``cfg.train_states``): trajectories and ``(Z_i, Y_i)``."""
+    trajs, Zs, Ys = [], [], []
+    for x0 in sc.training_states(cfg.train_states):
+        tr = collect(sc, callback, x0)
+        Z, Y = residual_data(sc, tr)
+        trajs.append(tr)
+        Zs.append(Z)
+        Ys.append(Y)
+    return trajs, Zs, Ys
 
 
 def residual_data(sc: Scenario, traj: Trajectory) -> tuple[torch.Tensor, torch.Tensor]:
@@ -49,8 +61,9 @@ def residual_data(sc: Scenario, traj: Trajectory) -> tuple[torch.Tensor, torch.T
     return Z.contiguous(), (mu @ torch.linalg.pinv(sc.B_n).T).contiguous()
 
 
-def build_esn(cfg: ExperimentConfig, sc: Scenario, Z: torch.Tensor) -> ESN:
-    """An unfitted ESN for the scenario, inputs normalised by the statistics of ``Z``."""
+def build_esn(cfg: ExperimentConfig, sc: Scenario, Z) -> ESN:
+    """An unfitted ESN for the scenario, inputs normalised by the statistics of ``Z`` (a tensor or a list)."""
+    Z = torch.cat(list(Z)) if isinstance(Z, (list, tuple)) else Z
     kw = {**cfg.esn_kwargs(), **sc.esn_overrides}
     esn = ESN(sc.n_z, sc.n_d, dtype=torch.float64, **kw)
     esn.set_input_normalisation(Z.mean(0), Z.std(0).clamp_min(MIN_INPUT_STD))
@@ -87,6 +100,7 @@ def make_controllers(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
     The compensated controller falls back on the nominal one; ``Y`` (the
     training targets) sets the compensated model's residual guard.
     """
+    Y = torch.cat(list(Y)) if isinstance(Y, (list, tuple)) else Y
     bound = None if Y is None else residual_bound(cfg, Y)
     comp_model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=bound)
     common = dict(terminal_model=sc.nominal)

@@ -52,3 +52,20 @@ def fig5(y_true: np.ndarray, y_pred: np.ndarray, split: int, washout: int, dt: f
 def save(fig, path) -> None:
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def test_set(test: dict, title: str = ""):
+    """Recovered fraction per unseen test state (mean and std over seeds)."""
+    states = test["states"]
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    idx = np.arange(len(states))
+    ax.bar(idx, [s["recovered_fraction_mean"] for s in states], yerr=[s["recovered_fraction_std"] for s in states],
+           color="tab:orange", capsize=3)
+    ax.axhline(test["recovered_fraction_mean"], color="k", lw=1, label=f"mean {test['recovered_fraction_mean']:.3f}")
+    ax.set_xticks(idx, [str(np.round(s["x0"], 2).tolist()) for s in states], rotation=30, fontsize=7)
+    ax.set_ylabel("recovered fraction")
+    ax.legend()
+    ax.grid(alpha=0.3, axis="y")
+    fig.suptitle(title or "unseen test states")
+    fig.tight_layout()
+    return fig

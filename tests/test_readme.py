@@ -14,14 +14,15 @@ def test_readme_new_plant_and_scenario_example_runs():
     blocks = re.findall(r"```python\n(.*?)```", README, flags=re.S)
     assert len(blocks) >= 2
     ns: dict = {}
+    assert "my_pendulum" not in scenarios.scenario_names()
     try:
         for block in blocks:
             exec(compile(block, "README.md", "exec"), ns)
-        sc = scenarios.get_scenario("pendulum", steps=15)
+        sc = scenarios.get_scenario("my_pendulum", steps=15)
         traj = collect(sc)
         assert np.all(np.isfinite(traj.x)) and abs(traj.x[-1, 0]) < abs(traj.x[0, 0])
     finally:
-        scenarios._REGISTRY.pop("pendulum", None)
+        scenarios._REGISTRY.pop("my_pendulum", None)
 
 
 def test_readme_starts_with_the_two_commands():

@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -131,3 +132,18 @@ def test_evaluate_is_deterministic_and_does_not_overwrite(trained):
         return {k: strip(v) if isinstance(v, dict) else v for k, v in m.items() if not k.endswith("_ms_median")}
 
     assert strip(before) == strip(after)
+
+
+@pytest.mark.slow
+def test_evaluate_test_set_mode(tmp_path):
+    args = ["--steps", "12", "--horizon", "4", "--reservoir-size", "20", "--washout", "3", "--oracle-sqp-iters", "3",
+            "--train-states", "all", "--backend", "osqp", "--run-dir", "runs/ts"]
+    assert run("train.py", *args, cwd=tmp_path).returncode == 0
+    res = run("evaluate.py", "--test", "--test-seeds", "0", "1", "--workers", "2", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    m = json.loads((tmp_path / "runs" / "ts" / "metrics.json").read_text())
+    t = m["test"]
+    assert len(t["states"]) == 8 and t["seeds"] == 2
+    for key in ("recovered_fraction_mean", "recovered_fraction_std"):
+        assert np.isfinite(t[key])
+    assert (tmp_path / "runs" / "ts" / "test_set.png").is_file()

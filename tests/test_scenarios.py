@@ -1,0 +1,76 @@
+"""The registered scenarios build and run; new plants' Jacobians against finite differences; Monte Carlo."""
+import concurrent.futures as cf
+
+import numpy as np
+import pytest
+import torch
+
+from mpc import LinearModel, MPCController, get_scenario, run_closed_loop, scenario_names
+from mpc.config import ExperimentConfig
+from mpc.montecarlo import run_jobs, summarise, jobs_for_test_set
+from mpc.plants import Actuated, Pendulum, SpringDamper, TwoMass
+
+f64 = torch.float64
+
+
+@pytest.mark.parametrize("name", ["physical", "paper", "pendulum", "two_mass", "deadzone"])
+def test_scenario_builds_and_runs(name):
+    assert name in scenario_names()
+    sc = get_scenario(name, horizon=5, steps=6, backend="osqp")
+    assert len(sc.test_x0) >= 8 or name == "paper"
+    ctrl = MPCController(sc.nominal, sc.settings, sc.reference, terminal_model=sc.nominal)
+    traj = run_closed_loop(sc.plant, ctrl, sc.x0, 6)
+    assert np.all(np.isfinite(traj.x)) and traj.stats["solver_failures"] == 0
+
+
+@pytest.mark.parametrize("plant", [Pendulum(), TwoMass(), Actuated(SpringDamper())], ids=["pendulum", "two_mass", "deadzone"])
+def test_plant_jacobians_match_finite_differences(plant):
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(plant.n_x, generator=g, dtype=f64)
+    U = 3 * torch.randn(4, plant.n_u, generator=g, dtype=f64)
+    lin = plant.linearize(x, U)
+    eps = 1e-6
+    for k in range(4):
+        f = lambda xx, uu: plant.stage(xx, uu)
+        for j in range(plant.n_x):
+            e = torch.zeros(plant.n_x, dtype=f64)
+            e[j] = eps
+            fd = (f(lin.x[k] + e, U[k]) - f(lin.x[k] - e, U[k])) / (2 * eps)
+            torch.testing.assert_close(lin.A[k][:, j], fd, rtol=1e-5, atol=1e-6)
+        for j in range(plant.n_u):
+            e = torch.zeros(plant.n_u, dtype=f64)
+            e[j] = eps
+            fd = (f(lin.x[k], U[k] + e) - f(lin.x[k], U[k] - e)) / (2 * eps)
+            torch.testing.assert_close(lin.B[k][:, j], fd, rtol=1e-5, atol=1e-6)
+
+
+def test_affine_nominal_model_linearises_to_its_offset():
+    sc = get_scenario("pendulum")
+    assert isinstance(sc.nominal, LinearModel) and torch.any(sc.nominal.c != 0)
+    lin = sc.nominal.linearize(torch.zeros(2, dtype=f64), torch.zeros(3, 1, dtype=f64))
+    torch.testing.assert_close(lin.c, sc.nominal.c.expand(3, -1))
+    # the linearisation is exact at the operating point: f_true(th_ref, 0, u_hold) ~ f_nom (same gravity term)
+    x = torch.tensor([np.pi / 4, 0.0], dtype=f64)
+    u = torch.tensor([9.81 * np.sin(np.pi / 4) * 1.6], dtype=f64)
+    torch.testing.assert_close(sc.nominal.stage(x, u), x, atol=1e-12, rtol=0)
+
+
+def test_noise_settings_are_checked():
+    with pytest.raises(ValueError, match="measurement_noise"):
+        get_scenario("physical", measurement_noise=-0.1)
+    with pytest.raises(ValueError, match="state_range"):
+        get_scenario("paper", measurement_noise=0.01)
+
+
+def test_monte_carlo_runs_on_any_executor():
+    cfg = ExperimentConfig(scenario="physical", steps=8, horizon=4, reservoir_size=20, washout=2,
+                           oracle_sqp_iters=3, train_states="all", backend="osqp")
+    jobs = jobs_for_test_set(cfg, seeds=[0, 1], states=[0, 2])
+    with cf.ThreadPoolExecutor(max_workers=2) as ex:                     # any concurrent.futures executor
+        results = run_jobs(jobs, executor=ex, progress=False)
+    assert len(results) == len(jobs) == 2 + 4
+    t = summarise(results)
+    assert len(t["states"]) == 2 and t["seeds"] == 2
+    assert np.isfinite(t["recovered_fraction_mean"]) and np.isfinite(t["recovered_fraction_std"])
+    again = run_jobs(jobs, executor=cf.ThreadPoolExecutor(max_workers=1), progress=False)
+    assert [r.get("compensated") for r in again] == [r.get("compensated") for r in results]
