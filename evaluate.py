@@ -21,8 +21,8 @@ from tqdm import tqdm
 from mpc import plotting
 from mpc.checkpoint import CheckpointError, load_checkpoint
 from mpc.config import config_from_dict
-from mpc.pipeline import CONTROLLERS, build_esn, evaluate, recovered_fraction, scenario_for
 from mpc.montecarlo import jobs_for_test_set, run_jobs, summarise
+from mpc.pipeline import CONTROLLERS, build_esn, evaluate, recovered_fraction, scenario_for
 from mpc.runs import RunDirError, latest_run, write_json
 
 

@@ -20,9 +20,9 @@ import time
 
 import numpy as np
 import torch
+from mackey_glass import mackey_glass
 
 from esn_torch import ESN
-from mackey_glass import mackey_glass
 
 UNITS, SR, LR, RIDGE, DEGREE, TRAIN, WARMUP, SAMPLES = 1500, 1.0, 0.4, 1e-4, 3, 7000, 100, 10000
 

@@ -19,8 +19,15 @@ from tqdm import tqdm
 
 from mpc.config import ExperimentConfig
 from mpc.loop import run_closed_loop
-from mpc.pipeline import (build_esn, collect, fit_readout, make_controllers, recovered_fraction, residual_data,
-                          scenario_for)
+from mpc.pipeline import (
+    build_esn,
+    collect,
+    fit_readout,
+    make_controllers,
+    recovered_fraction,
+    residual_data,
+    scenario_for,
+)
 
 CONFIGS = {
     "default": {},

@@ -24,8 +24,18 @@ import numpy as np
 import torch
 
 from esn_torch import ESN, RLS, ESNConfigError, ESNShapeError, ESNValueError
-from mpc import (CompensatedModel, MPCConfigError, MPCController, MPCQP, MPCSettings, MPCShapeError, SolverFailure,
-                 UnknownScenarioError, get_scenario, run_closed_loop)
+from mpc import (
+    MPCQP,
+    CompensatedModel,
+    MPCConfigError,
+    MPCController,
+    MPCSettings,
+    MPCShapeError,
+    SolverFailure,
+    UnknownScenarioError,
+    get_scenario,
+    run_closed_loop,
+)
 from mpc.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from mpc.config import ExperimentConfig
 from mpc.pipeline import build_esn, collect, fit_readout, make_controllers, residual_data
@@ -122,7 +132,7 @@ def faults(seeds: int) -> None:
             rng = np.random.default_rng(seed)
             real = c.compensated.qp.solve
 
-            def flaky(*a, real=real, rng=rng):
+            def flaky(*a, real=real, rng=rng, rate=rate):
                 if rng.random() < rate:
                     raise SolverFailure("injected")
                 return real(*a)

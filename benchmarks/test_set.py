@@ -11,7 +11,7 @@ import argparse
 import json
 
 from mpc.config import ExperimentConfig
-from mpc.montecarlo import run_jobs, summarise, jobs_for_test_set
+from mpc.montecarlo import jobs_for_test_set, run_jobs, summarise
 
 
 def main() -> None:

@@ -9,4 +9,4 @@ from .ridge import Statistics, ridge_solve
 from .rls import RLS
 
 __version__ = "0.1.0"
-__all__ = ["ESN", "RLS", "Statistics", "ridge_solve", "ESNConfigError", "ESNShapeError", "ESNValueError", "__version__"]
+__all__ = ["ESN", "RLS", "ESNConfigError", "ESNShapeError", "ESNValueError", "Statistics", "__version__", "ridge_solve"]

@@ -31,7 +31,7 @@ class Statistics:
     last_states: list = field(default_factory=list)
 
     @classmethod
-    def zeros(cls, n_features: int, n_outputs: int, *, dtype: torch.dtype, device: torch.device) -> "Statistics":
+    def zeros(cls, n_features: int, n_outputs: int, *, dtype: torch.dtype, device: torch.device) -> Statistics:
         return cls(
             torch.zeros(n_features, n_features, dtype=dtype, device=device),
             torch.zeros(n_features, n_outputs, dtype=dtype, device=device),

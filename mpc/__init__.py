@@ -7,7 +7,21 @@ from .qp import MPCQP, MPCSettings
 from .scenarios import Scenario, get_scenario, register_scenario, scenario_names
 
 __all__ = [
-    "MPCController", "MPCConfigError", "MPCShapeError", "SolverFailure", "UnknownScenarioError",
-    "Trajectory", "run_closed_loop", "CompensatedModel", "DynamicsModel", "Linearization", "LinearModel",
-    "MPCQP", "MPCSettings", "Scenario", "get_scenario", "register_scenario", "scenario_names",
+    "MPCQP",
+    "CompensatedModel",
+    "DynamicsModel",
+    "LinearModel",
+    "Linearization",
+    "MPCConfigError",
+    "MPCController",
+    "MPCSettings",
+    "MPCShapeError",
+    "Scenario",
+    "SolverFailure",
+    "Trajectory",
+    "UnknownScenarioError",
+    "get_scenario",
+    "register_scenario",
+    "run_closed_loop",
+    "scenario_names",
 ]

@@ -24,15 +24,14 @@ A failure in a later SQP iteration keeps the earlier iteration's plan.
 from __future__ import annotations
 
 import logging
-import time
 
 import numpy as np
 import torch
 
 from .errors import MPCConfigError, MPCShapeError, SolverFailure
-from .models import DynamicsModel, LinearModel, Linearization
-from .qp import MPCQP, MPCSettings, terminal_weight
+from .models import DynamicsModel, Linearization, LinearModel
 from .osqp_qp import OSQPQP
+from .qp import MPCQP, MPCSettings, terminal_weight
 
 log = logging.getLogger(__name__)
 

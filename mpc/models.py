@@ -39,7 +39,7 @@ class Linearization:
     c: torch.Tensor
 
 
-def _check_xu(model: "DynamicsModel", x: torch.Tensor, u: torch.Tensor) -> None:
+def _check_xu(model: DynamicsModel, x: torch.Tensor, u: torch.Tensor) -> None:
     if x.shape[-1] != model.n_x or u.shape[-1] != model.n_u:
         raise MPCShapeError(
             f"{type(model).__name__} expects x (..., {model.n_x}) and u (..., {model.n_u}), "
@@ -64,7 +64,7 @@ class DynamicsModel:
     # Memoryless by default; the compensated model overrides these two.
     def observe(self, x: torch.Tensor, u: torch.Tensor, x_next: torch.Tensor):
         """Advance the live context after a real transition; returns learning data or ``None``."""
-        return None
+        return
 
     def reset(self) -> None:
         """Reset the live context to its initial value."""

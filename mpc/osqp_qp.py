@@ -19,8 +19,8 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from .errors import MPCShapeError, SolverFailure
-from .qp import MPCSettings, QPSolution, _bound, check_plan, osqp_settings, validate_weights
+from .errors import SolverFailure
+from .qp import MPCSettings, QPSolution, _bound, check_plan, check_stage_data, osqp_settings, validate_weights
 
 _SOLVED = ("solved", "solved inaccurate")
 
@@ -114,12 +114,7 @@ class OSQPQP:
     def solve(self, A, B, c, x0, r) -> QPSolution:
         """Write the stage models into the stored pattern, update, solve."""
         N, nx, nu = self.N, self.n_x, self.n_u
-        if A.shape != (N, nx, nx) or B.shape != (N, nx, nu) or c.shape != (N, nx) or x0.shape != (nx,):
-            raise MPCShapeError(
-                f"expected A ({N}, {nx}, {nx}), B ({N}, {nx}, {nu}), c ({N}, {nx}), x0 ({nx},); "
-                f"got {A.shape}, {B.shape}, {c.shape}, {x0.shape}"
-            )
-        r = np.broadcast_to(r, (N + 1, nx))
+        r = check_stage_data(A, B, c, x0, r, N, nx, nu)
         self.coo_vals[self.a_pos] = -A.ravel()
         self.coo_vals[self.b_pos] = -B.ravel()
         self.l[self.row_x0] = self.u[self.row_x0] = x0

@@ -27,6 +27,7 @@ import scipy.linalg
 
 from .errors import MPCConfigError, MPCShapeError, SolverFailure
 
+
 #: Solver settings that make OSQP accurate enough to match a Riccati solution
 #: to ~1e-6 (polishing solves the active-set KKT system exactly).
 def _osqp_defaults() -> dict:
@@ -146,6 +147,19 @@ def osqp_settings(settings: MPCSettings) -> dict:
 BOUND_CHECK_TOL = 1e-5
 
 
+def check_stage_data(A, B, c, x0, r, N: int, nx: int, nu: int) -> np.ndarray:
+    """Check the shapes of one solve's data; return the reference broadcast to ``(N+1, n_x)``."""
+    if A.shape != (N, nx, nx) or B.shape != (N, nx, nu) or c.shape != (N, nx) or x0.shape != (nx,):
+        raise MPCShapeError(
+            f"expected A ({N}, {nx}, {nx}), B ({N}, {nx}, {nu}), c ({N}, {nx}), x0 ({nx},); "
+            f"got {A.shape}, {B.shape}, {c.shape}, {x0.shape}"
+        )
+    try:
+        return np.broadcast_to(r, (N + 1, nx))
+    except ValueError as err:
+        raise MPCShapeError(f"reference must be ({nx},) or ({N + 1}, {nx}), got {np.shape(r)}") from err
+
+
 def check_plan(u: np.ndarray | None, u_min, u_max, name: str) -> None:
     """Raise :class:`SolverFailure` unless ``u (N, n_u)`` is finite and within the bounds."""
     if u is None or not np.all(np.isfinite(u)):
@@ -224,12 +238,7 @@ class MPCQP:
     def assign(self, A: np.ndarray, B: np.ndarray, c: np.ndarray, x0: np.ndarray, r: np.ndarray) -> None:
         """Write new parameter values (shapes as in the class docstring)."""
         N, nx, nu = self.N, self.n_x, self.n_u
-        if A.shape != (N, nx, nx) or B.shape != (N, nx, nu) or c.shape != (N, nx) or x0.shape != (nx,):
-            raise MPCShapeError(
-                f"expected A ({N}, {nx}, {nx}), B ({N}, {nx}, {nu}), c ({N}, {nx}), x0 ({nx},); "
-                f"got {A.shape}, {B.shape}, {c.shape}, {x0.shape}"
-            )
-        r = np.broadcast_to(r, (N + 1, nx))
+        r = check_stage_data(A, B, c, x0, r, N, nx, nu)
         # (N, nx, nx) -> (nx, N*nx): column block k is A_k.
         self.A.value = A.transpose(1, 0, 2).reshape(nx, N * nx)
         self.B.value = B.transpose(1, 0, 2).reshape(nx, N * nu)

@@ -11,16 +11,23 @@ reference and the number of steps. Add one with :func:`register_scenario`::
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Callable
 
 import numpy as np
 import torch
 
 from .errors import MPCConfigError, UnknownScenarioError
 from .models import DynamicsModel, LinearModel
-from .plants import (Actuated, AffineResidualPlant, Pendulum, SpringDamper, TwoMass, euler_spring_damper,
-                     pendulum_linearised)
+from .plants import (
+    Actuated,
+    AffineResidualPlant,
+    Pendulum,
+    SpringDamper,
+    TwoMass,
+    euler_spring_damper,
+    pendulum_linearised,
+)
 from .qp import MPCSettings
 
 

@@ -2,11 +2,10 @@
 import numpy as np
 import pytest
 import torch
+from conftest import lti_data
 
 from esn_torch import ESN, ESNConfigError, ESNShapeError, ESNValueError, Statistics, ridge_solve
 from esn_torch.reservoir import to_scipy
-
-from conftest import lti_data
 
 f64 = torch.float64
 

@@ -4,8 +4,19 @@ import pytest
 import torch
 
 from esn_torch import ESN
-from mpc import (CompensatedModel, DynamicsModel, LinearModel, MPCConfigError, MPCController, MPCQP, MPCSettings,
-                 MPCShapeError, SolverFailure, get_scenario, run_closed_loop)
+from mpc import (
+    MPCQP,
+    CompensatedModel,
+    DynamicsModel,
+    LinearModel,
+    MPCConfigError,
+    MPCController,
+    MPCSettings,
+    MPCShapeError,
+    SolverFailure,
+    get_scenario,
+    run_closed_loop,
+)
 from mpc.plants import SpringDamper, euler_spring_damper
 
 f64 = torch.float64

@@ -11,7 +11,7 @@ README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
 
 
 def test_readme_new_plant_and_scenario_example_runs():
-    blocks = re.findall(r"```python\n(.*?)```", README, flags=re.S)
+    blocks = re.findall(r"```python\n(.*?)```", README, flags=re.DOTALL)
     assert len(blocks) >= 2
     ns: dict = {}
     assert "my_pendulum" not in scenarios.scenario_names()
@@ -26,6 +26,6 @@ def test_readme_new_plant_and_scenario_example_runs():
 
 
 def test_readme_starts_with_the_two_commands():
-    cmds = re.findall(r"```bash\n(.*?)```", README, flags=re.S)
+    cmds = re.findall(r"```bash\n(.*?)```", README, flags=re.DOTALL)
     assert "pip install" in cmds[0] and "train.py" in cmds[0] and "evaluate.py" in cmds[0]
     assert "pytest" in cmds[1]

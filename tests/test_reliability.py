@@ -1,5 +1,4 @@
 """Faults, bad input and long runs: nothing stops the loop, nothing corrupts state."""
-import math
 import os
 
 import numpy as np
@@ -8,10 +7,19 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from esn_torch import ESN, RLS, ESNConfigError, Statistics, ridge_solve
+from esn_torch import ESN, RLS, ESNConfigError
 from esn_torch.reservoir import to_scipy
-from mpc import (CompensatedModel, MPCConfigError, MPCController, MPCQP, MPCSettings, MPCShapeError, SolverFailure,
-                 get_scenario, run_closed_loop)
+from mpc import (
+    MPCQP,
+    CompensatedModel,
+    MPCConfigError,
+    MPCController,
+    MPCSettings,
+    MPCShapeError,
+    SolverFailure,
+    get_scenario,
+    run_closed_loop,
+)
 from mpc.checkpoint import load_checkpoint, save_checkpoint
 from mpc.config import ExperimentConfig
 from mpc.pipeline import build_esn, collect, fit_readout, make_controllers, residual_data

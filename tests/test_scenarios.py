@@ -7,7 +7,7 @@ import torch
 
 from mpc import LinearModel, MPCController, get_scenario, run_closed_loop, scenario_names
 from mpc.config import ExperimentConfig
-from mpc.montecarlo import run_jobs, summarise, jobs_for_test_set
+from mpc.montecarlo import jobs_for_test_set, run_jobs, summarise
 from mpc.plants import Actuated, Pendulum, SpringDamper, TwoMass
 
 f64 = torch.float64
