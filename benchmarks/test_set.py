@@ -19,11 +19,13 @@ def main() -> None:
     p.add_argument("--scenarios", nargs="+", default=["physical", "deadzone", "pendulum", "two_mass"])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--measurement-noise", type=float, default=0.0, help="fraction of each state's range")
     p.add_argument("--json", default=None)
     ns = p.parse_args()
     jobs, table = [], {}
     for name in ns.scenarios:
-        jobs += jobs_for_test_set(ExperimentConfig(scenario=name, train_states="all", backend="osqp"), ns.seeds)
+        cfg = ExperimentConfig(scenario=name, train_states="all", backend="osqp", measurement_noise=ns.measurement_noise)
+        jobs += jobs_for_test_set(cfg, ns.seeds)
     results = run_jobs(jobs, max_workers=ns.workers)
     print(f"{'scenario':<10} {'states':>6} {'seeds':>5} {'nominal':>9} {'compens.':>9} {'oracle':>9} "
           f"{'recovered mean':>15} {'std':>6}")

@@ -38,6 +38,7 @@ class ExperimentConfig:
     backend: str = _f("cvxpy", "QP backend: 'cvxpy' (CVXPY Parameters) or 'osqp' (OSQP's own interface, faster)",
                       choices=("cvxpy", "osqp"))
     measurement_noise: float = _f(0.0, "Gaussian sensor noise, std as a fraction of each state's range")
+    process_noise: float = _f(0.0, "Gaussian process noise per step, std as a fraction of each state's range")
     guard_factor: float = _f(5.0, "residual guard: soft bound at this many times the largest training residual "
                                   "(0 = off)")
     sqp_iters: int = _f(1, "QP solves per control step of nominal/compensated MPC (1 = real-time iteration)")

@@ -38,6 +38,7 @@ class Trajectory:
     step_ms: np.ndarray
     update_ms: np.ndarray
     stats: dict = field(default_factory=dict)
+    measured: np.ndarray | None = None
 
     @property
     def cost(self) -> float:
@@ -68,11 +69,12 @@ def stage_costs(x: np.ndarray, u: np.ndarray, r: np.ndarray, Q: np.ndarray, R: n
 
 
 def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: int, *,
-                    rls: RLS | None = None, callback=None, measure=None) -> Trajectory:
+                    rls: RLS | None = None, callback=None, measure=None, disturb=None) -> Trajectory:
     """Run ``steps`` steps from ``x0``; ``rls`` (with a compensated model) learns online.
 
     ``measure(k, x) -> y`` turns the true state into what the controller and
-    the learner see (default: ``y = x``; for sensor noise or injected faults).
+    the learner see (default: ``y = x``; for sensor noise or injected faults);
+    ``disturb(k, x_next) -> x_next`` perturbs the plant's step (process noise).
     ``callback(k, record)`` is called after each step with a dict of that
     step's numbers (for logging); it must not change anything.
     """
@@ -82,6 +84,7 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     if x0.shape != (plant.n_x,) or not np.all(np.isfinite(x0)):
         raise MPCShapeError(f"x0 must be finite of shape ({plant.n_x},), got {x0.tolist()}")
     measure = measure or (lambda k, x: x)
+    disturb = disturb or (lambda k, x: x)
     model = controller.model
     if rls is not None and not isinstance(model, CompensatedModel):
         raise TypeError("online RLS needs the controller's model to be a CompensatedModel")
@@ -90,17 +93,20 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     dtype = torch.float64
     x = torch.as_tensor(np.asarray(x0, float), dtype=dtype)
     xs, us, preds, step_ms, update_ms = [x], [], [], [], []
+    ys = []
     ref = controller.reference if controller.reference.ndim == 1 else None
     Q, R = controller.qp.Q, controller.qp.R
     y = measure(0, x)
+    ys.append(y)
     for k in range(steps):
         t0 = time.perf_counter()
         u = controller(y)
         step_ms.append((time.perf_counter() - t0) * 1e3)
         with torch.no_grad():
             x_pred = model(y, u)
-            x_next = plant.stage(x, u)
+            x_next = disturb(k, plant.stage(x, u))
             y_next = measure(k + 1, x_next)
+            ys.append(y_next)
             learned = model.observe(y, u, y_next)
             if rls is not None and learned is not None:
                 t1 = time.perf_counter()
@@ -119,7 +125,7 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     U = torch.stack(us).numpy()
     r = ref if ref is not None else controller.reference[np.minimum(np.arange(steps), len(controller.reference) - 1)]
     traj = Trajectory(X, U, torch.stack(preds).numpy(), stage_costs(X[:-1], U, r, Q, R),
-                      np.asarray(step_ms), np.asarray(update_ms), dict(controller.stats))
+                      np.asarray(step_ms), np.asarray(update_ms), dict(controller.stats), torch.stack(ys).numpy())
     if rls is not None:
         traj.stats["rls_updates"] = rls.updates
         traj.stats["rls_skipped"] = rls.skipped

@@ -24,9 +24,9 @@ import torch
 from tqdm import tqdm
 
 from .config import ExperimentConfig, config_from_dict
-from .controller import MPCController
 from .loop import run_closed_loop
-from .pipeline import build_esn, fit_readout, make_controllers, recovered_fraction, residual_data, scenario_for
+from .pipeline import (EVAL_NOISE_SEED, build_esn, collect, fit_readout, make_controllers, noise, recovered_fraction,
+                       residual_data, scenario_for)
 
 
 @dataclass(frozen=True)
@@ -43,13 +43,12 @@ def _cfg(job: Job) -> ExperimentConfig:
 
 @functools.lru_cache(maxsize=16)
 def _phase1(config: tuple):
-    """Phase-1 sequences (Z_i, Y_i) from each training state, nominal MPC."""
+    """Phase-1 sequences (Z_i, Y_i) from each training state, nominal MPC (noise seeded as in train.py)."""
     cfg = config_from_dict(dict(config))
     sc = scenario_for(cfg)
     Zs, Ys = [], []
-    for x0 in sc.training_states(cfg.train_states):
-        ctrl = MPCController(sc.nominal, sc.settings, sc.reference, terminal_model=sc.nominal)
-        traj = run_closed_loop(sc.plant, ctrl, x0, sc.steps)
+    for i, x0 in enumerate(sc.training_states(cfg.train_states)):
+        traj = collect(sc, x0=x0, seed=cfg.seed * 1000 + i)
         Z, Y = residual_data(sc, traj)
         Zs.append(Z)
         Ys.append(Y)
@@ -64,15 +63,18 @@ def run_job(job: Job) -> dict:
     if job.kind == "baseline":
         esn = build_esn(cfg, sc, _phase1(job.config)[0][0])
         c = make_controllers(cfg, sc, esn, None)
-        out["nominal"] = run_closed_loop(sc.plant, c.nominal, x0, sc.steps).cost
-        out["oracle"] = run_closed_loop(sc.plant, c.oracle, x0, sc.steps).cost
+        hooks = noise(sc, EVAL_NOISE_SEED + job.state)
+        out["nominal"] = run_closed_loop(sc.plant, c.nominal, x0, sc.steps, **hooks).cost
+        hooks = noise(sc, EVAL_NOISE_SEED + job.state)                     # the same draws for each controller
+        out["oracle"] = run_closed_loop(sc.plant, c.oracle, x0, sc.steps, **hooks).cost
         return out
     Zs, Ys = _phase1(job.config)
     cfg = replace(cfg, seed=job.seed)
     esn = build_esn(cfg, sc, torch.cat(Zs))
     stats = fit_readout(cfg, esn, Zs, Ys)
     c = make_controllers(cfg, sc, esn, stats, torch.cat(Ys))
-    out["compensated"] = run_closed_loop(sc.plant, c.compensated, x0, sc.steps, rls=c.rls).cost
+    hooks = noise(sc, EVAL_NOISE_SEED + job.state)
+    out["compensated"] = run_closed_loop(sc.plant, c.compensated, x0, sc.steps, rls=c.rls, **hooks).cost
     return out
 
 

@@ -27,23 +27,49 @@ MIN_INPUT_STD = 1e-6
 
 CONTROLLERS = ("nominal", "compensated", "oracle")
 
+#: Noise seeds of the evaluation runs differ from those of phase 1 (``seed * 1000 + i``).
+EVAL_NOISE_SEED = 10**6
+
 
 def scenario_for(cfg: ExperimentConfig) -> Scenario:
     return get_scenario(cfg.scenario, horizon=cfg.horizon, steps=cfg.steps or None, backend=cfg.backend,
-                        measurement_noise=cfg.measurement_noise or None)
+                        measurement_noise=cfg.measurement_noise or None, process_noise=cfg.process_noise or None)
 
 
-def collect(sc: Scenario, callback=None, x0=None) -> Trajectory:
-    """Phase 1: nominal MPC on the true plant from ``x0`` (default: the scenario's initial state)."""
+def noise(sc: Scenario, seed: int) -> dict:
+    """``measure``/``disturb`` hooks for :func:`run_closed_loop` adding the scenario's Gaussian noise.
+
+    Standard deviations are ``measurement_noise`` and ``process_noise`` times
+    ``state_range``; the draws come from a generator seeded by ``seed``, so a
+    run is reproducible. Empty when the scenario is noise-free.
+    """
+    hooks = {}
+    gen = torch.Generator().manual_seed(seed)
+    for key, level in (("measure", sc.measurement_noise), ("disturb", sc.process_noise)):
+        if level:
+            std = torch.as_tensor(level * sc.state_range, dtype=torch.float64)
+            hooks[key] = lambda k, x, std=std: x + std * torch.randn(x.shape, generator=gen, dtype=x.dtype)
+    return hooks
+
+
+def collect(sc: Scenario, callback=None, x0=None, seed: int = 0) -> Trajectory:
+    """Phase 1: nominal MPC on the true plant from ``x0`` (default: the scenario's initial state).
+
+    With noise, the recorded states are the measurements (what a real system logs).
+    """
     ctrl = MPCController(sc.nominal, sc.settings, sc.reference, terminal_model=sc.nominal)
-    return run_closed_loop(sc.plant, ctrl, sc.x0 if x0 is None else x0, sc.steps, callback=callback)
+    hooks = noise(sc, seed)
+    traj = run_closed_loop(sc.plant, ctrl, sc.x0 if x0 is None else x0, sc.steps, callback=callback, **hooks)
+    if "measure" in hooks:
+        traj.x = traj.measured
+    return traj
 
 
 def collect_all(cfg: ExperimentConfig, sc: Scenario, callback=None) -> tuple[list[Trajectory], list, list]:
     """Phase 1 from every training start (``cfg.train_states``): trajectories and ``(Z_i, Y_i)``."""
     trajs, Zs, Ys = [], [], []
-    for x0 in sc.training_states(cfg.train_states):
-        tr = collect(sc, callback, x0)
+    for i, x0 in enumerate(sc.training_states(cfg.train_states)):
+        tr = collect(sc, callback, x0, seed=cfg.seed * 1000 + i)
         Z, Y = residual_data(sc, tr)
         trajs.append(tr)
         Zs.append(Z)
@@ -131,7 +157,8 @@ def evaluate(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | 
         if progress is not None:
             progress.set_description(name)
         rls = ctrls.rls if name == "compensated" else None
-        out[name] = run_closed_loop(sc.plant, getattr(ctrls, name), sc.x0, sc.steps, rls=rls, callback=cb)
+        out[name] = run_closed_loop(sc.plant, getattr(ctrls, name), sc.x0, sc.steps, rls=rls, callback=cb,
+                                    **noise(sc, EVAL_NOISE_SEED + cfg.seed))   # same noise for all three
         if progress is not None:
             progress.update(1)
     return out

@@ -74,3 +74,17 @@ def test_monte_carlo_runs_on_any_executor():
     assert np.isfinite(t["recovered_fraction_mean"]) and np.isfinite(t["recovered_fraction_std"])
     again = run_jobs(jobs, executor=cf.ThreadPoolExecutor(max_workers=1), progress=False)
     assert [r.get("compensated") for r in again] == [r.get("compensated") for r in results]
+
+
+def test_measurement_and_process_noise_are_applied_and_reproducible():
+    from mpc.pipeline import noise
+    sc = get_scenario("physical", horizon=4, steps=10, measurement_noise=0.01, process_noise=0.001, backend="osqp")
+    ctrl = MPCController(sc.nominal, sc.settings, sc.reference)
+    a = run_closed_loop(sc.plant, ctrl, sc.x0, 10, **noise(sc, 3))
+    b = run_closed_loop(sc.plant, ctrl, sc.x0, 10, **noise(sc, 3))
+    clean = run_closed_loop(sc.plant, ctrl, sc.x0, 10)
+    assert np.array_equal(a.x, b.x) and np.array_equal(a.measured, b.measured)
+    err = a.measured - a.x
+    assert 0.3 * 0.01 * 20.0 < np.std(err[:, 0]) < 3 * 0.01 * 20.0          # 1 % of the position range
+    assert not np.array_equal(a.x, clean.x)
+    assert np.array_equal(clean.measured, clean.x)
