@@ -24,7 +24,7 @@ import esn_torch
 from mpc import plotting, scenario_names
 from mpc.checkpoint import save_checkpoint
 from mpc.config import ExperimentConfig, add_dataclass_args, from_namespace
-from mpc.pipeline import build_esn, collect_all, fit_readout, scenario_for
+from mpc.pipeline import build_esn, collect_all, fit_readout, learn_over_episodes, scenario_for
 from mpc.runs import RunDirError, mark_latest, new_run_dir, write_json
 
 
@@ -89,6 +89,17 @@ def main(argv=None) -> int:
     # Phase 2: the readout on all phase-1 data (one sequence per training start).
     esn = build_esn(cfg, sc, Zs)
     fit_readout(cfg, esn, Zs, Ys)
+    episode_records = None
+    if cfg.episodes:
+        # Learning over episodes: the checkpoint then holds the final refit on all data.
+        ebar = tqdm(total=cfg.episodes, desc="episodes", leave=False)
+        episode_records, (esn, _, Zs, Ys) = learn_over_episodes(cfg, sc, cfg.episodes, progress=ebar)
+        ebar.close()
+        for rec in episode_records:
+            writer.add_scalar("episodes/cost", rec["cost"], rec["episode"])
+        fig = plotting.episodes(episode_records, title=f"{cfg.scenario}: cost per episode")
+        writer.add_figure("episodes", fig, close=False)
+        plotting.save(fig, run_dir / "episodes.png")
     with torch.no_grad():
         pred_all, _ = esn(Z)
     train_rmse = rmse(pred_all[cfg.washout:], Y[cfg.washout:])
@@ -102,6 +113,7 @@ def main(argv=None) -> int:
         "heldout_train_rmse": split_train,
         "heldout_split": split,
         "spectral_radius_measured": esn.measured_spectral_radius(),
+        "episodes": episode_records,
     }
     for k in ("train_rmse", "heldout_rmse", "residual_rms"):
         writer.add_scalar(f"fit/{k}", summary[k], 0)

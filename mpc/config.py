@@ -39,6 +39,7 @@ class ExperimentConfig:
                       choices=("cvxpy", "osqp"))
     measurement_noise: float = _f(0.0, "Gaussian sensor noise, std as a fraction of each state's range")
     process_noise: float = _f(0.0, "Gaussian process noise per step, std as a fraction of each state's range")
+    episodes: int = _f(0, "learning over episodes after phase 2: run, add data, refit, this many times (0 = off)")
     guard_factor: float = _f(5.0, "residual guard: soft bound at this many times the largest training residual "
                                   "(0 = off)")
     sqp_iters: int = _f(1, "QP solves per control step of nominal/compensated MPC (1 = real-time iteration)")

@@ -9,7 +9,7 @@
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -162,3 +162,41 @@ def evaluate(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | 
         if progress is not None:
             progress.update(1)
     return out
+
+
+def learn_over_episodes(cfg: ExperimentConfig, sc: Scenario, episodes: int, progress=None):
+    """Train, run the compensated controller, add its data, refit; ``episodes`` times.
+
+    Episode 0 is phase 1 (nominal MPC from every training start). Episode
+    ``e >= 1`` fits the readout on all data gathered so far, runs the
+    compensated controller (readout fixed within the episode: the refit is
+    the learning) from every training start, and adds those transitions.
+    Returns the per-episode records (total closed-loop cost over the starts,
+    samples used for the fit) and the final ``(esn, stats, Zs, Ys)``.
+    """
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be an int >= 1, got {episodes!r}")
+    trajs, Zs, Ys = collect_all(cfg, sc)
+    starts = sc.training_states(cfg.train_states)
+    records = [{"episode": 0, "controller": "nominal", "cost": float(sum(t.cost for t in trajs)),
+                "samples": int(sum(z.shape[0] for z in Zs))}]
+    no_online = replace(cfg, online=False)
+    for ep in range(1, episodes + 1):
+        esn = build_esn(cfg, sc, Zs)
+        stats = fit_readout(cfg, esn, Zs, Ys)
+        ctrl = make_controllers(no_online, sc, esn, stats, Ys).compensated
+        cost, fitted_on = 0.0, int(sum(z.shape[0] for z in Zs))
+        for i, x0 in enumerate(starts):
+            tr = run_closed_loop(sc.plant, ctrl, x0, sc.steps, **noise(sc, cfg.seed * 1000 + 100 * ep + i))
+            if tr.measured is not None and sc.measurement_noise:
+                tr.x = tr.measured
+            cost += tr.cost
+            Z, Y = residual_data(sc, tr)
+            Zs.append(Z)
+            Ys.append(Y)
+        records.append({"episode": ep, "controller": "compensated", "cost": cost, "samples": fitted_on})
+        if progress is not None:
+            progress.update(1)
+    esn = build_esn(cfg, sc, Zs)
+    stats = fit_readout(cfg, esn, Zs, Ys)
+    return records, (esn, stats, Zs, Ys)

@@ -69,3 +69,17 @@ def test_set(test: dict, title: str = ""):
     fig.suptitle(title or "unseen test states")
     fig.tight_layout()
     return fig
+
+
+def episodes(records: list[dict], title: str = ""):
+    """Closed-loop cost over the training starts per episode (0 = nominal phase 1)."""
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ep = [r["episode"] for r in records]
+    ax.plot(ep, [r["cost"] for r in records], "o-", color="tab:orange")
+    ax.set_xticks(ep)
+    ax.set_xlabel("episode (0 = nominal MPC)")
+    ax.set_ylabel("cost over the training starts")
+    ax.grid(alpha=0.3)
+    fig.suptitle(title or "learning over episodes")
+    fig.tight_layout()
+    return fig

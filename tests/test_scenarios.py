@@ -88,3 +88,15 @@ def test_measurement_and_process_noise_are_applied_and_reproducible():
     assert 0.3 * 0.01 * 20.0 < np.std(err[:, 0]) < 3 * 0.01 * 20.0          # 1 % of the position range
     assert not np.array_equal(a.x, clean.x)
     assert np.array_equal(clean.measured, clean.x)
+
+
+def test_learning_over_episodes_adds_data_each_episode():
+    from mpc.pipeline import learn_over_episodes
+    cfg = ExperimentConfig(scenario="physical", steps=10, horizon=4, reservoir_size=20, washout=2,
+                           train_states="all", backend="osqp")
+    records, (esn, stats, Zs, Ys) = learn_over_episodes(cfg, get_scenario("physical", horizon=4, steps=10,
+                                                                          backend="osqp"), 2)
+    assert [r["episode"] for r in records] == [0, 1, 2]
+    assert records[0]["samples"] == 30 and records[1]["samples"] == 30 and records[2]["samples"] == 60
+    assert len(Zs) == 9 and all(np.isfinite(r["cost"]) for r in records)
+    assert stats.count == 9 * (10 - 2)

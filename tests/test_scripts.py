@@ -137,8 +137,11 @@ def test_evaluate_is_deterministic_and_does_not_overwrite(trained):
 @pytest.mark.slow
 def test_evaluate_test_set_mode(tmp_path):
     args = ["--steps", "12", "--horizon", "4", "--reservoir-size", "20", "--washout", "3", "--oracle-sqp-iters", "3",
-            "--train-states", "all", "--backend", "osqp", "--run-dir", "runs/ts"]
+            "--train-states", "all", "--backend", "osqp", "--episodes", "1", "--run-dir", "runs/ts"]
     assert run("train.py", *args, cwd=tmp_path).returncode == 0
+    train = json.loads((tmp_path / "runs" / "ts" / "train.json").read_text())
+    assert [r["episode"] for r in train["episodes"]] == [0, 1]
+    assert (tmp_path / "runs" / "ts" / "episodes.png").is_file()
     res = run("evaluate.py", "--test", "--test-seeds", "0", "1", "--workers", "2", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     m = json.loads((tmp_path / "runs" / "ts" / "metrics.json").read_text())
