@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from dataclasses import dataclass, field, fields
 
 
@@ -79,5 +78,3 @@ def config_from_dict(d: dict) -> ExperimentConfig:
         raise ValueError(f"unknown config keys {sorted(unknown)}; expected a subset of {sorted(names)}")
     return ExperimentConfig(**d)
 
-
-asdict = dataclasses.asdict

@@ -85,7 +85,6 @@ class MPCController:
         self.streak = self.N                                               # steps since the last good plan
         self.stats = {"solver_failures": 0, "fallbacks": 0, "fallback_controller": 0,
                       "nonfinite_measurements": 0, "qp_solves": 0, "sqp_iterations": []}
-        self.last: Linearization | None = None
         if self.fallback is not None and hasattr(self.fallback, "reset"):
             self.fallback.reset()
 
@@ -161,7 +160,6 @@ class MPCController:
                 break
             moved = float((U_new - U).abs().max())
             U, X, good = U_new, X_new, True
-            self.last = lin
             if moved < self.sqp_tol:
                 break
         self.stats["sqp_iterations"].append(iters)

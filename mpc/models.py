@@ -93,9 +93,13 @@ class DynamicsModel:
             X, ctx = torch.cat([x0[None], X_guess[1:].to(x0.dtype)]), None
         else:
             X, ctx = self.rollout(x0, U)
-        A, B, fx = stage_jacobians(self.stage, X[:-1], U, ctx)
-        c = fx - torch.einsum("kij,kj->ki", A, X[:-1]) - torch.einsum("kij,kj->ki", B, U)
-        return Linearization(X, U, A, B, c)
+        return affine_stages(X, U, *stage_jacobians(self.stage, X[:-1], U, ctx))
+
+
+def affine_stages(X: torch.Tensor, U: torch.Tensor, A: torch.Tensor, B: torch.Tensor, fx: torch.Tensor) -> Linearization:
+    """The :class:`Linearization` with offsets ``c_k = f(x̄_k, ū_k) - A_k x̄_k - B_k ū_k``."""
+    c = fx - torch.einsum("kij,kj->ki", A, X[:-1]) - torch.einsum("kij,kj->ki", B, U)
+    return Linearization(X, U, A, B, c)
 
 
 def stage_jacobians(stage, X: torch.Tensor, U: torch.Tensor, ctx: torch.Tensor | None):
@@ -286,9 +290,7 @@ class CompensatedModel(DynamicsModel):
             s, recur = c.chunk(2, dim=-1)
             return self._fused_stage(f, torch.cat([x, u], dim=-1), s, recur)
 
-        A, B, fx = stage_jacobians(stage, X[:-1], U, ctx)
-        c = fx - torch.einsum("kij,kj->ki", A, X[:-1]) - torch.einsum("kij,kj->ki", B, U)
-        return Linearization(X, U, A, B, c)
+        return affine_stages(X, U, *stage_jacobians(stage, X[:-1], U, ctx))
 
     def rollout(self, x0, U, f: _Fused | None = None):
         """``X (N+1, n_x)`` and contexts ``[s_k, W s_k]`` ``(N, 2 N_r)`` (kept so that the

@@ -25,8 +25,16 @@ from tqdm import tqdm
 
 from .config import ExperimentConfig, config_from_dict
 from .loop import run_closed_loop
-from .pipeline import (EVAL_NOISE_SEED, build_esn, collect, fit_readout, make_controllers, noise, recovered_fraction,
-                       residual_data, scenario_for)
+from .pipeline import (
+    EVAL_NOISE_SEED,
+    build_esn,
+    collect_all,
+    fit_readout,
+    make_controllers,
+    noise,
+    recovered_fraction,
+    scenario_for,
+)
 
 
 @dataclass(frozen=True)
@@ -45,13 +53,7 @@ def _cfg(job: Job) -> ExperimentConfig:
 def _phase1(config: tuple):
     """Phase-1 sequences (Z_i, Y_i) from each training state, nominal MPC (noise seeded as in train.py)."""
     cfg = config_from_dict(dict(config))
-    sc = scenario_for(cfg)
-    Zs, Ys = [], []
-    for i, x0 in enumerate(sc.training_states(cfg.train_states)):
-        traj = collect(sc, x0=x0, seed=cfg.seed * 1000 + i)
-        Z, Y = residual_data(sc, traj)
-        Zs.append(Z)
-        Ys.append(Y)
+    _, Zs, Ys = collect_all(cfg, scenario_for(cfg))
     return Zs, Ys
 
 

@@ -53,16 +53,10 @@ def noise(sc: Scenario, seed: int) -> dict:
 
 
 def collect(sc: Scenario, callback=None, x0=None, seed: int = 0) -> Trajectory:
-    """Phase 1: nominal MPC on the true plant from ``x0`` (default: the scenario's initial state).
-
-    With noise, the recorded states are the measurements (what a real system logs).
-    """
+    """Phase 1: nominal MPC on the true plant from ``x0`` (default: the scenario's initial state)."""
     ctrl = MPCController(sc.nominal, sc.settings, sc.reference, terminal_model=sc.nominal)
-    hooks = noise(sc, seed)
-    traj = run_closed_loop(sc.plant, ctrl, sc.x0 if x0 is None else x0, sc.steps, callback=callback, **hooks)
-    if "measure" in hooks:
-        traj.x = traj.measured
-    return traj
+    return run_closed_loop(sc.plant, ctrl, sc.x0 if x0 is None else x0, sc.steps, callback=callback,
+                           **noise(sc, seed))
 
 
 def collect_all(cfg: ExperimentConfig, sc: Scenario, callback=None) -> tuple[list[Trajectory], list, list]:
@@ -78,8 +72,11 @@ def collect_all(cfg: ExperimentConfig, sc: Scenario, callback=None) -> tuple[lis
 
 
 def residual_data(sc: Scenario, traj: Trajectory) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(Z (T, n_z), Y (T, n_d))`` from a trajectory: ESN inputs and residual targets."""
-    X = torch.as_tensor(traj.x, dtype=torch.float64)
+    """``(Z (T, n_z), Y (T, n_d))`` from a trajectory: ESN inputs and residual targets.
+
+    Built from the *measured* states (what a real system logs; the true ones when noise-free).
+    """
+    X = torch.as_tensor(traj.x if traj.measured is None else traj.measured, dtype=torch.float64)
     U = torch.as_tensor(traj.u, dtype=torch.float64)
     Z = torch.cat([X[:-1], U], dim=-1) @ sc.B_z.T
     mu = X[1:] - sc.nominal.stage(X[:-1], U)
@@ -188,8 +185,6 @@ def learn_over_episodes(cfg: ExperimentConfig, sc: Scenario, episodes: int, prog
         cost, fitted_on = 0.0, int(sum(z.shape[0] for z in Zs))
         for i, x0 in enumerate(starts):
             tr = run_closed_loop(sc.plant, ctrl, x0, sc.steps, **noise(sc, cfg.seed * 1000 + 100 * ep + i))
-            if tr.measured is not None and sc.measurement_noise:
-                tr.x = tr.measured
             cost += tr.cost
             Z, Y = residual_data(sc, tr)
             Zs.append(Z)
