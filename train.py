@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -88,7 +88,8 @@ def main(argv=None) -> int:
 
     # Phase 2: the readout on all phase-1 data (one sequence per training start).
     esn = build_esn(cfg, sc, Zs)
-    fit_readout(cfg, esn, Zs, Ys)
+    ridge_cv = {}
+    fit_readout(cfg, esn, Zs, Ys, report=ridge_cv)
     episode_records = None
     if cfg.episodes:
         # Learning over episodes: the checkpoint then holds the final refit on all data.
@@ -100,6 +101,9 @@ def main(argv=None) -> int:
         fig = plotting.episodes(episode_records, title=f"{cfg.scenario}: cost per episode")
         writer.add_figure("episodes", fig, close=False)
         plotting.save(fig, run_dir / "episodes.png")
+    if cfg.ridge_select == "cv":
+        # The checkpoint's config carries the chosen penalty, so that evaluate.py's RLS uses it.
+        cfg = replace(cfg, ridge=esn.ridge)
     with torch.no_grad():
         pred_all, _ = esn(Z)
     train_rmse = rmse(pred_all[cfg.washout:], Y[cfg.washout:])
@@ -114,6 +118,8 @@ def main(argv=None) -> int:
         "heldout_split": split,
         "spectral_radius_measured": esn.measured_spectral_radius(),
         "episodes": episode_records,
+        "ridge": esn.ridge,
+        "ridge_cv": ridge_cv or None,
     }
     for k in ("train_rmse", "heldout_rmse", "residual_rms"):
         writer.add_scalar(f"fit/{k}", summary[k], 0)

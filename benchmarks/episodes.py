@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from mpc.config import ExperimentConfig
+from mpc.config import ExperimentConfig, overrides_from_strings
 from mpc.pipeline import learn_over_episodes, scenario_for
 
 
@@ -21,14 +21,17 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--measurement-noise", type=float, default=0.0)
+    p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="further ExperimentConfig fields, e.g. ridge_select=cv")
     p.add_argument("--json", default=None)
     ns = p.parse_args()
+    extra = overrides_from_strings(ns.set)
     out = {}
     print(f"{'scenario':<10} " + " ".join(f"{'ep ' + str(e):>10}" for e in range(ns.episodes + 1))
           + "   ep3 <= ep1")
     for name in ns.scenarios:
         cfg = ExperimentConfig(scenario=name, train_states="all", backend="osqp", seed=ns.seed,
-                               measurement_noise=ns.measurement_noise)
+                               measurement_noise=ns.measurement_noise, **extra)
         records, _ = learn_over_episodes(cfg, scenario_for(cfg), ns.episodes)
         out[name] = records
         costs = [r["cost"] for r in records]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from mpc.config import ExperimentConfig
+from mpc.config import ExperimentConfig, overrides_from_strings
 from mpc.montecarlo import jobs_for_test_set, run_jobs, summarise
 
 
@@ -20,11 +20,15 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--measurement-noise", type=float, default=0.0, help="fraction of each state's range")
+    p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="further ExperimentConfig fields, e.g. ridge_select=cv reservoir_size=500")
     p.add_argument("--json", default=None)
     ns = p.parse_args()
+    extra = overrides_from_strings(ns.set)
     jobs, table = [], {}
     for name in ns.scenarios:
-        cfg = ExperimentConfig(scenario=name, train_states="all", backend="osqp", measurement_noise=ns.measurement_noise)
+        cfg = ExperimentConfig(scenario=name, train_states="all", backend="osqp", measurement_noise=ns.measurement_noise,
+                               **extra)
         jobs += jobs_for_test_set(cfg, ns.seeds)
     results = run_jobs(jobs, max_workers=ns.workers)
     print(f"{'scenario':<10} {'states':>6} {'seeds':>5} {'nominal':>9} {'compens.':>9} {'oracle':>9} "

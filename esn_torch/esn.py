@@ -8,8 +8,11 @@ from torch import nn
 
 from ._validate import ESNConfigError, ESNShapeError, check_int, check_positive, check_tensor
 from .reservoir import make_reservoir, spectral_radius
-from .ridge import Statistics, regularised, ridge_solve
+from .ridge import Statistics, cross_validate, regularised, ridge_solve
 from .rls import RLS
+
+#: Ridge penalties :meth:`ESN.fit_cv` chooses from by default: 1e-6 to 1e3, two per decade.
+DEFAULT_RIDGES = tuple(10.0 ** (e / 2) for e in range(-12, 7))
 
 ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "tanh": torch.tanh,
@@ -273,6 +276,68 @@ class ESN(nn.Module):
             stats.add(phi.reshape(-1, self.n_features), yb[washout:].reshape(-1, self.output_size))
             stats.last_states.append(states[-1])
         return stats
+
+    @torch.no_grad()
+    def fold_statistics(self, inputs, targets, *, washout: int = 0, folds: int | str = "auto") -> list[Statistics]:
+        """Statistics of disjoint folds of the samples, for :func:`~esn_torch.ridge.cross_validate`.
+
+        ``folds="sequences"``: one fold per sequence (held-out sequences test
+        what a new start, or a new episode, will see). An int ``k``: the
+        post-washout samples of each sequence are cut into ``k`` contiguous
+        blocks in time and fold ``j`` gathers block ``j`` of every sequence
+        (blocked, since neighbouring samples are correlated). ``"auto"``:
+        ``"sequences"`` for 3 or more sequences, else 5 blocks. The reservoir
+        runs over each whole sequence, so the folds add up to :meth:`statistics`.
+        """
+        check_int("washout", washout, 0)
+        pairs = self._sequences(inputs, targets)
+        if folds == "auto":
+            folds = "sequences" if len(pairs) >= 3 else 5
+        if folds == "sequences":
+            if len(pairs) < 2:
+                raise ESNConfigError(f"folds='sequences' needs at least 2 sequences, got {len(pairs)}")
+        elif isinstance(folds, bool) or not isinstance(folds, int) or folds < 2:
+            raise ESNConfigError(f"folds must be 'auto', 'sequences' or an int >= 2, got {folds!r}")
+        k = len(pairs) if folds == "sequences" else folds
+        F, O = self.n_features, self.output_size
+        out = [Statistics.zeros(F, O, dtype=self.vals.dtype, device=self.vals.device) for _ in range(k)]
+        for i, (zb, yb) in enumerate(pairs):
+            if washout + (1 if folds == "sequences" else k) > zb.shape[0]:
+                raise ESNShapeError(f"sequence {i} of length {zb.shape[0]} leaves fewer than {k} samples after "
+                                    f"washout {washout}")
+            states = self.run_reservoir(zb)
+            phi = self.features(states[washout:], zb[washout:])
+            y = yb[washout:]
+            if folds == "sequences":
+                out[i].add(phi.reshape(-1, F), y.reshape(-1, O))
+                out[i].last_states.append(states[-1])
+                continue
+            for j, (pj, yj) in enumerate(zip(torch.tensor_split(phi, k), torch.tensor_split(y, k))):
+                out[j].add(pj.reshape(-1, F), yj.reshape(-1, O))
+            out[-1].last_states.append(states[-1])
+        return out
+
+    @torch.no_grad()
+    def fit_cv(self, inputs, targets, *, washout: int = 0, ridges=DEFAULT_RIDGES,
+               folds: int | str = "auto") -> tuple[Statistics, dict]:
+        """Ridge readout with ``beta`` chosen by cross-validation; sets ``self.ridge`` to it.
+
+        Scores every penalty in ``ridges`` by the held-out mean squared
+        error of :meth:`fold_statistics` folds (closed form, one eigendecomposition
+        per fold), keeps the best, and fits on all samples with it. Returns the
+        statistics of all samples (for :meth:`make_rls`, which then uses the
+        chosen ``beta`` too) and ``{"ridge", "ridges", "cv_mse", "folds"}``.
+        """
+        parts = self.fold_statistics(inputs, targets, washout=washout, folds=folds)
+        ridges = [float(b) for b in ridges]
+        for b in ridges:
+            check_positive("ridges[i]", b)
+        mse = cross_validate(parts, ridges)
+        best = ridges[int(torch.argmin(mse))]
+        stats = Statistics.merged(parts)
+        self.ridge = best
+        self.w_out.copy_(ridge_solve(stats, best))
+        return stats, {"ridge": best, "ridges": ridges, "cv_mse": mse.tolist(), "folds": len(parts)}
 
     @torch.no_grad()
     def fit(self, inputs, targets, *, washout: int = 0, ridge: float | None = None) -> Statistics:

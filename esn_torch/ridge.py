@@ -22,26 +22,43 @@ from scipy.linalg import blas
 
 @dataclass
 class Statistics:
-    """Running ``G = sum phi phi^T`` (F, F), ``C = sum phi y^T`` (F, O), the sample count, and
-    the reservoir state at the end of each sequence (``(B, N_r)`` each), to carry on from."""
+    """Running ``G = sum phi phi^T`` (F, F), ``C = sum phi y^T`` (F, O), ``S = sum y * y`` (O,),
+    the sample count, and the reservoir state at the end of each sequence (``(B, N_r)`` each),
+    to carry on from. ``S`` is what a held-out error needs besides ``G`` and ``C``."""
 
     gram: torch.Tensor
     cross: torch.Tensor
     count: int = 0
     last_states: list = field(default_factory=list)
+    target_sq: torch.Tensor | None = None
 
     @classmethod
     def zeros(cls, n_features: int, n_outputs: int, *, dtype: torch.dtype, device: torch.device) -> Statistics:
         return cls(
             torch.zeros(n_features, n_features, dtype=dtype, device=device),
             torch.zeros(n_features, n_outputs, dtype=dtype, device=device),
+            target_sq=torch.zeros(n_outputs, dtype=dtype, device=device),
         )
 
     def add(self, phi: torch.Tensor, y: torch.Tensor) -> None:
         """Accumulate samples ``phi (M, F)``, ``y (M, O)``."""
         self.gram.add_(gram(phi))
         self.cross.addmm_(phi.T, y)
+        if self.target_sq is None:
+            self.target_sq = torch.zeros(y.shape[-1], dtype=y.dtype, device=y.device)
+        self.target_sq.add_((y * y).sum(0))
         self.count += phi.shape[0]
+
+    @classmethod
+    def merged(cls, parts: list[Statistics]) -> Statistics:
+        """The statistics of all samples of ``parts`` together (new tensors)."""
+        if not parts:
+            raise ValueError("no statistics to merge")
+        out = cls(sum(p.gram for p in parts), sum(p.cross for p in parts), sum(p.count for p in parts),
+                  [s for p in parts for s in p.last_states])
+        if all(p.target_sq is not None for p in parts):
+            out.target_sq = sum(p.target_sq for p in parts)
+        return out
 
 
 def gram(phi: torch.Tensor) -> torch.Tensor:
@@ -67,3 +84,38 @@ def ridge_solve(stats: Statistics, ridge: float) -> torch.Tensor:
     # Not numerically positive definite (ridge ~ 0 with collinear features):
     # fall back to a least-squares solve, which returns the minimum-norm answer.
     return torch.linalg.lstsq(lhs, stats.cross).solution.T.contiguous()
+
+
+def cross_validate(folds: list[Statistics], ridges) -> torch.Tensor:
+    """Held-out mean squared error ``(len(ridges),)`` of the ridge readout, per sample and output.
+
+    For each fold ``j`` the readout is fitted on the other folds,
+    ``W_j(beta)^T = (G_{-j} + beta I)^{-1} C_{-j}``, and scored on fold ``j``
+    from its statistics alone:
+
+        ||Y_j - Phi_j W^T||^2 = S_j - 2 tr(W C_j) + tr(W G_j W^T).
+
+    One eigendecomposition ``G_{-j} = V diag(lam) V^T`` per fold serves every
+    ``beta``: with ``D = diag(1 / (lam + beta))``, ``A = V^T C_{-j}`` and
+    ``H = V^T G_j V``, the error is ``S_j - 2 d^T r + d^T (H * A A^T) d``, where
+    ``r_i = (A * V^T C_j)_i`` summed over outputs and ``d`` the diagonal of ``D``.
+    Returns the sum over folds divided by the total count and the outputs.
+    """
+    if len(folds) < 2:
+        raise ValueError(f"cross-validation needs at least 2 folds, got {len(folds)}")
+    if any(f.target_sq is None for f in folds):
+        raise ValueError("every fold needs target_sq (statistics gathered with Statistics.add)")
+    betas = torch.as_tensor(list(ridges), dtype=folds[0].gram.dtype, device=folds[0].gram.device)
+    if betas.ndim != 1 or betas.numel() == 0 or not bool((betas > 0).all()) or not bool(betas.isfinite().all()):
+        raise ValueError(f"ridges must be a non-empty list of finite numbers > 0, got {list(ridges)!r}")
+    total = Statistics.merged(folds)
+    err = torch.zeros_like(betas)
+    for f in folds:
+        lam, V = torch.linalg.eigh(total.gram - f.gram)
+        lam = lam.clamp_min(0.0)
+        A = V.T @ (total.cross - f.cross)                             # (F, O)
+        r = (A * (V.T @ f.cross)).sum(1)                               # (F,)
+        M = (V.T @ f.gram @ V) * (A @ A.T)                             # (F, F)
+        D = 1.0 / (lam[None, :] + betas[:, None])                      # (n_beta, F)
+        err += f.target_sq.sum() - 2 * D @ r + ((D @ M) * D).sum(1)
+    return err / (total.count * total.cross.shape[1])

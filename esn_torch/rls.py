@@ -8,6 +8,12 @@ correlation ``P (F, F)`` follow, for each sample ``(phi, y)``:
     W <- W + (y - W phi) k^T     # rank-one (O, F)
     P <- (P - g g^T / (lam + phi^T g)) / lam
 
+With forgetting, ``P`` is stored as ``P = c * P_s`` with a scalar ``c``
+(the ``scale`` buffer): the division by ``lam`` then scales ``c`` only, and
+the update is ``g_s = P_s phi``, ``g = c g_s``, ``P_s <- P_s - (c / denom)
+g_s g_s^T``, ``c <- c / lam`` -- no pass over the whole matrix per step. ``c``
+is folded back into ``P_s`` only when it leaves ``[1e-100, 1e100]``.
+
 ``P`` is symmetric, so only its lower triangle (row >= column) is kept up to
 date: on CPU in float32/float64 the update is BLAS ``symv`` (reads one
 triangle) and ``syr`` (a symmetric rank-one update of that triangle, in place,
@@ -69,7 +75,9 @@ class RLS(torch.nn.Module):
         if not (self.max_trace > 0 and math.isfinite(self.max_trace)):
             raise ESNConfigError(f"max_trace must be a finite number > 0, got {max_trace!r}")
         self.rescales = 0
+        self.scale_folds = 0
         self.register_buffer("P", torch.eye(n_features, dtype=dtype, device=device) / ridge)
+        self.register_buffer("scale", torch.ones((), dtype=torch.float64, device=device))
         self._work: torch.Tensor | None = None
         self.updates = 0
         self.skipped = 0
@@ -80,6 +88,7 @@ class RLS(torch.nn.Module):
     @torch.no_grad()
     def reset(self, P0: torch.Tensor | None = None) -> None:
         """Set ``P`` to ``P0`` (symmetrised copy) or to ``I / beta``."""
+        self.scale.fill_(1.0)
         if P0 is None:
             self.P.copy_(torch.eye(self.n_features, dtype=self.P.dtype, device=self.P.device) / self.ridge)
         else:
@@ -88,9 +97,9 @@ class RLS(torch.nn.Module):
             self.P.copy_((P0 + P0.T) / 2)
 
     def covariance(self) -> torch.Tensor:
-        """The full symmetric ``P`` (from its maintained lower triangle)."""
+        """The full symmetric ``P = c P_s`` (from the maintained lower triangle of ``P_s``)."""
         low = torch.tril(self.P)
-        return low + torch.tril(self.P, -1).T
+        return (low + torch.tril(self.P, -1).T) * float(self.scale)
 
     def _blas(self):
         P = self.P
@@ -115,34 +124,41 @@ class RLS(torch.nn.Module):
             self.skipped += 1
             return torch.full_like(y, float("nan"))
         err = y - weight @ phi                                            # (O,)
+        c = float(self.scale)
         kernels = self._blas()
         if kernels is not None:
             symv, syr = kernels
             Pt = self.P.numpy().T                                          # F-order view; its upper = P's lower
-            g_np = symv(1.0, Pt, phi.detach().numpy(), lower=0)            # (F,) = P phi
+            g_np = symv(c, Pt, phi.detach().numpy(), lower=0)             # (F,) = c P_s phi = P phi
             g = torch.from_numpy(g_np)
             denom = self.forgetting + float(torch.dot(phi, g))
-            out = syr(-1.0 / denom, g_np, lower=0, a=Pt, overwrite_a=1)   # P -= g g^T / denom (one triangle)
+            out = syr(-1.0 / (c * denom), g_np, lower=0, a=Pt, overwrite_a=1)   # P_s -= g g^T / (c denom)
             if not np.shares_memory(out, Pt):                              # pragma: no cover - BLAS copied
                 Pt[...] = out
         else:
-            g = self.P @ phi                                               # (F,)
+            g = (self.P @ phi) * c                                         # (F,)
             denom = self.forgetting + float(torch.dot(phi, g))
             if self._work is None or self._work.shape != self.P.shape:
                 self._work = torch.empty_like(self.P)
-            h = g / math.sqrt(denom)
+            h = g / math.sqrt(c * denom)
             torch.outer(h, h, out=self._work)                              # (F, F), in the workspace
-            self.P.sub_(self._work)                                        # P -= h h^T
+            self.P.sub_(self._work)                                        # P_s -= g g^T / (c denom)
         weight.addr_(err, g, alpha=1.0 / denom)                            # W += err k^T
         if self.forgetting != 1.0:
-            # On the BLAS path the scaling stays in numpy (single-threaded): a
-            # multi-threaded torch op right after an OpenBLAS call fights its
-            # spinning threads for the cores (measured: 6 ms instead of 40 us).
-            P = self.P.numpy() if kernels is not None else self.P
-            P *= 1.0 / self.forgetting
-            trace = float(P.diagonal().sum())
+            c /= self.forgetting                                           # P <- P / lam, lazily
+            # (numpy on the BLAS path: see the note below on threads)
+            trace = c * float(np.trace(Pt) if kernels is not None else self.P.diagonal().sum())
             if trace > self.max_trace:                                     # no wind-up in unexcited directions
-                P *= self.max_trace / trace
+                c *= self.max_trace / trace
                 self.rescales += 1
+            if not 1e-100 <= c <= 1e100:                                   # fold c into P_s (rare)
+                # On the BLAS path this stays in numpy (single-threaded): a
+                # multi-threaded torch op right after an OpenBLAS call fights its
+                # spinning threads for the cores (measured: 6 ms instead of 40 us).
+                P = self.P.numpy() if kernels is not None else self.P
+                P *= c
+                c = 1.0
+                self.scale_folds += 1
+            self.scale.fill_(c)
         self.updates += 1
         return err

@@ -24,6 +24,9 @@ class ExperimentConfig:
     input_scaling: float = _f(1.0, "scale of the input weights (inputs are normalised to zero mean, unit std)")
     bias_scaling: float = _f(0.2, "scale of the reservoir bias")
     ridge: float = _f(1e-4, "ridge penalty beta of the readout")
+    ridge_select: str = _f("fixed", "readout penalty: 'fixed' (--ridge) or 'cv' (chosen by held-out error of "
+                                    "sequences / time blocks of the training data from 1e-6 to 1e3)",
+                           choices=("fixed", "cv"))
     washout: int = _f(10, "steps dropped at the start of each training sequence")
     input_to_readout: bool = _f(True, "feed the (normalised) input straight to the readout too")
     fit: str = _f("ridge", "readout fit: 'ridge' (closed form) or 'sgd' (Adam)", choices=("ridge", "sgd"))
@@ -68,6 +71,26 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls, *, skip: tuple[str,
 
 def from_namespace(cls, ns: argparse.Namespace):
     return cls(**{f.name: getattr(ns, f.name) for f in fields(cls) if hasattr(ns, f.name)})
+
+
+def overrides_from_strings(items: list[str]) -> dict:
+    """``["ridge_select=cv", "ridge=0.1"]`` -> ``{"ridge_select": "cv", "ridge": 0.1}``, typed by the fields."""
+    types = {f.name: type(f.default) for f in fields(ExperimentConfig)}
+    out = {}
+    for item in items:
+        key, sep, val = item.partition("=")
+        if not sep or key not in types:
+            raise ValueError(f"expected FIELD=VALUE with FIELD one of {sorted(types)}, got {item!r}")
+        if types[key] is bool:
+            if val.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(f"{key} wants true or false, got {val!r}")
+            out[key] = val.lower() in ("true", "1")
+        else:
+            try:
+                out[key] = types[key](val)
+            except ValueError as err:
+                raise ValueError(f"{key} wants a {types[key].__name__}, got {val!r}") from err
+    return out
 
 
 def config_from_dict(d: dict) -> ExperimentConfig:

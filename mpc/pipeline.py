@@ -92,8 +92,21 @@ def build_esn(cfg: ExperimentConfig, sc: Scenario, Z) -> ESN:
     return esn
 
 
-def fit_readout(cfg: ExperimentConfig, esn: ESN, Z: torch.Tensor, Y: torch.Tensor) -> Statistics:
-    """Phase 2: fit ``W_out`` on ``(Z, Y)``; returns the ridge statistics (for RLS)."""
+def fit_readout(cfg: ExperimentConfig, esn: ESN, Z: torch.Tensor, Y: torch.Tensor,
+                report: dict | None = None) -> Statistics:
+    """Phase 2: fit ``W_out`` on ``(Z, Y)``; returns the ridge statistics (for RLS).
+
+    With ``cfg.ridge_select == "cv"`` the penalty is chosen by
+    :meth:`ESN.fit_cv` and left in ``esn.ridge`` (the RLS updater then uses
+    it too); its table goes into ``report`` when one is given.
+    """
+    if cfg.ridge_select == "cv":
+        stats, info = esn.fit_cv(Z, Y, washout=cfg.washout)
+        if report is not None:
+            report.update(info)
+        if cfg.fit == "sgd":
+            esn.fit_sgd(Z, Y, washout=cfg.washout, epochs=cfg.sgd_epochs, lr=cfg.sgd_lr, seed=cfg.seed)
+        return stats
     if cfg.fit == "sgd":
         esn.fit_sgd(Z, Y, washout=cfg.washout, epochs=cfg.sgd_epochs, lr=cfg.sgd_lr, seed=cfg.seed)
         return esn.statistics(Z, Y, washout=cfg.washout)

@@ -112,21 +112,25 @@ class TwoMass(DynamicsModel):
     State ``[p1, d, v1, v2]`` with the stretch ``d = p2 - p1`` (so a bound on it is a state
     bound), inputs ``[F1, F2]``:
 
-        m1 v1' = F1 - k1 p1 - b1 v1 + kc d + kc3 d^3 + bc (v2 - v1)
-        m2 v2' = F2 - kc d - kc3 d^3 - bc (v2 - v1)
+        m1 v1' = F1 - k1 p1 - b1 v1 + kc d + kc3 d^3 + bc (v2 - v1) - fc1 tanh(v1 / v_c)
+        m2 v2' = F2 - kc d - kc3 d^3 - bc (v2 - v1) - fc2 tanh(v2 / v_c)
+
+    (smooth Coulomb friction ``fc_i`` on each mass).
     """
 
     n_x, n_u = 4, 2
 
-    def __init__(self, m1=1.0, m2=0.5, k1=4.0, kc=2.0, kc3=3.0, b1=0.2, bc=0.1, dt=0.05, substeps=5) -> None:
+    def __init__(self, m1=1.0, m2=0.5, k1=4.0, kc=2.0, kc3=3.0, b1=0.2, bc=0.1, fc1=0.0, fc2=0.0, v_c=0.1,
+                 dt=0.05, substeps=5) -> None:
         self.m1, self.m2, self.k1, self.kc, self.kc3, self.b1, self.bc = m1, m2, k1, kc, kc3, b1, bc
+        self.fc1, self.fc2, self.v_c = fc1, fc2, v_c
         self.dt, self.substeps = dt, substeps
 
     def derivative(self, x, u):
         p1, d, v1, v2 = x.unbind(-1)
         coupling = self.kc * d + self.kc3 * d ** 3 + self.bc * (v2 - v1)
-        a1 = (u[..., 0] - self.k1 * p1 - self.b1 * v1 + coupling) / self.m1
-        a2 = (u[..., 1] - coupling) / self.m2
+        a1 = (u[..., 0] - self.k1 * p1 - self.b1 * v1 + coupling - self.fc1 * torch.tanh(v1 / self.v_c)) / self.m1
+        a2 = (u[..., 1] - coupling - self.fc2 * torch.tanh(v2 / self.v_c)) / self.m2
         return torch.stack([v1, v2 - v1, a1, a2], dim=-1)
 
     def stage(self, x, u, ctx=None):

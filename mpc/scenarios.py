@@ -234,17 +234,21 @@ def pendulum() -> Scenario:
 
 @register_scenario("two_mass")
 def two_mass() -> Scenario:
-    """Two masses coupled by a hardening spring; nominal: Euler of the linear part; |F| <= 6, soft |d| <= 0.8.
+    """Two masses coupled by a hardening spring, lightly damped, with Coulomb friction on both;
+    nominal: forward Euler of the linear part (no cubic term, no friction); |F| <= 6, soft |d| <= 0.8.
 
-    Not yet a useful benchmark: the nominal controller is within 0.5 % of the
-    oracle from ``x0`` (measured 226.03 against 225.23; a coupling of 10 or 20
-    d^3, or wrong masses in the nominal model, keep it under 1.5 %).
+    An earlier version (wall spring 4, coupling 2 d + 3 d^3, dt = 0.05, no
+    friction) was no benchmark: its nominal controller came within 0.5 % of
+    the oracle (226.03 against 225.23 from ``x0``). With stiffer springs at
+    dt = 0.1 the Euler model's error matters, as in ``physical``: from ``x0``
+    the nominal controller costs 16 % more than the oracle (132.22 against 113.90).
     """
-    plant = TwoMass(dt=0.05, substeps=2)
+    plant = TwoMass(k1=12.0, kc=8.0, kc3=20.0, b1=0.1, bc=0.05, fc1=1.0, fc2=0.5, v_c=0.1, dt=0.1, substeps=10)
     return Scenario(
         name="two_mass",
-        description="two masses (1, 0.5), wall spring 4, coupling 2 d + 3 d^3; state [p1, d=p2-p1, v1, v2]; "
-                    "nominal: Euler of the linear part; |F| <= 6, soft |d| <= 0.8",
+        description="two masses (1, 0.5), wall spring 12, coupling 8 d + 20 d^3, dampers 0.1 / 0.05, Coulomb "
+                    "friction 1.0 / 0.5; state [p1, d=p2-p1, v1, v2]; nominal: Euler of the linear part; "
+                    "|F| <= 6, soft |d| <= 0.8",
         plant=plant,
         nominal=plant.euler_linear(),
         settings=MPCSettings(horizon=20, Q=np.diag([5.0, 5.0, 0.1, 0.1]), R=0.05 * np.eye(2),
@@ -252,7 +256,7 @@ def two_mass() -> Scenario:
                              x_max=[np.inf, 0.8, np.inf, np.inf]),
         x0=np.array([2.0, 0.6, 0.0, 0.0]),
         reference=np.zeros(4),
-        steps=100, dt=0.05,
+        steps=100, dt=0.1,
         B_n=torch.eye(4, dtype=torch.float64),
         B_z=torch.eye(6, dtype=torch.float64),
         train_x0=[np.array([-1.5, -0.5, 0.0, 0.0]), np.array([1.0, 0.0, -2.0, 1.0])],

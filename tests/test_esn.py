@@ -43,6 +43,73 @@ def test_several_sequences_equal_concatenation_with_washouts():
     assert stats.count == 60 + 90 + 45 - 3 * 7
 
 
+def _explicit_cv_mse(esn, seqs, washout, ridges, blocks=None):
+    """Leave-one-fold-out error from explicit feature matrices and lstsq on the augmented system."""
+    phis = [features_after_washout(esn, z, washout) for z, _ in seqs]
+    ys = [y[washout:] for _, y in seqs]
+    if blocks:                                           # fold j = time block j of every sequence
+        phis = [torch.cat(p) for p in zip(*[torch.tensor_split(p, blocks) for p in phis])]
+        ys = [torch.cat(y) for y in zip(*[torch.tensor_split(y, blocks) for y in ys])]
+    out = []
+    for beta in ridges:
+        err = 0.0
+        for j in range(len(phis)):
+            P = torch.cat([p for i, p in enumerate(phis) if i != j])
+            Y = torch.cat([y for i, y in enumerate(ys) if i != j])
+            F = P.shape[1]
+            A = torch.cat([P, beta ** 0.5 * torch.eye(F, dtype=f64)])
+            W = torch.linalg.lstsq(A, torch.cat([Y, torch.zeros(F, Y.shape[1], dtype=f64)]), driver="gelsd").solution
+            err += float(((phis[j] @ W - ys[j]) ** 2).sum())
+        out.append(err / (sum(p.shape[0] for p in phis) * ys[0].shape[1]))
+    return out
+
+
+@pytest.mark.parametrize("folds", ["sequences", 4])
+def test_cross_validation_matches_explicit_refits(folds):
+    from esn_torch.ridge import cross_validate
+    esn = make(30)
+    seqs = [lti_data(T, seed=s) for s, T in ((1, 60), (2, 70), (3, 50))]
+    parts = esn.fold_statistics([z for z, _ in seqs], [y for _, y in seqs], washout=5, folds=folds)
+    assert len(parts) == (3 if folds == "sequences" else 4)
+    ridges = [1e-6, 1e-3, 1e-1, 10.0]
+    got = cross_validate(parts, ridges)
+    ref = _explicit_cv_mse(esn, seqs, 5, ridges, blocks=None if folds == "sequences" else 4)
+    torch.testing.assert_close(got, torch.tensor(ref, dtype=f64), rtol=1e-6, atol=1e-10)
+    whole = esn.statistics([z for z, _ in seqs], [y for _, y in seqs], washout=5)
+    merged = Statistics.merged(parts)
+    torch.testing.assert_close(merged.gram, whole.gram)
+    assert merged.count == whole.count
+
+
+def test_fit_cv_picks_a_larger_ridge_for_noisier_targets_and_fits_with_it():
+    esn = make(60)
+    seqs = [lti_data(120, seed=s) for s in range(4)]
+    gen = torch.Generator().manual_seed(0)
+    noisy = [(z, y + 0.5 * torch.randn(y.shape, generator=gen, dtype=f64)) for z, y in seqs]
+    _, clean = esn.fit_cv([z for z, _ in seqs], [y for _, y in seqs], washout=10)
+    stats, info = esn.fit_cv([z for z, _ in noisy], [y for _, y in noisy], washout=10)
+    assert info["folds"] == 4 and info["ridge"] == esn.ridge
+    assert info["ridge"] > clean["ridge"]
+    assert info["cv_mse"][info["ridges"].index(info["ridge"])] == min(info["cv_mse"])
+    torch.testing.assert_close(esn.w_out, ridge_solve(stats, info["ridge"]))
+
+
+def test_fold_and_cv_errors_name_the_problem():
+    from esn_torch.ridge import cross_validate
+    esn = make(20)
+    z, y = lti_data(40)
+    with pytest.raises(ESNConfigError, match="folds"):
+        esn.fold_statistics(z, y, folds=1)
+    with pytest.raises(ESNConfigError, match="2 sequences"):
+        esn.fold_statistics(z, y, folds="sequences")
+    with pytest.raises(ESNShapeError, match="fewer than 5"):
+        esn.fold_statistics(z[:12], y[:12], washout=10, folds=5)
+    with pytest.raises(ESNConfigError, match="ridges"):
+        esn.fit_cv(z, y, ridges=[1e-3, -1.0])
+    with pytest.raises(ValueError, match="ridges"):
+        cross_validate(esn.fold_statistics(z, y, folds=2), [])
+
+
 def test_batched_sequences_equal_separate_runs():
     esn = make(40)
     (z1, y1), (z2, y2) = lti_data(50, seed=1), lti_data(50, seed=2)

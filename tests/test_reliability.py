@@ -127,6 +127,31 @@ def test_rls_covariance_long_run_stays_symmetric_positive_definite(forgetting):
     assert (w - w_true).abs().max() < 0.02
 
 
+@pytest.mark.parametrize("forgetting, steps, blas", [(0.9, 300, True), (0.9, 300, False), (0.5, 400, True)])
+def test_rls_lazy_scale_matches_textbook_recursion(forgetting, steps, blas):
+    """The scaled storage ``P = c P_s`` against the plain recursion on the full matrix (numpy);
+    at forgetting 0.5, ``c`` passes 1e100 and is folded back into ``P_s``."""
+    F = 5
+    g = torch.Generator().manual_seed(1)
+    rls = RLS(F, forgetting=forgetting, ridge=1e-1, max_trace=1e300, dtype=f64)
+    if not blas:
+        rls._blas = lambda: None                                         # the generic (non-BLAS) path
+    w = torch.zeros(2, F, dtype=f64)
+    P_ref, w_ref = np.eye(F) / 1e-1, np.zeros((2, F))
+    for _ in range(steps):
+        phi = torch.randn(F, generator=g, dtype=f64)
+        y = torch.randn(2, generator=g, dtype=f64)
+        rls.update(w, phi, y)
+        p, gk = phi.numpy(), P_ref @ phi.numpy()
+        den = forgetting + p @ gk
+        w_ref += np.outer(y.numpy() - w_ref @ p, gk / den)
+        P_ref = (P_ref - np.outer(gk, gk) / den) / forgetting
+    np.testing.assert_allclose(rls.covariance().numpy(), P_ref, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(w.numpy(), w_ref, rtol=1e-8, atol=1e-10)
+    if forgetting == 0.5:
+        assert rls.scale_folds >= 1              # 0.5 ** -400 = 2.6e120 left the range of c
+
+
 def test_rls_with_forgetting_does_not_wind_up_without_excitation():
     F = 11
     rls = RLS(F, forgetting=0.95, ridge=1e-2, dtype=f64)
