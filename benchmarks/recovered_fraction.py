@@ -29,13 +29,15 @@ from mpc.pipeline import (
     scenario_for,
 )
 
+FIXED = {"ridge_select": "fixed"}                          # the paper's ridge of 1e-4
 CONFIGS = {
-    "default": {},
-    "paper": {"reservoir_size": 1500},                     # the paper: 1500 units, ridge 1e-4, degree 3, rho 1, a 0.4
-    "paper-offline": {"reservoir_size": 1500, "online": False},
-    "default-offline": {"online": False},
-    "default-washout0": {"washout": 0},
-    "default-washout0-offline": {"washout": 0, "online": False},
+    "default": {},                                          # 300 units, ridge by cross-validation
+    "default-fixed": FIXED,
+    "default-fixed-offline": {**FIXED, "online": False},
+    "default-fixed-washout0": {**FIXED, "washout": 0},
+    "paper": {**FIXED, "reservoir_size": 1500},             # the paper: 1500 units, ridge 1e-4, degree 3, rho 1, a 0.4
+    "paper-offline": {**FIXED, "reservoir_size": 1500, "online": False},
+    "paper-cv": {"reservoir_size": 1500},
 }
 
 
@@ -66,13 +68,14 @@ def main() -> None:
             stats = fit_readout(cfg, esn, Z, Y)
             c = make_controllers(cfg, sc, esn, stats, Y)
             tr = run_closed_loop(sc.plant, c.compensated, sc.x0, sc.steps, rls=c.rls)
-            rows.append({"seed": seed, "cost": tr.cost, "recovered_fraction": recovered_fraction(J_nom, tr.cost, J_orc),
+            rows.append({"seed": seed, "cost": tr.cost, "ridge": esn.ridge, "recovered_fraction": recovered_fraction(J_nom, tr.cost, J_orc),
                          "step_ms_median": float(np.median(tr.step_ms))})
         rf = np.array([r["recovered_fraction"] for r in rows])
         results["configs"][name] = {"overrides": CONFIGS[name], "runs": rows, "mean": float(rf.mean()),
                                     "min": float(rf.min()), "std": float(rf.std())}
         print(f"{name:<16} recovered fraction per seed {np.round(rf, 3).tolist()}  mean {rf.mean():.3f}  "
-              f"min {rf.min():.3f}  compensated cost mean {np.mean([r['cost'] for r in rows]):.2f}")
+              f"min {rf.min():.3f}  compensated cost mean {np.mean([r['cost'] for r in rows]):.2f}  "
+              f"ridges {sorted({r['ridge'] for r in rows})}")
     if ns.json:
         with open(ns.json, "w") as fh:
             json.dump(results, fh, indent=2)

@@ -23,10 +23,10 @@ class ExperimentConfig:
     leak_rate: float = _f(0.4, "leak rate a in (0, 1]")
     input_scaling: float = _f(1.0, "scale of the input weights (inputs are normalised to zero mean, unit std)")
     bias_scaling: float = _f(0.2, "scale of the reservoir bias")
-    ridge: float = _f(1e-4, "ridge penalty beta of the readout")
-    ridge_select: str = _f("fixed", "readout penalty: 'fixed' (--ridge) or 'cv' (chosen by held-out error of "
-                                    "sequences / time blocks of the training data from 1e-6 to 1e3)",
-                           choices=("fixed", "cv"))
+    ridge: float = _f(1e-4, "ridge penalty beta of the readout with --ridge-select fixed (the paper's 1e-4)")
+    ridge_select: str = _f("cv", "readout penalty: 'cv' (chosen from 1e-6 to 1e3 by the held-out error of the "
+                                 "training sequences, or of time blocks for fewer than 3) or 'fixed' (--ridge)",
+                           choices=("cv", "fixed"))
     washout: int = _f(10, "steps dropped at the start of each training sequence")
     input_to_readout: bool = _f(True, "feed the (normalised) input straight to the readout too")
     fit: str = _f("ridge", "readout fit: 'ridge' (closed form) or 'sgd' (Adam)", choices=("ridge", "sgd"))

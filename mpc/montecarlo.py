@@ -77,6 +77,7 @@ def run_job(job: Job) -> dict:
     c = make_controllers(cfg, sc, esn, stats, torch.cat(Ys))
     hooks = noise(sc, EVAL_NOISE_SEED + job.state)
     out["compensated"] = run_closed_loop(sc.plant, c.compensated, x0, sc.steps, rls=c.rls, **hooks).cost
+    out["ridge"] = esn.ridge
     return out
 
 
@@ -121,6 +122,7 @@ def summarise(results: list[dict]) -> dict:
                           "recovered_fraction_mean": float(np.mean(rf)), "recovered_fraction_std": float(np.std(rf))})
     return {"states": per_state, "seeds": len(all_rf) // max(1, len(per_state)),
             "recovered_fraction_mean": float(np.mean(all_rf)), "recovered_fraction_std": float(np.std(all_rf)),
+            "ridges": sorted({r["ridge"] for r in results if r["kind"] == "compensated" and "ridge" in r}),
             "nominal_cost_mean": float(np.mean([s["nominal_cost"] for s in per_state])),
             "compensated_cost_mean": float(np.mean([s["compensated_cost_mean"] for s in per_state])),
             "oracle_cost_mean": float(np.mean([s["oracle_cost"] for s in per_state]))}

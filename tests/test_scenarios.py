@@ -100,3 +100,18 @@ def test_learning_over_episodes_adds_data_each_episode():
     assert records[0]["samples"] == 30 and records[1]["samples"] == 30 and records[2]["samples"] == 60
     assert len(Zs) == 9 and all(np.isfinite(r["cost"]) for r in records)
     assert stats.count == 9 * (10 - 2)
+
+
+def test_cross_validated_ridge_reaches_the_online_updater():
+    from esn_torch.esn import DEFAULT_RIDGES
+    from mpc.pipeline import build_esn, collect_all, fit_readout, make_controllers
+    cfg = ExperimentConfig(scenario="physical", steps=20, horizon=4, reservoir_size=30, washout=2,
+                           train_states="all", backend="osqp", ridge_select="cv", measurement_noise=0.02)
+    sc = get_scenario("physical", horizon=4, steps=20, backend="osqp", measurement_noise=0.02)
+    _, Zs, Ys = collect_all(cfg, sc)
+    esn = build_esn(cfg, sc, Zs)
+    report = {}
+    stats = fit_readout(cfg, esn, Zs, Ys, report)
+    assert report["folds"] == 3 and report["ridge"] == esn.ridge and esn.ridge in DEFAULT_RIDGES
+    assert len(report["cv_mse"]) == len(DEFAULT_RIDGES) and stats.count == 3 * (20 - 2)
+    assert make_controllers(cfg, sc, esn, stats, Ys).rls.ridge == esn.ridge

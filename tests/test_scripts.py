@@ -47,6 +47,8 @@ def test_train_then_evaluate_latest(trained):
     expect = (m["nominal"]["cost"] - m["compensated"]["cost"]) / gap
     assert m["recovered_fraction"] == pytest.approx(expect)
     assert m["oracle"]["prediction_rmse"] < 1e-9
+    train = json.loads((run_dir / "train.json").read_text())
+    assert train["config"]["ridge"] == train["ridge"]                  # the chosen (or fixed) penalty is stored
     assert (run_dir / "fig4_closed_loop.png").is_file()
     assert any((run_dir / "tb").iterdir())
     assert "recovered fraction" in res.stdout
