@@ -60,12 +60,13 @@ def reservoirpy_run(series, seed):
     return t_fit, t_pred, nrmse(np.asarray(pred)[:, 0], Y[TRAIN:, 0])
 
 
-def rls_ours(reps):
+def rls_ours(reps, forgetting=1.0):
     from esn_torch import RLS
     g = torch.Generator().manual_seed(0)
     phi = torch.randn(reps + 10, UNITS + 1, generator=g, dtype=torch.float64) * 0.3
     y = torch.randn(reps + 10, 1, generator=g, dtype=torch.float64)
-    rls, w = RLS(UNITS + 1, ridge=1e-6, dtype=torch.float64), torch.zeros(1, UNITS + 1, dtype=torch.float64)
+    rls = RLS(UNITS + 1, ridge=1e-6, forgetting=forgetting, dtype=torch.float64)
+    w = torch.zeros(1, UNITS + 1, dtype=torch.float64)
     ts = []
     for k in range(reps + 10):
         t0 = time.perf_counter()
@@ -123,6 +124,7 @@ def main() -> None:
     print(f"\nRLS update, {UNITS} features, median of {ns.rls_steps} steps")
     t_ours = rls_ours(ns.rls_steps)
     print(f"{'esn_torch RLS.update':<36} {t_ours:>8.3f} ms")
+    print(f"{'esn_torch RLS.update, forgetting 0.99':<36} {rls_ours(ns.rls_steps, 0.99):>8.3f} ms")
     if have_rpy:
         pub, internal = rls_reservoirpy(ns.rls_steps)
         print(f"{'reservoirpy RLS.partial_fit (1 step)':<36} {pub:>8.3f} ms   ({pub / t_ours:.1f}x ours)")

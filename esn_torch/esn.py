@@ -219,10 +219,43 @@ class ESN(nn.Module):
         out = zb.new_empty(T, B, self.reservoir_size)
         inp = torch.addmm(self.bias, self.normalise(zb).reshape(T * B, -1), self.w_in.T).view(T, B, -1)
         act, a = ACTIVATIONS[self.activation], self.leak_rate
-        for t in range(T):                      # the same update as step(), input part computed above
-            s = torch.lerp(s, act(self.recurrent(s) + inp[t]), a)           # (B, N_r)
-            out[t] = s
+        if torch.is_grad_enabled() and (inp.requires_grad or s.requires_grad):
+            for t in range(T):                  # the same update as step(), input part computed above
+                s = torch.lerp(s, act(self.recurrent(s) + inp[t]), a)       # (B, N_r)
+                out[t] = s
+        else:
+            self._run_in_place(inp, s, out)
         return out.squeeze(1) if unbatched else out
+
+    def _run_in_place(self, inp: torch.Tensor, s: torch.Tensor, out: torch.Tensor) -> None:
+        """The loop of :meth:`run_reservoir` without autograd, into preallocated buffers.
+
+        Bit for bit the same arithmetic, with each operation writing into a
+        buffer (``out=`` / in place): half the time a step at 1500 units here,
+        where the per-call overhead of small operations, not the flops, bounds it.
+        """
+        B, N = s.shape
+        if B == 1:                                   # 1-D operations: cheaper reductions than over (1, d, N_r)
+            s, inp, out = s[0], inp[:, 0], out[:, 0]
+        cols, vals = self.cols.flatten(), self.vals
+        gathered = s.new_empty(*s.shape[:-1], cols.numel())
+        g3 = gathered.view(*s.shape[:-1], *self.cols.shape)                  # (B, d, N_r) or (d, N_r)
+        pre = torch.empty_like(s)
+        dim = s.dim() - 1
+        act = ACTIVATIONS[self.activation]
+        in_place = {"tanh": torch.Tensor.tanh_, "sigmoid": torch.Tensor.sigmoid_}.get(self.activation)
+        prev = s
+        for t in range(inp.shape[0]):
+            torch.index_select(prev, dim, cols, out=gathered)
+            g3.mul_(vals)
+            torch.sum(g3, dim, out=pre)                                      # W s
+            pre.add_(inp[t])
+            if in_place is not None:
+                in_place(pre)
+            else:
+                pre = act(pre)
+            torch.lerp(prev, pre, self.leak_rate, out=out[t])
+            prev = out[t]
 
     def _start_state(self, state: torch.Tensor | None, B: int, unbatched: bool) -> torch.Tensor:
         if state is None:

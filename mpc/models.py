@@ -296,6 +296,8 @@ class CompensatedModel(DynamicsModel):
         """``X (N+1, n_x)`` and contexts ``[s_k, W s_k]`` ``(N, 2 N_r)`` (kept so that the
         batched Jacobian pass need not recompute the recurrent product)."""
         f = self.fused() if f is None else f
+        if not (torch.is_grad_enabled() and (x0.requires_grad or U.requires_grad or f.G.requires_grad)):
+            return self._rollout_in_place(x0, U, f)
         act, a = ACTIVATIONS[self.esn.activation], self.esn.leak_rate
         xs, ctx, s = [x0], [], self.state
         for k in range(U.shape[0]):
@@ -306,6 +308,55 @@ class CompensatedModel(DynamicsModel):
             d = self.guard(torch.addmv(torch.addmv(f.d0, f.D, xu), f.G, s))
             xs.append(torch.addmv(torch.addmv(f.m0, f.M, xu), self.B_n, d))
         return torch.stack(xs), torch.stack(ctx)
+
+    def _rollout_in_place(self, x0, U, f: _Fused):
+        """:meth:`rollout` without autograd, in ten operations a stage, each writing into a buffer.
+
+        Per-call overhead, not flops, bounds this loop (about 9 us an operation
+        here), so everything that does not depend on the stage's state is done
+        before it: the input terms of all stages in one matmul, the guard's
+        ``1 / b`` folded into the readout rows and its ``b`` into ``B_n``. With
+        ``x`` the state part and ``u`` the input part of each matrix:
+
+            lin_k  = [W_x; D_x / b; M_x] x_k + [b_pre + W_u u_k; (d0 + D_u u_k) / b; m0 + M_u u_k]
+            s_k+1  = lerp(s_k, f(lin_k^r + W s_k), a)
+            x_k+1  = lin_k^x + (B_n diag(b)) tanh(lin_k^d + (G / b) s_k+1)
+
+        The same model as :meth:`stage`, up to rounding.
+        """
+        N, nx, nr, nd = U.shape[0], self.n_x, self.esn.reservoir_size, self.esn.output_size
+        b = self.residual_bound
+        D, d0, G, B_n = f.D, f.d0, f.G, self.B_n
+        if b is not None:
+            D, d0, G, B_n = D / b[:, None], d0 / b, G / b[:, None], B_n * b
+        Wx = torch.cat([f.W_xu[:, :nx], D[:, :nx], f.M[:, :nx]])            # (N_r + n_d + n_x, n_x)
+        Wu = torch.cat([f.W_xu[:, nx:], D[:, nx:], f.M[:, nx:]])            # (N_r + n_d + n_x, n_u)
+        offsets = torch.addmm(torch.cat([f.b_pre, d0, f.m0]), U, Wu.T)     # (N, N_r + n_d + n_x)
+        X = x0.new_empty(N + 1, nx)
+        X[0] = x0
+        ctx = x0.new_empty(N, 2 * nr)                                       # [s_k, W s_k]
+        cols, vals = self.esn.cols.flatten(), self.esn.vals
+        gathered = x0.new_empty(cols.numel())
+        g3 = gathered.view(self.esn.cols.shape)                             # (d, N_r)
+        lin, pre, last, d = (x0.new_empty(n) for n in (nr + nd + nx, nr, nr, nd))
+        lin_r, lin_d, lin_x = lin[:nr], lin[nr:nr + nd], lin[nr + nd:]
+        act, tanh = ACTIVATIONS[self.esn.activation], self.esn.activation == "tanh"
+        if N:
+            ctx[0, :nr] = self.state
+        for k in range(N):
+            s_k, recur = ctx[k, :nr], ctx[k, nr:]
+            torch.addmv(offsets[k], Wx, X[k], out=lin)
+            torch.index_select(s_k, 0, cols, out=gathered)
+            g3.mul_(vals)
+            torch.sum(g3, 0, out=recur)                                     # W s_k
+            torch.add(lin_r, recur, out=pre)
+            s_next = ctx[k + 1, :nr] if k + 1 < N else last
+            torch.lerp(s_k, pre.tanh_() if tanh else act(pre), self.esn.leak_rate, out=s_next)
+            torch.addmv(lin_d, G, s_next, out=d)
+            if b is not None:
+                d.tanh_()
+            torch.addmv(lin_x, B_n, d, out=X[k + 1])
+        return X, ctx
 
     def target(self, x, u, x_next) -> torch.Tensor:
         """What the ESN should output: ``pinv(B_n) (x_next - f_nom(x, u))``."""

@@ -121,6 +121,20 @@ def test_batched_sequences_equal_separate_runs():
     assert yhat.shape == (50, 2, 2) and last.shape == (2, 40)
 
 
+@pytest.mark.parametrize("activation", ["tanh", "sigmoid", "identity"])
+def test_buffered_reservoir_loop_equals_stepping(activation):
+    esn = make(40, activation=activation, spectral_radius=0.9)
+    z = torch.randn(30, 3, 2, dtype=f64)
+    s0 = 0.2 * torch.randn(3, 40, dtype=f64)
+    states = esn.run_reservoir(z, s0)                  # no autograd: the buffered loop
+    s = s0
+    for t in range(30):
+        s = esn.step(z[t], s)
+        torch.testing.assert_close(states[t], s, rtol=1e-13, atol=1e-14)
+    with_grad = esn.run_reservoir(z.clone().requires_grad_(), s0)
+    torch.testing.assert_close(with_grad.detach(), states, rtol=0, atol=0)
+
+
 def test_state_carried_across_calls_equals_one_call():
     esn = make(30)
     z, _ = lti_data(40)

@@ -144,6 +144,34 @@ def test_jacobians_match_finite_differences(which):
         torch.testing.assert_close(lin.A[k] @ X[k] + lin.B[k] @ U[k] + lin.c[k], f(X[k], U[k]))
 
 
+@pytest.mark.parametrize("guard, activation", [(False, "tanh"), (True, "tanh"), (True, "sigmoid")])
+def test_rollout_matches_stepping_the_esn_and_the_stage(guard, activation):
+    """The buffered rollout against the ESN's own ``step`` and the model's ``stage``, one stage at a time."""
+    esn = ESN(3, 2, 50, seed=3, dtype=f64, activation=activation)
+    esn.w_out.copy_(0.2 * torch.randn(esn.w_out.shape, dtype=f64))
+    esn.set_input_normalisation(torch.tensor([1.0, -2.0, 0.5], dtype=f64), torch.tensor([2.0, 5.0, 3.0], dtype=f64))
+    bound = torch.tensor([0.05, 0.3], dtype=f64) if guard else None
+    model = CompensatedModel(euler_spring_damper(1, 10, 0.5, 0.1), esn, torch.eye(2, dtype=f64),
+                             torch.eye(3, dtype=f64), residual_bound=bound)
+    model.state = 0.3 * torch.randn(50, dtype=f64)
+    g = torch.Generator().manual_seed(2)
+    x0, U = torch.randn(2, generator=g, dtype=f64) * 3, torch.randn(7, 1, generator=g, dtype=f64) * 5
+    X, ctx = model.rollout(x0, U)
+    x, s = x0, model.state
+    for k in range(7):
+        torch.testing.assert_close(ctx[k], torch.cat([s, esn.recurrent(s)]), rtol=1e-12, atol=1e-13)
+        x_next = model.stage(x, U[k], torch.cat([s, esn.recurrent(s)]))
+        torch.testing.assert_close(X[k + 1], x_next, rtol=1e-12, atol=1e-12)
+        s = esn.step(model.z(x, U[k]), s)
+        x = x_next
+    if guard:                                     # the guard binds somewhere, so it was exercised
+        raw = CompensatedModel(model.nominal, esn, model.B_n, model.B_z)
+        raw.state = model.state
+        assert (raw.rollout(x0, U)[0] - X).abs().max() > 1e-3
+    Xg, ctxg = model.rollout(x0.clone().requires_grad_(), U)      # the autograd-friendly loop
+    torch.testing.assert_close(Xg.detach(), X, rtol=1e-12, atol=1e-12)
+
+
 def test_compensated_stage_gradcheck():
     model = compensated_model(30)
     x = torch.randn(2, dtype=f64, requires_grad=True)
