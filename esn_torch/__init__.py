@@ -8,5 +8,5 @@ from .esn import ESN
 from .ridge import Statistics, ridge_solve
 from .rls import RLS
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 __all__ = ["ESN", "RLS", "ESNConfigError", "ESNShapeError", "ESNValueError", "Statistics", "__version__", "ridge_solve"]

@@ -93,11 +93,19 @@ def overrides_from_strings(items: list[str]) -> dict:
     return out
 
 
+#: Fields added later whose default differs from what older versions did: a stored config
+#: without them gets the old behaviour (0.1.0 always used the fixed ridge).
+LEGACY_VALUES = {"ridge_select": "fixed"}
+
+
 def config_from_dict(d: dict) -> ExperimentConfig:
-    """Rebuild a config, rejecting unknown keys (a checkpoint of another version)."""
+    """Rebuild a config, rejecting unknown keys (a checkpoint of another version).
+
+    Keys missing from ``d`` take :data:`LEGACY_VALUES` where listed, else the defaults.
+    """
     names = {f.name for f in fields(ExperimentConfig)}
     unknown = set(d) - names
     if unknown:
         raise ValueError(f"unknown config keys {sorted(unknown)}; expected a subset of {sorted(names)}")
-    return ExperimentConfig(**d)
+    return ExperimentConfig(**{**LEGACY_VALUES, **d})
 

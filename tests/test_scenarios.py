@@ -115,3 +115,13 @@ def test_cross_validated_ridge_reaches_the_online_updater():
     assert report["folds"] == 3 and report["ridge"] == esn.ridge and esn.ridge in DEFAULT_RIDGES
     assert len(report["cv_mse"]) == len(DEFAULT_RIDGES) and stats.count == 3 * (20 - 2)
     assert make_controllers(cfg, sc, esn, stats, Ys).rls.ridge == esn.ridge
+
+
+def test_config_of_an_older_checkpoint_keeps_its_fixed_ridge():
+    from dataclasses import asdict
+
+    from mpc.config import config_from_dict
+    old = asdict(ExperimentConfig())
+    del old["ridge_select"]                                   # written before the field existed
+    assert config_from_dict(old).ridge_select == "fixed"
+    assert config_from_dict(asdict(ExperimentConfig())) == ExperimentConfig()
