@@ -244,18 +244,18 @@ class ESN(nn.Module):
         dim = s.dim() - 1
         act = ACTIVATIONS[self.activation]
         in_place = {"tanh": torch.Tensor.tanh_, "sigmoid": torch.Tensor.sigmoid_}.get(self.activation)
-        prev = s
-        for t in range(inp.shape[0]):
+        prev, a = s, self.leak_rate
+        for inp_t, out_t in zip(inp.unbind(0), out.unbind(0)):              # views from two C calls
             torch.index_select(prev, dim, cols, out=gathered)
             g3.mul_(vals)
             torch.sum(g3, dim, out=pre)                                      # W s
-            pre.add_(inp[t])
+            pre.add_(inp_t)
             if in_place is not None:
                 in_place(pre)
             else:
                 pre = act(pre)
-            torch.lerp(prev, pre, self.leak_rate, out=out[t])
-            prev = out[t]
+            torch.lerp(prev, pre, a, out=out_t)
+            prev = out_t
 
     def _start_state(self, state: torch.Tensor | None, B: int, unbatched: bool) -> torch.Tensor:
         if state is None:

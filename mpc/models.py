@@ -340,22 +340,25 @@ class CompensatedModel(DynamicsModel):
         g3 = gathered.view(self.esn.cols.shape)                             # (d, N_r)
         lin, pre, last, d = (x0.new_empty(n) for n in (nr + nd + nx, nr, nr, nd))
         lin_r, lin_d, lin_x = lin[:nr], lin[nr:nr + nd], lin[nr + nd:]
-        act, tanh = ACTIVATIONS[self.esn.activation], self.esn.activation == "tanh"
+        act, tanh, a = ACTIVATIONS[self.esn.activation], self.esn.activation == "tanh", self.esn.leak_rate
         if N:
             ctx[0, :nr] = self.state
+        # Views made in a few C calls (unbind), not ~6 Python indexings a stage.
+        states, recurs = ctx[:, :nr].unbind(0), ctx[:, nr:].unbind(0)
+        xs, offs = X.unbind(0), offsets.unbind(0)
+        nexts = states[1:] + (last,)
         for k in range(N):
-            s_k, recur = ctx[k, :nr], ctx[k, nr:]
-            torch.addmv(offsets[k], Wx, X[k], out=lin)
+            s_k = states[k]
+            torch.addmv(offs[k], Wx, xs[k], out=lin)
             torch.index_select(s_k, 0, cols, out=gathered)
             g3.mul_(vals)
-            torch.sum(g3, 0, out=recur)                                     # W s_k
-            torch.add(lin_r, recur, out=pre)
-            s_next = ctx[k + 1, :nr] if k + 1 < N else last
-            torch.lerp(s_k, pre.tanh_() if tanh else act(pre), self.esn.leak_rate, out=s_next)
-            torch.addmv(lin_d, G, s_next, out=d)
+            torch.sum(g3, 0, out=recurs[k])                                 # W s_k
+            torch.add(lin_r, recurs[k], out=pre)
+            torch.lerp(s_k, pre.tanh_() if tanh else act(pre), a, out=nexts[k])
+            torch.addmv(lin_d, G, nexts[k], out=d)
             if b is not None:
                 d.tanh_()
-            torch.addmv(lin_x, B_n, d, out=X[k + 1])
+            torch.addmv(lin_x, B_n, d, out=xs[k + 1])
         return X, ctx
 
     def target(self, x, u, x_next) -> torch.Tensor:
