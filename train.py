@@ -24,7 +24,7 @@ import esn_torch
 from mpc import plotting, scenario_names
 from mpc.checkpoint import save_checkpoint
 from mpc.config import ExperimentConfig, add_dataclass_args, from_namespace
-from mpc.pipeline import build_esn, collect_all, fit_readout, learn_over_episodes, scenario_for
+from mpc.pipeline import build_esn, collect_all, fit_esn, fit_readout, learn_over_episodes, scenario_for
 from mpc.runs import RunDirError, mark_latest, new_run_dir, write_json
 
 
@@ -87,9 +87,8 @@ def main(argv=None) -> int:
     plotting.save(fig, run_dir / "fig5_residual.png")
 
     # Phase 2: the readout on all phase-1 data (one sequence per training start).
-    esn = build_esn(cfg, sc, Zs)
     ridge_cv = {}
-    fit_readout(cfg, esn, Zs, Ys, report=ridge_cv)
+    esn, _, _ = fit_esn(cfg, sc, Zs, Ys, report=ridge_cv)
     episode_records = None
     if cfg.episodes:
         # Learning over episodes: the checkpoint then holds the final refit on all data.
@@ -101,9 +100,10 @@ def main(argv=None) -> int:
         fig = plotting.episodes(episode_records, title=f"{cfg.scenario}: cost per episode")
         writer.add_figure("episodes", fig, close=False)
         plotting.save(fig, run_dir / "episodes.png")
-    if cfg.ridge_select == "cv":
-        # The checkpoint's config carries the chosen penalty, so that evaluate.py's RLS uses it.
-        cfg = replace(cfg, ridge=esn.ridge)
+    # The checkpoint's config carries what was chosen (penalty, reservoir settings), so that
+    # evaluate.py rebuilds the same network and its RLS uses the same penalty.
+    cfg = replace(cfg, ridge=esn.ridge, leak_rate=esn.leak_rate, spectral_radius=esn.spectral_radius,
+                  input_scaling=esn.input_scaling)
     with torch.no_grad():
         pred_all, _ = esn(Z)
     train_rmse = rmse(pred_all[cfg.washout:], Y[cfg.washout:])

@@ -27,6 +27,9 @@ class ExperimentConfig:
     ridge_select: str = _f("cv", "readout penalty: 'cv' (chosen from 1e-6 to 1e3 by the held-out error of the "
                                  "training sequences, or of time blocks for fewer than 3) or 'fixed' (--ridge)",
                            choices=("cv", "fixed"))
+    reservoir_select: str = _f("fixed", "reservoir settings: 'fixed' (--leak-rate, --spectral-radius, "
+                                        "--input-scaling) or 'cv' (the best of RESERVOIR_GRID by the same "
+                                        "held-out error as the ridge)", choices=("fixed", "cv"))
     washout: int = _f(10, "steps dropped at the start of each training sequence")
     input_to_readout: bool = _f(True, "feed the (normalised) input straight to the readout too")
     fit: str = _f("ridge", "readout fit: 'ridge' (closed form) or 'sgd' (Adam)", choices=("ridge", "sgd"))

@@ -29,7 +29,7 @@ from .pipeline import (
     EVAL_NOISE_SEED,
     build_esn,
     collect_all,
-    fit_readout,
+    fit_esn,
     make_controllers,
     noise,
     recovered_fraction,
@@ -72,12 +72,12 @@ def run_job(job: Job) -> dict:
         return out
     Zs, Ys = _phase1(job.config)
     cfg = replace(cfg, seed=job.seed)
-    esn = build_esn(cfg, sc, torch.cat(Zs))
-    stats = fit_readout(cfg, esn, Zs, Ys)
+    esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys)
     c = make_controllers(cfg, sc, esn, stats, torch.cat(Ys))
     hooks = noise(sc, EVAL_NOISE_SEED + job.state)
     out["compensated"] = run_closed_loop(sc.plant, c.compensated, x0, sc.steps, rls=c.rls, **hooks).cost
     out["ridge"] = esn.ridge
+    out["reservoir"] = {k: getattr(cfg, k) for k in ("leak_rate", "spectral_radius", "input_scaling")}
     return out
 
 

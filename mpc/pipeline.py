@@ -113,6 +113,45 @@ def fit_readout(cfg: ExperimentConfig, esn: ESN, Z: torch.Tensor, Y: torch.Tenso
     return esn.fit(Z, Y, washout=cfg.washout)
 
 
+#: Reservoir settings ``--reservoir-select cv`` chooses from: the configured ones, and
+#: less memory (leak 1), a shorter echo (spectral radius 0.5) and gentler inputs (0.5).
+RESERVOIR_GRID = tuple({"leak_rate": a, "spectral_radius": r, "input_scaling": s}
+                       for a in (0.4, 1.0) for r in (1.0, 0.5) for s in (1.0, 0.5))
+
+
+def fit_esn(cfg: ExperimentConfig, sc: Scenario, Zs, Ys,
+            report: dict | None = None) -> tuple[ESN, Statistics, ExperimentConfig]:
+    """Phase 2 whole: build and fit the ESN; returns it, its statistics and the config it used.
+
+    With ``cfg.reservoir_select == "cv"`` every setting of :data:`RESERVOIR_GRID`
+    (with the rest of ``cfg``) is built and scored by the held-out error of
+    :meth:`ESN.fit_cv` (needs ``ridge_select == "cv"``), and the best is kept:
+    the returned config carries its leak rate, spectral radius, input scaling
+    and ridge, so that a checkpoint of it rebuilds the same network.
+    """
+    candidates = [cfg]
+    if cfg.reservoir_select == "cv":
+        if cfg.ridge_select != "cv":
+            raise ValueError("reservoir_select='cv' needs ridge_select='cv' (it compares held-out errors)")
+        candidates = [replace(cfg, **g) for g in RESERVOIR_GRID]
+    best = None
+    for cand in candidates:
+        esn = build_esn(cand, sc, Zs)
+        info: dict = {}
+        stats = fit_readout(cand, esn, Zs, Ys, info)
+        score = min(info["cv_mse"]) if info else 0.0
+        if report is not None and len(candidates) > 1:
+            report.setdefault("reservoir_cv", []).append(
+                {k: getattr(cand, k) for k in ("leak_rate", "spectral_radius", "input_scaling")}
+                | {"ridge": esn.ridge, "cv_mse": score})
+        if best is None or score < best[0]:
+            best = (score, esn, stats, cand, info)
+    _, esn, stats, chosen, info = best
+    if report is not None:
+        report.update(info)
+    return esn, stats, replace(chosen, ridge=esn.ridge)
+
+
 @dataclass
 class Controllers:
     nominal: MPCController
@@ -192,8 +231,7 @@ def learn_over_episodes(cfg: ExperimentConfig, sc: Scenario, episodes: int, prog
                 "samples": int(sum(z.shape[0] for z in Zs))}]
     no_online = replace(cfg, online=False)
     for ep in range(1, episodes + 1):
-        esn = build_esn(cfg, sc, Zs)
-        stats = fit_readout(cfg, esn, Zs, Ys)
+        esn, stats, _ = fit_esn(cfg, sc, Zs, Ys)
         ctrl = make_controllers(no_online, sc, esn, stats, Ys).compensated
         cost, fitted_on = 0.0, int(sum(z.shape[0] for z in Zs))
         for i, x0 in enumerate(starts):
@@ -205,6 +243,5 @@ def learn_over_episodes(cfg: ExperimentConfig, sc: Scenario, episodes: int, prog
         records.append({"episode": ep, "controller": "compensated", "cost": cost, "samples": fitted_on})
         if progress is not None:
             progress.update(1)
-    esn = build_esn(cfg, sc, Zs)
-    stats = fit_readout(cfg, esn, Zs, Ys)
+    esn, stats, _ = fit_esn(cfg, sc, Zs, Ys)
     return records, (esn, stats, Zs, Ys)

@@ -125,3 +125,23 @@ def test_config_of_an_older_checkpoint_keeps_its_fixed_ridge():
     del old["ridge_select"]                                   # written before the field existed
     assert config_from_dict(old).ridge_select == "fixed"
     assert config_from_dict(asdict(ExperimentConfig())) == ExperimentConfig()
+
+
+def test_reservoir_selection_keeps_the_best_held_out_setting_and_its_config_rebuilds_it():
+    from mpc.pipeline import RESERVOIR_GRID, build_esn, collect_all, fit_esn
+    cfg = ExperimentConfig(scenario="physical", steps=20, horizon=4, reservoir_size=30, washout=2,
+                           train_states="all", backend="osqp", reservoir_select="cv")
+    sc = get_scenario("physical", horizon=4, steps=20, backend="osqp")
+    _, Zs, Ys = collect_all(cfg, sc)
+    report = {}
+    esn, stats, chosen = fit_esn(cfg, sc, Zs, Ys, report)
+    scores = [r["cv_mse"] for r in report["reservoir_cv"]]
+    assert len(scores) == len(RESERVOIR_GRID)
+    best = report["reservoir_cv"][scores.index(min(scores))]
+    assert (chosen.leak_rate, chosen.spectral_radius, chosen.input_scaling, chosen.ridge) == (
+        best["leak_rate"], best["spectral_radius"], best["input_scaling"], best["ridge"])
+    rebuilt = build_esn(chosen, sc, Zs)
+    for name in ("cols", "vals", "w_in", "bias"):
+        assert torch.equal(getattr(rebuilt, name), getattr(esn, name))
+    with pytest.raises(ValueError, match="ridge_select"):
+        fit_esn(cfg.__class__(**{**cfg.__dict__, "ridge_select": "fixed"}), sc, Zs, Ys)
