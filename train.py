@@ -38,6 +38,8 @@ def parse_args(argv=None) -> tuple[ExperimentConfig, argparse.Namespace]:
     cfg = from_namespace(ExperimentConfig, ns)
     if cfg.scenario not in scenario_names():
         p.error(f"unknown --scenario {cfg.scenario!r}; choose from {', '.join(scenario_names())}")
+    if cfg.reservoir_select == "cv" and cfg.ridge_select != "cv":
+        p.error("--reservoir-select cv compares held-out errors, so it needs --ridge-select cv")
     if not 0 < cfg.train_fraction < 1:
         p.error(f"--train-fraction must be in (0, 1), got {cfg.train_fraction}")
     return cfg, ns
