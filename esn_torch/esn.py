@@ -183,6 +183,26 @@ class ESN(nn.Module):
         src = src.unflatten(-1, self.cols.shape)                            # (..., d, N_r)
         return (src * self.vals).sum(-2)                                     # (..., N_r)
 
+    def recurrent_kernel(self, like: torch.Tensor) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        """``kernel(state, out)``: ``W state`` into ``out``, for states shaped like ``like (..., N_r)``.
+
+        The same arithmetic as :meth:`recurrent`, for the buffered loops: the
+        index views and the scratch are made once here, so a call allocates
+        nothing and costs three torch operations (the per-call overhead, not the
+        flops, is what those loops pay for).
+        """
+        cols, vals = self.cols.flatten(), self.vals
+        work = like.new_empty(*like.shape[:-1], cols.numel())
+        w3 = work.view(*like.shape[:-1], *self.cols.shape)                   # (..., d, N_r)
+        dim = like.dim() - 1
+
+        def kernel(state: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+            torch.index_select(state, dim, cols, out=work)
+            w3.mul_(vals)
+            return torch.sum(w3, dim, out=out)
+
+        return kernel
+
     def step(self, z: torch.Tensor, state: torch.Tensor, recur: torch.Tensor | None = None) -> torch.Tensor:
         """One leaky update: ``(..., n_in), (..., N_r) -> (..., N_r)``. Pure; no checks (hot path).
 
@@ -237,18 +257,13 @@ class ESN(nn.Module):
         B, N = s.shape
         if B == 1:                                   # 1-D operations: cheaper reductions than over (1, d, N_r)
             s, inp, out = s[0], inp[:, 0], out[:, 0]
-        cols, vals = self.cols.flatten(), self.vals
-        gathered = s.new_empty(*s.shape[:-1], cols.numel())
-        g3 = gathered.view(*s.shape[:-1], *self.cols.shape)                  # (B, d, N_r) or (d, N_r)
+        recurrent = self.recurrent_kernel(s)
         pre = torch.empty_like(s)
-        dim = s.dim() - 1
         act = ACTIVATIONS[self.activation]
         in_place = {"tanh": torch.Tensor.tanh_, "sigmoid": torch.Tensor.sigmoid_}.get(self.activation)
         prev, a = s, self.leak_rate
         for inp_t, out_t in zip(inp.unbind(0), out.unbind(0)):              # views from two C calls
-            torch.index_select(prev, dim, cols, out=gathered)
-            g3.mul_(vals)
-            torch.sum(g3, dim, out=pre)                                      # W s
+            recurrent(prev, pre)                                             # W s
             pre.add_(inp_t)
             if in_place is not None:
                 in_place(pre)
@@ -292,6 +307,18 @@ class ESN(nn.Module):
             pairs.append((zb, yb.to(zb.dtype)))
         return pairs
 
+    def _post_washout(self, pairs, washout: int, min_samples: int = 1):
+        """For each ``(z, y)`` of ``pairs`` (from :meth:`_sequences`): the reservoir run from the
+        zero state over the whole sequence, ``states (T, B, N_r)``, and the features and targets
+        after the washout, ``phi (T-w, B, F)``, ``y (T-w, B, O)``."""
+        check_int("washout", washout, 0)
+        for i, (zb, yb) in enumerate(pairs):
+            if zb.shape[0] - washout < min_samples:
+                raise ESNShapeError(f"sequence {i} of length {zb.shape[0]} leaves fewer than {min_samples} "
+                                    f"sample(s) after washout {washout}")
+            states = self.run_reservoir(zb)
+            yield states, self.features(states[washout:], zb[washout:]), yb[washout:]
+
     @torch.no_grad()
     def statistics(self, inputs, targets, *, washout: int = 0) -> Statistics:
         """Sufficient statistics ``G, C`` over sequences, dropping ``washout`` steps of each.
@@ -299,14 +326,10 @@ class ESN(nn.Module):
         Each sequence starts from the zero state; ``inputs`` is a tensor
         ``(T, B, n_in)`` / ``(T, n_in)`` or a list of such, ``targets`` alike.
         """
-        check_int("washout", washout, 0)
-        stats = Statistics.zeros(self.n_features, self.output_size, dtype=self.vals.dtype, device=self.vals.device)
-        for zb, yb in self._sequences(inputs, targets):
-            if washout >= zb.shape[0]:
-                raise ESNShapeError(f"washout {washout} leaves no samples of a sequence of length {zb.shape[0]}")
-            states = self.run_reservoir(zb)                                  # (T, B, N_r)
-            phi = self.features(states[washout:], zb[washout:])              # (T-w, B, F)
-            stats.add(phi.reshape(-1, self.n_features), yb[washout:].reshape(-1, self.output_size))
+        F, O = self.n_features, self.output_size
+        stats = Statistics.zeros(F, O, dtype=self.vals.dtype, device=self.vals.device)
+        for states, phi, y in self._post_washout(self._sequences(inputs, targets), washout):
+            stats.add(phi.reshape(-1, F), y.reshape(-1, O))
             stats.last_states.append(states[-1])
         return stats
 
@@ -322,7 +345,6 @@ class ESN(nn.Module):
         ``"sequences"`` for 3 or more sequences, else 5 blocks. The reservoir
         runs over each whole sequence, so the folds add up to :meth:`statistics`.
         """
-        check_int("washout", washout, 0)
         pairs = self._sequences(inputs, targets)
         if folds == "auto":
             folds = "sequences" if len(pairs) >= 3 else 5
@@ -331,17 +353,12 @@ class ESN(nn.Module):
                 raise ESNConfigError(f"folds='sequences' needs at least 2 sequences, got {len(pairs)}")
         elif isinstance(folds, bool) or not isinstance(folds, int) or folds < 2:
             raise ESNConfigError(f"folds must be 'auto', 'sequences' or an int >= 2, got {folds!r}")
-        k = len(pairs) if folds == "sequences" else folds
+        by_sequence = folds == "sequences"
+        k = len(pairs) if by_sequence else folds
         F, O = self.n_features, self.output_size
         out = [Statistics.zeros(F, O, dtype=self.vals.dtype, device=self.vals.device) for _ in range(k)]
-        for i, (zb, yb) in enumerate(pairs):
-            if washout + (1 if folds == "sequences" else k) > zb.shape[0]:
-                raise ESNShapeError(f"sequence {i} of length {zb.shape[0]} leaves fewer than {k} samples after "
-                                    f"washout {washout}")
-            states = self.run_reservoir(zb)
-            phi = self.features(states[washout:], zb[washout:])
-            y = yb[washout:]
-            if folds == "sequences":
+        for i, (states, phi, y) in enumerate(self._post_washout(pairs, washout, 1 if by_sequence else k)):
+            if by_sequence:
                 out[i].add(phi.reshape(-1, F), y.reshape(-1, O))
                 out[i].last_states.append(states[-1])
                 continue

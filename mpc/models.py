@@ -335,9 +335,7 @@ class CompensatedModel(DynamicsModel):
         X = x0.new_empty(N + 1, nx)
         X[0] = x0
         ctx = x0.new_empty(N, 2 * nr)                                       # [s_k, W s_k]
-        cols, vals = self.esn.cols.flatten(), self.esn.vals
-        gathered = x0.new_empty(cols.numel())
-        g3 = gathered.view(self.esn.cols.shape)                             # (d, N_r)
+        recurrent = self.esn.recurrent_kernel(x0.new_empty(nr))            # W s into a buffer
         lin, pre, last, d = (x0.new_empty(n) for n in (nr + nd + nx, nr, nr, nd))
         lin_r, lin_d, lin_x = lin[:nr], lin[nr:nr + nd], lin[nr + nd:]
         act, tanh, a = ACTIVATIONS[self.esn.activation], self.esn.activation == "tanh", self.esn.leak_rate
@@ -350,9 +348,7 @@ class CompensatedModel(DynamicsModel):
         for k in range(N):
             s_k = states[k]
             torch.addmv(offs[k], Wx, xs[k], out=lin)
-            torch.index_select(s_k, 0, cols, out=gathered)
-            g3.mul_(vals)
-            torch.sum(g3, 0, out=recurs[k])                                 # W s_k
+            recurrent(s_k, recurs[k])                                       # W s_k
             torch.add(lin_r, recurs[k], out=pre)
             torch.lerp(s_k, pre.tanh_() if tanh else act(pre), a, out=nexts[k])
             torch.addmv(lin_d, G, nexts[k], out=d)
