@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +24,7 @@ import esn_torch
 from mpc import plotting, scenario_names
 from mpc.checkpoint import save_checkpoint
 from mpc.config import ExperimentConfig, add_dataclass_args, from_namespace
-from mpc.pipeline import build_esn, collect_all, fit_esn, fit_readout, learn_over_episodes, scenario_for
+from mpc.pipeline import build_esn, collect_all, config_of, fit_esn, fit_readout, learn_over_episodes, scenario_for
 from mpc.runs import RunDirError, mark_latest, new_run_dir, write_json
 
 
@@ -104,8 +104,7 @@ def main(argv=None) -> int:
         plotting.save(fig, run_dir / "episodes.png")
     # The checkpoint's config carries what was chosen (penalty, reservoir settings), so that
     # evaluate.py rebuilds the same network and its RLS uses the same penalty.
-    cfg = replace(cfg, ridge=esn.ridge, leak_rate=esn.leak_rate, spectral_radius=esn.spectral_radius,
-                  input_scaling=esn.input_scaling)
+    cfg = config_of(cfg, esn)
     with torch.no_grad():
         pred_all, _ = esn(Z)
     train_rmse = rmse(pred_all[cfg.washout:], Y[cfg.washout:])

@@ -142,14 +142,23 @@ def fit_esn(cfg: ExperimentConfig, sc: Scenario, Zs, Ys,
         score = min(info["cv_mse"]) if info else 0.0
         if report is not None and len(candidates) > 1:
             report.setdefault("reservoir_cv", []).append(
-                {k: getattr(cand, k) for k in ("leak_rate", "spectral_radius", "input_scaling")}
-                | {"ridge": esn.ridge, "cv_mse": score})
+                {k: getattr(esn, k) for k in CHOSEN_SETTINGS} | {"cv_mse": score})
         if best is None or score < best[0]:
             best = (score, esn, stats, cand, info)
     _, esn, stats, chosen, info = best
     if report is not None:
         report.update(info)
-    return esn, stats, replace(chosen, ridge=esn.ridge)
+    return esn, stats, config_of(chosen, esn)
+
+
+#: The settings that selection may choose, so a config records them from the network.
+CHOSEN_SETTINGS = ("ridge", "leak_rate", "spectral_radius", "input_scaling")
+
+
+def config_of(cfg: ExperimentConfig, esn: ESN) -> ExperimentConfig:
+    """``cfg`` with the chosen settings (ridge, reservoir) of the fitted ``esn``: the config that
+    rebuilds this network and gives its RLS the same penalty."""
+    return replace(cfg, **{k: getattr(esn, k) for k in CHOSEN_SETTINGS})
 
 
 @dataclass
