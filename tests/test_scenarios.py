@@ -128,6 +128,8 @@ def test_config_of_an_older_checkpoint_keeps_its_fixed_ridge():
 
 
 def test_reservoir_selection_keeps_the_best_held_out_setting_and_its_config_rebuilds_it():
+    from dataclasses import replace
+
     from mpc.pipeline import RESERVOIR_GRID, build_esn, collect_all, fit_esn
     cfg = ExperimentConfig(scenario="physical", steps=20, horizon=4, reservoir_size=30, washout=2,
                            train_states="all", backend="osqp", reservoir_select="cv")
@@ -144,4 +146,4 @@ def test_reservoir_selection_keeps_the_best_held_out_setting_and_its_config_rebu
     for name in ("cols", "vals", "w_in", "bias"):
         assert torch.equal(getattr(rebuilt, name), getattr(esn, name))
     with pytest.raises(ValueError, match="ridge_select"):
-        fit_esn(cfg.__class__(**{**cfg.__dict__, "ridge_select": "fixed"}), sc, Zs, Ys)
+        fit_esn(replace(cfg, ridge_select="fixed"), sc, Zs, Ys)
