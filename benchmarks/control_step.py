@@ -4,7 +4,8 @@
     python benchmarks/control_step.py --sizes 1500 --horizons 20
 
 Parts (medians over --reps, milliseconds): ``rollout`` of the model along the
-horizon (reservoir included), ``jacobians`` (one batched autograd pass),
+horizon (reservoir included), ``jacobians`` (``comp/auto``: one batched autograd
+pass; ``comp/anal``: the closed form, ``jacobians="analytic"``),
 ``assign`` (parameter values / OSQP vectors), ``solve``, ``extract`` (solution
 back to torch); ``step`` is the whole ``controller(x)`` call. References in the
 same run: the CVXPY QP alone (assign + solve + read back) and the same QP
@@ -20,7 +21,7 @@ import torch
 
 from esn_torch import ESN
 from mpc import CompensatedModel, MPCController, MPCSettings, get_scenario
-from mpc.models import stage_jacobians
+from mpc.models import JACOBIANS, stage_jacobians
 
 
 def median_ms(fn, reps: int) -> float:
@@ -44,8 +45,13 @@ def parts(model, ctrl, x, reps):
         def stage(xx, uu, c):
             s, recur = c.chunk(2, dim=-1)
             return model._fused_stage(f, torch.cat([xx, uu], dim=-1), s, recur)
-    out["jacobians"] = (median_ms(lambda: stage_jacobians(stage, X[:-1], U, ctx), reps)
-                        if not hasattr(model, "A") else 0.0)
+    if hasattr(model, "A"):
+        out["jacobians"] = 0.0
+    elif getattr(model, "jacobians", "autograd") == "analytic":
+        _, _, acts, guarded = model._rollout_in_place(x, U, f)
+        out["jacobians"] = median_ms(lambda: model.analytic_jacobians(f, acts, guarded), reps)
+    else:
+        out["jacobians"] = median_ms(lambda: stage_jacobians(stage, X[:-1], U, ctx), reps)
     lin = model.linearize(x, U)
     A, B, c = (t.numpy() for t in (lin.A, lin.B, lin.c))
     qp, x0, r = ctrl.qp, x.numpy(), np.zeros(model.n_x)
@@ -67,6 +73,8 @@ def main() -> None:
     p.add_argument("--sizes", type=int, nargs="+", default=[100, 500, 1500, 5000])
     p.add_argument("--horizons", type=int, nargs="+", default=[10, 20, 50])
     p.add_argument("--backends", nargs="+", default=["cvxpy", "osqp"])
+    p.add_argument("--jacobians", nargs="+", default=["autograd", "analytic"], choices=JACOBIANS,
+                   help="compensated models' Jacobians (one row each)")
     p.add_argument("--reps", type=int, default=30)
     ns = p.parse_args()
     torch.set_num_threads(1)
@@ -82,7 +90,10 @@ def main() -> None:
             for nr in ns.sizes:
                 esn = ESN(3, 2, nr, dtype=torch.float64)
                 esn.w_out.normal_(0, 0.01, generator=torch.Generator().manual_seed(0))
-                rows.append(("compensated", nr, CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z)))
+                bound = torch.ones(2, dtype=torch.float64)          # the guard is on in the pipeline
+                for jac in ns.jacobians:
+                    rows.append((f"comp/{jac[:4]}", nr,
+                                 CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, bound, jacobians=jac)))
             for name, nr, model in rows:
                 ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal)
                 res = parts(model, ctrl, x, ns.reps)

@@ -42,6 +42,9 @@ class ExperimentConfig:
                            choices=("x0", "all"))
     backend: str = _f("cvxpy", "QP backend: 'cvxpy' (CVXPY Parameters) or 'osqp' (OSQP's own interface, faster)",
                       choices=("cvxpy", "osqp"))
+    jacobians: str = _f("autograd", "compensated model's stage Jacobians: 'autograd' (batched reverse passes) or "
+                                    "'analytic' (closed form from the rollout's activations, about 1 ms less "
+                                    "per step at 1500 units)", choices=("autograd", "analytic"))
     measurement_noise: float = _f(0.0, "Gaussian sensor noise, std as a fraction of each state's range")
     process_noise: float = _f(0.0, "Gaussian process noise per step, std as a fraction of each state's range")
     episodes: int = _f(0, "learning over episodes after phase 2: run, add data, refit, this many times (0 = off)")

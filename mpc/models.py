@@ -148,6 +148,19 @@ class LinearModel(DynamicsModel):
     def stage(self, x, u, ctx=None):
         return x @ self.A.T + u @ self.B.T + self.c
 
+    def rollout(self, x0, U):
+        """``X (N+1, n_x)`` under ``U (N, n_u)``: the input terms ``B u_k + c`` of all stages in
+        one matmul, then one matrix-vector product a stage into the output (no autograd needed:
+        the generic loop otherwise, which keeps gradients)."""
+        if torch.is_grad_enabled() and any(t.requires_grad for t in (x0, U, self.A, self.B, self.c)):
+            return super().rollout(x0, U)
+        X = x0.new_empty(U.shape[0] + 1, self.n_x)
+        X[0] = x0
+        xs = X.unbind(0)
+        for k, off in enumerate(torch.addmm(self.c, U, self.B.T).unbind(0)):
+            torch.addmv(off, self.A, xs[k], out=xs[k + 1])
+        return X, None
+
     def linearize(self, x0, U, X_guess=None):
         """Exact and cheap: the same ``(A, B, c)`` at every stage."""
         _check_xu(self, x0, U)
@@ -167,6 +180,17 @@ class _Fused:
     D: torch.Tensor      # (n_d, n_x + n_u)   readout of the input part
     d0: torch.Tensor     # (n_d,)
     G: torch.Tensor      # (n_d, N_r)         readout of the reservoir part
+
+
+#: Ways :class:`CompensatedModel` can linearise its stages.
+JACOBIANS = ("autograd", "analytic")
+
+#: ``f'(pre)`` of each activation, from its value ``t = f(pre)``.
+ACTIVATION_SLOPES = {
+    "tanh": lambda t: 1 - t * t,
+    "sigmoid": lambda t: t - t * t,
+    "identity": torch.ones_like,
+}
 
 
 class CompensatedModel(DynamicsModel):
@@ -204,10 +228,16 @@ class CompensatedModel(DynamicsModel):
         B_n: ``(n_x, n_d)``, where the residual acts.
         B_z: ``(n_z, n_x + n_u)``, what the ESN sees.
         residual_bound: ``(n_d,)`` soft bound on the residual, or ``None``.
+        jacobians: how :meth:`linearize` gets ``A_k, B_k``: ``"autograd"``
+            (:func:`stage_jacobians` on the fused stage, the design's way) or
+            ``"analytic"`` (the closed form of :meth:`analytic_jacobians`, from
+            the activations the rollout computed anyway; the same Jacobians to
+            rounding, tested against autograd and finite differences, and about
+            ten times cheaper at 1500 units).
     """
 
     def __init__(self, nominal: LinearModel, esn: ESN, B_n: torch.Tensor, B_z: torch.Tensor,
-                 residual_bound: torch.Tensor | None = None) -> None:
+                 residual_bound: torch.Tensor | None = None, jacobians: str = "autograd") -> None:
         self.nominal, self.esn = nominal, esn
         self.n_x, self.n_u = nominal.n_x, nominal.n_u
         if B_n.shape != (self.n_x, esn.output_size):
@@ -220,7 +250,9 @@ class CompensatedModel(DynamicsModel):
                     (torch.isfinite(residual_bound) & (residual_bound > 0)).all()):
                 raise MPCConfigError(f"residual_bound must be ({esn.output_size},) finite and > 0, "
                                      f"got {residual_bound.tolist()}")
-        self.B_n, self.B_z, self.residual_bound = B_n, B_z, residual_bound
+        if jacobians not in JACOBIANS:
+            raise MPCConfigError(f"jacobians must be one of {JACOBIANS}, got {jacobians!r}")
+        self.B_n, self.B_z, self.residual_bound, self.jacobians = B_n, B_z, residual_bound, jacobians
         self.B_n_pinv = torch.linalg.pinv(B_n)
         self.memoryless = False
         self.state = esn.initial_state()
@@ -281,9 +313,15 @@ class CompensatedModel(DynamicsModel):
         self.stats = {"skipped_observations": 0}
 
     def linearize(self, x0, U, X_guess=None):
-        """Rollout, then all stage Jacobians by :func:`stage_jacobians` on the fused stage."""
+        """Rollout, then all stage Jacobians: :func:`stage_jacobians` on the fused stage, or
+        :meth:`analytic_jacobians` with ``jacobians="analytic"``."""
         _check_xu(self, x0, U)
         f = self.fused()
+        if self.jacobians == "analytic":
+            with torch.no_grad():
+                X, _, acts, guarded = self._rollout_in_place(x0, U, f)
+                A, B = self.analytic_jacobians(f, acts, guarded)
+            return affine_stages(X, U, A, B, X[1:])
         X, ctx = self.rollout(x0, U, f)
 
         def stage(x, u, c):
@@ -292,12 +330,35 @@ class CompensatedModel(DynamicsModel):
 
         return affine_stages(X, U, *stage_jacobians(stage, X[:-1], U, ctx))
 
+    def analytic_jacobians(self, f: _Fused, acts: torch.Tensor, guarded: torch.Tensor):
+        r"""``A_k, B_k`` of the fused stage in closed form, the reservoir state ``s_k`` held fixed.
+
+        With ``t_k = f(pre_k)`` (``acts (N, N_r)``) and ``h_k`` the guard's
+        ``tanh(d_raw / b)`` (``guarded (N, n_d)``; ``d_raw`` itself without a
+        guard), the chain rule through :meth:`fused`'s equations gives
+
+            d x_next / d xu = M + B_n diag(g'_k) (D + a G diag(f'(pre_k)) W_xu),
+            g'_k = 1 - h_k^2 (guard) or 1,
+
+        and ``G diag(v) W_xu`` for all stages is one matmul ``v (N, N_r)`` by
+        ``GW (N_r, n_d (n_x + n_u))``, ``GW[r, (i, j)] = a G[i, r] W_xu[r, j]``.
+
+        Shapes: -> ``A (N, n_x, n_x)``, ``B (N, n_x, n_u)``.
+        """
+        nd, nxu = f.D.shape
+        GW = (f.G.T[:, :, None] * f.W_xu[:, None, :]).reshape(-1, nd * nxu) * self.esn.leak_rate
+        inner = f.D + (ACTIVATION_SLOPES[self.esn.activation](acts) @ GW).view(-1, nd, nxu)   # (N, n_d, n_xu)
+        if self.residual_bound is not None:
+            inner = inner * (1 - guarded * guarded)[:, :, None]
+        J = f.M + self.B_n @ inner                                         # (N, n_x, n_x + n_u)
+        return J[..., :self.n_x], J[..., self.n_x:]
+
     def rollout(self, x0, U, f: _Fused | None = None):
         """``X (N+1, n_x)`` and contexts ``[s_k, W s_k]`` ``(N, 2 N_r)`` (kept so that the
         batched Jacobian pass need not recompute the recurrent product)."""
         f = self.fused() if f is None else f
         if not (torch.is_grad_enabled() and (x0.requires_grad or U.requires_grad or f.G.requires_grad)):
-            return self._rollout_in_place(x0, U, f)
+            return self._rollout_in_place(x0, U, f)[:2]
         act, a = ACTIVATIONS[self.esn.activation], self.esn.leak_rate
         xs, ctx, s = [x0], [], self.state
         for k in range(U.shape[0]):
@@ -322,7 +383,9 @@ class CompensatedModel(DynamicsModel):
             s_k+1  = lerp(s_k, f(lin_k^r + W s_k), a)
             x_k+1  = lin_k^x + (B_n diag(b)) tanh(lin_k^d + (G / b) s_k+1)
 
-        The same model as :meth:`stage`, up to rounding.
+        The same model as :meth:`stage`, up to rounding. Returns ``X``, ``ctx`` and, for
+        :meth:`analytic_jacobians`, the activations ``f(lin_k^r + W s_k)`` ``(N, N_r)``
+        and the guard outputs ``tanh(.)`` (the raw readout without a guard) ``(N, n_d)``.
         """
         N, nx, nr, nd = U.shape[0], self.n_x, self.esn.reservoir_size, self.esn.output_size
         b = self.residual_bound
@@ -336,26 +399,31 @@ class CompensatedModel(DynamicsModel):
         X[0] = x0
         ctx = x0.new_empty(N, 2 * nr)                                       # [s_k, W s_k]
         recurrent = self.esn.recurrent_kernel(x0.new_empty(nr))            # W s into a buffer
-        lin, pre, last, d = (x0.new_empty(n) for n in (nr + nd + nx, nr, nr, nd))
+        acts, guarded = x0.new_empty(N, nr), x0.new_empty(N, nd)
+        lin, pre, last = (x0.new_empty(n) for n in (nr + nd + nx, nr, nr))
         lin_r, lin_d, lin_x = lin[:nr], lin[nr:nr + nd], lin[nr + nd:]
         act, tanh, a = ACTIVATIONS[self.esn.activation], self.esn.activation == "tanh", self.esn.leak_rate
         if N:
             ctx[0, :nr] = self.state
         # Views made in a few C calls (unbind), not ~6 Python indexings a stage.
         states, recurs = ctx[:, :nr].unbind(0), ctx[:, nr:].unbind(0)
-        xs, offs = X.unbind(0), offsets.unbind(0)
+        xs, offs, ts, ds = X.unbind(0), offsets.unbind(0), acts.unbind(0), guarded.unbind(0)
         nexts = states[1:] + (last,)
         for k in range(N):
-            s_k = states[k]
+            s_k, t_k, d = states[k], ts[k], ds[k]
             torch.addmv(offs[k], Wx, xs[k], out=lin)
             recurrent(s_k, recurs[k])                                       # W s_k
             torch.add(lin_r, recurs[k], out=pre)
-            torch.lerp(s_k, pre.tanh_() if tanh else act(pre), a, out=nexts[k])
+            if tanh:
+                torch.tanh(pre, out=t_k)
+            else:
+                t_k.copy_(act(pre))
+            torch.lerp(s_k, t_k, a, out=nexts[k])
             torch.addmv(lin_d, G, nexts[k], out=d)
             if b is not None:
                 d.tanh_()
             torch.addmv(lin_x, B_n, d, out=xs[k + 1])
-        return X, ctx
+        return X, ctx, acts, guarded
 
     def target(self, x, u, x_next) -> torch.Tensor:
         """What the ESN should output: ``pinv(B_n) (x_next - f_nom(x, u))``."""

@@ -117,17 +117,22 @@ def finite_difference_jacobians(f, x, u, eps=1e-6):
     return A, B
 
 
-def compensated_model(n=60, seed=0):
+def compensated_model(n=60, seed=0, **kw):
     esn = ESN(3, 2, n, seed=seed, dtype=f64)
     esn.w_out.copy_(0.1 * torch.randn(esn.w_out.shape, dtype=f64))
-    model = CompensatedModel(euler_spring_damper(1, 10, 0.5, 0.1), esn, torch.eye(2, dtype=f64), torch.eye(3, dtype=f64))
+    model = CompensatedModel(euler_spring_damper(1, 10, 0.5, 0.1), esn, torch.eye(2, dtype=f64), torch.eye(3, dtype=f64),
+                             **kw)
     model.state = 0.3 * torch.randn(n, dtype=f64)
     return model
 
 
-@pytest.mark.parametrize("which", ["plant", "compensated"])
+@pytest.mark.parametrize("which", ["plant", "compensated", "analytic"])
 def test_jacobians_match_finite_differences(which):
-    model = SpringDamper() if which == "plant" else compensated_model()
+    if which == "plant":
+        model = SpringDamper()
+    else:
+        model = compensated_model(jacobians="autograd" if which == "compensated" else "analytic",
+                                  residual_bound=torch.tensor([0.3, 2.0], dtype=f64))
     g = torch.Generator().manual_seed(1)
     x0 = torch.randn(2, generator=g, dtype=f64) * 3
     U = torch.randn(6, 1, generator=g, dtype=f64) * 5
@@ -170,6 +175,51 @@ def test_rollout_matches_stepping_the_esn_and_the_stage(guard, activation):
         assert (raw.rollout(x0, U)[0] - X).abs().max() > 1e-3
     Xg, ctxg = model.rollout(x0.clone().requires_grad_(), U)      # the autograd-friendly loop
     torch.testing.assert_close(Xg.detach(), X, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("guard, activation", [(False, "tanh"), (True, "tanh"), (True, "sigmoid"),
+                                               (False, "identity")])
+def test_analytic_jacobians_match_autograd(guard, activation):
+    """The closed form of ``jacobians="analytic"`` against the batched autograd pass, stage by stage."""
+    esn = ESN(3, 2, 80, seed=4, dtype=f64, activation=activation)
+    esn.w_out.copy_(0.2 * torch.randn(esn.w_out.shape, dtype=f64, generator=torch.Generator().manual_seed(5)))
+    esn.set_input_normalisation(torch.tensor([1.0, -2.0, 0.5], dtype=f64), torch.tensor([2.0, 5.0, 3.0], dtype=f64))
+    bound = torch.tensor([0.4, 0.6], dtype=f64) if guard else None
+    B_n, B_z = torch.tensor([[0.0], [1.0]], dtype=f64), torch.eye(3, dtype=f64)[[0, 2]]
+    models = [CompensatedModel(euler_spring_damper(1, 10, 0.5, 0.1), esn, torch.eye(2, dtype=f64), torch.eye(3, dtype=f64),
+                               residual_bound=bound, jacobians=j) for j in ("autograd", "analytic")]
+    small = ESN(2, 1, 40, seed=6, dtype=f64, activation=activation)          # n_d < n_x and a reduced z
+    small.w_out.copy_(0.3 * torch.randn(small.w_out.shape, dtype=f64, generator=torch.Generator().manual_seed(7)))
+    bound1 = bound[1:] if guard else None
+    models += [CompensatedModel(euler_spring_damper(1, 10, 0.5, 0.1), small, B_n, B_z, residual_bound=bound1,
+                                jacobians=j) for j in ("autograd", "analytic")]
+    g = torch.Generator().manual_seed(8)
+    x0, U = torch.randn(2, generator=g, dtype=f64) * 3, torch.randn(9, 1, generator=g, dtype=f64) * 5
+    for ref, fast in (models[:2], models[2:]):
+        ref.state = fast.state = 0.4 * torch.randn(ref.esn.reservoir_size, generator=g, dtype=f64)
+        a, b = ref.linearize(x0, U), fast.linearize(x0, U)
+        for name in ("x", "A", "B", "c"):
+            torch.testing.assert_close(getattr(b, name), getattr(a, name), rtol=1e-12, atol=1e-12, msg=name)
+        assert (a.A - ref.nominal.A).abs().max() > 1e-4, "the residual's Jacobian must not vanish"
+
+
+def test_bad_jacobians_setting_raises():
+    with pytest.raises(MPCConfigError, match="jacobians must be one of"):
+        compensated_model(jacobians="fd")
+
+
+def test_linear_rollout_matches_the_generic_loop_and_keeps_gradients():
+    lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    lin = LinearModel(lin.A, lin.B, torch.tensor([0.3, -0.1], dtype=f64))
+    g = torch.Generator().manual_seed(3)
+    x0, U = torch.randn(2, generator=g, dtype=f64), torch.randn(12, 1, generator=g, dtype=f64)
+    X, _ = lin.rollout(x0, U)
+    X_ref, _ = DynamicsModel.rollout(lin, x0, U)
+    torch.testing.assert_close(X, X_ref, rtol=1e-14, atol=1e-14)
+    Ug = U.clone().requires_grad_(True)
+    Xg, _ = lin.rollout(x0, Ug)
+    Xg[-1].sum().backward()
+    assert Ug.grad is not None and float(Ug.grad.abs().max()) > 0
 
 
 def test_compensated_stage_gradcheck():
