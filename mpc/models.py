@@ -93,7 +93,11 @@ class DynamicsModel:
             X, ctx = torch.cat([x0[None], X_guess[1:].to(x0.dtype)]), None
         else:
             X, ctx = self.rollout(x0, U)
-        return affine_stages(X, U, *stage_jacobians(self.stage, X[:-1], U, ctx))
+        return affine_stages(X, U, *stage_jacobians(self.stage, X[:-1], U, ctx, one_pass=self.one_pass_jacobians))
+
+    #: :func:`stage_jacobians` in one reverse pass over a repeated batch (see there): right
+    #: for plants integrated in many small steps; models with costly forwards set it False.
+    one_pass_jacobians = True
 
 
 def affine_stages(X: torch.Tensor, U: torch.Tensor, A: torch.Tensor, B: torch.Tensor, fx: torch.Tensor) -> Linearization:
@@ -102,7 +106,7 @@ def affine_stages(X: torch.Tensor, U: torch.Tensor, A: torch.Tensor, B: torch.Te
     return Linearization(X, U, A, B, c)
 
 
-def stage_jacobians(stage, X: torch.Tensor, U: torch.Tensor, ctx: torch.Tensor | None):
+def stage_jacobians(stage, X: torch.Tensor, U: torch.Tensor, ctx: torch.Tensor | None, *, one_pass: bool = False):
     """``A_k = df/dx``, ``B_k = df/du`` and ``f`` at all ``N`` stages from one batched forward.
 
     ``stage`` acts on each leading index separately (the batching contract of
@@ -113,13 +117,27 @@ def stage_jacobians(stage, X: torch.Tensor, U: torch.Tensor, ctx: torch.Tensor |
     plain-autograd form takes 1.2 ms; ``torch.func.jacrev`` of the same sum
     1.8 ms, ``vmap(jacrev)`` per stage 8 ms, ``jacfwd`` 15 ms.)
 
+    ``one_pass=True``: the forward runs over the batch repeated ``n_x`` times
+    (copy ``i`` of every stage contributes output ``i`` to the sum), and a
+    single reverse pass gives all rows. Cheaper where the stage is a long
+    graph of small operations, such as an RK4 integrator (the spring-damper
+    plant at N = 20: 13 ms against 20 ms); dearer where its forward is costly,
+    such as the reservoir's ``(N, N_r)`` tensors (1.7 ms against 1.4 ms).
+
     Shapes: ``X (N, n_x)``, ``U (N, n_u)`` -> ``A (N, n_x, n_x)``, ``B (N, n_x, n_u)``, ``f (N, n_x)``.
     """
+    N, n = X.shape
     with torch.enable_grad():
+        if one_pass:
+            x = X.detach().repeat(n, 1).requires_grad_(True)                # (n_x N, nx): copy i, then stage k
+            u = U.detach().repeat(n, 1).requires_grad_(True)
+            y = stage(x, u, None if ctx is None else ctx.repeat(n, 1))
+            pick = torch.eye(n, dtype=y.dtype, device=y.device).repeat_interleave(N, 0)
+            gx, gu = torch.autograd.grad((y * pick).sum(), (x, u))
+            return gx.view(n, N, -1).transpose(0, 1), gu.view(n, N, -1).transpose(0, 1), y[:N].detach()
         x = X.detach().requires_grad_(True)
         u = U.detach().requires_grad_(True)
         y = stage(x, u, ctx)                                               # (N, nx)
-        n = y.shape[-1]
         rows = [torch.autograd.grad(y[:, i].sum(), (x, u), retain_graph=i < n - 1) for i in range(n)]
     A = torch.stack([r[0] for r in rows], dim=1)                           # (N, nx, nx)
     B = torch.stack([r[1] for r in rows], dim=1)                           # (N, nx, nu)

@@ -203,6 +203,22 @@ def test_analytic_jacobians_match_autograd(guard, activation):
         assert (a.A - ref.nominal.A).abs().max() > 1e-4, "the residual's Jacobian must not vanish"
 
 
+@pytest.mark.parametrize("which", ["plant", "compensated"])
+def test_one_pass_jacobians_equal_the_per_output_passes(which):
+    from mpc.models import stage_jacobians
+    g = torch.Generator().manual_seed(9)
+    X, U = torch.randn(7, 2, generator=g, dtype=f64) * 3, torch.randn(7, 1, generator=g, dtype=f64) * 5
+    if which == "plant":
+        stage, ctx = SpringDamper().stage, None
+    else:
+        model = compensated_model(30)
+        _, ctx = model.rollout(X[0], U)
+        stage = model.stage
+    rows, one = stage_jacobians(stage, X, U, ctx), stage_jacobians(stage, X, U, ctx, one_pass=True)
+    for a, b in zip(rows, one):
+        torch.testing.assert_close(b, a, rtol=1e-14, atol=1e-14)
+
+
 def test_bad_jacobians_setting_raises():
     with pytest.raises(MPCConfigError, match="jacobians must be one of"):
         compensated_model(jacobians="fd")
