@@ -72,15 +72,21 @@ def main(argv=None) -> int:
     bar.close()
     traj, Z, Y = trajs[0], Zs[0], Ys[0]                    # the x0 run: Fig. 5 and the summary
 
-    # Held-out check (the paper's Fig. 5): fit on the first steps, predict the rest.
     T = Z.shape[0]
     split = int(round(cfg.train_fraction * T))
     if split <= cfg.washout:
         raise SystemExit(f"train fraction {cfg.train_fraction} of {T} steps leaves nothing after washout {cfg.washout}")
-    esn = build_esn(cfg, sc, Z)
-    fit_readout(cfg, esn, Z[:split], Y[:split])
+
+    # Phase 2: the readout on all phase-1 data (one sequence per training start).
+    ridge_cv = {}
+    esn, _, _ = fit_esn(cfg, sc, Zs, Ys, report=ridge_cv)
+    # Held-out check (the paper's Fig. 5): fit on the first steps, predict the rest, with the
+    # reservoir phase 2 chose (with --reservoir-select cv it saw all steps; the readout and its
+    # penalty see only the first ones).
+    check = build_esn(config_of(cfg, esn), sc, Z)
+    fit_readout(cfg, check, Z[:split], Y[:split])
     with torch.no_grad():
-        pred, _ = esn(Z)
+        pred, _ = check(Z)
     heldout = rmse(pred[split:], Y[split:])
     split_train = rmse(pred[cfg.washout:split], Y[cfg.washout:split])
     fig = plotting.fig5(Y.numpy(), pred.numpy(), split, cfg.washout, sc.dt,
@@ -88,9 +94,6 @@ def main(argv=None) -> int:
     writer.add_figure("fig5_residual", fig, close=False)
     plotting.save(fig, run_dir / "fig5_residual.png")
 
-    # Phase 2: the readout on all phase-1 data (one sequence per training start).
-    ridge_cv = {}
-    esn, _, _ = fit_esn(cfg, sc, Zs, Ys, report=ridge_cv)
     episode_records = None
     if cfg.episodes:
         # Learning over episodes: the checkpoint then holds the final refit on all data.
