@@ -8,7 +8,8 @@ samples), 7,000 training steps with a warm-up of 100, then the remaining
 steps predicted with the reservoir carried on from training. Both networks:
 1500 units, spectral radius 1, leak 0.4, ridge 1e-4, about 3 connections per
 unit (ReservoirPy: rc_connectivity = 3/1500), input scaling 1, float64, the
-readout on [1; reservoir state]. Times are medians over ``--reps`` runs.
+readout on [1; reservoir state]. Times are medians over ``--reps`` runs, after one
+untimed warm-up run of each library.
 RLS: the time of one online update with 1500 features (ours: 1501 with the
 bias), ours against ReservoirPy's RLS node (``partial_fit`` of one sample and,
 for reference, its internal ``_learning_step``).
@@ -106,9 +107,11 @@ def main() -> None:
     except ImportError:
         have_rpy = False
         print("reservoirpy not installed (pip install -r benchmarks/requirements.txt): ours only")
+    ours(series, 0)                                  # warm-up runs, untimed: thread pools, first-touch pages
     runs = {"esn_torch": [ours(series, s) for s in range(ns.reps)],
             "esn_torch (+input to readout)": [ours(series, s, True) for s in range(ns.reps)]}
     if have_rpy:
+        reservoirpy_run(series, 0)
         runs["reservoirpy"] = [reservoirpy_run(series, s) for s in range(ns.reps)]
     print(f"\nMackey-Glass one-step prediction, {UNITS} units, {TRAIN} training steps, medians of {ns.reps}")
     print(f"{'library':<30} {'fit s':>8} {'predict s':>10} {'test NRMSE':>12}")

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
 import torch
 from scipy.linalg import blas
 
@@ -66,7 +65,10 @@ def gram(phi: torch.Tensor) -> torch.Tensor:
     if phi.device.type != "cpu" or phi.dtype not in (torch.float32, torch.float64) or phi.requires_grad:
         return phi.T @ phi
     syrk = blas.dsyrk if phi.dtype == torch.float64 else blas.ssyrk
-    upper = torch.from_numpy(syrk(1.0, np.asfortranarray(phi.numpy()), trans=1))   # upper triangle filled
+    # A C-ordered (M, F) phi is the Fortran-ordered (F, M) phi^T: syrk forms A A^T from it
+    # without the copy into Fortran order that trans=1 on phi would need (0.1 s of 0.5 s
+    # for 6,900 x 1,501).
+    upper = torch.from_numpy(syrk(1.0, phi.contiguous().numpy().T, trans=0))   # upper triangle filled
     return upper + torch.triu(upper, 1).T
 
 
