@@ -8,6 +8,14 @@ and logs per-step scalars, the figure and hparams to its TensorBoard logs.
 """
 from __future__ import annotations
 
+import os
+
+# numpy's and scipy's OpenBLAS threads spin after each call and, on a machine with few cores,
+# stall torch's small operations in the control loop (measured on 2 cores: the compensated
+# step 10.3 -> 7.5 ms, evaluate.py 16.3 -> 14.3 s). Their work here is small, so one thread;
+# set OPENBLAS_NUM_THREADS yourself to override. It must happen before numpy loads.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import sys
 from dataclasses import asdict, replace
@@ -57,8 +65,13 @@ def load_run(run_dir: Path):
         esn.load_state_dict(ck["esn_state"], strict=True)
     except RuntimeError as err:
         raise CheckpointError(f"checkpoint ESN does not match its config {cfg.esn_kwargs()}: {err}") from err
+    # The draw is exact except for ``vals``' rescaling by a computed spectral radius, whose last
+    # bits depend on the LAPACK build and its thread count; another seed or version differs at O(1).
     for name in ("cols", "vals", "w_in", "bias"):
-        if not torch.equal(fresh[name], esn.state_dict()[name]):
+        stored = esn.state_dict()[name]
+        same = (torch.equal(fresh[name], stored) if name != "vals"
+                else torch.allclose(fresh[name], stored, rtol=1e-10, atol=0.0))
+        if not same:
             raise CheckpointError(
                 f"checkpoint reservoir buffer {name!r} differs from the one its config (seed {cfg.seed}) draws: "
                 "it was written by another config or library version"

@@ -9,6 +9,10 @@ config, the library version and the phase-1 data), ``fig5_residual.png``,
 """
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy loads; why: see evaluate.py
+
 import argparse
 import json
 import sys

@@ -8,6 +8,10 @@ and adds its transitions (:func:`mpc.pipeline.learn_over_episodes`).
 """
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy loads; why: see evaluate.py
+
 import argparse
 import json
 

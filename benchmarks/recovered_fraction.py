@@ -9,6 +9,10 @@ seed exactly as ``train.py`` + ``evaluate.py`` do (same library calls).
 """
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy loads; why: see evaluate.py
+
 import argparse
 import json
 import time

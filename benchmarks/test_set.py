@@ -7,6 +7,10 @@ QP goes through the OSQP backend (the same QP as CVXPY's, faster).
 """
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy loads; why: see evaluate.py
+
 import argparse
 import json
 

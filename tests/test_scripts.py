@@ -119,6 +119,29 @@ def test_evaluate_rejects_a_checkpoint_from_another_config(trained, tmp_path):
 
 
 @pytest.mark.slow
+def test_evaluate_accepts_a_reservoir_rescaled_with_other_rounding(trained, tmp_path):
+    """``vals`` is rescaled by a computed spectral radius whose last bits depend on the LAPACK
+    build and thread count (OPENBLAS_NUM_THREADS=1 changed them here): not another draw."""
+    sys.path.insert(0, str(ROOT))
+    import evaluate
+
+    _, run_dir = trained
+    ck = load_checkpoint(run_dir / "checkpoint.pt")
+    other = tmp_path / "rounded"
+    other.mkdir()
+    state = dict(ck["esn_state"])
+    state["vals"] = state["vals"] * (1 + 4e-16)                         # a few ulps
+    assert not torch.equal(state["vals"], ck["esn_state"]["vals"])
+    save_checkpoint(other / "checkpoint.pt", config=ck["config"], esn_state=state, data=ck["data"])
+    _, _, esn, _, _ = evaluate.load_run(other)
+    assert torch.equal(esn.vals, state["vals"])                         # the stored network is the one used
+    state["vals"] = state["vals"] * (1 + 1e-6)                          # not rounding any more
+    save_checkpoint(other / "checkpoint.pt", config=ck["config"], esn_state=state, data=ck["data"])
+    with pytest.raises(CheckpointError, match="'vals' differs"):
+        evaluate.load_run(other)
+
+
+@pytest.mark.slow
 def test_evaluate_is_deterministic_and_does_not_overwrite(trained):
     cwd, run_dir = trained
     first = run_dir / "metrics.json"
