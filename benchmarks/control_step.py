@@ -5,7 +5,8 @@
 
 Parts (medians over --reps, milliseconds): ``rollout`` of the model along the
 horizon (reservoir included), ``jacobians`` (``comp/auto``: one batched autograd
-pass; ``comp/anal``: the closed form, ``jacobians="analytic"``),
+pass; ``comp/anal``: the closed form, ``jacobians="analytic"``; ``/ms``: multiple
+shooting, the reservoir driven along the guessed states, ``shooting="multiple"``),
 ``assign`` (parameter values / OSQP vectors), ``solve``, ``extract`` (solution
 back to torch); ``step`` is the whole ``controller(x)`` call. References in the
 same run: the CVXPY QP alone (assign + solve + read back) and the same QP
@@ -21,7 +22,7 @@ import torch
 
 from esn_torch import ESN
 from mpc import CompensatedModel, MPCController, MPCSettings, get_scenario
-from mpc.models import JACOBIANS, stage_jacobians
+from mpc.models import JACOBIANS, SHOOTINGS, stage_jacobians
 
 
 def median_ms(fn, reps: int) -> float:
@@ -36,8 +37,12 @@ def median_ms(fn, reps: int) -> float:
 
 def parts(model, ctrl, x, reps):
     U = torch.zeros(ctrl.N, model.n_u, dtype=torch.float64)
-    out = {"rollout": median_ms(lambda: model.rollout(x, U), reps)}
     X, ctx = model.rollout(x, U)
+    multiple = getattr(model, "shooting", "single") == "multiple"
+    if multiple:                                     # the reservoir along a guess (here: the rollout)
+        out = {"rollout": median_ms(lambda: model._stages_along(X, U, model.fused()), reps)}
+    else:
+        out = {"rollout": median_ms(lambda: model.rollout(x, U), reps)}
     stage = model.stage
     if isinstance(model, CompensatedModel):
         f = model.fused()
@@ -48,11 +53,14 @@ def parts(model, ctrl, x, reps):
     if hasattr(model, "A"):
         out["jacobians"] = 0.0
     elif getattr(model, "jacobians", "autograd") == "analytic":
-        _, _, acts, guarded = model._rollout_in_place(x, U, f)
+        if multiple:
+            _, acts, _, guarded = model._stages_along(X, U, f)
+        else:
+            _, _, acts, guarded = model._rollout_in_place(x, U, f)
         out["jacobians"] = median_ms(lambda: model.analytic_jacobians(f, acts, guarded), reps)
     else:
         out["jacobians"] = median_ms(lambda: stage_jacobians(stage, X[:-1], U, ctx), reps)
-    lin = model.linearize(x, U)
+    lin = model.linearize(x, U, X)
     A, B, c = (t.numpy() for t in (lin.A, lin.B, lin.c))
     qp, x0, r = ctrl.qp, x.numpy(), np.zeros(model.n_x)
     if hasattr(qp, "problem"):
@@ -75,6 +83,8 @@ def main() -> None:
     p.add_argument("--backends", nargs="+", default=["cvxpy", "osqp"])
     p.add_argument("--jacobians", nargs="+", default=["autograd", "analytic"], choices=JACOBIANS,
                    help="compensated models' Jacobians (one row each)")
+    p.add_argument("--shooting", nargs="+", default=["single", "multiple"], choices=SHOOTINGS,
+                   help="compensated models' linearisation points (one row each; '/ms': multiple)")
     p.add_argument("--reps", type=int, default=30)
     ns = p.parse_args()
     torch.set_num_threads(1)
@@ -92,8 +102,10 @@ def main() -> None:
                 esn.w_out.normal_(0, 0.01, generator=torch.Generator().manual_seed(0))
                 bound = torch.ones(2, dtype=torch.float64)          # the guard is on in the pipeline
                 for jac in ns.jacobians:
-                    rows.append((f"comp/{jac[:4]}", nr,
-                                 CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, bound, jacobians=jac)))
+                    for shoot in ns.shooting:
+                        rows.append((f"comp/{jac[:4]}" + ("/ms" if shoot == "multiple" else ""), nr,
+                                     CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, bound, jacobians=jac,
+                                                      shooting=shoot)))
             for name, nr, model in rows:
                 ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal)
                 res = parts(model, ctrl, x, ns.reps)

@@ -45,6 +45,9 @@ class ExperimentConfig:
     jacobians: str = _f("autograd", "compensated model's stage Jacobians: 'autograd' (batched reverse passes) or "
                                     "'analytic' (closed form from the rollout's activations, about 1 ms less "
                                     "per step at 1500 units)", choices=("autograd", "analytic"))
+    shooting: str = _f("single", "compensated model's linearisation points: 'single' (its rollout from the "
+                                 "measured state) or 'multiple' (the shifted previous plan; the QP closes the "
+                                 "defects)", choices=("single", "multiple"))
     measurement_noise: float = _f(0.0, "Gaussian sensor noise, std as a fraction of each state's range")
     process_noise: float = _f(0.0, "Gaussian process noise per step, std as a fraction of each state's range")
     episodes: int = _f(0, "learning over episodes after phase 2: run, add data, refit, this many times (0 = off)")

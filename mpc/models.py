@@ -200,8 +200,9 @@ class _Fused:
     G: torch.Tensor      # (n_d, N_r)         readout of the reservoir part
 
 
-#: Ways :class:`CompensatedModel` can linearise its stages.
+#: Ways :class:`CompensatedModel` can linearise its stages, and where it evaluates them.
 JACOBIANS = ("autograd", "analytic")
+SHOOTINGS = ("single", "multiple")
 
 #: ``f'(pre)`` of each activation, from its value ``t = f(pre)``.
 ACTIVATION_SLOPES = {
@@ -251,11 +252,21 @@ class CompensatedModel(DynamicsModel):
             ``"analytic"`` (the closed form of :meth:`analytic_jacobians`, from
             the activations the rollout computed anyway; the same Jacobians to
             rounding, tested against autograd and finite differences, and about
-            ten times cheaper at 1500 units).
+            five times cheaper at 1500 units).
+        shooting: where :meth:`linearize` evaluates the stages when the
+            controller passes a guess ``X_guess`` (the shifted previous plan):
+            ``"single"`` ignores it and rolls the model out from ``x0``;
+            ``"multiple"`` drives the reservoir with the guessed states
+            ``[x0, X_guess[1:]]`` and leaves the defects
+            ``f(x̄_k, ū_k) - x̄_{k+1}`` in ``c_k`` for the QP to close, as for a
+            memoryless model. Then only the reservoir update is sequential and
+            the readouts of all stages are one batched product (1.3 ms against
+            1.8 ms at 1500 units, N = 20).
     """
 
     def __init__(self, nominal: LinearModel, esn: ESN, B_n: torch.Tensor, B_z: torch.Tensor,
-                 residual_bound: torch.Tensor | None = None, jacobians: str = "autograd") -> None:
+                 residual_bound: torch.Tensor | None = None, jacobians: str = "autograd",
+                 shooting: str = "single") -> None:
         self.nominal, self.esn = nominal, esn
         self.n_x, self.n_u = nominal.n_x, nominal.n_u
         if B_n.shape != (self.n_x, esn.output_size):
@@ -270,6 +281,9 @@ class CompensatedModel(DynamicsModel):
                                      f"got {residual_bound.tolist()}")
         if jacobians not in JACOBIANS:
             raise MPCConfigError(f"jacobians must be one of {JACOBIANS}, got {jacobians!r}")
+        if shooting not in SHOOTINGS:
+            raise MPCConfigError(f"shooting must be one of {SHOOTINGS}, got {shooting!r}")
+        self.shooting = shooting
         self.B_n, self.B_z, self.residual_bound, self.jacobians = B_n, B_z, residual_bound, jacobians
         self.B_n_pinv = torch.linalg.pinv(B_n)
         self.memoryless = False
@@ -335,12 +349,21 @@ class CompensatedModel(DynamicsModel):
         :meth:`analytic_jacobians` with ``jacobians="analytic"``."""
         _check_xu(self, x0, U)
         f = self.fused()
-        if self.jacobians == "analytic":
+        if self.shooting == "multiple" and X_guess is not None and U.shape[0]:
+            with torch.no_grad():
+                X = torch.cat([x0[None], X_guess[1:].to(x0.dtype)])
+                ctx, acts, fx, guarded = self._stages_along(X, U, f)
+                if self.jacobians == "analytic":
+                    A, B = self.analytic_jacobians(f, acts, guarded)
+            if self.jacobians == "analytic":
+                return affine_stages(X, U, A, B, fx)
+        elif self.jacobians == "analytic":
             with torch.no_grad():
                 X, _, acts, guarded = self._rollout_in_place(x0, U, f)
                 A, B = self.analytic_jacobians(f, acts, guarded)
             return affine_stages(X, U, A, B, X[1:])
-        X, ctx = self.rollout(x0, U, f)
+        else:
+            X, ctx = self.rollout(x0, U, f)
 
         def stage(x, u, c):
             s, recur = c.chunk(2, dim=-1)
@@ -370,6 +393,36 @@ class CompensatedModel(DynamicsModel):
             inner = inner * (1 - guarded * guarded)[:, :, None]
         J = f.M + self.B_n @ inner                                         # (N, n_x, n_x + n_u)
         return J[..., :self.n_x], J[..., self.n_x:]
+
+    def _stages_along(self, X: torch.Tensor, U: torch.Tensor, f: _Fused):
+        """The stages at given points ``X (N+1, n_x)`` (only ``X[:-1]`` used), ``U (N, n_u)``: the
+        reservoir driven from the live state by ``z_k = B_z [x_k; u_k]``, six operations a
+        stage, then all readouts in one batch. Returns ``ctx (N, 2 N_r)`` as :meth:`rollout`,
+        the activations ``(N, N_r)``, ``f(x_k, u_k) (N, n_x)`` and the guard outputs
+        ``(N, n_d)`` as :meth:`_rollout_in_place`."""
+        N, nr = U.shape[0], self.esn.reservoir_size
+        xu = torch.cat([X[:-1], U], dim=1)                                 # (N, nx+nu)
+        inputs = torch.addmm(f.b_pre, xu, f.W_xu.T)                        # (N, N_r)
+        ctx, acts, pre, last = X.new_empty(N, 2 * nr), X.new_empty(N, nr), X.new_empty(nr), X.new_empty(nr)
+        ctx[0, :nr] = self.state
+        recurrent = self.esn.recurrent_kernel(pre)
+        act, tanh, a = ACTIVATIONS[self.esn.activation], self.esn.activation == "tanh", self.esn.leak_rate
+        states, recurs, ts, ins = (t.unbind(0) for t in (ctx[:, :nr], ctx[:, nr:], acts, inputs))
+        nexts = states[1:] + (last,)
+        for k in range(N):
+            recurrent(states[k], recurs[k])                                 # W s_k
+            torch.add(ins[k], recurs[k], out=pre)
+            if tanh:
+                torch.tanh(pre, out=ts[k])
+            else:
+                ts[k].copy_(act(pre))
+            torch.lerp(states[k], ts[k], a, out=nexts[k])
+        s_next = torch.cat([ctx[1:, :nr], last[None]])                     # s_1 .. s_N
+        d = torch.addmm(f.d0, xu, f.D.T).addmm_(s_next, f.G.T)            # raw readouts (N, n_d)
+        b = self.residual_bound
+        guarded = d if b is None else torch.tanh(d / b)
+        fx = torch.addmm(f.m0, xu, f.M.T).addmm_(guarded if b is None else guarded * b, self.B_n.T)
+        return ctx, acts, fx, guarded
 
     def rollout(self, x0, U, f: _Fused | None = None):
         """``X (N+1, n_x)`` and contexts ``[s_k, W s_k]`` ``(N, 2 N_r)`` (kept so that the

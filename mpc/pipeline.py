@@ -185,7 +185,8 @@ def make_controllers(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
     """
     Y = torch.cat(list(Y)) if isinstance(Y, (list, tuple)) else Y
     bound = None if Y is None else residual_bound(cfg, Y)
-    comp_model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=bound, jacobians=cfg.jacobians)
+    comp_model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=bound, jacobians=cfg.jacobians,
+                                  shooting=cfg.shooting)
     common = dict(terminal_model=sc.nominal)
     rls = esn.make_rls(stats, forgetting=cfg.forgetting) if cfg.online else None
     nominal_backup = MPCController(sc.nominal, sc.settings, sc.reference, **common)

@@ -222,6 +222,56 @@ def test_one_pass_jacobians_equal_the_per_output_passes(which):
 def test_bad_jacobians_setting_raises():
     with pytest.raises(MPCConfigError, match="jacobians must be one of"):
         compensated_model(jacobians="fd")
+    with pytest.raises(MPCConfigError, match="shooting must be one of"):
+        compensated_model(shooting="double")
+
+
+@pytest.mark.parametrize("jacobians", ["autograd", "analytic"])
+def test_multiple_shooting_linearises_at_the_guess(jacobians):
+    """At its own rollout the guess gives single shooting's model; elsewhere the stages are
+    evaluated at the guessed states (reservoir driven by them) and ``c_k`` holds the defects."""
+    bound = torch.tensor([0.4, 0.6], dtype=f64)
+    single = compensated_model(50, residual_bound=bound, jacobians=jacobians)
+    multi = CompensatedModel(single.nominal, single.esn, single.B_n, single.B_z, residual_bound=bound,
+                             jacobians=jacobians, shooting="multiple")
+    multi.state = single.state
+    g = torch.Generator().manual_seed(11)
+    x0, U = torch.randn(2, generator=g, dtype=f64) * 3, torch.randn(8, 1, generator=g, dtype=f64) * 5
+    X, _ = single.rollout(x0, U)
+    a, b = single.linearize(x0, U), multi.linearize(x0, U, X)
+    for name in ("x", "A", "B", "c"):
+        torch.testing.assert_close(getattr(b, name), getattr(a, name), rtol=1e-12, atol=1e-12, msg=name)
+    torch.testing.assert_close(multi.linearize(x0, U).A, a.A, rtol=1e-12, atol=1e-12)   # no guess: single
+    guess = X + 0.3 * torch.randn(X.shape, generator=g, dtype=f64)
+    lin = multi.linearize(x0, U, guess)
+    torch.testing.assert_close(lin.x, torch.cat([x0[None], guess[1:]]))
+    s = multi.state                                                    # reference: step the ESN along the guess
+    for k in range(8):
+        ctx = torch.cat([s, multi.esn.recurrent(s)])
+        f = lambda x, u: multi.stage(x, u, ctx)
+        x_k = lin.x[k]
+        torch.testing.assert_close(lin.A[k] @ x_k + lin.B[k] @ U[k] + lin.c[k], f(x_k, U[k]), rtol=1e-12, atol=1e-12)
+        A_fd, B_fd = finite_difference_jacobians(f, x_k, U[k])
+        torch.testing.assert_close(lin.A[k], A_fd, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(lin.B[k], B_fd, rtol=1e-6, atol=1e-6)
+        s = multi.esn.step(multi.z(x_k, U[k]), s)
+    assert (lin.c - a.c).abs().max() > 1e-3, "the defects must show in the offsets"
+
+
+def test_multiple_shooting_sqp_converges_to_the_single_shooting_plan():
+    """Where SQP converges the defects are closed, so both reach the same plan."""
+    bound = torch.tensor([0.4, 0.6], dtype=f64)
+    settings = MPCSettings(horizon=8, u_min=-20.0, u_max=20.0, backend="osqp")
+    model = compensated_model(40, residual_bound=bound, jacobians="analytic")
+    model.esn.w_out.mul_(0.03)                    # mild enough for full-step SQP to converge
+    plans = []
+    for shooting in ("single", "multiple"):
+        model.shooting = shooting
+        ctrl = MPCController(model, settings, np.zeros(2), sqp_iters=60, sqp_tol=1e-10)
+        ctrl(torch.tensor([3.0, -1.0], dtype=f64))
+        assert ctrl.stats["sqp_iterations"][-1] < 60, "SQP must converge for the comparison to mean anything"
+        plans.append(ctrl.plan)
+    np.testing.assert_allclose(plans[1].numpy(), plans[0].numpy(), atol=1e-6)
 
 
 def test_linear_rollout_matches_the_generic_loop_and_keeps_gradients():
