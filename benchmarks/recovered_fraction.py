@@ -2,6 +2,7 @@
 
     python benchmarks/recovered_fraction.py                         # physical, seeds 0-4
     python benchmarks/recovered_fraction.py --scenario paper --seeds 0 1 2 3 4
+    python benchmarks/recovered_fraction.py --set jacobians=analytic shooting=multiple
 
 The nominal and oracle closed loops do not depend on the ESN seed, so they
 run once per scenario; phase 1, the fit and the compensated loop run per
@@ -21,7 +22,7 @@ from dataclasses import replace
 import numpy as np
 from tqdm import tqdm
 
-from mpc.config import ExperimentConfig
+from mpc.config import ExperimentConfig, overrides_from_strings
 from mpc.loop import run_closed_loop
 from mpc.pipeline import (
     build_esn,
@@ -50,8 +51,11 @@ def main() -> None:
     p.add_argument("--scenario", default="physical")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--configs", nargs="+", default=["default", "paper"], choices=sorted(CONFIGS))
+    p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="config overrides on top of each --configs entry, e.g. shooting=multiple")
     p.add_argument("--json", default=None, help="write the results here")
     ns = p.parse_args()
+    extra = overrides_from_strings(ns.set)
     base = ExperimentConfig(scenario=ns.scenario)
     sc = scenario_for(base)
     traj = collect(sc)
@@ -67,7 +71,7 @@ def main() -> None:
     for name in ns.configs:
         rows = []
         for seed in tqdm(ns.seeds, desc=name, leave=False):
-            cfg = replace(base, seed=seed, **CONFIGS[name])
+            cfg = replace(base, seed=seed, **{**CONFIGS[name], **extra})
             esn = build_esn(cfg, sc, Z)
             stats = fit_readout(cfg, esn, Z, Y)
             c = make_controllers(cfg, sc, esn, stats, Y)
@@ -75,7 +79,7 @@ def main() -> None:
             rows.append({"seed": seed, "cost": tr.cost, "ridge": esn.ridge, "recovered_fraction": recovered_fraction(J_nom, tr.cost, J_orc),
                          "step_ms_median": float(np.median(tr.step_ms))})
         rf = np.array([r["recovered_fraction"] for r in rows])
-        results["configs"][name] = {"overrides": CONFIGS[name], "runs": rows, "mean": float(rf.mean()),
+        results["configs"][name] = {"overrides": {**CONFIGS[name], **extra}, "runs": rows, "mean": float(rf.mean()),
                                     "min": float(rf.min()), "std": float(rf.std())}
         print(f"{name:<16} recovered fraction per seed {np.round(rf, 3).tolist()}  mean {rf.mean():.3f}  "
               f"min {rf.min():.3f}  compensated cost mean {np.mean([r['cost'] for r in rows]):.2f}  "
