@@ -345,25 +345,26 @@ class CompensatedModel(DynamicsModel):
         self.stats = {"skipped_observations": 0}
 
     def linearize(self, x0, U, X_guess=None):
-        """Rollout, then all stage Jacobians: :func:`stage_jacobians` on the fused stage, or
-        :meth:`analytic_jacobians` with ``jacobians="analytic"``."""
+        """The stages along the rollout from ``x0`` (single shooting) or, with
+        ``shooting="multiple"`` and a guess, at ``[x0, X_guess[1:]]``; their Jacobians by
+        :func:`stage_jacobians` on the fused stage, or by :meth:`analytic_jacobians` with
+        ``jacobians="analytic"``."""
         _check_xu(self, x0, U)
         f = self.fused()
         if self.shooting == "multiple" and X_guess is not None and U.shape[0]:
             with torch.no_grad():
                 X = torch.cat([x0[None], X_guess[1:].to(x0.dtype)])
                 ctx, acts, fx, guarded = self._stages_along(X, U, f)
-                if self.jacobians == "analytic":
-                    A, B = self.analytic_jacobians(f, acts, guarded)
-            if self.jacobians == "analytic":
-                return affine_stages(X, U, A, B, fx)
         elif self.jacobians == "analytic":
             with torch.no_grad():
-                X, _, acts, guarded = self._rollout_in_place(x0, U, f)
-                A, B = self.analytic_jacobians(f, acts, guarded)
-            return affine_stages(X, U, A, B, X[1:])
+                X, ctx, acts, guarded = self._rollout_in_place(x0, U, f)
+            fx = X[1:]
         else:
             X, ctx = self.rollout(x0, U, f)
+        if self.jacobians == "analytic":
+            with torch.no_grad():
+                A, B = self.analytic_jacobians(f, acts, guarded)
+            return affine_stages(X, U, A, B, fx)
 
         def stage(x, u, c):
             s, recur = c.chunk(2, dim=-1)
