@@ -148,16 +148,26 @@ BOUND_CHECK_TOL = 1e-5
 
 
 def check_stage_data(A, B, c, x0, r, N: int, nx: int, nu: int) -> np.ndarray:
-    """Check the shapes of one solve's data; return the reference broadcast to ``(N+1, n_x)``."""
+    """Check the shapes of one solve's data; return the reference broadcast to ``(N+1, n_x)``.
+
+    Non-finite data raise :class:`SolverFailure` (no usable solution can come of them; the
+    controller then falls back), wrong shapes :class:`MPCShapeError`.
+    """
     if A.shape != (N, nx, nx) or B.shape != (N, nx, nu) or c.shape != (N, nx) or x0.shape != (nx,):
         raise MPCShapeError(
             f"expected A ({N}, {nx}, {nx}), B ({N}, {nx}, {nu}), c ({N}, {nx}), x0 ({nx},); "
             f"got {A.shape}, {B.shape}, {c.shape}, {x0.shape}"
         )
     try:
-        return np.broadcast_to(r, (N + 1, nx))
+        r = np.broadcast_to(r, (N + 1, nx))
     except ValueError as err:
         raise MPCShapeError(f"reference must be ({nx},) or ({N + 1}, {nx}), got {np.shape(r)}") from err
+    if not np.isfinite(A.sum() + B.sum() + c.sum() + x0.sum() + r.sum()):   # one check in the hot path
+        for name, v in (("A", A), ("B", B), ("c", c), ("x0", x0), ("reference", r)):
+            if not np.all(np.isfinite(v)):
+                raise SolverFailure(f"QP data {name} holds non-finite values")
+        raise SolverFailure("QP data overflow: their sum is not finite")
+    return r
 
 
 def check_plan(u: np.ndarray | None, u_min, u_max, name: str) -> None:
@@ -178,6 +188,10 @@ class QPSolution:
     status: str
     solve_time: float
     max_slack: float = 0.0
+
+
+#: ``Parameter.save_value`` stores a value without CVXPY's validation (CVXPY 1.x).
+_SAVE_VALUE = callable(getattr(cp.Parameter, "save_value", None))
 
 
 class MPCQP:
@@ -236,15 +250,21 @@ class MPCQP:
         self.solves = 0
 
     def assign(self, A: np.ndarray, B: np.ndarray, c: np.ndarray, x0: np.ndarray, r: np.ndarray) -> None:
-        """Write new parameter values (shapes as in the class docstring)."""
+        """Write new parameter values (shapes as in the class docstring).
+
+        The shapes are checked here and the values must be finite, so the values go in through
+        ``Parameter.save_value``, skipping CVXPY's own validation of each assignment (about
+        85 us a parameter, 0.43 ms a step here); without that method, through ``.value``.
+        """
         N, nx, nu = self.N, self.n_x, self.n_u
         r = check_stage_data(A, B, c, x0, r, N, nx, nu)
         # (N, nx, nx) -> (nx, N*nx): column block k is A_k.
-        self.A.value = A.transpose(1, 0, 2).reshape(nx, N * nx)
-        self.B.value = B.transpose(1, 0, 2).reshape(nx, N * nu)
-        self.c.value = c.T
-        self.x0.value = x0
-        self.r.value = r.T
+        values = (A.transpose(1, 0, 2).reshape(nx, N * nx), B.transpose(1, 0, 2).reshape(nx, N * nu), c.T, x0, r.T)
+        for param, v in zip((self.A, self.B, self.c, self.x0, self.r), values):
+            if _SAVE_VALUE:
+                param.save_value(np.array(v, dtype=np.float64))
+            else:                                                          # pragma: no cover - older CVXPY
+                param.value = v
 
     def solve(self, A, B, c, x0, r) -> QPSolution:
         """Assign and solve; raises :class:`SolverFailure` when no usable solution comes back."""

@@ -386,6 +386,33 @@ def test_osqp_fast_path_matches_cvxpy(bounds):
         assert active > 0, "some input bound must be active for the comparison to mean anything"
 
 
+@pytest.mark.parametrize("backend", ["cvxpy", "osqp"])
+def test_non_finite_qp_data_raise_solver_failure(backend):
+    from mpc.controller import make_qp
+    qp = make_qp(2, 1, MPCSettings(horizon=10, u_min=-1.0, u_max=2.0, backend=backend))
+    prob = _ltv_problem(0)
+    qp.solve(*prob)
+    for i, name in enumerate(("A", "B", "c", "x0", "reference")):
+        bad = [np.array(a, dtype=float, copy=True) for a in prob]
+        bad[i].flat[0] = np.nan
+        with pytest.raises(SolverFailure, match=f"{name} holds non-finite"):
+            qp.solve(*bad)
+    np.testing.assert_allclose(qp.solve(*prob).u, qp.solve(*prob).u)    # still usable afterwards
+
+
+def test_cvxpy_parameters_hold_the_assigned_values():
+    """The assignment that skips CVXPY's validation stores what ``.value`` would."""
+    qp = MPCQP(2, 1, MPCSettings(horizon=10))
+    A, B, c, x0, r = _ltv_problem(3)
+    qp.assign(A, B, c, x0, r)
+    for k in range(10):
+        np.testing.assert_array_equal(qp.A.value[:, 2 * k:2 * k + 2], A[k])
+        np.testing.assert_array_equal(qp.B.value[:, k:k + 1], B[k])
+    np.testing.assert_array_equal(qp.c.value, c.T)
+    np.testing.assert_array_equal(qp.x0.value, x0)
+    np.testing.assert_array_equal(qp.r.value, np.broadcast_to(r, (11, 2)).T)
+
+
 def test_osqp_backend_in_the_closed_loop_matches_cvxpy():
     sc = get_scenario("physical", horizon=10, steps=15)
     model = compensated_model(40)
