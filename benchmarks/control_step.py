@@ -46,10 +46,7 @@ def parts(model, ctrl, x, reps):
     stage = model.stage
     if isinstance(model, CompensatedModel):
         f = model.fused()
-
-        def stage(xx, uu, c):
-            s, recur = c.chunk(2, dim=-1)
-            return model._fused_stage(f, torch.cat([xx, uu], dim=-1), s, recur)
+        stage = model.context_stage(f)
     if hasattr(model, "A"):
         out["jacobians"] = 0.0
     elif getattr(model, "jacobians", "autograd") == "analytic":

@@ -69,9 +69,9 @@ def main() -> None:
           f"(nominal/oracle = {J_nom / J_orc:.4f}; {time.perf_counter() - t0:.1f} s)")
     results = {"scenario": ns.scenario, "nominal": J_nom, "oracle": J_orc, "configs": {}}
     for name in ns.configs:
-        rows = []
+        rows, overrides = [], {**CONFIGS[name], **extra}
         for seed in tqdm(ns.seeds, desc=name, leave=False):
-            cfg = replace(base, seed=seed, **{**CONFIGS[name], **extra})
+            cfg = replace(base, seed=seed, **overrides)
             esn = build_esn(cfg, sc, Z)
             stats = fit_readout(cfg, esn, Z, Y)
             c = make_controllers(cfg, sc, esn, stats, Y)
@@ -79,7 +79,7 @@ def main() -> None:
             rows.append({"seed": seed, "cost": tr.cost, "ridge": esn.ridge, "recovered_fraction": recovered_fraction(J_nom, tr.cost, J_orc),
                          "step_ms_median": float(np.median(tr.step_ms))})
         rf = np.array([r["recovered_fraction"] for r in rows])
-        results["configs"][name] = {"overrides": {**CONFIGS[name], **extra}, "runs": rows, "mean": float(rf.mean()),
+        results["configs"][name] = {"overrides": overrides, "runs": rows, "mean": float(rf.mean()),
                                     "min": float(rf.min()), "std": float(rf.std())}
         print(f"{name:<16} recovered fraction per seed {np.round(rf, 3).tolist()}  mean {rf.mean():.3f}  "
               f"min {rf.min():.3f}  compensated cost mean {np.mean([r['cost'] for r in rows]):.2f}  "

@@ -283,8 +283,8 @@ class CompensatedModel(DynamicsModel):
             raise MPCConfigError(f"jacobians must be one of {JACOBIANS}, got {jacobians!r}")
         if shooting not in SHOOTINGS:
             raise MPCConfigError(f"shooting must be one of {SHOOTINGS}, got {shooting!r}")
-        self.shooting = shooting
-        self.B_n, self.B_z, self.residual_bound, self.jacobians = B_n, B_z, residual_bound, jacobians
+        self.B_n, self.B_z, self.residual_bound = B_n, B_z, residual_bound
+        self.jacobians, self.shooting = jacobians, shooting
         self.B_n_pinv = torch.linalg.pinv(B_n)
         self.memoryless = False
         self.state = esn.initial_state()
@@ -365,12 +365,15 @@ class CompensatedModel(DynamicsModel):
             with torch.no_grad():
                 A, B = self.analytic_jacobians(f, acts, guarded)
             return affine_stages(X, U, A, B, fx)
+        return affine_stages(X, U, *stage_jacobians(self.context_stage(f), X[:-1], U, ctx))
 
+    def context_stage(self, f: _Fused):
+        """The stage function ``(x, u, ctx) -> x_next`` on the folded matrices ``f``, with ``ctx``
+        the ``[s_k, W s_k]`` of :meth:`rollout` (what :func:`stage_jacobians` differentiates)."""
         def stage(x, u, c):
             s, recur = c.chunk(2, dim=-1)
             return self._fused_stage(f, torch.cat([x, u], dim=-1), s, recur)
-
-        return affine_stages(X, U, *stage_jacobians(stage, X[:-1], U, ctx))
+        return stage
 
     def analytic_jacobians(self, f: _Fused, acts: torch.Tensor, guarded: torch.Tensor):
         r"""``A_k, B_k`` of the fused stage in closed form, the reservoir state ``s_k`` held fixed.
