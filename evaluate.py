@@ -132,12 +132,13 @@ def main(argv=None) -> int:
     writer.close()
 
     print(f"run directory: {run_dir}  (scenario {cfg.scenario}, {sc.steps} steps, online RLS {cfg.online})")
-    print(f"{'controller':<12} {'cost':>10} {'pred. rmse':>11} {'step ms':>8} {'update ms':>10}  final state")
+    print(f"{'controller':<12} {'cost':>10} {'pred. rmse':>11} {'step ms':>8} {'update ms':>10} {'prepare ms':>11}"
+          "  final state")
+    ms = lambda v: "-" if v is None else f"{v:.2f}"
     for n in CONTROLLERS:
         m = metrics[n]
-        upd = "-" if m["update_ms_median"] is None else f"{m['update_ms_median']:.2f}"
-        print(f"{n:<12} {m['cost']:>10.2f} {m['prediction_rmse']:>11.4f} {m['step_ms_median']:>8.2f} {upd:>10}  "
-              f"{np.round(m['final_state'], 4).tolist()}")
+        print(f"{n:<12} {m['cost']:>10.2f} {m['prediction_rmse']:>11.4f} {m['step_ms_median']:>8.2f} "
+              f"{ms(m['update_ms_median']):>10} {ms(m['prepare_ms_median']):>11}  {np.round(m['final_state'], 4).tolist()}")
     print(f"recovered fraction: {metrics['recovered_fraction']:.3f}")
     if ns.test:
         t = metrics["test"]

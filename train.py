@@ -46,6 +46,9 @@ def parse_args(argv=None) -> tuple[ExperimentConfig, argparse.Namespace]:
         p.error("--reservoir-select cv compares held-out errors, so it needs --ridge-select cv")
     if not 0 < cfg.train_fraction < 1:
         p.error(f"--train-fraction must be in (0, 1), got {cfg.train_fraction}")
+    if cfg.prepare_ahead and cfg.shooting != "multiple":
+        p.error("--prepare-ahead needs --shooting multiple: a single-shooting rollout of the compensated model "
+                "depends on the readout, which the update after each measurement changes")
     return cfg, ns
 
 

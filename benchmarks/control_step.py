@@ -6,11 +6,22 @@
 Parts (medians over --reps, milliseconds): ``rollout`` of the model along the
 horizon (reservoir included), ``jacobians`` (``comp/auto``: one batched autograd
 pass; ``comp/anal``: the closed form, ``jacobians="analytic"``; ``/ms``: multiple
-shooting, the reservoir driven along the guessed states, ``shooting="multiple"``),
+shooting, the reservoir driven along the guessed states, ``shooting="multiple"``,
+where ``comp/anal/ms`` times the readouts, Jacobians and offsets together),
 ``assign`` (parameter values / OSQP vectors), ``solve``, ``extract`` (solution
 back to torch); ``step`` is the whole ``controller(x)`` call. References in the
 same run: the CVXPY QP alone (assign + solve + read back) and the same QP
 through OSQP's own interface with matrix updates (``OSQPQP.solve``).
+
+``prepare`` and ``feedback``: the same controller with ``prepare_ahead=True``
+(nominal and multiple-shooting rows), where ``controller.prepare()`` does what
+of the next step does not need its measurement (the nominal model: all of the
+linearisation and the QP's stage data; the compensated model: the reservoir
+pass along the shifted plan), and the call (``feedback``, measurement to input)
+does the rest: for the compensated model the readout's part of the
+linearisation, then the QP loaded and solved from the measured state. ``fb/QP``
+is feedback over the QP alone. (In a closed loop with online learning the RLS
+update also waits for the measurement: see ``update_ms`` in ``metrics.json``.)
 """
 from __future__ import annotations
 
@@ -35,12 +46,29 @@ def median_ms(fn, reps: int) -> float:
     return float(np.median(ts) * 1e3)
 
 
+def prepared_parts(ctrl, x, reps) -> dict:
+    """Medians of ``ctrl.prepare()`` and of the call it prepares (``prepare_ahead=True``)."""
+    ctrl.reset()
+    ctrl(x)                                                           # a plan to prepare from
+    prep, feed = [], []
+    for _ in range(reps + 1):
+        t0 = time.perf_counter()
+        if not ctrl.prepare():
+            raise RuntimeError("the benchmark's controller could not prepare a step")
+        t1 = time.perf_counter()
+        ctrl(x)
+        t2 = time.perf_counter()
+        prep.append(t1 - t0)
+        feed.append(t2 - t1)
+    return {"prepare": float(np.median(prep[1:]) * 1e3), "feedback": float(np.median(feed[1:]) * 1e3)}
+
+
 def parts(model, ctrl, x, reps):
     U = torch.zeros(ctrl.N, model.n_u, dtype=torch.float64)
     X, ctx = model.rollout(x, U)
     multiple = getattr(model, "shooting", "single") == "multiple"
     if multiple:                                     # the reservoir along a guess (here: the rollout)
-        out = {"rollout": median_ms(lambda: model._stages_along(X, U, model.fused()), reps)}
+        out = {"rollout": median_ms(lambda: model._reservoir_along(X, U, model.fused()), reps)}
     else:
         out = {"rollout": median_ms(lambda: model.rollout(x, U), reps)}
     stage = model.stage
@@ -50,11 +78,12 @@ def parts(model, ctrl, x, reps):
     if hasattr(model, "A"):
         out["jacobians"] = 0.0
     elif getattr(model, "jacobians", "autograd") == "analytic":
-        if multiple:
-            _, acts, _, guarded = model._stages_along(X, U, f)
+        if multiple:                                 # readouts, Jacobians and offsets in one
+            p = model._reservoir_along(X, U, f)
+            out["jacobians"] = median_ms(lambda: model.finish_linearization(p), reps)
         else:
             _, _, acts, guarded = model._rollout_in_place(x, U, f)
-        out["jacobians"] = median_ms(lambda: model.analytic_jacobians(f, acts, guarded), reps)
+            out["jacobians"] = median_ms(lambda: model.analytic_jacobians(f, acts, guarded), reps)
     else:
         out["jacobians"] = median_ms(lambda: stage_jacobians(stage, X[:-1], U, ctx), reps)
     lin = model.linearize(x, U, X)
@@ -87,8 +116,10 @@ def main() -> None:
     torch.set_num_threads(1)
     sc = get_scenario("physical")
     x = torch.tensor([10.0, 0.0], dtype=torch.float64)
-    cols = ["rollout", "jacobians", "assign", "solve", "extract", "assign+solve", "qp_alone", "step"]
-    print(f"{'backend':<7} {'model':<12} {'N_r':>5} {'N':>3} " + " ".join(f"{c:>12}" for c in cols) + "  step/QP")
+    cols = ["rollout", "jacobians", "assign", "solve", "extract", "assign+solve", "qp_alone", "step", "prepare",
+            "feedback"]
+    print(f"{'backend':<7} {'model':<12} {'N_r':>5} {'N':>3} " + " ".join(f"{c:>12}" for c in cols)
+          + "  step/QP  fb/QP")
     for backend in ns.backends:
         for N in ns.horizons:
             settings = MPCSettings(horizon=N, Q=sc.settings.Q, R=sc.settings.R, u_min=-50.0, u_max=50.0,
@@ -106,8 +137,13 @@ def main() -> None:
             for name, nr, model in rows:
                 ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal)
                 res = parts(model, ctrl, x, ns.reps)
+                if model.preparable:                         # single shooting: its rollout needs the readout
+                    ahead = MPCController(model, settings, sc.reference, terminal_model=sc.nominal,
+                                          prepare_ahead=True)
+                    res.update(prepared_parts(ahead, x, ns.reps))
                 cells = " ".join(f"{res[c]:>12.3f}" if c in res else f"{'-':>12}" for c in cols)
-                print(f"{backend:<7} {name:<12} {nr:>5} {N:>3} {cells}  {res['step'] / res['qp_alone']:.2f}",
+                fb = f"{res['feedback'] / res['qp_alone']:>5.2f}" if "feedback" in res else f"{'-':>5}"
+                print(f"{backend:<7} {name:<12} {nr:>5} {N:>3} {cells}  {res['step'] / res['qp_alone']:>7.2f}  {fb}",
                       flush=True)
 
 

@@ -48,6 +48,10 @@ class ExperimentConfig:
     shooting: str = _f("single", "compensated model's linearisation points: 'single' (its rollout from the "
                                  "measured state) or 'multiple' (the shifted previous plan; the QP closes the "
                                  "defects)", choices=("single", "multiple"))
+    prepare_ahead: bool = _f(False, "real-time split of each control step: do what does not need the measurement "
+                                    "(linearisation at the predicted state; the compensated model's reservoir "
+                                    "pass) before it, so that a step is the readout's part and the QP solve; "
+                                    "needs --shooting multiple")
     measurement_noise: float = _f(0.0, "Gaussian sensor noise, std as a fraction of each state's range")
     process_noise: float = _f(0.0, "Gaussian process noise per step, std as a fraction of each state's range")
     episodes: int = _f(0, "learning over episodes after phase 2: run, add data, refit, this many times (0 = off)")

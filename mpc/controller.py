@@ -10,7 +10,23 @@ Each call ``u = controller(x)``:
    moves less than ``sqp_tol``),
 4. returns the first input of the plan.
 
-The torch/numpy crossing happens once per iteration, in :meth:`_solve_qp`.
+**Preparing ahead** (``prepare_ahead=True``, the real-time iteration's split
+into a preparation and a feedback phase): between two measurements,
+:meth:`MPCController.prepare` does what of the *next* step does not need its
+measurement, at the points of the shifted plan from the state the plan
+predicts (or a given guess): a model that does not learn is linearised there
+and loaded into the QP; the compensated model (multiple shooting) drives its
+reservoir along the points, the sequential part. The next call then applies
+what the measurement brought (the compensated model's readout, which an RLS
+update may have changed: a few batched products), loads the QP and solves it
+from the measured state. The linearisation is taken at the predicted state
+instead of the measured one; the QP's affine model absorbs the difference to
+first order. Without a prepared step (the first, or after the plan was lost)
+a call does the whole step. Further SQP iterations linearise at the measured
+state as usual.
+
+The torch/numpy crossing happens once per iteration, in :meth:`_solve_qp` (or
+:meth:`_load` and the prepared solve).
 
 Nothing stops the loop: when a step yields no plan (the QP is infeasible,
 inaccurate or fails, the linearisation is not finite, or the measurement is
@@ -41,6 +57,15 @@ def make_qp(n_x: int, n_u: int, settings: MPCSettings, P_f=None):
     return (OSQPQP if settings.backend == "osqp" else MPCQP)(n_x, n_u, settings, P_f)
 
 
+def stage_arrays(lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``A, B, c`` of ``lin`` as float64 arrays; :class:`SolverFailure` unless they are finite
+    (checked here, before any QP sees them, so the log names the model)."""
+    A, B, c = (t.detach().cpu().double().numpy() for t in (lin.A, lin.B, lin.c))
+    if not np.isfinite(A.sum() + B.sum() + c.sum()):                   # one check in the hot path
+        raise SolverFailure("the model's linearisation is not finite")
+    return A, B, c
+
+
 class MPCController:
     """Linearising MPC around any :class:`~mpc.models.DynamicsModel`.
 
@@ -52,6 +77,9 @@ class MPCController:
         sqp_tol: stop iterating once ``max |U_new - U_old|`` falls below this.
         terminal_model: linear model for ``terminal='dare'`` (default: ``model`` if linear).
         fallback: controller ``x -> u`` used when no plan is left (see below).
+        prepare_ahead: let :meth:`prepare` do the linearisation before the measurement
+            (see the module docstring); ``prepare`` is then called between steps (the
+            closed loop of :func:`mpc.run_closed_loop` does).
 
     Shape:
         ``controller(x (n_x,))`` -> ``u (n_u,)``, tensors of the model's dtype.
@@ -59,15 +87,24 @@ class MPCController:
 
     def __init__(self, model: DynamicsModel, settings: MPCSettings, reference, *, sqp_iters: int = 1,
                  sqp_tol: float = 0.0, terminal_model: LinearModel | None = None, qp: MPCQP | None = None,
-                 fallback=None) -> None:
+                 fallback=None, prepare_ahead: bool = False) -> None:
         if isinstance(sqp_iters, bool) or not isinstance(sqp_iters, int) or sqp_iters < 1:
             raise MPCConfigError(f"sqp_iters must be an int >= 1, got {sqp_iters!r}")
         self.model, self.settings, self.sqp_iters, self.sqp_tol = model, settings, sqp_iters, float(sqp_tol)
         self.fallback = fallback
+        if not isinstance(prepare_ahead, bool):
+            raise MPCConfigError(f"prepare_ahead must be a bool, got {prepare_ahead!r}")
+        self.prepare_ahead = prepare_ahead
         if qp is None:
             lin = terminal_model or (model if isinstance(model, LinearModel) else None)
             P_f = terminal_weight(settings, *(() if lin is None else (lin.A.numpy(), lin.B.numpy())))
             qp = make_qp(model.n_x, model.n_u, settings, P_f)
+        if prepare_ahead and not (callable(getattr(qp, "load", None)) and callable(getattr(qp, "solve_from", None))):
+            raise MPCConfigError(f"prepare_ahead needs a QP with load() and solve_from(); {type(qp).__name__} has not")
+        if prepare_ahead and not model.preparable:
+            raise MPCConfigError(f"prepare_ahead needs a model that can be linearised before the measurement; "
+                                 f"{type(model).__name__} cannot as configured (a CompensatedModel needs "
+                                 "shooting='multiple': its single-shooting rollout depends on the readout)")
         self.qp = qp
         self.N = settings.horizon
         ref = np.asarray(reference, dtype=float)
@@ -83,8 +120,10 @@ class MPCController:
         self.states: torch.Tensor | None = None                            # predicted (N+1, n_x)
         self.k = 0
         self.streak = self.N                                               # steps since the last good plan
+        self.prepared: tuple | None = None                                 # (step, what is left to do)
         self.stats = {"solver_failures": 0, "fallbacks": 0, "fallback_controller": 0,
-                      "nonfinite_measurements": 0, "qp_solves": 0, "sqp_iterations": []}
+                      "nonfinite_measurements": 0, "qp_solves": 0, "sqp_iterations": [],
+                      "prepared_steps": 0, "preparation_failures": 0}
         if self.fallback is not None and hasattr(self.fallback, "reset"):
             self.fallback.reset()
 
@@ -96,10 +135,53 @@ class MPCController:
 
     def _solve_qp(self, lin: Linearization, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The numpy boundary: tensors in, the plan ``U (N, n_u)``, ``X (N+1, n_x)`` out (float64)."""
-        as_np = lambda t: t.detach().cpu().double().numpy()
-        sol = self.qp.solve(as_np(lin.A), as_np(lin.B), as_np(lin.c), as_np(x), self._ref_window())
+        sol = self.qp.solve(*stage_arrays(lin), x.detach().cpu().double().numpy(), self._ref_window())
         self.stats["qp_solves"] += 1
         return torch.from_numpy(sol.u), torch.from_numpy(sol.x)
+
+    def _shifted(self) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The previous plan and its predicted states shifted by one stage (last one repeated)."""
+        U = torch.cat([self.plan[1:], self.plan[-1:]])                    # (N, nu)
+        X = None if self.states is None else torch.cat([self.states[1:], self.states[-1:]])
+        return U, X
+
+    def _load(self, lin: Linearization) -> None:
+        self.qp.load(*stage_arrays(lin), self._ref_window())
+
+    def prepare(self, x_guess: torch.Tensor | None = None) -> bool:
+        """Do ahead of the next measurement what of the next step does not need it.
+
+        The points are the shifted plan from ``x_guess (n_x,)``, by default the state the
+        last plan predicts for the next step. A model that does not learn is linearised
+        there and its stage models loaded into the QP; the compensated model drives its
+        reservoir along the points, and the next call applies the readout as it is then
+        (after an RLS update that needed the measurement) before it loads the QP.
+
+        Returns whether a step is prepared: not without ``prepare_ahead``, a plan or a
+        finite guess, nor when the linearisation or the QP data fail (counted in
+        ``stats["preparation_failures"]``; the next call then does the whole step).
+        """
+        self.prepared = None
+        if not self.prepare_ahead or self.states is None or self.streak >= self.N:
+            return False
+        U, X = self._shifted()
+        x = X[0] if x_guess is None else torch.as_tensor(x_guess, dtype=self.dtype)
+        if x.shape != (self.model.n_x,):
+            raise MPCShapeError(f"x_guess must have shape ({self.model.n_x},), got {tuple(x.shape)}")
+        if not bool(torch.isfinite(x).all()):
+            self.stats["preparation_failures"] += 1
+            return False
+        try:
+            part = self.model.prepare_linearization(x, U.to(x.dtype), X)
+            if isinstance(part, Linearization):
+                self._load(part)
+                part = None
+        except SolverFailure as err:
+            self.stats["preparation_failures"] += 1
+            log.warning("step %d: preparation failed (%s); the step will linearise at its measurement", self.k, err)
+            return False
+        self.prepared = (self.k, part)
+        return True
 
     def _safe_input(self, x: torch.Tensor) -> torch.Tensor:
         """Zero input, clipped into the input bounds."""
@@ -110,7 +192,8 @@ class MPCController:
             u = np.minimum(u, np.where(np.isfinite(self.qp.u_max), self.qp.u_max, np.inf))
         return torch.as_tensor(u, dtype=torch.float64)
 
-    def _fall_back(self, x: torch.Tensor, shifted: torch.Tensor, why: str) -> torch.Tensor:
+    def _fall_back(self, x: torch.Tensor, shifted: torch.Tensor, shifted_states: torch.Tensor | None,
+                   why: str) -> torch.Tensor:
         """No new plan this step: the shifted previous plan while it lasts, then the fallback
         controller (if it can use ``x``), then a zero input clipped into the bounds."""
         self.stats["fallbacks"] += 1
@@ -118,7 +201,7 @@ class MPCController:
         finite = bool(torch.isfinite(x).all())
         if self.streak < self.N:
             log.warning("step %d: %s; applying the shifted previous plan", self.k, why)
-            self.plan = shifted
+            self.plan, self.states = shifted, shifted_states
             return shifted[0].clone()
         self.plan.zero_()
         self.states = None
@@ -133,34 +216,40 @@ class MPCController:
         if not isinstance(x, torch.Tensor) or x.shape != (self.model.n_x,):
             raise MPCShapeError(f"x must be a tensor of shape ({self.model.n_x},), got "
                                 f"{tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__}")
-        U = torch.cat([self.plan[1:], self.plan[-1:]])                    # shifted plan (N, nu)
-        X = None if self.states is None else torch.cat([self.states[1:], self.states[-1:]])
+        prepared, self.prepared = self.prepared, None
+        U, X = self._shifted()
         shifted = U
         if not bool(torch.isfinite(x).all()):
             self.stats["nonfinite_measurements"] += 1
-            u = self._fall_back(x, shifted, "non-finite measurement")
+            u = self._fall_back(x, shifted, X, "non-finite measurement")
             self.stats["sqp_iterations"].append(0)
             self.k += 1
             return u.to(x.dtype)
+        ready = prepared is not None and prepared[0] == self.k
         good, iters = False, 0
         for iters in range(1, self.sqp_iters + 1):
             try:
-                lin = self.model.linearize(x, U.to(x.dtype), X)
-                if not (bool(torch.isfinite(lin.A).all()) and bool(torch.isfinite(lin.B).all())
-                        and bool(torch.isfinite(lin.c).all())):
-                    raise SolverFailure("the model's linearisation is not finite")
-                U_new, X_new = self._solve_qp(lin, x)
+                if iters == 1 and ready:                                   # see prepare()
+                    if prepared[1] is not None:
+                        self._load(self.model.finish_linearization(prepared[1]))
+                    sol = self.qp.solve_from(x.detach().cpu().double().numpy())
+                    self.stats["qp_solves"] += 1
+                    self.stats["prepared_steps"] += 1
+                    U_new, X_new = torch.from_numpy(sol.u), torch.from_numpy(sol.x)
+                else:
+                    U_new, X_new = self._solve_qp(self.model.linearize(x, U.to(x.dtype), X), x)
             except SolverFailure as err:
                 self.stats["solver_failures"] += 1
                 if not good:
                     self.stats["sqp_iterations"].append(iters)
                     self.k += 1
-                    return self._fall_back(x, shifted, str(err)).to(x.dtype)
+                    return self._fall_back(x, shifted, X, str(err)).to(x.dtype)
                 log.warning("step %d: %s in SQP iteration %d; keeping iteration %d", self.k, err, iters, iters - 1)
                 break
-            moved = float((U_new - U).abs().max())
+            last = iters == self.sqp_iters
+            moved = 0.0 if last else float((U_new - U).abs().max())
             U, X, good = U_new, X_new, True
-            if moved < self.sqp_tol:
+            if last or moved < self.sqp_tol:
                 break
         self.stats["sqp_iterations"].append(iters)
         self.plan, self.states, self.streak = U, X, 0

@@ -8,6 +8,13 @@ At each step ``k``:
     phi, y    = model.observe(x_k, u_k, x_{k+1})    (compensated model only)
     RLS update of the readout with (phi, y)          (timed: update_ms)
 
+With a controller that prepares ahead (``prepare_ahead=True``), the step after
+the update also calls ``controller.prepare(x̂_{k+1})`` (timed: prepare_ms), the
+part of the next step that needs neither ``x_{k+1}`` nor the update: the call
+at ``k + 1`` then only applies the readout as updated and solves the QP. In a
+real-time loop the update waits for ``x_{k+1}``, so the time from a
+measurement to its input is update_ms + step_ms.
+
 The stage cost ``(x_k - r)' Q (x_k - r) + u_k' R u_k`` is summed on the true
 trajectory for ``k = 0 .. steps-1``.
 """
@@ -29,7 +36,8 @@ from .models import CompensatedModel, DynamicsModel
 @dataclass
 class Trajectory:
     """Arrays of one closed-loop run: ``x (T+1, n_x)``, ``u (T, n_u)``, ``x_pred (T, n_x)``,
-    ``stage_cost (T,)``, ``step_ms (T,)``, ``update_ms`` (updates made)."""
+    ``stage_cost (T,)``, ``step_ms (T,)``, ``update_ms`` (updates made), ``prepare_ms``
+    (preparations made, with ``prepare_ahead``)."""
 
     x: np.ndarray
     u: np.ndarray
@@ -39,6 +47,7 @@ class Trajectory:
     update_ms: np.ndarray
     stats: dict = field(default_factory=dict)
     measured: np.ndarray | None = None
+    prepare_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def cost(self) -> float:
@@ -57,6 +66,7 @@ class Trajectory:
             "prediction_rmse": self.prediction_rmse,
             "step_ms_median": med(self.step_ms),
             "update_ms_median": med(self.update_ms),
+            "prepare_ms_median": med(self.prepare_ms),
             **{k: v for k, v in self.stats.items() if k != "sqp_iterations"},
             "sqp_iterations_mean": float(np.mean(self.stats.get("sqp_iterations", [0]) or [0])),
         }
@@ -92,10 +102,11 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     model.reset()
     dtype = torch.float64
     x = torch.as_tensor(np.asarray(x0, float), dtype=dtype)
-    xs, us, preds, step_ms, update_ms = [x], [], [], [], []
+    xs, us, preds, step_ms, update_ms, prepare_ms = [x], [], [], [], [], []
     ys = []
     ref = controller.reference if controller.reference.ndim == 1 else None
     Q, R = controller.qp.Q, controller.qp.R
+    ahead = controller.prepare_ahead
     y = measure(0, x)
     ys.append(y)
     for k in range(steps):
@@ -112,6 +123,10 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
                 t1 = time.perf_counter()
                 rls.update(model.esn.w_out, *learned)
                 update_ms.append((time.perf_counter() - t1) * 1e3)
+            if ahead and k + 1 < steps:
+                t1 = time.perf_counter()
+                controller.prepare(x_pred)
+                prepare_ms.append((time.perf_counter() - t1) * 1e3)
         us.append(u)
         preds.append(x_pred)
         xs.append(x_next)
@@ -125,7 +140,8 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     U = torch.stack(us).numpy()
     r = ref if ref is not None else controller.reference[np.minimum(np.arange(steps), len(controller.reference) - 1)]
     traj = Trajectory(X, U, torch.stack(preds).numpy(), stage_costs(X[:-1], U, r, Q, R),
-                      np.asarray(step_ms), np.asarray(update_ms), dict(controller.stats), torch.stack(ys).numpy())
+                      np.asarray(step_ms), np.asarray(update_ms), dict(controller.stats), torch.stack(ys).numpy(),
+                      np.asarray(prepare_ms))
     if rls is not None:
         traj.stats["rls_updates"] = rls.updates
         traj.stats["rls_skipped"] = rls.skipped

@@ -14,7 +14,7 @@ all ``N`` Jacobians from one batched autograd pass (:func:`stage_jacobians`).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -98,6 +98,20 @@ class DynamicsModel:
     #: :func:`stage_jacobians` in one reverse pass over a repeated batch (see there): right
     #: for plants integrated in many small steps; models with costly forwards set it False.
     one_pass_jacobians = True
+
+    #: Whether :meth:`prepare_linearization` can work before the measurement (see there).
+    preparable = True
+
+    def prepare_linearization(self, x0: torch.Tensor, U: torch.Tensor, X_guess: torch.Tensor | None):
+        """The part of ``linearize(x0, U, X_guess)`` that nothing learned from the coming
+        measurement changes, computed ahead of it; :meth:`finish_linearization` of the result
+        is then the linearisation. A model that does not learn prepares all of it: its
+        :class:`Linearization`."""
+        return self.linearize(x0, U, X_guess)
+
+    def finish_linearization(self, prepared) -> Linearization:
+        """The :class:`Linearization` from what :meth:`prepare_linearization` returned."""
+        return prepared
 
 
 def affine_stages(X: torch.Tensor, U: torch.Tensor, A: torch.Tensor, B: torch.Tensor, fx: torch.Tensor) -> Linearization:
@@ -195,9 +209,34 @@ class _Fused:
     b_pre: torch.Tensor  # (N_r,)
     M: torch.Tensor      # (n_x, n_x + n_u)   nominal [A, B]
     m0: torch.Tensor     # (n_x,)             nominal offset c
-    D: torch.Tensor      # (n_d, n_x + n_u)   readout of the input part
-    d0: torch.Tensor     # (n_d,)
-    G: torch.Tensor      # (n_d, N_r)         readout of the reservoir part
+    D: torch.Tensor | None   # (n_d, n_x + n_u)   readout of the input part
+    d0: torch.Tensor | None  # (n_d,)
+    G: torch.Tensor | None   # (n_d, N_r)         readout of the reservoir part
+
+
+@dataclass
+class PreparedStages:
+    """What :meth:`CompensatedModel.prepare_linearization` computes ahead, none of which the
+    readout touches: the points ``X (N+1, n_x)``, ``U (N, n_u)``, ``xu (N, n_x + n_u)``, the
+    activations ``f(pre_k)`` ``(N, N_r)`` and the folded matrices but the readout's (``f``,
+    see :meth:`CompensatedModel.fused`). For autograd Jacobians the contexts ``ctx =
+    [s_k, W s_k]`` ``(N, 2 N_r)``; for analytic ones (see
+    :meth:`CompensatedModel._finish_analytic`) the features ``Phi (N, F)``, the slopes
+    ``H = f'(pre_k)`` ``(N, N_r)`` (in the activations' buffer, which then holds them),
+    ``WTa = a W_xu^T (n_xu, N_r)``, ``SBz = diag(1 / scale) B_z (n_z, n_xu)`` and the nominal
+    part ``xu M^T + m0 (N, n_x)``."""
+
+    X: torch.Tensor
+    U: torch.Tensor
+    xu: torch.Tensor
+    ctx: torch.Tensor | None
+    acts: torch.Tensor
+    f: _Fused
+    Phi: torch.Tensor | None = None
+    H: torch.Tensor | None = None
+    WTa: torch.Tensor | None = None
+    SBz: torch.Tensor | None = None
+    fx_nom: torch.Tensor | None = None
 
 
 #: Ways :class:`CompensatedModel` can linearise its stages, and where it evaluates them.
@@ -306,19 +345,27 @@ class CompensatedModel(DynamicsModel):
 
         Recomputed per rollout (cheap), since RLS changes ``W_out`` between steps.
         """
-        esn, nr = self.esn, self.esn.reservoir_size
-        gain = 1.0 / esn.z_scale                                          # (n_z,)
-        w_in = esn.w_in * gain                                            # (N_r, n_z)
-        w_out = esn.w_out
+        return self._with_readout(self._input_part())
+
+    def _input_part(self) -> _Fused:
+        """:meth:`fused` without the readout's ``D, d0, G`` (``None``): what RLS does not change."""
+        esn = self.esn
+        w_in = esn.w_in * (1.0 / esn.z_scale)                             # (N_r, n_z)
         M = torch.cat([self.nominal.A, self.nominal.B], dim=1)            # (nx, nx+nu)
+        return _Fused(w_in @ self.B_z, esn.bias - w_in @ esn.z_center, M, self.nominal.c, None, None, None)
+
+    def _with_readout(self, f: _Fused) -> _Fused:
+        """``f`` with ``D, d0, G`` from the readout as it is now."""
+        esn, nr = self.esn, self.esn.reservoir_size
+        w_out = esn.w_out
         d0 = w_out[:, 0]
-        D = M.new_zeros(esn.output_size, self.n_x + self.n_u)
         if esn.input_to_readout:
-            w_z = w_out[:, 1 + nr:] * gain                                # (n_d, n_z)
+            w_z = w_out[:, 1 + nr:] * (1.0 / esn.z_scale)               # (n_d, n_z)
             D = w_z @ self.B_z
             d0 = d0 - w_z @ esn.z_center
-        return _Fused(w_in @ self.B_z, esn.bias - w_in @ esn.z_center, M, self.nominal.c, D, d0,
-                      w_out[:, 1:1 + nr])
+        else:
+            D = f.M.new_zeros(esn.output_size, self.n_x + self.n_u)
+        return replace(f, D=D, d0=d0, G=w_out[:, 1:1 + nr])
 
     def guard(self, d: torch.Tensor) -> torch.Tensor:
         """``b * tanh(d / b)``, or ``d`` when there is no bound."""
@@ -350,22 +397,70 @@ class CompensatedModel(DynamicsModel):
         :func:`stage_jacobians` on the fused stage, or by :meth:`analytic_jacobians` with
         ``jacobians="analytic"``."""
         _check_xu(self, x0, U)
-        f = self.fused()
         if self.shooting == "multiple" and X_guess is not None and U.shape[0]:
-            with torch.no_grad():
-                X = torch.cat([x0[None], X_guess[1:].to(x0.dtype)])
-                ctx, acts, fx, guarded = self._stages_along(X, U, f)
-        elif self.jacobians == "analytic":
-            with torch.no_grad():
-                X, ctx, acts, guarded = self._rollout_in_place(x0, U, f)
-            fx = X[1:]
-        else:
-            X, ctx = self.rollout(x0, U, f)
+            return self.finish_linearization(self.prepare_linearization(x0, U, X_guess))
+        f = self.fused()
         if self.jacobians == "analytic":
             with torch.no_grad():
+                X, ctx, acts, guarded = self._rollout_in_place(x0, U, f)
                 A, B = self.analytic_jacobians(f, acts, guarded)
-            return affine_stages(X, U, A, B, fx)
+            return affine_stages(X, U, A, B, X[1:])
+        X, ctx = self.rollout(x0, U, f)
         return affine_stages(X, U, *stage_jacobians(self.context_stage(f), X[:-1], U, ctx))
+
+    @property
+    def preparable(self) -> bool:
+        """Multiple shooting only: a rollout from the guess would depend on the readout."""
+        return self.shooting == "multiple"
+
+    def prepare_linearization(self, x0, U, X_guess) -> PreparedStages:
+        """Multiple shooting's readout-independent part: the reservoir driven from the live state
+        along ``[x0, X_guess[1:]]`` under ``U`` (the sequential part, six operations a stage).
+
+        Nothing here depends on ``W_out``, so it can run before an RLS update that needs the
+        coming measurement; :meth:`finish_linearization` then applies the readout as it is by
+        then (a few batched products). Needs ``shooting="multiple"`` and a guess ``X_guess``.
+        """
+        _check_xu(self, x0, U)
+        if self.shooting != "multiple" or X_guess is None:
+            raise MPCConfigError("prepare_linearization needs shooting='multiple' and a guess X_guess; "
+                                 f"got shooting={self.shooting!r}, X_guess {'None' if X_guess is None else 'given'}")
+        with torch.no_grad():
+            X = torch.cat([x0[None], X_guess[1:].to(x0.dtype)])
+            return self._reservoir_along(X, U, self._input_part())
+
+    def finish_linearization(self, p: PreparedStages) -> Linearization:
+        """The stages' readouts, Jacobians and offsets from ``p`` with the readout as it is now."""
+        if self.jacobians == "analytic":
+            with torch.no_grad():
+                return self._finish_analytic(p)
+        f = self._with_readout(p.f)
+        return affine_stages(p.X, p.U, *stage_jacobians(self.context_stage(f), p.X[:-1], p.U, p.ctx))
+
+    def _finish_analytic(self, p: PreparedStages) -> Linearization:
+        r"""The closed form of :meth:`analytic_jacobians` on prepared stages, with the readout
+        ``W_out = [b_o, G, W_z]`` as it is now: the raw readouts are ``Phi W_out^T``, their
+        Jacobians ``W_z S B_z + H_k GW`` with ``GW[r, (i, j)] = a G[i, r] W_xu[r, j]`` (one
+        matmul over the stages), then the guard, ``B_n``, the nominal part and the offsets
+        ``c_k = f_k - J_k [x_k; u_k]``: about fifteen operations, none over ``(N, N_r)``
+        but the two matmuls."""
+        esn = self.esn
+        N, nx, nxu, nr = p.U.shape[0], self.n_x, p.xu.shape[1], esn.reservoir_size
+        w = esn.w_out
+        d = p.Phi @ w.T                                                    # raw readouts (N, n_d)
+        GWT = (w[:, None, 1:1 + nr] * p.WTa[None]).view(-1, nr)           # (n_d n_xu, N_r)
+        inner = (p.H @ GWT.T).view(N, -1, nxu)                             # (N, n_d, n_xu)
+        if esn.input_to_readout:
+            inner = inner + w[:, 1 + nr:] @ p.SBz
+        b = self.residual_bound
+        if b is not None:
+            h = torch.tanh(d / b)
+            inner = inner * (1 - h * h)[:, :, None]
+            d = h * b
+        fx = torch.addmm(p.fx_nom, d, self.B_n.T)                          # f(x_k, u_k) (N, n_x)
+        J = torch.matmul(self.B_n, inner).add_(p.f.M)                      # (N, n_x, n_x + n_u)
+        c = torch.baddbmm(fx[:, :, None], J, p.xu[:, :, None], alpha=-1).squeeze(-1)
+        return Linearization(p.X, p.U, J[..., :nx], J[..., nx:], c)
 
     def context_stage(self, f: _Fused):
         """The stage function ``(x, u, ctx) -> x_next`` on the folded matrices ``f``, with ``ctx``
@@ -398,35 +493,52 @@ class CompensatedModel(DynamicsModel):
         J = f.M + self.B_n @ inner                                         # (N, n_x, n_x + n_u)
         return J[..., :self.n_x], J[..., self.n_x:]
 
-    def _stages_along(self, X: torch.Tensor, U: torch.Tensor, f: _Fused):
-        """The stages at given points ``X (N+1, n_x)`` (only ``X[:-1]`` used), ``U (N, n_u)``: the
-        reservoir driven from the live state by ``z_k = B_z [x_k; u_k]``, six operations a
-        stage, then all readouts in one batch. Returns ``ctx (N, 2 N_r)`` as :meth:`rollout`,
-        the activations ``(N, N_r)``, ``f(x_k, u_k) (N, n_x)`` and the guard outputs
-        ``(N, n_d)`` as :meth:`_rollout_in_place`."""
-        N, nr = U.shape[0], self.esn.reservoir_size
+    def _reservoir_along(self, X: torch.Tensor, U: torch.Tensor, f: _Fused) -> PreparedStages:
+        """The reservoir driven from the live state by ``z_k = B_z [x_k; u_k]`` at given points
+        ``X (N+1, n_x)`` (only ``X[:-1]`` used), ``U (N, n_u)``: the input terms of all stages in
+        one matmul before the loop, then six operations a stage, in place in few buffers (what
+        is left in cache matters to the QP solve that follows).
+
+        Autograd Jacobians get the contexts ``[s_k, W s_k]`` that :func:`stage_jacobians` takes;
+        analytic ones the features ``[1; s_k+1; z~_k]`` of every stage and the slopes
+        ``f'(pre_k)``, written straight into their own buffers (see :meth:`_finish_analytic`).
+        """
+        N, nr, esn = U.shape[0], self.esn.reservoir_size, self.esn
+        analytic = self.jacobians == "analytic"
         xu = torch.cat([X[:-1], U], dim=1)                                 # (N, nx+nu)
-        inputs = torch.addmm(f.b_pre, xu, f.W_xu.T)                        # (N, N_r)
-        ctx, acts, pre, last = X.new_empty(N, 2 * nr), X.new_empty(N, nr), X.new_empty(nr), X.new_empty(nr)
-        ctx[0, :nr] = self.state
-        recurrent = self.esn.recurrent_kernel(pre)
-        act, tanh, a = ACTIVATIONS[self.esn.activation], self.esn.activation == "tanh", self.esn.leak_rate
-        states, recurs, ts, ins = (t.unbind(0) for t in (ctx[:, :nr], ctx[:, nr:], acts, inputs))
-        nexts = states[1:] + (last,)
+        acts = torch.addmm(f.b_pre, xu, f.W_xu.T)                          # input terms, then f(pre) (N, N_r)
+        scratch = X.new_empty(nr)
+        ctx = Phi = None
+        if analytic:
+            Phi = X.new_empty(N, esn.n_features)                          # [1; s_k+1; z~_k] per stage
+            Phi[:, 0] = 1.0
+            if esn.input_to_readout:
+                Phi[:, 1 + nr:] = esn.normalise(xu @ self.B_z.T)
+            nexts, recurs = Phi[:, 1:1 + nr].unbind(0), (scratch,) * N
+        else:
+            ctx = X.new_empty(N, 2 * nr)                                   # [s_k, W s_k]
+            ctx[0, :nr] = self.state
+            nexts, recurs = ctx[1:, :nr].unbind(0) + (scratch,), ctx[:, nr:].unbind(0)
+        states = (self.state,) + nexts[:-1]
+        recurrent = esn.recurrent_kernel(scratch)
+        act, tanh, a = ACTIVATIONS[esn.activation], esn.activation == "tanh", esn.leak_rate
+        ts = acts.unbind(0)
         for k in range(N):
             recurrent(states[k], recurs[k])                                 # W s_k
-            torch.add(ins[k], recurs[k], out=pre)
+            ts[k].add_(recurs[k])                                           # pre_k
             if tanh:
-                torch.tanh(pre, out=ts[k])
+                ts[k].tanh_()
             else:
-                ts[k].copy_(act(pre))
+                ts[k].copy_(act(ts[k]))
             torch.lerp(states[k], ts[k], a, out=nexts[k])
-        s_next = torch.cat([ctx[1:, :nr], last[None]])                     # s_1 .. s_N
-        d = torch.addmm(f.d0, xu, f.D.T).addmm_(s_next, f.G.T)            # raw readouts (N, n_d)
-        b = self.residual_bound
-        guarded = d if b is None else torch.tanh(d / b)
-        fx = torch.addmm(f.m0, xu, f.M.T).addmm_(guarded if b is None else guarded * b, self.B_n.T)
-        return ctx, acts, fx, guarded
+        p = PreparedStages(X, U, xu, ctx, acts, f)
+        if analytic:
+            p.Phi = Phi
+            p.H = acts.mul_(acts).neg_().add_(1) if tanh else ACTIVATION_SLOPES[esn.activation](acts)
+            p.WTa = (f.W_xu.T * a).contiguous()
+            p.SBz = self.B_z / esn.z_scale[:, None]
+            p.fx_nom = torch.addmm(f.m0, xu, f.M.T)
+        return p
 
     def rollout(self, x0, U, f: _Fused | None = None):
         """``X (N+1, n_x)`` and contexts ``[s_k, W s_k]`` ``(N, 2 N_r)`` (kept so that the

@@ -20,13 +20,23 @@ import osqp
 import scipy.sparse as sp
 
 from .errors import SolverFailure
-from .qp import MPCSettings, QPSolution, _bound, check_plan, check_stage_data, osqp_settings, validate_weights
+from .qp import (
+    MPCSettings,
+    QPSolution,
+    _bound,
+    check_initial_state,
+    check_plan,
+    check_stage_data,
+    osqp_settings,
+    validate_weights,
+)
 
 _SOLVED = ("solved", "solved inaccurate")
 
 
 class OSQPQP:
-    """Same interface as :class:`~mpc.qp.MPCQP`: ``solve(A, B, c, x0, r) -> QPSolution``."""
+    """Same interface as :class:`~mpc.qp.MPCQP`: ``solve(A, B, c, x0, r) -> QPSolution``, or
+    ``load(A, B, c, r)`` then ``solve_from(x0)``."""
 
     def __init__(self, n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = None) -> None:
         N = settings.horizon
@@ -109,21 +119,39 @@ class OSQPQP:
         A = sp.csc_matrix((self.coo_vals[self.perm], tagged.indices, tagged.indptr), shape=tagged.shape)
         self.solver = osqp.OSQP()
         self.solver.setup(self.P, self.q, A, self.l, self.u, **osqp_settings(settings))
-        self.solves = 0
+        self.solves, self.loaded, self._r = 0, False, None
 
-    def solve(self, A, B, c, x0, r) -> QPSolution:
-        """Write the stage models into the stored pattern, update, solve."""
+    def load(self, A, B, c, r) -> None:
+        """Write the stage models into the stored pattern, the offsets into ``l = u`` and the
+        reference into ``q``, and hand them to OSQP (which refactors its KKT matrix here)."""
         N, nx, nu = self.N, self.n_x, self.n_u
-        r = check_stage_data(A, B, c, x0, r, N, nx, nu)
+        self.loaded = False
+        r = check_stage_data(A, B, c, r, N, nx, nu)
         self.coo_vals[self.a_pos] = -A.ravel()
         self.coo_vals[self.b_pos] = -B.ravel()
-        self.l[self.row_x0] = self.u[self.row_x0] = x0
         self.l[self.row_dyn] = self.u[self.row_dyn] = c.ravel()
-        q = self.q
-        q[: N * nx] = -2 * (r[:N] @ self.Q).ravel()
-        q[N * nx: (N + 1) * nx] = -2 * r[N] @ self.P_f
+        if self._r is None or not np.array_equal(r, self._r):             # q only when the reference moved
+            q = self.q
+            q[: N * nx] = -2 * (r[:N] @ self.Q).ravel()
+            q[N * nx: (N + 1) * nx] = -2 * r[N] @ self.P_f
+            self.solver.update(q=q)
+            self._r = r.copy()
+        self.solver.update(Ax=self.coo_vals[self.perm])
+        self.loaded = True
+
+    def solve(self, A, B, c, x0, r) -> QPSolution:
+        """:meth:`load`, then :meth:`solve_from`."""
+        self.load(A, B, c, r)
+        return self.solve_from(x0)
+
+    def solve_from(self, x0) -> QPSolution:
+        """Solve the loaded QP from ``x0 (n_x,)``: only the bounds of the initial-state rows change."""
+        if not self.loaded:
+            raise SolverFailure("solve_from before any load: the QP holds no stage models")
+        N, nx, nu = self.N, self.n_x, self.n_u
+        self.l[self.row_x0] = self.u[self.row_x0] = check_initial_state(x0, nx)
         t0 = time.perf_counter()
-        self.solver.update(q=q, l=self.l, u=self.u, Ax=self.coo_vals[self.perm])
+        self.solver.update(l=self.l, u=self.u)
         res = self.solver.solve(raise_error=False)
         elapsed = time.perf_counter() - t0
         status = res.info.status

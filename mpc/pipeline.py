@@ -190,6 +190,7 @@ def make_controllers(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
     common = dict(terminal_model=sc.nominal)
     rls = esn.make_rls(stats, forgetting=cfg.forgetting) if cfg.online else None
     nominal_backup = MPCController(sc.nominal, sc.settings, sc.reference, **common)
+    common["prepare_ahead"] = cfg.prepare_ahead
     return Controllers(
         nominal=MPCController(sc.nominal, sc.settings, sc.reference, sqp_iters=cfg.sqp_iters, **common),
         compensated=MPCController(comp_model, sc.settings, sc.reference, sqp_iters=cfg.sqp_iters,

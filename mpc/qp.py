@@ -147,27 +147,37 @@ def osqp_settings(settings: MPCSettings) -> dict:
 BOUND_CHECK_TOL = 1e-5
 
 
-def check_stage_data(A, B, c, x0, r, N: int, nx: int, nu: int) -> np.ndarray:
-    """Check the shapes of one solve's data; return the reference broadcast to ``(N+1, n_x)``.
+def check_stage_data(A, B, c, r, N: int, nx: int, nu: int) -> np.ndarray:
+    """Check the shapes of the stage data; return the reference broadcast to ``(N+1, n_x)``.
 
     Non-finite data raise :class:`SolverFailure` (no usable solution can come of them; the
     controller then falls back), wrong shapes :class:`MPCShapeError`.
     """
-    if A.shape != (N, nx, nx) or B.shape != (N, nx, nu) or c.shape != (N, nx) or x0.shape != (nx,):
+    if A.shape != (N, nx, nx) or B.shape != (N, nx, nu) or c.shape != (N, nx):
         raise MPCShapeError(
-            f"expected A ({N}, {nx}, {nx}), B ({N}, {nx}, {nu}), c ({N}, {nx}), x0 ({nx},); "
-            f"got {A.shape}, {B.shape}, {c.shape}, {x0.shape}"
+            f"expected A ({N}, {nx}, {nx}), B ({N}, {nx}, {nu}), c ({N}, {nx}); "
+            f"got {A.shape}, {B.shape}, {c.shape}"
         )
     try:
         r = np.broadcast_to(r, (N + 1, nx))
     except ValueError as err:
         raise MPCShapeError(f"reference must be ({nx},) or ({N + 1}, {nx}), got {np.shape(r)}") from err
-    if not np.isfinite(A.sum() + B.sum() + c.sum() + x0.sum() + r.sum()):   # one check in the hot path
-        for name, v in (("A", A), ("B", B), ("c", c), ("x0", x0), ("reference", r)):
+    if not np.isfinite(A.sum() + B.sum() + c.sum() + r.sum()):              # one check in the hot path
+        for name, v in (("A", A), ("B", B), ("c", c), ("reference", r)):
             if not np.all(np.isfinite(v)):
                 raise SolverFailure(f"QP data {name} holds non-finite values")
         raise SolverFailure("QP data overflow: their sum is not finite")
     return r
+
+
+def check_initial_state(x0, nx: int) -> np.ndarray:
+    """``x0`` as a float64 ``(n_x,)`` array; wrong shape: :class:`MPCShapeError`, non-finite: :class:`SolverFailure`."""
+    x0 = np.asarray(x0, dtype=np.float64)
+    if x0.shape != (nx,):
+        raise MPCShapeError(f"expected x0 ({nx},), got {x0.shape}")
+    if not np.isfinite(x0.sum()):
+        raise SolverFailure("QP data x0 holds non-finite values")
+    return x0
 
 
 def check_plan(u: np.ndarray | None, u_min, u_max, name: str) -> None:
@@ -192,6 +202,14 @@ class QPSolution:
 
 #: ``Parameter.save_value`` stores a value without CVXPY's validation (CVXPY 1.x).
 _SAVE_VALUE = callable(getattr(cp.Parameter, "save_value", None))
+
+
+def _store(param: cp.Parameter, value: np.ndarray) -> None:
+    """Write a checked value into ``param`` (see :meth:`MPCQP.load`)."""
+    if _SAVE_VALUE:
+        param.save_value(np.array(value, dtype=np.float64))
+    else:                                                                  # pragma: no cover - older CVXPY
+        param.value = value
 
 
 class MPCQP:
@@ -247,28 +265,41 @@ class MPCQP:
         self.problem = cp.Problem(cp.Minimize(cost), cons)
         assert self.problem.is_dpp(), "MPC QP must be DPP so that it is canonicalised once"
         self._x, self._u = x, u
-        self.solves = 0
+        self.solves, self.loaded = 0, False
 
-    def assign(self, A: np.ndarray, B: np.ndarray, c: np.ndarray, x0: np.ndarray, r: np.ndarray) -> None:
-        """Write new parameter values (shapes as in the class docstring).
+    def load(self, A: np.ndarray, B: np.ndarray, c: np.ndarray, r: np.ndarray) -> None:
+        """Write the stage models and the reference (shapes as in the class docstring); a
+        :meth:`solve_from` then needs only the initial state.
 
         The shapes are checked here and the values must be finite, so the values go in through
         ``Parameter.save_value``, skipping CVXPY's own validation of each assignment (about
         85 us a parameter, 0.43 ms a step here); without that method, through ``.value``.
         """
         N, nx, nu = self.N, self.n_x, self.n_u
-        r = check_stage_data(A, B, c, x0, r, N, nx, nu)
+        self.loaded = False
+        r = check_stage_data(A, B, c, r, N, nx, nu)
         # (N, nx, nx) -> (nx, N*nx): column block k is A_k.
-        values = (A.transpose(1, 0, 2).reshape(nx, N * nx), B.transpose(1, 0, 2).reshape(nx, N * nu), c.T, x0, r.T)
-        for param, v in zip((self.A, self.B, self.c, self.x0, self.r), values):
-            if _SAVE_VALUE:
-                param.save_value(np.array(v, dtype=np.float64))
-            else:                                                          # pragma: no cover - older CVXPY
-                param.value = v
+        values = (A.transpose(1, 0, 2).reshape(nx, N * nx), B.transpose(1, 0, 2).reshape(nx, N * nu), c.T, r.T)
+        for param, v in zip((self.A, self.B, self.c, self.r), values):
+            _store(param, v)
+        self.loaded = True
+
+    def assign(self, A, B, c, x0, r) -> None:
+        """:meth:`load` and the initial state: every parameter of one solve."""
+        self.load(A, B, c, r)
+        _store(self.x0, check_initial_state(x0, self.n_x))
 
     def solve(self, A, B, c, x0, r) -> QPSolution:
         """Assign and solve; raises :class:`SolverFailure` when no usable solution comes back."""
-        self.assign(A, B, c, x0, r)
+        self.load(A, B, c, r)
+        return self.solve_from(x0)
+
+    def solve_from(self, x0) -> QPSolution:
+        """Solve the loaded QP from the initial state ``x0 (n_x,)`` (the feedback phase of a
+        step prepared ahead: only ``x̂`` changes)."""
+        if not self.loaded:
+            raise SolverFailure("solve_from before any load: the QP holds no stage models")
+        _store(self.x0, check_initial_state(x0, self.n_x))
         t0 = time.perf_counter()
         try:
             self.problem.solve(solver=self.settings.solver, warm_start=True, **self.solver_options)

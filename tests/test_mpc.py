@@ -188,7 +188,8 @@ def test_analytic_jacobians_match_autograd(guard, activation):
     B_n, B_z = torch.tensor([[0.0], [1.0]], dtype=f64), torch.eye(3, dtype=f64)[[0, 2]]
     models = [CompensatedModel(euler_spring_damper(1, 10, 0.5, 0.1), esn, torch.eye(2, dtype=f64), torch.eye(3, dtype=f64),
                                residual_bound=bound, jacobians=j) for j in ("autograd", "analytic")]
-    small = ESN(2, 1, 40, seed=6, dtype=f64, activation=activation)          # n_d < n_x and a reduced z
+    small = ESN(2, 1, 40, seed=6, dtype=f64, activation=activation,          # n_d < n_x and a reduced z
+                input_to_readout=not guard)
     small.w_out.copy_(0.3 * torch.randn(small.w_out.shape, dtype=f64, generator=torch.Generator().manual_seed(7)))
     bound1 = bound[1:] if guard else None
     models += [CompensatedModel(euler_spring_damper(1, 10, 0.5, 0.1), small, B_n, B_z, residual_bound=bound1,
@@ -201,6 +202,14 @@ def test_analytic_jacobians_match_autograd(guard, activation):
         for name in ("x", "A", "B", "c"):
             torch.testing.assert_close(getattr(b, name), getattr(a, name), rtol=1e-12, atol=1e-12, msg=name)
         assert (a.A - ref.nominal.A).abs().max() > 1e-4, "the residual's Jacobian must not vanish"
+        guess = a.x + 0.3 * torch.randn(a.x.shape, generator=g, dtype=f64)   # multiple shooting's own closed form
+        ms = [CompensatedModel(m.nominal, m.esn, m.B_n, m.B_z, residual_bound=m.residual_bound, jacobians=m.jacobians,
+                               shooting="multiple") for m in (ref, fast)]
+        for m in ms:
+            m.state = ref.state
+        a, b = (m.linearize(x0, U, guess) for m in ms)
+        for name in ("x", "A", "B", "c"):
+            torch.testing.assert_close(getattr(b, name), getattr(a, name), rtol=1e-12, atol=1e-12, msg=name)
 
 
 @pytest.mark.parametrize("which", ["plant", "compensated"])

@@ -68,6 +68,8 @@ def test_help_documents_the_settings(tmp_path):
         assert flag in res.stdout
     bad = run("train.py", "--scenario", "nope", cwd=tmp_path)
     assert bad.returncode != 0 and "physical" in bad.stderr
+    bad = run("train.py", "--prepare-ahead", cwd=tmp_path)              # before any training work
+    assert bad.returncode != 0 and "--shooting multiple" in bad.stderr and not (tmp_path / "runs").exists()
 
 
 def _payload(path):
@@ -162,7 +164,8 @@ def test_evaluate_is_deterministic_and_does_not_overwrite(trained):
 @pytest.mark.slow
 def test_evaluate_test_set_mode(tmp_path):
     args = ["--steps", "12", "--horizon", "4", "--reservoir-size", "20", "--washout", "3", "--oracle-sqp-iters", "3",
-            "--train-states", "all", "--backend", "osqp", "--episodes", "1", "--run-dir", "runs/ts"]
+            "--train-states", "all", "--backend", "osqp", "--episodes", "1", "--prepare-ahead", "--shooting", "multiple",
+            "--jacobians", "analytic", "--run-dir", "runs/ts"]
     assert run("train.py", *args, cwd=tmp_path).returncode == 0
     train = json.loads((tmp_path / "runs" / "ts" / "train.json").read_text())
     assert [r["episode"] for r in train["episodes"]] == [0, 1]
@@ -172,6 +175,8 @@ def test_evaluate_test_set_mode(tmp_path):
     m = json.loads((tmp_path / "runs" / "ts" / "metrics.json").read_text())
     t = m["test"]
     assert len(t["states"]) == 8 and t["seeds"] == 2
+    for name in ("nominal", "compensated", "oracle"):                  # steps after the first were prepared
+        assert m[name]["prepared_steps"] == 11 and m[name]["prepare_ms_median"] > 0
     for key in ("recovered_fraction_mean", "recovered_fraction_std"):
         assert np.isfinite(t[key])
     assert (tmp_path / "runs" / "ts" / "test_set.png").is_file()

@@ -1,0 +1,238 @@
+"""Steps prepared ahead of their measurement (``prepare_ahead=True``): the QP's two phases, the
+controller's preparation against an independent linearisation and solve, the loop's order."""
+import numpy as np
+import pytest
+import torch
+
+from esn_torch import ESN
+from mpc import (
+    CompensatedModel,
+    DynamicsModel,
+    MPCConfigError,
+    MPCController,
+    MPCSettings,
+    MPCShapeError,
+    SolverFailure,
+    get_scenario,
+    run_closed_loop,
+)
+from mpc.controller import make_qp
+from mpc.plants import euler_spring_damper
+
+f64 = torch.float64
+
+
+def _ltv_problem(seed, N=10, nx=2, nu=1):
+    rng = np.random.default_rng(seed)
+    A = np.eye(nx) + 0.1 * rng.standard_normal((N, nx, nx))
+    B = 0.3 * rng.standard_normal((N, nx, nu))
+    c = 0.2 * rng.standard_normal((N, nx))
+    return A, B, c, 5 * rng.standard_normal(nx), 0.5 * rng.standard_normal((N + 1, nx))
+
+
+def _compensated(n=40, **kw):
+    esn = ESN(3, 2, n, seed=0, dtype=f64)
+    esn.w_out.copy_(0.1 * torch.randn(esn.w_out.shape, generator=torch.Generator().manual_seed(1), dtype=f64))
+    return CompensatedModel(euler_spring_damper(1, 10, 0.5, 0.1), esn, torch.eye(2, dtype=f64),
+                            torch.eye(3, dtype=f64), residual_bound=torch.tensor([0.5, 2.0], dtype=f64), **kw)
+
+
+@pytest.mark.parametrize("backend", ["cvxpy", "osqp"])
+def test_load_then_solve_from_equals_solve(backend):
+    """One load serves several initial states, each solved as a fresh QP object would."""
+    settings = MPCSettings(horizon=10, u_min=-1.0, u_max=2.0, backend=backend)
+    split, whole = make_qp(2, 1, settings), make_qp(2, 1, settings)
+    A, B, c, _, r = _ltv_problem(0)
+    split.load(A, B, c, r)
+    for seed in range(1, 4):
+        x0 = _ltv_problem(seed)[3]
+        a, b = split.solve_from(x0), whole.solve(A, B, c, x0, r)
+        np.testing.assert_allclose(a.u, b.u, atol=1e-7)
+        np.testing.assert_allclose(a.x, b.x, atol=1e-7)
+        np.testing.assert_allclose(a.x[0], x0, atol=1e-7)
+
+
+@pytest.mark.parametrize("backend", ["cvxpy", "osqp"])
+def test_solve_from_refuses_what_it_cannot_solve(backend):
+    qp = make_qp(2, 1, MPCSettings(horizon=10, backend=backend))
+    A, B, c, x0, r = _ltv_problem(0)
+    with pytest.raises(SolverFailure, match="before any load"):
+        qp.solve_from(x0)
+    qp.load(A, B, c, r)
+    with pytest.raises(MPCShapeError, match=r"x0 \(2,\)"):
+        qp.solve_from(np.zeros(3))
+    with pytest.raises(SolverFailure, match="x0 holds non-finite"):
+        qp.solve_from(np.array([np.nan, 0.0]))
+    bad = A.copy()
+    bad[3, 0, 1] = np.inf
+    with pytest.raises(SolverFailure, match="A holds non-finite"):
+        qp.load(bad, B, c, r)
+    with pytest.raises(SolverFailure, match="before any load"):       # a failed load leaves nothing to solve
+        qp.solve_from(x0)
+
+
+@pytest.mark.parametrize("jacobians", ["autograd", "analytic"])
+def test_prepared_step_solves_the_linearisation_at_the_guess_with_the_readout_of_the_call(jacobians):
+    """The prepared call's input is the QP of ``linearize(guess, shifted plan)`` solved from the
+    measurement, with the readout as it is at the call (changed after the preparation, as an
+    RLS update would), computed here by a second QP object; guess and measurement differ."""
+    sc = get_scenario("physical", horizon=10)
+    settings = MPCSettings(horizon=10, u_min=-20.0, u_max=20.0)
+    model = _compensated(shooting="multiple", jacobians=jacobians)
+    ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal, prepare_ahead=True)
+    x = torch.tensor([3.0, -1.0], dtype=f64)
+    ctrl(x)                                                            # a plan to prepare from
+    U = torch.cat([ctrl.plan[1:], ctrl.plan[-1:]])
+    X = torch.cat([ctrl.states[1:], ctrl.states[-1:]])
+    guess, measured = torch.tensor([2.5, -1.6], dtype=f64), torch.tensor([2.6, -1.5], dtype=f64)
+    assert ctrl.prepare(guess)
+    model.esn.w_out.add_(0.05 * torch.randn(model.esn.w_out.shape, generator=torch.Generator().manual_seed(5),
+                                            dtype=f64))
+    lin = model.linearize(guess, U, X)
+    ref = make_qp(2, 1, settings, ctrl.qp.P_f).solve(lin.A.numpy(), lin.B.numpy(), lin.c.numpy(),
+                                                     measured.numpy(), sc.reference)
+    u = ctrl(measured)
+    np.testing.assert_allclose(u.numpy(), ref.u[0], atol=1e-6)
+    assert ctrl.stats["prepared_steps"] == 1 and ctrl.stats["qp_solves"] == 2
+    lin_x = model.linearize(measured, U, X)                            # at the measurement: another input
+    other = make_qp(2, 1, settings, ctrl.qp.P_f).solve(lin_x.A.numpy(), lin_x.B.numpy(), lin_x.c.numpy(),
+                                                       measured.numpy(), sc.reference)
+    assert not np.allclose(other.u[0], ref.u[0], atol=1e-4)
+
+
+@pytest.mark.parametrize("jacobians", ["autograd", "analytic"])
+def test_prepare_then_finish_is_the_multiple_shooting_linearisation(jacobians):
+    model = _compensated(shooting="multiple", jacobians=jacobians)
+    model.state = 0.3 * torch.randn(40, generator=torch.Generator().manual_seed(2), dtype=f64)
+    g = torch.Generator().manual_seed(3)
+    x0, U, X = (torch.randn(*s, generator=g, dtype=f64) for s in ((2,), (7, 1), (8, 2)))
+    part = model.prepare_linearization(x0, U, X)
+    a, b = model.finish_linearization(part), model.linearize(x0, U, X)
+    for name in ("x", "u", "A", "B", "c"):
+        torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=0, atol=0)
+
+
+def test_single_shooting_cannot_be_prepared():
+    sc = get_scenario("physical", horizon=8)
+    model = _compensated()                                             # shooting="single"
+    assert not model.preparable
+    with pytest.raises(MPCConfigError, match="shooting='multiple'"):
+        MPCController(model, MPCSettings(horizon=8), sc.reference, prepare_ahead=True)
+    with pytest.raises(MPCConfigError, match="shooting='multiple'"):
+        model.prepare_linearization(torch.zeros(2, dtype=f64), torch.zeros(8, 1, dtype=f64),
+                                    torch.zeros(9, 2, dtype=f64))
+
+
+def test_linear_and_noise_free_memoryless_loops_are_unchanged():
+    """Linear model: the linearisation does not depend on the point. The exact plant as its own
+    model: the guess is the next state exactly. Either way the loop is the plain one."""
+    sc = get_scenario("physical", horizon=10, steps=25)
+    settings = MPCSettings(horizon=10, u_min=-20.0, u_max=20.0)
+    for model, iters in ((sc.nominal, 1), (sc.plant, 2)):
+        runs = [run_closed_loop(sc.plant, MPCController(model, settings, sc.reference, sqp_iters=iters,
+                                                        terminal_model=sc.nominal, prepare_ahead=ahead),
+                                sc.x0, 25) for ahead in (False, True)]
+        np.testing.assert_allclose(runs[1].u, runs[0].u, atol=1e-9)
+        assert runs[1].stats["prepared_steps"] == 24 and len(runs[1].prepare_ms) == 24
+        assert runs[0].stats["prepared_steps"] == 0 and len(runs[0].prepare_ms) == 0
+
+
+def test_compensated_loop_prepares_every_step_after_the_first_and_learns_in_order():
+    """The RLS update of transition k -> k+1 still comes before step k+1; each later step is prepared."""
+    sc = get_scenario("physical", horizon=8, steps=6)
+    settings = MPCSettings(horizon=8, u_min=-20.0, u_max=20.0)
+    for ahead in (False, True):
+        model = _compensated(shooting="multiple", jacobians="analytic")
+        ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal, prepare_ahead=ahead)
+        rls = model.esn.make_rls(None)
+        seen, real = [], rls.update
+
+        def update(*args, ctrl=ctrl, seen=seen, real=real):
+            seen.append(ctrl.k)                                         # steps made before this update
+            return real(*args)
+
+        rls.update = update
+        traj = run_closed_loop(sc.plant, ctrl, sc.x0, 6, rls=rls)
+        assert seen == [1, 2, 3, 4, 5, 6] and traj.stats["rls_updates"] == 6
+        assert traj.stats["prepared_steps"] == (5 if ahead else 0) and len(traj.prepare_ms) == (5 if ahead else 0)
+
+
+def test_failed_preparation_falls_back_to_the_whole_step():
+    sc = get_scenario("physical", horizon=8)
+    ctrl = MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference, prepare_ahead=True)
+    x = torch.tensor([1.0, 0.0], dtype=f64)
+    assert not ctrl.prepare()                                          # no plan yet
+    ctrl(x)
+    assert not ctrl.prepare(torch.tensor([np.nan, 0.0], dtype=f64))
+    assert ctrl.stats["preparation_failures"] == 1
+    u = ctrl(x)
+    assert torch.isfinite(u).all() and ctrl.stats["prepared_steps"] == 0 and ctrl.stats["qp_solves"] == 2
+    with pytest.raises(MPCShapeError, match="x_guess"):
+        ctrl.prepare(torch.zeros(3, dtype=f64))
+    assert ctrl.prepare()
+    ctrl.reset()                                                       # a reset forgets the preparation
+    ctrl(x)
+    assert ctrl.stats["prepared_steps"] == 0
+
+
+def test_nonfinite_linearisation_in_preparation_is_counted(monkeypatch):
+    sc = get_scenario("physical", horizon=8)
+    ctrl = MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference, prepare_ahead=True)
+    x = torch.tensor([1.0, 0.0], dtype=f64)
+    ctrl(x)
+    real = sc.nominal.linearize
+
+    def broken(*args):
+        lin = real(*args)
+        lin.A = lin.A.clone()
+        lin.A[2, 0, 0] = np.nan
+        return lin
+
+    monkeypatch.setattr(sc.nominal, "linearize", broken)
+    assert not ctrl.prepare() and ctrl.stats["preparation_failures"] == 1
+    monkeypatch.setattr(sc.nominal, "linearize", real)
+    ctrl(x)
+    assert ctrl.stats["prepared_steps"] == 0 and ctrl.stats["solver_failures"] == 0
+
+
+def test_prepare_ahead_settings_are_checked():
+    sc = get_scenario("physical", horizon=8)
+    with pytest.raises(MPCConfigError, match="prepare_ahead must be a bool"):
+        MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference, prepare_ahead=1)
+
+    class SolveOnly:
+        Q, R, u_min, u_max = np.eye(2), np.eye(1), None, None
+
+        def solve(self, *args):
+            raise AssertionError
+
+    with pytest.raises(MPCConfigError, match="load\\(\\) and solve_from"):
+        MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference, qp=SolveOnly(), prepare_ahead=True)
+    ctrl = MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference)
+    ctrl(torch.tensor([1.0, 0.0], dtype=f64))
+    assert not ctrl.prepare()                                          # not asked to prepare ahead
+
+
+def test_shifted_plan_fallback_shifts_the_predicted_states_too():
+    """After a step without a new plan, the next linearisation guess is the plan's states shifted
+    twice, aligned with the twice-shifted inputs (a memoryless model uses it as its points)."""
+    sc = get_scenario("physical", horizon=8)
+    guesses = []
+
+    class Recording(DynamicsModel):
+        n_x, n_u = 2, 1
+
+        def stage(self, x, u, ctx=None):
+            return sc.nominal.stage(x, u)
+
+        def linearize(self, x0, U, X_guess=None):
+            guesses.append(None if X_guess is None else X_guess.clone())
+            return DynamicsModel.linearize(self, x0, U, X_guess)
+
+    ctrl = MPCController(Recording(), MPCSettings(horizon=8), sc.reference, terminal_model=sc.nominal)
+    x = torch.tensor([4.0, 1.0], dtype=f64)
+    ctrl(x)
+    states = ctrl.states.clone()
+    ctrl(torch.tensor([np.nan, 0.0], dtype=f64))                       # no plan: the shifted one applies
+    ctrl(x)
+    np.testing.assert_array_equal(guesses[-1][:-2].numpy(), states[2:].numpy())
