@@ -155,7 +155,9 @@ class MPCController:
         last plan predicts for the next step. A model that does not learn is linearised
         there and its stage models loaded into the QP; the compensated model drives its
         reservoir along the points, and the next call applies the readout as it is then
-        (after an RLS update that needed the measurement) before it loads the QP.
+        (after an RLS update that needed the measurement) before it loads the QP. So call
+        it once the model has taken the last transition (``model.observe``), as
+        :func:`mpc.run_closed_loop` does.
 
         Returns whether a step is prepared: not without ``prepare_ahead``, a plan or a
         finite guess, nor when the linearisation or the QP data fail (counted in

@@ -425,6 +425,9 @@ class CompensatedModel(DynamicsModel):
         if self.shooting != "multiple" or X_guess is None:
             raise MPCConfigError("prepare_linearization needs shooting='multiple' and a guess X_guess; "
                                  f"got shooting={self.shooting!r}, X_guess {'None' if X_guess is None else 'given'}")
+        if X_guess.shape != (U.shape[0] + 1, self.n_x):
+            raise MPCShapeError(f"X_guess must be ({U.shape[0] + 1}, {self.n_x}) for U {tuple(U.shape)}, "
+                                f"got {tuple(X_guess.shape)}")
         with torch.no_grad():
             X = torch.cat([x0[None], X_guess[1:].to(x0.dtype)])
             return self._reservoir_along(X, U, self._input_part())

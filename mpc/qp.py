@@ -217,7 +217,8 @@ class MPCQP:
 
     Shape:
         ``solve(A (N, n_x, n_x), B (N, n_x, n_u), c (N, n_x), x0 (n_x,), r (N+1, n_x) | (n_x,))``
-        -> :class:`QPSolution`.
+        -> :class:`QPSolution`; the same in two phases: ``load(A, B, c, r)``, then
+        ``solve_from(x0)`` (any number of times).
     """
 
     def __init__(self, n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = None) -> None:

@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 import torch
+from conftest import ltv_problem
 
 from esn_torch import ESN
 from mpc import (
@@ -366,14 +367,6 @@ def test_paper_nominal_is_the_printed_matrix():
     torch.testing.assert_close(sc.plant.stage(x, u), true_A @ x + sc.nominal.B @ u)
 
 
-def _ltv_problem(seed, N=10, nx=2, nu=1):
-    rng = np.random.default_rng(seed)
-    A = np.eye(nx) + 0.1 * rng.standard_normal((N, nx, nx))
-    B = 0.3 * rng.standard_normal((N, nx, nu))
-    c = 0.2 * rng.standard_normal((N, nx))
-    return A, B, c, 5 * rng.standard_normal(nx), 0.5 * rng.standard_normal((N + 1, nx))
-
-
 @pytest.mark.parametrize("bounds", ["none", "input", "input+soft-state"])
 def test_osqp_fast_path_matches_cvxpy(bounds):
     from mpc.osqp_qp import OSQPQP
@@ -386,7 +379,7 @@ def test_osqp_fast_path_matches_cvxpy(bounds):
     ref, fast = MPCQP(2, 1, s_ref), OSQPQP(2, 1, s_fast)
     active = 0
     for seed in range(5):                                               # reused: new values every solve
-        prob = _ltv_problem(seed)
+        prob = ltv_problem(seed)
         a, b = ref.solve(*prob), fast.solve(*prob)
         np.testing.assert_allclose(b.u, a.u, atol=1e-6)
         np.testing.assert_allclose(b.x, a.x, atol=1e-6)
@@ -399,7 +392,7 @@ def test_osqp_fast_path_matches_cvxpy(bounds):
 def test_non_finite_qp_data_raise_solver_failure(backend):
     from mpc.controller import make_qp
     qp = make_qp(2, 1, MPCSettings(horizon=10, u_min=-1.0, u_max=2.0, backend=backend))
-    prob = _ltv_problem(0)
+    prob = ltv_problem(0)
     qp.solve(*prob)
     for i, name in enumerate(("A", "B", "c", "x0", "reference")):
         bad = [np.array(a, dtype=float, copy=True) for a in prob]
@@ -412,7 +405,7 @@ def test_non_finite_qp_data_raise_solver_failure(backend):
 def test_cvxpy_parameters_hold_the_assigned_values():
     """The assignment that skips CVXPY's validation stores what ``.value`` would."""
     qp = MPCQP(2, 1, MPCSettings(horizon=10))
-    A, B, c, x0, r = _ltv_problem(3)
+    A, B, c, x0, r = ltv_problem(3)
     qp.assign(A, B, c, x0, r)
     for k in range(10):
         np.testing.assert_array_equal(qp.A.value[:, 2 * k:2 * k + 2], A[k])

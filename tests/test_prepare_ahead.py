@@ -3,6 +3,7 @@ controller's preparation against an independent linearisation and solve, the loo
 import numpy as np
 import pytest
 import torch
+from conftest import ltv_problem
 
 from esn_torch import ESN
 from mpc import (
@@ -22,14 +23,6 @@ from mpc.plants import euler_spring_damper
 f64 = torch.float64
 
 
-def _ltv_problem(seed, N=10, nx=2, nu=1):
-    rng = np.random.default_rng(seed)
-    A = np.eye(nx) + 0.1 * rng.standard_normal((N, nx, nx))
-    B = 0.3 * rng.standard_normal((N, nx, nu))
-    c = 0.2 * rng.standard_normal((N, nx))
-    return A, B, c, 5 * rng.standard_normal(nx), 0.5 * rng.standard_normal((N + 1, nx))
-
-
 def _compensated(n=40, **kw):
     esn = ESN(3, 2, n, seed=0, dtype=f64)
     esn.w_out.copy_(0.1 * torch.randn(esn.w_out.shape, generator=torch.Generator().manual_seed(1), dtype=f64))
@@ -42,10 +35,10 @@ def test_load_then_solve_from_equals_solve(backend):
     """One load serves several initial states, each solved as a fresh QP object would."""
     settings = MPCSettings(horizon=10, u_min=-1.0, u_max=2.0, backend=backend)
     split, whole = make_qp(2, 1, settings), make_qp(2, 1, settings)
-    A, B, c, _, r = _ltv_problem(0)
+    A, B, c, _, r = ltv_problem(0)
     split.load(A, B, c, r)
     for seed in range(1, 4):
-        x0 = _ltv_problem(seed)[3]
+        x0 = ltv_problem(seed)[3]
         a, b = split.solve_from(x0), whole.solve(A, B, c, x0, r)
         np.testing.assert_allclose(a.u, b.u, atol=1e-7)
         np.testing.assert_allclose(a.x, b.x, atol=1e-7)
@@ -55,7 +48,7 @@ def test_load_then_solve_from_equals_solve(backend):
 @pytest.mark.parametrize("backend", ["cvxpy", "osqp"])
 def test_solve_from_refuses_what_it_cannot_solve(backend):
     qp = make_qp(2, 1, MPCSettings(horizon=10, backend=backend))
-    A, B, c, x0, r = _ltv_problem(0)
+    A, B, c, x0, r = ltv_problem(0)
     with pytest.raises(SolverFailure, match="before any load"):
         qp.solve_from(x0)
     qp.load(A, B, c, r)
@@ -106,6 +99,8 @@ def test_prepare_then_finish_is_the_multiple_shooting_linearisation(jacobians):
     model.state = 0.3 * torch.randn(40, generator=torch.Generator().manual_seed(2), dtype=f64)
     g = torch.Generator().manual_seed(3)
     x0, U, X = (torch.randn(*s, generator=g, dtype=f64) for s in ((2,), (7, 1), (8, 2)))
+    with pytest.raises(MPCShapeError, match=r"X_guess must be \(8, 2\)"):
+        model.prepare_linearization(x0, U, X[:-1])
     part = model.prepare_linearization(x0, U, X)
     a, b = model.finish_linearization(part), model.linearize(x0, U, X)
     for name in ("x", "u", "A", "B", "c"):
