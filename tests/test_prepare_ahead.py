@@ -231,3 +231,19 @@ def test_shifted_plan_fallback_shifts_the_predicted_states_too():
     ctrl(torch.tensor([np.nan, 0.0], dtype=f64))                       # no plan: the shifted one applies
     ctrl(x)
     np.testing.assert_array_equal(guesses[-1][:-2].numpy(), states[2:].numpy())
+
+
+def test_nonfinite_measurement_in_a_prepared_loop_falls_back_and_recovers():
+    """A NaN measurement: that step falls back, the preparation after it (from a NaN
+    prediction) is refused and counted, and the loop prepares again once measurements are
+    finite."""
+    sc = get_scenario("physical", horizon=8, steps=12)
+    settings = MPCSettings(horizon=8, u_min=-20.0, u_max=20.0)
+    model = _compensated(shooting="multiple", jacobians="analytic")
+    ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal, prepare_ahead=True)
+    measure = lambda k, x: torch.full_like(x, np.nan) if k == 4 else x
+    traj = run_closed_loop(sc.plant, ctrl, sc.x0, 12, rls=model.esn.make_rls(None), measure=measure)
+    assert np.all(np.isfinite(traj.x)) and np.all(np.isfinite(traj.u))
+    st = traj.stats
+    assert st["nonfinite_measurements"] == 1 and st["preparation_failures"] == 1 and st["skipped_observations"] == 2
+    assert st["prepared_steps"] == 12 - 1 - 2                          # not the first, nor after the NaN
