@@ -1,13 +1,16 @@
 """Reliability figures: bad inputs by kind, injected faults, and a long RLS run.
 
     python benchmarks/reliability.py [--rls-steps 100000] [--features 301]
+    python benchmarks/reliability.py --only faults --prepare-ahead
 
 1. Bad inputs: a catalogue of wrong calls to the public entry points; each
    must raise one of the library's typed errors (a ValueError/KeyError/
    RuntimeError subclass of ours) with a message.
 2. Faults: closed loops of the compensated controller (physical scenario,
    100 steps) with QP failures injected at random and NaN measurements; a
-   loop survives if it finishes with finite states and inputs.
+   loop survives if it finishes with finite states and inputs. With
+   ``--prepare-ahead`` (and multiple shooting, analytic Jacobians) the
+   failures are injected into the prepared solves too.
 3. Long run: RLS updates with and without forgetting; the largest asymmetry
    of the covariance, its smallest eigenvalue and trace, and (forgetting 1)
    its distance to the exact ``(Phi^T Phi + beta I)^{-1}``.
@@ -116,13 +119,16 @@ def bad_inputs() -> Counter:
     return tried
 
 
-def faults(seeds: int) -> None:
+def faults(seeds: int, prepare_ahead: bool = False) -> None:
     cfg = ExperimentConfig()
+    if prepare_ahead:
+        cfg = ExperimentConfig(prepare_ahead=True, shooting="multiple", jacobians="analytic")
     sc = get_scenario("physical")
     traj = collect(sc)
     Z, Y = residual_data(sc, traj)
     print(f"\n{'QP failure rate':>15} {'NaN meas.':>9} {'loops':>6} {'survived':>9} {'failures':>9} "
-          f"{'fallbacks':>10} {'to nominal':>11} {'RLS skipped':>12} {'mean cost':>10}")
+          f"{'fallbacks':>10} {'to nominal':>11} {'RLS skipped':>12} {'mean cost':>10}"
+          + (f" {'prepared':>9}" if prepare_ahead else ""))
     for rate, n_nan in ((0.1, 0), (0.3, 0), (0.5, 0), (0.0, 10), (0.3, 10)):
         agg, survived, costs = Counter(), 0, []
         for seed in range(seeds):
@@ -130,24 +136,25 @@ def faults(seeds: int) -> None:
             stats = fit_readout(cfg, esn, Z, Y)
             c = make_controllers(cfg, sc, esn, stats, Y)
             rng = np.random.default_rng(seed)
-            real = c.compensated.qp.solve
+            real = c.compensated.qp.solve_from                  # every solve ends there, prepared or not
 
             def flaky(*a, real=real, rng=rng, rate=rate):
                 if rng.random() < rate:
                     raise SolverFailure("injected")
                 return real(*a)
 
-            c.compensated.qp.solve = flaky
+            c.compensated.qp.solve_from = flaky
             bad = set(rng.choice(np.arange(1, 100), size=n_nan, replace=False).tolist()) if n_nan else set()
             measure = lambda k, x, bad=bad: torch.full_like(x, float("nan")) if k in bad else x
             tr = run_closed_loop(sc.plant, c.compensated, sc.x0, sc.steps, rls=c.rls, measure=measure)
             ok = bool(np.all(np.isfinite(tr.x)) and np.all(np.isfinite(tr.u)) and len(tr.u) == sc.steps)
             survived += ok
             costs.append(tr.cost)
-            for key in ("solver_failures", "fallbacks", "fallback_controller", "skipped_observations"):
+            for key in ("solver_failures", "fallbacks", "fallback_controller", "skipped_observations", "prepared_steps"):
                 agg[key] += tr.stats[key]
         print(f"{rate:>15.1f} {n_nan:>9} {seeds:>6} {survived:>9} {agg['solver_failures']:>9} {agg['fallbacks']:>10} "
-              f"{agg['fallback_controller']:>11} {agg['skipped_observations']:>12} {np.mean(costs):>10.1f}")
+              f"{agg['fallback_controller']:>11} {agg['skipped_observations']:>12} {np.mean(costs):>10.1f}"
+              + (f" {agg['prepared_steps']:>9}" if prepare_ahead else ""))
 
 
 def long_run(steps: int, F: int) -> None:
@@ -182,10 +189,15 @@ def main() -> None:
     p.add_argument("--rls-steps", type=int, default=100_000)
     p.add_argument("--features", type=int, default=301)
     p.add_argument("--seeds", type=int, default=3, help="loops per fault setting")
+    p.add_argument("--prepare-ahead", action="store_true", help="fault loops with steps prepared ahead")
+    p.add_argument("--only", nargs="+", choices=("inputs", "faults", "rls"), default=("inputs", "faults", "rls"))
     ns = p.parse_args()
-    bad_inputs()
-    faults(ns.seeds)
-    long_run(ns.rls_steps, ns.features)
+    if "inputs" in ns.only:
+        bad_inputs()
+    if "faults" in ns.only:
+        faults(ns.seeds, ns.prepare_ahead)
+    if "rls" in ns.only:
+        long_run(ns.rls_steps, ns.features)
 
 
 if __name__ == "__main__":
