@@ -8,8 +8,8 @@ At each step ``k``:
     phi, y    = model.observe(x_k, u_k, x_{k+1})    (compensated model only)
     RLS update of the readout with (phi, y)          (timed: update_ms)
 
-With a controller that prepares ahead (``prepare_ahead=True``), the step after
-the update also calls ``controller.prepare(x̂_{k+1})`` (timed: prepare_ms), the
+With a controller that prepares ahead (``prepare_ahead=True``), each step, after
+the update, also calls ``controller.prepare(x̂_{k+1})`` (timed: prepare_ms), the
 part of the next step that needs neither ``x_{k+1}`` nor the update: the call
 at ``k + 1`` then only applies the readout as updated and solves the QP. In a
 real-time loop the update waits for ``x_{k+1}``, so the time from a
