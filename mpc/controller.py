@@ -25,8 +25,8 @@ first order. Without a prepared step (the first, or after the plan was lost)
 a call does the whole step. Further SQP iterations linearise at the measured
 state as usual.
 
-The torch/numpy crossing happens once per iteration, in :meth:`_solve_qp` (or
-:meth:`_load` and the prepared solve).
+The torch/numpy crossing happens once per iteration, in :meth:`_solve_qp` (and
+:meth:`_load` for a prepared step).
 
 Nothing stops the loop: when a step yields no plan (the QP is infeasible,
 inaccurate or fails, the linearisation is not finite, or the measurement is
@@ -133,9 +133,11 @@ class MPCController:
         idx = np.minimum(np.arange(self.k, self.k + self.N + 1), len(self.reference) - 1)
         return self.reference[idx]
 
-    def _solve_qp(self, lin: Linearization, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The numpy boundary: tensors in, the plan ``U (N, n_u)``, ``X (N+1, n_x)`` out (float64)."""
-        sol = self.qp.solve(*stage_arrays(lin), x.detach().cpu().double().numpy(), self._ref_window())
+    def _solve_qp(self, x: torch.Tensor, lin: Linearization | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The numpy boundary: tensors in, the plan ``U (N, n_u)``, ``X (N+1, n_x)`` out (float64).
+        ``lin=None``: the QP holds its stage models already (loaded by a preparation)."""
+        x0 = x.detach().cpu().double().numpy()
+        sol = self.qp.solve_from(x0) if lin is None else self.qp.solve(*stage_arrays(lin), x0, self._ref_window())
         self.stats["qp_solves"] += 1
         return torch.from_numpy(sol.u), torch.from_numpy(sol.x)
 
@@ -234,12 +236,10 @@ class MPCController:
                 if iters == 1 and ready:                                   # see prepare()
                     if prepared[1] is not None:
                         self._load(self.model.finish_linearization(prepared[1]))
-                    sol = self.qp.solve_from(x.detach().cpu().double().numpy())
-                    self.stats["qp_solves"] += 1
+                    U_new, X_new = self._solve_qp(x, None)
                     self.stats["prepared_steps"] += 1
-                    U_new, X_new = torch.from_numpy(sol.u), torch.from_numpy(sol.x)
                 else:
-                    U_new, X_new = self._solve_qp(self.model.linearize(x, U.to(x.dtype), X), x)
+                    U_new, X_new = self._solve_qp(x, self.model.linearize(x, U.to(x.dtype), X))
             except SolverFailure as err:
                 self.stats["solver_failures"] += 1
                 if not good:
@@ -248,10 +248,9 @@ class MPCController:
                     return self._fall_back(x, shifted, X, str(err)).to(x.dtype)
                 log.warning("step %d: %s in SQP iteration %d; keeping iteration %d", self.k, err, iters, iters - 1)
                 break
-            last = iters == self.sqp_iters
-            moved = 0.0 if last else float((U_new - U).abs().max())
+            done = iters == self.sqp_iters or float((U_new - U).abs().max()) < self.sqp_tol
             U, X, good = U_new, X_new, True
-            if last or moved < self.sqp_tol:
+            if done:
                 break
         self.stats["sqp_iterations"].append(iters)
         self.plan, self.states, self.streak = U, X, 0
