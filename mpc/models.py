@@ -447,21 +447,14 @@ class CompensatedModel(DynamicsModel):
         matmul over the stages), then the guard, ``B_n``, the nominal part and the offsets
         ``c_k = f_k - J_k [x_k; u_k]``: about fifteen operations, none over ``(N, N_r)``
         but the two matmuls."""
-        esn = self.esn
-        N, nx, nxu, nr = p.U.shape[0], self.n_x, p.xu.shape[1], esn.reservoir_size
+        esn, nx, nr = self.esn, self.n_x, self.esn.reservoir_size
         w = esn.w_out
         d = p.Phi @ w.T                                                    # raw readouts (N, n_d)
-        GWT = (w[:, None, 1:1 + nr] * p.WTa[None]).view(-1, nr)           # (n_d n_xu, N_r)
-        inner = (p.H @ GWT.T).view(N, -1, nxu)                             # (N, n_d, n_xu)
-        if esn.input_to_readout:
-            inner = inner + w[:, 1 + nr:] @ p.SBz
+        D = w[:, 1 + nr:] @ p.SBz if esn.input_to_readout else 0.0        # (n_d, n_xu): W_z S B_z
         b = self.residual_bound
-        if b is not None:
-            h = torch.tanh(d / b)
-            inner = inner * (1 - h * h)[:, :, None]
-            d = h * b
-        fx = torch.addmm(p.fx_nom, d, self.B_n.T)                          # f(x_k, u_k) (N, n_x)
-        J = torch.matmul(self.B_n, inner).add_(p.f.M)                      # (N, n_x, n_x + n_u)
+        h = d if b is None else torch.tanh(d / b)
+        J = self._closed_form(p.f.M, D, w[:, 1:1 + nr], p.WTa, p.H, h)    # (N, n_x, n_x + n_u)
+        fx = torch.addmm(p.fx_nom, d if b is None else h * b, self.B_n.T)  # f(x_k, u_k) (N, n_x)
         c = torch.baddbmm(fx[:, :, None], J, p.xu[:, :, None], alpha=-1).squeeze(-1)
         return Linearization(p.X, p.U, J[..., :nx], J[..., nx:], c)
 
@@ -488,13 +481,21 @@ class CompensatedModel(DynamicsModel):
 
         Shapes: -> ``A (N, n_x, n_x)``, ``B (N, n_x, n_u)``.
         """
-        nd, nxu = f.D.shape
-        GW = (f.G.T[:, :, None] * f.W_xu[:, None, :]).reshape(-1, nd * nxu) * self.esn.leak_rate
-        inner = f.D + (ACTIVATION_SLOPES[self.esn.activation](acts) @ GW).view(-1, nd, nxu)   # (N, n_d, n_xu)
+        WTa = (f.W_xu.T * self.esn.leak_rate).contiguous()
+        J = self._closed_form(f.M, f.D, f.G, WTa, ACTIVATION_SLOPES[self.esn.activation](acts), guarded)
+        return J[..., :self.n_x], J[..., self.n_x:]
+
+    def _closed_form(self, M, D, G, WTa, slopes, guarded) -> torch.Tensor:
+        """``J_k = M + B_n diag(g'_k) (D + G diag(slopes_k) W_xu a)`` ``(N, n_x, n_x + n_u)``
+        (see :meth:`analytic_jacobians`), with ``WTa = a W_xu^T (n_xu, N_r)``: the reservoir
+        part of all stages is one matmul of ``slopes (N, N_r)`` with
+        ``GW[(i, j), r] = a G[i, r] W_xu[r, j]``."""
+        nr, nxu = WTa.shape[1], WTa.shape[0]
+        GWT = (G[:, None, :] * WTa[None]).view(-1, nr)                    # (n_d n_xu, N_r)
+        inner = (slopes @ GWT.T).view(slopes.shape[0], -1, nxu) + D        # (N, n_d, n_xu)
         if self.residual_bound is not None:
             inner = inner * (1 - guarded * guarded)[:, :, None]
-        J = f.M + self.B_n @ inner                                         # (N, n_x, n_x + n_u)
-        return J[..., :self.n_x], J[..., self.n_x:]
+        return torch.matmul(self.B_n, inner).add_(M)
 
     def _reservoir_along(self, X: torch.Tensor, U: torch.Tensor, f: _Fused) -> PreparedStages:
         """The reservoir driven from the live state by ``z_k = B_z [x_k; u_k]`` at given points
