@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 import torch
-from conftest import ltv_problem
+from conftest import compensated_model, ltv_problem
 
 from esn_torch import ESN
 from mpc import (
@@ -116,15 +116,6 @@ def finite_difference_jacobians(f, x, u, eps=1e-6):
     A = torch.stack([(f(x + eps * e, u) - f(x - eps * e, u)) / (2 * eps) for e in torch.eye(len(x), dtype=f64)], 1)
     B = torch.stack([(f(x, u + eps * e) - f(x, u - eps * e)) / (2 * eps) for e in torch.eye(len(u), dtype=f64)], 1)
     return A, B
-
-
-def compensated_model(n=60, seed=0, **kw):
-    esn = ESN(3, 2, n, seed=seed, dtype=f64)
-    esn.w_out.copy_(0.1 * torch.randn(esn.w_out.shape, dtype=f64))
-    model = CompensatedModel(euler_spring_damper(1, 10, 0.5, 0.1), esn, torch.eye(2, dtype=f64), torch.eye(3, dtype=f64),
-                             **kw)
-    model.state = 0.3 * torch.randn(n, dtype=f64)
-    return model
 
 
 @pytest.mark.parametrize("which", ["plant", "compensated", "analytic"])

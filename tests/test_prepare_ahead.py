@@ -3,11 +3,9 @@ controller's preparation against an independent linearisation and solve, the loo
 import numpy as np
 import pytest
 import torch
-from conftest import ltv_problem
+from conftest import compensated_model, ltv_problem
 
-from esn_torch import ESN
 from mpc import (
-    CompensatedModel,
     DynamicsModel,
     MPCConfigError,
     MPCController,
@@ -18,16 +16,12 @@ from mpc import (
     run_closed_loop,
 )
 from mpc.controller import make_qp
-from mpc.plants import euler_spring_damper
 
 f64 = torch.float64
 
 
-def _compensated(n=40, **kw):
-    esn = ESN(3, 2, n, seed=0, dtype=f64)
-    esn.w_out.copy_(0.1 * torch.randn(esn.w_out.shape, generator=torch.Generator().manual_seed(1), dtype=f64))
-    return CompensatedModel(euler_spring_damper(1, 10, 0.5, 0.1), esn, torch.eye(2, dtype=f64),
-                            torch.eye(3, dtype=f64), residual_bound=torch.tensor([0.5, 2.0], dtype=f64), **kw)
+def _compensated(**kw):
+    return compensated_model(40, residual_bound=torch.tensor([0.5, 2.0], dtype=f64), **kw)
 
 
 @pytest.mark.parametrize("backend", ["cvxpy", "osqp"])
