@@ -15,6 +15,11 @@ import os
 # step 10.3 -> 7.5 ms, evaluate.py 16.3 -> 14.3 s). Their work here is small, so one thread;
 # set OPENBLAS_NUM_THREADS yourself to override. It must happen before numpy loads.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# torch's own OpenMP threads likewise: with other busy processes on the machine (here two
+# Monte Carlo workers) each parallel region waits for a descheduled thread, and the
+# compensated step took 116-124 ms instead of 3.5-7 ms; with one thread it kept its time,
+# and unloaded it is as fast. Set OMP_NUM_THREADS yourself to override; before torch loads.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse
 import sys

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy loads; why: see evaluate.py
+os.environ.setdefault("OMP_NUM_THREADS", "1")        # before torch loads; why: see evaluate.py
 
 import argparse
 import json

@@ -52,6 +52,9 @@ class ExperimentConfig:
                                     "(linearisation at the predicted state; the compensated model's reservoir "
                                     "pass) before it, so that a step is the readout's part and the QP solve; "
                                     "needs --shooting multiple")
+    qp_time_limit: float = _f(0.0, "wall-clock limit of each QP solve in seconds, OSQP's time_limit (0 = none); "
+                                   "a solve cut short counts as failed and the controller falls back, so results "
+                                   "then depend on the machine")
     measurement_noise: float = _f(0.0, "Gaussian sensor noise, std as a fraction of each state's range")
     process_noise: float = _f(0.0, "Gaussian process noise per step, std as a fraction of each state's range")
     episodes: int = _f(0, "learning over episodes after phase 2: run, add data, refit, this many times (0 = off)")

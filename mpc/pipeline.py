@@ -33,7 +33,8 @@ EVAL_NOISE_SEED = 10**6
 
 def scenario_for(cfg: ExperimentConfig) -> Scenario:
     return get_scenario(cfg.scenario, horizon=cfg.horizon, steps=cfg.steps or None, backend=cfg.backend,
-                        measurement_noise=cfg.measurement_noise or None, process_noise=cfg.process_noise or None)
+                        measurement_noise=cfg.measurement_noise or None, process_noise=cfg.process_noise or None,
+                        qp_time_limit=cfg.qp_time_limit or None)
 
 
 def noise(sc: Scenario, seed: int) -> dict:

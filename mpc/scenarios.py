@@ -95,8 +95,9 @@ def scenario_names() -> list[str]:
 
 def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = None,
                  measurement_noise: float | None = None, process_noise: float | None = None,
-                 backend: str | None = None) -> Scenario:
-    """Build the scenario ``name`` (optionally overriding horizon, steps, noise and QP backend)."""
+                 backend: str | None = None, qp_time_limit: float | None = None) -> Scenario:
+    """Build the scenario ``name`` (optionally overriding horizon, steps, noise, QP backend and the
+    QP solver's time limit in seconds, which needs the OSQP solver)."""
     if name not in _REGISTRY:
         raise UnknownScenarioError(f"unknown scenario {name!r}; registered: {', '.join(scenario_names())}")
     sc = _REGISTRY[name]()
@@ -113,6 +114,12 @@ def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = N
         raise MPCConfigError(f"scenario {name!r} has no state_range, so noise cannot be scaled")
     if backend is not None:
         sc.settings.backend = backend
+    if qp_time_limit is not None:
+        if not (qp_time_limit > 0 and np.isfinite(qp_time_limit)):
+            raise MPCConfigError(f"qp_time_limit must be a finite number of seconds > 0, got {qp_time_limit!r}")
+        if sc.settings.solver != "OSQP":
+            raise MPCConfigError(f"qp_time_limit needs the OSQP solver, scenario {name!r} uses {sc.settings.solver!r}")
+        sc.settings.solver_options = {**sc.settings.solver_options, "time_limit": float(qp_time_limit)}
     return sc
 
 

@@ -279,3 +279,23 @@ def test_qp_properties(p):
     np.testing.assert_allclose(sol.x[0], x0, atol=tol)
     for k in range(N):                                                   # the dynamics hold
         np.testing.assert_allclose(sol.x[k + 1], A[k] @ sol.x[k] + B[k] @ sol.u[k] + c[k], atol=tol)
+
+
+@pytest.mark.parametrize("backend", ["cvxpy", "osqp"])
+def test_qp_time_limit_cuts_solves_short_and_the_loop_falls_back(backend):
+    def loop(limit):
+        sc = get_scenario("physical", horizon=8, steps=10, backend=backend, qp_time_limit=limit)
+        ctrl = MPCController(sc.nominal, sc.settings, sc.reference)
+        return run_closed_loop(sc.plant, ctrl, sc.x0, 10)
+
+    free, roomy, cut = loop(None), loop(10.0), loop(1e-9)
+    np.testing.assert_array_equal(roomy.u, free.u)                       # a limit not reached changes nothing
+    assert roomy.stats["solver_failures"] == 0
+    assert cut.stats["solver_failures"] == 10 and cut.stats["fallbacks"] == 10
+    assert np.all(np.isfinite(cut.x)) and np.all(np.isfinite(cut.u))
+
+
+@pytest.mark.parametrize("limit", [0.0, -1.0, float("nan"), float("inf")])
+def test_qp_time_limit_must_be_positive_and_finite(limit):
+    with pytest.raises(MPCConfigError, match="qp_time_limit"):
+        get_scenario("physical", qp_time_limit=limit)
