@@ -122,8 +122,9 @@ class OSQPQP:
         self.solves, self.loaded, self._r = 0, False, None
 
     def load(self, A, B, c, r) -> None:
-        """Write the stage models into the stored pattern, the offsets into ``l = u`` and the
-        reference into ``q``, and hand them to OSQP (which refactors its KKT matrix here)."""
+        """Write the stage models into the stored pattern and hand them to OSQP (which refactors
+        its KKT matrix here), the reference into ``q`` (sent only when it moved), and the offsets
+        into the stored ``l = u``, which :meth:`solve_from` sends together with ``x0``."""
         N, nx, nu = self.N, self.n_x, self.n_u
         self.loaded = False
         r = check_stage_data(A, B, c, r, N, nx, nu)
