@@ -2,45 +2,39 @@
 
     python evaluate.py                    # the latest run of train.py
     python evaluate.py --run-dir runs/physical-s0-...  --no-online
+    python evaluate.py --test             # also the scenario's unseen test starts, over seeds
+    python evaluate.py --gap my_module:my_plant   # nominal against oracle alone, no run needed
 
-Writes ``metrics.json`` and ``fig4_closed_loop.png`` into the run directory
-and logs per-step scalars, the figure and hparams to its TensorBoard logs.
+Writes ``metrics.json`` and ``fig4_closed_loop.png`` into the run directory and logs
+each controller's closed loop to its own TensorBoard run (``<run>/tb/<controller>``),
+with the run's settings and final metrics as one HParams row. A closed loop that
+diverges is reported as such, and the exit code is then 1.
 """
 from __future__ import annotations
 
-import os
-
-# numpy's and scipy's OpenBLAS threads spin after each call and, on a machine with few cores,
-# stall torch's small operations in the control loop (measured on 2 cores: the compensated
-# step 10.3 -> 7.5 ms, evaluate.py 16.3 -> 14.3 s). Their work here is small, so one thread;
-# set OPENBLAS_NUM_THREADS yourself to override. It must happen before numpy loads.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-# torch's own OpenMP threads likewise: with other busy processes on the machine (here two
-# Monte Carlo workers) each parallel region waits for a descheduled thread, and the
-# compensated step took 116-124 ms instead of 3.5-7 ms; with one thread it kept its time,
-# and unloaded it is as fast. Set OMP_NUM_THREADS yourself to override; before torch loads.
-os.environ.setdefault("OMP_NUM_THREADS", "1")
-
 import argparse
 import sys
-from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from mpc import plotting
-from mpc.checkpoint import CheckpointError, load_checkpoint
-from mpc.config import config_from_dict
-from mpc.montecarlo import jobs_for_test_set, run_jobs, summarise
-from mpc.pipeline import CONTROLLERS, build_esn, evaluate, recovered_fraction, scenario_for
-from mpc.runs import RunDirError, latest_run, write_json
+from mpc.errors import ConfigError, EsnMpcError
+from mpc.experiment import plotting
+from mpc.experiment.checkpoint import CheckpointError, load_checkpoint
+from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
+from mpc.experiment.config import ExperimentConfig, OneLineParser
+from mpc.experiment.montecarlo import jobs_for_test_set, run_jobs, summarise
+from mpc.experiment.pipeline import CONTROLLERS, baseline_gap, build_esn, evaluate, scenario_for, start_inputs
+from mpc.experiment.runs import RunDirError, latest_run, write_json
+from mpc.experiment.tblog import EVALUATE_SUFFIX, RunLog, final_metrics
+
+PROG = "evaluate.py"
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser() -> OneLineParser:
+    p = OneLineParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run-dir", default=None, help="run directory of train.py (default: the latest)")
     p.add_argument("--runs-root", default="runs", help="folder holding the LATEST marker")
     p.add_argument("--online", action=argparse.BooleanOptionalAction, default=None,
@@ -52,24 +46,31 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="also evaluate on the scenario's unseen test states over --test-seeds (Monte Carlo)")
     p.add_argument("--test-seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="ESN seeds of the test set")
     p.add_argument("--workers", type=int, default=2, help="processes of the Monte Carlo runs")
-    return p.parse_args(argv)
+    p.add_argument("--gap", metavar="SCENARIO", default=None,
+                   help="only run the nominal and the oracle controller of SCENARIO and print their costs "
+                        "(how much there is to recover, before any training)")
+    add_threads_arg(p)
+    return p
 
 
 def load_run(run_dir: Path):
     """Checkpoint -> (config, scenario, fitted ESN, phase-1 data); clear errors on any mismatch."""
     ck = load_checkpoint(run_dir / "checkpoint.pt")
     try:
-        cfg = config_from_dict(ck["config"])
-    except (TypeError, ValueError) as err:
+        cfg = ExperimentConfig.from_dict(ck["config"])
+    except ConfigError as err:
         raise CheckpointError(f"checkpoint config does not fit this version: {err}") from err
     sc = scenario_for(cfg)
-    Z, Y = ck["data"]["Z"], ck["data"]["Y"]
+    Z, Y, x0s = ck["data"]["Z"], ck["data"]["Y"], ck["data"].get("x0")
     esn = build_esn(cfg, sc, Z)
     fresh = {k: v.clone() for k, v in esn.state_dict().items()}
-    try:
-        esn.load_state_dict(ck["esn_state"], strict=True)
-    except RuntimeError as err:
-        raise CheckpointError(f"checkpoint ESN does not match its config {cfg.esn_kwargs()}: {err}") from err
+    stored = ck["esn_state"]
+    wrong = sorted(set(fresh) ^ set(stored)) + [f"{k} {tuple(stored[k].shape)} stored, {tuple(v.shape)} expected"
+                                               for k, v in fresh.items() if k in stored and stored[k].shape != v.shape]
+    if wrong:
+        raise CheckpointError(f"checkpoint ESN does not match its config (reservoir_size "
+                              f"{cfg.esn.reservoir_size}): {'; '.join(wrong)}")
+    esn.load_state_dict(stored, strict=True)
     # The draw is exact except for ``vals``' rescaling by a computed spectral radius, whose last
     # bits depend on the LAPACK build and its thread count; another seed or version differs at O(1).
     for name in ("cols", "vals", "w_in", "bias"):
@@ -81,79 +82,105 @@ def load_run(run_dir: Path):
                 f"checkpoint reservoir buffer {name!r} differs from the one its config (seed {cfg.seed}) draws: "
                 "it was written by another config or library version"
             )
-    return cfg, sc, esn, Z, Y
+    return cfg, sc, esn, Z, Y, [np.asarray(x) for x in x0s] if x0s is not None else None
+
+
+def show_gap(name: str) -> int:
+    try:
+        sc = scenario_for(ExperimentConfig(scenario=name))
+    except EsnMpcError as err:
+        return cli_config_error(PROG, err)
+    g = baseline_gap(sc)
+    print(f"scenario {name}: nominal cost {g['nominal']:.2f}, oracle cost {g['oracle']:.2f}, "
+          f"nominal / oracle = {g['ratio']:.4f} (from x0 = {sc.x0.tolist()}, {sc.steps} steps)")
+    return 0
 
 
 def main(argv=None) -> int:
-    ns = parse_args(argv)
-    run_dir = Path(ns.run_dir) if ns.run_dir else latest_run(Path(ns.runs_root))
-    if (run_dir / "metrics.json").exists() and not ns.overwrite:
-        raise RunDirError(f"{run_dir / 'metrics.json'} exists; pass --overwrite to replace it")
-    cfg, sc, esn, Z, Y = load_run(run_dir)
-    overrides = {k: v for k, v in (("online", ns.online), ("forgetting", ns.forgetting), ("steps", ns.steps))
-                 if v is not None}
-    if overrides:
-        cfg = replace(cfg, **overrides)
-        sc = scenario_for(cfg)
+    ns = build_parser().parse_args(argv)
+    if ns.threads < 1 or ns.workers < 1:
+        return cli_config_error(PROG, ConfigError("--threads and --workers must be >= 1"))
+    with limited_threads(ns.threads):
+        if ns.gap is not None:
+            return show_gap(ns.gap)
+        try:                                             # everything that can be refused, before any work
+            run_dir = Path(ns.run_dir) if ns.run_dir else latest_run(Path(ns.runs_root))
+            if (run_dir / "metrics.json").exists() and not ns.overwrite:
+                raise RunDirError(f"{run_dir / 'metrics.json'} exists; pass --overwrite to replace it")
+            cfg, sc, esn, Z, Y, x0s = load_run(run_dir)
+            overrides = {k: v for k, v in (("online", ns.online), ("forgetting", ns.forgetting), ("steps", ns.steps))
+                         if v is not None}
+            if overrides:
+                cfg = cfg.replace(**overrides)
+                sc = scenario_for(cfg)
+        except EsnMpcError as err:
+            return cli_config_error(PROG, err)
+        return run(cfg, sc, esn, Z, Y, x0s, run_dir, ns)
+
+
+def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
     torch.manual_seed(cfg.seed)
-    stats = esn.statistics(Z, Y, washout=cfg.washout)
-
-    writer = SummaryWriter(log_dir=str(run_dir / "tb"))
+    starts = start_inputs(sc, x0s) if cfg.esn.start == "warm" else None
+    stats = esn.statistics(Z, Y, washout=cfg.fitting.washout, starts=starts)
+    log = RunLog(run_dir, suffix=EVALUATE_SUFFIX)
+    log.clear_evaluation(list(CONTROLLERS) + ["test"])
     bar = tqdm(total=len(CONTROLLERS) * sc.steps, desc="closed loops", unit="step", leave=False)
-
-    def logger(name):
-        def log_step(k, rec):
-            bar.update(1)
-            writer.add_scalar(f"{name}/stage_cost", rec["stage_cost"], k)
-            writer.add_scalar(f"{name}/prediction_error", rec["prediction_error"], k)
-            for i, xi in enumerate(rec["x"]):
-                writer.add_scalar(f"{name}/x{i}", xi, k)
-            for i, ui in enumerate(rec["u"]):
-                writer.add_scalar(f"{name}/u{i}", ui, k)
-        return log_step
-
-    trajs = evaluate(cfg, sc, esn, stats, Y, callbacks={n: logger(n) for n in CONTROLLERS})
+    callbacks = {n: log.closed_loop(n, sc.state_names, sc.input_names, on_step=lambda: bar.update(1))
+                 for n in CONTROLLERS}
+    ev = evaluate(cfg, sc, esn, stats, Y, callbacks=callbacks)
     bar.close()
-    metrics = {"scenario": cfg.scenario, "steps": sc.steps, "online": cfg.online}
-    metrics.update({name: tr.summary() for name, tr in trajs.items()})
-    J = {name: trajs[name].cost for name in CONTROLLERS}
-    metrics["recovered_fraction"] = recovered_fraction(J["nominal"], J["compensated"], J["oracle"])
+    metrics = {"scenario": cfg.scenario, "steps": sc.steps, "online": cfg.control.online}
+    metrics.update({name: ev[name].summary() for name in CONTROLLERS})
+    metrics["recovered_fraction"] = ev.recovered_fraction
+    metrics["diverged"] = [n for n in CONTROLLERS if ev[n].diverged]
     if ns.test:
-        results = run_jobs(jobs_for_test_set(cfg, ns.test_seeds), max_workers=ns.workers)
-        metrics["test"] = summarise(results)
-        fig = plotting.test_set(metrics["test"], title=f"{cfg.scenario}: unseen test states")
-        writer.add_figure("test_set", fig, close=False)
+        results = run_jobs(jobs_for_test_set(cfg, ns.test_seeds, threads=ns.threads), max_workers=ns.workers)
+        metrics["test"] = t = summarise(results)
+        fig = plotting.test_set(t, title=f"{cfg.scenario}: unseen test states")
+        log.writer().add_figure("test_set", fig)
         plotting.save(fig, run_dir / "test_set.png")
-        writer.add_scalar("test/recovered_fraction_mean", metrics["test"]["recovered_fraction_mean"], 0)
+        for i, s in enumerate(t["states"]):
+            for name, key in (("nominal", "nominal_cost"), ("compensated", "compensated_cost_mean"),
+                              ("oracle", "oracle_cost")):
+                if s[key] is not None:
+                    log.writer(f"test/{name}").add_scalar("test/cost", s[key], i)
+            if s["recovered_fraction_mean"] is not None:
+                log.writer("test/compensated").add_scalar("test/recovered_fraction", s["recovered_fraction_mean"], i)
     write_json(run_dir / "metrics.json", metrics)
 
-    fig = plotting.fig4(trajs, sc.dt, title=f"{cfg.scenario}: closed loop on the true plant (Fig. 4)")
-    writer.add_figure("fig4_closed_loop", fig, close=False)
+    fig = plotting.fig4(ev.trajectories, sc.dt, sc.state_names, sc.input_names,
+                        title=f"{cfg.scenario}: closed loop on the true plant (Fig. 4)")
+    log.writer().add_figure("fig4_closed_loop", fig)
     plotting.save(fig, run_dir / "fig4_closed_loop.png")
-    hparams = {k: v for k, v in asdict(cfg).items() if isinstance(v, (int, float, str, bool))}
-    final = {f"metrics/{n}_cost": J[n] for n in CONTROLLERS}
-    final["metrics/recovered_fraction"] = metrics["recovered_fraction"]
-    writer.add_hparams(hparams, final, run_name="hparams")
-    writer.close()
+    log.hparams(cfg.to_dict(), final_metrics(metrics))
+    log.close()
 
-    print(f"run directory: {run_dir}  (scenario {cfg.scenario}, {sc.steps} steps, online RLS {cfg.online})")
+    print(f"run directory: {run_dir}  (scenario {cfg.scenario}, {sc.steps} steps, online RLS {cfg.control.online})")
     print(f"{'controller':<12} {'cost':>10} {'pred. rmse':>11} {'step ms':>8} {'update ms':>10} {'prepare ms':>11}"
           "  final state")
     ms = lambda v: "-" if v is None else f"{v:.2f}"
     for n in CONTROLLERS:
         m = metrics[n]
-        print(f"{n:<12} {m['cost']:>10.2f} {m['prediction_rmse']:>11.4f} {m['step_ms_median']:>8.2f} "
-              f"{ms(m['update_ms_median']):>10} {ms(m['prepare_ms_median']):>11}  {np.round(m['final_state'], 4).tolist()}")
-    print(f"recovered fraction: {metrics['recovered_fraction']:.3f}")
+        if ev[n].diverged:
+            print(f"{n:<12} {'diverged at step ' + str(m['diverged_at']):>31}")
+            continue
+        print(f"{n:<12} {m['cost']:>10.2f} {m['prediction_rmse']:>11.4f} {ms(m['step_ms_median']):>8} "
+              f"{ms(m['update_ms_median']):>10} {ms(m['prepare_ms_median']):>11}  "
+              f"{np.round(m['final_state'], 4).tolist()}")
+    rf = metrics["recovered_fraction"]
+    print(f"recovered fraction: {'-' if rf is None else f'{rf:.3f}'}")
     if ns.test:
         t = metrics["test"]
+        mean = "-" if t["recovered_fraction_mean"] is None else f"{t['recovered_fraction_mean']:.3f}"
         print(f"test set ({len(t['states'])} unseen states x {t['seeds']} seeds): recovered fraction "
-              f"{t['recovered_fraction_mean']:.3f} +- {t['recovered_fraction_std']:.3f}")
+              f"{mean} +- {t['recovered_fraction_std'] or 0:.3f}" + (f"; {t['diverged']} loops diverged"
+                                                                    if t["diverged"] else ""))
+    if metrics["diverged"]:
+        sys.stderr.write(f"{PROG}: error: closed loop diverged: {', '.join(metrics['diverged'])} "
+                         "(see metrics.json)\n")
+        return 1
     return 0
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except (CheckpointError, RunDirError) as err:
-        sys.exit(f"evaluate.py: {err}")
+    sys.exit(run_main(PROG, main))

@@ -11,7 +11,7 @@ where ``comp/anal/ms`` times the readouts, Jacobians and offsets together),
 ``assign`` (parameter values / OSQP vectors), ``solve``, ``extract`` (solution
 back to torch); ``step`` is the whole ``controller(x)`` call. References in the
 same run: the CVXPY QP alone (assign + solve + read back) and the same QP
-through OSQP's own interface with matrix updates (``OSQPQP.solve``).
+through OSQP's own interface with matrix updates (``OsqpQP.solve``).
 
 ``prepare`` and ``feedback``: the same controller with ``prepare_ahead=True``
 (nominal and multiple-shooting rows), where ``controller.prepare()`` does what
@@ -32,7 +32,9 @@ import numpy as np
 import torch
 
 from esn_torch import ESN
-from mpc import CompensatedModel, MPCController, MPCSettings, get_scenario
+from mpc import CompensatedModel, MPCController, MPCSettings
+from mpc.experiment.cli import limited_threads
+from mpc.experiment.scenarios import get_scenario
 from mpc.models import JACOBIANS, SHOOTINGS, stage_jacobians
 
 
@@ -66,31 +68,31 @@ def prepared_parts(ctrl, x, reps) -> dict:
 def parts(model, ctrl, x, reps):
     U = torch.zeros(ctrl.N, model.n_u, dtype=torch.float64)
     X, ctx = model.rollout(x, U)
-    multiple = getattr(model, "shooting", "single") == "multiple"
+    compensated = isinstance(model, CompensatedModel)
+    multiple = compensated and model.shooting.name == "multiple"
     if multiple:                                     # the reservoir along a guess (here: the rollout)
-        out = {"rollout": median_ms(lambda: model._reservoir_along(X, U, model.fused()), reps)}
+        out = {"rollout": median_ms(lambda: model.stages_along(X, U), reps)}
+    elif compensated:
+        out = {"rollout": median_ms(lambda: model.rollout_stages(x, U), reps)}
     else:
         out = {"rollout": median_ms(lambda: model.rollout(x, U), reps)}
-    stage = model.stage
-    if isinstance(model, CompensatedModel):
-        f = model.fused()
-        stage = model.context_stage(f)
     if hasattr(model, "A"):
         out["jacobians"] = 0.0
-    elif getattr(model, "jacobians", "autograd") == "analytic":
+    elif compensated:
         if multiple:                                 # readouts, Jacobians and offsets in one
-            p = model._reservoir_along(X, U, f)
-            out["jacobians"] = median_ms(lambda: model.finish_linearization(p), reps)
+            rec = model.stages_along(X, U)
+            out["jacobians"] = median_ms(lambda: model.finish_linearization(rec), reps)
         else:
-            _, _, acts, guarded = model._rollout_in_place(x, U, f)
-            out["jacobians"] = median_ms(lambda: model.analytic_jacobians(f, acts, guarded), reps)
+            rec = model.rollout_stages(x, U)
+            out["jacobians"] = median_ms(lambda: model.jacobians(model, rec), reps)
     else:
-        out["jacobians"] = median_ms(lambda: stage_jacobians(stage, X[:-1], U, ctx), reps)
+        out["jacobians"] = median_ms(lambda: stage_jacobians(model.stage, X[:-1], U, ctx), reps)
     lin = model.linearize(x, U, X)
     A, B, c = (t.numpy() for t in (lin.A, lin.B, lin.c))
     qp, x0, r = ctrl.qp, x.numpy(), np.zeros(model.n_x)
     if hasattr(qp, "problem"):
-        out["assign"] = median_ms(lambda: qp.assign(A, B, c, x0, r), reps)
+        out["assign"] = median_ms(lambda: qp.load(A, B, c, r), reps)
+        qp.solve_from(x0)                            # x0 stored too
         out["solve"] = median_ms(lambda: qp.problem.solve(solver=qp.settings.solver, warm_start=True,
                                                           **qp.solver_options), reps)
         out["extract"] = median_ms(lambda: (qp._u.value.T.copy(), qp._x.value.T.copy()), reps)
@@ -113,7 +115,11 @@ def main() -> None:
                    help="compensated models' linearisation points (one row each; '/ms': multiple)")
     p.add_argument("--reps", type=int, default=30)
     ns = p.parse_args()
-    torch.set_num_threads(1)
+    with limited_threads(1):
+        run(ns)
+
+
+def run(ns) -> None:
     sc = get_scenario("physical")
     x = torch.tensor([10.0, 0.0], dtype=torch.float64)
     cols = ["rollout", "jacobians", "assign", "solve", "extract", "assign+solve", "qp_alone", "step", "prepare",

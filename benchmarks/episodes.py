@@ -4,20 +4,17 @@
 
 Episode 0 is nominal MPC (phase 1); each later episode refits the readout on
 all data so far, runs the compensated controller from every training start
-and adds its transitions (:func:`mpc.pipeline.learn_over_episodes`).
+and adds its transitions (:func:`mpc.experiment.pipeline.learn_over_episodes`).
 """
 from __future__ import annotations
-
-import os
-
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy loads; why: see evaluate.py
-os.environ.setdefault("OMP_NUM_THREADS", "1")        # before torch loads; why: see evaluate.py
 
 import argparse
 import json
 
-from mpc.config import ExperimentConfig, overrides_from_strings
-from mpc.pipeline import learn_over_episodes, scenario_for
+from mpc.experiment import ExperimentConfig
+from mpc.experiment.cli import limited_threads
+from mpc.experiment.config import overrides_from_strings
+from mpc.experiment.pipeline import learn_over_episodes, scenario_for
 
 
 def main() -> None:
@@ -25,7 +22,7 @@ def main() -> None:
     p.add_argument("--scenarios", nargs="+", default=["physical", "deadzone", "pendulum", "two_mass"])
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--measurement-noise", type=float, default=0.0)
+    p.add_argument("--measurement-noise", type=float, default=None)
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="further ExperimentConfig fields, e.g. ridge_select=cv")
     p.add_argument("--json", default=None)
@@ -35,9 +32,10 @@ def main() -> None:
     print(f"{'scenario':<10} " + " ".join(f"{'ep ' + str(e):>10}" for e in range(ns.episodes + 1))
           + "   ep3 <= ep1")
     for name in ns.scenarios:
-        cfg = ExperimentConfig(scenario=name, train_states="all", backend="osqp", seed=ns.seed,
-                               measurement_noise=ns.measurement_noise, **extra)
-        records, _ = learn_over_episodes(cfg, scenario_for(cfg), ns.episodes)
+        cfg = ExperimentConfig(scenario=name).replace(train_states="all", backend="osqp", seed=ns.seed,
+                                                      measurement_noise=ns.measurement_noise, **extra)
+        with limited_threads(1):
+            records, _ = learn_over_episodes(cfg, scenario_for(cfg), ns.episodes)
         out[name] = records
         costs = [r["cost"] for r in records]
         ok = costs[min(3, ns.episodes)] <= costs[1]

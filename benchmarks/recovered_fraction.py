@@ -10,28 +10,24 @@ seed exactly as ``train.py`` + ``evaluate.py`` do (same library calls).
 """
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy loads; why: see evaluate.py
-os.environ.setdefault("OMP_NUM_THREADS", "1")        # before torch loads; why: see evaluate.py
-
 import argparse
 import json
 import time
-from dataclasses import replace
 
 import numpy as np
 from tqdm import tqdm
 
-from mpc.config import ExperimentConfig, overrides_from_strings
-from mpc.loop import run_closed_loop
-from mpc.pipeline import (
-    build_esn,
-    collect,
-    fit_readout,
-    make_controllers,
+from mpc import run_closed_loop
+from mpc.experiment import ExperimentConfig
+from mpc.experiment.cli import limited_threads
+from mpc.experiment.config import overrides_from_strings
+from mpc.experiment.pipeline import (
+    collect_all,
+    first_states,
+    fit_esn,
+    make_baselines,
+    make_compensated,
     recovered_fraction,
-    residual_data,
     scenario_for,
 )
 
@@ -57,26 +53,28 @@ def main() -> None:
     p.add_argument("--json", default=None, help="write the results here")
     ns = p.parse_args()
     extra = overrides_from_strings(ns.set)
+    with limited_threads(1):
+        run(ns, extra)
+
+
+def run(ns, extra) -> None:
     base = ExperimentConfig(scenario=ns.scenario)
     sc = scenario_for(base)
-    traj = collect(sc)
-    Z, Y = residual_data(sc, traj)
-    esn0 = build_esn(base, sc, Z)
-    ctrls = make_controllers(base, sc, esn0, None)
+    b = make_baselines(base, sc)
     t0 = time.perf_counter()
-    J_nom = run_closed_loop(sc.plant, ctrls.nominal, sc.x0, sc.steps).cost
-    J_orc = run_closed_loop(sc.plant, ctrls.oracle, sc.x0, sc.steps).cost
+    J_nom = run_closed_loop(sc.plant, b.nominal, sc.x0, sc.steps).cost
+    J_orc = run_closed_loop(sc.plant, b.oracle, sc.x0, sc.steps).cost
     print(f"scenario {ns.scenario}: nominal {J_nom:.2f}, oracle {J_orc:.2f} "
           f"(nominal/oracle = {J_nom / J_orc:.4f}; {time.perf_counter() - t0:.1f} s)")
     results = {"scenario": ns.scenario, "nominal": J_nom, "oracle": J_orc, "configs": {}}
     for name in ns.configs:
         rows, overrides = [], {**CONFIGS[name], **extra}
         for seed in tqdm(ns.seeds, desc=name, leave=False):
-            cfg = replace(base, seed=seed, **overrides)
-            esn = build_esn(cfg, sc, Z)
-            stats = fit_readout(cfg, esn, Z, Y)
-            c = make_controllers(cfg, sc, esn, stats, Y)
-            tr = run_closed_loop(sc.plant, c.compensated, sc.x0, sc.steps, rls=c.rls)
+            cfg = base.replace(seed=seed, **overrides)
+            sc = scenario_for(cfg)
+            trajs, Zs, Ys = collect_all(cfg, sc)
+            esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, x0s=first_states(trajs))
+            tr = run_closed_loop(sc.plant, make_compensated(cfg, sc, esn, stats, Ys), sc.x0, sc.steps)
             rows.append({"seed": seed, "cost": tr.cost, "ridge": esn.ridge, "recovered_fraction": recovered_fraction(J_nom, tr.cost, J_orc),
                          "step_ms_median": float(np.median(tr.step_ms))})
         rf = np.array([r["recovered_fraction"] for r in rows])

@@ -26,25 +26,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from esn_torch import ESN, RLS, ESNConfigError, ESNShapeError, ESNValueError
-from mpc import (
-    MPCQP,
-    CompensatedModel,
-    MPCConfigError,
-    MPCController,
-    MPCSettings,
-    MPCShapeError,
-    SolverFailure,
-    UnknownScenarioError,
-    get_scenario,
-    run_closed_loop,
-)
-from mpc.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from mpc.config import ExperimentConfig
-from mpc.pipeline import build_esn, collect, fit_readout, make_controllers, residual_data
+from esn_torch import ESN, RLS
+from mpc import CompensatedModel, CvxpyQP, EsnMpcError, MPCController, MPCSettings, SolverFailure, run_closed_loop
+from mpc.experiment import ExperimentConfig
+from mpc.experiment.checkpoint import load_checkpoint, save_checkpoint
+from mpc.experiment.cli import limited_threads
+from mpc.experiment.pipeline import build_esn, collect, fit_readout, make_compensated, residual_data
+from mpc.experiment.scenarios import get_scenario
 
-TYPED = (ESNConfigError, ESNShapeError, ESNValueError, MPCConfigError, MPCShapeError, UnknownScenarioError,
-         CheckpointError)
+TYPED = (EsnMpcError,)                        # every error the library raises on purpose
 f64 = torch.float64
 
 
@@ -57,42 +47,42 @@ def catalogue(tmp: Path):
     raw = good.read_bytes()
     (tmp / "trunc.pt").write_bytes(raw[: len(raw) // 3])
     (tmp / "junk.pt").write_bytes(b"not a checkpoint")
-    ck = torch.load(good, weights_only=True)
-    ck["esn_state"]["w"][0] = 5.0
-    torch.save(ck, tmp / "tampered.pt")
+    tampered = bytearray(raw)
+    tampered[-30] ^= 0x10                                                  # one bit of the body
+    (tmp / "tampered.pt").write_bytes(bytes(tampered))
     nan = float("nan")
     return {
         "shape": [lambda: esn(torch.zeros(5, 4, dtype=f64)), lambda: esn(torch.zeros(5, dtype=f64)),
                   lambda: esn.fit(torch.zeros(9, 3, dtype=f64), torch.zeros(8, 2, dtype=f64)),
                   lambda: esn(torch.zeros(5, 3, dtype=f64), torch.zeros(7, dtype=f64)),
                   lambda: ctrl(torch.zeros(3, dtype=f64)), lambda: run_closed_loop(sc.plant, ctrl, [1.0], 3),
-                  lambda: MPCQP(3, 1, MPCSettings()),
+                  lambda: CvxpyQP(3, 1, MPCSettings()),
                   lambda: CompensatedModel(sc.nominal, esn, torch.eye(3, dtype=f64), sc.B_z),
-                  lambda: MPCQP(2, 1, MPCSettings(horizon=3)).solve(np.zeros((2, 2, 2)), np.zeros((3, 2, 1)),
+                  lambda: CvxpyQP(2, 1, MPCSettings(horizon=3)).solve(np.zeros((2, 2, 2)), np.zeros((3, 2, 1)),
                                                                     np.zeros((3, 2)), np.zeros(2), np.zeros(2))],
         "dtype/device": [lambda: esn(torch.zeros(5, 3)), lambda: esn(torch.zeros(5, 3, dtype=torch.long))],
         "non-finite": [lambda: esn(torch.tensor([[nan, 0.0, 0.0]], dtype=f64)),
                        lambda: esn.fit(torch.zeros(9, 3, dtype=f64), torch.full((9, 2), nan, dtype=f64)),
                        lambda: run_closed_loop(sc.plant, ctrl, [nan, 0.0], 3),
-                       lambda: MPCQP(2, 1, MPCSettings(Q=np.diag([1.0, nan]))),
+                       lambda: CvxpyQP(2, 1, MPCSettings(Q=np.diag([1.0, nan]))),
                        lambda: esn.set_input_normalisation(torch.zeros(3, dtype=f64),
                                                            torch.tensor([1.0, nan, 1.0], dtype=f64))],
         "out-of-range setting": [lambda: ESN(3, 2, 30, leak_rate=-0.1), lambda: ESN(3, 2, 30, leak_rate=2.0),
                                  lambda: ESN(3, 2, 30, spectral_radius=0.0), lambda: ESN(3, 2, 30, degree=31),
-                                 lambda: ESN(3, 2, 0), lambda: ESN(3, 2, 30, ridge=-1.0),
+                                 lambda: ESN(3, 2, -1), lambda: ESN(3, 2, 30, ridge=-1.0),
                                  lambda: ESN(3, 2, 30, activation="relu6"),
-                                 lambda: MPCQP(2, 1, MPCSettings(horizon=0)),
-                                 lambda: MPCQP(2, 1, MPCSettings(Q=-np.eye(2))),
-                                 lambda: MPCQP(2, 1, MPCSettings(R=np.zeros((1, 1)))),
-                                 lambda: MPCQP(2, 1, MPCSettings(u_min=1.0, u_max=-1.0)),
-                                 lambda: MPCQP(2, 1, MPCSettings(backend="nope")),
+                                 lambda: MPCSettings(horizon=0),
+                                 lambda: CvxpyQP(2, 1, MPCSettings(Q=-np.eye(2))),
+                                 lambda: CvxpyQP(2, 1, MPCSettings(R=np.zeros((1, 1)))),
+                                 lambda: CvxpyQP(2, 1, MPCSettings(u_min=1.0, u_max=-1.0)),
+                                 lambda: MPCSettings(backend="nope"),
                                  lambda: RLS(5, forgetting=0.0), lambda: RLS(5, ridge=0.0),
                                  lambda: MPCController(sc.nominal, sc.settings, sc.reference, sqp_iters=0),
                                  lambda: esn.fit(torch.zeros(9, 3, dtype=f64), torch.zeros(9, 2, dtype=f64),
                                                  washout=9),
                                  lambda: esn.set_input_normalisation(torch.zeros(3, dtype=f64),
                                                                      torch.tensor([1.0, -1.0, 1.0], dtype=f64))],
-        "unknown name": [lambda: get_scenario("nope"), lambda: MPCQP(2, 1, MPCSettings(terminal="lqr?"))],
+        "unknown name": [lambda: get_scenario("nope"), lambda: MPCSettings(terminal="lqr?")],
         "checkpoint": [lambda: load_checkpoint(tmp / "missing.pt"), lambda: load_checkpoint(tmp / "trunc.pt"),
                        lambda: load_checkpoint(tmp / "junk.pt"), lambda: load_checkpoint(tmp / "tampered.pt")],
     }
@@ -122,7 +112,7 @@ def bad_inputs() -> Counter:
 def faults(seeds: int, prepare_ahead: bool = False) -> None:
     cfg = ExperimentConfig()
     if prepare_ahead:
-        cfg = ExperimentConfig(prepare_ahead=True, shooting="multiple", jacobians="analytic")
+        cfg = cfg.replace(prepare_ahead=True, shooting="multiple", jacobians="analytic")
     sc = get_scenario("physical")
     traj = collect(sc)
     Z, Y = residual_data(sc, traj)
@@ -134,19 +124,19 @@ def faults(seeds: int, prepare_ahead: bool = False) -> None:
         for seed in range(seeds):
             esn = build_esn(cfg, sc, Z)
             stats = fit_readout(cfg, esn, Z, Y)
-            c = make_controllers(cfg, sc, esn, stats, Y)
+            ctrl = make_compensated(cfg, sc, esn, stats, Y)
             rng = np.random.default_rng(seed)
-            real = c.compensated.qp.solve_from                  # every solve ends there, prepared or not
+            real = ctrl.qp.solve_from                           # every solve ends there, prepared or not
 
             def flaky(*a, real=real, rng=rng, rate=rate):
                 if rng.random() < rate:
                     raise SolverFailure("injected")
                 return real(*a)
 
-            c.compensated.qp.solve_from = flaky
+            ctrl.qp.solve_from = flaky
             bad = set(rng.choice(np.arange(1, 100), size=n_nan, replace=False).tolist()) if n_nan else set()
             measure = lambda k, x, bad=bad: torch.full_like(x, float("nan")) if k in bad else x
-            tr = run_closed_loop(sc.plant, c.compensated, sc.x0, sc.steps, rls=c.rls, measure=measure)
+            tr = run_closed_loop(sc.plant, ctrl, sc.x0, sc.steps, measure=measure)
             ok = bool(np.all(np.isfinite(tr.x)) and np.all(np.isfinite(tr.u)) and len(tr.u) == sc.steps)
             survived += ok
             costs.append(tr.cost)
@@ -192,12 +182,13 @@ def main() -> None:
     p.add_argument("--prepare-ahead", action="store_true", help="fault loops with steps prepared ahead")
     p.add_argument("--only", nargs="+", choices=("inputs", "faults", "rls"), default=("inputs", "faults", "rls"))
     ns = p.parse_args()
-    if "inputs" in ns.only:
-        bad_inputs()
-    if "faults" in ns.only:
-        faults(ns.seeds, ns.prepare_ahead)
-    if "rls" in ns.only:
-        long_run(ns.rls_steps, ns.features)
+    with limited_threads(1):
+        if "inputs" in ns.only:
+            bad_inputs()
+        if "faults" in ns.only:
+            faults(ns.seeds, ns.prepare_ahead)
+        if "rls" in ns.only:
+            long_run(ns.rls_steps, ns.features)
 
 
 if __name__ == "__main__":

@@ -7,16 +7,13 @@ QP goes through the OSQP backend (the same QP as CVXPY's, faster).
 """
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # before numpy loads; why: see evaluate.py
-os.environ.setdefault("OMP_NUM_THREADS", "1")        # before torch loads; why: see evaluate.py
-
 import argparse
 import json
 
-from mpc.config import ExperimentConfig, overrides_from_strings
-from mpc.montecarlo import jobs_for_test_set, run_jobs, summarise
+from mpc.experiment import ExperimentConfig
+from mpc.experiment.cli import limited_threads
+from mpc.experiment.config import overrides_from_strings
+from mpc.experiment.montecarlo import jobs_for_test_set, run_jobs, summarise
 
 
 def main() -> None:
@@ -24,7 +21,7 @@ def main() -> None:
     p.add_argument("--scenarios", nargs="+", default=["physical", "deadzone", "pendulum", "two_mass"])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--measurement-noise", type=float, default=0.0, help="fraction of each state's range")
+    p.add_argument("--measurement-noise", type=float, default=None, help="fraction of each state's range")
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="further ExperimentConfig fields, e.g. ridge_select=cv reservoir_size=500")
     p.add_argument("--json", default=None)
@@ -32,10 +29,11 @@ def main() -> None:
     extra = overrides_from_strings(ns.set)
     jobs, table = [], {}
     for name in ns.scenarios:
-        cfg = ExperimentConfig(scenario=name, train_states="all", backend="osqp", measurement_noise=ns.measurement_noise,
-                               **extra)
+        cfg = ExperimentConfig(scenario=name).replace(train_states="all", backend="osqp",
+                                                      measurement_noise=ns.measurement_noise, **extra)
         jobs += jobs_for_test_set(cfg, ns.seeds)
-    results = run_jobs(jobs, max_workers=ns.workers)
+    with limited_threads(1):
+        results = run_jobs(jobs, max_workers=ns.workers)
     print(f"{'scenario':<10} {'states':>6} {'seeds':>5} {'nominal':>9} {'compens.':>9} {'oracle':>9} "
           f"{'recovered mean':>15} {'std':>6}")
     for name in ns.scenarios:
@@ -43,7 +41,8 @@ def main() -> None:
         table[name] = t
         print(f"{name:<10} {len(t['states']):>6} {t['seeds']:>5} {t['nominal_cost_mean']:>9.2f} "
               f"{t['compensated_cost_mean']:>9.2f} {t['oracle_cost_mean']:>9.2f} "
-              f"{t['recovered_fraction_mean']:>15.3f} {t['recovered_fraction_std']:>6.3f}")
+              f"{t['recovered_fraction_mean']:>15.3f} {t['recovered_fraction_std']:>6.3f}"
+              + (f"  ({t['diverged']} loops diverged)" if t["diverged"] else ""))
     if ns.json:
         with open(ns.json, "w") as fh:
             json.dump(table, fh, indent=2)

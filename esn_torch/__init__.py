@@ -1,12 +1,15 @@
 """esn_torch: echo state networks as PyTorch modules.
 
-Public names: :class:`ESN`, :class:`RLS`, :class:`Statistics`,
-:func:`ridge_solve` and the error types.
+Public names: :class:`ESN` and its settings :class:`ESNConfig`, :class:`RLS`,
+:class:`Statistics`, :func:`ridge_solve`, the activation table and the error types.
 """
-from ._validate import ESNConfigError, ESNShapeError, ESNValueError
+from .activations import ACTIVATIONS, Activation
+from .config import ESNConfig
+from .errors import CallOrderError, ConfigError, EsnMpcError, NonFiniteError, ShapeError
 from .esn import ESN
 from .ridge import Statistics, ridge_solve
 from .rls import RLS
 
-__version__ = "0.2.0"
-__all__ = ["ESN", "RLS", "ESNConfigError", "ESNShapeError", "ESNValueError", "Statistics", "__version__", "ridge_solve"]
+__version__ = "0.3.0"
+__all__ = ["ACTIVATIONS", "ESN", "RLS", "Activation", "CallOrderError", "ConfigError", "ESNConfig", "EsnMpcError",
+           "NonFiniteError", "ShapeError", "Statistics", "__version__", "ridge_solve"]

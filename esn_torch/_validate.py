@@ -9,44 +9,62 @@ import math
 
 import torch
 
-
-class ESNConfigError(ValueError):
-    """A constructor or fit setting is out of its documented range."""
+from .errors import ConfigError, NonFiniteError, ShapeError
 
 
-class ESNShapeError(ValueError):
-    """A tensor has the wrong number of dimensions or the wrong size."""
+def check_number(name: str, value, *, low: float | None = None, high: float | None = None,
+                 low_open: bool = False, high_open: bool = False) -> float:
+    """A finite real number within the given bounds; returns it as a float."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{name} must be a number, got {type(value).__name__} {value!r}", field=name)
+    ok = math.isfinite(value)
+    ok = ok and (low is None or (value > low if low_open else value >= low))
+    ok = ok and (high is None or (value < high if high_open else value <= high))
+    if not ok:
+        if low is not None and high is not None:
+            rng = f"in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        elif low is not None:
+            rng = f"{'>' if low_open else '>='} {low:g}"
+        elif high is not None:
+            rng = f"{'<' if high_open else '<='} {high:g}"
+        else:
+            rng = "finite"
+        raise ConfigError(f"{name} must be a finite number {rng}, got {value!r}", field=name)
+    return float(value)
 
 
-class ESNValueError(ValueError):
-    """A tensor holds non-finite values where finite ones are required."""
+def check_positive(name: str, value, *, allow_zero: bool = False) -> float:
+    return check_number(name, value, low=0.0, low_open=not allow_zero)
 
 
-def check_positive(name: str, value: float, *, allow_zero: bool = False) -> None:
-    ok = value >= 0 if allow_zero else value > 0
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and ok):
-        bound = ">= 0" if allow_zero else "> 0"
-        raise ESNConfigError(f"{name} must be a finite number {bound}, got {value!r}")
-
-
-def check_int(name: str, value: int, low: int, high: int | None = None) -> None:
+def check_int(name: str, value, low: int, high: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        raise ESNConfigError(f"{name} must be an int, got {type(value).__name__} {value!r}")
+        raise ConfigError(f"{name} must be an int, got {type(value).__name__} {value!r}", field=name)
     if value < low or (high is not None and value > high):
         rng = f">= {low}" if high is None else f"in [{low}, {high}]"
-        raise ESNConfigError(f"{name} must be {rng}, got {value}")
+        raise ConfigError(f"{name} must be an int {rng}, got {value}", field=name)
+    return value
+
+
+def check_choice(name: str, value, choices) -> str:
+    if value not in choices:
+        raise ConfigError(f"{name} must be one of {', '.join(map(repr, choices))}; got {value!r}", field=name)
+    return value
 
 
 def check_tensor(name: str, x: object, *, last: int | None = None, ndims: tuple[int, ...] | None = None) -> torch.Tensor:
     """Check that ``x`` is a finite floating tensor with ``x.shape[-1] == last``."""
     if not isinstance(x, torch.Tensor):
-        raise ESNShapeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+        raise ShapeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
     if not x.is_floating_point():
-        raise ESNShapeError(f"{name} must be a floating tensor, got dtype {x.dtype}")
+        raise ShapeError(f"{name} must be a floating tensor, got dtype {x.dtype}")
     if ndims is not None and x.dim() not in ndims:
-        raise ESNShapeError(f"{name} must have {' or '.join(map(str, ndims))} dims, got shape {tuple(x.shape)}")
+        raise ShapeError(f"{name} must have {' or '.join(map(str, ndims))} dims, got shape {tuple(x.shape)}")
     if last is not None and (x.dim() == 0 or x.shape[-1] != last):
-        raise ESNShapeError(f"{name} must have last dimension {last}, got shape {tuple(x.shape)}")
+        raise ShapeError(f"{name} must have last dimension {last}, got shape {tuple(x.shape)}")
     if not bool(torch.isfinite(x).all()):
-        raise ESNValueError(f"{name} holds non-finite values (NaN or inf)")
+        raise NonFiniteError(f"{name} holds non-finite values (NaN or inf)")
     return x
+
+#: Old name of :class:`~esn_torch.ConfigError`, still imported by reservoir.py.
+ESNConfigError = ConfigError

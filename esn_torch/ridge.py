@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 import torch
 from scipy.linalg import blas
 
+from .errors import ConfigError, ShapeError
+
 
 @dataclass
 class Statistics:
@@ -52,7 +54,7 @@ class Statistics:
     def merged(cls, parts: list[Statistics]) -> Statistics:
         """The statistics of all samples of ``parts`` together (new tensors)."""
         if not parts:
-            raise ValueError("no statistics to merge")
+            raise ShapeError("no statistics to merge")
         out = cls(sum(p.gram for p in parts), sum(p.cross for p in parts), sum(p.count for p in parts),
                   [s for p in parts for s in p.last_states])
         if all(p.target_sq is not None for p in parts):
@@ -104,12 +106,12 @@ def cross_validate(folds: list[Statistics], ridges) -> torch.Tensor:
     Returns the sum over folds divided by the total count and the outputs.
     """
     if len(folds) < 2:
-        raise ValueError(f"cross-validation needs at least 2 folds, got {len(folds)}")
+        raise ConfigError(f"cross-validation needs at least 2 folds, got {len(folds)}", field="folds")
     if any(f.target_sq is None for f in folds):
-        raise ValueError("every fold needs target_sq (statistics gathered with Statistics.add)")
+        raise ShapeError("every fold needs target_sq (statistics gathered with Statistics.add)")
     betas = torch.as_tensor(list(ridges), dtype=folds[0].gram.dtype, device=folds[0].gram.device)
     if betas.ndim != 1 or betas.numel() == 0 or not bool((betas > 0).all()) or not bool(betas.isfinite().all()):
-        raise ValueError(f"ridges must be a non-empty list of finite numbers > 0, got {list(ridges)!r}")
+        raise ConfigError(f"ridges must be a non-empty list of finite numbers > 0, got {list(ridges)!r}", field="ridges")
     total = Statistics.merged(folds)
     err = torch.zeros_like(betas)
     for f in folds:

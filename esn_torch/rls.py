@@ -14,6 +14,15 @@ the update is ``g_s = P_s phi``, ``g = c g_s``, ``P_s <- P_s - (c / denom)
 g_s g_s^T``, ``c <- c / lam`` -- no pass over the whole matrix per step. ``c``
 is folded back into ``P_s`` only when it leaves ``[1e-100, 1e100]``.
 
+**In three parts, for a real-time loop.** Only the weight update needs the
+target ``y``; the gain and the covariance update need only ``phi``, which a
+closed loop knows once the input is applied, before the next measurement. So
+:meth:`RLS.update` is :meth:`RLS.prepare` (``g = P phi``, ``W phi``; before the
+measurement), :meth:`RLS.correct` (``W += (y - W phi) k^T``, two small vector
+operations; after it) and :meth:`RLS.commit` (the covariance update, the costly
+rank-one pass over ``P``; any time before the next ``prepare``, which runs it
+itself). Used so, the same arithmetic in the same order as :meth:`RLS.update`.
+
 ``P`` is symmetric, so only its lower triangle (row >= column) is kept up to
 date: on CPU in float32/float64 the update is BLAS ``symv`` (reads one
 triangle) and ``syr`` (a symmetric rank-one update of that triangle, in place,
@@ -35,7 +44,8 @@ import numpy as np
 import torch
 from scipy.linalg import blas
 
-from ._validate import ESNConfigError
+from ._validate import check_int, check_number, check_positive
+from .errors import CallOrderError, ShapeError
 
 _BLAS = {torch.float64: (blas.dsymv, blas.dsyr), torch.float32: (blas.ssymv, blas.ssyr)}
 
@@ -55,30 +65,28 @@ class RLS(torch.nn.Module):
             Without forgetting ``P`` only shrinks and this never acts.
 
     Shape:
-        ``update(weight (O, F), phi (F,), y (O,))`` -> prediction error ``(O,)``.
+        ``update(weight (O, F), phi (F,), y (O,))`` -> prediction error ``(O,)``;
+        ``prepare(phi (F,))``, then ``correct(weight (O, F), y (O,))`` -> the same error.
     """
 
     def __init__(self, n_features: int, *, forgetting: float = 1.0, ridge: float = 1e-4,
                  max_trace: float | None = None,
                  dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> None:
         super().__init__()
-        if not (0.0 < forgetting <= 1.0) or not math.isfinite(forgetting):
-            raise ESNConfigError(f"forgetting must be in (0, 1], got {forgetting!r}")
-        if not (ridge > 0 and math.isfinite(ridge)):
-            raise ESNConfigError(f"ridge must be a finite number > 0, got {ridge!r}")
-        if isinstance(n_features, bool) or not isinstance(n_features, int) or n_features < 1:
-            raise ESNConfigError(f"n_features must be an int >= 1, got {n_features!r}")
+        check_int("n_features", n_features, 1)
+        forgetting = check_number("forgetting", forgetting, low=0.0, high=1.0, low_open=True)
+        ridge = check_positive("ridge", ridge)
         self.n_features = n_features
-        self.forgetting = float(forgetting)
-        self.ridge = float(ridge)
-        self.max_trace = float(n_features / ridge if max_trace is None else max_trace)
-        if not (self.max_trace > 0 and math.isfinite(self.max_trace)):
-            raise ESNConfigError(f"max_trace must be a finite number > 0, got {max_trace!r}")
+        self.forgetting = forgetting
+        self.ridge = ridge
+        self.max_trace = check_positive("max_trace", float(n_features / ridge if max_trace is None else max_trace))
         self.rescales = 0
         self.scale_folds = 0
         self.register_buffer("P", torch.eye(n_features, dtype=dtype, device=device) / ridge)
         self.register_buffer("scale", torch.ones((), dtype=torch.float64, device=device))
         self._work: torch.Tensor | None = None
+        self._prepared: tuple | None = None      # (phi, g, g_np, denom, W phi | None) of prepare()
+        self._pending: tuple | None = None       # (g_np | g, denom, c) of a correct() not yet committed
         self.updates = 0
         self.skipped = 0
 
@@ -87,17 +95,19 @@ class RLS(torch.nn.Module):
 
     @torch.no_grad()
     def reset(self, P0: torch.Tensor | None = None) -> None:
-        """Set ``P`` to ``P0`` (symmetrised copy) or to ``I / beta``."""
+        """Set ``P`` to ``P0`` (symmetrised copy) or to ``I / beta``; drop any prepared step."""
+        self._prepared = self._pending = None
         self.scale.fill_(1.0)
         if P0 is None:
             self.P.copy_(torch.eye(self.n_features, dtype=self.P.dtype, device=self.P.device) / self.ridge)
         else:
             if P0.shape != self.P.shape:
-                raise ESNConfigError(f"P0 must have shape {tuple(self.P.shape)}, got {tuple(P0.shape)}")
+                raise ShapeError(f"P0 must have shape {tuple(self.P.shape)}, got {tuple(P0.shape)}")
             self.P.copy_((P0 + P0.T) / 2)
 
     def covariance(self) -> torch.Tensor:
         """The full symmetric ``P = c P_s`` (from the maintained lower triangle of ``P_s``)."""
+        self.commit()
         low = torch.tril(self.P)
         return (low + torch.tril(self.P, -1).T) * float(self.scale)
 
@@ -114,40 +124,83 @@ class RLS(torch.nn.Module):
         A non-finite ``phi`` or ``y`` leaves ``weight`` and ``P`` untouched: the
         step is skipped, counted in ``self.skipped``, and a NaN error returned.
         """
+        self.prepare(phi, weight)
+        err = self.correct(weight, y)
+        self.commit()
+        return err
+
+    @torch.no_grad()
+    def prepare(self, phi: torch.Tensor, weight: torch.Tensor | None = None) -> None:
+        """The part of a step that needs only the features: commit the previous step, then
+        ``g = P phi`` and ``denom = lam + phi^T g`` (and ``W phi`` when ``weight`` is given, which
+        :meth:`correct` then needs unchanged)."""
+        self.commit()
         F = self.n_features
-        if phi.shape != (F,) or y.dim() != 1 or weight.shape != (y.shape[0], F):
-            raise ESNConfigError(
-                f"expected weight (O, {F}), phi ({F},), y (O,); got {tuple(weight.shape)}, "
-                f"{tuple(phi.shape)}, {tuple(y.shape)}"
-            )
-        if not (bool(torch.isfinite(phi).all()) and bool(torch.isfinite(y).all())):
-            self.skipped += 1
-            return torch.full_like(y, float("nan"))
-        err = y - weight @ phi                                            # (O,)
+        if phi.shape != (F,):
+            raise ShapeError(f"expected phi ({F},), got {tuple(phi.shape)}")
+        if not bool(torch.isfinite(phi).all()):
+            self._prepared = (phi, None, None, None, None)
+            return
         c = float(self.scale)
         kernels = self._blas()
         if kernels is not None:
-            symv, syr = kernels
             Pt = self.P.numpy().T                                          # F-order view; its upper = P's lower
-            g_np = symv(c, Pt, phi.detach().numpy(), lower=0)             # (F,) = c P_s phi = P phi
+            g_np = kernels[0](c, Pt, phi.detach().numpy(), lower=0)        # (F,) = c P_s phi = P phi
             g = torch.from_numpy(g_np)
-            denom = self.forgetting + float(torch.dot(phi, g))
-            out = syr(-1.0 / (c * denom), g_np, lower=0, a=Pt, overwrite_a=1)   # P_s -= g g^T / (c denom)
+        else:
+            g_np, g = None, (self.P @ phi) * c                             # (F,)
+        denom = self.forgetting + float(torch.dot(phi, g))
+        self._prepared = (phi, g, g_np, denom, None if weight is None else weight @ phi)
+
+    @property
+    def gain(self) -> tuple[torch.Tensor, float] | None:
+        """``(g, denom)`` of the prepared step (the gain is ``k = g / denom``), or ``None``."""
+        p = self._prepared
+        return None if p is None or p[1] is None else (p[1], p[3])
+
+    @torch.no_grad()
+    def correct(self, weight: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """The part that needs the target: ``W += (y - W phi) k^T`` in place with the prepared
+        gain; returns the a-priori error. The covariance update waits for :meth:`commit`."""
+        if self._prepared is None:
+            raise CallOrderError("correct() needs a prepare(phi) first")
+        phi, g, g_np, denom, w_phi = self._prepared
+        self._prepared = None
+        F = self.n_features
+        if y.dim() != 1 or weight.shape != (y.shape[0], F):
+            raise ShapeError(f"expected weight (O, {F}), y (O,); got {tuple(weight.shape)}, {tuple(y.shape)}")
+        if g is None or not bool(torch.isfinite(y).all()):
+            self.skipped += 1
+            return torch.full_like(y, float("nan"))
+        err = y - (weight @ phi if w_phi is None else w_phi)              # (O,)
+        weight.addr_(err, g, alpha=1.0 / denom)                            # W += err k^T
+        self._pending = (g, g_np, denom, float(self.scale))
+        self.updates += 1
+        return err
+
+    @torch.no_grad()
+    def commit(self) -> None:
+        """Apply the covariance update of the last :meth:`correct` (no-op when there is none)."""
+        if self._pending is None:
+            return
+        g, g_np, denom, c = self._pending
+        self._pending = None
+        kernels = self._blas()
+        if g_np is not None and kernels is not None:
+            Pt = self.P.numpy().T
+            out = kernels[1](-1.0 / (c * denom), g_np, lower=0, a=Pt, overwrite_a=1)   # P_s -= g g^T / (c denom)
             if not np.shares_memory(out, Pt):                              # pragma: no cover - BLAS copied
                 Pt[...] = out
         else:
-            g = (self.P @ phi) * c                                         # (F,)
-            denom = self.forgetting + float(torch.dot(phi, g))
             if self._work is None or self._work.shape != self.P.shape:
                 self._work = torch.empty_like(self.P)
             h = g / math.sqrt(c * denom)
             torch.outer(h, h, out=self._work)                              # (F, F), in the workspace
             self.P.sub_(self._work)                                        # P_s -= g g^T / (c denom)
-        weight.addr_(err, g, alpha=1.0 / denom)                            # W += err k^T
         if self.forgetting != 1.0:
             c /= self.forgetting                                           # P <- P / lam, lazily
             # (numpy on the BLAS path: see the note below on threads)
-            trace = c * float(np.trace(Pt) if kernels is not None else self.P.diagonal().sum())
+            trace = c * float(np.trace(self.P.numpy()) if kernels is not None else self.P.diagonal().sum())
             if trace > self.max_trace:                                     # no wind-up in unexcited directions
                 c *= self.max_trace / trace
                 self.rescales += 1
@@ -160,5 +213,3 @@ class RLS(torch.nn.Module):
                 c = 1.0
                 self.scale_folds += 1
             self.scale.fill_(c)
-        self.updates += 1
-        return err

@@ -1,27 +1,54 @@
-"""mpc: dynamics models, plants, the MPC QP and controller, the closed loop, scenarios."""
+"""mpc: model predictive control with learned model compensation.
+
+The control library (what a user bringing a plant needs, with :mod:`esn_torch`):
+
+- models: :class:`DynamicsModel` (the protocol), :class:`LinearModel`,
+  :func:`linearize_at` (the affine nominal model at an operating point),
+  :class:`CompensatedModel` (nominal + ESN residual);
+- the QP: :class:`MPCSettings`, the :class:`QP` protocol and its backends
+  :class:`CvxpyQP` and :class:`OsqpQP` (:func:`make_qp`);
+- :class:`MPCController` and :func:`run_closed_loop` (a :class:`Trajectory`);
+- the errors (one hierarchy, base :class:`EsnMpcError`).
+
+The experiment harness (scenarios, the paper's three phases, run directories,
+checkpoints, Monte Carlo, plots and TensorBoard logs) lives apart, in
+:mod:`mpc.experiment`; nothing here imports it.
+"""
 from .controller import MPCController
-from .errors import MPCConfigError, MPCShapeError, SolverFailure, UnknownScenarioError
+from .errors import (
+    CallOrderError,
+    ConfigError,
+    EsnMpcError,
+    NonFiniteError,
+    ShapeError,
+    SolverFailure,
+    UnknownNameError,
+)
 from .loop import Trajectory, run_closed_loop
-from .models import CompensatedModel, DynamicsModel, Linearization, LinearModel
-from .qp import MPCQP, MPCSettings
-from .scenarios import Scenario, get_scenario, register_scenario, scenario_names
+from .models import CompensatedModel, DynamicsModel, Linearization, LinearModel, linearize_at, rk4
+from .qp import QP, CvxpyQP, MPCSettings, OsqpQP, QPSolution, make_qp
 
 __all__ = [
-    "MPCQP",
+    "QP",
+    "CallOrderError",
     "CompensatedModel",
+    "ConfigError",
+    "CvxpyQP",
     "DynamicsModel",
+    "EsnMpcError",
     "LinearModel",
     "Linearization",
-    "MPCConfigError",
     "MPCController",
     "MPCSettings",
-    "MPCShapeError",
-    "Scenario",
+    "NonFiniteError",
+    "OsqpQP",
+    "QPSolution",
+    "ShapeError",
     "SolverFailure",
     "Trajectory",
-    "UnknownScenarioError",
-    "get_scenario",
-    "register_scenario",
+    "UnknownNameError",
+    "linearize_at",
+    "make_qp",
+    "rk4",
     "run_closed_loop",
-    "scenario_names",
 ]

@@ -44,17 +44,11 @@ import logging
 import numpy as np
 import torch
 
-from .errors import MPCConfigError, MPCShapeError, SolverFailure
+from .errors import ConfigError, ShapeError, SolverFailure
 from .models import DynamicsModel, Linearization, LinearModel
-from .osqp_qp import OSQPQP
-from .qp import MPCQP, MPCSettings, terminal_weight
+from .qp import QP, MPCSettings, make_qp, terminal_weight
 
 log = logging.getLogger(__name__)
-
-
-def make_qp(n_x: int, n_u: int, settings: MPCSettings, P_f=None):
-    """The QP of ``settings.backend``: :class:`MPCQP` (CVXPY) or :class:`OSQPQP`."""
-    return (OSQPQP if settings.backend == "osqp" else MPCQP)(n_x, n_u, settings, P_f)
 
 
 def stage_arrays(lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -76,6 +70,7 @@ class MPCController:
         sqp_iters: QP solves per step (1 = real-time iteration).
         sqp_tol: stop iterating once ``max |U_new - U_old|`` falls below this.
         terminal_model: linear model for ``terminal='dare'`` (default: ``model`` if linear).
+        qp: a :class:`~mpc.qp.QP` to use (default: :func:`~mpc.qp.make_qp` of ``settings``).
         fallback: controller ``x -> u`` used when no plan is left (see below).
         prepare_ahead: let :meth:`prepare` do the linearisation before the measurement
             (see the module docstring); ``prepare`` is then called between steps (the
@@ -86,30 +81,34 @@ class MPCController:
     """
 
     def __init__(self, model: DynamicsModel, settings: MPCSettings, reference, *, sqp_iters: int = 1,
-                 sqp_tol: float = 0.0, terminal_model: LinearModel | None = None, qp: MPCQP | None = None,
+                 sqp_tol: float = 0.0, terminal_model: LinearModel | None = None, qp: QP | None = None,
                  fallback=None, prepare_ahead: bool = False) -> None:
         if isinstance(sqp_iters, bool) or not isinstance(sqp_iters, int) or sqp_iters < 1:
-            raise MPCConfigError(f"sqp_iters must be an int >= 1, got {sqp_iters!r}")
+            raise ConfigError(f"sqp_iters must be an int >= 1, got {sqp_iters!r}", field="sqp_iters")
+        if not (isinstance(sqp_tol, (int, float)) and np.isfinite(sqp_tol) and sqp_tol >= 0):
+            raise ConfigError(f"sqp_tol must be a finite number >= 0, got {sqp_tol!r}", field="sqp_tol")
         self.model, self.settings, self.sqp_iters, self.sqp_tol = model, settings, sqp_iters, float(sqp_tol)
         self.fallback = fallback
         if not isinstance(prepare_ahead, bool):
-            raise MPCConfigError(f"prepare_ahead must be a bool, got {prepare_ahead!r}")
+            raise ConfigError(f"prepare_ahead must be a bool, got {prepare_ahead!r}", field="prepare_ahead")
         self.prepare_ahead = prepare_ahead
         if qp is None:
             lin = terminal_model or (model if isinstance(model, LinearModel) else None)
             P_f = terminal_weight(settings, *(() if lin is None else (lin.A.numpy(), lin.B.numpy())))
             qp = make_qp(model.n_x, model.n_u, settings, P_f)
-        if prepare_ahead and not (callable(getattr(qp, "load", None)) and callable(getattr(qp, "solve_from", None))):
-            raise MPCConfigError(f"prepare_ahead needs a QP with load() and solve_from(); {type(qp).__name__} has not")
+        if not isinstance(qp, QP):
+            raise ConfigError(f"qp must implement mpc.qp.QP (load, solve_from, solve); {type(qp).__name__} does not",
+                              field="qp")
         if prepare_ahead and not model.preparable:
-            raise MPCConfigError(f"prepare_ahead needs a model that can be linearised before the measurement; "
-                                 f"{type(model).__name__} cannot as configured (a CompensatedModel needs "
-                                 "shooting='multiple': its single-shooting rollout depends on the readout)")
+            raise ConfigError(f"prepare_ahead needs a model that can be linearised before the measurement; "
+                              f"{type(model).__name__} cannot as configured (a CompensatedModel needs "
+                              "shooting='multiple': its single-shooting rollout depends on the readout)",
+                              field="prepare_ahead")
         self.qp = qp
         self.N = settings.horizon
         ref = np.asarray(reference, dtype=float)
         if ref.shape[-1] != model.n_x or ref.ndim not in (1, 2):
-            raise MPCConfigError(f"reference must be ({model.n_x},) or (T, {model.n_x}), got {ref.shape}")
+            raise ShapeError(f"reference must be ({model.n_x},) or (T, {model.n_x}), got {ref.shape}")
         self.reference = ref
         self.dtype = getattr(model, "dtype", torch.float64)
         self.reset()
@@ -121,6 +120,7 @@ class MPCController:
         self.k = 0
         self.streak = self.N                                               # steps since the last good plan
         self.prepared: tuple | None = None                                 # (step, what is left to do)
+        self.u_last = self.qp.weights.u_ref.copy()                          # the input applied last
         self.stats = {"solver_failures": 0, "fallbacks": 0, "fallback_controller": 0,
                       "nonfinite_measurements": 0, "qp_solves": 0, "sqp_iterations": [],
                       "prepared_steps": 0, "preparation_failures": 0}
@@ -137,7 +137,9 @@ class MPCController:
         """The numpy boundary: tensors in, the plan ``U (N, n_u)``, ``X (N+1, n_x)`` out (float64).
         ``lin=None``: the QP holds its stage models already (loaded by a preparation)."""
         x0 = x.detach().cpu().double().numpy()
-        sol = self.qp.solve_from(x0) if lin is None else self.qp.solve(*stage_arrays(lin), x0, self._ref_window())
+        if lin is not None:
+            self.qp.load(*stage_arrays(lin), self._ref_window())
+        sol = self.qp.solve_from(x0, self.u_last)
         self.stats["qp_solves"] += 1
         return torch.from_numpy(sol.u), torch.from_numpy(sol.x)
 
@@ -171,7 +173,7 @@ class MPCController:
         U, X = self._shifted()
         x = X[0] if x_guess is None else torch.as_tensor(x_guess, dtype=self.dtype)
         if x.shape != (self.model.n_x,):
-            raise MPCShapeError(f"x_guess must have shape ({self.model.n_x},), got {tuple(x.shape)}")
+            raise ShapeError(f"x_guess must have shape ({self.model.n_x},), got {tuple(x.shape)}")
         if not bool(torch.isfinite(x).all()):
             self.stats["preparation_failures"] += 1
             return False
@@ -188,8 +190,8 @@ class MPCController:
         return True
 
     def _safe_input(self, x: torch.Tensor) -> torch.Tensor:
-        """Zero input, clipped into the input bounds."""
-        u = np.zeros(self.model.n_u)
+        """The input reference (zero by default), clipped into the input bounds."""
+        u = self.qp.weights.u_ref.copy()
         if self.qp.u_min is not None:
             u = np.maximum(u, np.where(np.isfinite(self.qp.u_min), self.qp.u_min, -np.inf))
         if self.qp.u_max is not None:
@@ -217,8 +219,14 @@ class MPCController:
         return self._safe_input(x)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """The input for the measured state ``x (n_x,)`` (see the module docstring)."""
+        u = self._step(x)
+        self.u_last = u.detach().cpu().double().numpy().copy()
+        return u
+
+    def _step(self, x: torch.Tensor) -> torch.Tensor:
         if not isinstance(x, torch.Tensor) or x.shape != (self.model.n_x,):
-            raise MPCShapeError(f"x must be a tensor of shape ({self.model.n_x},), got "
+            raise ShapeError(f"x must be a tensor of shape ({self.model.n_x},), got "
                                 f"{tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__}")
         prepared, self.prepared = self.prepared, None
         U, X = self._shifted()

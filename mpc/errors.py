@@ -1,17 +1,14 @@
-"""Typed errors of the mpc package."""
+"""The error types of the control library (one hierarchy with :mod:`esn_torch.errors`)."""
+from esn_torch.errors import CallOrderError, ConfigError, EsnMpcError, NonFiniteError, ShapeError
 
 
-class MPCConfigError(ValueError):
-    """An MPC, model or scenario setting is out of its documented range."""
+class SolverFailure(EsnMpcError, RuntimeError):
+    """The QP solver returned no usable solution (status or exception), or its data were not finite."""
 
 
-class MPCShapeError(ValueError):
-    """An array has the wrong shape for the model or the QP."""
+class UnknownNameError(EsnMpcError, LookupError):
+    """A name (scenario, backend, method) that is not registered."""
 
 
-class SolverFailure(RuntimeError):
-    """The QP solver returned no usable solution (status or exception)."""
-
-
-class UnknownScenarioError(KeyError):
-    """A scenario name that is not in the registry."""
+__all__ = ["CallOrderError", "ConfigError", "EsnMpcError", "NonFiniteError", "ShapeError", "SolverFailure",
+           "UnknownNameError"]

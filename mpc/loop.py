@@ -1,22 +1,21 @@
-"""The closed loop: controller, true plant and (optionally) online learning.
+"""The closed loop: controller, true plant, and the model's online learning.
 
 At each step ``k``:
 
-    u_k       = controller(x_k)                     (timed: step_ms)
-    x̂_{k+1}  = model(x_k, u_k)                      (one-step prediction)
-    x_{k+1}   = plant(x_k, u_k)
-    phi, y    = model.observe(x_k, u_k, x_{k+1})    (compensated model only)
-    RLS update of the readout with (phi, y)          (timed: update_ms)
+    u_k      = controller(y_k)                      (timed: step_ms)
+    x̂_{k+1} = model(y_k, u_k)                      (one-step prediction)
+    model.expect(y_k, u_k)                          (timed with prepare_ms: needs no measurement)
+    x_{k+1}  = plant(x_k, u_k),  y_{k+1} = measure(x_{k+1})
+    model.observe(y_k, u_k, y_{k+1})                (timed: update_ms; a learning model updates)
+    controller.prepare(x̂_{k+1})                    (with prepare_ahead; timed with prepare_ms)
 
-With a controller that prepares ahead (``prepare_ahead=True``), each step, after
-the update, also calls ``controller.prepare(x̂_{k+1})`` (timed: prepare_ms), the
-part of the next step that needs neither ``x_{k+1}`` nor the update: the call
-at ``k + 1`` then only applies the readout as updated and solves the QP. In a
-real-time loop the update waits for ``x_{k+1}``, so the time from a
-measurement to its input is update_ms + step_ms.
+In a real-time loop the time from a measurement to its input is update_ms +
+step_ms; what is timed as prepare_ms runs while the plant moves. The stage cost
+``(x_k - r)' Q (x_k - r) + (u_k - u_ref)' R (u_k - u_ref) [+ du_k' R_delta du_k]``
+is summed on the true trajectory for ``k = 0 .. steps-1``.
 
-The stage cost ``(x_k - r)' Q (x_k - r) + u_k' R u_k`` is summed on the true
-trajectory for ``k = 0 .. steps-1``.
+A loop whose true state stops being finite has **diverged**: it ends there, with
+``status = "diverged"`` and the step, never a NaN cost.
 """
 from __future__ import annotations
 
@@ -26,18 +25,20 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from esn_torch import RLS
-
 from .controller import MPCController
-from .errors import MPCConfigError, MPCShapeError
-from .models import CompensatedModel, DynamicsModel
+from .errors import ConfigError, ShapeError
+from .models import DynamicsModel
+
+#: ``Trajectory.status`` values.
+OK, DIVERGED = "ok", "diverged"
 
 
 @dataclass
 class Trajectory:
     """Arrays of one closed-loop run: ``x (T+1, n_x)``, ``u (T, n_u)``, ``x_pred (T, n_x)``,
-    ``stage_cost (T,)``, ``step_ms (T,)``, ``update_ms`` (updates made), ``prepare_ms``
-    (preparations made, with ``prepare_ahead``)."""
+    ``stage_cost (T,)``, ``step_ms (T,)``, ``update_ms`` (updates made), ``prepare_ms``;
+    ``measured (T+1, n_x)`` what the controller saw. ``status`` is ``"ok"`` or ``"diverged"``
+    (the true state left the finite numbers after ``diverged_at`` steps, and ``T`` is that)."""
 
     x: np.ndarray
     u: np.ndarray
@@ -48,22 +49,32 @@ class Trajectory:
     stats: dict = field(default_factory=dict)
     measured: np.ndarray | None = None
     prepare_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    status: str = OK
+    diverged_at: int | None = None
+
+    @property
+    def diverged(self) -> bool:
+        return self.status == DIVERGED
 
     @property
     def cost(self) -> float:
-        return float(self.stage_cost.sum())
+        """The summed stage cost; ``inf`` for a loop that diverged."""
+        return float("inf") if self.diverged else float(self.stage_cost.sum())
 
     @property
     def prediction_rmse(self) -> float:
         """RMS over steps and states of ``x̂_{k+1} - x_{k+1}``."""
-        return float(np.sqrt(np.mean((self.x_pred - self.x[1:]) ** 2)))
+        return float(np.sqrt(np.mean((self.x_pred - self.x[1:]) ** 2))) if len(self.x_pred) else float("nan")
 
     def summary(self) -> dict:
+        """JSON-ready numbers (a diverged loop: ``cost`` and ``prediction_rmse`` are ``None``)."""
         med = lambda a: float(np.median(a)) if len(a) else None
         return {
-            "cost": self.cost,
-            "final_state": self.x[-1].tolist(),
-            "prediction_rmse": self.prediction_rmse,
+            "status": self.status,
+            "diverged_at": self.diverged_at,
+            "cost": None if self.diverged else self.cost,
+            "final_state": None if self.diverged else self.x[-1].tolist(),
+            "prediction_rmse": None if self.diverged else self.prediction_rmse,
             "step_ms_median": med(self.step_ms),
             "update_ms_median": med(self.update_ms),
             "prepare_ms_median": med(self.prepare_ms),
@@ -72,15 +83,24 @@ class Trajectory:
         }
 
 
-def stage_costs(x: np.ndarray, u: np.ndarray, r: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """``(x_k - r)' Q (x_k - r) + u_k' R u_k`` for ``x (T, n_x)``, ``u (T, n_u)`` -> ``(T,)``."""
+def stage_costs(x: np.ndarray, u: np.ndarray, r: np.ndarray, Q: np.ndarray, R: np.ndarray,
+                u_ref: np.ndarray | None = None, R_delta: np.ndarray | None = None,
+                u_before: np.ndarray | None = None) -> np.ndarray:
+    """The cost of each step ``(T,)`` for ``x (T, n_x)``, ``u (T, n_u)``: the MPC's stage cost, with
+    the input change of the first row taken from ``u_before`` (default ``u_ref``, or zero)."""
     e = x - r
-    return np.einsum("ti,ij,tj->t", e, Q, e) + np.einsum("ti,ij,tj->t", u, R, u)
+    du = u if u_ref is None else u - u_ref
+    cost = np.einsum("ti,ij,tj->t", e, Q, e) + np.einsum("ti,ij,tj->t", du, R, du)
+    if R_delta is not None and len(u):
+        before = u_before if u_before is not None else u_ref if u_ref is not None else np.zeros(u.shape[1])
+        steps = np.diff(u, axis=0, prepend=np.asarray(before, dtype=float)[None])
+        cost = cost + np.einsum("ti,ij,tj->t", steps, R_delta, steps)
+    return cost
 
 
 def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: int, *,
-                    rls: RLS | None = None, callback=None, measure=None, disturb=None) -> Trajectory:
-    """Run ``steps`` steps from ``x0``; ``rls`` (with a compensated model) learns online.
+                    callback=None, measure=None, disturb=None) -> Trajectory:
+    """Run ``steps`` steps from ``x0``; the controller's model learns as it does (see the module docstring).
 
     ``measure(k, x) -> y`` turns the true state into what the controller and
     the learner see (default: ``y = x``; for sensor noise or injected faults);
@@ -89,62 +109,68 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     step's numbers (for logging); it must not change anything.
     """
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise MPCConfigError(f"steps must be an int >= 1, got {steps!r}")
+        raise ConfigError(f"steps must be an int >= 1, got {steps!r}", field="steps")
     x0 = np.asarray(x0, dtype=float)
     if x0.shape != (plant.n_x,) or not np.all(np.isfinite(x0)):
-        raise MPCShapeError(f"x0 must be finite of shape ({plant.n_x},), got {x0.tolist()}")
+        raise ShapeError(f"x0 must be finite of shape ({plant.n_x},), got {x0.tolist()}")
     measure = measure or (lambda k, x: x)
     disturb = disturb or (lambda k, x: x)
     model = controller.model
-    if rls is not None and not isinstance(model, CompensatedModel):
-        raise TypeError("online RLS needs the controller's model to be a CompensatedModel")
-    controller.reset()
-    model.reset()
     dtype = torch.float64
-    x = torch.as_tensor(np.asarray(x0, float), dtype=dtype)
+    x = torch.as_tensor(x0, dtype=dtype)
     xs, us, preds, step_ms, update_ms, prepare_ms = [x], [], [], [], [], []
-    ys = []
     ref = controller.reference if controller.reference.ndim == 1 else None
-    Q, R = controller.qp.Q, controller.qp.R
+    w = controller.qp.weights
     ahead = controller.prepare_ahead
     y = measure(0, x)
-    ys.append(y)
+    ys = [y]
+    controller.reset()
+    model.reset(y)                                                     # from what a real system knows
+    status, diverged_at = OK, None
     for k in range(steps):
         t0 = time.perf_counter()
         u = controller(y)
         step_ms.append((time.perf_counter() - t0) * 1e3)
         with torch.no_grad():
             x_pred = model(y, u)
+            t1 = time.perf_counter()
+            model.expect(y, u)
+            t_expect = time.perf_counter() - t1
             x_next = disturb(k, plant.stage(x, u))
+            us.append(u)
+            preds.append(x_pred)
+            if not bool(torch.isfinite(x_next).all()):
+                status, diverged_at = DIVERGED, k + 1
+                break
             y_next = measure(k + 1, x_next)
             ys.append(y_next)
-            learned = model.observe(y, u, y_next)
-            if rls is not None and learned is not None:
-                t1 = time.perf_counter()
-                rls.update(model.esn.w_out, *learned)
+            t1 = time.perf_counter()
+            model.observe(y, u, y_next)
+            if model.learns:
                 update_ms.append((time.perf_counter() - t1) * 1e3)
-            if ahead and k + 1 < steps:
+            if k + 1 < steps and (ahead or model.learns):
                 t1 = time.perf_counter()
-                controller.prepare(x_pred)
-                prepare_ms.append((time.perf_counter() - t1) * 1e3)
-        us.append(u)
-        preds.append(x_pred)
+                if ahead:
+                    controller.prepare(x_pred)
+                prepare_ms.append((time.perf_counter() - t1 + t_expect) * 1e3)
         xs.append(x_next)
         if callback is not None:
             r_k = ref if ref is not None else controller.reference[min(k, len(controller.reference) - 1)]
-            e = (x - torch.as_tensor(r_k)).numpy()                       # true state, not the measurement
-            callback(k, {"x": x.numpy(), "u": u.numpy(), "stage_cost": float(e @ Q @ e + u.numpy() @ R @ u.numpy()),
+            cost_k = stage_costs(x.numpy()[None], u.numpy()[None], np.asarray(r_k)[None], w.Q, w.R, w.u_ref,
+                                 w.R_delta, us[-2].numpy() if k else None)
+            callback(k, {"x": x.numpy(), "u": u.numpy(), "stage_cost": float(cost_k[0]),
                          "prediction_error": float(torch.linalg.norm(x_pred - x_next))})
         x, y = x_next, y_next
+    T = len(us)
     X = torch.stack(xs).numpy()
     U = torch.stack(us).numpy()
-    r = ref if ref is not None else controller.reference[np.minimum(np.arange(steps), len(controller.reference) - 1)]
-    traj = Trajectory(X, U, torch.stack(preds).numpy(), stage_costs(X[:-1], U, r, Q, R),
-                      np.asarray(step_ms), np.asarray(update_ms), dict(controller.stats), torch.stack(ys).numpy(),
-                      np.asarray(prepare_ms))
-    if rls is not None:
-        traj.stats["rls_updates"] = rls.updates
-        traj.stats["rls_skipped"] = rls.skipped
-    if isinstance(model, CompensatedModel):
-        traj.stats.update(model.stats)
-    return traj
+    r = ref if ref is not None else controller.reference[np.minimum(np.arange(T), len(controller.reference) - 1)]
+    costs = stage_costs(X[:T], U, r, w.Q, w.R, w.u_ref, w.R_delta)
+    stats = dict(controller.stats)
+    stats.update(getattr(model, "stats", {}))
+    learner = getattr(model, "learner", None)
+    if learner is not None:
+        stats["rls_updates"], stats["rls_skipped"] = learner.updates, learner.skipped
+    return Trajectory(X, U, torch.stack(preds).numpy()[:len(X) - 1], costs, np.asarray(step_ms),
+                      np.asarray(update_ms), stats, torch.stack(ys).numpy(), np.asarray(prepare_ms), status,
+                      diverged_at)

@@ -4,7 +4,7 @@ import torch
 
 from esn_torch import ESN
 from mpc import CompensatedModel
-from mpc.plants import euler_spring_damper
+from mpc.experiment.plants import euler_spring_damper
 
 
 @pytest.fixture(autouse=True)

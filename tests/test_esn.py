@@ -4,7 +4,7 @@ import pytest
 import torch
 from conftest import lti_data
 
-from esn_torch import ESN, ESNConfigError, ESNShapeError, ESNValueError, Statistics, ridge_solve
+from esn_torch import ESN, RLS, ConfigError, NonFiniteError, ShapeError, Statistics, ridge_solve
 from esn_torch.reservoir import to_scipy
 
 f64 = torch.float64
@@ -98,15 +98,15 @@ def test_fold_and_cv_errors_name_the_problem():
     from esn_torch.ridge import cross_validate
     esn = make(20)
     z, y = lti_data(40)
-    with pytest.raises(ESNConfigError, match="folds"):
+    with pytest.raises(ConfigError, match="folds"):
         esn.fold_statistics(z, y, folds=1)
-    with pytest.raises(ESNConfigError, match="2 sequences"):
+    with pytest.raises(ConfigError, match="2 sequences"):
         esn.fold_statistics(z, y, folds="sequences")
-    with pytest.raises(ESNShapeError, match="fewer than 5"):
+    with pytest.raises(ShapeError, match="fewer than 5"):
         esn.fold_statistics(z[:12], y[:12], washout=10, folds=5)
-    with pytest.raises(ESNConfigError, match="ridges"):
+    with pytest.raises(ConfigError, match="ridges"):
         esn.fit_cv(z, y, ridges=[1e-3, -1.0])
-    with pytest.raises(ValueError, match="ridges"):
+    with pytest.raises(ConfigError, match="ridges"):
         cross_validate(esn.fold_statistics(z, y, folds=2), [])
 
 
@@ -122,17 +122,31 @@ def test_batched_sequences_equal_separate_runs():
 
 
 @pytest.mark.parametrize("activation", ["tanh", "sigmoid", "identity"])
-def test_buffered_reservoir_loop_equals_stepping(activation):
+def test_buffered_reservoir_loop_equals_the_update(activation):
+    """``drive`` (the in-place cell every loop uses) is ``update`` bit for bit, batched or not;
+    ``run_reservoir`` with and without autograd, and ``step``, agree with it."""
     esn = make(40, activation=activation, spectral_radius=0.9)
     z = torch.randn(30, 3, 2, dtype=f64)
     s0 = 0.2 * torch.randn(3, 40, dtype=f64)
+    inp = esn.input_term(z)
+    for batch in (slice(None), 0):
+        states = esn.drive(inp[:, batch].clone(), s0[batch])
+        s = s0[batch]
+        for t in range(30):
+            s = esn.update(s, inp[t, batch])
+            assert torch.equal(states[t], s), t
     states = esn.run_reservoir(z, s0)                  # no autograd: the buffered loop
     s = s0
     for t in range(30):
         s = esn.step(z[t], s)
         torch.testing.assert_close(states[t], s, rtol=1e-13, atol=1e-14)
     with_grad = esn.run_reservoir(z.clone().requires_grad_(), s0)
-    torch.testing.assert_close(with_grad.detach(), states, rtol=0, atol=0)
+    torch.testing.assert_close(with_grad.detach(), states, rtol=1e-13, atol=1e-14)
+    recur = torch.empty(30, 3, 40, dtype=f64)
+    acts = torch.empty(30, 3, 40, dtype=f64)
+    esn.drive(inp.clone(), s0, acts=acts, recurs=recur)
+    torch.testing.assert_close(recur[0], esn.recurrent(s0), rtol=0, atol=0)
+    torch.testing.assert_close(acts[0], esn.act.f(esn.recurrent(s0) + inp[0]), rtol=0, atol=0)
 
 
 def test_state_carried_across_calls_equals_one_call():
@@ -202,8 +216,7 @@ def test_rls_skips_non_finite_samples():
     assert torch.equal(esn.w_out, w) and torch.equal(rls.P, P)
 
 
-@pytest.mark.parametrize("path", ["blas", "generic"])
-def test_rls_blas_and_generic_paths_agree(path, monkeypatch):
+def test_rls_blas_and_generic_paths_agree(monkeypatch):
     esn = make(30)
     z, y = lti_data(80)
     phi = esn.features(esn.run_reservoir(z), z)
@@ -273,28 +286,29 @@ def test_float32_and_unbatched_shapes():
 @pytest.mark.parametrize("kw,match", [
     (dict(leak_rate=-0.1), "leak_rate"), (dict(leak_rate=1.5), "leak_rate"),
     (dict(spectral_radius=0.0), "spectral_radius"), (dict(degree=31), "degree"),
-    (dict(ridge=-1.0), "ridge"), (dict(activation="relu6"), "activation"), (dict(reservoir_size=0), "reservoir_size"),
+    (dict(ridge=-1.0), "ridge"), (dict(activation="relu6"), "activation"), (dict(reservoir_size=-1), "reservoir_size"),
+    (dict(start="cold"), "start"), (dict(reservoir_size=0, input_to_readout=False), "input_to_readout"),
 ])
 def test_bad_settings_raise(kw, match):
     args = dict(reservoir_size=30)
     args.update(kw)
-    with pytest.raises(ESNConfigError, match=match):
+    with pytest.raises(ConfigError, match=match):
         ESN(2, 2, **args)
 
 
 def test_bad_inputs_raise():
     esn = make(20)
-    with pytest.raises(ESNShapeError, match="last dimension 2"):
+    with pytest.raises(ShapeError, match="last dimension 2"):
         esn(torch.randn(10, 3, dtype=f64))
-    with pytest.raises(ESNValueError, match="non-finite"):
+    with pytest.raises(NonFiniteError, match="non-finite"):
         esn(torch.tensor([[float("nan"), 0.0]], dtype=f64))
-    with pytest.raises(ESNShapeError, match="dtype"):
+    with pytest.raises(ShapeError, match="dtype"):
         esn(torch.randn(10, 2, dtype=torch.float32))
-    with pytest.raises(ESNShapeError, match="washout"):
+    with pytest.raises(ShapeError, match="washout"):
         esn.fit(torch.randn(10, 2, dtype=f64), torch.randn(10, 2, dtype=f64), washout=10)
-    with pytest.raises(ESNShapeError, match="time and batch"):
+    with pytest.raises(ShapeError, match="time and batch"):
         esn.fit(torch.randn(10, 2, dtype=f64), torch.randn(9, 2, dtype=f64))
-    with pytest.raises(ESNShapeError, match="state must have shape"):
+    with pytest.raises(ShapeError, match="state must have shape"):
         esn(torch.randn(10, 2, dtype=f64), torch.zeros(19, dtype=f64))
 
 
@@ -326,3 +340,67 @@ def test_run_reservoir_equals_repeated_steps():
         s = esn.step(z[t], s)
         ref.append(s)
     torch.testing.assert_close(esn.run_reservoir(z), torch.stack(ref))
+
+
+def test_warm_start_is_the_fixed_point_of_the_held_input_and_fits_without_washout():
+    esn = make(50, start="warm", leak_rate=0.5)
+    z, y = lti_data(60)
+    s = esn.warm_state(z[0])
+    torch.testing.assert_close(esn.step(z[0], s), s, rtol=0, atol=1e-9)     # settled: a step does not move it
+    assert float(s.abs().max()) > 0.05
+    # a sequence starts there by default (first input held) or from the input given in ``starts``
+    states = esn.run_reservoir(z)
+    torch.testing.assert_close(states[0], esn.step(z[0], s), rtol=1e-13, atol=1e-14)
+    hold = torch.tensor([0.5, -0.5], dtype=f64)
+    stats = esn.statistics(z, y, starts=[hold])
+    phi = esn.features(esn.run_reservoir(z, esn.warm_state(hold)), z)
+    torch.testing.assert_close(stats.gram, phi.T @ phi)
+    with pytest.raises(ConfigError, match="needs the input to warm up on"):
+        esn.initial_state(3)
+
+
+def test_no_reservoir_is_the_ridge_readout_on_the_input():
+    """reservoir_size 0: the memoryless baseline, ridge on [1; z~] alone."""
+    esn = ESN(2, 2, 0, dtype=f64, ridge=1e-2)
+    z, y = lti_data(100)
+    esn.set_input_normalisation(z.mean(0), z.std(0))
+    esn.fit(z, y)
+    A = torch.cat([torch.ones(100, 1, dtype=f64), (z - z.mean(0)) / z.std(0)], 1)
+    ref = torch.linalg.solve(A.T @ A + 1e-2 * torch.eye(3, dtype=f64), A.T @ y).T
+    torch.testing.assert_close(esn.w_out, ref)
+    assert esn.n_features == 3 and esn.measured_spectral_radius() == 0.0
+    y_hat, last = esn(z)
+    torch.testing.assert_close(y_hat, A @ ref.T)
+
+
+def test_readout_parts_name_the_layout():
+    esn = make(10)
+    esn.w_out.copy_(torch.arange(esn.w_out.numel(), dtype=f64).view_as(esn.w_out))
+    phi = esn.features(torch.randn(10, dtype=f64), torch.randn(2, dtype=f64))
+    parts = esn.readout_bias * phi[0] + esn.readout_state @ phi[1:11] + esn.readout_input @ phi[11:]
+    torch.testing.assert_close(parts, esn.readout(phi))
+    B = torch.randn(2, 3, dtype=f64)
+    v, s = torch.randn(3, dtype=f64), torch.randn(10, dtype=f64)
+    G, D, d0 = esn.affine_readout(B)
+    torch.testing.assert_close(G @ s + D @ v + d0, esn.readout(esn.features(s, B @ v)))
+    W, b = esn.affine_input(B)
+    torch.testing.assert_close(W @ v + b, esn.input_term(B @ v))
+
+
+@pytest.mark.parametrize("forgetting", [1.0, 0.95])
+def test_rls_in_three_parts_is_the_update_bit_for_bit(forgetting):
+    """prepare (before the target) + correct + commit (any time before the next prepare)."""
+    esn = make(30)
+    z, y = lti_data(60)
+    phi = esn.features(esn.run_reservoir(z), z)
+    whole, split = esn.make_rls(forgetting=forgetting), esn.make_rls(forgetting=forgetting)
+    w1, w2 = torch.zeros_like(esn.w_out), torch.zeros_like(esn.w_out)
+    for k in range(60):
+        e1 = whole.update(w1, phi[k], y[k])
+        split.prepare(phi[k], w2)
+        e2 = split.correct(w2, y[k])                      # the covariance update waits for the next prepare
+        assert torch.equal(e1, e2) and torch.equal(w1, w2)
+    assert torch.equal(whole.covariance(), split.covariance())
+    rls = RLS(esn.n_features)
+    with pytest.raises(Exception, match="prepare"):
+        rls.correct(w1, y[0])

@@ -6,16 +6,16 @@ import torch
 from conftest import compensated_model, ltv_problem
 
 from mpc import (
+    ConfigError,
     DynamicsModel,
-    MPCConfigError,
     MPCController,
     MPCSettings,
-    MPCShapeError,
+    ShapeError,
     SolverFailure,
-    get_scenario,
+    make_qp,
     run_closed_loop,
 )
-from mpc.controller import make_qp
+from mpc.experiment.scenarios import get_scenario
 
 f64 = torch.float64
 
@@ -46,7 +46,7 @@ def test_solve_from_refuses_what_it_cannot_solve(backend):
     with pytest.raises(SolverFailure, match="before any load"):
         qp.solve_from(x0)
     qp.load(A, B, c, r)
-    with pytest.raises(MPCShapeError, match=r"x0 \(2,\)"):
+    with pytest.raises(ShapeError, match=r"x0 \(2,\)"):
         qp.solve_from(np.zeros(3))
     with pytest.raises(SolverFailure, match="x0 holds non-finite"):
         qp.solve_from(np.array([np.nan, 0.0]))
@@ -93,7 +93,7 @@ def test_prepare_then_finish_is_the_multiple_shooting_linearisation(jacobians):
     model.state = 0.3 * torch.randn(40, generator=torch.Generator().manual_seed(2), dtype=f64)
     g = torch.Generator().manual_seed(3)
     x0, U, X = (torch.randn(*s, generator=g, dtype=f64) for s in ((2,), (7, 1), (8, 2)))
-    with pytest.raises(MPCShapeError, match=r"X_guess must be \(8, 2\)"):
+    with pytest.raises(ShapeError, match=r"X_guess must be \(8, 2\)"):
         model.prepare_linearization(x0, U, X[:-1])
     part = model.prepare_linearization(x0, U, X)
     a, b = model.finish_linearization(part), model.linearize(x0, U, X)
@@ -105,9 +105,9 @@ def test_single_shooting_cannot_be_prepared():
     sc = get_scenario("physical", horizon=8)
     model = _compensated()                                             # shooting="single"
     assert not model.preparable
-    with pytest.raises(MPCConfigError, match="shooting='multiple'"):
+    with pytest.raises(ConfigError, match="shooting='multiple'"):
         MPCController(model, MPCSettings(horizon=8), sc.reference, prepare_ahead=True)
-    with pytest.raises(MPCConfigError, match="shooting='multiple'"):
+    with pytest.raises(ConfigError, match="shooting='multiple'"):
         model.prepare_linearization(torch.zeros(2, dtype=f64), torch.zeros(8, 1, dtype=f64),
                                     torch.zeros(9, 2, dtype=f64))
 
@@ -132,18 +132,18 @@ def test_compensated_loop_prepares_every_step_after_the_first_and_learns_in_orde
     settings = MPCSettings(horizon=8, u_min=-20.0, u_max=20.0)
     for ahead in (False, True):
         model = _compensated(shooting="multiple", jacobians="analytic")
+        model.learner = rls = model.esn.make_rls(None)
         ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal, prepare_ahead=ahead)
-        rls = model.esn.make_rls(None)
-        seen, real = [], rls.update
+        seen, real = [], rls.correct
 
-        def update(*args, ctrl=ctrl, seen=seen, real=real):
+        def correct(*args, ctrl=ctrl, seen=seen, real=real):
             seen.append(ctrl.k)                                         # steps made before this update
             return real(*args)
 
-        rls.update = update
-        traj = run_closed_loop(sc.plant, ctrl, sc.x0, 6, rls=rls)
+        rls.correct = correct
+        traj = run_closed_loop(sc.plant, ctrl, sc.x0, 6)
         assert seen == [1, 2, 3, 4, 5, 6] and traj.stats["rls_updates"] == 6
-        assert traj.stats["prepared_steps"] == (5 if ahead else 0) and len(traj.prepare_ms) == (5 if ahead else 0)
+        assert traj.stats["prepared_steps"] == (5 if ahead else 0) and len(traj.prepare_ms) == 5
 
 
 def test_failed_preparation_falls_back_to_the_whole_step():
@@ -156,7 +156,7 @@ def test_failed_preparation_falls_back_to_the_whole_step():
     assert ctrl.stats["preparation_failures"] == 1
     u = ctrl(x)
     assert torch.isfinite(u).all() and ctrl.stats["prepared_steps"] == 0 and ctrl.stats["qp_solves"] == 2
-    with pytest.raises(MPCShapeError, match="x_guess"):
+    with pytest.raises(ShapeError, match="x_guess"):
         ctrl.prepare(torch.zeros(3, dtype=f64))
     assert ctrl.prepare()
     ctrl.reset()                                                       # a reset forgets the preparation
@@ -186,7 +186,7 @@ def test_nonfinite_linearisation_in_preparation_is_counted(monkeypatch):
 
 def test_prepare_ahead_settings_are_checked():
     sc = get_scenario("physical", horizon=8)
-    with pytest.raises(MPCConfigError, match="prepare_ahead must be a bool"):
+    with pytest.raises(ConfigError, match="prepare_ahead must be a bool"):
         MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference, prepare_ahead=1)
 
     class SolveOnly:
@@ -195,8 +195,8 @@ def test_prepare_ahead_settings_are_checked():
         def solve(self, *args):
             raise AssertionError
 
-    with pytest.raises(MPCConfigError, match="load\\(\\) and solve_from"):
-        MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference, qp=SolveOnly(), prepare_ahead=True)
+    with pytest.raises(ConfigError, match="must implement mpc.qp.QP"):
+        MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference, qp=SolveOnly())
     ctrl = MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference)
     ctrl(torch.tensor([1.0, 0.0], dtype=f64))
     assert not ctrl.prepare()                                          # not asked to prepare ahead
@@ -234,10 +234,13 @@ def test_nonfinite_measurement_in_a_prepared_loop_falls_back_and_recovers():
     sc = get_scenario("physical", horizon=8, steps=12)
     settings = MPCSettings(horizon=8, u_min=-20.0, u_max=20.0)
     model = _compensated(shooting="multiple", jacobians="analytic")
+    model.learner = model.esn.make_rls(None)
     ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal, prepare_ahead=True)
     measure = lambda k, x: torch.full_like(x, np.nan) if k == 4 else x
-    traj = run_closed_loop(sc.plant, ctrl, sc.x0, 12, rls=model.esn.make_rls(None), measure=measure)
+    traj = run_closed_loop(sc.plant, ctrl, sc.x0, 12, measure=measure)
     assert np.all(np.isfinite(traj.x)) and np.all(np.isfinite(traj.u))
     st = traj.stats
-    assert st["nonfinite_measurements"] == 1 and st["preparation_failures"] == 1 and st["skipped_observations"] == 2
+    assert st["nonfinite_measurements"] == 1 and st["preparation_failures"] == 1
+    assert st["skipped_observations"] == 2 and st["held_states"] == 1   # two transitions spoilt, one held
+    assert st["rls_updates"] == 12 - 2 and st["rls_skipped"] == 1
     assert st["prepared_steps"] == 12 - 1 - 2                          # not the first, nor after the NaN

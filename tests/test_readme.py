@@ -1,31 +1,37 @@
-"""The README's extension example runs as written."""
+"""The README's commands and examples run as written."""
+import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
-import numpy as np
-
-from mpc import scenarios
-from mpc.pipeline import collect
-
-README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-
-
-def test_readme_new_plant_and_scenario_example_runs():
-    blocks = re.findall(r"```python\n(.*?)```", README, flags=re.DOTALL)
-    assert len(blocks) >= 2
-    ns: dict = {}
-    assert "my_pendulum" not in scenarios.scenario_names()
-    try:
-        for block in blocks:
-            exec(compile(block, "README.md", "exec"), ns)
-        sc = scenarios.get_scenario("my_pendulum", steps=15)
-        traj = collect(sc)
-        assert np.all(np.isfinite(traj.x)) and abs(traj.x[-1, 0]) < abs(traj.x[0, 0])
-    finally:
-        scenarios._REGISTRY.pop("my_pendulum", None)
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text()
+BLOCKS = re.findall(r"```python\n(.*?)```", README, flags=re.DOTALL)
 
 
 def test_readme_starts_with_the_two_commands():
     cmds = re.findall(r"```bash\n(.*?)```", README, flags=re.DOTALL)
     assert "pip install" in cmds[0] and "train.py" in cmds[0] and "evaluate.py" in cmds[0]
     assert "pytest" in cmds[1]
+
+
+def test_the_python_quickstart_runs_and_compensation_pays(capsys):
+    quickstart = next(b for b in BLOCKS if "Phase 3" in b)
+    ns: dict = {}
+    exec(compile(quickstart, "README.md", "exec"), ns)
+    assert ns["compensated"].cost < 0.9 * ns["phase1"].cost               # the learned residual helps
+    assert "nominal MPC cost" in capsys.readouterr().out
+
+
+def test_the_scenario_module_example_runs_through_the_scripts(tmp_path):
+    module = next(b for b in BLOCKS if b.startswith("# my_module.py"))
+    (tmp_path / "my_module.py").write_text(module)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(tmp_path)])}
+    args = ["--scenario", "my_module:my_plant", "--steps", "30", "--horizon", "8", "--reservoir-size", "30",
+            "--washout", "5", "--oracle-sqp-iters", "3", "--backend", "osqp", "--run-dir", "runs/mine"]
+    for cmd in (["train.py", *args], ["evaluate.py"]):
+        res = subprocess.run([sys.executable, str(ROOT / cmd[0]), *cmd[1:]], cwd=tmp_path, env=env,
+                             capture_output=True, text=True, timeout=600)
+        assert res.returncode == 0, res.stderr
+    assert (tmp_path / "runs" / "mine" / "metrics.json").is_file()

@@ -7,29 +7,30 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from esn_torch import ESN, RLS, ESNConfigError
+from esn_torch import ESN, RLS
 from esn_torch.reservoir import to_scipy
 from mpc import (
-    MPCQP,
     CompensatedModel,
-    MPCConfigError,
+    ConfigError,
+    EsnMpcError,
     MPCController,
     MPCSettings,
-    MPCShapeError,
+    ShapeError,
     SolverFailure,
-    get_scenario,
+    make_qp,
     run_closed_loop,
 )
-from mpc.checkpoint import load_checkpoint, save_checkpoint
-from mpc.config import ExperimentConfig
-from mpc.pipeline import build_esn, collect, fit_readout, make_controllers, residual_data
+from mpc.experiment import ExperimentConfig
+from mpc.experiment.checkpoint import load_checkpoint, save_checkpoint
+from mpc.experiment.pipeline import build_esn, collect, fit_readout, make_baselines, make_compensated, residual_data
+from mpc.experiment.scenarios import get_scenario
 
 f64 = torch.float64
 
 
 @pytest.fixture(scope="module")
 def fitted():
-    cfg = ExperimentConfig(reservoir_size=60, horizon=8, steps=40)
+    cfg = ExperimentConfig().replace(reservoir_size=60, horizon=8, steps=40)
     sc = get_scenario("physical", horizon=8, steps=40)
     traj = collect(sc)
     Z, Y = residual_data(sc, traj)
@@ -41,9 +42,9 @@ def fitted():
 def test_injected_solver_failures_and_nan_measurements_are_survived(fitted, monkeypatch):
     cfg, sc, esn, stats, Y = fitted
     w0 = esn.w_out.clone()
-    c = make_controllers(cfg, sc, esn, stats, Y)
+    ctrl = make_compensated(cfg, sc, esn, stats, Y)
     rng = np.random.default_rng(0)
-    real = c.compensated.qp.solve
+    real = ctrl.qp.solve_from
     failures = {"n": 0}
 
     def flaky(*args):
@@ -52,10 +53,10 @@ def test_injected_solver_failures_and_nan_measurements_are_survived(fitted, monk
             raise SolverFailure("injected")
         return real(*args)
 
-    monkeypatch.setattr(c.compensated.qp, "solve", flaky)
+    monkeypatch.setattr(ctrl.qp, "solve_from", flaky)
     bad_steps = {5, 6, 20}
     measure = lambda k, x: torch.full_like(x, float("nan")) if k in bad_steps else x
-    traj = run_closed_loop(sc.plant, c.compensated, sc.x0, 40, rls=c.rls, measure=measure)
+    traj = run_closed_loop(sc.plant, ctrl, sc.x0, 40, measure=measure)
     s = traj.stats
     assert np.all(np.isfinite(traj.x)) and np.all(np.isfinite(traj.u)) and len(traj.u) == 40
     assert s["solver_failures"] == failures["n"] > 0
@@ -65,17 +66,17 @@ def test_injected_solver_failures_and_nan_measurements_are_survived(fitted, monk
     spoiled = {t for k in bad_steps for t in (k - 1, k)}
     assert s["skipped_observations"] == len(spoiled)
     assert s["rls_updates"] == 40 - len(spoiled)
-    assert torch.isfinite(esn.w_out).all() and torch.isfinite(c.compensated.model.state).all()
+    assert torch.isfinite(esn.w_out).all() and torch.isfinite(ctrl.model.state).all()
+    assert not torch.equal(esn.w_out, w0), "the readout learned from the finite transitions"
     esn.w_out.copy_(w0)
 
 
 def test_fallback_chain_shifted_plan_then_nominal_then_safe_input(fitted, monkeypatch):
     cfg, sc, esn, stats, Y = fitted
-    c = make_controllers(cfg, sc, esn, stats, Y)
-    ctrl = c.compensated
+    ctrl = make_compensated(cfg, sc, esn, stats, Y)
     x = torch.as_tensor(sc.x0, dtype=f64)
     u_good = ctrl(x)
-    monkeypatch.setattr(ctrl.qp, "solve", lambda *a: (_ for _ in ()).throw(SolverFailure("down")))
+    monkeypatch.setattr(ctrl.qp, "solve_from", lambda *a: (_ for _ in ()).throw(SolverFailure("down")))
     plan = ctrl.plan.clone()
     used = [ctrl(x) for _ in range(ctrl.N + 2)]
     for i in range(ctrl.N - 1):                                          # the shifted plan while it lasts
@@ -89,10 +90,11 @@ def test_fallback_chain_shifted_plan_then_nominal_then_safe_input(fitted, monkey
 
 def test_guard_bounds_the_residual_far_outside_the_training_data(fitted):
     cfg, sc, esn, stats, Y = fitted
-    c = make_controllers(cfg, sc, esn, stats, Y)
-    model = c.compensated.model
+    import copy
+    ctrl = make_compensated(cfg.replace(online=False), sc, copy.deepcopy(esn), stats, Y)   # the fitted readout
+    model = ctrl.model
     bound = model.residual_bound
-    assert bound is not None and torch.all(bound == cfg.guard_factor * Y.abs().amax(0))
+    assert bound is not None and torch.all(bound == cfg.fitting.guard_factor * Y.abs().amax(0))
     far = torch.tensor([[1e4, -3e3]], dtype=f64)
     u = torch.tensor([[5e3]], dtype=f64)
     gap = model.stage(far, u) - sc.nominal.stage(far, u)
@@ -101,8 +103,8 @@ def test_guard_bounds_the_residual_far_outside_the_training_data(fitted):
     assert (unguarded.stage(far, u) - sc.nominal.stage(far, u)).abs().max() > bound.max()
     # from a start far outside the training data (x0 = [10, 0] there) the closed loop stays finite,
     # is brought back, and costs no more than 10 % above the nominal controller from the same start
-    traj = run_closed_loop(sc.plant, c.compensated, [-25.0, 30.0], 60)
-    nominal = run_closed_loop(sc.plant, c.nominal, [-25.0, 30.0], 60)
+    traj = run_closed_loop(sc.plant, ctrl, [-25.0, 30.0], 60)
+    nominal = run_closed_loop(sc.plant, make_baselines(cfg, sc).nominal, [-25.0, 30.0], 60)
     assert np.all(np.isfinite(traj.x)) and abs(traj.x[-1, 0]) < 1.0
     assert traj.cost < 1.1 * nominal.cost
 
@@ -186,8 +188,7 @@ def test_same_seed_same_results_bit_for_bit(fitted):
         Z, Y = residual_data(sc, traj)
         esn = build_esn(cfg, sc, Z)
         stats = fit_readout(cfg, esn, Z, Y)
-        c = make_controllers(cfg, sc, esn, stats, Y)
-        runs.append(run_closed_loop(sc.plant, c.compensated, sc.x0, 20, rls=c.rls))
+        runs.append(run_closed_loop(sc.plant, make_compensated(cfg, sc, esn, stats, Y), sc.x0, 20))
     assert np.array_equal(runs[0].x, runs[1].x) and np.array_equal(runs[0].u, runs[1].u)
     assert runs[0].cost == runs[1].cost
 
@@ -195,26 +196,24 @@ def test_same_seed_same_results_bit_for_bit(fitted):
 def test_bad_inputs_get_typed_errors(fitted):
     cfg, sc, esn, stats, Y = fitted
     ctrl = MPCController(sc.nominal, sc.settings, sc.reference)
-    with pytest.raises(MPCShapeError, match=r"x must be a tensor of shape \(2,\)"):
-        ctrl(torch.zeros(3, dtype=f64))
-    with pytest.raises(MPCShapeError, match="x0"):
-        run_closed_loop(sc.plant, ctrl, [1.0, 2.0, 3.0], 5)
-    with pytest.raises(MPCShapeError, match="x0"):
-        run_closed_loop(sc.plant, ctrl, [1.0, float("nan")], 5)
-    with pytest.raises(MPCConfigError, match="steps"):
-        run_closed_loop(sc.plant, ctrl, sc.x0, 0)
-    with pytest.raises(MPCShapeError, match="B_n"):
-        CompensatedModel(sc.nominal, esn, torch.eye(3, dtype=f64), sc.B_z)
-    with pytest.raises(MPCConfigError, match="residual_bound"):
-        CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=torch.tensor([1.0, -1.0]))
-    with pytest.raises(MPCConfigError, match="backend"):
-        MPCQP(2, 1, MPCSettings(backend="gurobi-please"))
-    with pytest.raises(ESNConfigError, match="forgetting"):
-        RLS(5, forgetting=1.5)
-    with pytest.raises(MPCConfigError, match="sqp_iters"):
-        MPCController(sc.nominal, sc.settings, sc.reference, sqp_iters=0)
-    with pytest.raises(MPCConfigError, match="reference"):
-        MPCController(sc.nominal, sc.settings, [0.0, 0.0, 0.0])
+    cases = [
+        (ShapeError, r"x must be a tensor of shape \(2,\)", lambda: ctrl(torch.zeros(3, dtype=f64))),
+        (ShapeError, "x0", lambda: run_closed_loop(sc.plant, ctrl, [1.0, 2.0, 3.0], 5)),
+        (ShapeError, "x0", lambda: run_closed_loop(sc.plant, ctrl, [1.0, float("nan")], 5)),
+        (ConfigError, "steps", lambda: run_closed_loop(sc.plant, ctrl, sc.x0, 0)),
+        (ShapeError, "B_n", lambda: CompensatedModel(sc.nominal, esn, torch.eye(3, dtype=f64), sc.B_z)),
+        (ConfigError, "residual_bound",
+         lambda: CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=torch.tensor([1.0, -1.0]))),
+        (ConfigError, "backend", lambda: MPCSettings(backend="gurobi-please")),
+        (ConfigError, "forgetting", lambda: RLS(5, forgetting=1.5)),
+        (ConfigError, "sqp_iters", lambda: MPCController(sc.nominal, sc.settings, sc.reference, sqp_iters=0)),
+        (ShapeError, "reference", lambda: MPCController(sc.nominal, sc.settings, [0.0, 0.0, 0.0])),
+        (ShapeError, "must be a torch.Tensor", lambda: ESN(2, 2, 10).fit([[1.0, 2.0]], [[1.0, 2.0]])),
+    ]
+    for kind, match, call in cases:
+        with pytest.raises(kind, match=match) as info:
+            call()
+        assert isinstance(info.value, EsnMpcError), f"{kind.__name__} must derive from the one base class"
 
 
 # --------------------------------------------------------------------- properties
@@ -267,7 +266,6 @@ def test_qp_properties(p):
     if p["xb"] is not None:
         kw.update(x_min=-p["xb"], x_max=p["xb"])
     s = MPCSettings(horizon=N, Q=Lq @ Lq.T, R=np.eye(nu) * 0.5, backend=p["backend"], **kw)
-    from mpc.controller import make_qp
     qp = make_qp(nx, nu, s)
     A = np.eye(nx) + 0.3 * rng.standard_normal((N, nx, nx))
     B = rng.standard_normal((N, nx, nu))
@@ -297,5 +295,6 @@ def test_qp_time_limit_cuts_solves_short_and_the_loop_falls_back(backend):
 
 @pytest.mark.parametrize("limit", [0.0, -1.0, float("nan"), float("inf")])
 def test_qp_time_limit_must_be_positive_and_finite(limit):
-    with pytest.raises(MPCConfigError, match="qp_time_limit"):
+    with pytest.raises(ConfigError, match="time_limit") as info:
         get_scenario("physical", qp_time_limit=limit)
+    assert info.value.field == "qp_time_limit"

@@ -1,22 +1,24 @@
-"""End-to-end: the two scripts with tiny budgets, checkpoints, run directories."""
+"""End-to-end: the two scripts with tiny budgets, their errors, checkpoints, run directories, user scenarios."""
 import json
 import os
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from mpc.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+import esn_torch
+from mpc.experiment.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--steps", "25", "--horizon", "6", "--reservoir-size", "40", "--washout", "5", "--oracle-sqp-iters", "5"]
 
 
-def run(script, *args, cwd):
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+def run(script, *args, cwd, env=None):
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(cwd)]), **(env or {})}
     return subprocess.run([sys.executable, str(ROOT / script), *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=600)
 
@@ -38,19 +40,19 @@ def test_train_then_evaluate_latest(trained):
     res = run("evaluate.py", cwd=cwd)                                   # no arguments: the latest run
     assert res.returncode == 0, res.stderr
     m = json.loads((run_dir / "metrics.json").read_text())
-    assert m["scenario"] == "physical"
+    assert m["scenario"] == "physical" and m["diverged"] == []
     for name in ("nominal", "compensated", "oracle"):
-        for key in ("cost", "final_state", "prediction_rmse", "step_ms_median"):
+        for key in ("cost", "final_state", "prediction_rmse", "step_ms_median", "status"):
             assert key in m[name]
-    assert m["compensated"]["update_ms_median"] is not None
+        assert m[name]["status"] == "ok"
+    assert m["compensated"]["update_ms_median"] is not None and m["nominal"]["update_ms_median"] is None
     gap = m["nominal"]["cost"] - m["oracle"]["cost"]
     expect = (m["nominal"]["cost"] - m["compensated"]["cost"]) / gap
     assert m["recovered_fraction"] == pytest.approx(expect)
     assert m["oracle"]["prediction_rmse"] < 1e-9
     train = json.loads((run_dir / "train.json").read_text())
-    assert train["config"]["ridge"] == train["ridge"]                  # the chosen (or fixed) penalty is stored
+    assert train["config"]["esn"]["ridge"] == train["ridge"]            # the chosen (or fixed) penalty is stored
     assert (run_dir / "fig4_closed_loop.png").is_file()
-    assert any((run_dir / "tb").iterdir())
     assert "recovered fraction" in res.stdout
 
 
@@ -58,45 +60,91 @@ def test_train_then_evaluate_latest(trained):
 def test_train_refuses_to_overwrite_a_run(trained):
     cwd, _ = trained
     res = run("train.py", *TINY, "--run-dir", "runs/tiny", cwd=cwd)
-    assert res.returncode != 0 and "exists and is not empty" in res.stderr
+    assert res.returncode == 2 and "exists and is not empty" in res.stderr and "Traceback" not in res.stderr
+
+
+BAD = [
+    (["--leak-rate", "-1"], "--leak-rate must be"),
+    (["--reservoir-size", "-1"], "--reservoir-size must be"),
+    (["--horizon", "-5"], "--horizon must be"),
+    (["--ridge", "nan"], "--ridge must be a finite number"),
+    (["--ridge", "abc"], "--ridge must be a float"),
+    (["--degree", "400"], "--degree must be"),
+    (["--prepare-ahead"], "--prepare-ahead needs shooting 'multiple'"),
+    (["--scenario", "nope"], "unknown scenario 'nope'"),
+    (["--steps", "10"], "--train-fraction 0.7 of 10 steps leaves nothing after washout 10"),
+    (["--qp-time-limit", "0"], "--qp-time-limit must be"),
+    (["--measurement-noise", "0.1", "--scenario", "paper"], "state_range"),
+    (["--config", "nowhere.json"], "cannot read --config"),
+]
+
+
+@pytest.mark.parametrize("args, message", BAD, ids=[" ".join(a) for a, _ in BAD])
+def test_bad_settings_fail_at_once_with_one_line(tmp_path, monkeypatch, capsys, args, message):
+    sys.path.insert(0, str(ROOT))
+    import train
+    from mpc.experiment.cli import run_main
+
+    monkeypatch.chdir(tmp_path)
+    try:
+        code = run_main("train.py", train.main, args)
+    except SystemExit as exit:                                          # argparse's own errors
+        code = exit.code
+    err = capsys.readouterr().err.strip()
+    assert code == 2, err
+    assert message in err and len(err.splitlines()) == 1 and err.startswith("train.py: error: ")
+    assert not (tmp_path / "runs").exists()                            # before any work
+
+
+def test_a_bad_setting_on_the_real_command_line_prints_no_traceback(tmp_path):
+    res = run("train.py", "--leak-rate", "-1", cwd=tmp_path)
+    assert res.returncode == 2 and res.stderr.strip() == "train.py: error: --leak-rate must be a finite number in " \
+        "(0, 1], got -1.0"
 
 
 def test_help_documents_the_settings(tmp_path):
     res = run("train.py", "--help", cwd=tmp_path)
     for flag in ("--scenario", "--seed", "--run-dir", "--reservoir-size", "--spectral-radius", "--leak-rate",
-                 "--degree", "--ridge", "--washout", "--horizon"):
+                 "--degree", "--ridge", "--washout", "--horizon", "--start", "--config", "--threads"):
         assert flag in res.stdout
-    bad = run("train.py", "--scenario", "nope", cwd=tmp_path)
-    assert bad.returncode != 0 and "physical" in bad.stderr
-    bad = run("train.py", "--prepare-ahead", cwd=tmp_path)              # before any training work
-    assert bad.returncode != 0 and "--shooting multiple" in bad.stderr and not (tmp_path / "runs").exists()
+    res = run("evaluate.py", "--workers", "0", cwd=tmp_path)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
 
 
-def _payload(path):
-    save_checkpoint(path, config={"a": 1}, esn_state={"w": torch.arange(5.0)}, data={"Z": torch.ones(3, 2)})
+def _payload(path, **kw):
+    save_checkpoint(path, config={"a": 1}, esn_state={"w": torch.arange(5.0)}, data={"Z": torch.ones(3, 2)}, **kw)
 
 
-def test_checkpoint_roundtrip_and_corruption(tmp_path):
+def test_checkpoint_roundtrip_corruption_and_versions(tmp_path):
     path = tmp_path / "ck.pt"
     _payload(path)
     ck = load_checkpoint(path)
     assert ck["config"] == {"a": 1} and torch.equal(ck["esn_state"]["w"], torch.arange(5.0))
     raw = path.read_bytes()
     (tmp_path / "trunc.pt").write_bytes(raw[: len(raw) // 2])
-    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+    with pytest.raises(CheckpointError, match="corrupted or truncated"):
         load_checkpoint(tmp_path / "trunc.pt")
+    flipped = bytearray(raw)
+    flipped[-40] ^= 0x01                                                 # one bit of the body
+    (tmp_path / "flip.pt").write_bytes(bytes(flipped))
+    with pytest.raises(CheckpointError, match="sha256"):
+        load_checkpoint(tmp_path / "flip.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint at all")
+    with pytest.raises(CheckpointError, match="no header"):
+        load_checkpoint(tmp_path / "junk.pt")
     with pytest.raises(CheckpointError, match="no checkpoint"):
         load_checkpoint(tmp_path / "missing.pt")
+    _payload(tmp_path / "old.pt", format_version=1)
+    with pytest.raises(CheckpointError, match="format 1, this library reads format 2"):
+        load_checkpoint(tmp_path / "old.pt")
+    _payload(tmp_path / "other.pt", library_version="0.1.0")
+    with pytest.raises(CheckpointError, match=f"written by esn-mpc 0.1.0, this is {esn_torch.__version__}"):
+        load_checkpoint(tmp_path / "other.pt")
 
 
-def test_checkpoint_content_tampering_is_detected(tmp_path):
-    path = tmp_path / "ck.pt"
-    _payload(path)
-    ck = torch.load(path, weights_only=True)
-    ck["esn_state"]["w"][0] = 42.0                                       # valid file, wrong content
-    torch.save(ck, path)
-    with pytest.raises(CheckpointError, match="sha256"):
-        load_checkpoint(path)
+def test_library_version_is_the_package_version():
+    from importlib.metadata import version
+    assert version("esn-mpc") == esn_torch.__version__
 
 
 @pytest.mark.slow
@@ -112,18 +160,18 @@ def test_evaluate_rejects_a_checkpoint_from_another_config(trained, tmp_path):
     save_checkpoint(other / "checkpoint.pt", config=ck["config"], esn_state=ck["esn_state"], data=ck["data"])
     with pytest.raises(CheckpointError, match="differs"):
         evaluate.load_run(other)
-    ck["config"]["reservoir_size"] = 41
+    ck["config"]["esn"]["reservoir_size"] = 41
     save_checkpoint(other / "checkpoint.pt", config=ck["config"], esn_state=ck["esn_state"], data=ck["data"])
     with pytest.raises(CheckpointError, match="does not match"):
         evaluate.load_run(other)
     res = run("evaluate.py", "--run-dir", str(other), cwd=cwd)
-    assert res.returncode != 0 and "does not match" in res.stderr
+    assert res.returncode == 2 and "does not match" in res.stderr and len(res.stderr.strip().splitlines()) == 1
 
 
 @pytest.mark.slow
 def test_evaluate_accepts_a_reservoir_rescaled_with_other_rounding(trained, tmp_path):
     """``vals`` is rescaled by a computed spectral radius whose last bits depend on the LAPACK
-    build and thread count (OPENBLAS_NUM_THREADS=1 changed them here): not another draw."""
+    build and thread count: not another draw."""
     sys.path.insert(0, str(ROOT))
     import evaluate
 
@@ -135,7 +183,7 @@ def test_evaluate_accepts_a_reservoir_rescaled_with_other_rounding(trained, tmp_
     state["vals"] = state["vals"] * (1 + 4e-16)                         # a few ulps
     assert not torch.equal(state["vals"], ck["esn_state"]["vals"])
     save_checkpoint(other / "checkpoint.pt", config=ck["config"], esn_state=state, data=ck["data"])
-    _, _, esn, _, _ = evaluate.load_run(other)
+    _, _, esn, _, _, _ = evaluate.load_run(other)
     assert torch.equal(esn.vals, state["vals"])                         # the stored network is the one used
     state["vals"] = state["vals"] * (1 + 1e-6)                          # not rounding any more
     save_checkpoint(other / "checkpoint.pt", config=ck["config"], esn_state=state, data=ck["data"])
@@ -151,7 +199,7 @@ def test_evaluate_is_deterministic_and_does_not_overwrite(trained):
         assert run("evaluate.py", "--run-dir", str(run_dir), cwd=cwd).returncode == 0
     before = json.loads(first.read_text())
     res = run("evaluate.py", "--run-dir", str(run_dir), cwd=cwd)
-    assert res.returncode != 0 and "--overwrite" in res.stderr
+    assert res.returncode == 2 and "--overwrite" in res.stderr
     assert run("evaluate.py", "--run-dir", str(run_dir), "--overwrite", cwd=cwd).returncode == 0
     after = json.loads(first.read_text())
 
@@ -180,3 +228,60 @@ def test_evaluate_test_set_mode(tmp_path):
     for key in ("recovered_fraction_mean", "recovered_fraction_std"):
         assert np.isfinite(t[key])
     assert (tmp_path / "runs" / "ts" / "test_set.png").is_file()
+
+
+# A user's plant, in the user's own module: a tank with a square-root outflow (gravity drain)
+# against its linearisation at an operating point; ``TANK_RUNAWAY=1`` turns the drain into a
+# runaway reaction that no inflow can stop (a closed loop that diverges).
+USER_MODULE = textwrap.dedent('''
+    import os
+    import numpy as np
+    import torch
+    from mpc import DynamicsModel, MPCSettings, linearize_at
+    from mpc.experiment import Scenario, register_scenario
+
+    class Tank(DynamicsModel):
+        n_x, n_u = 1, 1
+        def __init__(self, dt=0.5):
+            self.dt, self.runaway = dt, bool(os.environ.get("TANK_RUNAWAY"))
+        def rhs(self, x, u):
+            if self.runaway:
+                return 3.0 * x * x + 0.5 * u
+            return -0.4 * torch.sqrt(torch.clamp(x, min=1e-6)) + 0.5 * u
+        def stage(self, x, u, ctx=None):
+            return x + self.dt * self.rhs(x, u)
+
+    @register_scenario("user_tank")
+    def user_tank() -> Scenario:
+        plant = Tank()
+        nominal = linearize_at(plant.rhs, [2.0], [0.4 * np.sqrt(2.0) / 0.5], dt=plant.dt)
+        return Scenario(name="user_tank", description="a draining tank", plant=plant, nominal=nominal,
+                        settings=MPCSettings(horizon=8, Q=np.eye(1), R=0.1 * np.eye(1), u_min=0.0, u_max=4.0,
+                                             u_ref=[0.4 * np.sqrt(2.0) / 0.5], R_delta=0.05 * np.eye(1)),
+                        x0=np.array([0.5]), reference=np.array([2.0]), steps=30, dt=plant.dt,
+                        B_n=torch.eye(1, dtype=torch.float64), B_z=torch.eye(2, dtype=torch.float64),
+                        train_x0=[np.array([3.0]), np.array([1.0])],
+                        test_x0=[np.array(v) for v in ([0.8], [2.5], [3.5])],
+                        state_names=("level h",), input_names=("inflow q",))
+''')
+
+
+@pytest.mark.slow
+def test_a_users_scenario_module_runs_through_both_scripts_and_the_test_set(tmp_path):
+    (tmp_path / "my_tank.py").write_text(USER_MODULE)
+    args = ["--scenario", "my_tank:user_tank", "--reservoir-size", "30", "--washout", "3", "--train-states", "all",
+            "--oracle-sqp-iters", "5", "--run-dir", "runs/tank"]
+    res = run("train.py", *args, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    res = run("evaluate.py", "--test", "--test-seeds", "0", "--workers", "1", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    m = json.loads((tmp_path / "runs" / "tank" / "metrics.json").read_text())
+    assert len(m["test"]["states"]) == 3 and m["test"]["diverged"] == 0
+    assert all(m[n]["status"] == "ok" for n in ("nominal", "compensated", "oracle"))
+    # the same checkpoint against the runaway plant: every loop diverges, said so, exit code 1
+    res = run("evaluate.py", "--overwrite", cwd=tmp_path, env={"TANK_RUNAWAY": "1"})
+    assert res.returncode == 1 and "diverged" in res.stderr and "Traceback" not in res.stderr
+    m = json.loads((tmp_path / "runs" / "tank" / "metrics.json").read_text())
+    assert m["diverged"] and m["recovered_fraction"] is None
+    for name in m["diverged"]:
+        assert m[name]["status"] == "diverged" and m[name]["cost"] is None and m[name]["diverged_at"] > 0

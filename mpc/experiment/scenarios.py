@@ -8,17 +8,25 @@ reference and the number of steps. Add one with :func:`register_scenario`::
     @register_scenario("my_plant")
     def my_plant() -> Scenario:
         return Scenario(name="my_plant", ...)
+
+or name a factory in your own module as ``"my_module:my_plant"`` (what
+:func:`get_scenario` imports). A registered name whose factory lives outside this
+package is passed to worker processes as ``module:function`` (:func:`scenario_ref`),
+so that Monte Carlo workers, which never import your script, find it.
 """
 from __future__ import annotations
 
+import importlib
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
 
-from .errors import MPCConfigError, UnknownScenarioError
-from .models import DynamicsModel, LinearModel
+from ..errors import ConfigError, ShapeError, UnknownNameError
+from ..models import DynamicsModel, LinearModel
+from ..qp import MPCSettings
 from .plants import (
     Actuated,
     AffineResidualPlant,
@@ -28,7 +36,6 @@ from .plants import (
     euler_spring_damper,
     pendulum_linearised,
 )
-from .qp import MPCSettings
 
 
 @dataclass
@@ -39,6 +46,8 @@ class Scenario:
     initial states that training never sees; ``state_range (n_x,)`` is each
     state's typical range, the unit of ``measurement_noise`` and
     ``process_noise`` (Gaussian standard deviations as fractions of it).
+    ``state_names`` and ``input_names`` label plots and logs (default ``x0, x1, ..``
+    and ``u0, ..``). The shapes are checked when it is made.
     """
 
     name: str
@@ -58,6 +67,33 @@ class Scenario:
     state_range: np.ndarray | None = None
     measurement_noise: float = 0.0
     process_noise: float = 0.0
+    state_names: tuple = ()
+    input_names: tuple = ()
+
+    def __post_init__(self) -> None:
+        nx, nu = self.plant.n_x, self.plant.n_u
+        if (self.nominal.n_x, self.nominal.n_u) != (nx, nu):
+            raise ShapeError(f"scenario {self.name!r}: the nominal model has (n_x, n_u) = "
+                             f"({self.nominal.n_x}, {self.nominal.n_u}), the plant ({nx}, {nu})")
+        self.x0 = np.asarray(self.x0, dtype=float)
+        for what, v in [("x0", self.x0)] + [(f"train_x0[{i}]", x) for i, x in enumerate(self.train_x0)] + \
+                [(f"test_x0[{i}]", x) for i, x in enumerate(self.test_x0)]:
+            if np.shape(v) != (nx,) or not np.all(np.isfinite(v)):
+                raise ShapeError(f"scenario {self.name!r}: {what} must be finite of shape ({nx},), got {np.shape(v)}")
+        ref = np.asarray(self.reference, dtype=float)
+        if ref.ndim not in (1, 2) or ref.shape[-1] != nx:
+            raise ShapeError(f"scenario {self.name!r}: reference must be ({nx},) or (T, {nx}), got {ref.shape}")
+        if self.B_n.dim() != 2 or self.B_n.shape[0] != nx:
+            raise ShapeError(f"scenario {self.name!r}: B_n must be ({nx}, n_d), got {tuple(self.B_n.shape)}")
+        if self.B_z.dim() != 2 or self.B_z.shape[1] != nx + nu:
+            raise ShapeError(f"scenario {self.name!r}: B_z must be (n_z, {nx + nu}), got {tuple(self.B_z.shape)}")
+        if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1:
+            raise ConfigError(f"scenario {self.name!r}: steps must be an int >= 1, got {self.steps!r}", field="steps")
+        self.state_names = tuple(self.state_names) or tuple(f"x{i}" for i in range(nx))
+        self.input_names = tuple(self.input_names) or tuple(f"u{i}" for i in range(nu))
+        if len(self.state_names) != nx or len(self.input_names) != nu:
+            raise ShapeError(f"scenario {self.name!r}: {nx} state names and {nu} input names needed, got "
+                             f"{len(self.state_names)} and {len(self.input_names)}")
 
     def training_states(self, which: str = "x0") -> list[np.ndarray]:
         """``"x0"``: the initial state alone (the paper's protocol); ``"all"``: ``x0`` and ``train_x0``."""
@@ -65,7 +101,7 @@ class Scenario:
             return [np.asarray(self.x0, float)]
         if which == "all":
             return [np.asarray(self.x0, float)] + [np.asarray(x, float) for x in self.train_x0]
-        raise MPCConfigError(f"training states must be 'x0' or 'all', got {which!r}")
+        raise ConfigError(f"training states must be 'x0' or 'all', got {which!r}", field="train_states")
 
     @property
     def n_d(self) -> int:
@@ -75,51 +111,99 @@ class Scenario:
     def n_z(self) -> int:
         return self.B_z.shape[0]
 
+    @property
+    def u_rest(self) -> np.ndarray:
+        """The input at rest: the MPC's input reference, or zero."""
+        u = self.settings.u_ref
+        return np.zeros(self.plant.n_u) if u is None else np.broadcast_to(np.asarray(u, float), (self.plant.n_u,))
+
 
 _REGISTRY: dict[str, Callable[[], Scenario]] = {}
 
 
 def register_scenario(name: str):
-    """Decorator adding a scenario factory under ``name``."""
+    """Decorator adding a scenario factory under ``name``; registering a name again (a notebook
+    cell run twice) replaces it, with a warning."""
+    if not isinstance(name, str) or not name or ":" in name:
+        raise ConfigError(f"a scenario name must be a non-empty string without ':', got {name!r}", field="scenario")
+
     def deco(fn: Callable[[], Scenario]) -> Callable[[], Scenario]:
-        if name in _REGISTRY:
-            raise ValueError(f"scenario {name!r} is registered already")
+        if name in _REGISTRY and _REGISTRY[name] is not fn:
+            warnings.warn(f"scenario {name!r} was registered already; the new factory replaces it", stacklevel=2)
         _REGISTRY[name] = fn
         return fn
     return deco
+
+
+def unregister_scenario(name: str) -> None:
+    """Remove ``name`` from the registry (no error if it is not there)."""
+    _REGISTRY.pop(name, None)
 
 
 def scenario_names() -> list[str]:
     return sorted(_REGISTRY)
 
 
+def _factory(name: str) -> Callable[[], Scenario]:
+    if ":" in name:
+        module, _, attr = name.partition(":")
+        try:
+            mod = importlib.import_module(module)
+        except ImportError as err:
+            raise UnknownNameError(f"scenario {name!r}: cannot import module {module!r} ({err}); it must be "
+                                   "importable (on PYTHONPATH or in the working directory)") from None
+        fn = getattr(mod, attr, None)
+        if not callable(fn):
+            raise UnknownNameError(f"scenario {name!r}: module {module!r} has no function {attr!r}")
+        return fn
+    if name not in _REGISTRY:
+        raise UnknownNameError(f"unknown scenario {name!r}; registered: {', '.join(scenario_names())} "
+                               "(or name a factory as 'module:function')")
+    return _REGISTRY[name]
+
+
+def scenario_ref(name: str) -> str:
+    """A name other processes can resolve: ``module:function`` for a factory registered from a
+    user module, the name itself for this package's scenarios and for ``module:function``."""
+    if ":" in name or name not in _REGISTRY:
+        return name
+    fn = _REGISTRY[name]
+    if fn.__module__ == __name__ or fn.__module__ == "__main__" or "<" in fn.__qualname__:
+        return name
+    return f"{fn.__module__}:{fn.__qualname__}"
+
+
 def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = None,
                  measurement_noise: float | None = None, process_noise: float | None = None,
                  backend: str | None = None, qp_time_limit: float | None = None) -> Scenario:
-    """Build the scenario ``name`` (optionally overriding horizon, steps, noise, QP backend and the
-    QP solver's time limit in seconds, which needs the OSQP solver)."""
-    if name not in _REGISTRY:
-        raise UnknownScenarioError(f"unknown scenario {name!r}; registered: {', '.join(scenario_names())}")
-    sc = _REGISTRY[name]()
+    """Build the scenario ``name`` (registered, or ``module:function``), with the overrides that
+    are given (``None`` keeps the scenario's own value): horizon, steps, noise, QP backend and
+    the QP solver's time limit in seconds (needs the OSQP solver)."""
+    sc = _factory(name)()
+    if not isinstance(sc, Scenario):
+        raise ShapeError(f"scenario {name!r}: the factory returned {type(sc).__name__}, not a Scenario")
+    changes = {}
     if horizon is not None:
-        sc.settings.horizon = horizon
+        changes["horizon"] = horizon
+    if backend is not None:
+        changes["backend"] = backend
+    if qp_time_limit is not None:
+        if sc.settings.solver != "OSQP":
+            raise ConfigError(f"qp_time_limit needs the OSQP solver, scenario {name!r} uses {sc.settings.solver!r}",
+                              field="qp_time_limit")
+        changes["time_limit"] = qp_time_limit
+    if changes:
+        sc.settings = replace(sc.settings, **changes)
     if steps is not None:
         sc.steps = steps
     for key, val in (("measurement_noise", measurement_noise), ("process_noise", process_noise)):
         if val is not None:
             if not (val >= 0 and np.isfinite(val)):
-                raise MPCConfigError(f"{key} must be a finite number >= 0, got {val!r}")
+                raise ConfigError(f"{key} must be a finite number >= 0, got {val!r}", field=key)
             setattr(sc, key, float(val))
     if (sc.measurement_noise or sc.process_noise) and sc.state_range is None:
-        raise MPCConfigError(f"scenario {name!r} has no state_range, so noise cannot be scaled")
-    if backend is not None:
-        sc.settings.backend = backend
-    if qp_time_limit is not None:
-        if not (qp_time_limit > 0 and np.isfinite(qp_time_limit)):
-            raise MPCConfigError(f"qp_time_limit must be a finite number of seconds > 0, got {qp_time_limit!r}")
-        if sc.settings.solver != "OSQP":
-            raise MPCConfigError(f"qp_time_limit needs the OSQP solver, scenario {name!r} uses {sc.settings.solver!r}")
-        sc.settings.solver_options = {**sc.settings.solver_options, "time_limit": float(qp_time_limit)}
+        raise ConfigError(f"scenario {name!r} has no state_range, so noise cannot be scaled",
+                          field="measurement_noise" if sc.measurement_noise else "process_noise")
     return sc
 
 
@@ -152,9 +236,11 @@ def physical() -> Scenario:
         train_x0=SPRING_TRAIN_X0,
         test_x0=SPRING_TEST_X0,
         state_range=SPRING_RANGE,
+        state_names=SPRING_STATES, input_names=SPRING_INPUTS,
     )
 
 
+SPRING_STATES, SPRING_INPUTS = ("position s", "velocity v"), ("force F",)
 #: Further training starts and unseen test starts of the spring-damper scenarios, and the
 #: states' ranges (position about +-10, velocity about +-30 from these starts).
 SPRING_TRAIN_X0 = [np.array([-7.0, 4.0]), np.array([3.0, -12.0])]
@@ -191,6 +277,7 @@ def paper() -> Scenario:
         steps=100,
         B_n=torch.eye(2, dtype=torch.float64),
         B_z=torch.eye(3, dtype=torch.float64),
+        state_names=SPRING_STATES, input_names=SPRING_INPUTS,
     )
 
 
@@ -236,6 +323,7 @@ def pendulum() -> Scenario:
         test_x0=[np.array(v) for v in ([0.2, 0.0], [1.2, 0.0], [-0.3, 1.0], [0.9, -1.5], [0.5, 2.0],
                                        [1.5, -0.5], [-0.5, 0.0], [0.1, -1.0])],
         state_range=np.array([2.0, 6.0]),
+        state_names=("angle th", "angular velocity w"), input_names=("torque",),
     )
 
 
@@ -274,4 +362,5 @@ def two_mass() -> Scenario:
                                        [-1.0, 0.3, 0.0, -1.5], [2.2, -0.3, -1.0, 1.0], [0.0, 0.6, 0.0, 0.0],
                                        [-1.8, 0.0, 1.5, 1.5], [1.2, -0.7, 0.5, -0.5])],
         state_range=np.array([4.0, 1.6, 6.0, 6.0]),
+        state_names=("position p1", "stretch d", "velocity v1", "velocity v2"), input_names=("force F1", "force F2"),
     )

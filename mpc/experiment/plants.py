@@ -1,4 +1,4 @@
-"""True plants: the systems the controllers act on (and the oracle knows).
+"""The scenarios' true plants: the systems the controllers act on (and the oracle knows).
 
 Each is a :class:`~mpc.models.DynamicsModel`, so the oracle controller can
 linearise it with the same machinery as any model.
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import torch
 
-from .models import DynamicsModel, LinearModel
+from ..models import DynamicsModel, LinearModel, rk4
 
 
 class SpringDamper(DynamicsModel):
@@ -61,18 +61,6 @@ def euler_spring_damper(m: float, k: float, b: float, dt: float, *, paper_erratu
     A = torch.tensor([[1.0, dt], [a21, 1 - b / m * dt]], dtype=dtype)
     B = torch.tensor([[0.0], [dt / m]], dtype=dtype)
     return LinearModel(A, B)
-
-
-def rk4(derivative, x: torch.Tensor, u: torch.Tensor, dt: float, substeps: int) -> torch.Tensor:
-    """``substeps`` classical RK4 steps of ``x' = derivative(x, u)`` over ``dt`` (``u`` held)."""
-    h = dt / substeps
-    for _ in range(substeps):
-        k1 = derivative(x, u)
-        k2 = derivative(x + 0.5 * h * k1, u)
-        k3 = derivative(x + 0.5 * h * k2, u)
-        k4 = derivative(x + h * k3, u)
-        x = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
-    return x
 
 
 class Pendulum(DynamicsModel):

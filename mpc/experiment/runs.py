@@ -6,12 +6,13 @@ import os
 import time
 from pathlib import Path
 
+from ..errors import EsnMpcError
 from .checkpoint import atomic_write_bytes
 
 LATEST = "LATEST"
 
 
-class RunDirError(RuntimeError):
+class RunDirError(EsnMpcError, RuntimeError):
     """A run directory that exists already, or a 'latest' run that cannot be found."""
 
 
@@ -40,4 +41,15 @@ def latest_run(root: Path) -> Path:
 
 
 def write_json(path: Path, obj) -> None:
-    atomic_write_bytes(Path(path), (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+    """``obj`` as strict JSON (no NaN or Infinity: they are written as null), atomically."""
+    atomic_write_bytes(Path(path), (json.dumps(_finite(obj), indent=2, sort_keys=True, allow_nan=False) + "\n").encode())
+
+
+def _finite(obj):
+    if isinstance(obj, float):
+        return obj if obj == obj and obj not in (float("inf"), float("-inf")) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj

@@ -1,15 +1,15 @@
-"""The MPC QP of :mod:`mpc.qp`, assembled once as sparse matrices and solved by OSQP directly.
+"""The MPC QP of :mod:`mpc.qp.cvxpy_qp`, assembled once as sparse matrices and solved by OSQP directly.
 
-The same problem as :class:`mpc.qp.MPCQP` (same cost, bounds and slack
+The same problem as :class:`~mpc.qp.CvxpyQP` (same cost, bounds and slack
 penalty), written in OSQP's form ``min 1/2 v'Pv + q'v  s.t.  l <= Av <= u``
 over ``v = [x_0 .. x_N, u_0 .. u_{N-1}, eps]`` (stage-major). The sparsity
 pattern of ``A`` is fixed at build time; each solve writes the stage models
 ``A_k, B_k`` into the stored positions of its data array (``Ax``), the
-offsets ``c_k`` and the initial state into ``l = u``, and the reference into
-``q``, then calls ``update`` and ``solve``: no CVXPY canonicalisation and no
-re-factorisation of the pattern. OSQP warm-starts from the previous
-solution. Selected by ``MPCSettings(backend="osqp")``; the tests check it
-against the CVXPY path to 1e-6.
+offsets ``c_k`` and the initial state into ``l = u``, and the reference (and,
+with ``R_delta``, the last applied input) into ``q``, then calls ``update``
+and ``solve``: no CVXPY canonicalisation and no re-factorisation of the
+pattern. OSQP warm-starts from the previous solution. Selected by
+``MPCSettings(backend="osqp")``; the tests check it against the CVXPY path to 1e-6.
 """
 from __future__ import annotations
 
@@ -19,37 +19,26 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from .errors import SolverFailure
-from .qp import (
-    MPCSettings,
-    QPSolution,
-    _bound,
-    check_initial_state,
-    check_plan,
-    check_stage_data,
-    osqp_settings,
-    validate_weights,
-)
+from ..errors import SolverFailure
+from .protocol import QPSolution, check_plan, check_stage_data, check_vector
+from .settings import MPCSettings, checked_weights
 
 _SOLVED = ("solved", "solved inaccurate")
 
 
-class OSQPQP:
-    """Same interface as :class:`~mpc.qp.MPCQP`: ``solve(A, B, c, x0, r) -> QPSolution``, or
-    ``load(A, B, c, r)`` then ``solve_from(x0)``."""
+class OsqpQP:
+    """The QP of the module docstring through OSQP's own interface (implements :class:`~mpc.qp.QP`)."""
 
     def __init__(self, n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = None) -> None:
         N = settings.horizon
-        Q, R, P_f = validate_weights(n_x, n_u, settings, P_f)
-        self.n_x, self.n_u, self.N, self.settings = n_x, n_u, N, settings
-        self.Q, self.R, self.P_f = Q, R, P_f
-        self.u_min, self.u_max = _bound(settings.u_min, n_u, "u_min"), _bound(settings.u_max, n_u, "u_max")
-        self.x_min, self.x_max = _bound(settings.x_min, n_x, "x_min"), _bound(settings.x_max, n_x, "x_max")
+        w = checked_weights(n_x, n_u, settings, P_f)
+        self.n_x, self.n_u, self.N, self.settings, self.weights = n_x, n_u, N, settings, w
+        self.Q, self.R, self.P_f, self.u_min, self.u_max = w.Q, w.R, w.P_f, w.u_min, w.u_max
         inf = np.inf
-        lo_u = np.full(n_u, -inf) if self.u_min is None else self.u_min
-        hi_u = np.full(n_u, inf) if self.u_max is None else self.u_max
-        lo_x = np.full(n_x, -inf) if self.x_min is None else self.x_min
-        hi_x = np.full(n_x, inf) if self.x_max is None else self.x_max
+        lo_u = np.full(n_u, -inf) if w.u_min is None else w.u_min
+        hi_u = np.full(n_u, inf) if w.u_max is None else w.u_max
+        lo_x = np.full(n_x, -inf) if w.x_min is None else w.x_min
+        hi_x = np.full(n_x, inf) if w.x_max is None else w.x_max
         ub = np.flatnonzero(np.isfinite(lo_u) | np.isfinite(hi_u))      # bounded inputs
         sb = np.flatnonzero(np.isfinite(lo_x) | np.isfinite(hi_x))      # soft-bounded states
         nX, nU, nS = (N + 1) * n_x, N * n_u, N * len(sb)
@@ -57,10 +46,19 @@ class OSQPQP:
         xi = lambda k: k * n_x + np.arange(n_x)
         ui = lambda k: nX + k * n_u + np.arange(n_u)
 
-        # Cost: 1/2 v'Pv + q'v with P = 2 blkdiag(Q.., P_f, R.., l2 I), q = [-2 Q r_k.., -2 P_f r_N, 0, l1].
-        blocks = [Q] * N + [P_f] + [R] * N + ([settings.slack_l2 * np.eye(nS)] if nS else [])
-        self.P = sp.triu(2 * sp.block_diag(blocks, format="csc"), format="csc")
+        # Cost: 1/2 v'Pv + q'v with P = 2 blkdiag(Q.., P_f, R.. [+ R_delta differences], l2 I),
+        # q = [-2 Q r_k.., -2 P_f r_N, -2 R u_ref.. (- 2 R_delta u_prev on u_0), l1].
+        blocks = [w.Q] * N + [w.P_f] + [w.R] * N + ([settings.slack_l2 * np.eye(nS)] if nS else [])
+        P = 2 * sp.block_diag(blocks, format="csc")
+        if w.R_delta is not None:
+            Dif = sp.eye(N, format="csc") - sp.eye(N, k=-1, format="csc")      # (u_k - u_{k-1}) rows
+            Dif = sp.kron(Dif, sp.eye(n_u), format="csc")
+            Pd = 2 * (Dif.T @ sp.kron(sp.eye(N), w.R_delta) @ Dif)
+            P = P + sp.block_diag([sp.csc_matrix((nX, nX)), Pd, sp.csc_matrix((nS, nS))], format="csc")
+        self.P = sp.triu(P, format="csc")
         self.q = np.zeros(nX + nU + nS)
+        self.q[nX:nX + nU] = np.tile(-2 * w.R @ w.u_ref, N)
+        self.q_u0 = self.q[nX:nX + n_u].copy()                           # u_0's entries before u_prev's term
         self.q[nX + nU:] = settings.slack_l1
 
         rows, cols, vals, lo, hi = [], [], [], [], []
@@ -118,8 +116,8 @@ class OSQPQP:
         self.a_pos, self.b_pos = np.concatenate(a_pos), np.concatenate(b_pos)
         A = sp.csc_matrix((self.coo_vals[self.perm], tagged.indices, tagged.indptr), shape=tagged.shape)
         self.solver = osqp.OSQP()
-        self.solver.setup(self.P, self.q, A, self.l, self.u, **osqp_settings(settings))
-        self.solves, self.loaded, self._r = 0, False, None
+        self.solver.setup(self.P, self.q, A, self.l, self.u, **settings.options())
+        self.solves, self.loaded, self._r, self._u_prev = 0, False, None, None
 
     def load(self, A, B, c, r) -> None:
         """Write the stage models into the stored pattern and hand them to OSQP (which refactors
@@ -140,17 +138,25 @@ class OSQPQP:
         self.solver.update(Ax=self.coo_vals[self.perm])
         self.loaded = True
 
-    def solve(self, A, B, c, x0, r) -> QPSolution:
+    def solve(self, A, B, c, x0, r, u_prev=None) -> QPSolution:
         """:meth:`load`, then :meth:`solve_from`."""
         self.load(A, B, c, r)
-        return self.solve_from(x0)
+        return self.solve_from(x0, u_prev)
 
-    def solve_from(self, x0) -> QPSolution:
-        """Solve the loaded QP from ``x0 (n_x,)``: only the bounds of the initial-state rows change."""
+    def solve_from(self, x0, u_prev=None) -> QPSolution:
+        """Solve the loaded QP from ``x0 (n_x,)``: only the bounds of the initial-state rows change
+        (and, with ``R_delta``, the ``q`` entries of ``u_0``, from ``u_prev``, default ``u_ref``)."""
         if not self.loaded:
             raise SolverFailure("solve_from before any load: the QP holds no stage models")
         N, nx, nu = self.N, self.n_x, self.n_u
-        self.l[self.row_x0] = self.u[self.row_x0] = check_initial_state(x0, nx)
+        self.l[self.row_x0] = self.u[self.row_x0] = check_vector(x0, nx, "x0")
+        Rd = self.weights.R_delta
+        if Rd is not None:
+            up = check_vector(self.weights.u_ref if u_prev is None else u_prev, nu, "u_prev")
+            if self._u_prev is None or not np.array_equal(up, self._u_prev):
+                self.q[self.nX:self.nX + nu] = self.q_u0 - 2 * Rd @ up
+                self.solver.update(q=self.q)
+                self._u_prev = up.copy()
         t0 = time.perf_counter()
         self.solver.update(l=self.l, u=self.u)
         res = self.solver.solve(raise_error=False)

@@ -1,0 +1,62 @@
+"""The settings of an echo state network, validated once."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+from ._validate import check_choice, check_int, check_number, check_positive
+from .activations import ACTIVATIONS
+from .errors import ConfigError
+
+#: How a reservoir starts a sequence: from the zero state, or warmed up on its first input held
+#: (the state it would have reached had that input been applied for long): see :meth:`ESN.initial_state`.
+STARTS = ("zero", "warm")
+
+
+def _f(default, help: str, **meta):
+    """A field with its one-line help (and command-line metadata) attached."""
+    return field(default=default, metadata={"help": help, **meta})
+
+
+@dataclass(frozen=True)
+class ESNConfig:
+    """Constructor settings of :class:`~esn_torch.ESN` (see its docstring for the math).
+
+    Every rule on them is checked here, once: a bad value raises
+    :class:`~esn_torch.ConfigError` naming the field. Each field's one-line help is in
+    its metadata (``dataclasses.fields(ESNConfig)[i].metadata["help"]``).
+    """
+
+    reservoir_size: int = _f(300, "reservoir units N_r (the paper: 1500); 0 = the memoryless readout on [1; z~]")
+    degree: int = _f(3, "incoming connections per reservoir unit (the paper's 'sparsity = 3')")
+    spectral_radius: float = _f(1.0, "spectral radius of the reservoir matrix")
+    leak_rate: float = _f(0.4, "leak rate a in (0, 1]")
+    input_scaling: float = _f(1.0, "scale of the input weights (inputs are normalised to zero mean, unit std)")
+    bias_scaling: float = _f(0.2, "scale of the reservoir bias")
+    ridge: float = _f(1e-4, "ridge penalty beta of the readout (the paper's 1e-4; with a selected ridge, "
+                            "the one chosen)")
+    input_to_readout: bool = _f(True, "feed the normalised input straight to the readout too")
+    activation: str = _f("tanh", "reservoir activation", choices=tuple(ACTIVATIONS))
+    seed: int = _f(0, "seed of the random weights")
+    start: str = _f("zero", "reservoir start of each sequence: 'zero', or 'warm' (settled on the input held "
+                            "before it, so no step needs washing out)", choices=STARTS)
+
+    def __post_init__(self) -> None:
+        check_int("reservoir_size", self.reservoir_size, 0)
+        check_int("degree", self.degree, 1, self.reservoir_size or None)     # no reservoir: unused
+        check_positive("spectral_radius", self.spectral_radius)
+        check_number("leak_rate", self.leak_rate, low=0.0, high=1.0, low_open=True)
+        check_positive("input_scaling", self.input_scaling)
+        check_positive("bias_scaling", self.bias_scaling, allow_zero=True)
+        check_positive("ridge", self.ridge)
+        if not isinstance(self.input_to_readout, bool):
+            raise ConfigError(f"input_to_readout must be a bool, got {self.input_to_readout!r}",
+                              field="input_to_readout")
+        if self.reservoir_size == 0 and not self.input_to_readout:
+            raise ConfigError("a readout with no reservoir (reservoir_size 0) needs input_to_readout=True",
+                              field="input_to_readout")
+        check_choice("activation", self.activation, tuple(ACTIVATIONS))
+        check_int("seed", self.seed, 0)
+        check_choice("start", self.start, STARTS)
+
+    def as_dict(self) -> dict:
+        return asdict(self)

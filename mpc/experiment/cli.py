@@ -1,0 +1,60 @@
+"""What the scripts share: thread limits, one-line errors and warnings."""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import sys
+import warnings
+
+import torch
+from threadpoolctl import threadpool_limits
+
+from ..errors import ConfigError, EsnMpcError
+from .config import cli_message
+
+#: BLAS and torch threads of the scripts by default. On a small machine numpy's and scipy's
+#: OpenBLAS threads keep spinning after each call and stall torch's small operations in the
+#: control loop, and with other busy processes every parallel region waits for a descheduled
+#: thread; the control loop's work is small, so one thread is as fast and far steadier.
+DEFAULT_THREADS = 1
+
+
+def add_threads_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--threads", type=int, default=DEFAULT_THREADS, metavar="N",
+                        help=f"BLAS and torch threads (default: {DEFAULT_THREADS}; more helps only large "
+                             "reservoirs' fits on an otherwise idle machine)")
+
+
+@contextlib.contextmanager
+def limited_threads(n: int):
+    """Limit BLAS (threadpoolctl) and torch to ``n`` threads inside the block."""
+    before = torch.get_num_threads()
+    with threadpool_limits(limits=n):
+        torch.set_num_threads(n)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(before)
+
+
+def one_line_warnings(prog: str) -> None:
+    """Show warnings as ``prog: warning: message`` lines on stderr."""
+    def show(message, category, filename, lineno, file=None, line=None):
+        (file or sys.stderr).write(f"{prog}: warning: {message}\n")
+    warnings.showwarning = show
+
+
+def cli_config_error(prog: str, err: EsnMpcError) -> int:
+    """Report an error found before any work as one line (a setting named by its flag); exit code 2."""
+    sys.stderr.write((cli_message(prog, err) if isinstance(err, ConfigError) else f"{prog}: error: {err}") + "\n")
+    return 2
+
+
+def run_main(prog: str, main, argv=None) -> int:
+    """Run ``main(argv)``; an :class:`~mpc.EsnMpcError` ends it with one line and exit code 1."""
+    one_line_warnings(prog)
+    try:
+        return main(argv)
+    except EsnMpcError as err:
+        sys.stderr.write(f"{prog}: error: {err}\n")
+        return 1

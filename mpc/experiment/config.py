@@ -1,0 +1,357 @@
+"""The settings of an experiment: small nested dataclasses, each validated once, and the command line built from them.
+
+:class:`ExperimentConfig` holds what the harness itself decides (scenario, seed,
+training starts, noise, episodes) and three groups: ``esn`` (an
+:class:`esn_torch.ESNConfig`), ``fitting`` (:class:`FitConfig`, phase 2) and
+``control`` (:class:`ControlConfig`, the controllers and phase 3). Every rule on one
+field lives in its group's ``__post_init__``; every rule across groups in
+:meth:`ExperimentConfig.__post_init__`. A field whose default is ``None`` means "not
+set": the scenario's own value (``horizon``, ``steps``, ``backend``) or off
+(``qp_time_limit``, ``guard_factor``, ``episodes``).
+
+On the command line every field is one ``--kebab-name`` flag (the groups share one
+namespace); :func:`parse_config` turns a bad value into one line naming the flag.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import MISSING, asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+from esn_torch import ConfigError, ESNConfig
+from esn_torch._validate import check_choice, check_int, check_number, check_positive
+
+from ..models import JACOBIANS, SHOOTINGS
+from ..qp import BACKENDS
+
+#: How phase 2 chooses the readout's ridge penalty: by cross-validation of the one-step
+#: error ('cv'), or the configured ``ridge`` ('fixed').
+RIDGE_SELECTS = ("cv", "fixed")
+#: How phase 2 chooses the reservoir settings: as configured ('fixed'), or the best of a
+#: small grid by the same held-out error as the ridge ('cv').
+RESERVOIR_SELECTS = ("fixed", "cv")
+FITS = ("ridge", "sgd")
+TRAIN_STATES = ("x0", "all")
+
+
+def _f(default, help: str, **meta):
+    return field(default=default, metadata={"help": help, **meta})
+
+
+def _optional(name: str, value, check) -> None:
+    if value is not None:
+        check(name, value)
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Phase 2: how the readout is fitted."""
+
+    ridge_select: str = _f("cv", "readout penalty: 'cv' (chosen from 1e-6 to 1e3 by the held-out error of the "
+                                 "training sequences, or of time blocks for fewer than 3) or 'fixed' (--ridge)",
+                           choices=RIDGE_SELECTS)
+    reservoir_select: str = _f("fixed", "reservoir settings: 'fixed' (--leak-rate, --spectral-radius, "
+                                        "--input-scaling) or 'cv' (the best of a small grid by the same "
+                                        "held-out error as the ridge)", choices=RESERVOIR_SELECTS)
+    washout: int = _f(10, "steps dropped at the start of each training sequence")
+    fit: str = _f("ridge", "readout fit: 'ridge' (closed form) or 'sgd' (Adam)", choices=FITS)
+    sgd_epochs: int = _f(2000, "epochs of the SGD fit")
+    sgd_lr: float = _f(1e-2, "Adam learning rate of the SGD fit")
+    train_fraction: float = _f(0.7, "fraction of phase-1 steps fitted for the held-out check of Fig. 5")
+    guard_factor: float | None = _f(5.0, "residual guard: soft bound at this many times the largest training "
+                                         "residual ('none' = off)", type=float)
+
+    def __post_init__(self) -> None:
+        check_choice("ridge_select", self.ridge_select, RIDGE_SELECTS)
+        check_choice("reservoir_select", self.reservoir_select, RESERVOIR_SELECTS)
+        check_int("washout", self.washout, 0)
+        check_choice("fit", self.fit, FITS)
+        check_int("sgd_epochs", self.sgd_epochs, 1)
+        check_positive("sgd_lr", self.sgd_lr)
+        check_number("train_fraction", self.train_fraction, low=0.0, high=1.0, low_open=True, high_open=True)
+        _optional("guard_factor", self.guard_factor, check_positive)
+        if self.reservoir_select == "cv" and self.ridge_select != "cv":
+            raise ConfigError("reservoir_select 'cv' compares held-out errors, so it needs ridge_select 'cv'",
+                              field="reservoir_select")
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """The controllers: MPC settings over the scenario's, the compensated model's linearisation,
+    online learning and the oracle."""
+
+    horizon: int | None = _f(None, "MPC prediction horizon N (default: the scenario's)", type=int)
+    steps: int | None = _f(None, "closed-loop steps (default: the scenario's)", type=int)
+    backend: str | None = _f(None, "QP backend: 'cvxpy' (CVXPY Parameters) or 'osqp' (OSQP's own interface, "
+                                   "faster) (default: the scenario's)", type=str, choices=BACKENDS)
+    jacobians: str = _f("autograd", "compensated model's stage Jacobians: 'autograd' (through the stage's torch "
+                                    "graph) or 'analytic' (closed form from the pass's activations)",
+                        choices=tuple(JACOBIANS))
+    shooting: str = _f("single", "compensated model's linearisation points: 'single' (its rollout from the "
+                                 "measured state) or 'multiple' (the shifted previous plan; the QP closes the "
+                                 "defects)", choices=tuple(SHOOTINGS))
+    prepare_ahead: bool = _f(False, "real-time split of each control step: do what does not need the measurement "
+                                    "(linearisation at the predicted state; the compensated model's reservoir "
+                                    "pass) before it; needs --shooting multiple")
+    qp_time_limit: float | None = _f(None, "wall-clock limit of each QP solve in seconds, OSQP's time_limit "
+                                           "('none' = no limit); a solve cut short counts as failed and the "
+                                           "controller falls back, so results then depend on the machine",
+                                     type=float)
+    sqp_iters: int = _f(1, "QP solves per control step of nominal/compensated MPC (1 = real-time iteration)")
+    online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop")
+    forgetting: float = _f(1.0, "RLS forgetting factor in (0, 1] for the online updates")
+    oracle_sqp_iters: int = _f(30, "most SQP iterations per step of the oracle")
+    oracle_sqp_tol: float = _f(1e-6, "the oracle iterates until its plan moves less than this")
+
+    def __post_init__(self) -> None:
+        _optional("horizon", self.horizon, lambda n, v: check_int(n, v, 1))
+        _optional("steps", self.steps, lambda n, v: check_int(n, v, 1))
+        _optional("backend", self.backend, lambda n, v: check_choice(n, v, BACKENDS))
+        check_choice("jacobians", self.jacobians, tuple(JACOBIANS))
+        check_choice("shooting", self.shooting, tuple(SHOOTINGS))
+        _bool("prepare_ahead", self.prepare_ahead)
+        _optional("qp_time_limit", self.qp_time_limit, check_positive)
+        check_int("sqp_iters", self.sqp_iters, 1)
+        _bool("online", self.online)
+        check_number("forgetting", self.forgetting, low=0.0, high=1.0, low_open=True)
+        check_int("oracle_sqp_iters", self.oracle_sqp_iters, 1)
+        check_positive("oracle_sqp_tol", self.oracle_sqp_tol, allow_zero=True)
+        if self.prepare_ahead and self.shooting != "multiple":
+            raise ConfigError("prepare_ahead needs shooting 'multiple': a single-shooting rollout of the compensated "
+                              "model depends on the readout, which the update after each measurement changes",
+                              field="prepare_ahead")
+
+
+def _bool(name: str, value) -> None:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{name} must be true or false, got {value!r}", field=name)
+
+
+GROUPS = {"esn": ESNConfig, "fitting": FitConfig, "control": ControlConfig}
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything that defines a training run; stored whole in the checkpoint.
+
+    ``seed`` is the ESN's seed (``esn.seed`` follows it) and the root of the noise seeds.
+    """
+
+    scenario: str = _f("physical", "scenario: a registered name (see --list-scenarios) or 'module:function' "
+                                   "for a factory in your own module")
+    seed: int = _f(0, "seed of the reservoir weights, the noise and SGD")
+    train_states: str = _f("x0", "phase-1 starts: 'x0' (the paper's) or 'all' (x0 and the scenario's "
+                                 "further training starts)", choices=TRAIN_STATES)
+    measurement_noise: float | None = _f(None, "Gaussian sensor noise, std as a fraction of each state's range "
+                                               "(default: the scenario's, none for the built-in ones)", type=float)
+    process_noise: float | None = _f(None, "Gaussian process noise per step, std as a fraction of each state's "
+                                           "range (default: the scenario's)", type=float)
+    episodes: int | None = _f(None, "learning over episodes after phase 2: run, add data, refit, this many "
+                                    "times ('none' = off)", type=int)
+    esn: ESNConfig = field(default_factory=ESNConfig)
+    fitting: FitConfig = field(default_factory=FitConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.scenario, str) or not self.scenario:
+            raise ConfigError(f"scenario must be a non-empty name, got {self.scenario!r}", field="scenario")
+        check_int("seed", self.seed, 0)
+        check_choice("train_states", self.train_states, TRAIN_STATES)
+        _optional("measurement_noise", self.measurement_noise, lambda n, v: check_positive(n, v, allow_zero=True))
+        _optional("process_noise", self.process_noise, lambda n, v: check_positive(n, v, allow_zero=True))
+        _optional("episodes", self.episodes, lambda n, v: check_int(n, v, 1))
+        for name, cls in GROUPS.items():
+            if not isinstance(getattr(self, name), cls):
+                raise ConfigError(f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}",
+                                  field=name)
+        if self.esn.seed != self.seed:                                   # derived: the ESN's seed is the run's
+            object.__setattr__(self, "esn", replace(self.esn, seed=self.seed))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ExperimentConfig:
+        """Rebuild from :meth:`to_dict` (or a partial dict); unknown keys raise :class:`ConfigError`."""
+        return _build(cls, d, "")
+
+    def replace(self, **changes) -> ExperimentConfig:
+        """A copy with fields changed by their names (flat: ``ridge_select="fixed"`` finds ``fitting``)."""
+        return self.from_dict(_merge(self.to_dict(), _nest(changes)))
+
+
+def _build(cls, d: dict, where: str):
+    if not isinstance(d, dict):
+        raise ConfigError(f"{where or 'config'} must be a mapping, got {type(d).__name__}", field=where or None)
+    names = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(d) - set(names))
+    if unknown:
+        raise ConfigError(f"unknown setting(s) {', '.join(where + k for k in unknown)}; expected some of "
+                          f"{', '.join(sorted(names))}", field=unknown[0])
+    kw = {}
+    for k, v in d.items():
+        sub = GROUPS.get(k) if cls is ExperimentConfig else None
+        kw[k] = _build(sub, v, f"{k}.") if sub is not None else v
+    return cls(**kw)
+
+
+#: Flat field name -> the group that holds it (``None``: the top level).
+FIELD_GROUP = {f.name: None for f in fields(ExperimentConfig) if f.name not in GROUPS}
+for _group, _cls in GROUPS.items():
+    for _field in fields(_cls):
+        FIELD_GROUP.setdefault(_field.name, _group)
+#: Fields without a flag: derived from another one.
+NO_FLAG = {"seed@esn"}
+
+
+def _nest(flat: dict) -> dict:
+    """``{"ridge_select": "cv", "seed": 1}`` -> ``{"fitting": {"ridge_select": "cv"}, "seed": 1}``."""
+    out: dict = {}
+    for k, v in flat.items():
+        if k in GROUPS and isinstance(v, dict):
+            out.setdefault(k, {}).update(v)
+            continue
+        if k not in FIELD_GROUP:
+            raise ConfigError(f"unknown setting {k!r}; expected one of {', '.join(sorted(FIELD_GROUP))}", field=k)
+        g = FIELD_GROUP[k]
+        (out if g is None else out.setdefault(g, {}))[k] = v
+    return out
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _all_fields():
+    """``(name, dataclasses.Field)`` of every settable field, top level first."""
+    for f in fields(ExperimentConfig):
+        if f.name not in GROUPS:
+            yield f.name, f
+    for g, cls in GROUPS.items():
+        for f in fields(cls):
+            if f"{f.name}@{g}" not in NO_FLAG:
+                yield f.name, f
+
+
+def _default(f):
+    return f.default_factory() if f.default is MISSING else f.default
+
+
+def parse_value(name: str, text: str):
+    """A command-line (or ``--set``) string as the value of field ``name``."""
+    f = dict(_all_fields()).get(name)
+    if f is None:
+        raise ConfigError(f"unknown setting {name!r}; expected one of {', '.join(sorted(FIELD_GROUP))}", field=name)
+    default = _default(f)
+    kind = f.metadata.get("type", type(default))
+    if default is None and text.strip().lower() == "none":
+        return None
+    if kind is bool:
+        if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
+            raise ConfigError(f"{name} must be true or false, got {text!r}", field=name)
+        return text.lower() in ("true", "1", "yes")
+    try:
+        value = kind(text)
+    except ValueError:
+        raise ConfigError(f"{name} must be a {kind.__name__}{' or none' if default is None else ''}, "
+                          f"got {text!r}", field=name) from None
+    if isinstance(value, float) and math.isnan(value):
+        raise ConfigError(f"{name} must be a finite number, got {text!r}", field=name)
+    return value
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line (``prog: error: ...``) and exit code 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def add_config_args(parser: argparse.ArgumentParser) -> None:
+    """One ``--kebab-name`` flag per field (help from its metadata, values parsed by
+    :func:`parse_value` later, so that every bad value is reported the same way), and
+    ``--config FILE`` for settings from a JSON file (the flags override it)."""
+    parser.add_argument("--config", default=None, metavar="FILE",
+                        help="JSON file of settings (flat names or the groups esn / fitting / control), such as "
+                             "the best settings tune.py writes; the flags below override it")
+    for name, f in _all_fields():
+        default = _default(f)
+        shown = "none" if default is None else default
+        help = f"{f.metadata.get('help', '')} (default: {shown})"
+        if "choices" in f.metadata:
+            help += f"; one of {', '.join(f.metadata['choices'])}"
+        if isinstance(default, bool):
+            parser.add_argument(flag(name), dest=name, action=argparse.BooleanOptionalAction, default=None,
+                                help=help)
+        else:
+            parser.add_argument(flag(name), dest=name, default=None, metavar="VALUE", help=help)
+
+
+def config_from_args(ns: argparse.Namespace) -> ExperimentConfig:
+    """The config of parsed flags: the ``--config`` file, then every flag given. Raises
+    :class:`ConfigError` (with ``field``) for a bad value or combination."""
+    base: dict = {}
+    if getattr(ns, "config", None):
+        base = load_config_file(ns.config)
+    given = {}
+    for name, _f in _all_fields():
+        v = getattr(ns, name, None)
+        if v is not None:
+            given[name] = v if isinstance(v, bool) else parse_value(name, v)
+    return ExperimentConfig.from_dict(_merge(_nest(base), _nest(given)))
+
+
+def load_config_file(path) -> dict:
+    """Settings from a JSON file: an object of flat names or of the groups (``{"esn": {...}}``)."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except OSError as err:
+        raise ConfigError(f"cannot read --config {p}: {err.strerror}", field="config") from None
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"--config {p} is not JSON: {err}", field="config") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"--config {p} must hold a JSON object, got {type(data).__name__}", field="config")
+    return data.get("config", data) if isinstance(data.get("config"), dict) else data
+
+
+def overrides_from_strings(items: list[str]) -> dict:
+    """``["ridge_select=cv", "ridge=0.1"]`` -> ``{"ridge_select": "cv", "ridge": 0.1}``, typed by the fields."""
+    out = {}
+    for item in items:
+        key, sep, val = item.partition("=")
+        if not sep:
+            raise ConfigError(f"expected FIELD=VALUE, got {item!r}", field="set")
+        out[key] = parse_value(key, val)
+    return out
+
+
+def cli_message(prog: str, err: ConfigError) -> str:
+    """One line for a :class:`ConfigError`: the field's flag in place of its name."""
+    msg = str(err)
+    name = getattr(err, "field", None)
+    if name and name in FIELD_GROUP and msg.startswith(name):
+        msg = flag(name) + msg[len(name):]
+    elif name and name in FIELD_GROUP:
+        msg = f"{flag(name)}: {msg}"
+    return f"{prog}: error: {msg}"
+
+
+def parse_config(parser: argparse.ArgumentParser, argv=None) -> tuple[ExperimentConfig, argparse.Namespace]:
+    """Parse ``argv`` into a config; a bad setting exits with one line and code 2, before any work."""
+    ns = parser.parse_args(argv)
+    try:
+        return config_from_args(ns), ns
+    except ConfigError as err:
+        sys.stderr.write(cli_message(parser.prog, err) + "\n")
+        raise SystemExit(2) from None

@@ -1,0 +1,159 @@
+"""Monte Carlo evaluation on unseen initial states, over seeds and scenarios, in parallel.
+
+Jobs are plain picklable dataclasses run by :func:`run_job`; :func:`run_jobs`
+hands them to any :class:`concurrent.futures.Executor` (by default a
+``ProcessPoolExecutor`` whose workers are spawned, not forked). An engine that
+offers that interface runs them on a cluster unchanged, for example Dask's
+``distributed.Client(...).get_executor()``: pass it as ``executor``. A job limits
+its process to ``threads`` BLAS and torch threads while it runs (several workers
+with several threads each wait for each other on a small machine).
+
+A ``baseline`` job runs the nominal and the oracle controllers from one test
+state; a ``compensated`` job fits the ESN of one seed on the phase-1 data of
+the scenario's training states and runs the compensated controller from one
+test state. Phase-1 data are cached per process. A scenario registered from a
+user module travels as ``module:function`` (:func:`~mpc.experiment.scenarios.scenario_ref`),
+so workers that never imported it find it.
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import functools
+import json
+import multiprocessing as mp
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from threadpoolctl import threadpool_limits
+from tqdm import tqdm
+
+from ..loop import run_closed_loop
+from .config import ExperimentConfig
+from .pipeline import (
+    EVAL_NOISE_SEED,
+    collect_all,
+    first_states,
+    fit_esn,
+    make_baselines,
+    make_compensated,
+    noise,
+    recovered_fraction,
+    scenario_for,
+)
+from .scenarios import scenario_ref
+
+
+@dataclass(frozen=True)
+class Job:
+    kind: str            # "baseline" | "compensated"
+    config: str          # ExperimentConfig.to_dict() as sorted JSON (hashable, picklable)
+    state: int           # index into the scenario's test_x0
+    seed: int = 0
+    threads: int = 1     # BLAS and torch threads while the job runs
+
+
+def _cfg(config: str) -> ExperimentConfig:
+    return ExperimentConfig.from_dict(json.loads(config))
+
+
+@functools.lru_cache(maxsize=16)
+def _phase1(config: str):
+    """Phase-1 sequences (Z_i, Y_i) and first states from each training state, nominal MPC
+    (noise seeded as in train.py)."""
+    cfg = _cfg(config)
+    trajs, Zs, Ys = collect_all(cfg, scenario_for(cfg))
+    return Zs, Ys, first_states(trajs)
+
+
+def run_job(job: Job) -> dict:
+    """Run one job (see the module docstring); returns its costs (``None`` for a loop that diverged)."""
+    threads = torch.get_num_threads()
+    try:
+        with threadpool_limits(limits=job.threads):
+            torch.set_num_threads(job.threads)
+            return _run_job(job)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _cost(tr) -> float | None:
+    return None if tr.diverged else tr.cost
+
+
+def _run_job(job: Job) -> dict:
+    cfg = _cfg(job.config)
+    sc = scenario_for(cfg)
+    x0 = sc.test_x0[job.state]
+    out = {"scenario": cfg.scenario, "kind": job.kind, "state": job.state, "seed": job.seed, "x0": x0.tolist()}
+    if job.kind == "baseline":
+        b = make_baselines(cfg, sc)
+        for name in ("nominal", "oracle"):                                # the same draws for each controller
+            out[name] = _cost(run_closed_loop(sc.plant, getattr(b, name), x0, sc.steps,
+                                              **noise(sc, EVAL_NOISE_SEED + job.state)))
+        return out
+    Zs, Ys, x0s = _phase1(job.config)
+    cfg = cfg.replace(seed=job.seed)
+    esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, x0s=x0s)
+    ctrl = make_compensated(cfg, sc, esn, stats, Ys)
+    out["compensated"] = _cost(run_closed_loop(sc.plant, ctrl, x0, sc.steps, **noise(sc, EVAL_NOISE_SEED + job.state)))
+    out["ridge"] = esn.ridge
+    out["reservoir"] = {k: getattr(esn, k) for k in ("leak_rate", "spectral_radius", "input_scaling")}
+    return out
+
+
+def jobs_for_test_set(cfg: ExperimentConfig, seeds, states=None, threads: int = 1) -> list[Job]:
+    """Jobs for the scenario's test states (all, or the indices ``states``) and ``seeds``."""
+    cfg = cfg.replace(scenario=scenario_ref(cfg.scenario))
+    sc = scenario_for(cfg)
+    key = json.dumps(cfg.to_dict(), sort_keys=True)
+    idx = range(len(sc.test_x0)) if states is None else states
+    jobs = [Job("baseline", key, i, threads=threads) for i in idx]
+    jobs += [Job("compensated", key, i, s, threads=threads) for s in seeds for i in idx]
+    return jobs
+
+
+def run_jobs(jobs: list[Job], executor: cf.Executor | None = None, max_workers: int | None = None,
+             progress: bool = True) -> list[dict]:
+    """Run ``jobs`` on ``executor`` (default: a spawned process pool), with a progress bar."""
+    own = executor is None
+    # "spawn", not fork: a process forked after torch has started its OpenMP
+    # threads can deadlock on its first parallel op.
+    executor = executor or cf.ProcessPoolExecutor(max_workers=max_workers, mp_context=mp.get_context("spawn"))
+    try:
+        futures = [executor.submit(run_job, j) for j in jobs]
+        results = []
+        for fut in tqdm(cf.as_completed(futures), total=len(futures), desc="monte carlo", disable=not progress):
+            results.append(fut.result())
+    finally:
+        if own:
+            executor.shutdown()
+    return sorted(results, key=lambda r: (r["scenario"], r["kind"], r["state"], r["seed"]))
+
+
+def summarise(results: list[dict]) -> dict:
+    """The ``test`` object of ``metrics.json``: per state and overall recovered fractions
+    (loops that diverged are counted in ``diverged`` and left out of the means)."""
+    base = {r["state"]: r for r in results if r["kind"] == "baseline"}
+    per_state, all_rf, diverged = [], [], 0
+    for i in sorted(base):
+        comp = [r["compensated"] for r in results if r["kind"] == "compensated" and r["state"] == i]
+        diverged += sum(c is None for c in comp) + (base[i]["nominal"] is None) + (base[i]["oracle"] is None)
+        inf = lambda v: np.inf if v is None else v
+        rf = [recovered_fraction(inf(base[i]["nominal"]), inf(c), inf(base[i]["oracle"])) for c in comp]
+        rf = [v for v in rf if v is not None]
+        ok = [c for c in comp if c is not None]
+        all_rf += rf
+        per_state.append({"x0": base[i]["x0"], "nominal_cost": base[i]["nominal"], "oracle_cost": base[i]["oracle"],
+                          "compensated_cost_mean": float(np.mean(ok)) if ok else None,
+                          "compensated_cost_std": float(np.std(ok)) if ok else None,
+                          "recovered_fraction_mean": float(np.mean(rf)) if rf else None,
+                          "recovered_fraction_std": float(np.std(rf)) if rf else None})
+    mean = lambda key: float(np.mean([s[key] for s in per_state if s[key] is not None]))
+    return {"states": per_state, "seeds": len([r for r in results if r["kind"] == "compensated"]) // max(1, len(base)),
+            "diverged": diverged,
+            "recovered_fraction_mean": float(np.mean(all_rf)) if all_rf else None,
+            "recovered_fraction_std": float(np.std(all_rf)) if all_rf else None,
+            "ridges": sorted({r["ridge"] for r in results if r["kind"] == "compensated" and "ridge" in r}),
+            "nominal_cost_mean": mean("nominal_cost"), "compensated_cost_mean": mean("compensated_cost_mean"),
+            "oracle_cost_mean": mean("oracle_cost")}

@@ -1,0 +1,378 @@
+"""The paper's three phases as functions the scripts (and users) call.
+
+1. :func:`collect` / :func:`collect_all` (``cfg``, scenario) - nominal MPC on the true
+   plant, recording the transitions.
+2. :func:`residual_data` (scenario, trajectory) - the ESN's inputs
+   ``z_k = B_z [x_k; u_k]`` and targets ``pinv(B_n) mu_{k+1}``, with
+   ``mu_{k+1} = x_{k+1} - f_nom(x_k, u_k)``; :func:`build_esn` and :func:`fit_readout`,
+   or both at once with reservoir selection, :func:`fit_esn` (``cfg``, scenario, data).
+3. :func:`make_baselines` (nominal and oracle controllers, no ESN needed),
+   :func:`make_compensated` (``cfg``, scenario, fitted ESN), and :func:`evaluate`,
+   which runs the three in closed loop and leaves the ESN it is given unchanged.
+
+:func:`baseline_gap` shows a scenario's nominal-versus-oracle gap before any ESN exists.
+Every function takes an :class:`~mpc.experiment.ExperimentConfig` ``cfg`` where it needs
+settings and a :class:`~mpc.experiment.Scenario` ``sc``.
+"""
+from __future__ import annotations
+
+import copy
+import warnings
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from esn_torch import ESN, Statistics
+from esn_torch._validate import check_int
+
+from ..controller import MPCController
+from ..errors import ConfigError
+from ..loop import Trajectory, run_closed_loop
+from ..models import CompensatedModel
+from .config import ExperimentConfig
+from .scenarios import Scenario, get_scenario
+
+#: Floor on the per-input standard deviation used to normalise ESN inputs, so
+#: that an input that never moved in the training data is not blown up.
+MIN_INPUT_STD = 1e-6
+
+CONTROLLERS = ("nominal", "compensated", "oracle")
+
+#: Noise seeds of the evaluation runs differ from those of phase 1 (``seed * 1000 + i``).
+EVAL_NOISE_SEED = 10**6
+
+#: A nominal controller within this fraction of the oracle's cost leaves no gap worth
+#: closing: the recovered fraction is then mostly noise, and a warning says so.
+MIN_RELATIVE_GAP = 0.01
+
+
+class ResultWarning(UserWarning):
+    """A result that means less than it seems (a tiny gap, a penalty at the edge of its grid)."""
+
+
+def scenario_for(cfg: ExperimentConfig) -> Scenario:
+    """The scenario of ``cfg``, with the settings ``cfg`` gives (and the scenario's own for the rest)."""
+    c = cfg.control
+    return get_scenario(cfg.scenario, horizon=c.horizon, steps=c.steps, backend=c.backend,
+                        measurement_noise=cfg.measurement_noise, process_noise=cfg.process_noise,
+                        qp_time_limit=c.qp_time_limit)
+
+
+def noise(sc: Scenario, seed: int) -> dict:
+    """``measure``/``disturb`` hooks for :func:`run_closed_loop` adding the scenario's Gaussian noise.
+
+    Standard deviations are ``measurement_noise`` and ``process_noise`` times
+    ``state_range``; the draws come from a generator seeded by ``seed``, so a
+    run is reproducible. Empty when the scenario is noise-free.
+    """
+    hooks = {}
+    gen = torch.Generator().manual_seed(seed)
+    for key, level in (("measure", sc.measurement_noise), ("disturb", sc.process_noise)):
+        if level:
+            std = torch.as_tensor(level * sc.state_range, dtype=torch.float64)
+            hooks[key] = lambda k, x, std=std: x + std * torch.randn(x.shape, generator=gen, dtype=x.dtype)
+    return hooks
+
+
+def nominal_controller(sc: Scenario, *, sqp_iters: int = 1, prepare_ahead: bool = False) -> MPCController:
+    """MPC on the scenario's nominal model (its terminal model too)."""
+    return MPCController(sc.nominal, sc.settings, sc.reference, terminal_model=sc.nominal, sqp_iters=sqp_iters,
+                         prepare_ahead=prepare_ahead)
+
+
+def collect(sc: Scenario, callback=None, x0=None, seed: int = 0) -> Trajectory:
+    """Phase 1: nominal MPC on the true plant from ``x0`` (default: the scenario's initial state)."""
+    return run_closed_loop(sc.plant, nominal_controller(sc), sc.x0 if x0 is None else x0, sc.steps,
+                           callback=callback, **noise(sc, seed))
+
+
+def collect_all(cfg: ExperimentConfig, sc: Scenario, callback=None) -> tuple[list[Trajectory], list, list]:
+    """Phase 1 from every training start (``cfg.train_states``): trajectories and ``(Z_i, Y_i)``."""
+    trajs, Zs, Ys = [], [], []
+    for i, x0 in enumerate(sc.training_states(cfg.train_states)):
+        tr = collect(sc, None if callback is None else (lambda k, rec, i=i: callback(i, k, rec)), x0,
+                     seed=cfg.seed * 1000 + i)
+        Z, Y = residual_data(sc, tr)
+        trajs.append(tr)
+        Zs.append(Z)
+        Ys.append(Y)
+    return trajs, Zs, Ys
+
+
+def residual_data(sc: Scenario, traj: Trajectory) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(Z (T, n_z), Y (T, n_d))`` from a trajectory: ESN inputs and residual targets.
+
+    Built from the *measured* states (what a real system logs; the true ones when noise-free).
+    """
+    X = torch.as_tensor(traj.x if traj.measured is None else traj.measured, dtype=torch.float64)
+    U = torch.as_tensor(traj.u, dtype=torch.float64)
+    X = X[:U.shape[0] + 1]
+    Z = torch.cat([X[:-1], U], dim=-1) @ sc.B_z.T
+    mu = X[1:] - sc.nominal.stage(X[:-1], U)
+    return Z.contiguous(), (mu @ torch.linalg.pinv(sc.B_n).T).contiguous()
+
+
+def first_states(trajs) -> list[np.ndarray]:
+    """The first measured state of each trajectory: where a warm-started reservoir settles."""
+    return [np.asarray(t.x[0] if t.measured is None else t.measured[0], dtype=float) for t in trajs]
+
+
+def start_inputs(sc: Scenario, x0s) -> list[torch.Tensor]:
+    """What a warm-started reservoir holds before each training sequence: ``B_z [x_0; u_rest]``
+    for each sequence's first state ``x_0`` (the closed loop does the same from its start)."""
+    u = torch.as_tensor(sc.u_rest, dtype=torch.float64)
+    return [torch.cat([torch.as_tensor(np.asarray(x0, float), dtype=torch.float64), u]) @ sc.B_z.T for x0 in x0s]
+
+
+def esn_config(cfg: ExperimentConfig, sc: Scenario):
+    """The ESN settings of ``cfg`` with the scenario's overrides."""
+    return replace(cfg.esn, **sc.esn_overrides) if sc.esn_overrides else cfg.esn
+
+
+def build_esn(cfg: ExperimentConfig, sc: Scenario, Z) -> ESN:
+    """An unfitted ESN for the scenario, inputs normalised by the statistics of ``Z`` (a tensor or a list)."""
+    Z = torch.cat(list(Z)) if isinstance(Z, (list, tuple)) else Z
+    esn = ESN.from_config(sc.n_z, sc.n_d, esn_config(cfg, sc), dtype=torch.float64)
+    esn.set_input_normalisation(Z.mean(0), Z.std(0).clamp_min(MIN_INPUT_STD))
+    return esn
+
+
+def fit_readout(cfg: ExperimentConfig, esn: ESN, Z, Y, report: dict | None = None, starts=None) -> Statistics:
+    """Phase 2: fit ``W_out`` on ``(Z, Y)`` (tensors or lists of sequences); returns the ridge
+    statistics (for RLS).
+
+    With ``cfg.fitting.ridge_select == "cv"`` the penalty is chosen by :meth:`ESN.fit_cv` and
+    left in ``esn.ridge`` (the RLS updater then uses it too); its table goes into ``report``
+    when one is given. A penalty at the edge of the grid gives a :class:`ResultWarning`.
+    ``starts``: the inputs a warm-started reservoir holds before each sequence.
+    """
+    fc = cfg.fitting
+    kw = dict(washout=fc.washout, starts=starts)
+    if fc.ridge_select == "cv":
+        stats, info = esn.fit_cv(Z, Y, **kw)
+        if info["ridge"] in (min(info["ridges"]), max(info["ridges"])):
+            warnings.warn(f"the cross-validated ridge {info['ridge']:.3g} is at the edge of its grid "
+                          f"[{min(info['ridges']):.3g}, {max(info['ridges']):.3g}]: the best penalty may lie "
+                          "beyond it", ResultWarning, stacklevel=2)
+        if report is not None:
+            report.update(info)
+        if fc.fit == "sgd":
+            esn.fit_sgd(Z, Y, epochs=fc.sgd_epochs, lr=fc.sgd_lr, seed=cfg.seed, **kw)
+        return stats
+    if fc.fit == "sgd":
+        esn.fit_sgd(Z, Y, epochs=fc.sgd_epochs, lr=fc.sgd_lr, seed=cfg.seed, **kw)
+        return esn.statistics(Z, Y, **kw)
+    return esn.fit(Z, Y, **kw)
+
+
+#: Reservoir settings ``--reservoir-select cv`` chooses from: the configured ones, and
+#: less memory (leak 1), a shorter echo (spectral radius 0.5) and gentler inputs (0.5).
+RESERVOIR_GRID = tuple({"leak_rate": a, "spectral_radius": r, "input_scaling": s}
+                       for a in (0.4, 1.0) for r in (1.0, 0.5) for s in (1.0, 0.5))
+
+#: The settings that selection may choose, so a config records them from the network.
+CHOSEN_SETTINGS = ("ridge", "leak_rate", "spectral_radius", "input_scaling")
+
+
+def fit_esn(cfg: ExperimentConfig, sc: Scenario, Zs, Ys, report: dict | None = None,
+            x0s=None) -> tuple[ESN, Statistics, ExperimentConfig]:
+    """Phase 2 whole: build and fit the ESN on the sequences ``Zs, Ys``; returns it, its
+    statistics and the config it used. ``x0s``: each sequence's first (measured) state, which
+    a warm-started reservoir (``esn.start == "warm"``) needs (:func:`first_states`).
+
+    With ``cfg.fitting.reservoir_select == "cv"`` every setting of :data:`RESERVOIR_GRID`
+    (with the rest of ``cfg``) is built and scored by the held-out error of
+    :meth:`ESN.fit_cv`, and the best is kept: the returned config carries its leak rate,
+    spectral radius, input scaling and ridge, so that a checkpoint of it rebuilds the same
+    network.
+    """
+    candidates = [cfg]
+    if cfg.fitting.reservoir_select == "cv":
+        candidates = [replace(cfg, esn=replace(cfg.esn, **g)) for g in RESERVOIR_GRID]
+    if cfg.esn.start == "warm" and x0s is None:
+        raise ConfigError("a warm-started reservoir needs each training sequence's first state (x0s)", field="start")
+    starts = None if x0s is None else start_inputs(sc, x0s)
+    best = None
+    for cand in candidates:
+        esn = build_esn(cand, sc, Zs)
+        info: dict = {}
+        stats = fit_readout(cand, esn, Zs, Ys, info, starts=starts)
+        score = min(info["cv_mse"]) if info else 0.0
+        if report is not None and len(candidates) > 1:
+            report.setdefault("reservoir_cv", []).append(
+                {k: getattr(esn, k) for k in CHOSEN_SETTINGS} | {"cv_mse": score})
+        if best is None or score < best[0]:
+            best = (score, esn, stats, cand, info)
+    _, esn, stats, chosen, info = best
+    if report is not None:
+        report.update(info)
+    return esn, stats, config_of(chosen, esn)
+
+
+def config_of(cfg: ExperimentConfig, esn: ESN) -> ExperimentConfig:
+    """``cfg`` with the chosen settings (ridge, reservoir) of the fitted ``esn``: the config that
+    rebuilds this network and gives its RLS the same penalty."""
+    return replace(cfg, esn=replace(cfg.esn, **{k: getattr(esn, k) for k in CHOSEN_SETTINGS}))
+
+
+def residual_bound(cfg: ExperimentConfig, Y) -> torch.Tensor | None:
+    """The guard's soft bound: ``guard_factor`` times the largest training residual, per output."""
+    if cfg.fitting.guard_factor is None or Y is None:
+        return None
+    Y = torch.cat(list(Y)) if isinstance(Y, (list, tuple)) else Y
+    return cfg.fitting.guard_factor * Y.abs().amax(0).clamp_min(MIN_INPUT_STD)
+
+
+@dataclass
+class Baselines:
+    """The controllers that need no ESN: MPC on the nominal model and on the true plant (the oracle)."""
+
+    nominal: MPCController
+    oracle: MPCController
+
+
+def make_baselines(cfg: ExperimentConfig, sc: Scenario) -> Baselines:
+    """The nominal controller (``cfg.control.sqp_iters``) and the oracle (SQP to convergence on the
+    true plant), with the same settings and terminal weight."""
+    c = cfg.control
+    return Baselines(
+        nominal=nominal_controller(sc, sqp_iters=c.sqp_iters, prepare_ahead=c.prepare_ahead),
+        oracle=MPCController(sc.plant, sc.settings, sc.reference, terminal_model=sc.nominal,
+                             sqp_iters=c.oracle_sqp_iters, sqp_tol=c.oracle_sqp_tol, prepare_ahead=c.prepare_ahead),
+    )
+
+
+def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | None = None,
+                     Y=None) -> MPCController:
+    """MPC on the compensated model of ``esn``, falling back on the nominal controller.
+
+    The model learns online (RLS from ``stats``, which continues the offline fit) when
+    ``cfg.control.online``; it updates ``esn``'s readout in place, so pass a copy to keep
+    the fitted one. ``Y`` (the training targets) sets the residual guard.
+    """
+    c = cfg.control
+    learner = esn.make_rls(stats, forgetting=c.forgetting) if c.online else None
+    model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y),
+                             jacobians=c.jacobians, shooting=c.shooting, learner=learner,
+                             u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64))
+    return MPCController(model, sc.settings, sc.reference, sqp_iters=c.sqp_iters, terminal_model=sc.nominal,
+                         fallback=nominal_controller(sc), prepare_ahead=c.prepare_ahead)
+
+
+def recovered_fraction(nominal: float, compensated: float, oracle: float) -> float | None:
+    """``(J_nom - J_comp) / (J_nom - J_oracle)``: 1 = the whole gap closed, 0 = none; ``None`` when
+    a loop diverged (an infinite cost) or there is no gap."""
+    if not all(np.isfinite([nominal, compensated, oracle])):
+        return None
+    gap = nominal - oracle
+    return None if gap == 0 else (nominal - compensated) / gap
+
+
+def warn_if_no_gap(nominal: float, oracle: float, what: str = "") -> None:
+    """A :class:`ResultWarning` when the nominal controller is within :data:`MIN_RELATIVE_GAP` of the oracle."""
+    if np.isfinite(nominal) and np.isfinite(oracle) and abs(nominal - oracle) <= MIN_RELATIVE_GAP * abs(oracle):
+        warnings.warn(f"{what}the nominal controller is within {100 * MIN_RELATIVE_GAP:g} % of the oracle "
+                      f"({nominal:.4g} against {oracle:.4g}): there is no gap to close, and the recovered "
+                      "fraction is mostly noise", ResultWarning, stacklevel=2)
+
+
+@dataclass
+class Evaluation:
+    """The closed loops of :func:`evaluate` (``trajectories[name]`` for each of :data:`CONTROLLERS`)
+    and ``adapted``, the copy of the ESN that the compensated loop's online updates changed."""
+
+    trajectories: dict[str, Trajectory]
+    adapted: ESN
+
+    def __getitem__(self, name: str) -> Trajectory:
+        return self.trajectories[name]
+
+    @property
+    def costs(self) -> dict[str, float]:
+        return {n: t.cost for n, t in self.trajectories.items()}
+
+    @property
+    def recovered_fraction(self) -> float | None:
+        J = self.costs
+        return recovered_fraction(J["nominal"], J["compensated"], J["oracle"])
+
+
+def baseline_gap(sc: Scenario, cfg: ExperimentConfig | None = None, x0=None) -> dict:
+    """The nominal and the oracle controller in closed loop from ``x0`` (default the scenario's):
+    their costs and ``ratio = nominal / oracle``, before any ESN exists. Warns when there is no gap."""
+    cfg = cfg or ExperimentConfig(scenario=sc.name)
+    b = make_baselines(cfg, sc)
+    x0 = sc.x0 if x0 is None else np.asarray(x0, float)
+    out = {}
+    for name in ("nominal", "oracle"):
+        out[name] = run_closed_loop(sc.plant, getattr(b, name), x0, sc.steps, **noise(sc, EVAL_NOISE_SEED + cfg.seed))
+    J = {n: t.cost for n, t in out.items()}
+    warn_if_no_gap(J["nominal"], J["oracle"], f"scenario {sc.name}: ")
+    return {"nominal": J["nominal"], "oracle": J["oracle"], "ratio": J["nominal"] / J["oracle"],
+            "trajectories": out}
+
+
+def evaluate(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | None, Y=None, *, x0=None,
+             callbacks: dict | None = None, progress=None) -> Evaluation:
+    """Phase 3: the nominal, compensated and oracle closed loops from ``x0`` (default: the
+    scenario's initial state), with the same noise draws.
+
+    ``esn`` is not changed: the compensated loop adapts a copy online, returned as
+    :attr:`Evaluation.adapted`. ``stats`` (from phase 2) starts the online updates where the
+    offline fit ended; ``Y`` (the training targets) sets the residual guard. ``callbacks``
+    maps a controller name to ``callback(k, record)`` of :func:`run_closed_loop`.
+    """
+    adapted = copy.deepcopy(esn)
+    ctrls = {"compensated": make_compensated(cfg, sc, adapted, stats, Y)}
+    b = make_baselines(cfg, sc)
+    ctrls["nominal"], ctrls["oracle"] = b.nominal, b.oracle
+    x0 = sc.x0 if x0 is None else np.asarray(x0, float)
+    out = {}
+    for name in CONTROLLERS:
+        if progress is not None:
+            progress.set_description(name)
+        out[name] = run_closed_loop(sc.plant, ctrls[name], x0, sc.steps, callback=(callbacks or {}).get(name),
+                                    **noise(sc, EVAL_NOISE_SEED + cfg.seed))   # the same noise for all three
+        if progress is not None:
+            progress.update(1)
+    warn_if_no_gap(out["nominal"].cost, out["oracle"].cost, f"scenario {sc.name}: ")
+    return Evaluation(out, adapted)
+
+
+def learn_over_episodes(cfg: ExperimentConfig, sc: Scenario, episodes: int, progress=None):
+    """Train, run the compensated controller, add its data, refit; ``episodes`` times.
+
+    Episode 0 is phase 1 (nominal MPC from every training start). Episode
+    ``e >= 1`` fits the readout on all data gathered so far, runs the
+    compensated controller (readout fixed within the episode: the refit is
+    the learning) from every training start, and adds those transitions.
+    Returns the per-episode records (total closed-loop cost over the starts, and
+    each start's cost, samples used for the fit) and the final ``(esn, stats, Zs, Ys)``.
+    """
+    check_int("episodes", episodes, 1)
+    trajs, Zs, Ys = collect_all(cfg, sc)
+    x0s = first_states(trajs)
+    starts = sc.training_states(cfg.train_states)
+    records = [{"episode": 0, "controller": "nominal", "cost": float(sum(t.cost for t in trajs)),
+                "costs": [t.cost for t in trajs], "samples": int(sum(z.shape[0] for z in Zs))}]
+    no_online = replace(cfg, control=replace(cfg.control, online=False))
+    for ep in range(1, episodes + 1):
+        esn, stats, _ = fit_esn(cfg, sc, Zs, Ys, x0s=x0s)
+        ctrl = make_compensated(no_online, sc, esn, stats, Ys)
+        costs, fitted_on = [], int(sum(z.shape[0] for z in Zs))
+        for i, x0 in enumerate(starts):
+            tr = run_closed_loop(sc.plant, ctrl, x0, sc.steps, **noise(sc, cfg.seed * 1000 + 100 * ep + i))
+            costs.append(tr.cost)
+            if tr.diverged:
+                continue
+            Z, Y = residual_data(sc, tr)
+            Zs.append(Z)
+            Ys.append(Y)
+            x0s.extend(first_states([tr]))
+        records.append({"episode": ep, "controller": "compensated", "cost": float(sum(costs)), "costs": costs,
+                        "samples": fitted_on})
+        if progress is not None:
+            progress.update(1)
+    esn, stats, _ = fit_esn(cfg, sc, Zs, Ys, x0s=x0s)
+    return records, (esn, stats, Zs, Ys, x0s)

@@ -1,0 +1,100 @@
+"""The paper's figures: Fig. 4 (closed loops) and Fig. 5 (ESN residual prediction), and the harness's own.
+
+Figures are made as :class:`matplotlib.figure.Figure` objects, without pyplot, so that
+importing this module selects no backend and sets no process state.
+"""
+from __future__ import annotations
+
+import numpy as np
+from matplotlib.figure import Figure
+
+COLORS = {"nominal": "tab:blue", "compensated": "tab:orange", "oracle": "tab:green", "phase1": "tab:gray"}
+
+
+def fig4(trajs: dict, dt: float, state_names=None, input_names=None, title: str = "") -> Figure:
+    """Every state and every input over time, one panel each, a line per controller
+    (``trajs``: name -> :class:`~mpc.Trajectory`); labelled with the scenario's names."""
+    first = next(iter(trajs.values()))
+    nx, nu = first.x.shape[1], first.u.shape[1]
+    state_names = list(state_names or [f"x{i}" for i in range(nx)])
+    input_names = list(input_names or [f"u{i}" for i in range(nu)])
+    fig = Figure(figsize=(8, 2.2 * (nx + nu) + 1))
+    axes = fig.subplots(nx + nu, 1, sharex=True, squeeze=False)[:, 0]
+    for name, tr in trajs.items():
+        t = np.arange(len(tr.x)) * dt
+        cost = "diverged" if tr.diverged else f"cost {tr.cost:.1f}"
+        kw = dict(color=COLORS.get(name), label=f"{name} ({cost})")
+        for i in range(nx):
+            axes[i].plot(t, tr.x[:, i], **kw)
+        for j in range(nu):
+            axes[nx + j].step(t[:len(tr.u)], tr.u[:, j], where="post", **kw)
+    for ax, lab in zip(axes, state_names + input_names):
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(title or "closed loop on the true plant (Fig. 4)")
+    fig.tight_layout()
+    return fig
+
+
+def fig5(y_true: np.ndarray, y_pred: np.ndarray, split: int, washout: int, dt: float, title: str = "",
+         names=None) -> Figure:
+    """ESN residual prediction on the training points and the steps after them."""
+    n = y_true.shape[1]
+    fig = Figure(figsize=(8, 2.6 * n + 1))
+    axes = fig.subplots(n, 1, sharex=True, squeeze=False)
+    t = np.arange(len(y_true)) * dt
+    for i, ax in enumerate(axes[:, 0]):
+        ax.plot(t, y_true[:, i], "k-", lw=1.5, label="true residual")
+        ax.plot(t[:split], y_pred[:split, i], "--", color="tab:orange", label="ESN, training points")
+        ax.plot(t[split:], y_pred[split:, i], "--", color="tab:red", label="ESN, after training")
+        if washout:
+            ax.axvspan(0, washout * dt, color="0.9", label="washout")
+        ax.axvline(split * dt, color="0.5", lw=0.8)
+        ax.set_ylabel(f"residual of {names[i]}" if names else f"residual d[{i}]")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    axes[-1, 0].set_xlabel("time [s]")
+    fig.suptitle(title or "ESN prediction of the residual (Fig. 5)")
+    fig.tight_layout()
+    return fig
+
+
+def save(fig: Figure, path) -> None:
+    fig.savefig(path, dpi=110)
+
+
+def test_set(test: dict, title: str = "") -> Figure:
+    """Recovered fraction per unseen test state (mean and std over seeds)."""
+    states = test["states"]
+    fig = Figure(figsize=(8, 3.5))
+    ax = fig.subplots()
+    idx = np.arange(len(states))
+    val = lambda s, k: np.nan if s[k] is None else s[k]
+    ax.bar(idx, [val(s, "recovered_fraction_mean") for s in states],
+           yerr=[val(s, "recovered_fraction_std") for s in states], color="tab:orange", capsize=3)
+    if test["recovered_fraction_mean"] is not None:
+        ax.axhline(test["recovered_fraction_mean"], color="k", lw=1, label=f"mean {test['recovered_fraction_mean']:.3f}")
+        ax.legend()
+    ax.set_xticks(idx, [str(np.round(s["x0"], 2).tolist()) for s in states], rotation=30, fontsize=7)
+    ax.set_ylabel("recovered fraction")
+    ax.grid(alpha=0.3, axis="y")
+    fig.suptitle(title or "unseen test states")
+    fig.tight_layout()
+    return fig
+
+
+def episodes(records: list[dict], title: str = "") -> Figure:
+    """Closed-loop cost over the training starts per episode (0 = nominal phase 1)."""
+    fig = Figure(figsize=(6, 3.5))
+    ax = fig.subplots()
+    ep = [r["episode"] for r in records]
+    ax.plot(ep, [r["cost"] for r in records], "o-", color="tab:orange")
+    ax.set_xticks(ep)
+    ax.set_xlabel("episode (0 = nominal MPC)")
+    ax.set_ylabel("cost over the training starts")
+    ax.grid(alpha=0.3)
+    fig.suptitle(title or "learning over episodes")
+    fig.tight_layout()
+    return fig

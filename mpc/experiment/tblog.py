@@ -1,0 +1,127 @@
+"""TensorBoard logs laid out for comparison: one TensorBoard run per thing compared.
+
+For a run directory ``<run>``:
+
+- ``<run>/tb`` is the run's own TensorBoard run: its settings and final metrics as one
+  row of the HParams dashboard (:meth:`RunLog.hparams`), the fit errors, the figures;
+- ``<run>/tb/<name>`` holds one controller's closed loop (``nominal``, ``compensated``,
+  ``oracle``, ``phase1``), all with the same tags (``closed_loop/stage_cost``,
+  ``closed_loop/prediction_error``, ``closed_loop/<state name>``, ``closed_loop/<input name>``),
+  so that TensorBoard overlays them in one chart per quantity, a colour per controller;
+- episodes, the test set and tuning trials do the same (``<run>/tb/episodes/start<i>``,
+  ``<run>/tb/test/<controller>``, ``<study>/tb/trial-<n>``).
+
+``tensorboard --logdir runs`` then shows every run side by side; the HParams tab lists
+one row per run (sortable by any setting or metric).
+"""
+from __future__ import annotations
+
+import re
+import shutil
+from pathlib import Path
+
+from torch.utils.tensorboard import SummaryWriter
+from torch.utils.tensorboard.summary import hparams as hparams_summary
+
+#: Suffix of the event files the evaluation writes into a run's own TensorBoard run, so that an
+#: evaluation run again (``--overwrite``) replaces them without touching what training wrote.
+EVALUATE_SUFFIX = ".evaluate"
+
+
+def tag(name: str) -> str:
+    """A TensorBoard tag part from a display name: ``"position s"`` -> ``"position_s"``."""
+    return re.sub(r"[^0-9A-Za-z_.\-]+", "_", name).strip("_") or "value"
+
+
+def flat_hparams(d: dict, prefix: str = "") -> dict:
+    """A nested settings dict as HParams values: ``{"esn.leak_rate": 0.4, ...}`` (``None`` as ``"none"``)."""
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flat_hparams(v, key + "."))
+        elif v is None:
+            out[key] = "none"
+        elif isinstance(v, (bool, int, float, str)):
+            out[key] = v
+        else:
+            out[key] = str(v)
+    return out
+
+
+class RunLog:
+    """The TensorBoard runs of one run directory (see the module docstring)."""
+
+    def __init__(self, run_dir: Path, *, suffix: str = "") -> None:
+        self.root = Path(run_dir) / "tb"
+        self.suffix = suffix
+        self._writers: dict[str, SummaryWriter] = {}
+
+    def writer(self, name: str | None = None) -> SummaryWriter:
+        """The writer of the run's own TensorBoard run (``name=None``) or of ``<run>/tb/<name>``."""
+        key = name or ""
+        if key not in self._writers:
+            self._writers[key] = SummaryWriter(log_dir=str(self.root / key), filename_suffix=self.suffix)
+        return self._writers[key]
+
+    def clear_evaluation(self, names) -> None:
+        """Remove what an earlier evaluation wrote: its event files in the run's own TensorBoard
+        run and the runs ``names`` (controllers, test set)."""
+        for f in self.root.glob(f"events.out.tfevents.*{EVALUATE_SUFFIX}"):
+            f.unlink()
+        for name in names:
+            shutil.rmtree(self.root / name, ignore_errors=True)
+
+    def closed_loop(self, name: str, state_names, input_names, on_step=None):
+        """A ``callback(k, record)`` for :func:`~mpc.run_closed_loop` that logs the step's stage cost,
+        prediction error, states and inputs to ``<run>/tb/<name>`` under ``closed_loop/...``."""
+        w = self.writer(name)
+        s_tags = [f"closed_loop/{tag(n)}" for n in state_names]
+        u_tags = [f"closed_loop/{tag(n)}" for n in input_names]
+
+        def log_step(k, rec):
+            w.add_scalar("closed_loop/stage_cost", rec["stage_cost"], k)
+            w.add_scalar("closed_loop/prediction_error", rec["prediction_error"], k)
+            for t, v in zip(s_tags, rec["x"]):
+                w.add_scalar(t, float(v), k)
+            for t, v in zip(u_tags, rec["u"]):
+                w.add_scalar(t, float(v), k)
+            if on_step is not None:
+                on_step()
+        return log_step
+
+    def hparams(self, settings: dict, metrics: dict) -> None:
+        """One HParams row for this run: ``settings`` (flattened) and ``metrics`` (name -> number;
+        ``None`` values are left out), written into the run's own TensorBoard run."""
+        metrics = {k: float(v) for k, v in metrics.items() if v is not None}
+        w = self.writer()
+        exp, ssi, sei = hparams_summary(flat_hparams(settings), metrics)
+        for summary in (exp, ssi, sei):
+            w.file_writer.add_summary(summary)
+        for k, v in metrics.items():
+            w.add_scalar(k, v, 0)
+
+    def close(self) -> None:
+        for w in self._writers.values():
+            w.close()
+        self._writers.clear()
+
+
+def final_metrics(metrics: dict) -> dict:
+    """The HParams metrics of an evaluation's ``metrics.json``: the three costs, the recovered
+    fraction, the compensated step and update times, solver failures and fallbacks of each
+    controller, and the test set's mean and std when there is one."""
+    out = {"metrics/recovered_fraction": metrics.get("recovered_fraction")}
+    for name in ("nominal", "compensated", "oracle"):
+        m = metrics.get(name, {})
+        out[f"metrics/{name}_cost"] = m.get("cost")
+        out[f"metrics/{name}_step_ms"] = m.get("step_ms_median")
+        out[f"metrics/{name}_solver_failures"] = m.get("solver_failures")
+        out[f"metrics/{name}_fallbacks"] = m.get("fallbacks")
+    out["metrics/compensated_update_ms"] = metrics.get("compensated", {}).get("update_ms_median")
+    out["metrics/compensated_prediction_rmse"] = metrics.get("compensated", {}).get("prediction_rmse")
+    test = metrics.get("test")
+    if test:
+        out["metrics/test_recovered_fraction_mean"] = test.get("recovered_fraction_mean")
+        out["metrics/test_recovered_fraction_std"] = test.get("recovered_fraction_std")
+    return out

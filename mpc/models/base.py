@@ -1,0 +1,189 @@
+"""The dynamics-model protocol and the generic linearisation along a horizon.
+
+A model exposes a *stage function* ``stage(x, u, ctx) -> x_next`` on batched
+tensors ``x (..., n_x)``, ``u (..., n_u)``; ``ctx`` is per-stage context that
+the model carries along a predicted trajectory (the reservoir state of the
+compensated model), ``None`` for memoryless models.
+
+``linearize(x0, U)`` rolls the model out from ``x0`` under ``U (N, n_u)`` and
+returns, for every stage ``k``, the affine model
+
+    x_{k+1} ~= A_k x_k + B_k u_k + c_k,   c_k = f(x̄_k, ū_k) - A_k x̄_k - B_k ū_k,
+
+all ``N`` Jacobians from one batched autograd pass (:func:`stage_jacobians`).
+
+A model that learns takes the real transitions: :meth:`DynamicsModel.expect` once
+the input is applied (what needs no measurement), :meth:`DynamicsModel.observe`
+once the next state is measured; the closed loop calls both for every model.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..errors import ShapeError
+
+
+@dataclass
+class Linearization:
+    """Affine stage models along a rolled-out trajectory.
+
+    Shapes: ``x (N+1, n_x)``, ``u (N, n_u)``, ``A (N, n_x, n_x)``,
+    ``B (N, n_x, n_u)``, ``c (N, n_x)``.
+    """
+
+    x: torch.Tensor
+    u: torch.Tensor
+    A: torch.Tensor
+    B: torch.Tensor
+    c: torch.Tensor
+
+
+def check_xu(model: DynamicsModel, x: torch.Tensor, u: torch.Tensor) -> None:
+    if x.shape[-1] != model.n_x or u.shape[-1] != model.n_u:
+        raise ShapeError(
+            f"{type(model).__name__} expects x (..., {model.n_x}) and u (..., {model.n_u}), "
+            f"got {tuple(x.shape)} and {tuple(u.shape)}"
+        )
+
+
+class DynamicsModel:
+    """Base class of dynamics models: subclasses define ``n_x``, ``n_u`` and ``stage``.
+
+    Shape:
+        ``stage(x (..., n_x), u (..., n_u), ctx)`` -> ``x_next (..., n_x)``;
+        ``linearize(x0 (n_x,), U (N, n_u), X_guess (N+1, n_x) | None)`` -> :class:`Linearization`.
+    """
+
+    n_x: int
+    n_u: int
+
+    #: A memoryless model can be linearised at a guessed state trajectory
+    #: (multiple shooting: no sequential rollout); one with context cannot.
+    memoryless = True
+
+    #: :func:`stage_jacobians` in one reverse pass over a repeated batch (see there): right
+    #: for plants integrated in many small steps; models with costly forwards set it False.
+    one_pass_jacobians = True
+
+    #: Whether :meth:`prepare_linearization` can work before the measurement (see there).
+    preparable = True
+
+    #: Whether :meth:`observe` changes the model (the closed loop then times it as an update).
+    learns = False
+
+    def stage(self, x: torch.Tensor, u: torch.Tensor, ctx=None) -> torch.Tensor:
+        raise NotImplementedError
+
+    def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """One step from the model's live context: ``(..., n_x), (..., n_u) -> (..., n_x)``."""
+        check_xu(self, x, u)
+        return self.stage(x, u, None)
+
+    # The live context and learning: nothing for a memoryless model that does not learn.
+    def reset(self, x0: torch.Tensor | None = None) -> None:
+        """Reset the live context for a run that starts at ``x0``."""
+
+    def expect(self, x: torch.Tensor, u: torch.Tensor) -> None:
+        """The input ``u`` was applied at ``x``: advance the live context and do what of learning
+        needs no measurement (before the next state is measured)."""
+
+    def observe(self, x: torch.Tensor, u: torch.Tensor, x_next: torch.Tensor) -> None:
+        """The transition ``x -> x_next`` under ``u`` was measured: learn from it (calls
+        :meth:`expect` first unless that was done for this ``x, u``)."""
+
+    def rollout(self, x0: torch.Tensor, U: torch.Tensor) -> tuple[torch.Tensor, object]:
+        """States ``X (N+1, n_x)`` under ``U (N, n_u)`` and per-stage contexts (or ``None``)."""
+        xs = [x0]
+        for k in range(U.shape[0]):
+            xs.append(self.stage(xs[-1], U[k], None))
+        return torch.stack(xs), None
+
+    def linearize(self, x0: torch.Tensor, U: torch.Tensor, X_guess: torch.Tensor | None = None) -> Linearization:
+        """Linearise every stage in one batched Jacobian call.
+
+        The points are the rollout from ``x0`` under ``U``, or, for a
+        memoryless model given ``X_guess (N+1, n_x)``, ``[x0, X_guess[1:]]``
+        (multiple shooting: the defects ``f(x̄_k, ū_k) - x̄_{k+1}`` go into
+        ``c_k`` and the QP closes them).
+        """
+        check_xu(self, x0, U)
+        if X_guess is not None and self.memoryless:
+            X, ctx = torch.cat([x0[None], X_guess[1:].to(x0.dtype)]), None
+        else:
+            X, ctx = self.rollout(x0, U)
+        return affine_stages(X, U, *stage_jacobians(self.stage, X[:-1], U, ctx, one_pass=self.one_pass_jacobians))
+
+    def prepare_linearization(self, x0: torch.Tensor, U: torch.Tensor, X_guess: torch.Tensor | None):
+        """The part of ``linearize(x0, U, X_guess)`` that nothing learned from the coming
+        measurement changes, computed ahead of it; :meth:`finish_linearization` of the result
+        is then the linearisation. A model that does not learn prepares all of it: its
+        :class:`Linearization`."""
+        return self.linearize(x0, U, X_guess)
+
+    def finish_linearization(self, prepared) -> Linearization:
+        """The :class:`Linearization` from what :meth:`prepare_linearization` returned."""
+        return prepared
+
+
+def affine_stages(X: torch.Tensor, U: torch.Tensor, A: torch.Tensor, B: torch.Tensor, fx: torch.Tensor) -> Linearization:
+    """The :class:`Linearization` with offsets ``c_k = f(x̄_k, ū_k) - A_k x̄_k - B_k ū_k``."""
+    c = fx - torch.einsum("kij,kj->ki", A, X[:-1]) - torch.einsum("kij,kj->ki", B, U)
+    return Linearization(X, U, A, B, c)
+
+
+def _repeat_ctx(ctx, n: int):
+    if ctx is None:
+        return None
+    if isinstance(ctx, tuple):
+        return tuple(c.repeat(n, 1) for c in ctx)
+    return ctx.repeat(n, 1)
+
+
+def stage_jacobians(stage, X: torch.Tensor, U: torch.Tensor, ctx, *, one_pass: bool = False):
+    """``A_k = df/dx``, ``B_k = df/du`` and ``f`` at all ``N`` stages from one batched forward.
+
+    ``stage`` acts on each leading index separately (the batching contract of
+    a stage function), so the gradient of ``sum_k f_i(x_k, u_k)`` with
+    respect to ``x_k`` is exactly row ``i`` of ``df/dx`` at stage ``k``: one
+    forward over the ``(N, ...)`` batch and ``n_x`` reverse passes through it,
+    instead of ``N`` separate Jacobians (``torch.func.jacrev`` of the same sum,
+    ``vmap(jacrev)`` per stage and ``jacfwd`` are slower here).
+
+    ``one_pass=True``: the forward runs over the batch repeated ``n_x`` times
+    (copy ``i`` of every stage contributes output ``i`` to the sum), and a
+    single reverse pass gives all rows. Cheaper where the stage is a long
+    graph of small operations, such as an RK4 integrator; dearer where its
+    forward is costly, such as the reservoir's ``(N, N_r)`` tensors.
+
+    Shapes: ``X (N, n_x)``, ``U (N, n_u)`` -> ``A (N, n_x, n_x)``, ``B (N, n_x, n_u)``, ``f (N, n_x)``.
+    """
+    N, n = X.shape
+    with torch.enable_grad():
+        if one_pass:
+            x = X.detach().repeat(n, 1).requires_grad_(True)                # (n_x N, nx): copy i, then stage k
+            u = U.detach().repeat(n, 1).requires_grad_(True)
+            y = stage(x, u, _repeat_ctx(ctx, n))
+            pick = torch.eye(n, dtype=y.dtype, device=y.device).repeat_interleave(N, 0)
+            gx, gu = torch.autograd.grad((y * pick).sum(), (x, u))
+            return gx.view(n, N, -1).transpose(0, 1), gu.view(n, N, -1).transpose(0, 1), y[:N].detach()
+        x = X.detach().requires_grad_(True)
+        u = U.detach().requires_grad_(True)
+        y = stage(x, u, ctx)                                               # (N, nx)
+        rows = [torch.autograd.grad(y[:, i].sum(), (x, u), retain_graph=i < n - 1) for i in range(n)]
+    A = torch.stack([r[0] for r in rows], dim=1)                           # (N, nx, nx)
+    B = torch.stack([r[1] for r in rows], dim=1)                           # (N, nx, nu)
+    return A, B, y.detach()
+
+
+def rk4(derivative, x: torch.Tensor, u: torch.Tensor, dt: float, substeps: int) -> torch.Tensor:
+    """``substeps`` classical RK4 steps of ``x' = derivative(x, u)`` over ``dt`` (``u`` held)."""
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = derivative(x, u)
+        k2 = derivative(x + 0.5 * h * k1, u)
+        k3 = derivative(x + 0.5 * h * k2, u)
+        k4 = derivative(x + h * k3, u)
+        x = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x

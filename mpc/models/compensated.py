@@ -1,0 +1,475 @@
+r"""The ESN-compensated model ``x_next = f_nom(x, u) + B_n g(d_esn(z))``, ``z = B_z [x; u]``.
+
+How it is linearised is given to it as two small objects:
+
+- **shooting** (:class:`SingleShooting`, :class:`MultipleShooting`): where the stages
+  are evaluated, along the model's own rollout from the measured state, or at the
+  shifted previous plan (the QP closes the defects; the reservoir pass along those
+  points needs no readout, so it can be prepared before the measurement);
+- **Jacobians** (:class:`GraphJacobians`, :class:`ClosedFormJacobians`): autograd
+  through the fused stage's torch graph, or its closed form from the activations the
+  pass kept.
+
+Both passes along the horizon run the reservoir through :meth:`esn_torch.ESN.drive`
+and record what the Jacobians need in a :class:`Stages`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+
+from esn_torch import ESN, RLS
+
+from ..errors import ConfigError, NonFiniteError, ShapeError, UnknownNameError
+from .base import DynamicsModel, Linearization, affine_stages, check_xu, stage_jacobians
+from .linear import LinearModel
+
+
+@dataclass
+class Folded:
+    r"""The model's affine parts folded together (:meth:`CompensatedModel.folded`). With
+    ``xu = [x; u]``:
+
+        pre    = W s + W_xu xu + b_pre                  W_xu (N_r, n_xu), b_pre (N_r,)
+        s'     = lerp(s, f(pre), a)
+        d_raw  = D xu + d0 + G s'                       D (n_d, n_xu), d0 (n_d,), G (n_d, N_r)
+        x_next = M xu + m0 + B_n g(d_raw)               M = [A, B] (n_x, n_xu), m0 = c (n_x,)
+
+    ``D, d0, G`` (the readout's part, which RLS changes) are ``None`` in what is prepared
+    before the readout is known.
+    """
+
+    W_xu: torch.Tensor
+    b_pre: torch.Tensor
+    M: torch.Tensor
+    m0: torch.Tensor
+    D: torch.Tensor | None = None
+    d0: torch.Tensor | None = None
+    G: torch.Tensor | None = None
+
+
+@dataclass
+class Stages:
+    """What a pass along the horizon records (``N`` stages, ``F`` features):
+
+    ``X (N+1, n_x)``, ``U (N, n_u)``, ``xu (N, n_x + n_u)``; the reservoir: ``s0 (N_r,)`` the
+    state the pass starts from, ``Phi (N, F)`` the features ``[1; s_{k+1}; z~_k]`` (the
+    states ``s_1 .. s_N`` live in its columns ``1 .. N_r``; the ``z~`` columns are filled
+    by the multiple-shooting pass, which reads out from them), ``R (N, N_r)`` the products
+    ``W s_k``, ``T (N, N_r)`` the activations ``f(pre_k)``; once read out, ``h (N, n_d)``
+    the guard's ``tanh(d_raw / b)`` (``d_raw`` itself without a guard) and ``fx (N, n_x)``
+    the stage outputs; ``f`` the folded matrices used.
+    """
+
+    X: torch.Tensor
+    U: torch.Tensor
+    xu: torch.Tensor
+    s0: torch.Tensor
+    Phi: torch.Tensor
+    R: torch.Tensor
+    T: torch.Tensor
+    f: Folded
+    h: torch.Tensor | None = None
+    fx: torch.Tensor | None = None
+
+    @property
+    def states(self) -> torch.Tensor:
+        """``s_0 .. s_{N-1}`` ``(N, N_r)``, the state each stage starts from (a new tensor)."""
+        nr = self.R.shape[1]
+        return torch.cat([self.s0[None], self.Phi[:-1, 1:1 + nr]])
+
+
+# ------------------------------------------------------------------ shooting
+class SingleShooting:
+    """The stages along the model's own rollout from the measured state (the default).
+
+    The rollout depends on the readout, so it cannot be prepared before the measurement.
+    """
+
+    name = "single"
+    preparable = False
+
+    def stages(self, model: CompensatedModel, x0, U, X_guess) -> Stages:
+        return model.rollout_stages(x0, U)
+
+
+class MultipleShooting:
+    """The stages at the shifted previous plan ``[x0, X_guess[1:]]`` (the QP closes the defects).
+
+    The reservoir is driven along those points from the live state, which needs no
+    readout: :meth:`prepare` can run before the measurement, and reading out is a few
+    batched products. Without a guess (the first step) the stages are the rollout's.
+    """
+
+    name = "multiple"
+    preparable = True
+
+    def prepare(self, model: CompensatedModel, x0, U, X_guess) -> Stages:
+        if X_guess is None:
+            raise ConfigError("multiple shooting prepares at a guess X_guess; got None", field="shooting")
+        if X_guess.shape != (U.shape[0] + 1, model.n_x):
+            raise ShapeError(f"X_guess must be ({U.shape[0] + 1}, {model.n_x}) for U {tuple(U.shape)}, "
+                             f"got {tuple(X_guess.shape)}")
+        return model.stages_along(torch.cat([x0[None], X_guess[1:].to(x0.dtype)]), U)
+
+    def stages(self, model: CompensatedModel, x0, U, X_guess) -> Stages:
+        if X_guess is None or U.shape[0] == 0:
+            return model.rollout_stages(x0, U)
+        return model.read_out(self.prepare(model, x0, U, X_guess))
+
+
+SHOOTINGS = {"single": SingleShooting, "multiple": MultipleShooting}
+
+
+# ------------------------------------------------------------------ Jacobians
+class GraphJacobians:
+    """``A_k, B_k`` by autograd through the torch graph of the fused stage (:func:`stage_jacobians`),
+    evaluated from the recorded ``s_k`` and ``W s_k``; the offsets come from that forward too."""
+
+    name = "autograd"
+
+    def __call__(self, model: CompensatedModel, rec: Stages):
+        f = model.with_readout(rec.f)
+        return stage_jacobians(model.context_stage(f), rec.X[:-1], rec.U, (rec.states, rec.R))
+
+
+class ClosedFormJacobians:
+    r"""``A_k, B_k`` of the fused stage in closed form, the reservoir state ``s_k`` held fixed.
+
+    With ``t_k = f(pre_k)`` (``Stages.T``) and ``h_k`` the guard's ``tanh(d_raw / b)``
+    (``Stages.h``), the chain rule through :class:`Folded`'s equations gives
+
+        d x_next / d xu = M + B_n diag(g'_k) (D + a G diag(f'(pre_k)) W_xu),
+        g'_k = 1 - h_k^2 (guard) or 1,
+
+    and ``G diag(v) W_xu`` for all stages is one matmul of ``v (N, N_r)`` with
+    ``GW[(i, j), r] = a G[i, r] W_xu[r, j]``. The same Jacobians as :class:`GraphJacobians`
+    to rounding (tested against it and finite differences), at a fraction of the cost.
+    """
+
+    name = "analytic"
+
+    def __call__(self, model: CompensatedModel, rec: Stages):
+        f = model.with_readout(rec.f)
+        nr, nxu = f.W_xu.shape
+        WTa = (f.W_xu.T * model.esn.leak_rate).contiguous()                  # (n_xu, N_r)
+        GWT = (f.G[:, None, :] * WTa[None]).view(-1, nr)                      # (n_d n_xu, N_r)
+        slopes = model.esn.act.slope(rec.T)                                   # f'(pre_k) (N, N_r)
+        inner = (slopes @ GWT.T).view(slopes.shape[0], -1, nxu) + f.D         # (N, n_d, n_xu)
+        if model.residual_bound is not None:
+            inner = inner * (1 - rec.h * rec.h)[:, :, None]
+        J = torch.matmul(model.B_n, inner).add_(f.M)                          # (N, n_x, n_xu)
+        return J[..., :model.n_x], J[..., model.n_x:], rec.fx
+
+
+JACOBIANS = {"autograd": GraphJacobians, "analytic": ClosedFormJacobians}
+
+
+def _resolve(value, table: dict, what: str):
+    if isinstance(value, str):
+        if value not in table:
+            raise UnknownNameError(f"{what} must be one of {sorted(table)}, got {value!r}")
+        return table[value]()
+    return value
+
+
+# ------------------------------------------------------------------ the model
+class CompensatedModel(DynamicsModel):
+    r"""``x_next = f_nom(x, u) + B_n d_esn(z)``, ``z = B_z [x; u]``.
+
+    ``d_esn`` is the ESN readout after the reservoir has taken ``z``: from
+    reservoir state ``s`` (the context),
+
+        s' = ESN.step(z, s),   d_raw = W_out [1; s'; z~],   d = g(d_raw),
+
+    so along a prediction the reservoir state is carried from stage to stage,
+    starting from the *live* state that real measurements have driven. The
+    Jacobians ``A_k, B_k`` hold ``s_k`` fixed (the dependence of later
+    reservoir states on earlier predicted states is dropped, a first-order
+    approximation that keeps the QP at the plant's size).
+
+    **Guard.** Far outside its training data a readout extrapolates without
+    limit. With ``residual_bound = b`` (``(n_d,)``, > 0) the residual is
+    softly saturated, ``g(d) = b * tanh(d / b)``: equal to ``d`` to first order
+    for ``|d| << b``, smooth (so the Jacobians stay meaningful) and never
+    beyond ``b``; so the compensated model stays within ``b`` of the nominal
+    one whatever the ESN is asked. ``None`` disables it (``g`` = identity).
+
+    **Learning.** The ESN learns ``pinv(B_n) mu`` with ``mu(k+1) = x(k+1) - f_nom(x(k), u(k))``
+    (:meth:`target`). :meth:`expect` advances the live state with the applied input and,
+    with a ``learner``, prepares its update; :meth:`observe` completes it with the
+    measured target. A non-finite measurement never reaches the reservoir or the learner:
+    the state is held or the update skipped, and counted in ``stats``.
+
+    Args:
+        nominal: the (affine) nominal model.
+        esn: a network with ``input_size = n_z`` and ``output_size = n_d``.
+        B_n: ``(n_x, n_d)``, where the residual acts.
+        B_z: ``(n_z, n_x + n_u)``, what the ESN sees.
+        residual_bound: ``(n_d,)`` soft bound on the residual, or ``None``.
+        jacobians: ``"autograd"`` (:class:`GraphJacobians`), ``"analytic"``
+            (:class:`ClosedFormJacobians`) or such an object.
+        shooting: ``"single"`` (:class:`SingleShooting`), ``"multiple"``
+            (:class:`MultipleShooting`) or such an object.
+        learner: an :class:`~esn_torch.RLS` that updates ``esn.w_out`` online, or ``None``.
+        u_rest: ``(n_u,)`` the input a warm-started reservoir (``esn.start == "warm"``) takes
+            as held before a run, with the initial state (default 0).
+    """
+
+    memoryless = False
+    one_pass_jacobians = False
+
+    def __init__(self, nominal: LinearModel, esn: ESN, B_n: torch.Tensor, B_z: torch.Tensor,
+                 residual_bound: torch.Tensor | None = None, *, jacobians="autograd", shooting="single",
+                 learner: RLS | None = None, u_rest: torch.Tensor | None = None) -> None:
+        self.nominal, self.esn = nominal, esn
+        self.n_x, self.n_u = nominal.n_x, nominal.n_u
+        dt = esn.dtype
+        self.B_n, self.B_z = B_n.to(dt), B_z.to(dt)
+        if self.B_n.shape != (self.n_x, esn.output_size):
+            raise ShapeError(f"B_n must be ({self.n_x}, {esn.output_size}), got {tuple(B_n.shape)}")
+        if self.B_z.shape != (esn.input_size, self.n_x + self.n_u):
+            raise ShapeError(f"B_z must be ({esn.input_size}, {self.n_x + self.n_u}), got {tuple(B_z.shape)}")
+        self.B_n_pinv = torch.linalg.pinv(self.B_n)
+        if residual_bound is not None:
+            residual_bound = torch.as_tensor(residual_bound, dtype=dt).reshape(-1)
+            if residual_bound.shape != (esn.output_size,) or not bool((residual_bound > 0).all()):
+                raise ConfigError(f"residual_bound must be ({esn.output_size},) and > 0, got {residual_bound.tolist()}",
+                                  field="residual_bound")
+        self.residual_bound = residual_bound
+        self.jacobians = _resolve(jacobians, JACOBIANS, "jacobians")
+        self.shooting = _resolve(shooting, SHOOTINGS, "shooting")
+        if learner is not None and learner.n_features != esn.n_features:
+            raise ShapeError(f"learner has {learner.n_features} features, the ESN {esn.n_features}")
+        self.learner = learner
+        self.u_rest = torch.zeros(self.n_u, dtype=dt) if u_rest is None else torch.as_tensor(u_rest, dtype=dt)
+        if self.u_rest.shape != (self.n_u,):
+            raise ShapeError(f"u_rest must be ({self.n_u},), got {tuple(self.u_rest.shape)}")
+        self.state = esn.vals.new_zeros(esn.reservoir_size)             # until reset(x0) starts a run
+        self._expected = None
+        self.stats = {"skipped_observations": 0, "held_states": 0}
+        if esn.start == "zero":
+            self.reset()
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.esn.dtype
+
+    @property
+    def preparable(self) -> bool:
+        return self.shooting.preparable
+
+    @property
+    def learns(self) -> bool:
+        return self.learner is not None
+
+    def z(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return torch.cat([x, u], dim=-1) @ self.B_z.T                     # (..., n_z)
+
+    # ---------------------------------------------------------- folding
+    def folded(self) -> Folded:
+        """The model's affine parts folded together, from the ESN's current buffers (see
+        :class:`Folded`); recomputed per pass (cheap), since RLS changes ``W_out`` between steps."""
+        return self.with_readout(self.input_part())
+
+    def input_part(self) -> Folded:
+        """:meth:`folded` without the readout's ``D, d0, G``: what RLS does not change."""
+        W_xu, b_pre = self.esn.affine_input(self.B_z)
+        return Folded(W_xu, b_pre, torch.cat([self.nominal.A, self.nominal.B], dim=1), self.nominal.c)
+
+    def with_readout(self, f: Folded) -> Folded:
+        """``f`` with ``D, d0, G`` from the readout as it is now."""
+        G, D, d0 = self.esn.affine_readout(self.B_z)
+        return replace(f, D=D, d0=d0, G=G)
+
+    def guard(self, d: torch.Tensor) -> torch.Tensor:
+        """``b * tanh(d / b)``, or ``d`` when there is no bound."""
+        b = self.residual_bound
+        return d if b is None else b * torch.tanh(d / b)
+
+    def fused_stage(self, f: Folded, xu, s, recur):
+        """The stage on the folded matrices, from ``s`` and ``recur = W s``: ``(..., n_xu) -> (..., n_x)``."""
+        pre = recur + f.b_pre + xu @ f.W_xu.T                             # (..., N_r)
+        s_next = torch.lerp(s, self.esn.act.f(pre), self.esn.leak_rate)
+        d = self.guard(xu @ f.D.T + f.d0 + s_next @ f.G.T)                 # (..., n_d)
+        return xu @ f.M.T + f.m0 + d @ self.B_n.T                          # (..., n_x)
+
+    def context_stage(self, f: Folded):
+        """The stage function ``(x, u, (s_k, W s_k)) -> x_next`` on the folded matrices ``f``
+        (what :func:`stage_jacobians` differentiates)."""
+        def stage(x, u, ctx):
+            s, recur = ctx
+            return self.fused_stage(f, torch.cat([x, u], dim=-1), s, recur)
+        return stage
+
+    def stage(self, x, u, ctx=None):
+        """``ctx``: ``(s, W s)``, or ``None`` for the live state."""
+        s, recur = (self.state, self.esn.recurrent(self.state)) if ctx is None else ctx
+        return self.fused_stage(self.folded(), torch.cat([x, u], dim=-1), s, recur)
+
+    # ---------------------------------------------------------- passes along the horizon
+    def _record(self, X: torch.Tensor, U: torch.Tensor, f: Folded) -> Stages:
+        N, nr = U.shape[0], self.esn.reservoir_size
+        Phi = X.new_empty(N, self.esn.n_features)
+        Phi[:, 0] = 1.0
+        return Stages(X, U, torch.cat([X[:-1], U], dim=1), self.state, Phi, X.new_empty(N, nr), X.new_empty(N, nr), f)
+
+    @torch.no_grad()
+    def rollout_stages(self, x0: torch.Tensor, U: torch.Tensor) -> Stages:
+        """The rollout from ``x0`` under ``U`` (single shooting), read out on the way.
+
+        Per-call overhead, not flops, bounds this loop, so everything that does not depend on
+        the stage's state is done before it: the input terms of all stages in one matmul, the
+        guard's ``1 / b`` folded into the readout rows and its ``b`` into ``B_n``. With ``x``
+        the state part and ``u`` the input part of each matrix:
+
+            lin_k  = [W_x; D_x / b; M_x] x_k + [b_pre + W_u u_k; (d0 + D_u u_k) / b; m0 + M_u u_k]
+            s_k+1  = ESN.drive step with input term lin_k^r
+            x_k+1  = lin_k^x + (B_n diag(b)) tanh(lin_k^d + (G / b) s_k+1)
+        """
+        f = self.folded()
+        N, nx, nr, nd = U.shape[0], self.n_x, self.esn.reservoir_size, self.esn.output_size
+        X = x0.new_empty(N + 1, nx)
+        X[0] = x0
+        rec = self._record(X, U, f)
+        b = self.residual_bound
+        D, d0, G, B_n = f.D, f.d0, f.G, self.B_n
+        if b is not None:
+            D, d0, G, B_n = D / b[:, None], d0 / b, G / b[:, None], B_n * b
+        Wx = torch.cat([f.W_xu[:, :nx], D[:, :nx], f.M[:, :nx]])            # (N_r + n_d + n_x, n_x)
+        Wu = torch.cat([f.W_xu[:, nx:], D[:, nx:], f.M[:, nx:]])            # (N_r + n_d + n_x, n_u)
+        lin = torch.addmm(torch.cat([f.b_pre, d0, f.m0]), U, Wu.T)         # (N, N_r + n_d + n_x)
+        rec.h = x0.new_empty(N, nd)
+        if N == 0:
+            rec.fx = X[1:]
+            return rec
+        lin[0].addmv_(Wx, x0)
+        lins, xs, ds = lin.unbind(0), X.unbind(0), rec.h.unbind(0)
+        guarded = b is not None
+
+        def feedback(k: int, s_next: torch.Tensor) -> None:
+            torch.addmv(lins[k][nr:nr + nd], G, s_next, out=ds[k])
+            if guarded:
+                ds[k].tanh_()
+            torch.addmv(lins[k][nr + nd:], B_n, ds[k], out=xs[k + 1])
+            if k + 1 < N:
+                lins[k + 1].addmv_(Wx, xs[k + 1])
+
+        self.esn.drive(lin[:, :nr], self.state, out=rec.Phi[:, 1:1 + nr], acts=rec.T, recurs=rec.R,
+                       feedback=feedback)
+        rec.fx = X[1:]
+        return rec
+
+    @torch.no_grad()
+    def stages_along(self, X: torch.Tensor, U: torch.Tensor) -> Stages:
+        """The reservoir driven from the live state by ``z_k = B_z [x_k; u_k]`` at given points
+        ``X (N+1, n_x)`` (only ``X[:-1]`` used), ``U (N, n_u)``: no readout is needed, so this
+        can run before the measurement; :meth:`read_out` then applies the readout."""
+        f = self.input_part()
+        rec = self._record(X, U, f)
+        esn, nr = self.esn, self.esn.reservoir_size
+        if esn.input_to_readout:
+            rec.Phi[:, 1 + nr:] = esn.normalise(rec.xu @ self.B_z.T)
+        torch.addmm(f.b_pre, rec.xu, f.W_xu.T, out=rec.T)                  # input terms, then f(pre)
+        esn.drive(rec.T, self.state, out=rec.Phi[:, 1:1 + nr], acts=rec.T, recurs=rec.R)
+        return rec
+
+    @torch.no_grad()
+    def read_out(self, rec: Stages) -> Stages:
+        """Apply the readout as it is now to a pass of :meth:`stages_along`: ``d_raw = Phi W_out^T``,
+        the guard and the stage outputs ``fx = M xu + m0 + B_n g(d_raw)``."""
+        b = self.residual_bound
+        d = rec.Phi @ self.esn.w_out.T                                     # raw readouts (N, n_d)
+        rec.h = d if b is None else torch.tanh(d / b)
+        rec.fx = torch.addmm(torch.addmm(rec.f.m0, rec.xu, rec.f.M.T), d if b is None else rec.h * b, self.B_n.T)
+        return rec
+
+    def rollout(self, x0, U):
+        """``X (N+1, n_x)`` and contexts ``(s_k, W s_k)`` (each ``(N, N_r)``); differentiable when
+        ``x0``, ``U`` or the readout need gradients, else the buffered :meth:`rollout_stages`."""
+        if not (torch.is_grad_enabled() and (x0.requires_grad or U.requires_grad or self.esn.w_out.requires_grad)):
+            rec = self.rollout_stages(x0, U)
+            return rec.X, (rec.states, rec.R)
+        f = self.folded()
+        xs, ss, rs, s = [x0], [], [], self.state
+        for k in range(U.shape[0]):
+            xu = torch.cat([xs[-1], U[k]])                                 # (nx+nu,)
+            recur = self.esn.recurrent(s)                                  # (N_r,)
+            ss.append(s)
+            rs.append(recur)
+            xs.append(self.fused_stage(f, xu, s, recur))
+            s = torch.lerp(s, self.esn.act.f(recur + f.b_pre + xu @ f.W_xu.T), self.esn.leak_rate)
+        return torch.stack(xs), (torch.stack(ss), torch.stack(rs))
+
+    # ---------------------------------------------------------- linearisation
+    def linearize(self, x0, U, X_guess=None):
+        """The stages where :attr:`shooting` puts them, their Jacobians by :attr:`jacobians`."""
+        check_xu(self, x0, U)
+        rec = self.shooting.stages(self, x0, U, X_guess)
+        return affine_stages(rec.X, U, *self.jacobians(self, rec))
+
+    def prepare_linearization(self, x0, U, X_guess) -> Stages:
+        """What of the linearisation needs no readout, before the measurement (multiple shooting only)."""
+        check_xu(self, x0, U)
+        if not self.preparable:
+            raise ConfigError(f"{self.shooting.name} shooting cannot be prepared before the measurement: its "
+                              "rollout depends on the readout; use shooting='multiple'", field="shooting")
+        return self.shooting.prepare(self, x0, U, X_guess)
+
+    def finish_linearization(self, prepared: Stages) -> Linearization:
+        """The stages' readouts, Jacobians and offsets with the readout as it is now."""
+        rec = self.read_out(prepared)
+        return affine_stages(rec.X, rec.U, *self.jacobians(self, rec))
+
+    # ---------------------------------------------------------- the live state and learning
+    def reset(self, x0: torch.Tensor | None = None) -> None:
+        """Start a run at ``x0``: the reservoir at its start (zero, or warmed up on
+        ``z = B_z [x0; u_rest]`` for ``esn.start == "warm"``, which needs ``x0``;
+        :func:`~mpc.run_closed_loop` calls this with the first measurement)."""
+        x0 = None if x0 is None else torch.as_tensor(x0, dtype=self.dtype)
+        if x0 is not None and not bool(torch.isfinite(x0).all()):
+            raise NonFiniteError(f"the initial state of a run must be finite, got {x0.tolist()}")
+        z0 = None if x0 is None else self.z(x0, self.u_rest)
+        if self.esn.start == "warm" and z0 is None:
+            raise ConfigError("a warm-started reservoir needs the run's initial state: reset(x0)", field="start")
+        self.state = self.esn.initial_state(z=z0)
+        self._expected = None
+        self.stats = {"skipped_observations": 0, "held_states": 0}
+
+    def target(self, x, u, x_next) -> torch.Tensor:
+        """What the ESN should output: ``pinv(B_n) (x_next - f_nom(x, u))``."""
+        return (x_next - self.nominal.stage(x, u)) @ self.B_n_pinv.T
+
+    @torch.no_grad()
+    def expect(self, x, u) -> None:
+        """Advance the live reservoir state with ``z = B_z [x; u]``, and prepare the learner's
+        update with the features ``[1; s'; z~]`` (no measurement needed). A non-finite ``x``
+        or ``u`` holds the state (``stats["held_states"]``)."""
+        ok = bool(torch.isfinite(x).all()) and bool(torch.isfinite(u).all())
+        self._expected = (x, u, ok)
+        if not ok:
+            self.stats["held_states"] += 1
+            return
+        z = self.z(x, u)
+        self.state = self.esn.step(z, self.state)
+        if self.learner is not None:
+            self.learner.prepare(self.esn.features(self.state, z), self.esn.w_out)
+
+    @torch.no_grad()
+    def observe(self, x, u, x_next) -> None:
+        """Complete the learner's update with the measured target (:meth:`expect` first, unless
+        done for this ``x, u``). A transition with a non-finite part is not learned from
+        (``stats["skipped_observations"]``)."""
+        e = self._expected
+        if e is None or not (e[0] is x or torch.equal(e[0], x)) or not (e[1] is u or torch.equal(e[1], u)):
+            self.expect(x, u)
+        ok, self._expected = self._expected[2], None
+        y = self.target(x, u, x_next) if ok else None
+        if not ok or not bool(torch.isfinite(y).all()):
+            self.stats["skipped_observations"] += 1
+            if self.learner is not None and ok:
+                self.learner.correct(self.esn.w_out, y)                  # counted as skipped there, no change
+            return
+        if self.learner is not None:
+            self.learner.correct(self.esn.w_out, y)

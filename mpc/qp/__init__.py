@@ -1,0 +1,26 @@
+"""The MPC quadratic program: settings, the :class:`QP` protocol and its two backends.
+
+:class:`CvxpyQP` builds the problem once with CVXPY parameters (any CVXPY solver);
+:class:`OsqpQP` assembles the same problem once as sparse matrices for OSQP's own
+interface. :func:`make_qp` builds the one ``settings.backend`` names.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .cvxpy_qp import CvxpyQP
+from .osqp_qp import OsqpQP
+from .protocol import QP, QPSolution
+from .settings import BACKENDS, MPCSettings, Weights, terminal_weight
+
+#: Backend name -> QP class (see :data:`~mpc.qp.settings.BACKENDS`).
+QP_BACKENDS = {"cvxpy": CvxpyQP, "osqp": OsqpQP}
+
+
+def make_qp(n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = None) -> QP:
+    """The QP of ``settings.backend`` for a model with ``n_x`` states and ``n_u`` inputs."""
+    return QP_BACKENDS[settings.backend](n_x, n_u, settings, P_f)
+
+
+__all__ = ["BACKENDS", "QP", "QP_BACKENDS", "CvxpyQP", "MPCSettings", "OsqpQP", "QPSolution", "Weights", "make_qp",
+           "terminal_weight"]

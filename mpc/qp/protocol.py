@@ -1,0 +1,92 @@
+"""What a QP backend offers the controller, and the checks every backend applies to its data."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from ..errors import ShapeError, SolverFailure
+from .settings import MPCSettings, Weights
+
+#: Slack on the input bounds when checking a returned plan (solver tolerance is ~1e-7).
+BOUND_CHECK_TOL = 1e-5
+
+
+@dataclass
+class QPSolution:
+    """``u (N, n_u)``, ``x (N+1, n_x)``, the largest slack, solver status and wall time (s)."""
+
+    u: np.ndarray
+    x: np.ndarray
+    status: str
+    solve_time: float
+    max_slack: float = 0.0
+
+
+@runtime_checkable
+class QP(Protocol):
+    r"""The MPC QP for fixed sizes and weights, built once and re-solved (:mod:`mpc.qp`).
+
+    Shape:
+        ``load(A (N, n_x, n_x), B (N, n_x, n_u), c (N, n_x), r (N+1, n_x) | (n_x,))`` writes the
+        stage models and the reference; ``solve_from(x0 (n_x,), u_prev (n_u,) | None)`` solves
+        from the measured state (``u_prev``, the input applied last, matters only with
+        ``R_delta``); ``solve(A, B, c, x0, r, u_prev)`` is both. Every failure to give a usable
+        plan raises :class:`~mpc.SolverFailure`.
+    """
+
+    n_x: int
+    n_u: int
+    N: int
+    settings: MPCSettings
+    weights: Weights
+
+    def load(self, A: np.ndarray, B: np.ndarray, c: np.ndarray, r: np.ndarray) -> None: ...
+
+    def solve_from(self, x0: np.ndarray, u_prev: np.ndarray | None = None) -> QPSolution: ...
+
+    def solve(self, A: np.ndarray, B: np.ndarray, c: np.ndarray, x0: np.ndarray, r: np.ndarray,
+              u_prev: np.ndarray | None = None) -> QPSolution: ...
+
+
+def check_stage_data(A, B, c, r, N: int, nx: int, nu: int) -> np.ndarray:
+    """Check the shapes of the stage data; return the reference broadcast to ``(N+1, n_x)``.
+
+    Non-finite data raise :class:`SolverFailure` (no usable solution can come of them; the
+    controller then falls back), wrong shapes :class:`ShapeError`.
+    """
+    if A.shape != (N, nx, nx) or B.shape != (N, nx, nu) or c.shape != (N, nx):
+        raise ShapeError(
+            f"expected A ({N}, {nx}, {nx}), B ({N}, {nx}, {nu}), c ({N}, {nx}); "
+            f"got {A.shape}, {B.shape}, {c.shape}"
+        )
+    try:
+        r = np.broadcast_to(r, (N + 1, nx))
+    except ValueError as err:
+        raise ShapeError(f"reference must be ({nx},) or ({N + 1}, {nx}), got {np.shape(r)}") from err
+    if not np.isfinite(A.sum() + B.sum() + c.sum() + r.sum()):              # one check in the hot path
+        for name, v in (("A", A), ("B", B), ("c", c), ("reference", r)):
+            if not np.all(np.isfinite(v)):
+                raise SolverFailure(f"QP data {name} holds non-finite values")
+        raise SolverFailure("QP data overflow: their sum is not finite")
+    return r
+
+
+def check_vector(x, n: int, name: str) -> np.ndarray:
+    """``x`` as a float64 ``(n,)`` array; wrong shape: :class:`ShapeError`, non-finite: :class:`SolverFailure`."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape != (n,):
+        raise ShapeError(f"expected {name} ({n},), got {x.shape}")
+    if not np.isfinite(x.sum()):
+        raise SolverFailure(f"QP data {name} holds non-finite values")
+    return x
+
+
+def check_plan(u: np.ndarray | None, u_min, u_max, name: str) -> None:
+    """Raise :class:`SolverFailure` unless ``u (N, n_u)`` is finite and within the bounds."""
+    if u is None or not np.all(np.isfinite(u)):
+        raise SolverFailure(f"{name} returned no finite plan")
+    scale = BOUND_CHECK_TOL * (1 + np.abs(u).max())
+    if (u_min is not None and np.any(u < u_min - scale)) or (u_max is not None and np.any(u > u_max + scale)):
+        raise SolverFailure(f"{name} returned a plan outside the input bounds")

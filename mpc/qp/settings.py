@@ -1,0 +1,192 @@
+"""Settings of the MPC problem, checked once when made."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+
+from ..errors import ConfigError, ShapeError
+
+#: ``"cvxpy"``: the CVXPY-parameterised QP (any CVXPY solver); ``"osqp"``: the same QP
+#: assembled once and solved through OSQP's own interface (a fraction of the overhead).
+BACKENDS = ("cvxpy", "osqp")
+
+#: Eigenvalue tolerance when checking that weights are PSD (relative to their norm).
+PSD_TOL = 1e-10
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    r"""The MPC problem of :mod:`mpc.qp`, less the model:
+
+        min  sum_{k<N} (x_k - r_k)' Q (x_k - r_k) + (u_k - u_ref)' R (u_k - u_ref)
+                       + (u_k - u_{k-1})' R_delta (u_k - u_{k-1})
+             + (x_N - r_N)' P_f (x_N - r_N) + slack_l1 sum(eps) + slack_l2 ||eps||^2
+
+    with ``u_{-1}`` the input applied last (``u_ref`` before the first step).
+    ``terminal``: ``"Q"`` (``P_f = Q``), ``"dare"`` (the infinite-horizon LQR cost
+    of the nominal model) or a matrix. Bounds are arrays of size ``n_u`` / ``n_x``
+    or scalars; ``None`` or infinite entries mean no bound; input bounds are hard,
+    state bounds soft. ``backend`` picks the QP implementation (:data:`BACKENDS`),
+    ``solver`` the CVXPY solver of the ``"cvxpy"`` one. ``time_limit`` (seconds,
+    OSQP only): a solve cut short counts as failed. A solution the solver calls
+    inaccurate counts as a failure unless ``accept_inaccurate``.
+
+    Sizes are checked against the model when a QP is built (:func:`mpc.qp.make_qp`).
+    """
+
+    horizon: int = 20
+    Q: np.ndarray = field(default_factory=lambda: np.diag([1.0, 0.1]))
+    R: np.ndarray = field(default_factory=lambda: np.array([[0.1]]))
+    terminal: object = "Q"
+    u_min: object = None
+    u_max: object = None
+    x_min: object = None
+    x_max: object = None
+    u_ref: object = None
+    R_delta: object = None
+    slack_l1: float = 1e4
+    slack_l2: float = 1e2
+    solver: str = "OSQP"
+    solver_options: dict = field(default_factory=dict)
+    backend: str = "cvxpy"
+    time_limit: float | None = None
+    accept_inaccurate: bool = False
+
+    def __post_init__(self) -> None:
+        N = self.horizon
+        if isinstance(N, bool) or not isinstance(N, int) or N < 1:
+            raise ConfigError(f"horizon must be an int >= 1, got {N!r}", field="horizon")
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"backend must be one of {BACKENDS}, got {self.backend!r}", field="backend")
+        for name in ("slack_l1", "slack_l2"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a finite number > 0, got {v!r}", field=name)
+        if self.time_limit is not None:
+            t = self.time_limit
+            if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and t > 0):
+                raise ConfigError(f"time_limit must be a finite number of seconds > 0 or None, got {t!r}",
+                                  field="qp_time_limit")
+            if self.solver != "OSQP":
+                raise ConfigError(f"time_limit needs the OSQP solver, got solver {self.solver!r}",
+                                  field="qp_time_limit")
+        if not isinstance(self.terminal, str):
+            np.asarray(self.terminal, dtype=float)
+        elif self.terminal not in ("Q", "dare"):
+            raise ConfigError(f"terminal must be 'Q', 'dare' or a matrix, got {self.terminal!r}", field="terminal")
+        if not isinstance(self.solver_options, dict):
+            raise ConfigError(f"solver_options must be a dict, got {type(self.solver_options).__name__}",
+                              field="solver_options")
+        if not isinstance(self.accept_inaccurate, bool):
+            raise ConfigError(f"accept_inaccurate must be a bool, got {self.accept_inaccurate!r}",
+                              field="accept_inaccurate")
+
+    def options(self) -> dict:
+        """The solver options: for OSQP its accurate defaults, the time limit, then ``solver_options``."""
+        if self.solver != "OSQP":
+            return dict(self.solver_options)
+        limit = {} if self.time_limit is None else {"time_limit": float(self.time_limit)}
+        return {**OSQP_DEFAULTS, "verbose": False, **limit, **self.solver_options}
+
+
+def _osqp_defaults() -> dict:
+    """Settings that make OSQP accurate enough to match a Riccati solution to ~1e-6
+    (polishing solves the active-set KKT system exactly)."""
+    try:
+        import osqp
+        major = int(osqp.__version__.split(".")[0])
+    except (ImportError, ValueError, AttributeError):  # pragma: no cover
+        major = 1
+    return {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 20000, ("polishing" if major >= 1 else "polish"): True}
+
+
+OSQP_DEFAULTS = _osqp_defaults()
+
+
+def sym_sqrt(M: np.ndarray, name: str, *, definite: bool) -> np.ndarray:
+    """Symmetric square root of a PSD (or PD) matrix, with a clear error otherwise."""
+    if M.ndim != 2 or M.shape[0] != M.shape[1]:
+        raise ShapeError(f"{name} must be square, got shape {M.shape}")
+    if not np.all(np.isfinite(M)):
+        raise ConfigError(f"{name} holds non-finite values", field=name)
+    if not np.allclose(M, M.T, atol=1e-12 * max(1.0, np.abs(M).max())):
+        raise ConfigError(f"{name} must be symmetric", field=name)
+    w, V = np.linalg.eigh(M)
+    lo = PSD_TOL * max(1.0, np.abs(w).max())
+    if (definite and w.min() <= lo) or w.min() < -lo:
+        kind = "positive definite" if definite else "positive semidefinite"
+        raise ConfigError(f"{name} must be {kind}; its smallest eigenvalue is {w.min():.3g}", field=name)
+    return (V * np.sqrt(np.clip(w, 0, None))) @ V.T
+
+
+def bound(b, n: int, name: str) -> np.ndarray | None:
+    """A bound as an ``(n,)`` float array (``None`` stays ``None``)."""
+    if b is None:
+        return None
+    try:
+        arr = np.broadcast_to(np.asarray(b, dtype=float), (n,)).copy()
+    except ValueError as err:
+        raise ShapeError(f"{name} must be a scalar or of size {n}, got {np.shape(b)}") from err
+    if np.isnan(arr).any():
+        raise ConfigError(f"{name} holds NaN", field=name)
+    return arr
+
+
+def terminal_weight(settings: MPCSettings, A: np.ndarray | None = None, B: np.ndarray | None = None) -> np.ndarray:
+    """``P_f`` from ``settings.terminal``; ``"dare"`` needs the nominal ``A, B``."""
+    term = settings.terminal
+    if isinstance(term, str):
+        if term == "Q":
+            return np.asarray(settings.Q, dtype=float)
+        if A is None or B is None:
+            raise ConfigError("terminal='dare' needs the nominal A and B", field="terminal")
+        return scipy.linalg.solve_discrete_are(A, B, np.asarray(settings.Q, float), np.asarray(settings.R, float))
+    return np.asarray(term, dtype=float)
+
+
+@dataclass(frozen=True)
+class Weights:
+    """The checked weights and bounds of one QP, as arrays (what both backends build from)."""
+
+    Q: np.ndarray
+    R: np.ndarray
+    P_f: np.ndarray
+    R_delta: np.ndarray | None
+    u_ref: np.ndarray
+    u_min: np.ndarray | None
+    u_max: np.ndarray | None
+    x_min: np.ndarray | None
+    x_max: np.ndarray | None
+
+
+def checked_weights(n_x: int, n_u: int, settings: MPCSettings, P_f=None) -> Weights:
+    """Check ``Q`` (PSD), ``R`` (PD), ``P_f`` and ``R_delta`` (PSD), bounds and ``u_ref`` against the sizes."""
+    Q = np.asarray(settings.Q, float)
+    R = np.asarray(settings.R, float)
+    if Q.shape != (n_x, n_x) or R.shape != (n_u, n_u):
+        raise ShapeError(f"Q must be ({n_x}, {n_x}) and R ({n_u}, {n_u}), got {Q.shape}, {R.shape}")
+    P_f = terminal_weight(settings) if P_f is None else np.asarray(P_f, float)
+    if P_f.shape != (n_x, n_x):
+        raise ShapeError(f"terminal weight must be ({n_x}, {n_x}), got {P_f.shape}")
+    sym_sqrt(Q, "Q", definite=False)
+    sym_sqrt(R, "R", definite=True)
+    sym_sqrt(P_f, "P_f", definite=False)
+    R_delta = None
+    if settings.R_delta is not None:
+        R_delta = np.asarray(settings.R_delta, float)
+        if R_delta.shape != (n_u, n_u):
+            raise ShapeError(f"R_delta must be ({n_u}, {n_u}), got {R_delta.shape}")
+        sym_sqrt(R_delta, "R_delta", definite=False)
+    u_ref = np.zeros(n_u) if settings.u_ref is None else bound(settings.u_ref, n_u, "u_ref")
+    if not np.all(np.isfinite(u_ref)):
+        raise ConfigError(f"u_ref must be finite, got {u_ref.tolist()}", field="u_ref")
+    u_min, u_max = bound(settings.u_min, n_u, "u_min"), bound(settings.u_max, n_u, "u_max")
+    if u_min is not None and u_max is not None and np.any(u_min > u_max):
+        raise ConfigError(f"u_min {u_min} exceeds u_max {u_max}", field="u_min")
+    x_min, x_max = bound(settings.x_min, n_x, "x_min"), bound(settings.x_max, n_x, "x_max")
+    if x_min is not None and x_max is not None and np.any(x_min > x_max):
+        raise ConfigError(f"x_min {x_min} exceeds x_max {x_max}", field="x_min")
+    return Weights(Q, R, P_f, R_delta, u_ref, u_min, u_max, x_min, x_max)

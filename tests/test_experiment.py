@@ -1,0 +1,311 @@
+"""The experiment harness: scenarios and their registry, settings, the phases, Monte Carlo."""
+import concurrent.futures as cf
+import copy
+import multiprocessing as mp
+import textwrap
+import warnings
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from esn_torch import ConfigError
+from esn_torch.esn import DEFAULT_RIDGES
+from mpc import LinearModel, MPCController, UnknownNameError, run_closed_loop
+from mpc.experiment import ExperimentConfig, ResultWarning, Scenario, scenario_names
+from mpc.experiment.montecarlo import jobs_for_test_set, run_jobs, summarise
+from mpc.experiment.pipeline import (
+    RESERVOIR_GRID,
+    baseline_gap,
+    build_esn,
+    collect_all,
+    evaluate,
+    first_states,
+    fit_esn,
+    fit_readout,
+    learn_over_episodes,
+    make_compensated,
+    noise,
+    scenario_for,
+)
+from mpc.experiment.plants import Actuated, Pendulum, SpringDamper, TwoMass
+from mpc.experiment.scenarios import get_scenario, physical, register_scenario, scenario_ref, unregister_scenario
+
+f64 = torch.float64
+TINY = dict(steps=10, horizon=4, reservoir_size=20, washout=2, oracle_sqp_iters=3, backend="osqp")
+
+
+def tiny(**kw) -> ExperimentConfig:
+    return ExperimentConfig().replace(**{**TINY, **kw})
+
+
+@pytest.mark.parametrize("name", ["physical", "paper", "pendulum", "two_mass", "deadzone"])
+def test_scenario_builds_and_runs(name):
+    assert name in scenario_names()
+    sc = get_scenario(name, horizon=5, steps=6, backend="osqp")
+    assert len(sc.test_x0) >= 8 or name == "paper"
+    assert len(sc.state_names) == sc.plant.n_x and len(sc.input_names) == sc.plant.n_u
+    ctrl = MPCController(sc.nominal, sc.settings, sc.reference, terminal_model=sc.nominal)
+    traj = run_closed_loop(sc.plant, ctrl, sc.x0, 6)
+    assert np.all(np.isfinite(traj.x)) and traj.stats["solver_failures"] == 0
+
+
+@pytest.mark.parametrize("plant", [Pendulum(), TwoMass(), Actuated(SpringDamper())], ids=["pendulum", "two_mass", "deadzone"])
+def test_plant_jacobians_match_finite_differences(plant):
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(plant.n_x, generator=g, dtype=f64)
+    U = 3 * torch.randn(4, plant.n_u, generator=g, dtype=f64)
+    lin = plant.linearize(x, U)
+    eps = 1e-6
+    for k in range(4):
+        for j in range(plant.n_x):
+            e = torch.zeros(plant.n_x, dtype=f64)
+            e[j] = eps
+            fd = (plant.stage(lin.x[k] + e, U[k]) - plant.stage(lin.x[k] - e, U[k])) / (2 * eps)
+            torch.testing.assert_close(lin.A[k][:, j], fd, rtol=1e-5, atol=1e-6)
+        for j in range(plant.n_u):
+            e = torch.zeros(plant.n_u, dtype=f64)
+            e[j] = eps
+            fd = (plant.stage(lin.x[k], U[k] + e) - plant.stage(lin.x[k], U[k] - e)) / (2 * eps)
+            torch.testing.assert_close(lin.B[k][:, j], fd, rtol=1e-5, atol=1e-6)
+
+
+def test_affine_nominal_model_linearises_to_its_offset():
+    sc = get_scenario("pendulum")
+    assert isinstance(sc.nominal, LinearModel) and torch.any(sc.nominal.c != 0)
+    lin = sc.nominal.linearize(torch.zeros(2, dtype=f64), torch.zeros(3, 1, dtype=f64))
+    torch.testing.assert_close(lin.c, sc.nominal.c.expand(3, -1))
+    # the linearisation is exact at the operating point: f_true(th_ref, 0, u_hold) ~ f_nom (same gravity term)
+    x = torch.tensor([np.pi / 4, 0.0], dtype=f64)
+    u = torch.tensor([9.81 * np.sin(np.pi / 4) * 1.6], dtype=f64)
+    torch.testing.assert_close(sc.nominal.stage(x, u), x, atol=1e-12, rtol=0)
+
+
+def test_paper_nominal_is_the_printed_matrix():
+    sc = get_scenario("paper")
+    np.testing.assert_allclose(sc.nominal.A.numpy(), [[1.0, 0.1], [0.0, 0.95]])
+    true_A = torch.tensor([[1.0, 0.1], [-1.0, 0.95]], dtype=f64)      # forward Euler with the spring
+    x = torch.tensor([2.0, -1.0], dtype=f64)
+    u = torch.tensor([0.5], dtype=f64)
+    torch.testing.assert_close(sc.plant.stage(x, u), true_A @ x + sc.nominal.B @ u)
+
+
+def test_scenario_settings_are_checked_and_kept_unless_given():
+    with pytest.raises(ConfigError, match="measurement_noise"):
+        get_scenario("physical", measurement_noise=-0.1)
+    with pytest.raises(ConfigError, match="state_range"):
+        get_scenario("paper", measurement_noise=0.01)
+    with pytest.raises(UnknownNameError, match="physical"):
+        get_scenario("nope")
+
+    @register_scenario("long_horizon")
+    def long_horizon() -> Scenario:
+        sc = physical()
+        return replace(sc, name="long_horizon", settings=replace(sc.settings, horizon=30), steps=40)
+
+    try:
+        sc = scenario_for(ExperimentConfig(scenario="long_horizon"))
+        assert sc.settings.horizon == 30 and sc.steps == 40             # the scenario's own, not a default 20
+        sc = scenario_for(ExperimentConfig(scenario="long_horizon").replace(horizon=12))
+        assert sc.settings.horizon == 12 and sc.steps == 40             # a flag overrides only when given
+    finally:
+        unregister_scenario("long_horizon")
+    bad = physical()
+    with pytest.raises(Exception, match=r"x0 must be finite of shape \(2,\)"):
+        replace(bad, x0=np.zeros(3))
+
+
+def test_registering_a_name_again_replaces_it_with_a_warning():
+    make = lambda: replace(physical(), name="again")
+    register_scenario("again")(make)
+    try:
+        other = lambda: replace(physical(), name="again", steps=7)
+        with pytest.warns(UserWarning, match="registered already"):
+            register_scenario("again")(other)
+        assert get_scenario("again").steps == 7
+    finally:
+        unregister_scenario("again")
+
+
+USER_MODULE = textwrap.dedent('''
+    from dataclasses import replace
+    from mpc.experiment.scenarios import Scenario, physical, register_scenario
+
+    @register_scenario("user_spring")
+    def user_spring() -> Scenario:
+        return replace(physical(), name="user_spring", steps=10)
+''')
+
+
+def test_a_scenario_of_a_user_module_reaches_spawned_workers(tmp_path, monkeypatch):
+    """Registered in a module the workers never import: it travels as ``module:function``."""
+    (tmp_path / "my_plants_for_test.py").write_text(USER_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import importlib
+    importlib.import_module("my_plants_for_test")
+    try:
+        assert scenario_ref("user_spring") == "my_plants_for_test:user_spring"
+        assert get_scenario("my_plants_for_test:user_spring").steps == 10
+        cfg = tiny(scenario="user_spring")
+        jobs = jobs_for_test_set(cfg, seeds=[0], states=[1])
+        with cf.ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn")) as ex:
+            results = run_jobs(jobs, executor=ex, progress=False)
+        assert {r["scenario"] for r in results} == {"my_plants_for_test:user_spring"}
+        assert all(r[k] is not None for r in results for k in ("nominal", "oracle", "compensated") if k in r)
+    finally:
+        unregister_scenario("user_spring")
+    with pytest.raises(UnknownNameError, match="cannot import module"):
+        get_scenario("no_such_module_xyz:f")
+    with pytest.raises(UnknownNameError, match="has no function"):
+        get_scenario("my_plants_for_test:nothing")
+
+
+def test_monte_carlo_runs_on_any_executor():
+    jobs = jobs_for_test_set(tiny(steps=8, train_states="all"), seeds=[0, 1], states=[0, 2])
+    with cf.ThreadPoolExecutor(max_workers=2) as ex:                     # any concurrent.futures executor
+        results = run_jobs(jobs, executor=ex, progress=False)
+    assert len(results) == len(jobs) == 2 + 4
+    t = summarise(results)
+    assert len(t["states"]) == 2 and t["seeds"] == 2 and t["diverged"] == 0
+    assert np.isfinite(t["recovered_fraction_mean"]) and np.isfinite(t["recovered_fraction_std"])
+    again = run_jobs(jobs, executor=cf.ThreadPoolExecutor(max_workers=1), progress=False)
+    assert [r.get("compensated") for r in again] == [r.get("compensated") for r in results]
+
+
+def test_monte_carlo_on_a_dask_cluster_equals_the_process_pool():
+    distributed = pytest.importorskip("distributed")
+    jobs = jobs_for_test_set(tiny(steps=8, train_states="all"), seeds=[0], states=[0, 1])
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cl, \
+            distributed.Client(cl) as client:
+        on_dask = run_jobs(jobs, executor=client.get_executor(), progress=False)
+    local = run_jobs(jobs, executor=cf.ThreadPoolExecutor(max_workers=1), progress=False)
+    assert len(on_dask) == len(jobs)
+    for a, b in zip(on_dask, local):
+        for key in ("nominal", "oracle", "compensated"):
+            if key in b:
+                assert a[key] == pytest.approx(b[key], rel=1e-9)
+
+
+def test_measurement_and_process_noise_are_applied_and_reproducible():
+    sc = get_scenario("physical", horizon=4, steps=10, measurement_noise=0.01, process_noise=0.001, backend="osqp")
+    ctrl = MPCController(sc.nominal, sc.settings, sc.reference)
+    a = run_closed_loop(sc.plant, ctrl, sc.x0, 10, **noise(sc, 3))
+    b = run_closed_loop(sc.plant, ctrl, sc.x0, 10, **noise(sc, 3))
+    clean = run_closed_loop(sc.plant, ctrl, sc.x0, 10)
+    assert np.array_equal(a.x, b.x) and np.array_equal(a.measured, b.measured)
+    err = a.measured - a.x
+    assert 0.3 * 0.01 * 20.0 < np.std(err[:, 0]) < 3 * 0.01 * 20.0          # 1 % of the position range
+    assert not np.array_equal(a.x, clean.x)
+    assert np.array_equal(clean.measured, clean.x)
+
+
+def test_learning_over_episodes_adds_data_each_episode():
+    cfg = tiny(train_states="all")
+    records, (esn, stats, Zs, Ys, x0s) = learn_over_episodes(cfg, scenario_for(cfg), 2)
+    assert [r["episode"] for r in records] == [0, 1, 2]
+    assert records[0]["samples"] == 30 and records[1]["samples"] == 30 and records[2]["samples"] == 60
+    assert len(Zs) == len(x0s) == 9 and all(np.isfinite(r["cost"]) for r in records)
+    assert all(len(r["costs"]) == 3 for r in records)
+    assert stats.count == 9 * (10 - 2)
+
+
+def test_cross_validated_ridge_reaches_the_online_learner():
+    cfg = tiny(steps=20, reservoir_size=30, train_states="all", ridge_select="cv", measurement_noise=0.02)
+    sc = scenario_for(cfg)
+    trajs, Zs, Ys = collect_all(cfg, sc)
+    esn = build_esn(cfg, sc, Zs)
+    report = {}
+    stats = fit_readout(cfg, esn, Zs, Ys, report)
+    assert report["folds"] == 3 and report["ridge"] == esn.ridge and esn.ridge in DEFAULT_RIDGES
+    assert len(report["cv_mse"]) == len(DEFAULT_RIDGES) and stats.count == 3 * (20 - 2)
+    assert make_compensated(cfg, sc, esn, stats, Ys).model.learner.ridge == esn.ridge
+
+
+def test_a_ridge_at_the_edge_of_its_grid_warns():
+    """Targets that are pure noise: the held-out error falls with the penalty all the way to the
+    grid's end, so the chosen ridge is its largest, and the harness says so."""
+    cfg = tiny(steps=60)
+    sc = scenario_for(cfg)
+    _, Zs, Ys = collect_all(cfg, sc)
+    noise_y = [torch.randn(y.shape, generator=torch.Generator().manual_seed(1), dtype=f64) for y in Ys]
+    esn = build_esn(cfg, sc, Zs)
+    with pytest.warns(ResultWarning, match="edge of its grid"):
+        fit_readout(cfg, esn, Zs, noise_y)
+    assert esn.ridge == max(DEFAULT_RIDGES)
+
+
+def test_config_round_trip_and_rules():
+    cfg = ExperimentConfig().replace(reservoir_size=50, ridge_select="fixed", horizon=12, seed=3)
+    assert ExperimentConfig.from_dict(cfg.to_dict()) == cfg
+    assert cfg.esn.seed == 3 and cfg.control.horizon == 12 and cfg.fitting.ridge_select == "fixed"
+    with pytest.raises(ConfigError, match="unknown setting") as info:
+        ExperimentConfig.from_dict({**cfg.to_dict(), "resevoir_size": 1})
+    assert info.value.field == "resevoir_size"
+    for bad, field in ((dict(leak_rate=-1.0), "leak_rate"), (dict(reservoir_size=0, input_to_readout=False),
+                                                              "input_to_readout"),
+                       (dict(horizon=-5), "horizon"), (dict(ridge=float("nan")), "ridge"),
+                       (dict(prepare_ahead=True), "prepare_ahead"), (dict(reservoir_select="cv", ridge_select="fixed"),
+                                                                     "reservoir_select"),
+                       (dict(qp_time_limit=0.0), "qp_time_limit"), (dict(episodes=0), "episodes"),
+                       (dict(guard_factor=-1.0), "guard_factor"), (dict(steps=0), "steps")):
+        with pytest.raises(ConfigError) as info:
+            ExperimentConfig().replace(**bad)
+        assert info.value.field == field, bad
+
+
+def test_baseline_gap_needs_no_esn_and_warns_when_there_is_none():
+    cfg = tiny(horizon=20, steps=30, oracle_sqp_iters=10)
+    sc = scenario_for(cfg)
+    g = baseline_gap(sc, cfg)
+    assert g["nominal"] > g["oracle"] > 0 and g["ratio"] == pytest.approx(g["nominal"] / g["oracle"])
+    exact = replace(sc, nominal=LinearModel(torch.tensor([[1.0, 0.1], [-1.0, 0.95]], dtype=f64), sc.nominal.B),
+                    plant=sc.nominal)                                   # the nominal model is the plant
+    with pytest.warns(ResultWarning, match="no gap to close"):
+        baseline_gap(exact, cfg)
+
+
+def test_evaluate_leaves_the_esn_alone_and_returns_the_adapted_copy():
+    cfg = tiny(steps=15, horizon=5)
+    sc = scenario_for(cfg)
+    trajs, Zs, Ys = collect_all(cfg, sc)
+    esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, x0s=first_states(trajs))
+    before = copy.deepcopy(esn.state_dict())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ResultWarning)
+        ev = evaluate(cfg, sc, esn, stats, Ys, x0=[-4.0, 2.0])
+    for k, v in esn.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    assert not torch.equal(ev.adapted.w_out, esn.w_out)                  # the copy learned online
+    np.testing.assert_allclose(ev["nominal"].x[0], [-4.0, 2.0])
+    assert set(ev.costs) == {"nominal", "compensated", "oracle"}
+
+
+def test_reservoir_selection_keeps_the_best_held_out_setting_and_its_config_rebuilds_it():
+    cfg = tiny(steps=20, reservoir_size=30, train_states="all", reservoir_select="cv")
+    sc = scenario_for(cfg)
+    _, Zs, Ys = collect_all(cfg, sc)
+    report = {}
+    esn, stats, chosen = fit_esn(cfg, sc, Zs, Ys, report)
+    scores = [r["cv_mse"] for r in report["reservoir_cv"]]
+    assert len(scores) == len(RESERVOIR_GRID)
+    best = report["reservoir_cv"][scores.index(min(scores))]
+    e = chosen.esn
+    assert (e.leak_rate, e.spectral_radius, e.input_scaling, e.ridge) == (
+        best["leak_rate"], best["spectral_radius"], best["input_scaling"], best["ridge"])
+    rebuilt = build_esn(chosen, sc, Zs)
+    for name in ("cols", "vals", "w_in", "bias"):
+        assert torch.equal(getattr(rebuilt, name), getattr(esn, name))
+
+
+def test_compensation_beats_the_nominal_controller_end_to_end():
+    """A short run of the three phases on the default scenario: the compensated controller
+    recovers a clear part of the nominal controller's gap to the oracle."""
+    cfg = ExperimentConfig().replace(steps=60, reservoir_size=100, backend="osqp", oracle_sqp_iters=10)
+    sc = scenario_for(cfg)
+    trajs, Zs, Ys = collect_all(cfg, sc)
+    esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, x0s=first_states(trajs))
+    ev = evaluate(cfg, sc, esn, stats, Ys)
+    J = ev.costs
+    assert J["nominal"] > 1.05 * J["oracle"], "a gap to close"
+    assert ev.recovered_fraction > 0.3, J

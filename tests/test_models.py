@@ -1,0 +1,243 @@
+"""Dynamics models against independent references: the ESN's own step, finite differences, hand-derived matrices."""
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+from conftest import compensated_model
+
+from esn_torch import ESN
+from mpc import CompensatedModel, DynamicsModel, LinearModel, UnknownNameError, linearize_at
+from mpc.experiment.plants import Pendulum, SpringDamper, euler_spring_damper
+from mpc.models import stage_jacobians
+
+f64 = torch.float64
+
+
+def finite_difference_jacobians(f, x, u, eps=1e-6):
+    A = torch.stack([(f(x + eps * e, u) - f(x - eps * e, u)) / (2 * eps) for e in torch.eye(len(x), dtype=f64)], 1)
+    B = torch.stack([(f(x, u + eps * e) - f(x, u - eps * e)) / (2 * eps) for e in torch.eye(len(u), dtype=f64)], 1)
+    return A, B
+
+
+def definition(model: CompensatedModel, x, u, s):
+    """``f_nom(x, u) + B_n g(W_out [1; s'; z~])`` with ``s' = ESN.step(z, s)``, ``z = B_z [x; u]``:
+    the model's definition from the ESN's own ``step``, ``features`` and ``readout`` (no folding)."""
+    z = torch.cat([x, u]) @ model.B_z.T
+    s_next = model.esn.step(z, s)
+    d = model.esn.readout(model.esn.features(s_next, z))
+    if model.residual_bound is not None:
+        d = model.residual_bound * torch.tanh(d / model.residual_bound)
+    return model.nominal.A @ x + model.nominal.B @ u + model.nominal.c + model.B_n @ d, s_next
+
+
+def _model(kind, activation="tanh"):
+    """Compensated models that exercise every part of the folding: a guard, a reduced z,
+    n_d < n_x, no input to the readout, an affine nominal model."""
+    g = torch.Generator().manual_seed(5)
+    nominal = euler_spring_damper(1, 10, 0.5, 0.1)
+    if kind == "full":
+        esn = ESN(3, 2, 50, seed=3, dtype=f64, activation=activation)
+        B_n, B_z, bound = torch.eye(2, dtype=f64), torch.eye(3, dtype=f64), torch.tensor([0.05, 0.3], dtype=f64)
+        nominal = LinearModel(nominal.A, nominal.B, torch.tensor([0.2, -0.1], dtype=f64))
+    else:
+        esn = ESN(2, 1, 40, seed=6, dtype=f64, activation=activation, input_to_readout=False)
+        B_n, B_z, bound = torch.tensor([[0.0], [1.0]], dtype=f64), torch.eye(3, dtype=f64)[[0, 2]], None
+    esn.w_out.copy_(0.2 * torch.randn(esn.w_out.shape, dtype=f64, generator=g))
+    esn.set_input_normalisation(torch.linspace(-1.0, 1.0, esn.input_size, dtype=f64),
+                                torch.linspace(2.0, 5.0, esn.input_size, dtype=f64))
+    model = CompensatedModel(nominal, esn, B_n, B_z, residual_bound=bound)
+    model.state = 0.3 * torch.randn(esn.reservoir_size, dtype=f64, generator=g)
+    return model
+
+
+@pytest.mark.parametrize("kind", ["full", "reduced"])
+@pytest.mark.parametrize("activation", ["tanh", "sigmoid"])
+def test_compensated_stage_and_rollout_equal_the_definition(kind, activation):
+    """The folded stage, the buffered rollout and the differentiable rollout against the model's
+    definition computed from the ESN's own step, features and readout, stage by stage."""
+    model = _model(kind, activation)
+    g = torch.Generator().manual_seed(2)
+    x0, U = torch.randn(2, generator=g, dtype=f64) * 3, torch.randn(7, 1, generator=g, dtype=f64) * 5
+    X, (S, Rs) = model.rollout(x0, U)
+    Xg, _ = model.rollout(x0.clone().requires_grad_(), U)                  # the differentiable loop
+    x, s = x0, model.state
+    for k in range(7):
+        ref, s_next = definition(model, x, U[k], s)
+        torch.testing.assert_close(S[k], s, rtol=1e-12, atol=1e-13)
+        torch.testing.assert_close(Rs[k], model.esn.recurrent(s), rtol=1e-12, atol=1e-13)
+        torch.testing.assert_close(model.stage(x, U[k], (s, model.esn.recurrent(s))), ref, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(X[k + 1], ref, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(Xg[k + 1].detach(), ref, rtol=1e-12, atol=1e-12)
+        x, s = ref, s_next
+    if model.residual_bound is not None:            # the guard binds somewhere, so it was exercised
+        raw = CompensatedModel(model.nominal, model.esn, model.B_n, model.B_z)
+        raw.state = model.state
+        assert (raw.rollout(x0, U)[0] - X).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("which", ["plant", "autograd", "analytic"])
+def test_jacobians_match_finite_differences(which):
+    model = SpringDamper() if which == "plant" else compensated_model(
+        jacobians=which, residual_bound=torch.tensor([0.3, 2.0], dtype=f64))
+    g = torch.Generator().manual_seed(1)
+    x0 = torch.randn(2, generator=g, dtype=f64) * 3
+    U = torch.randn(6, 1, generator=g, dtype=f64) * 5
+    lin = model.linearize(x0, U)
+    X, ctx = model.rollout(x0, U)
+    torch.testing.assert_close(lin.x, X)
+    for k in range(6):
+        s = None if ctx is None else (ctx[0][k], ctx[1][k])
+        f = lambda x, u: model.stage(x, u, s)
+        A_fd, B_fd = finite_difference_jacobians(f, X[k], U[k])
+        torch.testing.assert_close(lin.A[k], A_fd, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(lin.B[k], B_fd, rtol=1e-6, atol=1e-6)
+        # the affine model is exact at the linearisation point
+        torch.testing.assert_close(lin.A[k] @ X[k] + lin.B[k] @ U[k] + lin.c[k], f(X[k], U[k]))
+
+
+@pytest.mark.parametrize("kind", ["full", "reduced"])
+@pytest.mark.parametrize("activation", ["tanh", "sigmoid", "identity"])
+def test_analytic_jacobians_match_autograd(kind, activation):
+    """The closed form against autograd through the stage's graph, in both shootings."""
+    base = _model(kind, activation)
+    g = torch.Generator().manual_seed(8)
+    x0, U = torch.randn(2, generator=g, dtype=f64) * 3, torch.randn(9, 1, generator=g, dtype=f64) * 5
+    guess = base.rollout(x0, U)[0] + 0.3 * torch.randn(10, 2, generator=g, dtype=f64)
+    for shooting, X_guess in (("single", None), ("multiple", guess)):
+        lins = []
+        for j in ("autograd", "analytic"):
+            m = CompensatedModel(base.nominal, base.esn, base.B_n, base.B_z, residual_bound=base.residual_bound,
+                                 jacobians=j, shooting=shooting)
+            m.state = base.state
+            lins.append(m.linearize(x0, U, X_guess))
+        for name in ("x", "A", "B", "c"):
+            torch.testing.assert_close(getattr(lins[1], name), getattr(lins[0], name), rtol=1e-12, atol=1e-12,
+                                       msg=f"{shooting} {name}")
+        assert (lins[0].A - base.nominal.A).abs().max() > 1e-4, "the residual's Jacobian must not vanish"
+
+
+@pytest.mark.parametrize("which", ["plant", "compensated"])
+def test_one_pass_jacobians_equal_the_per_output_passes(which):
+    g = torch.Generator().manual_seed(9)
+    X, U = torch.randn(7, 2, generator=g, dtype=f64) * 3, torch.randn(7, 1, generator=g, dtype=f64) * 5
+    if which == "plant":
+        stage, ctx = SpringDamper().stage, None
+    else:
+        model = compensated_model(30)
+        _, ctx = model.rollout(X[0], U)
+        stage = model.stage
+    rows, one = stage_jacobians(stage, X, U, ctx), stage_jacobians(stage, X, U, ctx, one_pass=True)
+    for a, b in zip(rows, one):
+        torch.testing.assert_close(b, a, rtol=1e-14, atol=1e-14)
+
+
+def test_unknown_linearisation_choices_are_refused():
+    with pytest.raises(UnknownNameError, match="jacobians must be one of"):
+        compensated_model(jacobians="fd")
+    with pytest.raises(UnknownNameError, match="shooting must be one of"):
+        compensated_model(shooting="double")
+
+
+@pytest.mark.parametrize("jacobians", ["autograd", "analytic"])
+def test_multiple_shooting_linearises_at_the_guess(jacobians):
+    """At its own rollout the guess gives single shooting's model; elsewhere the stages are
+    evaluated at the guessed states (the reservoir driven by them) and ``c_k`` holds the defects."""
+    bound = torch.tensor([0.4, 0.6], dtype=f64)
+    single = compensated_model(50, residual_bound=bound, jacobians=jacobians)
+    multi = CompensatedModel(single.nominal, single.esn, single.B_n, single.B_z, residual_bound=bound,
+                             jacobians=jacobians, shooting="multiple")
+    multi.state = single.state
+    g = torch.Generator().manual_seed(11)
+    x0, U = torch.randn(2, generator=g, dtype=f64) * 3, torch.randn(8, 1, generator=g, dtype=f64) * 5
+    X, _ = single.rollout(x0, U)
+    a, b = single.linearize(x0, U), multi.linearize(x0, U, X)
+    for name in ("x", "A", "B", "c"):
+        torch.testing.assert_close(getattr(b, name), getattr(a, name), rtol=1e-12, atol=1e-12, msg=name)
+    torch.testing.assert_close(multi.linearize(x0, U).A, a.A, rtol=1e-12, atol=1e-12)   # no guess: single
+    guess = X + 0.3 * torch.randn(X.shape, generator=g, dtype=f64)
+    lin = multi.linearize(x0, U, guess)
+    torch.testing.assert_close(lin.x, torch.cat([x0[None], guess[1:]]))
+    s = multi.state                                                    # reference: the definition along the guess
+    for k in range(8):
+        x_k = lin.x[k]
+        ref, s_next = definition(multi, x_k, U[k], s)
+        torch.testing.assert_close(lin.A[k] @ x_k + lin.B[k] @ U[k] + lin.c[k], ref, rtol=1e-12, atol=1e-12)
+        f = lambda x, u: definition(multi, x, u, s)[0]
+        A_fd, B_fd = finite_difference_jacobians(f, x_k, U[k])
+        torch.testing.assert_close(lin.A[k], A_fd, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(lin.B[k], B_fd, rtol=1e-6, atol=1e-6)
+        s = s_next
+    assert (lin.c - a.c).abs().max() > 1e-3, "the defects must show in the offsets"
+
+
+def test_linear_rollout_matches_the_generic_loop_and_keeps_gradients():
+    lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    lin = LinearModel(lin.A, lin.B, torch.tensor([0.3, -0.1], dtype=f64))
+    g = torch.Generator().manual_seed(3)
+    x0, U = torch.randn(2, generator=g, dtype=f64), torch.randn(12, 1, generator=g, dtype=f64)
+    X, _ = lin.rollout(x0, U)
+    x, ref = x0, [x0]
+    for k in range(12):                                                 # x_{k+1} = A x_k + B u_k + c by hand
+        x = lin.A @ x + lin.B @ U[k] + lin.c
+        ref.append(x)
+    torch.testing.assert_close(X, torch.stack(ref), rtol=1e-14, atol=1e-14)
+    Ug = U.clone().requires_grad_(True)
+    Xg, _ = lin.rollout(x0, Ug)
+    Xg[-1].sum().backward()
+    assert Ug.grad is not None and float(Ug.grad.abs().max()) > 0
+
+
+def test_compensated_stage_gradcheck():
+    model = compensated_model(30, residual_bound=torch.tensor([0.3, 2.0], dtype=f64))
+    x = torch.randn(2, dtype=f64, requires_grad=True)
+    u = torch.randn(1, dtype=f64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x, u: model.stage(x, u), (x, u))     # from the live state
+
+
+def _pendulum_rhs(m=1.0, l=1.0, g=9.81, c=0.5):
+    return lambda x, u: torch.stack([x[1], (u[0] - m * g * l * torch.sin(x[0]) - c * x[1]) / (m * l * l)])
+
+
+def test_linearize_at_matches_the_hand_derived_linearisation():
+    """Pendulum ``m l^2 th'' = u - m g l sin th - c th'`` at 45 degrees, holding torque applied:
+    A_c = [[0, 1], [-g/l cos th, -c/(m l^2)]], B_c = [[0], [1/(m l^2)]], offset from f = 0 there."""
+    m, l, g, c, dt = 1.3, 0.8, 9.81, 0.5, 0.05
+    th = np.pi / 4
+    u_op = m * g * l * np.sin(th)                                        # an equilibrium: f(x_op, u_op) = 0
+    f = _pendulum_rhs(m, l, g, c)
+    Ac = np.array([[0.0, 1.0], [-g / l * np.cos(th), -c / (m * l * l)]])
+    Bc = np.array([[0.0], [1 / (m * l * l)]])
+    x_op = np.array([th, 0.0])
+    e = -Ac @ x_op - Bc @ [u_op]                                          # f0 = 0
+    eul = linearize_at(f, x_op, [u_op], dt=dt, method="euler")
+    np.testing.assert_allclose(eul.A.numpy(), np.eye(2) + dt * Ac, atol=1e-12)
+    np.testing.assert_allclose(eul.B.numpy(), dt * Bc, atol=1e-12)
+    np.testing.assert_allclose(eul.c.numpy(), dt * e, atol=1e-12)
+    ex = linearize_at(f, x_op, [u_op], dt=dt)
+    Ad = scipy.linalg.expm(Ac * dt)
+    Gam = np.linalg.solve(Ac, Ad - np.eye(2))                           # int_0^dt exp(A_c t) dt (A_c invertible)
+    np.testing.assert_allclose(ex.A.numpy(), Ad, atol=1e-12)
+    np.testing.assert_allclose(ex.B.numpy(), Gam @ Bc, atol=1e-12)
+    np.testing.assert_allclose(ex.c.numpy(), Gam @ e, atol=1e-12)
+    # the operating point is a fixed point of both discrete models
+    for lin in (eul, ex):
+        np.testing.assert_allclose(lin.A.numpy() @ x_op + lin.B.numpy() @ [u_op] + lin.c.numpy(), x_op, atol=1e-12)
+
+
+def test_linearize_at_a_discrete_step_is_its_jacobian():
+    plant = Pendulum(dt=0.05, substeps=4)
+    x_op, u_op = np.array([0.7, 0.3]), np.array([2.0])
+    lin = linearize_at(plant.stage, x_op, u_op)
+    x, u = torch.as_tensor(x_op), torch.as_tensor(u_op)
+    A_fd, B_fd = finite_difference_jacobians(plant.stage, x, u)
+    torch.testing.assert_close(lin.A, A_fd, rtol=1e-7, atol=1e-8)
+    torch.testing.assert_close(lin.B, B_fd, rtol=1e-7, atol=1e-8)
+    torch.testing.assert_close(lin.stage(x, u), plant.stage(x, u), rtol=1e-12, atol=1e-12)
+
+
+def test_generic_linearisation_of_a_linear_model_is_exact():
+    lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    generic = DynamicsModel.linearize(lin, torch.tensor([1.0, 2.0], dtype=f64), torch.ones(5, 1, dtype=f64))
+    torch.testing.assert_close(generic.A, lin.A.expand(5, 2, 2))
+    torch.testing.assert_close(generic.B, lin.B.expand(5, 2, 1))
+    torch.testing.assert_close(generic.c, torch.zeros(5, 2, dtype=f64), atol=1e-14, rtol=0)

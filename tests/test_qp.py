@@ -1,0 +1,238 @@
+"""The MPC QP against independent references: Riccati, a fresh QP, a second solver, the other backend."""
+import numpy as np
+import pytest
+import torch
+from conftest import ltv_problem
+
+from mpc import QP, ConfigError, CvxpyQP, MPCController, MPCSettings, OsqpQP, ShapeError, SolverFailure, make_qp
+from mpc.experiment.plants import euler_spring_damper
+
+f64 = torch.float64
+Q = np.diag([1.0, 0.1])
+R = np.array([[0.1]])
+BACKENDS = ("cvxpy", "osqp")
+
+
+def riccati_first_gain(A, B, Q, R, P_f, N, S=None):
+    """Finite-horizon LQR with cross term: u_0 = -K_0 x_0 from the backward Riccati recursion of
+    sum x'Qx + 2 x'Su + u'Ru + x_N' P_f x_N."""
+    S = np.zeros((A.shape[0], B.shape[1])) if S is None else S
+    P = P_f
+    for _ in range(N):
+        K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A + S.T)
+        P = Q + A.T @ P @ A - (A.T @ P @ B + S) @ K
+    return K
+
+
+@pytest.mark.parametrize("solver", ["OSQP", "CLARABEL"])
+@pytest.mark.parametrize("terminal", ["Q", "dare"])
+def test_unconstrained_mpc_equals_riccati(solver, terminal):
+    lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    A, B = lin.A.numpy(), lin.B.numpy()
+    settings = MPCSettings(horizon=15, Q=Q, R=R, terminal=terminal, solver=solver)
+    ctrl = MPCController(lin, settings, np.zeros(2))
+    P_f = ctrl.qp.P_f
+    if terminal == "dare":
+        assert not np.allclose(P_f, Q), "the DARE terminal weight must differ from Q for the case to differ"
+    K = riccati_first_gain(A, B, Q, R, P_f, 15)
+    for x0 in ([10.0, 0.0], [-3.0, 4.0], [0.5, -7.0]):
+        ctrl.reset()
+        u = ctrl(torch.tensor(x0, dtype=f64)).numpy()
+        np.testing.assert_allclose(u, -K @ np.array(x0), atol=1e-6, rtol=1e-6)
+
+
+def _input_rate_riccati(A, B, Qx, Rx, Rd, P_f, N, u_prev, x0, u_ref):
+    """The first input of unconstrained MPC with R (u - u_ref) and R_delta (u - u_prev) terms, from
+    the Riccati recursion of the augmented system ``[x; u_prev; 1]`` with input ``v = u``:
+    x+ = A x + B v, u_prev+ = v; stage cost x'Qx + (v - u_ref)'R(v - u_ref) + (v - u_prev)'Rd(v - u_prev)."""
+    nx, nu = B.shape
+    Aa = np.block([[A, np.zeros((nx, nu)), np.zeros((nx, 1))],
+                   [np.zeros((nu, nx + nu + 1))],
+                   [np.zeros((1, nx + nu)), np.ones((1, 1))]])
+    Ba = np.vstack([B, np.eye(nu), np.zeros((1, nu))])
+    # v'(R + Rd)v - 2 v'(R u_ref + Rd u_prev) + const: in the augmented state, the cross term S
+    Qa = np.zeros((nx + nu + 1,) * 2)
+    Qa[:nx, :nx] = Qx
+    Qa[nx:nx + nu, nx:nx + nu] = Rd
+    Qa[-1, -1] = u_ref @ Rx @ u_ref
+    S = np.zeros((nx + nu + 1, nu))
+    S[nx:nx + nu] = -Rd
+    S[-1] = -(Rx @ u_ref)
+    Pa = np.zeros_like(Qa)
+    Pa[:nx, :nx] = P_f
+    K = riccati_first_gain(Aa, Ba, Qa, Rx + Rd, Pa, N, S)
+    return -K @ np.concatenate([x0, u_prev, [1.0]])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_input_reference_and_rate_penalty_equal_the_augmented_riccati_solution(backend):
+    lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    A, B = lin.A.numpy(), lin.B.numpy()
+    u_ref, Rd = np.array([1.5]), np.array([[0.7]])
+    settings = MPCSettings(horizon=12, Q=Q, R=R, u_ref=u_ref, R_delta=Rd, backend=backend)
+    qp = make_qp(2, 1, settings)
+    As, Bs, cs = np.tile(A, (12, 1, 1)), np.tile(B, (12, 1, 1)), np.zeros((12, 2))
+    for x0, u_prev in (([10.0, 0.0], [0.0]), ([-3.0, 4.0], [2.0]), ([0.5, -7.0], [-4.0])):
+        x0, u_prev = np.array(x0), np.array(u_prev)
+        u = qp.solve(As, Bs, cs, x0, np.zeros(2), u_prev).u[0]
+        ref = _input_rate_riccati(A, B, Q, R, Rd, qp.P_f, 12, u_prev, x0, u_ref)
+        np.testing.assert_allclose(u, ref, atol=1e-5, rtol=1e-5)
+    # the two terms act: without them the first input differs
+    plain = make_qp(2, 1, MPCSettings(horizon=12, Q=Q, R=R, backend=backend))
+    x0 = np.array([0.5, -7.0])
+    assert abs(plain.solve(As, Bs, cs, x0, np.zeros(2)).u[0, 0] - qp.solve(As, Bs, cs, x0, np.zeros(2), [-4.0]).u[0, 0]) > 0.1
+
+
+def test_input_rate_penalty_backends_agree_with_active_bounds():
+    kw = dict(horizon=10, Q=np.diag([2.0, 0.5]), R=np.array([[0.3]]), u_min=-1.0, u_max=2.0, u_ref=0.4,
+              R_delta=np.array([[2.0]]), x_min=[-np.inf, -1.5], x_max=[3.0, 1.5])
+    tight = dict(tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11, tol_ktratio=1e-9)
+    ref = CvxpyQP(2, 1, MPCSettings(solver="CLARABEL", solver_options=tight, **kw))
+    fast = OsqpQP(2, 1, MPCSettings(backend="osqp", **kw))
+    active = 0
+    for seed in range(4):
+        prob = ltv_problem(seed)
+        u_prev = np.array([1.5 - seed])
+        a, b = ref.solve(*prob, u_prev), fast.solve(*prob, u_prev)
+        np.testing.assert_allclose(b.u, a.u, atol=2e-5)                 # OSQP's own tolerance here
+        active += int(np.any(np.isclose(a.u, -1.0, atol=1e-7) | np.isclose(a.u, 2.0, atol=1e-7)))
+    assert active > 0
+
+
+def test_reused_qp_matches_freshly_built_one():
+    rng = np.random.default_rng(0)
+    N, nx, nu = 8, 3, 2
+    settings = MPCSettings(horizon=N, Q=np.eye(3), R=0.5 * np.eye(2), u_min=-1.0, u_max=1.0,
+                           x_min=-2.0, x_max=2.0, solver="CLARABEL")
+    reused = CvxpyQP(nx, nu, settings)
+    for _ in range(4):
+        A = np.eye(nx) + 0.1 * rng.standard_normal((N, nx, nx))
+        B = rng.standard_normal((N, nx, nu))
+        c = 0.1 * rng.standard_normal((N, nx))
+        x0, r = rng.standard_normal(nx), 0.3 * rng.standard_normal((N + 1, nx))
+        a = reused.solve(A, B, c, x0, r)
+        b = CvxpyQP(nx, nu, settings).solve(A, B, c, x0, r)
+        np.testing.assert_allclose(a.u, b.u, atol=1e-6)
+        np.testing.assert_allclose(a.x, b.x, atol=1e-6)
+
+
+def test_osqp_and_clarabel_agree_with_active_bounds():
+    lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    N = 20
+    A = np.tile(lin.A.numpy(), (N, 1, 1))
+    B = np.tile(lin.B.numpy(), (N, 1, 1))
+    sols = {}
+    for solver in ("OSQP", "CLARABEL"):
+        s = MPCSettings(horizon=N, Q=Q, R=R, u_min=-15.0, u_max=15.0, x_min=[-np.inf, -4.0], x_max=[np.inf, 4.0],
+                        solver=solver)
+        sols[solver] = CvxpyQP(2, 1, s).solve(A, B, np.zeros((N, 2)), np.array([10.0, 0.0]), np.zeros(2))
+    assert np.isclose(np.abs(sols["CLARABEL"].u).max(), 15.0, atol=1e-5), "the input bound must be active"
+    np.testing.assert_allclose(sols["OSQP"].u, sols["CLARABEL"].u, atol=1e-4)
+    np.testing.assert_allclose(sols["OSQP"].x, sols["CLARABEL"].x, atol=1e-4)
+
+
+def _lti(lin, N):
+    return np.tile(lin.A.numpy(), (N, 1, 1)), np.tile(lin.B.numpy(), (N, 1, 1)), np.zeros((N, 2))
+
+
+def test_input_bound_is_active_and_respected():
+    lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    u_free = CvxpyQP(2, 1, MPCSettings(horizon=20)).solve(*_lti(lin, 20), np.array([10.0, 0.0]), np.zeros(2)).u
+    bound = 0.5 * np.abs(u_free).max()
+    tight = CvxpyQP(2, 1, MPCSettings(horizon=20, u_min=-bound, u_max=bound, solver="CLARABEL"))
+    u = tight.solve(*_lti(lin, 20), np.array([10.0, 0.0]), np.zeros(2)).u
+    assert np.abs(u_free).max() > bound * 1.5, "the unconstrained plan must violate the bound"
+    assert np.abs(u).max() <= bound + 1e-7
+    assert np.isclose(np.abs(u).max(), bound, atol=1e-6), "the bound must be active"
+
+
+def test_soft_state_bound_is_active_and_slack_zero_when_feasible():
+    lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    A, B, c = _lti(lin, 20)
+    free = CvxpyQP(2, 1, MPCSettings(horizon=20, solver="CLARABEL")).solve(A, B, c, np.array([10.0, 0.0]), np.zeros(2))
+    vmax = 0.6 * np.abs(free.x[:, 1]).max()
+    soft = CvxpyQP(2, 1, MPCSettings(horizon=20, x_min=[-np.inf, -vmax], x_max=[np.inf, vmax], solver="CLARABEL"))
+    sol = soft.solve(A, B, c, np.array([10.0, 0.0]), np.zeros(2))
+    assert np.abs(free.x[:, 1]).max() > vmax * 1.5
+    assert np.abs(sol.x[1:, 1]).max() <= vmax + 1e-6 and sol.max_slack < 1e-6
+    assert np.isclose(np.abs(sol.x[1:, 1]).max(), vmax, atol=1e-5), "the state bound must be active"
+    # infeasible as a hard bound (velocity bound far below what the input can hold): slack, no failure
+    strict = CvxpyQP(2, 1, MPCSettings(horizon=20, u_min=-1, u_max=1, x_min=[-np.inf, -0.01], x_max=[np.inf, 0.01]))
+    sol = strict.solve(A, B, c, np.array([10.0, 0.0]), np.zeros(2))
+    assert sol.max_slack > 0.1
+
+
+@pytest.mark.parametrize("bounds", ["none", "input", "input+soft-state"])
+def test_osqp_backend_matches_cvxpy_with_clarabel(bounds):
+    kw = {"none": {}, "input": dict(u_min=-1.0, u_max=2.0),
+          "input+soft-state": dict(u_min=-1.0, u_max=2.0, x_min=[-np.inf, -1.5], x_max=[3.0, 1.5])}[bounds]
+    tight = dict(tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11, tol_ktratio=1e-9)
+    s_ref = MPCSettings(horizon=10, Q=np.diag([2.0, 0.5]), R=np.array([[0.3]]), terminal="Q", solver="CLARABEL",
+                        solver_options=tight, **kw)
+    s_fast = MPCSettings(horizon=10, Q=np.diag([2.0, 0.5]), R=np.array([[0.3]]), terminal="Q", backend="osqp", **kw)
+    ref, fast = CvxpyQP(2, 1, s_ref), OsqpQP(2, 1, s_fast)
+    active = slack = 0
+    for seed in range(5):                                               # reused: new values every solve
+        prob = ltv_problem(seed)
+        a, b = ref.solve(*prob), fast.solve(*prob)
+        np.testing.assert_allclose(b.u, a.u, atol=1e-6)
+        np.testing.assert_allclose(b.x, a.x, atol=1e-6)
+        active += int(np.any(np.isclose(a.u, -1.0, atol=1e-7) | np.isclose(a.u, 2.0, atol=1e-7)))
+        slack += int(a.max_slack > 1e-6)
+    if bounds != "none":
+        assert active > 0, "some input bound must be active for the comparison to mean anything"
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_both_backends_implement_the_protocol(backend):
+    qp = make_qp(2, 1, MPCSettings(horizon=4, backend=backend))
+    assert isinstance(qp, QP) and type(qp) is {"cvxpy": CvxpyQP, "osqp": OsqpQP}[backend]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_non_finite_qp_data_raise_solver_failure(backend):
+    qp = make_qp(2, 1, MPCSettings(horizon=10, u_min=-1.0, u_max=2.0, backend=backend))
+    prob = ltv_problem(0)
+    qp.solve(*prob)
+    for i, name in enumerate(("A", "B", "c", "x0", "reference")):
+        bad = [np.array(a, dtype=float, copy=True) for a in prob]
+        bad[i].flat[0] = np.nan
+        with pytest.raises(SolverFailure, match=f"{name} holds non-finite"):
+            qp.solve(*bad)
+    np.testing.assert_allclose(qp.solve(*prob).u, qp.solve(*prob).u)    # still usable afterwards
+
+
+def test_cvxpy_parameters_hold_the_assigned_values():
+    """The assignment that skips CVXPY's validation stores what ``.value`` would."""
+    qp = CvxpyQP(2, 1, MPCSettings(horizon=10))
+    A, B, c, x0, r = ltv_problem(3)
+    qp.load(A, B, c, r)
+    for k in range(10):
+        np.testing.assert_array_equal(qp.A.value[:, 2 * k:2 * k + 2], A[k])
+        np.testing.assert_array_equal(qp.B.value[:, k:k + 1], B[k])
+    np.testing.assert_array_equal(qp.c.value, c.T)
+    np.testing.assert_array_equal(qp.r.value, np.broadcast_to(r, (11, 2)).T)
+
+
+def test_bad_mpc_settings_raise():
+    with pytest.raises(ConfigError, match="horizon"):
+        MPCSettings(horizon=0)
+    with pytest.raises(ConfigError, match="backend"):
+        MPCSettings(backend="gurobi")
+    with pytest.raises(ConfigError, match="time_limit"):
+        MPCSettings(time_limit=-1.0)
+    with pytest.raises(ConfigError, match="positive semidefinite"):
+        CvxpyQP(2, 1, MPCSettings(Q=np.diag([1.0, -0.1])))
+    with pytest.raises(ConfigError, match="positive definite"):
+        CvxpyQP(2, 1, MPCSettings(R=np.array([[0.0]])))
+    with pytest.raises(ConfigError, match="R_delta must be positive semidefinite"):
+        OsqpQP(2, 1, MPCSettings(R_delta=np.array([[-1.0]])))
+    with pytest.raises(ShapeError, match="Q must be"):
+        CvxpyQP(3, 1, MPCSettings())
+    with pytest.raises(ShapeError, match="u_ref"):
+        CvxpyQP(2, 1, MPCSettings(u_ref=[1.0, 2.0]))
+    with pytest.raises(ConfigError, match="u_min"):
+        CvxpyQP(2, 1, MPCSettings(u_min=1.0, u_max=-1.0))
+    qp = CvxpyQP(2, 1, MPCSettings(horizon=5))
+    with pytest.raises(ShapeError, match="expected A"):
+        qp.solve(np.zeros((4, 2, 2)), np.zeros((5, 2, 1)), np.zeros((5, 2)), np.zeros(2), np.zeros(2))
