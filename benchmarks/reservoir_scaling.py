@@ -1,12 +1,14 @@
 """Memory and time of one reservoir step from 1,000 to 100,000 units.
 
-    python benchmarks/reservoir_scaling.py [--sizes 1000 3000 10000 30000 100000]
+    python benchmarks/reservoir_scaling.py [--sizes 1000 3000 10000 30000 100000] [--build-reps 1]
 
 Memory: bytes held by the network's buffers (reservoir indices and weights,
 input weights, bias, normalisation, readout), which should grow linearly in
 the number of units; time: median of ``--reps`` calls of ``esn.step`` on one
-state (batch 1, float64) and on a batch of 32; build: construction time,
-including the spectral radius (ARPACK).
+state (batch 1, float64) and on a batch of 32; build: construction time
+(median of ``--build-reps`` constructions, seeds 0, 1, ...), including the
+spectral radius (Krylov-Schur on a power of ``W``, see
+``esn_torch.reservoir.spectral_radius``), which is most of it at 1e4 units and up.
 """
 from __future__ import annotations
 
@@ -23,12 +25,16 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sizes", type=int, nargs="+", default=[1000, 3000, 10000, 30000, 100000])
     p.add_argument("--reps", type=int, default=200)
+    p.add_argument("--build-reps", type=int, default=1, help="constructions per size (seeds 0, 1, ...); median")
     ns = p.parse_args()
     print(f"{'units':>8} {'buffers MB':>11} {'bytes/unit':>11} {'build s':>8} {'step ms (B=1)':>14} {'step ms (B=32)':>15}")
     for n in ns.sizes:
-        t0 = time.perf_counter()
-        esn = ESN(3, 2, n, degree=3, dtype=torch.float64)
-        build = time.perf_counter() - t0
+        builds = []
+        for seed in range(ns.build_reps):
+            t0 = time.perf_counter()
+            esn = ESN(3, 2, n, degree=3, seed=seed, dtype=torch.float64)
+            builds.append(time.perf_counter() - t0)
+        build = float(np.median(builds))
         mem = sum(b.numel() * b.element_size() for b in esn.buffers())
         row = []
         with torch.no_grad():

@@ -65,6 +65,3 @@ def check_tensor(name: str, x: object, *, last: int | None = None, ndims: tuple[
     if not bool(torch.isfinite(x).all()):
         raise NonFiniteError(f"{name} holds non-finite values (NaN or inf)")
     return x
-
-#: Old name of :class:`~esn_torch.ConfigError`, still imported by reservoir.py.
-ESNConfigError = ConfigError

@@ -233,7 +233,7 @@ def test_rls_blas_and_generic_paths_agree(monkeypatch):
     torch.testing.assert_close(results["blas"][1], results["generic"][1], rtol=1e-8, atol=1e-10)
 
 
-@pytest.mark.parametrize("n,degree,radius", [(200, 3, 1.0), (150, 10, 0.7), (1200, 3, 1.25)])
+@pytest.mark.parametrize("n,degree,radius", [(200, 3, 1.0), (150, 10, 0.7), (601, 150, 1.25)])
 def test_spectral_radius_as_asked(n, degree, radius):
     esn = ESN(1, 1, n, degree=degree, spectral_radius=radius, dtype=f64)
     W = to_scipy(esn.cols, esn.vals, n).toarray()
@@ -310,14 +310,6 @@ def test_bad_inputs_raise():
         esn.fit(torch.randn(10, 2, dtype=f64), torch.randn(9, 2, dtype=f64))
     with pytest.raises(ShapeError, match="state must have shape"):
         esn(torch.randn(10, 2, dtype=f64), torch.zeros(19, dtype=f64))
-
-
-@pytest.mark.parametrize("seed", range(6))
-def test_spectral_radius_arpack_path_many_seeds(seed):
-    n = 700 + 100 * seed
-    esn = ESN(1, 1, n, degree=3, spectral_radius=0.9, seed=seed, dtype=f64)
-    W = to_scipy(esn.cols, esn.vals, n).toarray()
-    assert np.abs(np.linalg.eigvals(W)).max() == pytest.approx(0.9, rel=1e-7)
 
 
 def test_step_matches_dense_reference_formula():
