@@ -51,13 +51,14 @@ from .qp import QP, MPCSettings, make_qp, terminal_weight
 log = logging.getLogger(__name__)
 
 
-def stage_arrays(lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``A, B, c`` of ``lin`` as float64 arrays; :class:`SolverFailure` unless they are finite
-    (checked here, before any QP sees them, so the log names the model)."""
+def stage_arrays(lin: Linearization) -> tuple:
+    """``A, B, c`` (and ``H`` or ``None``) of ``lin`` as float64 arrays; :class:`SolverFailure` unless
+    they are finite (checked here, before any QP sees them, so the log names the model)."""
     A, B, c = (t.detach().cpu().double().numpy() for t in (lin.A, lin.B, lin.c))
-    if not np.isfinite(A.sum() + B.sum() + c.sum()):                   # one check in the hot path
+    H = None if lin.H is None else lin.H.detach().cpu().double().numpy()
+    if not np.isfinite(A.sum() + B.sum() + c.sum() + (0.0 if H is None else H.sum())):   # one check in the hot path
         raise SolverFailure("the model's linearisation is not finite")
-    return A, B, c
+    return A, B, c, H
 
 
 class MPCController:
@@ -95,10 +96,13 @@ class MPCController:
         if qp is None:
             lin = terminal_model or (model if isinstance(model, LinearModel) else None)
             P_f = terminal_weight(settings, *(() if lin is None else (lin.A.numpy(), lin.B.numpy())))
-            qp = make_qp(model.n_x, model.n_u, settings, P_f)
+            qp = make_qp(model.n_x, model.n_u, settings, P_f, memory=model.memory)
         if not isinstance(qp, QP):
             raise ConfigError(f"qp must implement mpc.qp.QP (load, solve_from, solve); {type(qp).__name__} does not",
                               field="qp")
+        if model.memory and not qp.memory:
+            raise ConfigError(f"{type(model).__name__} is linearised through its memory, so its QP must be built "
+                              "with memory=True", field="qp")
         if prepare_ahead and not model.preparable:
             raise ConfigError(f"prepare_ahead needs a model that can be linearised before the measurement; "
                               f"{type(model).__name__} cannot as configured (a CompensatedModel needs "
@@ -138,7 +142,7 @@ class MPCController:
         ``lin=None``: the QP holds its stage models already (loaded by a preparation)."""
         x0 = x.detach().cpu().double().numpy()
         if lin is not None:
-            self.qp.load(*stage_arrays(lin), self._ref_window())
+            self._load(lin)
         sol = self.qp.solve_from(x0, self.u_last)
         self.stats["qp_solves"] += 1
         return torch.from_numpy(sol.u), torch.from_numpy(sol.x)
@@ -150,7 +154,11 @@ class MPCController:
         return U, X
 
     def _load(self, lin: Linearization) -> None:
-        self.qp.load(*stage_arrays(lin), self._ref_window())
+        A, B, c, H = stage_arrays(lin)
+        if H is None:
+            self.qp.load(A, B, c, self._ref_window())
+        else:
+            self.qp.load(A, B, c, self._ref_window(), H)
 
     def prepare(self, x_guess: torch.Tensor | None = None) -> bool:
         """Do ahead of the next measurement what of the next step does not need it.

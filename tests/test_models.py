@@ -1,4 +1,6 @@
 """Dynamics models against independent references: the ESN's own step, finite differences, hand-derived matrices."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -241,3 +243,71 @@ def test_generic_linearisation_of_a_linear_model_is_exact():
     torch.testing.assert_close(generic.A, lin.A.expand(5, 2, 2))
     torch.testing.assert_close(generic.B, lin.B.expand(5, 2, 1))
     torch.testing.assert_close(generic.c, torch.zeros(5, 2, dtype=f64), atol=1e-14, rtol=0)
+
+
+def _total_sensitivities(lin, nx, nu):
+    """``d x_{k+1} / d xu_j`` implied by ``(A, B, H)`` for the QP's variables (single shooting:
+    only ``u`` free, ``x_0`` fixed): the recursion ``dx_{k+1} = A_k dx_k + B_k du_k + sum H_{k,j} dxu_j``."""
+    N, nxu = lin.A.shape[0], nx + nu
+    S = torch.zeros(N + 1, nx, N, nu, dtype=f64)
+    for k in range(N):
+        for j in range(N):
+            v = lin.A[k] @ S[k, :, j] + (lin.B[k] if j == k else 0)
+            for i in range(k if lin.H is not None else 0):
+                Hij = lin.H[k][:, i * nxu:(i + 1) * nxu]
+                v = v + Hij[:, :nx] @ S[i, :, j] + (Hij[:, nx:] if i == j else 0)
+            S[k + 1, :, j] = v
+    return S
+
+
+@pytest.mark.parametrize("kind", ["full", "reduced"])
+def test_memory_jacobians_are_the_exact_sensitivities_of_the_rollout(kind):
+    """Single shooting: (A, B, H) give the total derivatives of the whole rollout through the
+    reservoir's memory, against autograd of the differentiable rollout; the stage-wise form
+    alone does not."""
+    base = _model(kind)
+    model = CompensatedModel(base.nominal, base.esn, base.B_n, base.B_z, residual_bound=base.residual_bound,
+                             jacobians="memory")
+    model.state = base.state
+    g = torch.Generator().manual_seed(4)
+    x0, U = torch.randn(2, generator=g, dtype=f64) * 3, torch.randn(7, 1, generator=g, dtype=f64) * 5
+    lin = model.linearize(x0, U)
+    J = torch.autograd.functional.jacobian(lambda U: model.rollout(x0, U)[0], U)      # (N+1, n_x, N, n_u)
+    torch.testing.assert_close(_total_sensitivities(lin, 2, 1), J, rtol=1e-9, atol=1e-11)
+    stage_wise = replace(lin, H=None)
+    assert (_total_sensitivities(stage_wise, 2, 1) - J).abs().max() > 1e-4, "memory must matter here"
+    # the affine model reproduces the rollout at its points, memory terms included
+    xu = torch.cat([lin.x[:-1], U], 1).reshape(-1)
+    pred = torch.einsum("kij,kj->ki", lin.A, lin.x[:-1]) + torch.einsum("kij,kj->ki", lin.B, U) + lin.c + lin.H @ xu
+    torch.testing.assert_close(pred, lin.x[1:], rtol=1e-12, atol=1e-12)
+
+
+def test_memory_jacobians_at_a_guess_are_the_derivatives_through_the_guessed_states():
+    """Multiple shooting: ``H_{k,j}`` is the derivative of stage ``k``'s output with respect to
+    ``[x_j; u_j]`` through the reservoir driven along the guess (autograd of that function)."""
+    base = _model("full")
+    model = CompensatedModel(base.nominal, base.esn, base.B_n, base.B_z, residual_bound=base.residual_bound,
+                             jacobians="memory", shooting="multiple")
+    model.state = base.state
+    g = torch.Generator().manual_seed(6)
+    N = 6
+    x0, U = torch.randn(2, generator=g, dtype=f64) * 3, torch.randn(N, 1, generator=g, dtype=f64) * 5
+    guess = torch.randn(N + 1, 2, generator=g, dtype=f64) * 2
+    lin = model.linearize(x0, U, guess)
+
+    def outputs(XU):                                     # stage outputs as a function of all [x_j; u_j]
+        s, out = model.state, []
+        for k in range(N):
+            x, u = XU[k, :2], XU[k, 2:]
+            ref, s = definition(model, x, u, s)
+            out.append(ref)
+        return torch.stack(out)
+
+    XU = torch.cat([lin.x[:-1], U], 1)
+    J = torch.autograd.functional.jacobian(outputs, XU)                   # (N, n_x, N, n_xu)
+    for k in range(N):
+        torch.testing.assert_close(J[k, :, k, :2], lin.A[k], rtol=1e-9, atol=1e-11)
+        torch.testing.assert_close(J[k, :, k, 2:], lin.B[k], rtol=1e-9, atol=1e-11)
+        for j in range(k):
+            torch.testing.assert_close(J[k, :, j], lin.H[k][:, 3 * j:3 * j + 3], rtol=1e-9, atol=1e-11)
+        assert torch.all(lin.H[k][:, 3 * k:] == 0)

@@ -236,3 +236,63 @@ def test_bad_mpc_settings_raise():
     qp = CvxpyQP(2, 1, MPCSettings(horizon=5))
     with pytest.raises(ShapeError, match="expected A"):
         qp.solve(np.zeros((4, 2, 2)), np.zeros((5, 2, 1)), np.zeros((5, 2)), np.zeros(2), np.zeros(2))
+
+
+def _memory_problem(seed, N=8, nx=2, nu=1):
+    A, B, c, x0, r = ltv_problem(seed, N, nx, nu)
+    rng = np.random.default_rng(100 + seed)
+    H = 0.1 * rng.standard_normal((N, nx, N * (nx + nu)))
+    for k in range(N):
+        H[k, :, k * (nx + nu):] = 0.0                                     # only j < k
+    return A, B, c, x0, r, H
+
+
+def _condensed_reference(A, B, c, x0, r, H, settings):
+    """The memory QP condensed by hand: X = S U + e from the recursion, a dense QP in U alone
+    (input bounds only), solved by CVXPY/CLARABEL from scratch."""
+    import cvxpy as cp
+    N, nx, nu = B.shape
+    nxu = nx + nu
+    # x_{k+1} = A_k x_k + B_k u_k + c_k + sum_j H_kj [x_j; u_j]: affine in U; build S, e column by column
+    def rollout(U):
+        X = [x0]
+        for k in range(N):
+            v = A[k] @ X[k] + B[k] @ U[k] + c[k]
+            for j in range(k):
+                v = v + H[k][:, j * nxu:(j + 1) * nxu] @ np.concatenate([X[j], U[j]])
+            X.append(v)
+        return np.array(X)
+    e = rollout(np.zeros((N, nu)))
+    S = np.stack([(rollout(np.eye(N * nu)[i].reshape(N, nu)) - e).ravel() for i in range(N * nu)], 1)
+    u = cp.Variable(N * nu)
+    X = cp.reshape(S @ u + e.ravel(), (N + 1, nx), order="C")
+    Qh = np.linalg.cholesky(settings.Q)
+    cost = cp.sum_squares((X[:N] - r[:N]) @ Qh) + cp.sum_squares((X[N] - r[N]) @ Qh) + \
+        settings.R[0, 0] * cp.sum_squares(u)
+    prob = cp.Problem(cp.Minimize(cost), [u >= settings.u_min, u <= settings.u_max])
+    prob.solve(solver="CLARABEL")
+    return u.value.reshape(N, nu), rollout(u.value.reshape(N, nu))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_memory_terms_enter_the_qp_as_the_condensed_problem(backend):
+    """A QP built with memory=True solves the problem whose dynamics carry the H_{k,j} terms:
+    against that problem condensed by hand and solved from scratch, with a bound active."""
+    settings = MPCSettings(horizon=8, Q=np.diag([2.0, 0.5]), R=np.array([[0.3]]), u_min=-1.0, u_max=2.0,
+                           backend=backend)
+    qp = make_qp(2, 1, settings, memory=True)
+    active = 0
+    for seed in range(3):
+        A, B, c, x0, r, H = _memory_problem(seed)
+        sol = qp.solve(A, B, c, x0, r, None, H)
+        u_ref, x_ref = _condensed_reference(A, B, c, x0, r, H, settings)
+        np.testing.assert_allclose(sol.u, u_ref, atol=1e-4)                 # OSQP's accuracy, either backend
+        np.testing.assert_allclose(sol.x, x_ref, atol=1e-4)
+        active += int(np.any(np.isclose(u_ref, -1.0, atol=1e-6) | np.isclose(u_ref, 2.0, atol=1e-6)))
+        plain = make_qp(2, 1, settings).solve(A, B, c, x0, r)
+        assert np.abs(plain.u - sol.u).max() > 1e-3, "the memory terms must change the plan"
+    assert active > 0
+    with pytest.raises(ShapeError, match="without memory terms"):
+        make_qp(2, 1, settings).load(A, B, c, r, H)
+    with pytest.raises(SolverFailure, match="H holds non-finite"):
+        qp.load(A, B, c, r, np.full_like(H, np.nan))

@@ -7,12 +7,14 @@ from .compensated import (
     CompensatedModel,
     Folded,
     GraphJacobians,
+    MemoryJacobians,
     MultipleShooting,
     SingleShooting,
     Stages,
 )
 from .linear import LinearModel, linearize_at
+from .residual import ResidualModel
 
 __all__ = ["JACOBIANS", "SHOOTINGS", "ClosedFormJacobians", "CompensatedModel", "DynamicsModel", "Folded",
-           "GraphJacobians", "LinearModel", "Linearization", "MultipleShooting", "SingleShooting", "Stages",
+           "GraphJacobians", "LinearModel", "MemoryJacobians", "Linearization", "MultipleShooting", "ResidualModel", "SingleShooting", "Stages",
            "affine_stages", "linearize_at", "rk4", "stage_jacobians"]

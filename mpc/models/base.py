@@ -27,10 +27,16 @@ from ..errors import ShapeError
 
 @dataclass
 class Linearization:
-    """Affine stage models along a rolled-out trajectory.
+    """Affine stage models along a rolled-out trajectory,
+
+        x_{k+1} ~= A_k x_k + B_k u_k + c_k [+ sum_{j<k} H_{k,j} [x_j; u_j]],
+
+    the last term only for a model with memory linearised through it (``H`` is ``None``
+    otherwise: each stage depends on its own ``x_k, u_k`` alone).
 
     Shapes: ``x (N+1, n_x)``, ``u (N, n_u)``, ``A (N, n_x, n_x)``,
-    ``B (N, n_x, n_u)``, ``c (N, n_x)``.
+    ``B (N, n_x, n_u)``, ``c (N, n_x)``, ``H (N, n_x, N (n_x + n_u))`` (stage ``k``'s row block;
+    columns ``j (n_x + n_u) .. (j + 1)(n_x + n_u)`` hold ``H_{k,j}``, zero for ``j >= k``).
     """
 
     x: torch.Tensor
@@ -38,6 +44,7 @@ class Linearization:
     A: torch.Tensor
     B: torch.Tensor
     c: torch.Tensor
+    H: torch.Tensor | None = None
 
 
 def check_xu(model: DynamicsModel, x: torch.Tensor, u: torch.Tensor) -> None:
@@ -72,6 +79,9 @@ class DynamicsModel:
 
     #: Whether :meth:`observe` changes the model (the closed loop then times it as an update).
     learns = False
+
+    #: Whether the linearisation has memory terms ``H`` (see :class:`Linearization`).
+    memory = False
 
     def stage(self, x: torch.Tensor, u: torch.Tensor, ctx=None) -> torch.Tensor:
         raise NotImplementedError
@@ -127,10 +137,13 @@ class DynamicsModel:
         return prepared
 
 
-def affine_stages(X: torch.Tensor, U: torch.Tensor, A: torch.Tensor, B: torch.Tensor, fx: torch.Tensor) -> Linearization:
-    """The :class:`Linearization` with offsets ``c_k = f(x̄_k, ū_k) - A_k x̄_k - B_k ū_k``."""
+def affine_stages(X: torch.Tensor, U: torch.Tensor, A: torch.Tensor, B: torch.Tensor, fx: torch.Tensor,
+                  H: torch.Tensor | None = None) -> Linearization:
+    """The :class:`Linearization` with offsets ``c_k = f_k - A_k x̄_k - B_k ū_k [- sum_j H_{k,j} x̄u_j]``."""
     c = fx - torch.einsum("kij,kj->ki", A, X[:-1]) - torch.einsum("kij,kj->ki", B, U)
-    return Linearization(X, U, A, B, c)
+    if H is not None:
+        c = c - H @ torch.cat([X[:-1], U], dim=1).reshape(-1)
+    return Linearization(X, U, A, B, c, H)
 
 
 def _repeat_ctx(ctx, n: int):

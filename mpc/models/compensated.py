@@ -6,9 +6,10 @@ How it is linearised is given to it as two small objects:
   are evaluated, along the model's own rollout from the measured state, or at the
   shifted previous plan (the QP closes the defects; the reservoir pass along those
   points needs no readout, so it can be prepared before the measurement);
-- **Jacobians** (:class:`GraphJacobians`, :class:`ClosedFormJacobians`): autograd
-  through the fused stage's torch graph, or its closed form from the activations the
-  pass kept.
+- **Jacobians** (:class:`GraphJacobians`, :class:`ClosedFormJacobians`,
+  :class:`MemoryJacobians`): autograd through the fused stage's torch graph, its closed
+  form from the activations the pass kept, or that plus the exact sensitivities through
+  the reservoir's memory.
 
 Both passes along the horizon run the reservoir through :meth:`esn_torch.ESN.drive`
 and record what the Jacobians need in a :class:`Stages`.
@@ -23,6 +24,7 @@ from esn_torch import ESN, RLS
 
 from ..errors import ConfigError, NonFiniteError, ShapeError, UnknownNameError
 from .base import DynamicsModel, Linearization, affine_stages, check_xu, stage_jacobians
+from .learning import LearnsResidual
 from .linear import LinearModel
 
 
@@ -163,7 +165,55 @@ class ClosedFormJacobians:
         return J[..., :model.n_x], J[..., model.n_x:], rec.fx
 
 
-JACOBIANS = {"autograd": GraphJacobians, "analytic": ClosedFormJacobians}
+class MemoryJacobians:
+    r"""The stage-wise closed form of :class:`ClosedFormJacobians` plus the exact sensitivities of
+    every stage to the earlier ones through the reservoir's memory, which the stage-wise form drops.
+
+    A stage ``x_{k+1}`` depends on ``[x_j; u_j]``, ``j < k``, through the reservoir state ``s_k``.
+    With ``F_k = (1 - a) I + a diag(f'_k) W`` (``d s_{k+1} / d s_k``) and
+    ``Gam_k = a diag(f'_k) W_xu`` (``d s_{k+1} / d xu_k``), forward tangents over the pass,
+
+        T_0 = 0,   T_{k+1} = [F_k T_k, Gam_k]          (T_k = d s_k / d xu_{<k}, N_r x k n_xu)
+        H_{k,<k} = B_n diag(g'_k) G F_k T_k            (d x_{k+1} / d xu_{<k}),
+
+    give the lower-triangular terms of :class:`~mpc.models.Linearization` ``H``. With them the QP
+    holds the exact first-order model of the rollout (one QP a step, same size in its
+    variables, a denser constraint matrix). Cost: about eight operations a stage on
+    ``(N_r, k n_xu)`` tangents.
+    """
+
+    name = "memory"
+    memory = True
+
+    def __call__(self, model: CompensatedModel, rec: Stages):
+        A, B, fx = ClosedFormJacobians()(model, rec)
+        return A, B, fx, memory_terms(model, rec)
+
+
+def memory_terms(model: CompensatedModel, rec: Stages) -> torch.Tensor:
+    """``H (N, n_x, N n_xu)`` of :class:`MemoryJacobians` from a read-out pass ``rec``."""
+    esn = model.esn
+    f = model.with_readout(rec.f)
+    N, nr = rec.T.shape
+    nxu = f.W_xu.shape[1]
+    a = esn.leak_rate
+    slopes = esn.act.slope(rec.T)                                           # f'(pre_k) (N, N_r)
+    gp = torch.ones_like(rec.h) if model.residual_bound is None else 1 - rec.h * rec.h   # g'_k (N, n_d)
+    H = rec.X.new_zeros(N, model.n_x, N * nxu)
+    Tm = rec.X.new_zeros(nr, N * nxu)                                       # d s_k / d xu_j, block j
+    cols, vals = esn.cols.flatten(), esn.vals[:, :, None]
+    W_xu_a = f.W_xu * a
+    for k in range(N):
+        if k:
+            T = Tm[:, :k * nxu]                                            # the nonzero blocks, j < k
+            WT = (T.index_select(0, cols).view(*esn.cols.shape, -1) * vals).sum(0)   # W T (N_r, k n_xu)
+            T.mul_(1 - a).addcmul_(WT, slopes[k][:, None], value=a)          # F_k T_k
+            H[k, :, :k * nxu] = (model.B_n * gp[k]) @ (f.G @ T)             # B_n diag(g'_k) G F_k T_k
+        Tm[:, k * nxu:(k + 1) * nxu] = W_xu_a * slopes[k][:, None]          # Gam_k
+    return H
+
+
+JACOBIANS = {"autograd": GraphJacobians, "analytic": ClosedFormJacobians, "memory": MemoryJacobians}
 
 
 def _resolve(value, table: dict, what: str):
@@ -175,7 +225,7 @@ def _resolve(value, table: dict, what: str):
 
 
 # ------------------------------------------------------------------ the model
-class CompensatedModel(DynamicsModel):
+class CompensatedModel(LearnsResidual, DynamicsModel):
     r"""``x_next = f_nom(x, u) + B_n d_esn(z)``, ``z = B_z [x; u]``.
 
     ``d_esn`` is the ESN readout after the reservoir has taken ``z``: from
@@ -261,8 +311,9 @@ class CompensatedModel(DynamicsModel):
         return self.shooting.preparable
 
     @property
-    def learns(self) -> bool:
-        return self.learner is not None
+    def memory(self) -> bool:
+        """Whether the linearisation carries the memory terms ``H`` (the QP must take them)."""
+        return getattr(self.jacobians, "memory", False)
 
     def z(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return torch.cat([x, u], dim=-1) @ self.B_z.T                     # (..., n_z)
@@ -402,6 +453,30 @@ class CompensatedModel(DynamicsModel):
             s = torch.lerp(s, self.esn.act.f(recur + f.b_pre + xu @ f.W_xu.T), self.esn.leak_rate)
         return torch.stack(xs), (torch.stack(ss), torch.stack(rs))
 
+    @torch.no_grad()
+    def predict(self, x0: torch.Tensor, U: torch.Tensor, s0: torch.Tensor, w_out: torch.Tensor | None = None):
+        """Open-loop predictions from many starts at once: ``x0 (B, n_x)``, reservoir states
+        ``s0 (B, N_r)``, inputs ``U (B, N, n_u)`` -> ``X (B, N+1, n_x)``; with ``w_out (R, n_d, F)``
+        the same for ``R`` readouts at once -> ``(R, B, N+1, n_x)``. The definition stepped as is
+        (``ESN.step``, ``features``, the guard), not the buffered rollout."""
+        esn, b = self.esn, self.residual_bound
+        W = (esn.w_out if w_out is None else w_out)
+        lead = () if w_out is None else (W.shape[0],)
+        x = x0.expand(*lead, *x0.shape)
+        s = s0.expand(*lead, *s0.shape)
+        xs = [x]
+        for k in range(U.shape[-2]):
+            u = U[..., k, :].expand(*lead, *U.shape[:-2], U.shape[-1])
+            z = self.z(x, u)
+            s = esn.step(z, s)
+            phi = esn.features(s, z)
+            d = phi @ W.transpose(-1, -2) if w_out is None else torch.einsum("rbf,rdf->rbd", phi, W)
+            if b is not None:
+                d = b * torch.tanh(d / b)
+            x = self.nominal.stage(x, u) + d @ self.B_n.T
+            xs.append(x)
+        return torch.stack(xs, dim=-2)
+
     # ---------------------------------------------------------- linearisation
     def linearize(self, x0, U, X_guess=None):
         """The stages where :attr:`shooting` puts them, their Jacobians by :attr:`jacobians`."""
@@ -437,39 +512,11 @@ class CompensatedModel(DynamicsModel):
         self._expected = None
         self.stats = {"skipped_observations": 0, "held_states": 0}
 
-    def target(self, x, u, x_next) -> torch.Tensor:
-        """What the ESN should output: ``pinv(B_n) (x_next - f_nom(x, u))``."""
-        return (x_next - self.nominal.stage(x, u)) @ self.B_n_pinv.T
-
-    @torch.no_grad()
-    def expect(self, x, u) -> None:
-        """Advance the live reservoir state with ``z = B_z [x; u]``, and prepare the learner's
-        update with the features ``[1; s'; z~]`` (no measurement needed). A non-finite ``x``
-        or ``u`` holds the state (``stats["held_states"]``)."""
-        ok = bool(torch.isfinite(x).all()) and bool(torch.isfinite(u).all())
-        self._expected = (x, u, ok)
-        if not ok:
-            self.stats["held_states"] += 1
-            return
+    def advance(self, x, u) -> torch.Tensor:
+        """The live reservoir state takes ``z = B_z [x; u]``; returns the features ``[1; s'; z~]``."""
         z = self.z(x, u)
         self.state = self.esn.step(z, self.state)
-        if self.learner is not None:
-            self.learner.prepare(self.esn.features(self.state, z), self.esn.w_out)
+        return self.esn.features(self.state, z)
 
-    @torch.no_grad()
-    def observe(self, x, u, x_next) -> None:
-        """Complete the learner's update with the measured target (:meth:`expect` first, unless
-        done for this ``x, u``). A transition with a non-finite part is not learned from
-        (``stats["skipped_observations"]``)."""
-        e = self._expected
-        if e is None or not (e[0] is x or torch.equal(e[0], x)) or not (e[1] is u or torch.equal(e[1], u)):
-            self.expect(x, u)
-        ok, self._expected = self._expected[2], None
-        y = self.target(x, u, x_next) if ok else None
-        if not ok or not bool(torch.isfinite(y).all()):
-            self.stats["skipped_observations"] += 1
-            if self.learner is not None and ok:
-                self.learner.correct(self.esn.w_out, y)                  # counted as skipped there, no change
-            return
-        if self.learner is not None:
-            self.learner.correct(self.esn.w_out, y)
+    def _readout(self) -> torch.Tensor:
+        return self.esn.w_out

@@ -17,9 +17,11 @@ from .settings import BACKENDS, MPCSettings, Weights, terminal_weight
 QP_BACKENDS = {"cvxpy": CvxpyQP, "osqp": OsqpQP}
 
 
-def make_qp(n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = None) -> QP:
-    """The QP of ``settings.backend`` for a model with ``n_x`` states and ``n_u`` inputs."""
-    return QP_BACKENDS[settings.backend](n_x, n_u, settings, P_f)
+def make_qp(n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = None, *,
+            memory: bool = False) -> QP:
+    """The QP of ``settings.backend`` for a model with ``n_x`` states and ``n_u`` inputs (with the
+    memory terms of a model linearised through its memory when ``memory``)."""
+    return QP_BACKENDS[settings.backend](n_x, n_u, settings, P_f, memory=memory)
 
 
 __all__ = ["BACKENDS", "QP", "QP_BACKENDS", "CvxpyQP", "MPCSettings", "OsqpQP", "QPSolution", "Weights", "make_qp",

@@ -6,13 +6,14 @@ For a horizon ``N`` and affine stage models ``(A_k, B_k, c_k)`` (the cost of
     min  sum_{k<N} (x_k - r_k)' Q (x_k - r_k) + (u_k - u_ref)' R (u_k - u_ref)
                    [+ (u_k - u_{k-1})' R_delta (u_k - u_{k-1})]
          + (x_N - r_N)' P_f (x_N - r_N) + rho_1 sum(eps) + rho_2 ||eps||^2
-    s.t. x_0 = x̂,  x_{k+1} = A_k x_k + B_k u_k + c_k,
+    s.t. x_0 = x̂,  x_{k+1} = A_k x_k + B_k u_k + c_k [+ sum_{j<k} H_{k,j} [x_j; u_j]],
          u_min <= u_k <= u_max                         (hard)
          x_min - eps_k <= x_k <= x_max + eps_k, eps >= 0 (soft, k = 1..N)
 
 The model enters through three stacked parameters, ``A (n_x, N n_x)``,
-``B (n_x, N n_u)`` and ``c (n_x, N)``, plus ``x̂ (n_x,)``, ``r (n_x, N+1)`` and,
-with ``R_delta``, the last applied input ``u_{-1} (n_u,)``; the problem is DPP,
+``B (n_x, N n_u)`` and ``c (n_x, N)`` (and, built with ``memory=True`` for a model
+linearised through its memory, ``H (N n_x, N (n_x + n_u))``), plus ``x̂ (n_x,)``,
+``r (n_x, N+1)`` and, with ``R_delta``, the last applied input ``u_{-1} (n_u,)``; the problem is DPP,
 so CVXPY canonicalises it once and each solve only maps new parameter values to
 the solver's data. The L1 slack weight ``rho_1`` is an exact penalty: for
 ``rho_1`` above the constraints' multipliers the soft bounds hold whenever they
@@ -27,7 +28,7 @@ import cvxpy as cp
 import numpy as np
 
 from ..errors import ConfigError, SolverFailure
-from .protocol import QPSolution, check_plan, check_stage_data, check_vector
+from .protocol import QPSolution, check_memory, check_plan, check_stage_data, check_vector
 from .settings import MPCSettings, checked_weights, sym_sqrt
 
 #: ``Parameter.save_value`` stores a value without CVXPY's validation (CVXPY 1.x).
@@ -45,8 +46,10 @@ def _store(param: cp.Parameter, value: np.ndarray) -> None:
 class CvxpyQP:
     """The parameterised QP of the module docstring (implements :class:`~mpc.qp.QP`)."""
 
-    def __init__(self, n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = None) -> None:
+    def __init__(self, n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = None, *,
+                 memory: bool = False) -> None:
         N = settings.horizon
+        self.memory = bool(memory)
         w = checked_weights(n_x, n_u, settings, P_f)
         self.n_x, self.n_u, self.N, self.settings, self.weights = n_x, n_u, N, settings, w
         self.Q, self.R, self.P_f, self.u_min, self.u_max = w.Q, w.R, w.P_f, w.u_min, w.u_max
@@ -68,7 +71,12 @@ class CvxpyQP:
         # through and duals back out of.
         nxt = [self.A[:, k * n_x:(k + 1) * n_x] @ x[:, k] + self.B[:, k * n_u:(k + 1) * n_u] @ u[:, k]
                + self.c[:, k] for k in range(N)]
-        cons = [x[:, 0] == self.x0, x[:, 1:] == cp.vstack(nxt).T]
+        if self.memory:
+            self.H = cp.Parameter((N * n_x, N * (n_x + n_u)), name="H")
+            xu = cp.vec(cp.vstack([x[:, :N], u]), order="F")                # [x_0; u_0; x_1; u_1; ..]
+            cons = [x[:, 0] == self.x0, cp.vec(x[:, 1:], order="F") == cp.hstack(nxt) + self.H @ xu]
+        else:
+            cons = [x[:, 0] == self.x0, x[:, 1:] == cp.vstack(nxt).T]
         err = x - self.r
         du = u if not np.any(w.u_ref) else u - w.u_ref[:, None]
         terms = [cp.vec(Qh @ err[:, :N], order="F"), Ph @ err[:, N], cp.vec(Rh @ du, order="F")]
@@ -97,7 +105,7 @@ class CvxpyQP:
         self._x, self._u = x, u
         self.solves, self.loaded = 0, False
 
-    def load(self, A: np.ndarray, B: np.ndarray, c: np.ndarray, r: np.ndarray) -> None:
+    def load(self, A: np.ndarray, B: np.ndarray, c: np.ndarray, r: np.ndarray, H: np.ndarray | None = None) -> None:
         """Write the stage models and the reference (shapes as in :class:`~mpc.qp.QP`); a
         :meth:`solve_from` then needs only the initial state.
 
@@ -108,15 +116,18 @@ class CvxpyQP:
         N, nx, nu = self.N, self.n_x, self.n_u
         self.loaded = False
         r = check_stage_data(A, B, c, r, N, nx, nu)
+        H = check_memory(H, self.memory, N, nx, nu)
+        if self.memory:
+            _store(self.H, H.reshape(N * nx, N * (nx + nu)))
         # (N, nx, nx) -> (nx, N*nx): column block k is A_k.
         values = (A.transpose(1, 0, 2).reshape(nx, N * nx), B.transpose(1, 0, 2).reshape(nx, N * nu), c.T, r.T)
         for param, v in zip((self.A, self.B, self.c, self.r), values):
             _store(param, v)
         self.loaded = True
 
-    def solve(self, A, B, c, x0, r, u_prev=None) -> QPSolution:
+    def solve(self, A, B, c, x0, r, u_prev=None, H=None) -> QPSolution:
         """:meth:`load`, then :meth:`solve_from`."""
-        self.load(A, B, c, r)
+        self.load(A, B, c, r, H)
         return self.solve_from(x0, u_prev)
 
     def solve_from(self, x0, u_prev=None) -> QPSolution:

@@ -20,7 +20,7 @@ import osqp
 import scipy.sparse as sp
 
 from ..errors import SolverFailure
-from .protocol import QPSolution, check_plan, check_stage_data, check_vector
+from .protocol import QPSolution, check_memory, check_plan, check_stage_data, check_vector
 from .settings import MPCSettings, checked_weights
 
 _SOLVED = ("solved", "solved inaccurate")
@@ -29,8 +29,10 @@ _SOLVED = ("solved", "solved inaccurate")
 class OsqpQP:
     """The QP of the module docstring through OSQP's own interface (implements :class:`~mpc.qp.QP`)."""
 
-    def __init__(self, n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = None) -> None:
+    def __init__(self, n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = None, *,
+                 memory: bool = False) -> None:
         N = settings.horizon
+        self.memory = bool(memory)
         w = checked_weights(n_x, n_u, settings, P_f)
         self.n_x, self.n_u, self.N, self.settings, self.weights = n_x, n_u, N, settings, w
         self.Q, self.R, self.P_f, self.u_min, self.u_max = w.Q, w.R, w.P_f, w.u_min, w.u_max
@@ -73,9 +75,10 @@ class OsqpQP:
         add(row + np.arange(n_x), xi(0), np.ones(n_x))
         self.row_x0 = row + np.arange(n_x)
         row += n_x
-        # x_{k+1} - A_k x_k - B_k u_k = c_k ; A_k/B_k entries recorded in coo order
+        # x_{k+1} - A_k x_k - B_k u_k [- H_{k,j} [x_j; u_j], j < k] = c_k ; entries recorded in coo order
         self.row_dyn = row + np.arange(N * n_x)
-        a_pos, b_pos = [], []
+        a_pos, b_pos, h_pos, h_idx = [], [], [], []
+        nxu = n_x + n_u
         for k in range(N):
             r = row + k * n_x
             add(r + np.arange(n_x), xi(k + 1), np.ones(n_x))
@@ -85,6 +88,11 @@ class OsqpQP:
             ii, jj = np.meshgrid(np.arange(n_x), np.arange(n_u), indexing="ij")
             b_pos.append(len(vals) + np.arange(n_x * n_u))
             add((r + ii).ravel(), ui(k)[jj.ravel()], np.ones(n_x * n_u))
+            for j in range(k if self.memory else 0):                      # the memory terms, j < k
+                ii, cc = np.meshgrid(np.arange(n_x), np.arange(nxu), indexing="ij")
+                h_pos.append(len(vals) + np.arange(n_x * nxu))
+                h_idx.append(((k * n_x + ii) * (N * nxu) + j * nxu + cc).ravel())   # into H.ravel()
+                add((r + ii).ravel(), np.concatenate([xi(j), ui(j)])[cc.ravel()], np.ones(n_x * nxu))
         row += N * n_x
         lo.append(np.zeros(n_x + N * n_x))
         hi.append(np.zeros(n_x + N * n_x))
@@ -114,20 +122,25 @@ class OsqpQP:
         self.perm = tagged.data.astype(np.int64) - 1                      # csc position -> coo entry
         self.coo_vals = np.asarray(vals, dtype=float)
         self.a_pos, self.b_pos = np.concatenate(a_pos), np.concatenate(b_pos)
+        self.h_pos = np.concatenate(h_pos) if h_pos else np.zeros(0, dtype=np.int64)
+        self.h_idx = np.concatenate(h_idx) if h_idx else np.zeros(0, dtype=np.int64)
         A = sp.csc_matrix((self.coo_vals[self.perm], tagged.indices, tagged.indptr), shape=tagged.shape)
         self.solver = osqp.OSQP()
         self.solver.setup(self.P, self.q, A, self.l, self.u, **settings.options())
         self.solves, self.loaded, self._r, self._u_prev = 0, False, None, None
 
-    def load(self, A, B, c, r) -> None:
+    def load(self, A, B, c, r, H=None) -> None:
         """Write the stage models into the stored pattern and hand them to OSQP (which refactors
         its KKT matrix here), the reference into ``q`` (sent only when it moved), and the offsets
         into the stored ``l = u``, which :meth:`solve_from` sends together with ``x0``."""
         N, nx, nu = self.N, self.n_x, self.n_u
         self.loaded = False
         r = check_stage_data(A, B, c, r, N, nx, nu)
+        H = check_memory(H, self.memory, N, nx, nu)
         self.coo_vals[self.a_pos] = -A.ravel()
         self.coo_vals[self.b_pos] = -B.ravel()
+        if self.memory:
+            self.coo_vals[self.h_pos] = -H.ravel()[self.h_idx]
         self.l[self.row_dyn] = self.u[self.row_dyn] = c.ravel()
         if self._r is None or not np.array_equal(r, self._r):             # q only when the reference moved
             q = self.q
@@ -138,9 +151,9 @@ class OsqpQP:
         self.solver.update(Ax=self.coo_vals[self.perm])
         self.loaded = True
 
-    def solve(self, A, B, c, x0, r, u_prev=None) -> QPSolution:
+    def solve(self, A, B, c, x0, r, u_prev=None, H=None) -> QPSolution:
         """:meth:`load`, then :meth:`solve_from`."""
-        self.load(A, B, c, r)
+        self.load(A, B, c, r, H)
         return self.solve_from(x0, u_prev)
 
     def solve_from(self, x0, u_prev=None) -> QPSolution:

@@ -29,11 +29,13 @@ class QP(Protocol):
     r"""The MPC QP for fixed sizes and weights, built once and re-solved (:mod:`mpc.qp`).
 
     Shape:
-        ``load(A (N, n_x, n_x), B (N, n_x, n_u), c (N, n_x), r (N+1, n_x) | (n_x,))`` writes the
-        stage models and the reference; ``solve_from(x0 (n_x,), u_prev (n_u,) | None)`` solves
-        from the measured state (``u_prev``, the input applied last, matters only with
-        ``R_delta``); ``solve(A, B, c, x0, r, u_prev)`` is both. Every failure to give a usable
-        plan raises :class:`~mpc.SolverFailure`.
+        ``load(A (N, n_x, n_x), B (N, n_x, n_u), c (N, n_x), r (N+1, n_x) | (n_x,), H)`` writes the
+        stage models and the reference (``H (N, n_x, N (n_x + n_u))``, the memory terms of
+        :class:`~mpc.models.Linearization`, for a QP built with ``memory=True``);
+        ``solve_from(x0 (n_x,), u_prev (n_u,) | None)`` solves from the measured state
+        (``u_prev``, the input applied last, matters only with ``R_delta``);
+        ``solve(A, B, c, x0, r, u_prev, H)`` is both. Every failure to give a usable plan
+        raises :class:`~mpc.SolverFailure`.
     """
 
     n_x: int
@@ -41,13 +43,15 @@ class QP(Protocol):
     N: int
     settings: MPCSettings
     weights: Weights
+    memory: bool
 
-    def load(self, A: np.ndarray, B: np.ndarray, c: np.ndarray, r: np.ndarray) -> None: ...
+    def load(self, A: np.ndarray, B: np.ndarray, c: np.ndarray, r: np.ndarray,
+             H: np.ndarray | None = None) -> None: ...
 
     def solve_from(self, x0: np.ndarray, u_prev: np.ndarray | None = None) -> QPSolution: ...
 
     def solve(self, A: np.ndarray, B: np.ndarray, c: np.ndarray, x0: np.ndarray, r: np.ndarray,
-              u_prev: np.ndarray | None = None) -> QPSolution: ...
+              u_prev: np.ndarray | None = None, H: np.ndarray | None = None) -> QPSolution: ...
 
 
 def check_stage_data(A, B, c, r, N: int, nx: int, nu: int) -> np.ndarray:
@@ -71,6 +75,23 @@ def check_stage_data(A, B, c, r, N: int, nx: int, nu: int) -> np.ndarray:
                 raise SolverFailure(f"QP data {name} holds non-finite values")
         raise SolverFailure("QP data overflow: their sum is not finite")
     return r
+
+
+def check_memory(H, memory: bool, N: int, nx: int, nu: int):
+    """The memory terms for a QP built with (``memory=True``) or without them: zeros when a memory QP
+    gets none, :class:`ShapeError` for a plain QP that gets some or a wrong shape, and
+    :class:`SolverFailure` for non-finite values."""
+    if not memory:
+        if H is not None:
+            raise ShapeError("this QP was built without memory terms (memory=False) but was given H")
+        return None
+    if H is None:
+        return np.zeros((N, nx, N * (nx + nu)))
+    if H.shape != (N, nx, N * (nx + nu)):
+        raise ShapeError(f"expected H ({N}, {nx}, {N * (nx + nu)}), got {H.shape}")
+    if not np.isfinite(H.sum()):
+        raise SolverFailure("QP data H holds non-finite values")
+    return H
 
 
 def check_vector(x, n: int, name: str) -> np.ndarray:

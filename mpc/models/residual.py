@@ -1,0 +1,134 @@
+"""A nominal model compensated by a memoryless learned residual (the baselines of the ESN)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..errors import ConfigError, ShapeError
+from .base import DynamicsModel, Linearization, affine_stages, check_xu
+from .learning import LearnsResidual
+from .linear import LinearModel
+
+
+@dataclass
+class PreparedFeatures:
+    """What :meth:`ResidualModel.prepare_linearization` computes before the readout is known: the
+    points ``X (N+1, n_x)``, ``U (N, n_u)``, ``xu (N, n_xu)``, the features ``phi (N, F)`` and
+    their Jacobians ``dphi (N, F, n_xu)``."""
+
+    X: torch.Tensor
+    U: torch.Tensor
+    xu: torch.Tensor
+    phi: torch.Tensor
+    dphi: torch.Tensor
+
+
+class ResidualModel(LearnsResidual, DynamicsModel):
+    r"""``x_next = f_nom(x, u) + B_n g(W_out phi(z))``, ``z = B_z [x; u]``, with a memoryless feature
+    map ``phi`` (an :class:`~esn_torch.mlp.MLPFeatures`: anything with ``features(z)``, ``w_out``,
+    ``input_size``, ``output_size`` and ``n_features``).
+
+    Memoryless, so it is linearised at its rollout or at a guess (multiple shooting), and learns
+    like :class:`~mpc.CompensatedModel` (``learner`` updates ``w_out``); ``residual_bound`` is the
+    same soft guard. The features and their Jacobians (forward-mode autograd, ``n_x + n_u``
+    tangents) do not depend on the readout, so at a guess they are prepared before the
+    measurement, and the call applies the readout as it then is:
+
+        J_k = [A, B] + B_n diag(g'_k) W_out dphi/dxu (xu_k)
+    """
+
+    memoryless = True
+    one_pass_jacobians = False
+
+    def __init__(self, nominal: LinearModel, features, B_n: torch.Tensor, B_z: torch.Tensor,
+                 residual_bound: torch.Tensor | None = None, *, learner=None) -> None:
+        self.nominal, self.features = nominal, features
+        self.n_x, self.n_u = nominal.n_x, nominal.n_u
+        dt = features.w_out.dtype
+        self.B_n, self.B_z = B_n.to(dt), B_z.to(dt)
+        if self.B_n.shape != (self.n_x, features.output_size):
+            raise ShapeError(f"B_n must be ({self.n_x}, {features.output_size}), got {tuple(B_n.shape)}")
+        if self.B_z.shape != (features.input_size, self.n_x + self.n_u):
+            raise ShapeError(f"B_z must be ({features.input_size}, {self.n_x + self.n_u}), got {tuple(B_z.shape)}")
+        self.B_n_pinv = torch.linalg.pinv(self.B_n)
+        if residual_bound is not None:
+            residual_bound = torch.as_tensor(residual_bound, dtype=dt).reshape(-1)
+            if residual_bound.shape != (features.output_size,) or not bool((residual_bound > 0).all()):
+                raise ConfigError(f"residual_bound must be ({features.output_size},) and > 0", field="residual_bound")
+        self.residual_bound = residual_bound
+        if learner is not None and learner.n_features != features.n_features:
+            raise ShapeError(f"learner has {learner.n_features} features, the residual {features.n_features}")
+        self.learner = learner
+        self.reset()
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.features.w_out.dtype
+
+    def z(self, x, u):
+        return torch.cat([x, u], dim=-1) @ self.B_z.T
+
+    def stage(self, x, u, ctx=None):
+        d = self.features.features(self.z(x, u)) @ self.features.w_out.T
+        b = self.residual_bound
+        if b is not None:
+            d = b * torch.tanh(d / b)
+        return self.nominal.stage(x, u) + d @ self.B_n.T
+
+    @torch.no_grad()
+    def prepare_linearization(self, x0, U, X_guess) -> PreparedFeatures:
+        """The features and their Jacobians at ``[x0, X_guess[1:]]`` (or, without a guess, at the
+        rollout from ``x0``, which needs the readout)."""
+        check_xu(self, x0, U)
+        X = self.rollout(x0, U)[0] if X_guess is None else torch.cat([x0[None], X_guess[1:].to(x0.dtype)])
+        xu = torch.cat([X[:-1], U], dim=1)
+        feat = lambda v: self.features.features(v @ self.B_z.T)
+        with torch.enable_grad():
+            dphi = torch.func.vmap(torch.func.jacfwd(feat))(xu)             # (N, F, n_xu)
+        return PreparedFeatures(X, U, xu, feat(xu), dphi)
+
+    @torch.no_grad()
+    def finish_linearization(self, p: PreparedFeatures) -> Linearization:
+        W, b = self.features.w_out, self.residual_bound
+        d = p.phi @ W.T                                                     # (N, n_d)
+        jd = W @ p.dphi                                                     # (N, n_d, n_xu)
+        if b is not None:
+            h = torch.tanh(d / b)
+            d, jd = b * h, jd * (1 - h * h)[:, :, None]
+        M = torch.cat([self.nominal.A, self.nominal.B], dim=1)
+        J = torch.matmul(self.B_n, jd) + M
+        fx = p.xu @ M.T + self.nominal.c + d @ self.B_n.T
+        return affine_stages(p.X, p.U, J[..., :self.n_x], J[..., self.n_x:], fx)
+
+    def linearize(self, x0, U, X_guess=None):
+        """Closed form from the features' Jacobians (see the class docstring), at the guess or the rollout."""
+        return self.finish_linearization(self.prepare_linearization(x0, U, X_guess))
+
+    @torch.no_grad()
+    def predict(self, x0: torch.Tensor, U: torch.Tensor, s0=None, w_out: torch.Tensor | None = None) -> torch.Tensor:
+        """Open-loop predictions ``x0 (B, n_x)``, ``U (B, N, n_u)`` -> ``X (B, N+1, n_x)`` (``s0`` unused:
+        no memory); with ``w_out (R, n_d, F)`` for ``R`` readouts at once -> ``(R, B, N+1, n_x)``."""
+        W = self.features.w_out if w_out is None else w_out
+        lead = () if w_out is None else (W.shape[0],)
+        x = x0.expand(*lead, *x0.shape)
+        xs = [x]
+        for k in range(U.shape[-2]):
+            u = U[..., k, :].expand(*lead, *U.shape[:-2], U.shape[-1])
+            phi = self.features.features(self.z(x, u))
+            d = phi @ W.transpose(-1, -2) if w_out is None else torch.einsum("rbf,rdf->rbd", phi, W)
+            if self.residual_bound is not None:
+                d = self.residual_bound * torch.tanh(d / self.residual_bound)
+            x = self.nominal.stage(x, u) + d @ self.B_n.T
+            xs.append(x)
+        return torch.stack(xs, dim=-2)
+
+    def reset(self, x0=None) -> None:
+        self._expected = None
+        self.stats = {"skipped_observations": 0, "held_states": 0}
+
+    def advance(self, x, u):
+        return self.features.features(self.z(x, u))
+
+    def _readout(self):
+        return self.features.w_out
