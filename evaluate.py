@@ -26,7 +26,7 @@ from mpc.experiment.checkpoint import CheckpointError, load_checkpoint
 from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
 from mpc.experiment.config import ExperimentConfig, OneLineParser
 from mpc.experiment.montecarlo import jobs_for_test_set, run_jobs, summarise
-from mpc.experiment.pipeline import CONTROLLERS, baseline_gap, build_esn, evaluate, scenario_for, start_inputs
+from mpc.experiment.pipeline import CONTROLLERS, baseline_gap, build_residual, evaluate, scenario_for, start_inputs
 from mpc.experiment.runs import RunDirError, latest_run, write_json
 from mpc.experiment.tblog import EVALUATE_SUFFIX, RunLog, final_metrics
 
@@ -62,7 +62,7 @@ def load_run(run_dir: Path):
         raise CheckpointError(f"checkpoint config does not fit this version: {err}") from err
     sc = scenario_for(cfg)
     Z, Y, x0s = ck["data"]["Z"], ck["data"]["Y"], ck["data"].get("x0")
-    esn = build_esn(cfg, sc, Z)
+    esn = build_residual(cfg, sc, Z)
     fresh = {k: v.clone() for k, v in esn.state_dict().items()}
     stored = ck["esn_state"]
     wrong = sorted(set(fresh) ^ set(stored)) + [f"{k} {tuple(stored[k].shape)} stored, {tuple(v.shape)} expected"
@@ -73,7 +73,7 @@ def load_run(run_dir: Path):
     esn.load_state_dict(stored, strict=True)
     # The draw is exact except for ``vals``' rescaling by a computed spectral radius, whose last
     # bits depend on the LAPACK build and its thread count; another seed or version differs at O(1).
-    for name in ("cols", "vals", "w_in", "bias"):
+    for name in (("cols", "vals", "w_in", "bias") if cfg.fitting.residual != "mlp" else ()):
         stored = esn.state_dict()[name]
         same = (torch.equal(fresh[name], stored) if name != "vals"
                 else torch.allclose(fresh[name], stored, rtol=1e-10, atol=0.0))
@@ -120,8 +120,11 @@ def main(argv=None) -> int:
 
 def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
     torch.manual_seed(cfg.seed)
-    starts = start_inputs(sc, x0s) if cfg.esn.start == "warm" else None
-    stats = esn.statistics(Z, Y, washout=cfg.fitting.washout, starts=starts)
+    if cfg.fitting.residual == "mlp":
+        stats = esn.statistics(Z, Y)
+    else:
+        starts = start_inputs(sc, x0s) if cfg.esn.start == "warm" else None
+        stats = esn.statistics(Z, Y, washout=cfg.fitting.washout, starts=starts)
     log = RunLog(run_dir, suffix=EVALUATE_SUFFIX)
     log.clear_evaluation(list(CONTROLLERS) + ["test"])
     bar = tqdm(total=len(CONTROLLERS) * sc.steps, desc="closed loops", unit="step", leave=False)

@@ -28,7 +28,7 @@ from mpc.experiment.checkpoint import save_checkpoint
 from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
 from mpc.experiment.config import OneLineParser, add_config_args, parse_config
 from mpc.experiment.pipeline import (
-    build_esn,
+    build_residual,
     collect_all,
     config_of,
     esn_config,
@@ -108,11 +108,12 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     esn, _, _ = fit_esn(cfg, sc, Zs, Ys, report=ridge_cv, x0s=x0s)
     # Held-out check (the paper's Fig. 5): fit on the first steps, predict the rest, with the
     # reservoir phase 2 chose (the readout and its penalty see only the first steps).
-    start = start_inputs(sc, x0s[:1]) if cfg.esn.start == "warm" else None
-    check = build_esn(config_of(cfg, esn), sc, Z)
+    mlp = cfg.fitting.residual == "mlp"
+    start = start_inputs(sc, x0s[:1]) if cfg.esn.start == "warm" and not mlp else None
+    check = build_residual(config_of(cfg, esn), sc, Z)
     fit_readout(cfg, check, Z[:split], Y[:split], starts=start)
     with torch.no_grad():
-        pred, _ = check(Z, None if start is None else check.initial_state(z=start[0]))
+        pred = check(Z) if mlp else check(Z, None if start is None else check.initial_state(z=start[0]))[0]
     wo = cfg.fitting.washout
     heldout = rmse(pred[split:], Y[split:])
     split_train = rmse(pred[wo:split], Y[wo:split])
@@ -138,7 +139,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     # evaluate.py rebuilds the same network and its RLS uses the same penalty.
     cfg = config_of(cfg, esn)
     with torch.no_grad():
-        pred_all, _ = esn(Z, None if start is None else esn.initial_state(z=start[0]))
+        pred_all = esn(Z) if mlp else esn(Z, None if start is None else esn.initial_state(z=start[0]))[0]
     train_rmse = rmse(pred_all[wo:], Y[wo:])
     zero_rmse = rmse(torch.zeros_like(Y[wo:]), Y[wo:])
     summary = {
@@ -149,7 +150,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
         "heldout_rmse": heldout,
         "heldout_train_rmse": split_train,
         "heldout_split": split,
-        "spectral_radius_measured": esn.measured_spectral_radius(),
+        "spectral_radius_measured": None if mlp else esn.measured_spectral_radius(),
         "episodes": episode_records,
         "ridge": esn.ridge,
         "ridge_cv": ridge_cv or None,

@@ -31,7 +31,7 @@ from mpc import CompensatedModel, CvxpyQP, EsnMpcError, MPCController, MPCSettin
 from mpc.experiment import ExperimentConfig
 from mpc.experiment.checkpoint import load_checkpoint, save_checkpoint
 from mpc.experiment.cli import limited_threads
-from mpc.experiment.pipeline import build_esn, collect, fit_readout, make_compensated, residual_data
+from mpc.experiment.pipeline import build_residual, collect, fit_readout, make_compensated, residual_data
 from mpc.experiment.scenarios import get_scenario
 
 TYPED = (EsnMpcError,)                        # every error the library raises on purpose
@@ -122,7 +122,7 @@ def faults(seeds: int, prepare_ahead: bool = False) -> None:
     for rate, n_nan in ((0.1, 0), (0.3, 0), (0.5, 0), (0.0, 10), (0.3, 10)):
         agg, survived, costs = Counter(), 0, []
         for seed in range(seeds):
-            esn = build_esn(cfg, sc, Z)
+            esn = build_residual(cfg, sc, Z)
             stats = fit_readout(cfg, esn, Z, Y)
             ctrl = make_compensated(cfg, sc, esn, stats, Y)
             rng = np.random.default_rng(seed)

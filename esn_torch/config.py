@@ -21,24 +21,29 @@ def _f(default, help: str, **meta):
 class ESNConfig:
     """Constructor settings of :class:`~esn_torch.ESN` (see its docstring for the math).
 
+    The defaults are what controlled best in this project's measurements (a small, slow
+    reservoir with a firm ridge, warm-started: ``docs/benchmarks.md``); the paper's own
+    settings are ``reservoir_size=1500, degree=3, spectral_radius=1, leak_rate=0.4,
+    input_scaling=1, ridge=1e-4, start="zero"`` (``configs/paper.json``).
+
     Every rule on them is checked here, once: a bad value raises
     :class:`~esn_torch.ConfigError` naming the field. Each field's one-line help is in
     its metadata (``dataclasses.fields(ESNConfig)[i].metadata["help"]``).
     """
 
-    reservoir_size: int = _f(300, "reservoir units N_r (the paper: 1500); 0 = the memoryless readout on [1; z~]")
-    degree: int = _f(3, "incoming connections per reservoir unit (the paper's 'sparsity = 3')")
-    spectral_radius: float = _f(1.0, "spectral radius of the reservoir matrix")
-    leak_rate: float = _f(0.4, "leak rate a in (0, 1]")
-    input_scaling: float = _f(1.0, "scale of the input weights (inputs are normalised to zero mean, unit std)")
+    reservoir_size: int = _f(200, "reservoir units N_r (the paper: 1500); 0 = the memoryless readout on [1; z~]")
+    degree: int = _f(7, "incoming connections per reservoir unit (the paper: 3, its 'sparsity = 3')")
+    spectral_radius: float = _f(0.8, "spectral radius of the reservoir matrix (the paper: 1)")
+    leak_rate: float = _f(0.05, "leak rate a in (0, 1] (the paper: 0.4)")
+    input_scaling: float = _f(1.5, "scale of the input weights (inputs are normalised to zero mean, unit std)")
     bias_scaling: float = _f(0.2, "scale of the reservoir bias")
-    ridge: float = _f(1e-4, "ridge penalty beta of the readout (the paper's 1e-4; with a selected ridge, "
-                            "the one chosen)")
+    ridge: float = _f(8.0, "ridge penalty beta of the readout (the paper: 1e-4; with a selected ridge, "
+                           "the one chosen)")
     input_to_readout: bool = _f(True, "feed the normalised input straight to the readout too")
     activation: str = _f("tanh", "reservoir activation", choices=tuple(ACTIVATIONS))
     seed: int = _f(0, "seed of the random weights")
-    start: str = _f("zero", "reservoir start of each sequence: 'zero', or 'warm' (settled on the input held "
-                            "before it, so no step needs washing out)", choices=STARTS)
+    start: str = _f("warm", "reservoir start of each sequence: 'warm' (settled on the input held before it, "
+                            "so no step needs washing out) or 'zero' (the paper's)", choices=STARTS)
 
     def __post_init__(self) -> None:
         check_int("reservoir_size", self.reservoir_size, 0)

@@ -10,9 +10,13 @@ from esn_torch.reservoir import to_scipy
 f64 = torch.float64
 
 
+# The paper's reservoir settings, pinned so that these tests do not move with the library's defaults.
+PAPER = dict(degree=3, spectral_radius=1.0, leak_rate=0.4, input_scaling=1.0, ridge=1e-4, start="zero")
+
+
 def make(n=80, **kw):
     kw.setdefault("dtype", f64)
-    return ESN(2, 2, n, **kw)
+    return ESN(2, 2, n, **{**PAPER, **kw})
 
 
 def features_after_washout(esn, z, washout):

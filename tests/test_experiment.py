@@ -18,7 +18,7 @@ from mpc.experiment.montecarlo import jobs_for_test_set, run_jobs, summarise
 from mpc.experiment.pipeline import (
     RESERVOIR_GRID,
     baseline_gap,
-    build_esn,
+    build_residual,
     collect_all,
     evaluate,
     first_states,
@@ -214,7 +214,7 @@ def test_cross_validated_ridge_reaches_the_online_learner():
     cfg = tiny(steps=20, reservoir_size=30, train_states="all", ridge_select="cv", measurement_noise=0.02)
     sc = scenario_for(cfg)
     trajs, Zs, Ys = collect_all(cfg, sc)
-    esn = build_esn(cfg, sc, Zs)
+    esn = build_residual(cfg, sc, Zs)
     report = {}
     stats = fit_readout(cfg, esn, Zs, Ys, report)
     assert report["folds"] == 3 and report["ridge"] == esn.ridge and esn.ridge in DEFAULT_RIDGES
@@ -225,11 +225,11 @@ def test_cross_validated_ridge_reaches_the_online_learner():
 def test_a_ridge_at_the_edge_of_its_grid_warns():
     """Targets that are pure noise: the held-out error falls with the penalty all the way to the
     grid's end, so the chosen ridge is its largest, and the harness says so."""
-    cfg = tiny(steps=60)
+    cfg = tiny(steps=60, ridge_select="cv")
     sc = scenario_for(cfg)
     _, Zs, Ys = collect_all(cfg, sc)
     noise_y = [torch.randn(y.shape, generator=torch.Generator().manual_seed(1), dtype=f64) for y in Ys]
-    esn = build_esn(cfg, sc, Zs)
+    esn = build_residual(cfg, sc, Zs)
     with pytest.warns(ResultWarning, match="edge of its grid"):
         fit_readout(cfg, esn, Zs, noise_y)
     assert esn.ridge == max(DEFAULT_RIDGES)
@@ -245,7 +245,7 @@ def test_config_round_trip_and_rules():
     for bad, field in ((dict(leak_rate=-1.0), "leak_rate"), (dict(reservoir_size=0, input_to_readout=False),
                                                               "input_to_readout"),
                        (dict(horizon=-5), "horizon"), (dict(ridge=float("nan")), "ridge"),
-                       (dict(prepare_ahead=True), "prepare_ahead"), (dict(reservoir_select="cv", ridge_select="fixed"),
+                       (dict(shooting="single", prepare_ahead=True), "prepare_ahead"), (dict(reservoir_select="cv", ridge_select="fixed"),
                                                                      "reservoir_select"),
                        (dict(qp_time_limit=0.0), "qp_time_limit"), (dict(episodes=0), "episodes"),
                        (dict(guard_factor=-1.0), "guard_factor"), (dict(steps=0), "steps")):
@@ -282,18 +282,18 @@ def test_evaluate_leaves_the_esn_alone_and_returns_the_adapted_copy():
 
 
 def test_reservoir_selection_keeps_the_best_held_out_setting_and_its_config_rebuilds_it():
-    cfg = tiny(steps=20, reservoir_size=30, train_states="all", reservoir_select="cv")
+    cfg = tiny(steps=20, reservoir_size=30, train_states="all", reservoir_select="cv", ridge_select="cv")
     sc = scenario_for(cfg)
-    _, Zs, Ys = collect_all(cfg, sc)
+    trajs, Zs, Ys = collect_all(cfg, sc)
     report = {}
-    esn, stats, chosen = fit_esn(cfg, sc, Zs, Ys, report)
+    esn, stats, chosen = fit_esn(cfg, sc, Zs, Ys, report, x0s=first_states(trajs))
     scores = [r["cv_mse"] for r in report["reservoir_cv"]]
     assert len(scores) == len(RESERVOIR_GRID)
     best = report["reservoir_cv"][scores.index(min(scores))]
     e = chosen.esn
     assert (e.leak_rate, e.spectral_radius, e.input_scaling, e.ridge) == (
         best["leak_rate"], best["spectral_radius"], best["input_scaling"], best["ridge"])
-    rebuilt = build_esn(chosen, sc, Zs)
+    rebuilt = build_residual(chosen, sc, Zs)
     for name in ("cols", "vals", "w_in", "bias"):
         assert torch.equal(getattr(rebuilt, name), getattr(esn, name))
 
@@ -309,3 +309,75 @@ def test_compensation_beats_the_nominal_controller_end_to_end():
     J = ev.costs
     assert J["nominal"] > 1.05 * J["oracle"], "a gap to close"
     assert ev.recovered_fraction > 0.3, J
+
+
+def test_horizon_criterion_equals_explicit_refits_and_rollouts():
+    """The N-step open-loop criterion against a direct computation: for each time block and
+    penalty, a readout refitted by least squares without the block, and predictions by stepping
+    the model's definition (``ESN.step``, features, readout, guard) from each held-out step."""
+    from mpc.experiment.pipeline import horizon_cv, recorded
+    cfg = tiny(steps=30, reservoir_size=25, washout=0, start="warm", horizon=5)
+    sc = scenario_for(cfg)
+    trajs, Zs, Ys = collect_all(cfg, sc)
+    xus = recorded(trajs)
+    from mpc.experiment.pipeline import start_inputs
+    starts = start_inputs(sc, first_states(trajs))
+    esn = build_residual(cfg, sc, Zs)
+    ridges = [1e-3, 1.0]
+    _, info = horizon_cv(cfg, sc, esn, Zs, Ys, xus, starts=starts, ridges=ridges)
+    # the reference
+    X, U = (torch.as_tensor(a) for a in xus[0])
+    Z, Y = Zs[0], Ys[0]
+    s = esn.initial_state(z=starts[0])
+    S = []
+    for k in range(30):
+        S.append(s)
+        s = esn.step(Z[k], s)
+    Phi = torch.stack([esn.features(esn.step(Z[k], S[k]), Z[k]) for k in range(30)])
+    blocks = torch.tensor_split(torch.arange(30), 5)
+    from mpc.experiment.pipeline import residual_bound
+    b = residual_bound(cfg, Ys)
+    scale = X.std(0)
+    ref = []
+    for beta in ridges:
+        err, count = 0.0, 0
+        for block in blocks:
+            keep = torch.tensor([k for k in range(30) if k not in set(block.tolist())])
+            A = torch.cat([Phi[keep], beta ** 0.5 * torch.eye(Phi.shape[1], dtype=f64)])
+            W = torch.linalg.lstsq(A, torch.cat([Y[keep], torch.zeros(Phi.shape[1], 2, dtype=f64)])).solution.T
+            for k in block.tolist():
+                x, s = X[k], S[k]
+                for i in range(min(5, 30 - k)):
+                    z = torch.cat([x, U[k + i]]) @ sc.B_z.T
+                    s = esn.step(z, s)
+                    d = esn.features(s, z) @ W.T
+                    x = sc.nominal.stage(x, U[k + i]) + (b * torch.tanh(d / b)) @ sc.B_n.T
+                    err += float((((x - X[k + i + 1]) / scale) ** 2).mean())
+                    count += 1
+        ref.append(err / count)
+    np.testing.assert_allclose(info["horizon_mse"], ref, rtol=1e-6)
+    assert esn.ridge == ridges[int(np.argmin(ref))]
+
+
+def test_the_memoryless_baselines_fit_and_learn_like_the_esn():
+    from mpc.models import ResidualModel
+    cfg = tiny(steps=40, residual="mlp", mlp_width=16, mlp_epochs=200)
+    sc = scenario_for(cfg)
+    trajs, Zs, Ys = collect_all(cfg, sc)
+    mlp, stats, cfg = fit_esn(cfg, sc, Zs, Ys, x0s=first_states(trajs))
+    phi = mlp.features(torch.cat(Zs))
+    ref = torch.linalg.solve(phi.T @ phi + mlp.ridge * torch.eye(phi.shape[1], dtype=f64), phi.T @ torch.cat(Ys)).T
+    torch.testing.assert_close(mlp.w_out, ref, rtol=1e-7, atol=1e-9)      # the readout: ridge on the features
+    ctrl = make_compensated(cfg, sc, mlp, stats, Ys)
+    assert isinstance(ctrl.model, ResidualModel) and ctrl.model.learns
+    tr = run_closed_loop(sc.plant, ctrl, sc.x0, 20)
+    assert tr.status == "ok" and tr.stats["rls_updates"] == 20
+    lin = ctrl.model.linearize(torch.as_tensor(sc.x0), torch.ones(4, 1, dtype=f64))
+    x, u = lin.x[1], torch.ones(1, dtype=f64)
+    eps = 1e-6
+    fd = torch.stack([(ctrl.model.stage(x + eps * e, u) - ctrl.model.stage(x - eps * e, u)) / (2 * eps)
+                      for e in torch.eye(2, dtype=f64)], 1)
+    torch.testing.assert_close(lin.A[1], fd, rtol=1e-6, atol=1e-7)
+    lin_cfg = tiny(residual="linear")
+    esn = build_residual(lin_cfg, sc, Zs)
+    assert esn.reservoir_size == 0 and esn.n_features == 1 + sc.n_z

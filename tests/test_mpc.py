@@ -104,7 +104,7 @@ def test_online_learning_in_the_loop_equals_ridge_on_all_the_data():
     """The model learns by itself: after the loop its readout is the ridge fit on the training data
     and every transition of the loop together (RLS with forgetting 1 continues the fit exactly)."""
     sc = get_scenario("physical", horizon=8, steps=30)
-    esn = ESN(3, 2, 40, seed=1, dtype=f64, ridge=0.5)
+    esn = ESN(3, 2, 40, seed=1, dtype=f64, ridge=0.5, start="zero")
     g = torch.Generator().manual_seed(0)
     Z0, Y0 = torch.randn(50, 3, generator=g, dtype=f64), 0.1 * torch.randn(50, 2, generator=g, dtype=f64)
     stats = esn.fit(Z0, Y0)
@@ -115,7 +115,7 @@ def test_online_learning_in_the_loop_equals_ridge_on_all_the_data():
     U = torch.as_tensor(traj.u)
     Z1 = torch.cat([X[:-1], U], 1) @ sc.B_z.T
     Y1 = X[1:] - sc.nominal.stage(X[:-1], U)
-    ref = ESN(3, 2, 40, seed=1, dtype=f64, ridge=0.5)                   # the same draw, fitted from scratch
+    ref = ESN(3, 2, 40, seed=1, dtype=f64, ridge=0.5, start="zero")                   # the same draw, fitted from scratch
     phi0 = ref.features(ref.run_reservoir(Z0), Z0)
     phi1 = ref.features(ref.run_reservoir(Z1), Z1)                      # the loop's reservoir started at zero too
     Phi, Y = torch.cat([phi0, phi1]), torch.cat([Y0, Y1])

@@ -22,7 +22,14 @@ from mpc import (
 )
 from mpc.experiment import ExperimentConfig
 from mpc.experiment.checkpoint import load_checkpoint, save_checkpoint
-from mpc.experiment.pipeline import build_esn, collect, fit_readout, make_baselines, make_compensated, residual_data
+from mpc.experiment.pipeline import (
+    build_residual,
+    collect,
+    fit_readout,
+    make_baselines,
+    make_compensated,
+    residual_data,
+)
 from mpc.experiment.scenarios import get_scenario
 
 f64 = torch.float64
@@ -34,7 +41,7 @@ def fitted():
     sc = get_scenario("physical", horizon=8, steps=40)
     traj = collect(sc)
     Z, Y = residual_data(sc, traj)
-    esn = build_esn(cfg, sc, Z)
+    esn = build_residual(cfg, sc, Z)
     stats = fit_readout(cfg, esn, Z, Y)
     return cfg, sc, esn, stats, Y
 
@@ -186,7 +193,7 @@ def test_same_seed_same_results_bit_for_bit(fitted):
     for _ in range(2):
         traj = collect(sc)
         Z, Y = residual_data(sc, traj)
-        esn = build_esn(cfg, sc, Z)
+        esn = build_residual(cfg, sc, Z)
         stats = fit_readout(cfg, esn, Z, Y)
         runs.append(run_closed_loop(sc.plant, make_compensated(cfg, sc, esn, stats, Y), sc.x0, 20))
     assert np.array_equal(runs[0].x, runs[1].x) and np.array_equal(runs[0].u, runs[1].u)

@@ -15,7 +15,7 @@ from .pipeline import (
     Evaluation,
     ResultWarning,
     baseline_gap,
-    build_esn,
+    build_residual,
     collect,
     collect_all,
     evaluate,
@@ -32,7 +32,7 @@ from .runs import RunDirError
 from .scenarios import Scenario, get_scenario, register_scenario, scenario_names, unregister_scenario
 
 __all__ = ["CONTROLLERS", "CheckpointError", "ControlConfig", "Evaluation", "ExperimentConfig", "FitConfig",
-           "ResultWarning", "RunDirError", "Scenario", "baseline_gap", "build_esn", "collect", "collect_all",
+           "ResultWarning", "RunDirError", "Scenario", "baseline_gap", "build_residual", "collect", "collect_all",
            "evaluate", "first_states", "fit_esn", "fit_readout", "get_scenario", "load_checkpoint",
            "make_baselines", "make_compensated", "recovered_fraction", "register_scenario", "residual_data",
            "save_checkpoint", "scenario_for", "scenario_names", "unregister_scenario"]

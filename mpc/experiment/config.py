@@ -28,12 +28,16 @@ from ..models import JACOBIANS, SHOOTINGS
 from ..qp import BACKENDS
 
 #: How phase 2 chooses the readout's ridge penalty: by cross-validation of the one-step
-#: error ('cv'), or the configured ``ridge`` ('fixed').
-RIDGE_SELECTS = ("cv", "fixed")
+#: error ('cv'), of the N-step open-loop prediction error of the compensated model
+#: ('horizon', what MPC plans with), or the configured ``ridge`` ('fixed').
+RIDGE_SELECTS = ("cv", "horizon", "fixed")
 #: How phase 2 chooses the reservoir settings: as configured ('fixed'), or the best of a
 #: small grid by the same held-out error as the ridge ('cv').
 RESERVOIR_SELECTS = ("fixed", "cv")
 FITS = ("ridge", "sgd")
+#: What learns the residual: the ESN; the readout on [1; z~] alone (no reservoir, the same code);
+#: a small MLP's features with the same readout (both memoryless baselines).
+RESIDUALS = ("esn", "linear", "mlp")
 TRAIN_STATES = ("x0", "all")
 
 
@@ -50,19 +54,27 @@ def _optional(name: str, value, check) -> None:
 class FitConfig:
     """Phase 2: how the readout is fitted."""
 
-    ridge_select: str = _f("cv", "readout penalty: 'cv' (chosen from 1e-6 to 1e3 by the held-out error of the "
-                                 "training sequences, or of time blocks for fewer than 3) or 'fixed' (--ridge)",
-                           choices=RIDGE_SELECTS)
+    ridge_select: str = _f("fixed", "readout penalty: 'fixed' (--ridge), 'cv' (chosen from 1e-6 to 1e3 by the held-out one-step error "
+                                 "of the training sequences, or of time blocks for fewer than 3), 'horizon' (by "
+                                 "the held-out N-step open-loop prediction error of the compensated model, what "
+                                 "MPC plans with)", choices=RIDGE_SELECTS)
     reservoir_select: str = _f("fixed", "reservoir settings: 'fixed' (--leak-rate, --spectral-radius, "
                                         "--input-scaling) or 'cv' (the best of a small grid by the same "
                                         "held-out error as the ridge)", choices=RESERVOIR_SELECTS)
-    washout: int = _f(10, "steps dropped at the start of each training sequence")
+    washout: int = _f(0, "steps dropped at the start of each training sequence (the paper: 10, for a reservoir "
+                         "started from zero; a warm start needs none)")
     fit: str = _f("ridge", "readout fit: 'ridge' (closed form) or 'sgd' (Adam)", choices=FITS)
     sgd_epochs: int = _f(2000, "epochs of the SGD fit")
     sgd_lr: float = _f(1e-2, "Adam learning rate of the SGD fit")
     train_fraction: float = _f(0.7, "fraction of phase-1 steps fitted for the held-out check of Fig. 5")
     guard_factor: float | None = _f(5.0, "residual guard: soft bound at this many times the largest training "
                                          "residual ('none' = off)", type=float)
+    residual: str = _f("esn", "what learns the residual: 'esn', or the memoryless baselines 'linear' (the readout "
+                              "on [1; z~] alone, no reservoir) and 'mlp' (a small MLP's features, trained by "
+                              "Adam, under the same readout and online learning)", choices=RESIDUALS)
+    mlp_width: int = _f(64, "hidden units per layer of the 'mlp' residual")
+    mlp_layers: int = _f(2, "hidden layers of the 'mlp' residual")
+    mlp_epochs: int = _f(1500, "Adam epochs of the 'mlp' residual's features")
 
     def __post_init__(self) -> None:
         check_choice("ridge_select", self.ridge_select, RIDGE_SELECTS)
@@ -73,9 +85,16 @@ class FitConfig:
         check_positive("sgd_lr", self.sgd_lr)
         check_number("train_fraction", self.train_fraction, low=0.0, high=1.0, low_open=True, high_open=True)
         _optional("guard_factor", self.guard_factor, check_positive)
-        if self.reservoir_select == "cv" and self.ridge_select != "cv":
-            raise ConfigError("reservoir_select 'cv' compares held-out errors, so it needs ridge_select 'cv'",
-                              field="reservoir_select")
+        check_choice("residual", self.residual, RESIDUALS)
+        check_int("mlp_width", self.mlp_width, 1)
+        check_int("mlp_layers", self.mlp_layers, 1)
+        check_int("mlp_epochs", self.mlp_epochs, 1)
+        if self.residual == "mlp" and (self.ridge_select == "horizon" or self.reservoir_select == "cv"):
+            raise ConfigError("the 'mlp' residual has no reservoir and is fitted with ridge_select 'cv' or 'fixed'",
+                              field="residual")
+        if self.reservoir_select == "cv" and self.ridge_select == "fixed":
+            raise ConfigError("reservoir_select 'cv' compares held-out errors, so it needs ridge_select 'cv' or "
+                              "'horizon'", field="reservoir_select")
 
 
 @dataclass(frozen=True)
@@ -88,14 +107,16 @@ class ControlConfig:
     backend: str | None = _f(None, "QP backend: 'cvxpy' (CVXPY Parameters) or 'osqp' (OSQP's own interface, "
                                    "faster) (default: the scenario's)", type=str, choices=BACKENDS)
     jacobians: str = _f("autograd", "compensated model's stage Jacobians: 'autograd' (through the stage's torch "
-                                    "graph) or 'analytic' (closed form from the pass's activations)",
+                                    "graph), 'analytic' (closed form from the pass's activations) or 'memory' "
+                                    "(that plus the exact sensitivities through the reservoir's memory)",
                         choices=tuple(JACOBIANS))
-    shooting: str = _f("single", "compensated model's linearisation points: 'single' (its rollout from the "
-                                 "measured state) or 'multiple' (the shifted previous plan; the QP closes the "
-                                 "defects)", choices=tuple(SHOOTINGS))
-    prepare_ahead: bool = _f(False, "real-time split of each control step: do what does not need the measurement "
-                                    "(linearisation at the predicted state; the compensated model's reservoir "
-                                    "pass) before it; needs --shooting multiple")
+    shooting: str = _f("multiple", "compensated model's linearisation points: 'multiple' (the shifted previous "
+                                   "plan; the QP closes the defects) or 'single' (its rollout from the measured "
+                                   "state)", choices=tuple(SHOOTINGS))
+    prepare_ahead: bool | None = _f(None, "real-time split of each control step: do what does not need the "
+                                          "measurement (linearisation at the predicted state; the compensated "
+                                          "model's reservoir pass) before it; needs --shooting multiple (default: "
+                                          "on where the shooting allows it)", type=bool)
     qp_time_limit: float | None = _f(None, "wall-clock limit of each QP solve in seconds, OSQP's time_limit "
                                            "('none' = no limit); a solve cut short counts as failed and the "
                                            "controller falls back, so results then depend on the machine",
@@ -112,17 +133,24 @@ class ControlConfig:
         _optional("backend", self.backend, lambda n, v: check_choice(n, v, BACKENDS))
         check_choice("jacobians", self.jacobians, tuple(JACOBIANS))
         check_choice("shooting", self.shooting, tuple(SHOOTINGS))
-        _bool("prepare_ahead", self.prepare_ahead)
+        _optional("prepare_ahead", self.prepare_ahead, _bool)
         _optional("qp_time_limit", self.qp_time_limit, check_positive)
         check_int("sqp_iters", self.sqp_iters, 1)
         _bool("online", self.online)
         check_number("forgetting", self.forgetting, low=0.0, high=1.0, low_open=True)
         check_int("oracle_sqp_iters", self.oracle_sqp_iters, 1)
         check_positive("oracle_sqp_tol", self.oracle_sqp_tol, allow_zero=True)
-        if self.prepare_ahead and self.shooting != "multiple":
+        if self.prepare_ahead is True and self.shooting != "multiple":
             raise ConfigError("prepare_ahead needs shooting 'multiple': a single-shooting rollout of the compensated "
                               "model depends on the readout, which the update after each measurement changes",
                               field="prepare_ahead")
+
+
+    @property
+    def prepares(self) -> bool:
+        """Whether the controllers prepare each step ahead (``prepare_ahead``, or by default
+        wherever the compensated model's shooting allows it)."""
+        return self.shooting == "multiple" if self.prepare_ahead is None else self.prepare_ahead
 
 
 def _bool(name: str, value) -> None:
@@ -290,7 +318,7 @@ def add_config_args(parser: argparse.ArgumentParser) -> None:
         help = f"{f.metadata.get('help', '')} (default: {shown})"
         if "choices" in f.metadata:
             help += f"; one of {', '.join(f.metadata['choices'])}"
-        if isinstance(default, bool):
+        if isinstance(default, bool) or f.metadata.get("type") is bool:
             parser.add_argument(flag(name), dest=name, action=argparse.BooleanOptionalAction, default=None,
                                 help=help)
         else:

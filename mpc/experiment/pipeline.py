@@ -4,7 +4,7 @@
    plant, recording the transitions.
 2. :func:`residual_data` (scenario, trajectory) - the ESN's inputs
    ``z_k = B_z [x_k; u_k]`` and targets ``pinv(B_n) mu_{k+1}``, with
-   ``mu_{k+1} = x_{k+1} - f_nom(x_k, u_k)``; :func:`build_esn` and :func:`fit_readout`,
+   ``mu_{k+1} = x_{k+1} - f_nom(x_k, u_k)``; :func:`build_residual` and :func:`fit_readout`,
    or both at once with reservoir selection, :func:`fit_esn` (``cfg``, scenario, data).
 3. :func:`make_baselines` (nominal and oracle controllers, no ESN needed),
    :func:`make_compensated` (``cfg``, scenario, fitted ESN), and :func:`evaluate`,
@@ -23,13 +23,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from esn_torch import ESN, Statistics
+from esn_torch import ESN, MLPFeatures, Statistics, ridge_solve
 from esn_torch._validate import check_int
 
 from ..controller import MPCController
 from ..errors import ConfigError
 from ..loop import Trajectory, run_closed_loop
-from ..models import CompensatedModel
+from ..models import CompensatedModel, ResidualModel
 from .config import ExperimentConfig
 from .scenarios import Scenario, get_scenario
 
@@ -118,6 +118,11 @@ def first_states(trajs) -> list[np.ndarray]:
     return [np.asarray(t.x[0] if t.measured is None else t.measured[0], dtype=float) for t in trajs]
 
 
+def recorded(trajs) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Each trajectory's measured states and applied inputs, ``(X (T+1, n_x), U (T, n_u))``."""
+    return [(t.x if t.measured is None else t.measured, t.u) for t in trajs]
+
+
 def start_inputs(sc: Scenario, x0s) -> list[torch.Tensor]:
     """What a warm-started reservoir holds before each training sequence: ``B_z [x_0; u_rest]``
     for each sequence's first state ``x_0`` (the closed loop does the same from its start)."""
@@ -126,31 +131,57 @@ def start_inputs(sc: Scenario, x0s) -> list[torch.Tensor]:
 
 
 def esn_config(cfg: ExperimentConfig, sc: Scenario):
-    """The ESN settings of ``cfg`` with the scenario's overrides."""
-    return replace(cfg.esn, **sc.esn_overrides) if sc.esn_overrides else cfg.esn
+    """The ESN settings of ``cfg`` with the scenario's overrides (no reservoir for the 'linear' residual)."""
+    esn = replace(cfg.esn, **sc.esn_overrides) if sc.esn_overrides else cfg.esn
+    return replace(esn, reservoir_size=0, input_to_readout=True) if cfg.fitting.residual == "linear" else esn
 
 
-def build_esn(cfg: ExperimentConfig, sc: Scenario, Z) -> ESN:
-    """An unfitted ESN for the scenario, inputs normalised by the statistics of ``Z`` (a tensor or a list)."""
+def build_residual(cfg: ExperimentConfig, sc: Scenario, Z):
+    """The unfitted residual learner of ``cfg.fitting.residual``, inputs normalised by the statistics
+    of ``Z`` (a tensor or a list): an :class:`~esn_torch.ESN` ('esn'; 'linear' is one without a
+    reservoir) or an :class:`~esn_torch.MLPFeatures` ('mlp')."""
     Z = torch.cat(list(Z)) if isinstance(Z, (list, tuple)) else Z
-    esn = ESN.from_config(sc.n_z, sc.n_d, esn_config(cfg, sc), dtype=torch.float64)
-    esn.set_input_normalisation(Z.mean(0), Z.std(0).clamp_min(MIN_INPUT_STD))
-    return esn
+    if cfg.fitting.residual == "mlp":
+        fc = cfg.fitting
+        learner = MLPFeatures(sc.n_z, sc.n_d, (fc.mlp_width,) * fc.mlp_layers, ridge=cfg.esn.ridge, seed=cfg.seed,
+                              dtype=torch.float64)
+    else:
+        learner = ESN.from_config(sc.n_z, sc.n_d, esn_config(cfg, sc), dtype=torch.float64)
+    learner.set_input_normalisation(Z.mean(0), Z.std(0).clamp_min(MIN_INPUT_STD))
+    return learner
 
 
-def fit_readout(cfg: ExperimentConfig, esn: ESN, Z, Y, report: dict | None = None, starts=None) -> Statistics:
+def fit_readout(cfg: ExperimentConfig, esn: ESN, Z, Y, report: dict | None = None, starts=None,
+                sc: Scenario | None = None, xus=None) -> Statistics:
     """Phase 2: fit ``W_out`` on ``(Z, Y)`` (tensors or lists of sequences); returns the ridge
     statistics (for RLS).
 
-    With ``cfg.fitting.ridge_select == "cv"`` the penalty is chosen by :meth:`ESN.fit_cv` and
-    left in ``esn.ridge`` (the RLS updater then uses it too); its table goes into ``report``
-    when one is given. A penalty at the edge of the grid gives a :class:`ResultWarning`.
-    ``starts``: the inputs a warm-started reservoir holds before each sequence.
+    With ``cfg.fitting.ridge_select == "cv"`` the penalty is chosen by :meth:`ESN.fit_cv` (the
+    held-out one-step error), with ``"horizon"`` by :func:`horizon_cv` (the held-out N-step
+    open-loop prediction error of the compensated model, which needs the scenario ``sc`` and the
+    recorded states and inputs ``xus``), and left in ``esn.ridge`` (the RLS updater then uses it
+    too); its table goes into ``report`` when one is given. A penalty at the edge of the grid
+    gives a :class:`ResultWarning`. ``starts``: the inputs a warm-started reservoir holds
+    before each sequence.
     """
     fc = cfg.fitting
+    if isinstance(esn, MLPFeatures):                                      # features first, then the same readout
+        esn.train_features(Z, Y, epochs=fc.mlp_epochs, lr=fc.sgd_lr)
+        if fc.ridge_select == "cv":
+            stats, info = esn.fit_cv(Z, Y)
+            if report is not None:
+                report.update(info)
+            return stats
+        return esn.fit(Z, Y)
     kw = dict(washout=fc.washout, starts=starts)
-    if fc.ridge_select == "cv":
-        stats, info = esn.fit_cv(Z, Y, **kw)
+    if fc.ridge_select in ("cv", "horizon"):
+        if fc.ridge_select == "cv":
+            stats, info = esn.fit_cv(Z, Y, **kw)
+        else:
+            if sc is None or xus is None:
+                raise ConfigError("ridge_select 'horizon' needs the scenario and the recorded states and inputs",
+                                  field="ridge_select")
+            stats, info = horizon_cv(cfg, sc, esn, Z, Y, xus, starts=starts)
         if info["ridge"] in (min(info["ridges"]), max(info["ridges"])):
             warnings.warn(f"the cross-validated ridge {info['ridge']:.3g} is at the edge of its grid "
                           f"[{min(info['ridges']):.3g}, {max(info['ridges']):.3g}]: the best penalty may lie "
@@ -166,6 +197,71 @@ def fit_readout(cfg: ExperimentConfig, esn: ESN, Z, Y, report: dict | None = Non
     return esn.fit(Z, Y, **kw)
 
 
+#: Penalties the horizon criterion scores: 1e-6 to 1e3, one per decade (each is a batch of
+#: open-loop rollouts, so fewer than the one-step criterion's two a decade).
+HORIZON_RIDGES = tuple(10.0 ** e for e in range(-6, 4))
+
+
+@torch.no_grad()
+def horizon_cv(cfg: ExperimentConfig, sc: Scenario, esn: ESN, Zs, Ys, xus, *, starts=None, ridges=HORIZON_RIDGES,
+               folds="auto") -> tuple[Statistics, dict]:
+    r"""The ridge penalty by the held-out **N-step open-loop** prediction error of the compensated model.
+
+    The folds are :meth:`ESN.fold_statistics`'s (one per sequence for 3 or more, else 5 time
+    blocks). For each fold and penalty the readout is fitted on the other folds (closed form,
+    one eigendecomposition a fold); then, from every step ``k`` of the held-out fold, the
+    compensated model (guard included) predicts ``N`` steps open loop under the recorded inputs,
+    from the recorded state ``x_k`` and the reservoir state the recorded data drove it to; the
+    score is the mean squared error of those predictions, each state scaled by its standard
+    deviation in the data. This is the error MPC plans with, where the one-step criterion of
+    :meth:`ESN.fit_cv` only sees the first step. Fits on all samples with the best penalty and
+    sets ``esn.ridge``; returns the statistics and ``{"ridge", "ridges", "horizon_mse", "folds"}``.
+    """
+    from esn_torch.esn import fold_layout
+    Zs, Ys = list(Zs), list(Ys)
+    fc, N = cfg.fitting, sc.settings.horizon
+    parts = esn.fold_statistics(Zs, Ys, washout=fc.washout, folds=folds, starts=starts)
+    by_sequence, k_folds = fold_layout(len(Zs), folds)
+    total = Statistics.merged(parts)
+    model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Ys))   # an ESN
+    seqs = esn._sequences(Zs, Ys, starts)
+    X = [torch.as_tensor(x, dtype=torch.float64) for x, _ in xus]
+    U = [torch.as_tensor(u, dtype=torch.float64) for _, u in xus]
+    scale = torch.cat(X).std(0).clamp_min(MIN_INPUT_STD)
+    # reservoir states s_k at every step k of every sequence, driven by the recorded data
+    S = [torch.cat([s0, esn.run_reservoir(z, s0)[:-1, 0]]) for z, _, s0 in seqs]
+    windows: list[list[tuple[int, int]]] = [[] for _ in range(k_folds)]   # (sequence, start) held out by fold
+    for i, (z, _, _) in enumerate(seqs):
+        T = z.shape[0]
+        if by_sequence:
+            windows[i] += [(i, k) for k in range(fc.washout, T)]
+        else:
+            for j, block in enumerate(torch.tensor_split(torch.arange(fc.washout, T), k_folds)):
+                windows[j] += [(i, int(k)) for k in block]
+    betas = torch.as_tensor(list(ridges), dtype=torch.float64)
+    err = torch.zeros(len(betas), dtype=torch.float64)
+    count = 0
+    for part, wins in zip(parts, windows):
+        lam, V = torch.linalg.eigh(total.gram - part.gram)
+        A = V.T @ (total.cross - part.cross)                              # (F, n_d)
+        W = torch.einsum("fg,rg,gd->rdf", V, 1.0 / (lam.clamp_min(0)[None] + betas[:, None]), A)   # (R, n_d, F)
+        x0 = torch.stack([X[i][k] for i, k in wins])
+        s0 = torch.stack([S[i][k] for i, k in wins])
+        n = [min(N, U[i].shape[0] - k) for i, k in wins]                 # windows end with the data
+        Uw = torch.stack([torch.cat([U[i][k:k + m], U[i][-1:].expand(N - m, -1)]) for (i, k), m in zip(wins, n)])
+        Xw = torch.stack([torch.cat([X[i][k + 1:k + 1 + m], X[i][-1:].expand(N - m, -1)]) for (i, k), m in zip(wins, n)])
+        mask = (torch.arange(N)[None, :] < torch.tensor(n)[:, None]).to(torch.float64)   # (B, N)
+        pred = model.predict(x0, Uw, s0, w_out=W)[..., 1:, :]            # (R, B, N, n_x)
+        err += ((((pred - Xw) / scale) ** 2).mean(-1) * mask).sum((1, 2))
+        count += int(mask.sum())
+    mse = err / count
+    best = float(betas[int(torch.argmin(torch.nan_to_num(mse, nan=float("inf"))))])
+    esn.ridge = best
+    esn.w_out.copy_(ridge_solve(total, best))
+    return total, {"ridge": best, "ridges": [float(b) for b in betas], "horizon_mse": mse.tolist(),
+                   "cv_mse": mse.tolist(), "folds": len(parts)}
+
+
 #: Reservoir settings ``--reservoir-select cv`` chooses from: the configured ones, and
 #: less memory (leak 1), a shorter echo (spectral radius 0.5) and gentler inputs (0.5).
 RESERVOIR_GRID = tuple({"leak_rate": a, "spectral_radius": r, "input_scaling": s}
@@ -176,10 +272,12 @@ CHOSEN_SETTINGS = ("ridge", "leak_rate", "spectral_radius", "input_scaling")
 
 
 def fit_esn(cfg: ExperimentConfig, sc: Scenario, Zs, Ys, report: dict | None = None,
-            x0s=None) -> tuple[ESN, Statistics, ExperimentConfig]:
+            x0s=None, xus=None) -> tuple[ESN, Statistics, ExperimentConfig]:
     """Phase 2 whole: build and fit the ESN on the sequences ``Zs, Ys``; returns it, its
     statistics and the config it used. ``x0s``: each sequence's first (measured) state, which
-    a warm-started reservoir (``esn.start == "warm"``) needs (:func:`first_states`).
+    a warm-started reservoir (``esn.start == "warm"``) needs (:func:`first_states`); ``xus``:
+    each sequence's measured states and inputs, which ``ridge_select == "horizon"`` needs
+    (:func:`recorded`).
 
     With ``cfg.fitting.reservoir_select == "cv"`` every setting of :data:`RESERVOIR_GRID`
     (with the rest of ``cfg``) is built and scored by the held-out error of
@@ -195,9 +293,9 @@ def fit_esn(cfg: ExperimentConfig, sc: Scenario, Zs, Ys, report: dict | None = N
     starts = None if x0s is None else start_inputs(sc, x0s)
     best = None
     for cand in candidates:
-        esn = build_esn(cand, sc, Zs)
+        esn = build_residual(cand, sc, Zs)
         info: dict = {}
-        stats = fit_readout(cand, esn, Zs, Ys, info, starts=starts)
+        stats = fit_readout(cand, esn, Zs, Ys, info, starts=starts, sc=sc, xus=xus)
         score = min(info["cv_mse"]) if info else 0.0
         if report is not None and len(candidates) > 1:
             report.setdefault("reservoir_cv", []).append(
@@ -210,9 +308,11 @@ def fit_esn(cfg: ExperimentConfig, sc: Scenario, Zs, Ys, report: dict | None = N
     return esn, stats, config_of(chosen, esn)
 
 
-def config_of(cfg: ExperimentConfig, esn: ESN) -> ExperimentConfig:
+def config_of(cfg: ExperimentConfig, esn) -> ExperimentConfig:
     """``cfg`` with the chosen settings (ridge, reservoir) of the fitted ``esn``: the config that
     rebuilds this network and gives its RLS the same penalty."""
+    if isinstance(esn, MLPFeatures):
+        return replace(cfg, esn=replace(cfg.esn, ridge=esn.ridge))
     return replace(cfg, esn=replace(cfg.esn, **{k: getattr(esn, k) for k in CHOSEN_SETTINGS}))
 
 
@@ -237,9 +337,9 @@ def make_baselines(cfg: ExperimentConfig, sc: Scenario) -> Baselines:
     true plant), with the same settings and terminal weight."""
     c = cfg.control
     return Baselines(
-        nominal=nominal_controller(sc, sqp_iters=c.sqp_iters, prepare_ahead=c.prepare_ahead),
+        nominal=nominal_controller(sc, sqp_iters=c.sqp_iters, prepare_ahead=c.prepares),
         oracle=MPCController(sc.plant, sc.settings, sc.reference, terminal_model=sc.nominal,
-                             sqp_iters=c.oracle_sqp_iters, sqp_tol=c.oracle_sqp_tol, prepare_ahead=c.prepare_ahead),
+                             sqp_iters=c.oracle_sqp_iters, sqp_tol=c.oracle_sqp_tol, prepare_ahead=c.prepares),
     )
 
 
@@ -253,11 +353,14 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
     """
     c = cfg.control
     learner = esn.make_rls(stats, forgetting=c.forgetting) if c.online else None
-    model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y),
-                             jacobians=c.jacobians, shooting=c.shooting, learner=learner,
-                             u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64))
+    if isinstance(esn, MLPFeatures):
+        model = ResidualModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y), learner=learner)
+    else:
+        model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y),
+                                 jacobians=c.jacobians, shooting=c.shooting, learner=learner,
+                                 u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64))
     return MPCController(model, sc.settings, sc.reference, sqp_iters=c.sqp_iters, terminal_model=sc.nominal,
-                         fallback=nominal_controller(sc), prepare_ahead=c.prepare_ahead)
+                         fallback=nominal_controller(sc), prepare_ahead=c.prepares)
 
 
 def recovered_fraction(nominal: float, compensated: float, oracle: float) -> float | None:

@@ -155,3 +155,34 @@ class Actuated(DynamicsModel):
 
     def stage(self, x, u, ctx=None):
         return self.base.stage(x, self.actuator(u))
+
+
+class CSTR(DynamicsModel):
+    r"""An exothermic continuous stirred-tank reactor (first-order reaction A -> B, Arrhenius rate),
+    cooled through a jacket whose temperature ``T_c`` is the input:
+
+        C_A' = q/V (C_A0 - C_A) - k0 exp(-E/(R T)) C_A
+        T'   = q/V (T_0 - T) + (-dH)/(rho c_p) k0 exp(-E/(R T)) C_A + UA/(V rho c_p) (T_c - T)
+
+    state ``[C_A (mol/L), T (K)]``, input ``[T_c (K)]``, time in minutes; RK4 with ``substeps``
+    per ``dt``. The constants are the textbook ones (q/V = 1 /min, C_A0 = 1 mol/L, T_0 = 350 K,
+    k0 = 7.2e10 /min, E/R = 8750 K, -dH/(rho c_p) = 209.2 K L/mol, UA/(V rho c_p) = 2.092 /min),
+    with a steady state at ``C_A = 0.5, T = 350, T_c = 300`` that is open-loop unstable.
+    """
+
+    n_x, n_u = 2, 1
+
+    def __init__(self, dt: float = 0.05, substeps: int = 5, q_v: float = 1.0, ca0: float = 1.0, t0: float = 350.0,
+                 k0: float = 7.2e10, e_r: float = 8750.0, heat: float = 209.2, ua: float = 2.092) -> None:
+        self.dt, self.substeps = dt, substeps
+        self.q_v, self.ca0, self.t0, self.k0, self.e_r, self.heat, self.ua = q_v, ca0, t0, k0, e_r, heat, ua
+
+    def derivative(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        ca, T = x[..., 0], x[..., 1]
+        rate = self.k0 * torch.exp(-self.e_r / T) * ca
+        dca = self.q_v * (self.ca0 - ca) - rate
+        dT = self.q_v * (self.t0 - T) + self.heat * rate + self.ua * (u[..., 0] - T)
+        return torch.stack([dca, dT], dim=-1)
+
+    def stage(self, x, u, ctx=None):
+        return rk4(self.derivative, x, u, self.dt, self.substeps)

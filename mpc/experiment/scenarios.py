@@ -25,9 +25,10 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError, ShapeError, UnknownNameError
-from ..models import DynamicsModel, LinearModel
+from ..models import DynamicsModel, LinearModel, linearize_at
 from ..qp import MPCSettings
 from .plants import (
+    CSTR,
     Actuated,
     AffineResidualPlant,
     Pendulum,
@@ -363,4 +364,36 @@ def two_mass() -> Scenario:
                                        [-1.8, 0.0, 1.5, 1.5], [1.2, -0.7, 0.5, -0.5])],
         state_range=np.array([4.0, 1.6, 6.0, 6.0]),
         state_names=("position p1", "stretch d", "velocity v1", "velocity v2"), input_names=("force F1", "force F2"),
+    )
+
+
+#: The reactor's low-conversion steady state at T_c = 300 K (where it starts) and the
+#: open-loop-unstable one it is to be held at, with the same coolant temperature.
+CSTR_START, CSTR_TARGET, CSTR_COOLANT = np.array([0.8772, 324.48]), np.array([0.5, 350.0]), 300.0
+
+
+@register_scenario("cstr")
+def cstr() -> Scenario:
+    """An exothermic CSTR taken from its low-conversion steady state to the unstable high-conversion
+    one. Nominal: the practitioner's reactor model, whose heat of reaction is 10 % low, linearised
+    at the target operating point (autograd Jacobians, exact discretisation): near the target it
+    is close, but its steady state is off, so nominal MPC holds the reactor away from the target
+    (an offset), and during the transition the Arrhenius nonlinearity is far from linear."""
+    plant = CSTR(dt=0.05, substeps=5)
+    nominal = linearize_at(CSTR(heat=0.9 * plant.heat).derivative, CSTR_TARGET, [CSTR_COOLANT], dt=plant.dt)
+    return Scenario(
+        name="cstr",
+        description="exothermic CSTR (Arrhenius rate), from C_A = 0.88 to the unstable steady state C_A = 0.5, "
+                    "T = 350 K with the coolant temperature T_c in [280, 330] K; nominal: a model with the heat of "
+                    "reaction 10 % low, linearised at the target",
+        plant=plant, nominal=nominal,
+        settings=MPCSettings(horizon=20, Q=np.diag([100.0, 0.01]), R=np.array([[0.01]]), u_min=280.0, u_max=330.0,
+                             u_ref=[CSTR_COOLANT], R_delta=np.array([[0.05]])),
+        x0=CSTR_START, reference=CSTR_TARGET, steps=100, dt=plant.dt,
+        B_n=torch.eye(2, dtype=torch.float64), B_z=torch.eye(3, dtype=torch.float64),
+        train_x0=[np.array([0.75, 330.0]), np.array([0.95, 315.0])],
+        test_x0=[np.array(v) for v in ([0.85, 326.0], [0.9, 322.0], [0.8, 328.0], [0.7, 335.0], [0.95, 318.0],
+                                       [0.6, 342.0], [0.88, 330.0], [0.78, 322.0])],
+        state_range=np.array([0.5, 30.0]),
+        state_names=("concentration C_A", "temperature T"), input_names=("coolant T_c",),
     )

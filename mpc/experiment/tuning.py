@@ -1,0 +1,171 @@
+"""Hyperparameter search with Optuna: the search space, the two objectives, and the best settings as a file.
+
+Each trial samples the ESN's settings (:data:`SPACE`: reservoir size, degree, leak rate,
+spectral radius, input scaling, ridge, reservoir start) on top of a base
+:class:`~mpc.experiment.ExperimentConfig`, and scores them over ``seeds`` (each seed a
+fresh reservoir draw, phase 1 once for all):
+
+- ``offline``: the held-out N-step open-loop prediction error of the compensated model along
+  the recorded inputs (:func:`~mpc.experiment.pipeline.horizon_cv` at the trial's ridge);
+  needs nothing but the phase-1 data, so it is what a real plant allows;
+- ``closed_loop``: the part of the nominal controller's gap to the oracle that the
+  compensated controller leaves, ``1 - recovered fraction``, averaged over the training
+  starts. **Simulation only**: every trial runs the closed loops, and the oracle needs the
+  true plant; on a real plant each trial would be an experiment.
+
+Trials report after each seed, so that Optuna's median pruner stops bad ones early; the
+study lives in an Optuna storage (a SQLite file by default, or any database URL Optuna
+accepts), so that several processes or machines can work on one study.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..loop import run_closed_loop
+from .config import ExperimentConfig
+from .pipeline import (
+    collect_all,
+    first_states,
+    fit_esn,
+    horizon_cv,
+    make_baselines,
+    make_compensated,
+    recorded,
+    scenario_for,
+    start_inputs,
+)
+from .scenarios import Scenario
+
+OBJECTIVES = ("offline", "closed_loop")
+
+
+@dataclass(frozen=True)
+class Dim:
+    """One search dimension: ``kind`` is ``"int"``, ``"float"`` or ``"categorical"``."""
+
+    kind: str
+    low: float | None = None
+    high: float | None = None
+    log: bool = False
+    choices: tuple = ()
+
+    def suggest(self, trial, name: str):
+        if self.kind == "int":
+            return trial.suggest_int(name, int(self.low), int(self.high), log=self.log)
+        if self.kind == "float":
+            return trial.suggest_float(name, self.low, self.high, log=self.log)
+        return trial.suggest_categorical(name, list(self.choices))
+
+
+#: What a trial samples (flat setting names of :class:`~mpc.experiment.ExperimentConfig`).
+SPACE = {
+    "reservoir_size": Dim("int", 50, 1500, log=True),
+    "degree": Dim("int", 1, 10),
+    "leak_rate": Dim("float", 0.05, 1.0, log=True),
+    "spectral_radius": Dim("float", 0.1, 1.5),
+    "input_scaling": Dim("float", 0.1, 3.0, log=True),
+    "ridge": Dim("float", 1e-6, 1e3, log=True),
+    "start": Dim("categorical", choices=("zero", "warm")),
+}
+
+
+class Objective:
+    """The objective of a study (see the module docstring): ``objective(trial) -> float`` (lower is better)."""
+
+    def __init__(self, base: ExperimentConfig, kind: str, seeds, on_trial=None) -> None:
+        if kind not in OBJECTIVES:
+            raise ValueError(kind)                                         # checked by the caller first
+        self.base, self.kind, self.seeds, self.on_trial = base, kind, list(seeds), on_trial
+        self.sc: Scenario = scenario_for(base)
+        trajs, self.Zs, self.Ys = collect_all(base, self.sc)              # phase 1 once: it needs no ESN
+        self.x0s, self.xus = first_states(trajs), recorded(trajs)
+        self.starts = self.sc.training_states(base.train_states)
+        self._baselines = None
+
+    def baselines(self) -> list[tuple[float, float]]:
+        """``(J_nominal, J_oracle)`` from each training start (once per study process)."""
+        if self._baselines is None:
+            b = make_baselines(self.base, self.sc)
+            self._baselines = [(run_closed_loop(self.sc.plant, b.nominal, x0, self.sc.steps).cost,
+                                run_closed_loop(self.sc.plant, b.oracle, x0, self.sc.steps).cost) for x0 in self.starts]
+        return self._baselines
+
+    def config(self, params: dict) -> ExperimentConfig:
+        """The base settings with a trial's: its ridge is used as is (``ridge_select="fixed"``); a warm
+        start needs no washout."""
+        extra = {"ridge_select": "fixed", "reservoir_select": "fixed"}
+        if params.get("start") == "warm":
+            extra["washout"] = 0
+        return self.base.replace(**params, **extra)
+
+    def score(self, cfg: ExperimentConfig, seed: int) -> float:
+        cfg = cfg.replace(seed=seed)
+        esn, stats, cfg = fit_esn(cfg, self.sc, self.Zs, self.Ys, x0s=self.x0s, xus=self.xus)
+        if self.kind == "offline":
+            starts = start_inputs(self.sc, self.x0s) if cfg.esn.start == "warm" else None
+            _, info = horizon_cv(cfg, self.sc, esn, self.Zs, self.Ys, self.xus, starts=starts, ridges=[cfg.esn.ridge])
+            return float(info["horizon_mse"][0])
+        left = []
+        for x0, (J_nom, J_orc) in zip(self.starts, self.baselines()):
+            tr = run_closed_loop(self.sc.plant, make_compensated(cfg, self.sc, esn, stats, self.Ys), x0, self.sc.steps)
+            left.append(1.0 if tr.diverged else (tr.cost - J_orc) / (J_nom - J_orc))
+        return float(np.mean(left))
+
+    def __call__(self, trial) -> float:
+        import optuna
+        params = {name: dim.suggest(trial, name) for name, dim in SPACE.items()}
+        cfg = self.config(params)
+        values = []
+        for i, seed in enumerate(self.seeds):
+            values.append(self.score(cfg, seed))
+            trial.report(float(np.mean(values)), i)
+            if trial.should_prune():
+                if self.on_trial is not None:
+                    self.on_trial(trial, params, float(np.mean(values)), values, pruned=True)
+                raise optuna.TrialPruned()
+        value = float(np.mean(values))
+        if self.on_trial is not None:
+            self.on_trial(trial, params, value, values, pruned=False)
+        return value
+
+
+def run_study(base: ExperimentConfig, *, objective: str, trials: int, seeds, storage: str, study_name: str,
+              timeout: float | None = None, sampler_seed: int = 0, on_trial=None):
+    """Create (or join) the study and run ``trials`` trials in this process; returns the study."""
+    import optuna
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    logging.getLogger("mpc").setLevel(logging.ERROR)                        # fallbacks of bad trials
+    study = optuna.create_study(study_name=study_name, storage=storage, direction="minimize", load_if_exists=True,
+                                sampler=optuna.samplers.TPESampler(seed=sampler_seed),
+                                pruner=optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")                                    # ridge-at-edge etc. of sampled trials
+        with torch.no_grad():
+            study.optimize(Objective(base, objective, seeds, on_trial), n_trials=trials, timeout=timeout,
+                           catch=(RuntimeError, ValueError))
+    return study
+
+
+def best_settings(study, base: ExperimentConfig) -> dict:
+    """The best trial as a settings file for ``train.py --config``: ``{"config": {...}, ...}``."""
+    best = study.best_trial
+    settings = {**best.params, "ridge_select": "fixed", "reservoir_select": "fixed", "scenario": base.scenario}
+    if best.params.get("start") == "warm":
+        settings["washout"] = 0
+    return {"config": settings, "objective": best.value, "trial": best.number, "study": study.study_name,
+            "trials": len(study.trials)}
+
+
+def write_best(path: Path, study, base: ExperimentConfig) -> dict:
+    data = best_settings(study, base)
+    ExperimentConfig().replace(**data["config"])                          # the file must be a valid config
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(data, indent=2) + "\n")
+    return data
