@@ -2,7 +2,7 @@
 
     python benchmarks/recovered_fraction.py                         # physical, seeds 0-4
     python benchmarks/recovered_fraction.py --scenario paper --seeds 0 1 2 3 4
-    python benchmarks/recovered_fraction.py --set jacobians=analytic shooting=multiple
+    python benchmarks/recovered_fraction.py --configs default paper-horizon --set jacobians=memory
 
 The nominal and oracle closed loops do not depend on the ESN seed, so they
 run once per scenario; phase 1, the fit and the compensated loop run per
@@ -31,15 +31,21 @@ from mpc.experiment.pipeline import (
     scenario_for,
 )
 
-FIXED = {"ridge_select": "fixed"}                          # the paper's ridge of 1e-4
+#: The paper's ESN: 1500 units, degree 3, spectral radius 1, leak rate 0.4, input scaling 1.
+PAPER_ESN = {"reservoir_size": 1500, "degree": 3, "spectral_radius": 1.0, "leak_rate": 0.4, "input_scaling": 1.0}
 CONFIGS = {
-    "default": {},                                          # 300 units, ridge by cross-validation
-    "default-fixed": FIXED,
-    "default-fixed-offline": {**FIXED, "online": False},
-    "default-fixed-washout0": {**FIXED, "washout": 0},
-    "paper": {**FIXED, "reservoir_size": 1500},             # the paper: 1500 units, ridge 1e-4, degree 3, rho 1, a 0.4
-    "paper-offline": {**FIXED, "reservoir_size": 1500, "online": False},
-    "paper-cv": {"reservoir_size": 1500},
+    "default": {},                                          # the library's defaults
+    "default-offline": {"online": False},                   # no RLS in the closed loop
+    "default-memory": {"jacobians": "memory"},              # exact sensitivities through the reservoir's memory
+    "default-zero-start": {"start": "zero", "washout": 10},  # the paper's reservoir start, with its washout
+    "linear": {"residual": "linear"},                       # memoryless readout on [1; z~]
+    "mlp": {"residual": "mlp"},                             # a small MLP fitted with torch.optim
+    # the paper's protocol as printed: ridge 1e-4, zero start, washout 10, single shooting
+    "paper": {**PAPER_ESN, "ridge": 1e-4, "ridge_select": "fixed", "start": "zero", "washout": 10,
+              "shooting": "single", "prepare_ahead": False},
+    # the paper's reservoir, warm-started, ridge by the horizon-long criterion, the default controller
+    "paper-horizon": {**PAPER_ESN, "ridge_select": "horizon"},
+    "paper-horizon-memory": {**PAPER_ESN, "ridge_select": "horizon", "jacobians": "memory"},
 }
 
 
