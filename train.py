@@ -105,7 +105,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
 
     # Phase 2: the readout on all phase-1 data (one sequence per training start).
     ridge_cv: dict = {}
-    esn, _, _ = fit_esn(cfg, sc, Zs, Ys, report=ridge_cv, x0s=x0s)
+    esn, _, _ = fit_esn(cfg, sc, Zs, Ys, report=ridge_cv, trajs=trajs)
     # Held-out check (the paper's Fig. 5): fit on the first steps, predict the rest, with the
     # reservoir phase 2 chose (the readout and its penalty see only the first steps).
     mlp = cfg.fitting.residual == "mlp"

@@ -42,7 +42,7 @@ from mpc import run_closed_loop
 from mpc.experiment import ExperimentConfig
 from mpc.experiment.cli import limited_threads
 from mpc.experiment.config import overrides_from_strings
-from mpc.experiment.pipeline import collect_all, first_states, fit_esn, make_baselines, make_compensated, scenario_for
+from mpc.experiment.pipeline import collect_all, fit_esn, make_baselines, make_compensated, scenario_for
 
 VARIANTS = {"stage/rti": ("analytic", 1), "memory/rti": ("memory", 1), "stage/sqp": ("analytic", None),
             "memory/sqp": ("memory", None)}
@@ -93,7 +93,7 @@ def budget_job(args) -> dict:
         cfg = ExperimentConfig(scenario=scenario).replace(seed=seed, **extra)
         sc = scenario_for(cfg)
         trajs, Zs, Ys = collect_all(cfg, sc)
-        esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, x0s=first_states(trajs))
+        esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
         b = make_baselines(cfg, sc)
         out = {"scenario": scenario, "seed": seed, "ridge": esn.ridge, "costs": {}, "step_ms": {}}
         for name in ("nominal", "oracle"):

@@ -23,7 +23,6 @@ from mpc.experiment.cli import limited_threads
 from mpc.experiment.config import overrides_from_strings
 from mpc.experiment.pipeline import (
     collect_all,
-    first_states,
     fit_esn,
     make_baselines,
     make_compensated,
@@ -79,7 +78,7 @@ def run(ns, extra) -> None:
             cfg = base.replace(seed=seed, **overrides)
             sc = scenario_for(cfg)
             trajs, Zs, Ys = collect_all(cfg, sc)
-            esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, x0s=first_states(trajs))
+            esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
             tr = run_closed_loop(sc.plant, make_compensated(cfg, sc, esn, stats, Ys), sc.x0, sc.steps)
             rows.append({"seed": seed, "cost": tr.cost, "ridge": esn.ridge, "recovered_fraction": recovered_fraction(J_nom, tr.cost, J_orc),
                          "step_ms_median": float(np.median(tr.step_ms))})

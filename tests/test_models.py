@@ -10,7 +10,7 @@ from conftest import compensated_model
 from esn_torch import ESN
 from mpc import CompensatedModel, DynamicsModel, LinearModel, UnknownNameError, linearize_at
 from mpc.experiment.plants import Pendulum, SpringDamper, euler_spring_damper
-from mpc.models import stage_jacobians
+from mpc.models import FusedStage, stage_jacobians
 
 f64 = torch.float64
 
@@ -77,7 +77,7 @@ def test_compensated_stage_and_rollout_equal_the_definition(kind, activation):
         assert (raw.rollout(x0, U)[0] - X).abs().max() > 1e-3
 
 
-@pytest.mark.parametrize("which", ["plant", "autograd", "analytic"])
+@pytest.mark.parametrize("which", ["plant", "autograd", "analytic", "graph"])
 def test_jacobians_match_finite_differences(which):
     model = SpringDamper() if which == "plant" else compensated_model(
         jacobians=which, residual_bound=torch.tensor([0.3, 2.0], dtype=f64))
@@ -99,22 +99,24 @@ def test_jacobians_match_finite_differences(which):
 
 @pytest.mark.parametrize("kind", ["full", "reduced"])
 @pytest.mark.parametrize("activation", ["tanh", "sigmoid", "identity"])
-def test_analytic_jacobians_match_autograd(kind, activation):
-    """The closed form against autograd through the stage's graph, in both shootings."""
+def test_analytic_and_function_jacobians_match_autograd_through_the_graph(kind, activation):
+    """The closed form and autograd through the fused stage's Function against autograd through
+    the stage's plain torch graph, in both shootings."""
     base = _model(kind, activation)
     g = torch.Generator().manual_seed(8)
     x0, U = torch.randn(2, generator=g, dtype=f64) * 3, torch.randn(9, 1, generator=g, dtype=f64) * 5
     guess = base.rollout(x0, U)[0] + 0.3 * torch.randn(10, 2, generator=g, dtype=f64)
     for shooting, X_guess in (("single", None), ("multiple", guess)):
         lins = []
-        for j in ("autograd", "analytic"):
+        for j in ("graph", "analytic", "autograd"):
             m = CompensatedModel(base.nominal, base.esn, base.B_n, base.B_z, residual_bound=base.residual_bound,
                                  jacobians=j, shooting=shooting)
             m.state = base.state
             lins.append(m.linearize(x0, U, X_guess))
-        for name in ("x", "A", "B", "c"):
-            torch.testing.assert_close(getattr(lins[1], name), getattr(lins[0], name), rtol=1e-12, atol=1e-12,
-                                       msg=f"{shooting} {name}")
+        for lin, j in zip(lins[1:], ("analytic", "autograd")):
+            for name in ("x", "A", "B", "c"):
+                torch.testing.assert_close(getattr(lin, name), getattr(lins[0], name), rtol=1e-12, atol=1e-12,
+                                           msg=f"{j} {shooting} {name}")
         assert (lins[0].A - base.nominal.A).abs().max() > 1e-4, "the residual's Jacobian must not vanish"
 
 
@@ -140,7 +142,7 @@ def test_unknown_linearisation_choices_are_refused():
         compensated_model(shooting="double")
 
 
-@pytest.mark.parametrize("jacobians", ["autograd", "analytic"])
+@pytest.mark.parametrize("jacobians", ["autograd", "analytic", "graph"])
 def test_multiple_shooting_linearises_at_the_guess(jacobians):
     """At its own rollout the guess gives single shooting's model; elsewhere the stages are
     evaluated at the guessed states (the reservoir driven by them) and ``c_k`` holds the defects."""
@@ -311,3 +313,26 @@ def test_memory_jacobians_at_a_guess_are_the_derivatives_through_the_guessed_sta
         for j in range(k):
             torch.testing.assert_close(J[k, :, j], lin.H[k][:, 3 * j:3 * j + 3], rtol=1e-9, atol=1e-11)
         assert torch.all(lin.H[k][:, 3 * k:] == 0)
+
+
+@pytest.mark.parametrize("activation", ["tanh", "sigmoid", "identity"])
+@pytest.mark.parametrize("guarded", [True, False])
+def test_the_fused_stage_function_passes_gradcheck_and_is_the_stage(activation, guarded):
+    """``FusedStage``'s closed-form backward against finite differences (``gradcheck``, in all of its
+    inputs, batched), and its forward against the model's stage on the same folded matrices."""
+    model = _model("full", activation)
+    if not guarded:
+        model = CompensatedModel(model.nominal, model.esn, model.B_n, model.B_z)
+        model.state = _model("full", activation).state
+    f = model.folded()
+    g = torch.Generator().manual_seed(12)
+    nr = model.esn.reservoir_size
+    xu = torch.randn(2, 3, 3, generator=g, dtype=f64, requires_grad=True)
+    s = (0.5 * torch.randn(3, nr, generator=g, dtype=f64)).requires_grad_(True)
+    p = torch.randn(3, nr, generator=g, dtype=f64, requires_grad=True)
+    fn = lambda xu, s, p: FusedStage.apply(xu, s, p, f, model.B_n, model.residual_bound, model.esn.act,
+                                            model.esn.leak_rate)
+    assert torch.autograd.gradcheck(fn, (xu, s, p))
+    recur = (p - f.b_pre).detach()
+    torch.testing.assert_close(fn(xu, s, p).detach(), model.fused_stage(f, xu.detach(), s.detach(), recur),
+                               rtol=1e-12, atol=1e-12)

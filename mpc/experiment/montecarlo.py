@@ -33,7 +33,6 @@ from .config import ExperimentConfig
 from .pipeline import (
     EVAL_NOISE_SEED,
     collect_all,
-    first_states,
     fit_esn,
     make_baselines,
     make_compensated,
@@ -59,11 +58,11 @@ def _cfg(config: str) -> ExperimentConfig:
 
 @functools.lru_cache(maxsize=16)
 def _phase1(config: str):
-    """Phase-1 sequences (Z_i, Y_i) and first states from each training state, nominal MPC
+    """Phase-1 sequences (Z_i, Y_i) and trajectories from each training state, nominal MPC
     (noise seeded as in train.py)."""
     cfg = _cfg(config)
     trajs, Zs, Ys = collect_all(cfg, scenario_for(cfg))
-    return Zs, Ys, first_states(trajs)
+    return Zs, Ys, trajs
 
 
 def run_job(job: Job) -> dict:
@@ -92,9 +91,9 @@ def _run_job(job: Job) -> dict:
             out[name] = _cost(run_closed_loop(sc.plant, getattr(b, name), x0, sc.steps,
                                               **noise(sc, EVAL_NOISE_SEED + job.state)))
         return out
-    Zs, Ys, x0s = _phase1(job.config)
+    Zs, Ys, trajs = _phase1(job.config)
     cfg = cfg.replace(seed=job.seed)
-    esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, x0s=x0s)
+    esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
     ctrl = make_compensated(cfg, sc, esn, stats, Ys)
     out["compensated"] = _cost(run_closed_loop(sc.plant, ctrl, x0, sc.steps, **noise(sc, EVAL_NOISE_SEED + job.state)))
     out["ridge"] = esn.ridge

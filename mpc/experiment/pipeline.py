@@ -179,8 +179,8 @@ def fit_readout(cfg: ExperimentConfig, esn: ESN, Z, Y, report: dict | None = Non
             stats, info = esn.fit_cv(Z, Y, **kw)
         else:
             if sc is None or xus is None:
-                raise ConfigError("ridge_select 'horizon' needs the scenario and the recorded states and inputs",
-                                  field="ridge_select")
+                raise ConfigError("ridge_select 'horizon' needs the scenario and the recorded states and inputs "
+                                  "(fit_esn(..., trajs=...))", field="ridge_select")
             stats, info = horizon_cv(cfg, sc, esn, Z, Y, xus, starts=starts)
         if info["ridge"] in (min(info["ridges"]), max(info["ridges"])):
             warnings.warn(f"the cross-validated ridge {info['ridge']:.3g} is at the edge of its grid "
@@ -271,13 +271,14 @@ RESERVOIR_GRID = tuple({"leak_rate": a, "spectral_radius": r, "input_scaling": s
 CHOSEN_SETTINGS = ("ridge", "leak_rate", "spectral_radius", "input_scaling")
 
 
-def fit_esn(cfg: ExperimentConfig, sc: Scenario, Zs, Ys, report: dict | None = None,
+def fit_esn(cfg: ExperimentConfig, sc: Scenario, Zs, Ys, report: dict | None = None, *, trajs=None,
             x0s=None, xus=None) -> tuple[ESN, Statistics, ExperimentConfig]:
     """Phase 2 whole: build and fit the ESN on the sequences ``Zs, Ys``; returns it, its
-    statistics and the config it used. ``x0s``: each sequence's first (measured) state, which
-    a warm-started reservoir (``esn.start == "warm"``) needs (:func:`first_states`); ``xus``:
-    each sequence's measured states and inputs, which ``ridge_select == "horizon"`` needs
-    (:func:`recorded`).
+    statistics and the config it used. ``trajs``: the closed loops the sequences came from
+    (:func:`collect_all`), which give what the settings may need: each sequence's first
+    measured state, where a warm-started reservoir (``esn.start == "warm"``) settles
+    (:func:`first_states`, or pass ``x0s``), and its measured states and inputs, which
+    ``ridge_select == "horizon"`` scores along (:func:`recorded`, or pass ``xus``).
 
     With ``cfg.fitting.reservoir_select == "cv"`` every setting of :data:`RESERVOIR_GRID`
     (with the rest of ``cfg``) is built and scored by the held-out error of
@@ -285,6 +286,9 @@ def fit_esn(cfg: ExperimentConfig, sc: Scenario, Zs, Ys, report: dict | None = N
     spectral radius, input scaling and ridge, so that a checkpoint of it rebuilds the same
     network.
     """
+    if trajs is not None:
+        x0s = first_states(trajs) if x0s is None else x0s
+        xus = recorded(trajs) if xus is None else xus
     candidates = [cfg]
     if cfg.fitting.reservoir_select == "cv":
         candidates = [replace(cfg, esn=replace(cfg.esn, **g)) for g in RESERVOIR_GRID]
@@ -455,13 +459,13 @@ def learn_over_episodes(cfg: ExperimentConfig, sc: Scenario, episodes: int, prog
     """
     check_int("episodes", episodes, 1)
     trajs, Zs, Ys = collect_all(cfg, sc)
-    x0s = first_states(trajs)
+    trajs = list(trajs)
     starts = sc.training_states(cfg.train_states)
     records = [{"episode": 0, "controller": "nominal", "cost": float(sum(t.cost for t in trajs)),
                 "costs": [t.cost for t in trajs], "samples": int(sum(z.shape[0] for z in Zs))}]
     no_online = replace(cfg, control=replace(cfg.control, online=False))
     for ep in range(1, episodes + 1):
-        esn, stats, _ = fit_esn(cfg, sc, Zs, Ys, x0s=x0s)
+        esn, stats, _ = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
         ctrl = make_compensated(no_online, sc, esn, stats, Ys)
         costs, fitted_on = [], int(sum(z.shape[0] for z in Zs))
         for i, x0 in enumerate(starts):
@@ -472,10 +476,10 @@ def learn_over_episodes(cfg: ExperimentConfig, sc: Scenario, episodes: int, prog
             Z, Y = residual_data(sc, tr)
             Zs.append(Z)
             Ys.append(Y)
-            x0s.extend(first_states([tr]))
+            trajs.append(tr)
         records.append({"episode": ep, "controller": "compensated", "cost": float(sum(costs)), "costs": costs,
                         "samples": fitted_on})
         if progress is not None:
             progress.update(1)
-    esn, stats, _ = fit_esn(cfg, sc, Zs, Ys, x0s=x0s)
-    return records, (esn, stats, Zs, Ys, x0s)
+    esn, stats, _ = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+    return records, (esn, stats, Zs, Ys, first_states(trajs))

@@ -3,6 +3,7 @@ from .base import DynamicsModel, Linearization, affine_stages, rk4, stage_jacobi
 from .compensated import (
     JACOBIANS,
     SHOOTINGS,
+    AutogradJacobians,
     ClosedFormJacobians,
     CompensatedModel,
     Folded,
@@ -11,10 +12,13 @@ from .compensated import (
     MultipleShooting,
     SingleShooting,
     Stages,
+    affine_jacobian,
 )
+from .fused import FusedStage, stage_jacobian
 from .linear import LinearModel, linearize_at
 from .residual import ResidualModel
 
-__all__ = ["JACOBIANS", "SHOOTINGS", "ClosedFormJacobians", "CompensatedModel", "DynamicsModel", "Folded",
-           "GraphJacobians", "LinearModel", "MemoryJacobians", "Linearization", "MultipleShooting", "ResidualModel", "SingleShooting", "Stages",
-           "affine_stages", "linearize_at", "rk4", "stage_jacobians"]
+__all__ = ["JACOBIANS", "SHOOTINGS", "AutogradJacobians", "ClosedFormJacobians", "CompensatedModel",
+           "DynamicsModel", "Folded", "FusedStage", "GraphJacobians", "LinearModel", "Linearization",
+           "MemoryJacobians", "MultipleShooting", "ResidualModel", "SingleShooting", "Stages", "affine_jacobian",
+           "affine_stages", "linearize_at", "rk4", "stage_jacobian", "stage_jacobians"]

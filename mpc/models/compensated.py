@@ -6,24 +6,27 @@ How it is linearised is given to it as two small objects:
   are evaluated, along the model's own rollout from the measured state, or at the
   shifted previous plan (the QP closes the defects; the reservoir pass along those
   points needs no readout, so it can be prepared before the measurement);
-- **Jacobians** (:class:`GraphJacobians`, :class:`ClosedFormJacobians`,
-  :class:`MemoryJacobians`): autograd through the fused stage's torch graph, its closed
-  form from the activations the pass kept, or that plus the exact sensitivities through
-  the reservoir's memory.
+- **Jacobians** (:class:`AutogradJacobians`, :class:`ClosedFormJacobians`,
+  :class:`MemoryJacobians`, :class:`GraphJacobians`): autograd through the fused stage
+  written as a :class:`~mpc.models.fused.FusedStage` function with a closed-form backward
+  (the default), the Jacobians' closed form in one batched product, that plus the exact
+  sensitivities through the reservoir's memory, or autograd through the stage's plain torch
+  graph (the reference the others are tested against).
 
 Both passes along the horizon run the reservoir through :meth:`esn_torch.ESN.drive`
 and record what the Jacobians need in a :class:`Stages`.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import torch
 
 from esn_torch import ESN, RLS
 
 from ..errors import ConfigError, NonFiniteError, ShapeError, UnknownNameError
-from .base import DynamicsModel, Linearization, affine_stages, check_xu, stage_jacobians
+from .base import DynamicsModel, Linearization, check_xu, stage_jacobians
+from .fused import stage_jacobian
 from .learning import LearnsResidual
 from .linear import LinearModel
 
@@ -61,7 +64,10 @@ class Stages:
     by the multiple-shooting pass, which reads out from them), ``R (N, N_r)`` the products
     ``W s_k``, ``T (N, N_r)`` the activations ``f(pre_k)``; once read out, ``h (N, n_d)``
     the guard's ``tanh(d_raw / b)`` (``d_raw`` itself without a guard) and ``fx (N, n_x)``
-    the stage outputs; ``f`` the folded matrices used.
+    the stage outputs; ``f`` the folded matrices used. What a multiple-shooting preparation
+    can add, needing no readout: ``nom (N, n_x)`` the nominal part ``M xu + m0`` of the
+    outputs, ``Q (N, N_r, n_xu)`` the products ``a diag(f'(pre_k)) W_xu`` of the closed-form
+    Jacobians, and in ``ahead`` what other Jacobians prepare.
     """
 
     X: torch.Tensor
@@ -74,6 +80,9 @@ class Stages:
     f: Folded
     h: torch.Tensor | None = None
     fx: torch.Tensor | None = None
+    nom: torch.Tensor | None = None
+    Q: torch.Tensor | None = None
+    ahead: dict = field(default_factory=dict)
 
     @property
     def states(self) -> torch.Tensor:
@@ -113,56 +122,93 @@ class MultipleShooting:
         if X_guess.shape != (U.shape[0] + 1, model.n_x):
             raise ShapeError(f"X_guess must be ({U.shape[0] + 1}, {model.n_x}) for U {tuple(U.shape)}, "
                              f"got {tuple(X_guess.shape)}")
-        return model.stages_along(torch.cat([x0[None], X_guess[1:].to(x0.dtype)]), U)
+        rec = model.stages_along(torch.cat([x0[None], X_guess[1:].to(x0.dtype)]), U)
+        ahead = getattr(model.jacobians, "prepare", None)
+        if ahead is not None:
+            ahead(model, rec)
+        return rec
 
     def stages(self, model: CompensatedModel, x0, U, X_guess) -> Stages:
         if X_guess is None or U.shape[0] == 0:
             return model.rollout_stages(x0, U)
-        return model.read_out(self.prepare(model, x0, U, X_guess))
+        rec = self.prepare(model, x0, U, X_guess)
+        return rec if getattr(model.jacobians, "reads_out", False) else model.read_out(rec)
 
 
 SHOOTINGS = {"single": SingleShooting, "multiple": MultipleShooting}
 
 
 # ------------------------------------------------------------------ Jacobians
-class GraphJacobians:
-    """``A_k, B_k`` by autograd through the torch graph of the fused stage (:func:`stage_jacobians`),
-    evaluated from the recorded ``s_k`` and ``W s_k``; the offsets come from that forward too."""
+class AutogradJacobians:
+    """``J_k = [A_k, B_k]`` by autograd through :class:`~mpc.models.fused.FusedStage`, the fused stage
+    as a ``torch.autograd.Function`` whose backward is the closed form from the activations
+    (:func:`~mpc.models.fused.stage_jacobian`: one forward, ``n_x`` backward passes), at the
+    recorded ``s_k`` and ``W s_k``, with the activations and next states the pass kept; the
+    outputs come from that forward."""
 
     name = "autograd"
+    #: its forward gives the stage outputs, so a prepared pass needs no separate read-out
+    reads_out = True
+
+    @staticmethod
+    def prepare(model: CompensatedModel, rec: Stages) -> None:
+        """What of the Function's inputs needs no readout: ``W s_k + b_pre`` and the slopes ``a f'(pre_k)``."""
+        rec.ahead["p"] = rec.R + rec.f.b_pre
+        rec.ahead["q"] = model.esn.act.slope(rec.T).mul_(model.esn.leak_rate)
+
+    def __call__(self, model: CompensatedModel, rec: Stages):
+        if "q" not in rec.ahead:
+            self.prepare(model, rec)
+        f = model.with_readout(rec.f)
+        nr = rec.R.shape[1]
+        kept = (rec.T, rec.Phi[:, 1:1 + nr], rec.ahead["q"])
+        return stage_jacobian(rec.xu, rec.states, rec.ahead["p"], f, model.B_n, model.residual_bound,
+                              model.esn.act, model.esn.leak_rate, kept=kept)
+
+
+class GraphJacobians:
+    """``J_k`` by autograd through the plain torch graph of the fused stage (:func:`stage_jacobians`,
+    ``n_x`` reverse passes), evaluated from the recorded ``s_k`` and ``W s_k``: the reference that
+    the faster forms are tested against."""
+
+    name = "graph"
 
     def __call__(self, model: CompensatedModel, rec: Stages):
         f = model.with_readout(rec.f)
-        return stage_jacobians(model.context_stage(f), rec.X[:-1], rec.U, (rec.states, rec.R))
+        A, B, fx = stage_jacobians(model.context_stage(f), rec.X[:-1], rec.U, (rec.states, rec.R))
+        return torch.cat([A, B], dim=-1), fx
 
 
 class ClosedFormJacobians:
-    r"""``A_k, B_k`` of the fused stage in closed form, the reservoir state ``s_k`` held fixed.
+    r"""``J_k = [A_k, B_k]`` of the fused stage in closed form, the reservoir state ``s_k`` held fixed.
 
     With ``t_k = f(pre_k)`` (``Stages.T``) and ``h_k`` the guard's ``tanh(d_raw / b)``
     (``Stages.h``), the chain rule through :class:`Folded`'s equations gives
 
-        d x_next / d xu = M + B_n diag(g'_k) (D + a G diag(f'(pre_k)) W_xu),
-        g'_k = 1 - h_k^2 (guard) or 1,
+        J_k = d x_next / d xu = M + B_n diag(g'_k) (D + G Q_k),   Q_k = a diag(f'(pre_k)) W_xu,
+        g'_k = 1 - h_k^2 (guard) or 1.
 
-    and ``G diag(v) W_xu`` for all stages is one matmul of ``v (N, N_r)`` with
-    ``GW[(i, j), r] = a G[i, r] W_xu[r, j]``. The same Jacobians as :class:`GraphJacobians`
-    to rounding (tested against it and finite differences), at a fraction of the cost.
+    ``Q (N, N_r, n_xu)`` needs no readout, so a multiple-shooting preparation computes it
+    ahead (:meth:`prepare`); with the readout it is one batched product. The same Jacobians
+    as :class:`GraphJacobians` to rounding (tested against it and finite differences).
     """
 
     name = "analytic"
 
+    @staticmethod
+    def prepare(model: CompensatedModel, rec: Stages) -> None:
+        """``rec.Q``, before the readout is known."""
+        slopes = model.esn.act.slope(rec.T).mul_(model.esn.leak_rate)      # a f'(pre_k) (N, N_r)
+        rec.Q = slopes[:, :, None] * rec.f.W_xu[None]
+
     def __call__(self, model: CompensatedModel, rec: Stages):
-        f = model.with_readout(rec.f)
-        nr, nxu = f.W_xu.shape
-        WTa = (f.W_xu.T * model.esn.leak_rate).contiguous()                  # (n_xu, N_r)
-        GWT = (f.G[:, None, :] * WTa[None]).view(-1, nr)                      # (n_d n_xu, N_r)
-        slopes = model.esn.act.slope(rec.T)                                   # f'(pre_k) (N, N_r)
-        inner = (slopes @ GWT.T).view(slopes.shape[0], -1, nxu) + f.D         # (N, n_d, n_xu)
+        if rec.Q is None:
+            self.prepare(model, rec)
+        G, D, _ = model.esn.affine_readout(model.B_z)
+        inner = torch.matmul(G, rec.Q).add_(D)                              # (N, n_d, n_xu)
         if model.residual_bound is not None:
-            inner = inner * (1 - rec.h * rec.h)[:, :, None]
-        J = torch.matmul(model.B_n, inner).add_(f.M)                          # (N, n_x, n_xu)
-        return J[..., :model.n_x], J[..., model.n_x:], rec.fx
+            inner.mul_((1 - rec.h * rec.h)[:, :, None])
+        return torch.matmul(model.B_n, inner).add_(rec.f.M), rec.fx
 
 
 class MemoryJacobians:
@@ -185,9 +231,11 @@ class MemoryJacobians:
     name = "memory"
     memory = True
 
+    prepare = staticmethod(ClosedFormJacobians.prepare)
+
     def __call__(self, model: CompensatedModel, rec: Stages):
-        A, B, fx = ClosedFormJacobians()(model, rec)
-        return A, B, fx, memory_terms(model, rec)
+        J, fx = ClosedFormJacobians()(model, rec)
+        return J, fx, memory_terms(model, rec)
 
 
 def memory_terms(model: CompensatedModel, rec: Stages) -> torch.Tensor:
@@ -213,7 +261,19 @@ def memory_terms(model: CompensatedModel, rec: Stages) -> torch.Tensor:
     return H
 
 
-JACOBIANS = {"autograd": GraphJacobians, "analytic": ClosedFormJacobians, "memory": MemoryJacobians}
+JACOBIANS = {"autograd": AutogradJacobians, "analytic": ClosedFormJacobians, "memory": MemoryJacobians,
+             "graph": GraphJacobians}
+
+
+def affine_jacobian(X: torch.Tensor, U: torch.Tensor, xu: torch.Tensor, J: torch.Tensor, fx: torch.Tensor,
+                    H: torch.Tensor | None = None) -> Linearization:
+    """The :class:`Linearization` of stage Jacobians ``J (N, n_x, n_xu)`` at ``xu = [X[:-1], U]``:
+    ``A, B`` the column blocks of ``J``, ``c_k = f_k - J_k xu_k [- sum_j H_{k,j} xu_j]``."""
+    c = fx - torch.matmul(J, xu[:, :, None])[:, :, 0]
+    if H is not None:
+        c = c - H @ xu.reshape(-1)
+    nx = X.shape[1]
+    return Linearization(X, U, J[..., :nx], J[..., nx:], c, H)
 
 
 def _resolve(value, table: dict, what: str):
@@ -258,8 +318,9 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         B_n: ``(n_x, n_d)``, where the residual acts.
         B_z: ``(n_z, n_x + n_u)``, what the ESN sees.
         residual_bound: ``(n_d,)`` soft bound on the residual, or ``None``.
-        jacobians: ``"autograd"`` (:class:`GraphJacobians`), ``"analytic"``
-            (:class:`ClosedFormJacobians`) or such an object.
+        jacobians: ``"autograd"`` (:class:`AutogradJacobians`), ``"analytic"``
+            (:class:`ClosedFormJacobians`), ``"memory"`` (:class:`MemoryJacobians`), ``"graph"``
+            (:class:`GraphJacobians`) or such an object.
         shooting: ``"single"`` (:class:`SingleShooting`), ``"multiple"``
             (:class:`MultipleShooting`) or such an object.
         learner: an :class:`~esn_torch.RLS` that updates ``esn.w_out`` online, or ``None``.
@@ -288,6 +349,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
                 raise ConfigError(f"residual_bound must be ({esn.output_size},) and > 0, got {residual_bound.tolist()}",
                                   field="residual_bound")
         self.residual_bound = residual_bound
+        self._B_n_b = self.B_n if residual_bound is None else self.B_n * residual_bound   # B_n diag(b)
         self.jacobians = _resolve(jacobians, JACOBIANS, "jacobians")
         self.shooting = _resolve(shooting, SHOOTINGS, "shooting")
         if learner is not None and learner.n_features != esn.n_features:
@@ -410,6 +472,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         self.esn.drive(lin[:, :nr], self.state, out=rec.Phi[:, 1:1 + nr], acts=rec.T, recurs=rec.R,
                        feedback=feedback)
         rec.fx = X[1:]
+        rec.xu = torch.cat([X[:-1], U], dim=1)                             # the states are known now
         return rec
 
     @torch.no_grad()
@@ -424,6 +487,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
             rec.Phi[:, 1 + nr:] = esn.normalise(rec.xu @ self.B_z.T)
         torch.addmm(f.b_pre, rec.xu, f.W_xu.T, out=rec.T)                  # input terms, then f(pre)
         esn.drive(rec.T, self.state, out=rec.Phi[:, 1:1 + nr], acts=rec.T, recurs=rec.R)
+        rec.nom = torch.addmm(f.m0, rec.xu, f.M.T)                         # M xu + m0
         return rec
 
     @torch.no_grad()
@@ -432,8 +496,9 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         the guard and the stage outputs ``fx = M xu + m0 + B_n g(d_raw)``."""
         b = self.residual_bound
         d = rec.Phi @ self.esn.w_out.T                                     # raw readouts (N, n_d)
-        rec.h = d if b is None else torch.tanh(d / b)
-        rec.fx = torch.addmm(torch.addmm(rec.f.m0, rec.xu, rec.f.M.T), d if b is None else rec.h * b, self.B_n.T)
+        rec.h = d if b is None else torch.tanh(d.div_(b))
+        nom = torch.addmm(rec.f.m0, rec.xu, rec.f.M.T) if rec.nom is None else rec.nom
+        rec.fx = torch.addmm(nom, rec.h, self.B_n.T if b is None else self._B_n_b.T)
         return rec
 
     def rollout(self, x0, U):
@@ -482,7 +547,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         """The stages where :attr:`shooting` puts them, their Jacobians by :attr:`jacobians`."""
         check_xu(self, x0, U)
         rec = self.shooting.stages(self, x0, U, X_guess)
-        return affine_stages(rec.X, U, *self.jacobians(self, rec))
+        return affine_jacobian(rec.X, U, rec.xu, *self.jacobians(self, rec))
 
     def prepare_linearization(self, x0, U, X_guess) -> Stages:
         """What of the linearisation needs no readout, before the measurement (multiple shooting only)."""
@@ -494,8 +559,8 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
 
     def finish_linearization(self, prepared: Stages) -> Linearization:
         """The stages' readouts, Jacobians and offsets with the readout as it is now."""
-        rec = self.read_out(prepared)
-        return affine_stages(rec.X, rec.U, *self.jacobians(self, rec))
+        rec = prepared if getattr(self.jacobians, "reads_out", False) else self.read_out(prepared)
+        return affine_jacobian(rec.X, rec.U, rec.xu, *self.jacobians(self, rec))
 
     # ---------------------------------------------------------- the live state and learning
     def reset(self, x0: torch.Tensor | None = None) -> None:
