@@ -8,8 +8,9 @@ samples), 7,000 training steps with a warm-up of 100, then the remaining
 steps predicted with the reservoir carried on from training. Both networks:
 1500 units, spectral radius 1, leak 0.4, ridge 1e-4, about 3 connections per
 unit (ReservoirPy: rc_connectivity = 3/1500), input scaling 1, float64, the
-readout on [1; reservoir state]. Times are medians over ``--reps`` runs, after one
-untimed warm-up run of each library.
+readout on [1; reservoir state]. The runs are interleaved rep by rep (ours, ReservoirPy,
+ours, ...) after one untimed warm-up run of each library; times are medians over ``--reps``
+runs and the speed-ups medians of the per-rep ratios.
 RLS: the time of one online update with 1500 features (ours: 1501 with the
 bias), ours against ReservoirPy's RLS node (``partial_fit`` of one sample and,
 for reference, its internal ``_learning_step``).
@@ -108,22 +109,27 @@ def main() -> None:
         have_rpy = False
         print("reservoirpy not installed (pip install -r benchmarks/requirements.txt): ours only")
     ours(series, 0)                                  # warm-up runs, untimed: thread pools, first-touch pages
-    runs = {"esn_torch": [ours(series, s) for s in range(ns.reps)],
-            "esn_torch (+input to readout)": [ours(series, s, True) for s in range(ns.reps)]}
     if have_rpy:
         reservoirpy_run(series, 0)
-        runs["reservoirpy"] = [reservoirpy_run(series, s) for s in range(ns.reps)]
+    # Interleaved rep by rep (ours, theirs, ours, ...), so that a background load hits both sides;
+    # the speed-ups are medians of the per-rep ratios.
+    runs = {"esn_torch": [], "esn_torch (+input to readout)": [], "reservoirpy": []}
+    for s in range(ns.reps):
+        runs["esn_torch"].append(ours(series, s))
+        if have_rpy:
+            runs["reservoirpy"].append(reservoirpy_run(series, s))
+        runs["esn_torch (+input to readout)"].append(ours(series, s, True))
+    runs = {k: v for k, v in runs.items() if v}
     print(f"\nMackey-Glass one-step prediction, {UNITS} units, {TRAIN} training steps, medians of {ns.reps}")
     print(f"{'library':<30} {'fit s':>8} {'predict s':>10} {'test NRMSE':>12}")
-    med = {}
     for name, rows in runs.items():
         a = np.median(np.array(rows), axis=0)
-        med[name] = a
         print(f"{name:<30} {a[0]:>8.3f} {a[1]:>10.3f} {a[2]:>12.3e}")
     if have_rpy:
-        r = med["reservoirpy"][0] / med["esn_torch"][0]
-        print(f"fit speed-up over reservoirpy: {r:.1f}x; prediction: "
-              f"{med['reservoirpy'][1] / med['esn_torch'][1]:.1f}x")
+        o, r = np.array(runs["esn_torch"]), np.array(runs["reservoirpy"])
+        fit, pred = r[:, 0] / o[:, 0], r[:, 1] / o[:, 1]
+        print(f"speed-up over reservoirpy, median of per-rep ratios: fit {np.median(fit):.2f}x "
+              f"(reps {np.round(fit, 2).tolist()}), prediction {np.median(pred):.2f}x (reps {np.round(pred, 2).tolist()})")
     print(f"\nRLS update, {UNITS} features, median of {ns.rls_steps} steps")
     t_ours = rls_ours(ns.rls_steps)
     print(f"{'esn_torch RLS.update':<36} {t_ours:>8.3f} ms")

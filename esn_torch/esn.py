@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import fields
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -12,8 +14,13 @@ from .activations import ACTIVATIONS
 from .config import ESNConfig
 from .errors import ConfigError, ShapeError
 from .reservoir import make_reservoir, spectral_radius
-from .ridge import Statistics, cross_validate, regularised, ridge_solve
+from .ridge import GramAccumulator, Statistics, cross_validate, regularised, ridge_solve
 from .rls import RLS
+
+try:                                              # the in-place CSR product y += A x, SciPy's C++ kernel
+    from scipy.sparse._sparsetools import csr_matvec as _csr_matvec
+except ImportError:                               # pragma: no cover - a SciPy without it: torch kernels
+    _csr_matvec = None
 
 #: Ridge penalties :meth:`ESN.fit_cv` chooses from by default: 1e-6 to 1e3, two per decade.
 DEFAULT_RIDGES = tuple(10.0 ** (e / 2) for e in range(-12, 7))
@@ -25,6 +32,9 @@ WARMUP_TOL = 1e-10
 WARMUP_MAX_STEPS = 1000
 #: Convergence is checked every this many steps (a check costs as much as a step).
 WARMUP_CHECK_EVERY = 25
+#: :meth:`ESN.statistics` runs the reservoir in chunks of this many steps, adding each chunk's
+#: Gram matrix in a worker thread while the next one runs.
+STATISTICS_CHUNK = 1024
 
 
 class ESN(nn.Module):
@@ -241,6 +251,24 @@ class ESN(nn.Module):
 
         return kernel
 
+    def sparse_accumulate(self, like: torch.Tensor) -> Callable[[torch.Tensor, torch.Tensor], None] | None:
+        """``acc(state, out)``: ``out += W state`` by one compressed-sparse-row product (SciPy's
+        ``csr_matvec``, in place, no allocation), for single states ``like (N_r,)`` on the CPU in
+        float32/64; ``None`` elsewhere (then :meth:`recurrent_kernel`). One C call instead of
+        three torch operations: the reservoir loop's largest per-step cost."""
+        if _csr_matvec is None or like.dim() != 1 or like.device.type != "cpu" or \
+                like.dtype not in (torch.float32, torch.float64) or self.reservoir_size == 0:
+            return None
+        d, n = self.cols.shape
+        indptr = np.arange(0, d * n + 1, d, dtype=np.int64)                 # row j: unit j's d inputs
+        indices = self.cols.T.contiguous().numpy().astype(np.int64)
+        data = self.vals.T.contiguous().numpy()
+
+        def acc(state: torch.Tensor, out: torch.Tensor) -> None:
+            _csr_matvec(n, n, indptr, indices, data, state.numpy(), out.numpy())
+
+        return acc
+
     def cell(self, like: torch.Tensor):
         """The update of :meth:`update` in place, for states shaped like ``like (..., N_r)``:
 
@@ -249,13 +277,32 @@ class ESN(nn.Module):
 
         ``act`` may be ``inp`` itself (its input terms are then replaced by the
         activations), ``recur`` a buffer that keeps ``W s`` (else a scratch), and
-        ``out`` must not be ``s``. No autograd; nothing is allocated per call.
+        ``out`` must not be ``s``. No autograd; nothing is allocated per call. A single
+        state on the CPU takes ``W s`` by :meth:`sparse_accumulate`, added straight into
+        ``act`` when ``W s`` need not be kept.
         """
         recurrent = self.recurrent_kernel(like)
+        accumulate = self.sparse_accumulate(like)
         scratch = torch.empty_like(like)
         f_, a = self.act.f_, self.leak_rate
 
         def cell(s, inp, act, out, recur=None):
+            if accumulate is not None and s.is_contiguous() and act.is_contiguous() and \
+                    (recur is None or recur.is_contiguous()):
+                if recur is None:
+                    if act is not inp:
+                        act.copy_(inp)
+                    accumulate(s, act)                                        # inp + W s
+                else:
+                    recur.zero_()
+                    accumulate(s, recur)                                      # W s, kept
+                    if act is inp:
+                        act.add_(recur)
+                    else:
+                        torch.add(inp, recur, out=act)
+                f_(act)
+                torch.lerp(s, act, a, out=out)
+                return
             r = scratch if recur is None else recur
             recurrent(s, r)                                                   # W s
             if act is inp:
@@ -436,9 +483,38 @@ class ESN(nn.Module):
         """
         F, O = self.n_features, self.output_size
         stats = Statistics.zeros(F, O, dtype=self.vals.dtype, device=self.vals.device)
-        for states, phi, y in self._post_washout(self._sequences(inputs, targets, starts), washout):
-            stats.add(phi.reshape(-1, F), y.reshape(-1, O))
-            stats.last_states.append(states[-1])
+        check_int("washout", washout, 0)
+        gram = GramAccumulator(F, dtype=self.vals.dtype, device=self.vals.device)
+        # The reservoir runs in chunks of STATISTICS_CHUNK steps; while it runs the next chunk,
+        # a worker thread adds the last chunk's features into G (BLAS releases the GIL): the
+        # loop and the Gram matrix, the fit's two costs, overlap.
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            pending = None
+            for i, (zb, yb, s0) in enumerate(self._sequences(inputs, targets, starts)):
+                T = zb.shape[0]
+                if T - washout < 1:
+                    raise ShapeError(f"sequence {i} of length {T} leaves fewer than 1 sample(s) after washout "
+                                     f"{washout}")
+                s = s0
+                for a in range(0, T, STATISTICS_CHUNK):
+                    zc = zb[a:a + STATISTICS_CHUNK]
+                    states = self.run_reservoir(zc, s)                       # (C, B, N_r)
+                    s = states[-1]
+                    lo = max(washout - a, 0)
+                    if lo >= zc.shape[0]:
+                        continue
+                    phi = self.features(states[lo:], zc[lo:]).reshape(-1, F)
+                    y = yb[a + lo:a + zc.shape[0]].reshape(-1, O)
+                    if pending is not None:
+                        pending.result()
+                    pending = pool.submit(gram.add, phi)
+                    stats.cross.addmm_(phi.T, y)
+                    stats.target_sq.add_((y * y).sum(0))
+                    stats.count += phi.shape[0]
+                stats.last_states.append(s)
+            if pending is not None:
+                pending.result()
+        stats.gram.copy_(gram.total())
         return stats
 
     @torch.no_grad()

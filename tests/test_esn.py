@@ -127,7 +127,8 @@ def test_batched_sequences_equal_separate_runs():
 
 @pytest.mark.parametrize("activation", ["tanh", "sigmoid", "identity"])
 def test_buffered_reservoir_loop_equals_the_update(activation):
-    """``drive`` (the in-place cell every loop uses) is ``update`` bit for bit, batched or not;
+    """``drive`` (the in-place cell every loop uses) is ``update``: bit for bit batched, to rounding
+    for a single state (its ``W s`` is SciPy's CSR product, summed in another order);
     ``run_reservoir`` with and without autograd, and ``step``, agree with it."""
     esn = make(40, activation=activation, spectral_radius=0.9)
     z = torch.randn(30, 3, 2, dtype=f64)
@@ -138,7 +139,10 @@ def test_buffered_reservoir_loop_equals_the_update(activation):
         s = s0[batch]
         for t in range(30):
             s = esn.update(s, inp[t, batch])
-            assert torch.equal(states[t], s), t
+            if batch == 0:
+                torch.testing.assert_close(states[t], s, rtol=1e-13, atol=1e-14)
+            else:
+                assert torch.equal(states[t], s), t
     states = esn.run_reservoir(z, s0)                  # no autograd: the buffered loop
     s = s0
     for t in range(30):
@@ -400,3 +404,20 @@ def test_rls_in_three_parts_is_the_update_bit_for_bit(forgetting):
     rls = RLS(esn.n_features)
     with pytest.raises(Exception, match="prepare"):
         rls.correct(w1, y[0])
+
+
+def test_statistics_in_chunks_equal_the_explicit_features(monkeypatch):
+    """The reservoir run in chunks (the Gram matrix of each added in a worker thread) gives the
+    statistics of the whole feature matrix, with a washout longer than a chunk."""
+    import esn_torch.esn as esn_module
+    monkeypatch.setattr(esn_module, "STATISTICS_CHUNK", 16)
+    esn = make(40)
+    seqs = [lti_data(T, seed=s) for s, T in ((1, 100), (2, 37))]
+    stats = esn.statistics([z for z, _ in seqs], [y for _, y in seqs], washout=20)
+    phi = torch.cat([features_after_washout(esn, z, 20) for z, _ in seqs])
+    y = torch.cat([y[20:] for _, y in seqs])
+    torch.testing.assert_close(stats.gram, phi.T @ phi, rtol=1e-12, atol=1e-10)
+    torch.testing.assert_close(stats.cross, phi.T @ y, rtol=1e-12, atol=1e-10)
+    torch.testing.assert_close(stats.target_sq, (y * y).sum(0))
+    assert stats.count == 80 + 17
+    torch.testing.assert_close(stats.last_states[1][0], esn.run_reservoir(seqs[1][0])[-1])

@@ -152,16 +152,16 @@ class AutogradJacobians:
 
     @staticmethod
     def prepare(model: CompensatedModel, rec: Stages) -> None:
-        """What of the Function's inputs needs no readout: ``W s_k + b_pre`` and the slopes ``a f'(pre_k)``."""
+        """What of the Function's inputs needs no readout: ``W s_k + b_pre`` and ``Q_k = a diag(f'(pre_k)) W_xu``."""
         rec.ahead["p"] = rec.R + rec.f.b_pre
-        rec.ahead["q"] = model.esn.act.slope(rec.T).mul_(model.esn.leak_rate)
+        ClosedFormJacobians.prepare(model, rec)
 
     def __call__(self, model: CompensatedModel, rec: Stages):
-        if "q" not in rec.ahead:
+        if rec.Q is None:
             self.prepare(model, rec)
         f = model.with_readout(rec.f)
         nr = rec.R.shape[1]
-        kept = (rec.T, rec.Phi[:, 1:1 + nr], rec.ahead["q"])
+        kept = (rec.T, rec.Phi[:, 1:1 + nr], rec.Q)
         return stage_jacobian(rec.xu, rec.states, rec.ahead["p"], f, model.B_n, model.residual_bound,
                               model.esn.act, model.esn.leak_rate, kept=kept)
 

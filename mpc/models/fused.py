@@ -20,7 +20,8 @@ differentiable in ``xu``, ``s`` and ``p``; the folded matrices are constants of 
 
 **Kept activations.** A pass along the horizon has computed ``t`` and ``s'`` at these very
 inputs already (:class:`~mpc.models.compensated.Stages` keeps them); given as ``kept = (t, s')``
-(or ``(t, s', q)`` with the slopes ``q = a f'(pre)`` too), the forward takes them instead of
+(or ``(t, s', Q)`` with the products ``Q = a diag(f'(pre)) W_xu`` ``(..., N_r, n_xu)`` of the
+backward too), the forward takes them instead of
 recomputing the reservoir part, the ``(N, N_r)`` work, so that only the readout's small
 products remain. They are trusted, not checked: pass them only
 for the inputs they were computed at (tested to give the recomputed forward's values).
@@ -67,10 +68,12 @@ class FusedStage(torch.autograd.Function):
         xu_bar = s_bar = p_bar = None
         if ctx.needs_input_grad[0]:
             if ctx.DGQ is None:                                            # D + G diag(a f') W_xu (..., n_d, n_xu)
-                nd, nxu = f.D.shape
-                q = act.slope(t) * a if q is None else q                    # a f'(pre) (..., N_r)
-                GW = (f.G[:, None, :] * f.W_xu.T[None]).reshape(nd * nxu, -1)          # (n_d n_xu, N_r)
-                ctx.DGQ = torch.matmul(q, GW.T).unflatten(-1, (nd, nxu)).add_(f.D)
+                if q is None:
+                    nd, nxu = f.D.shape
+                    GW = (f.G[:, None, :] * f.W_xu.T[None]).reshape(nd * nxu, -1)      # (n_d n_xu, N_r)
+                    ctx.DGQ = torch.matmul(act.slope(t) * a, GW.T).unflatten(-1, (nd, nxu)).add_(f.D)
+                else:
+                    ctx.DGQ = torch.matmul(f.G, q).add_(f.D)
             xu_bar = torch.matmul(y_bar, f.M).add_(torch.matmul(d_bar[..., None, :], ctx.DGQ)[..., 0, :])
         if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
             sn_bar = torch.matmul(d_bar, f.G)
