@@ -152,8 +152,10 @@ class AutogradJacobians:
 
     @staticmethod
     def prepare(model: CompensatedModel, rec: Stages) -> None:
-        """What of the Function's inputs needs no readout: ``W s_k + b_pre`` and ``Q_k = a diag(f'(pre_k)) W_xu``."""
+        """What of the Function's inputs needs no readout: ``s_k``, ``W s_k + b_pre`` and
+        ``Q_k = a diag(f'(pre_k)) W_xu``."""
         rec.ahead["p"] = rec.R + rec.f.b_pre
+        rec.ahead["s"] = rec.states
         ClosedFormJacobians.prepare(model, rec)
 
     def __call__(self, model: CompensatedModel, rec: Stages):
@@ -162,7 +164,7 @@ class AutogradJacobians:
         f = model.with_readout(rec.f)
         nr = rec.R.shape[1]
         kept = (rec.T, rec.Phi[:, 1:1 + nr], rec.Q)
-        return stage_jacobian(rec.xu, rec.states, rec.ahead["p"], f, model.B_n, model.residual_bound,
+        return stage_jacobian(rec.xu, rec.ahead["s"], rec.ahead["p"], f, model.B_n, model.residual_bound,
                               model.esn.act, model.esn.leak_rate, kept=kept)
 
 

@@ -31,6 +31,8 @@ graph and kept, so the ``n_x`` backward passes of :func:`stage_jacobian` cost it
 """
 from __future__ import annotations
 
+import functools
+
 import torch
 
 
@@ -84,6 +86,12 @@ class FusedStage(torch.autograd.Function):
         return xu_bar, s_bar, p_bar, None, None, None, None, None, None
 
 
+@functools.lru_cache(maxsize=32)
+def _pick(n: int, N: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """The cotangent ``(n, N, n)`` that picks output ``i`` in copy ``i`` (read only, cached)."""
+    return torch.eye(n, dtype=dtype, device=device)[:, None, :].expand(n, N, n)
+
+
 def stage_jacobian(xu: torch.Tensor, s: torch.Tensor, p: torch.Tensor, f, B_n: torch.Tensor, bound, act,
                    a: float, kept=None) -> tuple[torch.Tensor, torch.Tensor]:
     r"""``J_k = d x_next / d xu_k`` ``(N, n_x, n_xu)`` and the outputs ``(N, n_x)`` at ``N`` stages
@@ -96,6 +104,5 @@ def stage_jacobian(xu: torch.Tensor, s: torch.Tensor, p: torch.Tensor, f, B_n: t
     with torch.enable_grad():
         x = xu.detach().expand(n, *xu.shape).requires_grad_(True)          # a leaf view, no copy
         y = FusedStage.apply(x, s, p, f, B_n, bound, act, a, kept)          # (n_x, N, n_x)
-        pick = torch.eye(n, dtype=y.dtype, device=y.device)[:, None, :].expand(n, N, n)
-        (g,) = torch.autograd.grad(y, x, grad_outputs=pick)
+        (g,) = torch.autograd.grad(y, x, grad_outputs=_pick(n, N, y.dtype, y.device))
     return g.transpose(0, 1), y[0].detach()

@@ -34,7 +34,7 @@ class LearnsResidual:
         """Take the applied input into the live context and prepare the learner's update with the
         features (no measurement needed). A non-finite ``x`` or ``u`` holds the context."""
         ok = bool(torch.isfinite(x).all()) and bool(torch.isfinite(u).all())
-        self._expected = (x, u, ok)
+        self._expected = (x, u, ok, self.nominal.stage(x, u) if ok else None)   # f_nom(x, u), for the target
         if not ok:
             self.stats["held_states"] += 1
             return
@@ -49,8 +49,8 @@ class LearnsResidual:
         e = self._expected
         if e is None or not (e[0] is x or torch.equal(e[0], x)) or not (e[1] is u or torch.equal(e[1], u)):
             self.expect(x, u)
-        ok, self._expected = self._expected[2], None
-        y = self.target(x, u, x_next) if ok else None
+        (_, _, ok, nominal_next), self._expected = self._expected, None
+        y = (x_next - nominal_next) @ self.B_n_pinv.T if ok else None          # = self.target(x, u, x_next)
         if not ok or not bool(torch.isfinite(y).all()):
             self.stats["skipped_observations"] += 1
             if self.learner is not None and ok:
