@@ -37,7 +37,7 @@ def ours(series, seed, input_to_readout=False):
     z = torch.as_tensor(series[:-1, None])
     y = torch.as_tensor(series[1:, None])
     esn = ESN(1, 1, UNITS, degree=DEGREE, spectral_radius=SR, leak_rate=LR, ridge=RIDGE, input_scaling=1.0,
-              bias_scaling=1.0, input_to_readout=input_to_readout, seed=seed, dtype=torch.float64)
+              bias_scaling=1.0, input_to_readout=input_to_readout, seed=seed, dtype=torch.float64, start="zero")
     t0 = time.perf_counter()
     stats = esn.fit(z[:TRAIN], y[:TRAIN], washout=WARMUP)
     t_fit = time.perf_counter() - t0

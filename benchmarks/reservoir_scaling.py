@@ -32,7 +32,7 @@ def main() -> None:
         builds = []
         for seed in range(ns.build_reps):
             t0 = time.perf_counter()
-            esn = ESN(3, 2, n, degree=3, seed=seed, dtype=torch.float64)
+            esn = ESN(3, 2, n, degree=3, seed=seed, dtype=torch.float64, start="zero")
             builds.append(time.perf_counter() - t0)
         build = float(np.median(builds))
         mem = sum(b.numel() * b.element_size() for b in esn.buffers())
