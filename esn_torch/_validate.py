@@ -65,3 +65,14 @@ def check_tensor(name: str, x: object, *, last: int | None = None, ndims: tuple[
     if not bool(torch.isfinite(x).all()):
         raise NonFiniteError(f"{name} holds non-finite values (NaN or inf)")
     return x
+
+@torch.no_grad()
+def set_input_normalisation(module, center, scale) -> None:
+    """Check ``center, scale (n_in,)`` (``scale > 0``) and copy them into ``module.z_center``,
+    ``module.z_scale`` (a module with an ``input_size``)."""
+    center = check_tensor("center", center, last=module.input_size, ndims=(1,))
+    scale = check_tensor("scale", scale, last=module.input_size, ndims=(1,))
+    if not bool((scale > 0).all()):
+        raise ConfigError(f"scale must be > 0, got {scale.tolist()}", field="scale")
+    module.z_center.copy_(center)
+    module.z_scale.copy_(scale)

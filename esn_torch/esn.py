@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ._validate import check_int, check_positive, check_tensor
+from ._validate import check_int, check_positive, check_tensor, set_input_normalisation
 from .activations import ACTIVATIONS
 from .config import ESNConfig
 from .errors import ConfigError, ShapeError
@@ -168,15 +168,9 @@ class ESN(nn.Module):
         """Spectral radius of the stored ``W``, recomputed from the buffers."""
         return spectral_radius(self.cols, self.vals, self.reservoir_size) if self.reservoir_size else 0.0
 
-    @torch.no_grad()
     def set_input_normalisation(self, center: torch.Tensor, scale: torch.Tensor) -> None:
         """Inputs are fed as ``(z - center) / scale``; ``scale`` must be > 0."""
-        center = check_tensor("center", center, last=self.input_size, ndims=(1,))
-        scale = check_tensor("scale", scale, last=self.input_size, ndims=(1,))
-        if not bool((scale > 0).all()):
-            raise ConfigError(f"scale must be > 0, got {scale.tolist()}", field="scale")
-        self.z_center.copy_(center)
-        self.z_scale.copy_(scale)
+        set_input_normalisation(self, center, scale)
 
     def normalise(self, z: torch.Tensor) -> torch.Tensor:
         return (z - self.z_center) / self.z_scale

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from ._validate import check_int, check_positive, check_tensor
+from ._validate import check_int, check_positive, check_tensor, set_input_normalisation
 from .errors import ConfigError, ShapeError
 from .esn import DEFAULT_RIDGES, fold_layout
 from .ridge import Statistics, cross_validate, regularised, ridge_solve
@@ -77,14 +77,9 @@ class MLPFeatures(nn.Module):
     def extra_repr(self) -> str:
         return f"input_size={self.input_size}, output_size={self.output_size}, hidden={self.hidden}, ridge={self.ridge}"
 
-    @torch.no_grad()
     def set_input_normalisation(self, center: torch.Tensor, scale: torch.Tensor) -> None:
-        center = check_tensor("center", center, last=self.input_size, ndims=(1,))
-        scale = check_tensor("scale", scale, last=self.input_size, ndims=(1,))
-        if not bool((scale > 0).all()):
-            raise ConfigError(f"scale must be > 0, got {scale.tolist()}", field="scale")
-        self.z_center.copy_(center)
-        self.z_scale.copy_(scale)
+        """Inputs are fed as ``(z - center) / scale``; ``scale`` must be > 0."""
+        set_input_normalisation(self, center, scale)
 
     def features(self, z: torch.Tensor) -> torch.Tensor:
         """``[1; h(z~)]``: ``(..., n_in) -> (..., F)``."""
