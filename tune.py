@@ -56,6 +56,12 @@ def main(argv=None) -> int:
     parser = build_parser()
     cfg, ns = parse_config(parser, argv)
     try:
+        import optuna  # noqa: F401
+    except ImportError:
+        sys.stderr.write(f"{PROG}: error: the search needs Optuna, which is not installed: "
+                         "pip install 'esn-mpc[tune]' (or pip install optuna)\n")
+        return 2
+    try:
         if ns.trials < 1:
             raise ConfigError(f"trials must be an int >= 1, got {ns.trials}", field="trials")
         if not ns.seeds:

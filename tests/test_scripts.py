@@ -96,6 +96,18 @@ def test_bad_settings_fail_at_once_with_one_line(tmp_path, monkeypatch, capsys, 
     assert not (tmp_path / "runs").exists()                            # before any work
 
 
+def test_tune_without_optuna_says_how_to_get_it(tmp_path, monkeypatch, capsys):
+    sys.path.insert(0, str(ROOT))
+    import tune
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setitem(sys.modules, "optuna", None)                     # as if it were not installed
+    assert tune.main(["--trials", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "esn-mpc[tune]" in err and err.startswith("tune.py: error: ")
+    assert not (tmp_path / "runs").exists()
+
+
 def test_a_bad_setting_on_the_real_command_line_prints_no_traceback(tmp_path):
     res = run("train.py", "--leak-rate", "-1", cwd=tmp_path)
     assert res.returncode == 2 and res.stderr.strip() == "train.py: error: --leak-rate must be a finite number in " \
