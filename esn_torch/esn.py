@@ -14,7 +14,7 @@ from .activations import ACTIVATIONS
 from .config import ESNConfig
 from .errors import ConfigError, ShapeError
 from .reservoir import make_reservoir, spectral_radius
-from .ridge import GramAccumulator, Statistics, cross_validate, regularised, ridge_solve
+from .ridge import GramAccumulator, Statistics, fit_selected, regularised, ridge_solve
 from .rls import RLS
 
 try:                                              # the in-place CSR product y += A x, SciPy's C++ kernel
@@ -550,13 +550,7 @@ class ESN(nn.Module):
         chosen ``beta`` too) and ``{"ridge", "ridges", "cv_mse", "folds"}``.
         """
         parts = self.fold_statistics(inputs, targets, washout=washout, folds=folds, starts=starts)
-        ridges = [check_positive("ridges[i]", b) for b in ridges]
-        mse = cross_validate(parts, ridges)
-        best = ridges[int(torch.argmin(mse))]
-        stats = Statistics.merged(parts)
-        self.ridge = best
-        self.w_out.copy_(ridge_solve(stats, best))
-        return stats, {"ridge": best, "ridges": ridges, "cv_mse": mse.tolist(), "folds": len(parts)}
+        return fit_selected(self, parts, ridges)
 
     @torch.no_grad()
     def fit(self, inputs, targets, *, washout: int = 0, ridge: float | None = None, starts=None) -> Statistics:

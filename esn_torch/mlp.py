@@ -15,7 +15,7 @@ from torch import nn
 from ._validate import check_int, check_positive, check_tensor, set_input_normalisation
 from .errors import ConfigError, ShapeError
 from .esn import DEFAULT_RIDGES, fold_layout
-from .ridge import Statistics, cross_validate, regularised, ridge_solve
+from .ridge import Statistics, fit_selected, regularised, ridge_solve
 from .rls import RLS
 
 
@@ -157,13 +157,7 @@ class MLPFeatures(nn.Module):
             else:
                 for j, (pj, yj) in enumerate(zip(torch.tensor_split(phi, k), torch.tensor_split(y, k))):
                     parts[j].add(pj, yj)
-        ridges = [check_positive("ridges[i]", b) for b in ridges]
-        mse = cross_validate(parts, ridges)
-        best = ridges[int(torch.argmin(mse))]
-        stats = Statistics.merged(parts)
-        self.ridge = best
-        self.w_out.copy_(ridge_solve(stats, best))
-        return stats, {"ridge": best, "ridges": ridges, "cv_mse": mse.tolist(), "folds": len(parts)}
+        return fit_selected(self, parts, ridges)
 
     def make_rls(self, stats: Statistics | None = None, *, forgetting: float = 1.0, ridge: float | None = None) -> RLS:
         """An :class:`RLS` updater for ``w_out`` that continues the ridge fit of ``stats``."""

@@ -193,3 +193,17 @@ def cross_validate(folds: list[Statistics], ridges) -> torch.Tensor:
         D = 1.0 / (lam[None, :] + betas[:, None])                      # (n_beta, F)
         err += f.target_sq.sum() - 2 * D @ r + ((D @ M) * D).sum(1)
     return err / (total.count * total.cross.shape[1])
+
+
+def fit_selected(readout, parts: list[Statistics], ridges) -> tuple[Statistics, dict]:
+    """The ridge of ``ridges`` with the least held-out error over the folds ``parts``
+    (:func:`cross_validate`), set as ``readout.ridge``, and ``readout.w_out`` fitted with it on all
+    samples; returns the merged statistics and ``{"ridge", "ridges", "cv_mse", "folds"}``."""
+    from ._validate import check_positive
+    ridges = [check_positive("ridges[i]", b) for b in ridges]
+    mse = cross_validate(parts, ridges)
+    best = ridges[int(torch.argmin(mse))]
+    stats = Statistics.merged(parts)
+    readout.ridge = best
+    readout.w_out.copy_(ridge_solve(stats, best))
+    return stats, {"ridge": best, "ridges": ridges, "cv_mse": mse.tolist(), "folds": len(parts)}
