@@ -462,9 +462,7 @@ class ESN(nn.Module):
         ``phi (T-w, B, F)``, ``y (T-w, B, O)``."""
         check_int("washout", washout, 0)
         for i, (zb, yb, s0) in enumerate(seqs):
-            if zb.shape[0] - washout < min_samples:
-                raise ShapeError(f"sequence {i} of length {zb.shape[0]} leaves fewer than {min_samples} "
-                                 f"sample(s) after washout {washout}")
+            _check_length(i, zb.shape[0], washout, min_samples)
             states = self.run_reservoir(zb, s0)
             yield states, self.features(states[washout:], zb[washout:]), yb[washout:]
 
@@ -486,9 +484,7 @@ class ESN(nn.Module):
             pending = None
             for i, (zb, yb, s0) in enumerate(self._sequences(inputs, targets, starts)):
                 T = zb.shape[0]
-                if T - washout < 1:
-                    raise ShapeError(f"sequence {i} of length {T} leaves fewer than 1 sample(s) after washout "
-                                     f"{washout}")
+                _check_length(i, T, washout, 1)
                 s = s0
                 for a in range(0, T, STATISTICS_CHUNK):
                     zc = zb[a:a + STATISTICS_CHUNK]
@@ -615,6 +611,11 @@ class ESN(nn.Module):
             chol = torch.linalg.cholesky(regularised(stats.gram, ridge))
             rls.reset(torch.cholesky_inverse(chol))
         return rls
+
+
+def _check_length(i: int, T: int, washout: int, min_samples: int) -> None:
+    if T - washout < min_samples:
+        raise ShapeError(f"sequence {i} of length {T} leaves fewer than {min_samples} sample(s) after washout {washout}")
 
 
 def fold_layout(n_sequences: int, folds: int | str) -> tuple[bool, int]:

@@ -336,27 +336,14 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
     def __init__(self, nominal: LinearModel, esn: ESN, B_n: torch.Tensor, B_z: torch.Tensor,
                  residual_bound: torch.Tensor | None = None, *, jacobians="autograd", shooting="single",
                  learner: RLS | None = None, u_rest: torch.Tensor | None = None) -> None:
-        self.nominal, self.esn = nominal, esn
-        self.n_x, self.n_u = nominal.n_x, nominal.n_u
+        self.esn = esn
         dt = esn.dtype
-        self.B_n, self.B_z = B_n.to(dt), B_z.to(dt)
-        if self.B_n.shape != (self.n_x, esn.output_size):
-            raise ShapeError(f"B_n must be ({self.n_x}, {esn.output_size}), got {tuple(B_n.shape)}")
-        if self.B_z.shape != (esn.input_size, self.n_x + self.n_u):
-            raise ShapeError(f"B_z must be ({esn.input_size}, {self.n_x + self.n_u}), got {tuple(B_z.shape)}")
-        self.B_n_pinv = torch.linalg.pinv(self.B_n)
-        if residual_bound is not None:
-            residual_bound = torch.as_tensor(residual_bound, dtype=dt).reshape(-1)
-            if residual_bound.shape != (esn.output_size,) or not bool((residual_bound > 0).all()):
-                raise ConfigError(f"residual_bound must be ({esn.output_size},) and > 0, got {residual_bound.tolist()}",
-                                  field="residual_bound")
-        self.residual_bound = residual_bound
-        self._B_n_b = self.B_n if residual_bound is None else self.B_n * residual_bound   # B_n diag(b)
+        self._set_residual(nominal, B_n, B_z, residual_bound, learner, n_in=esn.input_size, n_out=esn.output_size,
+                           n_features=esn.n_features, dtype=dt)
+        b = self.residual_bound
+        self._B_n_b = self.B_n if b is None else self.B_n * b                # B_n diag(b)
         self.jacobians = _resolve(jacobians, JACOBIANS, "jacobians")
         self.shooting = _resolve(shooting, SHOOTINGS, "shooting")
-        if learner is not None and learner.n_features != esn.n_features:
-            raise ShapeError(f"learner has {learner.n_features} features, the ESN {esn.n_features}")
-        self.learner = learner
         self.u_rest = torch.zeros(self.n_u, dtype=dt) if u_rest is None else torch.as_tensor(u_rest, dtype=dt)
         if self.u_rest.shape != (self.n_u,):
             raise ShapeError(f"u_rest must be ({self.n_u},), got {tuple(self.u_rest.shape)}")
@@ -379,9 +366,6 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         """Whether the linearisation carries the memory terms ``H`` (the QP must take them)."""
         return getattr(self.jacobians, "memory", False)
 
-    def z(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        return torch.cat([x, u], dim=-1) @ self.B_z.T                     # (..., n_z)
-
     # ---------------------------------------------------------- folding
     def folded(self) -> Folded:
         """The model's affine parts folded together, from the ESN's current buffers (see
@@ -397,11 +381,6 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         """``f`` with ``D, d0, G`` from the readout as it is now."""
         G, D, d0 = self.esn.affine_readout(self.B_z)
         return replace(f, D=D, d0=d0, G=G)
-
-    def guard(self, d: torch.Tensor) -> torch.Tensor:
-        """``b * tanh(d / b)``, or ``d`` when there is no bound."""
-        b = self.residual_bound
-        return d if b is None else b * torch.tanh(d / b)
 
     def fused_stage(self, f: Folded, xu, s, recur):
         """The stage on the folded matrices, from ``s`` and ``recur = W s``: ``(..., n_xu) -> (..., n_x)``."""
@@ -526,7 +505,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         ``s0 (B, N_r)``, inputs ``U (B, N, n_u)`` -> ``X (B, N+1, n_x)``; with ``w_out (R, n_d, F)``
         the same for ``R`` readouts at once -> ``(R, B, N+1, n_x)``. The definition stepped as is
         (``ESN.step``, ``features``, the guard), not the buffered rollout."""
-        esn, b = self.esn, self.residual_bound
+        esn = self.esn
         W = (esn.w_out if w_out is None else w_out)
         lead = () if w_out is None else (W.shape[0],)
         x = x0.expand(*lead, *x0.shape)
@@ -538,9 +517,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
             s = esn.step(z, s)
             phi = esn.features(s, z)
             d = phi @ W.transpose(-1, -2) if w_out is None else torch.einsum("rbf,rdf->rbd", phi, W)
-            if b is not None:
-                d = b * torch.tanh(d / b)
-            x = self.nominal.stage(x, u) + d @ self.B_n.T
+            x = self.nominal.stage(x, u) + self.guard(d) @ self.B_n.T
             xs.append(x)
         return torch.stack(xs, dim=-2)
 

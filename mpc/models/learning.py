@@ -3,17 +3,51 @@ from __future__ import annotations
 
 import torch
 
+from ..errors import ConfigError, ShapeError
+
 
 class LearnsResidual:
     """``expect`` / ``observe`` for a model ``x_next = f_nom(x, u) + B_n d(...)`` whose readout ``w_out``
     a ``learner`` (an :class:`~esn_torch.RLS`, or ``None``) updates from measured transitions.
 
-    A subclass sets ``nominal``, ``B_n_pinv``, ``learner`` and ``stats`` and defines
+    A subclass sets its parts by :meth:`_set_residual` and ``stats``, and defines
     :meth:`advance`, which takes the applied input into the live context and returns the
     features the readout sees for this transition. A non-finite measurement never reaches the
     live context or the learner: the context is held (``stats["held_states"]``) or the update
     skipped (``stats["skipped_observations"]``).
     """
+
+    def _set_residual(self, nominal, B_n: torch.Tensor, B_z: torch.Tensor, residual_bound, learner, *, n_in: int,
+                      n_out: int, n_features: int, dtype: torch.dtype) -> None:
+        """Check and set ``nominal``, ``n_x``, ``n_u``, ``B_n (n_x, n_out)``, ``B_z (n_in, n_x + n_u)``,
+        ``B_n_pinv``, the guard's ``residual_bound`` ``(n_out,)`` (> 0, or ``None``) and a ``learner``
+        of ``n_features`` features (or ``None``), all in ``dtype``."""
+        self.nominal = nominal
+        self.n_x, self.n_u = nominal.n_x, nominal.n_u
+        self.B_n, self.B_z = B_n.to(dtype), B_z.to(dtype)
+        if self.B_n.shape != (self.n_x, n_out):
+            raise ShapeError(f"B_n must be ({self.n_x}, {n_out}), got {tuple(B_n.shape)}")
+        if self.B_z.shape != (n_in, self.n_x + self.n_u):
+            raise ShapeError(f"B_z must be ({n_in}, {self.n_x + self.n_u}), got {tuple(B_z.shape)}")
+        self.B_n_pinv = torch.linalg.pinv(self.B_n)
+        if residual_bound is not None:
+            residual_bound = torch.as_tensor(residual_bound, dtype=dtype).reshape(-1)
+            if residual_bound.shape != (n_out,) or not bool((residual_bound > 0).all()):
+                raise ConfigError(f"residual_bound must be ({n_out},) and > 0, got {residual_bound.tolist()}",
+                                  field="residual_bound")
+        self.residual_bound = residual_bound
+        if learner is not None and learner.n_features != n_features:
+            raise ShapeError(f"learner has {learner.n_features} features, the residual {n_features}")
+        self.learner = learner
+
+    def z(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """What the residual sees: ``B_z [x; u]`` ``(..., n_z)``."""
+        return torch.cat([x, u], dim=-1) @ self.B_z.T
+
+    def guard(self, d: torch.Tensor) -> torch.Tensor:
+        """``b * tanh(d / b)``, or ``d`` when there is no bound."""
+        b = self.residual_bound
+        return d if b is None else b * torch.tanh(d / b)
 
     def advance(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
@@ -25,9 +59,12 @@ class LearnsResidual:
     def _readout(self) -> torch.Tensor:
         raise NotImplementedError
 
-    def target(self, x, u, x_next) -> torch.Tensor:
-        """What the residual should output: ``pinv(B_n) (x_next - f_nom(x, u))``."""
-        return (x_next - self.nominal.stage(x, u)) @ self.B_n_pinv.T
+    def target(self, x, u, x_next, nominal_next: torch.Tensor | None = None) -> torch.Tensor:
+        """What the residual should output: ``pinv(B_n) (x_next - f_nom(x, u))`` (``nominal_next``:
+        ``f_nom(x, u)`` when it is known already)."""
+        if nominal_next is None:
+            nominal_next = self.nominal.stage(x, u)
+        return (x_next - nominal_next) @ self.B_n_pinv.T
 
     @torch.no_grad()
     def expect(self, x, u) -> None:
@@ -50,7 +87,7 @@ class LearnsResidual:
         if e is None or not (e[0] is x or torch.equal(e[0], x)) or not (e[1] is u or torch.equal(e[1], u)):
             self.expect(x, u)
         (_, _, ok, nominal_next), self._expected = self._expected, None
-        y = (x_next - nominal_next) @ self.B_n_pinv.T if ok else None          # = self.target(x, u, x_next)
+        y = self.target(x, u, x_next, nominal_next) if ok else None
         if not ok or not bool(torch.isfinite(y).all()):
             self.stats["skipped_observations"] += 1
             if self.learner is not None and ok:

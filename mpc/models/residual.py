@@ -5,7 +5,6 @@ from dataclasses import dataclass
 
 import torch
 
-from ..errors import ConfigError, ShapeError
 from .base import DynamicsModel, Linearization, affine_stages, check_xu
 from .learning import LearnsResidual
 from .linear import LinearModel
@@ -43,37 +42,17 @@ class ResidualModel(LearnsResidual, DynamicsModel):
 
     def __init__(self, nominal: LinearModel, features, B_n: torch.Tensor, B_z: torch.Tensor,
                  residual_bound: torch.Tensor | None = None, *, learner=None) -> None:
-        self.nominal, self.features = nominal, features
-        self.n_x, self.n_u = nominal.n_x, nominal.n_u
-        dt = features.w_out.dtype
-        self.B_n, self.B_z = B_n.to(dt), B_z.to(dt)
-        if self.B_n.shape != (self.n_x, features.output_size):
-            raise ShapeError(f"B_n must be ({self.n_x}, {features.output_size}), got {tuple(B_n.shape)}")
-        if self.B_z.shape != (features.input_size, self.n_x + self.n_u):
-            raise ShapeError(f"B_z must be ({features.input_size}, {self.n_x + self.n_u}), got {tuple(B_z.shape)}")
-        self.B_n_pinv = torch.linalg.pinv(self.B_n)
-        if residual_bound is not None:
-            residual_bound = torch.as_tensor(residual_bound, dtype=dt).reshape(-1)
-            if residual_bound.shape != (features.output_size,) or not bool((residual_bound > 0).all()):
-                raise ConfigError(f"residual_bound must be ({features.output_size},) and > 0", field="residual_bound")
-        self.residual_bound = residual_bound
-        if learner is not None and learner.n_features != features.n_features:
-            raise ShapeError(f"learner has {learner.n_features} features, the residual {features.n_features}")
-        self.learner = learner
+        self.features = features
+        self._set_residual(nominal, B_n, B_z, residual_bound, learner, n_in=features.input_size,
+                           n_out=features.output_size, n_features=features.n_features, dtype=features.w_out.dtype)
         self.reset()
 
     @property
     def dtype(self) -> torch.dtype:
         return self.features.w_out.dtype
 
-    def z(self, x, u):
-        return torch.cat([x, u], dim=-1) @ self.B_z.T
-
     def stage(self, x, u, ctx=None):
-        d = self.features.features(self.z(x, u)) @ self.features.w_out.T
-        b = self.residual_bound
-        if b is not None:
-            d = b * torch.tanh(d / b)
+        d = self.guard(self.features.features(self.z(x, u)) @ self.features.w_out.T)
         return self.nominal.stage(x, u) + d @ self.B_n.T
 
     @torch.no_grad()
@@ -117,9 +96,7 @@ class ResidualModel(LearnsResidual, DynamicsModel):
             u = U[..., k, :].expand(*lead, *U.shape[:-2], U.shape[-1])
             phi = self.features.features(self.z(x, u))
             d = phi @ W.transpose(-1, -2) if w_out is None else torch.einsum("rbf,rdf->rbd", phi, W)
-            if self.residual_bound is not None:
-                d = self.residual_bound * torch.tanh(d / self.residual_bound)
-            x = self.nominal.stage(x, u) + d @ self.B_n.T
+            x = self.nominal.stage(x, u) + self.guard(d) @ self.B_n.T
             xs.append(x)
         return torch.stack(xs, dim=-2)
 
