@@ -37,8 +37,9 @@ OK, DIVERGED = "ok", "diverged"
 class Trajectory:
     """Arrays of one closed-loop run: ``x (T+1, n_x)``, ``u (T, n_u)``, ``x_pred (T, n_x)``,
     ``stage_cost (T,)``, ``step_ms (T,)``, ``update_ms`` (updates made), ``prepare_ms``;
-    ``measured (T+1, n_x)`` what the controller saw. ``status`` is ``"ok"`` or ``"diverged"``
-    (the true state left the finite numbers after ``diverged_at`` steps, and ``T`` is that)."""
+    ``measured (T+1, n_x)`` what the controller saw; ``trust (T, n_d)`` the trust weights the
+    model planned each step with (``None`` for a model without them). ``status`` is ``"ok"`` or
+    ``"diverged"`` (the true state left the finite numbers after ``diverged_at`` steps, and ``T`` is that)."""
 
     x: np.ndarray
     u: np.ndarray
@@ -51,6 +52,7 @@ class Trajectory:
     prepare_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     status: str = OK
     diverged_at: int | None = None
+    trust: np.ndarray | None = None
 
     @property
     def diverged(self) -> bool:
@@ -80,7 +82,21 @@ class Trajectory:
             "prepare_ms_median": med(self.prepare_ms),
             **{k: v for k, v in self.stats.items() if k != "sqp_iterations"},
             "sqp_iterations_mean": float(np.mean(self.stats.get("sqp_iterations", [0]) or [0])),
+            **trust_summary(self.trust),
         }
+
+
+#: A step whose every trust weight is below this planned with (nearly) the nominal model.
+TRUST_OFF = 0.1
+
+
+def trust_summary(trust: np.ndarray | None) -> dict:
+    """``trust_mean``, ``trust_final`` (per output) and ``trust_off_fraction`` (the share of steps whose
+    every weight is below :data:`TRUST_OFF`) of a ``trust (T, n_d)`` record; empty for ``None``."""
+    if trust is None or not len(trust):
+        return {}
+    return {"trust_mean": trust.mean(0).tolist(), "trust_final": trust[-1].tolist(),
+            "trust_off_fraction": float((trust.max(1) < TRUST_OFF).mean())}
 
 
 def stage_costs(x: np.ndarray, u: np.ndarray, r: np.ndarray, Q: np.ndarray, R: np.ndarray,
@@ -118,7 +134,7 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     model = controller.model
     dtype = torch.float64
     x = torch.as_tensor(x0, dtype=dtype)
-    xs, us, preds, step_ms, update_ms, prepare_ms = [x], [], [], [], [], []
+    xs, us, preds, step_ms, update_ms, prepare_ms, taus = [x], [], [], [], [], [], []
     ref = controller.reference if controller.reference.ndim == 1 else None
     w = controller.qp.weights
     ahead = controller.prepare_ahead
@@ -128,6 +144,8 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     model.reset(y)                                                     # from what a real system knows
     status, diverged_at = OK, None
     for k in range(steps):
+        if model.trust_weights is not None:
+            taus.append(model.trust_weights.detach().cpu().double().numpy().copy())
         t0 = time.perf_counter()
         u = controller(y)
         step_ms.append((time.perf_counter() - t0) * 1e3)
@@ -158,8 +176,11 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
             r_k = ref if ref is not None else controller.reference[min(k, len(controller.reference) - 1)]
             cost_k = stage_costs(x.numpy()[None], u.numpy()[None], np.asarray(r_k)[None], w.Q, w.R, w.u_ref,
                                  w.R_delta, us[-2].numpy() if k else None)
-            callback(k, {"x": x.numpy(), "u": u.numpy(), "stage_cost": float(cost_k[0]),
-                         "prediction_error": float(torch.linalg.norm(x_pred - x_next))})
+            rec = {"x": x.numpy(), "u": u.numpy(), "stage_cost": float(cost_k[0]),
+                   "prediction_error": float(torch.linalg.norm(x_pred - x_next))}
+            if taus:
+                rec["trust"] = taus[-1]
+            callback(k, rec)
         x, y = x_next, y_next
     T = len(us)
     X = torch.stack(xs).numpy()
@@ -173,4 +194,4 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
         stats["rls_updates"], stats["rls_skipped"] = learner.updates, learner.skipped
     return Trajectory(X, U, torch.stack(preds).numpy()[:len(X) - 1], costs, np.asarray(step_ms),
                       np.asarray(update_ms), stats, torch.stack(ys).numpy(), np.asarray(prepare_ms), status,
-                      diverged_at)
+                      diverged_at, np.asarray(taus[:T]) if taus else None)

@@ -25,6 +25,7 @@ from esn_torch import ConfigError, ESNConfig
 from esn_torch._validate import check_choice, check_int, check_number, check_positive
 
 from ..models import JACOBIANS, SHOOTINGS
+from ..models.trust import TRUST_RULES
 from ..qp import BACKENDS
 
 #: How phase 2 chooses the readout's ridge penalty: by cross-validation of the one-step
@@ -39,6 +40,10 @@ FITS = ("ridge", "sgd")
 #: a small MLP's features with the same readout (both memoryless baselines).
 RESIDUALS = ("esn", "linear", "mlp")
 TRAIN_STATES = ("x0", "all")
+#: How far the compensated model's plan leans on the residual (mpc.models.trust): earned by
+#: open-loop predictions over the horizon ('horizon'), by one-step predictions ('one_step'), or
+#: the full residual always ('off').
+TRUSTS = tuple(TRUST_RULES) + ("off",)
 
 
 def _f(default, help: str, **meta):
@@ -124,6 +129,15 @@ class ControlConfig:
     sqp_iters: int = _f(1, "QP solves per control step of nominal/compensated MPC (1 = real-time iteration)")
     online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop")
     forgetting: float = _f(1.0, "RLS forgetting factor in (0, 1] for the online updates")
+    trust: str = _f("one_step", "how far the compensated model's plan leans on the residual, a weight per output in "
+                               "[0, 1] earned online: 'horizon' (the weight whose open-loop predictions over the "
+                               "last N measured steps erred least), 'one_step' (the least-squares weight of the "
+                               "measured residual on the predicted one) or 'off' (always the full residual)",
+                    choices=TRUSTS)
+    trust_init: float = _f(1.0, "the trust weight before anything is measured, in [0, 1]")
+    trust_memory: float = _f(20.0, "steps the trust's averages remember (>= 1)")
+    trust_leverage: float = _f(0.0, "'one_step' trust: divide the weight by 1 + this x phi' P phi, the readout's "
+                                    "covariance at the live features (needs --online; 0 = off)")
     oracle_sqp_iters: int = _f(30, "most SQP iterations per step of the oracle")
     oracle_sqp_tol: float = _f(1e-6, "the oracle iterates until its plan moves less than this")
 
@@ -138,6 +152,13 @@ class ControlConfig:
         check_int("sqp_iters", self.sqp_iters, 1)
         _bool("online", self.online)
         check_number("forgetting", self.forgetting, low=0.0, high=1.0, low_open=True)
+        check_choice("trust", self.trust, TRUSTS)
+        check_number("trust_init", self.trust_init, low=0.0, high=1.0)
+        check_number("trust_memory", self.trust_memory, low=1.0)
+        check_positive("trust_leverage", self.trust_leverage, allow_zero=True)
+        if self.trust_leverage and self.trust != "one_step":
+            raise ConfigError("trust_leverage weighs the 'one_step' trust; got trust "
+                              f"{self.trust!r}", field="trust_leverage")
         check_int("oracle_sqp_iters", self.oracle_sqp_iters, 1)
         check_positive("oracle_sqp_tol", self.oracle_sqp_tol, allow_zero=True)
         if self.prepare_ahead is True and self.shooting != "multiple":

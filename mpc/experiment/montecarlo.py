@@ -28,7 +28,7 @@ import torch
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
-from ..loop import run_closed_loop
+from ..loop import run_closed_loop, trust_summary
 from .config import ExperimentConfig
 from .pipeline import (
     EVAL_NOISE_SEED,
@@ -47,9 +47,13 @@ from .scenarios import scenario_ref
 class Job:
     kind: str            # "baseline" | "compensated"
     config: str          # ExperimentConfig.to_dict() as sorted JSON (hashable, picklable)
-    state: int           # index into the scenario's test_x0
+    state: int           # index into the scenario's test_x0; PROTOCOL_STATE: its x0
     seed: int = 0
     threads: int = 1     # BLAS and torch threads while the job runs
+
+
+#: ``Job.state`` of a run from the scenario's own ``x0`` (the paper's protocol) instead of a test state.
+PROTOCOL_STATE = -1
 
 
 def _cfg(config: str) -> ExperimentConfig:
@@ -83,7 +87,7 @@ def _cost(tr) -> float | None:
 def _run_job(job: Job) -> dict:
     cfg = _cfg(job.config)
     sc = scenario_for(cfg)
-    x0 = sc.test_x0[job.state]
+    x0 = sc.x0 if job.state == PROTOCOL_STATE else sc.test_x0[job.state]
     out = {"scenario": cfg.scenario, "kind": job.kind, "state": job.state, "seed": job.seed, "x0": x0.tolist()}
     if job.kind == "baseline":
         b = make_baselines(cfg, sc)
@@ -95,14 +99,17 @@ def _run_job(job: Job) -> dict:
     cfg = cfg.replace(seed=job.seed)
     esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
     ctrl = make_compensated(cfg, sc, esn, stats, Ys)
-    out["compensated"] = _cost(run_closed_loop(sc.plant, ctrl, x0, sc.steps, **noise(sc, EVAL_NOISE_SEED + job.state)))
+    tr = run_closed_loop(sc.plant, ctrl, x0, sc.steps, **noise(sc, EVAL_NOISE_SEED + job.state))
+    out["compensated"] = _cost(tr)
     out["ridge"] = esn.ridge
+    out["trust_off_fraction"] = trust_summary(tr.trust).get("trust_off_fraction")
     out["reservoir"] = {k: getattr(esn, k) for k in ("leak_rate", "spectral_radius", "input_scaling")}
     return out
 
 
 def jobs_for_test_set(cfg: ExperimentConfig, seeds, states=None, threads: int = 1) -> list[Job]:
-    """Jobs for the scenario's test states (all, or the indices ``states``) and ``seeds``."""
+    """Jobs for the scenario's test states (all, or the indices ``states``; :data:`PROTOCOL_STATE`
+    for its ``x0``) and ``seeds``."""
     cfg = cfg.replace(scenario=scenario_ref(cfg.scenario))
     sc = scenario_for(cfg)
     key = json.dumps(cfg.to_dict(), sort_keys=True)
@@ -153,6 +160,7 @@ def summarise(results: list[dict]) -> dict:
             "diverged": diverged,
             "recovered_fraction_mean": float(np.mean(all_rf)) if all_rf else None,
             "recovered_fraction_std": float(np.std(all_rf)) if all_rf else None,
+            "recovered_fraction_min": float(np.min(all_rf)) if all_rf else None,
             "ridges": sorted({r["ridge"] for r in results if r["kind"] == "compensated" and "ridge" in r}),
             "nominal_cost_mean": mean("nominal_cost"), "compensated_cost_mean": mean("compensated_cost_mean"),
             "oracle_cost_mean": mean("oracle_cost")}

@@ -30,6 +30,7 @@ from ..controller import MPCController
 from ..errors import ConfigError
 from ..loop import Trajectory, run_closed_loop
 from ..models import CompensatedModel, ResidualModel
+from ..models.trust import make_trust
 from .config import ExperimentConfig
 from .scenarios import Scenario, get_scenario
 
@@ -357,12 +358,15 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
     """
     c = cfg.control
     learner = esn.make_rls(stats, forgetting=c.forgetting) if c.online else None
+    trust = make_trust(c.trust, init=c.trust_init, memory=c.trust_memory, horizon=sc.settings.horizon,
+                       leverage=c.trust_leverage)
     if isinstance(esn, MLPFeatures):
-        model = ResidualModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y), learner=learner)
+        model = ResidualModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y), learner=learner,
+                              trust=trust)
     else:
         model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y),
                                  jacobians=c.jacobians, shooting=c.shooting, learner=learner,
-                                 u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64))
+                                 u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64), trust=trust)
     return MPCController(model, sc.settings, sc.reference, sqp_iters=c.sqp_iters, terminal_model=sc.nominal,
                          fallback=nominal_controller(sc), prepare_ahead=c.prepares)
 

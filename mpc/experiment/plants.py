@@ -5,6 +5,8 @@ linearise it with the same machinery as any model.
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ..models import DynamicsModel, LinearModel, rk4
@@ -164,8 +166,12 @@ class CSTR(DynamicsModel):
         C_A' = q/V (C_A0 - C_A) - k0 exp(-E/(R T)) C_A
         T'   = q/V (T_0 - T) + (-dH)/(rho c_p) k0 exp(-E/(R T)) C_A + UA/(V rho c_p) (T_c - T)
 
-    state ``[C_A (mol/L), T (K)]``, input ``[T_c (K)]``, time in minutes; RK4 with ``substeps``
-    per ``dt``. The constants are the textbook ones (q/V = 1 /min, C_A0 = 1 mol/L, T_0 = 350 K,
+    state ``[C_A (mol/L), T (K)]``, input ``[T_c (K)]``, time in minutes. Through ignition the
+    reaction rate grows by three orders of magnitude and the equations turn stiff, so the RK4
+    substeps adapt (:meth:`substep`): each is at most ``dt / substeps``, and short against the
+    Jacobian's spectral radius and the Arrhenius factor's rate of change at its start (the least
+    over a batch, so that every element takes the same substeps); the substep lengths are constants of the step for
+    autograd, so Jacobians are those of the integrator. The constants are the textbook ones (q/V = 1 /min, C_A0 = 1 mol/L, T_0 = 350 K,
     k0 = 7.2e10 /min, E/R = 8750 K, -dH/(rho c_p) = 209.2 K L/mol, UA/(V rho c_p) = 2.092 /min),
     with a steady state at ``C_A = 0.5, T = 350, T_c = 300`` that is open-loop unstable.
     """
@@ -184,5 +190,38 @@ class CSTR(DynamicsModel):
         dT = self.q_v * (self.t0 - T) + self.heat * rate + self.ua * (u[..., 0] - T)
         return torch.stack([dca, dT], dim=-1)
 
+    def substep(self, x: torch.Tensor, u: torch.Tensor, h_max: float) -> float:
+        """The longest RK4 substep (at most ``h_max``) that every element of the batch ``x (..., 2)``
+        allows: :data:`CSTR_STEP_SCALE` over the spectral radius of the Jacobian of :meth:`derivative`
+        (a 2 x 2 matrix: from its trace and determinant), and short enough that the Arrhenius
+        factor ``exp(-E / (R T))`` changes by at most :data:`CSTR_STEP_SCALE` in it."""
+        with torch.no_grad():
+            ca, T = x[..., 0], x[..., 1]
+            k = self.k0 * torch.exp(-self.e_r / T)
+            dk = k * ca * self.e_r / T ** 2                                # d rate / d T
+            a, b = -(self.q_v + k), -dk                                    # the Jacobian [[a, b], [c, d]]
+            c, d = self.heat * k, -(self.q_v + self.ua) + self.heat * dk
+            half, det = (a + d) / 2, a * d - b * c
+            disc = half * half - det
+            radius = torch.where(disc >= 0, half.abs() + disc.abs().sqrt(), det.abs().sqrt())
+            dT = self.derivative(x, u)[..., 1].abs()                       # K / min
+            rate = torch.maximum(radius, dT * self.e_r / T ** 2)          # 1 / min
+            worst = float(rate.max()) if rate.numel() else 0.0
+        if not math.isfinite(worst):
+            return float("nan")
+        return h_max if worst * h_max <= CSTR_STEP_SCALE else CSTR_STEP_SCALE / worst
+
     def stage(self, x, u, ctx=None):
-        return rk4(self.derivative, x, u, self.dt, self.substeps)
+        left, h_max = self.dt, self.dt / self.substeps
+        while left > 1e-12 * self.dt:
+            h = self.substep(x, u, min(left, h_max))
+            if not math.isfinite(h):                                      # a state already blown up
+                return x + float("nan")
+            x = rk4(self.derivative, x, u, h, 1)
+            left -= h
+        return x
+
+
+#: A CSTR substep times the fastest rate (RK4 is stable to 2.78 in it; this keeps the plant
+#: within 1e-3 K of a tight-tolerance stiff reference through ignition, tested).
+CSTR_STEP_SCALE = 0.25

@@ -116,7 +116,7 @@ class Scenario:
     def u_rest(self) -> np.ndarray:
         """The input at rest: the MPC's input reference, or zero."""
         u = self.settings.u_ref
-        return np.zeros(self.plant.n_u) if u is None else np.broadcast_to(np.asarray(u, float), (self.plant.n_u,))
+        return np.zeros(self.plant.n_u) if u is None else np.broadcast_to(np.asarray(u, float), (self.plant.n_u,)).copy()
 
 
 _REGISTRY: dict[str, Callable[[], Scenario]] = {}

@@ -83,6 +83,10 @@ class DynamicsModel:
     #: Whether the linearisation has memory terms ``H`` (see :class:`Linearization`).
     memory = False
 
+    #: The weights ``tau (n_d,)`` a learned residual is planned with (:mod:`mpc.models.trust`);
+    #: ``None`` for a model without one.
+    trust_weights = None
+
     def stage(self, x: torch.Tensor, u: torch.Tensor, ctx=None) -> torch.Tensor:
         raise NotImplementedError
 

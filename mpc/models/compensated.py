@@ -29,6 +29,7 @@ from .base import DynamicsModel, Linearization, check_xu, stage_jacobians
 from .fused import stage_jacobian
 from .learning import LearnsResidual
 from .linear import LinearModel
+from .trust import Trust
 
 
 @dataclass
@@ -328,6 +329,9 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         learner: an :class:`~esn_torch.RLS` that updates ``esn.w_out`` online, or ``None``.
         u_rest: ``(n_u,)`` the input a warm-started reservoir (``esn.start == "warm"``) takes
             as held before a run, with the initial state (default 0).
+        trust: a :class:`~mpc.models.trust.Trust` rule weighing the residual in the model the QP
+            plans with by what it has earned (see :class:`~mpc.models.learning.LearnsResidual`),
+            or ``None`` (full weight always).
     """
 
     memoryless = False
@@ -335,13 +339,11 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
 
     def __init__(self, nominal: LinearModel, esn: ESN, B_n: torch.Tensor, B_z: torch.Tensor,
                  residual_bound: torch.Tensor | None = None, *, jacobians="autograd", shooting="single",
-                 learner: RLS | None = None, u_rest: torch.Tensor | None = None) -> None:
+                 learner: RLS | None = None, u_rest: torch.Tensor | None = None, trust: Trust | None = None) -> None:
         self.esn = esn
         dt = esn.dtype
         self._set_residual(nominal, B_n, B_z, residual_bound, learner, n_in=esn.input_size, n_out=esn.output_size,
-                           n_features=esn.n_features, dtype=dt)
-        b = self.residual_bound
-        self._B_n_b = self.B_n if b is None else self.B_n * b                # B_n diag(b)
+                           n_features=esn.n_features, dtype=dt, trust=trust)
         self.jacobians = _resolve(jacobians, JACOBIANS, "jacobians")
         self.shooting = _resolve(shooting, SHOOTINGS, "shooting")
         self.u_rest = torch.zeros(self.n_u, dtype=dt) if u_rest is None else torch.as_tensor(u_rest, dtype=dt)
@@ -356,6 +358,14 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
     @property
     def dtype(self) -> torch.dtype:
         return self.esn.dtype
+
+    def _set_tau(self, tau: torch.Tensor | None) -> None:
+        super()._set_tau(tau)
+        b = self.residual_bound
+        self._B_n_b = self.B_n if b is None else self.B_n * b                # B_n diag(b), for read_out
+
+    def _context(self) -> torch.Tensor:
+        return self.state
 
     @property
     def preparable(self) -> bool:
@@ -500,14 +510,18 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         return torch.stack(xs), (torch.stack(ss), torch.stack(rs))
 
     @torch.no_grad()
-    def predict(self, x0: torch.Tensor, U: torch.Tensor, s0: torch.Tensor, w_out: torch.Tensor | None = None):
+    def predict(self, x0: torch.Tensor, U: torch.Tensor, s0: torch.Tensor, w_out: torch.Tensor | None = None,
+                scale: torch.Tensor | None = None):
         """Open-loop predictions from many starts at once: ``x0 (B, n_x)``, reservoir states
         ``s0 (B, N_r)``, inputs ``U (B, N, n_u)`` -> ``X (B, N+1, n_x)``; with ``w_out (R, n_d, F)``
-        the same for ``R`` readouts at once -> ``(R, B, N+1, n_x)``. The definition stepped as is
-        (``ESN.step``, ``features``, the guard), not the buffered rollout."""
+        the same for ``R`` readouts at once -> ``(R, B, N+1, n_x)``, and with ``scale (R, n_d)``
+        for ``R`` weights of the residual (in place of the trust weights) -> the same. The
+        definition stepped as is (``ESN.step``, ``features``, the guard), not the buffered rollout."""
         esn = self.esn
         W = (esn.w_out if w_out is None else w_out)
-        lead = () if w_out is None else (W.shape[0],)
+        lead = () if w_out is None and scale is None else ((W if w_out is not None else scale).shape[0],)
+        if scale is not None:
+            scale = scale[:, None, :] if x0.dim() > 1 else scale
         x = x0.expand(*lead, *x0.shape)
         s = s0.expand(*lead, *s0.shape)
         xs = [x]
@@ -517,7 +531,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
             s = esn.step(z, s)
             phi = esn.features(s, z)
             d = phi @ W.transpose(-1, -2) if w_out is None else torch.einsum("rbf,rdf->rbd", phi, W)
-            x = self.nominal.stage(x, u) + self.guard(d) @ self.B_n.T
+            x = self.nominal.stage(x, u) + self._planned_residual(d, scale)
             xs.append(x)
         return torch.stack(xs, dim=-2)
 
@@ -555,6 +569,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         self.state = self.esn.initial_state(z=z0)
         self._expected = None
         self.stats = {"skipped_observations": 0, "held_states": 0}
+        self._start_trust()
 
     def advance(self, x, u) -> torch.Tensor:
         """The live reservoir state takes ``z = B_z [x; u]``; returns the features ``[1; s'; z~]``."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 import torch
 
 from ..errors import ConfigError, ShapeError
+from .trust import Trust
 
 
 class LearnsResidual:
@@ -15,13 +16,18 @@ class LearnsResidual:
     features the readout sees for this transition. A non-finite measurement never reaches the
     live context or the learner: the context is held (``stats["held_states"]``) or the update
     skipped (``stats["skipped_observations"]``).
+
+    **Trust.** With a ``trust`` rule (:mod:`mpc.models.trust`) the model plans with
+    ``B_n diag(tau)`` in place of ``B_n`` (``B_n_full`` keeps the full one): every measured
+    transition updates ``tau (n_d,)`` from how well the residual predicts, while the learner
+    keeps fitting the whole residual. Without one ``tau`` is 1 throughout.
     """
 
     def _set_residual(self, nominal, B_n: torch.Tensor, B_z: torch.Tensor, residual_bound, learner, *, n_in: int,
-                      n_out: int, n_features: int, dtype: torch.dtype) -> None:
+                      n_out: int, n_features: int, dtype: torch.dtype, trust: Trust | None = None) -> None:
         """Check and set ``nominal``, ``n_x``, ``n_u``, ``B_n (n_x, n_out)``, ``B_z (n_in, n_x + n_u)``,
         ``B_n_pinv``, the guard's ``residual_bound`` ``(n_out,)`` (> 0, or ``None``) and a ``learner``
-        of ``n_features`` features (or ``None``), all in ``dtype``."""
+        of ``n_features`` features (or ``None``) and a ``trust`` rule (or ``None``), all in ``dtype``."""
         self.nominal = nominal
         self.n_x, self.n_u = nominal.n_x, nominal.n_u
         self.B_n, self.B_z = B_n.to(dtype), B_z.to(dtype)
@@ -29,6 +35,7 @@ class LearnsResidual:
             raise ShapeError(f"B_n must be ({self.n_x}, {n_out}), got {tuple(B_n.shape)}")
         if self.B_z.shape != (n_in, self.n_x + self.n_u):
             raise ShapeError(f"B_z must be ({n_in}, {self.n_x + self.n_u}), got {tuple(B_z.shape)}")
+        self.B_n_full = self.B_n
         self.B_n_pinv = torch.linalg.pinv(self.B_n)
         if residual_bound is not None:
             residual_bound = torch.as_tensor(residual_bound, dtype=dtype).reshape(-1)
@@ -39,6 +46,33 @@ class LearnsResidual:
         if learner is not None and learner.n_features != n_features:
             raise ShapeError(f"learner has {learner.n_features} features, the residual {n_features}")
         self.learner = learner
+        if trust is not None and not isinstance(trust, Trust):
+            raise ConfigError(f"trust must be a mpc.models.trust.Trust or None, got {type(trust).__name__}",
+                              field="trust")
+        self.trust = trust
+        self._start_trust()
+
+    # ---------------------------------------------------------- trust
+    def _start_trust(self) -> None:
+        """``tau = trust.init`` (or 1 without a rule), and the planning ``B_n`` from it."""
+        tau = None if self.trust is None else self.trust.start(self.B_n_full.shape[1], self.B_n_full.dtype)
+        self._set_tau(tau)
+
+    def _set_tau(self, tau: torch.Tensor | None) -> None:
+        """Plan with ``B_n = B_n_full diag(tau)`` (``tau`` ``None``: the full ``B_n``)."""
+        self.B_n = self.B_n_full if tau is None else self.B_n_full * tau
+
+    @property
+    def trust_weights(self) -> torch.Tensor | None:
+        """``tau (n_d,)`` the model plans with now, or ``None`` without a trust rule."""
+        return None if self.trust is None else self.trust.tau
+
+    def _planned_residual(self, d: torch.Tensor, scale: torch.Tensor | None) -> torch.Tensor:
+        """``g(d) diag(scale) B_n_full^T`` (``scale`` ``(..., n_d)``, default the trust weights)."""
+        g = self.guard(d)
+        if scale is None:
+            return g @ self.B_n.T
+        return (g * scale) @ self.B_n_full.T
 
     def z(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """What the residual sees: ``B_z [x; u]`` ``(..., n_z)``."""
@@ -75,9 +109,14 @@ class LearnsResidual:
         if not ok:
             self.stats["held_states"] += 1
             return
+        s = self._context()
         phi = self.advance(x, u)
         if self.learner is not None:
             self.learner.prepare(phi, self._readout())
+        if self.trust is not None:                                         # the residual predicted, a priori
+            gain = None if self.learner is None else self.learner.gain
+            leverage = None if gain is None else gain[1] - self.learner.forgetting
+            self._expected += (s, self.guard(phi @ self._readout().T), leverage)
 
     @torch.no_grad()
     def observe(self, x, u, x_next) -> None:
@@ -86,7 +125,7 @@ class LearnsResidual:
         e = self._expected
         if e is None or not (e[0] is x or torch.equal(e[0], x)) or not (e[1] is u or torch.equal(e[1], u)):
             self.expect(x, u)
-        (_, _, ok, nominal_next), self._expected = self._expected, None
+        (_, _, ok, nominal_next, *seen), self._expected = self._expected, None
         y = self.target(x, u, x_next, nominal_next) if ok else None
         if not ok or not bool(torch.isfinite(y).all()):
             self.stats["skipped_observations"] += 1
@@ -95,3 +134,10 @@ class LearnsResidual:
             return
         if self.learner is not None:
             self.learner.correct(self._readout(), y)
+        if seen:
+            s, d, leverage = seen
+            self._set_tau(self.trust.observe(self, x, u, s, x_next, d, y, leverage))
+
+    def _context(self) -> torch.Tensor | None:
+        """The live context before a transition (the reservoir state), for the trust's history."""
+        return None

@@ -41,10 +41,11 @@ class ResidualModel(LearnsResidual, DynamicsModel):
     one_pass_jacobians = False
 
     def __init__(self, nominal: LinearModel, features, B_n: torch.Tensor, B_z: torch.Tensor,
-                 residual_bound: torch.Tensor | None = None, *, learner=None) -> None:
+                 residual_bound: torch.Tensor | None = None, *, learner=None, trust=None) -> None:
         self.features = features
         self._set_residual(nominal, B_n, B_z, residual_bound, learner, n_in=features.input_size,
-                           n_out=features.output_size, n_features=features.n_features, dtype=features.w_out.dtype)
+                           n_out=features.output_size, n_features=features.n_features, dtype=features.w_out.dtype,
+                           trust=trust)
         self.reset()
 
     @property
@@ -52,8 +53,8 @@ class ResidualModel(LearnsResidual, DynamicsModel):
         return self.features.w_out.dtype
 
     def stage(self, x, u, ctx=None):
-        d = self.guard(self.features.features(self.z(x, u)) @ self.features.w_out.T)
-        return self.nominal.stage(x, u) + d @ self.B_n.T
+        d = self.features.features(self.z(x, u)) @ self.features.w_out.T
+        return self.nominal.stage(x, u) + self._planned_residual(d, None)
 
     @torch.no_grad()
     def prepare_linearization(self, x0, U, X_guess) -> PreparedFeatures:
@@ -85,24 +86,29 @@ class ResidualModel(LearnsResidual, DynamicsModel):
         return self.finish_linearization(self.prepare_linearization(x0, U, X_guess))
 
     @torch.no_grad()
-    def predict(self, x0: torch.Tensor, U: torch.Tensor, s0=None, w_out: torch.Tensor | None = None) -> torch.Tensor:
+    def predict(self, x0: torch.Tensor, U: torch.Tensor, s0=None, w_out: torch.Tensor | None = None,
+                scale: torch.Tensor | None = None) -> torch.Tensor:
         """Open-loop predictions ``x0 (B, n_x)``, ``U (B, N, n_u)`` -> ``X (B, N+1, n_x)`` (``s0`` unused:
-        no memory); with ``w_out (R, n_d, F)`` for ``R`` readouts at once -> ``(R, B, N+1, n_x)``."""
+        no memory); with ``w_out (R, n_d, F)`` for ``R`` readouts at once -> ``(R, B, N+1, n_x)``, with
+        ``scale (R, n_d)`` for ``R`` weights of the residual -> the same."""
         W = self.features.w_out if w_out is None else w_out
-        lead = () if w_out is None else (W.shape[0],)
+        lead = () if w_out is None and scale is None else ((W if w_out is not None else scale).shape[0],)
+        if scale is not None:
+            scale = scale[:, None, :] if x0.dim() > 1 else scale
         x = x0.expand(*lead, *x0.shape)
         xs = [x]
         for k in range(U.shape[-2]):
             u = U[..., k, :].expand(*lead, *U.shape[:-2], U.shape[-1])
             phi = self.features.features(self.z(x, u))
             d = phi @ W.transpose(-1, -2) if w_out is None else torch.einsum("rbf,rdf->rbd", phi, W)
-            x = self.nominal.stage(x, u) + self.guard(d) @ self.B_n.T
+            x = self.nominal.stage(x, u) + self._planned_residual(d, scale)
             xs.append(x)
         return torch.stack(xs, dim=-2)
 
     def reset(self, x0=None) -> None:
         self._expected = None
         self.stats = {"skipped_observations": 0, "held_states": 0}
+        self._start_trust()
 
     def advance(self, x, u):
         return self.features.features(self.z(x, u))

@@ -1,0 +1,69 @@
+"""Is the compensated controller ever worse than the nominal one? Every scenario's protocol runs and
+unseen starts, with their minimum, in parallel processes.
+
+    python benchmarks/never_worse.py                                   # every registered scenario, seeds 0-4
+    python benchmarks/never_worse.py --scenarios cstr --seeds 0 1 --set trust=off
+
+Per scenario: the paper's protocol (phase 1 from ``x0`` alone, the compensated loop from ``x0``)
+and, where the scenario has test starts, the unseen starts (phase 1 from its training starts,
+the compensated loop from each test start); the recovered fraction's mean and minimum over
+seeds (and starts). The last line is the minimum over every run. Uses the OSQP backend (the
+same QP as CVXPY's, faster).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+from mpc.experiment import ExperimentConfig
+from mpc.experiment.cli import limited_threads
+from mpc.experiment.config import overrides_from_strings
+from mpc.experiment.montecarlo import PROTOCOL_STATE, jobs_for_test_set, run_jobs, summarise
+from mpc.experiment.scenarios import get_scenario, scenario_names
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenarios", nargs="+", default=None, help="default: every registered scenario")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--no-unseen", action="store_true", help="the protocol runs only")
+    p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="ExperimentConfig overrides")
+    p.add_argument("--json", default=None)
+    ns = p.parse_args()
+    extra = overrides_from_strings(ns.set)
+    names = ns.scenarios or scenario_names()
+    jobs, groups = [], []
+    for name in names:
+        base = ExperimentConfig(scenario=name).replace(backend="osqp", **extra)
+        jobs += jobs_for_test_set(base.replace(train_states="x0"), ns.seeds, states=[PROTOCOL_STATE])
+        groups.append((name, "protocol"))
+        if get_scenario(name).test_x0 and not ns.no_unseen:
+            jobs += jobs_for_test_set(base.replace(train_states="all"), ns.seeds)
+            groups.append((name, "unseen"))
+    with limited_threads(1):
+        results = run_jobs(jobs, max_workers=ns.workers)
+    table, worst = {}, []
+    print(f"{'scenario':<12} {'runs':<9} {'n':>3} {'nominal':>9} {'compens.':>9} {'oracle':>9} {'mean':>7} {'min':>7} "
+          f"{'mostly off':>10}")
+    for name, kind in groups:
+        rows = [r for r in results if r["scenario"] == name and (r["state"] == PROTOCOL_STATE) == (kind == "protocol")]
+        t = summarise(rows)
+        off = [r.get("trust_off_fraction") for r in rows if r["kind"] == "compensated"]
+        t["mostly_off"] = int(sum(1 for f in off if f is not None and f > 0.5))
+        table[f"{name}/{kind}"] = t
+        n = t["seeds"] * len(t["states"])
+        worst.append(t["recovered_fraction_min"] if t["diverged"] == 0 else -np.inf)
+        print(f"{name:<12} {kind:<9} {n:>3} {t['nominal_cost_mean']:>9.2f} {t['compensated_cost_mean']:>9.2f} "
+              f"{t['oracle_cost_mean']:>9.2f} {t['recovered_fraction_mean']:>7.3f} {t['recovered_fraction_min']:>7.3f} "
+              f"{t['mostly_off']:>10}" + (f"  ({t['diverged']} loops diverged)" if t["diverged"] else ""))
+    print(f"minimum over every run: {min(worst):.3f}")
+    if ns.json:
+        with open(ns.json, "w") as fh:
+            json.dump({"settings": extra, "seeds": ns.seeds, "table": table}, fh, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,197 @@
+r"""How far the model the QP plans with leans on the learned residual: a trust weight per output.
+
+A compensated model plans with
+
+    x_next = f_nom(x, u) + B_n diag(tau) g(d),      tau in [0, 1]^{n_d},
+
+while its learner keeps fitting the whole residual ``g(d)`` (the target does not change).
+``tau`` is earned online from what is measured; the nominal model's prediction is free at
+every step, so the question each rule answers is "does adding ``tau`` of the residual to
+the nominal model predict the plant better than the nominal model alone?":
+
+- :class:`HorizonTrust` (the default): every step, from the measured state ``L <= N``
+  steps back (and the reservoir state the measurements drove it to), the model predicts
+  those ``L`` steps open loop under the inputs that were applied, once for each ``tau`` of a
+  grid (one batched rollout). The errors, projected on the residual's outputs by
+  ``pinv(B_n)``, are averaged over the window and exponentially over steps (memory
+  ``memory`` steps); ``tau_i`` is the minimiser of output ``i``'s averaged error, refined
+  between grid points by a parabola. This is the error MPC plans with: a readout that is
+  right one step ahead but wrong in what the inputs do over the horizon loses its trust.
+- :class:`OneStepTrust`: ``tau_i`` is the least-squares coefficient of the measured
+  residual ``y_i`` on the predicted one ``d_i``, ``sum rho^j d_i y_i / sum rho^j d_i^2``,
+  clipped to [0, 1]; with ``leverage > 0`` it is further divided by
+  ``1 + leverage * phi' P phi``, the readout's own covariance at the live features (large
+  where the features leave the data the readout was fitted on).
+
+Both start at ``init`` and move smoothly (exponential averages), so a readout that keeps
+predicting well keeps ``tau = 1`` and one that makes predictions worse ends near 0: the
+compensated model is then the nominal one, never worse than it for long.
+
+Shape: ``tau (n_d,)``; :meth:`Trust.observe` takes one measured transition.
+"""
+from __future__ import annotations
+
+from collections import deque
+
+import torch
+
+from ..errors import ConfigError
+
+#: Trust rules by name (``CompensatedModel(trust=...)``, ``--trust``).
+TRUST_RULES: dict[str, type] = {}
+
+
+def _rule(name: str):
+    def deco(cls):
+        cls.name = name
+        TRUST_RULES[name] = cls
+        return cls
+    return deco
+
+
+class Trust:
+    """Base of the trust rules: the weights ``tau (n_d,)``, their start ``init`` and the averaging memory.
+
+    Args:
+        init: ``tau`` before anything is measured, in [0, 1].
+        memory: steps the averages remember (their exponential rate is ``1 - 1 / memory``), >= 1.
+    """
+
+    name = "base"
+    #: whether the rule needs :meth:`observe`'s history of reservoir states (a batched rollout)
+    needs_history = False
+
+    def __init__(self, *, init: float = 1.0, memory: float = 20.0) -> None:
+        if isinstance(init, bool) or not isinstance(init, (int, float)) or not 0.0 <= init <= 1.0:
+            raise ConfigError(f"trust_init must be a number in [0, 1], got {init!r}", field="trust_init")
+        if isinstance(memory, bool) or not isinstance(memory, (int, float)) or not memory >= 1.0 \
+                or memory == float("inf"):
+            raise ConfigError(f"trust_memory must be a finite number >= 1 (steps), got {memory!r}",
+                              field="trust_memory")
+        self.init, self.memory = float(init), float(memory)
+        self.rho = 1.0 - 1.0 / self.memory
+        self.tau: torch.Tensor | None = None
+
+    def extra(self) -> str:
+        return f"init={self.init}, memory={self.memory}"
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.extra()})"
+
+    def start(self, n_d: int, dtype: torch.dtype) -> torch.Tensor:
+        """Start a run: ``tau = init`` ``(n_d,)``; forget every average."""
+        self.tau = torch.full((n_d,), self.init, dtype=dtype)
+        return self.tau
+
+    def observe(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
+        """Take the measured transition ``x -> x_next`` under ``u`` (``s`` the reservoir state before
+        it, or ``None``; ``d (n_d,)`` the residual the model predicted for it, ``y (n_d,)`` the
+        measured one, ``leverage`` ``phi' P phi`` or ``None``); returns the new ``tau``."""
+        raise NotImplementedError
+
+
+@_rule("one_step")
+class OneStepTrust(Trust):
+    """``tau_i`` = the least-squares coefficient of the measured residual on the predicted one (see the
+    module docstring), times ``1 / (1 + leverage * phi' P phi)`` when ``leverage > 0``."""
+
+    def __init__(self, *, init: float = 1.0, memory: float = 20.0, leverage: float = 0.0) -> None:
+        super().__init__(init=init, memory=memory)
+        if isinstance(leverage, bool) or not isinstance(leverage, (int, float)) or not 0.0 <= leverage < float("inf"):
+            raise ConfigError(f"trust_leverage must be a finite number >= 0, got {leverage!r}", field="trust_leverage")
+        self.leverage = float(leverage)
+
+    def extra(self) -> str:
+        return super().extra() + f", leverage={self.leverage}"
+
+    def start(self, n_d: int, dtype: torch.dtype) -> torch.Tensor:
+        self.dy = torch.zeros(n_d, dtype=dtype)                            # sum rho^j d y
+        self.dd = torch.zeros(n_d, dtype=dtype)                            # sum rho^j d^2
+        return super().start(n_d, dtype)
+
+    def observe(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
+        self.dy.mul_(self.rho).add_(d * y)
+        self.dd.mul_(self.rho).add_(d * d)
+        tau = torch.where(self.dd > 0, self.dy / self.dd.clamp_min(torch.finfo(d.dtype).tiny), self.tau)
+        tau = tau.clamp(0.0, 1.0)
+        if self.leverage and leverage is not None:
+            tau = tau / (1.0 + self.leverage * float(leverage))
+        self.tau = tau
+        return tau
+
+
+@_rule("horizon")
+class HorizonTrust(Trust):
+    """``tau_i`` = the minimiser over a grid of output ``i``'s averaged open-loop error over the last
+    ``horizon`` measured steps (see the module docstring).
+
+    Args:
+        horizon: the window ``N`` (steps predicted open loop), the MPC's horizon by default.
+        grid: grid points of ``tau`` in [0, 1] (>= 3), evenly spaced.
+    """
+
+    needs_history = True
+
+    def __init__(self, *, init: float = 1.0, memory: float = 20.0, horizon: int = 20, grid: int = 11) -> None:
+        super().__init__(init=init, memory=memory)
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ConfigError(f"the trust window must be an int >= 1, got {horizon!r}", field="horizon")
+        if isinstance(grid, bool) or not isinstance(grid, int) or grid < 3:
+            raise ConfigError(f"trust_grid must be an int >= 3, got {grid!r}", field="trust_grid")
+        self.horizon, self.grid = horizon, grid
+
+    def extra(self) -> str:
+        return super().extra() + f", horizon={self.horizon}, grid={self.grid}"
+
+    def start(self, n_d: int, dtype: torch.dtype) -> torch.Tensor:
+        self.taus = torch.linspace(0.0, 1.0, self.grid, dtype=dtype)        # (G,)
+        self.err = torch.zeros(self.grid, n_d, dtype=dtype)                 # averaged errors (G, n_d)
+        self.seen = 0
+        self.hist: deque = deque(maxlen=self.horizon)                       # (x, u, s, x_next)
+        return super().start(n_d, dtype)
+
+    def observe(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
+        self.hist.append((x, u, s, x_next))
+        x0, _, s0, _ = self.hist[0]
+        U = torch.stack([h[1] for h in self.hist])[None]                     # (1, L, n_u)
+        X = torch.stack([h[3] for h in self.hist])                           # (L, n_x) measured
+        scale = self.taus[:, None].expand(self.grid, self.tau.shape[0])      # (G, n_d)
+        pred = model.predict(x0[None], U, None if s0 is None else s0[None], scale=scale)[:, 0, 1:]   # (G, L, n_x)
+        e = (pred - X) @ model.B_n_pinv.T                                    # (G, L, n_d)
+        e2 = (e * e).mean(1)                                                 # (G, n_d)
+        if not bool(torch.isfinite(e2).all()):
+            return self.tau
+        self.err.mul_(self.rho).add_(e2)
+        self.seen += 1
+        self.tau = _argmin_on_grid(self.taus, self.err)
+        return self.tau
+
+
+def _argmin_on_grid(taus: torch.Tensor, err: torch.Tensor) -> torch.Tensor:
+    """Per column of ``err (G, n)``, the minimiser over the evenly spaced ``taus (G,)``, refined by the
+    parabola through the best point and its neighbours (clipped to the grid's ends)."""
+    G = taus.shape[0]
+    j = err.argmin(0)                                                        # (n,)
+    jc = j.clamp(1, G - 2)
+    cols = torch.arange(err.shape[1])
+    lo, mid, hi = err[jc - 1, cols], err[jc, cols], err[jc + 1, cols]
+    curv = lo - 2 * mid + hi
+    h = taus[1] - taus[0]
+    shift = 0.5 * (lo - hi) / curv.clamp_min(torch.finfo(err.dtype).tiny)
+    t = torch.where(curv > 0, taus[jc] + h * shift.clamp(-1.0, 1.0), taus[j])
+    return torch.minimum(torch.maximum(t, taus[j] - h), taus[j] + h).clamp(0.0, 1.0)
+
+
+def make_trust(rule, *, init: float = 1.0, memory: float = 20.0, horizon: int = 20, leverage: float = 0.0,
+               grid: int = 11) -> Trust | None:
+    """A trust rule by name (``"horizon"``, ``"one_step"``; ``"off"`` or ``None``: none), or ``rule`` itself
+    when it is a :class:`Trust` already."""
+    if rule is None or isinstance(rule, Trust):
+        return rule
+    if rule == "off":
+        return None
+    if rule not in TRUST_RULES:
+        raise ConfigError(f"trust must be one of {sorted(TRUST_RULES) + ['off']}, got {rule!r}", field="trust")
+    if rule == "horizon":
+        return HorizonTrust(init=init, memory=memory, horizon=horizon, grid=grid)
+    return OneStepTrust(init=init, memory=memory, leverage=leverage)
