@@ -29,6 +29,7 @@ from mpc.experiment.montecarlo import jobs_for_test_set, run_jobs, summarise
 from mpc.experiment.pipeline import CONTROLLERS, baseline_gap, build_residual, evaluate, scenario_for, start_inputs
 from mpc.experiment.runs import RunDirError, latest_run, write_json
 from mpc.experiment.tblog import EVALUATE_SUFFIX, RunLog, final_metrics
+from mpc.loop import TRUST_OFF
 
 PROG = "evaluate.py"
 
@@ -172,6 +173,9 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
               f"{np.round(m['final_state'], 4).tolist()}")
     rf = metrics["recovered_fraction"]
     print(f"recovered fraction: {'-' if rf is None else f'{rf:.3f}'}")
+    line = trust_line(metrics["compensated"])
+    if line:
+        print(line)
     if ns.test:
         t = metrics["test"]
         mean = "-" if t["recovered_fraction_mean"] is None else f"{t['recovered_fraction_mean']:.3f}"
@@ -183,6 +187,19 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
                          "(see metrics.json)\n")
         return 1
     return 0
+
+
+def trust_line(m: dict) -> str | None:
+    """One line on the compensated loop's trust weights (``None`` without a trust rule): their mean,
+    and a warning when the compensation was off (every weight below ``TRUST_OFF``) most of the time."""
+    if "trust_mean" not in m:
+        return None
+    mean = ", ".join(f"{v:.2f}" for v in m["trust_mean"])
+    off = m["trust_off_fraction"]
+    if off > 0.5:
+        return (f"compensation mostly off: every trust weight below {TRUST_OFF} on {100 * off:.0f} % of the steps "
+                f"(mean weights {mean}); the learned residual did not predict better than the nominal model")
+    return f"trust weights: mean {mean}, off on {100 * off:.0f} % of the steps"
 
 
 if __name__ == "__main__":

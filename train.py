@@ -35,6 +35,7 @@ from mpc.experiment.pipeline import (
     first_states,
     fit_esn,
     fit_readout,
+    input_gains,
     learn_over_episodes,
     scenario_for,
     start_inputs,
@@ -106,6 +107,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     # Phase 2: the readout on all phase-1 data (one sequence per training start).
     ridge_cv: dict = {}
     esn, _, _ = fit_esn(cfg, sc, Zs, Ys, report=ridge_cv, trajs=trajs)
+    gains = input_gains(cfg, sc, esn, Ys, trajs)
     # Held-out check (the paper's Fig. 5): fit on the first steps, predict the rest, with the
     # reservoir phase 2 chose (the readout and its penalty see only the first steps).
     mlp = cfg.fitting.residual == "mlp"
@@ -154,6 +156,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
         "episodes": episode_records,
         "ridge": esn.ridge,
         "ridge_cv": ridge_cv or None,
+        "input_gains": gains,
     }
     for k in ("train_rmse", "heldout_rmse", "residual_rms"):
         w.add_scalar(f"fit/{k}", summary[k], 0)
@@ -171,6 +174,14 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     print(f"run directory: {run_dir}")
     print(f"phase 1 cost {traj.cost:.2f}; residual rms {zero_rmse:.4f}; ESN train rmse {train_rmse:.4f}; "
           f"held-out rmse ({T - split} steps after {split}) {heldout:.4f}")
+    if gains is not None:
+        print("input gains of the learned model along the data, against the nominal model's: " + "; ".join(
+            f"{p['state']} / {p['input']} {p['median_ratio']:.2f}x, same sign on {100 * p['same_sign']:.0f} %"
+            for p in gains["pairs"]))
+        if gains["flipped"]:
+            print(f"warning: the learned model reverses the effect of the input on {', '.join(gains['flipped'])} "
+                  "along most of the data (feedback-correlated data? try --excitation); the trust weights will "
+                  "have to catch it online")
     return 0
 
 

@@ -4,7 +4,8 @@ The control library (what a user bringing a plant needs, with :mod:`esn_torch`):
 
 - models: :class:`DynamicsModel` (the protocol), :class:`LinearModel`,
   :func:`linearize_at` (the affine nominal model at an operating point),
-  :class:`CompensatedModel` (nominal + ESN residual);
+  :class:`CompensatedModel` (nominal + ESN residual), :class:`OneStepTrust` (how far its plan
+  leans on the residual, earned online);
 - the QP: :class:`MPCSettings`, the :class:`QP` protocol and its backends
   :class:`CvxpyQP` and :class:`OsqpQP` (:func:`make_qp`);
 - :class:`MPCController` and :func:`run_closed_loop` (a :class:`Trajectory`);
@@ -25,7 +26,7 @@ from .errors import (
     UnknownNameError,
 )
 from .loop import Trajectory, run_closed_loop
-from .models import CompensatedModel, DynamicsModel, Linearization, LinearModel, linearize_at, rk4
+from .models import CompensatedModel, DynamicsModel, Linearization, LinearModel, OneStepTrust, linearize_at, rk4
 from .qp import QP, CvxpyQP, MPCSettings, OsqpQP, QPSolution, make_qp
 
 __all__ = [
@@ -41,6 +42,7 @@ __all__ = [
     "MPCController",
     "MPCSettings",
     "NonFiniteError",
+    "OneStepTrust",
     "OsqpQP",
     "QPSolution",
     "ShapeError",

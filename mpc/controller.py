@@ -76,6 +76,8 @@ class MPCController:
         prepare_ahead: let :meth:`prepare` do the linearisation before the measurement
             (see the module docstring); ``prepare`` is then called between steps (the
             closed loop of :func:`mpc.run_closed_loop` does).
+        dither: ``dither(k) -> (n_u,)`` an excitation added to the planned input of step ``k``
+            (then clipped into the input bounds), for identification experiments; ``None``: none.
 
     Shape:
         ``controller(x (n_x,))`` -> ``u (n_u,)``, tensors of the model's dtype.
@@ -83,13 +85,14 @@ class MPCController:
 
     def __init__(self, model: DynamicsModel, settings: MPCSettings, reference, *, sqp_iters: int = 1,
                  sqp_tol: float = 0.0, terminal_model: LinearModel | None = None, qp: QP | None = None,
-                 fallback=None, prepare_ahead: bool = False) -> None:
+                 fallback=None, prepare_ahead: bool = False, dither=None) -> None:
         if isinstance(sqp_iters, bool) or not isinstance(sqp_iters, int) or sqp_iters < 1:
             raise ConfigError(f"sqp_iters must be an int >= 1, got {sqp_iters!r}", field="sqp_iters")
         if not (isinstance(sqp_tol, (int, float)) and np.isfinite(sqp_tol) and sqp_tol >= 0):
             raise ConfigError(f"sqp_tol must be a finite number >= 0, got {sqp_tol!r}", field="sqp_tol")
         self.model, self.settings, self.sqp_iters, self.sqp_tol = model, settings, sqp_iters, float(sqp_tol)
         self.fallback = fallback
+        self.dither = dither
         if not isinstance(prepare_ahead, bool):
             raise ConfigError(f"prepare_ahead must be a bool, got {prepare_ahead!r}", field="prepare_ahead")
         self.prepare_ahead = prepare_ahead
@@ -229,8 +232,17 @@ class MPCController:
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         """The input for the measured state ``x (n_x,)`` (see the module docstring)."""
         u = self._step(x)
+        if self.dither is not None:
+            d = torch.as_tensor(self.dither(self.k - 1), dtype=u.dtype).reshape(u.shape)
+            u = self._clip(u + d)
         self.u_last = u.detach().cpu().double().numpy().copy()
         return u
+
+    def _clip(self, u: torch.Tensor) -> torch.Tensor:
+        """``u`` clipped into the input bounds."""
+        lo = None if self.qp.u_min is None else torch.as_tensor(self.qp.u_min, dtype=u.dtype)
+        hi = None if self.qp.u_max is None else torch.as_tensor(self.qp.u_max, dtype=u.dtype)
+        return torch.clamp(u, lo, hi) if lo is not None or hi is not None else u
 
     def _step(self, x: torch.Tensor) -> torch.Tensor:
         if not isinstance(x, torch.Tensor) or x.shape != (self.model.n_x,):

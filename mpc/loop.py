@@ -146,6 +146,7 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     for k in range(steps):
         if model.trust_weights is not None:
             taus.append(model.trust_weights.detach().cpu().double().numpy().copy())
+        plant.at_step(k)
         t0 = time.perf_counter()
         u = controller(y)
         step_ms.append((time.perf_counter() - t0) * 1e3)
@@ -180,6 +181,8 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
                    "prediction_error": float(torch.linalg.norm(x_pred - x_next))}
             if taus:
                 rec["trust"] = taus[-1]
+            if controller.stats["sqp_iterations"]:
+                rec["sqp_iterations"] = controller.stats["sqp_iterations"][-1]
             callback(k, rec)
         x, y = x_next, y_next
     T = len(us)

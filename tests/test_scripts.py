@@ -76,6 +76,11 @@ BAD = [
     (["--qp-time-limit", "0"], "--qp-time-limit must be"),
     (["--measurement-noise", "0.1", "--scenario", "paper"], "state_range"),
     (["--config", "nowhere.json"], "cannot read --config"),
+    (["--trust", "sometimes"], "--trust must be one of"),
+    (["--trust-init", "1.5"], "--trust-init must be"),
+    (["--trust-memory", "0.5"], "--trust-memory must be"),
+    (["--trust-leverage", "-1"], "--trust-leverage must be"),
+    (["--trust", "horizon", "--trust-leverage", "2"], "--trust-leverage weighs the 'one_step' trust"),
 ]
 
 

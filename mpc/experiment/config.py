@@ -25,7 +25,7 @@ from esn_torch import ConfigError, ESNConfig
 from esn_torch._validate import check_choice, check_int, check_number, check_positive
 
 from ..models import JACOBIANS, SHOOTINGS
-from ..models.trust import TRUST_RULES
+from ..models.trust import DEFAULT_GAIN, TRUST_RULES
 from ..qp import BACKENDS
 
 #: How phase 2 chooses the readout's ridge penalty: by cross-validation of the one-step
@@ -111,9 +111,11 @@ class ControlConfig:
     steps: int | None = _f(None, "closed-loop steps (default: the scenario's)", type=int)
     backend: str | None = _f(None, "QP backend: 'cvxpy' (CVXPY Parameters) or 'osqp' (OSQP's own interface, "
                                    "faster) (default: the scenario's)", type=str, choices=BACKENDS)
-    jacobians: str = _f("autograd", "compensated model's stage Jacobians: 'autograd' (through the stage's torch "
-                                    "graph), 'analytic' (closed form from the pass's activations) or 'memory' "
-                                    "(that plus the exact sensitivities through the reservoir's memory)",
+    jacobians: str = _f("autograd", "compensated model's stage Jacobians: 'autograd' (autograd through the fused stage "
+                                    "written as a torch.autograd.Function with a closed-form backward), 'analytic' "
+                                    "(that closed form in one batched product), 'memory' (that plus the exact "
+                                    "sensitivities through the reservoir's memory) or 'graph' (autograd through the "
+                                    "stage's plain torch graph, the reference)",
                         choices=tuple(JACOBIANS))
     shooting: str = _f("multiple", "compensated model's linearisation points: 'multiple' (the shifted previous "
                                    "plan; the QP closes the defects) or 'single' (its rollout from the measured "
@@ -126,7 +128,9 @@ class ControlConfig:
                                            "('none' = no limit); a solve cut short counts as failed and the "
                                            "controller falls back, so results then depend on the machine",
                                      type=float)
-    sqp_iters: int = _f(1, "QP solves per control step of nominal/compensated MPC (1 = real-time iteration)")
+    sqp_iters: int = _f(1, "most QP solves per control step of nominal/compensated MPC (1 = real-time iteration)")
+    sqp_tol: float = _f(0.0, "nominal/compensated MPC stop iterating within a step once the planned inputs move less "
+                             "than this (with --sqp-iters > 1; 0 = always --sqp-iters)")
     online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop")
     forgetting: float = _f(1.0, "RLS forgetting factor in (0, 1] for the online updates")
     trust: str = _f("one_step", "how far the compensated model's plan leans on the residual, a weight per output in "
@@ -136,6 +140,10 @@ class ControlConfig:
                     choices=TRUSTS)
     trust_init: float = _f(1.0, "the trust weight before anything is measured, in [0, 1]")
     trust_memory: float = _f(20.0, "steps the trust's averages remember (>= 1)")
+    trust_gain: float = _f(DEFAULT_GAIN, "'one_step' trust: the weight is this times the least-squares coefficient of the "
+                                 "measured residual on the predicted one, clipped to [0, 1] (1: the best one-step "
+                                 "weight, which the predicted residual's own error biases low; 2: the largest weight "
+                                 "that predicts no worse than the nominal model one step ahead)")
     trust_leverage: float = _f(0.0, "'one_step' trust: divide the weight by 1 + this x phi' P phi, the readout's "
                                     "covariance at the live features (needs --online; 0 = off)")
     oracle_sqp_iters: int = _f(30, "most SQP iterations per step of the oracle")
@@ -150,12 +158,14 @@ class ControlConfig:
         _optional("prepare_ahead", self.prepare_ahead, _bool)
         _optional("qp_time_limit", self.qp_time_limit, check_positive)
         check_int("sqp_iters", self.sqp_iters, 1)
+        check_positive("sqp_tol", self.sqp_tol, allow_zero=True)
         _bool("online", self.online)
         check_number("forgetting", self.forgetting, low=0.0, high=1.0, low_open=True)
         check_choice("trust", self.trust, TRUSTS)
         check_number("trust_init", self.trust_init, low=0.0, high=1.0)
         check_number("trust_memory", self.trust_memory, low=1.0)
         check_positive("trust_leverage", self.trust_leverage, allow_zero=True)
+        check_positive("trust_gain", self.trust_gain)
         if self.trust_leverage and self.trust != "one_step":
             raise ConfigError("trust_leverage weighs the 'one_step' trust; got trust "
                               f"{self.trust!r}", field="trust_leverage")
@@ -198,6 +208,10 @@ class ExperimentConfig:
                                                "(default: the scenario's, none for the built-in ones)", type=float)
     process_noise: float | None = _f(None, "Gaussian process noise per step, std as a fraction of each state's "
                                            "range (default: the scenario's)", type=float)
+    excitation: float = _f(0.0, "phase-1 identification experiment: a random-sign dither added to the nominal "
+                                "controller's input, this fraction of each input's range (u_max - u_min), held "
+                                "--excitation-hold steps, clipped into the bounds (0 = the paper's protocol)")
+    excitation_hold: int = _f(3, "steps each sign of the phase-1 dither is held")
     episodes: int | None = _f(None, "learning over episodes after phase 2: run, add data, refit, this many "
                                     "times ('none' = off)", type=int)
     esn: ESNConfig = field(default_factory=ESNConfig)
@@ -212,6 +226,8 @@ class ExperimentConfig:
         _optional("measurement_noise", self.measurement_noise, lambda n, v: check_positive(n, v, allow_zero=True))
         _optional("process_noise", self.process_noise, lambda n, v: check_positive(n, v, allow_zero=True))
         _optional("episodes", self.episodes, lambda n, v: check_int(n, v, 1))
+        check_number("excitation", self.excitation, low=0.0, high=1.0)
+        check_int("excitation_hold", self.excitation_hold, 1)
         for name, cls in GROUPS.items():
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}",

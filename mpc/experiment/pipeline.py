@@ -29,7 +29,7 @@ from esn_torch._validate import check_int
 from ..controller import MPCController
 from ..errors import ConfigError
 from ..loop import Trajectory, run_closed_loop
-from ..models import CompensatedModel, ResidualModel
+from ..models import ClosedFormJacobians, CompensatedModel, ResidualModel
 from ..models.trust import make_trust
 from .config import ExperimentConfig
 from .scenarios import Scenario, get_scenario
@@ -55,9 +55,12 @@ class ResultWarning(UserWarning):
 def scenario_for(cfg: ExperimentConfig) -> Scenario:
     """The scenario of ``cfg``, with the settings ``cfg`` gives (and the scenario's own for the rest)."""
     c = cfg.control
-    return get_scenario(cfg.scenario, horizon=c.horizon, steps=c.steps, backend=c.backend,
-                        measurement_noise=cfg.measurement_noise, process_noise=cfg.process_noise,
-                        qp_time_limit=c.qp_time_limit)
+    sc = get_scenario(cfg.scenario, horizon=c.horizon, steps=c.steps, backend=c.backend,
+                      measurement_noise=cfg.measurement_noise, process_noise=cfg.process_noise,
+                      qp_time_limit=c.qp_time_limit)
+    if cfg.excitation:
+        dither(sc, cfg.excitation, cfg.excitation_hold, cfg.seed)          # refused now, not after phase 1
+    return sc
 
 
 def noise(sc: Scenario, seed: int) -> dict:
@@ -76,16 +79,35 @@ def noise(sc: Scenario, seed: int) -> dict:
     return hooks
 
 
-def nominal_controller(sc: Scenario, *, sqp_iters: int = 1, prepare_ahead: bool = False) -> MPCController:
+def nominal_controller(sc: Scenario, *, sqp_iters: int = 1, sqp_tol: float = 0.0,
+                       prepare_ahead: bool = False) -> MPCController:
     """MPC on the scenario's nominal model (its terminal model too)."""
     return MPCController(sc.nominal, sc.settings, sc.reference, terminal_model=sc.nominal, sqp_iters=sqp_iters,
-                         prepare_ahead=prepare_ahead)
+                         sqp_tol=sqp_tol, prepare_ahead=prepare_ahead)
 
 
-def collect(sc: Scenario, callback=None, x0=None, seed: int = 0) -> Trajectory:
-    """Phase 1: nominal MPC on the true plant from ``x0`` (default: the scenario's initial state)."""
-    return run_closed_loop(sc.plant, nominal_controller(sc), sc.x0 if x0 is None else x0, sc.steps,
-                           callback=callback, **noise(sc, seed))
+def collect(sc: Scenario, callback=None, x0=None, seed: int = 0, excitation: float = 0.0,
+            hold: int = 3) -> Trajectory:
+    """Phase 1: nominal MPC on the true plant from ``x0`` (default: the scenario's initial state), with
+    a dither of ``excitation`` times each input's range added (:func:`dither`, seeded by ``seed``)."""
+    ctrl = nominal_controller(sc)
+    if excitation:
+        ctrl.dither = dither(sc, excitation, hold, seed)
+    return run_closed_loop(sc.plant, ctrl, sc.x0 if x0 is None else x0, sc.steps, callback=callback,
+                           **noise(sc, seed))
+
+
+def dither(sc: Scenario, amplitude: float, hold: int, seed: int):
+    """``dither(k) -> (n_u,)``: ``amplitude (u_max - u_min)`` times a random sign per input, each sign held
+    ``hold`` steps (a PRBS-like excitation), reproducible from ``seed``. Needs finite input bounds."""
+    lo, hi = (np.broadcast_to(np.asarray(b, float), (sc.plant.n_u,)) if b is not None else None
+              for b in (sc.settings.u_min, sc.settings.u_max))
+    if lo is None or hi is None or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ConfigError(f"excitation is a fraction of each input's range, so scenario {sc.name!r} needs finite "
+                          "input bounds u_min and u_max", field="excitation")
+    signs = np.random.default_rng(seed).choice([-1.0, 1.0], size=(sc.steps // hold + 1, sc.plant.n_u))
+    scale = amplitude * (hi - lo)
+    return lambda k: scale * signs[min(k // hold, len(signs) - 1)]
 
 
 def collect_all(cfg: ExperimentConfig, sc: Scenario, callback=None) -> tuple[list[Trajectory], list, list]:
@@ -93,7 +115,7 @@ def collect_all(cfg: ExperimentConfig, sc: Scenario, callback=None) -> tuple[lis
     trajs, Zs, Ys = [], [], []
     for i, x0 in enumerate(sc.training_states(cfg.train_states)):
         tr = collect(sc, None if callback is None else (lambda k, rec, i=i: callback(i, k, rec)), x0,
-                     seed=cfg.seed * 1000 + i)
+                     seed=cfg.seed * 1000 + i, excitation=cfg.excitation, hold=cfg.excitation_hold)
         Z, Y = residual_data(sc, tr)
         trajs.append(tr)
         Zs.append(Z)
@@ -321,6 +343,39 @@ def config_of(cfg: ExperimentConfig, esn) -> ExperimentConfig:
     return replace(cfg, esn=replace(cfg.esn, **{k: getattr(esn, k) for k in CHOSEN_SETTINGS}))
 
 
+@torch.no_grad()
+def input_gains(cfg: ExperimentConfig, sc: Scenario, esn, Y, trajs) -> dict | None:
+    """The compensated model's input gains ``B_k = d x_{k+1} / d u_k`` along the phase-1 data (the
+    reservoir driven by the recorded states and inputs, as in training) against the nominal
+    model's ``B``: per (state, input) pair with a nominal gain, the median ratio and the share of
+    steps with the nominal gain's sign. A learned model that flips an input's effect is wrong in
+    what MPC relies on most, whatever its fit. ``None`` for a residual without a reservoir pass
+    (the 'mlp' baseline)."""
+    if isinstance(esn, MLPFeatures):
+        return None
+    model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y),
+                             u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64))
+    gains = []
+    for X, U in recorded(trajs):
+        X, U = torch.as_tensor(X, dtype=torch.float64), torch.as_tensor(U, dtype=torch.float64)
+        model.reset(X[0])
+        rec = model.read_out(model.stages_along(X[:U.shape[0] + 1], U))
+        J, _ = ClosedFormJacobians()(model, rec)
+        gains.append(J[..., sc.plant.n_x:])                                # (T, n_x, n_u)
+    B = torch.cat(gains)
+    B0 = sc.nominal.B
+    pairs = []
+    for i in range(sc.plant.n_x):
+        for j in range(sc.plant.n_u):
+            b0 = float(B0[i, j])
+            if abs(b0) <= 1e-9 * float(B0.abs().max()):
+                continue
+            r = B[:, i, j] / b0
+            pairs.append({"state": sc.state_names[i], "input": sc.input_names[j], "nominal": b0,
+                          "median_ratio": float(np.median(r.numpy())), "same_sign": float((r > 0).double().mean())})
+    return {"pairs": pairs, "flipped": [f"{p['state']} / {p['input']}" for p in pairs if p["same_sign"] < 0.5]}
+
+
 def residual_bound(cfg: ExperimentConfig, Y) -> torch.Tensor | None:
     """The guard's soft bound: ``guard_factor`` times the largest training residual, per output."""
     if cfg.fitting.guard_factor is None or Y is None:
@@ -342,7 +397,7 @@ def make_baselines(cfg: ExperimentConfig, sc: Scenario) -> Baselines:
     true plant), with the same settings and terminal weight."""
     c = cfg.control
     return Baselines(
-        nominal=nominal_controller(sc, sqp_iters=c.sqp_iters, prepare_ahead=c.prepares),
+        nominal=nominal_controller(sc, sqp_iters=c.sqp_iters, sqp_tol=c.sqp_tol, prepare_ahead=c.prepares),
         oracle=MPCController(sc.plant, sc.settings, sc.reference, terminal_model=sc.nominal,
                              sqp_iters=c.oracle_sqp_iters, sqp_tol=c.oracle_sqp_tol, prepare_ahead=c.prepares),
     )
@@ -359,7 +414,7 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
     c = cfg.control
     learner = esn.make_rls(stats, forgetting=c.forgetting) if c.online else None
     trust = make_trust(c.trust, init=c.trust_init, memory=c.trust_memory, horizon=sc.settings.horizon,
-                       leverage=c.trust_leverage)
+                       leverage=c.trust_leverage, gain=c.trust_gain)
     if isinstance(esn, MLPFeatures):
         model = ResidualModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y), learner=learner,
                               trust=trust)
@@ -367,7 +422,8 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
         model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y),
                                  jacobians=c.jacobians, shooting=c.shooting, learner=learner,
                                  u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64), trust=trust)
-    return MPCController(model, sc.settings, sc.reference, sqp_iters=c.sqp_iters, terminal_model=sc.nominal,
+    return MPCController(model, sc.settings, sc.reference, sqp_iters=c.sqp_iters, sqp_tol=c.sqp_tol,
+                         terminal_model=sc.nominal,
                          fallback=nominal_controller(sc), prepare_ahead=c.prepares)
 
 

@@ -37,6 +37,25 @@ class SpringDamper(DynamicsModel):
         return rk4(self.derivative, x, u, self.dt, self.substeps)
 
 
+class Switching(DynamicsModel):
+    """A plant that changes during a run: ``before`` until step ``at``, ``after`` from then on (the
+    closed loop says the step through :meth:`at_step`; a controller that plans with this very
+    object, the oracle, knows the plant as it is now)."""
+
+    def __init__(self, before: DynamicsModel, after: DynamicsModel, at: int) -> None:
+        if (before.n_x, before.n_u) != (after.n_x, after.n_u):
+            raise ValueError(f"the two plants differ in size: {(before.n_x, before.n_u)} and {(after.n_x, after.n_u)}")
+        self.before, self.after, self.at = before, after, at
+        self.n_x, self.n_u = before.n_x, before.n_u
+        self.now = before
+
+    def at_step(self, k: int) -> None:
+        self.now = self.before if k < self.at else self.after
+
+    def stage(self, x, u, ctx=None):
+        return self.now.stage(x, u)
+
+
 class AffineResidualPlant(DynamicsModel):
     r"""``x_next = A x + B u + g(x)``: a discrete linear model plus an unmodelled term.
 
@@ -225,3 +244,44 @@ class CSTR(DynamicsModel):
 #: A CSTR substep times the fastest rate (RK4 is stable to 2.78 in it; this keeps the plant
 #: within 1e-3 K of a tight-tolerance stiff reference through ignition, tested).
 CSTR_STEP_SCALE = 0.25
+
+
+class VanDeVusse(DynamicsModel):
+    r"""The van de Vusse reactor (A -> B -> C, 2 A -> D) in a jacketed CSTR, after Klatt and Engell (1998):
+
+        C_A' = F (C_A0 - C_A) - k1 C_A - k3 C_A^2
+        C_B' = -F C_B + k1 C_A - k2 C_B
+        T_R' = -(k1 C_A dH_ab + k2 C_B dH_bc + k3 C_A^2 dH_ad) / (rho c_p) + F (T_in - T_R)
+               + k_w A_R (T_K - T_R) / (rho c_p V_R)
+        T_K' = (1000 Q + k_w A_R (T_R - T_K)) / (m_K c_pK)
+
+    with ``k_i = k0_i exp(-E_i / (T_R + 273.15))`` (``E_3 = 8560``, ``E_1 = E_2 = 9758.3`` K). State
+    ``[C_A, C_B (mol/L), T_R, T_K (deg C)]``, inputs ``[F (1/h), Q (MJ/h)]`` (the feed rate per volume
+    and the jacket's heat flow), time in hours; RK4 with ``substeps`` per ``dt``. The defaults are
+    the published constants; a practitioner's model is the same class with some of them off.
+    """
+
+    n_x, n_u = 4, 2
+
+    def __init__(self, dt: float = 0.005, substeps: int = 4, k0_ab: float = 1.287e12, k0_bc: float = 1.287e12,
+                 k0_ad: float = 9.043e9, k_w: float = 4032.0, ca0: float = 5.1) -> None:
+        self.dt, self.substeps = dt, substeps
+        self.k0_ab, self.k0_bc, self.k0_ad, self.k_w, self.ca0 = k0_ab, k0_bc, k0_ad, k_w, ca0
+
+    def derivative(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        ca, cb, T, TK = x.unbind(-1)
+        F, Q = u[..., 0], 1000.0 * u[..., 1]
+        rho_cp, A_R, V_R, mk_cpk, T_in = 0.9342 * 3.01, 0.215, 10.01, 5.0 * 2.0, 130.0
+        kelvin = T + 273.15
+        k1 = self.k0_ab * torch.exp(-9758.3 / kelvin)
+        k2 = self.k0_bc * torch.exp(-9758.3 / kelvin)
+        k3 = self.k0_ad * torch.exp(-8560.0 / kelvin)
+        dca = F * (self.ca0 - ca) - k1 * ca - k3 * ca ** 2
+        dcb = -F * cb + k1 * ca - k2 * cb
+        heat = k1 * ca * 4.2 + k2 * cb * (-11.0) + k3 * ca ** 2 * (-41.85)            # kJ/L/h
+        dT = -heat / rho_cp + F * (T_in - T) + self.k_w * A_R * (TK - T) / (rho_cp * V_R)
+        dTK = (Q + self.k_w * A_R * (T - TK)) / mk_cpk
+        return torch.stack([dca, dcb, dT, dTK], dim=-1)
+
+    def stage(self, x, u, ctx=None):
+        return rk4(self.derivative, x, u, self.dt, self.substeps)

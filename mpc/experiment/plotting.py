@@ -13,13 +13,26 @@ COLORS = {"nominal": "tab:blue", "compensated": "tab:orange", "oracle": "tab:gre
 
 def fig4(trajs: dict, dt: float, state_names=None, input_names=None, title: str = "") -> Figure:
     """Every state and every input over time, one panel each, a line per controller
-    (``trajs``: name -> :class:`~mpc.Trajectory`); labelled with the scenario's names."""
+    (``trajs``: name -> :class:`~mpc.Trajectory`); labelled with the scenario's names. A last
+    panel shows the trust weights of the controllers that have them, one line per output."""
     first = next(iter(trajs.values()))
     nx, nu = first.x.shape[1], first.u.shape[1]
     state_names = list(state_names or [f"x{i}" for i in range(nx)])
     input_names = list(input_names or [f"u{i}" for i in range(nu)])
-    fig = Figure(figsize=(8, 2.2 * (nx + nu) + 1))
-    axes = fig.subplots(nx + nu, 1, sharex=True, squeeze=False)[:, 0]
+    trusted = {n: tr for n, tr in trajs.items() if tr.trust is not None and len(tr.trust)}
+    rows = nx + nu + bool(trusted)
+    fig = Figure(figsize=(8, 2.2 * rows + 1))
+    axes = fig.subplots(rows, 1, sharex=True, squeeze=False)[:, 0]
+    for name, tr in trusted.items():
+        t = np.arange(len(tr.trust)) * dt
+        for i in range(tr.trust.shape[1]):
+            axes[-1].step(t, tr.trust[:, i], where="post", color=COLORS.get(name), alpha=1.0 - 0.5 * i / tr.trust.shape[1],
+                          label=f"{name}: output {i}")
+    if trusted:
+        axes[-1].set_ylabel("trust weight")
+        axes[-1].set_ylim(-0.05, 1.05)
+        axes[-1].grid(alpha=0.3)
+        axes[-1].legend(fontsize=7)
     for name, tr in trajs.items():
         t = np.arange(len(tr.x)) * dt
         cost = "diverged" if tr.diverged else f"cost {tr.cost:.1f}"

@@ -33,7 +33,9 @@ from .plants import (
     AffineResidualPlant,
     Pendulum,
     SpringDamper,
+    Switching,
     TwoMass,
+    VanDeVusse,
     euler_spring_damper,
     pendulum_linearised,
 )
@@ -256,6 +258,31 @@ def _missing_spring(x: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.zeros_like(s), -K / M * DT * s], dim=-1)
 
 
+#: The drifting plant's run: 300 steps, the friction doubles at step 150, the position set point
+#: changes every 50 steps through these values (so the plant keeps moving).
+DRIFT_STEPS, DRIFT_AT, DRIFT_HOLD = 300, 150, 50
+DRIFT_SETPOINTS = (4.0, -4.0, 2.0, -3.0, 5.0, -2.0)
+
+
+@register_scenario("drift")
+def drift() -> Scenario:
+    """The ``physical`` spring-damper whose friction (viscous and Coulomb) doubles at mid-run, taken
+    through six position set points; the nominal model stays the forward-Euler linear part, the oracle knows the
+    plant as it is at each step."""
+    base = physical()
+    worn = SpringDamper(M, K, 2 * B, k3=0.05, fc=4.0, v_c=0.1, dt=DT, substeps=10)
+    ref = np.zeros((DRIFT_STEPS + 1, 2))
+    ref[:, 0] = np.asarray(DRIFT_SETPOINTS)[np.minimum(np.arange(DRIFT_STEPS + 1) // DRIFT_HOLD, len(DRIFT_SETPOINTS) - 1)]
+    return replace(
+        base, name="drift",
+        description="physical spring-damper through position set points 4, -4, 2, -3, 5, -2 (50 steps each) whose "
+                    "friction doubles "
+                    "(b 0.5 -> 1, fc 2 -> 4) at step 150 of 300; nominal as physical",
+        plant=Switching(base.plant, worn, DRIFT_AT), reference=ref, steps=DRIFT_STEPS, x0=np.zeros(2),
+        train_x0=[], test_x0=[],
+    )
+
+
 @register_scenario("paper")
 def paper() -> Scenario:
     """The paper's matrices as printed (erratum kept) as the nominal model.
@@ -396,4 +423,43 @@ def cstr() -> Scenario:
                                        [0.6, 342.0], [0.88, 330.0], [0.78, 322.0])],
         state_range=np.array([0.5, 30.0]),
         state_names=("concentration C_A", "temperature T"), input_names=("coolant T_c",),
+    )
+
+
+#: The van de Vusse reactor's target (the steady state at F = 18 /h, Q = -4.5 MJ/h) and its inputs.
+VDV_TARGET, VDV_INPUTS = np.array([1.21405, 0.890676, 133.788, 128.597]), np.array([18.0, -4.5])
+
+
+def _vdv_states(*rows) -> list[np.ndarray]:
+    return [np.array(r) for r in rows]
+
+
+@register_scenario("vandevusse")
+def vandevusse() -> Scenario:
+    """The van de Vusse reactor (four states, two inputs) taken to its steady state of highest
+    ``C_B`` yield among these inputs' neighbours; the practitioner's model has the rate constants
+    of the main and the side reaction 5 % off and the jacket's heat transfer 5 % low, linearised
+    at the target (autograd Jacobians, exact discretisation), with an input reference and a
+    penalty on input changes. The starts are steady states at other inputs."""
+    plant = VanDeVusse()
+    practitioner = VanDeVusse(k0_ab=0.95 * plant.k0_ab, k0_ad=1.05 * plant.k0_ad, k_w=0.95 * plant.k_w)
+    nominal = linearize_at(practitioner.derivative, VDV_TARGET, VDV_INPUTS, dt=plant.dt)
+    return Scenario(
+        name="vandevusse",
+        description="van de Vusse CSTR (A -> B -> C, 2A -> D, jacket) to C_B = 0.89 mol/L at F = 18 /h, Q = -4.5 MJ/h; "
+                    "nominal: rate constants k0_ab 5 % low, k0_ad 5 % high, heat transfer 5 % low, linearised "
+                    "at the target; u_ref and R_delta set",
+        plant=plant, nominal=nominal,
+        settings=MPCSettings(horizon=20, Q=np.diag([1.0, 100.0, 0.1, 0.01]), R=np.diag([0.01, 0.01]),
+                             u_min=[5.0, -8.5], u_max=[35.0, 0.0], u_ref=VDV_INPUTS, R_delta=np.diag([0.05, 0.5])),
+        x0=np.array([0.61, 0.532, 139.289, 138.135]), reference=VDV_TARGET, steps=100, dt=plant.dt,
+        B_n=torch.eye(4, dtype=torch.float64), B_z=torch.eye(6, dtype=torch.float64),
+        train_x0=_vdv_states([1.282, 0.921, 138.139, 134.679], [1.309, 0.93, 127.612, 120.691]),
+        test_x0=_vdv_states([0.787, 0.655, 136.954, 134.647], [0.982, 0.774, 140.845, 139.691],
+                            [0.967, 0.764, 125.463, 120.849], [1.621, 1.035, 134.923, 128.001],
+                            [1.015, 0.792, 136.108, 132.647], [1.538, 1.01, 131.049, 122.974],
+                            [0.384, 0.353, 139.812, 139.235], [1.3, 0.929, 139.772, 137.465]),
+        state_range=np.array([1.5, 1.0, 20.0, 20.0]),
+        state_names=("concentration C_A", "concentration C_B", "reactor temperature T_R", "jacket temperature T_K"),
+        input_names=("feed rate F", "heat flow Q"),
     )

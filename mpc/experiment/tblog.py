@@ -86,6 +86,10 @@ class RunLog:
                 w.add_scalar(t, float(v), k)
             for t, v in zip(u_tags, rec["u"]):
                 w.add_scalar(t, float(v), k)
+            for i, v in enumerate(rec.get("trust", ())):
+                w.add_scalar(f"closed_loop/trust_{i}", float(v), k)
+            if "sqp_iterations" in rec:
+                w.add_scalar("closed_loop/sqp_iterations", rec["sqp_iterations"], k)
             if on_step is not None:
                 on_step()
         return log_step
@@ -120,6 +124,7 @@ def final_metrics(metrics: dict) -> dict:
         out[f"metrics/{name}_fallbacks"] = m.get("fallbacks")
     out["metrics/compensated_update_ms"] = metrics.get("compensated", {}).get("update_ms_median")
     out["metrics/compensated_prediction_rmse"] = metrics.get("compensated", {}).get("prediction_rmse")
+    out["metrics/compensated_trust_off_fraction"] = metrics.get("compensated", {}).get("trust_off_fraction")
     test = metrics.get("test")
     if test:
         out["metrics/test_recovered_fraction_mean"] = test.get("recovered_fraction_mean")

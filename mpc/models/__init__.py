@@ -17,8 +17,9 @@ from .compensated import (
 from .fused import FusedStage, stage_jacobian
 from .linear import LinearModel, linearize_at
 from .residual import ResidualModel
+from .trust import HorizonTrust, OneStepTrust, Trust
 
 __all__ = ["JACOBIANS", "SHOOTINGS", "AutogradJacobians", "ClosedFormJacobians", "CompensatedModel",
-           "DynamicsModel", "Folded", "FusedStage", "GraphJacobians", "LinearModel", "Linearization",
-           "MemoryJacobians", "MultipleShooting", "ResidualModel", "SingleShooting", "Stages", "affine_jacobian",
+           "DynamicsModel", "Folded", "FusedStage", "GraphJacobians", "HorizonTrust", "LinearModel", "Linearization",
+           "MemoryJacobians", "MultipleShooting", "OneStepTrust", "ResidualModel", "SingleShooting", "Stages", "Trust", "affine_jacobian",
            "affine_stages", "linearize_at", "rk4", "stage_jacobian", "stage_jacobians"]

@@ -90,6 +90,10 @@ class DynamicsModel:
     def stage(self, x: torch.Tensor, u: torch.Tensor, ctx=None) -> torch.Tensor:
         raise NotImplementedError
 
+    def at_step(self, k: int) -> None:
+        """The closed loop is at step ``k`` (called before each step of the plant, ``k = 0`` at the
+        start of a run): a plant that changes over a run sets its parameters here."""
+
     def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """One step from the model's live context: ``(..., n_x), (..., n_u) -> (..., n_x)``."""
         check_xu(self, x, u)

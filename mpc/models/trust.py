@@ -9,7 +9,7 @@ while its learner keeps fitting the whole residual ``g(d)`` (the target does not
 every step, so the question each rule answers is "does adding ``tau`` of the residual to
 the nominal model predict the plant better than the nominal model alone?":
 
-- :class:`HorizonTrust` (the default): every step, from the measured state ``L <= N``
+- :class:`HorizonTrust`: every step, from the measured state ``L <= N``
   steps back (and the reservoir state the measurements drove it to), the model predicts
   those ``L`` steps open loop under the inputs that were applied, once for each ``tau`` of a
   grid (one batched rollout). The errors, projected on the residual's outputs by
@@ -17,11 +17,15 @@ the nominal model predict the plant better than the nominal model alone?":
   ``memory`` steps); ``tau_i`` is the minimiser of output ``i``'s averaged error, refined
   between grid points by a parabola. This is the error MPC plans with: a readout that is
   right one step ahead but wrong in what the inputs do over the horizon loses its trust.
-- :class:`OneStepTrust`: ``tau_i`` is the least-squares coefficient of the measured
-  residual ``y_i`` on the predicted one ``d_i``, ``sum rho^j d_i y_i / sum rho^j d_i^2``,
-  clipped to [0, 1]; with ``leverage > 0`` it is further divided by
-  ``1 + leverage * phi' P phi``, the readout's own covariance at the live features (large
-  where the features leave the data the readout was fitted on).
+- :class:`OneStepTrust` (the default of the scripts): ``tau_i`` is ``gain`` times the
+  least-squares coefficient of the measured residual ``y_i`` on the predicted one ``d_i``,
+  ``beta_i = sum rho^j d_i y_i / sum rho^j d_i^2``, clipped to [0, 1]. ``beta_i`` is the best
+  one-step weight, but biased low when the predicted residual carries errors of its own (the
+  errors-in-variables attenuation); every weight up to ``2 beta_i`` predicts no worse than the
+  nominal model one step ahead, so a ``gain`` in (1, 2) leans a little past ``beta_i``. With
+  ``leverage > 0`` the weight is further divided by ``1 + leverage * phi' P phi``, the
+  readout's own covariance at the live features (large where the features leave the data the
+  readout was fitted on).
 
 Both start at ``init`` and move smoothly (exponential averages), so a readout that keeps
 predicting well keeps ``tau = 1`` and one that makes predictions worse ends near 0: the
@@ -36,6 +40,9 @@ from collections import deque
 import torch
 
 from ..errors import ConfigError
+
+#: :class:`OneStepTrust`'s default ``gain`` (see the module docstring).
+DEFAULT_GAIN = 1.25
 
 #: Trust rules by name (``CompensatedModel(trust=...)``, ``--trust``).
 TRUST_RULES: dict[str, type] = {}
@@ -95,14 +102,18 @@ class OneStepTrust(Trust):
     """``tau_i`` = the least-squares coefficient of the measured residual on the predicted one (see the
     module docstring), times ``1 / (1 + leverage * phi' P phi)`` when ``leverage > 0``."""
 
-    def __init__(self, *, init: float = 1.0, memory: float = 20.0, leverage: float = 0.0) -> None:
+    def __init__(self, *, init: float = 1.0, memory: float = 20.0, leverage: float = 0.0,
+                 gain: float = DEFAULT_GAIN) -> None:
         super().__init__(init=init, memory=memory)
+        if isinstance(gain, bool) or not isinstance(gain, (int, float)) or not 0.0 < gain < float("inf"):
+            raise ConfigError(f"trust_gain must be a finite number > 0, got {gain!r}", field="trust_gain")
+        self.gain = float(gain)
         if isinstance(leverage, bool) or not isinstance(leverage, (int, float)) or not 0.0 <= leverage < float("inf"):
             raise ConfigError(f"trust_leverage must be a finite number >= 0, got {leverage!r}", field="trust_leverage")
         self.leverage = float(leverage)
 
     def extra(self) -> str:
-        return super().extra() + f", leverage={self.leverage}"
+        return super().extra() + f", gain={self.gain}, leverage={self.leverage}"
 
     def start(self, n_d: int, dtype: torch.dtype) -> torch.Tensor:
         self.dy = torch.zeros(n_d, dtype=dtype)                            # sum rho^j d y
@@ -112,7 +123,7 @@ class OneStepTrust(Trust):
     def observe(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
         self.dy.mul_(self.rho).add_(d * y)
         self.dd.mul_(self.rho).add_(d * d)
-        tau = torch.where(self.dd > 0, self.dy / self.dd.clamp_min(torch.finfo(d.dtype).tiny), self.tau)
+        tau = torch.where(self.dd > 0, self.gain * self.dy / self.dd.clamp_min(torch.finfo(d.dtype).tiny), self.tau)
         tau = tau.clamp(0.0, 1.0)
         if self.leverage and leverage is not None:
             tau = tau / (1.0 + self.leverage * float(leverage))
@@ -183,7 +194,7 @@ def _argmin_on_grid(taus: torch.Tensor, err: torch.Tensor) -> torch.Tensor:
 
 
 def make_trust(rule, *, init: float = 1.0, memory: float = 20.0, horizon: int = 20, leverage: float = 0.0,
-               grid: int = 11) -> Trust | None:
+               gain: float = DEFAULT_GAIN, grid: int = 11) -> Trust | None:
     """A trust rule by name (``"horizon"``, ``"one_step"``; ``"off"`` or ``None``: none), or ``rule`` itself
     when it is a :class:`Trust` already."""
     if rule is None or isinstance(rule, Trust):
@@ -194,4 +205,4 @@ def make_trust(rule, *, init: float = 1.0, memory: float = 20.0, horizon: int = 
         raise ConfigError(f"trust must be one of {sorted(TRUST_RULES) + ['off']}, got {rule!r}", field="trust")
     if rule == "horizon":
         return HorizonTrust(init=init, memory=memory, horizon=horizon, grid=grid)
-    return OneStepTrust(init=init, memory=memory, leverage=leverage)
+    return OneStepTrust(init=init, memory=memory, leverage=leverage, gain=gain)

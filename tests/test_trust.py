@@ -1,0 +1,173 @@
+"""Trust weights: their rules against closed forms, and in closed loop a wrong readout ends no worse
+than the nominal model while a good one keeps its trust."""
+import copy
+
+import numpy as np
+import pytest
+import torch
+from conftest import compensated_model
+
+from mpc import ConfigError, run_closed_loop
+from mpc.experiment import ExperimentConfig
+from mpc.experiment.pipeline import collect_all, fit_esn, make_baselines, make_compensated, scenario_for
+from mpc.models.trust import HorizonTrust, OneStepTrust, _argmin_on_grid, make_trust
+
+f64 = torch.float64
+
+
+def test_one_step_trust_is_the_weighted_least_squares_coefficient():
+    g = torch.Generator().manual_seed(1)
+    d = torch.randn(30, 2, generator=g, dtype=f64)
+    y = d * torch.tensor([0.6, -0.4], dtype=f64) + 0.1 * torch.randn(30, 2, generator=g, dtype=f64)
+    t = OneStepTrust(memory=8.0)
+    t.start(2, f64)
+    for k in range(30):
+        tau = t.observe(None, None, None, None, None, d[k], y[k], None)
+    w = (1 - 1 / 8.0) ** torch.arange(29, -1, -1, dtype=f64)[:, None]      # the newest weighs 1
+    ls = (w * d * y).sum(0) / (w * d * d).sum(0)
+    assert ls[0] > 0 > ls[1]                                                 # one kept, one clipped
+    assert torch.allclose(tau, ls.clamp(0, 1), atol=1e-12)
+
+
+def test_one_step_trust_leverage_divides_the_weight():
+    t = OneStepTrust(leverage=2.0)
+    t.start(1, f64)
+    one = torch.ones(1, dtype=f64)
+    assert float(t.observe(None, None, None, None, None, one, one, 0.5)) == pytest.approx(0.5)
+
+
+def test_parabolic_refinement_finds_the_minimiser_between_grid_points():
+    taus = torch.linspace(0, 1, 11, dtype=f64)
+    best = torch.tensor([0.0, 0.237, 0.55, 1.0, 1.4, -0.3], dtype=f64)
+    err = (taus[:, None] - best[None]) ** 2 + 0.1
+    assert torch.allclose(_argmin_on_grid(taus, err), best.clamp(0, 1), atol=1e-12)
+    flat = torch.ones(11, 1, dtype=f64)                                     # no curvature: the grid point
+    assert float(_argmin_on_grid(taus, flat)) == 0.0
+
+
+def test_predict_with_a_scale_weighs_the_residual():
+    """``predict(scale=...)`` against the nominal model plus the residual of ``scale = 1`` weighted by hand."""
+    model = compensated_model(30)
+    x0 = torch.tensor([[1.0, -0.5]], dtype=f64)
+    U = torch.randn(1, 6, 1, dtype=f64)
+    s0 = model.state[None]
+    full = model.predict(x0, U, s0)                                          # (1, 7, 2)
+    scales = torch.tensor([[0.0, 0.0], [1.0, 1.0], [0.3, 0.7]], dtype=f64)
+    out = model.predict(x0, U, s0, scale=scales)                             # (3, 1, 7, 2)
+    assert torch.allclose(out[1], full)
+    x, s = x0[0], s0[0]                                                      # the scaled model stepped by hand
+    for k in range(6):
+        z = torch.cat([x, U[0, k]]) @ model.B_z.T
+        s = model.esn.step(z, s)
+        x = model.nominal.stage(x, U[0, k]) + scales[2] * model.guard(model.esn.readout(model.esn.features(s, z)))
+        assert torch.allclose(out[2, 0, k + 1], x)
+    nominal = [x0[0]]
+    for k in range(6):
+        nominal.append(model.nominal.stage(nominal[-1], U[0, k]))
+    assert torch.allclose(out[0, 0], torch.stack(nominal))
+
+
+def test_the_model_plans_with_the_trusted_residual_and_learns_the_whole_one():
+    model = compensated_model(30, trust=OneStepTrust(init=0.25))
+    model.reset(torch.zeros(2, dtype=f64)) if model.esn.start == "warm" else model.reset()
+    x, u = torch.tensor([0.5, 0.1], dtype=f64), torch.tensor([0.2], dtype=f64)
+    d = model.guard(model.esn.readout(model.esn.features(model.esn.step(model.z(x, u), model.state), model.z(x, u))))
+    assert torch.allclose(model(x, u), model.nominal.stage(x, u) + 0.25 * d)
+    y = torch.tensor([0.3, 0.0], dtype=f64)                                 # the target is the whole residual
+    assert torch.allclose(model.target(x, u, model.nominal.stage(x, u) + y), y)
+
+
+@pytest.mark.parametrize("bad", [dict(init=-0.1), dict(init=1.5), dict(memory=0.5), dict(memory=float("inf"))])
+def test_bad_trust_settings_are_refused(bad):
+    with pytest.raises(ConfigError):
+        OneStepTrust(**bad)
+    with pytest.raises(ConfigError):
+        HorizonTrust(**bad)
+
+
+def test_make_trust_by_name():
+    assert make_trust("off") is None and isinstance(make_trust("horizon", horizon=5), HorizonTrust)
+    with pytest.raises(ConfigError, match="trust must be one of"):
+        make_trust("always")
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    """The physical scenario's phase 1 and a small ESN fitted on it (no online learning: only the trust adapts)."""
+    cfg = ExperimentConfig(scenario="physical").replace(reservoir_size=60, steps=60, online=False, backend="osqp")
+    sc = scenario_for(cfg)
+    trajs, Zs, Ys = collect_all(cfg, sc)
+    esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+    nominal = run_closed_loop(sc.plant, make_baselines(cfg, sc).nominal, sc.x0, sc.steps)
+    return cfg, sc, esn, stats, Ys, nominal
+
+
+@pytest.mark.parametrize("rule", ["one_step", "horizon"])
+def test_a_wrong_readout_ends_no_worse_than_nominal(fitted, rule):
+    """The fitted readout negated predicts the opposite of the residual: planned with in full it is far
+    worse than the nominal model; with the trust on, the weights fall to about 0 within a few steps
+    and the loop costs about what the nominal one does."""
+    cfg, sc, esn, stats, Ys, nominal = fitted
+    wrong = copy.deepcopy(esn)
+    wrong.w_out.neg_()
+    costs = {}
+    for trust in ("off", rule):
+        c = cfg.replace(trust=trust)
+        costs[trust] = run_closed_loop(sc.plant, make_compensated(c, sc, copy.deepcopy(wrong), stats, Ys), sc.x0,
+                                       sc.steps)
+    assert costs["off"].cost > 1.05 * nominal.cost                          # the wrong readout does harm ...
+    tr = costs[rule]
+    assert tr.cost <= 1.02 * nominal.cost                                    # ... which the trust takes away
+    assert tr.trust.shape == (sc.steps, 2) and float(tr.trust[10:].max()) < 0.1
+    assert tr.summary()["trust_off_fraction"] > 0.8
+
+
+@pytest.mark.parametrize("rule", ["one_step", "horizon"])
+def test_a_good_readout_keeps_its_trust(fitted, rule):
+    cfg, sc, esn, stats, Ys, nominal = fitted
+    tr = run_closed_loop(sc.plant, make_compensated(cfg.replace(trust=rule), sc, copy.deepcopy(esn), stats, Ys),
+                         sc.x0, sc.steps)
+    assert tr.cost < nominal.cost
+    assert float(np.median(tr.trust)) > 0.8 and tr.summary()["trust_off_fraction"] == 0.0
+
+
+def test_input_gains_against_finite_differences(fitted):
+    """The learned model's input gain along the data against a central difference of its stage at
+    the same point and reservoir state; the physical scenario's learned gain keeps the nominal sign."""
+    from mpc import CompensatedModel
+    from mpc.experiment.pipeline import collect, input_gains, residual_bound
+    cfg, sc, esn, stats, Ys, nominal = fitted
+    tr = collect(sc)
+    gains = input_gains(cfg, sc, esn, Ys, [tr])
+    (pair,) = gains["pairs"]                                                 # velocity / force (position has none)
+    assert pair["input"] == sc.input_names[0] and pair["same_sign"] == 1.0 and not gains["flipped"]
+    model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Ys))
+    X, U = torch.as_tensor(tr.x), torch.as_tensor(tr.u)
+    model.reset(X[0])
+    ratios = []
+    for k in range(U.shape[0]):
+        s = model.state
+        eps = 1e-6
+        up, dn = (model.stage(X[k], U[k] + e, (s, model.esn.recurrent(s)))[1] for e in (eps, -eps))
+        ratios.append(float((up - dn) / (2 * eps)) / float(sc.nominal.B[1, 0]))
+        model.advance(X[k], U[k])
+    assert pair["median_ratio"] == pytest.approx(float(np.median(ratios)), rel=1e-6)
+
+
+def test_phase1_dither_is_added_within_the_bounds():
+    from mpc.experiment.pipeline import collect, dither, nominal_controller
+    sc = scenario_for(ExperimentConfig(scenario="physical").replace(steps=30))
+    d = dither(sc, 0.1, 3, seed=4)
+    assert all(abs(abs(float(d(k)[0])) - 10.0) < 1e-12 for k in range(30))          # 0.1 of the range 100
+    assert float(d(0)[0]) == float(d(2)[0])                                          # held 3 steps
+    plain = collect(sc, seed=4)
+    dithered = collect(sc, seed=4, excitation=0.1, hold=3)
+    assert not np.allclose(plain.u, dithered.u)
+    assert np.isclose(dithered.u[0, 0], np.clip(plain.u[0, 0] + float(d(0)[0]), -50, 50))
+    big = collect(sc, seed=4, excitation=1.0, hold=3)                               # clipped into [-50, 50]
+    assert np.abs(big.u).max() <= 50.0 + 1e-12 and np.isclose(np.abs(big.u).max(), 50.0)
+    unbounded = scenario_for(ExperimentConfig(scenario="physical"))
+    unbounded.settings = type(unbounded.settings)(horizon=5, Q=np.eye(2), R=np.eye(1))
+    with pytest.raises(ConfigError, match="finite input bounds"):
+        dither(unbounded, 0.1, 3, 0)
+    assert nominal_controller(sc).dither is None
