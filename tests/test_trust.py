@@ -19,14 +19,16 @@ def test_one_step_trust_is_the_weighted_least_squares_coefficient():
     g = torch.Generator().manual_seed(1)
     d = torch.randn(30, 2, generator=g, dtype=f64)
     y = d * torch.tensor([0.6, -0.4], dtype=f64) + 0.1 * torch.randn(30, 2, generator=g, dtype=f64)
-    t = OneStepTrust(memory=8.0)
-    t.start(2, f64)
-    for k in range(30):
-        tau = t.observe(None, None, None, None, None, d[k], y[k], None)
+    rules = [OneStepTrust(memory=8.0, gain=1.0), OneStepTrust(memory=8.0)]   # the least-squares weight, the default
+    for t in rules:
+        t.start(2, f64)
+        for k in range(30):
+            t.observe(None, None, None, None, None, d[k], y[k], None)
     w = (1 - 1 / 8.0) ** torch.arange(29, -1, -1, dtype=f64)[:, None]      # the newest weighs 1
     ls = (w * d * y).sum(0) / (w * d * d).sum(0)
     assert ls[0] > 0 > ls[1]                                                 # one kept, one clipped
-    assert torch.allclose(tau, ls.clamp(0, 1), atol=1e-12)
+    assert torch.allclose(rules[0].tau, ls.clamp(0, 1), atol=1e-12)
+    assert torch.allclose(rules[1].tau, (1.25 * ls).clamp(0, 1), atol=1e-12) and rules[1].gain == 1.25
 
 
 def test_one_step_trust_leverage_divides_the_weight():
