@@ -81,6 +81,8 @@ BAD = [
     (["--trust-memory", "0.5"], "--trust-memory must be"),
     (["--trust-leverage", "-1"], "--trust-leverage must be"),
     (["--trust", "horizon", "--trust-leverage", "2"], "--trust-leverage weighs the 'one_step' trust"),
+    (["--input-gain-floor", "-0.5"], "--input-gain-floor must be"),
+    (["--excitation", "1.5"], "--excitation must be"),
 ]
 
 

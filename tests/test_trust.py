@@ -173,3 +173,25 @@ def test_phase1_dither_is_added_within_the_bounds():
     with pytest.raises(ConfigError, match="finite input bounds"):
         dither(unbounded, 0.1, 3, 0)
     assert nominal_controller(sc).dither is None
+
+
+def test_input_gain_floor_keeps_the_nominal_direction():
+    """A readout that makes the input act backwards: with the floor, every input gain of the linearisation
+    is at least ``f`` times the nominal one in its direction, the others are as learned, and each stage's
+    affine model still passes through the model's prediction at its point."""
+    plain, kept = compensated_model(30), compensated_model(30, input_gain_floor=0.5)
+    plain.esn.w_out[:, -1] = -50.0                                            # the readout's input column
+    kept.esn.w_out.copy_(plain.esn.w_out)
+    kept.state = plain.state.clone()
+    x0, U = torch.tensor([0.5, -0.2], dtype=f64), 0.3 * torch.ones(8, 1, dtype=f64)
+    a, b = plain.linearize(x0, U), kept.linearize(x0, U)
+    B0 = plain.nominal.B
+    assert bool((a.B[:, 1, 0] < 0.5 * B0[1, 0]).any())                      # the learned gain is reversed
+    assert bool((b.B[:, 1, 0] >= 0.5 * B0[1, 0] - 1e-15).all()) and kept.stats["input_gains_kept"] > 0
+    ok = a.B >= 0.5 * B0                                                     # where the floor does not bind
+    assert torch.equal(a.B[ok], b.B[ok]) and torch.equal(a.A, b.A)
+    fa = torch.einsum("kij,kj->ki", a.A, a.x[:-1]) + torch.einsum("kij,kj->ki", a.B, a.u) + a.c
+    fb = torch.einsum("kij,kj->ki", b.A, b.x[:-1]) + torch.einsum("kij,kj->ki", b.B, b.u) + b.c
+    assert torch.allclose(fa, fb, atol=1e-12)                                 # the same prediction at the point
+    with pytest.raises(ConfigError, match="input_gain_floor"):
+        compensated_model(30, input_gain_floor=-1.0)

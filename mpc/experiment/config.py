@@ -146,6 +146,10 @@ class ControlConfig:
                                  "that predicts no worse than the nominal model one step ahead)")
     trust_leverage: float = _f(0.0, "'one_step' trust: divide the weight by 1 + this x phi' P phi, the readout's "
                                     "covariance at the live features (needs --online; 0 = off)")
+    input_gain_floor: float | None = _f(0.5, "keep each input gain of the compensated model's linearisation at "
+                                              "least this times the nominal model's, in its direction, so the plan "
+                                              "never believes an input acts against the nominal model's sign "
+                                              "('none' = as learned)", type=float)
     oracle_sqp_iters: int = _f(30, "most SQP iterations per step of the oracle")
     oracle_sqp_tol: float = _f(1e-6, "the oracle iterates until its plan moves less than this")
 
@@ -166,6 +170,7 @@ class ControlConfig:
         check_number("trust_memory", self.trust_memory, low=1.0)
         check_positive("trust_leverage", self.trust_leverage, allow_zero=True)
         check_positive("trust_gain", self.trust_gain)
+        _optional("input_gain_floor", self.input_gain_floor, lambda n, v: check_positive(n, v, allow_zero=True))
         if self.trust_leverage and self.trust != "one_step":
             raise ConfigError("trust_leverage weighs the 'one_step' trust; got trust "
                               f"{self.trust!r}", field="trust_leverage")

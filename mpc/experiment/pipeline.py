@@ -421,7 +421,8 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
     else:
         model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y),
                                  jacobians=c.jacobians, shooting=c.shooting, learner=learner,
-                                 u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64), trust=trust)
+                                 u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64), trust=trust,
+                                 input_gain_floor=c.input_gain_floor)
     return MPCController(model, sc.settings, sc.reference, sqp_iters=c.sqp_iters, sqp_tol=c.sqp_tol,
                          terminal_model=sc.nominal,
                          fallback=nominal_controller(sc), prepare_ahead=c.prepares)

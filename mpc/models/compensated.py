@@ -332,6 +332,8 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         trust: a :class:`~mpc.models.trust.Trust` rule weighing the residual in the model the QP
             plans with by what it has earned (see :class:`~mpc.models.learning.LearnsResidual`),
             or ``None`` (full weight always).
+        input_gain_floor: keep every input gain of the linearisation at least this times the
+            nominal model's, in its direction (:meth:`_sign_kept`), or ``None`` (as learned).
     """
 
     memoryless = False
@@ -339,11 +341,18 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
 
     def __init__(self, nominal: LinearModel, esn: ESN, B_n: torch.Tensor, B_z: torch.Tensor,
                  residual_bound: torch.Tensor | None = None, *, jacobians="autograd", shooting="single",
-                 learner: RLS | None = None, u_rest: torch.Tensor | None = None, trust: Trust | None = None) -> None:
+                 learner: RLS | None = None, u_rest: torch.Tensor | None = None, trust: Trust | None = None,
+                 input_gain_floor: float | None = None) -> None:
         self.esn = esn
         dt = esn.dtype
         self._set_residual(nominal, B_n, B_z, residual_bound, learner, n_in=esn.input_size, n_out=esn.output_size,
                            n_features=esn.n_features, dtype=dt, trust=trust)
+        if input_gain_floor is not None and not (isinstance(input_gain_floor, (int, float))
+                                                 and not isinstance(input_gain_floor, bool)
+                                                 and 0.0 <= input_gain_floor < float("inf")):
+            raise ConfigError(f"input_gain_floor must be a finite number >= 0 or None, got {input_gain_floor!r}",
+                              field="input_gain_floor")
+        self.input_gain_floor = None if input_gain_floor is None else float(input_gain_floor)
         self.jacobians = _resolve(jacobians, JACOBIANS, "jacobians")
         self.shooting = _resolve(shooting, SHOOTINGS, "shooting")
         self.u_rest = torch.zeros(self.n_u, dtype=dt) if u_rest is None else torch.as_tensor(u_rest, dtype=dt)
@@ -351,7 +360,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
             raise ShapeError(f"u_rest must be ({self.n_u},), got {tuple(self.u_rest.shape)}")
         self.state = esn.vals.new_zeros(esn.reservoir_size)             # until reset(x0) starts a run
         self._expected = None
-        self.stats = {"skipped_observations": 0, "held_states": 0}
+        self.stats = {"skipped_observations": 0, "held_states": 0, "input_gains_kept": 0}
         if esn.start == "zero":
             self.reset()
 
@@ -540,7 +549,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         """The stages where :attr:`shooting` puts them, their Jacobians by :attr:`jacobians`."""
         check_xu(self, x0, U)
         rec = self.shooting.stages(self, x0, U, X_guess)
-        return affine_jacobian(rec.X, U, rec.xu, *self.jacobians(self, rec))
+        return affine_jacobian(rec.X, U, rec.xu, *self._sign_kept(*self.jacobians(self, rec)))
 
     def prepare_linearization(self, x0, U, X_guess) -> Stages:
         """What of the linearisation needs no readout, before the measurement (multiple shooting only)."""
@@ -553,7 +562,26 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
     def finish_linearization(self, prepared: Stages) -> Linearization:
         """The stages' readouts, Jacobians and offsets with the readout as it is now."""
         rec = prepared if getattr(self.jacobians, "reads_out", False) else self.read_out(prepared)
-        return affine_jacobian(rec.X, rec.U, rec.xu, *self.jacobians(self, rec))
+        return affine_jacobian(rec.X, rec.U, rec.xu, *self._sign_kept(*self.jacobians(self, rec)))
+
+    def _sign_kept(self, J: torch.Tensor, fx: torch.Tensor, *rest):
+        """With ``input_gain_floor = f``: each input gain ``B_k[i, j]`` of the stage Jacobians ``J (N, n_x,
+        n_xu)`` at least ``f`` times the nominal model's ``B[i, j]`` in its direction (where that is
+        nonzero), so the plan never believes an input acts against the way the nominal model says
+        it does; the offsets are then formed with the kept gains, so each stage's prediction at
+        its linearisation point is unchanged."""
+        f = self.input_gain_floor
+        if f is None:
+            return (J, fx, *rest)
+        B0 = self.nominal.B                                                 # (n_x, n_u)
+        Bk = J[..., self.n_x:]                                              # (N, n_x, n_u), a view
+        ratio = torch.where(B0 != 0, Bk / torch.where(B0 != 0, B0, torch.ones_like(B0)), torch.full_like(Bk, f))
+        low = ratio < f
+        if bool(low.any()):
+            J = J.clone()
+            J[..., self.n_x:] = torch.where(low, f * B0, Bk)
+            self.stats["input_gains_kept"] += int(low.sum())
+        return (J, fx, *rest)
 
     # ---------------------------------------------------------- the live state and learning
     def reset(self, x0: torch.Tensor | None = None) -> None:
@@ -568,7 +596,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
             raise ConfigError("a warm-started reservoir needs the run's initial state: reset(x0)", field="start")
         self.state = self.esn.initial_state(z=z0)
         self._expected = None
-        self.stats = {"skipped_observations": 0, "held_states": 0}
+        self.stats = {"skipped_observations": 0, "held_states": 0, "input_gains_kept": 0}
         self._start_trust()
 
     def advance(self, x, u) -> torch.Tensor:
