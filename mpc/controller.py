@@ -202,12 +202,7 @@ class MPCController:
 
     def _safe_input(self, x: torch.Tensor) -> torch.Tensor:
         """The input reference (zero by default), clipped into the input bounds."""
-        u = self.qp.weights.u_ref.copy()
-        if self.qp.u_min is not None:
-            u = np.maximum(u, np.where(np.isfinite(self.qp.u_min), self.qp.u_min, -np.inf))
-        if self.qp.u_max is not None:
-            u = np.minimum(u, np.where(np.isfinite(self.qp.u_max), self.qp.u_max, np.inf))
-        return torch.as_tensor(u, dtype=torch.float64)
+        return self._clip(torch.as_tensor(self.qp.weights.u_ref.copy(), dtype=torch.float64))
 
     def _fall_back(self, x: torch.Tensor, shifted: torch.Tensor, shifted_states: torch.Tensor | None,
                    why: str) -> torch.Tensor:
@@ -239,10 +234,14 @@ class MPCController:
         return u
 
     def _clip(self, u: torch.Tensor) -> torch.Tensor:
-        """``u`` clipped into the input bounds."""
-        lo = None if self.qp.u_min is None else torch.as_tensor(self.qp.u_min, dtype=u.dtype)
-        hi = None if self.qp.u_max is None else torch.as_tensor(self.qp.u_max, dtype=u.dtype)
-        return torch.clamp(u, lo, hi) if lo is not None or hi is not None else u
+        """``u`` clipped into the input bounds (a non-finite bound does not bind)."""
+        if self.qp.u_min is not None:
+            u = torch.maximum(u, torch.as_tensor(np.where(np.isfinite(self.qp.u_min), self.qp.u_min, -np.inf),
+                                                 dtype=u.dtype))
+        if self.qp.u_max is not None:
+            u = torch.minimum(u, torch.as_tensor(np.where(np.isfinite(self.qp.u_max), self.qp.u_max, np.inf),
+                                                 dtype=u.dtype))
+        return u
 
     def _step(self, x: torch.Tensor) -> torch.Tensor:
         if not isinstance(x, torch.Tensor) or x.shape != (self.model.n_x,):

@@ -189,8 +189,9 @@ class CSTR(DynamicsModel):
     reaction rate grows by three orders of magnitude and the equations turn stiff, so the RK4
     substeps adapt (:meth:`substep`): each is at most ``dt / substeps``, and short against the
     Jacobian's spectral radius and the Arrhenius factor's rate of change at its start (the least
-    over a batch, so that every element takes the same substeps); the substep lengths are constants of the step for
-    autograd, so Jacobians are those of the integrator. The constants are the textbook ones (q/V = 1 /min, C_A0 = 1 mol/L, T_0 = 350 K,
+    over a batch, so that every element takes the same substeps); the substep lengths are
+    constants of the step for autograd, so Jacobians are those of the integrator. The constants
+    are the textbook ones (q/V = 1 /min, C_A0 = 1 mol/L, T_0 = 350 K,
     k0 = 7.2e10 /min, E/R = 8750 K, -dH/(rho c_p) = 209.2 K L/mol, UA/(V rho c_p) = 2.092 /min),
     with a steady state at ``C_A = 0.5, T = 350, T_c = 300`` that is open-loop unstable.
     """

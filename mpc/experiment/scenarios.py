@@ -267,8 +267,8 @@ DRIFT_SETPOINTS = (4.0, -4.0, 2.0, -3.0, 5.0, -2.0)
 @register_scenario("drift")
 def drift() -> Scenario:
     """The ``physical`` spring-damper whose friction (viscous and Coulomb) doubles at mid-run, taken
-    through six position set points; the nominal model stays the forward-Euler linear part, the oracle knows the
-    plant as it is at each step."""
+    through six position set points; the nominal model stays the forward-Euler linear part, the
+    oracle knows the plant as it is at each step."""
     base = physical()
     worn = SpringDamper(M, K, 2 * B, k3=0.05, fc=4.0, v_c=0.1, dt=DT, substeps=10)
     ref = np.zeros((DRIFT_STEPS + 1, 2))
@@ -276,8 +276,7 @@ def drift() -> Scenario:
     return replace(
         base, name="drift",
         description="physical spring-damper through position set points 4, -4, 2, -3, 5, -2 (50 steps each) whose "
-                    "friction doubles "
-                    "(b 0.5 -> 1, fc 2 -> 4) at step 150 of 300; nominal as physical",
+                    "friction doubles (b 0.5 -> 1, fc 2 -> 4) at step 150 of 300; nominal as physical",
         plant=Switching(base.plant, worn, DRIFT_AT), reference=ref, steps=DRIFT_STEPS, x0=np.zeros(2),
         train_x0=[], test_x0=[],
     )

@@ -528,9 +528,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         definition stepped as is (``ESN.step``, ``features``, the guard), not the buffered rollout."""
         esn = self.esn
         W = (esn.w_out if w_out is None else w_out)
-        lead = () if w_out is None and scale is None else ((W if w_out is not None else scale).shape[0],)
-        if scale is not None:
-            scale = scale[:, None, :] if x0.dim() > 1 else scale
+        lead, scale = self._prediction_batch(x0, w_out, scale)
         x = x0.expand(*lead, *x0.shape)
         s = s0.expand(*lead, *s0.shape)
         xs = [x]

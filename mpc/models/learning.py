@@ -74,6 +74,16 @@ class LearnsResidual:
             return g @ self.B_n.T
         return (g * scale) @ self.B_n_full.T
 
+    @staticmethod
+    def _prediction_batch(x0: torch.Tensor, w_out: torch.Tensor | None, scale: torch.Tensor | None):
+        """For :meth:`predict`: the leading batch ``(R,)`` of ``R`` readouts ``w_out (R, n_d, F)`` or weights
+        ``scale (R, n_d)`` (``()`` for neither), and ``scale`` shaped to broadcast over the starts."""
+        batched = w_out if w_out is not None else scale
+        lead = () if batched is None else (batched.shape[0],)
+        if scale is not None and x0.dim() > 1:
+            scale = scale[:, None, :]
+        return lead, scale
+
     def z(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """What the residual sees: ``B_z [x; u]`` ``(..., n_z)``."""
         return torch.cat([x, u], dim=-1) @ self.B_z.T

@@ -92,9 +92,7 @@ class ResidualModel(LearnsResidual, DynamicsModel):
         no memory); with ``w_out (R, n_d, F)`` for ``R`` readouts at once -> ``(R, B, N+1, n_x)``, with
         ``scale (R, n_d)`` for ``R`` weights of the residual -> the same."""
         W = self.features.w_out if w_out is None else w_out
-        lead = () if w_out is None and scale is None else ((W if w_out is not None else scale).shape[0],)
-        if scale is not None:
-            scale = scale[:, None, :] if x0.dim() > 1 else scale
+        lead, scale = self._prediction_batch(x0, w_out, scale)
         x = x0.expand(*lead, *x0.shape)
         xs = [x]
         for k in range(U.shape[-2]):
