@@ -5,10 +5,10 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import fields
 
-import numpy as np
 import torch
 from torch import nn
 
+from . import kernels
 from ._validate import check_int, check_positive, check_tensor, set_input_normalisation
 from .activations import ACTIVATIONS
 from .config import ESNConfig
@@ -16,11 +16,6 @@ from .errors import ConfigError, ShapeError
 from .reservoir import make_reservoir, spectral_radius
 from .ridge import GramAccumulator, Statistics, fit_selected, regularised, ridge_solve
 from .rls import RLS
-
-try:                                              # the in-place CSR product y += A x, SciPy's C++ kernel
-    from scipy.sparse._sparsetools import csr_matvec as _csr_matvec
-except ImportError:                               # pragma: no cover - a SciPy without it: torch kernels
-    _csr_matvec = None
 
 #: Ridge penalties :meth:`ESN.fit_cv` chooses from by default: 1e-6 to 1e3, two per decade.
 DEFAULT_RIDGES = tuple(10.0 ** (e / 2) for e in range(-12, 7))
@@ -245,24 +240,6 @@ class ESN(nn.Module):
 
         return kernel
 
-    def sparse_accumulate(self, like: torch.Tensor) -> Callable[[torch.Tensor, torch.Tensor], None] | None:
-        """``acc(state, out)``: ``out += W state`` by one compressed-sparse-row product (SciPy's
-        ``csr_matvec``, in place, no allocation), for single states ``like (N_r,)`` on the CPU in
-        float32/64; ``None`` elsewhere (then :meth:`recurrent_kernel`). One C call instead of
-        three torch operations: the reservoir loop's largest per-step cost."""
-        if _csr_matvec is None or like.dim() != 1 or like.device.type != "cpu" or \
-                like.dtype not in (torch.float32, torch.float64) or self.reservoir_size == 0:
-            return None
-        d, n = self.cols.shape
-        indptr = np.arange(0, d * n + 1, d, dtype=np.int64)                 # row j: unit j's d inputs
-        indices = self.cols.T.contiguous().numpy().astype(np.int64)
-        data = self.vals.T.contiguous().numpy()
-
-        def acc(state: torch.Tensor, out: torch.Tensor) -> None:
-            _csr_matvec(n, n, indptr, indices, data, state.numpy(), out.numpy())
-
-        return acc
-
     def cell(self, like: torch.Tensor):
         """The update of :meth:`update` in place, for states shaped like ``like (..., N_r)``:
 
@@ -272,31 +249,20 @@ class ESN(nn.Module):
         ``act`` may be ``inp`` itself (its input terms are then replaced by the
         activations), ``recur`` a buffer that keeps ``W s`` (else a scratch), and
         ``out`` must not be ``s``. No autograd; nothing is allocated per call. A single
-        state on the CPU takes ``W s`` by :meth:`sparse_accumulate`, added straight into
-        ``act`` when ``W s`` need not be kept.
+        state on the CPU takes the whole step in one compiled call (:func:`esn_torch.kernels.cell`).
         """
         recurrent = self.recurrent_kernel(like)
-        accumulate = self.sparse_accumulate(like)
         scratch = torch.empty_like(like)
         f_, a = self.act.f_, self.leak_rate
+        if like.dim() == 1 and self._compiled(like):
+            cols, vals, code = self.cols.numpy(), self.vals.numpy(), kernels.CODES[self.act.name]
+
+            def compiled(s, inp, act, out, recur=None):
+                kernels.cell(cols, vals, s, inp, a, code, act, out, recur)
+
+            return compiled
 
         def cell(s, inp, act, out, recur=None):
-            if accumulate is not None and s.is_contiguous() and act.is_contiguous() and \
-                    (recur is None or recur.is_contiguous()):
-                if recur is None:
-                    if act is not inp:
-                        act.copy_(inp)
-                    accumulate(s, act)                                        # inp + W s
-                else:
-                    recur.zero_()
-                    accumulate(s, recur)                                      # W s, kept
-                    if act is inp:
-                        act.add_(recur)
-                    else:
-                        torch.add(inp, recur, out=act)
-                f_(act)
-                torch.lerp(s, act, a, out=out)
-                return
             r = scratch if recur is None else recur
             recurrent(s, r)                                                   # W s
             if act is inp:
@@ -307,6 +273,11 @@ class ESN(nn.Module):
             torch.lerp(s, act, a, out=out)
 
         return cell
+
+    def _compiled(self, like: torch.Tensor) -> bool:
+        """Whether the compiled loops of :mod:`esn_torch.kernels` serve states like ``like``."""
+        return (self.reservoir_size > 0 and like.dtype == self.vals.dtype and self.vals.device.type == "cpu"
+                and kernels.usable(like, self.act.name))
 
     @torch.no_grad()
     def drive(self, inp: torch.Tensor, state: torch.Tensor, out: torch.Tensor | None = None, *,
@@ -329,6 +300,12 @@ class ESN(nn.Module):
         T = inp.shape[0]
         out = inp.new_empty(T, *state.shape) if out is None else out
         if T == 0:
+            return out
+        if feedback is None and state.dim() in (1, 2) and self._compiled(state):   # one compiled call
+            as3 = (lambda t: t.detach().unsqueeze(1)) if state.dim() == 1 else (lambda t: t.detach())
+            kernels.drive(self.cols.numpy(), self.vals.numpy(), as3(state[None])[0], as3(inp), self.leak_rate,
+                          self.act.name, as3(out), None if acts is None else as3(acts),
+                          None if recurs is None else as3(recurs))
             return out
         cell = self.cell(state)
         scratch = torch.empty_like(state) if acts is None else None
@@ -477,33 +454,35 @@ class ESN(nn.Module):
         stats = Statistics.zeros(F, O, dtype=self.vals.dtype, device=self.vals.device)
         check_int("washout", washout, 0)
         gram = GramAccumulator(F, dtype=self.vals.dtype, device=self.vals.device)
-        # The reservoir runs in chunks of STATISTICS_CHUNK steps; while it runs the next chunk,
-        # a worker thread adds the last chunk's features into G (BLAS releases the GIL): the
-        # loop and the Gram matrix, the fit's two costs, overlap.
+        # The reservoir runs in chunks of STATISTICS_CHUNK steps in a worker thread (the compiled loop
+        # and torch's kernels release the GIL) while this thread adds the last chunk's features into
+        # G by BLAS syrk: the loop and the Gram matrix, the fit's two costs, overlap.
+
+        @torch.no_grad()
+        def run(zc, s):
+            return self.run_reservoir(zc, s)
+
         with ThreadPoolExecutor(max_workers=1) as pool:
-            pending = None
             for i, (zb, yb, s0) in enumerate(self._sequences(inputs, targets, starts)):
                 T = zb.shape[0]
                 _check_length(i, T, washout, 1)
-                s = s0
-                for a in range(0, T, STATISTICS_CHUNK):
+                starts_ = range(0, T, STATISTICS_CHUNK)
+                ahead = pool.submit(run, zb[:STATISTICS_CHUNK], s0)
+                for a in starts_:
                     zc = zb[a:a + STATISTICS_CHUNK]
-                    states = self.run_reservoir(zc, s)                       # (C, B, N_r)
-                    s = states[-1]
+                    states = ahead.result()                                  # (C, B, N_r)
+                    if a + STATISTICS_CHUNK < T:                             # the next chunk, meanwhile
+                        ahead = pool.submit(run, zb[a + STATISTICS_CHUNK:a + 2 * STATISTICS_CHUNK], states[-1])
                     lo = max(washout - a, 0)
                     if lo >= zc.shape[0]:
                         continue
                     phi = self.features(states[lo:], zc[lo:]).reshape(-1, F)
                     y = yb[a + lo:a + zc.shape[0]].reshape(-1, O)
-                    if pending is not None:
-                        pending.result()
-                    pending = pool.submit(gram.add, phi)
+                    gram.add(phi)
                     stats.cross.addmm_(phi.T, y)
                     stats.target_sq.add_((y * y).sum(0))
                     stats.count += phi.shape[0]
-                stats.last_states.append(s)
-            if pending is not None:
-                pending.result()
+                stats.last_states.append(states[-1])
         stats.gram.copy_(gram.total())
         return stats
 

@@ -13,12 +13,10 @@ two agree exactly (see :mod:`esn_torch.rls`).
 """
 from __future__ import annotations
 
-import ctypes
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from scipy.linalg import blas
 
 from .errors import ConfigError, ShapeError
 
@@ -65,83 +63,34 @@ class Statistics:
 
 
 def gram(phi: torch.Tensor) -> torch.Tensor:
-    """``phi^T phi`` (F, F); on CPU float32/64 by BLAS ``syrk`` (half the flops of a matmul)."""
+    """``phi^T phi`` (F, F); on CPU float32/64 by numpy, whose matmul forms ``A^T A`` by BLAS ``syrk``
+    (half the flops of a general product) without holding the GIL."""
     if phi.device.type != "cpu" or phi.dtype not in (torch.float32, torch.float64) or phi.requires_grad:
         return phi.T @ phi
-    syrk = blas.dsyrk if phi.dtype == torch.float64 else blas.ssyrk
-    # A C-ordered (M, F) phi is the Fortran-ordered (F, M) phi^T: syrk forms A A^T from it
-    # without the copy into Fortran order that trans=1 on phi would need (0.1 s of 0.5 s
-    # for 6,900 x 1,501).
-    upper = torch.from_numpy(syrk(1.0, phi.contiguous().numpy().T, trans=0))   # upper triangle filled
-    return upper + torch.triu(upper, 1).T
-
-
-def _nogil_syrk(kind: str):
-    """SciPy's BLAS ``dsyrk``/``ssyrk`` (its Cython table) called through ctypes, which releases
-    the GIL for the call (SciPy's Python wrappers hold it), so that a worker thread can form a
-    Gram matrix while Python goes on; ``None`` where that table cannot be read."""
-    try:
-        from scipy.linalg import cython_blas
-        capsule = cython_blas.__pyx_capi__[kind + "syrk"]
-        get_name = ctypes.pythonapi.PyCapsule_GetName
-        get_name.restype, get_name.argtypes = ctypes.c_char_p, [ctypes.py_object]
-        get_pointer = ctypes.pythonapi.PyCapsule_GetPointer
-        get_pointer.restype, get_pointer.argtypes = ctypes.c_void_p, [ctypes.py_object, ctypes.c_char_p]
-        pointer = get_pointer(capsule, get_name(capsule))
-    except (ImportError, KeyError, AttributeError, ValueError):           # pragma: no cover - another SciPy
-        return None
-    real = ctypes.c_double if kind == "d" else ctypes.c_float
-    i, r = ctypes.POINTER(ctypes.c_int), ctypes.POINTER(real)
-    fn = ctypes.CFUNCTYPE(None, ctypes.c_char_p, ctypes.c_char_p, i, i, r, ctypes.c_void_p, i, r, ctypes.c_void_p,
-                          i)(pointer)
-
-    def syrk(a: np.ndarray, c: np.ndarray) -> None:
-        """``c += a^T a`` (upper triangle of the Fortran-ordered ``c (F, F)``) for C-ordered ``a (M, F)``."""
-        m, f = a.shape
-        n_, k_, one = ctypes.c_int(f), ctypes.c_int(m), real(1.0)
-        fn(b"U", b"N", ctypes.byref(n_), ctypes.byref(k_), ctypes.byref(one), a.ctypes.data, ctypes.byref(n_),
-           ctypes.byref(one), c.ctypes.data, ctypes.byref(n_))
-
-    return syrk
-
-
-_SYRK = {torch.float64: _nogil_syrk("d"), torch.float32: _nogil_syrk("s")}
+    a = phi.contiguous().numpy()
+    return torch.from_numpy(a.T @ a)
 
 
 class GramAccumulator:
-    """``sum_chunks phi^T phi`` accumulated in place: BLAS ``syrk`` into one triangle (CPU
-    float32/64, without the GIL where :func:`_nogil_syrk` works), made symmetric once in
-    :meth:`total`; elsewhere plain matmuls."""
+    """``sum_chunks phi^T phi`` accumulated in place: on CPU float32/64 by :func:`gram`'s numpy product
+    (BLAS ``syrk``, the GIL released, so another thread runs meanwhile); elsewhere plain matmuls."""
 
     def __init__(self, n_features: int, *, dtype: torch.dtype, device) -> None:
-        self.blas = torch.device(device).type == "cpu" and dtype in (torch.float32, torch.float64)
-        if self.blas:
-            self._acc = np.zeros((n_features, n_features), dtype=np.float64 if dtype == torch.float64 else
-                                 np.float32, order="F")
-            self._nogil = _SYRK[dtype]
-            self._syrk = blas.dsyrk if dtype == torch.float64 else blas.ssyrk
-        else:
-            self._acc = torch.zeros(n_features, n_features, dtype=dtype, device=device)
+        self.numpy = torch.device(device).type == "cpu" and dtype in (torch.float32, torch.float64)
+        self._acc = torch.zeros(n_features, n_features, dtype=dtype, device=device)
 
     def add(self, phi: torch.Tensor) -> None:
         """Add ``phi^T phi`` of ``phi (M, F)``."""
-        if not self.blas:
+        if not self.numpy:
             self._acc.addmm_(phi.T, phi)
             return
         a = np.ascontiguousarray(phi.detach().numpy())
-        if self._nogil is not None:
-            self._nogil(a, self._acc)
-            return
-        out = self._syrk(1.0, a.T, beta=1.0, c=self._acc, trans=0, overwrite_c=1)  # pragma: no cover
-        if out is not self._acc:                                           # pragma: no cover - BLAS copied
-            self._acc[...] = out
+        acc = self._acc.numpy()
+        acc += a.T @ a
 
     def total(self) -> torch.Tensor:
         """The full symmetric sum ``(F, F)`` (a new tensor)."""
-        if not self.blas:
-            return self._acc.clone()
-        upper = torch.from_numpy(np.ascontiguousarray(self._acc))
-        return upper.triu() + upper.triu(1).T
+        return self._acc.clone()
 
 
 def regularised(gram: torch.Tensor, ridge: float) -> torch.Tensor:

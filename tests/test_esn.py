@@ -4,7 +4,7 @@ import pytest
 import torch
 from conftest import lti_data
 
-from esn_torch import ESN, RLS, ConfigError, NonFiniteError, ShapeError, Statistics, ridge_solve
+from esn_torch import ESN, RLS, ConfigError, NonFiniteError, ShapeError, Statistics, kernels, ridge_solve
 from esn_torch.reservoir import to_scipy
 
 f64 = torch.float64
@@ -125,11 +125,13 @@ def test_batched_sequences_equal_separate_runs():
     assert yhat.shape == (50, 2, 2) and last.shape == (2, 40)
 
 
+@pytest.mark.parametrize("compiled", [True, False])
 @pytest.mark.parametrize("activation", ["tanh", "sigmoid", "identity"])
-def test_buffered_reservoir_loop_equals_the_update(activation):
-    """``drive`` (the in-place cell every loop uses) is ``update``: bit for bit batched, to rounding
-    for a single state (its ``W s`` is SciPy's CSR product, summed in another order);
-    ``run_reservoir`` with and without autograd, and ``step``, agree with it."""
+def test_buffered_reservoir_loop_equals_the_update(activation, compiled, monkeypatch):
+    """``drive`` (the in-place loop every pass uses) is ``update``: the torch loop bit for bit batched,
+    to rounding for a single state and for the compiled loop (``W s`` summed in another order, its
+    tanh through exp); ``run_reservoir`` with and without autograd, and ``step``, agree with it."""
+    monkeypatch.setattr(kernels, "ENABLED", compiled)
     esn = make(40, activation=activation, spectral_radius=0.9)
     z = torch.randn(30, 3, 2, dtype=f64)
     s0 = 0.2 * torch.randn(3, 40, dtype=f64)
@@ -139,7 +141,7 @@ def test_buffered_reservoir_loop_equals_the_update(activation):
         s = s0[batch]
         for t in range(30):
             s = esn.update(s, inp[t, batch])
-            if batch == 0:
+            if batch == 0 or compiled:
                 torch.testing.assert_close(states[t], s, rtol=1e-13, atol=1e-14)
             else:
                 assert torch.equal(states[t], s), t
@@ -153,8 +155,38 @@ def test_buffered_reservoir_loop_equals_the_update(activation):
     recur = torch.empty(30, 3, 40, dtype=f64)
     acts = torch.empty(30, 3, 40, dtype=f64)
     esn.drive(inp.clone(), s0, acts=acts, recurs=recur)
-    torch.testing.assert_close(recur[0], esn.recurrent(s0), rtol=0, atol=0)
-    torch.testing.assert_close(acts[0], esn.act.f(esn.recurrent(s0) + inp[0]), rtol=0, atol=0)
+    tol = 1e-14 if compiled else 0
+    torch.testing.assert_close(recur[0], esn.recurrent(s0), rtol=tol, atol=tol)
+    torch.testing.assert_close(acts[0], esn.act.f(esn.recurrent(s0) + inp[0]), rtol=tol, atol=tol)
+    if compiled:                                       # the compiled loop ran, and is not the torch one
+        assert kernels.usable(s0, activation)
+
+
+def test_compiled_loop_into_strided_buffers_and_one_step_cells():
+    """The compiled drive writes into strided views (the feature matrix's state columns) and keeps
+    activations in the input buffer; the compiled single-state cell (the closed-loop rollout) matches
+    the torch update, with and without keeping ``W s``."""
+    esn = make(50, activation="tanh", spectral_radius=0.9)
+    z = torch.randn(12, 2, dtype=f64)
+    inp = esn.input_term(z)
+    s0 = 0.1 * torch.randn(50, dtype=f64)
+    Phi = torch.zeros(12, 60, dtype=f64)
+    buf = inp.clone()
+    esn.drive(buf, s0, out=Phi[:, 3:53], acts=buf)
+    s = s0
+    for t in range(12):
+        s_next = esn.update(s, inp[t])
+        torch.testing.assert_close(Phi[t, 3:53], s_next, rtol=1e-13, atol=1e-14)
+        torch.testing.assert_close(buf[t], esn.act.f(esn.recurrent(s) + inp[t]), rtol=1e-13, atol=1e-14)
+        s = s_next
+    assert Phi[:, :3].abs().max() == 0 and Phi[:, 53:].abs().max() == 0
+    cell = esn.cell(s0)
+    act, out, recur = torch.empty(50, dtype=f64), torch.empty(50, dtype=f64), torch.empty(50, dtype=f64)
+    cell(s0, inp[0], act, out, recur)
+    torch.testing.assert_close(out, esn.update(s0, inp[0]), rtol=1e-13, atol=1e-14)
+    torch.testing.assert_close(recur, esn.recurrent(s0), rtol=1e-14, atol=1e-14)
+    cell(s0, inp[0], act, out)
+    torch.testing.assert_close(out, esn.update(s0, inp[0]), rtol=1e-13, atol=1e-14)
 
 
 def test_state_carried_across_calls_equals_one_call():

@@ -77,7 +77,7 @@ def test_compensated_stage_and_rollout_equal_the_definition(kind, activation):
         assert (raw.rollout(x0, U)[0] - X).abs().max() > 1e-3
 
 
-@pytest.mark.parametrize("which", ["plant", "autograd", "analytic", "graph"])
+@pytest.mark.parametrize("which", ["plant", "autograd", "analytic", "fused", "graph"])
 def test_jacobians_match_finite_differences(which):
     model = SpringDamper() if which == "plant" else compensated_model(
         jacobians=which, residual_bound=torch.tensor([0.3, 2.0], dtype=f64))
@@ -100,20 +100,21 @@ def test_jacobians_match_finite_differences(which):
 @pytest.mark.parametrize("kind", ["full", "reduced"])
 @pytest.mark.parametrize("activation", ["tanh", "sigmoid", "identity"])
 def test_analytic_and_function_jacobians_match_autograd_through_the_graph(kind, activation):
-    """The closed form and autograd through the fused stage's Function against autograd through
-    the stage's plain torch graph, in both shootings."""
+    """The closed form, forward-mode autograd of the reservoir with the readout folded in, and autograd
+    through the fused stage's Function against autograd through the stage's plain torch graph, in both
+    shootings."""
     base = _model(kind, activation)
     g = torch.Generator().manual_seed(8)
     x0, U = torch.randn(2, generator=g, dtype=f64) * 3, torch.randn(9, 1, generator=g, dtype=f64) * 5
     guess = base.rollout(x0, U)[0] + 0.3 * torch.randn(10, 2, generator=g, dtype=f64)
     for shooting, X_guess in (("single", None), ("multiple", guess)):
         lins = []
-        for j in ("graph", "analytic", "autograd"):
+        for j in ("graph", "analytic", "autograd", "fused"):
             m = CompensatedModel(base.nominal, base.esn, base.B_n, base.B_z, residual_bound=base.residual_bound,
                                  jacobians=j, shooting=shooting)
             m.state = base.state
             lins.append(m.linearize(x0, U, X_guess))
-        for lin, j in zip(lins[1:], ("analytic", "autograd")):
+        for lin, j in zip(lins[1:], ("analytic", "autograd", "fused")):
             for name in ("x", "A", "B", "c"):
                 torch.testing.assert_close(getattr(lin, name), getattr(lins[0], name), rtol=1e-12, atol=1e-12,
                                            msg=f"{j} {shooting} {name}")

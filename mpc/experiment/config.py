@@ -111,11 +111,12 @@ class ControlConfig:
     steps: int | None = _f(None, "closed-loop steps (default: the scenario's)", type=int)
     backend: str | None = _f(None, "QP backend: 'cvxpy' (CVXPY Parameters) or 'osqp' (OSQP's own interface, "
                                    "faster) (default: the scenario's)", type=str, choices=BACKENDS)
-    jacobians: str = _f("autograd", "compensated model's stage Jacobians: 'autograd' (autograd through the fused stage "
-                                    "written as a torch.autograd.Function with a closed-form backward), 'analytic' "
-                                    "(that closed form in one batched product), 'memory' (that plus the exact "
-                                    "sensitivities through the reservoir's memory) or 'graph' (autograd through the "
-                                    "stage's plain torch graph, the reference)",
+    jacobians: str = _f("autograd", "compensated model's stage Jacobians: 'autograd' (the reservoir's sensitivities by "
+                                    "forward-mode autograd before the measurement, the readout folded in after it), "
+                                    "'analytic' (the same sensitivities in closed form), 'memory' (that plus the exact "
+                                    "sensitivities through the reservoir's memory), 'fused' (autograd through the fused "
+                                    "stage written as a torch.autograd.Function with a closed-form backward) or 'graph' "
+                                    "(autograd through the stage's plain torch graph, the reference)",
                         choices=tuple(JACOBIANS))
     shooting: str = _f("multiple", "compensated model's linearisation points: 'multiple' (the shifted previous "
                                    "plan; the QP closes the defects) or 'single' (its rollout from the measured "

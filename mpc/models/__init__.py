@@ -7,6 +7,7 @@ from .compensated import (
     ClosedFormJacobians,
     CompensatedModel,
     Folded,
+    FusedFunctionJacobians,
     GraphJacobians,
     MemoryJacobians,
     MultipleShooting,
@@ -20,6 +21,7 @@ from .residual import ResidualModel
 from .trust import HorizonTrust, OneStepTrust, Trust
 
 __all__ = ["JACOBIANS", "SHOOTINGS", "AutogradJacobians", "ClosedFormJacobians", "CompensatedModel",
-           "DynamicsModel", "Folded", "FusedStage", "GraphJacobians", "HorizonTrust", "LinearModel", "Linearization",
-           "MemoryJacobians", "MultipleShooting", "OneStepTrust", "ResidualModel", "SingleShooting", "Stages", "Trust", "affine_jacobian",
-           "affine_stages", "linearize_at", "rk4", "stage_jacobian", "stage_jacobians"]
+           "DynamicsModel", "Folded", "FusedFunctionJacobians", "FusedStage", "GraphJacobians", "HorizonTrust",
+           "LinearModel", "Linearization", "MemoryJacobians", "MultipleShooting", "OneStepTrust", "ResidualModel",
+           "SingleShooting", "Stages", "Trust", "affine_jacobian", "affine_stages", "linearize_at", "rk4",
+           "stage_jacobian", "stage_jacobians"]

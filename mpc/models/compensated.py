@@ -7,11 +7,12 @@ How it is linearised is given to it as two small objects:
   shifted previous plan (the QP closes the defects; the reservoir pass along those
   points needs no readout, so it can be prepared before the measurement);
 - **Jacobians** (:class:`AutogradJacobians`, :class:`ClosedFormJacobians`,
-  :class:`MemoryJacobians`, :class:`GraphJacobians`): autograd through the fused stage
-  written as a :class:`~mpc.models.fused.FusedStage` function with a closed-form backward
-  (the default), the Jacobians' closed form in one batched product, that plus the exact
-  sensitivities through the reservoir's memory, or autograd through the stage's plain torch
-  graph (the reference the others are tested against).
+  :class:`MemoryJacobians`, :class:`FusedFunctionJacobians`, :class:`GraphJacobians`): the
+  reservoir's sensitivities by forward-mode autograd before the measurement and the readout
+  folded in after it (the default), the same with the sensitivities in closed form, that plus
+  the exact sensitivities through the reservoir's memory, autograd through the fused stage
+  written as a :class:`~mpc.models.fused.FusedStage` function with a closed-form backward, or
+  autograd through the stage's plain torch graph (the reference the others are tested against).
 
 Both passes along the horizon run the reservoir through :meth:`esn_torch.ESN.drive`
 and record what the Jacobians need in a :class:`Stages`.
@@ -21,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import torch
+import torch.autograd.forward_ad as fwAD
 
 from esn_torch import ESN, RLS
 
@@ -141,13 +143,49 @@ SHOOTINGS = {"single": SingleShooting, "multiple": MultipleShooting}
 
 # ------------------------------------------------------------------ Jacobians
 class AutogradJacobians:
+    r"""``J_k = [A_k, B_k]`` with the reservoir's sensitivities by forward-mode autograd and the readout
+    folded in at the measurement.
+
+    Before the measurement (:meth:`prepare`, the preparation of a multiple-shooting step) the
+    Jacobian of each stage's reservoir update ``s_{k+1}(xu_k)`` at the recorded ``s_k`` and ``W s_k``,
+    ``Q_k = d s_{k+1} / d xu_k (N_r, n_xu)``, comes from forward-mode autograd (``torch.autograd.forward_ad``,
+    ``n_xu`` tangents, all stages in one pass). After it, the readout that RLS may have just changed enters by the
+    chain rule through the linear readout and the guard, one batched product (as in
+    :class:`ClosedFormJacobians`, whose closed-form ``Q_k`` this matches to rounding):
+
+        J_k = M + B_n diag(g'_k) (D + G Q_k).
+
+    So the autograd engine never runs between the measurement and the input.
+    """
+
+    name = "autograd"
+
+    @staticmethod
+    def prepare(model: CompensatedModel, rec: Stages) -> None:
+        """``rec.Q`` by forward-mode autograd of the reservoir update, before the readout is known: one
+        pass of dual numbers over ``n_xu`` copies of the stages, tangent ``e_j`` in copy ``j``."""
+        esn, f = model.esn, rec.f
+        N, nxu = rec.xu.shape
+        tangents = torch.eye(nxu, dtype=rec.xu.dtype)[:, None, :].expand(nxu, N, nxu).contiguous()
+        with fwAD.dual_level():
+            xu = fwAD.make_dual(rec.xu.expand(nxu, N, nxu).contiguous(), tangents)
+            s_next = torch.lerp(rec.states, esn.act.f(rec.R + f.b_pre + xu @ f.W_xu.T), esn.leak_rate)
+            rec.Q = fwAD.unpack_dual(s_next).tangent.permute(1, 2, 0)      # (N, N_r, n_xu)
+
+    def __call__(self, model: CompensatedModel, rec: Stages):
+        if rec.Q is None:
+            self.prepare(model, rec)
+        return fold_readout(model, rec)
+
+
+class FusedFunctionJacobians:
     """``J_k = [A_k, B_k]`` by autograd through :class:`~mpc.models.fused.FusedStage`, the fused stage
     as a ``torch.autograd.Function`` whose backward is the closed form from the activations
     (:func:`~mpc.models.fused.stage_jacobian`: one forward, ``n_x`` backward passes), at the
     recorded ``s_k`` and ``W s_k``, with the activations and next states the pass kept; the
     outputs come from that forward."""
 
-    name = "autograd"
+    name = "fused"
     #: its forward gives the stage outputs, so a prepared pass needs no separate read-out
     reads_out = True
 
@@ -207,11 +245,17 @@ class ClosedFormJacobians:
     def __call__(self, model: CompensatedModel, rec: Stages):
         if rec.Q is None:
             self.prepare(model, rec)
-        G, D, _ = model.esn.affine_readout(model.B_z)
-        inner = torch.matmul(G, rec.Q).add_(D)                              # (N, n_d, n_xu)
-        if model.residual_bound is not None:
-            inner.mul_((1 - rec.h * rec.h)[:, :, None])
-        return torch.matmul(model.B_n, inner).add_(rec.f.M), rec.fx
+        return fold_readout(model, rec)
+
+
+def fold_readout(model: CompensatedModel, rec: Stages):
+    """``J (N, n_x, n_xu) = M + B_n diag(g'_k) (D + G Q_k)`` and ``fx`` from a read-out pass whose
+    reservoir sensitivities ``rec.Q`` are known: the readout's part of every stage in one batched product."""
+    G, D, _ = model.esn.affine_readout(model.B_z)
+    inner = torch.matmul(G, rec.Q).add_(D)                                  # (N, n_d, n_xu)
+    if model.residual_bound is not None:
+        inner.mul_((1 - rec.h * rec.h)[:, :, None])
+    return torch.matmul(model.B_n, inner).add_(rec.f.M), rec.fx
 
 
 class MemoryJacobians:
@@ -265,7 +309,7 @@ def memory_terms(model: CompensatedModel, rec: Stages) -> torch.Tensor:
 
 
 JACOBIANS = {"autograd": AutogradJacobians, "analytic": ClosedFormJacobians, "memory": MemoryJacobians,
-             "graph": GraphJacobians}
+             "fused": FusedFunctionJacobians, "graph": GraphJacobians}
 
 
 def affine_jacobian(X: torch.Tensor, U: torch.Tensor, xu: torch.Tensor, J: torch.Tensor, fx: torch.Tensor,
@@ -322,8 +366,8 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         B_z: ``(n_z, n_x + n_u)``, what the ESN sees.
         residual_bound: ``(n_d,)`` soft bound on the residual, or ``None``.
         jacobians: ``"autograd"`` (:class:`AutogradJacobians`), ``"analytic"``
-            (:class:`ClosedFormJacobians`), ``"memory"`` (:class:`MemoryJacobians`), ``"graph"``
-            (:class:`GraphJacobians`) or such an object.
+            (:class:`ClosedFormJacobians`), ``"memory"`` (:class:`MemoryJacobians`), ``"fused"``
+            (:class:`FusedFunctionJacobians`), ``"graph"`` (:class:`GraphJacobians`) or such an object.
         shooting: ``"single"`` (:class:`SingleShooting`), ``"multiple"``
             (:class:`MultipleShooting`) or such an object.
         learner: an :class:`~esn_torch.RLS` that updates ``esn.w_out`` online, or ``None``.
@@ -353,6 +397,9 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
             raise ConfigError(f"input_gain_floor must be a finite number >= 0 or None, got {input_gain_floor!r}",
                               field="input_gain_floor")
         self.input_gain_floor = None if input_gain_floor is None else float(input_gain_floor)
+        B0 = self.nominal.B.to(dt)
+        self._gain_floor = (torch.sign(B0), torch.where(B0 != 0, B0.abs() * (self.input_gain_floor or 0.0),
+                                                        torch.full_like(B0, -float("inf"))))
         self.jacobians = _resolve(jacobians, JACOBIANS, "jacobians")
         self.shooting = _resolve(shooting, SHOOTINGS, "shooting")
         self.u_rest = torch.zeros(self.n_u, dtype=dt) if u_rest is None else torch.as_tensor(u_rest, dtype=dt)
@@ -568,16 +615,14 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         nonzero), so the plan never believes an input acts against the way the nominal model says
         it does; the offsets are then formed with the kept gains, so each stage's prediction at
         its linearisation point is unchanged."""
-        f = self.input_gain_floor
-        if f is None:
+        if self.input_gain_floor is None:
             return (J, fx, *rest)
-        B0 = self.nominal.B                                                 # (n_x, n_u)
+        sign, floor = self._gain_floor                                      # sign(B), f |B| (-inf where B = 0)
         Bk = J[..., self.n_x:]                                              # (N, n_x, n_u), a view
-        ratio = torch.where(B0 != 0, Bk / torch.where(B0 != 0, B0, torch.ones_like(B0)), torch.full_like(Bk, f))
-        low = ratio < f
+        low = Bk * sign < floor
         if bool(low.any()):
             J = J.clone()
-            J[..., self.n_x:] = torch.where(low, f * B0, Bk)
+            J[..., self.n_x:] = torch.where(low, sign * floor, Bk)
             self.stats["input_gains_kept"] += int(low.sum())
         return (J, fx, *rest)
 

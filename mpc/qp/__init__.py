@@ -1,20 +1,22 @@
-"""The MPC quadratic program: settings, the :class:`QP` protocol and its two backends.
+"""The MPC quadratic program: settings, the :class:`QP` protocol and its backends.
 
 :class:`CvxpyQP` builds the problem once with CVXPY parameters (any CVXPY solver);
 :class:`OsqpQP` assembles the same problem once as sparse matrices for OSQP's own
-interface. :func:`make_qp` builds the one ``settings.backend`` names.
+interface; :class:`CondensedQP` eliminates the states and solves the dense problem in the
+inputs with DAQP. :func:`make_qp` builds the one ``settings.backend`` names.
 """
 from __future__ import annotations
 
 import numpy as np
 
+from .condensed import CondensedQP
 from .cvxpy_qp import CvxpyQP
 from .osqp_qp import OsqpQP
 from .protocol import QP, QPSolution
 from .settings import BACKENDS, MPCSettings, Weights, terminal_weight
 
 #: Backend name -> QP class (see :data:`~mpc.qp.settings.BACKENDS`).
-QP_BACKENDS = {"cvxpy": CvxpyQP, "osqp": OsqpQP}
+QP_BACKENDS = {"cvxpy": CvxpyQP, "osqp": OsqpQP, "daqp": CondensedQP}
 
 
 def make_qp(n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = None, *,
@@ -24,5 +26,5 @@ def make_qp(n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = 
     return QP_BACKENDS[settings.backend](n_x, n_u, settings, P_f, memory=memory)
 
 
-__all__ = ["BACKENDS", "QP", "QP_BACKENDS", "CvxpyQP", "MPCSettings", "OsqpQP", "QPSolution", "Weights", "make_qp",
+__all__ = ["BACKENDS", "QP", "QP_BACKENDS", "CondensedQP", "CvxpyQP", "MPCSettings", "OsqpQP", "QPSolution", "Weights", "make_qp",
            "terminal_weight"]

@@ -10,8 +10,9 @@ import scipy.linalg
 from ..errors import ConfigError, ShapeError
 
 #: ``"cvxpy"``: the CVXPY-parameterised QP (any CVXPY solver); ``"osqp"``: the same QP
-#: assembled once and solved through OSQP's own interface (a fraction of the overhead).
-BACKENDS = ("cvxpy", "osqp")
+#: assembled once and solved through OSQP's own interface (a fraction of the overhead);
+#: ``"daqp"``: the same QP condensed in the inputs and solved by DAQP's dense active-set method.
+BACKENDS = ("cvxpy", "osqp", "daqp")
 
 #: Eigenvalue tolerance when checking that weights are PSD (relative to their norm).
 PSD_TOL = 1e-10
@@ -31,7 +32,7 @@ class MPCSettings:
     or scalars; ``None`` or infinite entries mean no bound; input bounds are hard,
     state bounds soft. ``backend`` picks the QP implementation (:data:`BACKENDS`),
     ``solver`` the CVXPY solver of the ``"cvxpy"`` one. ``time_limit`` (seconds,
-    OSQP only): a solve cut short counts as failed. A solution the solver calls
+    OSQP or DAQP): a solve cut short counts as failed. A solution the solver calls
     inaccurate counts as a failure unless ``accept_inaccurate``.
 
     Sizes are checked against the model when a QP is built (:func:`mpc.qp.make_qp`).
@@ -70,8 +71,8 @@ class MPCSettings:
             if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and t > 0):
                 raise ConfigError(f"time_limit must be a finite number of seconds > 0 or None, got {t!r}",
                                   field="qp_time_limit")
-            if self.solver != "OSQP":
-                raise ConfigError(f"time_limit needs the OSQP solver, got solver {self.solver!r}",
+            if self.solver != "OSQP" and self.backend != "daqp":
+                raise ConfigError(f"time_limit needs the OSQP solver or the daqp backend, got solver {self.solver!r}",
                                   field="qp_time_limit")
         if not isinstance(self.terminal, str):
             np.asarray(self.terminal, dtype=float)

@@ -1,0 +1,200 @@
+r"""The MPC QP of :mod:`mpc.qp.cvxpy_qp` condensed in the inputs and solved by DAQP, a dual active-set solver.
+
+The states are eliminated: with ``X = [x_1; ..; x_N]`` (``N n_x``) and ``U = [u_0; ..; u_{N-1}]``
+(``N n_u``), the stage models (and the memory terms ``H``) give one block lower-triangular system
+
+    L X = E x_0 + Bb U + c,        L = I - (blocks A_k, H_{k,j} on x_j, j >= 1, below the diagonal),
+
+so one triangular solve gives ``X = S_x x_0 + S_u U + s``. The cost of
+:class:`~mpc.qp.MPCSettings` becomes ``1/2 U' P U + q' U + const`` with
+
+    P = 2 (S_u' Qb S_u + Rb + D' Rdb D),     Qb = blkdiag(Q, .., Q, P_f),  Rb = blkdiag(R, ..),
+    q = 2 S_u' Qb (S_x x_0 + s - r) - 2 Rb U_ref - 2 D' Rdb e_0 u_prev,
+
+(``D`` the first differences of ``U``), a dense problem in ``N n_u`` variables. The input bounds
+are DAQP's simple bounds; each soft state bound is one constraint row
+``x_min - base <= (S_u U)_i <= x_max - base`` (``base = S_x x_0 + s``) marked soft, with DAQP's
+penalty ``w e + e^2 / (2 rho)`` on its violation ``e`` set to ``slack_l1 e + slack_l2 e^2``: the
+same penalty as the slack variables of the other backends (a state cannot violate both of its
+bounds at once). :meth:`CondensedQP.load` forms ``P`` and the constraint rows (DAQP factors
+here); :meth:`CondensedQP.solve_from` forms only ``q`` and the row bounds from ``x_0``. DAQP keeps
+its working set between solves (a warm start). Selected by ``MPCSettings(backend="daqp")``; the
+tests check it against CVXPY/CLARABEL.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.linalg
+
+from ..errors import ConfigError, SolverFailure
+from .protocol import QPSolution, check_memory, check_plan, check_stage_data, check_vector
+from .settings import MPCSettings, checked_weights
+
+try:
+    import daqp
+except ImportError:                                                        # pragma: no cover - a core dependency
+    daqp = None
+
+#: DAQP's exit flags that carry a solution: optimal, optimal with soft constraints violated.
+_SOLVED = (1, 2)
+#: DAQP's flag for a soft constraint row.
+_SOFT = 8
+#: What DAQP reads as an infinite bound.
+_INF = 1e30
+
+
+class CondensedQP:
+    """The condensed QP of the module docstring (implements :class:`~mpc.qp.QP`).
+
+    ``settings.solver_options`` are DAQP settings (``primal_tol``, ``iter_limit``, ...);
+    ``settings.time_limit`` is DAQP's ``time_limit``.
+    """
+
+    def __init__(self, n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = None, *,
+                 memory: bool = False) -> None:
+        if daqp is None:                                                   # pragma: no cover
+            raise ConfigError("backend 'daqp' needs the daqp package: pip install daqp", field="backend")
+        N = settings.horizon
+        self.memory = bool(memory)
+        w = checked_weights(n_x, n_u, settings, P_f)
+        self.n_x, self.n_u, self.N, self.settings, self.weights = n_x, n_u, N, settings, w
+        self.Q, self.R, self.P_f, self.u_min, self.u_max = w.Q, w.R, w.P_f, w.u_min, w.u_max
+        M, nU = N * n_x, N * n_u
+        self.Qb = scipy.linalg.block_diag(*([w.Q] * (N - 1) + [w.P_f]))    # (N n_x, N n_x), weights x_1..x_N
+        Rb = np.kron(np.eye(N), w.R)
+        self.q0 = -2 * np.tile(w.R @ w.u_ref, N)                          # -2 Rb U_ref
+        if w.R_delta is not None:
+            Dif = np.kron(np.eye(N) - np.eye(N, k=-1), np.eye(n_u))
+            Rb = Rb + Dif.T @ np.kron(np.eye(N), w.R_delta) @ Dif
+        self.Rb2 = 2 * Rb
+        lo_x = np.full(n_x, -np.inf) if w.x_min is None else w.x_min
+        hi_x = np.full(n_x, np.inf) if w.x_max is None else w.x_max
+        sb = np.flatnonzero(np.isfinite(lo_x) | np.isfinite(hi_x))
+        self.rows = (np.arange(N)[:, None] * n_x + sb[None]).ravel()       # rows of X under a soft bound
+        nS = len(self.rows)
+        self.x_lo = np.tile(lo_x[sb], N).clip(-_INF, _INF)
+        self.x_hi = np.tile(hi_x[sb], N).clip(-_INF, _INF)
+        u_lo = np.full(n_u, -np.inf) if w.u_min is None else w.u_min
+        u_hi = np.full(n_u, np.inf) if w.u_max is None else w.u_max
+        self.lower = np.concatenate([np.tile(u_lo, N).clip(-_INF, _INF), self.x_lo])
+        self.upper = np.concatenate([np.tile(u_hi, N).clip(-_INF, _INF), self.x_hi])
+        self.sense = np.concatenate([np.zeros(nU), np.full(nS, _SOFT)]).astype(np.int32)
+        self.nS = nS
+        # the system L X = E x0 + Bb U + c, as (N, n_x, N, n_x) and (N, n_x, N, n_u) blocks
+        self.L = np.zeros((N, n_x, N, n_x))
+        self.L[np.arange(N), :, np.arange(N), :] = np.eye(n_x)
+        self.E = np.zeros((N, n_x, n_x))                                  # only E[0] = A_0 without memory
+        self.Bb = np.zeros((N, n_x, N, n_u))                              # B_k on the diagonal
+        self.lower_tri = np.tril(np.ones((N, N), dtype=bool), -1)[:, None, :, None]  # j < k
+        self.M, self.nU = M, nU
+        self.model = daqp.Model()
+        self.options = self._options(settings)
+        self.A_soft = np.zeros((0, nU))
+        self.started = False
+        self.solves, self.loaded, self._r = 0, False, None
+
+    @staticmethod
+    def _options(settings: MPCSettings) -> dict:
+        known = set(daqp.Model().settings)
+        bad = sorted(set(settings.solver_options) - known)
+        if bad:
+            raise ConfigError(f"solver_options {bad} are not DAQP settings; DAQP has {sorted(known)}",
+                              field="solver_options")
+        opts = dict(settings.solver_options)
+        if settings.time_limit is not None:
+            opts["time_limit"] = float(settings.time_limit)
+        return opts
+
+    def load(self, A, B, c, r, H=None) -> None:
+        """Eliminate the states (one triangular solve), form ``P`` and the soft rows ``S_u[rows]``
+        and hand them to DAQP, which factors here."""
+        N, nx, nu = self.N, self.n_x, self.n_u
+        self.loaded = False
+        r = check_stage_data(A, B, c, r, N, nx, nu)
+        H = check_memory(H, self.memory, N, nx, nu)
+        L, M, i = self.L, self.M, np.arange(N)
+        L[i[1:], :, i[:-1], :] = -A[1:]
+        E, Bb = self.E, self.Bb
+        E[0] = A[0]
+        Bb[i, :, i, :] = B
+        if self.memory:
+            Hb = H.reshape(N, nx, N, nx + nu) * self.lower_tri              # only j < k counts
+            E, Bb, L = E + Hb[:, :, 0, :nx], Bb + Hb[:, :, :, nx:], L.copy()
+            L[:, :, :-1, :] -= Hb[:, :, 1:, :nx]
+        rhs = np.concatenate([E.reshape(M, nx), Bb.reshape(M, self.nU), c.reshape(M, 1)], axis=1)
+        S = scipy.linalg.solve_triangular(L.reshape(M, M), rhs, lower=True, unit_diagonal=True, check_finite=False)
+        self.Sx, Su, self.s = S[:, :nx], S[:, nx:nx + self.nU], S[:, -1]
+        QSu = self.Qb @ Su
+        P = Su.T @ QSu
+        P += P.T                                                            # 2 S_u' Qb S_u, symmetric
+        P += self.Rb2
+        if not np.isfinite(P.sum()):
+            raise SolverFailure("the condensed QP is not finite (the stage models blow up over the horizon)")
+        QSu *= 2.0
+        self.G, self.Su, self.P = QSu.T, Su, P                              # q = G (base - r) + q0
+        if self.nS:
+            self.A_soft = Su[self.rows]
+        if self._r is None or not np.array_equal(r, self._r):
+            self._r, self.rb = r.copy(), r[1:].ravel()
+        self.loaded = True
+
+    def solve(self, A, B, c, x0, r, u_prev=None, H=None) -> QPSolution:
+        """:meth:`load`, then :meth:`solve_from`."""
+        self.load(A, B, c, r, H)
+        return self.solve_from(x0, u_prev)
+
+    def solve_from(self, x0, u_prev=None) -> QPSolution:
+        """Solve the loaded QP from ``x0 (n_x,)`` (and, with ``R_delta``, ``u_prev``, default ``u_ref``)."""
+        if not self.loaded:
+            raise SolverFailure("solve_from before any load: the QP holds no stage models")
+        x0 = check_vector(x0, self.n_x, "x0")
+        base = self.Sx @ x0 + self.s
+        q = self.G @ (base - self.rb) + self.q0
+        Rd = self.weights.R_delta
+        if Rd is not None:
+            up = check_vector(self.weights.u_ref if u_prev is None else u_prev, self.n_u, "u_prev")
+            q[:self.n_u] -= 2 * Rd @ up
+        nU = self.nU
+        lower, upper = self.lower.copy(), self.upper.copy()
+        if self.nS:
+            b = base[self.rows]
+            lower[nU:] -= b
+            upper[nU:] -= b
+        t0 = time.perf_counter()
+        if not self.started:
+            self._setup(q, lower, upper)
+        else:
+            flag = self.model.update(H=self.P, f=q, A=self.A_soft if self.nS else None, bupper=upper, blower=lower)
+            if flag < 0:
+                raise SolverFailure(f"DAQP could not take the QP data (exit flag {flag})")
+        v, _, flag, _ = self.model.solve()
+        elapsed = time.perf_counter() - t0
+        if flag not in _SOLVED:
+            self.started = False                                            # start the next solve afresh
+            raise SolverFailure(f"DAQP returned exit flag {flag}")
+        U = np.asarray(v, dtype=np.float64).reshape(self.N, self.n_u)
+        check_plan(U, self.u_min, self.u_max, "DAQP")
+        X = np.empty((self.N + 1, self.n_x))
+        X[0] = x0
+        X[1:] = (base + self.Su @ v).reshape(self.N, self.n_x)
+        slack = 0.0
+        if self.nS:
+            xs = X[1:].ravel()[self.rows]
+            slack = float(max(0.0, np.max(self.x_lo - xs), np.max(xs - self.x_hi)))
+        self.solves += 1
+        return QPSolution(U, X, "optimal" if flag == 1 else "optimal (soft bounds violated)", elapsed, slack)
+
+    def _setup(self, q, lower, upper) -> None:
+        m = self.model = daqp.Model()
+        m.settings = self.options
+        flag, _ = m.setup(self.P, q, self.A_soft, upper, lower, self.sense)
+        if flag < 0:
+            raise SolverFailure(f"DAQP setup failed (exit flag {flag})")
+        if self.nS:
+            l1, l2 = float(self.settings.slack_l1), float(self.settings.slack_l2)
+            n = self.nU + self.nS
+            rho, wl = np.full(n, 1.0 / (2 * l2)), np.full(n, l1)
+            m.soft_weights(rho_l=rho, rho_u=rho, w_l=wl, w_u=wl)
+        self.started = True
