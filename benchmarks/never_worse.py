@@ -7,8 +7,8 @@ unseen starts, with their minimum, in parallel processes.
 Per scenario: the paper's protocol (phase 1 from ``x0`` alone, the compensated loop from ``x0``)
 and, where the scenario has test starts, the unseen starts (phase 1 from its training starts,
 the compensated loop from each test start); the recovered fraction's mean and minimum over
-seeds (and starts). The last line is the minimum over every run. Uses the OSQP backend (the
-same QP as CVXPY's, faster).
+seeds (and starts). The last line is the minimum over every run. Uses each scenario's QP backend
+(DAQP for the built-in ones; ``--set backend=osqp`` for another).
 """
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ def main() -> None:
     names = ns.scenarios or scenario_names()
     jobs, groups = [], []
     for name in names:
-        base = ExperimentConfig(scenario=name).replace(backend="osqp", **extra)
+        base = ExperimentConfig(scenario=name).replace(**extra)
         jobs += jobs_for_test_set(base.replace(train_states="x0"), ns.seeds, states=[PROTOCOL_STATE])
         groups.append((name, "protocol"))
         if get_scenario(name).test_x0 and not ns.no_unseen:

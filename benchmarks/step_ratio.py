@@ -1,6 +1,6 @@
 """Measurement-to-input time of whole closed loops, against the QP alone, interleaved step by step.
 
-    python benchmarks/step_ratio.py                                     # 1500 and 300 units, both backends
+    python benchmarks/step_ratio.py                                     # 1500 and 300 units, every backend
     python benchmarks/step_ratio.py --sizes 300 --backends cvxpy --with-previous
 
 Each controller is built as ``evaluate.py`` builds it (phase 1, the fit, online RLS, the
@@ -127,7 +127,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenario", default="physical")
     p.add_argument("--sizes", type=int, nargs="+", default=[1500, 300])
-    p.add_argument("--backends", nargs="+", default=["cvxpy", "osqp"])
+    p.add_argument("--backends", nargs="+", default=["cvxpy", "osqp", "daqp"])
     p.add_argument("--reps", type=int, default=3, help="closed-loop runs of every controller")
     p.add_argument("--with-previous", action="store_true", help="add the previous default controller")
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="settings of the default rows")

@@ -40,6 +40,7 @@ A failure in a later SQP iteration keeps the earlier iteration's plan.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -59,6 +60,16 @@ def stage_arrays(lin: Linearization) -> tuple:
     if not np.isfinite(A.sum() + B.sum() + c.sum() + (0.0 if H is None else H.sum())):   # one check in the hot path
         raise SolverFailure("the model's linearisation is not finite")
     return A, B, c, H
+
+
+@dataclass
+class Prepared:
+    """What :meth:`MPCController.prepare` left for the step ``step``: ``rest`` the model's part that
+    needs the readout (:meth:`~mpc.models.CompensatedModel.finish_linearization`), or ``None``
+    when the QP holds the stage models already."""
+
+    step: int
+    rest: object = None
 
 
 class MPCController:
@@ -126,7 +137,7 @@ class MPCController:
         self.states: torch.Tensor | None = None                            # predicted (N+1, n_x)
         self.k = 0
         self.streak = self.N                                               # steps since the last good plan
-        self.prepared: tuple | None = None                                 # (step, what is left to do)
+        self.prepared: Prepared | None = None
         self.u_last = self.qp.weights.u_ref.copy()                          # the input applied last
         self.stats = {"solver_failures": 0, "fallbacks": 0, "fallback_controller": 0,
                       "nonfinite_measurements": 0, "qp_solves": 0, "sqp_iterations": [],
@@ -190,34 +201,32 @@ class MPCController:
             return False
         try:
             part = self.model.prepare_linearization(x, U.to(x.dtype), X)
-            if isinstance(part, Linearization):
+            if isinstance(part, Linearization):                            # complete: load it now
                 self._load(part)
                 part = None
         except SolverFailure as err:
             self.stats["preparation_failures"] += 1
             log.warning("step %d: preparation failed (%s); the step will linearise at its measurement", self.k, err)
             return False
-        self.prepared = (self.k, part)
+        self.prepared = Prepared(self.k, part)
         return True
 
     def _safe_input(self, x: torch.Tensor) -> torch.Tensor:
         """The input reference (zero by default), clipped into the input bounds."""
         return self._clip(torch.as_tensor(self.qp.weights.u_ref.copy(), dtype=torch.float64))
 
-    def _fall_back(self, x: torch.Tensor, shifted: torch.Tensor, shifted_states: torch.Tensor | None,
-                   why: str) -> torch.Tensor:
+    def _fall_back(self, x: torch.Tensor, why: str) -> torch.Tensor:
         """No new plan this step: the shifted previous plan while it lasts, then the fallback
         controller (if it can use ``x``), then a zero input clipped into the bounds."""
         self.stats["fallbacks"] += 1
         self.streak += 1
-        finite = bool(torch.isfinite(x).all())
         if self.streak < self.N:
             log.warning("step %d: %s; applying the shifted previous plan", self.k, why)
-            self.plan, self.states = shifted, shifted_states
-            return shifted[0].clone()
+            self.plan, self.states = self._shifted()
+            return self.plan[0].clone()
         self.plan.zero_()
         self.states = None
-        if self.fallback is not None and finite:
+        if self.fallback is not None and bool(torch.isfinite(x).all()):
             log.warning("step %d: %s; no plan left, applying the fallback controller", self.k, why)
             self.stats["fallback_controller"] += 1
             return torch.as_tensor(self.fallback(x), dtype=torch.float64).reshape(self.model.n_u)
@@ -246,40 +255,44 @@ class MPCController:
     def _step(self, x: torch.Tensor) -> torch.Tensor:
         if not isinstance(x, torch.Tensor) or x.shape != (self.model.n_x,):
             raise ShapeError(f"x must be a tensor of shape ({self.model.n_x},), got "
-                                f"{tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__}")
+                             f"{tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__}")
         prepared, self.prepared = self.prepared, None
-        U, X = self._shifted()
-        shifted = U
+        u, iters = self._plan(x, prepared if prepared is not None and prepared.step == self.k else None)
+        self.stats["sqp_iterations"].append(iters)
+        self.k += 1
+        return u.to(x.dtype)
+
+    def _plan(self, x: torch.Tensor, prepared: Prepared | None) -> tuple[torch.Tensor, int]:
+        """The input of this step and the SQP iterations it took (see the module docstring)."""
         if not bool(torch.isfinite(x).all()):
             self.stats["nonfinite_measurements"] += 1
-            u = self._fall_back(x, shifted, X, "non-finite measurement")
-            self.stats["sqp_iterations"].append(0)
-            self.k += 1
-            return u.to(x.dtype)
-        ready = prepared is not None and prepared[0] == self.k
-        good, iters = False, 0
+            return self._fall_back(x, "non-finite measurement"), 0
+        U = X = None
+        iters = 0
         for iters in range(1, self.sqp_iters + 1):
             try:
-                if iters == 1 and ready:                                   # see prepare()
-                    if prepared[1] is not None:
-                        self._load(self.model.finish_linearization(prepared[1]))
+                if iters == 1 and prepared is not None:                    # see prepare()
+                    if prepared.rest is not None:
+                        self._load(self.model.finish_linearization(prepared.rest))
                     U_new, X_new = self._solve_qp(x, None)
                     self.stats["prepared_steps"] += 1
                 else:
+                    if U is None:
+                        U, X = self._shifted()
                     U_new, X_new = self._solve_qp(x, self.model.linearize(x, U.to(x.dtype), X))
             except SolverFailure as err:
                 self.stats["solver_failures"] += 1
-                if not good:
-                    self.stats["sqp_iterations"].append(iters)
-                    self.k += 1
-                    return self._fall_back(x, shifted, X, str(err)).to(x.dtype)
+                if iters == 1:
+                    return self._fall_back(x, str(err)), iters
                 log.warning("step %d: %s in SQP iteration %d; keeping iteration %d", self.k, err, iters, iters - 1)
                 break
-            done = iters == self.sqp_iters or float((U_new - U).abs().max()) < self.sqp_tol
-            U, X, good = U_new, X_new, True
+            done = iters == self.sqp_iters
+            if not done and self.sqp_tol > 0:
+                if U is None:
+                    U, X = self._shifted()
+                done = float((U_new - U).abs().max()) < self.sqp_tol
+            U, X = U_new, X_new
             if done:
                 break
-        self.stats["sqp_iterations"].append(iters)
         self.plan, self.states, self.streak = U, X, 0
-        self.k += 1
-        return U[0].to(x.dtype).clone()
+        return U[0].clone(), iters

@@ -24,7 +24,7 @@ def _compensated(**kw):
     return compensated_model(40, residual_bound=torch.tensor([0.5, 2.0], dtype=f64), **kw)
 
 
-@pytest.mark.parametrize("backend", ["cvxpy", "osqp"])
+@pytest.mark.parametrize("backend", ["cvxpy", "osqp", "daqp"])
 def test_load_then_solve_from_equals_solve(backend):
     """One load serves several initial states, each solved as a fresh QP object would."""
     settings = MPCSettings(horizon=10, u_min=-1.0, u_max=2.0, backend=backend)
@@ -39,7 +39,7 @@ def test_load_then_solve_from_equals_solve(backend):
         np.testing.assert_allclose(a.x[0], x0, atol=1e-7)
 
 
-@pytest.mark.parametrize("backend", ["cvxpy", "osqp"])
+@pytest.mark.parametrize("backend", ["cvxpy", "osqp", "daqp"])
 def test_solve_from_refuses_what_it_cannot_solve(backend):
     qp = make_qp(2, 1, MPCSettings(horizon=10, backend=backend))
     A, B, c, x0, r = ltv_problem(0)

@@ -6,11 +6,13 @@ from conftest import ltv_problem
 
 from mpc import QP, ConfigError, CvxpyQP, MPCController, MPCSettings, OsqpQP, ShapeError, SolverFailure, make_qp
 from mpc.experiment.plants import euler_spring_damper
+from mpc.qp import CondensedQP
 
 f64 = torch.float64
 Q = np.diag([1.0, 0.1])
 R = np.array([[0.1]])
-BACKENDS = ("cvxpy", "osqp")
+BACKENDS = ("cvxpy", "osqp", "daqp")
+FAST = ("osqp", "daqp")
 
 
 def riccati_first_gain(A, B, Q, R, P_f, N, S=None):
@@ -29,7 +31,7 @@ def riccati_first_gain(A, B, Q, R, P_f, N, S=None):
 def test_unconstrained_mpc_equals_riccati(solver, terminal):
     lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
     A, B = lin.A.numpy(), lin.B.numpy()
-    settings = MPCSettings(horizon=15, Q=Q, R=R, terminal=terminal, solver=solver)
+    settings = MPCSettings(horizon=15, Q=Q, R=R, terminal=terminal, solver=solver, backend="cvxpy")
     ctrl = MPCController(lin, settings, np.zeros(2))
     P_f = ctrl.qp.P_f
     if terminal == "dare":
@@ -83,12 +85,13 @@ def test_input_reference_and_rate_penalty_equal_the_augmented_riccati_solution(b
     assert abs(plain.solve(As, Bs, cs, x0, np.zeros(2)).u[0, 0] - qp.solve(As, Bs, cs, x0, np.zeros(2), [-4.0]).u[0, 0]) > 0.1
 
 
-def test_input_rate_penalty_backends_agree_with_active_bounds():
+@pytest.mark.parametrize("backend", FAST)
+def test_input_rate_penalty_backends_agree_with_active_bounds(backend):
     kw = dict(horizon=10, Q=np.diag([2.0, 0.5]), R=np.array([[0.3]]), u_min=-1.0, u_max=2.0, u_ref=0.4,
               R_delta=np.array([[2.0]]), x_min=[-np.inf, -1.5], x_max=[3.0, 1.5])
     tight = dict(tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11, tol_ktratio=1e-9)
-    ref = CvxpyQP(2, 1, MPCSettings(solver="CLARABEL", solver_options=tight, **kw))
-    fast = OsqpQP(2, 1, MPCSettings(backend="osqp", **kw))
+    ref = CvxpyQP(2, 1, MPCSettings(solver="CLARABEL", solver_options=tight, **kw, backend="cvxpy"))
+    fast = make_qp(2, 1, MPCSettings(backend=backend, **kw))
     active = 0
     for seed in range(4):
         prob = ltv_problem(seed)
@@ -103,7 +106,7 @@ def test_reused_qp_matches_freshly_built_one():
     rng = np.random.default_rng(0)
     N, nx, nu = 8, 3, 2
     settings = MPCSettings(horizon=N, Q=np.eye(3), R=0.5 * np.eye(2), u_min=-1.0, u_max=1.0,
-                           x_min=-2.0, x_max=2.0, solver="CLARABEL")
+                           x_min=-2.0, x_max=2.0, solver="CLARABEL", backend="cvxpy")
     reused = CvxpyQP(nx, nu, settings)
     for _ in range(4):
         A = np.eye(nx) + 0.1 * rng.standard_normal((N, nx, nx))
@@ -124,7 +127,7 @@ def test_osqp_and_clarabel_agree_with_active_bounds():
     sols = {}
     for solver in ("OSQP", "CLARABEL"):
         s = MPCSettings(horizon=N, Q=Q, R=R, u_min=-15.0, u_max=15.0, x_min=[-np.inf, -4.0], x_max=[np.inf, 4.0],
-                        solver=solver)
+                        solver=solver, backend="cvxpy")
         sols[solver] = CvxpyQP(2, 1, s).solve(A, B, np.zeros((N, 2)), np.array([10.0, 0.0]), np.zeros(2))
     assert np.isclose(np.abs(sols["CLARABEL"].u).max(), 15.0, atol=1e-5), "the input bound must be active"
     np.testing.assert_allclose(sols["OSQP"].u, sols["CLARABEL"].u, atol=1e-4)
@@ -139,7 +142,7 @@ def test_input_bound_is_active_and_respected():
     lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
     u_free = CvxpyQP(2, 1, MPCSettings(horizon=20)).solve(*_lti(lin, 20), np.array([10.0, 0.0]), np.zeros(2)).u
     bound = 0.5 * np.abs(u_free).max()
-    tight = CvxpyQP(2, 1, MPCSettings(horizon=20, u_min=-bound, u_max=bound, solver="CLARABEL"))
+    tight = CvxpyQP(2, 1, MPCSettings(horizon=20, u_min=-bound, u_max=bound, solver="CLARABEL", backend="cvxpy"))
     u = tight.solve(*_lti(lin, 20), np.array([10.0, 0.0]), np.zeros(2)).u
     assert np.abs(u_free).max() > bound * 1.5, "the unconstrained plan must violate the bound"
     assert np.abs(u).max() <= bound + 1e-7
@@ -149,9 +152,11 @@ def test_input_bound_is_active_and_respected():
 def test_soft_state_bound_is_active_and_slack_zero_when_feasible():
     lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
     A, B, c = _lti(lin, 20)
-    free = CvxpyQP(2, 1, MPCSettings(horizon=20, solver="CLARABEL")).solve(A, B, c, np.array([10.0, 0.0]), np.zeros(2))
+    free = CvxpyQP(2, 1, MPCSettings(horizon=20, solver="CLARABEL", backend="cvxpy")).solve(
+        A, B, c, np.array([10.0, 0.0]), np.zeros(2))
     vmax = 0.6 * np.abs(free.x[:, 1]).max()
-    soft = CvxpyQP(2, 1, MPCSettings(horizon=20, x_min=[-np.inf, -vmax], x_max=[np.inf, vmax], solver="CLARABEL"))
+    soft = CvxpyQP(2, 1, MPCSettings(horizon=20, x_min=[-np.inf, -vmax], x_max=[np.inf, vmax], solver="CLARABEL",
+                                     backend="cvxpy"))
     sol = soft.solve(A, B, c, np.array([10.0, 0.0]), np.zeros(2))
     assert np.abs(free.x[:, 1]).max() > vmax * 1.5
     assert np.abs(sol.x[1:, 1]).max() <= vmax + 1e-6 and sol.max_slack < 1e-6
@@ -162,16 +167,20 @@ def test_soft_state_bound_is_active_and_slack_zero_when_feasible():
     assert sol.max_slack > 0.1
 
 
+@pytest.mark.parametrize("backend", FAST)
 @pytest.mark.parametrize("bounds", ["none", "input", "input+soft-state"])
-def test_osqp_backend_matches_cvxpy_with_clarabel(bounds):
+def test_fast_backends_match_cvxpy_with_clarabel(bounds, backend):
+    """Each fast backend against the CVXPY problem solved by CLARABEL to tight tolerances, on reused
+    QPs with new data every solve; with bounds, some input bound is active, and with soft state
+    bounds some state bound is active or violated (its slack paid)."""
     kw = {"none": {}, "input": dict(u_min=-1.0, u_max=2.0),
           "input+soft-state": dict(u_min=-1.0, u_max=2.0, x_min=[-np.inf, -1.5], x_max=[3.0, 1.5])}[bounds]
     tight = dict(tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11, tol_ktratio=1e-9)
     s_ref = MPCSettings(horizon=10, Q=np.diag([2.0, 0.5]), R=np.array([[0.3]]), terminal="Q", solver="CLARABEL",
-                        solver_options=tight, **kw)
-    s_fast = MPCSettings(horizon=10, Q=np.diag([2.0, 0.5]), R=np.array([[0.3]]), terminal="Q", backend="osqp", **kw)
-    ref, fast = CvxpyQP(2, 1, s_ref), OsqpQP(2, 1, s_fast)
-    active = slack = 0
+                        solver_options=tight, **kw, backend="cvxpy")
+    s_fast = MPCSettings(horizon=10, Q=np.diag([2.0, 0.5]), R=np.array([[0.3]]), terminal="Q", backend=backend, **kw)
+    ref, fast = CvxpyQP(2, 1, s_ref), make_qp(2, 1, s_fast)
+    active = slack = state_active = 0
     for seed in range(5):                                               # reused: new values every solve
         prob = ltv_problem(seed)
         a, b = ref.solve(*prob), fast.solve(*prob)
@@ -179,14 +188,20 @@ def test_osqp_backend_matches_cvxpy_with_clarabel(bounds):
         np.testing.assert_allclose(b.x, a.x, atol=1e-6)
         active += int(np.any(np.isclose(a.u, -1.0, atol=1e-7) | np.isclose(a.u, 2.0, atol=1e-7)))
         slack += int(a.max_slack > 1e-6)
+        if "x_min" in kw:
+            np.testing.assert_allclose(b.max_slack, a.max_slack, atol=1e-5)
+            v = a.x[1:, 1]
+            state_active += int(np.any(np.isclose(np.abs(v), 1.5, atol=1e-6)) or a.max_slack > 1e-6)
     if bounds != "none":
         assert active > 0, "some input bound must be active for the comparison to mean anything"
+    if "x_min" in kw:
+        assert state_active > 0, "some soft state bound must bind for the comparison to mean anything"
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_both_backends_implement_the_protocol(backend):
     qp = make_qp(2, 1, MPCSettings(horizon=4, backend=backend))
-    assert isinstance(qp, QP) and type(qp) is {"cvxpy": CvxpyQP, "osqp": OsqpQP}[backend]
+    assert isinstance(qp, QP) and type(qp) is {"cvxpy": CvxpyQP, "osqp": OsqpQP, "daqp": CondensedQP}[backend]
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -199,7 +214,8 @@ def test_non_finite_qp_data_raise_solver_failure(backend):
         bad[i].flat[0] = np.nan
         with pytest.raises(SolverFailure, match=f"{name} holds non-finite"):
             qp.solve(*bad)
-    np.testing.assert_allclose(qp.solve(*prob).u, qp.solve(*prob).u)    # still usable afterwards
+    fresh = make_qp(2, 1, MPCSettings(horizon=10, u_min=-1.0, u_max=2.0, backend=backend)).solve(*prob)
+    np.testing.assert_allclose(qp.solve(*prob).u, fresh.u, atol=1e-6)   # still usable afterwards
 
 
 def test_cvxpy_parameters_hold_the_assigned_values():
@@ -219,6 +235,10 @@ def test_bad_mpc_settings_raise():
         MPCSettings(horizon=0)
     with pytest.raises(ConfigError, match="backend"):
         MPCSettings(backend="gurobi")
+    with pytest.raises(ConfigError, match="needs backend='cvxpy'"):
+        MPCSettings(solver="CLARABEL")                                 # a CVXPY solver, the DAQP backend
+    with pytest.raises(ConfigError, match="not DAQP settings"):
+        make_qp(2, 1, MPCSettings(solver_options={"eps_abs": 1e-9}))
     with pytest.raises(ConfigError, match="time_limit"):
         MPCSettings(time_limit=-1.0)
     with pytest.raises(ConfigError, match="positive semidefinite"):

@@ -188,6 +188,25 @@ def test_evaluate_rejects_a_checkpoint_from_another_config(trained, tmp_path):
 
 
 @pytest.mark.slow
+def test_evaluate_bad_run_dirs_fail_with_one_line_and_write_nothing(trained, tmp_path):
+    """Through the real command line: a missing run directory, and a truncated checkpoint, exit 2
+    with one line on stderr, before any work, and leave the run directory as it was."""
+    cwd, run_dir = trained
+    res = run("evaluate.py", "--run-dir", str(tmp_path / "nowhere"), cwd=cwd)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "Traceback" not in res.stderr and not (tmp_path / "nowhere").exists()
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    raw = (run_dir / "checkpoint.pt").read_bytes()
+    (broken / "checkpoint.pt").write_bytes(raw[: len(raw) // 3])
+    before = sorted(p.name for p in broken.iterdir())
+    res = run("evaluate.py", "--run-dir", str(broken), cwd=cwd)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "corrupted or truncated" in res.stderr and "Traceback" not in res.stderr
+    assert sorted(p.name for p in broken.iterdir()) == before
+
+
+@pytest.mark.slow
 def test_evaluate_accepts_a_reservoir_rescaled_with_other_rounding(trained, tmp_path):
     """``vals`` is rescaled by a computed spectral radius whose last bits depend on the LAPACK
     build and thread count: not another draw."""

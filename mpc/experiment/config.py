@@ -109,8 +109,10 @@ class ControlConfig:
 
     horizon: int | None = _f(None, "MPC prediction horizon N (default: the scenario's)", type=int)
     steps: int | None = _f(None, "closed-loop steps (default: the scenario's)", type=int)
-    backend: str | None = _f(None, "QP backend: 'cvxpy' (CVXPY Parameters) or 'osqp' (OSQP's own interface, "
-                                   "faster) (default: the scenario's)", type=str, choices=BACKENDS)
+    backend: str | None = _f(None, "QP backend: 'daqp' (the QP condensed in the inputs, DAQP's dense active-set "
+                                   "method; fastest), 'osqp' (OSQP's own interface on the sparse QP) or 'cvxpy' "
+                                   "(the CVXPY problem, the reference) (default: the scenario's, 'daqp' for the "
+                                   "built-in ones)", type=str, choices=BACKENDS)
     jacobians: str = _f("autograd", "compensated model's stage Jacobians: 'autograd' (the reservoir's sensitivities by "
                                     "forward-mode autograd before the measurement, the readout folded in after it), "
                                     "'analytic' (the same sensitivities in closed form), 'memory' (that plus the exact "
@@ -125,7 +127,7 @@ class ControlConfig:
                                           "measurement (linearisation at the predicted state; the compensated "
                                           "model's reservoir pass) before it; needs --shooting multiple (default: "
                                           "on where the shooting allows it)", type=bool)
-    qp_time_limit: float | None = _f(None, "wall-clock limit of each QP solve in seconds, OSQP's time_limit "
+    qp_time_limit: float | None = _f(None, "wall-clock limit of each QP solve in seconds, OSQP's or DAQP's time_limit "
                                            "('none' = no limit); a solve cut short counts as failed and the "
                                            "controller falls back, so results then depend on the machine",
                                      type=float)

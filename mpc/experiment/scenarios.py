@@ -181,7 +181,7 @@ def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = N
                  backend: str | None = None, qp_time_limit: float | None = None) -> Scenario:
     """Build the scenario ``name`` (registered, or ``module:function``), with the overrides that
     are given (``None`` keeps the scenario's own value): horizon, steps, noise, QP backend and
-    the QP solver's time limit in seconds (needs the OSQP solver)."""
+    the QP solver's time limit in seconds (OSQP or DAQP)."""
     sc = _factory(name)()
     if not isinstance(sc, Scenario):
         raise ShapeError(f"scenario {name!r}: the factory returned {type(sc).__name__}, not a Scenario")
@@ -191,10 +191,7 @@ def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = N
     if backend is not None:
         changes["backend"] = backend
     if qp_time_limit is not None:
-        if sc.settings.solver != "OSQP":
-            raise ConfigError(f"qp_time_limit needs the OSQP solver, scenario {name!r} uses {sc.settings.solver!r}",
-                              field="qp_time_limit")
-        changes["time_limit"] = qp_time_limit
+        changes["time_limit"] = qp_time_limit                           # checked by MPCSettings
     if changes:
         sc.settings = replace(sc.settings, **changes)
     if steps is not None:

@@ -9,8 +9,10 @@ from .compensated import (
     Folded,
     FusedFunctionJacobians,
     GraphJacobians,
+    Jacobians,
     MemoryJacobians,
     MultipleShooting,
+    Shooting,
     SingleShooting,
     Stages,
     affine_jacobian,
@@ -22,6 +24,6 @@ from .trust import HorizonTrust, OneStepTrust, Trust
 
 __all__ = ["JACOBIANS", "SHOOTINGS", "AutogradJacobians", "ClosedFormJacobians", "CompensatedModel",
            "DynamicsModel", "Folded", "FusedFunctionJacobians", "FusedStage", "GraphJacobians", "HorizonTrust",
-           "LinearModel", "Linearization", "MemoryJacobians", "MultipleShooting", "OneStepTrust", "ResidualModel",
-           "SingleShooting", "Stages", "Trust", "affine_jacobian", "affine_stages", "linearize_at", "rk4",
-           "stage_jacobian", "stage_jacobians"]
+           "Jacobians", "LinearModel", "Linearization", "MemoryJacobians", "MultipleShooting", "OneStepTrust",
+           "ResidualModel", "Shooting", "SingleShooting", "Stages", "Trust", "affine_jacobian", "affine_stages",
+           "linearize_at", "rk4", "stage_jacobian", "stage_jacobians"]

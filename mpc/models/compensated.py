@@ -19,7 +19,8 @@ and record what the Jacobians need in a :class:`Stages`.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, replace
 
 import torch
 import torch.autograd.forward_ad as fwAD
@@ -70,7 +71,8 @@ class Stages:
     the stage outputs; ``f`` the folded matrices used. What a multiple-shooting preparation
     can add, needing no readout: ``nom (N, n_x)`` the nominal part ``M xu + m0`` of the
     outputs, ``Q (N, N_r, n_xu)`` the products ``a diag(f'(pre_k)) W_xu`` of the closed-form
-    Jacobians, and in ``ahead`` what other Jacobians prepare.
+    Jacobians, and for :class:`FusedFunctionJacobians` ``S (N, N_r)`` the states ``s_k`` and
+    ``P (N, N_r)`` the pre-activations less their input terms, ``W s_k + b_pre``.
     """
 
     X: torch.Tensor
@@ -85,7 +87,8 @@ class Stages:
     fx: torch.Tensor | None = None
     nom: torch.Tensor | None = None
     Q: torch.Tensor | None = None
-    ahead: dict = field(default_factory=dict)
+    S: torch.Tensor | None = None
+    P: torch.Tensor | None = None
 
     @property
     def states(self) -> torch.Tensor:
@@ -95,7 +98,24 @@ class Stages:
 
 
 # ------------------------------------------------------------------ shooting
-class SingleShooting:
+class Shooting(ABC):
+    """Where the stages of a linearisation are evaluated. ``preparable``: whether :meth:`prepare`
+    can do the reservoir's pass before the measurement (it needs no readout)."""
+
+    name: str
+    preparable: bool = False
+
+    @abstractmethod
+    def stages(self, model: CompensatedModel, x0, U, X_guess) -> Stages:
+        """The read-out stages from ``x0 (n_x,)`` under ``U (N, n_u)`` (``X_guess (N+1, n_x)`` or ``None``)."""
+
+    def prepare(self, model: CompensatedModel, x0, U, X_guess) -> Stages:
+        """The stages' reservoir pass, before the readout is known (only where :attr:`preparable`)."""
+        raise ConfigError(f"{self.name} shooting cannot be prepared before the measurement: its rollout depends "
+                          "on the readout; use shooting='multiple'", field="shooting")
+
+
+class SingleShooting(Shooting):
     """The stages along the model's own rollout from the measured state (the default).
 
     The rollout depends on the readout, so it cannot be prepared before the measurement.
@@ -108,7 +128,7 @@ class SingleShooting:
         return model.rollout_stages(x0, U)
 
 
-class MultipleShooting:
+class MultipleShooting(Shooting):
     """The stages at the shifted previous plan ``[x0, X_guess[1:]]`` (the QP closes the defects).
 
     The reservoir is driven along those points from the live state, which needs no
@@ -126,23 +146,42 @@ class MultipleShooting:
             raise ShapeError(f"X_guess must be ({U.shape[0] + 1}, {model.n_x}) for U {tuple(U.shape)}, "
                              f"got {tuple(X_guess.shape)}")
         rec = model.stages_along(torch.cat([x0[None], X_guess[1:].to(x0.dtype)]), U)
-        ahead = getattr(model.jacobians, "prepare", None)
-        if ahead is not None:
-            ahead(model, rec)
+        model.jacobians.prepare(model, rec)
         return rec
 
     def stages(self, model: CompensatedModel, x0, U, X_guess) -> Stages:
         if X_guess is None or U.shape[0] == 0:
             return model.rollout_stages(x0, U)
         rec = self.prepare(model, x0, U, X_guess)
-        return rec if getattr(model.jacobians, "reads_out", False) else model.read_out(rec)
+        return rec if model.jacobians.reads_out else model.read_out(rec)
 
 
 SHOOTINGS = {"single": SingleShooting, "multiple": MultipleShooting}
 
 
 # ------------------------------------------------------------------ Jacobians
-class AutogradJacobians:
+class Jacobians(ABC):
+    """How the stage Jacobians ``J_k = [A_k, B_k]`` of a pass are formed.
+
+    Capabilities, as class attributes: ``reads_out`` (its call gives the stage outputs itself, so a
+    prepared pass needs no separate :meth:`CompensatedModel.read_out`) and ``memory`` (it returns
+    the memory terms ``H`` too, for a QP built with ``memory=True``).
+    """
+
+    name: str
+    reads_out: bool = False
+    memory: bool = False
+
+    def prepare(self, model: CompensatedModel, rec: Stages) -> None:
+        """What of the Jacobians needs no readout, on a pass of :meth:`CompensatedModel.stages_along`
+        (before the measurement); nothing by default."""
+
+    @abstractmethod
+    def __call__(self, model: CompensatedModel, rec: Stages) -> tuple:
+        """``(J (N, n_x, n_xu), fx (N, n_x))`` of a read-out pass, and ``H`` where :attr:`memory`."""
+
+
+class AutogradJacobians(Jacobians):
     r"""``J_k = [A_k, B_k]`` with the reservoir's sensitivities by forward-mode autograd and the readout
     folded in at the measurement.
 
@@ -178,7 +217,7 @@ class AutogradJacobians:
         return fold_readout(model, rec)
 
 
-class FusedFunctionJacobians:
+class FusedFunctionJacobians(Jacobians):
     """``J_k = [A_k, B_k]`` by autograd through :class:`~mpc.models.fused.FusedStage`, the fused stage
     as a ``torch.autograd.Function`` whose backward is the closed form from the activations
     (:func:`~mpc.models.fused.stage_jacobian`: one forward, ``n_x`` backward passes), at the
@@ -193,8 +232,8 @@ class FusedFunctionJacobians:
     def prepare(model: CompensatedModel, rec: Stages) -> None:
         """What of the Function's inputs needs no readout: ``s_k``, ``W s_k + b_pre`` and
         ``Q_k = a diag(f'(pre_k)) W_xu``."""
-        rec.ahead["p"] = rec.R + rec.f.b_pre
-        rec.ahead["s"] = rec.states
+        rec.P = rec.R + rec.f.b_pre
+        rec.S = rec.states
         ClosedFormJacobians.prepare(model, rec)
 
     def __call__(self, model: CompensatedModel, rec: Stages):
@@ -203,11 +242,11 @@ class FusedFunctionJacobians:
         f = model.with_readout(rec.f)
         nr = rec.R.shape[1]
         kept = (rec.T, rec.Phi[:, 1:1 + nr], rec.Q)
-        return stage_jacobian(rec.xu, rec.ahead["s"], rec.ahead["p"], f, model.B_n, model.residual_bound,
+        return stage_jacobian(rec.xu, rec.S, rec.P, f, model.B_n, model.residual_bound,
                               model.esn.act, model.esn.leak_rate, kept=kept)
 
 
-class GraphJacobians:
+class GraphJacobians(Jacobians):
     """``J_k`` by autograd through the plain torch graph of the fused stage (:func:`stage_jacobians`,
     ``n_x`` reverse passes), evaluated from the recorded ``s_k`` and ``W s_k``: the reference that
     the faster forms are tested against."""
@@ -220,7 +259,7 @@ class GraphJacobians:
         return torch.cat([A, B], dim=-1), fx
 
 
-class ClosedFormJacobians:
+class ClosedFormJacobians(Jacobians):
     r"""``J_k = [A_k, B_k]`` of the fused stage in closed form, the reservoir state ``s_k`` held fixed.
 
     With ``t_k = f(pre_k)`` (``Stages.T``) and ``h_k`` the guard's ``tanh(d_raw / b)``
@@ -258,7 +297,7 @@ def fold_readout(model: CompensatedModel, rec: Stages):
     return torch.matmul(model.B_n, inner).add_(rec.f.M), rec.fx
 
 
-class MemoryJacobians:
+class MemoryJacobians(Jacobians):
     r"""The stage-wise closed form of :class:`ClosedFormJacobians` plus the exact sensitivities of
     every stage to the earlier ones through the reservoir's memory, which the stage-wise form drops.
 
@@ -323,11 +362,15 @@ def affine_jacobian(X: torch.Tensor, U: torch.Tensor, xu: torch.Tensor, J: torch
     return Linearization(X, U, J[..., :nx], J[..., nx:], c, H)
 
 
-def _resolve(value, table: dict, what: str):
+def _resolve(value, table: dict, what: str, base: type):
+    """A strategy by name from ``table``, or ``value`` itself when it is a ``base``."""
     if isinstance(value, str):
         if value not in table:
             raise UnknownNameError(f"{what} must be one of {sorted(table)}, got {value!r}")
         return table[value]()
+    if not isinstance(value, base):
+        raise ConfigError(f"{what} must be a name of {sorted(table)} or a {base.__module__}.{base.__name__}, got "
+                          f"{type(value).__name__}", field=what)
     return value
 
 
@@ -400,8 +443,8 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         B0 = self.nominal.B.to(dt)
         self._gain_floor = (torch.sign(B0), torch.where(B0 != 0, B0.abs() * (self.input_gain_floor or 0.0),
                                                         torch.full_like(B0, -float("inf"))))
-        self.jacobians = _resolve(jacobians, JACOBIANS, "jacobians")
-        self.shooting = _resolve(shooting, SHOOTINGS, "shooting")
+        self.jacobians = _resolve(jacobians, JACOBIANS, "jacobians", Jacobians)
+        self.shooting = _resolve(shooting, SHOOTINGS, "shooting", Shooting)
         self.u_rest = torch.zeros(self.n_u, dtype=dt) if u_rest is None else torch.as_tensor(u_rest, dtype=dt)
         if self.u_rest.shape != (self.n_u,):
             raise ShapeError(f"u_rest must be ({self.n_u},), got {tuple(self.u_rest.shape)}")
@@ -430,7 +473,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
     @property
     def memory(self) -> bool:
         """Whether the linearisation carries the memory terms ``H`` (the QP must take them)."""
-        return getattr(self.jacobians, "memory", False)
+        return self.jacobians.memory
 
     # ---------------------------------------------------------- folding
     def folded(self) -> Folded:
@@ -606,7 +649,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
 
     def finish_linearization(self, prepared: Stages) -> Linearization:
         """The stages' readouts, Jacobians and offsets with the readout as it is now."""
-        rec = prepared if getattr(self.jacobians, "reads_out", False) else self.read_out(prepared)
+        rec = prepared if self.jacobians.reads_out else self.read_out(prepared)
         return affine_jacobian(rec.X, rec.U, rec.xu, *self._sign_kept(*self.jacobians(self, rec)))
 
     def _sign_kept(self, J: torch.Tensor, fx: torch.Tensor, *rest):

@@ -150,8 +150,11 @@ class CondensedQP:
         if not self.loaded:
             raise SolverFailure("solve_from before any load: the QP holds no stage models")
         x0 = check_vector(x0, self.n_x, "x0")
-        base = self.Sx @ x0 + self.s
-        q = self.G @ (base - self.rb) + self.q0
+        with np.errstate(over="ignore", invalid="ignore"):
+            base = self.Sx @ x0 + self.s
+            q = self.G @ (base - self.rb) + self.q0
+        if not np.isfinite(q.sum()):
+            raise SolverFailure("the condensed QP's linear term is not finite (the predicted states overflow)")
         Rd = self.weights.R_delta
         if Rd is not None:
             up = check_vector(self.weights.u_ref if u_prev is None else u_prev, self.n_u, "u_prev")

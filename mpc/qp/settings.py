@@ -30,8 +30,10 @@ class MPCSettings:
     ``terminal``: ``"Q"`` (``P_f = Q``), ``"dare"`` (the infinite-horizon LQR cost
     of the nominal model) or a matrix. Bounds are arrays of size ``n_u`` / ``n_x``
     or scalars; ``None`` or infinite entries mean no bound; input bounds are hard,
-    state bounds soft. ``backend`` picks the QP implementation (:data:`BACKENDS`),
-    ``solver`` the CVXPY solver of the ``"cvxpy"`` one. ``time_limit`` (seconds,
+    state bounds soft. ``backend`` picks the QP implementation (:data:`BACKENDS`; the default,
+    ``"daqp"``, is the fastest here, ``"cvxpy"`` the problem as CVXPY states it, the reference the
+    others are tested against), ``solver`` the CVXPY solver of the ``"cvxpy"`` one and
+    ``solver_options`` that solver's options (DAQP's or OSQP's for those backends). ``time_limit`` (seconds,
     OSQP or DAQP): a solve cut short counts as failed. A solution the solver calls
     inaccurate counts as a failure unless ``accept_inaccurate``.
 
@@ -52,7 +54,7 @@ class MPCSettings:
     slack_l2: float = 1e2
     solver: str = "OSQP"
     solver_options: dict = field(default_factory=dict)
-    backend: str = "cvxpy"
+    backend: str = "daqp"
     time_limit: float | None = None
     accept_inaccurate: bool = False
 
@@ -62,6 +64,9 @@ class MPCSettings:
             raise ConfigError(f"horizon must be an int >= 1, got {N!r}", field="horizon")
         if self.backend not in BACKENDS:
             raise ConfigError(f"backend must be one of {BACKENDS}, got {self.backend!r}", field="backend")
+        if self.solver != "OSQP" and self.backend != "cvxpy":
+            raise ConfigError(f"solver names the CVXPY solver, so solver={self.solver!r} needs backend='cvxpy' "
+                              f"(got backend={self.backend!r})", field="solver")
         for name in ("slack_l1", "slack_l2"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):

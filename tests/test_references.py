@@ -1,0 +1,126 @@
+"""Pieces against references written out here: the Monte Carlo summary by hand, RK4 against the
+matrix exponential, each built-in plant against its ODE solved by SciPy."""
+import numpy as np
+import pytest
+import scipy.integrate
+import scipy.linalg
+import torch
+
+from mpc.experiment.montecarlo import summarise
+from mpc.experiment.plants import CSTR, Pendulum, SpringDamper, TwoMass
+from mpc.models import rk4
+
+f64 = torch.float64
+
+
+def test_summarise_against_hand_computed_means_and_counts():
+    """Two starts, three seeds; one compensated loop diverged (``None``) and one nominal loop too."""
+    results = [
+        {"kind": "baseline", "scenario": "s", "state": 0, "seed": -1, "x0": [1.0], "nominal": 10.0, "oracle": 6.0},
+        {"kind": "baseline", "scenario": "s", "state": 1, "seed": -1, "x0": [2.0], "nominal": 20.0, "oracle": 10.0},
+    ]
+    comp = {(0, 0): 7.0, (0, 1): 8.0, (0, 2): None, (1, 0): 12.0, (1, 1): 11.0, (1, 2): 15.0}
+    for (state, seed), c in comp.items():
+        results.append({"kind": "compensated", "scenario": "s", "state": state, "seed": seed, "compensated": c,
+                        "ridge": 1e-4 if seed else 1e-2})
+    out = summarise(results)
+    rf0 = [(10 - 7) / 4, (10 - 8) / 4]                                    # 0.75, 0.5; the None one left out
+    rf1 = [(20 - 12) / 10, (20 - 11) / 10, (20 - 15) / 10]                # 0.8, 0.9, 0.5
+    assert out["diverged"] == 1
+    assert out["seeds"] == 3
+    s0, s1 = out["states"]
+    assert s0["compensated_cost_mean"] == pytest.approx(7.5) and s0["compensated_cost_std"] == pytest.approx(0.5)
+    assert s0["recovered_fraction_mean"] == pytest.approx(0.625) and s0["recovered_fraction_std"] == pytest.approx(0.125)
+    assert s1["compensated_cost_mean"] == pytest.approx(38 / 3)
+    assert s1["recovered_fraction_mean"] == pytest.approx(np.mean(rf1))
+    every = rf0 + rf1
+    assert out["recovered_fraction_mean"] == pytest.approx(np.mean(every))
+    assert out["recovered_fraction_std"] == pytest.approx(np.std(every))
+    assert out["recovered_fraction_min"] == pytest.approx(0.5)
+    assert out["nominal_cost_mean"] == pytest.approx(15.0) and out["oracle_cost_mean"] == pytest.approx(8.0)
+    assert out["ridges"] == [1e-4, 1e-2]
+    # a diverged nominal loop counts and leaves its start without fractions
+    results[0] = dict(results[0], nominal=None)
+    out = summarise(results)
+    assert out["diverged"] == 2
+    assert out["states"][0]["recovered_fraction_mean"] is None
+    assert out["recovered_fraction_mean"] == pytest.approx(np.mean(rf1))
+
+
+def test_rk4_against_the_matrix_exponential_and_its_order():
+    """On ``x' = A x + B u`` with ``u`` held, RK4 converges to ``expm`` with order 4."""
+    A = torch.tensor([[0.0, 1.0], [-10.0, -0.5]], dtype=f64)
+    B = torch.tensor([[0.0], [1.0]], dtype=f64)
+    x0, u, dt = torch.tensor([1.0, -2.0], dtype=f64), torch.tensor([3.0], dtype=f64), 0.5
+    M = np.zeros((3, 3))
+    M[:2, :2], M[:2, 2:] = A.numpy(), B.numpy()
+    exact = (scipy.linalg.expm(M * dt) @ np.r_[x0.numpy(), u.numpy()])[:2]
+    f = lambda x, u: x @ A.T + u @ B.T
+    errs = [np.abs(rk4(f, x0, u, dt, n).numpy() - exact).max() for n in (10, 20, 40)]
+    assert errs[-1] < 1e-6
+    orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all((orders > 3.8) & (orders < 4.2)), orders
+
+
+def _ode_step(rhs, x0, u, dt):
+    sol = scipy.integrate.solve_ivp(lambda t, x: rhs(x, u), (0.0, dt), x0, method="DOP853", rtol=1e-12, atol=1e-12)
+    return sol.y[:, -1]
+
+
+def _spring(p):
+    def rhs(x, u):
+        s, v = x
+        return [v, (u[0] - p.k * s - p.k3 * s ** 3 - p.b * v - p.fc * np.tanh(v / p.v_c)) / p.m]
+    return rhs
+
+
+def _pendulum(p):
+    def rhs(x, u):
+        th, om = x
+        return [om, (u[0] - p.m * p.g * p.l * np.sin(th) - p.c * om - p.fc * np.tanh(om / p.w_c)) / (p.m * p.l ** 2)]
+    return rhs
+
+
+def _two_mass(p):
+    def rhs(x, u):
+        p1, d, v1, v2 = x
+        f_c = p.kc * d + p.kc3 * d ** 3 + p.bc * (v2 - v1)
+        return [v1, v2 - v1, (u[0] - p.k1 * p1 - p.b1 * v1 + f_c - p.fc1 * np.tanh(v1 / p.v_c)) / p.m1,
+                (u[1] - f_c - p.fc2 * np.tanh(v2 / p.v_c)) / p.m2]
+    return rhs
+
+
+@pytest.mark.parametrize("plant, rhs, x0, u, tol", [
+    (SpringDamper(), _spring, [1.5, -3.0], [4.0], 1e-4),
+    (Pendulum(), _pendulum, [2.5, 1.0], [1.0], 1e-4),
+    (TwoMass(fc1=0.3, fc2=0.2), _two_mass, [0.5, -0.4, 1.0, -1.0], [2.0, -1.0], 1e-4),
+])
+def test_plants_against_their_ode_solved_by_scipy(plant, rhs, x0, u, tol):
+    """Each plant's step against its ODE as written in its docstring, integrated by DOP853 at 1e-12,
+    over 20 steps, to 1e-4 (what the plant's RK4 substeps leave where the friction turns sharply)."""
+    x = torch.tensor(x0, dtype=f64)
+    ref = np.array(x0, dtype=float)
+    for _ in range(20):
+        x = plant.stage(x, torch.tensor(u, dtype=f64))
+        ref = _ode_step(rhs(plant), ref, np.array(u, float), plant.dt)
+        np.testing.assert_allclose(x.numpy(), ref, atol=tol, rtol=tol)
+
+
+def test_cstr_against_the_textbook_reactor_solved_by_radau():
+    """The CSTR's steps against the textbook reactor written out here with the docstring's constants,
+    integrated by Radau (stiff) at 1e-11, from near the unstable steady state under full cooling and
+    under the hottest jacket (through ignition)."""
+    def rhs(x, u):
+        ca, T = x
+        r = 7.2e10 * np.exp(-8750.0 / T) * ca
+        return [1.0 * (1.0 - ca) - r, 1.0 * (350.0 - T) + 209.2 * r + 2.092 * (u[0] - T)]
+
+    p = CSTR()
+    for tc in (280.0, 330.0):
+        x, ref = torch.tensor([0.5, 350.0], dtype=f64), np.array([0.5, 350.0])
+        for _ in range(40):
+            x = p.stage(x, torch.tensor([tc], dtype=f64))
+            ref = scipy.integrate.solve_ivp(lambda t, y: rhs(y, [tc]), (0.0, p.dt), ref, method="Radau",
+                                            rtol=1e-11, atol=1e-11).y[:, -1]
+            np.testing.assert_allclose(x.numpy(), ref, rtol=1e-5, atol=1e-3)
+        assert abs(ref[1] - 350.0) > 5.0, "the run must leave the steady state for the check to mean anything"
