@@ -39,6 +39,7 @@ that ridge fit exactly.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -48,6 +49,29 @@ from ._validate import check_int, check_number, check_positive
 from .errors import CallOrderError, ShapeError
 
 _BLAS = {torch.float64: (blas.dsymv, blas.dsyr), torch.float32: (blas.ssymv, blas.ssyr)}
+
+
+@dataclass
+class _Step:
+    """A step of :meth:`RLS.prepare`: the features ``phi``, ``g = P phi`` (a tensor, and its numpy array
+    on the BLAS path), ``denom = lam + phi' g`` and ``W phi`` (``None`` without a weight); ``g`` is
+    ``None`` for non-finite features (the step is then skipped)."""
+
+    phi: torch.Tensor
+    g: torch.Tensor | None = None
+    g_np: np.ndarray | None = None
+    denom: float | None = None
+    w_phi: torch.Tensor | None = None
+
+
+@dataclass
+class _Pending:
+    """The covariance update a :meth:`RLS.correct` left for :meth:`RLS.commit`: ``P_s -= g g' / (c denom)``."""
+
+    g: torch.Tensor
+    g_np: np.ndarray | None
+    denom: float
+    c: float
 
 
 class RLS(torch.nn.Module):
@@ -85,8 +109,8 @@ class RLS(torch.nn.Module):
         self.register_buffer("P", torch.eye(n_features, dtype=dtype, device=device) / ridge)
         self.register_buffer("scale", torch.ones((), dtype=torch.float64, device=device))
         self._work: torch.Tensor | None = None
-        self._prepared: tuple | None = None      # (phi, g, g_np, denom, W phi | None) of prepare()
-        self._pending: tuple | None = None       # (g_np | g, denom, c) of a correct() not yet committed
+        self._prepared: _Step | None = None
+        self._pending: _Pending | None = None
         self.updates = 0
         self.skipped = 0
 
@@ -139,7 +163,7 @@ class RLS(torch.nn.Module):
         if phi.shape != (F,):
             raise ShapeError(f"expected phi ({F},), got {tuple(phi.shape)}")
         if not bool(torch.isfinite(phi).all()):
-            self._prepared = (phi, None, None, None, None)
+            self._prepared = _Step(phi)
             return
         c = float(self.scale)
         kernels = self._blas()
@@ -150,13 +174,13 @@ class RLS(torch.nn.Module):
         else:
             g_np, g = None, (self.P @ phi) * c                             # (F,)
         denom = self.forgetting + float(torch.dot(phi, g))
-        self._prepared = (phi, g, g_np, denom, None if weight is None else weight @ phi)
+        self._prepared = _Step(phi, g, g_np, denom, None if weight is None else weight @ phi)
 
     @property
     def gain(self) -> tuple[torch.Tensor, float] | None:
         """``(g, denom)`` of the prepared step (the gain is ``k = g / denom``), or ``None``."""
         p = self._prepared
-        return None if p is None or p[1] is None else (p[1], p[3])
+        return None if p is None or p.g is None else (p.g, p.denom)
 
     @torch.no_grad()
     def correct(self, weight: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -164,17 +188,27 @@ class RLS(torch.nn.Module):
         gain; returns the a-priori error. The covariance update waits for :meth:`commit`."""
         if self._prepared is None:
             raise CallOrderError("correct() needs a prepare(phi) first")
-        phi, g, g_np, denom, w_phi = self._prepared
-        self._prepared = None
+        p, self._prepared = self._prepared, None
         F = self.n_features
         if y.dim() != 1 or weight.shape != (y.shape[0], F):
             raise ShapeError(f"expected weight (O, {F}), y (O,); got {tuple(weight.shape)}, {tuple(y.shape)}")
-        if g is None or not bool(torch.isfinite(y).all()):
-            self.skipped += 1
-            return torch.full_like(y, float("nan"))
-        err = y - (weight @ phi if w_phi is None else w_phi)              # (O,)
-        weight.addr_(err, g, alpha=1.0 / denom)                            # W += err k^T
-        self._pending = (g, g_np, denom, float(self.scale))
+        if p.g_np is not None and weight.dtype == y.dtype == torch.float64 and not weight.requires_grad \
+                and weight.is_contiguous():                                # small products in numpy
+            yn = y.detach().numpy()
+            if not np.isfinite(yn.sum()):
+                self.skipped += 1
+                return torch.full_like(y, float("nan"))
+            err = yn - (weight.numpy() @ p.phi.numpy() if p.w_phi is None else p.w_phi.numpy())
+            W = weight.numpy()
+            W += np.multiply.outer(err / p.denom, p.g_np)                   # W += err k^T
+            err = torch.from_numpy(err)
+        else:
+            if p.g is None or not bool(torch.isfinite(y).all()):
+                self.skipped += 1
+                return torch.full_like(y, float("nan"))
+            err = y - (weight @ p.phi if p.w_phi is None else p.w_phi)     # (O,)
+            weight.addr_(err, p.g, alpha=1.0 / p.denom)                     # W += err k^T
+        self._pending = _Pending(p.g, p.g_np, p.denom, float(self.scale))
         self.updates += 1
         return err
 
@@ -183,8 +217,8 @@ class RLS(torch.nn.Module):
         """Apply the covariance update of the last :meth:`correct` (no-op when there is none)."""
         if self._pending is None:
             return
-        g, g_np, denom, c = self._pending
-        self._pending = None
+        q, self._pending = self._pending, None
+        g, g_np, denom, c = q.g, q.g_np, q.denom, q.c
         kernels = self._blas()
         if g_np is not None and kernels is not None:
             Pt = self.P.numpy().T

@@ -52,11 +52,18 @@ from .qp import QP, MPCSettings, make_qp, terminal_weight
 log = logging.getLogger(__name__)
 
 
+def as_array(t: torch.Tensor) -> np.ndarray:
+    """``t`` as a float64 numpy array: a view of a float64 CPU tensor that needs no gradient, else a copy."""
+    if t.dtype == torch.float64 and t.device.type == "cpu" and not t.requires_grad:
+        return t.numpy()
+    return t.detach().cpu().double().numpy()
+
+
 def stage_arrays(lin: Linearization) -> tuple:
     """``A, B, c`` (and ``H`` or ``None``) of ``lin`` as float64 arrays; :class:`SolverFailure` unless
     they are finite (checked here, before any QP sees them, so the log names the model)."""
-    A, B, c = (t.detach().cpu().double().numpy() for t in (lin.A, lin.B, lin.c))
-    H = None if lin.H is None else lin.H.detach().cpu().double().numpy()
+    A, B, c = as_array(lin.A), as_array(lin.B), as_array(lin.c)
+    H = None if lin.H is None else as_array(lin.H)
     if not np.isfinite(A.sum() + B.sum() + c.sum() + (0.0 if H is None else H.sum())):   # one check in the hot path
         raise SolverFailure("the model's linearisation is not finite")
     return A, B, c, H
@@ -151,10 +158,10 @@ class MPCController:
         idx = np.minimum(np.arange(self.k, self.k + self.N + 1), len(self.reference) - 1)
         return self.reference[idx]
 
-    def _solve_qp(self, x: torch.Tensor, lin: Linearization | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """The numpy boundary: tensors in, the plan ``U (N, n_u)``, ``X (N+1, n_x)`` out (float64).
-        ``lin=None``: the QP holds its stage models already (loaded by a preparation)."""
-        x0 = x.detach().cpu().double().numpy()
+    def _solve_qp(self, x0: np.ndarray, lin: Linearization | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The numpy boundary: the measured ``x0 (n_x,)`` and tensors in, the plan ``U (N, n_u)``,
+        ``X (N+1, n_x)`` out (float64). ``lin=None``: the QP holds its stage models already (loaded
+        by a preparation)."""
         if lin is not None:
             self._load(lin)
         sol = self.qp.solve_from(x0, self.u_last)
@@ -239,7 +246,7 @@ class MPCController:
         if self.dither is not None:
             d = torch.as_tensor(self.dither(self.k - 1), dtype=u.dtype).reshape(u.shape)
             u = self._clip(u + d)
-        self.u_last = u.detach().cpu().double().numpy().copy()
+        self.u_last = as_array(u).copy()
         return u
 
     def _clip(self, u: torch.Tensor) -> torch.Tensor:
@@ -260,11 +267,12 @@ class MPCController:
         u, iters = self._plan(x, prepared if prepared is not None and prepared.step == self.k else None)
         self.stats["sqp_iterations"].append(iters)
         self.k += 1
-        return u.to(x.dtype)
+        return u if u.dtype == x.dtype else u.to(x.dtype)
 
     def _plan(self, x: torch.Tensor, prepared: Prepared | None) -> tuple[torch.Tensor, int]:
         """The input of this step and the SQP iterations it took (see the module docstring)."""
-        if not bool(torch.isfinite(x).all()):
+        x0 = as_array(x)
+        if not np.isfinite(x0.sum()):
             self.stats["nonfinite_measurements"] += 1
             return self._fall_back(x, "non-finite measurement"), 0
         U = X = None
@@ -274,12 +282,12 @@ class MPCController:
                 if iters == 1 and prepared is not None:                    # see prepare()
                     if prepared.rest is not None:
                         self._load(self.model.finish_linearization(prepared.rest))
-                    U_new, X_new = self._solve_qp(x, None)
+                    U_new, X_new = self._solve_qp(x0, None)
                     self.stats["prepared_steps"] += 1
                 else:
                     if U is None:
                         U, X = self._shifted()
-                    U_new, X_new = self._solve_qp(x, self.model.linearize(x, U.to(x.dtype), X))
+                    U_new, X_new = self._solve_qp(x0, self.model.linearize(x, U.to(x.dtype), X))
             except SolverFailure as err:
                 self.stats["solver_failures"] += 1
                 if iters == 1:

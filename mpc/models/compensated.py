@@ -22,6 +22,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, replace
 
+import numpy as np
 import torch
 import torch.autograd.forward_ad as fwAD
 
@@ -70,8 +71,9 @@ class Stages:
     the guard's ``tanh(d_raw / b)`` (``d_raw`` itself without a guard) and ``fx (N, n_x)``
     the stage outputs; ``f`` the folded matrices used. What a multiple-shooting preparation
     can add, needing no readout: ``nom (N, n_x)`` the nominal part ``M xu + m0`` of the
-    outputs, ``Q (N, N_r, n_xu)`` the products ``a diag(f'(pre_k)) W_xu`` of the closed-form
-    Jacobians, and for :class:`FusedFunctionJacobians` ``S (N, N_r)`` the states ``s_k`` and
+    outputs, ``Q (N, N_r, n_xu)`` the reservoir's sensitivities ``d s_{k+1} / d xu_k`` and
+    ``dphi (F - 1, N, n_xu)`` those of all features but the constant (``Q_k`` and, with the input
+    in the readout, ``S B_z``; feature-major, so that the readout folds in by one 2-D product), and for :class:`FusedFunctionJacobians` ``S (N, N_r)`` the states ``s_k`` and
     ``P (N, N_r)`` the pre-activations less their input terms, ``W s_k + b_pre``.
     """
 
@@ -87,6 +89,7 @@ class Stages:
     fx: torch.Tensor | None = None
     nom: torch.Tensor | None = None
     Q: torch.Tensor | None = None
+    dphi: torch.Tensor | None = None
     S: torch.Tensor | None = None
     P: torch.Tensor | None = None
 
@@ -95,6 +98,13 @@ class Stages:
         """``s_0 .. s_{N-1}`` ``(N, N_r)``, the state each stage starts from (a new tensor)."""
         nr = self.R.shape[1]
         return torch.cat([self.s0[None], self.Phi[:-1, 1:1 + nr]])
+
+
+def _host(*ts: torch.Tensor | None) -> bool:
+    """Whether the tensors are float64 on the CPU without gradients: the feedback's small products
+    then run in numpy on views of them (a fraction of torch's per-call cost at these sizes)."""
+    return all(t is None or (t.dtype == torch.float64 and t.device.type == "cpu" and not t.requires_grad)
+               for t in ts)
 
 
 # ------------------------------------------------------------------ shooting
@@ -210,9 +220,10 @@ class AutogradJacobians(Jacobians):
             xu = fwAD.make_dual(rec.xu.expand(nxu, N, nxu).contiguous(), tangents)
             s_next = torch.lerp(rec.states, esn.act.f(rec.R + f.b_pre + xu @ f.W_xu.T), esn.leak_rate)
             rec.Q = fwAD.unpack_dual(s_next).tangent.permute(1, 2, 0)      # (N, N_r, n_xu)
+        rec.dphi = feature_sensitivities(model, rec.Q)
 
     def __call__(self, model: CompensatedModel, rec: Stages):
-        if rec.Q is None:
+        if rec.dphi is None:
             self.prepare(model, rec)
         return fold_readout(model, rec)
 
@@ -280,21 +291,45 @@ class ClosedFormJacobians(Jacobians):
         """``rec.Q``, before the readout is known."""
         slopes = model.esn.act.slope(rec.T).mul_(model.esn.leak_rate)      # a f'(pre_k) (N, N_r)
         rec.Q = slopes[:, :, None] * rec.f.W_xu[None]
+        rec.dphi = feature_sensitivities(model, rec.Q)
 
     def __call__(self, model: CompensatedModel, rec: Stages):
-        if rec.Q is None:
+        if rec.dphi is None:
             self.prepare(model, rec)
         return fold_readout(model, rec)
 
 
+def feature_sensitivities(model: CompensatedModel, Q: torch.Tensor) -> torch.Tensor:
+    """``d phi_k[1:] / d xu_k`` as ``(F - 1, N, n_xu)`` (feature-major): the reservoir's ``Q (N, N_r, n_xu)``
+    and, with the input in the readout, the normalised input's ``diag(1 / z_scale) B_z`` below it
+    (needs no readout)."""
+    esn = model.esn
+    Qf = Q.permute(1, 0, 2)                                                 # (N_r, N, n_xu)
+    if not esn.input_to_readout:
+        return Qf.contiguous()
+    SB = (model.B_z / esn.z_scale[:, None])[:, None, :].expand(-1, Q.shape[0], -1)   # (n_in, N, n_xu)
+    return torch.cat([Qf, SB], dim=0)
+
+
 def fold_readout(model: CompensatedModel, rec: Stages):
-    """``J (N, n_x, n_xu) = M + B_n diag(g'_k) (D + G Q_k)`` and ``fx`` from a read-out pass whose
-    reservoir sensitivities ``rec.Q`` are known: the readout's part of every stage in one batched product."""
-    G, D, _ = model.esn.affine_readout(model.B_z)
-    inner = torch.matmul(G, rec.Q).add_(D)                                  # (N, n_d, n_xu)
+    """``J (N, n_x, n_xu) = M + B_n diag(g'_k) W_out[:, 1:] dphi_k`` and ``fx`` from a read-out pass whose
+    feature sensitivities ``rec.dphi`` are known (``W_out[:, 1:] dphi_k = D + G Q_k``): the readout's part
+    of every stage in two 2-D products (numpy on float64 CPU tensors, else torch)."""
+    W, B_n, dphi = model.esn.w_out, model.B_n, rec.dphi
+    nf, N, nxu = dphi.shape
+    if _host(W, dphi, B_n, rec.h, rec.f.M):
+        inner = (W.numpy()[:, 1:] @ dphi.numpy().reshape(nf, N * nxu)).reshape(-1, N, nxu)   # (n_d, N, n_xu)
+        if model.residual_bound is not None:
+            h = rec.h.numpy()
+            inner *= (1.0 - h * h).T[:, :, None]
+        J = (B_n.numpy() @ inner.reshape(-1, N * nxu)).reshape(-1, N, nxu).transpose(1, 0, 2)
+        J = J + rec.f.M.numpy()                                             # (N, n_x, n_xu), contiguous
+        return torch.from_numpy(J), rec.fx
+    inner = (W[:, 1:] @ dphi.reshape(nf, N * nxu)).reshape(-1, N, nxu)
     if model.residual_bound is not None:
-        inner.mul_((1 - rec.h * rec.h)[:, :, None])
-    return torch.matmul(model.B_n, inner).add_(rec.f.M), rec.fx
+        inner = inner * (1 - rec.h * rec.h).T[:, :, None]
+    J = (B_n @ inner.reshape(-1, N * nxu)).reshape(-1, N, nxu).transpose(0, 1)
+    return J + rec.f.M, rec.fx
 
 
 class MemoryJacobians(Jacobians):
@@ -355,9 +390,13 @@ def affine_jacobian(X: torch.Tensor, U: torch.Tensor, xu: torch.Tensor, J: torch
                     H: torch.Tensor | None = None) -> Linearization:
     """The :class:`Linearization` of stage Jacobians ``J (N, n_x, n_xu)`` at ``xu = [X[:-1], U]``:
     ``A, B`` the column blocks of ``J``, ``c_k = f_k - J_k xu_k [- sum_j H_{k,j} xu_j]``."""
-    c = fx - torch.matmul(J, xu[:, :, None])[:, :, 0]
-    if H is not None:
-        c = c - H @ xu.reshape(-1)
+    if H is None and _host(J, xu, fx):
+        Jn = J.numpy()
+        c = torch.from_numpy(fx.numpy() - np.matmul(Jn, xu.numpy()[:, :, None])[:, :, 0])
+    else:
+        c = fx - torch.matmul(J, xu[:, :, None])[:, :, 0]
+        if H is not None:
+            c = c - H @ xu.reshape(-1)
     nx = X.shape[1]
     return Linearization(X, U, J[..., :nx], J[..., nx:], c, H)
 
@@ -585,10 +624,18 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         """Apply the readout as it is now to a pass of :meth:`stages_along`: ``d_raw = Phi W_out^T``,
         the guard and the stage outputs ``fx = M xu + m0 + B_n g(d_raw)``."""
         b = self.residual_bound
-        d = rec.Phi @ self.esn.w_out.T                                     # raw readouts (N, n_d)
-        rec.h = d if b is None else torch.tanh(d.div_(b))
         nom = torch.addmm(rec.f.m0, rec.xu, rec.f.M.T) if rec.nom is None else rec.nom
-        rec.fx = torch.addmm(nom, rec.h, self.B_n.T if b is None else self._B_n_b.T)
+        Bnb = self.B_n if b is None else self._B_n_b
+        if _host(rec.Phi, self.esn.w_out, nom, Bnb, b):
+            d = rec.Phi.numpy() @ self.esn.w_out.numpy().T                 # raw readouts (N, n_d)
+            h = d if b is None else np.tanh(np.divide(d, b.numpy(), out=d), out=d)
+            fx = h @ Bnb.numpy().T
+            fx += nom.numpy()
+            rec.h, rec.fx = torch.from_numpy(h), torch.from_numpy(fx)
+            return rec
+        d = rec.Phi @ self.esn.w_out.T
+        rec.h = d if b is None else torch.tanh(d.div_(b))
+        rec.fx = torch.addmm(nom, rec.h, Bnb.T)
         return rec
 
     def rollout(self, x0, U):

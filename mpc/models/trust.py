@@ -37,6 +37,7 @@ from __future__ import annotations
 
 from collections import deque
 
+import numpy as np
 import torch
 
 from ..errors import ConfigError
@@ -116,19 +117,25 @@ class OneStepTrust(Trust):
         return super().extra() + f", gain={self.gain}, leverage={self.leverage}"
 
     def start(self, n_d: int, dtype: torch.dtype) -> torch.Tensor:
-        self.dy = torch.zeros(n_d, dtype=dtype)                            # sum rho^j d y
-        self.dd = torch.zeros(n_d, dtype=dtype)                            # sum rho^j d^2
+        self.dy = np.zeros(n_d)                                             # sum rho^j d y
+        self.dd = np.zeros(n_d)                                             # sum rho^j d^2
         return super().start(n_d, dtype)
 
     def observe(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
-        self.dy.mul_(self.rho).add_(d * y)
-        self.dd.mul_(self.rho).add_(d * d)
-        tau = torch.where(self.dd > 0, self.gain * self.dy / self.dd.clamp_min(torch.finfo(d.dtype).tiny), self.tau)
-        tau = tau.clamp(0.0, 1.0)
+        # two-element vectors: numpy, a fraction of torch's per-call cost
+        d, y = d.detach().cpu().double().numpy(), y.detach().cpu().double().numpy()
+        self.dy *= self.rho
+        self.dy += d * y
+        self.dd *= self.rho
+        self.dd += d * d
+        old = self.tau.detach().cpu().double().numpy()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tau = np.where(self.dd > 0, self.gain * self.dy / np.maximum(self.dd, np.finfo(float).tiny), old)
+        tau = np.clip(tau, 0.0, 1.0)
         if self.leverage and leverage is not None:
             tau = tau / (1.0 + self.leverage * float(leverage))
-        self.tau = tau
-        return tau
+        self.tau = torch.from_numpy(tau).to(self.tau.dtype)
+        return self.tau
 
 
 @_rule("horizon")
