@@ -113,8 +113,8 @@ class ControlConfig:
                                    "method; fastest), 'osqp' (OSQP's own interface on the sparse QP) or 'cvxpy' "
                                    "(the CVXPY problem, the reference) (default: the scenario's, 'daqp' for the "
                                    "built-in ones)", type=str, choices=BACKENDS)
-    jacobians: str = _f("autograd", "compensated model's stage Jacobians: 'autograd' (the reservoir's sensitivities by "
-                                    "forward-mode autograd before the measurement, the readout folded in after it), "
+    jacobians: str = _f("autograd", "compensated model's stage Jacobians: 'autograd' (the reservoir's slopes by autograd "
+                                    "before the measurement, the readout folded in after it), "
                                     "'analytic' (the same sensitivities in closed form), 'memory' (that plus the exact "
                                     "sensitivities through the reservoir's memory), 'fused' (autograd through the fused "
                                     "stage written as a torch.autograd.Function with a closed-form backward) or 'graph' "

@@ -8,8 +8,8 @@ How it is linearised is given to it as two small objects:
   points needs no readout, so it can be prepared before the measurement);
 - **Jacobians** (:class:`AutogradJacobians`, :class:`ClosedFormJacobians`,
   :class:`MemoryJacobians`, :class:`FusedFunctionJacobians`, :class:`GraphJacobians`): the
-  reservoir's sensitivities by forward-mode autograd before the measurement and the readout
-  folded in after it (the default), the same with the sensitivities in closed form, that plus
+  reservoir's slopes by autograd before the measurement and the readout folded in after it
+  (the default), the same with the sensitivities in closed form, that plus
   the exact sensitivities through the reservoir's memory, autograd through the fused stage
   written as a :class:`~mpc.models.fused.FusedStage` function with a closed-form backward, or
   autograd through the stage's plain torch graph (the reference the others are tested against).
@@ -24,7 +24,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
-import torch.autograd.forward_ad as fwAD
 
 from esn_torch import ESN, RLS
 
@@ -192,34 +191,33 @@ class Jacobians(ABC):
 
 
 class AutogradJacobians(Jacobians):
-    r"""``J_k = [A_k, B_k]`` with the reservoir's sensitivities by forward-mode autograd and the readout
-    folded in at the measurement.
+    r"""``J_k = [A_k, B_k]`` with the reservoir's slopes by autograd and the readout folded in at the
+    measurement.
 
-    Before the measurement (:meth:`prepare`, the preparation of a multiple-shooting step) the
-    Jacobian of each stage's reservoir update ``s_{k+1}(xu_k)`` at the recorded ``s_k`` and ``W s_k``,
-    ``Q_k = d s_{k+1} / d xu_k (N_r, n_xu)``, comes from forward-mode autograd (``torch.autograd.forward_ad``,
-    ``n_xu`` tangents, all stages in one pass). After it, the readout that RLS may have just changed enters by the
-    chain rule through the linear readout and the guard, one batched product (as in
-    :class:`ClosedFormJacobians`, whose closed-form ``Q_k`` this matches to rounding):
+    Before the measurement (:meth:`prepare`, the preparation of a multiple-shooting step) one
+    reverse pass of autograd through the activation at every stage's recorded pre-activation
+    gives the slopes ``f'(pre_k)`` (the gradient of ``sum f(pre)``: the activation is elementwise),
+    and the chain rule through the reservoir's affine parts the sensitivities
+    ``Q_k = d s_{k+1} / d xu_k = a diag(f'(pre_k)) W_xu``. After it, the readout that RLS may have just
+    changed enters through the linear readout and the guard, two 2-D products
+    (:func:`fold_readout`):
 
         J_k = M + B_n diag(g'_k) (D + G Q_k).
 
-    So the autograd engine never runs between the measurement and the input.
+    So the autograd engine never runs between the measurement and the input. The same Jacobians
+    as :class:`GraphJacobians` to rounding (tested against it and finite differences).
     """
 
     name = "autograd"
 
     @staticmethod
     def prepare(model: CompensatedModel, rec: Stages) -> None:
-        """``rec.Q`` by forward-mode autograd of the reservoir update, before the readout is known: one
-        pass of dual numbers over ``n_xu`` copies of the stages, tangent ``e_j`` in copy ``j``."""
+        """``rec.Q`` and ``rec.dphi`` from the slopes by autograd, before the readout is known."""
         esn, f = model.esn, rec.f
-        N, nxu = rec.xu.shape
-        tangents = torch.eye(nxu, dtype=rec.xu.dtype)[:, None, :].expand(nxu, N, nxu).contiguous()
-        with fwAD.dual_level():
-            xu = fwAD.make_dual(rec.xu.expand(nxu, N, nxu).contiguous(), tangents)
-            s_next = torch.lerp(rec.states, esn.act.f(rec.R + f.b_pre + xu @ f.W_xu.T), esn.leak_rate)
-            rec.Q = fwAD.unpack_dual(s_next).tangent.permute(1, 2, 0)      # (N, N_r, n_xu)
+        with torch.enable_grad():
+            pre = torch.addmm(rec.R + f.b_pre, rec.xu, f.W_xu.T).requires_grad_(True)   # (N, N_r)
+            (slope,) = torch.autograd.grad(esn.act.f(pre).sum(), pre)
+        rec.Q = (slope * esn.leak_rate)[:, :, None] * f.W_xu[None]          # (N, N_r, n_xu)
         rec.dphi = feature_sensitivities(model, rec.Q)
 
     def __call__(self, model: CompensatedModel, rec: Stages):
