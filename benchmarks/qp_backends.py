@@ -9,7 +9,8 @@ soft state bounds that bind. Shapes: the default scenarios' ``n_x = 2, n_u = 1, 
 reactor's ``n_x = 4, n_u = 2, N = 20``. Each backend is built once and re-solved (``load`` then
 ``solve_from``); medians in milliseconds over ``--reps`` solves, all backends interleaved
 solve by solve. ``max |du|`` is the largest input difference from CVXPY/CLARABEL at tight
-tolerances on the same problems.
+tolerances on the same problems (every tenth); ``failed``: solves that gave no plan (the
+solver's status), left out of the times.
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ import time
 
 import numpy as np
 
+from mpc import SolverFailure
 from mpc.experiment.cli import limited_threads
 from mpc.qp import MPCSettings, make_qp
 
@@ -44,7 +46,7 @@ def main() -> None:
     p.add_argument("--backends", nargs="+", default=["cvxpy", "osqp", "daqp"])
     ns = p.parse_args()
     print(f"{'problem':<16} {'backend':<7} {'vars':>5} {'rows':>5} {'build ms':>9} {'load':>7} {'solve':>7} "
-          f"{'whole':>7} {'max |du|':>9}")
+          f"{'whole':>7} {'max |du|':>9} {'failed':>7}")
     with limited_threads(1):
         for label, (nx, nu, N, soft) in SHAPES.items():
             kw = dict(horizon=N, Q=np.eye(nx), R=0.1 * np.eye(nu), u_min=-1.0, u_max=1.0)
@@ -58,6 +60,7 @@ def main() -> None:
             ref = make_qp(nx, nu, MPCSettings(**kw, backend="cvxpy", solver="CLARABEL", solver_options=TIGHT))
             times = {be: [] for be in ns.backends}
             err = {be: 0.0 for be in ns.backends}
+            failed = {be: 0 for be in ns.backends}
             r = np.zeros(nx)
             for i, (A, B, c, x0) in enumerate(problems(nx, nu, N, ns.reps + 5)):
                 u_ref = ref.solve(A, B, c, x0, r).u if i % 10 == 0 else None
@@ -65,7 +68,11 @@ def main() -> None:
                     t0 = time.perf_counter()
                     qp.load(A, B, c, r)
                     t1 = time.perf_counter()
-                    sol = qp.solve_from(x0)
+                    try:
+                        sol = qp.solve_from(x0)
+                    except SolverFailure:
+                        failed[be] += 1
+                        continue
                     t2 = time.perf_counter()
                     if i >= 5:
                         times[be].append((t1 - t0, t2 - t1))
@@ -77,7 +84,7 @@ def main() -> None:
                 whole = np.median(t.sum(1))
                 nvar, nrow = size(qp, nx, nu, N)
                 print(f"{label:<16} {be:<7} {nvar:>5} {nrow:>5} {built[be]:>9.1f} {load:>7.3f} {solve:>7.3f} "
-                      f"{whole:>7.3f} {err[be]:>9.1e}")
+                      f"{whole:>7.3f} {err[be]:>9.1e} {failed[be]:>7}")
 
 
 def size(qp, nx, nu, N) -> tuple[int, int]:
