@@ -14,7 +14,7 @@ from torch import nn
 
 from ._validate import check_int, check_positive, check_tensor, set_input_normalisation
 from .errors import ConfigError, ShapeError
-from .esn import DEFAULT_RIDGES, fold_layout
+from .fitting import DEFAULT_RIDGES, fold_layout
 from .ridge import Statistics, fit_selected, regularised, ridge_solve
 from .rls import RLS
 

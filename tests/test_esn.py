@@ -439,10 +439,11 @@ def test_rls_in_three_parts_is_the_update_bit_for_bit(forgetting):
 
 
 def test_statistics_in_chunks_equal_the_explicit_features(monkeypatch):
-    """The reservoir run in chunks (the Gram matrix of each added in a worker thread) gives the
-    statistics of the whole feature matrix, with a washout longer than a chunk."""
-    import esn_torch.esn as esn_module
-    monkeypatch.setattr(esn_module, "STATISTICS_CHUNK", 16)
+    """The reservoir run in chunks (each chunk's reservoir in a worker thread while the last one's
+    Gram matrix is added) gives the statistics of the whole feature matrix, with a washout longer
+    than a chunk."""
+    import esn_torch.fitting as fitting
+    monkeypatch.setattr(fitting, "STATISTICS_CHUNK", 16)
     esn = make(40)
     seqs = [lti_data(T, seed=s) for s, T in ((1, 100), (2, 37))]
     stats = esn.statistics([z for z, _ in seqs], [y for _, y in seqs], washout=20)

@@ -240,7 +240,7 @@ def horizon_cv(cfg: ExperimentConfig, sc: Scenario, esn: ESN, Zs, Ys, xus, *, st
     :meth:`ESN.fit_cv` only sees the first step. Fits on all samples with the best penalty and
     sets ``esn.ridge``; returns the statistics and ``{"ridge", "ridges", "horizon_mse", "folds"}``.
     """
-    from esn_torch.esn import fold_layout
+    from esn_torch.fitting import fold_layout
     Zs, Ys = list(Zs), list(Ys)
     fc, N = cfg.fitting, sc.settings.horizon
     parts = esn.fold_statistics(Zs, Ys, washout=fc.washout, folds=folds, starts=starts)

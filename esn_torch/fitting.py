@@ -1,0 +1,233 @@
+"""Fitting an ESN's readout: sufficient statistics over sequences, ridge (fixed or cross-validated),
+SGD, and the RLS that continues a ridge fit (:class:`ReadoutFitting`, a part of :class:`~esn_torch.ESN`)."""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+
+import torch
+from torch import nn
+
+from ._validate import check_int, check_positive, check_tensor
+from .errors import ConfigError, ShapeError
+from .ridge import GramAccumulator, Statistics, fit_selected, regularised, ridge_solve
+from .rls import RLS
+
+#: Ridge penalties :meth:`ESN.fit_cv` chooses from by default: 1e-6 to 1e3, two per decade.
+DEFAULT_RIDGES = tuple(10.0 ** (e / 2) for e in range(-12, 7))
+
+#: :meth:`ESN.statistics` runs the reservoir in chunks of this many steps, adding each chunk's
+#: Gram matrix in a worker thread while the next one runs.
+STATISTICS_CHUNK = 1024
+
+
+class ReadoutFitting:
+    """The readout's fits, for a network with a reservoir (``run_reservoir``, ``features``,
+    ``initial_state``) and a readout buffer ``w_out``: the methods :class:`~esn_torch.ESN` offers
+    for phase 2 and online learning."""
+
+    def _sequences(self, inputs, targets, starts=None) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """The ways of passing data as a list of ``(z (T_i, B_i, n_in), y (T_i, B_i, n_out), s0 (B_i, N_r))``.
+
+        ``starts`` (with ``start="warm"``): per sequence the input ``(n_in,)`` or ``(B_i, n_in)``
+        held before it; by default its first input.
+        """
+        if isinstance(inputs, torch.Tensor):
+            inputs, targets = [inputs], [targets]
+            starts = [starts] if isinstance(starts, torch.Tensor) else starts
+        if not isinstance(inputs, Sequence) or not isinstance(targets, Sequence) or len(inputs) != len(targets):
+            raise ShapeError("inputs and targets must be tensors or equally long sequences of tensors")
+        if len(inputs) == 0:
+            raise ShapeError("no training sequences given")
+        if starts is not None and len(starts) != len(inputs):
+            raise ShapeError(f"starts must give one input per sequence ({len(inputs)}), got {len(starts)}")
+        out = []
+        for i, (z, y) in enumerate(zip(inputs, targets)):
+            zb, unbatched = self._as_batched(z, f"inputs[{i}]")
+            check_tensor(f"targets[{i}]", y, last=self.output_size, ndims=(2,) if unbatched else (3,))
+            yb = y.unsqueeze(1) if unbatched else y
+            if yb.shape[:2] != zb.shape[:2]:
+                raise ShapeError(
+                    f"targets[{i}] has shape {tuple(y.shape)}, inputs[{i}] {tuple(z.shape)}: time and batch must match"
+                )
+            z0 = zb[0]
+            if starts is not None and starts[i] is not None:
+                z0 = check_tensor(f"starts[{i}]", starts[i], last=self.input_size, ndims=(1, 2)).to(zb.dtype)
+            out.append((zb, yb.to(zb.dtype), self.initial_state(zb.shape[1], z=z0)))
+        return out
+
+    def _post_washout(self, seqs, washout: int, min_samples: int = 1):
+        """For each ``(z, y, s0)`` of ``seqs`` (from :meth:`_sequences`): the reservoir run over the
+        whole sequence, ``states (T, B, N_r)``, and the features and targets after the washout,
+        ``phi (T-w, B, F)``, ``y (T-w, B, O)``."""
+        check_int("washout", washout, 0)
+        for i, (zb, yb, s0) in enumerate(seqs):
+            _check_length(i, zb.shape[0], washout, min_samples)
+            states = self.run_reservoir(zb, s0)
+            yield states, self.features(states[washout:], zb[washout:]), yb[washout:]
+
+    @torch.no_grad()
+    def statistics(self, inputs, targets, *, washout: int = 0, starts=None) -> Statistics:
+        """Sufficient statistics ``G, C`` over sequences, dropping ``washout`` steps of each.
+
+        Each sequence starts from :meth:`initial_state` (``starts``: see :meth:`fit`);
+        ``inputs`` is a tensor ``(T, B, n_in)`` / ``(T, n_in)`` or a list of such, ``targets`` alike.
+        """
+        F, O = self.n_features, self.output_size
+        stats = Statistics.zeros(F, O, dtype=self.vals.dtype, device=self.vals.device)
+        check_int("washout", washout, 0)
+        gram = GramAccumulator(F, dtype=self.vals.dtype, device=self.vals.device)
+        # The reservoir runs in chunks of STATISTICS_CHUNK steps in a worker thread (the compiled loop
+        # and torch's kernels release the GIL) while this thread adds the last chunk's features into
+        # G by BLAS syrk: the loop and the Gram matrix, the fit's two costs, overlap.
+
+        @torch.no_grad()
+        def run(zc, s):
+            return self.run_reservoir(zc, s)
+
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            for i, (zb, yb, s0) in enumerate(self._sequences(inputs, targets, starts)):
+                T = zb.shape[0]
+                _check_length(i, T, washout, 1)
+                starts_ = range(0, T, STATISTICS_CHUNK)
+                ahead = pool.submit(run, zb[:STATISTICS_CHUNK], s0)
+                for a in starts_:
+                    zc = zb[a:a + STATISTICS_CHUNK]
+                    states = ahead.result()                                  # (C, B, N_r)
+                    if a + STATISTICS_CHUNK < T:                             # the next chunk, meanwhile
+                        ahead = pool.submit(run, zb[a + STATISTICS_CHUNK:a + 2 * STATISTICS_CHUNK], states[-1])
+                    lo = max(washout - a, 0)
+                    if lo >= zc.shape[0]:
+                        continue
+                    phi = self.features(states[lo:], zc[lo:]).reshape(-1, F)
+                    y = yb[a + lo:a + zc.shape[0]].reshape(-1, O)
+                    gram.add(phi)
+                    stats.cross.addmm_(phi.T, y)
+                    stats.target_sq.add_((y * y).sum(0))
+                    stats.count += phi.shape[0]
+                stats.last_states.append(states[-1])
+        stats.gram.copy_(gram.total())
+        return stats
+
+    @torch.no_grad()
+    def fold_statistics(self, inputs, targets, *, washout: int = 0, folds: int | str = "auto",
+                        starts=None) -> list[Statistics]:
+        """Statistics of disjoint folds of the samples, for :func:`~esn_torch.ridge.cross_validate`.
+
+        ``folds="sequences"``: one fold per sequence (held-out sequences test
+        what a new start, or a new episode, will see). An int ``k``: the
+        post-washout samples of each sequence are cut into ``k`` contiguous
+        blocks in time and fold ``j`` gathers block ``j`` of every sequence
+        (blocked, since neighbouring samples are correlated). ``"auto"``:
+        ``"sequences"`` for 3 or more sequences, else 5 blocks. The reservoir
+        runs over each whole sequence, so the folds add up to :meth:`statistics`.
+        """
+        seqs = self._sequences(inputs, targets, starts)
+        by_sequence, k = fold_layout(len(seqs), folds)
+        F, O = self.n_features, self.output_size
+        out = [Statistics.zeros(F, O, dtype=self.vals.dtype, device=self.vals.device) for _ in range(k)]
+        for i, (states, phi, y) in enumerate(self._post_washout(seqs, washout, 1 if by_sequence else k)):
+            if by_sequence:
+                out[i].add(phi.reshape(-1, F), y.reshape(-1, O))
+                out[i].last_states.append(states[-1])
+                continue
+            for j, (pj, yj) in enumerate(zip(torch.tensor_split(phi, k), torch.tensor_split(y, k))):
+                out[j].add(pj.reshape(-1, F), yj.reshape(-1, O))
+            out[-1].last_states.append(states[-1])
+        return out
+
+    @torch.no_grad()
+    def fit_cv(self, inputs, targets, *, washout: int = 0, ridges=DEFAULT_RIDGES,
+               folds: int | str = "auto", starts=None) -> tuple[Statistics, dict]:
+        """Ridge readout with ``beta`` chosen by cross-validation; sets ``self.ridge`` to it.
+
+        Scores every penalty in ``ridges`` by the held-out mean squared
+        error of :meth:`fold_statistics` folds (closed form, one eigendecomposition
+        per fold), keeps the best, and fits on all samples with it. Returns the
+        statistics of all samples (for :meth:`make_rls`, which then uses the
+        chosen ``beta`` too) and ``{"ridge", "ridges", "cv_mse", "folds"}``.
+        """
+        parts = self.fold_statistics(inputs, targets, washout=washout, folds=folds, starts=starts)
+        return fit_selected(self, parts, ridges)
+
+    @torch.no_grad()
+    def fit(self, inputs, targets, *, washout: int = 0, ridge: float | None = None, starts=None) -> Statistics:
+        """Ridge readout in closed form; returns the statistics (for :meth:`make_rls`).
+
+        ``starts``: with ``start="warm"``, the input held before each sequence
+        (``(n_in,)`` or ``(B, n_in)`` per sequence; default: its first input).
+        """
+        ridge = self.ridge if ridge is None else check_positive("ridge", ridge)
+        stats = self.statistics(inputs, targets, washout=washout, starts=starts)
+        self.w_out.copy_(ridge_solve(stats, ridge))
+        return stats
+
+    def fit_sgd(self, inputs, targets, *, washout: int = 0, ridge: float | None = None, epochs: int = 500,
+                lr: float = 1e-2, batch_size: int = 256, seed: int = 0, starts=None) -> list[float]:
+        """Readout by Adam on ``mean ||W phi - y||^2 + beta ||W||^2 / M``; returns the loss per epoch.
+
+        Minimises the same objective as :meth:`fit` (scaled by ``1 / M``), so
+        it converges to the ridge solution; useful when the features do not
+        fit in memory as a Gram matrix or for a non-quadratic loss.
+        """
+        ridge = self.ridge if ridge is None else check_positive("ridge", ridge)
+        check_int("epochs", epochs, 1)
+        check_int("batch_size", batch_size, 1)
+        check_positive("lr", lr)
+        with torch.no_grad():
+            phis, ys = [], []
+            for _, phi, y in self._post_washout(self._sequences(inputs, targets, starts), washout):
+                phis.append(phi.reshape(-1, self.n_features))
+                ys.append(y.reshape(-1, self.output_size))
+            phi, y = torch.cat(phis), torch.cat(ys)
+        M = phi.shape[0]
+        weight = nn.Parameter(self.w_out.clone())
+        opt = torch.optim.Adam([weight], lr=lr)
+        gen = torch.Generator().manual_seed(seed)
+        losses = []
+        for _ in range(epochs):
+            perm = torch.randperm(M, generator=gen).to(phi.device)
+            total = 0.0
+            for i in range(0, M, batch_size):
+                idx = perm[i:i + batch_size]
+                loss = ((phi[idx] @ weight.T - y[idx]) ** 2).sum() / idx.numel() + ridge * (weight ** 2).sum() / M
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                total += float(loss.detach()) * idx.numel() / M
+            losses.append(total)
+        with torch.no_grad():
+            self.w_out.copy_(weight)
+        return losses
+
+    def make_rls(self, stats: Statistics | None = None, *, forgetting: float = 1.0, ridge: float | None = None) -> RLS:
+        """An :class:`RLS` updater for ``w_out``.
+
+        With ``stats`` from :meth:`fit`, ``P0 = (G + beta I)^{-1}`` so that the
+        online updates continue the offline ridge fit exactly (for
+        ``forgetting = 1``); without, ``P0 = I / beta``.
+        """
+        ridge = self.ridge if ridge is None else ridge
+        rls = RLS(self.n_features, forgetting=forgetting, ridge=ridge, dtype=self.vals.dtype, device=self.vals.device)
+        if stats is not None:
+            chol = torch.linalg.cholesky(regularised(stats.gram, ridge))
+            rls.reset(torch.cholesky_inverse(chol))
+        return rls
+
+
+def _check_length(i: int, T: int, washout: int, min_samples: int) -> None:
+    if T - washout < min_samples:
+        raise ShapeError(f"sequence {i} of length {T} leaves fewer than {min_samples} sample(s) after washout {washout}")
+
+
+def fold_layout(n_sequences: int, folds: int | str) -> tuple[bool, int]:
+    """``(by_sequence, k)`` for :meth:`ESN.fold_statistics`'s ``folds`` over ``n_sequences`` sequences."""
+    if folds == "auto":
+        folds = "sequences" if n_sequences >= 3 else 5
+    if folds == "sequences":
+        if n_sequences < 2:
+            raise ConfigError(f"folds='sequences' needs at least 2 sequences, got {n_sequences}", field="folds")
+        return True, n_sequences
+    if isinstance(folds, bool) or not isinstance(folds, int) or folds < 2:
+        raise ConfigError(f"folds must be 'auto', 'sequences' or an int >= 2, got {folds!r}", field="folds")
+    return False, folds
