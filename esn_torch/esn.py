@@ -59,9 +59,9 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
     Args:
         input_size: ``n_in``, the size of ``z``.
         output_size: ``n_out``, the size of ``y``.
-        reservoir_size, degree, spectral_radius, leak_rate, input_scaling, bias_scaling,
-        ridge, input_to_readout, activation, seed, start: see :class:`~esn_torch.ESNConfig`,
-            which checks them.
+        reservoir_size: and ``degree``, ``spectral_radius``, ``leak_rate``, ``input_scaling``,
+            ``bias_scaling``, ``ridge``, ``input_to_readout``, ``activation``, ``seed``, ``start``:
+            see :class:`~esn_torch.ESNConfig`, which checks them.
 
     Shape:
         - ``forward(z (T, B, n_in), state (B, N_r) | None)`` ->

@@ -11,7 +11,7 @@ The body is a dict with ``library_version``, ``config`` (an
 :class:`~mpc.experiment.ExperimentConfig` as a dict), ``esn_state`` (the ESN's
 ``state_dict``), ``data`` (the phase-1 training sequences) and ``extra``. The digest
 covers the body's bytes as written, so checking it needs no re-serialisation. The file is
-written to a temporary file in the same folder, flushed and ``os.replace``d, so a crash
+written to a temporary file in the same folder, flushed and moved into place (``os.replace``), so a crash
 leaves either the old file or the new one, never half of one. Loading checks the header,
 the digest, then the format and library versions (a checkpoint of another version may
 not rebuild the same network, so it is refused with a message saying which).

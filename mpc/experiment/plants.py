@@ -248,12 +248,12 @@ CSTR_STEP_SCALE = 0.25
 
 
 class VanDeVusse(DynamicsModel):
-    r"""The van de Vusse reactor (A -> B -> C, 2 A -> D) in a jacketed CSTR, after Klatt and Engell (1998):
+    r"""The van de Vusse reactor (A -> B -> C, 2 A -> D) in a jacketed CSTR, after Klatt and Engell (1998)::
 
         C_A' = F (C_A0 - C_A) - k1 C_A - k3 C_A^2
         C_B' = -F C_B + k1 C_A - k2 C_B
         T_R' = -(k1 C_A dH_ab + k2 C_B dH_bc + k3 C_A^2 dH_ad) / (rho c_p) + F (T_in - T_R)
-               + k_w A_R (T_K - T_R) / (rho c_p V_R)
+                  + k_w A_R (T_K - T_R) / (rho c_p V_R)
         T_K' = (1000 Q + k_w A_R (T_R - T_K)) / (m_K c_pK)
 
     with ``k_i = k0_i exp(-E_i / (T_R + 273.15))`` (``E_3 = 8560``, ``E_1 = E_2 = 9758.3`` K). State

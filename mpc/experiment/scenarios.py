@@ -212,7 +212,7 @@ def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = N
 M, K, B, DT = 1.0, 10.0, 0.5, 0.1
 PAPER_MPC = dict(horizon=20, Q=np.diag([1.0, 0.1]), R=np.array([[0.1]]))
 #: Force bound of the spring-damper scenarios: wide enough not to bind from
-#: x0 = [10, 0] (peak |F| is about 41), so the paper's unconstrained numbers hold.
+#: x0 = [10, 0] (peak ``|F|`` is about 41), so the paper's unconstrained numbers hold.
 FORCE_BOUND = 50.0
 
 
@@ -354,7 +354,7 @@ def pendulum() -> Scenario:
 @register_scenario("two_mass")
 def two_mass() -> Scenario:
     """Two masses coupled by a hardening spring, lightly damped, with Coulomb friction on both;
-    nominal: forward Euler of the linear part (no cubic term, no friction); |F| <= 6, soft |d| <= 0.8.
+    nominal: forward Euler of the linear part (no cubic term, no friction); ``|F| <= 6``, soft ``|d| <= 0.8``.
 
     An earlier version (wall spring 4, coupling 2 d + 3 d^3, dt = 0.05, no
     friction) was no benchmark: its nominal controller came within 0.5 % of

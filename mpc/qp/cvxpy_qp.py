@@ -1,7 +1,7 @@
 """The MPC QP built once with CVXPY parameters and re-solved.
 
 For a horizon ``N`` and affine stage models ``(A_k, B_k, c_k)`` (the cost of
-:class:`~mpc.qp.MPCSettings`):
+:class:`~mpc.qp.MPCSettings`)::
 
     min  sum_{k<N} (x_k - r_k)' Q (x_k - r_k) + (u_k - u_ref)' R (u_k - u_ref)
                    [+ (u_k - u_{k-1})' R_delta (u_k - u_{k-1})]

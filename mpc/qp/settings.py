@@ -20,7 +20,7 @@ PSD_TOL = 1e-10
 
 @dataclass(frozen=True)
 class MPCSettings:
-    r"""The MPC problem of :mod:`mpc.qp`, less the model:
+    r"""The MPC problem of :mod:`mpc.qp`, less the model::
 
         min  sum_{k<N} (x_k - r_k)' Q (x_k - r_k) + (u_k - u_ref)' R (u_k - u_ref)
                        + (u_k - u_{k-1})' R_delta (u_k - u_{k-1})
