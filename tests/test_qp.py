@@ -316,3 +316,38 @@ def test_memory_terms_enter_the_qp_as_the_condensed_problem(backend):
         make_qp(2, 1, settings).load(A, B, c, r, H)
     with pytest.raises(SolverFailure, match="H holds non-finite"):
         qp.load(A, B, c, r, np.full_like(H, np.nan))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_hard_state_bounds_hold_and_say_when_they_cannot(backend):
+    """With ``hard_state_bounds`` a bound that the soft QP violates holds exactly (against
+    CVXPY/CLARABEL with the same hard bounds), and a state from which no input can keep it is a
+    failed solve that says so."""
+    lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    A, B, c = _lti(lin, 20)
+    kw = dict(horizon=20, u_min=-100.0, u_max=100.0, x_min=[-np.inf, -12.0], x_max=[np.inf, 12.0])
+    x0 = np.array([10.0, 0.0])
+    soft = make_qp(2, 1, MPCSettings(**kw, slack_l1=1.0, slack_l2=1e-3, backend=backend)).solve(A, B, c, x0, np.zeros(2))
+    assert soft.max_slack > 1e-2, "the cheap slack must be used for the comparison to mean anything"
+    hard = make_qp(2, 1, MPCSettings(**kw, hard_state_bounds=True, backend=backend)).solve(A, B, c, x0, np.zeros(2))
+    ref = make_qp(2, 1, MPCSettings(**kw, hard_state_bounds=True, backend="cvxpy", solver="CLARABEL")).solve(
+        A, B, c, x0, np.zeros(2))
+    assert np.abs(hard.x[1:, 1]).max() <= 12.0 + 1e-6 and hard.max_slack < 1e-9
+    assert np.isclose(np.abs(hard.x[1:, 1]).max(), 12.0, atol=1e-5), "the hard bound must bind"
+    np.testing.assert_allclose(hard.u, ref.u, atol=1e-4)
+    strict = make_qp(2, 1, MPCSettings(horizon=20, u_min=-1.0, u_max=1.0, x_min=[-np.inf, -0.01],
+                                       x_max=[np.inf, 0.01], hard_state_bounds=True, backend=backend))
+    with pytest.raises(SolverFailure, match="hard state bounds cannot be kept"):
+        strict.solve(A, B, c, x0, np.zeros(2))
+
+
+def test_singular_R_needs_a_definite_rate_penalty():
+    """``R`` may be singular when ``R_delta`` is positive definite (the QP stays strictly convex in
+    the inputs): the plan then equals CVXPY/CLARABEL's; without ``R_delta`` it is refused."""
+    kw = dict(horizon=10, R=np.array([[0.0]]), R_delta=np.array([[0.5]]), u_min=-1.0, u_max=2.0)
+    prob = ltv_problem(1)
+    ref = make_qp(2, 1, MPCSettings(**kw, backend="cvxpy", solver="CLARABEL")).solve(*prob)
+    for backend in FAST:
+        np.testing.assert_allclose(make_qp(2, 1, MPCSettings(**kw, backend=backend)).solve(*prob).u, ref.u, atol=1e-5)
+    with pytest.raises(ConfigError, match="R may be singular only with a positive definite R_delta"):
+        make_qp(2, 1, MPCSettings(horizon=10, R=np.array([[0.0]])))

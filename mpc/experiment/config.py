@@ -131,6 +131,9 @@ class ControlConfig:
                                            "('none' = no limit); a solve cut short counts as failed and the "
                                            "controller falls back, so results then depend on the machine",
                                      type=float)
+    hard_state_bounds: bool = _f(False, "keep the scenario's state bounds as hard constraints (a safety limit: a state "
+                                        "from which the plan cannot keep them is a failed solve and the controller "
+                                        "falls back) instead of soft ones with a large penalty")
     sqp_iters: int = _f(1, "most QP solves per control step of nominal/compensated MPC (1 = real-time iteration)")
     sqp_tol: float = _f(0.0, "nominal/compensated MPC stop iterating within a step once the planned inputs move less "
                              "than this (with --sqp-iters > 1; 0 = always --sqp-iters)")
@@ -167,6 +170,7 @@ class ControlConfig:
         check_int("sqp_iters", self.sqp_iters, 1)
         check_positive("sqp_tol", self.sqp_tol, allow_zero=True)
         _bool("online", self.online)
+        _bool("hard_state_bounds", self.hard_state_bounds)
         check_number("forgetting", self.forgetting, low=0.0, high=1.0, low_open=True)
         check_choice("trust", self.trust, TRUSTS)
         check_number("trust_init", self.trust_init, low=0.0, high=1.0)

@@ -57,7 +57,7 @@ def scenario_for(cfg: ExperimentConfig) -> Scenario:
     c = cfg.control
     sc = get_scenario(cfg.scenario, horizon=c.horizon, steps=c.steps, backend=c.backend,
                       measurement_noise=cfg.measurement_noise, process_noise=cfg.process_noise,
-                      qp_time_limit=c.qp_time_limit)
+                      qp_time_limit=c.qp_time_limit, hard_state_bounds=c.hard_state_bounds)
     if cfg.excitation:
         dither(sc, cfg.excitation, cfg.excitation_hold, cfg.seed)          # refused now, not after phase 1
     return sc

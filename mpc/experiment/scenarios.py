@@ -178,10 +178,11 @@ def scenario_ref(name: str) -> str:
 
 def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = None,
                  measurement_noise: float | None = None, process_noise: float | None = None,
-                 backend: str | None = None, qp_time_limit: float | None = None) -> Scenario:
+                 backend: str | None = None, qp_time_limit: float | None = None,
+                 hard_state_bounds: bool = False) -> Scenario:
     """Build the scenario ``name`` (registered, or ``module:function``), with the overrides that
     are given (``None`` keeps the scenario's own value): horizon, steps, noise, QP backend and
-    the QP solver's time limit in seconds (OSQP or DAQP)."""
+    the QP solver's time limit in seconds (OSQP or DAQP), and hard state bounds."""
     sc = _factory(name)()
     if not isinstance(sc, Scenario):
         raise ShapeError(f"scenario {name!r}: the factory returned {type(sc).__name__}, not a Scenario")
@@ -192,6 +193,8 @@ def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = N
         changes["backend"] = backend
     if qp_time_limit is not None:
         changes["time_limit"] = qp_time_limit                           # checked by MPCSettings
+    if hard_state_bounds:
+        changes["hard_state_bounds"] = True
     if changes:
         sc.settings = replace(sc.settings, **changes)
     if steps is not None:

@@ -16,7 +16,7 @@ are DAQP's simple bounds; each soft state bound is one constraint row
 ``x_min - base <= (S_u U)_i <= x_max - base`` (``base = S_x x_0 + s``) marked soft, with DAQP's
 penalty ``w e + e^2 / (2 rho)`` on its violation ``e`` set to ``slack_l1 e + slack_l2 e^2``: the
 same penalty as the slack variables of the other backends (a state cannot violate both of its
-bounds at once). :meth:`CondensedQP.load` forms ``P`` and the constraint rows (DAQP factors
+bounds at once); with ``hard_state_bounds`` the rows are plain constraints. :meth:`CondensedQP.load` forms ``P`` and the constraint rows (DAQP factors
 here); :meth:`CondensedQP.solve_from` forms only ``q`` and the row bounds from ``x_0``. DAQP keeps
 its working set between solves (a warm start). Selected by ``MPCSettings(backend="daqp")``; the
 tests check it against CVXPY/CLARABEL.
@@ -80,7 +80,8 @@ class CondensedQP:
         u_hi = np.full(n_u, np.inf) if w.u_max is None else w.u_max
         self.lower = np.concatenate([np.tile(u_lo, N).clip(-_INF, _INF), self.x_lo])
         self.upper = np.concatenate([np.tile(u_hi, N).clip(-_INF, _INF), self.x_hi])
-        self.sense = np.concatenate([np.zeros(nU), np.full(nS, _SOFT)]).astype(np.int32)
+        self.hard = settings.hard_state_bounds
+        self.sense = np.concatenate([np.zeros(nU), np.full(nS, 0 if self.hard else _SOFT)]).astype(np.int32)
         self.nS = nS
         # the system L X = E x0 + Bb U + c, as (N, n_x, N, n_x) and (N, n_x, N, n_u) blocks
         self.L = np.zeros((N, n_x, N, n_x))
@@ -176,7 +177,8 @@ class CondensedQP:
         elapsed = time.perf_counter() - t0
         if flag not in _SOLVED:
             self.started = False                                            # start the next solve afresh
-            raise SolverFailure(f"DAQP returned exit flag {flag}")
+            hint = ": the hard state bounds cannot be kept from this state" if flag == -1 and self.hard else ""
+            raise SolverFailure(f"DAQP returned exit flag {flag}{hint}")
         U = np.asarray(v, dtype=np.float64).reshape(self.N, self.n_u)
         check_plan(U, self.u_min, self.u_max, "DAQP")
         X = np.empty((self.N + 1, self.n_x))
@@ -195,7 +197,7 @@ class CondensedQP:
         flag, _ = m.setup(self.P, q, self.A_soft, upper, lower, self.sense)
         if flag < 0:
             raise SolverFailure(f"DAQP setup failed (exit flag {flag})")
-        if self.nS:
+        if self.nS and not self.hard:
             l1, l2 = float(self.settings.slack_l1), float(self.settings.slack_l2)
             n = self.nU + self.nS
             rho, wl = np.full(n, 1.0 / (2 * l2)), np.full(n, l1)

@@ -94,7 +94,11 @@ class CvxpyQP:
                     cons.append(sign * (u[idx, :] - bnd[idx, None]) >= 0)
         self.slack = None
         soft = [(b, s) for b, s in ((w.x_min, 1), (w.x_max, -1)) if b is not None and np.isfinite(b).any()]
-        if soft:
+        if soft and settings.hard_state_bounds:
+            for bnd, sign in soft:
+                idx = np.flatnonzero(np.isfinite(bnd))
+                cons.append(sign * (x[idx, 1:] - bnd[idx, None]) >= 0)
+        elif soft:
             self.slack = cp.Variable((n_x, N), nonneg=True, name="slack")
             for bnd, sign in soft:
                 idx = np.flatnonzero(np.isfinite(bnd))
@@ -149,7 +153,9 @@ class CvxpyQP:
         status = self.problem.status
         ok = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) if self.settings.accept_inaccurate else (cp.OPTIMAL,)
         if status not in ok:
-            raise SolverFailure(f"{self.settings.solver} returned status {status!r}")
+            hint = ": the hard state bounds cannot be kept from this state" if (
+                status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE) and self.settings.hard_state_bounds) else ""
+            raise SolverFailure(f"{self.settings.solver} returned status {status!r}{hint}")
         u = None if self._u.value is None else self._u.value.T.copy()
         check_plan(u, self.u_min, self.u_max, self.settings.solver)
         self.solves += 1

@@ -42,8 +42,9 @@ class OsqpQP:
         lo_x = np.full(n_x, -inf) if w.x_min is None else w.x_min
         hi_x = np.full(n_x, inf) if w.x_max is None else w.x_max
         ub = np.flatnonzero(np.isfinite(lo_u) | np.isfinite(hi_u))      # bounded inputs
-        sb = np.flatnonzero(np.isfinite(lo_x) | np.isfinite(hi_x))      # soft-bounded states
-        nX, nU, nS = (N + 1) * n_x, N * n_u, N * len(sb)
+        sb = np.flatnonzero(np.isfinite(lo_x) | np.isfinite(hi_x))      # bounded states
+        hard = settings.hard_state_bounds
+        nX, nU, nS = (N + 1) * n_x, N * n_u, 0 if hard else N * len(sb)
         self.nX, self.nU, self.nS = nX, nU, nS
         xi = lambda k: k * n_x + np.arange(n_x)
         ui = lambda k: nX + k * n_u + np.arange(n_u)
@@ -102,8 +103,14 @@ class OsqpQP:
             lo.append(lo_u[ub])
             hi.append(hi_u[ub])
             row += len(ub)
+        # hard state bounds on x_1..x_N: x_min <= x <= x_max
+        for k in range(N if hard else 0):
+            add(row + np.arange(len(sb)), xi(k + 1)[sb], np.ones(len(sb)))
+            lo.append(lo_x[sb])
+            hi.append(hi_x[sb])
+            row += len(sb)
         # soft state bounds on x_1..x_N: x + eps >= x_min, x - eps <= x_max, eps >= 0
-        for k in range(N):
+        for k in range(0 if hard else N):
             eps = nX + nU + k * len(sb) + np.arange(len(sb))
             for sign, low, high in ((1.0, lo_x[sb], np.full(len(sb), inf)), (-1.0, np.full(len(sb), -inf), hi_x[sb])):
                 add(np.repeat(row + np.arange(len(sb)), 2), np.stack([xi(k + 1)[sb], eps], 1).ravel(),
@@ -176,7 +183,9 @@ class OsqpQP:
         elapsed = time.perf_counter() - t0
         status = res.info.status
         if status not in (_SOLVED if self.settings.accept_inaccurate else _SOLVED[:1]) or res.x is None:
-            raise SolverFailure(f"OSQP returned status {status!r}")
+            hint = ": the hard state bounds cannot be kept from this state" if (
+                "infeasible" in status and self.settings.hard_state_bounds) else ""
+            raise SolverFailure(f"OSQP returned status {status!r}{hint}")
         v = res.x
         X = v[: self.nX].reshape(N + 1, nx)
         U = v[self.nX: self.nX + self.nU].reshape(N, nu)

@@ -30,7 +30,9 @@ class MPCSettings:
     ``terminal``: ``"Q"`` (``P_f = Q``), ``"dare"`` (the infinite-horizon LQR cost
     of the nominal model) or a matrix. Bounds are arrays of size ``n_u`` / ``n_x``
     or scalars; ``None`` or infinite entries mean no bound; input bounds are hard,
-    state bounds soft. ``backend`` picks the QP implementation (:data:`BACKENDS`; the default,
+    state bounds soft (the QP is then feasible from every state), or hard with
+    ``hard_state_bounds`` (a safety limit: a state from which the plan cannot keep them is a
+    failed solve, which says so, and the controller falls back). ``backend`` picks the QP implementation (:data:`BACKENDS`; the default,
     ``"daqp"``, is the fastest here, ``"cvxpy"`` the problem as CVXPY states it, the reference the
     others are tested against), ``solver`` the CVXPY solver of the ``"cvxpy"`` one and
     ``solver_options`` that solver's options (DAQP's or OSQP's for those backends). ``time_limit`` (seconds,
@@ -57,6 +59,7 @@ class MPCSettings:
     backend: str = "daqp"
     time_limit: float | None = None
     accept_inaccurate: bool = False
+    hard_state_bounds: bool = False
 
     def __post_init__(self) -> None:
         N = self.horizon
@@ -86,6 +89,9 @@ class MPCSettings:
         if not isinstance(self.solver_options, dict):
             raise ConfigError(f"solver_options must be a dict, got {type(self.solver_options).__name__}",
                               field="solver_options")
+        if not isinstance(self.hard_state_bounds, bool):
+            raise ConfigError(f"hard_state_bounds must be a bool, got {self.hard_state_bounds!r}",
+                              field="hard_state_bounds")
         if not isinstance(self.accept_inaccurate, bool):
             raise ConfigError(f"accept_inaccurate must be a bool, got {self.accept_inaccurate!r}",
                               field="accept_inaccurate")
@@ -178,7 +184,6 @@ def checked_weights(n_x: int, n_u: int, settings: MPCSettings, P_f=None) -> Weig
     if P_f.shape != (n_x, n_x):
         raise ShapeError(f"terminal weight must be ({n_x}, {n_x}), got {P_f.shape}")
     sym_sqrt(Q, "Q", definite=False)
-    sym_sqrt(R, "R", definite=True)
     sym_sqrt(P_f, "P_f", definite=False)
     R_delta = None
     if settings.R_delta is not None:
@@ -186,6 +191,15 @@ def checked_weights(n_x: int, n_u: int, settings: MPCSettings, P_f=None) -> Weig
         if R_delta.shape != (n_u, n_u):
             raise ShapeError(f"R_delta must be ({n_u}, {n_u}), got {R_delta.shape}")
         sym_sqrt(R_delta, "R_delta", definite=False)
+    # The input penalty sum u_k' R u_k + (u_k - u_{k-1})' R_delta (u_k - u_{k-1}) is positive definite
+    # in U when R is, or when R is PSD and R_delta PD (the differences are an invertible map of U).
+    rate_definite = R_delta is not None and np.linalg.eigvalsh(R_delta).min() > PSD_TOL * max(
+        1.0, np.abs(R_delta).max())
+    try:
+        sym_sqrt(R, "R", definite=not rate_definite)
+    except ConfigError as err:
+        raise ConfigError(f"{err}; R may be singular only with a positive definite R_delta, which then keeps "
+                          "the QP strictly convex in the inputs", field="R") from err
     u_ref = np.zeros(n_u) if settings.u_ref is None else bound(settings.u_ref, n_u, "u_ref")
     if not np.all(np.isfinite(u_ref)):
         raise ConfigError(f"u_ref must be finite, got {u_ref.tolist()}", field="u_ref")
