@@ -7,9 +7,9 @@ tensors: ``cols[j, i]`` is the index of the ``j``-th unit feeding unit ``i`` and
     (W s)_i = sum_j vals[j, i] * s[cols[j, i]].
 
 Memory is ``O(n d)``, and the product is one ``index_select``, one multiply
-and a reduction over the short leading axis (about 4x faster than reducing
-over a trailing axis of size ``d``), all of which autograd and ``torch.func``
-handle like any dense op.
+and a reduction over the short leading axis (contiguous rows, cheaper than
+reducing over a trailing axis of size ``d``), all of which autograd and
+``torch.func`` handle like any dense op.
 
 The spectral radius is computed, not assumed: densely for small reservoirs,
 otherwise as the largest eigenvalue of a power of ``W`` by a thick-restart

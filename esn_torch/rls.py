@@ -240,8 +240,8 @@ class RLS(torch.nn.Module):
                 self.rescales += 1
             if not 1e-100 <= c <= 1e100:                                   # fold c into P_s (rare)
                 # On the BLAS path this stays in numpy (single-threaded): a
-                # multi-threaded torch op right after an OpenBLAS call fights its
-                # spinning threads for the cores (measured: 6 ms instead of 40 us).
+                # multi-threaded torch op right after an OpenBLAS call competes with
+                # OpenBLAS's still-spinning threads for the cores.
                 P = self.P.numpy() if kernels is not None else self.P
                 P *= c
                 c = 1.0
