@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from esn_torch import ConfigError
-from esn_torch.esn import DEFAULT_RIDGES
+from esn_torch.fitting import DEFAULT_RIDGES
 from mpc import LinearModel, MPCController, UnknownNameError, run_closed_loop
 from mpc.experiment import ExperimentConfig, ResultWarning, Scenario, scenario_names
 from mpc.experiment.montecarlo import jobs_for_test_set, run_jobs, summarise
@@ -381,3 +381,17 @@ def test_the_memoryless_baselines_fit_and_learn_like_the_esn():
     lin_cfg = tiny(residual="linear")
     esn = build_residual(lin_cfg, sc, Zs)
     assert esn.reservoir_size == 0 and esn.n_features == 1 + sc.n_z
+
+
+def test_compensation_beats_nominal_on_seeded_unseen_starts():
+    """On ``physical``, trained from its training starts, the compensated controller costs less than
+    the nominal one from unseen test starts (two starts, one seed, in this process), and the summary
+    of those runs gives a recovered fraction above a half."""
+    cfg = ExperimentConfig(scenario="physical").replace(train_states="all")
+    results = run_jobs(jobs_for_test_set(cfg, seeds=[0], states=[0, 3]), executor=cf.ThreadPoolExecutor(1),
+                       progress=False)
+    base = {r["state"]: r for r in results if r["kind"] == "baseline"}
+    for r in results:
+        if r["kind"] == "compensated":
+            assert r["compensated"] < base[r["state"]]["nominal"], r
+    assert summarise(results)["recovered_fraction_min"] > 0.5
