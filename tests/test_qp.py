@@ -85,21 +85,28 @@ def test_input_reference_and_rate_penalty_equal_the_augmented_riccati_solution(b
     assert abs(plain.solve(As, Bs, cs, x0, np.zeros(2)).u[0, 0] - qp.solve(As, Bs, cs, x0, np.zeros(2), [-4.0]).u[0, 0]) > 0.1
 
 
+@pytest.mark.parametrize("wide", [False, True])
 @pytest.mark.parametrize("backend", FAST)
-def test_input_rate_penalty_backends_agree_with_active_bounds(backend):
+def test_input_rate_penalty_backends_agree_with_active_bounds(backend, wide):
+    """With ``u_ref`` and ``R_delta``, against CVXPY/CLARABEL: with tight input bounds (some active)
+    and with wide ones, where the first input is free and the last applied input moves the plan."""
     kw = dict(horizon=10, Q=np.diag([2.0, 0.5]), R=np.array([[0.3]]), u_min=-1.0, u_max=2.0, u_ref=0.4,
               R_delta=np.array([[2.0]]), x_min=[-np.inf, -1.5], x_max=[3.0, 1.5])
+    if wide:
+        kw.update(u_min=-50.0, u_max=50.0)
     tight = dict(tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11, tol_ktratio=1e-9)
     ref = CvxpyQP(2, 1, MPCSettings(solver="CLARABEL", solver_options=tight, **kw, backend="cvxpy"))
     fast = make_qp(2, 1, MPCSettings(backend=backend, **kw))
-    active = 0
+    active = moved = 0
     for seed in range(4):
         prob = ltv_problem(seed)
         u_prev = np.array([1.5 - seed])
         a, b = ref.solve(*prob, u_prev), fast.solve(*prob, u_prev)
         np.testing.assert_allclose(b.u, a.u, atol=2e-5)                 # OSQP's own tolerance here
-        active += int(np.any(np.isclose(a.u, -1.0, atol=1e-7) | np.isclose(a.u, 2.0, atol=1e-7)))
-    assert active > 0
+        active += int(np.any(np.isclose(a.u, kw["u_min"], atol=1e-7) | np.isclose(a.u, kw["u_max"], atol=1e-7)))
+        if wide:                                                        # the last input matters
+            moved += int(np.abs(fast.solve(*prob, u_prev + 1.0).u[0] - b.u[0]).max() > 1e-2)
+    assert active > 0 or (wide and moved > 0)
 
 
 def test_reused_qp_matches_freshly_built_one():
@@ -168,13 +175,16 @@ def test_soft_state_bound_is_active_and_slack_zero_when_feasible():
 
 
 @pytest.mark.parametrize("backend", FAST)
-@pytest.mark.parametrize("bounds", ["none", "input", "input+soft-state"])
+@pytest.mark.parametrize("bounds", ["none", "input", "input+soft-state", "input+cheap-soft-state"])
 def test_fast_backends_match_cvxpy_with_clarabel(bounds, backend):
     """Each fast backend against the CVXPY problem solved by CLARABEL to tight tolerances, on reused
     QPs with new data every solve; with bounds, some input bound is active, and with soft state
     bounds some state bound is active or violated (its slack paid)."""
     kw = {"none": {}, "input": dict(u_min=-1.0, u_max=2.0),
-          "input+soft-state": dict(u_min=-1.0, u_max=2.0, x_min=[-np.inf, -1.5], x_max=[3.0, 1.5])}[bounds]
+          "input+soft-state": dict(u_min=-1.0, u_max=2.0, x_min=[-np.inf, -1.5], x_max=[3.0, 1.5]),
+          # slack cheap enough that both of its terms shape the plan
+          "input+cheap-soft-state": dict(u_min=-1.0, u_max=2.0, x_min=[-np.inf, -0.5], x_max=[1.0, 0.5],
+                                         slack_l1=0.5, slack_l2=2.0)}[bounds]
     tight = dict(tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11, tol_ktratio=1e-9)
     s_ref = MPCSettings(horizon=10, Q=np.diag([2.0, 0.5]), R=np.array([[0.3]]), terminal="Q", solver="CLARABEL",
                         solver_options=tight, **kw, backend="cvxpy")
