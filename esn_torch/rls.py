@@ -114,6 +114,16 @@ class RLS(torch.nn.Module):
         self.updates = 0
         self.skipped = 0
 
+    #: Plain attributes written every step: set without ``nn.Module``'s registry checks (several
+    #: microseconds a write); none of them is ever a parameter, buffer or module.
+    _PLAIN = frozenset({"_prepared", "_pending", "_work", "updates", "skipped", "rescales", "scale_folds"})
+
+    def __setattr__(self, name: str, value) -> None:
+        if name in RLS._PLAIN:
+            object.__setattr__(self, name, value)
+        else:
+            super().__setattr__(name, value)
+
     def extra_repr(self) -> str:
         return f"n_features={self.n_features}, forgetting={self.forgetting}, ridge={self.ridge}"
 
@@ -182,7 +192,6 @@ class RLS(torch.nn.Module):
         p = self._prepared
         return None if p is None or p.g is None else (p.g, p.denom)
 
-    @torch.no_grad()
     def correct(self, weight: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """The part that needs the target: ``W += (y - W phi) k^T`` in place with the prepared
         gain; returns the a-priori error. The covariance update waits for :meth:`commit`."""
@@ -206,8 +215,9 @@ class RLS(torch.nn.Module):
             if p.g is None or not bool(torch.isfinite(y).all()):
                 self.skipped += 1
                 return torch.full_like(y, float("nan"))
-            err = y - (weight @ p.phi if p.w_phi is None else p.w_phi)     # (O,)
-            weight.addr_(err, p.g, alpha=1.0 / p.denom)                     # W += err k^T
+            with torch.no_grad():
+                err = y - (weight @ p.phi if p.w_phi is None else p.w_phi)  # (O,)
+                weight.addr_(err, p.g, alpha=1.0 / p.denom)                 # W += err k^T
         self._pending = _Pending(p.g, p.g_np, p.denom, float(self.scale))
         self.updates += 1
         return err

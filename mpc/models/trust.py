@@ -98,6 +98,13 @@ class Trust:
         raise NotImplementedError
 
 
+def _array(t: torch.Tensor) -> np.ndarray:
+    """``t`` as a float64 numpy array (a view where it is one already on the CPU)."""
+    if t.dtype == torch.float64 and t.device.type == "cpu" and not t.requires_grad:
+        return t.numpy()
+    return t.detach().cpu().double().numpy()
+
+
 @_rule("one_step")
 class OneStepTrust(Trust):
     """``tau_i`` = the least-squares coefficient of the measured residual on the predicted one (see the
@@ -122,19 +129,19 @@ class OneStepTrust(Trust):
         return super().start(n_d, dtype)
 
     def observe(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
-        # two-element vectors: numpy, a fraction of torch's per-call cost
-        d, y = d.detach().cpu().double().numpy(), y.detach().cpu().double().numpy()
+        # vectors of n_d elements: numpy, a fraction of torch's per-call cost
+        d, y = _array(d), _array(y)
         self.dy *= self.rho
         self.dy += d * y
         self.dd *= self.rho
         self.dd += d * d
-        old = self.tau.detach().cpu().double().numpy()
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tau = np.where(self.dd > 0, self.gain * self.dy / np.maximum(self.dd, np.finfo(float).tiny), old)
-        tau = np.clip(tau, 0.0, 1.0)
+        seen = self.dd > 0
+        tau = _array(self.tau).copy()
+        tau[seen] = np.clip(self.gain * self.dy[seen] / self.dd[seen], 0.0, 1.0)
         if self.leverage and leverage is not None:
-            tau = tau / (1.0 + self.leverage * float(leverage))
-        self.tau = torch.from_numpy(tau).to(self.tau.dtype)
+            tau /= 1.0 + self.leverage * float(leverage)
+        t = torch.from_numpy(tau)
+        self.tau = t if t.dtype == self.tau.dtype else t.to(self.tau.dtype)
         return self.tau
 
 
