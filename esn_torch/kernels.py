@@ -7,8 +7,9 @@ input terms ``inp`` ``(T, B, N_r)``,
     t_k    = f(inp_k + r_k)
     s_k+1  = lerp(s_k, t_k, a)    = s_k + a (t_k - s_k)
 
-with ``f`` one of :data:`CODES` (tanh as ``sign(p) (1 - e) / (1 + e)``, ``e = exp(-2 |p|)``: within
-2.3e-16 of the correctly rounded value, and cheaper than the C library's ``tanh``). :func:`drive`
+with ``f`` one of :data:`CODES` (tanh as ``sign(p) (1 - e) / (1 + e)``, ``e = exp(-2 |p|)``, within
+2.3e-16 of the correctly rounded value; in :func:`drive` through an ``expm1`` of plain arithmetic
+that the compiler vectorises (:func:`_tanh_`), several times cheaper than the C library's ``tanh``). :func:`drive`
 runs all ``T`` steps (keeping ``t_k`` and ``r_k`` where asked) without the GIL and without
 per-step Python; :func:`cell` is one step of one state, for loops whose next input depends on
 the state (a closed-loop rollout). Where
@@ -44,7 +45,52 @@ def usable(like: torch.Tensor, activation: str) -> bool:
             and activation in CODES and not (torch.is_grad_enabled() and like.requires_grad))
 
 
+#: ``exp`` on ``[-40, 0]`` for the vectorised tanh: ``x = k ln 2 + r`` (Cody and Waite's two-part ``ln 2``,
+#: ``k`` rounded by adding :data:`_MAGIC`), ``exp(r)`` by its Taylor polynomial of degree 13
+#: (``|r| <= ln 2 / 2``: truncation below 1e-17), ``2^k`` written into a float's exponent bits.
+_INV_LN2, _LN2_HI, _LN2_LO = 1.4426950408889634, 6.93147180369123816490e-01, 1.90821492927058770002e-10
+_MAGIC = 6755399441055744.0                                                  # 2^52 + 2^51
+_MAGIC_BITS = 0x4338000000000000                                             # its bit pattern
+_TAYLOR = tuple(1.0 / math.factorial(i) for i in range(14))
+
 if numba is not None:
+    _c = _TAYLOR
+
+    @numba.njit(nogil=True, cache=True)
+    def _tanh_(p, e, kb):
+        """``p <- tanh(p)`` in place for a contiguous ``p (n,)`` (``e``, ``kb`` float64 work arrays), as
+        ``-sign(p) m / (2 + m)``, ``m = exp(-2 |p|) - 1`` (its argument clamped at -40, where tanh is 1
+        to double precision; ``m`` without cancellation near 0, so the relative error stays small
+        there too): loops of plain arithmetic that the compiler vectorises."""
+        n = p.shape[0]
+        kv = kb.view(np.int64)
+        for i in range(n):
+            x = max(-2.0 * abs(p[i]), -40.0)
+            t = x * _INV_LN2 + _MAGIC
+            k = t - _MAGIC
+            r = (x - k * _LN2_HI) - k * _LN2_LO
+            q = _c[13]
+            q = q * r + _c[12]
+            q = q * r + _c[11]
+            q = q * r + _c[10]
+            q = q * r + _c[9]
+            q = q * r + _c[8]
+            q = q * r + _c[7]
+            q = q * r + _c[6]
+            q = q * r + _c[5]
+            q = q * r + _c[4]
+            q = q * r + _c[3]
+            q = q * r + _c[2]
+            e[i] = (q * r + _c[1]) * r                                      # exp(r) - 1, no cancellation
+            kb[i] = t
+        for i in range(n):                                                 # 2^k from k in t's low bits
+            kv[i] = (kv[i] - _MAGIC_BITS + 1023) << 52
+        for i in range(n):
+            s = kb[i]
+            m = s * e[i] + (s - 1.0)                                        # exp(x) - 1 = 2^k (exp(r) - 1) + 2^k - 1
+            t = -m / (2.0 + m)                                              # tanh(|p|) = -expm1(x) / (2 + expm1(x))
+            p[i] = t if p[i] >= 0 else -t
+
     @numba.njit(nogil=True, cache=True, inline="always")
     def _act(p, code):
         if code == 0:                                                      # tanh through exp: 2.5x libm's
@@ -60,7 +106,8 @@ if numba is not None:
         T, B, n = inp.shape
         d = cols.shape[0]
         keep_acts, keep_recurs = acts.shape[0] > 0, recurs.shape[0] > 0
-        prev, pre = np.empty(n, dtype=s0.dtype), np.empty(n, dtype=s0.dtype)   # contiguous, in cache
+        prev, pre = np.empty(n, dtype=s0.dtype), np.empty(n)                  # contiguous, in cache
+        e, kb = np.empty(n), np.empty(n)
         for b in range(B):
             prev[:] = s0[b]
             for k in range(T):
@@ -71,8 +118,10 @@ if numba is not None:
                     if keep_recurs:
                         recurs[k, b, i] = r
                     pre[i] = inp[k, b, i] + r
+                if code == 0:
+                    _tanh_(pre, e, kb)
                 for i in range(n):                                         # s_k+1 = lerp(s_k, f(pre), a)
-                    t = _act(pre[i], code)
+                    t = pre[i] if code == 0 else _act(pre[i], code)
                     if keep_acts:
                         acts[k, b, i] = t
                     prev[i] += a * (t - prev[i])
