@@ -1,5 +1,6 @@
 """Faults, bad input and long runs: nothing stops the loop, nothing corrupts state."""
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -259,8 +260,18 @@ def test_esn_properties(p):
 qp_settings = st.fixed_dictionaries({
     "N": st.integers(1, 6), "nx": st.integers(1, 3), "nu": st.integers(1, 2), "ub": st.floats(0.05, 3.0),
     "xb": st.one_of(st.none(), st.floats(0.1, 5.0)), "seed": st.integers(0, 10_000),
-    "backend": st.sampled_from(["cvxpy", "osqp"]),
+    "backend": st.sampled_from(["cvxpy", "osqp", "daqp"]),
 })
+
+
+def _qp_cost(s: MPCSettings, sol) -> float:
+    """The objective of :class:`MPCSettings` (reference 0, ``P_f = Q``) at a returned plan."""
+    X, U = sol.x, sol.u
+    J = sum(x @ s.Q @ x for x in X) + sum(u @ s.R @ u for u in U)
+    if s.x_min is not None:
+        e = np.maximum(0.0, np.maximum(s.x_min - X[1:], X[1:] - s.x_max))
+        J += s.slack_l1 * e.max(1).sum() + s.slack_l2 * (e.max(1) ** 2).sum()
+    return float(J)
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -284,6 +295,12 @@ def test_qp_properties(p):
     np.testing.assert_allclose(sol.x[0], x0, atol=tol)
     for k in range(N):                                                   # the dynamics hold
         np.testing.assert_allclose(sol.x[k + 1], A[k] @ sol.x[k] + B[k] @ sol.u[k] + c[k], atol=tol)
+    # optimal: no worse than the CVXPY problem solved by CLARABEL at tight tolerances
+    tight = dict(tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10, tol_ktratio=1e-8)
+    ref = make_qp(nx, nu, replace(s, backend="cvxpy", solver="CLARABEL", solver_options=tight)).solve(
+        A, B, c, x0, np.zeros(nx))
+    J, J_ref = _qp_cost(s, sol), _qp_cost(s, ref)
+    assert J <= J_ref + 1e-5 * (1 + abs(J_ref)), (J, J_ref)
 
 
 @pytest.mark.parametrize("backend", ["cvxpy", "osqp"])
