@@ -74,7 +74,7 @@ def load_run(run_dir: Path):
     esn.load_state_dict(stored, strict=True)
     # The draw is exact except for ``vals``' rescaling by a computed spectral radius, whose last
     # bits depend on the LAPACK build and its thread count; another seed or version differs at O(1).
-    for name in (("cols", "vals", "w_in", "bias") if cfg.fitting.residual != "mlp" else ()):
+    for name in esn.seeded_buffers:
         stored = esn.state_dict()[name]
         same = (torch.equal(fresh[name], stored) if name != "vals"
                 else torch.allclose(fresh[name], stored, rtol=1e-10, atol=0.0))
@@ -121,10 +121,10 @@ def main(argv=None) -> int:
 
 def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
     torch.manual_seed(cfg.seed)
-    if cfg.fitting.residual == "mlp":
+    if esn.memoryless:
         stats = esn.statistics(Z, Y)
     else:
-        starts = start_inputs(sc, x0s) if cfg.esn.start == "warm" else None
+        starts = start_inputs(sc, x0s) if esn.start == "warm" else None
         stats = esn.statistics(Z, Y, washout=cfg.fitting.washout, starts=starts)
     log = RunLog(run_dir, suffix=EVALUATE_SUFFIX)
     log.clear_evaluation(list(CONTROLLERS) + ["test"])

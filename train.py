@@ -110,12 +110,10 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     gains = input_gains(cfg, sc, esn, Ys, trajs)
     # Held-out check (the paper's Fig. 5): fit on the first steps, predict the rest, with the
     # reservoir phase 2 chose (the readout and its penalty see only the first steps).
-    mlp = cfg.fitting.residual == "mlp"
-    start = start_inputs(sc, x0s[:1]) if cfg.esn.start == "warm" and not mlp else None
     check = build_residual(config_of(cfg, esn), sc, Z)
+    start = start_inputs(sc, x0s[:1]) if check.start == "warm" else None
     fit_readout(cfg, check, Z[:split], Y[:split], starts=start)
-    with torch.no_grad():
-        pred = check(Z) if mlp else check(Z, None if start is None else check.initial_state(z=start[0]))[0]
+    pred = check.predict_sequence(Z, None if start is None else start[0])
     wo = cfg.fitting.washout
     heldout = rmse(pred[split:], Y[split:])
     split_train = rmse(pred[wo:split], Y[wo:split])
@@ -140,8 +138,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     # The checkpoint's config carries what was chosen (penalty, reservoir settings), so that
     # evaluate.py rebuilds the same network and its RLS uses the same penalty.
     cfg = config_of(cfg, esn)
-    with torch.no_grad():
-        pred_all = esn(Z) if mlp else esn(Z, None if start is None else esn.initial_state(z=start[0]))[0]
+    pred_all = esn.predict_sequence(Z, None if start is None else start[0])
     train_rmse = rmse(pred_all[wo:], Y[wo:])
     zero_rmse = rmse(torch.zeros_like(Y[wo:]), Y[wo:])
     summary = {
@@ -152,7 +149,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
         "heldout_rmse": heldout,
         "heldout_train_rmse": split_train,
         "heldout_split": split,
-        "spectral_radius_measured": None if mlp else esn.measured_spectral_radius(),
+        "spectral_radius_measured": None if esn.memoryless else esn.measured_spectral_radius(),
         "episodes": episode_records,
         "ridge": esn.ridge,
         "ridge_cv": ridge_cv or None,

@@ -8,9 +8,10 @@ from .config import ESNConfig
 from .errors import CallOrderError, ConfigError, EsnMpcError, NonFiniteError, ShapeError
 from .esn import ESN
 from .mlp import MLPFeatures
+from .residual import ResidualNet
 from .ridge import Statistics, ridge_solve
 from .rls import RLS
 
 __version__ = "0.3.0"
 __all__ = ["ACTIVATIONS", "ESN", "RLS", "Activation", "CallOrderError", "ConfigError", "ESNConfig", "EsnMpcError",
-           "MLPFeatures", "NonFiniteError", "ShapeError", "Statistics", "__version__", "ridge_solve"]
+           "MLPFeatures", "NonFiniteError", "ResidualNet", "ShapeError", "Statistics", "__version__", "ridge_solve"]

@@ -71,6 +71,11 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         - ``features(state (..., N_r), z (..., n_in))`` -> ``phi (..., F)``.
     """
 
+    #: Its features carry a state along a sequence (washout and warm starts apply; see :class:`ResidualNet`).
+    memoryless = False
+    #: The buffers its seed draws (a checkpoint must hold the same ones).
+    seeded_buffers = ("cols", "vals", "w_in", "bias")
+
     def __init__(
         self,
         input_size: int,
@@ -287,6 +292,15 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
     def readout(self, phi: torch.Tensor) -> torch.Tensor:
         """``y = W_out phi``: ``(..., F) -> (..., n_out)``."""
         return phi @ self.w_out.T
+
+    def fit_features(self, inputs, targets, **kw) -> None:
+        """Nothing: the reservoir is fixed, only the readout is fitted (:meth:`fit`)."""
+
+    @torch.no_grad()
+    def predict_sequence(self, z: torch.Tensor, start: torch.Tensor | None = None) -> torch.Tensor:
+        """One-step predictions ``(T, n_out)`` along ``z (T, n_in)``, from the state a warm start settles in
+        under ``start (n_in,)`` (default: :meth:`initial_state` of the first input)."""
+        return self(z, None if start is None else self.initial_state(z=start))[0]
 
     def forward(self, z: torch.Tensor, state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Run the reservoir over ``z`` and read out; returns ``(y, last_state)``."""

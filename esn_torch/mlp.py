@@ -38,6 +38,10 @@ class MLPFeatures(nn.Module):
     """
 
     memoryless = True
+    #: Nothing to settle: its features have no state (see :class:`~esn_torch.ResidualNet`).
+    start = "zero"
+    #: Its seed draws no buffer (the hidden layers are trained, and stored as parameters).
+    seeded_buffers = ()
 
     def __init__(self, input_size: int, output_size: int, hidden: Sequence[int] = (64, 64), *, ridge: float = 1e-4,
                  seed: int = 0, dtype: torch.dtype | None = None) -> None:
@@ -100,6 +104,15 @@ class MLPFeatures(nn.Module):
             if z.shape[0] != y.shape[0]:
                 raise ShapeError(f"inputs[{i}] has {z.shape[0]} samples, targets[{i}] {y.shape[0]}")
         return zs, ys
+
+    def fit_features(self, inputs, targets, *, epochs: int = 2000, lr: float = 1e-2, **kw) -> None:
+        """Train the hidden layers (:meth:`train_features`); the readout is fitted after (:meth:`fit`)."""
+        self.train_features(inputs, targets, epochs=epochs, lr=lr)
+
+    @torch.no_grad()
+    def predict_sequence(self, z: torch.Tensor, start: torch.Tensor | None = None) -> torch.Tensor:
+        """One-step predictions ``(T, n_out)`` along ``z (T, n_in)`` (memoryless: ``start`` changes nothing)."""
+        return self(z)
 
     def train_features(self, inputs, targets, *, epochs: int = 2000, lr: float = 1e-2, batch_size: int = 64,
                        weight_decay: float = 1e-4) -> list[float]:

@@ -395,3 +395,19 @@ def test_compensation_beats_nominal_on_seeded_unseen_starts():
         if r["kind"] == "compensated":
             assert r["compensated"] < base[r["state"]]["nominal"], r
     assert summarise(results)["recovered_fraction_min"] > 0.5
+
+
+def test_both_residual_learners_implement_one_interface():
+    """The ESN and the MLP baseline answer the same protocol the scripts call (``ResidualNet``), and
+    ``predict_sequence`` is each one's own forward pass."""
+    from esn_torch import ESN, MLPFeatures, ResidualNet
+    z = torch.randn(30, 3, dtype=torch.float64)
+    esn, mlp = ESN(3, 2, 20, dtype=torch.float64), MLPFeatures(3, 2, (8,), dtype=torch.float64)
+    for net in (esn, mlp):
+        assert isinstance(net, ResidualNet)
+    assert not esn.memoryless and mlp.memoryless and mlp.start == "zero" and mlp.seeded_buffers == ()
+    assert set(esn.seeded_buffers) <= set(esn.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(esn.predict_sequence(z), esn(z)[0], rtol=0, atol=0)
+        torch.testing.assert_close(esn.predict_sequence(z, z[0]), esn(z, esn.initial_state(z=z[0]))[0], rtol=0, atol=0)
+        torch.testing.assert_close(mlp.predict_sequence(z), mlp(z), rtol=0, atol=0)

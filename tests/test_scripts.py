@@ -207,6 +207,18 @@ def test_evaluate_bad_run_dirs_fail_with_one_line_and_write_nothing(trained, tmp
 
 
 @pytest.mark.slow
+def test_the_mlp_baseline_runs_through_both_scripts(tmp_path):
+    """The scripts call every residual learner the same way: the MLP baseline trains and evaluates."""
+    res = run("train.py", *TINY, "--residual", "mlp", "--mlp-width", "8", "--mlp-epochs", "50", "--run-dir",
+              "runs/mlp", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    res = run("evaluate.py", "--run-dir", "runs/mlp", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    m = json.loads((tmp_path / "runs" / "mlp" / "metrics.json").read_text())
+    assert m["compensated"]["status"] == "ok"
+
+
+@pytest.mark.slow
 def test_evaluate_accepts_a_reservoir_rescaled_with_other_rounding(trained, tmp_path):
     """``vals`` is rescaled by a computed spectral radius whose last bits depend on the LAPACK
     build and thread count: not another draw."""

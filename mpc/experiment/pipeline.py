@@ -188,8 +188,8 @@ def fit_readout(cfg: ExperimentConfig, esn: ESN, Z, Y, report: dict | None = Non
     before each sequence.
     """
     fc = cfg.fitting
-    if isinstance(esn, MLPFeatures):                                      # features first, then the same readout
-        esn.train_features(Z, Y, epochs=fc.mlp_epochs, lr=fc.sgd_lr)
+    esn.fit_features(Z, Y, epochs=fc.mlp_epochs, lr=fc.sgd_lr)            # a fixed reservoir: nothing
+    if esn.memoryless:                                                    # no washout, no starts
         if fc.ridge_select == "cv":
             stats, info = esn.fit_cv(Z, Y)
             if report is not None:
@@ -338,7 +338,7 @@ def fit_esn(cfg: ExperimentConfig, sc: Scenario, Zs, Ys, report: dict | None = N
 def config_of(cfg: ExperimentConfig, esn) -> ExperimentConfig:
     """``cfg`` with the chosen settings (ridge, reservoir) of the fitted ``esn``: the config that
     rebuilds this network and gives its RLS the same penalty."""
-    if isinstance(esn, MLPFeatures):
+    if not isinstance(esn, ESN):
         return replace(cfg, esn=replace(cfg.esn, ridge=esn.ridge))
     return replace(cfg, esn=replace(cfg.esn, **{k: getattr(esn, k) for k in CHOSEN_SETTINGS}))
 
@@ -351,7 +351,7 @@ def input_gains(cfg: ExperimentConfig, sc: Scenario, esn, Y, trajs) -> dict | No
     steps with the nominal gain's sign. A learned model that flips an input's effect is wrong in
     what MPC relies on most, whatever its fit. ``None`` for a residual without a reservoir pass
     (the 'mlp' baseline)."""
-    if isinstance(esn, MLPFeatures):
+    if esn.memoryless:
         return None
     model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y),
                              u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64))
@@ -415,7 +415,7 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
     learner = esn.make_rls(stats, forgetting=c.forgetting) if c.online else None
     trust = make_trust(c.trust, init=c.trust_init, memory=c.trust_memory, horizon=sc.settings.horizon,
                        leverage=c.trust_leverage, gain=c.trust_gain)
-    if isinstance(esn, MLPFeatures):
+    if esn.memoryless:
         model = ResidualModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y), learner=learner,
                               trust=trust)
     else:
