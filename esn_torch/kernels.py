@@ -9,13 +9,12 @@ input terms ``inp`` ``(T, B, N_r)``,
 
 with ``f`` one of :data:`CODES` (tanh as ``sign(p) (1 - e) / (1 + e)``, ``e = exp(-2 |p|)``, within
 2.3e-16 of the correctly rounded value; in :func:`drive` through an ``expm1`` of plain arithmetic
-that the compiler vectorises (:func:`_tanh_`), several times cheaper than the C library's ``tanh``). :func:`drive`
-runs all ``T`` steps (keeping ``t_k`` and ``r_k`` where asked) without the GIL and without
-per-step Python; :func:`cell` is one step of one state, for loops whose next input depends on
-the state (a closed-loop rollout). Where
-numba is missing, or for a device, dtype or activation it does not serve, :func:`usable` is
-false and :class:`~esn_torch.ESN` runs its plain torch loop, the reference these are tested
-against.
+that the compiler vectorises (:func:`_tanh_`), several times cheaper than the C library's
+``tanh``). :func:`drive` runs all ``T`` steps (keeping ``t_k`` and ``r_k`` where asked) without
+the GIL and without per-step Python; :func:`cell` is one step of one state, for loops whose next
+input depends on the state (a closed-loop rollout). Where numba is missing, or for a device,
+dtype or activation it does not serve, :func:`usable` is false and :class:`~esn_torch.ESN` runs
+its plain torch loop, the reference these are tested against.
 """
 from __future__ import annotations
 

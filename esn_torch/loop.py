@@ -43,8 +43,6 @@ class ReservoirLoop:
         ``out`` must not be ``s``. No autograd; nothing is allocated per call. A single
         state on the CPU takes the whole step in one compiled call (:func:`esn_torch.kernels.cell`).
         """
-        recurrent = self.recurrent_kernel(like)
-        scratch = torch.empty_like(like)
         f_, a = self.act.f_, self.leak_rate
         if like.dim() == 1 and self._compiled(like):
             cols, vals, code = self.cols.numpy(), self.vals.numpy(), kernels.CODES[self.act.name]
@@ -53,6 +51,8 @@ class ReservoirLoop:
                 kernels.cell(cols, vals, s, inp, a, code, act, out, recur)
 
             return compiled
+        recurrent = self.recurrent_kernel(like)                               # the torch loop's buffers
+        scratch = torch.empty_like(like)
 
         def cell(s, inp, act, out, recur=None):
             r = scratch if recur is None else recur

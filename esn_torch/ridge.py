@@ -15,7 +15,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
 import torch
 
 from .errors import ConfigError, ShapeError
@@ -72,21 +71,15 @@ def gram(phi: torch.Tensor) -> torch.Tensor:
 
 
 class GramAccumulator:
-    """``sum_chunks phi^T phi`` accumulated in place: on CPU float32/64 by :func:`gram`'s numpy product
-    (BLAS ``syrk``, the GIL released, so another thread runs meanwhile); elsewhere plain matmuls."""
+    """``sum_chunks phi^T phi`` accumulated in place, each chunk's by :func:`gram` (on the CPU numpy's
+    BLAS ``syrk`` with the GIL released, so another thread runs meanwhile)."""
 
     def __init__(self, n_features: int, *, dtype: torch.dtype, device) -> None:
-        self.numpy = torch.device(device).type == "cpu" and dtype in (torch.float32, torch.float64)
         self._acc = torch.zeros(n_features, n_features, dtype=dtype, device=device)
 
     def add(self, phi: torch.Tensor) -> None:
         """Add ``phi^T phi`` of ``phi (M, F)``."""
-        if not self.numpy:
-            self._acc.addmm_(phi.T, phi)
-            return
-        a = np.ascontiguousarray(phi.detach().numpy())
-        acc = self._acc.numpy()
-        acc += a.T @ a
+        self._acc.add_(gram(phi.detach()))
 
     def total(self) -> torch.Tensor:
         """The full symmetric sum ``(F, F)`` (a new tensor)."""

@@ -45,18 +45,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .arrays import as_array
 from .errors import ConfigError, ShapeError, SolverFailure
 from .models import DynamicsModel, Linearization, LinearModel
 from .qp import QP, MPCSettings, make_qp, terminal_weight
 
 log = logging.getLogger(__name__)
-
-
-def as_array(t: torch.Tensor) -> np.ndarray:
-    """``t`` as a float64 numpy array: a view of a float64 CPU tensor that needs no gradient, else a copy."""
-    if t.dtype == torch.float64 and t.device.type == "cpu" and not t.requires_grad:
-        return t.numpy()
-    return t.detach().cpu().double().numpy()
 
 
 def stage_arrays(lin: Linearization) -> tuple:

@@ -27,6 +27,7 @@ import torch
 
 from esn_torch import ESN, RLS
 
+from ..arrays import on_host
 from ..errors import ConfigError, NonFiniteError, ShapeError, UnknownNameError
 from .base import DynamicsModel, Linearization, check_xu, stage_jacobians
 from .fused import stage_jacobian
@@ -72,8 +73,9 @@ class Stages:
     can add, needing no readout: ``nom (N, n_x)`` the nominal part ``M xu + m0`` of the
     outputs, ``Q (N, N_r, n_xu)`` the reservoir's sensitivities ``d s_{k+1} / d xu_k`` and
     ``dphi (F - 1, N, n_xu)`` those of all features but the constant (``Q_k`` and, with the input
-    in the readout, ``S B_z``; feature-major, so that the readout folds in by one 2-D product), and for :class:`FusedFunctionJacobians` ``S (N, N_r)`` the states ``s_k`` and
-    ``P (N, N_r)`` the pre-activations less their input terms, ``W s_k + b_pre``.
+    in the readout, ``S B_z``; feature-major, so that the readout folds in by one 2-D product),
+    and for :class:`FusedFunctionJacobians` ``S (N, N_r)`` the states ``s_k`` and ``P (N, N_r)``
+    the pre-activations less their input terms, ``W s_k + b_pre``.
     """
 
     X: torch.Tensor
@@ -97,13 +99,6 @@ class Stages:
         """``s_0 .. s_{N-1}`` ``(N, N_r)``, the state each stage starts from (a new tensor)."""
         nr = self.R.shape[1]
         return torch.cat([self.s0[None], self.Phi[:-1, 1:1 + nr]])
-
-
-def _host(*ts: torch.Tensor | None) -> bool:
-    """Whether the tensors are float64 on the CPU without gradients: the feedback's small products
-    then run in numpy on views of them (a fraction of torch's per-call cost at these sizes)."""
-    return all(t is None or (t.dtype == torch.float64 and t.device.type == "cpu" and not t.requires_grad)
-               for t in ts)
 
 
 # ------------------------------------------------------------------ shooting
@@ -315,7 +310,7 @@ def fold_readout(model: CompensatedModel, rec: Stages):
     of every stage in two 2-D products (numpy on float64 CPU tensors, else torch)."""
     W, B_n, dphi = model.esn.w_out, model.B_n, rec.dphi
     nf, N, nxu = dphi.shape
-    if _host(W, dphi, B_n, rec.h, rec.f.M):
+    if on_host(W, dphi, B_n, rec.h, rec.f.M):
         inner = (W.numpy()[:, 1:] @ dphi.numpy().reshape(nf, N * nxu)).reshape(-1, N, nxu)   # (n_d, N, n_xu)
         if model.residual_bound is not None:
             h = rec.h.numpy()
@@ -388,7 +383,7 @@ def affine_jacobian(X: torch.Tensor, U: torch.Tensor, xu: torch.Tensor, J: torch
                     H: torch.Tensor | None = None) -> Linearization:
     """The :class:`Linearization` of stage Jacobians ``J (N, n_x, n_xu)`` at ``xu = [X[:-1], U]``:
     ``A, B`` the column blocks of ``J``, ``c_k = f_k - J_k xu_k [- sum_j H_{k,j} xu_j]``."""
-    if H is None and _host(J, xu, fx):
+    if H is None and on_host(J, xu, fx):
         Jn = J.numpy()
         c = torch.from_numpy(fx.numpy() - np.matmul(Jn, xu.numpy()[:, :, None])[:, :, 0])
     else:
@@ -624,7 +619,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         b = self.residual_bound
         nom = torch.addmm(rec.f.m0, rec.xu, rec.f.M.T) if rec.nom is None else rec.nom
         Bnb = self.B_n if b is None else self._B_n_b
-        if _host(rec.Phi, self.esn.w_out, nom, Bnb, b):
+        if on_host(rec.Phi, self.esn.w_out, nom, Bnb, b):
             d = rec.Phi.numpy() @ self.esn.w_out.numpy().T                 # raw readouts (N, n_d)
             h = d if b is None else np.tanh(np.divide(d, b.numpy(), out=d), out=d)
             fx = h @ Bnb.numpy().T
@@ -681,8 +676,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
     def linearize(self, x0, U, X_guess=None):
         """The stages where :attr:`shooting` puts them, their Jacobians by :attr:`jacobians`."""
         check_xu(self, x0, U)
-        rec = self.shooting.stages(self, x0, U, X_guess)
-        return affine_jacobian(rec.X, U, rec.xu, *self._sign_kept(*self.jacobians(self, rec)))
+        return self._linearization(self.shooting.stages(self, x0, U, X_guess))
 
     def prepare_linearization(self, x0, U, X_guess) -> Stages:
         """What of the linearisation needs no readout, before the measurement (multiple shooting only)."""
@@ -694,7 +688,10 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
 
     def finish_linearization(self, prepared: Stages) -> Linearization:
         """The stages' readouts, Jacobians and offsets with the readout as it is now."""
-        rec = prepared if self.jacobians.reads_out else self.read_out(prepared)
+        return self._linearization(prepared if self.jacobians.reads_out else self.read_out(prepared))
+
+    def _linearization(self, rec: Stages) -> Linearization:
+        """The :class:`Linearization` of a read-out pass: its Jacobians, the input-gain floor, the offsets."""
         return affine_jacobian(rec.X, rec.U, rec.xu, *self._sign_kept(*self.jacobians(self, rec)))
 
     def _sign_kept(self, J: torch.Tensor, fx: torch.Tensor, *rest):

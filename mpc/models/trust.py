@@ -40,6 +40,7 @@ from collections import deque
 import numpy as np
 import torch
 
+from ..arrays import as_array
 from ..errors import ConfigError
 
 #: :class:`OneStepTrust`'s default ``gain`` (see the module docstring).
@@ -98,13 +99,6 @@ class Trust:
         raise NotImplementedError
 
 
-def _array(t: torch.Tensor) -> np.ndarray:
-    """``t`` as a float64 numpy array (a view where it is one already on the CPU)."""
-    if t.dtype == torch.float64 and t.device.type == "cpu" and not t.requires_grad:
-        return t.numpy()
-    return t.detach().cpu().double().numpy()
-
-
 @_rule("one_step")
 class OneStepTrust(Trust):
     """``tau_i`` = the least-squares coefficient of the measured residual on the predicted one (see the
@@ -130,13 +124,13 @@ class OneStepTrust(Trust):
 
     def observe(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
         # vectors of n_d elements: numpy, a fraction of torch's per-call cost
-        d, y = _array(d), _array(y)
+        d, y = as_array(d), as_array(y)
         self.dy *= self.rho
         self.dy += d * y
         self.dd *= self.rho
         self.dd += d * d
         seen = self.dd > 0
-        tau = _array(self.tau).copy()
+        tau = as_array(self.tau).copy()
         tau[seen] = np.clip(self.gain * self.dy[seen] / self.dd[seen], 0.0, 1.0)
         if self.leverage and leverage is not None:
             tau /= 1.0 + self.leverage * float(leverage)

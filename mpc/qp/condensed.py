@@ -16,8 +16,9 @@ are DAQP's simple bounds; each soft state bound is one constraint row
 ``x_min - base <= (S_u U)_i <= x_max - base`` (``base = S_x x_0 + s``) marked soft, with DAQP's
 penalty ``w e + e^2 / (2 rho)`` on its violation ``e`` set to ``slack_l1 e + slack_l2 e^2``: the
 same penalty as the slack variables of the other backends (a state cannot violate both of its
-bounds at once); with ``hard_state_bounds`` the rows are plain constraints. :meth:`CondensedQP.load` forms ``P`` and the constraint rows (DAQP factors
-here); :meth:`CondensedQP.solve_from` forms only ``q`` and the row bounds from ``x_0``. DAQP keeps
+bounds at once); with ``hard_state_bounds`` the rows are plain constraints.
+:meth:`CondensedQP.load` forms ``P`` and the constraint rows (DAQP factors here);
+:meth:`CondensedQP.solve_from` forms only ``q`` and the row bounds from ``x_0``. DAQP keeps
 its working set between solves (a warm start). Selected by ``MPCSettings(backend="daqp")``; the
 tests check it against CVXPY/CLARABEL.
 """
@@ -72,7 +73,7 @@ class CondensedQP:
         lo_x = np.full(n_x, -np.inf) if w.x_min is None else w.x_min
         hi_x = np.full(n_x, np.inf) if w.x_max is None else w.x_max
         sb = np.flatnonzero(np.isfinite(lo_x) | np.isfinite(hi_x))
-        self.rows = (np.arange(N)[:, None] * n_x + sb[None]).ravel()       # rows of X under a soft bound
+        self.rows = (np.arange(N)[:, None] * n_x + sb[None]).ravel()       # rows of X under a state bound
         nS = len(self.rows)
         self.x_lo = np.tile(lo_x[sb], N).clip(-_INF, _INF)
         self.x_hi = np.tile(hi_x[sb], N).clip(-_INF, _INF)
@@ -90,11 +91,11 @@ class CondensedQP:
         self.Bb = np.zeros((N, n_x, N, n_u))                              # B_k on the diagonal
         self.lower_tri = np.tril(np.ones((N, N), dtype=bool), -1)[:, None, :, None]  # j < k
         self.M, self.nU = M, nU
-        self.model = daqp.Model()
+        self.model = None                                                   # DAQP's workspace, from the first solve
         self.options = self._options(settings)
         self.A_soft = np.zeros((0, nU))
         self.started = False
-        self.solves, self.loaded, self._r = 0, False, None
+        self.solves, self.loaded = 0, False
 
     @staticmethod
     def _options(settings: MPCSettings) -> dict:
@@ -137,8 +138,7 @@ class CondensedQP:
         self.G, self.Su, self.P = QSu.T, Su, P                              # q = G (base - r) + q0
         if self.nS:
             self.A_soft = Su[self.rows]
-        if self._r is None or not np.array_equal(r, self._r):
-            self._r, self.rb = r.copy(), r[1:].ravel()
+        self.rb = np.array(r[1:]).reshape(-1)                               # the reference of x_1 .. x_N (a copy)
         self.loaded = True
 
     def solve(self, A, B, c, x0, r, u_prev=None, H=None) -> QPSolution:
