@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from esn_torch import Start
 from mpc.errors import ConfigError, EsnMpcError
 from mpc.experiment import plotting
 from mpc.experiment.checkpoint import CheckpointError, load_checkpoint
@@ -124,7 +125,7 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
     if esn.memoryless:
         stats = esn.statistics(Z, Y)
     else:
-        starts = start_inputs(sc, x0s) if esn.start == "warm" else None
+        starts = start_inputs(sc, x0s) if esn.start == Start.WARM else None
         stats = esn.statistics(Z, Y, washout=cfg.fitting.washout, starts=starts)
     log = RunLog(run_dir, suffix=EVALUATE_SUFFIX)
     log.clear_evaluation(list(CONTROLLERS) + ["test"])

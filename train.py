@@ -22,6 +22,7 @@ import torch
 from tqdm import tqdm
 
 import esn_torch
+from esn_torch import Start
 from mpc.errors import EsnMpcError
 from mpc.experiment import plotting
 from mpc.experiment.checkpoint import save_checkpoint
@@ -111,7 +112,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     # Held-out check (the paper's Fig. 5): fit on the first steps, predict the rest, with the
     # reservoir phase 2 chose (the readout and its penalty see only the first steps).
     check = build_residual(config_of(cfg, esn), sc, Z)
-    start = start_inputs(sc, x0s[:1]) if check.start == "warm" else None
+    start = start_inputs(sc, x0s[:1]) if check.start == Start.WARM else None
     fit_readout(cfg, check, Z[:split], Y[:split], starts=start)
     pred = check.predict_sequence(Z, None if start is None else start[0])
     wo = cfg.fitting.washout

@@ -4,7 +4,7 @@ Public names: :class:`ESN` and its settings :class:`ESNConfig`, :class:`RLS`,
 :class:`Statistics`, :func:`ridge_solve`, the activation table and the error types.
 """
 from .activations import ACTIVATIONS, Activation
-from .config import ESNConfig
+from .config import ESNConfig, Start
 from .errors import CallOrderError, ConfigError, EsnMpcError, NonFiniteError, ShapeError
 from .esn import ESN
 from .mlp import MLPFeatures
@@ -14,4 +14,4 @@ from .rls import RLS
 
 __version__ = "0.3.0"
 __all__ = ["ACTIVATIONS", "ESN", "RLS", "Activation", "CallOrderError", "ConfigError", "ESNConfig", "EsnMpcError",
-           "MLPFeatures", "NonFiniteError", "ResidualNet", "ShapeError", "Statistics", "__version__", "ridge_solve"]
+           "MLPFeatures", "NonFiniteError", "ResidualNet", "ShapeError", "Start", "Statistics", "__version__", "ridge_solve"]

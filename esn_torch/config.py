@@ -1,20 +1,21 @@
 """The settings of an echo state network, validated once."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
-from ._validate import check_choice, check_int, check_number, check_positive
 from .activations import ACTIVATIONS
 from .errors import ConfigError
-
-#: How a reservoir starts a sequence: from the zero state, or warmed up on its first input held
-#: (the state it would have reached had that input been applied for long): see :meth:`ESN.initial_state`.
-STARTS = ("zero", "warm")
+from .validate import Mode, check_choice, check_int, check_number, check_positive
+from .validate import setting as _f
 
 
-def _f(default, help: str, **meta):
-    """A field with its one-line help (and command-line metadata) attached."""
-    return field(default=default, metadata={"help": help, **meta})
+class Start(Mode):
+    """How a reservoir starts a sequence: from the zero state, or warmed up on its first input
+    held (the state it would have reached had that input been applied for long): see
+    :meth:`~esn_torch.ESN.initial_state`."""
+
+    ZERO = "zero"
+    WARM = "warm"
 
 
 @dataclass(frozen=True)
@@ -42,8 +43,8 @@ class ESNConfig:
     input_to_readout: bool = _f(True, "feed the normalised input straight to the readout too")
     activation: str = _f("tanh", "reservoir activation", choices=tuple(ACTIVATIONS))
     seed: int = _f(0, "seed of the random weights")
-    start: str = _f("warm", "reservoir start of each sequence: 'warm' (settled on the input held before it, "
-                            "so no step needs washing out) or 'zero' (the paper's)", choices=STARTS)
+    start: Start = _f(Start.WARM, "reservoir start of each sequence: 'warm' (settled on the input held before it, "
+                            "so no step needs washing out) or 'zero' (the paper's)", choices=Start)
 
     def __post_init__(self) -> None:
         check_int("reservoir_size", self.reservoir_size, 0)
@@ -61,7 +62,8 @@ class ESNConfig:
                               field="input_to_readout")
         check_choice("activation", self.activation, tuple(ACTIVATIONS))
         check_int("seed", self.seed, 0)
-        check_choice("start", self.start, STARTS)
+        Start.parse("start", self.start)
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        """The settings as plain data (``start`` as its name)."""
+        return {k: v.value if isinstance(v, Mode) else v for k, v in asdict(self).items()}

@@ -6,13 +6,13 @@ from dataclasses import fields
 import torch
 from torch import nn
 
-from ._validate import check_int, check_tensor, set_input_normalisation
 from .activations import ACTIVATIONS
-from .config import ESNConfig
+from .config import ESNConfig, Start
 from .errors import ConfigError, ShapeError
 from .fitting import DEFAULT_RIDGES, STATISTICS_CHUNK, ReadoutFitting, fold_layout
 from .loop import ReservoirLoop
 from .reservoir import make_reservoir, spectral_radius
+from .validate import check_int, check_tensor, set_input_normalisation
 
 #: The warm start (:meth:`ESN.warm_state`) iterates the update with the input held until the
 #: state moves less than this in a step (a fixed point to the precision the features need) ...
@@ -91,7 +91,7 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         input_to_readout: bool = ESNConfig.input_to_readout,
         activation: str = ESNConfig.activation,
         seed: int = ESNConfig.seed,
-        start: str = ESNConfig.start,
+        start: Start | str = ESNConfig.start,
         dtype: torch.dtype | None = None,
         device: torch.device | str | None = None,
     ) -> None:
@@ -105,6 +105,7 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         self.output_size = output_size
         for f in fields(ESNConfig):
             setattr(self, f.name, getattr(cfg, f.name))
+        self.start = Start.parse("start", start)
         self.spectral_radius, self.leak_rate = float(spectral_radius), float(leak_rate)
         self.input_scaling, self.bias_scaling, self.ridge = float(input_scaling), float(bias_scaling), float(ridge)
         self.act = ACTIVATIONS[activation]
@@ -259,7 +260,7 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
     def initial_state(self, *batch: int, z: torch.Tensor | None = None) -> torch.Tensor:
         """The state a sequence starts from, ``(*batch, N_r)``: zero, or with ``start="warm"``
         :meth:`warm_state` of ``z (n_in,)`` or ``(*batch, n_in)``, the input held before the start."""
-        if self.start == "zero":
+        if self.start == Start.ZERO:
             return self.vals.new_zeros(*batch, self.reservoir_size)
         if z is None:
             raise ConfigError("a warm-started reservoir (start='warm') needs the input to warm up on", field="start")

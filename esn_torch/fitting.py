@@ -8,10 +8,10 @@ from concurrent.futures import ThreadPoolExecutor
 import torch
 from torch import nn
 
-from ._validate import check_int, check_positive, check_tensor
 from .errors import ConfigError, ShapeError
 from .ridge import GramAccumulator, Statistics, fit_selected, regularised, ridge_solve
 from .rls import RLS
+from .validate import Mode, check_int, check_positive, check_tensor
 
 #: Ridge penalties :meth:`ESN.fit_cv` chooses from by default: 1e-6 to 1e3, two per decade.
 DEFAULT_RIDGES = tuple(10.0 ** (e / 2) for e in range(-12, 7))
@@ -220,11 +220,21 @@ def _check_length(i: int, T: int, washout: int, min_samples: int) -> None:
         raise ShapeError(f"sequence {i} of length {T} leaves fewer than {min_samples} sample(s) after washout {washout}")
 
 
+class Folds(Mode):
+    """Named fold layouts of :meth:`ESN.fold_statistics` (besides a number of time blocks): one
+    fold per sequence, or that where there are at least 3 sequences and 5 time blocks otherwise."""
+
+    AUTO = "auto"
+    SEQUENCES = "sequences"
+
+
 def fold_layout(n_sequences: int, folds: int | str) -> tuple[bool, int]:
     """``(by_sequence, k)`` for :meth:`ESN.fold_statistics`'s ``folds`` over ``n_sequences`` sequences."""
-    if folds == "auto":
-        folds = "sequences" if n_sequences >= 3 else 5
-    if folds == "sequences":
+    if isinstance(folds, str):
+        folds = Folds.parse("folds", folds)
+    if folds == Folds.AUTO:
+        folds = Folds.SEQUENCES if n_sequences >= 3 else 5
+    if folds == Folds.SEQUENCES:
         if n_sequences < 2:
             raise ConfigError(f"folds='sequences' needs at least 2 sequences, got {n_sequences}", field="folds")
         return True, n_sequences

@@ -12,11 +12,12 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from ._validate import check_int, check_positive, check_tensor, set_input_normalisation
+from .config import Start
 from .errors import ConfigError, ShapeError
 from .fitting import DEFAULT_RIDGES, fold_layout
 from .ridge import Statistics, fit_selected, regularised, ridge_solve
 from .rls import RLS
+from .validate import check_int, check_positive, check_tensor, set_input_normalisation
 
 
 class MLPFeatures(nn.Module):
@@ -39,7 +40,7 @@ class MLPFeatures(nn.Module):
 
     memoryless = True
     #: Nothing to settle: its features have no state (see :class:`~esn_torch.ResidualNet`).
-    start = "zero"
+    start = Start.ZERO
     #: Its seed draws no buffer (the hidden layers are trained, and stored as parameters).
     seeded_buffers = ()
 

@@ -5,6 +5,7 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
+from .config import Start
 from .ridge import Statistics
 from .rls import RLS
 
@@ -16,7 +17,7 @@ class ResidualNet(Protocol):
     :class:`~esn_torch.MLPFeatures` implement it, and the scripts call every learner through it.
 
     Capabilities, as class attributes: ``memoryless`` (its features have no state along a
-    sequence, so washout and warm starts do not apply), ``start`` (``"zero"`` or ``"warm"``: where
+    sequence, so washout and warm starts do not apply), ``start`` (a :class:`~esn_torch.config.Start`: where
     a sequence's state starts) and ``seeded_buffers`` (the buffers its seed draws, which a
     checkpoint must reproduce).
     """
@@ -27,7 +28,7 @@ class ResidualNet(Protocol):
     ridge: float
     w_out: torch.Tensor
     memoryless: bool
-    start: str
+    start: Start
     seeded_buffers: tuple
 
     def set_input_normalisation(self, center: torch.Tensor, scale: torch.Tensor) -> None: ...

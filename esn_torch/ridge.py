@@ -141,7 +141,7 @@ def fit_selected(readout, parts: list[Statistics], ridges) -> tuple[Statistics, 
     """The ridge of ``ridges`` with the least held-out error over the folds ``parts``
     (:func:`cross_validate`), set as ``readout.ridge``, and ``readout.w_out`` fitted with it on all
     samples; returns the merged statistics and ``{"ridge", "ridges", "cv_mse", "folds"}``."""
-    from ._validate import check_positive
+    from .validate import check_positive
     ridges = [check_positive("ridges[i]", b) for b in ridges]
     mse = cross_validate(parts, ridges)
     best = ridges[int(torch.argmin(mse))]

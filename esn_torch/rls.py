@@ -45,8 +45,8 @@ import numpy as np
 import torch
 from scipy.linalg import blas
 
-from ._validate import check_int, check_number, check_positive
 from .errors import CallOrderError, ShapeError
+from .validate import check_int, check_number, check_positive
 
 _BLAS = {torch.float64: (blas.dsymv, blas.dsyr), torch.float32: (blas.ssymv, blas.ssyr)}
 

@@ -10,7 +10,10 @@ set": the scenario's own value (``horizon``, ``steps``, ``backend``) or off
 (``qp_time_limit``, ``guard_factor``, ``episodes``).
 
 On the command line every field is one ``--kebab-name`` flag (the groups share one
-namespace); :func:`parse_config` turns a bad value into one line naming the flag.
+namespace, so a name is in one group only); :func:`parse_config` turns a bad value into one
+line naming the flag. A setting that takes one of a few names is a
+:class:`~esn_torch.validate.Mode`; :meth:`ExperimentConfig.from_dict` (the path of the command
+line, JSON files and checkpoints) turns each into its member.
 """
 from __future__ import annotations
 
@@ -18,36 +21,51 @@ import argparse
 import json
 import math
 import sys
-from dataclasses import MISSING, asdict, dataclass, field, fields, replace
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
 from esn_torch import ConfigError, ESNConfig
-from esn_torch._validate import check_choice, check_int, check_number, check_positive
+from esn_torch.validate import Mode, check_choice, check_int, check_number, check_positive
+from esn_torch.validate import setting as _f
 
 from ..models import JACOBIANS, SHOOTINGS
-from ..models.trust import DEFAULT_GAIN, TRUST_RULES
-from ..qp import BACKENDS
-
-#: How phase 2 chooses the readout's ridge penalty: by cross-validation of the one-step
-#: error ('cv'), of the N-step open-loop prediction error of the compensated model
-#: ('horizon', what MPC plans with), or the configured ``ridge`` ('fixed').
-RIDGE_SELECTS = ("cv", "horizon", "fixed")
-#: How phase 2 chooses the reservoir settings: as configured ('fixed'), or the best of a
-#: small grid by the same held-out error as the ridge ('cv').
-RESERVOIR_SELECTS = ("fixed", "cv")
-FITS = ("ridge", "sgd")
-#: What learns the residual: the ESN; the readout on [1; z~] alone (no reservoir, the same code);
-#: a small MLP's features with the same readout (both memoryless baselines).
-RESIDUALS = ("esn", "linear", "mlp")
-TRAIN_STATES = ("x0", "all")
-#: How far the compensated model's plan leans on the residual (mpc.models.trust): earned by
-#: open-loop predictions over the horizon ('horizon'), by one-step predictions ('one_step'), or
-#: the full residual always ('off').
-TRUSTS = tuple(TRUST_RULES) + ("off",)
+from ..models.trust import DEFAULT_GAIN, TrustRule
+from ..qp import Backend
+from .scenarios import TrainStates
 
 
-def _f(default, help: str, **meta):
-    return field(default=default, metadata={"help": help, **meta})
+class RidgeSelect(Mode):
+    """How phase 2 chooses the readout's ridge penalty: by cross-validation of the one-step
+    error ('cv'), of the N-step open-loop prediction error of the compensated model
+    ('horizon', what MPC plans with), or the configured ``ridge`` ('fixed')."""
+
+    CV = "cv"
+    HORIZON = "horizon"
+    FIXED = "fixed"
+
+
+class ReservoirSelect(Mode):
+    """How phase 2 chooses the reservoir settings: as configured ('fixed'), or the best of a
+    small grid by the same held-out error as the ridge ('cv')."""
+
+    FIXED = "fixed"
+    CV = "cv"
+
+
+class Fit(Mode):
+    """How the readout is fitted: in closed form ('ridge') or by Adam ('sgd')."""
+
+    RIDGE = "ridge"
+    SGD = "sgd"
+
+
+class Residual(Mode):
+    """What learns the residual: the ESN; the readout on [1; z~] alone (no reservoir, the same
+    code); a small MLP's features with the same readout (both memoryless baselines)."""
+
+    ESN = "esn"
+    LINEAR = "linear"
+    MLP = "mlp"
 
 
 def _optional(name: str, value, check) -> None:
@@ -59,45 +77,46 @@ def _optional(name: str, value, check) -> None:
 class FitConfig:
     """Phase 2: how the readout is fitted."""
 
-    ridge_select: str = _f("fixed", "readout penalty: 'fixed' (--ridge), 'cv' (chosen from 1e-6 to 1e3 by the held-out one-step error "
+    ridge_select: RidgeSelect = _f(RidgeSelect.FIXED, "readout penalty: 'fixed' (--ridge), 'cv' (chosen from 1e-6 to 1e3 by the held-out one-step error "
                                  "of the training sequences, or of time blocks for fewer than 3), 'horizon' (by "
                                  "the held-out N-step open-loop prediction error of the compensated model, what "
-                                 "MPC plans with)", choices=RIDGE_SELECTS)
-    reservoir_select: str = _f("fixed", "reservoir settings: 'fixed' (--leak-rate, --spectral-radius, "
+                                 "MPC plans with)", choices=RidgeSelect)
+    reservoir_select: ReservoirSelect = _f(ReservoirSelect.FIXED, "reservoir settings: 'fixed' (--leak-rate, --spectral-radius, "
                                         "--input-scaling) or 'cv' (the best of a small grid by the same "
-                                        "held-out error as the ridge)", choices=RESERVOIR_SELECTS)
+                                        "held-out error as the ridge)", choices=ReservoirSelect)
     washout: int = _f(0, "steps dropped at the start of each training sequence (the paper: 10, for a reservoir "
                          "started from zero; a warm start needs none)")
-    fit: str = _f("ridge", "readout fit: 'ridge' (closed form) or 'sgd' (Adam)", choices=FITS)
+    fit: Fit = _f(Fit.RIDGE, "readout fit: 'ridge' (closed form) or 'sgd' (Adam)", choices=Fit)
     sgd_epochs: int = _f(2000, "epochs of the SGD fit")
     sgd_lr: float = _f(1e-2, "Adam learning rate of the SGD fit")
     train_fraction: float = _f(0.7, "fraction of phase-1 steps fitted for the held-out check of Fig. 5")
     guard_factor: float | None = _f(5.0, "residual guard: soft bound at this many times the largest training "
                                          "residual ('none' = off)", type=float)
-    residual: str = _f("esn", "what learns the residual: 'esn', or the memoryless baselines 'linear' (the readout "
+    residual: Residual = _f(Residual.ESN, "what learns the residual: 'esn', or the memoryless baselines 'linear' (the readout "
                               "on [1; z~] alone, no reservoir) and 'mlp' (a small MLP's features, trained by "
-                              "Adam, under the same readout and online learning)", choices=RESIDUALS)
+                              "Adam, under the same readout and online learning)", choices=Residual)
     mlp_width: int = _f(64, "hidden units per layer of the 'mlp' residual")
     mlp_layers: int = _f(2, "hidden layers of the 'mlp' residual")
     mlp_epochs: int = _f(1500, "Adam epochs of the 'mlp' residual's features")
 
     def __post_init__(self) -> None:
-        check_choice("ridge_select", self.ridge_select, RIDGE_SELECTS)
-        check_choice("reservoir_select", self.reservoir_select, RESERVOIR_SELECTS)
+        RidgeSelect.parse("ridge_select", self.ridge_select)
+        ReservoirSelect.parse("reservoir_select", self.reservoir_select)
         check_int("washout", self.washout, 0)
-        check_choice("fit", self.fit, FITS)
+        Fit.parse("fit", self.fit)
         check_int("sgd_epochs", self.sgd_epochs, 1)
         check_positive("sgd_lr", self.sgd_lr)
         check_number("train_fraction", self.train_fraction, low=0.0, high=1.0, low_open=True, high_open=True)
         _optional("guard_factor", self.guard_factor, check_positive)
-        check_choice("residual", self.residual, RESIDUALS)
+        Residual.parse("residual", self.residual)
         check_int("mlp_width", self.mlp_width, 1)
         check_int("mlp_layers", self.mlp_layers, 1)
         check_int("mlp_epochs", self.mlp_epochs, 1)
-        if self.residual == "mlp" and (self.ridge_select == "horizon" or self.reservoir_select == "cv"):
+        if self.residual == Residual.MLP and (self.ridge_select == RidgeSelect.HORIZON
+                                              or self.reservoir_select == ReservoirSelect.CV):
             raise ConfigError("the 'mlp' residual has no reservoir and is fitted with ridge_select 'cv' or 'fixed'",
                               field="residual")
-        if self.reservoir_select == "cv" and self.ridge_select == "fixed":
+        if self.reservoir_select == ReservoirSelect.CV and self.ridge_select == RidgeSelect.FIXED:
             raise ConfigError("reservoir_select 'cv' compares held-out errors, so it needs ridge_select 'cv' or "
                               "'horizon'", field="reservoir_select")
 
@@ -109,10 +128,10 @@ class ControlConfig:
 
     horizon: int | None = _f(None, "MPC prediction horizon N (default: the scenario's)", type=int)
     steps: int | None = _f(None, "closed-loop steps (default: the scenario's)", type=int)
-    backend: str | None = _f(None, "QP backend: 'daqp' (the QP condensed in the inputs, DAQP's dense active-set "
+    backend: Backend | None = _f(None, "QP backend: 'daqp' (the QP condensed in the inputs, DAQP's dense active-set "
                                    "method; fastest), 'osqp' (OSQP's own interface on the sparse QP) or 'cvxpy' "
                                    "(the CVXPY problem, the reference) (default: the scenario's, 'daqp' for the "
-                                   "built-in ones)", type=str, choices=BACKENDS)
+                                   "built-in ones)", type=str, choices=Backend)
     jacobians: str = _f("autograd", "compensated model's stage Jacobians: 'autograd' (the reservoir's slopes by autograd "
                                     "before the measurement, the readout folded in after it), "
                                     "'analytic' (the same sensitivities in closed form), 'memory' (that plus the exact "
@@ -139,11 +158,11 @@ class ControlConfig:
                              "than this (with --sqp-iters > 1; 0 = always --sqp-iters)")
     online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop")
     forgetting: float = _f(1.0, "RLS forgetting factor in (0, 1] for the online updates")
-    trust: str = _f("one_step", "how far the compensated model's plan leans on the residual, a weight per output in "
+    trust: TrustRule = _f(TrustRule.ONE_STEP, "how far the compensated model's plan leans on the residual, a weight per output in "
                                "[0, 1] earned online: 'horizon' (the weight whose open-loop predictions over the "
                                "last N measured steps erred least), 'one_step' (the least-squares weight of the "
                                "measured residual on the predicted one) or 'off' (always the full residual)",
-                    choices=TRUSTS)
+                    choices=TrustRule)
     trust_init: float = _f(1.0, "the trust weight before anything is measured, in [0, 1]")
     trust_memory: float = _f(20.0, "steps the trust's averages remember (>= 1)")
     trust_gain: float = _f(DEFAULT_GAIN, "'one_step' trust: the weight is this times the least-squares coefficient of the "
@@ -162,7 +181,7 @@ class ControlConfig:
     def __post_init__(self) -> None:
         _optional("horizon", self.horizon, lambda n, v: check_int(n, v, 1))
         _optional("steps", self.steps, lambda n, v: check_int(n, v, 1))
-        _optional("backend", self.backend, lambda n, v: check_choice(n, v, BACKENDS))
+        _optional("backend", self.backend, Backend.parse)
         check_choice("jacobians", self.jacobians, tuple(JACOBIANS))
         check_choice("shooting", self.shooting, tuple(SHOOTINGS))
         _optional("prepare_ahead", self.prepare_ahead, _bool)
@@ -172,18 +191,18 @@ class ControlConfig:
         _bool("online", self.online)
         _bool("hard_state_bounds", self.hard_state_bounds)
         check_number("forgetting", self.forgetting, low=0.0, high=1.0, low_open=True)
-        check_choice("trust", self.trust, TRUSTS)
+        TrustRule.parse("trust", self.trust)
         check_number("trust_init", self.trust_init, low=0.0, high=1.0)
         check_number("trust_memory", self.trust_memory, low=1.0)
         check_positive("trust_leverage", self.trust_leverage, allow_zero=True)
         check_positive("trust_gain", self.trust_gain)
         _optional("input_gain_floor", self.input_gain_floor, lambda n, v: check_positive(n, v, allow_zero=True))
-        if self.trust_leverage and self.trust != "one_step":
+        if self.trust_leverage and self.trust != TrustRule.ONE_STEP:
             raise ConfigError("trust_leverage weighs the 'one_step' trust; got trust "
                               f"{self.trust!r}", field="trust_leverage")
         check_int("oracle_sqp_iters", self.oracle_sqp_iters, 1)
         check_positive("oracle_sqp_tol", self.oracle_sqp_tol, allow_zero=True)
-        if self.prepare_ahead is True and self.shooting != "multiple":
+        if self.prepare_ahead is True and not SHOOTINGS[self.shooting].preparable:
             raise ConfigError("prepare_ahead needs shooting 'multiple': a single-shooting rollout of the compensated "
                               "model depends on the readout, which the update after each measurement changes",
                               field="prepare_ahead")
@@ -193,7 +212,7 @@ class ControlConfig:
     def prepares(self) -> bool:
         """Whether the controllers prepare each step ahead (``prepare_ahead``, or by default
         wherever the compensated model's shooting allows it)."""
-        return self.shooting == "multiple" if self.prepare_ahead is None else self.prepare_ahead
+        return SHOOTINGS[self.shooting].preparable if self.prepare_ahead is None else self.prepare_ahead
 
 
 def _bool(name: str, value) -> None:
@@ -208,14 +227,15 @@ GROUPS = {"esn": ESNConfig, "fitting": FitConfig, "control": ControlConfig}
 class ExperimentConfig:
     """Everything that defines a training run; stored whole in the checkpoint.
 
-    ``seed`` is the ESN's seed (``esn.seed`` follows it) and the root of the noise seeds.
+    ``seed`` is the ESN's seed and the root of the noise seeds: ``esn.seed`` must equal it, and
+    :meth:`from_dict` and :meth:`replace` set it so (``ExperimentConfig().replace(seed=3)``).
     """
 
     scenario: str = _f("physical", "scenario: a registered name (see --list-scenarios) or 'module:function' "
                                    "for a factory in your own module")
     seed: int = _f(0, "seed of the reservoir weights, the noise and SGD")
-    train_states: str = _f("x0", "phase-1 starts: 'x0' (the paper's) or 'all' (x0 and the scenario's "
-                                 "further training starts)", choices=TRAIN_STATES)
+    train_states: TrainStates = _f(TrainStates.X0, "phase-1 starts: 'x0' (the paper's) or 'all' (x0 and the scenario's "
+                                 "further training starts)", choices=TrainStates)
     measurement_noise: float | None = _f(None, "Gaussian sensor noise, std as a fraction of each state's range "
                                                "(default: the scenario's, none for the built-in ones)", type=float)
     process_noise: float | None = _f(None, "Gaussian process noise per step, std as a fraction of each state's "
@@ -234,7 +254,7 @@ class ExperimentConfig:
         if not isinstance(self.scenario, str) or not self.scenario:
             raise ConfigError(f"scenario must be a non-empty name, got {self.scenario!r}", field="scenario")
         check_int("seed", self.seed, 0)
-        check_choice("train_states", self.train_states, TRAIN_STATES)
+        TrainStates.parse("train_states", self.train_states)
         _optional("measurement_noise", self.measurement_noise, lambda n, v: check_positive(n, v, allow_zero=True))
         _optional("process_noise", self.process_noise, lambda n, v: check_positive(n, v, allow_zero=True))
         _optional("episodes", self.episodes, lambda n, v: check_int(n, v, 1))
@@ -244,11 +264,15 @@ class ExperimentConfig:
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}",
                                   field=name)
-        if self.esn.seed != self.seed:                                   # derived: the ESN's seed is the run's
-            object.__setattr__(self, "esn", replace(self.esn, seed=self.seed))
+        for (group, name), source in DERIVED.items():
+            if getattr(getattr(self, group), name) != getattr(self, source):
+                raise ConfigError(f"{group}.{name} is the run's {source} ({getattr(self, source)!r}), got "
+                                  f"{getattr(getattr(self, group), name)!r}: set {source} alone, for example "
+                                  f"ExperimentConfig().replace({source}=...)", field=source)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """Plain data (modes as their names): what JSON files and checkpoints hold."""
+        return asdict(self, dict_factory=_plain)
 
     @classmethod
     def from_dict(cls, d: dict) -> ExperimentConfig:
@@ -260,7 +284,13 @@ class ExperimentConfig:
         return self.from_dict(_merge(self.to_dict(), _nest(changes)))
 
 
+def _plain(items) -> dict:
+    return {k: v.value if isinstance(v, Mode) else v for k, v in items}
+
+
 def _build(cls, d: dict, where: str):
+    """``cls`` from the mapping ``d``: each mode's name parsed into its member, each group built
+    from its own mapping, and each derived field (:data:`DERIVED`) set from its source."""
     if not isinstance(d, dict):
         raise ConfigError(f"{where or 'config'} must be a mapping, got {type(d).__name__}", field=where or None)
     names = {f.name: f for f in fields(cls)}
@@ -270,18 +300,39 @@ def _build(cls, d: dict, where: str):
                           f"{', '.join(sorted(names))}", field=unknown[0])
     kw = {}
     for k, v in d.items():
-        sub = GROUPS.get(k) if cls is ExperimentConfig else None
-        kw[k] = _build(sub, v, f"{k}.") if sub is not None else v
+        mode = names[k].metadata.get("choices")
+        if isinstance(mode, type) and issubclass(mode, Mode) and v is not None:
+            v = mode.parse(k, v)
+        kw[k] = v
+    if cls is ExperimentConfig:
+        for group, sub in GROUPS.items():
+            given = kw.get(group, {})
+            if isinstance(given, dict):
+                derived = {name: kw.get(source, names[source].default)
+                           for (g, name), source in DERIVED.items() if g == group}
+                kw[group] = _build(sub, {**given, **derived}, f"{group}.")
     return cls(**kw)
 
 
-#: Flat field name -> the group that holds it (``None``: the top level).
-FIELD_GROUP = {f.name: None for f in fields(ExperimentConfig) if f.name not in GROUPS}
-for _group, _cls in GROUPS.items():
-    for _field in fields(_cls):
-        FIELD_GROUP.setdefault(_field.name, _group)
-#: Fields without a flag: derived from another one.
-NO_FLAG = {"seed@esn"}
+#: Fields of a group that a top-level setting sets (``esn.seed`` is the run's ``seed``): no flag.
+DERIVED = {("esn", "seed"): "seed"}
+
+
+def _field_groups() -> dict:
+    """Flat field name -> the group that holds it (``None``: the top level); a name in two places
+    (the command line has one namespace) is refused."""
+    out = {f.name: None for f in fields(ExperimentConfig) if f.name not in GROUPS}
+    for group, cls in GROUPS.items():
+        for f in fields(cls):
+            if (group, f.name) in DERIVED:
+                continue
+            if f.name in out:
+                raise TypeError(f"setting {f.name!r} is in both {out[f.name] or 'the top level'} and {group}")
+            out[f.name] = group
+    return out
+
+
+FIELD_GROUP = _field_groups()
 
 
 def _nest(flat: dict) -> dict:
@@ -316,7 +367,7 @@ def _all_fields():
             yield f.name, f
     for g, cls in GROUPS.items():
         for f in fields(cls):
-            if f"{f.name}@{g}" not in NO_FLAG:
+            if (g, f.name) not in DERIVED:
                 yield f.name, f
 
 
@@ -333,6 +384,9 @@ def parse_value(name: str, text: str):
     kind = f.metadata.get("type", type(default))
     if default is None and text.strip().lower() == "none":
         return None
+    mode = f.metadata.get("choices")
+    if isinstance(mode, type) and issubclass(mode, Mode):
+        return mode.parse(name, text)
     if kind is bool:
         if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
             raise ConfigError(f"{name} must be true or false, got {text!r}", field=name)
@@ -381,7 +435,7 @@ def config_from_args(ns: argparse.Namespace) -> ExperimentConfig:
     if getattr(ns, "config", None):
         base = load_config_file(ns.config)
     given = {}
-    for name, _f in _all_fields():
+    for name, _field in _all_fields():
         v = getattr(ns, name, None)
         if v is not None:
             given[name] = v if isinstance(v, bool) else parse_value(name, v)

@@ -28,6 +28,8 @@ import torch
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
+from esn_torch.validate import Mode
+
 from ..loop import run_closed_loop, trust_summary
 from .config import ExperimentConfig
 from .pipeline import (
@@ -43,9 +45,17 @@ from .pipeline import (
 from .scenarios import scenario_ref
 
 
+class JobKind(Mode):
+    """A job runs the baselines (nominal and oracle, once per start) or one seed's compensated
+    controller."""
+
+    BASELINE = "baseline"
+    COMPENSATED = "compensated"
+
+
 @dataclass(frozen=True)
 class Job:
-    kind: str            # "baseline" | "compensated"
+    kind: JobKind
     config: str          # ExperimentConfig.to_dict() as sorted JSON (hashable, picklable)
     state: int           # index into the scenario's test_x0; PROTOCOL_STATE: its x0
     seed: int = 0
@@ -89,7 +99,7 @@ def _run_job(job: Job) -> dict:
     sc = scenario_for(cfg)
     x0 = sc.x0 if job.state == PROTOCOL_STATE else sc.test_x0[job.state]
     out = {"scenario": cfg.scenario, "kind": job.kind, "state": job.state, "seed": job.seed, "x0": x0.tolist()}
-    if job.kind == "baseline":
+    if job.kind == JobKind.BASELINE:
         b = make_baselines(cfg, sc)
         for name in ("nominal", "oracle"):                                # the same draws for each controller
             out[name] = _cost(run_closed_loop(sc.plant, getattr(b, name), x0, sc.steps,
@@ -114,8 +124,8 @@ def jobs_for_test_set(cfg: ExperimentConfig, seeds, states=None, threads: int = 
     sc = scenario_for(cfg)
     key = json.dumps(cfg.to_dict(), sort_keys=True)
     idx = range(len(sc.test_x0)) if states is None else states
-    jobs = [Job("baseline", key, i, threads=threads) for i in idx]
-    jobs += [Job("compensated", key, i, s, threads=threads) for s in seeds for i in idx]
+    jobs = [Job(JobKind.BASELINE, key, i, threads=threads) for i in idx]
+    jobs += [Job(JobKind.COMPENSATED, key, i, s, threads=threads) for s in seeds for i in idx]
     return jobs
 
 
@@ -140,10 +150,10 @@ def run_jobs(jobs: list[Job], executor: cf.Executor | None = None, max_workers: 
 def summarise(results: list[dict]) -> dict:
     """The ``test`` object of ``metrics.json``: per state and overall recovered fractions
     (loops that diverged are counted in ``diverged`` and left out of the means)."""
-    base = {r["state"]: r for r in results if r["kind"] == "baseline"}
+    base = {r["state"]: r for r in results if r["kind"] == JobKind.BASELINE}
     per_state, all_rf, diverged = [], [], 0
     for i in sorted(base):
-        comp = [r["compensated"] for r in results if r["kind"] == "compensated" and r["state"] == i]
+        comp = [r["compensated"] for r in results if r["kind"] == JobKind.COMPENSATED and r["state"] == i]
         diverged += sum(c is None for c in comp) + (base[i]["nominal"] is None) + (base[i]["oracle"] is None)
         inf = lambda v: np.inf if v is None else v
         rf = [recovered_fraction(inf(base[i]["nominal"]), inf(c), inf(base[i]["oracle"])) for c in comp]
@@ -156,11 +166,11 @@ def summarise(results: list[dict]) -> dict:
                           "recovered_fraction_mean": float(np.mean(rf)) if rf else None,
                           "recovered_fraction_std": float(np.std(rf)) if rf else None})
     mean = lambda key: float(np.mean([s[key] for s in per_state if s[key] is not None]))
-    return {"states": per_state, "seeds": len([r for r in results if r["kind"] == "compensated"]) // max(1, len(base)),
+    return {"states": per_state, "seeds": len([r for r in results if r["kind"] == JobKind.COMPENSATED]) // max(1, len(base)),
             "diverged": diverged,
             "recovered_fraction_mean": float(np.mean(all_rf)) if all_rf else None,
             "recovered_fraction_std": float(np.std(all_rf)) if all_rf else None,
             "recovered_fraction_min": float(np.min(all_rf)) if all_rf else None,
-            "ridges": sorted({r["ridge"] for r in results if r["kind"] == "compensated" and "ridge" in r}),
+            "ridges": sorted({r["ridge"] for r in results if r["kind"] == JobKind.COMPENSATED and "ridge" in r}),
             "nominal_cost_mean": mean("nominal_cost"), "compensated_cost_mean": mean("compensated_cost_mean"),
             "oracle_cost_mean": mean("oracle_cost")}

@@ -24,14 +24,15 @@ import numpy as np
 import torch
 
 from esn_torch import ESN, MLPFeatures, Statistics, ridge_solve
-from esn_torch._validate import check_int
+from esn_torch.config import Start
+from esn_torch.validate import check_int
 
 from ..controller import MPCController
 from ..errors import ConfigError
 from ..loop import Trajectory, run_closed_loop
 from ..models import ClosedFormJacobians, CompensatedModel, ResidualModel
 from ..models.trust import make_trust
-from .config import ExperimentConfig
+from .config import ExperimentConfig, Fit, ReservoirSelect, Residual, RidgeSelect
 from .scenarios import Scenario, get_scenario
 
 #: Floor on the per-input standard deviation used to normalise ESN inputs, so
@@ -156,7 +157,7 @@ def start_inputs(sc: Scenario, x0s) -> list[torch.Tensor]:
 def esn_config(cfg: ExperimentConfig, sc: Scenario):
     """The ESN settings of ``cfg`` with the scenario's overrides (no reservoir for the 'linear' residual)."""
     esn = replace(cfg.esn, **sc.esn_overrides) if sc.esn_overrides else cfg.esn
-    return replace(esn, reservoir_size=0, input_to_readout=True) if cfg.fitting.residual == "linear" else esn
+    return replace(esn, reservoir_size=0, input_to_readout=True) if cfg.fitting.residual == Residual.LINEAR else esn
 
 
 def build_residual(cfg: ExperimentConfig, sc: Scenario, Z):
@@ -164,7 +165,7 @@ def build_residual(cfg: ExperimentConfig, sc: Scenario, Z):
     of ``Z`` (a tensor or a list): an :class:`~esn_torch.ESN` ('esn'; 'linear' is one without a
     reservoir) or an :class:`~esn_torch.MLPFeatures` ('mlp')."""
     Z = torch.cat(list(Z)) if isinstance(Z, (list, tuple)) else Z
-    if cfg.fitting.residual == "mlp":
+    if cfg.fitting.residual == Residual.MLP:
         fc = cfg.fitting
         learner = MLPFeatures(sc.n_z, sc.n_d, (fc.mlp_width,) * fc.mlp_layers, ridge=cfg.esn.ridge, seed=cfg.seed,
                               dtype=torch.float64)
@@ -190,15 +191,15 @@ def fit_readout(cfg: ExperimentConfig, esn: ESN, Z, Y, report: dict | None = Non
     fc = cfg.fitting
     esn.fit_features(Z, Y, epochs=fc.mlp_epochs, lr=fc.sgd_lr)            # a fixed reservoir: nothing
     if esn.memoryless:                                                    # no washout, no starts
-        if fc.ridge_select == "cv":
+        if fc.ridge_select == RidgeSelect.CV:
             stats, info = esn.fit_cv(Z, Y)
             if report is not None:
                 report.update(info)
             return stats
         return esn.fit(Z, Y)
     kw = dict(washout=fc.washout, starts=starts)
-    if fc.ridge_select in ("cv", "horizon"):
-        if fc.ridge_select == "cv":
+    if fc.ridge_select != RidgeSelect.FIXED:
+        if fc.ridge_select == RidgeSelect.CV:
             stats, info = esn.fit_cv(Z, Y, **kw)
         else:
             if sc is None or xus is None:
@@ -211,10 +212,10 @@ def fit_readout(cfg: ExperimentConfig, esn: ESN, Z, Y, report: dict | None = Non
                           "beyond it", ResultWarning, stacklevel=2)
         if report is not None:
             report.update(info)
-        if fc.fit == "sgd":
+        if fc.fit == Fit.SGD:
             esn.fit_sgd(Z, Y, epochs=fc.sgd_epochs, lr=fc.sgd_lr, seed=cfg.seed, **kw)
         return stats
-    if fc.fit == "sgd":
+    if fc.fit == Fit.SGD:
         esn.fit_sgd(Z, Y, epochs=fc.sgd_epochs, lr=fc.sgd_lr, seed=cfg.seed, **kw)
         return esn.statistics(Z, Y, **kw)
     return esn.fit(Z, Y, **kw)
@@ -313,9 +314,9 @@ def fit_esn(cfg: ExperimentConfig, sc: Scenario, Zs, Ys, report: dict | None = N
         x0s = first_states(trajs) if x0s is None else x0s
         xus = recorded(trajs) if xus is None else xus
     candidates = [cfg]
-    if cfg.fitting.reservoir_select == "cv":
+    if cfg.fitting.reservoir_select == ReservoirSelect.CV:
         candidates = [replace(cfg, esn=replace(cfg.esn, **g)) for g in RESERVOIR_GRID]
-    if cfg.esn.start == "warm" and x0s is None:
+    if cfg.esn.start == Start.WARM and x0s is None:
         raise ConfigError("a warm-started reservoir needs each training sequence's first state (x0s)", field="start")
     starts = None if x0s is None else start_inputs(sc, x0s)
     best = None

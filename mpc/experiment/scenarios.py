@@ -24,6 +24,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
+from esn_torch.validate import Mode
+
 from ..errors import ConfigError, ShapeError, UnknownNameError
 from ..models import DynamicsModel, LinearModel, linearize_at
 from ..qp import MPCSettings
@@ -39,6 +41,14 @@ from .plants import (
     euler_spring_damper,
     pendulum_linearised,
 )
+
+
+class TrainStates(Mode):
+    """Phase 1's starts: the scenario's ``x0`` alone (the paper's) or with its further training
+    starts (:meth:`Scenario.training_states`)."""
+
+    X0 = "x0"
+    ALL = "all"
 
 
 @dataclass
@@ -100,11 +110,9 @@ class Scenario:
 
     def training_states(self, which: str = "x0") -> list[np.ndarray]:
         """``"x0"``: the initial state alone (the paper's protocol); ``"all"``: ``x0`` and ``train_x0``."""
-        if which == "x0":
+        if TrainStates.parse("train_states", which) == TrainStates.X0:
             return [np.asarray(self.x0, float)]
-        if which == "all":
-            return [np.asarray(self.x0, float)] + [np.asarray(x, float) for x in self.train_x0]
-        raise ConfigError(f"training states must be 'x0' or 'all', got {which!r}", field="train_states")
+        return [np.asarray(self.x0, float)] + [np.asarray(x, float) for x in self.train_x0]
 
     @property
     def n_d(self) -> int:

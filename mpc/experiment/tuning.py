@@ -28,6 +28,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from esn_torch.config import Start
+from esn_torch.validate import Mode
+
 from ..loop import run_closed_loop
 from .config import ExperimentConfig
 from .pipeline import (
@@ -43,36 +46,44 @@ from .pipeline import (
 )
 from .scenarios import Scenario
 
-OBJECTIVES = ("offline", "closed_loop")
+
+class Score(Mode):
+    """What a trial is scored by (see the module docstring)."""
+
+    OFFLINE = "offline"
+    CLOSED_LOOP = "closed_loop"
+
+
+OBJECTIVES = Score.names()
 
 
 @dataclass(frozen=True)
 class Dim:
-    """One search dimension: ``kind`` is ``"int"``, ``"float"`` or ``"categorical"``."""
+    """One search dimension: ``kind`` is ``int`` or ``float`` (a range), or ``None`` (``choices``)."""
 
-    kind: str
+    kind: type | None = None
     low: float | None = None
     high: float | None = None
     log: bool = False
     choices: tuple = ()
 
     def suggest(self, trial, name: str):
-        if self.kind == "int":
+        if self.kind is int:
             return trial.suggest_int(name, int(self.low), int(self.high), log=self.log)
-        if self.kind == "float":
+        if self.kind is float:
             return trial.suggest_float(name, self.low, self.high, log=self.log)
         return trial.suggest_categorical(name, list(self.choices))
 
 
 #: What a trial samples (flat setting names of :class:`~mpc.experiment.ExperimentConfig`).
 SPACE = {
-    "reservoir_size": Dim("int", 50, 1500, log=True),
-    "degree": Dim("int", 1, 10),
-    "leak_rate": Dim("float", 0.05, 1.0, log=True),
-    "spectral_radius": Dim("float", 0.1, 1.5),
-    "input_scaling": Dim("float", 0.1, 3.0, log=True),
-    "ridge": Dim("float", 1e-6, 1e3, log=True),
-    "start": Dim("categorical", choices=("zero", "warm")),
+    "reservoir_size": Dim(int, 50, 1500, log=True),
+    "degree": Dim(int, 1, 10),
+    "leak_rate": Dim(float, 0.05, 1.0, log=True),
+    "spectral_radius": Dim(float, 0.1, 1.5),
+    "input_scaling": Dim(float, 0.1, 3.0, log=True),
+    "ridge": Dim(float, 1e-6, 1e3, log=True),
+    "start": Dim(choices=Start.names()),
 }
 
 
@@ -80,9 +91,7 @@ class Objective:
     """The objective of a study (see the module docstring): ``objective(trial) -> float`` (lower is better)."""
 
     def __init__(self, base: ExperimentConfig, kind: str, seeds, on_trial=None) -> None:
-        if kind not in OBJECTIVES:
-            raise ValueError(kind)                                         # checked by the caller first
-        self.base, self.kind, self.seeds, self.on_trial = base, kind, list(seeds), on_trial
+        self.base, self.kind, self.seeds, self.on_trial = base, Score.parse("objective", kind), list(seeds), on_trial
         self.sc: Scenario = scenario_for(base)
         trajs, self.Zs, self.Ys = collect_all(base, self.sc)              # phase 1 once: it needs no ESN
         self.x0s, self.xus = first_states(trajs), recorded(trajs)
@@ -101,15 +110,15 @@ class Objective:
         """The base settings with a trial's: its ridge is used as is (``ridge_select="fixed"``); a warm
         start needs no washout."""
         extra = {"ridge_select": "fixed", "reservoir_select": "fixed"}
-        if params.get("start") == "warm":
+        if params.get("start") == Start.WARM:
             extra["washout"] = 0
         return self.base.replace(**params, **extra)
 
     def score(self, cfg: ExperimentConfig, seed: int) -> float:
         cfg = cfg.replace(seed=seed)
         esn, stats, cfg = fit_esn(cfg, self.sc, self.Zs, self.Ys, x0s=self.x0s, xus=self.xus)
-        if self.kind == "offline":
-            starts = start_inputs(self.sc, self.x0s) if cfg.esn.start == "warm" else None
+        if self.kind == Score.OFFLINE:
+            starts = start_inputs(self.sc, self.x0s) if cfg.esn.start == Start.WARM else None
             _, info = horizon_cv(cfg, self.sc, esn, self.Zs, self.Ys, self.xus, starts=starts, ridges=[cfg.esn.ridge])
             return float(info["horizon_mse"][0])
         left = []
@@ -157,7 +166,7 @@ def best_settings(study, base: ExperimentConfig) -> dict:
     """The best trial as a settings file for ``train.py --config``: ``{"config": {...}, ...}``."""
     best = study.best_trial
     settings = {**best.params, "ridge_select": "fixed", "reservoir_select": "fixed", "scenario": base.scenario}
-    if best.params.get("start") == "warm":
+    if best.params.get("start") == Start.WARM:
         settings["washout"] = 0
     return {"config": settings, "objective": best.value, "trial": best.number, "study": study.study_name,
             "trials": len(study.trials)}

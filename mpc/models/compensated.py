@@ -25,7 +25,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from esn_torch import ESN, RLS
+from esn_torch import ESN, RLS, Start
 
 from ..arrays import on_host
 from ..errors import ConfigError, NonFiniteError, ShapeError, UnknownNameError
@@ -483,7 +483,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         self.state = esn.vals.new_zeros(esn.reservoir_size)             # until reset(x0) starts a run
         self._expected = None
         self.stats = {"skipped_observations": 0, "held_states": 0, "input_gains_kept": 0}
-        if esn.start == "zero":
+        if esn.start == Start.ZERO:
             self.reset()
 
     @property
@@ -720,7 +720,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         if x0 is not None and not bool(torch.isfinite(x0).all()):
             raise NonFiniteError(f"the initial state of a run must be finite, got {x0.tolist()}")
         z0 = None if x0 is None else self.z(x0, self.u_rest)
-        if self.esn.start == "warm" and z0 is None:
+        if self.esn.start == Start.WARM and z0 is None:
             raise ConfigError("a warm-started reservoir needs the run's initial state: reset(x0)", field="start")
         self.state = self.esn.initial_state(z=z0)
         self._expected = None

@@ -7,11 +7,23 @@ import numpy as np
 import scipy.linalg
 import torch
 
+from esn_torch.validate import Mode
+
 from ..errors import ConfigError, NonFiniteError, ShapeError
 from .base import DynamicsModel, Linearization, check_xu
 
 #: How :func:`linearize_at` discretises a continuous-time linearisation over ``dt``.
-DISCRETISATIONS = ("exact", "euler")
+
+
+class Discretisation(Mode):
+    """How :func:`linearize_ode` discretises: exactly (the matrix exponential, the input held) or
+    by one forward-Euler step."""
+
+    EXACT = "exact"
+    EULER = "euler"
+
+
+DISCRETISATIONS = Discretisation.names()
 
 
 class LinearModel(DynamicsModel):
@@ -76,8 +88,7 @@ def linearize_at(f: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x_op, 
 
     Returns a float64 :class:`LinearModel`.
     """
-    if method not in DISCRETISATIONS:
-        raise ConfigError(f"method must be one of {DISCRETISATIONS}, got {method!r}", field="method")
+    method = Discretisation.parse("method", method)
     x0 = torch.as_tensor(np.asarray(x_op, dtype=float), dtype=torch.float64)
     u0 = torch.as_tensor(np.asarray(u_op, dtype=float), dtype=torch.float64)
     if x0.dim() != 1 or u0.dim() != 1:
@@ -94,7 +105,7 @@ def linearize_at(f: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x_op, 
     if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
         raise ConfigError(f"dt must be a finite number > 0, got {dt!r}", field="dt")
     n, m = Bc.shape
-    if method == "euler":
+    if method == Discretisation.EULER:
         return LinearModel(torch.eye(n, dtype=torch.float64) + dt * Ac, dt * Bc, dt * e)
     big = np.zeros((n + m + 1, n + m + 1))
     big[:n, :n], big[:n, n:n + m], big[:n, n + m] = Ac.numpy(), Bc.numpy(), e.numpy()

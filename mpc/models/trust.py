@@ -40,17 +40,29 @@ from collections import deque
 import numpy as np
 import torch
 
+from esn_torch.validate import Mode
+
 from ..arrays import as_array
 from ..errors import ConfigError
 
 #: :class:`OneStepTrust`'s default ``gain`` (see the module docstring).
 DEFAULT_GAIN = 1.25
 
-#: Trust rules by name (``CompensatedModel(trust=...)``, ``--trust``).
-TRUST_RULES: dict[str, type] = {}
+
+class TrustRule(Mode):
+    """How far the plan leans on the residual (``CompensatedModel(trust=...)``, ``--trust``): by
+    :class:`HorizonTrust`, by :class:`OneStepTrust`, or the full residual always (``"off"``)."""
+
+    HORIZON = "horizon"
+    ONE_STEP = "one_step"
+    OFF = "off"
 
 
-def _rule(name: str):
+#: The trust rules' classes by name.
+TRUST_RULES: dict[TrustRule, type] = {}
+
+
+def _rule(name: TrustRule):
     def deco(cls):
         cls.name = name
         TRUST_RULES[name] = cls
@@ -99,7 +111,7 @@ class Trust:
         raise NotImplementedError
 
 
-@_rule("one_step")
+@_rule(TrustRule.ONE_STEP)
 class OneStepTrust(Trust):
     """``tau_i`` = the least-squares coefficient of the measured residual on the predicted one (see the
     module docstring), times ``1 / (1 + leverage * phi' P phi)`` when ``leverage > 0``."""
@@ -139,7 +151,7 @@ class OneStepTrust(Trust):
         return self.tau
 
 
-@_rule("horizon")
+@_rule(TrustRule.HORIZON)
 class HorizonTrust(Trust):
     """``tau_i`` = the minimiser over a grid of output ``i``'s averaged open-loop error over the last
     ``horizon`` measured steps (see the module docstring).
@@ -207,10 +219,9 @@ def make_trust(rule, *, init: float = 1.0, memory: float = 20.0, horizon: int = 
     when it is a :class:`Trust` already."""
     if rule is None or isinstance(rule, Trust):
         return rule
-    if rule == "off":
+    rule = TrustRule.parse("trust", rule)
+    if rule == TrustRule.OFF:
         return None
-    if rule not in TRUST_RULES:
-        raise ConfigError(f"trust must be one of {sorted(TRUST_RULES) + ['off']}, got {rule!r}", field="trust")
-    if rule == "horizon":
+    if rule == TrustRule.HORIZON:
         return HorizonTrust(init=init, memory=memory, horizon=horizon, grid=grid)
     return OneStepTrust(init=init, memory=memory, leverage=leverage, gain=gain)

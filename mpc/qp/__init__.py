@@ -13,7 +13,7 @@ from .condensed import CondensedQP
 from .cvxpy_qp import CvxpyQP
 from .osqp_qp import OsqpQP
 from .protocol import QP, QPSolution
-from .settings import BACKENDS, MPCSettings, Weights, terminal_weight
+from .settings import BACKENDS, Backend, MPCSettings, Terminal, Weights, terminal_weight
 
 #: Backend name -> QP class (see :data:`~mpc.qp.settings.BACKENDS`).
 QP_BACKENDS = {"cvxpy": CvxpyQP, "osqp": OsqpQP, "daqp": CondensedQP}
@@ -26,5 +26,5 @@ def make_qp(n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = 
     return QP_BACKENDS[settings.backend](n_x, n_u, settings, P_f, memory=memory)
 
 
-__all__ = ["BACKENDS", "QP", "QP_BACKENDS", "CondensedQP", "CvxpyQP", "MPCSettings", "OsqpQP", "QPSolution", "Weights", "make_qp",
+__all__ = ["BACKENDS", "QP", "Backend", "Terminal", "QP_BACKENDS", "CondensedQP", "CvxpyQP", "MPCSettings", "OsqpQP", "QPSolution", "Weights", "make_qp",
            "terminal_weight"]

@@ -7,12 +7,32 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
+from esn_torch.validate import Mode
+
 from ..errors import ConfigError, ShapeError
 
-#: ``"cvxpy"``: the CVXPY-parameterised QP (any CVXPY solver); ``"osqp"``: the same QP
-#: assembled once and solved through OSQP's own interface (a fraction of the overhead);
-#: ``"daqp"``: the same QP condensed in the inputs and solved by DAQP's dense active-set method.
-BACKENDS = ("cvxpy", "osqp", "daqp")
+
+class Backend(Mode):
+    """``"cvxpy"``: the CVXPY-parameterised QP (any CVXPY solver); ``"osqp"``: the same QP
+    assembled once and solved through OSQP's own interface (a fraction of the overhead);
+    ``"daqp"``: the same QP condensed in the inputs and solved by DAQP's dense active-set method."""
+
+    CVXPY = "cvxpy"
+    OSQP = "osqp"
+    DAQP = "daqp"
+
+
+class Terminal(Mode):
+    """A named terminal weight: ``"Q"`` (``P_f = Q``) or ``"dare"`` (the infinite-horizon LQR cost
+    of the nominal model)."""
+
+    Q = "Q"
+    DARE = "dare"
+
+
+BACKENDS = Backend.names()
+#: The CVXPY solver the other backends' settings leave as it is.
+DEFAULT_SOLVER = "OSQP"
 
 #: Eigenvalue tolerance when checking that weights are PSD (relative to their norm).
 PSD_TOL = 1e-10
@@ -54,9 +74,9 @@ class MPCSettings:
     R_delta: object = None
     slack_l1: float = 1e4
     slack_l2: float = 1e2
-    solver: str = "OSQP"
+    solver: str = DEFAULT_SOLVER
     solver_options: dict = field(default_factory=dict)
-    backend: str = "daqp"
+    backend: Backend = Backend.DAQP
     time_limit: float | None = None
     accept_inaccurate: bool = False
     hard_state_bounds: bool = False
@@ -65,9 +85,8 @@ class MPCSettings:
         N = self.horizon
         if isinstance(N, bool) or not isinstance(N, int) or N < 1:
             raise ConfigError(f"horizon must be an int >= 1, got {N!r}", field="horizon")
-        if self.backend not in BACKENDS:
-            raise ConfigError(f"backend must be one of {BACKENDS}, got {self.backend!r}", field="backend")
-        if self.solver != "OSQP" and self.backend != "cvxpy":
+        Backend.parse("backend", self.backend)
+        if self.solver != DEFAULT_SOLVER and self.backend != Backend.CVXPY:
             raise ConfigError(f"solver names the CVXPY solver, so solver={self.solver!r} needs backend='cvxpy' "
                               f"(got backend={self.backend!r})", field="solver")
         for name in ("slack_l1", "slack_l2"):
@@ -79,13 +98,13 @@ class MPCSettings:
             if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and t > 0):
                 raise ConfigError(f"time_limit must be a finite number of seconds > 0 or None, got {t!r}",
                                   field="qp_time_limit")
-            if self.solver != "OSQP" and self.backend != "daqp":
+            if self.solver != DEFAULT_SOLVER and self.backend != Backend.DAQP:
                 raise ConfigError(f"time_limit needs the OSQP solver or the daqp backend, got solver {self.solver!r}",
                                   field="qp_time_limit")
         if not isinstance(self.terminal, str):
             np.asarray(self.terminal, dtype=float)
-        elif self.terminal not in ("Q", "dare"):
-            raise ConfigError(f"terminal must be 'Q', 'dare' or a matrix, got {self.terminal!r}", field="terminal")
+        else:
+            Terminal.parse("terminal", self.terminal)
         if not isinstance(self.solver_options, dict):
             raise ConfigError(f"solver_options must be a dict, got {type(self.solver_options).__name__}",
                               field="solver_options")
@@ -98,7 +117,7 @@ class MPCSettings:
 
     def options(self) -> dict:
         """The solver options: for OSQP its accurate defaults, the time limit, then ``solver_options``."""
-        if self.solver != "OSQP":
+        if self.solver != DEFAULT_SOLVER:
             return dict(self.solver_options)
         limit = {} if self.time_limit is None else {"time_limit": float(self.time_limit)}
         return {**OSQP_DEFAULTS, "verbose": False, **limit, **self.solver_options}
@@ -151,7 +170,7 @@ def terminal_weight(settings: MPCSettings, A: np.ndarray | None = None, B: np.nd
     """``P_f`` from ``settings.terminal``; ``"dare"`` needs the nominal ``A, B``."""
     term = settings.terminal
     if isinstance(term, str):
-        if term == "Q":
+        if term == Terminal.Q:
             return np.asarray(settings.Q, dtype=float)
         if A is None or B is None:
             raise ConfigError("terminal='dare' needs the nominal A and B", field="terminal")

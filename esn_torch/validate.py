@@ -1,11 +1,14 @@
-"""Input checks shared by the ESN modules.
+"""Input checks and setting types shared by the ESN modules and the experiment harness.
 
 Every public entry point calls these before touching its state, so that a bad
-argument fails with a message naming what was expected and what came.
+argument fails with a message naming what was expected and what came. A setting that
+takes one of a few names is a :class:`Mode`, parsed once where the setting comes in.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import field
+from enum import Enum
 
 import torch
 
@@ -44,6 +47,38 @@ def check_int(name: str, value, low: int, high: int | None = None) -> int:
         rng = f">= {low}" if high is None else f"in [{low}, {high}]"
         raise ConfigError(f"{name} must be an int {rng}, got {value}", field=name)
     return value
+
+
+class Mode(str, Enum):
+    """A setting that takes one of a few names.
+
+    Its members are the strings themselves (``Start.WARM == "warm"``, ``str(Start.WARM) ==
+    "warm"``), so a config read from JSON compares, hashes and serialises the same; code
+    compares members, never string literals. :meth:`parse` turns a name into its member.
+    """
+
+    def __str__(self) -> str:
+        return str(self.value)
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        return tuple(m.value for m in cls)
+
+    @classmethod
+    def parse(cls, name: str, value) -> Mode:
+        """The member named ``value`` (a member or its string); :class:`ConfigError` naming the
+        setting ``name`` and the choices otherwise."""
+        try:
+            return cls(value)
+        except ValueError:
+            raise ConfigError(f"{name} must be one of {', '.join(map(repr, cls.names()))}; got {value!r}",
+                              field=name) from None
+
+
+def setting(default, help: str, **meta):
+    """A dataclass field with its one-line help (and command-line metadata: ``type``,
+    ``choices``) attached."""
+    return field(default=default, metadata={"help": help, **meta})
 
 
 def check_choice(name: str, value, choices) -> str:
