@@ -310,4 +310,5 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         return y, states[-1]
 
 
-__all__ = ["DEFAULT_RIDGES", "ESN", "STATISTICS_CHUNK", "fold_layout"]
+__all__ = ["DEFAULT_RIDGES", "ESN", "STATISTICS_CHUNK", "WARMUP_CHECK_EVERY", "WARMUP_MAX_STEPS", "WARMUP_TOL",
+           "fold_layout"]

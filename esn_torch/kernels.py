@@ -9,7 +9,7 @@ input terms ``inp`` ``(T, B, N_r)``,
 
 with ``f`` one of :data:`CODES` (tanh as ``sign(p) (1 - e) / (1 + e)``, ``e = exp(-2 |p|)``, within
 2.3e-16 of the correctly rounded value; in :func:`drive` through an ``expm1`` of plain arithmetic
-that the compiler vectorises (:func:`_tanh_`), several times cheaper than the C library's
+that the compiler vectorises (``_tanh_``), several times cheaper than the C library's
 ``tanh``). :func:`drive` runs all ``T`` steps (keeping ``t_k`` and ``r_k`` where asked) without
 the GIL and without per-step Python; :func:`cell` is one step of one state, for loops whose next
 input depends on the state (a closed-loop rollout). Where numba is missing, or for a device,
@@ -34,6 +34,7 @@ CODES = {"tanh": 0, "sigmoid": 1, "identity": 2}
 #: An empty array for what a call does not keep.
 _NONE = {np.float64: np.zeros((0, 0, 0)), np.float32: np.zeros((0, 0, 0), dtype=np.float32)}
 
+#: Whether the compiled loops are used (numba imported; set False to run the torch loop).
 ENABLED = numba is not None
 
 

@@ -33,7 +33,7 @@ class ReservoirLoop:
         return kernel
 
     def cell(self, like: torch.Tensor):
-        """The update of :meth:`update` in place, for states shaped like ``like (..., N_r)``:
+        """The update of :meth:`~esn_torch.ESN.update` in place, for states shaped like ``like (..., N_r)``:
 
             ``cell(s, inp, act, out, recur=None)``:  ``recur <- W s``,
             ``act <- f(inp + recur)``, ``out <- lerp(s, act, a)``

@@ -25,8 +25,8 @@ first order. Without a prepared step (the first, or after the plan was lost)
 a call does the whole step. Further SQP iterations linearise at the measured
 state as usual.
 
-The torch/numpy crossing happens once per iteration, in :meth:`_solve_qp` (and
-:meth:`_load` for a prepared step).
+The torch/numpy crossing happens once per iteration, in ``_solve_qp`` (and
+``_load`` for a prepared step).
 
 Nothing stops the loop: when a step yields no plan (the QP is infeasible,
 inaccurate or fails, the linearisation is not finite, or the measurement is
@@ -85,7 +85,7 @@ class MPCController:
         terminal_model: linear model for ``terminal='dare'`` (default: ``model`` if linear).
         qp: a :class:`~mpc.qp.QP` to use (default: :func:`~mpc.qp.make_qp` of ``settings``).
         fallback: controller ``x -> u`` used when no plan is left (see below).
-        prepare_ahead: let :meth:`prepare` do the linearisation before the measurement
+        prepare_ahead: let :meth:`MPCController.prepare` do the linearisation before the measurement
             (see the module docstring); ``prepare`` is then called between steps (the
             closed loop of :func:`mpc.run_closed_loop` does).
         dither: ``dither(k) -> (n_u,)`` an excitation added to the planned input of step ``k``

@@ -5,7 +5,7 @@ training starts, noise, episodes) and three groups: ``esn`` (an
 :class:`esn_torch.ESNConfig`), ``fitting`` (:class:`FitConfig`, phase 2) and
 ``control`` (:class:`ControlConfig`, the controllers and phase 3). Every rule on one
 field lives in its group's ``__post_init__``; every rule across groups in
-:meth:`ExperimentConfig.__post_init__`. A field whose default is ``None`` means "not
+``ExperimentConfig.__post_init__``. A field whose default is ``None`` means "not
 set": the scenario's own value (``horizon``, ``steps``, ``backend``) or off
 (``qp_time_limit``, ``guard_factor``, ``episodes``).
 

@@ -39,6 +39,7 @@ from .scenarios import Scenario, get_scenario
 #: that an input that never moved in the training data is not blown up.
 MIN_INPUT_STD = 1e-6
 
+#: The controllers phase 3 runs, in order.
 CONTROLLERS = ("nominal", "compensated", "oracle")
 
 #: Noise seeds of the evaluation runs differ from those of phase 1 (``seed * 1000 + i``).
@@ -488,7 +489,7 @@ def evaluate(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | 
     scenario's initial state), with the same noise draws.
 
     ``esn`` is not changed: the compensated loop adapts a copy online, returned as
-    :attr:`Evaluation.adapted`. ``stats`` (from phase 2) starts the online updates where the
+    ``Evaluation.adapted``. ``stats`` (from phase 2) starts the online updates where the
     offline fit ended; ``Y`` (the training targets) sets the residual guard. ``callbacks``
     maps a controller name to ``callback(k, record)`` of :func:`run_closed_loop`.
     """

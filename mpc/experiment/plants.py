@@ -212,7 +212,7 @@ class CSTR(DynamicsModel):
 
     def substep(self, x: torch.Tensor, u: torch.Tensor, h_max: float) -> float:
         """The longest RK4 substep (at most ``h_max``) that every element of the batch ``x (..., 2)``
-        allows: :data:`CSTR_STEP_SCALE` over the spectral radius of the Jacobian of :meth:`derivative`
+        allows: :data:`CSTR_STEP_SCALE` over the spectral radius of the Jacobian of ``derivative``
         (a 2 x 2 matrix: from its trace and determinant), and short enough that the Arrhenius
         factor ``exp(-E / (R T))`` changes by at most :data:`CSTR_STEP_SCALE` in it."""
         with torch.no_grad():

@@ -136,7 +136,7 @@ class MultipleShooting(Shooting):
     """The stages at the shifted previous plan ``[x0, X_guess[1:]]`` (the QP closes the defects).
 
     The reservoir is driven along those points from the live state, which needs no
-    readout: :meth:`prepare` can run before the measurement, and reading out is a few
+    readout: :meth:`Shooting.prepare` can run before the measurement, and reading out is a few
     batched products. Without a guess (the first step) the stages are the rollout's.
     """
 
@@ -452,7 +452,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
             plans with by what it has earned (see :class:`~mpc.models.learning.LearnsResidual`),
             or ``None`` (full weight always).
         input_gain_floor: keep every input gain of the linearisation at least this times the
-            nominal model's, in its direction (:meth:`_sign_kept`), or ``None`` (as learned).
+            nominal model's, in its direction (``_sign_kept``), or ``None`` (as learned).
     """
 
     memoryless = False
@@ -674,7 +674,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
 
     # ---------------------------------------------------------- linearisation
     def linearize(self, x0, U, X_guess=None):
-        """The stages where :attr:`shooting` puts them, their Jacobians by :attr:`jacobians`."""
+        """The stages where ``shooting`` puts them, their Jacobians by ``jacobians``."""
         check_xu(self, x0, U)
         return self._linearization(self.shooting.stages(self, x0, U, X_guess))
 

@@ -11,7 +11,7 @@ class LearnsResidual:
     """``expect`` / ``observe`` for a model ``x_next = f_nom(x, u) + B_n d(...)`` whose readout ``w_out``
     a ``learner`` (an :class:`~esn_torch.RLS`, or ``None``) updates from measured transitions.
 
-    A subclass sets its parts by :meth:`_set_residual` and ``stats``, and defines
+    A subclass sets its parts by ``_set_residual`` and ``stats``, and defines
     :meth:`advance`, which takes the applied input into the live context and returns the
     features the readout sees for this transition. A non-finite measurement never reaches the
     live context or the learner: the context is held (``stats["held_states"]``) or the update

@@ -16,7 +16,7 @@ from .base import DynamicsModel, Linearization, check_xu
 
 
 class Discretisation(Mode):
-    """How :func:`linearize_ode` discretises: exactly (the matrix exponential, the input held) or
+    """How :func:`linearize_at` discretises: exactly (the matrix exponential, the input held) or
     by one forward-Euler step."""
 
     EXACT = "exact"

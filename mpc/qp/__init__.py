@@ -15,7 +15,7 @@ from .osqp_qp import OsqpQP
 from .protocol import QP, QPSolution
 from .settings import BACKENDS, Backend, MPCSettings, Terminal, Weights, terminal_weight
 
-#: Backend name -> QP class (see :data:`~mpc.qp.settings.BACKENDS`).
+#: Backend name -> QP class (see :class:`~mpc.qp.settings.Backend`).
 QP_BACKENDS = {"cvxpy": CvxpyQP, "osqp": OsqpQP, "daqp": CondensedQP}
 
 

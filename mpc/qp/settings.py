@@ -30,6 +30,7 @@ class Terminal(Mode):
     DARE = "dare"
 
 
+#: The backends' names.
 BACKENDS = Backend.names()
 #: The CVXPY solver the other backends' settings leave as it is.
 DEFAULT_SOLVER = "OSQP"
@@ -52,7 +53,7 @@ class MPCSettings:
     or scalars; ``None`` or infinite entries mean no bound; input bounds are hard,
     state bounds soft (the QP is then feasible from every state), or hard with
     ``hard_state_bounds`` (a safety limit: a state from which the plan cannot keep them is a
-    failed solve, which says so, and the controller falls back). ``backend`` picks the QP implementation (:data:`BACKENDS`; the default,
+    failed solve, which says so, and the controller falls back). ``backend`` picks the QP implementation (:class:`Backend`; the default,
     ``"daqp"``, is the fastest here, ``"cvxpy"`` the problem as CVXPY states it, the reference the
     others are tested against), ``solver`` the CVXPY solver of the ``"cvxpy"`` one and
     ``solver_options`` that solver's options (DAQP's or OSQP's for those backends). ``time_limit`` (seconds,
