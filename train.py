@@ -106,8 +106,8 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     T = Z.shape[0]
 
     # Phase 2: the readout on all phase-1 data (one sequence per training start).
-    ridge_cv: dict = {}
-    esn, _, _ = fit_esn(cfg, sc, Zs, Ys, report=ridge_cv, trajs=trajs)
+    fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+    esn, ridge_cv = fitted.net, fitted.selection
     gains = input_gains(cfg, sc, esn, Ys, trajs)
     # Held-out check (the paper's Fig. 5): fit on the first steps, predict the rest, with the
     # reservoir phase 2 chose (the readout and its penalty see only the first steps).
@@ -127,7 +127,8 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     if cfg.episodes:
         # Learning over episodes: the checkpoint then holds the final refit on all data.
         ebar = tqdm(total=cfg.episodes, desc="episodes", leave=False)
-        episode_records, (esn, _, Zs, Ys, x0s) = learn_over_episodes(cfg, sc, cfg.episodes, progress=ebar)
+        ep = learn_over_episodes(cfg, sc, cfg.episodes, progress=ebar)
+        episode_records, esn, Zs, Ys, x0s = ep.records, ep.net, ep.Zs, ep.Ys, ep.x0s
         ebar.close()
         for rec in episode_records:
             w.add_scalar("episodes/total_cost", rec["cost"], rec["episode"])

@@ -35,7 +35,7 @@ def main() -> None:
         cfg = ExperimentConfig(scenario=name).replace(train_states="all", backend="osqp", seed=ns.seed,
                                                       measurement_noise=ns.measurement_noise, **extra)
         with limited_threads(1):
-            records, _ = learn_over_episodes(cfg, scenario_for(cfg), ns.episodes)
+            records = learn_over_episodes(cfg, scenario_for(cfg), ns.episodes).records
         out[name] = records
         costs = [r["cost"] for r in records]
         ok = costs[min(3, ns.episodes)] <= costs[1]

@@ -93,7 +93,8 @@ def budget_job(args) -> dict:
         cfg = ExperimentConfig(scenario=scenario).replace(seed=seed, **extra)
         sc = scenario_for(cfg)
         trajs, Zs, Ys = collect_all(cfg, sc)
-        esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+        fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+        esn, stats, cfg = fitted.net, fitted.stats, fitted.config
         b = make_baselines(cfg, sc)
         out = {"scenario": scenario, "seed": seed, "ridge": esn.ridge, "costs": {}, "step_ms": {}}
         for name in ("nominal", "oracle"):

@@ -78,7 +78,8 @@ def run(ns, extra) -> None:
             cfg = base.replace(seed=seed, **overrides)
             sc = scenario_for(cfg)
             trajs, Zs, Ys = collect_all(cfg, sc)
-            esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+            fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+            esn, stats, cfg = fitted.net, fitted.stats, fitted.config
             tr = run_closed_loop(sc.plant, make_compensated(cfg, sc, esn, stats, Ys), sc.x0, sc.steps)
             rows.append({"seed": seed, "cost": tr.cost, "ridge": esn.ridge, "recovered_fraction": recovered_fraction(J_nom, tr.cost, J_orc),
                          "step_ms_median": float(np.median(tr.step_ms))})

@@ -123,7 +123,7 @@ def faults(seeds: int, prepare_ahead: bool = False) -> None:
         agg, survived, costs = Counter(), 0, []
         for seed in range(seeds):
             esn = build_residual(cfg, sc, Z)
-            stats = fit_readout(cfg, esn, Z, Y)
+            stats = fit_readout(cfg, esn, Z, Y).stats
             ctrl = make_compensated(cfg, sc, esn, stats, Y)
             rng = np.random.default_rng(seed)
             real = ctrl.qp.solve_from                           # every solve ends there, prepared or not

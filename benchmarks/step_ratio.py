@@ -67,7 +67,8 @@ class Loop:
         self.name, self.cfg = name, cfg
         sc = self.sc = scenario_for(cfg)
         trajs, Zs, Ys = collect_all(cfg, sc)
-        esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+        fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+        esn, stats, cfg = fitted.net, fitted.stats, fitted.config
         self.esn0, self.stats0, self.Ys = esn, stats, Ys
         self.shadow = make_qp(sc.plant.n_x, sc.plant.n_u, sc.settings,
                               terminal_weight(sc.settings, sc.nominal.A.numpy(), sc.nominal.B.numpy()))

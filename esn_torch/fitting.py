@@ -26,7 +26,7 @@ class ReadoutFitting:
     ``initial_state``) and a readout buffer ``w_out``: the methods :class:`~esn_torch.ESN` offers
     for phase 2 and online learning."""
 
-    def _sequences(self, inputs, targets, starts=None) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    def sequences(self, inputs, targets, starts=None) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
         """The ways of passing data as a list of ``(z (T_i, B_i, n_in), y (T_i, B_i, n_out), s0 (B_i, N_r))``.
 
         ``starts`` (with ``start="warm"``): per sequence the input ``(n_in,)`` or ``(B_i, n_in)``
@@ -57,7 +57,7 @@ class ReadoutFitting:
         return out
 
     def _post_washout(self, seqs, washout: int, min_samples: int = 1):
-        """For each ``(z, y, s0)`` of ``seqs`` (from :meth:`_sequences`): the reservoir run over the
+        """For each ``(z, y, s0)`` of ``seqs`` (from :meth:`sequences`): the reservoir run over the
         whole sequence, ``states (T, B, N_r)``, and the features and targets after the washout,
         ``phi (T-w, B, F)``, ``y (T-w, B, O)``."""
         check_int("washout", washout, 0)
@@ -86,7 +86,7 @@ class ReadoutFitting:
             return self.run_reservoir(zc, s)
 
         with ThreadPoolExecutor(max_workers=1) as pool:
-            for i, (zb, yb, s0) in enumerate(self._sequences(inputs, targets, starts)):
+            for i, (zb, yb, s0) in enumerate(self.sequences(inputs, targets, starts)):
                 T = zb.shape[0]
                 _check_length(i, T, washout, 1)
                 starts_ = range(0, T, STATISTICS_CHUNK)
@@ -122,7 +122,7 @@ class ReadoutFitting:
         ``"sequences"`` for 3 or more sequences, else 5 blocks. The reservoir
         runs over each whole sequence, so the folds add up to :meth:`statistics`.
         """
-        seqs = self._sequences(inputs, targets, starts)
+        seqs = self.sequences(inputs, targets, starts)
         by_sequence, k = fold_layout(len(seqs), folds)
         F, O = self.n_features, self.output_size
         out = [Statistics.zeros(F, O, dtype=self.vals.dtype, device=self.vals.device) for _ in range(k)]
@@ -176,7 +176,7 @@ class ReadoutFitting:
         check_positive("lr", lr)
         with torch.no_grad():
             phis, ys = [], []
-            for _, phi, y in self._post_washout(self._sequences(inputs, targets, starts), washout):
+            for _, phi, y in self._post_washout(self.sequences(inputs, targets, starts), washout):
                 phis.append(phi.reshape(-1, self.n_features))
                 ys.append(y.reshape(-1, self.output_size))
             phi, y = torch.cat(phis), torch.cat(ys)

@@ -94,7 +94,9 @@ class MLPFeatures(nn.Module):
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         return self.features(z) @ self.w_out.T
 
-    def _data(self, inputs, targets) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    def _data(self, inputs, targets, washout: int = 0) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """The sequences as lists of ``z (T_i, n_in)``, ``y (T_i, n_out)``, less ``washout`` steps each."""
+        check_int("washout", washout, 0)
         if isinstance(inputs, torch.Tensor):
             inputs, targets = [inputs], [targets]
         if len(inputs) != len(targets) or not inputs:
@@ -104,7 +106,9 @@ class MLPFeatures(nn.Module):
         for i, (z, y) in enumerate(zip(zs, ys)):
             if z.shape[0] != y.shape[0]:
                 raise ShapeError(f"inputs[{i}] has {z.shape[0]} samples, targets[{i}] {y.shape[0]}")
-        return zs, ys
+            if z.shape[0] <= washout:
+                raise ShapeError(f"sequence {i} of length {z.shape[0]} leaves no sample after washout {washout}")
+        return [z[washout:] for z in zs], [y[washout:] for y in ys]
 
     def fit_features(self, inputs, targets, *, epochs: int = 2000, lr: float = 1e-2, **kw) -> None:
         """Train the hidden layers (:meth:`train_features`); the readout is fitted after (:meth:`fit`)."""
@@ -142,25 +146,27 @@ class MLPFeatures(nn.Module):
         return losses
 
     @torch.no_grad()
-    def statistics(self, inputs, targets) -> Statistics:
-        zs, ys = self._data(inputs, targets)
+    def statistics(self, inputs, targets, *, washout: int = 0, starts=None) -> Statistics:
+        """The readout's statistics on the current features (``starts``: nothing to start, ignored)."""
+        zs, ys = self._data(inputs, targets, washout)
         stats = Statistics.zeros(self.n_features, self.output_size, dtype=self.dtype, device=self.w_out.device)
         for z, y in zip(zs, ys):
             stats.add(self.features(z), y)
         return stats
 
     @torch.no_grad()
-    def fit(self, inputs, targets, *, ridge: float | None = None) -> Statistics:
+    def fit(self, inputs, targets, *, washout: int = 0, ridge: float | None = None, starts=None) -> Statistics:
         """The readout on the current features in closed form; returns the statistics (for RLS)."""
         ridge = self.ridge if ridge is None else check_positive("ridge", ridge)
-        stats = self.statistics(inputs, targets)
+        stats = self.statistics(inputs, targets, washout=washout)
         self.w_out.copy_(ridge_solve(stats, ridge))
         return stats
 
     @torch.no_grad()
-    def fit_cv(self, inputs, targets, *, ridges=DEFAULT_RIDGES, folds: int | str = "auto") -> tuple[Statistics, dict]:
+    def fit_cv(self, inputs, targets, *, washout: int = 0, ridges=DEFAULT_RIDGES, folds: int | str = "auto",
+               starts=None) -> tuple[Statistics, dict]:
         """The readout with its penalty chosen by the held-out error of folds (as :meth:`ESN.fit_cv`)."""
-        zs, ys = self._data(inputs, targets)
+        zs, ys = self._data(inputs, targets, washout)
         by_sequence, k = fold_layout(len(zs), folds)
         parts = [Statistics.zeros(self.n_features, self.output_size, dtype=self.dtype, device=self.w_out.device)
                  for _ in range(k)]

@@ -202,7 +202,8 @@ def test_measurement_and_process_noise_are_applied_and_reproducible():
 
 def test_learning_over_episodes_adds_data_each_episode():
     cfg = tiny(train_states="all")
-    records, (esn, stats, Zs, Ys, x0s) = learn_over_episodes(cfg, scenario_for(cfg), 2)
+    ep = learn_over_episodes(cfg, scenario_for(cfg), 2)
+    records, stats, Zs, x0s = ep.records, ep.stats, ep.Zs, ep.x0s
     assert [r["episode"] for r in records] == [0, 1, 2]
     assert records[0]["samples"] == 30 and records[1]["samples"] == 30 and records[2]["samples"] == 60
     assert len(Zs) == len(x0s) == 9 and all(np.isfinite(r["cost"]) for r in records)
@@ -215,8 +216,8 @@ def test_cross_validated_ridge_reaches_the_online_learner():
     sc = scenario_for(cfg)
     trajs, Zs, Ys = collect_all(cfg, sc)
     esn = build_residual(cfg, sc, Zs)
-    report = {}
-    stats = fit_readout(cfg, esn, Zs, Ys, report)
+    fit = fit_readout(cfg, esn, Zs, Ys)
+    report, stats = fit.selection, fit.stats
     assert report["folds"] == 3 and report["ridge"] == esn.ridge and esn.ridge in DEFAULT_RIDGES
     assert len(report["cv_mse"]) == len(DEFAULT_RIDGES) and stats.count == 3 * (20 - 2)
     assert make_compensated(cfg, sc, esn, stats, Ys).model.learner.ridge == esn.ridge
@@ -269,7 +270,8 @@ def test_evaluate_leaves_the_esn_alone_and_returns_the_adapted_copy():
     cfg = tiny(steps=15, horizon=5)
     sc = scenario_for(cfg)
     trajs, Zs, Ys = collect_all(cfg, sc)
-    esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, x0s=first_states(trajs))
+    fitted = fit_esn(cfg, sc, Zs, Ys, x0s=first_states(trajs))
+    esn, stats, cfg = fitted.net, fitted.stats, fitted.config
     before = copy.deepcopy(esn.state_dict())
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ResultWarning)
@@ -285,8 +287,9 @@ def test_reservoir_selection_keeps_the_best_held_out_setting_and_its_config_rebu
     cfg = tiny(steps=20, reservoir_size=30, train_states="all", reservoir_select="cv", ridge_select="cv")
     sc = scenario_for(cfg)
     trajs, Zs, Ys = collect_all(cfg, sc)
-    report = {}
-    esn, stats, chosen = fit_esn(cfg, sc, Zs, Ys, report, x0s=first_states(trajs))
+    fitted = fit_esn(cfg, sc, Zs, Ys, x0s=first_states(trajs))
+    report = fitted.selection
+    esn, chosen = fitted.net, fitted.config
     scores = [r["cv_mse"] for r in report["reservoir_cv"]]
     assert len(scores) == len(RESERVOIR_GRID)
     best = report["reservoir_cv"][scores.index(min(scores))]
@@ -304,7 +307,8 @@ def test_compensation_beats_the_nominal_controller_end_to_end():
     cfg = ExperimentConfig().replace(steps=60, reservoir_size=100, backend="osqp", oracle_sqp_iters=10)
     sc = scenario_for(cfg)
     trajs, Zs, Ys = collect_all(cfg, sc)
-    esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, x0s=first_states(trajs))
+    fitted = fit_esn(cfg, sc, Zs, Ys, x0s=first_states(trajs))
+    esn, stats, cfg = fitted.net, fitted.stats, fitted.config
     ev = evaluate(cfg, sc, esn, stats, Ys)
     J = ev.costs
     assert J["nominal"] > 1.05 * J["oracle"], "a gap to close"
@@ -364,7 +368,8 @@ def test_the_memoryless_baselines_fit_and_learn_like_the_esn():
     cfg = tiny(steps=40, residual="mlp", mlp_width=16, mlp_epochs=200)
     sc = scenario_for(cfg)
     trajs, Zs, Ys = collect_all(cfg, sc)
-    mlp, stats, cfg = fit_esn(cfg, sc, Zs, Ys, x0s=first_states(trajs))
+    fitted = fit_esn(cfg, sc, Zs, Ys, x0s=first_states(trajs))
+    mlp, stats, cfg = fitted.net, fitted.stats, fitted.config
     phi = mlp.features(torch.cat(Zs))
     ref = torch.linalg.solve(phi.T @ phi + mlp.ridge * torch.eye(phi.shape[1], dtype=f64), phi.T @ torch.cat(Ys)).T
     torch.testing.assert_close(mlp.w_out, ref, rtol=1e-7, atol=1e-9)      # the readout: ridge on the features

@@ -43,7 +43,7 @@ def fitted():
     traj = collect(sc)
     Z, Y = residual_data(sc, traj)
     esn = build_residual(cfg, sc, Z)
-    stats = fit_readout(cfg, esn, Z, Y)
+    stats = fit_readout(cfg, esn, Z, Y).stats
     return cfg, sc, esn, stats, Y
 
 
@@ -195,7 +195,7 @@ def test_same_seed_same_results_bit_for_bit(fitted):
         traj = collect(sc)
         Z, Y = residual_data(sc, traj)
         esn = build_residual(cfg, sc, Z)
-        stats = fit_readout(cfg, esn, Z, Y)
+        stats = fit_readout(cfg, esn, Z, Y).stats
         runs.append(run_closed_loop(sc.plant, make_compensated(cfg, sc, esn, stats, Y), sc.x0, 20))
     assert np.array_equal(runs[0].x, runs[1].x) and np.array_equal(runs[0].u, runs[1].u)
     assert runs[0].cost == runs[1].cost

@@ -99,7 +99,8 @@ def fitted():
     cfg = ExperimentConfig(scenario="physical").replace(reservoir_size=60, steps=60, online=False, backend="osqp")
     sc = scenario_for(cfg)
     trajs, Zs, Ys = collect_all(cfg, sc)
-    esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+    fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+    esn, stats, cfg = fitted.net, fitted.stats, fitted.config
     nominal = run_closed_loop(sc.plant, make_baselines(cfg, sc).nominal, sc.x0, sc.steps)
     return cfg, sc, esn, stats, Ys, nominal
 

@@ -116,6 +116,9 @@ class FitConfig:
                                               or self.reservoir_select == ReservoirSelect.CV):
             raise ConfigError("the 'mlp' residual has no reservoir and is fitted with ridge_select 'cv' or 'fixed'",
                               field="residual")
+        if self.residual == Residual.MLP and self.fit == Fit.SGD:
+            raise ConfigError("the 'mlp' residual trains its features by Adam and fits its readout in closed form "
+                              "(fit 'ridge')", field="fit")
         if self.reservoir_select == ReservoirSelect.CV and self.ridge_select == RidgeSelect.FIXED:
             raise ConfigError("reservoir_select 'cv' compares held-out errors, so it needs ridge_select 'cv' or "
                               "'horizon'", field="reservoir_select")

@@ -33,8 +33,8 @@ from esn_torch.validate import Mode
 from ..loop import run_closed_loop, trust_summary
 from .config import ExperimentConfig
 from .pipeline import (
-    EVAL_NOISE_SEED,
     collect_all,
+    evaluation_noise_seed,
     fit_esn,
     make_baselines,
     make_compensated,
@@ -103,13 +103,14 @@ def _run_job(job: Job) -> dict:
         b = make_baselines(cfg, sc)
         for name in ("nominal", "oracle"):                                # the same draws for each controller
             out[name] = _cost(run_closed_loop(sc.plant, getattr(b, name), x0, sc.steps,
-                                              **noise(sc, EVAL_NOISE_SEED + job.state)))
+                                              **noise(sc, evaluation_noise_seed(job.state))))
         return out
     Zs, Ys, trajs = _phase1(job.config)
     cfg = cfg.replace(seed=job.seed)
-    esn, stats, cfg = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
-    ctrl = make_compensated(cfg, sc, esn, stats, Ys)
-    tr = run_closed_loop(sc.plant, ctrl, x0, sc.steps, **noise(sc, EVAL_NOISE_SEED + job.state))
+    fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+    esn = fitted.net
+    ctrl = make_compensated(fitted.config, sc, esn, fitted.stats, Ys)
+    tr = run_closed_loop(sc.plant, ctrl, x0, sc.steps, **noise(sc, evaluation_noise_seed(job.state)))
     out["compensated"] = _cost(tr)
     out["ridge"] = esn.ridge
     out["trust_off_fraction"] = trust_summary(tr.trust).get("trust_off_fraction")

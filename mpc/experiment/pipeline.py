@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from esn_torch import ESN, MLPFeatures, Statistics, ridge_solve
+from esn_torch import ESN, MLPFeatures, ResidualNet, Statistics, ridge_solve
 from esn_torch.config import Start
 from esn_torch.validate import check_int
 
@@ -42,8 +42,19 @@ MIN_INPUT_STD = 1e-6
 #: The controllers phase 3 runs, in order.
 CONTROLLERS = ("nominal", "compensated", "oracle")
 
-#: Noise seeds of the evaluation runs differ from those of phase 1 (``seed * 1000 + i``).
+#: Noise seeds of the evaluation runs differ from those of phase 1 (:func:`training_noise_seed`).
 EVAL_NOISE_SEED = 10**6
+
+
+def training_noise_seed(seed: int, start: int, episode: int = 0) -> int:
+    """The noise seed of the training run from training start ``start`` in ``episode`` (0: phase 1)."""
+    return seed * 1000 + 100 * episode + start
+
+
+def evaluation_noise_seed(k: int) -> int:
+    """The noise seed of the evaluation runs numbered ``k`` (a run's seed, or a test start's index),
+    the same draws for every controller."""
+    return EVAL_NOISE_SEED + k
 
 #: A nominal controller within this fraction of the oracle's cost leaves no gap worth
 #: closing: the recovered fraction is then mostly noise, and a warning says so.
@@ -117,7 +128,7 @@ def collect_all(cfg: ExperimentConfig, sc: Scenario, callback=None) -> tuple[lis
     trajs, Zs, Ys = [], [], []
     for i, x0 in enumerate(sc.training_states(cfg.train_states)):
         tr = collect(sc, None if callback is None else (lambda k, rec, i=i: callback(i, k, rec)), x0,
-                     seed=cfg.seed * 1000 + i, excitation=cfg.excitation, hold=cfg.excitation_hold)
+                     seed=training_noise_seed(cfg.seed, i), excitation=cfg.excitation, hold=cfg.excitation_hold)
         Z, Y = residual_data(sc, tr)
         trajs.append(tr)
         Zs.append(Z)
@@ -176,50 +187,50 @@ def build_residual(cfg: ExperimentConfig, sc: Scenario, Z):
     return learner
 
 
-def fit_readout(cfg: ExperimentConfig, esn: ESN, Z, Y, report: dict | None = None, starts=None,
-                sc: Scenario | None = None, xus=None) -> Statistics:
-    """Phase 2: fit ``W_out`` on ``(Z, Y)`` (tensors or lists of sequences); returns the ridge
-    statistics (for RLS).
+@dataclass(frozen=True)
+class ReadoutFit:
+    """A readout fit: the ridge statistics (where RLS continues from) and, for a selected
+    penalty, the selection's table ``{"ridge", "ridges", "cv_mse", "folds", ...}`` (empty for
+    a fixed one)."""
+
+    stats: Statistics
+    selection: dict
+
+
+def fit_readout(cfg: ExperimentConfig, esn: ResidualNet, Z, Y, starts=None, sc: Scenario | None = None,
+                xus=None) -> ReadoutFit:
+    """Phase 2: fit ``W_out`` on ``(Z, Y)`` (tensors or lists of sequences).
 
     With ``cfg.fitting.ridge_select == "cv"`` the penalty is chosen by :meth:`ESN.fit_cv` (the
     held-out one-step error), with ``"horizon"`` by :func:`horizon_cv` (the held-out N-step
     open-loop prediction error of the compensated model, which needs the scenario ``sc`` and the
     recorded states and inputs ``xus``), and left in ``esn.ridge`` (the RLS updater then uses it
-    too); its table goes into ``report`` when one is given. A penalty at the edge of the grid
-    gives a :class:`ResultWarning`. ``starts``: the inputs a warm-started reservoir holds
-    before each sequence.
+    too). A penalty at the edge of the grid gives a :class:`ResultWarning`. ``starts``: the
+    inputs a warm-started reservoir holds before each sequence. A memoryless learner has no
+    transient, so nothing is washed out of its data.
     """
     fc = cfg.fitting
     esn.fit_features(Z, Y, epochs=fc.mlp_epochs, lr=fc.sgd_lr)            # a fixed reservoir: nothing
-    if esn.memoryless:                                                    # no washout, no starts
-        if fc.ridge_select == RidgeSelect.CV:
-            stats, info = esn.fit_cv(Z, Y)
-            if report is not None:
-                report.update(info)
-            return stats
-        return esn.fit(Z, Y)
-    kw = dict(washout=fc.washout, starts=starts)
-    if fc.ridge_select != RidgeSelect.FIXED:
-        if fc.ridge_select == RidgeSelect.CV:
-            stats, info = esn.fit_cv(Z, Y, **kw)
-        else:
-            if sc is None or xus is None:
-                raise ConfigError("ridge_select 'horizon' needs the scenario and the recorded states and inputs "
-                                  "(fit_esn(..., trajs=...))", field="ridge_select")
-            stats, info = horizon_cv(cfg, sc, esn, Z, Y, xus, starts=starts)
-        if info["ridge"] in (min(info["ridges"]), max(info["ridges"])):
-            warnings.warn(f"the cross-validated ridge {info['ridge']:.3g} is at the edge of its grid "
-                          f"[{min(info['ridges']):.3g}, {max(info['ridges']):.3g}]: the best penalty may lie "
-                          "beyond it", ResultWarning, stacklevel=2)
-        if report is not None:
-            report.update(info)
+    kw = dict(washout=0 if esn.memoryless else fc.washout, starts=starts)
+    if fc.ridge_select == RidgeSelect.FIXED:
         if fc.fit == Fit.SGD:
             esn.fit_sgd(Z, Y, epochs=fc.sgd_epochs, lr=fc.sgd_lr, seed=cfg.seed, **kw)
-        return stats
+            return ReadoutFit(esn.statistics(Z, Y, **kw), {})
+        return ReadoutFit(esn.fit(Z, Y, **kw), {})
+    if fc.ridge_select == RidgeSelect.CV:
+        stats, info = esn.fit_cv(Z, Y, **kw)
+    else:
+        if sc is None or xus is None:
+            raise ConfigError("ridge_select 'horizon' needs the scenario and the recorded states and inputs "
+                              "(fit_esn(..., trajs=...))", field="ridge_select")
+        stats, info = horizon_cv(cfg, sc, esn, Z, Y, xus, starts=starts)
+    if info["ridge"] in (min(info["ridges"]), max(info["ridges"])):
+        warnings.warn(f"the cross-validated ridge {info['ridge']:.3g} is at the edge of its grid "
+                      f"[{min(info['ridges']):.3g}, {max(info['ridges']):.3g}]: the best penalty may lie "
+                      "beyond it", ResultWarning, stacklevel=2)
     if fc.fit == Fit.SGD:
         esn.fit_sgd(Z, Y, epochs=fc.sgd_epochs, lr=fc.sgd_lr, seed=cfg.seed, **kw)
-        return esn.statistics(Z, Y, **kw)
-    return esn.fit(Z, Y, **kw)
+    return ReadoutFit(stats, info)
 
 
 #: Penalties the horizon criterion scores: 1e-6 to 1e3, one per decade (each is a batch of
@@ -249,7 +260,7 @@ def horizon_cv(cfg: ExperimentConfig, sc: Scenario, esn: ESN, Zs, Ys, xus, *, st
     by_sequence, k_folds = fold_layout(len(Zs), folds)
     total = Statistics.merged(parts)
     model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Ys))   # an ESN
-    seqs = esn._sequences(Zs, Ys, starts)
+    seqs = esn.sequences(Zs, Ys, starts)
     X = [torch.as_tensor(x, dtype=torch.float64) for x, _ in xus]
     U = [torch.as_tensor(u, dtype=torch.float64) for _, u in xus]
     scale = torch.cat(X).std(0).clamp_min(MIN_INPUT_STD)
@@ -296,14 +307,25 @@ RESERVOIR_GRID = tuple({"leak_rate": a, "spectral_radius": r, "input_scaling": s
 CHOSEN_SETTINGS = ("ridge", "leak_rate", "spectral_radius", "input_scaling")
 
 
-def fit_esn(cfg: ExperimentConfig, sc: Scenario, Zs, Ys, report: dict | None = None, *, trajs=None,
-            x0s=None, xus=None) -> tuple[ESN, Statistics, ExperimentConfig]:
-    """Phase 2 whole: build and fit the ESN on the sequences ``Zs, Ys``; returns it, its
-    statistics and the config it used. ``trajs``: the closed loops the sequences came from
-    (:func:`collect_all`), which give what the settings may need: each sequence's first
-    measured state, where a warm-started reservoir (``esn.start == "warm"``) settles
-    (:func:`first_states`, or pass ``x0s``), and its measured states and inputs, which
-    ``ridge_select == "horizon"`` scores along (:func:`recorded`, or pass ``xus``).
+@dataclass(frozen=True)
+class Fitted:
+    """Phase 2 whole: the fitted learner, its ridge statistics, the config that rebuilds it (with
+    the chosen ridge and reservoir settings) and the selections' tables (the readout's, and with
+    several reservoir candidates ``"reservoir_cv"``: one row per candidate)."""
+
+    net: ResidualNet
+    stats: Statistics
+    config: ExperimentConfig
+    selection: dict
+
+
+def fit_esn(cfg: ExperimentConfig, sc: Scenario, Zs, Ys, *, trajs=None, x0s=None, xus=None) -> Fitted:
+    """Phase 2 whole: build and fit the residual learner on the sequences ``Zs, Ys``.
+    ``trajs``: the closed loops the sequences came from (:func:`collect_all`), which give what the
+    settings may need: each sequence's first measured state, where a warm-started reservoir
+    (``esn.start == "warm"``) settles (:func:`first_states`, or pass ``x0s``), and its measured
+    states and inputs, which ``ridge_select == "horizon"`` scores along (:func:`recorded`, or
+    pass ``xus``).
 
     With ``cfg.fitting.reservoir_select == "cv"`` every setting of :data:`RESERVOIR_GRID`
     (with the rest of ``cfg``) is built and scored by the held-out error of
@@ -320,21 +342,18 @@ def fit_esn(cfg: ExperimentConfig, sc: Scenario, Zs, Ys, report: dict | None = N
     if cfg.esn.start == Start.WARM and x0s is None:
         raise ConfigError("a warm-started reservoir needs each training sequence's first state (x0s)", field="start")
     starts = None if x0s is None else start_inputs(sc, x0s)
-    best = None
+    best, rows = None, []
     for cand in candidates:
         esn = build_residual(cand, sc, Zs)
-        info: dict = {}
-        stats = fit_readout(cand, esn, Zs, Ys, info, starts=starts, sc=sc, xus=xus)
-        score = min(info["cv_mse"]) if info else 0.0
-        if report is not None and len(candidates) > 1:
-            report.setdefault("reservoir_cv", []).append(
-                {k: getattr(esn, k) for k in CHOSEN_SETTINGS} | {"cv_mse": score})
+        fit = fit_readout(cand, esn, Zs, Ys, starts=starts, sc=sc, xus=xus)
+        score = min(fit.selection["cv_mse"]) if fit.selection else 0.0
+        if len(candidates) > 1:
+            rows.append({k: getattr(esn, k) for k in CHOSEN_SETTINGS} | {"cv_mse": score})
         if best is None or score < best[0]:
-            best = (score, esn, stats, cand, info)
-    _, esn, stats, chosen, info = best
-    if report is not None:
-        report.update(info)
-    return esn, stats, config_of(chosen, esn)
+            best = (score, esn, fit, cand)
+    _, esn, fit, chosen = best
+    selection = dict(fit.selection) | ({"reservoir_cv": rows} if rows else {})
+    return Fitted(esn, fit.stats, config_of(chosen, esn), selection)
 
 
 def config_of(cfg: ExperimentConfig, esn) -> ExperimentConfig:
@@ -476,7 +495,7 @@ def baseline_gap(sc: Scenario, cfg: ExperimentConfig | None = None, x0=None) -> 
     x0 = sc.x0 if x0 is None else np.asarray(x0, float)
     out = {}
     for name in ("nominal", "oracle"):
-        out[name] = run_closed_loop(sc.plant, getattr(b, name), x0, sc.steps, **noise(sc, EVAL_NOISE_SEED + cfg.seed))
+        out[name] = run_closed_loop(sc.plant, getattr(b, name), x0, sc.steps, **noise(sc, evaluation_noise_seed(cfg.seed)))
     J = {n: t.cost for n, t in out.items()}
     warn_if_no_gap(J["nominal"], J["oracle"], f"scenario {sc.name}: ")
     return {"nominal": J["nominal"], "oracle": J["oracle"], "ratio": J["nominal"] / J["oracle"],
@@ -503,22 +522,34 @@ def evaluate(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | 
         if progress is not None:
             progress.set_description(name)
         out[name] = run_closed_loop(sc.plant, ctrls[name], x0, sc.steps, callback=(callbacks or {}).get(name),
-                                    **noise(sc, EVAL_NOISE_SEED + cfg.seed))   # the same noise for all three
+                                    **noise(sc, evaluation_noise_seed(cfg.seed)))   # the same noise for all three
         if progress is not None:
             progress.update(1)
     warn_if_no_gap(out["nominal"].cost, out["oracle"].cost, f"scenario {sc.name}: ")
     return Evaluation(out, adapted)
 
 
-def learn_over_episodes(cfg: ExperimentConfig, sc: Scenario, episodes: int, progress=None):
+@dataclass(frozen=True)
+class Episodes:
+    """What :func:`learn_over_episodes` gives: the per-episode records (total closed-loop cost over
+    the starts, each start's cost, samples the fit used), the final refit on all data (``net``,
+    ``stats``) and that data (``Zs``, ``Ys``, each sequence's first state ``x0s``)."""
+
+    records: list[dict]
+    net: ResidualNet
+    stats: Statistics
+    Zs: list
+    Ys: list
+    x0s: list
+
+
+def learn_over_episodes(cfg: ExperimentConfig, sc: Scenario, episodes: int, progress=None) -> Episodes:
     """Train, run the compensated controller, add its data, refit; ``episodes`` times.
 
     Episode 0 is phase 1 (nominal MPC from every training start). Episode
     ``e >= 1`` fits the readout on all data gathered so far, runs the
     compensated controller (readout fixed within the episode: the refit is
     the learning) from every training start, and adds those transitions.
-    Returns the per-episode records (total closed-loop cost over the starts, and
-    each start's cost, samples used for the fit) and the final ``(esn, stats, Zs, Ys)``.
     """
     check_int("episodes", episodes, 1)
     trajs, Zs, Ys = collect_all(cfg, sc)
@@ -528,11 +559,11 @@ def learn_over_episodes(cfg: ExperimentConfig, sc: Scenario, episodes: int, prog
                 "costs": [t.cost for t in trajs], "samples": int(sum(z.shape[0] for z in Zs))}]
     no_online = replace(cfg, control=replace(cfg.control, online=False))
     for ep in range(1, episodes + 1):
-        esn, stats, _ = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
-        ctrl = make_compensated(no_online, sc, esn, stats, Ys)
+        fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+        ctrl = make_compensated(no_online, sc, fitted.net, fitted.stats, Ys)
         costs, fitted_on = [], int(sum(z.shape[0] for z in Zs))
         for i, x0 in enumerate(starts):
-            tr = run_closed_loop(sc.plant, ctrl, x0, sc.steps, **noise(sc, cfg.seed * 1000 + 100 * ep + i))
+            tr = run_closed_loop(sc.plant, ctrl, x0, sc.steps, **noise(sc, training_noise_seed(cfg.seed, i, ep)))
             costs.append(tr.cost)
             if tr.diverged:
                 continue
@@ -544,5 +575,5 @@ def learn_over_episodes(cfg: ExperimentConfig, sc: Scenario, episodes: int, prog
                         "samples": fitted_on})
         if progress is not None:
             progress.update(1)
-    esn, stats, _ = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
-    return records, (esn, stats, Zs, Ys, first_states(trajs))
+    fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+    return Episodes(records, fitted.net, fitted.stats, Zs, Ys, first_states(trajs))

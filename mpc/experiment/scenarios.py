@@ -320,9 +320,8 @@ def paper() -> Scenario:
 def deadzone() -> Scenario:
     """The ``physical`` spring-damper behind an actuator with a dead zone (2 N) and saturation (30 N).
 
-    The dead zone is smoothed (``beta = 2``): with a sharper one (``beta = 5``)
-    the oracle's SQP stalls where the actuator's gradient vanishes and ends
-    costlier than the nominal controller (measured 1901.9 against 1823.1).
+    The dead zone is smoothed (``beta = 2``): with a sharper one the oracle's SQP stalls
+    where the actuator's gradient vanishes (docs/scenarios.md).
     """
     base = physical()
     return replace(
@@ -367,11 +366,9 @@ def two_mass() -> Scenario:
     """Two masses coupled by a hardening spring, lightly damped, with Coulomb friction on both;
     nominal: forward Euler of the linear part (no cubic term, no friction); ``|F| <= 6``, soft ``|d| <= 0.8``.
 
-    An earlier version (wall spring 4, coupling 2 d + 3 d^3, dt = 0.05, no
-    friction) was no benchmark: its nominal controller came within 0.5 % of
-    the oracle (226.03 against 225.23 from ``x0``). With stiffer springs at
-    dt = 0.1 the Euler model's error matters, as in ``physical``: from ``x0``
-    the nominal controller costs 16 % more than the oracle (132.22 against 113.90).
+    The springs are stiff and the step dt = 0.1 so that the Euler model's error matters, as in
+    ``physical``; with softer springs and no friction the nominal controller comes within
+    1 % of the oracle and leaves nothing to learn (docs/scenarios.md).
     """
     plant = TwoMass(k1=12.0, kc=8.0, kc3=20.0, b1=0.1, bc=0.05, fc1=1.0, fc2=0.5, v_c=0.1, dt=0.1, substeps=10)
     return Scenario(
@@ -390,7 +387,7 @@ def two_mass() -> Scenario:
         B_n=torch.eye(4, dtype=torch.float64),
         B_z=torch.eye(6, dtype=torch.float64),
         # Five further training starts (six in all): four states and two inputs need more
-        # coverage than the spring-damper's two states (three starts gave 0.385 on the test set).
+        # coverage than the spring-damper's two states.
         train_x0=[np.array(v) for v in ([-1.5, -0.5, 0.0, 0.0], [1.0, 0.0, -2.0, 1.0], [0.5, -0.6, 1.0, 0.0],
                                         [-0.5, 0.5, -1.0, -1.0], [0.0, 0.0, 2.0, -2.0])],
         test_x0=[np.array(v) for v in ([1.5, 0.4, 0.0, 0.0], [-2.0, -0.6, 0.0, 0.0], [0.5, 0.7, 1.0, 0.0],

@@ -116,7 +116,8 @@ class Objective:
 
     def score(self, cfg: ExperimentConfig, seed: int) -> float:
         cfg = cfg.replace(seed=seed)
-        esn, stats, cfg = fit_esn(cfg, self.sc, self.Zs, self.Ys, x0s=self.x0s, xus=self.xus)
+        fitted = fit_esn(cfg, self.sc, self.Zs, self.Ys, x0s=self.x0s, xus=self.xus)
+        esn, stats, cfg = fitted.net, fitted.stats, fitted.config
         if self.kind == Score.OFFLINE:
             starts = start_inputs(self.sc, self.x0s) if cfg.esn.start == Start.WARM else None
             _, info = horizon_cv(cfg, self.sc, esn, self.Zs, self.Ys, self.xus, starts=starts, ridges=[cfg.esn.ridge])
