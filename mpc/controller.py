@@ -40,7 +40,7 @@ A failure in a later SQP iteration keeps the earlier iteration's plan.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
@@ -61,6 +61,27 @@ def stage_arrays(lin: Linearization) -> tuple:
     if not np.isfinite(A.sum() + B.sum() + c.sum() + (0.0 if H is None else H.sum())):   # one check in the hot path
         raise SolverFailure("the model's linearisation is not finite")
     return A, B, c, H
+
+
+
+@dataclass
+class ControllerStats:
+    """A controller's counters since its last reset: failed QP solves, steps that fell back on the
+    previous plan (``fallbacks``) or on the fallback controller (``fallback_controller``),
+    non-finite measurements, QP solves, the QP solves of each step (``sqp_iterations``), steps
+    prepared before their measurement and preparations that failed."""
+
+    solver_failures: int = 0
+    fallbacks: int = 0
+    fallback_controller: int = 0
+    nonfinite_measurements: int = 0
+    qp_solves: int = 0
+    sqp_iterations: list[int] = field(default_factory=list)
+    prepared_steps: int = 0
+    preparation_failures: int = 0
+
+    def as_dict(self) -> dict:
+        return asdict(self)
 
 
 @dataclass
@@ -140,9 +161,7 @@ class MPCController:
         self.streak = self.N                                               # steps since the last good plan
         self.prepared: Prepared | None = None
         self.u_last = self.qp.weights.u_ref.copy()                          # the input applied last
-        self.stats = {"solver_failures": 0, "fallbacks": 0, "fallback_controller": 0,
-                      "nonfinite_measurements": 0, "qp_solves": 0, "sqp_iterations": [],
-                      "prepared_steps": 0, "preparation_failures": 0}
+        self.stats = ControllerStats()
         if self.fallback is not None and hasattr(self.fallback, "reset"):
             self.fallback.reset()
 
@@ -159,7 +178,7 @@ class MPCController:
         if lin is not None:
             self._load(lin)
         sol = self.qp.solve_from(x0, self.u_last)
-        self.stats["qp_solves"] += 1
+        self.stats.qp_solves += 1
         return torch.from_numpy(sol.u), torch.from_numpy(sol.x)
 
     def _shifted(self) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -188,7 +207,7 @@ class MPCController:
 
         Returns whether a step is prepared: not without ``prepare_ahead``, a plan or a
         finite guess, nor when the linearisation or the QP data fail (counted in
-        ``stats["preparation_failures"]``; the next call then does the whole step).
+        ``stats.preparation_failures``; the next call then does the whole step).
         """
         self.prepared = None
         if not self.prepare_ahead or self.states is None or self.streak >= self.N:
@@ -198,7 +217,7 @@ class MPCController:
         if x.shape != (self.model.n_x,):
             raise ShapeError(f"x_guess must have shape ({self.model.n_x},), got {tuple(x.shape)}")
         if not bool(torch.isfinite(x).all()):
-            self.stats["preparation_failures"] += 1
+            self.stats.preparation_failures += 1
             return False
         try:
             part = self.model.prepare_linearization(x, U.to(x.dtype), X)
@@ -206,7 +225,7 @@ class MPCController:
                 self._load(part)
                 part = None
         except SolverFailure as err:
-            self.stats["preparation_failures"] += 1
+            self.stats.preparation_failures += 1
             log.warning("step %d: preparation failed (%s); the step will linearise at its measurement", self.k, err)
             return False
         self.prepared = Prepared(self.k, part)
@@ -219,7 +238,7 @@ class MPCController:
     def _fall_back(self, x: torch.Tensor, why: str) -> torch.Tensor:
         """No new plan this step: the shifted previous plan while it lasts, then the fallback
         controller (if it can use ``x``), then a zero input clipped into the bounds."""
-        self.stats["fallbacks"] += 1
+        self.stats.fallbacks += 1
         self.streak += 1
         if self.streak < self.N:
             log.warning("step %d: %s; applying the shifted previous plan", self.k, why)
@@ -229,7 +248,7 @@ class MPCController:
         self.states = None
         if self.fallback is not None and bool(torch.isfinite(x).all()):
             log.warning("step %d: %s; no plan left, applying the fallback controller", self.k, why)
-            self.stats["fallback_controller"] += 1
+            self.stats.fallback_controller += 1
             return torch.as_tensor(self.fallback(x), dtype=torch.float64).reshape(self.model.n_u)
         log.warning("step %d: %s; no plan left, applying the safe input", self.k, why)
         return self._safe_input(x)
@@ -259,7 +278,7 @@ class MPCController:
                              f"{tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__}")
         prepared, self.prepared = self.prepared, None
         u, iters = self._plan(x, prepared if prepared is not None and prepared.step == self.k else None)
-        self.stats["sqp_iterations"].append(iters)
+        self.stats.sqp_iterations.append(iters)
         self.k += 1
         return u if u.dtype == x.dtype else u.to(x.dtype)
 
@@ -267,7 +286,7 @@ class MPCController:
         """The input of this step and the SQP iterations it took (see the module docstring)."""
         x0 = as_array(x)
         if not np.isfinite(x0.sum()):
-            self.stats["nonfinite_measurements"] += 1
+            self.stats.nonfinite_measurements += 1
             return self._fall_back(x, "non-finite measurement"), 0
         U = X = None
         iters = 0
@@ -277,13 +296,13 @@ class MPCController:
                     if prepared.rest is not None:
                         self._load(self.model.finish_linearization(prepared.rest))
                     U_new, X_new = self._solve_qp(x0, None)
-                    self.stats["prepared_steps"] += 1
+                    self.stats.prepared_steps += 1
                 else:
                     if U is None:
                         U, X = self._shifted()
                     U_new, X_new = self._solve_qp(x0, self.model.linearize(x, U.to(x.dtype), X))
             except SolverFailure as err:
-                self.stats["solver_failures"] += 1
+                self.stats.solver_failures += 1
                 if iters == 1:
                     return self._fall_back(x, str(err)), iters
                 log.warning("step %d: %s in SQP iteration %d; keeping iteration %d", self.k, err, iters, iters - 1)

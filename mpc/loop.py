@@ -28,6 +28,7 @@ import torch
 from .controller import MPCController
 from .errors import ConfigError, ShapeError
 from .models import DynamicsModel
+from .models.learning import LearnsResidual
 
 #: ``Trajectory.status`` values.
 OK, DIVERGED = "ok", "diverged"
@@ -181,8 +182,8 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
                    "prediction_error": float(torch.linalg.norm(x_pred - x_next))}
             if taus:
                 rec["trust"] = taus[-1]
-            if controller.stats["sqp_iterations"]:
-                rec["sqp_iterations"] = controller.stats["sqp_iterations"][-1]
+            if controller.stats.sqp_iterations:
+                rec["sqp_iterations"] = controller.stats.sqp_iterations[-1]
             callback(k, rec)
         x, y = x_next, y_next
     T = len(us)
@@ -190,8 +191,9 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     U = torch.stack(us).numpy()
     r = ref if ref is not None else controller.reference[np.minimum(np.arange(T), len(controller.reference) - 1)]
     costs = stage_costs(X[:T], U, r, w.Q, w.R, w.u_ref, w.R_delta)
-    stats = dict(controller.stats)
-    stats.update(getattr(model, "stats", {}))
+    stats = controller.stats.as_dict()
+    if isinstance(model, LearnsResidual):
+        stats.update(model.stats.as_dict())
     learner = getattr(model, "learner", None)
     if learner is not None:
         stats["rls_updates"], stats["rls_skipped"] = learner.updates, learner.skipped

@@ -75,7 +75,7 @@ def test_multiple_shooting_sqp_converges_to_the_single_shooting_plan():
         model.shooting = shooting
         ctrl = MPCController(model, settings, np.zeros(2), sqp_iters=60, sqp_tol=1e-10)
         ctrl(torch.tensor([3.0, -1.0], dtype=f64))
-        assert ctrl.stats["sqp_iterations"][-1] < 60, "SQP must converge for the comparison to mean anything"
+        assert ctrl.stats.sqp_iterations[-1] < 60, "SQP must converge for the comparison to mean anything"
         plans.append(ctrl.plan)
     np.testing.assert_allclose(plans[1].numpy(), plans[0].numpy(), atol=1e-6)
 

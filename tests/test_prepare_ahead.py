@@ -80,7 +80,7 @@ def test_prepared_step_solves_the_linearisation_at_the_guess_with_the_readout_of
                                                      measured.numpy(), sc.reference)
     u = ctrl(measured)
     np.testing.assert_allclose(u.numpy(), ref.u[0], atol=1e-6)
-    assert ctrl.stats["prepared_steps"] == 1 and ctrl.stats["qp_solves"] == 2
+    assert ctrl.stats.prepared_steps == 1 and ctrl.stats.qp_solves == 2
     lin_x = model.linearize(measured, U, X)                            # at the measurement: another input
     other = make_qp(2, 1, settings, ctrl.qp.P_f).solve(lin_x.A.numpy(), lin_x.B.numpy(), lin_x.c.numpy(),
                                                        measured.numpy(), sc.reference)
@@ -153,15 +153,15 @@ def test_failed_preparation_falls_back_to_the_whole_step():
     assert not ctrl.prepare()                                          # no plan yet
     ctrl(x)
     assert not ctrl.prepare(torch.tensor([np.nan, 0.0], dtype=f64))
-    assert ctrl.stats["preparation_failures"] == 1
+    assert ctrl.stats.preparation_failures == 1
     u = ctrl(x)
-    assert torch.isfinite(u).all() and ctrl.stats["prepared_steps"] == 0 and ctrl.stats["qp_solves"] == 2
+    assert torch.isfinite(u).all() and ctrl.stats.prepared_steps == 0 and ctrl.stats.qp_solves == 2
     with pytest.raises(ShapeError, match="x_guess"):
         ctrl.prepare(torch.zeros(3, dtype=f64))
     assert ctrl.prepare()
     ctrl.reset()                                                       # a reset forgets the preparation
     ctrl(x)
-    assert ctrl.stats["prepared_steps"] == 0
+    assert ctrl.stats.prepared_steps == 0
 
 
 def test_nonfinite_linearisation_in_preparation_is_counted(monkeypatch):
@@ -178,10 +178,10 @@ def test_nonfinite_linearisation_in_preparation_is_counted(monkeypatch):
         return lin
 
     monkeypatch.setattr(sc.nominal, "linearize", broken)
-    assert not ctrl.prepare() and ctrl.stats["preparation_failures"] == 1
+    assert not ctrl.prepare() and ctrl.stats.preparation_failures == 1
     monkeypatch.setattr(sc.nominal, "linearize", real)
     ctrl(x)
-    assert ctrl.stats["prepared_steps"] == 0 and ctrl.stats["solver_failures"] == 0
+    assert ctrl.stats.prepared_steps == 0 and ctrl.stats.solver_failures == 0
 
 
 def test_prepare_ahead_settings_are_checked():

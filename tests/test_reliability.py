@@ -89,8 +89,8 @@ def test_fallback_chain_shifted_plan_then_nominal_then_safe_input(fitted, monkey
     used = [ctrl(x) for _ in range(ctrl.N + 2)]
     for i in range(ctrl.N - 1):                                          # the shifted plan while it lasts
         torch.testing.assert_close(used[i], plan[i + 1])
-    assert ctrl.stats["fallback_controller"] == 3                         # then the nominal controller
-    assert ctrl.stats["fallbacks"] == ctrl.N + 2
+    assert ctrl.stats.fallback_controller == 3                         # then the nominal controller
+    assert ctrl.stats.fallbacks == ctrl.N + 2
     ctrl.fallback = None
     u = ctrl(x)                                                           # then the safe input
     assert torch.equal(u, torch.zeros(1, dtype=f64)) and torch.isfinite(u_good).all()

@@ -188,7 +188,7 @@ def test_input_gain_floor_keeps_the_nominal_direction():
     a, b = plain.linearize(x0, U), kept.linearize(x0, U)
     B0 = plain.nominal.B
     assert bool((a.B[:, 1, 0] < 0.5 * B0[1, 0]).any())                      # the learned gain is reversed
-    assert bool((b.B[:, 1, 0] >= 0.5 * B0[1, 0] - 1e-15).all()) and kept.stats["input_gains_kept"] > 0
+    assert bool((b.B[:, 1, 0] >= 0.5 * B0[1, 0] - 1e-15).all()) and kept.stats.input_gains_kept > 0
     ok = a.B >= 0.5 * B0                                                     # where the floor does not bind
     assert torch.equal(a.B[ok], b.B[ok]) and torch.equal(a.A, b.A)
     fa = torch.einsum("kij,kj->ki", a.A, a.x[:-1]) + torch.einsum("kij,kj->ki", a.B, a.u) + a.c

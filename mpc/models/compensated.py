@@ -31,7 +31,7 @@ from ..arrays import on_host
 from ..errors import ConfigError, NonFiniteError, ShapeError, UnknownNameError
 from .base import DynamicsModel, Linearization, check_xu, stage_jacobians
 from .fused import stage_jacobian
-from .learning import LearnsResidual
+from .learning import LearnsResidual, ModelStats
 from .linear import LinearModel
 from .trust import Trust
 
@@ -482,7 +482,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
             raise ShapeError(f"u_rest must be ({self.n_u},), got {tuple(self.u_rest.shape)}")
         self.state = esn.vals.new_zeros(esn.reservoir_size)             # until reset(x0) starts a run
         self._expected = None
-        self.stats = {"skipped_observations": 0, "held_states": 0, "input_gains_kept": 0}
+        self.stats = ModelStats()
         if esn.start == Start.ZERO:
             self.reset()
 
@@ -708,7 +708,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         if bool(low.any()):
             J = J.clone()
             J[..., self.n_x:] = torch.where(low, sign * floor, Bk)
-            self.stats["input_gains_kept"] += int(low.sum())
+            self.stats.input_gains_kept += int(low.sum())
         return (J, fx, *rest)
 
     # ---------------------------------------------------------- the live state and learning
@@ -724,7 +724,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
             raise ConfigError("a warm-started reservoir needs the run's initial state: reset(x0)", field="start")
         self.state = self.esn.initial_state(z=z0)
         self._expected = None
-        self.stats = {"skipped_observations": 0, "held_states": 0, "input_gains_kept": 0}
+        self.stats = ModelStats()
         self._start_trust()
 
     def advance(self, x, u) -> torch.Tensor:

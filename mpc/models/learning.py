@@ -1,21 +1,54 @@
 """Online learning of a residual model's readout from measured transitions, shared by the residual models."""
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
+
 import torch
 
 from ..errors import ConfigError, ShapeError
 from .trust import Trust
 
 
+@dataclass
+class ModelStats:
+    """A residual model's counters over a run: transitions not learned from (a non-finite part),
+    steps whose live context was held (a non-finite state or input), and input gains of the
+    linearisation raised to the nominal model's floor."""
+
+    skipped_observations: int = 0
+    held_states: int = 0
+    input_gains_kept: int = 0
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Expected:
+    """What :meth:`LearnsResidual.expect` prepared for the next :meth:`~LearnsResidual.observe`:
+    the transition's ``x, u``, whether both are finite, ``f_nom(x, u)`` (the target's base) and,
+    for a trust rule, the live context ``context`` before the transition, the residual
+    ``predicted`` a priori and the RLS ``leverage`` ``phi' P phi`` (``None`` without RLS)."""
+
+    x: torch.Tensor
+    u: torch.Tensor
+    ok: bool
+    nominal_next: torch.Tensor | None
+    trusted: bool = False
+    context: torch.Tensor | None = None
+    predicted: torch.Tensor | None = None
+    leverage: torch.Tensor | None = None
+
+
 class LearnsResidual:
     """``expect`` / ``observe`` for a model ``x_next = f_nom(x, u) + B_n d(...)`` whose readout ``w_out``
     a ``learner`` (an :class:`~esn_torch.RLS`, or ``None``) updates from measured transitions.
 
-    A subclass sets its parts by ``_set_residual`` and ``stats``, and defines
+    A subclass sets its parts by ``_set_residual`` and ``stats`` (a :class:`ModelStats`), and defines
     :meth:`advance`, which takes the applied input into the live context and returns the
     features the readout sees for this transition. A non-finite measurement never reaches the
-    live context or the learner: the context is held (``stats["held_states"]``) or the update
-    skipped (``stats["skipped_observations"]``).
+    live context or the learner: the context is held (``stats.held_states``) or the update
+    skipped (``stats.skipped_observations``).
 
     **Trust.** With a ``trust`` rule (:mod:`mpc.models.trust`) the model plans with
     ``B_n diag(tau)`` in place of ``B_n`` (``B_n_full`` keeps the full one): every measured
@@ -115,9 +148,9 @@ class LearnsResidual:
         """Take the applied input into the live context and prepare the learner's update with the
         features (no measurement needed). A non-finite ``x`` or ``u`` holds the context."""
         ok = bool(torch.isfinite(x).all()) and bool(torch.isfinite(u).all())
-        self._expected = (x, u, ok, self.nominal.stage(x, u) if ok else None)   # f_nom(x, u), for the target
+        self._expected = e = Expected(x, u, ok, self.nominal.stage(x, u) if ok else None)
         if not ok:
-            self.stats["held_states"] += 1
+            self.stats.held_states += 1
             return
         s = self._context()
         phi = self.advance(x, u)
@@ -126,27 +159,27 @@ class LearnsResidual:
         if self.trust is not None:                                         # the residual predicted, a priori
             gain = None if self.learner is None else self.learner.gain
             leverage = None if gain is None else gain[1] - self.learner.forgetting
-            self._expected += (s, self.guard(phi @ self._readout().T), leverage)
+            e.trusted, e.context, e.predicted, e.leverage = True, s, self.guard(phi @ self._readout().T), leverage
 
     @torch.no_grad()
     def observe(self, x, u, x_next) -> None:
         """Complete the learner's update with the measured target (:meth:`expect` first, unless
         done for this ``x, u``). A transition with a non-finite part is not learned from."""
         e = self._expected
-        if e is None or not (e[0] is x or torch.equal(e[0], x)) or not (e[1] is u or torch.equal(e[1], u)):
+        if e is None or not (e.x is x or torch.equal(e.x, x)) or not (e.u is u or torch.equal(e.u, u)):
             self.expect(x, u)
-        (_, _, ok, nominal_next, *seen), self._expected = self._expected, None
-        y = self.target(x, u, x_next, nominal_next) if ok else None
+        e, self._expected = self._expected, None
+        ok = e.ok
+        y = self.target(x, u, x_next, e.nominal_next) if ok else None
         if not ok or not bool(torch.isfinite(y).all()):
-            self.stats["skipped_observations"] += 1
+            self.stats.skipped_observations += 1
             if self.learner is not None and ok:
                 self.learner.correct(self._readout(), y)                  # counted as skipped there, no change
             return
         if self.learner is not None:
             self.learner.correct(self._readout(), y)
-        if seen:
-            s, d, leverage = seen
-            self._set_tau(self.trust.observe(self, x, u, s, x_next, d, y, leverage))
+        if e.trusted:
+            self._set_tau(self.trust.observe(self, x, u, e.context, x_next, e.predicted, y, e.leverage))
 
     def _context(self) -> torch.Tensor | None:
         """The live context before a transition (the reservoir state), for the trust's history."""

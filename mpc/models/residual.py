@@ -6,7 +6,7 @@ from dataclasses import dataclass
 import torch
 
 from .base import DynamicsModel, Linearization, affine_stages, check_xu
-from .learning import LearnsResidual
+from .learning import LearnsResidual, ModelStats
 from .linear import LinearModel
 
 
@@ -105,7 +105,7 @@ class ResidualModel(LearnsResidual, DynamicsModel):
 
     def reset(self, x0=None) -> None:
         self._expected = None
-        self.stats = {"skipped_observations": 0, "held_states": 0}
+        self.stats = ModelStats()
         self._start_trust()
 
     def advance(self, x, u):
