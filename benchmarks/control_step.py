@@ -69,7 +69,7 @@ def parts(model, ctrl, x, reps):
     U = torch.zeros(ctrl.N, model.n_u, dtype=torch.float64)
     X, ctx = model.rollout(x, U)
     compensated = isinstance(model, CompensatedModel)
-    multiple = compensated and model.shooting.name == "multiple"
+    multiple = compensated and model.shooting.preparable
     if multiple:                                     # the reservoir along a guess (here: the rollout)
         out = {"rollout": median_ms(lambda: model.stages_along(X, U), reps)}
     elif compensated:

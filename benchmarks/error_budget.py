@@ -43,6 +43,7 @@ from mpc.experiment import ExperimentConfig
 from mpc.experiment.cli import limited_threads
 from mpc.experiment.config import overrides_from_strings
 from mpc.experiment.pipeline import collect_all, fit_esn, make_baselines, make_compensated, scenario_for
+from mpc.models import JACOBIANS
 
 VARIANTS = {"stage/rti": ("analytic", 1), "memory/rti": ("memory", 1), "stage/sqp": ("analytic", None),
             "memory/sqp": ("memory", None)}
@@ -143,7 +144,7 @@ def main() -> None:
     ns = p.parse_args()
     extra = overrides_from_strings(ns.set)
     cfg = ExperimentConfig().replace(**extra)
-    config_is = ("memory" if cfg.control.jacobians == "memory" else "stage") + (
+    config_is = ("memory" if JACOBIANS[cfg.control.jacobians].memory else "stage") + (
         "/rti" if cfg.control.sqp_iters == 1 else "/sqp")
     jobs = [(s, seed, extra, ns.long_factor, ns.sqp_iters, 1) for s in ns.scenarios for seed in ns.seeds]
     with cf.ProcessPoolExecutor(max_workers=ns.workers, mp_context=mp.get_context("spawn")) as ex:
