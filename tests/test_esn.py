@@ -471,3 +471,23 @@ def test_compiled_tanh_against_numpy_over_its_whole_range():
     small = (np.abs(p) < 1.0) & (p != 0)
     assert (np.abs(got - ref)[small] / np.abs(ref[small])).max() < 1e-14   # relative, near zero too
     assert np.all(np.sign(got) == np.sign(ref)) and np.all(np.abs(got) <= 1.0)
+
+
+def test_every_residual_net_takes_the_same_fit_arguments():
+    """The pipeline fits an ESN and the MLP baseline the same way: ``washout`` drops each
+    sequence's first steps (a memoryless net has none to wash out, but honours it), ``starts``
+    changes nothing without a reservoir state."""
+    from esn_torch import MLPFeatures, ResidualNet
+    gen = torch.Generator().manual_seed(0)
+    Z = [torch.randn(30, 3, generator=gen, dtype=torch.float64) for _ in range(2)]
+    Y = [z[:, :1] ** 2 for z in Z]
+    mlp = MLPFeatures(3, 1, (8,), ridge=1e-3, seed=0, dtype=torch.float64)
+    assert isinstance(mlp, ResidualNet)
+    stats = mlp.fit(Z, Y, washout=4, starts=[z[0] for z in Z])
+    assert stats.count == 2 * (30 - 4)
+    phi = mlp.features(torch.cat([z[4:] for z in Z]))
+    ref = torch.linalg.solve(phi.T @ phi + 1e-3 * torch.eye(phi.shape[1], dtype=torch.float64),
+                             phi.T @ torch.cat([y[4:] for y in Y])).T
+    torch.testing.assert_close(mlp.w_out, ref)
+    with pytest.raises(ShapeError, match="leaves no sample after washout 30"):
+        mlp.statistics(Z, Y, washout=30)

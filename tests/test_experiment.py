@@ -255,6 +255,41 @@ def test_config_round_trip_and_rules():
         assert info.value.field == field, bad
 
 
+def test_modes_are_parsed_once_where_settings_come_in():
+    import json
+
+    from esn_torch import Start
+    from mpc.experiment.config import RidgeSelect
+    from mpc.models.trust import TrustRule
+    cfg = ExperimentConfig().replace(ridge_select="cv", trust="off", start="zero")
+    assert cfg.fitting.ridge_select is RidgeSelect.CV and cfg.control.trust is TrustRule.OFF
+    assert cfg.esn.start is Start.ZERO
+    plain = cfg.to_dict()                                                 # plain data for JSON and checkpoints
+    assert type(plain["fitting"]["ridge_select"]) is str and type(plain["esn"]["start"]) is str
+    assert ExperimentConfig.from_dict(json.loads(json.dumps(plain))) == cfg
+    with pytest.raises(ConfigError, match="ridge_select must be one of 'cv', 'horizon', 'fixed'; got 'best'"):
+        ExperimentConfig().replace(ridge_select="best")
+    # the run's seed is the reservoir's: set where the config is built, refused where it disagrees
+    assert ExperimentConfig().replace(seed=4).esn.seed == 4
+    with pytest.raises(ConfigError, match="esn.seed is the run's seed") as info:
+        ExperimentConfig(seed=4)
+    assert info.value.field == "seed"
+
+
+def test_a_setting_name_in_two_groups_is_refused(monkeypatch):
+    from dataclasses import dataclass
+
+    from mpc.experiment import config as config_module
+
+    @dataclass(frozen=True)
+    class Clash:
+        ridge: float = 1.0                                                # also an ESN setting
+
+    monkeypatch.setitem(config_module.GROUPS, "clash", Clash)
+    with pytest.raises(TypeError, match="setting 'ridge' is in both esn and clash"):
+        config_module._field_groups()
+
+
 def test_baseline_gap_needs_no_esn_and_warns_when_there_is_none():
     cfg = tiny(horizon=20, steps=30, oracle_sqp_iters=10)
     sc = scenario_for(cfg)
