@@ -361,3 +361,32 @@ def test_singular_R_needs_a_definite_rate_penalty():
         np.testing.assert_allclose(make_qp(2, 1, MPCSettings(**kw, backend=backend)).solve(*prob).u, ref.u, atol=1e-5)
     with pytest.raises(ConfigError, match="R may be singular only with a positive definite R_delta"):
         make_qp(2, 1, MPCSettings(horizon=10, R=np.array([[0.0]])))
+
+
+@pytest.mark.parametrize("memory", [False, True])
+@pytest.mark.parametrize("nx, nu, N", [(2, 1, 20), (4, 2, 7), (3, 2, 1)])
+def test_compiled_condensing_equals_the_triangular_solve(monkeypatch, nx, nu, N, memory):
+    """The daqp backend's compiled forward recursion (mpc.qp.kernels) against its numpy path, the
+    block-triangular solve: the same condensed data and the same plan, with binding input bounds,
+    soft state bounds and an input-rate penalty."""
+    from mpc.qp import kernels
+    rng = np.random.default_rng(nx * 100 + N)
+    s = MPCSettings(horizon=N, Q=np.diag(rng.uniform(0.1, 2, nx)), R=0.1 * np.eye(nu), u_min=-0.5, u_max=0.5,
+                    x_min=-1.0, x_max=1.0, R_delta=0.05 * np.eye(nu), u_ref=rng.normal(size=nu) * 0.1,
+                    backend="daqp")
+    A = rng.normal(size=(N, nx, nx)) * 0.3 + np.eye(nx)
+    B, c = rng.normal(size=(N, nx, nu)), 0.1 * rng.normal(size=(N, nx))
+    r, x0, u_prev = rng.normal(size=(N + 1, nx)), 2 * rng.normal(size=nx), rng.normal(size=nu)
+    H = 0.05 * rng.normal(size=(N, nx, N * (nx + nu))) if memory else None
+    out = {}
+    for compiled in (True, False):
+        monkeypatch.setattr(kernels, "ENABLED", compiled)
+        qp = make_qp(nx, nu, s, memory=memory)
+        sol = qp.solve(A, B, c, x0, r, u_prev, H)
+        out[compiled] = (qp, sol)
+    (a, sa), (b, sb) = out[True], out[False]
+    for name in ("Sx", "Su", "s", "G", "P", "A_soft"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-11, atol=1e-11, err_msg=name)
+    np.testing.assert_allclose(sa.u, sb.u, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(sa.x, sb.x, rtol=1e-9, atol=1e-10)
+    assert np.abs(sa.u).max() >= 0.5 - 1e-9 or N == 1                   # an input bound binds

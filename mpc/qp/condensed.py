@@ -5,7 +5,8 @@ The states are eliminated: with ``X = [x_1; ..; x_N]`` (``N n_x``) and ``U = [u_
 
     L X = E x_0 + Bb U + c,        L = I - (blocks A_k, H_{k,j} on x_j, j >= 1, below the diagonal),
 
-so one triangular solve gives ``X = S_x x_0 + S_u U + s``. The cost of
+so one triangular solve gives ``X = S_x x_0 + S_u U + s`` (without memory terms, one forward
+recursion over the stages, compiled: :mod:`mpc.qp.kernels`). The cost of
 :class:`~mpc.qp.MPCSettings` becomes ``1/2 U' P U + q' U + const`` with
 
     P = 2 (S_u' Qb S_u + Rb + D' Rdb D),     Qb = blkdiag(Q, .., Q, P_f),  Rb = blkdiag(R, ..),
@@ -30,6 +31,7 @@ import numpy as np
 import scipy.linalg
 
 from ..errors import ConfigError, SolverFailure
+from . import kernels
 from .protocol import QPSolution, check_memory, check_plan, check_stage_data, check_vector
 from .settings import MPCSettings, checked_weights
 
@@ -44,6 +46,8 @@ _SOLVED = (1, 2)
 _SOFT = 8
 #: What DAQP reads as an infinite bound.
 _INF = 1e30
+#: No input-rate term (``R_delta`` unset).
+_NO_TERM = np.zeros(0)
 
 
 class CondensedQP:
@@ -116,6 +120,14 @@ class CondensedQP:
         self.loaded = False
         r = check_stage_data(A, B, c, r, N, nx, nu)
         H = check_memory(H, self.memory, N, nx, nu)
+        if H is None and kernels.ENABLED:
+            f64 = np.float64
+            self.Sx, Su, self.s, self.G, P, finite = kernels.condense(
+                np.asarray(A, f64), np.asarray(B, f64), np.asarray(c, f64), self.Q, self.P_f, self.Rb2)
+            if not finite:
+                raise SolverFailure("the condensed QP is not finite (the stage models blow up over the horizon)")
+            self._loaded(Su, P, r)
+            return
         L, M, i = self.L, self.M, np.arange(N)
         L[i[1:], :, i[:-1], :] = -A[1:]
         E, Bb = self.E, self.Bb
@@ -135,7 +147,11 @@ class CondensedQP:
         if not np.isfinite(P.sum()):
             raise SolverFailure("the condensed QP is not finite (the stage models blow up over the horizon)")
         QSu *= 2.0
-        self.G, self.Su, self.P = QSu.T, Su, P                              # q = G (base - r) + q0
+        self.G = QSu.T                                                      # q = G (base - r) + q0
+        self._loaded(Su, P, r)
+
+    def _loaded(self, Su: np.ndarray, P: np.ndarray, r: np.ndarray) -> None:
+        self.Su, self.P = Su, P
         if self.nS:
             self.A_soft = Su[self.rows]
         self.rb = np.array(r[1:]).reshape(-1)                               # the reference of x_1 .. x_N (a copy)
@@ -151,12 +167,21 @@ class CondensedQP:
         if not self.loaded:
             raise SolverFailure("solve_from before any load: the QP holds no stage models")
         x0 = check_vector(x0, self.n_x, "x0")
+        Rd = self.weights.R_delta
+        if kernels.ENABLED:
+            up = None if Rd is None else check_vector(self.weights.u_ref if u_prev is None else u_prev, self.n_u,
+                                                        "u_prev")
+            du = _NO_TERM if Rd is None else 2 * Rd @ up
+            base, q, lower, upper, finite = kernels.linear_term(self.Sx, self.s, self.G, self.rb, self.q0, x0, du,
+                                                                self.rows, self.lower, self.upper)
+            if not finite:
+                raise SolverFailure("the condensed QP's linear term is not finite (the predicted states overflow)")
+            return self._solve(x0, base, q, lower, upper)
         with np.errstate(over="ignore", invalid="ignore"):
             base = self.Sx @ x0 + self.s
             q = self.G @ (base - self.rb) + self.q0
         if not np.isfinite(q.sum()):
             raise SolverFailure("the condensed QP's linear term is not finite (the predicted states overflow)")
-        Rd = self.weights.R_delta
         if Rd is not None:
             up = check_vector(self.weights.u_ref if u_prev is None else u_prev, self.n_u, "u_prev")
             q[:self.n_u] -= 2 * Rd @ up
@@ -166,6 +191,9 @@ class CondensedQP:
             b = base[self.rows]
             lower[nU:] -= b
             upper[nU:] -= b
+        return self._solve(x0, base, q, lower, upper)
+
+    def _solve(self, x0, base, q, lower, upper) -> QPSolution:
         t0 = time.perf_counter()
         if not self.started:
             self._setup(q, lower, upper)
