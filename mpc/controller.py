@@ -63,7 +63,6 @@ def stage_arrays(lin: Linearization) -> tuple:
     return A, B, c, H
 
 
-
 @dataclass
 class ControllerStats:
     """A controller's counters since its last reset: failed QP solves, steps that fell back on the

@@ -337,3 +337,37 @@ def test_the_fused_stage_function_passes_gradcheck_and_is_the_stage(activation, 
     recur = (p - f.b_pre).detach()
     torch.testing.assert_close(fn(xu, s, p).detach(), model.fused_stage(f, xu.detach(), s.detach(), recur),
                                rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["full", "reduced"])
+@pytest.mark.parametrize("jacobians", ["autograd", "analytic"])
+@pytest.mark.parametrize("floor", [None, 1.5])
+def test_compiled_finishing_equals_read_out_fold_floor_and_offsets(monkeypatch, kind, jacobians, floor):
+    """mpc.models.kernels.finish against the numpy path it replaces after the measurement: the
+    read-out, the readout folded into the prepared sensitivities, the input-gain floor (which binds
+    here) and the offsets, with a guard, a trust weight and a readout changed after the preparation."""
+    from mpc.models import kernels
+    base = _model(kind)
+    model = CompensatedModel(base.nominal, base.esn, base.B_n, base.B_z, residual_bound=base.residual_bound,
+                             jacobians=jacobians, shooting="multiple", input_gain_floor=floor)
+    model._set_tau(torch.full((base.esn.output_size,), 0.7, dtype=f64))
+    g = torch.Generator().manual_seed(2)
+    x0, U = torch.randn(2, generator=g, dtype=f64), torch.randn(8, 1, generator=g, dtype=f64) * 3
+    X = model.rollout(x0, U)[0] + 0.2 * torch.randn(9, 2, generator=g, dtype=f64)
+    out = {}
+    for compiled in (True, False):
+        monkeypatch.setattr(kernels, "ENABLED", compiled)
+        model.state = base.state.clone()
+        model.stats.input_gains_kept = 0
+        rec = model.prepare_linearization(x0, U, X)
+        w = model.esn.w_out.clone()
+        model.esn.w_out.mul_(-30.0)                                     # RLS changed the readout since
+        lin = model.finish_linearization(rec)
+        model.esn.w_out.copy_(w)
+        out[compiled] = (lin, rec.h.clone(), rec.fx.clone(), model.stats.input_gains_kept)
+    (a, ha, fa, ka), (b, hb, fb, kb) = out[True], out[False]
+    for name in ("A", "B", "c"):
+        torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=1e-12, atol=1e-12, msg=name)
+    torch.testing.assert_close(ha, hb, rtol=1e-12, atol=1e-13)
+    torch.testing.assert_close(fa, fb, rtol=1e-12, atol=1e-12)
+    assert ka == kb and (floor is None or ka > 0)

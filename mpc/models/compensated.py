@@ -29,6 +29,7 @@ from esn_torch import ESN, RLS, Start
 
 from ..arrays import on_host
 from ..errors import ConfigError, NonFiniteError, ShapeError, UnknownNameError
+from . import kernels
 from .base import DynamicsModel, Linearization, check_xu, stage_jacobians
 from .fused import stage_jacobian
 from .learning import LearnsResidual, ModelStats
@@ -168,13 +169,16 @@ class Jacobians(ABC):
     """How the stage Jacobians ``J_k = [A_k, B_k]`` of a pass are formed.
 
     Capabilities, as class attributes: ``reads_out`` (its call gives the stage outputs itself, so a
-    prepared pass needs no separate :meth:`CompensatedModel.read_out`) and ``memory`` (it returns
-    the memory terms ``H`` too, for a QP built with ``memory=True``).
+    prepared pass needs no separate :meth:`CompensatedModel.read_out`), ``memory`` (it returns
+    the memory terms ``H`` too, for a QP built with ``memory=True``) and ``folds_readout`` (after
+    :meth:`prepare` its Jacobians are :func:`fold_readout` of the pass's ``dphi``, which
+    :mod:`mpc.models.kernels` computes with the read-out, floor and offsets in one call).
     """
 
     name: str
     reads_out: bool = False
     memory: bool = False
+    folds_readout: bool = False
 
     def prepare(self, model: CompensatedModel, rec: Stages) -> None:
         """What of the Jacobians needs no readout, on a pass of :meth:`CompensatedModel.stages_along`
@@ -204,6 +208,7 @@ class AutogradJacobians(Jacobians):
     """
 
     name = "autograd"
+    folds_readout = True
 
     @staticmethod
     def prepare(model: CompensatedModel, rec: Stages) -> None:
@@ -278,6 +283,7 @@ class ClosedFormJacobians(Jacobians):
     """
 
     name = "analytic"
+    folds_readout = True
 
     @staticmethod
     def prepare(model: CompensatedModel, rec: Stages) -> None:
@@ -687,8 +693,31 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         return self.shooting.prepare(self, x0, U, X_guess)
 
     def finish_linearization(self, prepared: Stages) -> Linearization:
-        """The stages' readouts, Jacobians and offsets with the readout as it is now."""
+        """The stages' readouts, Jacobians and offsets with the readout as it is now (compiled in one
+        call where the strategy folds the readout into prepared sensitivities: :mod:`mpc.models.kernels`)."""
+        if self.jacobians.folds_readout and prepared.dphi is not None and prepared.nom is not None:
+            lin = self._compiled_linearization(prepared)
+            if lin is not None:
+                return lin
         return self._linearization(prepared if self.jacobians.reads_out else self.read_out(prepared))
+
+    def _compiled_linearization(self, rec: Stages) -> Linearization | None:
+        """:meth:`finish_linearization` by :func:`mpc.models.kernels.finish`, or ``None`` where it does
+        not serve (numba missing, tensors not float64 on the CPU or needing gradients)."""
+        W, b = self.esn.w_out, self.residual_bound
+        sign, floor = self._gain_floor if self.input_gain_floor is not None else (None, None)
+        if not (kernels.ENABLED and on_host(rec.Phi, W, rec.nom, self.B_n, b, rec.dphi, rec.f.M, rec.xu, sign,
+                                            floor)):
+            return None
+        J, fx, h, c, kept = kernels.finish(
+            rec.Phi.numpy(), W.numpy(), rec.nom.numpy(), self.B_n.numpy(), None if b is None else b.numpy(),
+            rec.dphi.numpy(), rec.f.M.numpy(), rec.xu.numpy(), None if sign is None else sign.numpy(),
+            None if floor is None else floor.numpy())
+        self.stats.input_gains_kept += kept
+        rec.h, rec.fx = torch.from_numpy(h), torch.from_numpy(fx)
+        J = torch.from_numpy(J)
+        nx = self.n_x
+        return Linearization(rec.X, rec.U, J[..., :nx], J[..., nx:], torch.from_numpy(c), None)
 
     def _linearization(self, rec: Stages) -> Linearization:
         """The :class:`Linearization` of a read-out pass: its Jacobians, the input-gain floor, the offsets."""
