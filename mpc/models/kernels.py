@@ -95,7 +95,7 @@ _EMPTY2 = np.zeros((0, 0))
 
 
 def finish(Phi, W, nom, B_n, bound, dphi, M, xu, sign, floor):
-    """``(J, fx, h, c, kept)`` of :func:`_finish` in new float64 arrays (``bound``, ``sign``/``floor``:
+    """``(J, fx, h, c, kept)`` of ``_finish`` in new float64 arrays (``bound``, ``sign``/``floor``:
     ``None`` for no guard, no floor)."""
     N, nxu = xu.shape
     nx, nd = nom.shape[1], W.shape[0]

@@ -9,10 +9,10 @@ by one forward recursion over the stages (block row ``k`` holds ``x_{k+1}``):
     s[0]   = c_0,          s[k]   = A_k s[k-1] + c_k
 
 and then ``G = 2 (Qb S_u)'`` and ``P = G S_u + Rb2`` (``Qb = blkdiag(Q, .., Q, P_f)``), each
-block row of ``S_u`` only as far as its last non-zero column. This is what the block-triangular
-solve of :meth:`CondensedQP.load` computes (the tests compare the two), at the cost of a few
-small loops in place of a dozen numpy calls. :data:`ENABLED` is false where numba is missing;
-the numpy path then serves.
+block row of ``S_u`` only as far as its last non-zero column. This is what the
+block-triangular solve of :meth:`~mpc.qp.condensed.CondensedQP.load` computes (the tests
+compare the two), at the cost of a few small loops in place of a dozen numpy calls.
+:data:`ENABLED` is false where numba is missing; the numpy path then serves.
 """
 from __future__ import annotations
 
@@ -119,7 +119,7 @@ if numba is not None:
 
 
 def linear_term(Sx, s, G, rb, q0, x0, du, rows, lower0, upper0):
-    """``(base, q, lower, upper, finite)`` of :func:`_linear_term`, in new arrays."""
+    """``(base, q, lower, upper, finite)`` of ``_linear_term``, in new arrays."""
     nU = G.shape[0]
     base, q = np.empty(Sx.shape[0]), np.empty(nU)
     lower, upper = np.empty(lower0.shape[0]), np.empty(lower0.shape[0])
