@@ -14,7 +14,8 @@ after the measurement:
 
 which :meth:`~mpc.models.CompensatedModel.read_out`, :func:`~mpc.models.compensated.fold_readout`,
 the input-gain floor and :func:`~mpc.models.compensated.affine_jacobian` compute in a dozen
-numpy calls (the reference the tests compare against). :data:`ENABLED` is false where numba is
+numpy calls (the reference the tests compare against). The two products over the ``F``
+features stay BLAS calls; the rest is one compiled call. :data:`ENABLED` is false where numba is
 missing; those then serve.
 """
 from __future__ import annotations
@@ -32,40 +33,30 @@ except ImportError:                                                        # pra
 ENABLED = numba is not None
 
 
-def _finish(Phi, W, nom, B_n, bound, dphi, M, xu, sign, floor, J, fx, h, c):
-    """Fill ``J (N, n_x, n_xu)``, ``fx (N, n_x)``, ``h (N, n_d)`` and ``c (N, n_x)`` (module docstring).
-    ``bound (n_d,)`` or empty (no guard); ``sign, floor (n_x, n_u)`` or empty (no floor). Returns how
-    many input gains the floor raised."""
-    N, F = Phi.shape
-    nd = W.shape[0]
+def _finish(d, inner, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c):
+    """Fill ``J (N, n_x, n_xu)``, ``fx (N, n_x)``, ``h (N, n_d)`` and ``c (N, n_x)`` (module docstring)
+    from the raw readouts ``d (N, n_d)`` and ``inner (n_d, N, n_xu) = W[:, 1:] dphi_k``. ``bound (n_d,)``
+    or empty (no guard); ``sign, floor (n_x, n_u)`` or empty (no floor). Returns how many input
+    gains the floor raised."""
+    N, nd = d.shape
     nx = nom.shape[1]
     nxu = xu.shape[1]
     guard = bound.shape[0] > 0
     slope = np.empty((N, nd))
     for k in range(N):
         for o in range(nd):
-            acc = 0.0
-            for f in range(F):
-                acc += Phi[k, f] * W[o, f]
             if guard:
-                t = math.tanh(acc / bound[o])
+                t = math.tanh(d[k, o] / bound[o])
                 h[k, o] = t
                 slope[k, o] = 1.0 - t * t
             else:
-                h[k, o] = acc
+                h[k, o] = d[k, o]
                 slope[k, o] = 1.0
         for i in range(nx):
             acc = nom[k, i]
             for o in range(nd):
                 acc += B_n[i, o] * h[k, o] * (bound[o] if guard else 1.0)
             fx[k, i] = acc
-    inner = np.zeros((nd, N, nxu))                                         # W[:, 1:] dphi_k
-    for o in range(nd):
-        for f in range(F - 1):
-            w = W[o, f + 1]
-            for k in range(N):
-                for j in range(nxu):
-                    inner[o, k, j] += w * dphi[f, k, j]
     kept = 0
     floors = floor.shape[0] > 0
     for k in range(N):
@@ -99,7 +90,9 @@ def finish(Phi, W, nom, B_n, bound, dphi, M, xu, sign, floor):
     ``None`` for no guard, no floor)."""
     N, nxu = xu.shape
     nx, nd = nom.shape[1], W.shape[0]
+    d = Phi @ W.T                                                          # (N, n_d): BLAS, the two
+    inner = (W[:, 1:] @ dphi.reshape(dphi.shape[0], N * nxu)).reshape(nd, N, nxu)   # products in F
     J, fx, h, c = np.empty((N, nx, nxu)), np.empty((N, nx)), np.empty((N, nd)), np.empty((N, nx))
-    kept = _finish(Phi, W, nom, B_n, _EMPTY1 if bound is None else bound, dphi, M, xu,
+    kept = _finish(d, inner, nom, B_n, _EMPTY1 if bound is None else bound, M, xu,
                    _EMPTY2 if sign is None else sign, _EMPTY2 if floor is None else floor, J, fx, h, c)
     return J, fx, h, c, int(kept)
