@@ -56,3 +56,25 @@ def test_switching_plant_follows_the_loop_step():
     assert torch.equal(p.stage(x, u), a.stage(x, u))
     p.at_step(3)
     assert torch.equal(p.stage(x, u), b.stage(x, u))
+
+
+def test_compiled_spring_damper_jacobians_equal_autograd_through_the_stage(monkeypatch):
+    """The oracle's linearisation of the spring-damper (RK4 tangents, compiled) against autograd
+    through the plant's torch stage, also through a plant that switches mid-run."""
+    from mpc.experiment import plant_kernels
+    from mpc.experiment.plants import SpringDamper, Switching
+    from mpc.models import DynamicsModel
+    g = torch.Generator().manual_seed(3)
+    X = torch.randn(12, 2, generator=g, dtype=torch.float64) * 4
+    U = torch.randn(12, 1, generator=g, dtype=torch.float64) * 30
+    before = SpringDamper(1.0, 10.0, 0.5, k3=0.05, fc=2.0, v_c=0.1, dt=0.1, substeps=10)
+    after = SpringDamper(1.3, 7.0, 1.0, k3=0.2, fc=4.0, v_c=0.05, dt=0.1, substeps=7)
+    plant = Switching(before, after, at=5)
+    for k, ref in ((0, before), (6, after)):
+        plant.at_step(k)
+        got = plant.stage_jacobians(X, U, None)
+        want = DynamicsModel.stage_jacobians(ref, X, U, None)
+        for a, b in zip(got, want):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    monkeypatch.setattr(plant_kernels, "ENABLED", False)                 # the fallback is autograd itself
+    torch.testing.assert_close(before.stage_jacobians(X, U, None)[0], DynamicsModel.stage_jacobians(before, X, U, None)[0])

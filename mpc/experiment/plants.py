@@ -9,7 +9,9 @@ import math
 
 import torch
 
+from ..arrays import on_host
 from ..models import DynamicsModel, LinearModel, rk4
+from . import plant_kernels
 
 
 class SpringDamper(DynamicsModel):
@@ -36,6 +38,15 @@ class SpringDamper(DynamicsModel):
     def stage(self, x, u, ctx=None):
         return rk4(self.derivative, x, u, self.dt, self.substeps)
 
+    def stage_jacobians(self, X, U, ctx):
+        """The RK4 stage's Jacobians by its tangents, compiled (:mod:`mpc.experiment.plant_kernels`),
+        for float64 CPU tensors without gradients; by autograd through :meth:`stage` otherwise."""
+        if not (plant_kernels.ENABLED and on_host(X, U)):
+            return super().stage_jacobians(X, U, ctx)
+        params = (self.m, self.k, self.b, self.k3, self.fc, self.v_c)
+        A, B, f = plant_kernels.spring_damper_jacobians(X.numpy(), U.numpy(), params, self.dt, self.substeps)
+        return torch.from_numpy(A), torch.from_numpy(B), torch.from_numpy(f)
+
 
 class Switching(DynamicsModel):
     """A plant that changes during a run: ``before`` until step ``at``, ``after`` from then on (the
@@ -54,6 +65,9 @@ class Switching(DynamicsModel):
 
     def stage(self, x, u, ctx=None):
         return self.now.stage(x, u)
+
+    def stage_jacobians(self, X, U, ctx):
+        return self.now.stage_jacobians(X, U, ctx)
 
 
 class AffineResidualPlant(DynamicsModel):

@@ -131,7 +131,13 @@ class DynamicsModel:
             X, ctx = torch.cat([x0[None], X_guess[1:].to(x0.dtype)]), None
         else:
             X, ctx = self.rollout(x0, U)
-        return affine_stages(X, U, *stage_jacobians(self.stage, X[:-1], U, ctx, one_pass=self.one_pass_jacobians))
+        return affine_stages(X, U, *self.stage_jacobians(X[:-1], U, ctx))
+
+    def stage_jacobians(self, X: torch.Tensor, U: torch.Tensor, ctx) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``A (N, n_x, n_x)``, ``B (N, n_x, n_u)`` and ``f (N, n_x)`` of :meth:`stage` at ``X (N, n_x)``,
+        ``U (N, n_u)``: by autograd (:func:`stage_jacobians`); a model with a cheaper exact form
+        overrides this."""
+        return stage_jacobians(self.stage, X, U, ctx, one_pass=self.one_pass_jacobians)
 
     def prepare_linearization(self, x0: torch.Tensor, U: torch.Tensor, X_guess: torch.Tensor | None):
         """The part of ``linearize(x0, U, X_guess)`` that nothing learned from the coming
