@@ -695,11 +695,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
     def finish_linearization(self, prepared: Stages) -> Linearization:
         """The stages' readouts, Jacobians and offsets with the readout as it is now (compiled in one
         call where the strategy folds the readout into prepared sensitivities: :mod:`mpc.models.kernels`)."""
-        if self.jacobians.folds_readout and prepared.dphi is not None and prepared.nom is not None:
-            lin = self._compiled_linearization(prepared)
-            if lin is not None:
-                return lin
-        return self._linearization(prepared if self.jacobians.reads_out else self.read_out(prepared))
+        return self._linearization(prepared, read_out=not self.jacobians.reads_out)
 
     def _compiled_linearization(self, rec: Stages) -> Linearization | None:
         """:meth:`finish_linearization` by :func:`mpc.models.kernels.finish`, or ``None`` where it does
@@ -719,8 +715,18 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         nx = self.n_x
         return Linearization(rec.X, rec.U, J[..., :nx], J[..., nx:], torch.from_numpy(c), None)
 
-    def _linearization(self, rec: Stages) -> Linearization:
-        """The :class:`Linearization` of a read-out pass: its Jacobians, the input-gain floor, the offsets."""
+    def _linearization(self, rec: Stages, read_out: bool = False) -> Linearization:
+        """The :class:`Linearization` of a pass (read out first where ``read_out``): its Jacobians, the
+        input-gain floor, the offsets; in one compiled call where the strategy folds the readout,
+        so that a prepared step and one linearised at once give the same bits."""
+        if self.jacobians.folds_readout and rec.nom is not None:
+            if rec.dphi is None:
+                self.jacobians.prepare(self, rec)
+            lin = self._compiled_linearization(rec)
+            if lin is not None:
+                return lin
+        if read_out:
+            rec = self.read_out(rec)
         return affine_jacobian(rec.X, rec.U, rec.xu, *self._sign_kept(*self.jacobians(self, rec)))
 
     def _sign_kept(self, J: torch.Tensor, fx: torch.Tensor, *rest):
