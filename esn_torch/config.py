@@ -5,7 +5,7 @@ from dataclasses import asdict, dataclass
 
 from .activations import ACTIVATIONS
 from .errors import ConfigError
-from .validate import Mode, check_choice, check_int, check_number, check_positive
+from .validate import Mode, check_choice, check_int, check_number, check_positive, plain
 from .validate import setting as _f
 
 
@@ -66,4 +66,4 @@ class ESNConfig:
 
     def as_dict(self) -> dict:
         """The settings as plain data (``start`` as its name)."""
-        return {k: v.value if isinstance(v, Mode) else v for k, v in asdict(self).items()}
+        return asdict(self, dict_factory=plain)

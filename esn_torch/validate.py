@@ -75,6 +75,18 @@ class Mode(str, Enum):
                               field=name) from None
 
 
+def plain(items) -> dict:
+    """``dataclasses.asdict``'s ``dict_factory`` that writes each :class:`Mode` as its name (plain
+    data for JSON files and checkpoints)."""
+    return {k: v.value if isinstance(v, Mode) else v for k, v in items}
+
+
+def mode_of(f) -> type[Mode] | None:
+    """The :class:`Mode` a dataclass field's ``choices`` metadata names, or ``None``."""
+    choices = f.metadata.get("choices")
+    return choices if isinstance(choices, type) and issubclass(choices, Mode) else None
+
+
 def setting(default, help: str, **meta):
     """A dataclass field with its one-line help (and command-line metadata: ``type``,
     ``choices``) attached."""

@@ -40,7 +40,7 @@ A failure in a later SQP iteration keeps the earlier iteration's plan.
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -78,9 +78,6 @@ class ControllerStats:
     sqp_iterations: list[int] = field(default_factory=list)
     prepared_steps: int = 0
     preparation_failures: int = 0
-
-    def as_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass

@@ -20,7 +20,7 @@ A loop whose true state stops being finite has **diverged**: it ends there, with
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
@@ -191,9 +191,9 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     U = torch.stack(us).numpy()
     r = ref if ref is not None else controller.reference[np.minimum(np.arange(T), len(controller.reference) - 1)]
     costs = stage_costs(X[:T], U, r, w.Q, w.R, w.u_ref, w.R_delta)
-    stats = controller.stats.as_dict()
+    stats = asdict(controller.stats)
     if isinstance(model, LearnsResidual):
-        stats.update(model.stats.as_dict())
+        stats.update(asdict(model.stats))
     learner = getattr(model, "learner", None)
     if learner is not None:
         stats["rls_updates"], stats["rls_skipped"] = learner.updates, learner.skipped

@@ -25,7 +25,7 @@ from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
 from esn_torch import ConfigError, ESNConfig
-from esn_torch.validate import Mode, check_choice, check_int, check_number, check_positive
+from esn_torch.validate import Mode, check_choice, check_int, check_number, check_positive, mode_of, plain
 from esn_torch.validate import setting as _f
 
 from ..models import JACOBIANS, SHOOTINGS
@@ -275,7 +275,7 @@ class ExperimentConfig:
 
     def to_dict(self) -> dict:
         """Plain data (modes as their names): what JSON files and checkpoints hold."""
-        return asdict(self, dict_factory=_plain)
+        return asdict(self, dict_factory=plain)
 
     @classmethod
     def from_dict(cls, d: dict) -> ExperimentConfig:
@@ -285,10 +285,6 @@ class ExperimentConfig:
     def replace(self, **changes) -> ExperimentConfig:
         """A copy with fields changed by their names (flat: ``ridge_select="fixed"`` finds ``fitting``)."""
         return self.from_dict(_merge(self.to_dict(), _nest(changes)))
-
-
-def _plain(items) -> dict:
-    return {k: v.value if isinstance(v, Mode) else v for k, v in items}
 
 
 def _build(cls, d: dict, where: str):
@@ -303,8 +299,8 @@ def _build(cls, d: dict, where: str):
                           f"{', '.join(sorted(names))}", field=unknown[0])
     kw = {}
     for k, v in d.items():
-        mode = names[k].metadata.get("choices")
-        if isinstance(mode, type) and issubclass(mode, Mode) and v is not None:
+        mode = mode_of(names[k])
+        if mode is not None and v is not None:
             v = mode.parse(k, v)
         kw[k] = v
     if cls is ExperimentConfig:
@@ -387,8 +383,8 @@ def parse_value(name: str, text: str):
     kind = f.metadata.get("type", type(default))
     if default is None and text.strip().lower() == "none":
         return None
-    mode = f.metadata.get("choices")
-    if isinstance(mode, type) and issubclass(mode, Mode):
+    mode = mode_of(f)
+    if mode is not None:
         return mode.parse(name, text)
     if kind is bool:
         if text.lower() not in ("true", "false", "1", "0", "yes", "no"):

@@ -1,7 +1,7 @@
 """Online learning of a residual model's readout from measured transitions, shared by the residual models."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 
@@ -19,9 +19,6 @@ class ModelStats:
     held_states: int = 0
     input_gains_kept: int = 0
 
-    def as_dict(self) -> dict:
-        return asdict(self)
-
 
 @dataclass
 class Expected:
@@ -34,7 +31,6 @@ class Expected:
     u: torch.Tensor
     ok: bool
     nominal_next: torch.Tensor | None
-    trusted: bool = False
     context: torch.Tensor | None = None
     predicted: torch.Tensor | None = None
     leverage: torch.Tensor | None = None
@@ -159,7 +155,7 @@ class LearnsResidual:
         if self.trust is not None:                                         # the residual predicted, a priori
             gain = None if self.learner is None else self.learner.gain
             leverage = None if gain is None else gain[1] - self.learner.forgetting
-            e.trusted, e.context, e.predicted, e.leverage = True, s, self.guard(phi @ self._readout().T), leverage
+            e.context, e.predicted, e.leverage = s, self.guard(phi @ self._readout().T), leverage
 
     @torch.no_grad()
     def observe(self, x, u, x_next) -> None:
@@ -178,7 +174,7 @@ class LearnsResidual:
             return
         if self.learner is not None:
             self.learner.correct(self._readout(), y)
-        if e.trusted:
+        if e.predicted is not None:
             self._set_tau(self.trust.observe(self, x, u, e.context, x_next, e.predicted, y, e.leverage))
 
     def _context(self) -> torch.Tensor | None:

@@ -168,10 +168,9 @@ class CondensedQP:
             raise SolverFailure("solve_from before any load: the QP holds no stage models")
         x0 = check_vector(x0, self.n_x, "x0")
         Rd = self.weights.R_delta
+        du = _NO_TERM if Rd is None else 2 * Rd @ check_vector(self.weights.u_ref if u_prev is None else u_prev,
+                                                                self.n_u, "u_prev")   # the last input's rate term
         if kernels.ENABLED:
-            up = None if Rd is None else check_vector(self.weights.u_ref if u_prev is None else u_prev, self.n_u,
-                                                        "u_prev")
-            du = _NO_TERM if Rd is None else 2 * Rd @ up
             base, q, lower, upper, finite = kernels.linear_term(self.Sx, self.s, self.G, self.rb, self.q0, x0, du,
                                                                 self.rows, self.lower, self.upper)
             if not finite:
@@ -182,9 +181,7 @@ class CondensedQP:
             q = self.G @ (base - self.rb) + self.q0
         if not np.isfinite(q.sum()):
             raise SolverFailure("the condensed QP's linear term is not finite (the predicted states overflow)")
-        if Rd is not None:
-            up = check_vector(self.weights.u_ref if u_prev is None else u_prev, self.n_u, "u_prev")
-            q[:self.n_u] -= 2 * Rd @ up
+        q[:du.shape[0]] -= du
         nU = self.nU
         lower, upper = self.lower.copy(), self.upper.copy()
         if self.nS:

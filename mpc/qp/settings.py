@@ -104,8 +104,8 @@ class MPCSettings:
                                   field="qp_time_limit")
         if not isinstance(self.terminal, str):
             np.asarray(self.terminal, dtype=float)
-        else:
-            Terminal.parse("terminal", self.terminal)
+        elif self.terminal not in Terminal.names():
+            raise ConfigError(f"terminal must be 'Q', 'dare' or a matrix, got {self.terminal!r}", field="terminal")
         if not isinstance(self.solver_options, dict):
             raise ConfigError(f"solver_options must be a dict, got {type(self.solver_options).__name__}",
                               field="solver_options")
