@@ -78,3 +78,20 @@ def test_compiled_spring_damper_jacobians_equal_autograd_through_the_stage(monke
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
     monkeypatch.setattr(plant_kernels, "ENABLED", False)                 # the fallback is autograd itself
     torch.testing.assert_close(before.stage_jacobians(X, U, None)[0], DynamicsModel.stage_jacobians(before, X, U, None)[0])
+
+
+def test_drift_track_follows_its_set_points_where_drift_stays_near_rest():
+    """``drift`` weighs the absolute force by R = 0.1, so its nominal controller holds the spring
+    below ``r / 11`` (it creeps there through the friction); ``drift_track`` (R = 0.01) at about ``r / 2`` (the static optimum of
+    ``(s - r)^2 + R (k s)^2``): the mean position over steps 15-29 of the first set point (r = 4),
+    before the next one (at step 50) comes into the 20-step horizon."""
+    from mpc import run_closed_loop
+    from mpc.experiment.pipeline import nominal_controller
+    from mpc.experiment.scenarios import get_scenario
+    ends = {}
+    for name in ("drift", "drift_track"):
+        sc = get_scenario(name, backend="daqp")
+        traj = run_closed_loop(sc.plant, nominal_controller(sc), sc.x0, 30)
+        ends[name] = float(traj.x[15:30, 0].mean())
+    assert ends["drift"] < 4 / 11 + 0.1, ends
+    assert abs(ends["drift_track"] - 4 / 2) < 0.3, ends

@@ -290,6 +290,25 @@ def drift() -> Scenario:
     )
 
 
+#: ``drift_track``'s input weight: with ``drift``'s ``R = 0.1`` on the absolute force, holding the
+#: spring at ``s`` costs ``0.1 (k s)^2 = 10 s^2`` against ``(s - r)^2``, so the controller settles
+#: at ``r / 11`` and the set points barely move the plant; at ``0.01`` it settles at ``r / 2``.
+DRIFT_TRACK_R = 0.01
+
+
+@register_scenario("drift_track")
+def drift_track() -> Scenario:
+    """``drift`` with a ten times cheaper input (``R = 0.01``), so that the controller follows the
+    set points (half way at rest: ``R`` weighs the absolute force, which holds the spring) and the
+    plant travels through the friction at speed, before and after it doubles."""
+    base = drift()
+    return replace(
+        base, name="drift_track",
+        description=base.description + "; R = 0.01 (drift's 0.1 keeps the plant within r / 11 of rest)",
+        settings=replace(base.settings, R=np.array([[DRIFT_TRACK_R]])),
+    )
+
+
 @register_scenario("paper")
 def paper() -> Scenario:
     """The paper's matrices as printed (erratum kept) as the nominal model.
