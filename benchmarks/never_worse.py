@@ -7,8 +7,10 @@ unseen starts, with their minimum, in parallel processes.
 Per scenario: the paper's protocol (phase 1 from ``x0`` alone, the compensated loop from ``x0``)
 and, where the scenario has test starts, the unseen starts (phase 1 from its training starts,
 the compensated loop from each test start); the recovered fraction's mean and minimum over
-seeds (and starts). The last line is the minimum over every run. Uses each scenario's QP backend
-(DAQP for the built-in ones; ``--set backend=osqp`` for another).
+seeds (and starts); the compensated loop's QP solves per step and step time (medians over the
+runs: what further SQP iterations cost, ``--set sqp_iters=3 sqp_tol=0.001``). The last line is the
+minimum over every run. Uses each scenario's QP backend (DAQP for the built-in ones;
+``--set backend=osqp`` for another).
 """
 from __future__ import annotations
 
@@ -47,22 +49,31 @@ def main() -> None:
         results = run_jobs(jobs, max_workers=ns.workers)
     table, worst = {}, []
     print(f"{'scenario':<12} {'runs':<9} {'n':>3} {'nominal':>9} {'compens.':>9} {'oracle':>9} {'mean':>7} {'min':>7} "
-          f"{'mostly off':>10}")
+          f"{'mostly off':>10} {'QPs/step':>8} {'step ms':>7}")
     for name, kind in groups:
         rows = [r for r in results if r["scenario"] == name and (r["state"] == PROTOCOL_STATE) == (kind == "protocol")]
         t = summarise(rows)
-        off = [r.get("trust_off_fraction") for r in rows if r["kind"] == "compensated"]
+        comp = [r for r in rows if r["kind"] == "compensated"]
+        off = [r.get("trust_off_fraction") for r in comp]
         t["mostly_off"] = int(sum(1 for f in off if f is not None and f > 0.5))
+        for key in ("step_ms", "qp_per_step"):                           # medians over the runs
+            vals = [r[key] for r in comp if r.get(key) is not None]
+            t[key] = float(np.median(vals)) if vals else None
         table[f"{name}/{kind}"] = t
         n = t["seeds"] * len(t["states"])
         worst.append(t["recovered_fraction_min"] if t["diverged"] == 0 else -np.inf)
         print(f"{name:<12} {kind:<9} {n:>3} {t['nominal_cost_mean']:>9.2f} {t['compensated_cost_mean']:>9.2f} "
               f"{t['oracle_cost_mean']:>9.2f} {t['recovered_fraction_mean']:>7.3f} {t['recovered_fraction_min']:>7.3f} "
-              f"{t['mostly_off']:>10}" + (f"  ({t['diverged']} loops diverged)" if t["diverged"] else ""))
+              f"{t['mostly_off']:>10} {_num(t['qp_per_step'], 2):>8} {_num(t['step_ms'], 2):>7}"
+              + (f"  ({t['diverged']} loops diverged)" if t["diverged"] else ""))
     print(f"minimum over every run: {min(worst):.3f}")
     if ns.json:
         with open(ns.json, "w") as fh:
             json.dump({"settings": extra, "seeds": ns.seeds, "table": table}, fh, indent=2)
+
+
+def _num(v, digits: int) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
 
 
 if __name__ == "__main__":

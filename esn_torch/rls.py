@@ -192,6 +192,26 @@ class RLS(torch.nn.Module):
         p = self._prepared
         return None if p is None or p.g is None else (p.g, p.denom)
 
+    @property
+    def prepared_step(self) -> tuple[np.ndarray, float, np.ndarray] | None:
+        """``(g, denom, W phi)`` of the prepared step as numpy arrays (views), where it was prepared on
+        the BLAS path with a weight and finite features; else ``None``. For a caller that applies the
+        correction ``W += (y - W phi) g' / denom`` itself, fused with other work, and then calls
+        :meth:`corrected`."""
+        p = self._prepared
+        if p is None or p.g_np is None or p.w_phi is None or p.w_phi.dtype != torch.float64:
+            return None
+        return p.g_np, p.denom, p.w_phi.numpy()
+
+    def corrected(self) -> None:
+        """Take the prepared step (:attr:`prepared_step`) as corrected by the caller; its covariance
+        update waits for :meth:`commit`, as after :meth:`correct`."""
+        if self._prepared is None or self._prepared.g_np is None:
+            raise CallOrderError("corrected() needs a step prepared on the BLAS path first")
+        p, self._prepared = self._prepared, None
+        self._pending = _Pending(p.g, p.g_np, p.denom, float(self.scale))
+        self.updates += 1
+
     def correct(self, weight: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """The part that needs the target: ``W += (y - W phi) k^T`` in place with the prepared
         gain; returns the a-priori error. The covariance update waits for :meth:`commit`."""

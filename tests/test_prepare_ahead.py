@@ -134,13 +134,15 @@ def test_compensated_loop_prepares_every_step_after_the_first_and_learns_in_orde
         model = _compensated(shooting="multiple", jacobians="analytic")
         model.learner = rls = model.esn.make_rls(None)
         ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal, prepare_ahead=ahead)
-        seen, real = [], rls.correct
+        seen = []
 
-        def correct(*args, ctrl=ctrl, seen=seen, real=real):
-            seen.append(ctrl.k)                                         # steps made before this update
-            return real(*args)
+        def counted(real, ctrl=ctrl, seen=seen):
+            def call(*args):
+                seen.append(ctrl.k)                                     # steps made before this update
+                return real(*args)
+            return call
 
-        rls.correct = correct
+        rls.correct, rls.corrected = counted(rls.correct), counted(rls.corrected)   # the numpy path, the compiled one
         traj = run_closed_loop(sc.plant, ctrl, sc.x0, 6)
         assert seen == [1, 2, 3, 4, 5, 6] and traj.stats["rls_updates"] == 6
         assert traj.stats["prepared_steps"] == (5 if ahead else 0) and len(traj.prepare_ms) == 5

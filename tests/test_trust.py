@@ -196,3 +196,46 @@ def test_input_gain_floor_keeps_the_nominal_direction():
     assert torch.allclose(fa, fb, atol=1e-12)                                 # the same prediction at the point
     with pytest.raises(ConfigError, match="input_gain_floor"):
         compensated_model(30, input_gain_floor=-1.0)
+
+
+@pytest.mark.parametrize("learns, trust", [(True, "one_step"), (True, "leverage"), (True, None), (False, "one_step")])
+def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(learns, trust):
+    """A model that observes through the compiled kernel (target, RLS correction, one-step trust in
+    one call) against a copy that takes the numpy/torch path, transition by transition: the same
+    readout, covariance, trust weights and planning ``B_n``; a non-finite measurement falls back to
+    that path (the update skipped and counted) in both."""
+    from esn_torch import RLS
+    rules = {"one_step": lambda: OneStepTrust(memory=5.0, gain=0.5), "leverage": lambda: OneStepTrust(memory=5.0, leverage=0.3),
+             None: lambda: None}
+    model = compensated_model(30, trust=rules[trust](),
+                              learner=RLS(34, forgetting=0.98, ridge=1.0, dtype=f64) if learns else None)
+    models = [model, copy.deepcopy(model)]
+    models[1]._observe_compiled = lambda e, x_next: False
+    calls = []
+    fused = models[0]._observe_compiled
+    models[0]._observe_compiled = lambda e, x_next: calls.append(fused(e, x_next)) or calls[-1]
+    g = torch.Generator().manual_seed(4)
+    x = torch.tensor([0.5, -0.2], dtype=f64)
+    for k in range(25):
+        u = torch.randn(1, generator=g, dtype=f64)
+        x_next = models[1].nominal.stage(x, u) + 0.05 * torch.randn(2, generator=g, dtype=f64) + 0.1 * x
+        if k == 12:
+            x_next = torch.tensor([float("nan"), 0.0], dtype=f64)
+        for m in models:
+            m.expect(x, u)
+            m.observe(x, u, x_next)
+        a, b = models
+        torch.testing.assert_close(a.esn.w_out, b.esn.w_out, rtol=1e-13, atol=1e-15)
+        if learns:
+            torch.testing.assert_close(a.learner.covariance(), b.learner.covariance(), rtol=1e-13, atol=1e-15)
+        if trust:
+            torch.testing.assert_close(a.trust_weights, b.trust_weights, rtol=1e-13, atol=1e-15)
+            torch.testing.assert_close(a.B_n, b.B_n, rtol=1e-13, atol=1e-15)
+        if k != 12:
+            x = x_next
+    assert calls.count(True) == 24 and calls.count(False) == 1              # the NaN step fell back
+    assert a.stats == b.stats and a.stats.skipped_observations == 1
+    if learns:
+        assert (a.learner.updates, a.learner.skipped) == (b.learner.updates, b.learner.skipped) == (24, 1)
+    if trust:
+        assert not torch.equal(a.trust_weights, torch.ones(2, dtype=f64))    # the weights did move

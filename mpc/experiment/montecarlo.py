@@ -114,6 +114,9 @@ def _run_job(job: Job) -> dict:
     out["compensated"] = _cost(tr)
     out["ridge"] = esn.ridge
     out["trust_off_fraction"] = trust_summary(tr.trust).get("trust_off_fraction")
+    summary = tr.summary()
+    out["step_ms"] = summary["step_ms_median"]                           # what the iterations cost
+    out["qp_per_step"] = summary["sqp_iterations_mean"]
     out["reservoir"] = {k: getattr(esn, k) for k in ("leak_rate", "spectral_radius", "input_scaling")}
     return out
 

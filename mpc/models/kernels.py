@@ -1,5 +1,7 @@
-r"""The compensated model's linearisation after the measurement, compiled with numba: read-out, fold,
-input-gain floor and offsets of a prepared pass in one call.
+r"""What a compensated model does after the measurement, compiled with numba: the measured
+transition's learning (:func:`observe`: target, RLS correction and one-step trust in one call) and
+the linearisation's finishing (:func:`finish`: read-out, fold, input-gain floor and offsets of a
+prepared pass in one call).
 
 For a pass whose feature sensitivities ``dphi (F - 1, N, n_xu)`` were prepared before the
 measurement (:class:`~mpc.models.compensated.AutogradJacobians`,
@@ -16,7 +18,7 @@ which :meth:`~mpc.models.CompensatedModel.read_out`, :func:`~mpc.models.compensa
 the input-gain floor and :func:`~mpc.models.compensated.affine_jacobian` compute in a dozen
 numpy calls (the reference the tests compare against). The two products over the ``F``
 features stay BLAS calls; the rest is one compiled call. :data:`ENABLED` is false where numba is
-missing; those then serve.
+missing; the numpy and torch paths then serve, for both.
 """
 from __future__ import annotations
 
@@ -96,3 +98,57 @@ def finish(Phi, W, nom, B_n, bound, dphi, M, xu, sign, floor):
     kept = _finish(d, inner, nom, B_n, _EMPTY1 if bound is None else bound, M, xu,
                    _EMPTY2 if sign is None else sign, _EMPTY2 if floor is None else floor, J, fx, h, c)
     return J, fx, h, c, int(kept)
+
+
+def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, rho, gain, shrink, tau, y, err):
+    """One measured transition of a model that learns by RLS and weighs its residual by the one-step
+    trust, in one call (the numpy twins are :meth:`~mpc.models.learning.LearnsResidual.target`,
+    :meth:`esn_torch.RLS.correct` and :meth:`~mpc.models.trust.OneStepTrust.observe`):
+
+        y     = pinv (x_next - nom)                       the measured residual (n_d,)
+        err   = y - W phi,      W += err g' / denom        (skipped with an empty ``W``)
+        dy    = rho dy + d y,   dd = rho dd + d d          (skipped with an empty ``dy``)
+        tau_o = clip(gain dy_o / dd_o, 0, 1) / shrink      where dd_o > 0
+
+    Returns false, with nothing changed, where ``y`` is not finite."""
+    nd, nx = pinv.shape
+    for o in range(nd):
+        acc = 0.0
+        for i in range(nx):
+            acc += pinv[o, i] * (x_next[i] - nom[i])
+        if not math.isfinite(acc):
+            return False
+        y[o] = acc
+    if W.shape[0] > 0:
+        F = W.shape[1]
+        for o in range(nd):
+            e = y[o] - w_phi[o]
+            err[o] = e
+            s = e / denom
+            for j in range(F):
+                W[o, j] += s * g[j]
+    if dy.shape[0] > 0:
+        for o in range(nd):
+            dy[o] = dy[o] * rho + d[o] * y[o]
+            dd[o] = dd[o] * rho + d[o] * d[o]
+            if dd[o] > 0:
+                t = gain * dy[o] / dd[o]
+                tau[o] = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+            tau[o] /= shrink
+    return True
+
+
+if numba is not None:
+    _observe = numba.njit(cache=True, nogil=True)(_observe)
+
+
+def observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, rho, gain, shrink, tau):
+    """``(ok, y, err)`` of ``_observe`` (``W``, ``dy``, ``dd`` and ``tau`` updated in place; ``W``
+    ``None`` for no learner, ``dy`` ``None`` for no trust; ``y, err`` new ``(n_d,)`` arrays)."""
+    nd = pinv.shape[0]
+    y, err = np.empty(nd), np.full(nd, np.nan)
+    ok = _observe(x_next, nom, pinv, _EMPTY1 if w_phi is None else w_phi, _EMPTY1 if g is None else g,
+                  1.0 if denom is None else denom, _EMPTY2 if W is None else W, _EMPTY1 if d is None else d,
+                  _EMPTY1 if dy is None else dy, _EMPTY1 if dd is None else dd, rho, gain, shrink,
+                  _EMPTY1 if tau is None else tau, y, err)
+    return bool(ok), y, err

@@ -5,8 +5,10 @@ from dataclasses import dataclass
 
 import torch
 
+from ..arrays import as_array, on_host
 from ..errors import ConfigError, ShapeError
-from .trust import Trust
+from . import kernels
+from .trust import OneStepTrust, Trust
 
 
 @dataclass
@@ -165,6 +167,8 @@ class LearnsResidual:
         if e is None or not (e.x is x or torch.equal(e.x, x)) or not (e.u is u or torch.equal(e.u, u)):
             self.expect(x, u)
         e, self._expected = self._expected, None
+        if e.ok and self._observe_compiled(e, x_next):
+            return
         ok = e.ok
         y = self.target(x, u, x_next, e.nominal_next) if ok else None
         if not ok or not bool(torch.isfinite(y).all()):
@@ -176,6 +180,41 @@ class LearnsResidual:
             self.learner.correct(self._readout(), y)
         if e.predicted is not None:
             self._set_tau(self.trust.observe(self, x, u, e.context, x_next, e.predicted, y, e.leverage))
+
+    def _observe_compiled(self, e: Expected, x_next: torch.Tensor) -> bool:
+        """:meth:`observe`'s target, RLS correction and one-step trust in one compiled call
+        (:func:`mpc.models.kernels.observe`) where it serves: numba present, float64 on the CPU, an
+        RLS prepared on its BLAS path (or none) and the one-step trust (or none). Returns false, having
+        changed nothing, elsewhere and where the measured residual is not finite: the numpy and
+        torch path (the reference) then runs."""
+        learner, trust = self.learner, self.trust
+        if not kernels.ENABLED or (learner is None and trust is None) or \
+                (trust is not None and type(trust) is not OneStepTrust):
+            return False
+        if not on_host(x_next, e.nominal_next, self.B_n_pinv, e.predicted):
+            return False
+        g = denom = w_phi = W = None
+        if learner is not None:
+            step, W = learner.prepared_step, self._readout()
+            if step is None or not on_host(W) or not W.is_contiguous():
+                return False
+            g, denom, w_phi = step
+            W = W.numpy()
+        shrink, tau, dy, dd, rho, gain = 1.0, None, None, None, 0.0, 0.0
+        if trust is not None:
+            if trust.leverage and e.leverage is not None:
+                shrink = 1.0 + trust.leverage * float(e.leverage)
+            tau, dy, dd, rho, gain = as_array(trust.tau).copy(), trust.dy, trust.dd, trust.rho, trust.gain
+        ok, _, _ = kernels.observe(x_next.numpy(), e.nominal_next.numpy(), self.B_n_pinv.numpy(), w_phi, g, denom, W,
+                                   None if trust is None else e.predicted.numpy(), dy, dd, rho, gain, shrink, tau)
+        if not ok:
+            return False
+        if learner is not None:
+            learner.corrected()
+        if trust is not None:
+            trust.tau = torch.from_numpy(tau)
+            self._set_tau(trust.tau)
+        return True
 
     def _context(self) -> torch.Tensor | None:
         """The live context before a transition (the reservoir state), for the trust's history."""
