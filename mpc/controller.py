@@ -7,7 +7,7 @@ Each call ``u = controller(x)``:
 2. linearises the model along the rollout from ``x`` under ``Ū`` (a
    memoryless model: at the shifted predicted states, multiple shooting),
 3. solves the QP, and repeats 2-3 ``sqp_iters`` times (or until the plan
-   moves less than ``sqp_tol``),
+   moves less than ``sqp_tol``, or less than ``sqp_rel_tol`` of each input's range),
 4. returns the first input of the plan.
 
 **Preparing ahead** (``prepare_ahead=True``, the real-time iteration's split
@@ -98,7 +98,10 @@ class MPCController:
         settings: QP settings (horizon, weights, bounds, solver).
         reference: ``(n_x,)`` setpoint or ``(T, n_x)`` trajectory.
         sqp_iters: QP solves per step (1 = real-time iteration).
-        sqp_tol: stop iterating once ``max |U_new - U_old|`` falls below this.
+        sqp_tol: stop iterating once ``max |U_new - U_old|`` falls below this (0: no such test).
+        sqp_rel_tol: stop iterating once ``max_i |U_new - U_old|_i / (u_max_i - u_min_i)`` falls below
+            this: the same test in units of each input's range (1 for an input without both
+            bounds), so that one value serves plants whose inputs differ in scale (0: no such test).
         terminal_model: linear model for ``terminal='dare'`` (default: ``model`` if linear).
         qp: a :class:`~mpc.qp.QP` to use (default: :func:`~mpc.qp.make_qp` of ``settings``).
         fallback: controller ``x -> u`` used when no plan is left (see below).
@@ -113,13 +116,15 @@ class MPCController:
     """
 
     def __init__(self, model: DynamicsModel, settings: MPCSettings, reference, *, sqp_iters: int = 1,
-                 sqp_tol: float = 0.0, terminal_model: LinearModel | None = None, qp: QP | None = None,
-                 fallback=None, prepare_ahead: bool = False, dither=None) -> None:
+                 sqp_tol: float = 0.0, sqp_rel_tol: float = 0.0, terminal_model: LinearModel | None = None,
+                 qp: QP | None = None, fallback=None, prepare_ahead: bool = False, dither=None) -> None:
         if isinstance(sqp_iters, bool) or not isinstance(sqp_iters, int) or sqp_iters < 1:
             raise ConfigError(f"sqp_iters must be an int >= 1, got {sqp_iters!r}", field="sqp_iters")
-        if not (isinstance(sqp_tol, (int, float)) and np.isfinite(sqp_tol) and sqp_tol >= 0):
-            raise ConfigError(f"sqp_tol must be a finite number >= 0, got {sqp_tol!r}", field="sqp_tol")
+        for name, tol in (("sqp_tol", sqp_tol), ("sqp_rel_tol", sqp_rel_tol)):
+            if isinstance(tol, bool) or not (isinstance(tol, (int, float)) and np.isfinite(tol) and tol >= 0):
+                raise ConfigError(f"{name} must be a finite number >= 0, got {tol!r}", field=name)
         self.model, self.settings, self.sqp_iters, self.sqp_tol = model, settings, sqp_iters, float(sqp_tol)
+        self.sqp_rel_tol = float(sqp_rel_tol)
         self.fallback = fallback
         self.dither = dither
         if not isinstance(prepare_ahead, bool):
@@ -142,6 +147,11 @@ class MPCController:
                               field="prepare_ahead")
         self.qp = qp
         self.N = settings.horizon
+        lo, hi = (np.broadcast_to(np.full(model.n_u, -np.inf) if b is None else b, (model.n_u,))
+                  for b in (qp.u_min, qp.u_max))
+        span = hi - lo
+        #: each input's range, the unit of ``sqp_rel_tol`` (1 where an input lacks a bound)
+        self.input_range = torch.as_tensor(np.where(np.isfinite(span) & (span > 0), span, 1.0), dtype=torch.float64)
         ref = np.asarray(reference, dtype=float)
         if ref.shape[-1] != model.n_x or ref.ndim not in (1, 2):
             raise ShapeError(f"reference must be ({model.n_x},) or (T, {model.n_x}), got {ref.shape}")
@@ -304,10 +314,12 @@ class MPCController:
                 log.warning("step %d: %s in SQP iteration %d; keeping iteration %d", self.k, err, iters, iters - 1)
                 break
             done = iters == self.sqp_iters
-            if not done and self.sqp_tol > 0:
+            if not done and (self.sqp_tol > 0 or self.sqp_rel_tol > 0):
                 if U is None:
                     U, X = self._shifted()
-                done = float((U_new - U).abs().max()) < self.sqp_tol
+                moved = (U_new - U).abs()                                   # (N, n_u)
+                done = (self.sqp_tol > 0 and float(moved.max()) < self.sqp_tol) or \
+                    (self.sqp_rel_tol > 0 and float((moved / self.input_range).max()) < self.sqp_rel_tol)
             U, X = U_new, X_new
             if done:
                 break

@@ -7,6 +7,7 @@ from conftest import compensated_model
 from esn_torch import ESN
 from mpc import (
     CompensatedModel,
+    ConfigError,
     DynamicsModel,
     LinearModel,
     MPCController,
@@ -78,6 +79,23 @@ def test_multiple_shooting_sqp_converges_to_the_single_shooting_plan():
         assert ctrl.stats.sqp_iterations[-1] < 60, "SQP must converge for the comparison to mean anything"
         plans.append(ctrl.plan)
     np.testing.assert_allclose(plans[1].numpy(), plans[0].numpy(), atol=1e-6)
+
+
+def test_relative_sqp_tolerance_is_the_absolute_one_in_units_of_the_input_range():
+    """``sqp_rel_tol = t`` on inputs of range 40 stops each step where ``sqp_tol = 40 t`` does (the
+    same SQP iterations, step by step), and iterates less than with no tolerance."""
+    sc = get_scenario("physical", horizon=8)
+    settings = MPCSettings(horizon=8, u_min=-20.0, u_max=20.0, backend="daqp")
+    runs = {}
+    for name, tols in (("rel", dict(sqp_rel_tol=0.005)), ("abs", dict(sqp_tol=0.2)), ("none", {})):
+        ctrl = MPCController(sc.plant, settings, sc.reference, sqp_iters=4, terminal_model=sc.nominal, **tols)
+        run_closed_loop(sc.plant, ctrl, sc.x0, 25)
+        runs[name] = ctrl.stats.sqp_iterations
+    assert ctrl.input_range.tolist() == [40.0]
+    assert runs["rel"] == runs["abs"]
+    assert sum(runs["rel"]) < sum(runs["none"]) == 4 * 25 and max(runs["rel"]) > 1
+    with pytest.raises(ConfigError, match="sqp_rel_tol must be a finite number >= 0"):
+        MPCController(sc.plant, settings, sc.reference, sqp_rel_tol=-0.1)
 
 
 class Runaway(DynamicsModel):

@@ -159,6 +159,8 @@ class ControlConfig:
     sqp_iters: int = _f(1, "most QP solves per control step of nominal/compensated MPC (1 = real-time iteration)")
     sqp_tol: float = _f(0.0, "nominal/compensated MPC stop iterating within a step once the planned inputs move less "
                              "than this (with --sqp-iters > 1; 0 = always --sqp-iters)")
+    sqp_rel_tol: float = _f(0.0, "as --sqp-tol, in units of each input's range (u_max - u_min): stop iterating "
+                                 "once the planned inputs move less than this fraction of it (0 = no such test)")
     online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop")
     forgetting: float = _f(1.0, "RLS forgetting factor in (0, 1] for the online updates")
     trust: TrustRule = _f(TrustRule.ONE_STEP, "how far the compensated model's plan leans on the residual, a weight per output in "
@@ -191,6 +193,7 @@ class ControlConfig:
         _optional("qp_time_limit", self.qp_time_limit, check_positive)
         check_int("sqp_iters", self.sqp_iters, 1)
         check_positive("sqp_tol", self.sqp_tol, allow_zero=True)
+        check_positive("sqp_rel_tol", self.sqp_rel_tol, allow_zero=True)
         _bool("online", self.online)
         _bool("hard_state_bounds", self.hard_state_bounds)
         check_number("forgetting", self.forgetting, low=0.0, high=1.0, low_open=True)

@@ -92,11 +92,11 @@ def noise(sc: Scenario, seed: int) -> dict:
     return hooks
 
 
-def nominal_controller(sc: Scenario, *, sqp_iters: int = 1, sqp_tol: float = 0.0,
+def nominal_controller(sc: Scenario, *, sqp_iters: int = 1, sqp_tol: float = 0.0, sqp_rel_tol: float = 0.0,
                        prepare_ahead: bool = False) -> MPCController:
     """MPC on the scenario's nominal model (its terminal model too)."""
     return MPCController(sc.nominal, sc.settings, sc.reference, terminal_model=sc.nominal, sqp_iters=sqp_iters,
-                         sqp_tol=sqp_tol, prepare_ahead=prepare_ahead)
+                         sqp_tol=sqp_tol, sqp_rel_tol=sqp_rel_tol, prepare_ahead=prepare_ahead)
 
 
 def collect(sc: Scenario, callback=None, x0=None, seed: int = 0, excitation: float = 0.0,
@@ -418,7 +418,8 @@ def make_baselines(cfg: ExperimentConfig, sc: Scenario) -> Baselines:
     true plant), with the same settings and terminal weight."""
     c = cfg.control
     return Baselines(
-        nominal=nominal_controller(sc, sqp_iters=c.sqp_iters, sqp_tol=c.sqp_tol, prepare_ahead=c.prepares),
+        nominal=nominal_controller(sc, sqp_iters=c.sqp_iters, sqp_tol=c.sqp_tol, sqp_rel_tol=c.sqp_rel_tol,
+                                   prepare_ahead=c.prepares),
         oracle=MPCController(sc.plant, sc.settings, sc.reference, terminal_model=sc.nominal,
                              sqp_iters=c.oracle_sqp_iters, sqp_tol=c.oracle_sqp_tol, prepare_ahead=c.prepares),
     )
@@ -445,7 +446,7 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
                                  u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64), trust=trust,
                                  input_gain_floor=c.input_gain_floor)
     return MPCController(model, sc.settings, sc.reference, sqp_iters=c.sqp_iters, sqp_tol=c.sqp_tol,
-                         terminal_model=sc.nominal,
+                         sqp_rel_tol=c.sqp_rel_tol, terminal_model=sc.nominal,
                          fallback=nominal_controller(sc), prepare_ahead=c.prepares)
 
 
