@@ -152,6 +152,7 @@ class MPCController:
         span = hi - lo
         #: each input's range, the unit of ``sqp_rel_tol`` (1 where an input lacks a bound)
         self.input_range = torch.as_tensor(np.where(np.isfinite(span) & (span > 0), span, 1.0), dtype=torch.float64)
+        self._input_range = self.input_range.numpy()
         ref = np.asarray(reference, dtype=float)
         if ref.shape[-1] != model.n_x or ref.ndim not in (1, 2):
             raise ShapeError(f"reference must be ({model.n_x},) or (T, {model.n_x}), got {ref.shape}")
@@ -288,6 +289,19 @@ class MPCController:
         self.k += 1
         return u if u.dtype == x.dtype else u.to(x.dtype)
 
+    def _settled(self, U_new: torch.Tensor, U: torch.Tensor | None) -> bool:
+        """Whether the plan ``U_new (N, n_u)`` moved less than a tolerance from ``U`` (the previous
+        iteration's plan; ``None``: this step's first iteration, whose points were the previous plan
+        shifted). In numpy: it runs between the solve and the input on every step that may iterate."""
+        new = U_new.numpy()
+        if U is None:                                                       # the shifted plan, unbuilt
+            prev = self.plan.numpy()
+            moved = np.abs(new - np.concatenate([prev[1:], prev[-1:]]))
+        else:
+            moved = np.abs(new - U.numpy())
+        return bool((self.sqp_tol > 0 and moved.max() < self.sqp_tol) or
+                    (self.sqp_rel_tol > 0 and (moved / self._input_range).max() < self.sqp_rel_tol))
+
     def _plan(self, x: torch.Tensor, prepared: Prepared | None) -> tuple[torch.Tensor, int]:
         """The input of this step and the SQP iterations it took (see the module docstring)."""
         x0 = as_array(x)
@@ -313,13 +327,8 @@ class MPCController:
                     return self._fall_back(x, str(err)), iters
                 log.warning("step %d: %s in SQP iteration %d; keeping iteration %d", self.k, err, iters, iters - 1)
                 break
-            done = iters == self.sqp_iters
-            if not done and (self.sqp_tol > 0 or self.sqp_rel_tol > 0):
-                if U is None:
-                    U, X = self._shifted()
-                moved = (U_new - U).abs()                                   # (N, n_u)
-                done = (self.sqp_tol > 0 and float(moved.max()) < self.sqp_tol) or \
-                    (self.sqp_rel_tol > 0 and float((moved / self.input_range).max()) < self.sqp_rel_tol)
+            done = iters == self.sqp_iters or (
+                (self.sqp_tol > 0 or self.sqp_rel_tol > 0) and self._settled(U_new, U))
             U, X = U_new, X_new
             if done:
                 break
