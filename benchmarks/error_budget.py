@@ -11,7 +11,8 @@ the given settings), closed loops from ``x0`` of:
   stage's Jacobian holds the reservoir state fixed; ``memory``: exact sensitivities of the
   rollout through the reservoir's memory, :class:`mpc.models.MemoryJacobians`) and
   **iteration** (``rti``: one QP a step; ``sqp``: SQP to convergence on the compensated model),
-  all from copies of the same fitted ESN, learning online as configured;
+  and ``memory/config`` (exact sensitivities, the configured iteration), all from copies of the
+  same fitted ESN, learning online as configured;
 - ``oracle_long``: the oracle with a horizon ``--long-factor`` times longer.
 
 The gap ``J(config) - J(oracle)`` of the configured controller splits along the chain
@@ -104,13 +105,13 @@ def budget_job(args) -> dict:
         long = cfg.replace(horizon=long_factor * sc.settings.horizon)
         tr = run_closed_loop(sc.plant, make_baselines(long, scenario_for(long)).oracle, sc.x0, sc.steps)
         out["costs"]["oracle_long"] = tr.cost
-        runs = {"config": cfg}
+        runs = {"config": cfg, "memory/config": cfg.replace(jacobians="memory")}   # the configured iteration
         for name, (jac, iters) in VARIANTS.items():
             runs[name] = cfg.replace(jacobians=jac, sqp_iters=iters or sqp_iters)
         for name, c in runs.items():
             ctrl = make_compensated(c, sc, copy.deepcopy(esn), stats, Ys)
-            if c.control.sqp_iters > 1:
-                ctrl.sqp_tol = cfg.control.oracle_sqp_tol
+            if name.endswith("/sqp"):                                         # to convergence
+                ctrl.sqp_tol, ctrl.sqp_rel_tol = cfg.control.oracle_sqp_tol, 0.0
             snaps = _recording(ctrl) if name == "config" else None
             t0 = time.perf_counter()
             tr = run_closed_loop(sc.plant, ctrl, sc.x0, sc.steps)
@@ -122,12 +123,12 @@ def budget_job(args) -> dict:
         return out
 
 
-def split(costs: dict, config_is: str) -> dict:
+def split(costs: dict) -> dict:
     """The configured controller's gap split by cause (cost units), along the chain configured ->
-    exact linearisation (same iteration) -> SQP to convergence -> the true model."""
-    J, iteration = costs, config_is.split("/")[1]
-    return {"linearisation": J["config"] - J[f"memory/{iteration}"],
-            "iteration": J[f"memory/{iteration}"] - J["memory/sqp"],
+    exact linearisation (the configured iteration) -> SQP to convergence -> the true model."""
+    J = costs
+    return {"linearisation": J["config"] - J["memory/config"],
+            "iteration": J["memory/config"] - J["memory/sqp"],
             "model": J["memory/sqp"] - J["oracle"],
             "finite_horizon": J["oracle"] - J["oracle_long"]}
 
@@ -144,8 +145,9 @@ def main() -> None:
     ns = p.parse_args()
     extra = overrides_from_strings(ns.set)
     cfg = ExperimentConfig().replace(**extra)
-    config_is = ("memory" if JACOBIANS[cfg.control.jacobians].memory else "stage") + (
-        "/rti" if cfg.control.sqp_iters == 1 else "/sqp")
+    c = cfg.control
+    config_is = ("memory" if JACOBIANS[c.jacobians].memory else "stage") + (
+        "/rti" if c.sqp_iters == 1 else f"/up to {c.sqp_iters} iterations (tol {c.sqp_tol}, rel. tol {c.sqp_rel_tol})")
     jobs = [(s, seed, extra, ns.long_factor, ns.sqp_iters, 1) for s in ns.scenarios for seed in ns.seeds]
     with cf.ProcessPoolExecutor(max_workers=ns.workers, mp_context=mp.get_context("spawn")) as ex:
         results = list(ex.map(budget_job, jobs))
@@ -161,7 +163,7 @@ def main() -> None:
         mean = lambda f: float(np.mean([f(r) for r in rows]))
         gap = lambda r: r["costs"]["nominal"] - r["costs"]["oracle"]
         rf = lambda name: mean(lambda r: (r["costs"]["nominal"] - r["costs"][name]) / gap(r))
-        parts = {k: mean(lambda r, k=k: split(r["costs"], config_is)[k] / gap(r)) for k in
+        parts = {k: mean(lambda r, k=k: split(r["costs"])[k] / gap(r)) for k in
                  ("linearisation", "iteration", "model", "finite_horizon")}
         pred = {k: mean(lambda r, k=k: r["prediction"][k]) for k in ("comp1", "nom1", "compN", "nomN")}
         table[s] = {"runs": rows, "recovered": {n: rf(n) for n in ("config", *VARIANTS)}, "shares": parts,

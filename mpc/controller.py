@@ -97,7 +97,8 @@ class MPCController:
         model: the prediction model (nominal, compensated or the true plant).
         settings: QP settings (horizon, weights, bounds, solver).
         reference: ``(n_x,)`` setpoint or ``(T, n_x)`` trajectory.
-        sqp_iters: QP solves per step (1 = real-time iteration).
+        sqp_iters: most QP solves per step (1 = real-time iteration); a :class:`~mpc.models.LinearModel`
+            plans with one, since its linearisation does not depend on the point.
         sqp_tol: stop iterating once ``max |U_new - U_old|`` falls below this (0: no such test).
         sqp_rel_tol: stop iterating once ``max_i |U_new - U_old|_i / (u_max_i - u_min_i)`` falls below
             this: the same test in units of each input's range (1 for an input without both
@@ -123,7 +124,8 @@ class MPCController:
         for name, tol in (("sqp_tol", sqp_tol), ("sqp_rel_tol", sqp_rel_tol)):
             if isinstance(tol, bool) or not (isinstance(tol, (int, float)) and np.isfinite(tol) and tol >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {tol!r}", field=name)
-        self.model, self.settings, self.sqp_iters, self.sqp_tol = model, settings, sqp_iters, float(sqp_tol)
+        self.model, self.settings, self.sqp_tol = model, settings, float(sqp_tol)
+        self.sqp_iters = 1 if isinstance(model, LinearModel) else sqp_iters
         self.sqp_rel_tol = float(sqp_rel_tol)
         self.fallback = fallback
         self.dither = dither

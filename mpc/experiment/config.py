@@ -156,11 +156,13 @@ class ControlConfig:
     hard_state_bounds: bool = _f(False, "keep the scenario's state bounds as hard constraints (a safety limit: a state "
                                         "from which the plan cannot keep them is a failed solve and the controller "
                                         "falls back) instead of soft ones with a large penalty")
-    sqp_iters: int = _f(1, "most QP solves per control step of nominal/compensated MPC (1 = real-time iteration)")
+    sqp_iters: int = _f(3, "most QP solves per control step of the compensated MPC (1 = real-time iteration; "
+                           "the nominal MPC plans with one, its model being linear); a step iterates while its "
+                           "plan moves by more than --sqp-tol or --sqp-rel-tol")
     sqp_tol: float = _f(0.0, "nominal/compensated MPC stop iterating within a step once the planned inputs move less "
                              "than this (with --sqp-iters > 1; 0 = always --sqp-iters)")
-    sqp_rel_tol: float = _f(0.0, "as --sqp-tol, in units of each input's range (u_max - u_min): stop iterating "
-                                 "once the planned inputs move less than this fraction of it (0 = no such test)")
+    sqp_rel_tol: float = _f(0.05, "as --sqp-tol, in units of each input's range (u_max - u_min): stop iterating "
+                                  "once the planned inputs move less than this fraction of it (0 = no such test)")
     online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop")
     forgetting: float = _f(1.0, "RLS forgetting factor in (0, 1] for the online updates")
     trust: TrustRule = _f(TrustRule.ONE_STEP, "how far the compensated model's plan leans on the residual, a weight per output in "
