@@ -53,11 +53,14 @@ def test_injected_solver_failures_and_nan_measurements_are_survived(fitted, monk
     ctrl = make_compensated(cfg, sc, esn, stats, Y)
     rng = np.random.default_rng(0)
     real = ctrl.qp.solve_from
-    failures = {"n": 0}
+    failures = {"n": 0, "first": 0, "steps": set()}
 
     def flaky(*args):
+        first = ctrl.k not in failures["steps"]                          # the step's first QP
+        failures["steps"].add(ctrl.k)
         if rng.random() < 0.3:
             failures["n"] += 1
+            failures["first"] += first
             raise SolverFailure("injected")
         return real(*args)
 
@@ -69,7 +72,8 @@ def test_injected_solver_failures_and_nan_measurements_are_survived(fitted, monk
     assert np.all(np.isfinite(traj.x)) and np.all(np.isfinite(traj.u)) and len(traj.u) == 40
     assert s["solver_failures"] == failures["n"] > 0
     assert s["nonfinite_measurements"] == len(bad_steps)
-    assert s["fallbacks"] == failures["n"] + len(bad_steps)
+    # a failed first QP falls back; a failed later SQP iteration keeps the iteration before it
+    assert s["fallbacks"] == failures["first"] + len(bad_steps) and failures["first"] > 0
     # a NaN measurement at step k spoils the transitions (k-1 -> k) and (k -> k+1)
     spoiled = {t for k in bad_steps for t in (k - 1, k)}
     assert s["skipped_observations"] == len(spoiled)
