@@ -149,9 +149,9 @@ class MPCController:
                               field="prepare_ahead")
         self.qp = qp
         self.N = settings.horizon
-        lo, hi = (np.broadcast_to(np.full(model.n_u, -np.inf) if b is None else b, (model.n_u,))
-                  for b in (qp.u_min, qp.u_max))
-        span = hi - lo
+        lo, hi = (np.broadcast_to(np.full(model.n_u, edge) if b is None else b, (model.n_u,))
+                  for b, edge in ((qp.u_min, -np.inf), (qp.u_max, np.inf)))
+        span = hi - lo                                                      # inf where a bound is missing
         #: each input's range, the unit of ``sqp_rel_tol`` (1 where an input lacks a bound)
         self.input_range = torch.as_tensor(np.where(np.isfinite(span) & (span > 0), span, 1.0), dtype=torch.float64)
         self._input_range = self.input_range.numpy()
