@@ -18,6 +18,8 @@ runs with the code hot in the caches). Per step:
 - the ratios ``feedback / QP`` and ``m2i / QP`` of the same step; medians over all steps of
   all ``--reps`` runs are printed (per-step ratios, so a slow moment hits both sides).
 
+``--with-reference-update`` adds each default controller with its update on the numpy and
+torch path (the reference of the compiled call), in the same interleaved run.
 ``--with-previous`` adds the previous default controller (300 units, degree 3, spectral
 radius 1, leak rate 0.4, zero start, washout 10, cross-validated ridge, single shooting,
 Jacobians through the stage's graph, nothing prepared ahead) to every size, in the same
@@ -63,8 +65,8 @@ class Recording:
 class Loop:
     """One closed loop, stepped by hand in the order of :func:`mpc.run_closed_loop`."""
 
-    def __init__(self, name: str, cfg: ExperimentConfig) -> None:
-        self.name, self.cfg = name, cfg
+    def __init__(self, name: str, cfg: ExperimentConfig, compiled_update: bool = True) -> None:
+        self.name, self.cfg, self.compiled_update = name, cfg, compiled_update
         sc = self.sc = scenario_for(cfg)
         trajs, Zs, Ys = collect_all(cfg, sc)
         fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
@@ -79,6 +81,8 @@ class Loop:
         self.ctrl = make_compensated(self.cfg, self.sc, copy.deepcopy(self.esn0), self.stats0, self.Ys)
         self.ctrl.qp = Recording(self.ctrl.qp)
         self.model = self.ctrl.model
+        if not self.compiled_update:                                      # the reference path of observe
+            self.model._observe_compiled = lambda e, x_next: False
         self.x = torch.as_tensor(self.sc.x0, dtype=torch.float64)
         self.ctrl.reset()
         self.model.reset(self.x)
@@ -131,6 +135,9 @@ def main() -> None:
     p.add_argument("--backends", nargs="+", default=["cvxpy", "osqp", "daqp"])
     p.add_argument("--reps", type=int, default=3, help="closed-loop runs of every controller")
     p.add_argument("--with-previous", action="store_true", help="add the previous default controller")
+    p.add_argument("--with-reference-update", action="store_true",
+                   help="add each default controller with its update (target, RLS, trust) on the numpy and torch "
+                        "path in place of the compiled call")
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="settings of the default rows")
     ns = p.parse_args()
     extra = overrides_from_strings(ns.set)
@@ -140,6 +147,9 @@ def main() -> None:
             for n in ns.sizes:
                 base = ExperimentConfig(scenario=ns.scenario).replace(backend=backend)
                 loops.append(Loop(f"{backend} default {n}", base.replace(reservoir_size=n, **extra)))
+                if ns.with_reference_update:
+                    loops.append(Loop(f"{backend} ref. update {n}", base.replace(reservoir_size=n, **extra),
+                                      compiled_update=False))
             if ns.with_previous:
                 loops.append(Loop(f"{backend} previous 300", base.replace(**PREVIOUS)))
         for _ in range(ns.reps):
@@ -153,8 +163,16 @@ def main() -> None:
         s = lp.summary()
         print(f"{lp.name:<22} {s['feedback_ms']:>9.3f} {s['update_ms']:>7.3f} {s['m2i_ms']:>7.3f} "
               f"{s['qp_ms']:>9.3f} {s['feedback_over_qp']:>6.2f} {s['m2i_over_qp']:>7.2f}")
+    by = {lp.name: lp for lp in loops}
+    if ns.with_reference_update:
+        for backend in ns.backends:
+            for n in ns.sizes:
+                cur, ref = (np.array(by[f"{backend} {kind} {n}"].rows) for kind in ("default", "ref. update"))
+                m = min(len(ref), len(cur))
+                print(f"{backend} {n}: compiled / reference update, median of step ratios: update "
+                      f"{np.median(cur[:m, 1] / ref[:m, 1]):.2f}, measurement to input "
+                      f"{np.median((cur[:m, 0] + cur[:m, 1]) / (ref[:m, 0] + ref[:m, 1])):.2f}")
     if ns.with_previous:
-        by = {lp.name: lp for lp in loops}
         for backend in ns.backends:
             prev = np.array(by[f"{backend} previous 300"].rows)
             for n in ns.sizes:
