@@ -49,13 +49,17 @@ from .arrays import as_array
 from .errors import ConfigError, ShapeError, SolverFailure
 from .models import DynamicsModel, Linearization, LinearModel
 from .qp import QP, MPCSettings, make_qp, terminal_weight
+from .qp.kernels import plan_change
 
 log = logging.getLogger(__name__)
 
 
 def stage_arrays(lin: Linearization) -> tuple:
     """``A, B, c`` (and ``H`` or ``None``) of ``lin`` as float64 arrays; :class:`SolverFailure` unless
-    they are finite (checked here, before any QP sees them, so the log names the model)."""
+    they are finite (checked here, before any QP sees them, so the log names the model, unless
+    ``lin.finite`` says its maker has checked)."""
+    if lin.finite and lin.H is None:
+        return lin.A.numpy(), lin.B.numpy(), lin.c.numpy(), None
     A, B, c = as_array(lin.A), as_array(lin.B), as_array(lin.c)
     H = None if lin.H is None else as_array(lin.H)
     if not np.isfinite(A.sum() + B.sum() + c.sum() + (0.0 if H is None else H.sum())):   # one check in the hot path
@@ -294,15 +298,11 @@ class MPCController:
     def _settled(self, U_new: torch.Tensor, U: torch.Tensor | None) -> bool:
         """Whether the plan ``U_new (N, n_u)`` moved less than a tolerance from ``U`` (the previous
         iteration's plan; ``None``: this step's first iteration, whose points were the previous plan
-        shifted). In numpy: it runs between the solve and the input on every step that may iterate."""
-        new = U_new.numpy()
-        if U is None:                                                       # the shifted plan, unbuilt
-            prev = self.plan.numpy()
-            moved = np.abs(new - np.concatenate([prev[1:], prev[-1:]]))
-        else:
-            moved = np.abs(new - U.numpy())
-        return bool((self.sqp_tol > 0 and moved.max() < self.sqp_tol) or
-                    (self.sqp_rel_tol > 0 and (moved / self._input_range).max() < self.sqp_rel_tol))
+        shifted). One compiled call (:func:`mpc.qp.kernels.plan_change`): it runs between the solve and
+        the input on every step that may iterate."""
+        shifted = U is None                                                 # the shifted plan, unbuilt
+        big, rel = plan_change(U_new.numpy(), (self.plan if shifted else U).numpy(), shifted, self._input_range)
+        return (self.sqp_tol > 0 and big < self.sqp_tol) or (self.sqp_rel_tol > 0 and rel < self.sqp_rel_tol)
 
     def _plan(self, x: torch.Tensor, prepared: Prepared | None) -> tuple[torch.Tensor, int]:
         """The input of this step and the SQP iterations it took (see the module docstring)."""

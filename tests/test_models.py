@@ -371,3 +371,31 @@ def test_compiled_finishing_equals_read_out_fold_floor_and_offsets(monkeypatch, 
     torch.testing.assert_close(ha, hb, rtol=1e-12, atol=1e-13)
     torch.testing.assert_close(fa, fb, rtol=1e-12, atol=1e-12)
     assert ka == kb and (floor is None or ka > 0)
+    assert a.finite and not b.finite                                    # the kernel checked; numpy leaves it
+
+
+def test_compiled_finishing_flags_a_non_finite_linearisation_and_the_controller_refuses_it():
+    """A readout gone non-finite after the preparation: the compiled finishing says the stage models
+    are not finite, and the controller's check raises as it does for an unchecked linearisation."""
+    from mpc.controller import stage_arrays
+    from mpc.errors import SolverFailure
+    base = _model("full")
+    model = CompensatedModel(base.nominal, base.esn, base.B_n, base.B_z, jacobians="autograd", shooting="multiple")
+    x0, U = torch.tensor([0.5, -0.2], dtype=f64), torch.ones(6, 1, dtype=f64)
+    model.state = base.state.clone()
+    rec = model.prepare_linearization(x0, U, model.rollout(x0, U)[0])
+    model.esn.w_out[0, 3] = float("nan")
+    lin = model.finish_linearization(rec)
+    assert not lin.finite
+    with pytest.raises(SolverFailure, match="not finite"):
+        stage_arrays(lin)
+
+
+def test_plan_change_against_numpy():
+    from mpc.qp import kernels
+    g = np.random.default_rng(3)
+    new, prev, scale = g.normal(size=(7, 2)), g.normal(size=(7, 2)), np.array([4.0, 0.5])
+    shifted = np.concatenate([prev[1:], prev[-1:]])
+    for flag, ref in ((True, shifted), (False, prev)):
+        big, rel = kernels.plan_change(new, prev, flag, scale)
+        assert big == np.abs(new - ref).max() and rel == pytest.approx((np.abs(new - ref) / scale).max(), rel=1e-15)

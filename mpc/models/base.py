@@ -37,6 +37,10 @@ class Linearization:
     Shapes: ``x (N+1, n_x)``, ``u (N, n_u)``, ``A (N, n_x, n_x)``,
     ``B (N, n_x, n_u)``, ``c (N, n_x)``, ``H (N, n_x, N (n_x + n_u))`` (stage ``k``'s row block;
     columns ``j (n_x + n_u) .. (j + 1)(n_x + n_u)`` hold ``H_{k,j}``, zero for ``j >= k``).
+
+    ``finite``: true where whoever made it has checked that ``A``, ``B`` and ``c`` are finite
+    float64 CPU tensors without ``H`` (the compiled finishing does, in its own pass), so the
+    controller need not check again; false (the default) makes it check.
     """
 
     x: torch.Tensor
@@ -45,6 +49,7 @@ class Linearization:
     B: torch.Tensor
     c: torch.Tensor
     H: torch.Tensor | None = None
+    finite: bool = False
 
 
 def check_xu(model: DynamicsModel, x: torch.Tensor, u: torch.Tensor) -> None:

@@ -709,11 +709,11 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
             rec.Phi.numpy(), W.numpy(), rec.nom.numpy(), self.B_n.numpy(), None if b is None else b.numpy(),
             rec.dphi.numpy(), rec.f.M.numpy(), rec.xu.numpy(), None if sign is None else sign.numpy(),
             None if floor is None else floor.numpy())
-        self.stats.input_gains_kept += kept
+        self.stats.input_gains_kept += max(kept, 0)
         rec.h, rec.fx = torch.from_numpy(h), torch.from_numpy(fx)
         J = torch.from_numpy(J)
         nx = self.n_x
-        return Linearization(rec.X, rec.U, J[..., :nx], J[..., nx:], torch.from_numpy(c), None)
+        return Linearization(rec.X, rec.U, J[..., :nx], J[..., nx:], torch.from_numpy(c), None, finite=kept >= 0)
 
     def _linearization(self, rec: Stages, read_out: bool = False) -> Linearization:
         """The :class:`Linearization` of a pass (read out first where ``read_out``): its Jacobians, the

@@ -39,7 +39,7 @@ def _finish(d, inner, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c):
     """Fill ``J (N, n_x, n_xu)``, ``fx (N, n_x)``, ``h (N, n_d)`` and ``c (N, n_x)`` (module docstring)
     from the raw readouts ``d (N, n_d)`` and ``inner (n_d, N, n_xu) = W[:, 1:] dphi_k``. ``bound (n_d,)``
     or empty (no guard); ``sign, floor (n_x, n_u)`` or empty (no floor). Returns how many input
-    gains the floor raised."""
+    gains the floor raised, or -1 where ``J`` or ``c`` is not finite."""
     N, nd = d.shape
     nx = nom.shape[1]
     nxu = xu.shape[1]
@@ -77,7 +77,13 @@ def _finish(d, inner, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c):
             for j in range(nxu):
                 acc -= J[k, i, j] * xu[k, j]
             c[k, i] = acc
-    return kept
+    finite = True
+    for k in range(N):
+        for i in range(nx):
+            finite = finite and math.isfinite(c[k, i])
+            for j in range(nxu):
+                finite = finite and math.isfinite(J[k, i, j])
+    return kept if finite else -1
 
 
 if numba is not None:
@@ -89,7 +95,7 @@ _EMPTY2 = np.zeros((0, 0))
 
 def finish(Phi, W, nom, B_n, bound, dphi, M, xu, sign, floor):
     """``(J, fx, h, c, kept)`` of ``_finish`` in new float64 arrays (``bound``, ``sign``/``floor``:
-    ``None`` for no guard, no floor)."""
+    ``None`` for no guard, no floor); ``kept`` is -1 where ``J`` or ``c`` is not finite."""
     N, nxu = xu.shape
     nx, nd = nom.shape[1], W.shape[0]
     d = Phi @ W.T                                                          # (N, n_d): BLAS, the two

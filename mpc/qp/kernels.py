@@ -113,9 +113,30 @@ def _linear_term(Sx, s, G, rb, q0, x0, du, rows, lower0, upper0, base, q, lower,
     return finite
 
 
+def _plan_change(new, prev, shifted, scale):
+    """``(max |new - prev'|, max |new - prev'| / scale)`` over a plan ``new (N, n_u)``, where ``prev'`` is
+    ``prev (N, n_u)`` or, with ``shifted``, ``prev`` shifted by one stage (its last row repeated):
+    how far a QP's plan moved from the points it was linearised at (the SQP stopping test)."""
+    N, nu = new.shape
+    big, rel = 0.0, 0.0
+    for k in range(N):
+        kp = min(k + 1, N - 1) if shifted else k
+        for j in range(nu):
+            d = abs(new[k, j] - prev[kp, j])
+            big = max(big, d)
+            rel = max(rel, d / scale[j])
+    return big, rel
+
+
 if numba is not None:
     _condense = numba.njit(cache=True, nogil=True)(_condense)
     _linear_term = numba.njit(cache=True, nogil=True)(_linear_term)
+    _plan_change = numba.njit(cache=True, nogil=True)(_plan_change)
+
+
+def plan_change(new: np.ndarray, prev: np.ndarray, shifted: bool, scale: np.ndarray) -> tuple[float, float]:
+    """``_plan_change`` (compiled where numba is present; the same loop in Python elsewhere)."""
+    return _plan_change(new, prev, shifted, scale)
 
 
 def linear_term(Sx, s, G, rb, q0, x0, du, rows, lower0, upper0):
