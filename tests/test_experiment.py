@@ -451,3 +451,24 @@ def test_both_residual_learners_implement_one_interface():
         torch.testing.assert_close(esn.predict_sequence(z), esn(z)[0], rtol=0, atol=0)
         torch.testing.assert_close(esn.predict_sequence(z, z[0]), esn(z, esn.initial_state(z=z[0]))[0], rtol=0, atol=0)
         torch.testing.assert_close(mlp.predict_sequence(z), mlp(z), rtol=0, atol=0)
+
+
+def test_a_scenario_module_in_the_working_directory_is_found_from_a_script_run_elsewhere(tmp_path, monkeypatch):
+    """``python path/to/train.py --scenario my_module:f`` run from the folder holding ``my_module.py``:
+    the script's own folder is on ``sys.path``, the working directory is not, and the module is
+    found there all the same."""
+    import sys
+
+    from mpc.experiment.scenarios import get_scenario
+    (tmp_path / "cwd_scenario_mod.py").write_text(textwrap.dedent("""
+        from mpc.experiment.scenarios import physical
+        def mine():
+            return physical()
+    """))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
+    monkeypatch.delitem(sys.modules, "cwd_scenario_mod", raising=False)
+    assert get_scenario("cwd_scenario_mod:mine").name == "physical"
+    with pytest.raises(UnknownNameError, match="cannot import module 'no_such_mod_here'"):
+        get_scenario("no_such_mod_here:mine")
+    sys.modules.pop("cwd_scenario_mod", None)

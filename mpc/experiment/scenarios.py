@@ -17,6 +17,8 @@ so that Monte Carlo workers, which never import your script, find it.
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -159,7 +161,7 @@ def _factory(name: str) -> Callable[[], Scenario]:
     if ":" in name:
         module, _, attr = name.partition(":")
         try:
-            mod = importlib.import_module(module)
+            mod = _import_here_too(module)
         except ImportError as err:
             raise UnknownNameError(f"scenario {name!r}: cannot import module {module!r} ({err}); it must be "
                                    "importable (on PYTHONPATH or in the working directory)") from None
@@ -171,6 +173,20 @@ def _factory(name: str) -> Callable[[], Scenario]:
         raise UnknownNameError(f"unknown scenario {name!r}; registered: {', '.join(scenario_names())} "
                                "(or name a factory as 'module:function')")
     return _REGISTRY[name]
+
+
+def _import_here_too(module: str):
+    """``importlib.import_module(module)``, also from the working directory: a script run by its path
+    from elsewhere (``python path/to/train.py``) has its own folder on ``sys.path``, not the
+    working directory, where a user's ``my_module.py`` usually lies."""
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as err:
+        here = os.getcwd()
+        if err.name != module.partition(".")[0] or here in sys.path or "" in sys.path:
+            raise
+        sys.path.append(here)
+        return importlib.import_module(module)
 
 
 def scenario_ref(name: str) -> str:
