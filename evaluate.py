@@ -161,16 +161,16 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
     log.close()
 
     print(f"run directory: {run_dir}  (scenario {cfg.scenario}, {sc.steps} steps, online RLS {cfg.control.online})")
-    print(f"{'controller':<12} {'cost':>10} {'pred. rmse':>11} {'step ms':>8} {'update ms':>10} {'prepare ms':>11}"
-          "  final state")
+    print(f"{'controller':<12} {'cost':>10} {'pred. rmse':>11} {'step ms':>8} {'QPs/step':>8} {'update ms':>10} "
+          f"{'prepare ms':>11}  final state")
     ms = lambda v: "-" if v is None else f"{v:.2f}"
     for n in CONTROLLERS:
         m = metrics[n]
         if ev[n].diverged:
-            print(f"{n:<12} {'diverged at step ' + str(m['diverged_at']):>31}")
+            print(f"{n:<12} {'diverged at step ' + str(m['diverged_at']):>40}")
             continue
         print(f"{n:<12} {m['cost']:>10.2f} {m['prediction_rmse']:>11.4f} {ms(m['step_ms_median']):>8} "
-              f"{ms(m['update_ms_median']):>10} {ms(m['prepare_ms_median']):>11}  "
+              f"{ms(m.get('sqp_iterations_mean')):>8} {ms(m['update_ms_median']):>10} {ms(m['prepare_ms_median']):>11}  "
               f"{np.round(m['final_state'], 4).tolist()}")
     rf = metrics["recovered_fraction"]
     print(f"recovered fraction: {'-' if rf is None else f'{rf:.3f}'}")
