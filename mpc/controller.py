@@ -157,8 +157,7 @@ class MPCController:
                   for b, edge in ((qp.u_min, -np.inf), (qp.u_max, np.inf)))
         span = hi - lo                                                      # inf where a bound is missing
         #: each input's range, the unit of ``sqp_rel_tol`` (1 where an input lacks a bound)
-        self.input_range = torch.as_tensor(np.where(np.isfinite(span) & (span > 0), span, 1.0), dtype=torch.float64)
-        self._input_range = self.input_range.numpy()
+        self.input_range = np.where(np.isfinite(span) & (span > 0), span, 1.0)
         ref = np.asarray(reference, dtype=float)
         if ref.shape[-1] != model.n_x or ref.ndim not in (1, 2):
             raise ShapeError(f"reference must be ({model.n_x},) or (T, {model.n_x}), got {ref.shape}")
@@ -301,7 +300,7 @@ class MPCController:
         shifted). One compiled call (:func:`mpc.qp.kernels.plan_change`): it runs between the solve and
         the input on every step that may iterate."""
         shifted = U is None                                                 # the shifted plan, unbuilt
-        big, rel = plan_change(U_new.numpy(), (self.plan if shifted else U).numpy(), shifted, self._input_range)
+        big, rel = plan_change(U_new.numpy(), (self.plan if shifted else U).numpy(), shifted, self.input_range)
         return (self.sqp_tol > 0 and big < self.sqp_tol) or (self.sqp_rel_tol > 0 and rel < self.sqp_rel_tol)
 
     def _plan(self, x: torch.Tensor, prepared: Prepared | None) -> tuple[torch.Tensor, int]:

@@ -159,8 +159,8 @@ class ControlConfig:
     sqp_iters: int = _f(3, "most QP solves per control step of the compensated MPC (1 = real-time iteration; "
                            "the nominal MPC plans with one, its model being linear); a step iterates while its "
                            "plan moves by more than --sqp-tol or --sqp-rel-tol")
-    sqp_tol: float = _f(0.0, "nominal/compensated MPC stop iterating within a step once the planned inputs move less "
-                             "than this (with --sqp-iters > 1; 0 = always --sqp-iters)")
+    sqp_tol: float = _f(0.0, "the compensated MPC stops iterating within a step once the planned inputs move less "
+                             "than this (with --sqp-iters > 1; 0 = no such test)")
     sqp_rel_tol: float = _f(0.05, "as --sqp-tol, in units of each input's range (u_max - u_min): stop iterating "
                                   "once the planned inputs move less than this fraction of it (0 = no such test)")
     online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop")

@@ -106,13 +106,13 @@ def finish(Phi, W, nom, B_n, bound, dphi, M, xu, sign, floor):
     return J, fx, h, c, int(kept)
 
 
-def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, rho, gain, shrink, tau, y, err):
+def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, rho, gain, shrink, tau, y):
     """One measured transition of a model that learns by RLS and weighs its residual by the one-step
     trust, in one call (the numpy twins are :meth:`~mpc.models.learning.LearnsResidual.target`,
     :meth:`esn_torch.RLS.correct` and :meth:`~mpc.models.trust.OneStepTrust.observe`):
 
         y     = pinv (x_next - nom)                       the measured residual (n_d,)
-        err   = y - W phi,      W += err g' / denom        (skipped with an empty ``W``)
+        W    += (y - W phi) g' / denom                     (skipped with an empty ``W``)
         dy    = rho dy + d y,   dd = rho dd + d d          (skipped with an empty ``dy``)
         tau_o = clip(gain dy_o / dd_o, 0, 1) / shrink      where dd_o > 0
 
@@ -128,9 +128,7 @@ def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, rho, gain, shrink
     if W.shape[0] > 0:
         F = W.shape[1]
         for o in range(nd):
-            e = y[o] - w_phi[o]
-            err[o] = e
-            s = e / denom
+            s = (y[o] - w_phi[o]) / denom
             for j in range(F):
                 W[o, j] += s * g[j]
     if dy.shape[0] > 0:
@@ -148,13 +146,11 @@ if numba is not None:
     _observe = numba.njit(cache=True, nogil=True)(_observe)
 
 
-def observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, rho, gain, shrink, tau):
-    """``(ok, y, err)`` of ``_observe`` (``W``, ``dy``, ``dd`` and ``tau`` updated in place; ``W``
-    ``None`` for no learner, ``dy`` ``None`` for no trust; ``y, err`` new ``(n_d,)`` arrays)."""
-    nd = pinv.shape[0]
-    y, err = np.empty(nd), np.full(nd, np.nan)
+def observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, rho, gain, shrink, tau) -> bool:
+    """Whether ``_observe`` took the transition (``W``, ``dy``, ``dd`` and ``tau`` updated in place;
+    ``W`` ``None`` for no learner, ``dy`` ``None`` for no trust)."""
     ok = _observe(x_next, nom, pinv, _EMPTY1 if w_phi is None else w_phi, _EMPTY1 if g is None else g,
                   1.0 if denom is None else denom, _EMPTY2 if W is None else W, _EMPTY1 if d is None else d,
                   _EMPTY1 if dy is None else dy, _EMPTY1 if dd is None else dd, rho, gain, shrink,
-                  _EMPTY1 if tau is None else tau, y, err)
-    return bool(ok), y, err
+                  _EMPTY1 if tau is None else tau, np.empty(pinv.shape[0]))
+    return bool(ok)

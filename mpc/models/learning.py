@@ -205,7 +205,7 @@ class LearnsResidual:
             if trust.leverage and e.leverage is not None:
                 shrink = 1.0 + trust.leverage * float(e.leverage)
             tau, dy, dd, rho, gain = as_array(trust.tau).copy(), trust.dy, trust.dd, trust.rho, trust.gain
-        ok, _, _ = kernels.observe(x_next.numpy(), e.nominal_next.numpy(), self.B_n_pinv.numpy(), w_phi, g, denom, W,
+        ok = kernels.observe(x_next.numpy(), e.nominal_next.numpy(), self.B_n_pinv.numpy(), w_phi, g, denom, W,
                                    None if trust is None else e.predicted.numpy(), dy, dd, rho, gain, shrink, tau)
         if not ok:
             return False

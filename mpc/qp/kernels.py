@@ -113,7 +113,7 @@ def _linear_term(Sx, s, G, rb, q0, x0, du, rows, lower0, upper0, base, q, lower,
     return finite
 
 
-def _plan_change(new, prev, shifted, scale):
+def plan_change(new, prev, shifted, scale):
     """``(max |new - prev'|, max |new - prev'| / scale)`` over a plan ``new (N, n_u)``, where ``prev'`` is
     ``prev (N, n_u)`` or, with ``shifted``, ``prev`` shifted by one stage (its last row repeated):
     how far a QP's plan moved from the points it was linearised at (the SQP stopping test)."""
@@ -131,12 +131,7 @@ def _plan_change(new, prev, shifted, scale):
 if numba is not None:
     _condense = numba.njit(cache=True, nogil=True)(_condense)
     _linear_term = numba.njit(cache=True, nogil=True)(_linear_term)
-    _plan_change = numba.njit(cache=True, nogil=True)(_plan_change)
-
-
-def plan_change(new: np.ndarray, prev: np.ndarray, shifted: bool, scale: np.ndarray) -> tuple[float, float]:
-    """``_plan_change`` (compiled where numba is present; the same loop in Python elsewhere)."""
-    return _plan_change(new, prev, shifted, scale)
+    plan_change = numba.njit(cache=True, nogil=True)(plan_change)
 
 
 def linear_term(Sx, s, G, rb, q0, x0, du, rows, lower0, upper0):
