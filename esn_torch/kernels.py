@@ -54,14 +54,18 @@ _MAGIC_BITS = 0x4338000000000000                                             # i
 _TAYLOR = tuple(1.0 / math.factorial(i) for i in range(14))
 
 if numba is not None:
-    _c = _TAYLOR
+    c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12, c13 = _TAYLOR[1:14]
 
-    @numba.njit(nogil=True, cache=True)
+    # error_model="numpy": a float division by zero gives inf, as in numpy, instead of a check
+    # that raises; the check is a branch per element, and it kept the loops from vectorising.
+    @numba.njit(nogil=True, cache=True, error_model="numpy")
     def _tanh_(p, e, kb):
         """``p <- tanh(p)`` in place for a contiguous ``p (n,)`` (``e``, ``kb`` float64 work arrays), as
         ``-sign(p) m / (2 + m)``, ``m = exp(-2 |p|) - 1`` (its argument clamped at -40, where tanh is 1
         to double precision; ``m`` without cancellation near 0, so the relative error stays small
-        there too): loops of plain arithmetic that the compiler vectorises."""
+        there too): loops of plain arithmetic that the compiler vectorises. The polynomial is
+        evaluated by Estrin's scheme (pairs, then powers ``r^2, r^4, r^8``): a dependency chain of
+        depth 5 instead of Horner's 13."""
         n = p.shape[0]
         kv = kb.view(np.int64)
         for i in range(n):
@@ -69,19 +73,12 @@ if numba is not None:
             t = x * _INV_LN2 + _MAGIC
             k = t - _MAGIC
             r = (x - k * _LN2_HI) - k * _LN2_LO
-            q = _c[13]
-            q = q * r + _c[12]
-            q = q * r + _c[11]
-            q = q * r + _c[10]
-            q = q * r + _c[9]
-            q = q * r + _c[8]
-            q = q * r + _c[7]
-            q = q * r + _c[6]
-            q = q * r + _c[5]
-            q = q * r + _c[4]
-            q = q * r + _c[3]
-            q = q * r + _c[2]
-            e[i] = (q * r + _c[1]) * r                                      # exp(r) - 1, no cancellation
+            r2 = r * r
+            r4 = r2 * r2
+            b1 = (c1 + c2 * r) + (c3 + c4 * r) * r2
+            b5 = (c5 + c6 * r) + (c7 + c8 * r) * r2
+            b9 = (c9 + c10 * r) + (c11 + c12 * r) * r2
+            e[i] = ((b1 + b5 * r4) + (b9 + c13 * r4) * (r4 * r4)) * r      # exp(r) - 1, no cancellation
             kb[i] = t
         for i in range(n):                                                 # 2^k from k in t's low bits
             kv[i] = (kv[i] - _MAGIC_BITS + 1023) << 52
@@ -101,30 +98,38 @@ if numba is not None:
             return 1.0 / (1.0 + math.exp(-p))
         return p
 
-    @numba.njit(nogil=True, cache=True)
+    @numba.njit(nogil=True, cache=True, error_model="numpy")
     def _drive(cols, vals, s0, inp, a, code, out, acts, recurs):
         T, B, n = inp.shape
         d = cols.shape[0]
         keep_acts, keep_recurs = acts.shape[0] > 0, recurs.shape[0] > 0
-        prev, pre = np.empty(n, dtype=s0.dtype), np.empty(n)                  # contiguous, in cache
+        prev, pre, r = np.empty(n, dtype=s0.dtype), np.empty(n), np.empty(n)    # contiguous, in cache
         e, kb = np.empty(n), np.empty(n)
+        # Each pass is a loop without branches or a carried sum, which the compiler vectorises.
         for b in range(B):
             prev[:] = s0[b]
             for k in range(T):
+                c, v = cols[0], vals[0]                                    # r = W s_k, one connection
+                for i in range(n):                                         # of every unit at a time
+                    r[i] = v[i] * prev[c[i]]
+                for j in range(1, d):
+                    c, v = cols[j], vals[j]
+                    for i in range(n):
+                        r[i] += v[i] * prev[c[i]]
+                if keep_recurs:
+                    recurs[k, b] = r
+                x = inp[k, b]
                 for i in range(n):                                         # pre = inp_k + W s_k
-                    r = 0.0
-                    for j in range(d):
-                        r += vals[j, i] * prev[cols[j, i]]
-                    if keep_recurs:
-                        recurs[k, b, i] = r
-                    pre[i] = inp[k, b, i] + r
+                    pre[i] = x[i] + r[i]
                 if code == 0:
                     _tanh_(pre, e, kb)
+                else:
+                    for i in range(n):
+                        pre[i] = _act(pre[i], code)
+                if keep_acts:
+                    acts[k, b] = pre
                 for i in range(n):                                         # s_k+1 = lerp(s_k, f(pre), a)
-                    t = pre[i] if code == 0 else _act(pre[i], code)
-                    if keep_acts:
-                        acts[k, b, i] = t
-                    prev[i] += a * (t - prev[i])
+                    prev[i] += a * (pre[i] - prev[i])
                 out[k, b] = prev
 
     @numba.njit(nogil=True, cache=True)
