@@ -21,6 +21,9 @@ WARMUP_TOL = 1e-10
 WARMUP_MAX_STEPS = 1000
 #: Convergence is checked every this many steps (a check costs as much as a step).
 WARMUP_CHECK_EVERY = 25
+#: :meth:`ESN.forward` without autograd runs the reservoir this many steps at a time through
+#: buffers that stay in cache (forming all ``T`` states at once costs more in fresh memory than the loop).
+READ_CHUNK = 256
 
 
 class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
@@ -304,11 +307,41 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         return self(z, None if start is None else self.initial_state(z=start))[0]
 
     def forward(self, z: torch.Tensor, state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Run the reservoir over ``z`` and read out; returns ``(y, last_state)``."""
+        """Run the reservoir over ``z`` and read out; returns ``(y, last_state)``.
+
+        Without autograd on the CPU the sequence runs in chunks of :data:`READ_CHUNK` steps through
+        buffers made once (:meth:`_read_in_chunks`): no ``(T, N_r)`` states or features are formed.
+        """
+        if self.reservoir_size and not torch.is_grad_enabled() and self._compiled(self.vals):
+            zb, unbatched = self._as_batched(z)
+            y, last = self._read_in_chunks(zb, self._start_state(state, zb[0], unbatched))
+            return (y[:, 0], last[0]) if unbatched else (y, last)
         states = self.run_reservoir(z, state)
         y = self.readout(self.features(states, z))
         return y, states[-1]
 
+    def _read_in_chunks(self, zb: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(y (T, B, n_out), last_state (B, N_r))`` for ``zb (T, B, n_in)`` from ``s (B, N_r)``: per
+        chunk the input terms into one buffer, the drive in place, then ``y = G s + (w_bias + W_input z~)``
+        by one product (the readout of :meth:`affine_readout`, with ``B = I``)."""
+        T, B, m = zb.shape
+        N, C = self.reservoir_size, min(zb.shape[0], READ_CHUNK)
+        inp, states = zb.new_empty(C, B, N), zb.new_empty(C, B, N)
+        zn = self.normalise(zb)
+        G, _, _ = self.affine_readout(torch.eye(m, dtype=zb.dtype))
+        base = self.readout_bias.expand(T, B, -1)                            # w_bias + W_input z~
+        if self.input_to_readout:
+            base = torch.addmm(self.readout_bias, zn.reshape(-1, m), self.readout_input.T).view(T, B, -1)
+        y = zb.new_empty(T, B, self.output_size)
+        for a in range(0, T, C):
+            c = min(C, T - a)
+            torch.addmm(self.bias, zn[a:a + c].reshape(-1, m), self.w_in.T, out=inp[:c].view(-1, N))
+            self.drive(inp[:c], s, states[:c], acts=inp[:c])
+            torch.addmm(base[a:a + c].reshape(-1, self.output_size), states[:c].view(-1, N), G.T,
+                        out=y[a:a + c].view(-1, self.output_size))
+            s = states[c - 1].clone()
+        return y, s
 
-__all__ = ["DEFAULT_RIDGES", "ESN", "STATISTICS_CHUNK", "WARMUP_CHECK_EVERY", "WARMUP_MAX_STEPS", "WARMUP_TOL",
+
+__all__ = ["DEFAULT_RIDGES", "ESN", "READ_CHUNK", "STATISTICS_CHUNK", "WARMUP_CHECK_EVERY", "WARMUP_MAX_STEPS", "WARMUP_TOL",
            "fold_layout"]

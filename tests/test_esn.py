@@ -189,6 +189,33 @@ def test_compiled_loop_into_strided_buffers_and_one_step_cells():
     torch.testing.assert_close(out, esn.update(s0, inp[0]), rtol=1e-13, atol=1e-14)
 
 
+@pytest.mark.parametrize("input_to_readout", [False, True])
+def test_forward_in_chunks_equals_the_features_read_out(input_to_readout, monkeypatch):
+    """Without autograd ``forward`` runs in chunks through reused buffers and reads out ``G s + D z + d0``:
+    the explicit ``[1; s; z~] W_out^T`` of every state, batched and unbatched, across chunk ends, and
+    the same as the torch loop's forward."""
+    import esn_torch.esn as esn_module
+    monkeypatch.setattr(esn_module, "READ_CHUNK", 7)
+    esn = make(40, input_to_readout=input_to_readout, spectral_radius=0.9)
+    esn.set_input_normalisation(torch.tensor([0.3, -0.2], dtype=f64), torch.tensor([2.0, 0.5], dtype=f64))
+    esn.w_out.copy_(torch.randn_like(esn.w_out))
+    z = torch.randn(30, 3, 2, dtype=f64)
+    s0 = 0.2 * torch.randn(3, 40, dtype=f64)
+    with torch.no_grad():
+        y, last = esn(z, s0)
+        states = esn.run_reservoir(z, s0)
+        torch.testing.assert_close(y, esn.features(states, z) @ esn.w_out.T, rtol=1e-12, atol=1e-13)
+        torch.testing.assert_close(last, states[-1], rtol=1e-13, atol=1e-14)
+        y1, last1 = esn(z[:, 1], s0[1])
+        torch.testing.assert_close(y1, y[:, 1], rtol=1e-12, atol=1e-13)
+        assert last1.shape == (40,)
+        monkeypatch.setattr(kernels, "ENABLED", False)
+        y_torch, _ = esn(z, s0)                       # the torch loop's forward, unchunked
+    torch.testing.assert_close(y, y_torch, rtol=1e-12, atol=1e-13)
+    y_grad, _ = esn(z.clone().requires_grad_(), s0)    # with autograd: the reference path
+    torch.testing.assert_close(y_grad.detach(), y, rtol=1e-12, atol=1e-13)
+
+
 def test_state_carried_across_calls_equals_one_call():
     esn = make(30)
     z, _ = lti_data(40)
