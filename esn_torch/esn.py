@@ -6,6 +6,7 @@ from dataclasses import fields
 import torch
 from torch import nn
 
+from . import kernels
 from .activations import ACTIVATIONS
 from .config import ESNConfig, Start
 from .errors import ConfigError, ShapeError
@@ -207,6 +208,10 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         zn = self.normalise(z)
         return torch.addmm(self.bias, zn.reshape(-1, self.input_size), self.w_in.T).view(*zn.shape[:-1], -1)
 
+    def input_term_into(self, zn: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """``out <- W_in zn + b`` for normalised inputs ``zn (..., n_in)`` into ``out (..., N_r)`` (contiguous)."""
+        return torch.addmm(self.bias, zn.reshape(-1, self.input_size), self.w_in.T, out=out.view(-1, self.reservoir_size))
+
     def recurrent(self, state: torch.Tensor) -> torch.Tensor:
         """``W s``: ``(..., N_r) -> (..., N_r)``; ``cols``/``vals`` are ``(degree, N_r)``."""
         src = state.index_select(-1, self.cols.flatten())                   # (..., d N_r)
@@ -314,11 +319,24 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         """
         if self.reservoir_size and not torch.is_grad_enabled() and self._compiled(self.vals):
             zb, unbatched = self._as_batched(z)
-            y, last = self._read_in_chunks(zb, self._start_state(state, zb[0], unbatched))
+            s0 = self._start_state(state, zb[0], unbatched)
+            y, last = (self._read_compiled if self.vals.dtype == torch.float64 else self._read_in_chunks)(zb, s0)
             return (y[:, 0], last[0]) if unbatched else (y, last)
         states = self.run_reservoir(z, state)
         y = self.readout(self.features(states, z))
         return y, states[-1]
+
+    def _read_compiled(self, zb: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`_read_in_chunks` in one compiled call (:func:`esn_torch.kernels.drive_read`, float64):
+        no torch operation between the steps, so none of torch's worker threads runs beside the loop."""
+        T, B, m = zb.shape
+        w_z = self.readout_input
+        w_z = zb.new_zeros(self.output_size, m) if w_z is None else w_z      # on z~, not z
+        y, last = zb.new_empty(T, B, self.output_size), s.new_empty(B, self.reservoir_size)
+        kernels.drive_read(self.cols.numpy(), self.vals.numpy(), self.w_in, self.bias, self.normalise(zb).contiguous(),
+                           s.contiguous(), self.leak_rate, self.act.name, self.readout_state, w_z, self.readout_bias,
+                           y, last)
+        return y, last
 
     def _read_in_chunks(self, zb: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(y (T, B, n_out), last_state (B, N_r))`` for ``zb (T, B, n_in)`` from ``s (B, N_r)``: per
@@ -335,7 +353,7 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         y = zb.new_empty(T, B, self.output_size)
         for a in range(0, T, C):
             c = min(C, T - a)
-            torch.addmm(self.bias, zn[a:a + c].reshape(-1, m), self.w_in.T, out=inp[:c].view(-1, N))
+            self.input_term_into(zn[a:a + c], inp[:c])
             self.drive(inp[:c], s, states[:c], acts=inp[:c])
             torch.addmm(base[a:a + c].reshape(-1, self.output_size), states[:c].view(-1, N), G.T,
                         out=y[a:a + c].view(-1, self.output_size))

@@ -6,6 +6,7 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
+from threadpoolctl import threadpool_limits
 from torch import nn
 
 from .errors import ConfigError, ShapeError
@@ -19,6 +20,10 @@ DEFAULT_RIDGES = tuple(10.0 ** (e / 2) for e in range(-12, 7))
 #: :meth:`ESN.statistics` runs the reservoir in chunks of this many steps, adding each chunk's
 #: Gram matrix in a worker thread while the next one runs.
 STATISTICS_CHUNK = 1024
+
+#: A chunk's Gram matrix is split between two threads from this many rows a half (below, the
+#: second thread's start costs more than it saves).
+GRAM_SPLIT_ROWS = 64
 
 
 class ReadoutFitting:
@@ -74,40 +79,78 @@ class ReadoutFitting:
         ``inputs`` is a tensor ``(T, B, n_in)`` / ``(T, n_in)`` or a list of such, ``targets`` alike.
         """
         F, O = self.n_features, self.output_size
-        stats = Statistics.zeros(F, O, dtype=self.vals.dtype, device=self.vals.device)
         check_int("washout", washout, 0)
-        gram = GramAccumulator(F, dtype=self.vals.dtype, device=self.vals.device)
+        seqs = self.sequences(inputs, targets, starts)
+        for i, (zb, _, _) in enumerate(seqs):
+            _check_length(i, zb.shape[0], washout, 1)
         # The reservoir runs in chunks of STATISTICS_CHUNK steps in a worker thread (the compiled loop
-        # and torch's kernels release the GIL) while this thread adds the last chunk's features into
-        # G by BLAS syrk: the loop and the Gram matrix, the fit's two costs, overlap.
+        # and torch's kernels release the GIL), writing its states straight into one of two feature
+        # buffers, while the last chunk's rows are added into G by BLAS syrk: one half here, the other
+        # half in a second worker, each into its own sum. The loop and the Gram matrix, the fit's two
+        # costs, overlap, and the Gram matrix takes both cores (BLAS on one thread each, so that
+        # the two halves do not each start a pool of BLAS threads).
+        like = dict(dtype=self.vals.dtype, device=self.vals.device)
+        stats = Statistics(torch.empty(F, F, **like), torch.zeros(F, O, **like), target_sq=torch.zeros(O, **like))
+        grams = [GramAccumulator(F, **like, out=stats.gram), GramAccumulator(F, **like)]
+        B_max = max(zb.shape[1] for zb, _, _ in seqs)
+        C = min(STATISTICS_CHUNK, max(zb.shape[0] for zb, _, _ in seqs))
+        N = self.reservoir_size
+        store = self.vals.new_empty(3, C * B_max * max(F, N))                  # input terms, two feature buffers
 
-        @torch.no_grad()
-        def run(zc, s):
-            return self.run_reservoir(zc, s)
-
-        with ThreadPoolExecutor(max_workers=1) as pool:
-            for i, (zb, yb, s0) in enumerate(self.sequences(inputs, targets, starts)):
-                T = zb.shape[0]
-                _check_length(i, T, washout, 1)
-                starts_ = range(0, T, STATISTICS_CHUNK)
-                ahead = pool.submit(run, zb[:STATISTICS_CHUNK], s0)
-                for a in starts_:
-                    zc = zb[a:a + STATISTICS_CHUNK]
-                    states = ahead.result()                                  # (C, B, N_r)
-                    if a + STATISTICS_CHUNK < T:                             # the next chunk, meanwhile
-                        ahead = pool.submit(run, zb[a + STATISTICS_CHUNK:a + 2 * STATISTICS_CHUNK], states[-1])
+        with ThreadPoolExecutor(max_workers=2) as pool, threadpool_limits(1, user_api="blas"):
+            half = None                                                        # the other half's future
+            for zb, yb, s0 in seqs:
+                T, B = zb.shape[:2]
+                inp = store[0, :C * B * N].view(C, B, N)
+                bufs = [store[i, :C * B * F].view(C, B, F) for i in (1, 2)]
+                for buf in bufs:
+                    buf[..., 0] = 1.0
+                k = 0
+                ahead = pool.submit(self._features_into, zb[:C], s0, bufs[0], inp)
+                for a in range(0, T, C):
+                    c = min(C, T - a)
+                    phi_k = bufs[k][:c]
+                    last = ahead.result()                                      # (B, N_r)
+                    if half is not None:                                       # the other buffer is free
+                        half.result()
+                        half = None
+                    if a + C < T:                                              # the next chunk, meanwhile
+                        ahead = pool.submit(self._features_into, zb[a + C:a + 2 * C], last, bufs[1 - k], inp)
                     lo = max(washout - a, 0)
-                    if lo >= zc.shape[0]:
-                        continue
-                    phi = self.features(states[lo:], zc[lo:]).reshape(-1, F)
-                    y = yb[a + lo:a + zc.shape[0]].reshape(-1, O)
-                    gram.add(phi)
-                    stats.cross.addmm_(phi.T, y)
-                    stats.target_sq.add_((y * y).sum(0))
-                    stats.count += phi.shape[0]
-                stats.last_states.append(states[-1])
-        stats.gram.copy_(gram.total())
+                    if lo < c:
+                        phi = phi_k[lo:].reshape(-1, F)
+                        y = yb[a + lo:a + c].reshape(-1, O)
+                        m = phi.shape[0] // 2
+                        if m >= GRAM_SPLIT_ROWS:
+                            half = pool.submit(grams[1].add, phi[m:])
+                            grams[0].add(phi[:m])
+                        else:
+                            grams[0].add(phi)
+                        stats.cross.addmm_(phi.T, y)
+                        stats.target_sq.add_((y * y).sum(0))
+                        stats.count += phi.shape[0]
+                    k = 1 - k
+                if half is not None:
+                    half.result()
+                    half = None
+                stats.last_states.append(last)
+        grams[0].total()                                                       # stats.gram itself
+        grams[1].add_into(stats.gram)
         return stats
+
+    def _features_into(self, z: torch.Tensor, s: torch.Tensor, phi: torch.Tensor, inp: torch.Tensor) -> torch.Tensor:
+        """The features ``[1; s; z~]`` of the states driven by ``z (c, B, n_in)`` from ``s (B, N_r)``
+        into ``phi (>= c, B, F)`` (its bias column already set), the input terms through the buffer
+        ``inp (>= c, B, N_r)``; returns the last state ``(B, N_r)`` (a new tensor)."""
+        c, N = z.shape[0], self.reservoir_size
+        zn = self.normalise(z)
+        states = phi[:c, :, 1:1 + N]
+        if N:
+            self.input_term_into(zn, inp[:c])
+            self.drive(inp[:c], s, states, acts=inp[:c])
+        if self.input_to_readout:
+            phi[:c, :, 1 + N:] = zn
+        return states[-1].clone()
 
     @torch.no_grad()
     def fold_statistics(self, inputs, targets, *, washout: int = 0, folds: int | str = "auto",

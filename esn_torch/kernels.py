@@ -132,6 +132,52 @@ if numba is not None:
                     prev[i] += a * (pre[i] - prev[i])
                 out[k, b] = prev
 
+    @numba.njit(nogil=True, cache=True, error_model="numpy")
+    def _drive_read(cols, vals, w_in, bias, zn, s0, a, code, G, Dz, d0, y, last):
+        T, B, m = zn.shape
+        n, d, O = s0.shape[1], cols.shape[0], G.shape[0]
+        prev, pre, r = np.empty(n), np.empty(n), np.empty(n)
+        e, kb = np.empty(n), np.empty(n)
+        acc = np.empty(4)
+        for b in range(B):
+            prev[:] = s0[b]
+            for k in range(T):
+                c, v = cols[0], vals[0]
+                for i in range(n):
+                    r[i] = v[i] * prev[c[i]]
+                for j in range(1, d):
+                    c, v = cols[j], vals[j]
+                    for i in range(n):
+                        r[i] += v[i] * prev[c[i]]
+                for i in range(n):                                         # pre = (W_in z~ + b) + W s_k
+                    u = bias[i]
+                    for q in range(m):
+                        u += w_in[i, q] * zn[k, b, q]
+                    pre[i] = u + r[i]
+                if code == 0:
+                    _tanh_(pre, e, kb)
+                else:
+                    for i in range(n):
+                        pre[i] = _act(pre[i], code)
+                for i in range(n):
+                    prev[i] += a * (pre[i] - prev[i])
+                for o in range(O):                                         # y = G s + D z~ + d0
+                    acc[:] = 0.0                                           # four partial sums: no
+                    g = G[o]                                               # single carried chain
+                    for i in range(0, n - 3, 4):
+                        acc[0] += g[i] * prev[i]
+                        acc[1] += g[i + 1] * prev[i + 1]
+                        acc[2] += g[i + 2] * prev[i + 2]
+                        acc[3] += g[i + 3] * prev[i + 3]
+                    t = (acc[0] + acc[1]) + (acc[2] + acc[3])
+                    for i in range(n - n % 4, n):
+                        t += g[i] * prev[i]
+                    u = d0[o]
+                    for q in range(m):
+                        u += Dz[o, q] * zn[k, b, q]
+                    y[k, b, o] = u + t
+            last[b] = prev
+
     @numba.njit(nogil=True, cache=True)
     def _cell(cols, vals, s, inp, a, code, act, out, recur, keep_recur):
         n = s.shape[0]
@@ -156,6 +202,16 @@ def drive(cols: np.ndarray, vals: np.ndarray, s0: torch.Tensor, inp: torch.Tenso
            none if acts is None else acts.numpy(), none if recurs is None else recurs.numpy())
 
 
+def drive_read(cols: np.ndarray, vals: np.ndarray, w_in: torch.Tensor, bias: torch.Tensor, zn: torch.Tensor,
+               s0: torch.Tensor, a: float, activation: str, G: torch.Tensor, Dz: torch.Tensor, d0: torch.Tensor,
+               y: torch.Tensor, last: torch.Tensor) -> None:
+    """The loop of the module docstring with its input terms ``W_in z~_k + b`` formed on the way and its
+    states read out, ``y_k = G s_k+1 + Dz z~_k + d0``: ``zn (T, B, m)`` from ``s0 (B, N_r)`` into
+    ``y (T, B, O)`` and ``last (B, N_r)``, no ``(T, N_r)`` array formed (float64)."""
+    _drive_read(cols, vals, w_in.numpy(), bias.numpy(), zn.numpy(), s0.numpy(), float(a), CODES[activation],
+                G.numpy(), Dz.numpy(), d0.numpy(), y.numpy(), last.numpy())
+
+
 def cell(cols: np.ndarray, vals: np.ndarray, s: torch.Tensor, inp: torch.Tensor, a: float, code: int,
          act: torch.Tensor, out: torch.Tensor, recur: torch.Tensor | None) -> None:
     """One step of one state ``s (N_r,)``: ``act <- f(inp + W s)``, ``out <- lerp(s, act, a)``,
@@ -174,3 +230,8 @@ def warm_up() -> None:
         _drive(cols, vals, z[0], z, 0.5, 0, z.copy(), _NONE[dt], _NONE[dt])
         v = np.zeros(2, dtype=dt)
         _cell(cols, vals, v, v, 0.5, 0, v.copy(), v.copy(), v.copy(), False)
+    cols, w_in, s = np.zeros((1, 2), dtype=np.int64), np.zeros((2, 1)), np.zeros((1, 2))
+    w_out = np.zeros((1, 4))                                               # [bias, state (2), input], as views
+    for w_z in (np.zeros((1, 1)), w_out[:, 3:]):
+        _drive_read(cols, np.zeros((1, 2)), w_in, np.zeros(2), np.zeros((1, 1, 1)), s, 0.5, 0, w_out[:, 1:3], w_z,
+                    w_out[:, 0], np.zeros((1, 1, 1)), s.copy())

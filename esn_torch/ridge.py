@@ -15,6 +15,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
+import scipy.linalg
 import torch
 
 from .errors import ConfigError, ShapeError
@@ -71,32 +73,72 @@ def gram(phi: torch.Tensor) -> torch.Tensor:
 
 
 class GramAccumulator:
-    """``sum_chunks phi^T phi`` accumulated in place, each chunk's by :func:`gram` (on the CPU numpy's
-    BLAS ``syrk`` with the GIL released, so another thread runs meanwhile)."""
+    """``sum_chunks phi^T phi`` accumulated in place, into ``out (F, F)`` when given. On the CPU
+    (float32/64) each chunk's product is numpy's ``A^T A`` (BLAS ``syrk``, the GIL released, so other
+    threads run meanwhile), written straight into the sum for the first chunk and into one reused
+    buffer after: no ``(F, F)`` array is allocated or zeroed per chunk (fresh memory costs here as
+    much as arithmetic). One accumulator serves one thread at a time."""
 
-    def __init__(self, n_features: int, *, dtype: torch.dtype, device) -> None:
-        self._acc = torch.zeros(n_features, n_features, dtype=dtype, device=device)
+    def __init__(self, n_features: int, *, dtype: torch.dtype, device, out: torch.Tensor | None = None) -> None:
+        self._acc = torch.empty(n_features, n_features, dtype=dtype, device=device) if out is None else out
+        self._empty, self._tmp = True, None
 
     def add(self, phi: torch.Tensor) -> None:
         """Add ``phi^T phi`` of ``phi (M, F)``."""
-        self._acc.add_(gram(phi.detach()))
+        phi = phi.detach()
+        if self._acc.device.type != "cpu" or self._acc.dtype not in (torch.float32, torch.float64):
+            if self._empty:
+                torch.matmul(phi.T, phi, out=self._acc)
+            else:
+                self._acc.add_(phi.T @ phi)
+            self._empty = False
+            return
+        a = phi.contiguous().numpy()
+        if self._empty:
+            np.matmul(a.T, a, out=self._acc.numpy())
+            self._empty = False
+            return
+        if self._tmp is None:
+            self._tmp = np.empty_like(self._acc.numpy())
+        np.matmul(a.T, a, out=self._tmp)
+        np.add(self._acc.numpy(), self._tmp, out=self._acc.numpy())
 
     def total(self) -> torch.Tensor:
-        """The full symmetric sum ``(F, F)`` (a new tensor)."""
-        return self._acc.clone()
+        """The full symmetric sum ``(F, F)``: the accumulator itself (zero before any chunk)."""
+        if self._empty:
+            self._acc.zero_()
+            self._empty = False
+        return self._acc
+
+    def add_into(self, out: torch.Tensor) -> None:
+        """``out += `` the sum, in place (nothing before any chunk)."""
+        if not self._empty:
+            out.add_(self._acc)
 
 
 def regularised(gram: torch.Tensor, ridge: float) -> torch.Tensor:
     """``G + beta I`` as a new tensor."""
-    return gram + ridge * torch.eye(gram.shape[0], dtype=gram.dtype, device=gram.device)
+    out = gram.clone()
+    out.diagonal().add_(ridge)
+    return out
 
 
 def ridge_solve(stats: Statistics, ridge: float) -> torch.Tensor:
-    """Readout ``W (O, F)`` solving ``(G + beta I) W^T = C``."""
+    """Readout ``W (O, F)`` solving ``(G + beta I) W^T = C``: Cholesky, in place on a copy (on the CPU
+    by SciPy's LAPACK, faster here than torch's for this size), or least squares where it fails."""
     lhs = regularised(stats.gram, ridge)
-    chol, info = torch.linalg.cholesky_ex(lhs)
-    if int(info) == 0:
-        return torch.cholesky_solve(stats.cross, chol).T.contiguous()
+    if lhs.device.type == "cpu" and lhs.dtype in (torch.float32, torch.float64) and not lhs.requires_grad:
+        try:
+            factor = scipy.linalg.cho_factor(lhs.numpy(), lower=True, overwrite_a=True, check_finite=True)
+        except (np.linalg.LinAlgError, ValueError):
+            lhs = regularised(stats.gram, ridge)                             # the factor overwrote it
+        else:
+            w = scipy.linalg.cho_solve(factor, stats.cross.numpy(), check_finite=False)
+            return torch.from_numpy(np.ascontiguousarray(w.T))
+    else:
+        chol, info = torch.linalg.cholesky_ex(lhs)
+        if int(info) == 0:
+            return torch.cholesky_solve(stats.cross, chol).T.contiguous()
     # Not numerically positive definite (ridge ~ 0 with collinear features):
     # fall back to a least-squares solve, which returns the minimum-norm answer.
     return torch.linalg.lstsq(lhs, stats.cross).solution.T.contiguous()

@@ -189,31 +189,33 @@ def test_compiled_loop_into_strided_buffers_and_one_step_cells():
     torch.testing.assert_close(out, esn.update(s0, inp[0]), rtol=1e-13, atol=1e-14)
 
 
+@pytest.mark.parametrize("dtype", [f64, torch.float32])
 @pytest.mark.parametrize("input_to_readout", [False, True])
-def test_forward_in_chunks_equals_the_features_read_out(input_to_readout, monkeypatch):
-    """Without autograd ``forward`` runs in chunks through reused buffers and reads out ``G s + D z + d0``:
-    the explicit ``[1; s; z~] W_out^T`` of every state, batched and unbatched, across chunk ends, and
-    the same as the torch loop's forward."""
+def test_forward_without_autograd_equals_the_features_read_out(input_to_readout, dtype, monkeypatch):
+    """Without autograd ``forward`` reads out on the way (float64: one compiled call; float32: in chunks
+    through reused buffers): the explicit ``[1; s; z~] W_out^T`` of every state, batched and
+    unbatched, across chunk ends (42 units: the readout's four partial sums and their tail), and the same as the torch loop's forward and the autograd path."""
     import esn_torch.esn as esn_module
     monkeypatch.setattr(esn_module, "READ_CHUNK", 7)
-    esn = make(40, input_to_readout=input_to_readout, spectral_radius=0.9)
-    esn.set_input_normalisation(torch.tensor([0.3, -0.2], dtype=f64), torch.tensor([2.0, 0.5], dtype=f64))
+    tol = dict(rtol=1e-12, atol=1e-13) if dtype == f64 else dict(rtol=1e-5, atol=1e-5)
+    esn = make(42, input_to_readout=input_to_readout, spectral_radius=0.9, dtype=dtype)
+    esn.set_input_normalisation(torch.tensor([0.3, -0.2], dtype=dtype), torch.tensor([2.0, 0.5], dtype=dtype))
     esn.w_out.copy_(torch.randn_like(esn.w_out))
-    z = torch.randn(30, 3, 2, dtype=f64)
-    s0 = 0.2 * torch.randn(3, 40, dtype=f64)
+    z = torch.randn(30, 3, 2, dtype=dtype)
+    s0 = 0.2 * torch.randn(3, 42, dtype=dtype)
     with torch.no_grad():
         y, last = esn(z, s0)
         states = esn.run_reservoir(z, s0)
-        torch.testing.assert_close(y, esn.features(states, z) @ esn.w_out.T, rtol=1e-12, atol=1e-13)
-        torch.testing.assert_close(last, states[-1], rtol=1e-13, atol=1e-14)
+        torch.testing.assert_close(y, esn.features(states, z) @ esn.w_out.T, **tol)
+        torch.testing.assert_close(last, states[-1], **tol)
         y1, last1 = esn(z[:, 1], s0[1])
-        torch.testing.assert_close(y1, y[:, 1], rtol=1e-12, atol=1e-13)
-        assert last1.shape == (40,)
+        torch.testing.assert_close(y1, y[:, 1], **tol)
+        assert last1.shape == (42,) and y.dtype == dtype
         monkeypatch.setattr(kernels, "ENABLED", False)
-        y_torch, _ = esn(z, s0)                       # the torch loop's forward, unchunked
-    torch.testing.assert_close(y, y_torch, rtol=1e-12, atol=1e-13)
+        y_torch, _ = esn(z, s0)                       # the torch loop's forward
+    torch.testing.assert_close(y, y_torch, **tol)
     y_grad, _ = esn(z.clone().requires_grad_(), s0)    # with autograd: the reference path
-    torch.testing.assert_close(y_grad.detach(), y, rtol=1e-12, atol=1e-13)
+    torch.testing.assert_close(y_grad.detach(), y, **tol)
 
 
 def test_state_carried_across_calls_equals_one_call():
@@ -467,20 +469,25 @@ def test_rls_in_three_parts_is_the_update_bit_for_bit(forgetting):
 
 def test_statistics_in_chunks_equal_the_explicit_features(monkeypatch):
     """The reservoir run in chunks (each chunk's reservoir in a worker thread while the last one's
-    Gram matrix is added) gives the statistics of the whole feature matrix, with a washout longer
-    than a chunk."""
+    Gram matrix is added, in two halves on two threads) gives the statistics of the whole feature
+    matrix, with a washout longer than a chunk and sequences of different batch sizes."""
     import esn_torch.fitting as fitting
     monkeypatch.setattr(fitting, "STATISTICS_CHUNK", 16)
+    monkeypatch.setattr(fitting, "GRAM_SPLIT_ROWS", 4)                  # both halves of a chunk's Gram
     esn = make(40)
     seqs = [lti_data(T, seed=s) for s, T in ((1, 100), (2, 37))]
-    stats = esn.statistics([z for z, _ in seqs], [y for _, y in seqs], washout=20)
-    phi = torch.cat([features_after_washout(esn, z, 20) for z, _ in seqs])
-    y = torch.cat([y[20:] for _, y in seqs])
+    zb, yb = lti_data(45, seed=3)                                       # and a batch of two sequences
+    zb, yb = torch.stack([zb, zb.flip(0)], 1), torch.stack([yb, -yb], 1)
+    stats = esn.statistics([z for z, _ in seqs] + [zb], [y for _, y in seqs] + [yb], washout=20)
+    phi = torch.cat([features_after_washout(esn, z, 20) for z, _ in seqs]
+                    + [esn.features(esn.run_reservoir(zb), zb)[20:].reshape(-1, esn.n_features)])
+    y = torch.cat([y[20:] for _, y in seqs] + [yb[20:].reshape(-1, 2)])
     torch.testing.assert_close(stats.gram, phi.T @ phi, rtol=1e-12, atol=1e-10)
     torch.testing.assert_close(stats.cross, phi.T @ y, rtol=1e-12, atol=1e-10)
     torch.testing.assert_close(stats.target_sq, (y * y).sum(0))
-    assert stats.count == 80 + 17
+    assert stats.count == 80 + 17 + 2 * 25
     torch.testing.assert_close(stats.last_states[1][0], esn.run_reservoir(seqs[1][0])[-1])
+    torch.testing.assert_close(stats.last_states[2], esn.run_reservoir(zb)[-1])
 
 
 def test_compiled_tanh_against_numpy_over_its_whole_range():
