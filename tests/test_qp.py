@@ -390,3 +390,50 @@ def test_compiled_condensing_equals_the_triangular_solve(monkeypatch, nx, nu, N,
     np.testing.assert_allclose(sa.u, sb.u, rtol=1e-9, atol=1e-10)
     np.testing.assert_allclose(sa.x, sb.x, rtol=1e-9, atol=1e-10)
     assert np.abs(sa.u).max() >= 0.5 - 1e-9 or N == 1                   # an input bound binds
+
+
+def test_compiled_plan_and_data_checks_equal_the_numpy_ones():
+    """The one-pass compiled checks of a returned plan (finite, within the bounds to the tolerance) and
+    of the stage data (finite, on strided views as the controller passes them) decide as the numpy
+    expressions they replace, for every bound layout, near the tolerance's edge and for NaN/inf anywhere."""
+    from mpc.qp import kernels
+    from mpc.qp.protocol import BOUND_CHECK_TOL, check_plan, plan_bounds
+    if not kernels.ENABLED:
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(0)
+
+    def verdict(u, lo, hi, bounds):
+        try:
+            check_plan(u, lo, hi, "x", bounds)
+            return "ok"
+        except SolverFailure as err:
+            return str(err)
+
+    layouts = [(None, None), (-1.0, None), (None, np.array([2.0, 0.5])), (np.array([-1.0, -np.inf]), 1.0)]
+    seen = set()
+    for lo, hi in layouts:
+        bounds = plan_bounds(lo, hi, 2)
+        for trial in range(60):
+            u = rng.uniform(-0.4, 0.4, (6, 2))                              # every bound is >= 0.5 away
+            f = rng.choice([0.5, 1.5])                                          # inside / outside the slack
+            if trial % 5 == 1 and lo is not None:
+                b = bounds.lo[0]
+                u[rng.integers(6), 0] = b - f * BOUND_CHECK_TOL * (1 + abs(b))
+            if trial % 5 == 2 and hi is not None:
+                b = bounds.hi[1]
+                u[rng.integers(6), 1] = b + f * BOUND_CHECK_TOL * (1 + abs(b))
+            if trial % 5 == 3:
+                u.flat[rng.integers(12)] = rng.choice([np.nan, np.inf, -np.inf])
+            want, got = verdict(u, lo, hi, None), verdict(u, lo, hi, bounds)
+            assert got == want, (lo, hi, u)
+            seen.add(want)
+    assert len(seen) == 3                                                     # ok, non-finite, outside
+    for part in ("none", "A", "B", "c", "r"):
+        J = rng.standard_normal((5, 2, 3))                                     # [A B] of each stage, one array
+        c, r = rng.standard_normal((5, 2)), rng.standard_normal((6, 2))
+        A, B = J[..., :2], J[..., 2:]                                         # strided views, as passed
+        if part != "none":
+            bad = {"A": A, "B": B, "c": c, "r": r}[part]
+            bad[tuple(rng.integers(n) for n in bad.shape)] = rng.choice([np.nan, np.inf])
+        for ref in (r, r[-1]):                                                # a trajectory, a set point
+            assert kernels.all_finite(A, B, c, ref) == bool(np.isfinite(A.sum() + B.sum() + c.sum() + ref.sum()))

@@ -16,8 +16,8 @@ after the measurement:
 
 which :meth:`~mpc.models.CompensatedModel.read_out`, :func:`~mpc.models.compensated.fold_readout`,
 the input-gain floor and :func:`~mpc.models.compensated.affine_jacobian` compute in a dozen
-numpy calls (the reference the tests compare against). The two products over the ``F``
-features stay BLAS calls; the rest is one compiled call. :data:`ENABLED` is false where numba is
+numpy calls (the reference the tests compare against). All of it, the two products over
+the ``F`` features included, is one compiled call. :data:`ENABLED` is false where numba is
 missing; the numpy and torch paths then serve, for both.
 """
 from __future__ import annotations
@@ -93,16 +93,40 @@ _EMPTY1 = np.zeros(0)
 _EMPTY2 = np.zeros((0, 0))
 
 
+def _read_and_finish(Phi, W, dphi, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c):
+    """:func:`_finish` with its two products over the ``F`` features formed first, in the same call:
+    ``d = Phi W'`` by BLAS (numba calls it without Python) and ``inner = W[:, 1:] dphi`` as an update of
+    the whole ``(N, n_xu)`` block per feature, a loop the compiler vectorises (faster here than BLAS
+    for a short ``W``)."""
+    N, nxu = xu.shape
+    nd, F = W.shape
+    d = Phi @ W.T                                                          # (N, n_d), BLAS from here
+    L = N * nxu
+    flat = dphi.reshape(F - 1, L)                                          # contiguous: a view
+    inner = np.zeros((nd, L))
+    for o in range(nd):
+        io = inner[o]
+        for f in range(F - 1):
+            w = W[o, f + 1]
+            df = flat[f]
+            for m in range(L):
+                io[m] += w * df[m]
+    return _finish(d, inner.reshape(nd, N, nxu), nom, B_n, bound, M, xu, sign, floor, J, fx, h, c)
+
+
+if numba is not None:
+    _read_and_finish = numba.njit(cache=True, nogil=True, error_model="numpy")(_read_and_finish)
+
+
 def finish(Phi, W, nom, B_n, bound, dphi, M, xu, sign, floor):
-    """``(J, fx, h, c, kept)`` of ``_finish`` in new float64 arrays (``bound``, ``sign``/``floor``:
-    ``None`` for no guard, no floor); ``kept`` is -1 where ``J`` or ``c`` is not finite."""
+    """``(J, fx, h, c, kept)`` of ``_finish`` in new float64 arrays (``dphi`` C-contiguous), the readout's two products included
+    (``bound``, ``sign``/``floor``: ``None`` for no guard, no floor); ``kept`` is -1 where ``J`` or ``c``
+    is not finite."""
     N, nxu = xu.shape
     nx, nd = nom.shape[1], W.shape[0]
-    d = Phi @ W.T                                                          # (N, n_d): BLAS, the two
-    inner = (W[:, 1:] @ dphi.reshape(dphi.shape[0], N * nxu)).reshape(nd, N, nxu)   # products in F
     J, fx, h, c = np.empty((N, nx, nxu)), np.empty((N, nx)), np.empty((N, nd)), np.empty((N, nx))
-    kept = _finish(d, inner, nom, B_n, _EMPTY1 if bound is None else bound, M, xu,
-                   _EMPTY2 if sign is None else sign, _EMPTY2 if floor is None else floor, J, fx, h, c)
+    kept = _read_and_finish(Phi, W, dphi, nom, B_n, _EMPTY1 if bound is None else bound, M, xu,
+                            _EMPTY2 if sign is None else sign, _EMPTY2 if floor is None else floor, J, fx, h, c)
     return J, fx, h, c, int(kept)
 
 

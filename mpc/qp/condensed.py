@@ -32,7 +32,7 @@ import scipy.linalg
 
 from ..errors import ConfigError, SolverFailure
 from . import kernels
-from .protocol import QPSolution, check_memory, check_plan, check_stage_data, check_vector
+from .protocol import QPSolution, check_memory, check_plan, check_stage_data, check_vector, plan_bounds
 from .settings import MPCSettings, checked_weights
 
 try:
@@ -66,6 +66,7 @@ class CondensedQP:
         w = checked_weights(n_x, n_u, settings, P_f)
         self.n_x, self.n_u, self.N, self.settings, self.weights = n_x, n_u, N, settings, w
         self.Q, self.R, self.P_f, self.u_min, self.u_max = w.Q, w.R, w.P_f, w.u_min, w.u_max
+        self._bounds = plan_bounds(w.u_min, w.u_max, n_u)
         M, nU = N * n_x, N * n_u
         self.Qb = scipy.linalg.block_diag(*([w.Q] * (N - 1) + [w.P_f]))    # (N n_x, N n_x), weights x_1..x_N
         Rb = np.kron(np.eye(N), w.R)
@@ -205,7 +206,7 @@ class CondensedQP:
             hint = ": the hard state bounds cannot be kept from this state" if flag == -1 and self.hard else ""
             raise SolverFailure(f"DAQP returned exit flag {flag}{hint}")
         U = np.asarray(v, dtype=np.float64).reshape(self.N, self.n_u)
-        check_plan(U, self.u_min, self.u_max, "DAQP")
+        check_plan(U, self.u_min, self.u_max, "DAQP", self._bounds)
         X = np.empty((self.N + 1, self.n_x))
         X[0] = x0
         X[1:] = (base + self.Su @ v).reshape(self.N, self.n_x)

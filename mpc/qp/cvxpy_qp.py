@@ -28,7 +28,7 @@ import cvxpy as cp
 import numpy as np
 
 from ..errors import ConfigError, SolverFailure
-from .protocol import QPSolution, check_memory, check_plan, check_stage_data, check_vector
+from .protocol import QPSolution, check_memory, check_plan, check_stage_data, check_vector, plan_bounds
 from .settings import MPCSettings, checked_weights, sym_sqrt
 
 #: ``Parameter.save_value`` stores a value without CVXPY's validation (CVXPY 1.x).
@@ -53,6 +53,7 @@ class CvxpyQP:
         w = checked_weights(n_x, n_u, settings, P_f)
         self.n_x, self.n_u, self.N, self.settings, self.weights = n_x, n_u, N, settings, w
         self.Q, self.R, self.P_f, self.u_min, self.u_max = w.Q, w.R, w.P_f, w.u_min, w.u_max
+        self._bounds = plan_bounds(w.u_min, w.u_max, n_u)
         Qh, Rh, Ph = (sym_sqrt(M, n, definite=False) for M, n in ((w.Q, "Q"), (w.R, "R"), (w.P_f, "P_f")))
         if settings.solver not in cp.installed_solvers():
             raise ConfigError(f"solver {settings.solver!r} is not installed; have {cp.installed_solvers()}",
@@ -157,7 +158,7 @@ class CvxpyQP:
                 status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE) and self.settings.hard_state_bounds) else ""
             raise SolverFailure(f"{self.settings.solver} returned status {status!r}{hint}")
         u = None if self._u.value is None else self._u.value.T.copy()
-        check_plan(u, self.u_min, self.u_max, self.settings.solver)
+        check_plan(u, self.u_min, self.u_max, self.settings.solver, self._bounds)
         self.solves += 1
         slack = 0.0 if self.slack is None else float(np.max(self.slack.value))
         return QPSolution(u, self._x.value.T.copy(), status, elapsed, slack)

@@ -128,10 +128,49 @@ def plan_change(new, prev, shifted, scale):
     return big, rel
 
 
+def plan_fault(u, lo, hi, tol):
+    """0 where the plan ``u (N, n_u)`` is finite and within ``lo - e, hi + e`` (``lo, hi (n_u,)``, -inf/inf
+    where unbounded; ``e = tol (1 + max |u|)``), 1 where it is not finite, 2 where it leaves the bounds:
+    :func:`mpc.qp.protocol.check_plan` in one pass."""
+    N, nu = u.shape
+    big = 0.0
+    for k in range(N):
+        for j in range(nu):
+            v = u[k, j]
+            if not np.isfinite(v):
+                return 1
+            big = max(big, abs(v))
+    e = tol * (1.0 + big)
+    for k in range(N):
+        for j in range(nu):
+            if u[k, j] < lo[j] - e or u[k, j] > hi[j] + e:
+                return 2
+    return 0
+
+
+def all_finite(A, B, c, r):
+    """Whether every entry of ``A (N, n_x, n_x)``, ``B (N, n_x, n_u)``, ``c (N, n_x)`` and ``r`` (any
+    shape, any strides) is finite."""
+    N, nx, nu = B.shape
+    for k in range(N):
+        for i in range(nx):
+            if not np.isfinite(c[k, i]):
+                return False
+            for j in range(nx):
+                if not np.isfinite(A[k, i, j]):
+                    return False
+            for j in range(nu):
+                if not np.isfinite(B[k, i, j]):
+                    return False
+    return bool(np.all(np.isfinite(r)))
+
+
 if numba is not None:
     _condense = numba.njit(cache=True, nogil=True)(_condense)
     _linear_term = numba.njit(cache=True, nogil=True)(_linear_term)
     plan_change = numba.njit(cache=True, nogil=True)(plan_change)
+    plan_fault = numba.njit(cache=True, nogil=True)(plan_fault)
+    all_finite = numba.njit(cache=True, nogil=True)(all_finite)
 
 
 def linear_term(Sx, s, G, rb, q0, x0, du, rows, lower0, upper0):

@@ -20,7 +20,7 @@ import osqp
 import scipy.sparse as sp
 
 from ..errors import SolverFailure
-from .protocol import QPSolution, check_memory, check_plan, check_stage_data, check_vector
+from .protocol import QPSolution, check_memory, check_plan, check_stage_data, check_vector, plan_bounds
 from .settings import MPCSettings, checked_weights
 
 _SOLVED = ("solved", "solved inaccurate")
@@ -36,6 +36,7 @@ class OsqpQP:
         w = checked_weights(n_x, n_u, settings, P_f)
         self.n_x, self.n_u, self.N, self.settings, self.weights = n_x, n_u, N, settings, w
         self.Q, self.R, self.P_f, self.u_min, self.u_max = w.Q, w.R, w.P_f, w.u_min, w.u_max
+        self._bounds = plan_bounds(w.u_min, w.u_max, n_u)
         inf = np.inf
         lo_u = np.full(n_u, -inf) if w.u_min is None else w.u_min
         hi_u = np.full(n_u, inf) if w.u_max is None else w.u_max
@@ -189,7 +190,7 @@ class OsqpQP:
         v = res.x
         X = v[: self.nX].reshape(N + 1, nx)
         U = v[self.nX: self.nX + self.nU].reshape(N, nu)
-        check_plan(U, self.u_min, self.u_max, "OSQP")
+        check_plan(U, self.u_min, self.u_max, "OSQP", self._bounds)
         self.solves += 1
         slack = float(v[self.nX + self.nU:].max()) if self.nS else 0.0
         return QPSolution(U.copy(), X.copy(), status, elapsed, max(slack, 0.0))

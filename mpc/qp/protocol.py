@@ -7,6 +7,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from ..errors import ShapeError, SolverFailure
+from . import kernels
 from .settings import MPCSettings, Weights
 
 #: Slack on the input bounds when checking a returned plan (solver tolerance is ~1e-7).
@@ -69,7 +70,11 @@ def check_stage_data(A, B, c, r, N: int, nx: int, nu: int) -> np.ndarray:
         r = np.broadcast_to(r, (N + 1, nx))
     except ValueError as err:
         raise ShapeError(f"reference must be ({nx},) or ({N + 1}, {nx}), got {np.shape(r)}") from err
-    if not np.isfinite(A.sum() + B.sum() + c.sum() + r.sum()):              # one check in the hot path
+    if kernels.ENABLED and A.dtype == B.dtype == c.dtype == r.dtype == np.float64:
+        finite = kernels.all_finite(A, B, c, r)                             # one compiled pass in the hot path
+    else:
+        finite = np.isfinite(A.sum() + B.sum() + c.sum() + r.sum())
+    if not finite:
         for name, v in (("A", A), ("B", B), ("c", c), ("reference", r)):
             if not np.all(np.isfinite(v)):
                 raise SolverFailure(f"QP data {name} holds non-finite values")
@@ -104,10 +109,34 @@ def check_vector(x, n: int, name: str) -> np.ndarray:
     return x
 
 
-def check_plan(u: np.ndarray | None, u_min, u_max, name: str) -> None:
-    """Raise :class:`SolverFailure` unless ``u (N, n_u)`` is finite and within the bounds."""
-    if u is None or not np.all(np.isfinite(u)):
+def check_plan(u: np.ndarray | None, u_min, u_max, name: str, bounds: PlanBounds | None = None) -> None:
+    """Raise :class:`SolverFailure` unless ``u (N, n_u)`` is finite and within the bounds (to
+    :data:`BOUND_CHECK_TOL` of ``1 + max |u|``). ``bounds``: the same bounds as arrays
+    (:func:`plan_bounds`), for the compiled check of one pass."""
+    if bounds is not None and kernels.ENABLED and u is not None and u.dtype == np.float64 and u.ndim == 2:
+        fault = kernels.plan_fault(u, bounds.lo, bounds.hi, BOUND_CHECK_TOL)
+    elif u is None or not np.all(np.isfinite(u)):
+        fault = 1
+    else:
+        scale = BOUND_CHECK_TOL * (1 + np.abs(u).max())
+        fault = 2 if ((u_min is not None and np.any(u < u_min - scale)) or
+                      (u_max is not None and np.any(u > u_max + scale))) else 0
+    if fault == 1:
         raise SolverFailure(f"{name} returned no finite plan")
-    scale = BOUND_CHECK_TOL * (1 + np.abs(u).max())
-    if (u_min is not None and np.any(u < u_min - scale)) or (u_max is not None and np.any(u > u_max + scale)):
+    if fault == 2:
         raise SolverFailure(f"{name} returned a plan outside the input bounds")
+
+
+@dataclass(frozen=True)
+class PlanBounds:
+    """The input bounds as ``(n_u,)`` float64 arrays, ``-inf``/``inf`` where there is none."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+def plan_bounds(u_min, u_max, n_u: int) -> PlanBounds:
+    """:class:`PlanBounds` of ``u_min``, ``u_max`` (``None``, scalars or ``(n_u,)``)."""
+    lo = np.full(n_u, -np.inf) if u_min is None else np.broadcast_to(np.asarray(u_min, np.float64), (n_u,)).copy()
+    hi = np.full(n_u, np.inf) if u_max is None else np.broadcast_to(np.asarray(u_max, np.float64), (n_u,)).copy()
+    return PlanBounds(lo, hi)
