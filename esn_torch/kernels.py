@@ -1,4 +1,4 @@
-r"""The reservoir loop compiled with numba: a whole driven sequence, or one step, in one call.
+r"""The reservoir loop compiled with numba: a whole driven sequence (read out or not), or one step, in one call.
 
 For a reservoir stored as ``cols, vals`` ``(d, N_r)`` (see :mod:`esn_torch.reservoir`) and
 input terms ``inp`` ``(T, B, N_r)``,
@@ -11,8 +11,10 @@ with ``f`` one of :data:`CODES` (tanh as ``sign(p) (1 - e) / (1 + e)``, ``e = ex
 2.3e-16 of the correctly rounded value; in :func:`drive` through an ``expm1`` of plain arithmetic
 that the compiler vectorises (``_tanh_``), several times cheaper than the C library's
 ``tanh``). :func:`drive` runs all ``T`` steps (keeping ``t_k`` and ``r_k`` where asked) without
-the GIL and without per-step Python; :func:`cell` is one step of one state, for loops whose next
-input depends on the state (a closed-loop rollout). Where numba is missing, or for a device,
+the GIL and without per-step Python; :func:`drive_read` does the same from the inputs themselves
+and reads the states out on the way (``y_k = G s_k+1 + D z~_k + d0``), keeping none of them;
+:func:`cell` is one step of one state, for loops whose next input depends on the state (a
+closed-loop rollout). Where numba is missing, or for a device,
 dtype or activation it does not serve, :func:`usable` is false and :class:`~esn_torch.ESN` runs
 its plain torch loop, the reference these are tested against.
 """
