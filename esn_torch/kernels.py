@@ -111,13 +111,18 @@ if numba is not None:
         for b in range(B):
             prev[:] = s0[b]
             for k in range(T):
-                c, v = cols[0], vals[0]                                    # r = W s_k, one connection
-                for i in range(n):                                         # of every unit at a time
-                    r[i] = v[i] * prev[c[i]]
-                for j in range(1, d):
-                    c, v = cols[j], vals[j]
+                if d == 3:                                                 # r = W s_k; the common
+                    c0, c1, c2, v0, v1, v2 = cols[0], cols[1], cols[2], vals[0], vals[1], vals[2]
+                    for i in range(n):                                     # degree unrolled
+                        r[i] = (v0[i] * prev[c0[i]] + v1[i] * prev[c1[i]]) + v2[i] * prev[c2[i]]
+                else:                                                      # one connection of every
+                    c, v = cols[0], vals[0]                                # unit at a time
                     for i in range(n):
-                        r[i] += v[i] * prev[c[i]]
+                        r[i] = v[i] * prev[c[i]]
+                    for j in range(1, d):
+                        c, v = cols[j], vals[j]
+                        for i in range(n):
+                            r[i] += v[i] * prev[c[i]]
                 if keep_recurs:
                     recurs[k, b] = r
                 x = inp[k, b]
@@ -144,13 +149,18 @@ if numba is not None:
         for b in range(B):
             prev[:] = s0[b]
             for k in range(T):
-                c, v = cols[0], vals[0]
-                for i in range(n):
-                    r[i] = v[i] * prev[c[i]]
-                for j in range(1, d):
-                    c, v = cols[j], vals[j]
+                if d == 3:                                                 # the common degree, unrolled
+                    c0, c1, c2, v0, v1, v2 = cols[0], cols[1], cols[2], vals[0], vals[1], vals[2]
                     for i in range(n):
-                        r[i] += v[i] * prev[c[i]]
+                        r[i] = (v0[i] * prev[c0[i]] + v1[i] * prev[c1[i]]) + v2[i] * prev[c2[i]]
+                else:
+                    c, v = cols[0], vals[0]
+                    for i in range(n):
+                        r[i] = v[i] * prev[c[i]]
+                    for j in range(1, d):
+                        c, v = cols[j], vals[j]
+                        for i in range(n):
+                            r[i] += v[i] * prev[c[i]]
                 for i in range(n):                                         # pre = (W_in z~ + b) + W s_k
                     u = bias[i]
                     for q in range(m):

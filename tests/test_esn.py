@@ -125,14 +125,16 @@ def test_batched_sequences_equal_separate_runs():
     assert yhat.shape == (50, 2, 2) and last.shape == (2, 40)
 
 
+@pytest.mark.parametrize("degree", [3, 5])
 @pytest.mark.parametrize("compiled", [True, False])
 @pytest.mark.parametrize("activation", ["tanh", "sigmoid", "identity"])
-def test_buffered_reservoir_loop_equals_the_update(activation, compiled, monkeypatch):
+def test_buffered_reservoir_loop_equals_the_update(activation, compiled, degree, monkeypatch):
     """``drive`` (the in-place loop every pass uses) is ``update``: the torch loop bit for bit batched,
     to rounding for a single state and for the compiled loop (``W s`` summed in another order, its
-    tanh through exp); ``run_reservoir`` with and without autograd, and ``step``, agree with it."""
+    tanh through exp; degree 3 unrolled, any other one connection at a time); ``run_reservoir`` with
+    and without autograd, and ``step``, agree with it."""
     monkeypatch.setattr(kernels, "ENABLED", compiled)
-    esn = make(40, activation=activation, spectral_radius=0.9)
+    esn = make(40, activation=activation, spectral_radius=0.9, degree=degree)
     z = torch.randn(30, 3, 2, dtype=f64)
     s0 = 0.2 * torch.randn(3, 40, dtype=f64)
     inp = esn.input_term(z)
@@ -191,14 +193,15 @@ def test_compiled_loop_into_strided_buffers_and_one_step_cells():
 
 @pytest.mark.parametrize("dtype", [f64, torch.float32])
 @pytest.mark.parametrize("input_to_readout", [False, True])
-def test_forward_without_autograd_equals_the_features_read_out(input_to_readout, dtype, monkeypatch):
+@pytest.mark.parametrize("degree", [3, 4])
+def test_forward_without_autograd_equals_the_features_read_out(input_to_readout, dtype, degree, monkeypatch):
     """Without autograd ``forward`` reads out on the way (float64: one compiled call; float32: in chunks
     through reused buffers): the explicit ``[1; s; z~] W_out^T`` of every state, batched and
     unbatched, across chunk ends (42 units: the readout's four partial sums and their tail), and the same as the torch loop's forward and the autograd path."""
     import esn_torch.esn as esn_module
     monkeypatch.setattr(esn_module, "READ_CHUNK", 7)
     tol = dict(rtol=1e-12, atol=1e-13) if dtype == f64 else dict(rtol=1e-5, atol=1e-5)
-    esn = make(42, input_to_readout=input_to_readout, spectral_radius=0.9, dtype=dtype)
+    esn = make(42, input_to_readout=input_to_readout, spectral_radius=0.9, dtype=dtype, degree=degree)
     esn.set_input_normalisation(torch.tensor([0.3, -0.2], dtype=dtype), torch.tensor([2.0, 0.5], dtype=dtype))
     esn.w_out.copy_(torch.randn_like(esn.w_out))
     z = torch.randn(30, 3, 2, dtype=dtype)
