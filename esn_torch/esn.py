@@ -314,8 +314,9 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
     def forward(self, z: torch.Tensor, state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Run the reservoir over ``z`` and read out; returns ``(y, last_state)``.
 
-        Without autograd on the CPU the sequence runs in chunks of :data:`READ_CHUNK` steps through
-        buffers made once (:meth:`_read_in_chunks`): no ``(T, N_r)`` states or features are formed.
+        Without autograd on the CPU the states are read out on the way and never kept: in float64
+        by one compiled call (:func:`esn_torch.kernels.drive_read`), in float32 in chunks of
+        :data:`READ_CHUNK` steps through buffers made once. No ``(T, N_r)`` array is formed.
         """
         if self.reservoir_size and not torch.is_grad_enabled() and self._compiled(self.vals):
             zb, unbatched = self._as_batched(z)

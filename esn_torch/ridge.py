@@ -111,7 +111,7 @@ class GramAccumulator:
         return self._acc
 
     def add_into(self, out: torch.Tensor) -> None:
-        """``out += `` the sum, in place (nothing before any chunk)."""
+        """Add the sum into ``out`` in place (nothing before any chunk)."""
         if not self._empty:
             out.add_(self._acc)
 
