@@ -124,21 +124,21 @@ def regularised(gram: torch.Tensor, ridge: float) -> torch.Tensor:
 
 
 def ridge_solve(stats: Statistics, ridge: float) -> torch.Tensor:
-    """Readout ``W (O, F)`` solving ``(G + beta I) W^T = C``: Cholesky, in place on a copy (on the CPU
-    by SciPy's LAPACK, faster here than torch's for this size), or least squares where it fails."""
+    """Readout ``W (O, F)`` solving ``(G + beta I) W^T = C`` by Cholesky (both read ``G``'s lower
+    triangle), on the CPU by SciPy's LAPACK in place on one copy (faster here than torch's for this
+    size), else, and where that factor fails, by torch's; least squares where both fail."""
     lhs = regularised(stats.gram, ridge)
     if lhs.device.type == "cpu" and lhs.dtype in (torch.float32, torch.float64) and not lhs.requires_grad:
         try:
-            factor = scipy.linalg.cho_factor(lhs.numpy(), lower=True, overwrite_a=True, check_finite=True)
-        except (np.linalg.LinAlgError, ValueError):
+            factor = scipy.linalg.cho_factor(lhs.numpy(), lower=True, overwrite_a=True, check_finite=False)
+        except np.linalg.LinAlgError:
             lhs = regularised(stats.gram, ridge)                             # the factor overwrote it
         else:
             w = scipy.linalg.cho_solve(factor, stats.cross.numpy(), check_finite=False)
             return torch.from_numpy(np.ascontiguousarray(w.T))
-    else:
-        chol, info = torch.linalg.cholesky_ex(lhs)
-        if int(info) == 0:
-            return torch.cholesky_solve(stats.cross, chol).T.contiguous()
+    chol, info = torch.linalg.cholesky_ex(lhs)
+    if int(info) == 0:
+        return torch.cholesky_solve(stats.cross, chol).T.contiguous()
     # Not numerically positive definite (ridge ~ 0 with collinear features):
     # fall back to a least-squares solve, which returns the minimum-norm answer.
     return torch.linalg.lstsq(lhs, stats.cross).solution.T.contiguous()

@@ -528,3 +528,20 @@ def test_every_residual_net_takes_the_same_fit_arguments():
     torch.testing.assert_close(mlp.w_out, ref)
     with pytest.raises(ShapeError, match="leaves no sample after washout 30"):
         mlp.statistics(Z, Y, washout=30)
+
+
+def test_ridge_solve_on_scipy_and_where_the_factor_fails():
+    """The CPU solve (SciPy's Cholesky in place on a copy) against a dense solve, the statistics left as
+    they were; a singular system with a vanishing ridge falls back to the minimum-norm least squares."""
+    g = torch.Generator().manual_seed(0)
+    phi = torch.randn(50, 6, generator=g, dtype=f64)
+    stats = Statistics.zeros(6, 2, dtype=f64, device="cpu")
+    stats.add(phi, torch.randn(50, 2, generator=g, dtype=f64))
+    gram = stats.gram.clone()
+    ref = torch.linalg.solve(stats.gram + 0.3 * torch.eye(6, dtype=f64), stats.cross).T
+    torch.testing.assert_close(ridge_solve(stats, 0.3), ref, rtol=1e-12, atol=1e-12)
+    assert torch.equal(stats.gram, gram)
+    flat = Statistics.zeros(4, 1, dtype=f64, device="cpu")
+    flat.gram.fill_(1.0)                                                 # rank one
+    flat.cross.fill_(1.0)
+    torch.testing.assert_close(ridge_solve(flat, 1e-30), torch.full((1, 4), 0.25, dtype=f64))
