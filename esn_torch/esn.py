@@ -341,13 +341,13 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
 
     def _read_in_chunks(self, zb: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(y (T, B, n_out), last_state (B, N_r))`` for ``zb (T, B, n_in)`` from ``s (B, N_r)``: per
-        chunk the input terms into one buffer, the drive in place, then ``y = G s + (w_bias + W_input z~)``
-        by one product (the readout of :meth:`affine_readout`, with ``B = I``)."""
+        chunk the input terms into one buffer, the drive in place, then ``y = W_state s + (w_bias + W_input z~)``
+        by one product."""
         T, B, m = zb.shape
         N, C = self.reservoir_size, min(zb.shape[0], READ_CHUNK)
         inp, states = zb.new_empty(C, B, N), zb.new_empty(C, B, N)
         zn = self.normalise(zb)
-        G, _, _ = self.affine_readout(torch.eye(m, dtype=zb.dtype))
+        G = self.readout_state                                               # (n_out, N_r)
         base = self.readout_bias.expand(T, B, -1)                            # w_bias + W_input z~
         if self.input_to_readout:
             base = torch.addmm(self.readout_bias, zn.reshape(-1, m), self.readout_input.T).view(T, B, -1)

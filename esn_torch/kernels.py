@@ -100,10 +100,27 @@ if numba is not None:
             return 1.0 / (1.0 + math.exp(-p))
         return p
 
+    @numba.njit(nogil=True, cache=True, inline="always")
+    def _recurrent(cols, vals, s, r):
+        """``r <- W s``: the common degree 3 unrolled, any other one connection of every unit at a
+        time (loops without a carried sum)."""
+        n, d = r.shape[0], cols.shape[0]
+        if d == 3:
+            c0, c1, c2, v0, v1, v2 = cols[0], cols[1], cols[2], vals[0], vals[1], vals[2]
+            for i in range(n):
+                r[i] = (v0[i] * s[c0[i]] + v1[i] * s[c1[i]]) + v2[i] * s[c2[i]]
+            return
+        c, v = cols[0], vals[0]
+        for i in range(n):
+            r[i] = v[i] * s[c[i]]
+        for j in range(1, d):
+            c, v = cols[j], vals[j]
+            for i in range(n):
+                r[i] += v[i] * s[c[i]]
+
     @numba.njit(nogil=True, cache=True, error_model="numpy")
     def _drive(cols, vals, s0, inp, a, code, out, acts, recurs):
         T, B, n = inp.shape
-        d = cols.shape[0]
         keep_acts, keep_recurs = acts.shape[0] > 0, recurs.shape[0] > 0
         prev, pre, r = np.empty(n, dtype=s0.dtype), np.empty(n), np.empty(n)    # contiguous, in cache
         e, kb = np.empty(n), np.empty(n)
@@ -111,18 +128,7 @@ if numba is not None:
         for b in range(B):
             prev[:] = s0[b]
             for k in range(T):
-                if d == 3:                                                 # r = W s_k; the common
-                    c0, c1, c2, v0, v1, v2 = cols[0], cols[1], cols[2], vals[0], vals[1], vals[2]
-                    for i in range(n):                                     # degree unrolled
-                        r[i] = (v0[i] * prev[c0[i]] + v1[i] * prev[c1[i]]) + v2[i] * prev[c2[i]]
-                else:                                                      # one connection of every
-                    c, v = cols[0], vals[0]                                # unit at a time
-                    for i in range(n):
-                        r[i] = v[i] * prev[c[i]]
-                    for j in range(1, d):
-                        c, v = cols[j], vals[j]
-                        for i in range(n):
-                            r[i] += v[i] * prev[c[i]]
+                _recurrent(cols, vals, prev, r)                            # r = W s_k
                 if keep_recurs:
                     recurs[k, b] = r
                 x = inp[k, b]
@@ -142,25 +148,14 @@ if numba is not None:
     @numba.njit(nogil=True, cache=True, error_model="numpy")
     def _drive_read(cols, vals, w_in, bias, zn, s0, a, code, G, Dz, d0, y, last):
         T, B, m = zn.shape
-        n, d, O = s0.shape[1], cols.shape[0], G.shape[0]
+        n, O = s0.shape[1], G.shape[0]
         prev, pre, r = np.empty(n), np.empty(n), np.empty(n)
         e, kb = np.empty(n), np.empty(n)
         acc = np.empty(4)
         for b in range(B):
             prev[:] = s0[b]
             for k in range(T):
-                if d == 3:                                                 # the common degree, unrolled
-                    c0, c1, c2, v0, v1, v2 = cols[0], cols[1], cols[2], vals[0], vals[1], vals[2]
-                    for i in range(n):
-                        r[i] = (v0[i] * prev[c0[i]] + v1[i] * prev[c1[i]]) + v2[i] * prev[c2[i]]
-                else:
-                    c, v = cols[0], vals[0]
-                    for i in range(n):
-                        r[i] = v[i] * prev[c[i]]
-                    for j in range(1, d):
-                        c, v = cols[j], vals[j]
-                        for i in range(n):
-                            r[i] += v[i] * prev[c[i]]
+                _recurrent(cols, vals, prev, r)
                 for i in range(n):                                         # pre = (W_in z~ + b) + W s_k
                     u = bias[i]
                     for q in range(m):
