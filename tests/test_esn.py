@@ -472,13 +472,15 @@ def test_rls_in_three_parts_is_the_update_bit_for_bit(forgetting):
         rls.correct(w1, y[0])
 
 
-def test_statistics_in_chunks_equal_the_explicit_features(monkeypatch):
+@pytest.mark.parametrize("compiled", [True, False])
+def test_statistics_in_chunks_equal_the_explicit_features(compiled, monkeypatch):
     """The reservoir run in chunks (each chunk's reservoir in a worker thread while the last one's
     Gram matrix is added, in two halves on two threads) gives the statistics of the whole feature
     matrix, with a washout longer than a chunk and sequences of different batch sizes."""
     import esn_torch.fitting as fitting
     monkeypatch.setattr(fitting, "STATISTICS_CHUNK", 16)
     monkeypatch.setattr(fitting, "GRAM_SPLIT_ROWS", 4)                  # both halves of a chunk's Gram
+    monkeypatch.setattr(kernels, "ENABLED", compiled)                    # the torch loop into the buffers too
     esn = make(40)
     seqs = [lti_data(T, seed=s) for s, T in ((1, 100), (2, 37))]
     zb, yb = lti_data(45, seed=3)                                       # and a batch of two sequences
