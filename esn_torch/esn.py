@@ -22,9 +22,6 @@ WARMUP_TOL = 1e-10
 WARMUP_MAX_STEPS = 1000
 #: Convergence is checked every this many steps (a check costs as much as a step).
 WARMUP_CHECK_EVERY = 25
-#: :meth:`ESN.forward` without autograd runs the reservoir this many steps at a time through
-#: buffers that stay in cache (forming all ``T`` states at once costs more in fresh memory than the loop).
-READ_CHUNK = 256
 
 
 class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
@@ -314,22 +311,22 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
     def forward(self, z: torch.Tensor, state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Run the reservoir over ``z`` and read out; returns ``(y, last_state)``.
 
-        Without autograd on the CPU the states are read out on the way and never kept: in float64
-        by one compiled call (:func:`esn_torch.kernels.drive_read`), in float32 in chunks of
-        :data:`READ_CHUNK` steps through buffers made once. No ``(T, N_r)`` array is formed.
+        Without autograd on the CPU the states are read out on the way and never kept, in one
+        compiled call (:func:`esn_torch.kernels.drive_read`): no ``(T, N_r)`` array is formed.
         """
         if self.reservoir_size and not torch.is_grad_enabled() and self._compiled(self.vals):
             zb, unbatched = self._as_batched(z)
             s0 = self._start_state(state, zb[0], unbatched)
-            y, last = (self._read_compiled if self.vals.dtype == torch.float64 else self._read_in_chunks)(zb, s0)
+            y, last = self._read_compiled(zb, s0)
             return (y[:, 0], last[0]) if unbatched else (y, last)
         states = self.run_reservoir(z, state)
         y = self.readout(self.features(states, z))
         return y, states[-1]
 
     def _read_compiled(self, zb: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`_read_in_chunks` in one compiled call (:func:`esn_torch.kernels.drive_read`, float64):
-        no torch operation between the steps, so none of torch's worker threads runs beside the loop."""
+        """``(y (T, B, n_out), last_state (B, N_r))`` for ``zb (T, B, n_in)`` from ``s (B, N_r)`` by
+        :func:`esn_torch.kernels.drive_read`: no torch operation between the steps, so none of torch's
+        worker threads runs beside the loop."""
         T, B, m = zb.shape
         w_z = self.readout_input
         w_z = zb.new_zeros(self.output_size, m) if w_z is None else w_z      # on z~, not z
@@ -339,28 +336,6 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
                            y, last)
         return y, last
 
-    def _read_in_chunks(self, zb: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(y (T, B, n_out), last_state (B, N_r))`` for ``zb (T, B, n_in)`` from ``s (B, N_r)``: per
-        chunk the input terms into one buffer, the drive in place, then ``y = W_state s + (w_bias + W_input z~)``
-        by one product."""
-        T, B, m = zb.shape
-        N, C = self.reservoir_size, min(zb.shape[0], READ_CHUNK)
-        inp, states = zb.new_empty(C, B, N), zb.new_empty(C, B, N)
-        zn = self.normalise(zb)
-        G = self.readout_state                                               # (n_out, N_r)
-        base = self.readout_bias.expand(T, B, -1)                            # w_bias + W_input z~
-        if self.input_to_readout:
-            base = torch.addmm(self.readout_bias, zn.reshape(-1, m), self.readout_input.T).view(T, B, -1)
-        y = zb.new_empty(T, B, self.output_size)
-        for a in range(0, T, C):
-            c = min(C, T - a)
-            self.input_term_into(zn[a:a + c], inp[:c])
-            self.drive(inp[:c], s, states[:c], acts=inp[:c])
-            torch.addmm(base[a:a + c].reshape(-1, self.output_size), states[:c].view(-1, N), G.T,
-                        out=y[a:a + c].view(-1, self.output_size))
-            s = states[c - 1].clone()
-        return y, s
 
-
-__all__ = ["DEFAULT_RIDGES", "ESN", "READ_CHUNK", "STATISTICS_CHUNK", "WARMUP_CHECK_EVERY", "WARMUP_MAX_STEPS", "WARMUP_TOL",
+__all__ = ["DEFAULT_RIDGES", "ESN", "STATISTICS_CHUNK", "WARMUP_CHECK_EVERY", "WARMUP_MAX_STEPS", "WARMUP_TOL",
            "fold_layout"]

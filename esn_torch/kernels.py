@@ -214,7 +214,8 @@ def drive_read(cols: np.ndarray, vals: np.ndarray, w_in: torch.Tensor, bias: tor
                y: torch.Tensor, last: torch.Tensor) -> None:
     """The loop of the module docstring with its input terms ``W_in z~_k + b`` formed on the way and its
     states read out, ``y_k = G s_k+1 + Dz z~_k + d0``: ``zn (T, B, m)`` from ``s0 (B, N_r)`` into
-    ``y (T, B, O)`` and ``last (B, N_r)``, no ``(T, N_r)`` array formed (float64)."""
+    ``y (T, B, O)`` and ``last (B, N_r)``, no ``(T, N_r)`` array formed (float32 or float64 in and out;
+    the arithmetic in float64)."""
     _drive_read(cols, vals, w_in.numpy(), bias.numpy(), zn.numpy(), s0.numpy(), float(a), CODES[activation],
                 G.numpy(), Dz.numpy(), d0.numpy(), y.numpy(), last.numpy())
 

@@ -196,11 +196,9 @@ def test_compiled_loop_into_strided_buffers_and_one_step_cells():
 @pytest.mark.parametrize("degree, activation", [(3, "tanh"), (4, "tanh"), (3, "sigmoid"), (4, "identity")])
 def test_forward_without_autograd_equals_the_features_read_out(input_to_readout, dtype, degree, activation,
                                                                 monkeypatch):
-    """Without autograd ``forward`` reads out on the way (float64: one compiled call; float32: in chunks
-    through reused buffers): the explicit ``[1; s; z~] W_out^T`` of every state, batched and
-    unbatched, across chunk ends (42 units: the readout's four partial sums and their tail), and the same as the torch loop's forward and the autograd path."""
-    import esn_torch.esn as esn_module
-    monkeypatch.setattr(esn_module, "READ_CHUNK", 7)
+    """Without autograd ``forward`` reads out on the way in one compiled call: the explicit
+    ``[1; s; z~] W_out^T`` of every state, batched and unbatched (42 units: the readout's four partial
+    sums and their tail), and the same as the torch loop's forward and the autograd path."""
     tol = dict(rtol=1e-12, atol=1e-13) if dtype == f64 else dict(rtol=1e-5, atol=1e-5)
     esn = make(42, input_to_readout=input_to_readout, spectral_radius=0.9, dtype=dtype, degree=degree,
                activation=activation)
