@@ -50,6 +50,7 @@ from .errors import ConfigError, ShapeError, SolverFailure
 from .models import DynamicsModel, Linearization, LinearModel
 from .qp import QP, MPCSettings, make_qp, terminal_weight
 from .qp.kernels import plan_change
+from .qp.protocol import plan_bounds
 
 log = logging.getLogger(__name__)
 
@@ -153,9 +154,8 @@ class MPCController:
                               field="prepare_ahead")
         self.qp = qp
         self.N = settings.horizon
-        lo, hi = (np.broadcast_to(np.full(model.n_u, edge) if b is None else b, (model.n_u,))
-                  for b, edge in ((qp.u_min, -np.inf), (qp.u_max, np.inf)))
-        span = hi - lo                                                      # inf where a bound is missing
+        self.bounds = plan_bounds(qp.u_min, qp.u_max, model.n_u)            # -inf / inf where none
+        span = self.bounds.hi - self.bounds.lo                              # inf where a bound is missing
         #: each input's range, the unit of ``sqp_rel_tol`` (1 where an input lacks a bound)
         self.input_range = np.where(np.isfinite(span) & (span > 0), span, 1.0)
         ref = np.asarray(reference, dtype=float)
@@ -276,13 +276,9 @@ class MPCController:
 
     def _clip(self, u: torch.Tensor) -> torch.Tensor:
         """``u`` clipped into the input bounds (a non-finite bound does not bind)."""
-        if self.qp.u_min is not None:
-            u = torch.maximum(u, torch.as_tensor(np.where(np.isfinite(self.qp.u_min), self.qp.u_min, -np.inf),
-                                                 dtype=u.dtype))
-        if self.qp.u_max is not None:
-            u = torch.minimum(u, torch.as_tensor(np.where(np.isfinite(self.qp.u_max), self.qp.u_max, np.inf),
-                                                 dtype=u.dtype))
-        return u
+        lo, hi = (torch.as_tensor(np.where(np.isfinite(b), b, edge), dtype=u.dtype)
+                  for b, edge in ((self.bounds.lo, -np.inf), (self.bounds.hi, np.inf)))
+        return torch.minimum(torch.maximum(u, lo), hi)
 
     def _step(self, x: torch.Tensor) -> torch.Tensor:
         if not isinstance(x, torch.Tensor) or x.shape != (self.model.n_x,):

@@ -392,7 +392,7 @@ def test_compiled_condensing_equals_the_triangular_solve(monkeypatch, nx, nu, N,
     assert np.abs(sa.u).max() >= 0.5 - 1e-9 or N == 1                   # an input bound binds
 
 
-def test_compiled_plan_and_data_checks_equal_the_numpy_ones():
+def test_compiled_plan_and_data_checks_equal_the_numpy_ones(monkeypatch):
     """The one-pass compiled checks of a returned plan (finite, within the bounds to the tolerance) and
     of the stage data (finite, on strided views as the controller passes them) decide as the numpy
     expressions they replace, for every bound layout, near the tolerance's edge and for NaN/inf anywhere."""
@@ -402,12 +402,20 @@ def test_compiled_plan_and_data_checks_equal_the_numpy_ones():
         pytest.skip("numba is not installed")
     rng = np.random.default_rng(0)
 
-    def verdict(u, lo, hi, bounds):
+    def verdict(u, bounds):
         try:
-            check_plan(u, lo, hi, "x", bounds)
+            check_plan(u, bounds, "x")
             return "ok"
         except SolverFailure as err:
             return str(err)
+
+    def numpy_verdict(u, lo, hi):                                         # the expressions it replaces
+        if not np.all(np.isfinite(u)):
+            return "x returned no finite plan"
+        scale = BOUND_CHECK_TOL * (1 + np.abs(u).max())
+        if (lo is not None and np.any(u < lo - scale)) or (hi is not None and np.any(u > hi + scale)):
+            return "x returned a plan outside the input bounds"
+        return "ok"
 
     layouts = [(None, None), (-1.0, None), (None, np.array([2.0, 0.5])), (np.array([-1.0, -np.inf]), 1.0)]
     seen = set()
@@ -424,8 +432,11 @@ def test_compiled_plan_and_data_checks_equal_the_numpy_ones():
                 u[rng.integers(6), 1] = b + f * BOUND_CHECK_TOL * (1 + abs(b))
             if trial % 5 == 3:
                 u.flat[rng.integers(12)] = rng.choice([np.nan, np.inf, -np.inf])
-            want, got = verdict(u, lo, hi, None), verdict(u, lo, hi, bounds)
+            want, got = numpy_verdict(u, lo, hi), verdict(u, bounds)
             assert got == want, (lo, hi, u)
+            monkeypatch.setattr(kernels, "ENABLED", False)                 # check_plan's numpy path
+            assert verdict(u, bounds) == want, (lo, hi, u)
+            monkeypatch.setattr(kernels, "ENABLED", True)
             seen.add(want)
     assert len(seen) == 3                                                     # ok, non-finite, outside
     for part in ("none", "A", "B", "c", "r"):

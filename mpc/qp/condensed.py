@@ -82,10 +82,8 @@ class CondensedQP:
         nS = len(self.rows)
         self.x_lo = np.tile(lo_x[sb], N).clip(-_INF, _INF)
         self.x_hi = np.tile(hi_x[sb], N).clip(-_INF, _INF)
-        u_lo = np.full(n_u, -np.inf) if w.u_min is None else w.u_min
-        u_hi = np.full(n_u, np.inf) if w.u_max is None else w.u_max
-        self.lower = np.concatenate([np.tile(u_lo, N).clip(-_INF, _INF), self.x_lo])
-        self.upper = np.concatenate([np.tile(u_hi, N).clip(-_INF, _INF), self.x_hi])
+        self.lower = np.concatenate([np.tile(self._bounds.lo, N).clip(-_INF, _INF), self.x_lo])
+        self.upper = np.concatenate([np.tile(self._bounds.hi, N).clip(-_INF, _INF), self.x_hi])
         self.hard = settings.hard_state_bounds
         self.sense = np.concatenate([np.zeros(nU), np.full(nS, 0 if self.hard else _SOFT)]).astype(np.int32)
         self.nS = nS
@@ -206,7 +204,7 @@ class CondensedQP:
             hint = ": the hard state bounds cannot be kept from this state" if flag == -1 and self.hard else ""
             raise SolverFailure(f"DAQP returned exit flag {flag}{hint}")
         U = np.asarray(v, dtype=np.float64).reshape(self.N, self.n_u)
-        check_plan(U, self.u_min, self.u_max, "DAQP", self._bounds)
+        check_plan(U, self._bounds, "DAQP")
         X = np.empty((self.N + 1, self.n_x))
         X[0] = x0
         X[1:] = (base + self.Su @ v).reshape(self.N, self.n_x)

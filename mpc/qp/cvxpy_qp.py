@@ -158,7 +158,7 @@ class CvxpyQP:
                 status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE) and self.settings.hard_state_bounds) else ""
             raise SolverFailure(f"{self.settings.solver} returned status {status!r}{hint}")
         u = None if self._u.value is None else self._u.value.T.copy()
-        check_plan(u, self.u_min, self.u_max, self.settings.solver, self._bounds)
+        check_plan(u, self._bounds, self.settings.solver)
         self.solves += 1
         slack = 0.0 if self.slack is None else float(np.max(self.slack.value))
         return QPSolution(u, self._x.value.T.copy(), status, elapsed, slack)

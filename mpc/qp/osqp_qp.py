@@ -38,8 +38,7 @@ class OsqpQP:
         self.Q, self.R, self.P_f, self.u_min, self.u_max = w.Q, w.R, w.P_f, w.u_min, w.u_max
         self._bounds = plan_bounds(w.u_min, w.u_max, n_u)
         inf = np.inf
-        lo_u = np.full(n_u, -inf) if w.u_min is None else w.u_min
-        hi_u = np.full(n_u, inf) if w.u_max is None else w.u_max
+        lo_u, hi_u = self._bounds.lo, self._bounds.hi
         lo_x = np.full(n_x, -inf) if w.x_min is None else w.x_min
         hi_x = np.full(n_x, inf) if w.x_max is None else w.x_max
         ub = np.flatnonzero(np.isfinite(lo_u) | np.isfinite(hi_u))      # bounded inputs
@@ -190,7 +189,7 @@ class OsqpQP:
         v = res.x
         X = v[: self.nX].reshape(N + 1, nx)
         U = v[self.nX: self.nX + self.nU].reshape(N, nu)
-        check_plan(U, self.u_min, self.u_max, "OSQP", self._bounds)
+        check_plan(U, self._bounds, "OSQP")
         self.solves += 1
         slack = float(v[self.nX + self.nU:].max()) if self.nS else 0.0
         return QPSolution(U.copy(), X.copy(), status, elapsed, max(slack, 0.0))

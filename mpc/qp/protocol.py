@@ -8,7 +8,7 @@ import numpy as np
 
 from ..errors import ShapeError, SolverFailure
 from . import kernels
-from .settings import MPCSettings, Weights
+from .settings import MPCSettings, Weights, bound
 
 #: Slack on the input bounds when checking a returned plan (solver tolerance is ~1e-7).
 BOUND_CHECK_TOL = 1e-5
@@ -109,18 +109,16 @@ def check_vector(x, n: int, name: str) -> np.ndarray:
     return x
 
 
-def check_plan(u: np.ndarray | None, u_min, u_max, name: str, bounds: PlanBounds | None = None) -> None:
-    """Raise :class:`SolverFailure` unless ``u (N, n_u)`` is finite and within the bounds (to
-    :data:`BOUND_CHECK_TOL` of ``1 + max |u|``). ``bounds``: the same bounds as arrays
-    (:func:`plan_bounds`), for the compiled check of one pass."""
-    if bounds is not None and kernels.ENABLED and u is not None and u.dtype == np.float64 and u.ndim == 2:
+def check_plan(u: np.ndarray | None, bounds: PlanBounds, name: str) -> None:
+    """Raise :class:`SolverFailure` unless ``u (N, n_u)`` is finite and within ``bounds`` (to
+    :data:`BOUND_CHECK_TOL` of ``1 + max |u|``): one compiled pass where numba serves, else numpy."""
+    if u is not None and kernels.ENABLED and u.dtype == np.float64 and u.ndim == 2:
         fault = kernels.plan_fault(u, bounds.lo, bounds.hi, BOUND_CHECK_TOL)
     elif u is None or not np.all(np.isfinite(u)):
         fault = 1
     else:
         scale = BOUND_CHECK_TOL * (1 + np.abs(u).max())
-        fault = 2 if ((u_min is not None and np.any(u < u_min - scale)) or
-                      (u_max is not None and np.any(u > u_max + scale))) else 0
+        fault = 2 if np.any(u < bounds.lo - scale) or np.any(u > bounds.hi + scale) else 0
     if fault == 1:
         raise SolverFailure(f"{name} returned no finite plan")
     if fault == 2:
@@ -137,6 +135,6 @@ class PlanBounds:
 
 def plan_bounds(u_min, u_max, n_u: int) -> PlanBounds:
     """:class:`PlanBounds` of ``u_min``, ``u_max`` (``None``, scalars or ``(n_u,)``)."""
-    lo = np.full(n_u, -np.inf) if u_min is None else np.broadcast_to(np.asarray(u_min, np.float64), (n_u,)).copy()
-    hi = np.full(n_u, np.inf) if u_max is None else np.broadcast_to(np.asarray(u_max, np.float64), (n_u,)).copy()
+    lo = np.full(n_u, -np.inf) if u_min is None else bound(u_min, n_u, "u_min")
+    hi = np.full(n_u, np.inf) if u_max is None else bound(u_max, n_u, "u_max")
     return PlanBounds(lo, hi)
