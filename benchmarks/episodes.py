@@ -32,8 +32,8 @@ def main() -> None:
     print(f"{'scenario':<10} " + " ".join(f"{'ep ' + str(e):>10}" for e in range(ns.episodes + 1))
           + "   ep3 <= ep1")
     for name in ns.scenarios:
-        cfg = ExperimentConfig(scenario=name).replace(train_states="all", backend="osqp", seed=ns.seed,
-                                                      measurement_noise=ns.measurement_noise, **extra)
+        cfg = ExperimentConfig(scenario=name).replace(train_states="all", seed=ns.seed,
+                                                      measurement_noise=ns.measurement_noise, **{"backend": "osqp", **extra})
         with limited_threads(1):
             records = learn_over_episodes(cfg, scenario_for(cfg), ns.episodes).records
         out[name] = records

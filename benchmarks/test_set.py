@@ -29,8 +29,8 @@ def main() -> None:
     extra = overrides_from_strings(ns.set)
     jobs, table = [], {}
     for name in ns.scenarios:
-        cfg = ExperimentConfig(scenario=name).replace(train_states="all", backend="osqp",
-                                                      measurement_noise=ns.measurement_noise, **extra)
+        cfg = ExperimentConfig(scenario=name).replace(train_states="all",
+                                                      measurement_noise=ns.measurement_noise, **{"backend": "osqp", **extra})
         jobs += jobs_for_test_set(cfg, ns.seeds)
     with limited_threads(1):
         results = run_jobs(jobs, max_workers=ns.workers)
