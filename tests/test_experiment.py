@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from esn_torch import ConfigError
+from esn_torch import ConfigError, ShapeError
 from esn_torch.fitting import DEFAULT_RIDGES
 from mpc import LinearModel, MPCController, UnknownNameError, run_closed_loop
 from mpc.experiment import ExperimentConfig, ResultWarning, Scenario, scenario_names
@@ -28,6 +28,7 @@ from mpc.experiment.pipeline import (
     make_compensated,
     noise,
     scenario_for,
+    warn_if_no_gap,
 )
 from mpc.experiment.plants import Actuated, Pendulum, SpringDamper, TwoMass
 from mpc.experiment.scenarios import get_scenario, physical, register_scenario, scenario_ref, unregister_scenario
@@ -114,6 +115,28 @@ def test_scenario_settings_are_checked_and_kept_unless_given():
     bad = physical()
     with pytest.raises(Exception, match=r"x0 must be finite of shape \(2,\)"):
         replace(bad, x0=np.zeros(3))
+
+
+def test_a_scenario_takes_its_matrices_in_any_float_form_and_checks_its_weights_when_made():
+    sc = physical()
+    for B_n in (torch.eye(2), np.eye(2), [[1, 0], [0, 1]]):             # float32, an array, a list
+        made = replace(sc, B_n=B_n)
+        assert made.B_n.dtype == f64 and torch.equal(made.B_n, torch.eye(2, dtype=f64))
+    with pytest.raises(ShapeError, match="B_z must be a matrix of numbers, got str"):
+        replace(sc, B_z="eye")
+    with pytest.raises(ShapeError, match="B_n must be finite"):
+        replace(sc, B_n=torch.full((2, 2), float("nan")))
+    with pytest.raises(ShapeError, match=r"scenario 'physical': Q must be \(2, 2\)"):   # before phase 1
+        replace(sc, settings=replace(sc.settings, Q=np.eye(3)))
+    with pytest.raises(ConfigError, match="scenario 'physical': u_min"):
+        replace(sc, settings=replace(sc.settings, u_min=5.0, u_max=-5.0))
+
+
+def test_a_scenario_factory_that_needs_arguments_is_named_so(tmp_path, monkeypatch):
+    (tmp_path / "needs_args_mod.py").write_text("def held(y):\n    return y\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(UnknownNameError, match=r"held\(y\) needs arguments, but a scenario factory is called with none"):
+        get_scenario("needs_args_mod:held")
 
 
 def test_registering_a_name_again_replaces_it_with_a_warning():
@@ -299,6 +322,14 @@ def test_baseline_gap_needs_no_esn_and_warns_when_there_is_none():
                     plant=sc.nominal)                                   # the nominal model is the plant
     with pytest.warns(ResultWarning, match="no gap to close"):
         baseline_gap(exact, cfg)
+
+
+def test_an_oracle_that_costs_more_than_the_nominal_controller_is_reported():
+    with pytest.warns(ResultWarning, match=r"the oracle \(MPC on the true plant\) costs more than the nominal"):
+        warn_if_no_gap(100.0, 3e11, "scenario s: ")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warn_if_no_gap(100.0, 60.0)                                     # a gap: nothing to say
 
 
 def test_evaluate_leaves_the_esn_alone_and_returns_the_adapted_copy():

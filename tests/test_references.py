@@ -6,6 +6,7 @@ import scipy.integrate
 import scipy.linalg
 import torch
 
+from mpc.experiment import ResultWarning
 from mpc.experiment.montecarlo import summarise
 from mpc.experiment.plants import CSTR, Pendulum, SpringDamper, TwoMass
 from mpc.models import rk4
@@ -38,6 +39,7 @@ def test_summarise_against_hand_computed_means_and_counts():
     assert out["recovered_fraction_std"] == pytest.approx(np.std(every))
     assert out["recovered_fraction_min"] == pytest.approx(0.5)
     assert out["nominal_cost_mean"] == pytest.approx(15.0) and out["oracle_cost_mean"] == pytest.approx(8.0)
+
     assert out["ridges"] == [1e-4, 1e-2]
     # a diverged nominal loop counts and leaves its start without fractions
     results[0] = dict(results[0], nominal=None)
@@ -45,6 +47,16 @@ def test_summarise_against_hand_computed_means_and_counts():
     assert out["diverged"] == 2
     assert out["states"][0]["recovered_fraction_mean"] is None
     assert out["recovered_fraction_mean"] == pytest.approx(np.mean(rf1))
+
+def test_summarise_names_the_test_states_where_the_oracle_lost():
+    results = [
+        {"kind": "baseline", "scenario": "s", "state": 0, "seed": -1, "x0": [1.0], "nominal": 10.0, "oracle": 6.0},
+        {"kind": "baseline", "scenario": "s", "state": 1, "seed": -1, "x0": [2.0], "nominal": 20.0, "oracle": 3e9},
+        {"kind": "compensated", "scenario": "s", "state": 0, "seed": 0, "compensated": 7.0},
+        {"kind": "compensated", "scenario": "s", "state": 1, "seed": 0, "compensated": 15.0},
+    ]
+    with pytest.warns(ResultWarning, match=r"on test states \[1\] the oracle"):
+        summarise(results)
 
 
 def test_rk4_against_the_matrix_exponential_and_its_order():

@@ -21,6 +21,7 @@ import concurrent.futures as cf
 import functools
 import json
 import multiprocessing as mp
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +34,8 @@ from esn_torch.validate import Mode
 from ..loop import run_closed_loop, trust_summary
 from .config import ExperimentConfig
 from .pipeline import (
+    MIN_RELATIVE_GAP,
+    ResultWarning,
     collect_all,
     evaluation_noise_seed,
     fit_esn,
@@ -169,6 +172,12 @@ def summarise(results: list[dict]) -> dict:
                           "compensated_cost_std": float(np.std(ok)) if ok else None,
                           "recovered_fraction_mean": float(np.mean(rf)) if rf else None,
                           "recovered_fraction_std": float(np.std(rf)) if rf else None})
+    lost = [i for i in sorted(base) if base[i]["nominal"] is not None and base[i]["oracle"] is not None
+            and base[i]["oracle"] - base[i]["nominal"] > MIN_RELATIVE_GAP * abs(base[i]["nominal"])]
+    if lost:
+        warnings.warn(f"on test states {lost} the oracle (MPC on the true plant) costs more than the nominal "
+                      "controller: it did not work there, so their recovered fractions have no yardstick",
+                      ResultWarning, stacklevel=2)
     mean = lambda key: float(np.mean([s[key] for s in per_state if s[key] is not None]))
     return {"states": per_state, "seeds": len([r for r in results if r["kind"] == JobKind.COMPENSATED]) // max(1, len(base)),
             "diverged": diverged,

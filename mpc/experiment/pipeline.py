@@ -460,11 +460,22 @@ def recovered_fraction(nominal: float, compensated: float, oracle: float) -> flo
 
 
 def warn_if_no_gap(nominal: float, oracle: float, what: str = "") -> None:
-    """A :class:`ResultWarning` when the nominal controller is within :data:`MIN_RELATIVE_GAP` of the oracle."""
-    if np.isfinite(nominal) and np.isfinite(oracle) and abs(nominal - oracle) <= MIN_RELATIVE_GAP * abs(oracle):
+    """A :class:`ResultWarning` when the nominal controller is within :data:`MIN_RELATIVE_GAP` of the
+    oracle, or when the oracle costs more than the nominal controller by more than that: MPC on the
+    true plant then did not work (its QPs failed, or it lost the plant), so neither can the
+    recovered fraction, whose yardstick it is."""
+    if not (np.isfinite(nominal) and np.isfinite(oracle)):
+        return
+    if abs(nominal - oracle) <= MIN_RELATIVE_GAP * abs(oracle):
         warnings.warn(f"{what}the nominal controller is within {100 * MIN_RELATIVE_GAP:g} % of the oracle "
                       f"({nominal:.4g} against {oracle:.4g}): there is no gap to close, and the recovered "
                       "fraction is mostly noise", ResultWarning, stacklevel=2)
+    elif oracle - nominal > MIN_RELATIVE_GAP * abs(nominal):
+        warnings.warn(f"{what}the oracle (MPC on the true plant) costs more than the nominal controller "
+                      f"({oracle:.4g} against {nominal:.4g}): it did not work here (look for QP failures in the "
+                      "log; a plant whose dynamics are singular or unbounded near the states the plans visit "
+                      "defeats its linearisations), so the recovered fraction has no yardstick",
+                      ResultWarning, stacklevel=2)
 
 
 @dataclass

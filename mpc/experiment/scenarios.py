@@ -17,6 +17,7 @@ so that Monte Carlo workers, which never import your script, find it.
 from __future__ import annotations
 
 import importlib
+import inspect
 import os
 import sys
 import warnings
@@ -31,6 +32,7 @@ from esn_torch.validate import Mode
 from ..errors import ConfigError, ShapeError, UnknownNameError
 from ..models import DynamicsModel, LinearModel, linearize_at
 from ..qp import MPCSettings
+from ..qp.settings import checked_weights
 from .plants import (
     CSTR,
     Actuated,
@@ -98,12 +100,30 @@ class Scenario:
         ref = np.asarray(self.reference, dtype=float)
         if ref.ndim not in (1, 2) or ref.shape[-1] != nx:
             raise ShapeError(f"scenario {self.name!r}: reference must be ({nx},) or (T, {nx}), got {ref.shape}")
+        for key in ("B_n", "B_z"):                                        # every model multiplies them in float64
+            v = getattr(self, key)
+            try:
+                t = torch.as_tensor(v.detach().cpu() if isinstance(v, torch.Tensor) else np.asarray(v, dtype=float),
+                                    dtype=torch.float64)
+            except (TypeError, ValueError, RuntimeError):
+                raise ShapeError(f"scenario {self.name!r}: {key} must be a matrix of numbers, got "
+                                 f"{type(v).__name__}") from None
+            if not bool(torch.isfinite(t).all()):
+                raise ShapeError(f"scenario {self.name!r}: {key} must be finite")
+            setattr(self, key, t)
         if self.B_n.dim() != 2 or self.B_n.shape[0] != nx:
             raise ShapeError(f"scenario {self.name!r}: B_n must be ({nx}, n_d), got {tuple(self.B_n.shape)}")
         if self.B_z.dim() != 2 or self.B_z.shape[1] != nx + nu:
             raise ShapeError(f"scenario {self.name!r}: B_z must be (n_z, {nx + nu}), got {tuple(self.B_z.shape)}")
         if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1:
             raise ConfigError(f"scenario {self.name!r}: steps must be an int >= 1, got {self.steps!r}", field="steps")
+        # Q, R, the bounds and a terminal matrix, before any work (a "dare" terminal is solved by the QP)
+        try:
+            checked_weights(nx, nu, self.settings, np.zeros((nx, nx)) if isinstance(self.settings.terminal, str) else None)
+        except ConfigError as err:
+            raise ConfigError(f"scenario {self.name!r}: {err}", field=err.field) from None
+        except ShapeError as err:
+            raise ShapeError(f"scenario {self.name!r}: {err}") from None
         self.state_names = tuple(self.state_names) or tuple(f"x{i}" for i in range(nx))
         self.input_names = tuple(self.input_names) or tuple(f"u{i}" for i in range(nu))
         if len(self.state_names) != nx or len(self.input_names) != nu:
@@ -168,11 +188,24 @@ def _factory(name: str) -> Callable[[], Scenario]:
         fn = getattr(mod, attr, None)
         if not callable(fn):
             raise UnknownNameError(f"scenario {name!r}: module {module!r} has no function {attr!r}")
+        _check_no_arguments(name, fn)
         return fn
     if name not in _REGISTRY:
         raise UnknownNameError(f"unknown scenario {name!r}; registered: {', '.join(scenario_names())} "
                                "(or name a factory as 'module:function')")
     return _REGISTRY[name]
+
+
+def _check_no_arguments(name: str, fn: Callable) -> None:
+    """A scenario factory is called with no arguments: say so where ``fn`` needs some."""
+    try:
+        inspect.signature(fn).bind()
+    except TypeError:
+        raise UnknownNameError(f"scenario {name!r}: {getattr(fn, '__name__', fn)!s}{inspect.signature(fn)} needs "
+                               "arguments, but a scenario factory is called with none (name a function "
+                               "that returns a Scenario)") from None
+    except ValueError:                                                    # no signature to read (a builtin)
+        pass
 
 
 def _import_here_too(module: str):
