@@ -174,9 +174,9 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
               f"{np.round(m['final_state'], 4).tolist()}")
     rf = metrics["recovered_fraction"]
     print(f"recovered fraction: {'-' if rf is None else f'{rf:.3f}'}")
-    line = trust_line(metrics["compensated"])
-    if line:
-        print(line)
+    for line in (trust_line(metrics["compensated"]), violation_line(metrics)):
+        if line:
+            print(line)
     if ns.test:
         t = metrics["test"]
         mean = "-" if t["recovered_fraction_mean"] is None else f"{t['recovered_fraction_mean']:.3f}"
@@ -188,6 +188,16 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
                          "(see metrics.json)\n")
         return 1
     return 0
+
+
+def violation_line(metrics: dict) -> str | None:
+    """One line on how far each controller's true state left the MPC's state bounds (``None`` without
+    bounds): soft bounds are not in the cost, so a lower cost could hide a larger violation."""
+    runs = {n: metrics[n] for n in CONTROLLERS if "state_bound_violation_max" in metrics[n]}
+    if not runs:
+        return None
+    parts = [f"{n} {m['state_bound_violation_max']:.3g} ({m['state_bound_violation_steps']} steps)" for n, m in runs.items()]
+    return "state bounds left by at most: " + ", ".join(parts)
 
 
 def trust_line(m: dict) -> str | None:

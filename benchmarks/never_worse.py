@@ -7,7 +7,9 @@ unseen starts, with their minimum, in parallel processes.
 Per scenario: the paper's protocol (phase 1 from ``x0`` alone, the compensated loop from ``x0``)
 and, where the scenario has test starts, the unseen starts (phase 1 from its training starts,
 the compensated loop from each test start); the recovered fraction's mean and minimum over
-seeds (and starts); the compensated loop's QP solves per step and step time (medians over the
+seeds (and starts); ``more viol.``, the compensated loops whose true state left the MPC's state
+bounds by more than the nominal loop's from the same start (by 10 % of it; ``-``: no bounds); the
+compensated loop's QP solves per step and step time (medians over the
 runs: what further SQP iterations cost, ``--set sqp_iters=3 sqp_tol=0.001``). The last line is the
 minimum over every run. Uses each scenario's QP backend (DAQP for the built-in ones;
 ``--set backend=osqp`` for another).
@@ -49,7 +51,7 @@ def main() -> None:
         results = run_jobs(jobs, max_workers=ns.workers)
     table, worst = {}, []
     print(f"{'scenario':<12} {'runs':<9} {'n':>3} {'nominal':>9} {'compens.':>9} {'oracle':>9} {'mean':>7} {'min':>7} "
-          f"{'mostly off':>10} {'QPs/step':>8} {'step ms':>7}")
+          f"{'mostly off':>10} {'more viol.':>10} {'QPs/step':>8} {'step ms':>7}")
     for name, kind in groups:
         rows = [r for r in results if r["scenario"] == name and (r["state"] == PROTOCOL_STATE) == (kind == "protocol")]
         t = summarise(rows)
@@ -64,7 +66,8 @@ def main() -> None:
         worst.append(t["recovered_fraction_min"] if t["diverged"] == 0 else -np.inf)
         print(f"{name:<12} {kind:<9} {n:>3} {t['nominal_cost_mean']:>9.2f} {t['compensated_cost_mean']:>9.2f} "
               f"{t['oracle_cost_mean']:>9.2f} {t['recovered_fraction_mean']:>7.3f} {t['recovered_fraction_min']:>7.3f} "
-              f"{t['mostly_off']:>10} {_num(t['qp_per_step'], 2):>8} {_num(t['step_ms'], 2):>7}"
+              f"{t['mostly_off']:>10} {t.get('violating_more_than_nominal', '-'):>10} "
+              f"{_num(t['qp_per_step'], 2):>8} {_num(t['step_ms'], 2):>7}"
               + (f"  ({t['diverged']} loops diverged)" if t["diverged"] else ""))
     print(f"minimum over every run: {min(worst):.3f}")
     if ns.json:

@@ -39,8 +39,11 @@ class Trajectory:
     """Arrays of one closed-loop run: ``x (T+1, n_x)``, ``u (T, n_u)``, ``x_pred (T, n_x)``,
     ``stage_cost (T,)``, ``step_ms (T,)``, ``update_ms`` (updates made), ``prepare_ms``;
     ``measured (T+1, n_x)`` what the controller saw; ``trust (T, n_d)`` the trust weights the
-    model planned each step with (``None`` for a model without them). ``status`` is ``"ok"`` or
-    ``"diverged"`` (the true state left the finite numbers after ``diverged_at`` steps, and ``T`` is that)."""
+    model planned each step with (``None`` for a model without them); ``bound_violation (T+1,)`` how
+    far the true state lay outside the MPC's state bounds at each step (:func:`bound_violation`;
+    ``None`` without bounds): soft bounds are not in the stage cost, so a cost alone does not show
+    a controller that buys it by leaving them. ``status`` is ``"ok"`` or ``"diverged"`` (the true
+    state left the finite numbers after ``diverged_at`` steps, and ``T`` is that)."""
 
     x: np.ndarray
     u: np.ndarray
@@ -54,6 +57,7 @@ class Trajectory:
     status: str = OK
     diverged_at: int | None = None
     trust: np.ndarray | None = None
+    bound_violation: np.ndarray | None = None
 
     @property
     def diverged(self) -> bool:
@@ -84,7 +88,31 @@ class Trajectory:
             **{k: v for k, v in self.stats.items() if k != "sqp_iterations"},
             "sqp_iterations_mean": float(np.mean(self.stats.get("sqp_iterations", [0]) or [0])),
             **trust_summary(self.trust),
+            **violation_summary(self.bound_violation),
         }
+
+
+def bound_violation(x: np.ndarray, lo: np.ndarray | None, hi: np.ndarray | None) -> np.ndarray | None:
+    """``(T,)``: for each row of ``x (T, n_x)`` the largest amount by which a state lies below ``lo`` or
+    above ``hi`` (``(n_x,)`` each, ``None`` or infinite entries do not bind), 0 inside the bounds;
+    ``None`` where no bound is finite."""
+    if not any(b is not None and np.isfinite(b).any() for b in (lo, hi)):
+        return None
+    v = np.zeros(len(x))
+    for b, below in ((lo, True), (hi, False)):
+        if b is not None:
+            out = np.where(np.isfinite(b), (b - x) if below else (x - b), 0.0)
+            v = np.maximum(v, out.max(1))
+    return v
+
+
+def violation_summary(violation: np.ndarray | None) -> dict:
+    """``state_bound_violation_max`` and ``state_bound_violation_steps`` (steps outside the bounds by more
+    than 1e-9) of a :func:`bound_violation` record; empty for ``None``."""
+    if violation is None or not len(violation):
+        return {}
+    return {"state_bound_violation_max": float(violation.max()),
+            "state_bound_violation_steps": int((violation > 1e-9).sum())}
 
 
 #: A step whose every trust weight is below this planned with (nearly) the nominal model.
@@ -199,4 +227,4 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
         stats["rls_updates"], stats["rls_skipped"] = learner.updates, learner.skipped
     return Trajectory(X, U, torch.stack(preds).numpy()[:len(X) - 1], costs, np.asarray(step_ms),
                       np.asarray(update_ms), stats, torch.stack(ys).numpy(), np.asarray(prepare_ms), status,
-                      diverged_at, np.asarray(taus[:T]) if taus else None)
+                      diverged_at, np.asarray(taus[:T]) if taus else None, bound_violation(X, w.x_min, w.x_max))

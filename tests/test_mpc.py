@@ -17,6 +17,7 @@ from mpc import (
 )
 from mpc.experiment.plants import euler_spring_damper
 from mpc.experiment.scenarios import get_scenario
+from mpc.loop import bound_violation
 from mpc.models import MultipleShooting, SingleShooting
 
 f64 = torch.float64
@@ -116,6 +117,27 @@ def test_a_diverging_loop_stops_and_says_so():
     assert traj.cost == float("inf")
     summary = traj.summary()
     assert summary["status"] == "diverged" and summary["cost"] is None and summary["diverged_at"] == traj.diverged_at
+
+
+def test_bound_violation_against_values_worked_out_by_hand():
+    x = np.array([[0.0, 0.0], [1.5, -0.2], [0.5, -3.0], [-2.5, 9.0]])
+    lo, hi = np.array([-1.0, -2.0]), np.array([1.0, np.inf])            # the second state has no upper bound
+    np.testing.assert_allclose(bound_violation(x, lo, hi), [0.0, 0.5, 1.0, 1.5])
+    np.testing.assert_allclose(bound_violation(x, None, np.array([np.inf, 0.0])), [0.0, 0.0, 0.0, 9.0])
+    assert bound_violation(x, None, None) is None and bound_violation(x, np.full(2, -np.inf), None) is None
+
+
+def test_a_loop_records_how_far_the_true_state_left_the_state_bounds():
+    lin = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    soft = MPCSettings(horizon=10, u_min=-5, u_max=5, x_min=[-np.inf, -4.0], x_max=[np.inf, 4.0])
+    traj = run_closed_loop(lin, MPCController(lin, soft, np.zeros(2)), [10.0, 0.0], 30)
+    speed_over = np.maximum(np.abs(traj.x[:, 1]) - 4.0, 0.0)            # |v| <= 4 cannot hold from x0 = 10
+    np.testing.assert_allclose(traj.bound_violation, speed_over)
+    s = traj.summary()
+    assert speed_over.max() > 0 and s["state_bound_violation_max"] == pytest.approx(speed_over.max())
+    assert s["state_bound_violation_steps"] == int((speed_over > 1e-9).sum())
+    free = run_closed_loop(lin, MPCController(lin, MPCSettings(horizon=10), np.zeros(2)), [10.0, 0.0], 5)
+    assert free.bound_violation is None and "state_bound_violation_max" not in free.summary()
 
 
 def test_online_learning_in_the_loop_equals_ridge_on_all_the_data():

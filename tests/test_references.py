@@ -48,6 +48,26 @@ def test_summarise_against_hand_computed_means_and_counts():
     assert out["states"][0]["recovered_fraction_mean"] is None
     assert out["recovered_fraction_mean"] == pytest.approx(np.mean(rf1))
 
+def test_summarise_counts_the_compensated_loops_that_left_the_state_bounds_more_than_the_nominal_one():
+    results = [
+        {"kind": "baseline", "scenario": "s", "state": 0, "nominal": 10.0, "oracle": 6.0, "x0": [1.0],
+         "nominal_violation": 0.2, "oracle_violation": 0.0},
+        {"kind": "baseline", "scenario": "s", "state": 1, "nominal": 20.0, "oracle": 10.0, "x0": [2.0],
+         "nominal_violation": 0.0, "oracle_violation": 0.0},
+    ]
+    viol = {(0, 0): 0.21, (0, 1): 0.3, (1, 0): 0.0, (1, 1): 0.05}        # 0.21 is within 10 % of 0.2
+    for (state, seed), v in viol.items():
+        results.append({"kind": "compensated", "scenario": "s", "state": state, "seed": seed, "compensated": 8.0,
+                        "compensated_violation": v})
+    out = summarise(results)
+    assert out["violating_more_than_nominal"] == 2                      # (0, 1) and (1, 1)
+    assert out["nominal_violation_max"] == 0.2 and out["compensated_violation_max"] == 0.3
+    assert out["states"][0]["compensated_violation_max"] == 0.3 and out["states"][1]["nominal_violation"] == 0.0
+    for r in results:                                                   # no bounds: nothing to say
+        r.pop("compensated_violation", None)
+    assert "violating_more_than_nominal" not in summarise(results)
+
+
 def test_summarise_names_the_test_states_where_the_oracle_lost():
     results = [
         {"kind": "baseline", "scenario": "s", "state": 0, "seed": -1, "x0": [1.0], "nominal": 10.0, "oracle": 6.0},

@@ -97,6 +97,11 @@ def _cost(tr) -> float | None:
     return None if tr.diverged else tr.cost
 
 
+def _violation(tr) -> float | None:
+    """The largest state-bound violation of a loop (``None``: no bounds, or it diverged)."""
+    return None if tr.diverged or tr.bound_violation is None else float(tr.bound_violation.max())
+
+
 def _run_job(job: Job) -> dict:
     cfg = _cfg(job.config)
     sc = scenario_for(cfg)
@@ -105,8 +110,9 @@ def _run_job(job: Job) -> dict:
     if job.kind == JobKind.BASELINE:
         b = make_baselines(cfg, sc)
         for name in ("nominal", "oracle"):                                # the same draws for each controller
-            out[name] = _cost(run_closed_loop(sc.plant, getattr(b, name), x0, sc.steps,
-                                              **noise(sc, evaluation_noise_seed(job.state))))
+            tr = run_closed_loop(sc.plant, getattr(b, name), x0, sc.steps, **noise(sc, evaluation_noise_seed(job.state)))
+            out[name] = _cost(tr)
+            out[f"{name}_violation"] = _violation(tr)
         return out
     Zs, Ys, trajs = _phase1(job.config)
     cfg = cfg.replace(seed=job.seed)
@@ -115,6 +121,7 @@ def _run_job(job: Job) -> dict:
     ctrl = make_compensated(fitted.config, sc, esn, fitted.stats, Ys)
     tr = run_closed_loop(sc.plant, ctrl, x0, sc.steps, **noise(sc, evaluation_noise_seed(job.state)))
     out["compensated"] = _cost(tr)
+    out["compensated_violation"] = _violation(tr)
     out["ridge"] = esn.ridge
     out["trust_off_fraction"] = trust_summary(tr.trust).get("trust_off_fraction")
     summary = tr.summary()
@@ -154,9 +161,28 @@ def run_jobs(jobs: list[Job], executor: cf.Executor | None = None, max_workers: 
     return sorted(results, key=lambda r: (r["scenario"], r["kind"], r["state"], r["seed"]))
 
 
+#: A compensated loop "leaves the state bounds more" than the nominal one from the same start when its
+#: largest violation exceeds the nominal loop's by more than this share of it (and 1e-6).
+MORE_VIOLATION = 0.1
+
+
+def _violations(results: list[dict], base: dict, top) -> dict:
+    """The largest state-bound violation of the nominal loops and of the compensated ones, and how many
+    compensated loops left the bounds by more than the nominal loop from their start (empty without bounds)."""
+    comp = [r for r in results if r["kind"] == JobKind.COMPENSATED and r.get("compensated_violation") is not None]
+    if not comp:
+        return {}
+    nom = lambda r: base.get(r["state"], {}).get("nominal_violation") or 0.0
+    more = sum(r["compensated_violation"] > (1 + MORE_VIOLATION) * nom(r) + 1e-6 for r in comp)
+    return {"nominal_violation_max": top(b.get("nominal_violation") for b in base.values()),
+            "compensated_violation_max": top(r["compensated_violation"] for r in comp),
+            "violating_more_than_nominal": int(more)}
+
+
 def summarise(results: list[dict]) -> dict:
     """The ``test`` object of ``metrics.json``: per state and overall recovered fractions
-    (loops that diverged are counted in ``diverged`` and left out of the means)."""
+    (loops that diverged are counted in ``diverged`` and left out of the means) and, where the
+    MPC has state bounds, the largest violations of them (:func:`mpc.loop.bound_violation`)."""
     base = {r["state"]: r for r in results if r["kind"] == JobKind.BASELINE}
     per_state, all_rf, diverged = [], [], 0
     for i in sorted(base):
@@ -167,7 +193,11 @@ def summarise(results: list[dict]) -> dict:
         rf = [v for v in rf if v is not None]
         ok = [c for c in comp if c is not None]
         all_rf += rf
+        viol = [r.get("compensated_violation") for r in results if r["kind"] == JobKind.COMPENSATED
+                and r["state"] == i and r.get("compensated_violation") is not None]
         per_state.append({"x0": base[i]["x0"], "nominal_cost": base[i]["nominal"], "oracle_cost": base[i]["oracle"],
+                          "nominal_violation": base[i].get("nominal_violation"),
+                          "compensated_violation_max": max(viol) if viol else None,
                           "compensated_cost_mean": float(np.mean(ok)) if ok else None,
                           "compensated_cost_std": float(np.std(ok)) if ok else None,
                           "recovered_fraction_mean": float(np.mean(rf)) if rf else None,
@@ -179,7 +209,8 @@ def summarise(results: list[dict]) -> dict:
                       "controller: it did not work there, so their recovered fractions have no yardstick",
                       ResultWarning, stacklevel=2)
     mean = lambda key: float(np.mean([s[key] for s in per_state if s[key] is not None]))
-    return {"states": per_state, "seeds": len([r for r in results if r["kind"] == JobKind.COMPENSATED]) // max(1, len(base)),
+    top = lambda vals: max((v for v in vals if v is not None), default=None)
+    return {"states": per_state, **_violations(results, base, top), "seeds": len([r for r in results if r["kind"] == JobKind.COMPENSATED]) // max(1, len(base)),
             "diverged": diverged,
             "recovered_fraction_mean": float(np.mean(all_rf)) if all_rf else None,
             "recovered_fraction_std": float(np.std(all_rf)) if all_rf else None,
