@@ -180,9 +180,13 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
     if ns.test:
         t = metrics["test"]
         mean = "-" if t["recovered_fraction_mean"] is None else f"{t['recovered_fraction_mean']:.3f}"
+        low = "-" if t["recovered_fraction_min"] is None else f"{t['recovered_fraction_min']:.3f}"
+        more = t.get("violating_more_than_nominal")
         print(f"test set ({len(t['states'])} unseen states x {t['seeds']} seeds): recovered fraction "
-              f"{mean} +- {t['recovered_fraction_std'] or 0:.3f}" + (f"; {t['diverged']} loops diverged"
-                                                                    if t["diverged"] else ""))
+              f"{mean} +- {t['recovered_fraction_std'] or 0:.3f}, min {low}"
+              + ("" if more is None else f"; {more} loops left the state bounds more than the nominal one")
+              + (f"; {t['diverged']} loops diverged" if t["diverged"] else "")
+              + "; per start: metrics.json")
     if metrics["diverged"]:
         sys.stderr.write(f"{PROG}: error: closed loop diverged: {', '.join(metrics['diverged'])} "
                          "(see metrics.json)\n")

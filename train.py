@@ -178,9 +178,12 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
             f"{p['state']} / {p['input']} {p['median_ratio']:.2f}x, same sign on {100 * p['same_sign']:.0f} %"
             for p in gains["pairs"]))
         if gains["flipped"]:
+            floor = cfg.control.input_gain_floor
+            kept = ("the trust weights alone will have to catch it online (--input-gain-floor is off)" if floor is None
+                    else f"the plan does not believe it, since --input-gain-floor keeps each input gain at least {floor:g} "
+                         "times the nominal model's, and the trust weights shrink what mispredicts online")
             print(f"warning: the learned model reverses the effect of the input on {', '.join(gains['flipped'])} "
-                  "along most of the data (feedback-correlated data? try --excitation); the trust weights will "
-                  "have to catch it online")
+                  f"along most of the data (feedback-correlated data? try --excitation); {kept}")
     return 0
 
 

@@ -34,6 +34,7 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--no-unseen", action="store_true", help="the protocol runs only")
+    p.add_argument("--measurement-noise", type=float, default=None, help="fraction of each state's range")
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="ExperimentConfig overrides")
     p.add_argument("--json", default=None)
     ns = p.parse_args()
@@ -41,7 +42,7 @@ def main() -> None:
     names = ns.scenarios or scenario_names()
     jobs, groups = [], []
     for name in names:
-        base = ExperimentConfig(scenario=name).replace(**extra)
+        base = ExperimentConfig(scenario=name).replace(**{"measurement_noise": ns.measurement_noise, **extra})
         jobs += jobs_for_test_set(base.replace(train_states="x0"), ns.seeds, states=[PROTOCOL_STATE])
         groups.append((name, "protocol"))
         if get_scenario(name).test_x0 and not ns.no_unseen:
@@ -50,7 +51,8 @@ def main() -> None:
     with limited_threads(1):
         results = run_jobs(jobs, max_workers=ns.workers)
     table, worst = {}, []
-    print(f"{'scenario':<12} {'runs':<9} {'n':>3} {'nominal':>9} {'compens.':>9} {'oracle':>9} {'mean':>7} {'min':>7} "
+    w = max([12] + [len(n) + 1 for n in names])                          # a user's module:function is long
+    print(f"{'scenario':<{w}} {'runs':<9} {'n':>3} {'nominal':>9} {'compens.':>9} {'oracle':>9} {'mean':>7} {'min':>7} "
           f"{'mostly off':>10} {'more viol.':>10} {'QPs/step':>8} {'step ms':>7}")
     for name, kind in groups:
         rows = [r for r in results if r["scenario"] == name and (r["state"] == PROTOCOL_STATE) == (kind == "protocol")]
@@ -64,7 +66,7 @@ def main() -> None:
         table[f"{name}/{kind}"] = t
         n = t["seeds"] * len(t["states"])
         worst.append(t["recovered_fraction_min"] if t["diverged"] == 0 else -np.inf)
-        print(f"{name:<12} {kind:<9} {n:>3} {t['nominal_cost_mean']:>9.2f} {t['compensated_cost_mean']:>9.2f} "
+        print(f"{name:<{w}} {kind:<9} {n:>3} {t['nominal_cost_mean']:>9.2f} {t['compensated_cost_mean']:>9.2f} "
               f"{t['oracle_cost_mean']:>9.2f} {t['recovered_fraction_mean']:>7.3f} {t['recovered_fraction_min']:>7.3f} "
               f"{t['mostly_off']:>10} {t.get('violating_more_than_nominal', '-'):>10} "
               f"{_num(t['qp_per_step'], 2):>8} {_num(t['step_ms'], 2):>7}"

@@ -34,12 +34,13 @@ def main() -> None:
         jobs += jobs_for_test_set(cfg, ns.seeds)
     with limited_threads(1):
         results = run_jobs(jobs, max_workers=ns.workers)
-    print(f"{'scenario':<10} {'states':>6} {'seeds':>5} {'nominal':>9} {'compens.':>9} {'oracle':>9} "
+    w = max([10] + [len(n) + 1 for n in ns.scenarios])                 # a user's module:function is long
+    print(f"{'scenario':<{w}} {'states':>6} {'seeds':>5} {'nominal':>9} {'compens.':>9} {'oracle':>9} "
           f"{'recovered mean':>15} {'std':>6}")
     for name in ns.scenarios:
         t = summarise([r for r in results if r["scenario"] == name])
         table[name] = t
-        print(f"{name:<10} {len(t['states']):>6} {t['seeds']:>5} {t['nominal_cost_mean']:>9.2f} "
+        print(f"{name:<{w}} {len(t['states']):>6} {t['seeds']:>5} {t['nominal_cost_mean']:>9.2f} "
               f"{t['compensated_cost_mean']:>9.2f} {t['oracle_cost_mean']:>9.2f} "
               f"{t['recovered_fraction_mean']:>15.3f} {t['recovered_fraction_std']:>6.3f}"
               + (f"  ({t['diverged']} loops diverged)" if t["diverged"] else ""))

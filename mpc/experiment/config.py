@@ -422,7 +422,9 @@ def add_config_args(parser: argparse.ArgumentParser) -> None:
     for name, f in _all_fields():
         default = _default(f)
         shown = "none" if default is None else default
-        help = f"{f.metadata.get('help', '')} (default: {shown})"
+        help = f.metadata.get("help", "")
+        if "(default:" not in help:                                      # the field's help may say it already
+            help += f" (default: {shown})"
         if "choices" in f.metadata:
             help += f"; one of {', '.join(f.metadata['choices'])}"
         if isinstance(default, bool) or f.metadata.get("type") is bool:
