@@ -196,6 +196,16 @@ def test_monte_carlo_runs_on_any_executor():
     assert [r.get("compensated") for r in again] == [r.get("compensated") for r in results]
 
 
+@pytest.mark.parametrize("residual", ["mlp", "linear"])
+def test_the_test_set_runs_with_a_residual_that_has_no_reservoir(residual):
+    jobs = jobs_for_test_set(tiny(steps=8, train_states="all", residual=residual, mlp_width=8, mlp_epochs=20),
+                             seeds=[0], states=[0])
+    results = run_jobs(jobs, executor=cf.ThreadPoolExecutor(max_workers=1), progress=False)
+    comp = [r for r in results if r["kind"] == "compensated"]
+    assert len(comp) == 1 and comp[0]["compensated"] > 0
+    assert summarise(results)["recovered_fraction_mean"] is not None
+
+
 def test_monte_carlo_on_a_dask_cluster_equals_the_process_pool():
     distributed = pytest.importorskip("distributed")
     jobs = jobs_for_test_set(tiny(steps=8, train_states="all"), seeds=[0], states=[0, 1])

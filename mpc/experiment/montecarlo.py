@@ -127,7 +127,8 @@ def _run_job(job: Job) -> dict:
     summary = tr.summary()
     out["step_ms"] = summary["step_ms_median"]                           # what the iterations cost
     out["qp_per_step"] = summary["sqp_iterations_mean"]
-    out["reservoir"] = {k: getattr(esn, k) for k in ("leak_rate", "spectral_radius", "input_scaling")}
+    if not esn.memoryless:                                               # an MLP or a linear map has no reservoir
+        out["reservoir"] = {k: getattr(esn, k) for k in ("leak_rate", "spectral_radius", "input_scaling")}
     return out
 
 
