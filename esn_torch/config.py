@@ -41,6 +41,8 @@ class ESNConfig:
     ridge: float = _f(8.0, "ridge penalty beta of the readout (the paper: 1e-4; with a selected ridge, "
                            "the one chosen)")
     input_to_readout: bool = _f(True, "feed the normalised input straight to the readout too")
+    input_ridge_factor: float = _f(1.0, "the ridge on the readout's direct input weights, as a factor of the ridge "
+                                        "(the bias and the reservoir's weights take the ridge itself)")
     activation: str = _f("tanh", "reservoir activation", choices=tuple(ACTIVATIONS))
     seed: int = _f(0, "seed of the random weights")
     start: Start = _f(Start.WARM, "reservoir start of each sequence: 'warm' (settled on the input held before it, "
@@ -54,6 +56,7 @@ class ESNConfig:
         check_positive("input_scaling", self.input_scaling)
         check_positive("bias_scaling", self.bias_scaling, allow_zero=True)
         check_positive("ridge", self.ridge)
+        check_positive("input_ridge_factor", self.input_ridge_factor)
         if not isinstance(self.input_to_readout, bool):
             raise ConfigError(f"input_to_readout must be a bool, got {self.input_to_readout!r}",
                               field="input_to_readout")

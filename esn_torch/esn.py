@@ -61,7 +61,8 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         input_size: ``n_in``, the size of ``z``.
         output_size: ``n_out``, the size of ``y``.
         reservoir_size: and ``degree``, ``spectral_radius``, ``leak_rate``, ``input_scaling``,
-            ``bias_scaling``, ``ridge``, ``input_to_readout``, ``activation``, ``seed``, ``start``:
+            ``bias_scaling``, ``ridge``, ``input_to_readout``, ``input_ridge_factor``, ``activation``,
+            ``seed``, ``start``:
             see :class:`~esn_torch.ESNConfig`, which checks them.
 
     Shape:
@@ -90,6 +91,7 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         bias_scaling: float = ESNConfig.bias_scaling,
         ridge: float = ESNConfig.ridge,
         input_to_readout: bool = ESNConfig.input_to_readout,
+        input_ridge_factor: float = ESNConfig.input_ridge_factor,
         activation: str = ESNConfig.activation,
         seed: int = ESNConfig.seed,
         start: Start | str = ESNConfig.start,
@@ -101,7 +103,8 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         check_int("output_size", output_size, 1)
         cfg = ESNConfig(reservoir_size=reservoir_size, degree=degree, spectral_radius=spectral_radius,
                         leak_rate=leak_rate, input_scaling=input_scaling, bias_scaling=bias_scaling, ridge=ridge,
-                        input_to_readout=input_to_readout, activation=activation, seed=seed, start=start)
+                        input_to_readout=input_to_readout, input_ridge_factor=input_ridge_factor,
+                        activation=activation, seed=seed, start=start)
         self.input_size = input_size
         self.output_size = output_size
         for f in fields(ESNConfig):
@@ -109,6 +112,7 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         self.start = Start.parse("start", start)
         self.spectral_radius, self.leak_rate = float(spectral_radius), float(leak_rate)
         self.input_scaling, self.bias_scaling, self.ridge = float(input_scaling), float(bias_scaling), float(ridge)
+        self.input_ridge_factor = float(input_ridge_factor)
         self.act = ACTIVATIONS[activation]
         dtype = dtype or torch.get_default_dtype()
         n, m = reservoir_size, input_size

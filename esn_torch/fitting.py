@@ -193,6 +193,17 @@ class ReadoutFitting:
         parts = self.fold_statistics(inputs, targets, washout=washout, folds=folds, starts=starts)
         return fit_selected(self, parts, ridges)
 
+    def penalty(self, ridge: float) -> float | torch.Tensor:
+        """The readout's ridge penalty for ``ridge``: ``ridge`` on the bias and the reservoir's weights,
+        ``ridge * input_ridge_factor`` on the direct input weights (the last ``n_in`` features), as a
+        ``(F,)`` tensor; ``ridge`` itself where every feature takes it."""
+        factor = getattr(self, "input_ridge_factor", 1.0)
+        if factor == 1.0 or not self.input_to_readout:
+            return ridge
+        out = torch.full((self.n_features,), float(ridge), dtype=self.vals.dtype, device=self.vals.device)
+        out[-self.input_size:] *= factor
+        return out
+
     @torch.no_grad()
     def fit(self, inputs, targets, *, washout: int = 0, ridge: float | None = None, starts=None) -> Statistics:
         """Ridge readout in closed form; returns the statistics (for :meth:`make_rls`).
@@ -202,12 +213,13 @@ class ReadoutFitting:
         """
         ridge = self.ridge if ridge is None else check_positive("ridge", ridge)
         stats = self.statistics(inputs, targets, washout=washout, starts=starts)
-        self.w_out.copy_(ridge_solve(stats, ridge))
+        self.w_out.copy_(ridge_solve(stats, self.penalty(ridge)))
         return stats
 
     def fit_sgd(self, inputs, targets, *, washout: int = 0, ridge: float | None = None, epochs: int = 500,
                 lr: float = 1e-2, batch_size: int = 256, seed: int = 0, starts=None) -> list[float]:
-        """Readout by Adam on ``mean ||W phi - y||^2 + beta ||W||^2 / M``; returns the loss per epoch.
+        """Readout by Adam on ``mean ||W phi - y||^2 + sum_f beta_f ||W[:, f]||^2 / M`` (``beta_f`` of
+        :meth:`penalty`); returns the loss per epoch.
 
         Minimises the same objective as :meth:`fit` (scaled by ``1 / M``), so
         it converges to the ridge solution; useful when the features do not
@@ -224,6 +236,7 @@ class ReadoutFitting:
                 ys.append(y.reshape(-1, self.output_size))
             phi, y = torch.cat(phis), torch.cat(ys)
         M = phi.shape[0]
+        pen = torch.as_tensor(self.penalty(ridge), dtype=phi.dtype, device=phi.device)   # () or (F,)
         weight = nn.Parameter(self.w_out.clone())
         opt = torch.optim.Adam([weight], lr=lr)
         gen = torch.Generator().manual_seed(seed)
@@ -233,7 +246,7 @@ class ReadoutFitting:
             total = 0.0
             for i in range(0, M, batch_size):
                 idx = perm[i:i + batch_size]
-                loss = ((phi[idx] @ weight.T - y[idx]) ** 2).sum() / idx.numel() + ridge * (weight ** 2).sum() / M
+                loss = ((phi[idx] @ weight.T - y[idx]) ** 2).sum() / idx.numel() + (pen * weight ** 2).sum() / M
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
@@ -246,15 +259,18 @@ class ReadoutFitting:
     def make_rls(self, stats: Statistics | None = None, *, forgetting: float = 1.0, ridge: float | None = None) -> RLS:
         """An :class:`RLS` updater for ``w_out``.
 
-        With ``stats`` from :meth:`fit`, ``P0 = (G + beta I)^{-1}`` so that the
-        online updates continue the offline ridge fit exactly (for
-        ``forgetting = 1``); without, ``P0 = I / beta``.
+        With ``stats`` from :meth:`fit`, ``P0 = (G + diag(beta))^{-1}`` (``beta`` of :meth:`penalty`)
+        so that the online updates continue the offline ridge fit exactly (for
+        ``forgetting = 1``); without, ``P0 = diag(1 / beta)``.
         """
         ridge = self.ridge if ridge is None else ridge
         rls = RLS(self.n_features, forgetting=forgetting, ridge=ridge, dtype=self.vals.dtype, device=self.vals.device)
+        pen = self.penalty(ridge)
         if stats is not None:
-            chol = torch.linalg.cholesky(regularised(stats.gram, ridge))
+            chol = torch.linalg.cholesky(regularised(stats.gram, pen))
             rls.reset(torch.cholesky_inverse(chol))
+        elif isinstance(pen, torch.Tensor):
+            rls.reset(torch.diag(1.0 / pen))
         return rls
 
 

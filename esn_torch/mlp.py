@@ -155,6 +155,10 @@ class MLPFeatures(nn.Module):
         return stats
 
     @torch.no_grad()
+    def penalty(self, ridge: float) -> float:
+        """The readout's ridge penalty: ``ridge`` on every feature."""
+        return ridge
+
     def fit(self, inputs, targets, *, washout: int = 0, ridge: float | None = None, starts=None) -> Statistics:
         """The readout on the current features in closed form; returns the statistics (for RLS)."""
         ridge = self.ridge if ridge is None else check_positive("ridge", ridge)

@@ -116,15 +116,16 @@ class GramAccumulator:
             out.add_(self._acc)
 
 
-def regularised(gram: torch.Tensor, ridge: float) -> torch.Tensor:
-    """``G + beta I`` as a new tensor."""
+def regularised(gram: torch.Tensor, ridge: float | torch.Tensor) -> torch.Tensor:
+    """``G + beta I`` as a new tensor (``G + diag(beta)`` for a penalty per feature ``beta (F,)``)."""
     out = gram.clone()
     out.diagonal().add_(ridge)
     return out
 
 
-def ridge_solve(stats: Statistics, ridge: float) -> torch.Tensor:
-    """Readout ``W (O, F)`` solving ``(G + beta I) W^T = C`` by Cholesky (both read ``G``'s lower
+def ridge_solve(stats: Statistics, ridge: float | torch.Tensor) -> torch.Tensor:
+    """Readout ``W (O, F)`` solving ``(G + beta I) W^T = C`` (``diag(beta)`` for a penalty per
+    feature ``beta (F,)``: :meth:`~esn_torch.fitting.ReadoutFitting.penalty`) by Cholesky (both read ``G``'s lower
     triangle), on the CPU by SciPy's LAPACK in place on one copy (faster here than torch's for this
     size), else, and where that factor fails, by torch's; least squares where both fail."""
     lhs = regularised(stats.gram, ridge)
@@ -144,8 +145,18 @@ def ridge_solve(stats: Statistics, ridge: float) -> torch.Tensor:
     return torch.linalg.lstsq(lhs, stats.cross).solution.T.contiguous()
 
 
-def cross_validate(folds: list[Statistics], ridges) -> torch.Tensor:
+def scaled(stats: Statistics, d: torch.Tensor) -> Statistics:
+    """The statistics of the features scaled by ``d (F,)``, ``phi' = d * phi``: ``G' = D G D``,
+    ``C' = D C`` (``D = diag(d)``). A penalty ``beta s_i`` per feature is the isotropic ``beta`` on
+    ``phi'`` with ``d = s^{-1/2}``, and ``W = W' D``: so one eigendecomposition still serves
+    every ``beta``."""
+    return Statistics(stats.gram * d[:, None] * d[None, :], stats.cross * d[:, None], stats.count,
+                      list(stats.last_states), stats.target_sq)
+
+
+def cross_validate(folds: list[Statistics], ridges, shape: torch.Tensor | None = None) -> torch.Tensor:
     """Held-out mean squared error ``(len(ridges),)`` of the ridge readout, per sample and output.
+    ``shape (F,)``: the penalty is ``beta * shape`` per feature (default: ``beta`` on every one).
 
     For each fold ``j`` the readout is fitted on the other folds,
     ``W_j(beta)^T = (G_{-j} + beta I)^{-1} C_{-j}``, and scored on fold ``j``
@@ -166,6 +177,8 @@ def cross_validate(folds: list[Statistics], ridges) -> torch.Tensor:
     betas = torch.as_tensor(list(ridges), dtype=folds[0].gram.dtype, device=folds[0].gram.device)
     if betas.ndim != 1 or betas.numel() == 0 or not bool((betas > 0).all()) or not bool(betas.isfinite().all()):
         raise ConfigError(f"ridges must be a non-empty list of finite numbers > 0, got {list(ridges)!r}", field="ridges")
+    if shape is not None:
+        folds = [scaled(f, shape.rsqrt()) for f in folds]
     total = Statistics.merged(folds)
     err = torch.zeros_like(betas)
     for f in folds:
@@ -185,9 +198,10 @@ def fit_selected(readout, parts: list[Statistics], ridges) -> tuple[Statistics, 
     samples; returns the merged statistics and ``{"ridge", "ridges", "cv_mse", "folds"}``."""
     from .validate import check_positive
     ridges = [check_positive("ridges[i]", b) for b in ridges]
-    mse = cross_validate(parts, ridges)
+    shape = readout.penalty(1.0)
+    mse = cross_validate(parts, ridges, shape if isinstance(shape, torch.Tensor) else None)
     best = ridges[int(torch.argmin(mse))]
     stats = Statistics.merged(parts)
     readout.ridge = best
-    readout.w_out.copy_(ridge_solve(stats, best))
+    readout.w_out.copy_(ridge_solve(stats, readout.penalty(best)))
     return stats, {"ridge": best, "ridges": ridges, "cv_mse": mse.tolist(), "folds": len(parts)}

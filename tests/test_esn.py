@@ -47,8 +47,9 @@ def test_several_sequences_equal_concatenation_with_washouts():
     assert stats.count == 60 + 90 + 45 - 3 * 7
 
 
-def _explicit_cv_mse(esn, seqs, washout, ridges, blocks=None):
-    """Leave-one-fold-out error from explicit feature matrices and lstsq on the augmented system."""
+def _explicit_cv_mse(esn, seqs, washout, ridges, blocks=None, shape=None):
+    """Leave-one-fold-out error from explicit feature matrices and lstsq on the augmented system
+    (the penalty ``beta * shape`` per feature, default ``beta`` on each)."""
     phis = [features_after_washout(esn, z, washout) for z, _ in seqs]
     ys = [y[washout:] for _, y in seqs]
     if blocks:                                           # fold j = time block j of every sequence
@@ -61,7 +62,8 @@ def _explicit_cv_mse(esn, seqs, washout, ridges, blocks=None):
             P = torch.cat([p for i, p in enumerate(phis) if i != j])
             Y = torch.cat([y for i, y in enumerate(ys) if i != j])
             F = P.shape[1]
-            A = torch.cat([P, beta ** 0.5 * torch.eye(F, dtype=f64)])
+            pen = beta * (torch.ones(F, dtype=f64) if shape is None else shape)
+            A = torch.cat([P, torch.diag(pen.sqrt())])
             W = torch.linalg.lstsq(A, torch.cat([Y, torch.zeros(F, Y.shape[1], dtype=f64)]), driver="gelsd").solution
             err += float(((phis[j] @ W - ys[j]) ** 2).sum())
         out.append(err / (sum(p.shape[0] for p in phis) * ys[0].shape[1]))
@@ -83,6 +85,43 @@ def test_cross_validation_matches_explicit_refits(folds):
     merged = Statistics.merged(parts)
     torch.testing.assert_close(merged.gram, whole.gram)
     assert merged.count == whole.count
+
+
+def test_an_input_ridge_factor_penalises_the_direct_input_weights_alone():
+    """Against lstsq on the system augmented by ``diag(sqrt(beta_f))``: the fit, the held-out errors,
+    and the RLS that continues the fit; the bias and the reservoir keep the ridge itself."""
+    from esn_torch.ridge import cross_validate
+    esn, plain = make(30, input_ridge_factor=0.01), make(30)
+    pen = esn.penalty(2.0)
+    assert plain.penalty(2.0) == 2.0 and pen.shape == (esn.n_features,)
+    assert torch.equal(pen[:-2], torch.full((esn.n_features - 2,), 2.0, dtype=f64)) and torch.allclose(pen[-2:], torch.tensor(0.02, dtype=f64))
+    z, y = lti_data(200)
+    stats = esn.fit(z[:120], y[:120], washout=10, ridge=2.0)
+    phi = features_after_washout(esn, z, 0)
+    A = torch.cat([phi[10:120], torch.diag(pen.sqrt())])
+    ref = torch.linalg.lstsq(A, torch.cat([y[10:120], torch.zeros(esn.n_features, 2, dtype=f64)])).solution.T
+    torch.testing.assert_close(esn.w_out, ref, rtol=1e-7, atol=1e-9)
+    plain.fit(z[:120], y[:120], washout=10, ridge=2.0)
+    assert not torch.allclose(plain.w_out, esn.w_out, atol=1e-3)       # the factor changes the fit
+    esn.ridge = 2.0
+    rls = esn.make_rls(stats)
+    for k in range(120, 200):
+        rls.update(esn.w_out, phi[k], y[k])
+    A = torch.cat([phi[10:], torch.diag(pen.sqrt())])
+    ref = torch.linalg.lstsq(A, torch.cat([y[10:], torch.zeros(esn.n_features, 2, dtype=f64)])).solution.T
+    torch.testing.assert_close(esn.w_out, ref, rtol=1e-5, atol=1e-7)
+    fresh = esn.make_rls()                                              # no data yet: P0 = diag(1 / beta_f)
+    torch.testing.assert_close(fresh.P, torch.diag(1.0 / pen))
+    seqs = [lti_data(T, seed=s) for s, T in ((1, 60), (2, 70), (3, 50))]
+    parts = esn.fold_statistics([z for z, _ in seqs], [y for _, y in seqs], washout=5)
+    ridges = [1e-3, 1e-1, 10.0]
+    got = cross_validate(parts, ridges, esn.penalty(1.0))
+    ref = _explicit_cv_mse(esn, seqs, 5, ridges, shape=esn.penalty(1.0))
+    torch.testing.assert_close(got, torch.tensor(ref, dtype=f64), rtol=1e-6, atol=1e-10)
+    stats, info = esn.fit_cv([z for z, _ in seqs], [y for _, y in seqs], washout=5, ridges=ridges)
+    torch.testing.assert_close(esn.w_out, ridge_solve(stats, esn.penalty(info["ridge"])))
+    with pytest.raises(ConfigError, match="input_ridge_factor"):
+        make(10, input_ridge_factor=0.0)
 
 
 def test_fit_cv_picks_a_larger_ridge_for_noisier_targets_and_fits_with_it():

@@ -439,6 +439,38 @@ def test_horizon_criterion_equals_explicit_refits_and_rollouts():
     assert esn.ridge == ridges[int(np.argmin(ref))]
 
 
+def test_the_input_ridge_factor_is_the_one_whose_readout_predicts_held_out_sequences_best():
+    from mpc.experiment.pipeline import INPUT_RIDGE_FACTORS, horizon_cv, recorded, select_input_ridge, start_inputs
+    cfg = tiny(steps=30, reservoir_size=25, washout=0, start="warm", horizon=5, train_states="all",
+               input_ridge_select="horizon")
+    sc = scenario_for(cfg)
+    trajs, Zs, Ys = collect_all(cfg, sc)
+    assert len(Zs) >= 3
+    starts, xus = start_inputs(sc, first_states(trajs)), recorded(trajs)
+    ref = []
+    for factor in INPUT_RIDGE_FACTORS:                                  # horizon_cv is tested against refits
+        esn = build_residual(cfg.replace(input_ridge_factor=factor), sc, Zs)
+        ref.append(horizon_cv(cfg, sc, esn, Zs, Ys, xus, starts=starts, ridges=[cfg.esn.ridge],
+                              folds="sequences")[1]["horizon_mse"][0])
+    esn = build_residual(cfg, sc, Zs)
+    info = select_input_ridge(cfg, sc, esn, Zs, Ys, xus, starts=starts)
+    np.testing.assert_allclose(info["input_ridge_horizon_mse"], ref, rtol=1e-12)
+    assert esn.input_ridge_factor == INPUT_RIDGE_FACTORS[int(np.argmin(ref))] == info["input_ridge_factor"]
+    assert esn.ridge == cfg.esn.ridge
+    fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)                      # what a run records and rebuilds
+    assert fitted.config.esn.input_ridge_factor == fitted.net.input_ridge_factor == info["input_ridge_factor"]
+    assert fitted.selection["input_ridge_factor"] == info["input_ridge_factor"]
+    # one sequence (its time blocks are no new starts), or a fixed rule: the configured factor stays
+    for kw in (dict(train_states="x0"), dict(input_ridge_select="fixed")):
+        c = cfg.replace(input_ridge_factor=0.5, **kw)
+        t, Z1, Y1 = collect_all(c, sc)
+        net = build_residual(c, sc, Z1)
+        assert select_input_ridge(c, sc, net, Z1, Y1, recorded(t), starts=start_inputs(sc, first_states(t))) == {}
+        assert net.input_ridge_factor == 0.5
+    with pytest.raises(ConfigError, match="input_ridge_select must be one of 'horizon', 'fixed'; got 'cv'"):
+        cfg.replace(input_ridge_select="cv")
+
+
 def test_the_memoryless_baselines_fit_and_learn_like_the_esn():
     from mpc.models import ResidualModel
     cfg = tiny(steps=40, residual="mlp", mlp_width=16, mlp_epochs=200)

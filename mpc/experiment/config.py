@@ -73,6 +73,14 @@ def _optional(name: str, value, check) -> None:
         check(name, value)
 
 
+class InputRidgeSelect(Mode):
+    """How phase 2 chooses the readout's input ridge factor: by the held-out N-step open-loop
+    prediction error over held-out training sequences ('horizon'), or the configured one ('fixed')."""
+
+    HORIZON = "horizon"
+    FIXED = "fixed"
+
+
 @dataclass(frozen=True)
 class FitConfig:
     """Phase 2: how the readout is fitted."""
@@ -84,6 +92,12 @@ class FitConfig:
     reservoir_select: ReservoirSelect = _f(ReservoirSelect.FIXED, "reservoir settings: 'fixed' (--leak-rate, --spectral-radius, "
                                         "--input-scaling) or 'cv' (the best of a small grid by the same "
                                         "held-out error as the ridge)", choices=ReservoirSelect)
+    input_ridge_select: InputRidgeSelect = _f(
+        InputRidgeSelect.FIXED, "the input ridge factor: 'fixed' (--input-ridge-factor) or 'horizon' (of 1, 0.32 "
+        "and 0.1, the one whose readout predicts held-out training sequences best N steps ahead under their "
+        "recorded inputs; with fewer than 3 sequences the configured one, since time blocks of one closed loop "
+        "do not test a new start). Not the default: on a four-tank plant it chose 0.1 and one start ended far "
+        "worse than the nominal controller (docs/benchmarks.md)", choices=InputRidgeSelect)
     washout: int = _f(0, "steps dropped at the start of each training sequence (the paper: 10, for a reservoir "
                          "started from zero; a warm start needs none)")
     fit: Fit = _f(Fit.RIDGE, "readout fit: 'ridge' (closed form) or 'sgd' (Adam)", choices=Fit)
@@ -102,6 +116,7 @@ class FitConfig:
     def __post_init__(self) -> None:
         RidgeSelect.parse("ridge_select", self.ridge_select)
         ReservoirSelect.parse("reservoir_select", self.reservoir_select)
+        InputRidgeSelect.parse("input_ridge_select", self.input_ridge_select)
         check_int("washout", self.washout, 0)
         Fit.parse("fit", self.fit)
         check_int("sgd_epochs", self.sgd_epochs, 1)

@@ -32,7 +32,7 @@ from ..errors import ConfigError
 from ..loop import Trajectory, run_closed_loop
 from ..models import ClosedFormJacobians, CompensatedModel, ResidualModel
 from ..models.trust import make_trust
-from .config import ExperimentConfig, Fit, ReservoirSelect, Residual, RidgeSelect
+from .config import ExperimentConfig, Fit, InputRidgeSelect, ReservoirSelect, Residual, RidgeSelect
 from .scenarios import Scenario, get_scenario
 
 #: Floor on the per-input standard deviation used to normalise ESN inputs, so
@@ -254,10 +254,15 @@ def horizon_cv(cfg: ExperimentConfig, sc: Scenario, esn: ESN, Zs, Ys, xus, *, st
     sets ``esn.ridge``; returns the statistics and ``{"ridge", "ridges", "horizon_mse", "folds"}``.
     """
     from esn_torch.fitting import fold_layout
+    from esn_torch.ridge import scaled
     Zs, Ys = list(Zs), list(Ys)
     fc, N = cfg.fitting, sc.settings.horizon
     parts = esn.fold_statistics(Zs, Ys, washout=fc.washout, folds=folds, starts=starts)
     by_sequence, k_folds = fold_layout(len(Zs), folds)
+    total = Statistics.merged(parts)
+    shape = esn.penalty(1.0)                                             # a penalty per feature: scaled features
+    d = shape.rsqrt() if isinstance(shape, torch.Tensor) else None
+    unscaled, parts = total, parts if d is None else [scaled(p, d) for p in parts]
     total = Statistics.merged(parts)
     model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Ys))   # an ESN
     seqs = esn.sequences(Zs, Ys, starts)
@@ -281,6 +286,7 @@ def horizon_cv(cfg: ExperimentConfig, sc: Scenario, esn: ESN, Zs, Ys, xus, *, st
         lam, V = torch.linalg.eigh(total.gram - part.gram)
         A = V.T @ (total.cross - part.cross)                              # (F, n_d)
         W = torch.einsum("fg,rg,gd->rdf", V, 1.0 / (lam.clamp_min(0)[None] + betas[:, None]), A)   # (R, n_d, F)
+        W = W if d is None else W * d                                    # back to the features' own scale
         x0 = torch.stack([X[i][k] for i, k in wins])
         s0 = torch.stack([S[i][k] for i, k in wins])
         n = [min(N, U[i].shape[0] - k) for i, k in wins]                 # windows end with the data
@@ -293,8 +299,8 @@ def horizon_cv(cfg: ExperimentConfig, sc: Scenario, esn: ESN, Zs, Ys, xus, *, st
     mse = err / count
     best = float(betas[int(torch.argmin(torch.nan_to_num(mse, nan=float("inf"))))])
     esn.ridge = best
-    esn.w_out.copy_(ridge_solve(total, best))
-    return total, {"ridge": best, "ridges": [float(b) for b in betas], "horizon_mse": mse.tolist(),
+    esn.w_out.copy_(ridge_solve(unscaled, esn.penalty(best)))
+    return unscaled, {"ridge": best, "ridges": [float(b) for b in betas], "horizon_mse": mse.tolist(),
                    "cv_mse": mse.tolist(), "folds": len(parts)}
 
 
@@ -304,7 +310,40 @@ RESERVOIR_GRID = tuple({"leak_rate": a, "spectral_radius": r, "input_scaling": s
                        for a in (0.4, 1.0) for r in (1.0, 0.5) for s in (1.0, 0.5))
 
 #: The settings that selection may choose, so a config records them from the network.
-CHOSEN_SETTINGS = ("ridge", "leak_rate", "spectral_radius", "input_scaling")
+CHOSEN_SETTINGS = ("ridge", "leak_rate", "spectral_radius", "input_scaling", "input_ridge_factor")
+
+#: Input ridge factors ``input_ridge_select="horizon"`` chooses from: the ridge itself, and a half
+#: and a whole decade lighter on the direct input weights (the affine part of the residual).
+INPUT_RIDGE_FACTORS = (1.0, 10.0 ** -0.5, 0.1)
+
+#: Fewest training sequences for which the input ridge factor is chosen: each is held out in turn.
+MIN_SELECTION_SEQUENCES = 3
+
+
+def select_input_ridge(cfg: ExperimentConfig, sc: Scenario, esn: ESN, Zs, Ys, xus, *, starts=None) -> dict:
+    """With ``cfg.fitting.input_ridge_select == "horizon"``: the input ridge factor of
+    :data:`INPUT_RIDGE_FACTORS` whose readout (at the configured ridge) predicts held-out training
+    sequences best ``N`` steps ahead (:func:`horizon_cv`, one fold per sequence), set as
+    ``esn.input_ridge_factor``; returns ``{"input_ridge_factor", "input_ridge_factors",
+    "input_ridge_horizon_mse"}``, or ``{}`` where the configured factor stays: a fixed rule, no
+    reservoir or no direct input weights, fewer than :data:`MIN_SELECTION_SEQUENCES` sequences
+    (time blocks of one closed loop are not new starts: on this package's scenarios choosing by
+    them lost), or no recorded states and inputs ``xus``."""
+    Zs = list(Zs)
+    if (cfg.fitting.input_ridge_select != InputRidgeSelect.HORIZON or not isinstance(esn, ESN)
+            or not esn.reservoir_size or not esn.input_to_readout or len(Zs) < MIN_SELECTION_SEQUENCES
+            or xus is None):
+        return {}
+    ridge, configured, mse = esn.ridge, esn.input_ridge_factor, []
+    for factor in INPUT_RIDGE_FACTORS:
+        esn.input_ridge_factor = factor
+        _, info = horizon_cv(cfg, sc, esn, Zs, Ys, xus, starts=starts, ridges=[ridge], folds="sequences")
+        mse.append(info["horizon_mse"][0])
+    esn.ridge = ridge
+    finite = np.isfinite(np.asarray(mse, dtype=float))
+    best = INPUT_RIDGE_FACTORS[int(np.argmin(np.where(finite, mse, np.inf)))] if finite.any() else configured
+    esn.input_ridge_factor = best
+    return {"input_ridge_factor": best, "input_ridge_factors": list(INPUT_RIDGE_FACTORS), "input_ridge_horizon_mse": mse}
 
 
 @dataclass(frozen=True)
@@ -345,8 +384,10 @@ def fit_esn(cfg: ExperimentConfig, sc: Scenario, Zs, Ys, *, trajs=None, x0s=None
     best, rows = None, []
     for cand in candidates:
         esn = build_residual(cand, sc, Zs)
+        chosen_input = select_input_ridge(cand, sc, esn, Zs, Ys, xus, starts=starts)
         fit = fit_readout(cand, esn, Zs, Ys, starts=starts, sc=sc, xus=xus)
-        score = min(fit.selection["cv_mse"]) if fit.selection else 0.0
+        fit = ReadoutFit(fit.stats, fit.selection | chosen_input)
+        score = min(fit.selection["cv_mse"]) if "cv_mse" in fit.selection else 0.0
         if len(candidates) > 1:
             rows.append({k: getattr(esn, k) for k in CHOSEN_SETTINGS} | {"cv_mse": score})
         if best is None or score < best[0]:

@@ -1,0 +1,127 @@
+"""Two plants written from the README alone, as a user brings one: the defaults were not chosen
+on them, and they are not used to choose any. They check what the defaults do on plants of
+another kind (``docs/benchmarks.md``, *Plants no setting was chosen on*):
+
+    python benchmarks/never_worse.py --scenarios benchmarks.user_plants:quad_tank benchmarks.user_plants:maglev
+
+- ``quad_tank``: the quadruple-tank level process (Johansson's constants, minimum-phase
+  setting), ``x = [h1, h2, h3, h4]`` (cm), ``u = [v1, v2]`` pump voltages (V), dt = 10 s; the
+  practitioner's outlet areas 20 % low, pump gains 12 % high, valve splits 14 % / 17 % low;
+  ``u_ref``, ``R_delta`` and soft level bounds set.
+- ``maglev``: a steel ball under an electromagnet (open-loop unstable), ``x = [gap y (cm),
+  velocity v (cm/s, + away from the magnet), coil current i (A)]``, ``u`` the coil voltage (V),
+  dt = 0.01 s; the practitioner's force constant 20 % low, magnet offset 25 % low, coil
+  resistance 15 % high, inductance 25 % high, no air drag.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from mpc import DynamicsModel, MPCSettings, linearize_at, rk4
+from mpc.experiment import Scenario
+
+G = 981.0
+TANK_DT = 10.0
+TRUE = dict(A=(28.0, 32.0, 28.0, 32.0), a=(0.071, 0.057, 0.071, 0.057), k=(3.33, 3.35), gam=(0.70, 0.60))
+# the practitioner's parameters: outlet areas 20 % low, pump gains 12 % high, valve splits 14 % / 17 % low
+PRACT = dict(A=(28.0, 32.0, 28.0, 32.0), a=(0.057, 0.046, 0.057, 0.046), k=(3.73, 3.75), gam=(0.60, 0.50))
+
+
+def tank_rhs(x, u, p):
+    A, a, k, (g1, g2) = p["A"], p["a"], p["k"], p["gam"]
+    q = [a[i] * torch.sqrt(2 * G * torch.clamp(x[..., i], min=1e-3)) for i in range(4)]   # outflows
+    v1, v2 = u[..., 0], u[..., 1]
+    return torch.stack([(-q[0] + q[2] + g1 * k[0] * v1) / A[0],
+                        (-q[1] + q[3] + g2 * k[1] * v2) / A[1],
+                        (-q[2] + (1 - g2) * k[1] * v2) / A[2],
+                        (-q[3] + (1 - g1) * k[0] * v1) / A[3]], dim=-1)
+
+
+def steady_state(v, p=TRUE):
+    (a1, a2, a3, a4), (k1, k2), (g1, g2) = p["a"], p["k"], p["gam"]
+    v1, v2 = v
+    h3 = ((1 - g2) * k2 * v2 / a3) ** 2 / (2 * G)
+    h4 = ((1 - g1) * k1 * v1 / a4) ** 2 / (2 * G)
+    h1 = ((g1 * k1 * v1 + (1 - g2) * k2 * v2) / a1) ** 2 / (2 * G)
+    h2 = ((g2 * k2 * v2 + (1 - g1) * k1 * v1) / a2) ** 2 / (2 * G)
+    return np.array([h1, h2, h3, h4])
+
+
+class QuadTank(DynamicsModel):
+    n_x, n_u = 4, 2
+
+    def rhs(self, x, u):
+        return tank_rhs(x, u, TRUE)
+
+    def stage(self, x, u, ctx=None):
+        return rk4(self.rhs, x, u, TANK_DT, 4)
+
+
+def quad_tank() -> Scenario:
+    plant = QuadTank()
+    u_op = np.array([3.0, 3.0])
+    x_op = steady_state(u_op)                                   # [12.26, 12.78, 1.63, 1.41]
+    practitioner = lambda x, u: tank_rhs(x, u, PRACT)
+    nominal = linearize_at(practitioner, x_op, u_op, dt=TANK_DT)     # affine, exact discretisation
+    settings = MPCSettings(horizon=20, Q=np.diag([1.0, 1.0, 0.1, 0.1]), R=0.1 * np.eye(2),
+                           u_min=[0.0, 0.0], u_max=[6.0, 6.0], u_ref=u_op, R_delta=np.diag([1.0, 1.0]),
+                           x_min=[0.0, 0.0, 0.0, 0.0], x_max=[14.0, 14.0, 20.0, 20.0])
+    return Scenario(name="quad_tank", description="quadruple tank, Johansson's constants, nominal model 12-20 % off",
+                    plant=plant, nominal=nominal, settings=settings,
+                    x0=steady_state([2.0, 2.0]), reference=x_op, steps=60, dt=TANK_DT,
+                    B_n=torch.eye(4, dtype=torch.float64), B_z=torch.eye(6, dtype=torch.float64),
+                    train_x0=[steady_state(v) for v in [(1.5, 2.0), (4.0, 3.5), (3.0, 2.0), (2.0, 3.5)]],
+                    test_x0=[steady_state(v) for v in [(2.5, 3.5), (3.5, 2.5), (1.8, 1.8), (3.8, 3.8),
+                                                       (2.2, 3.0), (3.2, 2.2)]],
+                    state_range=np.array([20.0, 20.0, 5.0, 5.0]),
+                    state_names=("h1", "h2", "h3", "h4"), input_names=("v1", "v2"))
+
+
+D, R_COIL, L_COIL, B_AIR = 0.2, 10.0, 0.4, 1.0
+C_FORCE = G * (D + np.log1p(np.exp(10.0)) / 10.0) ** 2         # so that i = 1 A holds the ball at y = 1 cm
+MAGLEV_DT = 0.01
+
+
+def maglev_rhs(x, u, c=C_FORCE, d=D, r=R_COIL, l=L_COIL, b=B_AIR):
+    y, v, i = x[..., 0], x[..., 1], x[..., 2]
+    gap = d + torch.nn.functional.softplus(y, beta=10.0)   # ~ y + d above 0.3 cm; bounded force at contact
+    acc = G - c * i ** 2 / gap ** 2 - b * v
+    di = (u[..., 0] - r * i) / l
+    return torch.stack([v, acc, di], dim=-1)
+
+
+class MagLev(DynamicsModel):
+    n_x, n_u = 3, 1
+
+    def rhs(self, x, u):
+        return maglev_rhs(x, u)
+
+    def stage(self, x, u, ctx=None):
+        return rk4(self.rhs, x, u, MAGLEV_DT, 4)
+
+
+def held(y):
+    """The ball at rest at gap y, held there by the true plant's current."""
+    gap = D + np.log1p(np.exp(10.0 * y)) / 10.0
+    return np.array([y, 0.0, gap * np.sqrt(G / C_FORCE)])
+
+
+def maglev() -> Scenario:
+    plant = MagLev()
+    x_op, u_op = np.array([1.0, 0.0, 1.0]), np.array([10.0])
+    # the practitioner's model: force constant 20 % low, magnet offset 25 % low, coil resistance 15 % high,
+    # inductance 25 % high, no air drag; linearised at the operating point, exact discretisation
+    practitioner = lambda x, u: maglev_rhs(x, u, c=0.8 * C_FORCE, d=0.75 * D, r=1.15 * R_COIL,
+                                           l=1.25 * L_COIL, b=0.0)
+    nominal = linearize_at(practitioner, x_op, u_op, dt=MAGLEV_DT)
+    settings = MPCSettings(horizon=20, Q=np.diag([100.0, 0.01, 1.0]), R=np.array([[0.01]]), u_ref=u_op,
+                           u_min=0.0, u_max=25.0, x_min=[0.3, -np.inf, 0.0], x_max=[2.5, np.inf, np.inf])
+    return Scenario(name="maglev", description="magnetic levitation against a linearisation with 15-25 % wrong "
+                                               "parameters", plant=plant, nominal=nominal, settings=settings,
+                    x0=held(1.5), reference=x_op, steps=100, dt=MAGLEV_DT,
+                    B_n=torch.eye(3, dtype=torch.float64), B_z=torch.eye(4, dtype=torch.float64),
+                    train_x0=[held(0.7), held(1.3)],
+                    test_x0=[held(0.6), held(0.8), held(1.2), held(1.4), np.array([1.2, 5.0, 1.0])],
+                    state_range=np.array([1.0, 20.0, 1.0]),
+                    state_names=("gap", "velocity", "current"), input_names=("voltage",))
