@@ -178,3 +178,16 @@ def test_reset_of_a_warm_started_model_needs_the_initial_state():
     warm.reset(x0)
     z = torch.cat([x0, torch.tensor([1.0], dtype=f64)])                 # B_z = I: z = [x0; u_rest]
     torch.testing.assert_close(warm.state, warm.esn.step(z, warm.state), rtol=0, atol=1e-9)
+
+
+def test_the_closed_loop_figure_labels_the_trust_weights_by_the_names_given():
+    from mpc.experiment import plotting
+    from mpc.loop import Trajectory
+    T = 4
+    tr = Trajectory(np.zeros((T + 1, 2)), np.zeros((T, 1)), np.zeros((T, 2)), np.zeros(T), np.zeros(T), np.zeros(0),
+                    trust=np.ones((T, 2)))
+    fig = plotting.fig4({"compensated": tr}, 0.1, ("angle", "rate"), ("torque",), output_names=("angle", "rate"))
+    labels = [t.get_text() for t in fig.axes[-1].get_legend().get_texts()]
+    assert labels == ["compensated: angle", "compensated: rate"]
+    fig = plotting.fig4({"compensated": tr}, 0.1)
+    assert [t.get_text() for t in fig.axes[-1].get_legend().get_texts()] == ["compensated: output 0", "compensated: output 1"]

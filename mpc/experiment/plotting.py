@@ -11,10 +11,11 @@ from matplotlib.figure import Figure
 COLORS = {"nominal": "tab:blue", "compensated": "tab:orange", "oracle": "tab:green", "phase1": "tab:gray"}
 
 
-def fig4(trajs: dict, dt: float, state_names=None, input_names=None, title: str = "") -> Figure:
+def fig4(trajs: dict, dt: float, state_names=None, input_names=None, title: str = "", output_names=None) -> Figure:
     """Every state and every input over time, one panel each, a line per controller
     (``trajs``: name -> :class:`~mpc.Trajectory`); labelled with the scenario's names. A last
-    panel shows the trust weights of the controllers that have them, one line per output."""
+    panel shows the trust weights of the controllers that have them, one line per residual
+    output (labelled ``output_names``, by default ``output i``)."""
     first = next(iter(trajs.values()))
     nx, nu = first.x.shape[1], first.u.shape[1]
     state_names = list(state_names or [f"x{i}" for i in range(nx)])
@@ -27,7 +28,7 @@ def fig4(trajs: dict, dt: float, state_names=None, input_names=None, title: str 
         t = np.arange(len(tr.trust)) * dt
         for i in range(tr.trust.shape[1]):
             axes[-1].step(t, tr.trust[:, i], where="post", color=COLORS.get(name), alpha=1.0 - 0.5 * i / tr.trust.shape[1],
-                          label=f"{name}: output {i}")
+                          label=f"{name}: " + (output_names[i] if output_names is not None else f"output {i}"))
     if trusted:
         axes[-1].set_ylabel("trust weight")
         axes[-1].set_ylim(-0.05, 1.05)
