@@ -51,6 +51,9 @@ def build_parser() -> OneLineParser:
     p.add_argument("--gap", metavar="SCENARIO", default=None,
                    help="only run the nominal and the oracle controller of SCENARIO and print their costs "
                         "(how much there is to recover, before any training)")
+    p.add_argument("--measurement-noise", type=float, default=None,
+                   help="with --gap: Gaussian sensor noise, std as a fraction of each state's range (a trained run "
+                        "is evaluated with the noise it was trained with)")
     add_threads_arg(p)
     return p
 
@@ -87,12 +90,13 @@ def load_run(run_dir: Path):
     return cfg, sc, esn, Z, Y, [np.asarray(x) for x in x0s] if x0s is not None else None
 
 
-def show_gap(name: str) -> int:
+def show_gap(name: str, measurement_noise: float | None = None) -> int:
     try:
-        sc = scenario_for(ExperimentConfig(scenario=name))
+        cfg = ExperimentConfig(scenario=name).replace(measurement_noise=measurement_noise)
+        sc = scenario_for(cfg)
     except EsnMpcError as err:
         return cli_config_error(PROG, err)
-    g = baseline_gap(sc)
+    g = baseline_gap(sc, cfg)
     print(f"scenario {name}: nominal cost {g['nominal']:.2f}, oracle cost {g['oracle']:.2f}, "
           f"nominal / oracle = {g['ratio']:.4f} (from x0 = {sc.x0.tolist()}, {sc.steps} steps)")
     return 0
@@ -104,7 +108,10 @@ def main(argv=None) -> int:
         return cli_config_error(PROG, ConfigError("--threads and --workers must be >= 1"))
     with limited_threads(ns.threads):
         if ns.gap is not None:
-            return show_gap(ns.gap)
+            return show_gap(ns.gap, ns.measurement_noise)
+        if ns.measurement_noise is not None:
+            return cli_config_error(PROG, ConfigError("--measurement-noise goes with --gap: a trained run is "
+                                                      "evaluated with the noise it was trained with"))
         try:                                             # everything that can be refused, before any work
             run_dir = Path(ns.run_dir) if ns.run_dir else latest_run(Path(ns.runs_root))
             if (run_dir / "metrics.json").exists() and not ns.overwrite:

@@ -83,6 +83,8 @@ BAD = [
     (["--trust", "horizon", "--trust-leverage", "2"], "--trust-leverage weighs the 'one_step' trust"),
     (["--input-gain-floor", "-0.5"], "--input-gain-floor must be"),
     (["--excitation", "1.5"], "--excitation must be"),
+    (["--input-ridge-factor", "0"], "--input-ridge-factor must be"),
+    (["--input-ridge-select", "cv"], "--input-ridge-select must be one of"),
 ]
 
 
@@ -101,6 +103,22 @@ def test_bad_settings_fail_at_once_with_one_line(tmp_path, monkeypatch, capsys, 
     assert code == 2, err
     assert message in err and len(err.splitlines()) == 1 and err.startswith("train.py: error: ")
     assert not (tmp_path / "runs").exists()                            # before any work
+
+
+def test_the_gap_takes_measurement_noise_and_a_run_does_not(tmp_path, monkeypatch, capsys):
+    sys.path.insert(0, str(ROOT))
+    import evaluate
+
+    monkeypatch.chdir(tmp_path)
+    assert evaluate.main(["--gap", "physical", "--measurement-noise", "0.01"]) == 0
+    noisy = capsys.readouterr().out
+    assert evaluate.main(["--gap", "physical"]) == 0
+    clean = capsys.readouterr().out
+    assert noisy.startswith("scenario physical: nominal cost") and noisy != clean      # the noise reached the loops
+    assert evaluate.main(["--measurement-noise", "0.01"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == ("evaluate.py: error: --measurement-noise goes with --gap: a trained run is evaluated with the "
+                   "noise it was trained with")
 
 
 def test_tune_without_optuna_says_how_to_get_it(tmp_path, monkeypatch, capsys):
