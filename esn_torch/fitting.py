@@ -264,8 +264,10 @@ class ReadoutFitting:
         ``forgetting = 1``); without, ``P0 = diag(1 / beta)``.
         """
         ridge = self.ridge if ridge is None else ridge
-        rls = RLS(self.n_features, forgetting=forgetting, ridge=ridge, dtype=self.vals.dtype, device=self.vals.device)
         pen = self.penalty(ridge)
+        bound = float((1.0 / pen).sum()) if isinstance(pen, torch.Tensor) else None   # the prior's own trace
+        rls = RLS(self.n_features, forgetting=forgetting, ridge=ridge, dtype=self.vals.dtype, device=self.vals.device,
+                  max_trace=bound)
         if stats is not None:
             chol = torch.linalg.cholesky(regularised(stats.gram, pen))
             rls.reset(torch.cholesky_inverse(chol))

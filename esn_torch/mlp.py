@@ -154,11 +154,11 @@ class MLPFeatures(nn.Module):
             stats.add(self.features(z), y)
         return stats
 
-    @torch.no_grad()
     def penalty(self, ridge: float) -> float:
         """The readout's ridge penalty: ``ridge`` on every feature."""
         return ridge
 
+    @torch.no_grad()
     def fit(self, inputs, targets, *, washout: int = 0, ridge: float | None = None, starts=None) -> Statistics:
         """The readout on the current features in closed form; returns the statistics (for RLS)."""
         ridge = self.ridge if ridge is None else check_positive("ridge", ridge)

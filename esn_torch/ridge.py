@@ -198,10 +198,11 @@ def fit_selected(readout, parts: list[Statistics], ridges) -> tuple[Statistics, 
     samples; returns the merged statistics and ``{"ridge", "ridges", "cv_mse", "folds"}``."""
     from .validate import check_positive
     ridges = [check_positive("ridges[i]", b) for b in ridges]
-    shape = readout.penalty(1.0)
+    penalty = getattr(readout, "penalty", lambda beta: beta)             # a readout of one's own may have none
+    shape = penalty(1.0)
     mse = cross_validate(parts, ridges, shape if isinstance(shape, torch.Tensor) else None)
     best = ridges[int(torch.argmin(mse))]
     stats = Statistics.merged(parts)
     readout.ridge = best
-    readout.w_out.copy_(ridge_solve(stats, readout.penalty(best)))
+    readout.w_out.copy_(ridge_solve(stats, penalty(best)))
     return stats, {"ridge": best, "ridges": ridges, "cv_mse": mse.tolist(), "folds": len(parts)}

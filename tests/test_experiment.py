@@ -391,12 +391,14 @@ def test_compensation_beats_the_nominal_controller_end_to_end():
     assert ev.recovered_fraction > 0.3, J
 
 
-def test_horizon_criterion_equals_explicit_refits_and_rollouts():
+@pytest.mark.parametrize("factor", [1.0, 0.1])
+def test_horizon_criterion_equals_explicit_refits_and_rollouts(factor):
     """The N-step open-loop criterion against a direct computation: for each time block and
-    penalty, a readout refitted by least squares without the block, and predictions by stepping
-    the model's definition (``ESN.step``, features, readout, guard) from each held-out step."""
+    penalty, a readout refitted by least squares without the block (the penalty per feature of
+    ``input_ridge_factor``), and predictions by stepping the model's definition (``ESN.step``,
+    features, readout, guard) from each held-out step."""
     from mpc.experiment.pipeline import horizon_cv, recorded
-    cfg = tiny(steps=30, reservoir_size=25, washout=0, start="warm", horizon=5)
+    cfg = tiny(steps=30, reservoir_size=25, washout=0, start="warm", horizon=5, input_ridge_factor=factor)
     sc = scenario_for(cfg)
     trajs, Zs, Ys = collect_all(cfg, sc)
     xus = recorded(trajs)
@@ -423,7 +425,9 @@ def test_horizon_criterion_equals_explicit_refits_and_rollouts():
         err, count = 0.0, 0
         for block in blocks:
             keep = torch.tensor([k for k in range(30) if k not in set(block.tolist())])
-            A = torch.cat([Phi[keep], beta ** 0.5 * torch.eye(Phi.shape[1], dtype=f64)])
+            shape = torch.ones(Phi.shape[1], dtype=f64)
+            shape[-Z.shape[1]:] = factor                                 # the direct input weights
+            A = torch.cat([Phi[keep], torch.diag((beta * shape) ** 0.5)])
             W = torch.linalg.lstsq(A, torch.cat([Y[keep], torch.zeros(Phi.shape[1], 2, dtype=f64)])).solution.T
             for k in block.tolist():
                 x, s = X[k], S[k]

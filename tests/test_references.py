@@ -39,7 +39,6 @@ def test_summarise_against_hand_computed_means_and_counts():
     assert out["recovered_fraction_std"] == pytest.approx(np.std(every))
     assert out["recovered_fraction_min"] == pytest.approx(0.5)
     assert out["nominal_cost_mean"] == pytest.approx(15.0) and out["oracle_cost_mean"] == pytest.approx(8.0)
-
     assert out["ridges"] == [1e-4, 1e-2]
     # a diverged nominal loop counts and leaves its start without fractions
     results[0] = dict(results[0], nominal=None)
@@ -47,6 +46,7 @@ def test_summarise_against_hand_computed_means_and_counts():
     assert out["diverged"] == 2
     assert out["states"][0]["recovered_fraction_mean"] is None
     assert out["recovered_fraction_mean"] == pytest.approx(np.mean(rf1))
+
 
 def test_summarise_counts_the_compensated_loops_that_left_the_state_bounds_more_than_the_nominal_one():
     results = [
@@ -63,6 +63,8 @@ def test_summarise_counts_the_compensated_loops_that_left_the_state_bounds_more_
     assert out["violating_more_than_nominal"] == 2                      # (0, 1) and (1, 1)
     assert out["nominal_violation_max"] == 0.2 and out["compensated_violation_max"] == 0.3
     assert out["states"][0]["compensated_violation_max"] == 0.3 and out["states"][1]["nominal_violation"] == 0.0
+    results[0] = dict(results[0], nominal=None, nominal_violation=None)  # a diverged nominal loop: no yardstick
+    assert summarise(results)["violating_more_than_nominal"] == 1       # (1, 1) alone
     for r in results:                                                   # no bounds: nothing to say
         r.pop("compensated_violation", None)
     assert "violating_more_than_nominal" not in summarise(results)

@@ -173,8 +173,9 @@ def _violations(results: list[dict], base: dict, top) -> dict:
     comp = [r for r in results if r["kind"] == JobKind.COMPENSATED and r.get("compensated_violation") is not None]
     if not comp:
         return {}
-    nom = lambda r: base.get(r["state"], {}).get("nominal_violation") or 0.0
-    more = sum(r["compensated_violation"] > (1 + MORE_VIOLATION) * nom(r) + 1e-6 for r in comp)
+    nom = lambda r: base.get(r["state"], {}).get("nominal_violation")
+    more = sum(r["compensated_violation"] > (1 + MORE_VIOLATION) * nom(r) + 1e-6
+               for r in comp if nom(r) is not None)                   # a diverged nominal loop: no yardstick
     return {"nominal_violation_max": top(b.get("nominal_violation") for b in base.values()),
             "compensated_violation_max": top(r["compensated_violation"] for r in comp),
             "violating_more_than_nominal": int(more)}

@@ -335,13 +335,19 @@ def select_input_ridge(cfg: ExperimentConfig, sc: Scenario, esn: ESN, Zs, Ys, xu
             or xus is None):
         return {}
     ridge, configured, mse = esn.ridge, esn.input_ridge_factor, []
-    for factor in INPUT_RIDGE_FACTORS:
-        esn.input_ridge_factor = factor
-        _, info = horizon_cv(cfg, sc, esn, Zs, Ys, xus, starts=starts, ridges=[ridge], folds="sequences")
-        mse.append(info["horizon_mse"][0])
-    esn.ridge = ridge
+    try:
+        for factor in INPUT_RIDGE_FACTORS:
+            esn.input_ridge_factor = factor
+            _, info = horizon_cv(cfg, sc, esn, Zs, Ys, xus, starts=starts, ridges=[ridge], folds="sequences")
+            mse.append(info["horizon_mse"][0])
+    finally:
+        esn.ridge, esn.input_ridge_factor = ridge, configured
     finite = np.isfinite(np.asarray(mse, dtype=float))
-    best = INPUT_RIDGE_FACTORS[int(np.argmin(np.where(finite, mse, np.inf)))] if finite.any() else configured
+    if not finite.any():
+        warnings.warn(f"no input ridge factor predicted the held-out sequences finitely ({mse}); keeping "
+                      f"{configured:g}", ResultWarning, stacklevel=2)
+        return {}
+    best = INPUT_RIDGE_FACTORS[int(np.argmin(np.where(finite, mse, np.inf)))]
     esn.input_ridge_factor = best
     return {"input_ridge_factor": best, "input_ridge_factors": list(INPUT_RIDGE_FACTORS), "input_ridge_horizon_mse": mse}
 
