@@ -10,7 +10,7 @@ from conftest import compensated_model
 from mpc import ConfigError, run_closed_loop
 from mpc.experiment import ExperimentConfig
 from mpc.experiment.pipeline import collect_all, fit_esn, make_baselines, make_compensated, scenario_for
-from mpc.models.trust import HorizonTrust, OneStepTrust, _argmin_on_grid, make_trust
+from mpc.models.trust import BothTrust, HorizonTrust, OneStepTrust, _argmin_on_grid, make_trust
 
 f64 = torch.float64
 
@@ -29,6 +29,36 @@ def test_one_step_trust_is_the_weighted_least_squares_coefficient():
     assert ls[0] > 0 > ls[1]                                                 # one kept, one clipped
     assert torch.allclose(rules[0].tau, ls.clamp(0, 1), atol=1e-12)
     assert torch.allclose(rules[1].tau, (1.25 * ls).clamp(0, 1), atol=1e-12) and rules[1].gain == 1.25
+
+
+def test_a_shared_weight_is_the_smallest_of_the_outputs_own_and_both_is_the_smaller_rule():
+    g = torch.Generator().manual_seed(2)
+    d = torch.randn(40, 3, generator=g, dtype=f64)
+    y = d * torch.tensor([0.9, 0.3, -0.2], dtype=f64) + 0.1 * torch.randn(40, 3, generator=g, dtype=f64)
+    own, shared = OneStepTrust(memory=8.0), OneStepTrust(memory=8.0, shared=True)
+    for t in (own, shared):
+        t.start(3, f64)
+    for k in range(40):
+        a = own.observe(None, None, None, None, None, d[k], y[k], None)
+        b = shared.observe(None, None, None, None, None, d[k], y[k], None)
+        assert torch.equal(b, a.min().expand(3))                            # the least-trusted output's, for all
+    assert float(own.tau.max()) > 0.5 > float(own.tau.min()) == 0.0        # the outputs differ, so the test bites
+    model = compensated_model(30)
+    both, parts = BothTrust(memory=5.0, horizon=4), (OneStepTrust(memory=5.0), HorizonTrust(memory=5.0, horizon=4))
+    for t in (both, *parts):
+        t.start(2, f64)
+    x = torch.tensor([0.5, -0.2], dtype=f64)
+    s = model.esn.initial_state(z=model.z(x, torch.zeros(1, dtype=f64)))
+    for k in range(12):
+        u = torch.randn(1, generator=g, dtype=f64)
+        x_next = model.nominal.stage(x, u) + 0.1 * x
+        dk, yk = 0.05 * torch.randn(2, generator=g, dtype=f64), 0.03 * torch.randn(2, generator=g, dtype=f64)
+        got = both.observe(model, x, u, s, x_next, dk, yk, None)
+        one, window = (t.observe(model, x, u, s, x_next, dk, yk, None) for t in parts)
+        torch.testing.assert_close(got, torch.minimum(one, window), rtol=0, atol=0)
+        s = model.esn.step(model.z(x, u), s)
+        x = x_next
+    assert make_trust("both", horizon=4, shared=True).shared and isinstance(make_trust("both", horizon=4), BothTrust)
 
 
 def test_one_step_trust_leverage_divides_the_weight():
@@ -105,7 +135,7 @@ def fitted():
     return cfg, sc, esn, stats, Ys, nominal
 
 
-@pytest.mark.parametrize("rule", ["one_step", "horizon"])
+@pytest.mark.parametrize("rule", ["one_step", "horizon", "both"])
 def test_a_wrong_readout_ends_no_worse_than_nominal(fitted, rule):
     """The fitted readout negated predicts the opposite of the residual: planned with in full it is far
     worse than the nominal model; with the trust on, the weights fall to about 0 within a few steps
@@ -198,7 +228,8 @@ def test_input_gain_floor_keeps_the_nominal_direction():
         compensated_model(30, input_gain_floor=-1.0)
 
 
-@pytest.mark.parametrize("learns, trust", [(True, "one_step"), (True, "leverage"), (True, None), (False, "one_step")])
+@pytest.mark.parametrize("learns, trust", [(True, "one_step"), (True, "leverage"), (True, "shared"), (True, None),
+                                          (False, "one_step")])
 def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(learns, trust):
     """A model that observes through the compiled kernel (target, RLS correction, one-step trust in
     one call) against a copy that takes the numpy/torch path, transition by transition: the same
@@ -206,7 +237,7 @@ def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(le
     that path (the update skipped and counted) in both."""
     from esn_torch import RLS
     rules = {"one_step": lambda: OneStepTrust(memory=5.0, gain=0.5), "leverage": lambda: OneStepTrust(memory=5.0, leverage=0.3),
-             None: lambda: None}
+             "shared": lambda: OneStepTrust(memory=5.0, gain=0.5, shared=True), None: lambda: None}
     model = compensated_model(30, trust=rules[trust](),
                               learner=RLS(34, forgetting=0.98, ridge=1.0, dtype=f64) if learns else None)
     models = [model, copy.deepcopy(model)]

@@ -183,8 +183,11 @@ class ControlConfig:
     trust: TrustRule = _f(TrustRule.ONE_STEP, "how far the compensated model's plan leans on the residual, a weight per output in "
                                "[0, 1] earned online: 'horizon' (the weight whose open-loop predictions over the "
                                "last N measured steps erred least), 'one_step' (the least-squares weight of the "
-                               "measured residual on the predicted one) or 'off' (always the full residual)",
+                               "measured residual on the predicted one), 'both' (the smaller of the two) or 'off' "
+                               "(always the full residual)",
                     choices=TrustRule)
+    trust_shared: bool = _f(False, "one trust weight for every output, the smallest of theirs (no output's residual "
+                                   "dropped while the outputs it was fitted with keep theirs)")
     trust_init: float = _f(1.0, "the trust weight before anything is measured, in [0, 1]")
     trust_memory: float = _f(20.0, "steps the trust's averages remember (>= 1)")
     trust_gain: float = _f(DEFAULT_GAIN, "'one_step' trust: the weight is this times the least-squares coefficient of the "
@@ -215,12 +218,13 @@ class ControlConfig:
         _bool("hard_state_bounds", self.hard_state_bounds)
         check_number("forgetting", self.forgetting, low=0.0, high=1.0, low_open=True)
         TrustRule.parse("trust", self.trust)
+        _bool("trust_shared", self.trust_shared)
         check_number("trust_init", self.trust_init, low=0.0, high=1.0)
         check_number("trust_memory", self.trust_memory, low=1.0)
         check_positive("trust_leverage", self.trust_leverage, allow_zero=True)
         check_positive("trust_gain", self.trust_gain)
         _optional("input_gain_floor", self.input_gain_floor, lambda n, v: check_positive(n, v, allow_zero=True))
-        if self.trust_leverage and self.trust != TrustRule.ONE_STEP:
+        if self.trust_leverage and self.trust not in (TrustRule.ONE_STEP, TrustRule.BOTH):
             raise ConfigError("trust_leverage weighs the 'one_step' trust; got trust "
                               f"{self.trust!r}", field="trust_leverage")
         check_int("oracle_sqp_iters", self.oracle_sqp_iters, 1)

@@ -483,6 +483,7 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
     c = cfg.control
     learner = esn.make_rls(stats, forgetting=c.forgetting) if c.online else None
     trust = make_trust(c.trust, init=c.trust_init, memory=c.trust_memory, horizon=sc.settings.horizon,
+                       shared=c.trust_shared,
                        leverage=c.trust_leverage, gain=c.trust_gain)
     if esn.memoryless:
         model = ResidualModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y), learner=learner,

@@ -212,7 +212,7 @@ class LearnsResidual:
         if learner is not None:
             learner.corrected()
         if trust is not None:
-            trust.tau = torch.from_numpy(tau)
+            trust.tau = torch.from_numpy(trust.share(tau))
             self._set_tau(trust.tau)
         return True
 

@@ -55,6 +55,7 @@ class TrustRule(Mode):
 
     HORIZON = "horizon"
     ONE_STEP = "one_step"
+    BOTH = "both"
     OFF = "off"
 
 
@@ -82,7 +83,10 @@ class Trust:
     #: whether the rule needs :meth:`observe`'s history of reservoir states (a batched rollout)
     needs_history = False
 
-    def __init__(self, *, init: float = 1.0, memory: float = 20.0) -> None:
+    def __init__(self, *, init: float = 1.0, memory: float = 20.0, shared: bool = False) -> None:
+        if not isinstance(shared, bool):
+            raise ConfigError(f"trust_shared must be true or false, got {shared!r}", field="trust_shared")
+        self.shared = shared
         if isinstance(init, bool) or not isinstance(init, (int, float)) or not 0.0 <= init <= 1.0:
             raise ConfigError(f"trust_init must be a number in [0, 1], got {init!r}", field="trust_init")
         if isinstance(memory, bool) or not isinstance(memory, (int, float)) or not memory >= 1.0 \
@@ -94,7 +98,18 @@ class Trust:
         self.tau: torch.Tensor | None = None
 
     def extra(self) -> str:
-        return f"init={self.init}, memory={self.memory}"
+        return f"init={self.init}, memory={self.memory}" + (", shared=True" if self.shared else "")
+
+    def share(self, tau):
+        """``tau`` itself, or with ``shared`` every entry its smallest (in place for an array, a new
+        tensor otherwise): one weight for every output, so that no output's residual is dropped
+        while the outputs it was fitted with, and that it feeds, keep theirs."""
+        if not self.shared or len(tau) < 2:
+            return tau
+        if isinstance(tau, np.ndarray):
+            tau[:] = tau.min()
+            return tau
+        return tau.min().expand(tau.shape).clone()
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.extra()})"
@@ -117,8 +132,8 @@ class OneStepTrust(Trust):
     module docstring), times ``1 / (1 + leverage * phi' P phi)`` when ``leverage > 0``."""
 
     def __init__(self, *, init: float = 1.0, memory: float = 20.0, leverage: float = 0.0,
-                 gain: float = DEFAULT_GAIN) -> None:
-        super().__init__(init=init, memory=memory)
+                 gain: float = DEFAULT_GAIN, shared: bool = False) -> None:
+        super().__init__(init=init, memory=memory, shared=shared)
         if isinstance(gain, bool) or not isinstance(gain, (int, float)) or not 0.0 < gain < float("inf"):
             raise ConfigError(f"trust_gain must be a finite number > 0, got {gain!r}", field="trust_gain")
         self.gain = float(gain)
@@ -146,7 +161,7 @@ class OneStepTrust(Trust):
         tau[seen] = np.clip(self.gain * self.dy[seen] / self.dd[seen], 0.0, 1.0)
         if self.leverage and leverage is not None:
             tau /= 1.0 + self.leverage * float(leverage)
-        t = torch.from_numpy(tau)
+        t = torch.from_numpy(self.share(tau))
         self.tau = t if t.dtype == self.tau.dtype else t.to(self.tau.dtype)
         return self.tau
 
@@ -163,8 +178,9 @@ class HorizonTrust(Trust):
 
     needs_history = True
 
-    def __init__(self, *, init: float = 1.0, memory: float = 20.0, horizon: int = 20, grid: int = 11) -> None:
-        super().__init__(init=init, memory=memory)
+    def __init__(self, *, init: float = 1.0, memory: float = 20.0, horizon: int = 20, grid: int = 11,
+                 shared: bool = False) -> None:
+        super().__init__(init=init, memory=memory, shared=shared)
         if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
             raise ConfigError(f"the trust window must be an int >= 1, got {horizon!r}", field="horizon")
         if isinstance(grid, bool) or not isinstance(grid, int) or grid < 3:
@@ -194,7 +210,40 @@ class HorizonTrust(Trust):
             return self.tau
         self.err.mul_(self.rho).add_(e2)
         self.seen += 1
-        self.tau = _argmin_on_grid(self.taus, self.err)
+        self.tau = self.share(_argmin_on_grid(self.taus, self.err))
+        return self.tau
+
+
+@_rule(TrustRule.BOTH)
+class BothTrust(Trust):
+    """``tau_i`` = the smaller of :class:`OneStepTrust`'s and :class:`HorizonTrust`'s weights: the residual
+    leans only as far as it predicts both one step and the horizon ahead. One rule alone misses a
+    readout that is right one step ahead and wrong in what the inputs do over the horizon
+    (``one_step``), or one that the open loop over the window forgives (``horizon``).
+
+    Args: those of the two rules (``init`` and ``memory`` are shared).
+    """
+
+    needs_history = True
+
+    def __init__(self, *, init: float = 1.0, memory: float = 20.0, horizon: int = 20, grid: int = 11,
+                 leverage: float = 0.0, gain: float = DEFAULT_GAIN, shared: bool = False) -> None:
+        super().__init__(init=init, memory=memory, shared=shared)
+        self.one_step = OneStepTrust(init=init, memory=memory, leverage=leverage, gain=gain)
+        self.window = HorizonTrust(init=init, memory=memory, horizon=horizon, grid=grid)
+
+    def extra(self) -> str:
+        return f"{self.one_step.extra()}, horizon={self.window.horizon}, grid={self.window.grid}"
+
+    def start(self, n_d: int, dtype: torch.dtype) -> torch.Tensor:
+        self.one_step.start(n_d, dtype)
+        self.window.start(n_d, dtype)
+        return super().start(n_d, dtype)
+
+    def observe(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
+        a = self.one_step.observe(model, x, u, s, x_next, d, y, leverage)
+        b = self.window.observe(model, x, u, s, x_next, d, y, leverage)
+        self.tau = self.share(torch.minimum(a.to(self.tau.dtype), b.to(self.tau.dtype)))
         return self.tau
 
 
@@ -214,7 +263,7 @@ def _argmin_on_grid(taus: torch.Tensor, err: torch.Tensor) -> torch.Tensor:
 
 
 def make_trust(rule, *, init: float = 1.0, memory: float = 20.0, horizon: int = 20, leverage: float = 0.0,
-               gain: float = DEFAULT_GAIN, grid: int = 11) -> Trust | None:
+               gain: float = DEFAULT_GAIN, grid: int = 11, shared: bool = False) -> Trust | None:
     """A trust rule by name (``"horizon"``, ``"one_step"``; ``"off"`` or ``None``: none), or ``rule`` itself
     when it is a :class:`Trust` already."""
     if rule is None or isinstance(rule, Trust):
@@ -223,5 +272,8 @@ def make_trust(rule, *, init: float = 1.0, memory: float = 20.0, horizon: int = 
     if rule == TrustRule.OFF:
         return None
     if rule == TrustRule.HORIZON:
-        return HorizonTrust(init=init, memory=memory, horizon=horizon, grid=grid)
-    return OneStepTrust(init=init, memory=memory, leverage=leverage, gain=gain)
+        return HorizonTrust(init=init, memory=memory, horizon=horizon, grid=grid, shared=shared)
+    if rule == TrustRule.BOTH:
+        return BothTrust(init=init, memory=memory, horizon=horizon, grid=grid, leverage=leverage, gain=gain,
+                         shared=shared)
+    return OneStepTrust(init=init, memory=memory, leverage=leverage, gain=gain, shared=shared)
