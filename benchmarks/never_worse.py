@@ -7,8 +7,9 @@ unseen starts, with their minimum, in parallel processes.
 Per scenario: the paper's protocol (phase 1 from ``x0`` alone, the compensated loop from ``x0``)
 and, where the scenario has test starts, the unseen starts (phase 1 from its training starts,
 the compensated loop from each test start); the recovered fraction's mean and minimum over
-seeds (and starts); ``more viol.``, the compensated loops whose true state left the MPC's state
-bounds by more than the nominal loop's from the same start (by 10 % of it; ``-``: no bounds); the
+seeds (and starts); ``more viol.``, the compensated loops whose true state, after the start, left
+the MPC's state bounds by more than the nominal loop's from the same start (by 10 % of it; ``-``:
+no bounds); the
 compensated loop's QP solves per step and step time (medians over the
 runs: what further SQP iterations cost, ``--set sqp_iters=3 sqp_tol=0.001``). The last line is the
 minimum over every run. Uses each scenario's QP backend (DAQP for the built-in ones;

@@ -108,11 +108,13 @@ def bound_violation(x: np.ndarray, lo: np.ndarray | None, hi: np.ndarray | None)
 
 def violation_summary(violation: np.ndarray | None) -> dict:
     """``state_bound_violation_max`` and ``state_bound_violation_steps`` (steps outside the bounds by more
-    than 1e-9) of a :func:`bound_violation` record; empty for ``None``."""
-    if violation is None or not len(violation):
+    than 1e-9) of a :func:`bound_violation` record ``(T+1,)``, over the states the controller reached
+    (after the start, which it is given); empty for ``None``."""
+    if violation is None or len(violation) < 2:
         return {}
-    return {"state_bound_violation_max": float(violation.max()),
-            "state_bound_violation_steps": int((violation > 1e-9).sum())}
+    reached = violation[1:]
+    return {"state_bound_violation_max": float(reached.max()),
+            "state_bound_violation_steps": int((reached > 1e-9).sum())}
 
 
 #: A step whose every trust weight is below this planned with (nearly) the nominal model.

@@ -17,7 +17,7 @@ from mpc import (
 )
 from mpc.experiment.plants import euler_spring_damper
 from mpc.experiment.scenarios import get_scenario
-from mpc.loop import bound_violation
+from mpc.loop import bound_violation, violation_summary
 from mpc.models import MultipleShooting, SingleShooting
 
 f64 = torch.float64
@@ -134,8 +134,10 @@ def test_a_loop_records_how_far_the_true_state_left_the_state_bounds():
     speed_over = np.maximum(np.abs(traj.x[:, 1]) - 4.0, 0.0)            # |v| <= 4 cannot hold from x0 = 10
     np.testing.assert_allclose(traj.bound_violation, speed_over)
     s = traj.summary()
-    assert speed_over.max() > 0 and s["state_bound_violation_max"] == pytest.approx(speed_over.max())
-    assert s["state_bound_violation_steps"] == int((speed_over > 1e-9).sum())
+    assert speed_over.max() > 0 and s["state_bound_violation_max"] == pytest.approx(speed_over[1:].max())
+    assert s["state_bound_violation_steps"] == int((speed_over[1:] > 1e-9).sum())
+    assert violation_summary(np.array([5.0, 0.0, 0.2, 0.0])) == {"state_bound_violation_max": 0.2,
+                                                                 "state_bound_violation_steps": 1}   # not the start
     free = run_closed_loop(lin, MPCController(lin, MPCSettings(horizon=10), np.zeros(2)), [10.0, 0.0], 5)
     assert free.bound_violation is None and "state_bound_violation_max" not in free.summary()
 

@@ -98,8 +98,8 @@ def _cost(tr) -> float | None:
 
 
 def _violation(tr) -> float | None:
-    """The largest state-bound violation of a loop (``None``: no bounds, or it diverged)."""
-    return None if tr.diverged or tr.bound_violation is None else float(tr.bound_violation.max())
+    """The largest state-bound violation of a loop after its start (``None``: no bounds, or it diverged)."""
+    return None if tr.diverged else tr.summary().get("state_bound_violation_max")
 
 
 def _run_job(job: Job) -> dict:
