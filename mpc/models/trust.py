@@ -122,7 +122,14 @@ class Trust:
     def observe(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
         """Take the measured transition ``x -> x_next`` under ``u`` (``s`` the reservoir state before
         it, or ``None``; ``d (n_d,)`` the residual the model predicted for it, ``y (n_d,)`` the
-        measured one, ``leverage`` ``phi' P phi`` or ``None``); returns the new ``tau``."""
+        measured one, ``leverage`` ``phi' P phi`` or ``None``); returns the new ``tau``: the rule's
+        :meth:`weights` through :meth:`share`."""
+        self.tau = self.share(self.weights(model, x, u, s, x_next, d, y, leverage))
+        return self.tau
+
+    def weights(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
+        """The rule itself: ``tau (n_d,)`` after the transition of :meth:`observe` (``self.tau`` is the
+        one before it)."""
         raise NotImplementedError
 
 
@@ -149,7 +156,7 @@ class OneStepTrust(Trust):
         self.dd = np.zeros(n_d)                                             # sum rho^j d^2
         return super().start(n_d, dtype)
 
-    def observe(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
+    def weights(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
         # vectors of n_d elements: numpy, a fraction of torch's per-call cost
         d, y = as_array(d), as_array(y)
         self.dy *= self.rho
@@ -161,9 +168,8 @@ class OneStepTrust(Trust):
         tau[seen] = np.clip(self.gain * self.dy[seen] / self.dd[seen], 0.0, 1.0)
         if self.leverage and leverage is not None:
             tau /= 1.0 + self.leverage * float(leverage)
-        t = torch.from_numpy(self.share(tau))
-        self.tau = t if t.dtype == self.tau.dtype else t.to(self.tau.dtype)
-        return self.tau
+        t = torch.from_numpy(tau)
+        return t if t.dtype == self.tau.dtype else t.to(self.tau.dtype)
 
 
 @_rule(TrustRule.HORIZON)
@@ -197,7 +203,7 @@ class HorizonTrust(Trust):
         self.hist: deque = deque(maxlen=self.horizon)                       # (x, u, s, x_next)
         return super().start(n_d, dtype)
 
-    def observe(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
+    def weights(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
         self.hist.append((x, u, s, x_next))
         x0, _, s0, _ = self.hist[0]
         U = torch.stack([h[1] for h in self.hist])[None]                     # (1, L, n_u)
@@ -210,8 +216,7 @@ class HorizonTrust(Trust):
             return self.tau
         self.err.mul_(self.rho).add_(e2)
         self.seen += 1
-        self.tau = self.share(_argmin_on_grid(self.taus, self.err))
-        return self.tau
+        return _argmin_on_grid(self.taus, self.err)
 
 
 @_rule(TrustRule.BOTH)
@@ -240,11 +245,10 @@ class BothTrust(Trust):
         self.window.start(n_d, dtype)
         return super().start(n_d, dtype)
 
-    def observe(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
+    def weights(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
         a = self.one_step.observe(model, x, u, s, x_next, d, y, leverage)
         b = self.window.observe(model, x, u, s, x_next, d, y, leverage)
-        self.tau = self.share(torch.minimum(a.to(self.tau.dtype), b.to(self.tau.dtype)))
-        return self.tau
+        return torch.minimum(a.to(self.tau.dtype), b.to(self.tau.dtype))
 
 
 def _argmin_on_grid(taus: torch.Tensor, err: torch.Tensor) -> torch.Tensor:
