@@ -9,9 +9,8 @@ and, where the scenario has test starts, the unseen starts (phase 1 from its tra
 the compensated loop from each test start); the recovered fraction's mean and minimum over
 seeds (and starts); ``more viol.``, the compensated loops whose true state, after the start, left
 the MPC's state bounds by more than the nominal loop's from the same start (by 10 % of it; ``-``:
-no bounds); the
-compensated loop's QP solves per step and step time (medians over the
-runs: what further SQP iterations cost, ``--set sqp_iters=3 sqp_tol=0.001``). The last line is the
+no bounds); the compensated loop's QP solves per step and step time (medians over the runs: what
+further SQP iterations cost, ``--set sqp_iters=3 sqp_tol=0.001``). The last line is the
 minimum over every run. Uses each scenario's QP backend (DAQP for the built-in ones;
 ``--set backend=osqp`` for another).
 """

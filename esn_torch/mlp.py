@@ -154,10 +154,6 @@ class MLPFeatures(nn.Module):
             stats.add(self.features(z), y)
         return stats
 
-    def penalty(self, ridge: float) -> float:
-        """The readout's ridge penalty: ``ridge`` on every feature."""
-        return ridge
-
     @torch.no_grad()
     def fit(self, inputs, targets, *, washout: int = 0, ridge: float | None = None, starts=None) -> Statistics:
         """The readout on the current features in closed form; returns the statistics (for RLS)."""

@@ -96,14 +96,12 @@ def bound_violation(x: np.ndarray, lo: np.ndarray | None, hi: np.ndarray | None)
     """``(T,)``: for each row of ``x (T, n_x)`` the largest amount by which a state lies below ``lo`` or
     above ``hi`` (``(n_x,)`` each, ``None`` or infinite entries do not bind), 0 inside the bounds;
     ``None`` where no bound is finite."""
-    if not any(b is not None and np.isfinite(b).any() for b in (lo, hi)):
+    n = x.shape[1]
+    lo = np.full(n, -np.inf) if lo is None else lo
+    hi = np.full(n, np.inf) if hi is None else hi
+    if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
         return None
-    v = np.zeros(len(x))
-    for b, below in ((lo, True), (hi, False)):
-        if b is not None:
-            out = np.where(np.isfinite(b), (b - x) if below else (x - b), 0.0)
-            v = np.maximum(v, out.max(1))
-    return v
+    return np.maximum(np.maximum(lo - x, x - hi).max(1), 0.0)             # -inf where a side is unbounded
 
 
 def violation_summary(violation: np.ndarray | None) -> dict:

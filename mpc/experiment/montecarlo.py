@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from esn_torch.validate import Mode
 
-from ..loop import run_closed_loop, trust_summary
+from ..loop import run_closed_loop, trust_summary, violation_summary
 from .config import ExperimentConfig
 from .pipeline import (
     MIN_RELATIVE_GAP,
@@ -99,7 +99,7 @@ def _cost(tr) -> float | None:
 
 def _violation(tr) -> float | None:
     """The largest state-bound violation of a loop after its start (``None``: no bounds, or it diverged)."""
-    return None if tr.diverged else tr.summary().get("state_bound_violation_max")
+    return None if tr.diverged else violation_summary(tr.bound_violation).get("state_bound_violation_max")
 
 
 def _run_job(job: Job) -> dict:
@@ -188,15 +188,15 @@ def summarise(results: list[dict]) -> dict:
     base = {r["state"]: r for r in results if r["kind"] == JobKind.BASELINE}
     per_state, all_rf, diverged = [], [], 0
     for i in sorted(base):
-        comp = [r["compensated"] for r in results if r["kind"] == JobKind.COMPENSATED and r["state"] == i]
+        runs = [r for r in results if r["kind"] == JobKind.COMPENSATED and r["state"] == i]
+        comp = [r["compensated"] for r in runs]
         diverged += sum(c is None for c in comp) + (base[i]["nominal"] is None) + (base[i]["oracle"] is None)
         inf = lambda v: np.inf if v is None else v
         rf = [recovered_fraction(inf(base[i]["nominal"]), inf(c), inf(base[i]["oracle"])) for c in comp]
         rf = [v for v in rf if v is not None]
         ok = [c for c in comp if c is not None]
         all_rf += rf
-        viol = [r.get("compensated_violation") for r in results if r["kind"] == JobKind.COMPENSATED
-                and r["state"] == i and r.get("compensated_violation") is not None]
+        viol = [r["compensated_violation"] for r in runs if r.get("compensated_violation") is not None]
         per_state.append({"x0": base[i]["x0"], "nominal_cost": base[i]["nominal"], "oracle_cost": base[i]["oracle"],
                           "nominal_violation": base[i].get("nominal_violation"),
                           "compensated_violation_max": max(viol) if viol else None,

@@ -259,11 +259,12 @@ def horizon_cv(cfg: ExperimentConfig, sc: Scenario, esn: ESN, Zs, Ys, xus, *, st
     fc, N = cfg.fitting, sc.settings.horizon
     parts = esn.fold_statistics(Zs, Ys, washout=fc.washout, folds=folds, starts=starts)
     by_sequence, k_folds = fold_layout(len(Zs), folds)
-    total = Statistics.merged(parts)
+    unscaled = total = Statistics.merged(parts)
     shape = esn.penalty(1.0)                                             # a penalty per feature: scaled features
     d = shape.rsqrt() if isinstance(shape, torch.Tensor) else None
-    unscaled, parts = total, parts if d is None else [scaled(p, d) for p in parts]
-    total = Statistics.merged(parts)
+    if d is not None:
+        parts = [scaled(p, d) for p in parts]
+        total = Statistics.merged(parts)
     model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Ys))   # an ESN
     seqs = esn.sequences(Zs, Ys, starts)
     X = [torch.as_tensor(x, dtype=torch.float64) for x, _ in xus]
