@@ -1,6 +1,7 @@
 """The Echo State Network module."""
 from __future__ import annotations
 
+import math
 from dataclasses import fields
 
 import torch
@@ -215,8 +216,9 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
 
     def recurrent(self, state: torch.Tensor) -> torch.Tensor:
         """``W s``: ``(..., N_r) -> (..., N_r)``; ``cols``/``vals`` are ``(degree, N_r)``."""
-        src = state.index_select(-1, self.cols.flatten())                   # (..., d N_r)
-        src = src.unflatten(-1, self.cols.shape)                            # (..., d, N_r)
+        # gathered from 2-d: torch's index_select on more dimensions is several times slower
+        src = state.reshape(math.prod(state.shape[:-1]), state.shape[-1]).index_select(-1, self.cols.flatten())
+        src = src.view(*state.shape[:-1], *self.cols.shape)                 # (..., d, N_r)
         return (src * self.vals).sum(-2)                                     # (..., N_r)
 
     def update(self, state: torch.Tensor, inp: torch.Tensor) -> torch.Tensor:
