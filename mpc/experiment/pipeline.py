@@ -238,6 +238,68 @@ def fit_readout(cfg: ExperimentConfig, esn: ResidualNet, Z, Y, starts=None, sc: 
 HORIZON_RIDGES = tuple(10.0 ** e for e in range(-6, 4))
 
 
+@dataclass
+class HeldOutWindows:
+    """What the N-step held-out criterion needs, computed once for any number of readouts: the
+    folds' statistics (:meth:`ESN.fold_statistics`), their merged total, and per fold the
+    held-out windows' start states ``x0 (B, n_x)``, reservoir states ``s0 (B, N_r)``, recorded
+    inputs ``U (B, N, n_u)`` and states ``X (B, N, n_x)``, with the mask of the steps that lie in
+    the data ``(B, N)``; ``scale (n_x,)`` each state's standard deviation."""
+
+    parts: list
+    total: Statistics
+    model: CompensatedModel
+    windows: list
+    scale: torch.Tensor
+
+    @classmethod
+    @torch.no_grad()
+    def build(cls, cfg: ExperimentConfig, sc: Scenario, esn: ESN, Zs, Ys, xus, *, starts=None, folds="auto"):
+        from esn_torch.fitting import fold_layout
+        Zs, Ys = list(Zs), list(Ys)
+        fc, N = cfg.fitting, sc.settings.horizon
+        parts = esn.fold_statistics(Zs, Ys, washout=fc.washout, folds=folds, starts=starts)
+        by_sequence, k_folds = fold_layout(len(Zs), folds)
+        model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Ys))   # an ESN
+        seqs = esn.sequences(Zs, Ys, starts)
+        X = [torch.as_tensor(x, dtype=torch.float64) for x, _ in xus]
+        U = [torch.as_tensor(u, dtype=torch.float64) for _, u in xus]
+        scale = torch.cat(X).std(0).clamp_min(MIN_INPUT_STD)
+        # reservoir states s_k at every step k of every sequence, driven by the recorded data
+        S = [torch.cat([s0, esn.run_reservoir(z, s0)[:-1, 0]]) for z, _, s0 in seqs]
+        held: list[list[tuple[int, int]]] = [[] for _ in range(k_folds)]     # (sequence, start) held out by fold
+        for i, (z, _, _) in enumerate(seqs):
+            T = z.shape[0]
+            if by_sequence:
+                held[i] += [(i, k) for k in range(fc.washout, T)]
+            else:
+                for j, block in enumerate(torch.tensor_split(torch.arange(fc.washout, T), k_folds)):
+                    held[j] += [(i, int(k)) for k in block]
+        windows = []
+        for wins in held:
+            n = [min(N, U[i].shape[0] - k) for i, k in wins]                 # windows end with the data
+            windows.append((
+                torch.stack([X[i][k] for i, k in wins]), torch.stack([S[i][k] for i, k in wins]),
+                torch.stack([torch.cat([U[i][k:k + m], U[i][-1:].expand(N - m, -1)]) for (i, k), m in zip(wins, n)]),
+                torch.stack([torch.cat([X[i][k + 1:k + 1 + m], X[i][-1:].expand(N - m, -1)])
+                             for (i, k), m in zip(wins, n)]),
+                (torch.arange(N)[None, :] < torch.tensor(n)[:, None]).to(torch.float64)))
+        return cls(parts, Statistics.merged(parts), model, windows, scale)
+
+    @torch.no_grad()
+    def mse(self, readouts) -> torch.Tensor:
+        """The held-out N-step mean squared error (each state scaled by ``scale``) of ``R`` readouts,
+        ``(R,)``: ``readouts(train, held_out)`` gives a fold's ``W (R, n_d, F)`` from the statistics of
+        its training folds and of itself."""
+        err, count = 0.0, 0
+        for part, (x0, s0, U, X, mask) in zip(self.parts, self.windows):
+            W = readouts(self.total, part)
+            pred = self.model.predict(x0, U, s0, w_out=W)[..., 1:, :]       # (R, B, N, n_x)
+            err = err + ((((pred - X) / self.scale) ** 2).mean(-1) * mask).sum((1, 2))
+            count += int(mask.sum())
+        return err / count
+
+
 @torch.no_grad()
 def horizon_cv(cfg: ExperimentConfig, sc: Scenario, esn: ESN, Zs, Ys, xus, *, starts=None, ridges=HORIZON_RIDGES,
                folds="auto") -> tuple[Statistics, dict]:
@@ -249,60 +311,32 @@ def horizon_cv(cfg: ExperimentConfig, sc: Scenario, esn: ESN, Zs, Ys, xus, *, st
     compensated model (guard included) predicts ``N`` steps open loop under the recorded inputs,
     from the recorded state ``x_k`` and the reservoir state the recorded data drove it to; the
     score is the mean squared error of those predictions, each state scaled by its standard
-    deviation in the data. This is the error MPC plans with, where the one-step criterion of
-    :meth:`ESN.fit_cv` only sees the first step. Fits on all samples with the best penalty and
-    sets ``esn.ridge``; returns the statistics and ``{"ridge", "ridges", "horizon_mse", "folds"}``.
+    deviation in the data (:class:`HeldOutWindows`). This is the error MPC plans with, where the
+    one-step criterion of :meth:`ESN.fit_cv` only sees the first step. Fits on all samples with
+    the best penalty and sets ``esn.ridge``; returns the statistics and ``{"ridge", "ridges",
+    "horizon_mse", "folds"}``.
     """
-    from esn_torch.fitting import fold_layout
     from esn_torch.ridge import scaled
-    Zs, Ys = list(Zs), list(Ys)
-    fc, N = cfg.fitting, sc.settings.horizon
-    parts = esn.fold_statistics(Zs, Ys, washout=fc.washout, folds=folds, starts=starts)
-    by_sequence, k_folds = fold_layout(len(Zs), folds)
-    unscaled = total = Statistics.merged(parts)
+    held = HeldOutWindows.build(cfg, sc, esn, Zs, Ys, xus, starts=starts, folds=folds)
+    unscaled = held.total
     shape = esn.penalty(1.0)                                             # a penalty per feature: scaled features
     d = shape.rsqrt() if isinstance(shape, torch.Tensor) else None
-    if d is not None:
-        parts = [scaled(p, d) for p in parts]
-        total = Statistics.merged(parts)
-    model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Ys))   # an ESN
-    seqs = esn.sequences(Zs, Ys, starts)
-    X = [torch.as_tensor(x, dtype=torch.float64) for x, _ in xus]
-    U = [torch.as_tensor(u, dtype=torch.float64) for _, u in xus]
-    scale = torch.cat(X).std(0).clamp_min(MIN_INPUT_STD)
-    # reservoir states s_k at every step k of every sequence, driven by the recorded data
-    S = [torch.cat([s0, esn.run_reservoir(z, s0)[:-1, 0]]) for z, _, s0 in seqs]
-    windows: list[list[tuple[int, int]]] = [[] for _ in range(k_folds)]   # (sequence, start) held out by fold
-    for i, (z, _, _) in enumerate(seqs):
-        T = z.shape[0]
-        if by_sequence:
-            windows[i] += [(i, k) for k in range(fc.washout, T)]
-        else:
-            for j, block in enumerate(torch.tensor_split(torch.arange(fc.washout, T), k_folds)):
-                windows[j] += [(i, int(k)) for k in block]
     betas = torch.as_tensor(list(ridges), dtype=torch.float64)
-    err = torch.zeros(len(betas), dtype=torch.float64)
-    count = 0
-    for part, wins in zip(parts, windows):
+
+    def readouts(total, part):
+        if d is not None:
+            total, part = scaled(total, d), scaled(part, d)
         lam, V = torch.linalg.eigh(total.gram - part.gram)
         A = V.T @ (total.cross - part.cross)                              # (F, n_d)
         W = torch.einsum("fg,rg,gd->rdf", V, 1.0 / (lam.clamp_min(0)[None] + betas[:, None]), A)   # (R, n_d, F)
-        W = W if d is None else W * d                                    # back to the features' own scale
-        x0 = torch.stack([X[i][k] for i, k in wins])
-        s0 = torch.stack([S[i][k] for i, k in wins])
-        n = [min(N, U[i].shape[0] - k) for i, k in wins]                 # windows end with the data
-        Uw = torch.stack([torch.cat([U[i][k:k + m], U[i][-1:].expand(N - m, -1)]) for (i, k), m in zip(wins, n)])
-        Xw = torch.stack([torch.cat([X[i][k + 1:k + 1 + m], X[i][-1:].expand(N - m, -1)]) for (i, k), m in zip(wins, n)])
-        mask = (torch.arange(N)[None, :] < torch.tensor(n)[:, None]).to(torch.float64)   # (B, N)
-        pred = model.predict(x0, Uw, s0, w_out=W)[..., 1:, :]            # (R, B, N, n_x)
-        err += ((((pred - Xw) / scale) ** 2).mean(-1) * mask).sum((1, 2))
-        count += int(mask.sum())
-    mse = err / count
+        return W if d is None else W * d                                 # back to the features' own scale
+
+    mse = held.mse(readouts)
     best = float(betas[int(torch.argmin(torch.nan_to_num(mse, nan=float("inf"))))])
     esn.ridge = best
     esn.w_out.copy_(ridge_solve(unscaled, esn.penalty(best)))
     return unscaled, {"ridge": best, "ridges": [float(b) for b in betas], "horizon_mse": mse.tolist(),
-                   "cv_mse": mse.tolist(), "folds": len(parts)}
+                   "cv_mse": mse.tolist(), "folds": len(held.parts)}
 
 
 #: Reservoir settings ``--reservoir-select cv`` chooses from: the configured ones, and
@@ -335,14 +369,19 @@ def select_input_ridge(cfg: ExperimentConfig, sc: Scenario, esn: ESN, Zs, Ys, xu
             or not esn.reservoir_size or not esn.input_to_readout or len(Zs) < MIN_SELECTION_SEQUENCES
             or xus is None):
         return {}
-    ridge, configured, mse = esn.ridge, esn.input_ridge_factor, []
+    configured, penalties = esn.input_ridge_factor, []
     try:
-        for factor in INPUT_RIDGE_FACTORS:
+        for factor in INPUT_RIDGE_FACTORS:                                # each factor's penalty per feature
             esn.input_ridge_factor = factor
-            _, info = horizon_cv(cfg, sc, esn, Zs, Ys, xus, starts=starts, ridges=[ridge], folds="sequences")
-            mse.append(info["horizon_mse"][0])
+            p = esn.penalty(esn.ridge)
+            penalties.append(p if isinstance(p, torch.Tensor) else torch.full((esn.n_features,), float(p),
+                                                                               dtype=torch.float64))
     finally:
-        esn.ridge, esn.input_ridge_factor = ridge, configured
+        esn.input_ridge_factor = configured
+    held = HeldOutWindows.build(cfg, sc, esn, Zs, Ys, xus, starts=starts, folds="sequences")
+    # one readout per factor and fold, fitted on the other folds: all factors in one batched rollout
+    mse = held.mse(lambda total, part: torch.stack([
+        ridge_solve(Statistics(total.gram - part.gram, total.cross - part.cross), p) for p in penalties])).tolist()
     finite = np.isfinite(np.asarray(mse, dtype=float))
     if not finite.any():
         warnings.warn(f"no input ridge factor predicted the held-out sequences finitely ({mse}); keeping "
@@ -416,8 +455,9 @@ def config_of(cfg: ExperimentConfig, esn) -> ExperimentConfig:
 def input_gains(cfg: ExperimentConfig, sc: Scenario, esn, Y, trajs) -> dict | None:
     """The compensated model's input gains ``B_k = d x_{k+1} / d u_k`` along the phase-1 data (the
     reservoir driven by the recorded states and inputs, as in training) against the nominal
-    model's ``B``: per (state, input) pair with a nominal gain, the median ratio and the share of
-    steps with the nominal gain's sign. A learned model that flips an input's effect is wrong in
+    model's ``B``: per (state, input) pair with a nominal gain, the median ratio, the share of
+    steps with the nominal gain's sign and ``strength``, the nominal gain over the input's largest
+    (a ratio to a weak cross-coupling can be large and mean little). A learned model that flips an input's effect is wrong in
     what MPC relies on most, whatever its fit. ``None`` for a residual without a reservoir pass
     (the 'mlp' baseline)."""
     if esn.memoryless:
@@ -441,6 +481,7 @@ def input_gains(cfg: ExperimentConfig, sc: Scenario, esn, Y, trajs) -> dict | No
                 continue
             r = B[:, i, j] / b0
             pairs.append({"state": sc.state_names[i], "input": sc.input_names[j], "nominal": b0,
+                          "strength": abs(b0) / float(B0[:, j].abs().max()),
                           "median_ratio": float(np.median(r.numpy())), "same_sign": float((r > 0).double().mean())})
     return {"pairs": pairs, "flipped": [f"{p['state']} / {p['input']}" for p in pairs if p["same_sign"] < 0.5]}
 
@@ -484,8 +525,8 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
     c = cfg.control
     learner = esn.make_rls(stats, forgetting=c.forgetting) if c.online else None
     trust = make_trust(c.trust, init=c.trust_init, memory=c.trust_memory, horizon=sc.settings.horizon,
-                       shared=c.trust_shared,
-                       leverage=c.trust_leverage, gain=c.trust_gain)
+                       shared=c.trust_shared, leverage=c.trust_leverage, gain=c.trust_gain, weight=sc.settings.Q,
+                       tolerance=c.trust_tolerance)
     if esn.memoryless:
         model = ResidualModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y), learner=learner,
                               trust=trust)
