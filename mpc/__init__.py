@@ -5,7 +5,8 @@ The control library (what a user bringing a plant needs, with :mod:`esn_torch`):
 - models: :class:`DynamicsModel` (the protocol), :class:`LinearModel`,
   :func:`linearize_at` (the affine nominal model at an operating point),
   :class:`CompensatedModel` (nominal + ESN residual), :class:`OneStepTrust` (how far its plan
-  leans on the residual, earned online);
+  leans on the residual, earned online) and :class:`CheckedTrust` (those weights checked against
+  one weight for every output over the horizon);
 - the QP: :class:`MPCSettings`, the :class:`QP` protocol and its backends
   :class:`CvxpyQP` and :class:`OsqpQP` (:func:`make_qp`);
 - :class:`MPCController` and :func:`run_closed_loop` (a :class:`Trajectory`);
@@ -26,12 +27,22 @@ from .errors import (
     UnknownNameError,
 )
 from .loop import Trajectory, run_closed_loop
-from .models import CompensatedModel, DynamicsModel, Linearization, LinearModel, OneStepTrust, linearize_at, rk4
+from .models import (
+    CheckedTrust,
+    CompensatedModel,
+    DynamicsModel,
+    Linearization,
+    LinearModel,
+    OneStepTrust,
+    linearize_at,
+    rk4,
+)
 from .qp import QP, CvxpyQP, MPCSettings, OsqpQP, QPSolution, make_qp
 
 __all__ = [
     "QP",
     "CallOrderError",
+    "CheckedTrust",
     "CompensatedModel",
     "ConfigError",
     "CvxpyQP",

@@ -10,7 +10,7 @@ from conftest import compensated_model
 from mpc import ConfigError, run_closed_loop
 from mpc.experiment import ExperimentConfig
 from mpc.experiment.pipeline import collect_all, fit_esn, make_baselines, make_compensated, scenario_for
-from mpc.models.trust import BothTrust, HorizonTrust, OneStepTrust, _argmin_on_grid, make_trust
+from mpc.models.trust import BothTrust, CheckedTrust, HorizonTrust, OneStepTrust, Trust, _argmin_on_grid, make_trust
 
 f64 = torch.float64
 
@@ -59,6 +59,87 @@ def test_a_shared_weight_is_the_smallest_of_the_outputs_own_and_both_is_the_smal
         s = model.esn.step(model.z(x, u), s)
         x = x_next
     assert make_trust("both", horizon=4, shared=True).shared and isinstance(make_trust("both", horizon=4), BothTrust)
+
+
+class Fixed(Trust):
+    """A rule that always proposes the same weights."""
+
+    def __init__(self, w):
+        super().__init__()
+        self.w = w
+
+    def weights(self, *args):
+        return self.w.clone()
+
+
+@pytest.mark.parametrize("truth", ["rule", "highest", "lowest"])
+def test_checked_trust_keeps_the_rule_only_while_it_predicts_no_worse_than_one_shared_weight(truth):
+    """The plant is the compensated model itself with one of three residual weights: the rule's own
+    (a hybrid, one output's residual dropped), its largest weight for both outputs (the full residual)
+    or its smallest (none). Whichever it is predicts the window without error, so the check must plan
+    with exactly that one."""
+    g = torch.Generator().manual_seed(3)
+    model = compensated_model(30)
+    w = torch.tensor([1.0, 0.0], dtype=f64)
+    true_scale = {"rule": w, "highest": torch.ones(2, dtype=f64), "lowest": torch.zeros(2, dtype=f64)}[truth]
+    t = CheckedTrust(Fixed(w), horizon=4, weight=np.diag([1.0, 0.1]))
+    t.start(2, f64)
+    x = torch.tensor([0.5, -0.2], dtype=f64)
+    s = model.esn.initial_state(z=model.z(x, torch.zeros(1, dtype=f64)))
+    for k in range(8):
+        u = torch.randn(1, generator=g, dtype=f64)
+        x_next = model.predict(x[None], u[None, None], s[None], scale=true_scale[None])[0, 0, 1]
+        got = t.observe(model, x, u, s, x_next, None, None, None)
+        assert t.chosen == truth and torch.equal(got, true_scale)
+        s = model.esn.step(model.z(x, u), s)
+        x = x_next
+
+
+def test_checked_trust_tolerates_a_rule_a_little_worse_and_is_made_by_name():
+    """Within ``tolerance`` of the better reference the rule's weights stay. The plant is the full model
+    plus noise and the rule proposes 0.9 of the second output's residual; the windows' errors are
+    computed by hand (each weight's rollout from each window's first state, averaged over steps), and a
+    tolerance just above their ratio keeps the rule's weights, one just below replaces them by the
+    rule's largest weight for both outputs (here the full residual). A weight shared already is kept."""
+    g = torch.Generator().manual_seed(4)
+    model = compensated_model(30)
+    w, one = torch.tensor([1.0, 0.9], dtype=f64), torch.ones(2, dtype=f64)
+    x = torch.tensor([0.5, -0.2], dtype=f64)
+    s = model.esn.initial_state(z=model.z(x, torch.zeros(1, dtype=f64)))
+    steps = []
+    for k in range(6):
+        u = torch.randn(1, generator=g, dtype=f64)
+        x_next = model.predict(x[None], u[None, None], s[None])[0, 1] + 0.005 * torch.randn(2, generator=g, dtype=f64)
+        steps.append((x, u, s, x_next))
+        s = model.esn.step(model.z(x, u), s)
+        x = x_next
+    Q = torch.diag(torch.tensor([1.0, 0.1], dtype=f64))
+    J, rho = np.zeros(2), 1 - 1 / 20                                         # averaged over steps, memory 20
+    for k in range(len(steps)):
+        win = steps[max(0, k - 3):k + 1]                                     # the window: the last 4 steps
+        x0, _, s0, _ = win[0]
+        U, X = torch.stack([st[1] for st in win])[None], torch.stack([st[3] for st in win])
+        J = rho * J + [float(torch.einsum("li,ij,lj->", e, Q, e)) / len(win)
+                       for e in (model.predict(x0[None], U, s0[None], scale=sc[None])[0, 0, 1:] - X
+                                 for sc in (w, one))]
+    ratio = J[0] / J[1]
+    assert ratio > 1.05                                                     # the rule is the worse one
+    for tol, want in [(ratio - 1 + 0.01, w), (ratio - 1 - 0.01, one)]:
+        t = CheckedTrust(Fixed(w), horizon=4, weight=Q, tolerance=tol)
+        t.start(2, f64)
+        for st in steps:
+            got = t.observe(model, *st, None, None, None)
+        assert torch.equal(got, want) and t.chosen == ("rule" if want is w else "highest")
+    uniform = CheckedTrust(Fixed(torch.full((2,), 0.9, dtype=f64)), horizon=4, weight=Q, tolerance=0.0)
+    uniform.start(2, f64)
+    for st in steps:                                                         # nothing to check it against
+        assert torch.equal(uniform.observe(model, *st, None, None, None), torch.full((2,), 0.9, dtype=f64))
+    t = make_trust("checked", horizon=5, weight=np.eye(2), gain=1.5)
+    assert isinstance(t, CheckedTrust) and isinstance(t.inner, OneStepTrust) and t.inner.gain == 1.5
+    for bad, match in [(dict(tolerance=-1.0), "trust_tolerance"), (dict(weight=np.ones(3)), "square matrix"),
+                       (dict(inner=t), "another rule")]:
+        with pytest.raises(ConfigError, match=match):
+            CheckedTrust(**bad)
 
 
 def test_one_step_trust_leverage_divides_the_weight():
@@ -135,7 +216,7 @@ def fitted():
     return cfg, sc, esn, stats, Ys, nominal
 
 
-@pytest.mark.parametrize("rule", ["one_step", "horizon", "both"])
+@pytest.mark.parametrize("rule", ["one_step", "horizon", "both", "checked"])
 def test_a_wrong_readout_ends_no_worse_than_nominal(fitted, rule):
     """The fitted readout negated predicts the opposite of the residual: planned with in full it is far
     worse than the nominal model; with the trust on, the weights fall to about 0 within a few steps
@@ -155,7 +236,7 @@ def test_a_wrong_readout_ends_no_worse_than_nominal(fitted, rule):
     assert tr.summary()["trust_off_fraction"] > 0.8
 
 
-@pytest.mark.parametrize("rule", ["one_step", "horizon"])
+@pytest.mark.parametrize("rule", ["one_step", "horizon", "checked"])
 def test_a_good_readout_keeps_its_trust(fitted, rule):
     cfg, sc, esn, stats, Ys, nominal = fitted
     tr = run_closed_loop(sc.plant, make_compensated(cfg.replace(trust=rule), sc, copy.deepcopy(esn), stats, Ys),
@@ -174,6 +255,7 @@ def test_input_gains_against_finite_differences(fitted):
     gains = input_gains(cfg, sc, esn, Ys, [tr])
     (pair,) = gains["pairs"]                                                 # velocity / force (position has none)
     assert pair["input"] == sc.input_names[0] and pair["same_sign"] == 1.0 and not gains["flipped"]
+    assert pair["strength"] == 1.0                                           # the input's only, so its largest
     model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Ys))
     X, U = torch.as_tensor(tr.x), torch.as_tensor(tr.u)
     model.reset(X[0])
@@ -229,7 +311,7 @@ def test_input_gain_floor_keeps_the_nominal_direction():
 
 
 @pytest.mark.parametrize("learns, trust", [(True, "one_step"), (True, "leverage"), (True, "shared"), (True, None),
-                                          (False, "one_step")])
+                                          (False, "one_step"), (True, "checked")])
 def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(learns, trust):
     """A model that observes through the compiled kernel (target, RLS correction, one-step trust in
     one call) against a copy that takes the numpy/torch path, transition by transition: the same
@@ -237,12 +319,13 @@ def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(le
     that path (the update skipped and counted) in both."""
     from esn_torch import RLS
     rules = {"one_step": lambda: OneStepTrust(memory=5.0, gain=0.5), "leverage": lambda: OneStepTrust(memory=5.0, leverage=0.3),
-             "shared": lambda: OneStepTrust(memory=5.0, gain=0.5, shared=True), None: lambda: None}
+             "shared": lambda: OneStepTrust(memory=5.0, gain=0.5, shared=True), None: lambda: None,
+             "checked": lambda: CheckedTrust(OneStepTrust(memory=5.0, gain=0.5), horizon=4, tolerance=0.0)}
     model = compensated_model(30, trust=rules[trust](),
                               learner=RLS(34, forgetting=0.98, ridge=1.0, dtype=f64) if learns else None)
     models = [model, copy.deepcopy(model)]
     models[1]._observe_compiled = lambda e, x_next: False
-    calls = []
+    calls, chosen = [], set()
     fused = models[0]._observe_compiled
     models[0]._observe_compiled = lambda e, x_next: calls.append(fused(e, x_next)) or calls[-1]
     g = torch.Generator().manual_seed(4)
@@ -262,6 +345,9 @@ def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(le
         if trust:
             torch.testing.assert_close(a.trust_weights, b.trust_weights, rtol=1e-13, atol=1e-15)
             torch.testing.assert_close(a.B_n, b.B_n, rtol=1e-13, atol=1e-15)
+        if trust == "checked":
+            assert a.trust.chosen == b.trust.chosen
+            chosen.add(a.trust.chosen)
         if k != 12:
             x = x_next
     assert calls.count(True) == 24 and calls.count(False) == 1              # the NaN step fell back
@@ -270,3 +356,5 @@ def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(le
         assert (a.learner.updates, a.learner.skipped) == (b.learner.updates, b.learner.skipped) == (24, 1)
     if trust:
         assert not torch.equal(a.trust_weights, torch.ones(2, dtype=f64))    # the weights did move
+    if trust == "checked":
+        assert len(chosen) > 1                                               # and the check did decide

@@ -20,9 +20,9 @@ from .compensated import (
 from .fused import FusedStage, stage_jacobian
 from .linear import LinearModel, linearize_at
 from .residual import ResidualModel
-from .trust import HorizonTrust, OneStepTrust, Trust
+from .trust import CheckedTrust, HorizonTrust, OneStepTrust, Trust
 
-__all__ = ["JACOBIANS", "SHOOTINGS", "AutogradJacobians", "ClosedFormJacobians", "CompensatedModel",
+__all__ = ["JACOBIANS", "SHOOTINGS", "AutogradJacobians", "CheckedTrust", "ClosedFormJacobians", "CompensatedModel",
            "DynamicsModel", "Folded", "FusedFunctionJacobians", "FusedStage", "GraphJacobians", "HorizonTrust",
            "Jacobians", "LinearModel", "Linearization", "MemoryJacobians", "MultipleShooting", "OneStepTrust",
            "ResidualModel", "Shooting", "SingleShooting", "Stages", "Trust", "affine_jacobian", "affine_stages",

@@ -8,7 +8,7 @@ import torch
 from ..arrays import as_array, on_host
 from ..errors import ConfigError, ShapeError
 from . import kernels
-from .trust import OneStepTrust, Trust
+from .trust import CheckedTrust, OneStepTrust, Trust
 
 
 @dataclass
@@ -184,12 +184,14 @@ class LearnsResidual:
     def _observe_compiled(self, e: Expected, x_next: torch.Tensor) -> bool:
         """:meth:`observe`'s target, RLS correction and one-step trust in one compiled call
         (:func:`mpc.models.kernels.observe`) where it serves: numba present, float64 on the CPU, an
-        RLS prepared on its BLAS path (or none) and the one-step trust (or none). Returns false, having
+        RLS prepared on its BLAS path (or none) and the one-step trust (or none, or the one
+        inside a checked trust, whose decision is then applied). Returns false, having
         changed nothing, elsewhere and where the measured residual is not finite: the numpy and
         torch path (the reference) then runs."""
         learner, trust = self.learner, self.trust
+        rule = trust.inner if type(trust) is CheckedTrust else trust        # the one-step rule it updates
         if not kernels.ENABLED or (learner is None and trust is None) or \
-                (trust is not None and type(trust) is not OneStepTrust):
+                (rule is not None and type(rule) is not OneStepTrust):
             return False
         if not on_host(x_next, e.nominal_next, self.B_n_pinv, e.predicted):
             return False
@@ -201,18 +203,20 @@ class LearnsResidual:
             g, denom, w_phi = step
             W = W.numpy()
         shrink, tau, dy, dd, rho, gain = 1.0, None, None, None, 0.0, 0.0
-        if trust is not None:
-            if trust.leverage and e.leverage is not None:
-                shrink = 1.0 + trust.leverage * float(e.leverage)
-            tau, dy, dd, rho, gain = as_array(trust.tau).copy(), trust.dy, trust.dd, trust.rho, trust.gain
+        if rule is not None:
+            if rule.leverage and e.leverage is not None:
+                shrink = 1.0 + rule.leverage * float(e.leverage)
+            tau, dy, dd, rho, gain = as_array(rule.tau).copy(), rule.dy, rule.dd, rule.rho, rule.gain
         ok = kernels.observe(x_next.numpy(), e.nominal_next.numpy(), self.B_n_pinv.numpy(), w_phi, g, denom, W,
                                    None if trust is None else e.predicted.numpy(), dy, dd, rho, gain, shrink, tau)
         if not ok:
             return False
         if learner is not None:
             learner.corrected()
-        if trust is not None:
-            trust.tau = torch.from_numpy(trust.share(tau))
+        if rule is not None:
+            rule.tau = torch.from_numpy(rule.share(tau))
+            if rule is not trust:
+                trust.tau = trust.share(trust.checked(self, e.x, e.u, e.context, x_next, rule.tau))
             self._set_tau(trust.tau)
         return True
 

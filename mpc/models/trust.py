@@ -27,6 +27,17 @@ the nominal model predict the plant better than the nominal model alone?":
   readout's own covariance at the live features (large where the features leave the data the
   readout was fitted on).
 
+- :class:`CheckedTrust`: another rule's weights ``w`` (the one-step rule's by default), checked
+  every step over the same window as :class:`HorizonTrust`, in the MPC's state weight ``Q``,
+  against one weight for every output: ``w``'s largest and its smallest. Per-output weights can
+  build a model that neither the readout nor the nominal model is (one output's residual
+  dropped while the outputs it was fitted with, and that it feeds, keep theirs), and such a
+  hybrid can plan far worse than both. ``w`` is kept while its open-loop error is within
+  ``1 + tolerance`` of the better shared weight's, and replaced by that one otherwise. The
+  check never leans on the residual further than the rule does for some output: an error
+  measured under the loop's own inputs says which model predicts them, not which plans well,
+  and raising a weight the rule lowered on every output was measured to cost on a reactor.
+
 Both start at ``init`` and move smoothly (exponential averages), so a readout that keeps
 predicting well keeps ``tau = 1`` and one that makes predictions worse ends near 0: the
 compensated model is then the nominal one, never worse than it for long.
@@ -56,6 +67,7 @@ class TrustRule(Mode):
     HORIZON = "horizon"
     ONE_STEP = "one_step"
     BOTH = "both"
+    CHECKED = "checked"
     OFF = "off"
 
 
@@ -172,6 +184,35 @@ class OneStepTrust(Trust):
         return t if t.dtype == self.tau.dtype else t.to(self.tau.dtype)
 
 
+class Window:
+    """The last ``horizon`` measured transitions and open-loop predictions over them.
+
+    :meth:`errors` predicts, from the oldest measured state of the window (and the reservoir
+    state the measurements drove it to), the ``L <= horizon`` steps since under the inputs that
+    were applied, once for each row of ``scale (G, n_d)`` (one batched rollout), and returns the
+    predictions' errors against what was measured, ``(G, L, n_x)``.
+    """
+
+    def __init__(self, horizon: int) -> None:
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ConfigError(f"the trust window must be an int >= 1, got {horizon!r}", field="horizon")
+        self.horizon = horizon
+        self.clear()
+
+    def clear(self) -> None:
+        self.hist: deque = deque(maxlen=self.horizon)                       # (x, u, s, x_next)
+
+    def push(self, x, u, s, x_next) -> None:
+        self.hist.append((x, u, s, x_next))
+
+    def errors(self, model, scale: torch.Tensor) -> torch.Tensor:
+        x0, _, s0, _ = self.hist[0]
+        U = torch.stack([h[1] for h in self.hist])[None]                     # (1, L, n_u)
+        X = torch.stack([h[3] for h in self.hist])                           # (L, n_x) measured
+        pred = model.predict(x0[None], U, None if s0 is None else s0[None], scale=scale)[:, 0, 1:]   # (G, L, n_x)
+        return pred - X
+
+
 @_rule(TrustRule.HORIZON)
 class HorizonTrust(Trust):
     """``tau_i`` = the minimiser over a grid of output ``i``'s averaged open-loop error over the last
@@ -187,8 +228,7 @@ class HorizonTrust(Trust):
     def __init__(self, *, init: float = 1.0, memory: float = 20.0, horizon: int = 20, grid: int = 11,
                  shared: bool = False) -> None:
         super().__init__(init=init, memory=memory, shared=shared)
-        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-            raise ConfigError(f"the trust window must be an int >= 1, got {horizon!r}", field="horizon")
+        self.window = Window(horizon)
         if isinstance(grid, bool) or not isinstance(grid, int) or grid < 3:
             raise ConfigError(f"trust_grid must be an int >= 3, got {grid!r}", field="trust_grid")
         self.horizon, self.grid = horizon, grid
@@ -200,17 +240,13 @@ class HorizonTrust(Trust):
         self.taus = torch.linspace(0.0, 1.0, self.grid, dtype=dtype)        # (G,)
         self.err = torch.zeros(self.grid, n_d, dtype=dtype)                 # averaged errors (G, n_d)
         self.seen = 0
-        self.hist: deque = deque(maxlen=self.horizon)                       # (x, u, s, x_next)
+        self.window.clear()
         return super().start(n_d, dtype)
 
     def weights(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
-        self.hist.append((x, u, s, x_next))
-        x0, _, s0, _ = self.hist[0]
-        U = torch.stack([h[1] for h in self.hist])[None]                     # (1, L, n_u)
-        X = torch.stack([h[3] for h in self.hist])                           # (L, n_x) measured
+        self.window.push(x, u, s, x_next)
         scale = self.taus[:, None].expand(self.grid, self.tau.shape[0])      # (G, n_d)
-        pred = model.predict(x0[None], U, None if s0 is None else s0[None], scale=scale)[:, 0, 1:]   # (G, L, n_x)
-        e = (pred - X) @ model.B_n_pinv.T                                    # (G, L, n_d)
+        e = self.window.errors(model, scale) @ model.B_n_pinv.T              # (G, L, n_d)
         e2 = (e * e).mean(1)                                                 # (G, n_d)
         if not bool(torch.isfinite(e2).all()):
             return self.tau
@@ -235,20 +271,105 @@ class BothTrust(Trust):
                  leverage: float = 0.0, gain: float = DEFAULT_GAIN, shared: bool = False) -> None:
         super().__init__(init=init, memory=memory, shared=shared)
         self.one_step = OneStepTrust(init=init, memory=memory, leverage=leverage, gain=gain)
-        self.window = HorizonTrust(init=init, memory=memory, horizon=horizon, grid=grid)
+        self.over_horizon = HorizonTrust(init=init, memory=memory, horizon=horizon, grid=grid)
 
     def extra(self) -> str:
-        return f"{self.one_step.extra()}, horizon={self.window.horizon}, grid={self.window.grid}"
+        return f"{self.one_step.extra()}, horizon={self.over_horizon.horizon}, grid={self.over_horizon.grid}"
 
     def start(self, n_d: int, dtype: torch.dtype) -> torch.Tensor:
         self.one_step.start(n_d, dtype)
-        self.window.start(n_d, dtype)
+        self.over_horizon.start(n_d, dtype)
         return super().start(n_d, dtype)
 
     def weights(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
         a = self.one_step.observe(model, x, u, s, x_next, d, y, leverage)
-        b = self.window.observe(model, x, u, s, x_next, d, y, leverage)
+        b = self.over_horizon.observe(model, x, u, s, x_next, d, y, leverage)
         return torch.minimum(a.to(self.tau.dtype), b.to(self.tau.dtype))
+
+
+@_rule(TrustRule.CHECKED)
+class CheckedTrust(Trust):
+    """Another rule's weights ``w`` (the one-step rule's by default), checked against one weight for
+    every output, ``w``'s largest or smallest, over the last ``horizon`` measured steps (see the module
+    docstring).
+
+    Every step each of ``w``, ``max(w) 1`` and ``min(w) 1`` predicts the window open loop under the
+    applied inputs (:class:`Window`, one batched rollout of three) and scores its mean error
+    ``e' Q e``, averaged exponentially over steps (the inner rule's ``memory``; each step's
+    candidates are scored as proposed); ``w`` is kept while ``J(w) <= (1 + tolerance) J_ref``, the
+    better shared weight's, and that weight is planned with otherwise. Averaged, a long record is
+    not overturned by the near-zero errors of a loop at rest. Where ``w`` is one weight for every
+    output already there is nothing to check: no rollout, the averages and the decision stay.
+
+    The rollouts lie between a measurement and its input, where the weights differ: about 2-6 ms
+    a step at 200 units (docs/benchmarks.md). Checked a step later, once the input was applied,
+    the decision came one step late, and on a four-tank plant that one step of a hybrid plan
+    cost a start 0.18 of its recovered fraction.
+
+    Args:
+        inner: the rule whose weights are checked (its ``shared`` applies before the check, this
+            rule's after it).
+        horizon: the window, the MPC's horizon by default.
+        weight: ``Q (n_x, n_x)``, symmetric positive semidefinite, the MPC's state weight (identity
+            when ``None``).
+        tolerance: how much worse than the better shared weight ``w`` may predict and be kept, >= 0.
+    """
+
+    needs_history = True
+
+    def __init__(self, inner: Trust | None = None, *, horizon: int = 20, weight=None, tolerance: float = 0.1,
+                 shared: bool = False) -> None:
+        inner = OneStepTrust() if inner is None else inner
+        if not isinstance(inner, Trust) or isinstance(inner, CheckedTrust):
+            raise ConfigError(f"a checked trust checks another rule (a Trust), got {inner!r}", field="trust")
+        super().__init__(init=inner.init, memory=inner.memory, shared=shared)
+        if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not 0.0 <= tolerance < float("inf"):
+            raise ConfigError(f"trust_tolerance must be a finite number >= 0, got {tolerance!r}",
+                              field="trust_tolerance")
+        self.inner, self.tolerance, self.window = inner, float(tolerance), Window(horizon)
+        self.weight = None if weight is None else torch.as_tensor(np.asarray(weight, dtype=float))
+        if self.weight is not None and (self.weight.ndim != 2 or self.weight.shape[0] != self.weight.shape[1]
+                                        or not bool(torch.isfinite(self.weight).all())):
+            raise ConfigError(f"the checked trust's weight must be a finite square matrix (Q), got shape "
+                              f"{tuple(self.weight.shape)}", field="trust")
+        #: which weights were planned with at the last step: "rule", "highest" or "lowest"
+        self.chosen = "rule"
+
+    def extra(self) -> str:
+        return f"{self.inner!r}, horizon={self.window.horizon}, tolerance={self.tolerance}" + \
+            (", shared=True" if self.shared else "")
+
+    def start(self, n_d: int, dtype: torch.dtype) -> torch.Tensor:
+        self.inner.start(n_d, dtype)
+        self.window.clear()
+        self.err = torch.zeros(3, dtype=dtype)                               # averaged J of the candidates
+        self.chosen = "rule"
+        return super().start(n_d, dtype)
+
+    def weights(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
+        return self.checked(model, x, u, s, x_next, self.inner.observe(model, x, u, s, x_next, d, y, leverage))
+
+    def checked(self, model, x, u, s, x_next, w: torch.Tensor) -> torch.Tensor:
+        """Take the transition into the window and check the inner rule's new weights ``w`` on it;
+        returns ``w``, or one weight for every output, its largest or smallest (:attr:`chosen`)."""
+        self.window.push(x, u, s, x_next)
+        w = w.to(self.tau.dtype)
+        if bool(w.max() != w.min()):                                         # else nothing to check
+            self._decide(model, w)
+        if self.chosen == "rule":
+            return w
+        return (w.max() if self.chosen == "highest" else w.min()).expand_as(w).clone()
+
+    def _decide(self, model, w: torch.Tensor) -> None:
+        scale = torch.stack([w, w.max().expand_as(w), w.min().expand_as(w)])   # (3, n_d)
+        e = self.window.errors(model, scale)                                 # (3, L, n_x)
+        Q = torch.eye(e.shape[-1], dtype=e.dtype) if self.weight is None else self.weight.to(e.dtype)
+        J = torch.einsum("gli,ij,glj->g", e, Q, e) / e.shape[1]             # (3,)
+        if not bool(torch.isfinite(J).all()):
+            return
+        J = self.err.mul_(self.rho).add_(J)                                  # averaged over steps
+        ref = 1 + int(J[2] < J[1])                                          # the better shared weight
+        self.chosen = "rule" if J[0] <= (1.0 + self.tolerance) * J[ref] else ("highest", "lowest")[ref - 1]
 
 
 def _argmin_on_grid(taus: torch.Tensor, err: torch.Tensor) -> torch.Tensor:
@@ -267,9 +388,11 @@ def _argmin_on_grid(taus: torch.Tensor, err: torch.Tensor) -> torch.Tensor:
 
 
 def make_trust(rule, *, init: float = 1.0, memory: float = 20.0, horizon: int = 20, leverage: float = 0.0,
-               gain: float = DEFAULT_GAIN, grid: int = 11, shared: bool = False) -> Trust | None:
-    """A trust rule by name (``"horizon"``, ``"one_step"``; ``"off"`` or ``None``: none), or ``rule`` itself
-    when it is a :class:`Trust` already."""
+               gain: float = DEFAULT_GAIN, grid: int = 11, shared: bool = False, weight=None,
+               tolerance: float = 0.1) -> Trust | None:
+    """A trust rule by name (``"horizon"``, ``"one_step"``, ``"both"``, ``"checked"``: the one-step rule
+    checked in the state weight ``weight``; ``"off"`` or ``None``: none), or ``rule`` itself when it is
+    a :class:`Trust` already."""
     if rule is None or isinstance(rule, Trust):
         return rule
     rule = TrustRule.parse("trust", rule)
@@ -277,6 +400,9 @@ def make_trust(rule, *, init: float = 1.0, memory: float = 20.0, horizon: int = 
         return None
     if rule == TrustRule.HORIZON:
         return HorizonTrust(init=init, memory=memory, horizon=horizon, grid=grid, shared=shared)
+    if rule == TrustRule.CHECKED:
+        return CheckedTrust(OneStepTrust(init=init, memory=memory, leverage=leverage, gain=gain, shared=shared),
+                            horizon=horizon, weight=weight, tolerance=tolerance)
     if rule == TrustRule.BOTH:
         return BothTrust(init=init, memory=memory, horizon=horizon, grid=grid, leverage=leverage, gain=gain,
                          shared=shared)
