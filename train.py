@@ -46,6 +46,8 @@ from mpc.experiment.scenarios import scenario_names
 from mpc.experiment.tblog import RunLog
 
 PROG = "train.py"
+#: Input gains weaker than this share of the input's largest nominal gain are listed in train.json, not printed.
+WEAK_COUPLING = 0.1
 
 
 def build_parser() -> OneLineParser:
@@ -174,9 +176,12 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     print(f"phase 1 cost {traj.cost:.2f}; residual rms {zero_rmse:.4f}; ESN train rmse {train_rmse:.4f}; "
           f"held-out rmse ({T - split} steps after {split}) {heldout:.4f}")
     if gains is not None:
+        strong = [p for p in gains["pairs"] if p["strength"] >= WEAK_COUPLING]
+        weak = len(gains["pairs"]) - len(strong)
         print("input gains of the learned model along the data, against the nominal model's: " + "; ".join(
             f"{p['state']} / {p['input']} {p['median_ratio']:.2f}x, same sign on {100 * p['same_sign']:.0f} %"
-            for p in gains["pairs"]))
+            for p in strong) + (f" ({weak} weaker couplings, under {WEAK_COUPLING:.0%} of the input's largest "
+                                "nominal gain, not shown: train.json has them)" if weak else ""))
         if gains["flipped"]:
             floor = cfg.control.input_gain_floor
             kept = ("the trust weights alone will have to catch it online (--input-gain-floor is off)" if floor is None

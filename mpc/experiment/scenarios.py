@@ -60,7 +60,7 @@ class Scenario:
     """One control problem. ``B_n (n_x, n_d)``, ``B_z (n_z, n_x + n_u)``.
 
     ``train_x0`` are further initial states for phase-1 data, ``test_x0``
-    initial states that training never sees; ``state_range (n_x,)`` is each
+    initial states that training never sees; ``state_range (n_x,)`` (or one number) is each
     state's typical range, the unit of ``measurement_noise`` and
     ``process_noise`` (Gaussian standard deviations as fractions of it).
     ``state_names`` and ``input_names`` label plots and logs (default ``x0, x1, ..``
@@ -124,6 +124,16 @@ class Scenario:
             raise ConfigError(f"scenario {self.name!r}: {err}", field=err.field) from None
         except ShapeError as err:
             raise ShapeError(f"scenario {self.name!r}: {err}") from None
+        if self.state_range is not None:                                  # one number, or one per state
+            try:
+                r = np.asarray(self.state_range, dtype=float)
+            except (TypeError, ValueError):
+                r = np.full(0, np.nan)
+            r = np.full(nx, float(r)) if r.ndim == 0 else r
+            if r.shape != (nx,) or not np.all(np.isfinite(r)) or not np.all(r > 0):
+                raise ShapeError(f"scenario {self.name!r}: state_range must be one finite number > 0 per state, "
+                                 f"shape ({nx},), got {np.asarray(self.state_range).tolist()}")
+            self.state_range = r.copy()
         self.state_names = tuple(self.state_names) or tuple(f"x{i}" for i in range(nx))
         self.input_names = tuple(self.input_names) or tuple(f"u{i}" for i in range(nu))
         if len(self.state_names) != nx or len(self.input_names) != nu:
