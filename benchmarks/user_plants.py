@@ -1,8 +1,9 @@
-"""Two plants written from the README alone, as a user brings one: the defaults were not chosen
+"""Three plants written from the README alone, as a user brings one: the defaults were not chosen
 on them, and they are not used to choose any. They check what the defaults do on plants of
 another kind (``docs/benchmarks.md``, *Plants no setting was chosen on*):
 
-    python benchmarks/never_worse.py --scenarios benchmarks.user_plants:quad_tank benchmarks.user_plants:maglev
+    python benchmarks/never_worse.py --scenarios benchmarks.user_plants:quad_tank benchmarks.user_plants:maglev \
+        benchmarks.user_plants:heater
 
 - ``quad_tank``: the quadruple-tank level process (Johansson's constants, minimum-phase
   setting), ``x = [h1, h2, h3, h4]`` (cm), ``u = [v1, v2]`` pump voltages (V), dt = 10 s; the
@@ -12,11 +13,17 @@ another kind (``docs/benchmarks.md``, *Plants no setting was chosen on*):
   velocity v (cm/s, + away from the magnet), coil current i (A)]``, ``u`` the coil voltage (V),
   dt = 0.01 s; the practitioner's force constant 20 % low, magnet offset 25 % low, coil
   resistance 15 % high, inductance 25 % high, no air drag.
+- ``heater``: two heaters on one board with lagging sensors (a TCLab-like process),
+  ``x = [T_H1, T_H2, T_S1, T_S2]`` (deg C), ``u = [Q1, Q2]`` heater power (%), dt = 10 s; the
+  practitioner's Newton cooling with a datasheet coefficient and no radiation (about 40 % of
+  the heat loss near the operating point missed), heater gains 15 % high, heat capacity 20 %
+  high, coupling 25 % low; ``u_ref`` set, a set-point step from a warm board.
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
+from scipy.optimize import fsolve
 
 from mpc import DynamicsModel, MPCSettings, linearize_at, rk4
 from mpc.experiment import Scenario
@@ -125,3 +132,67 @@ def maglev() -> Scenario:
                     test_x0=[held(0.6), held(0.8), held(1.2), held(1.4), np.array([1.2, 5.0, 1.0])],
                     state_range=np.array([1.0, 20.0, 1.0]),
                     state_names=("gap", "velocity", "current"), input_names=("voltage",))
+
+
+T_AMB, SIGMA, HEATER_DT = 23.0, 5.67e-8, 10.0                  # deg C, W/m^2/K^4, s
+
+
+class TwoHeater(DynamicsModel):
+    """Two heaters on one board, each with a sensor that lags it: x = [T_H1, T_H2, T_S1, T_S2] (deg C),
+    u = [Q1, Q2] heater power (%). Natural convection whose coefficient grows with the temperature
+    rise (h ~ dT^0.25, smoothed at zero), radiation to ambient and between the heaters."""
+
+    n_x, n_u = 4, 2
+    m_cp, area, area_s, h0, dT0, eps, alpha, tau_s = 2.0, 1.0e-3, 2.0e-4, 8.0, 20.0, 0.9, (0.010, 0.0075), 25.0
+
+    def rhs(self, x, u):
+        th1, th2, ts1, ts2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+        k1, k2, ka = th1 + 273.15, th2 + 273.15, T_AMB + 273.15
+        d1, d2 = th1 - T_AMB, th2 - T_AMB
+        h1 = self.h0 * ((d1 ** 2 + 1.0) ** 0.5 / self.dT0) ** 0.25
+        h2 = self.h0 * ((d2 ** 2 + 1.0) ** 0.5 / self.dT0) ** 0.25
+        rad = self.eps * SIGMA
+        q12 = 10.0 * self.area_s * (th2 - th1) + rad * self.area_s * (k2 ** 4 - k1 ** 4)
+        dth1 = (-h1 * self.area * d1 + rad * self.area * (ka ** 4 - k1 ** 4) + q12 + self.alpha[0] * u[..., 0]) / self.m_cp
+        dth2 = (-h2 * self.area * d2 + rad * self.area * (ka ** 4 - k2 ** 4) - q12 + self.alpha[1] * u[..., 1]) / self.m_cp
+        return torch.stack([dth1, dth2, (th1 - ts1) / self.tau_s, (th2 - ts2) / self.tau_s], dim=-1)
+
+    def stage(self, x, u, ctx=None):
+        return rk4(self.rhs, x, u, HEATER_DT, 5)
+
+
+def heater_practitioner(x, u):
+    """Newton cooling with a datasheet coefficient (10 W/m^2/K), no radiation; the heat capacity 20 %
+    high, the heater gains 15 % high, the coupling 25 % low."""
+    m_cp, ua, ua_s, a1, a2 = 1.2 * 2.0, 10.0 * 1.0e-3, 0.75 * 10.0 * 2.0e-4, 1.15 * 0.010, 1.15 * 0.0075
+    th1, th2, ts1, ts2 = x[0], x[1], x[2], x[3]
+    q12 = ua_s * (th2 - th1)
+    return torch.stack([(-ua * (th1 - T_AMB) + q12 + a1 * u[0]) / m_cp, (-ua * (th2 - T_AMB) - q12 + a2 * u[1]) / m_cp,
+                        (th1 - ts1) / 25.0, (th2 - ts2) / 25.0])
+
+
+def heater_steady_state(u):
+    """The true plant's steady state under the heater powers ``u`` (sensors at their heaters)."""
+    plant, ut = TwoHeater(), torch.as_tensor(u, dtype=torch.float64)
+    th = fsolve(lambda t: plant.rhs(torch.tensor([t[0], t[1], t[0], t[1]], dtype=torch.float64), ut)[:2].numpy(),
+                [50.0, 45.0], xtol=1e-12)
+    return np.array([th[0], th[1], th[0], th[1]])
+
+
+def heater() -> Scenario:
+    u_op = np.array([60.0, 45.0])
+    x_op = heater_steady_state(u_op)                                  # about [59.1, 48.7, 59.1, 48.7]
+    nominal = linearize_at(heater_practitioner, x_op, u_op, dt=HEATER_DT)
+    settings = MPCSettings(horizon=20, Q=np.diag([0.2, 0.2, 1.0, 1.0]), R=np.diag([0.01, 0.01]),
+                           u_min=[0.0, 0.0], u_max=[100.0, 100.0], u_ref=u_op)
+    return Scenario(name="heater", description="two-heater thermal board (radiation, natural convection) against a "
+                                               "constant-coefficient linear model", plant=TwoHeater(), nominal=nominal,
+                    settings=settings, x0=heater_steady_state([40.0, 30.0]), reference=x_op, steps=100, dt=HEATER_DT,
+                    B_n=torch.eye(4, dtype=torch.float64), B_z=torch.eye(6, dtype=torch.float64),
+                    train_x0=[np.full(4, 23.0), np.array([70.0, 30.0, 65.0, 32.0]), np.array([35.0, 75.0, 38.0, 70.0]),
+                              np.array([80.0, 80.0, 75.0, 75.0])],
+                    test_x0=[np.array([28.0, 26.0, 27.0, 25.0]), np.array([60.0, 60.0, 55.0, 58.0]),
+                             np.array([45.0, 23.0, 40.0, 23.0]), np.array([23.0, 55.0, 23.0, 50.0]),
+                             np.array([85.0, 50.0, 80.0, 48.0]), np.array([40.0, 70.0, 45.0, 66.0])],
+                    state_range=60.0, state_names=("T_heater1", "T_heater2", "T_sensor1", "T_sensor2"),
+                    input_names=("Q1", "Q2"))
