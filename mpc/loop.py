@@ -29,6 +29,7 @@ from .controller import MPCController
 from .errors import ConfigError, ShapeError
 from .models import DynamicsModel
 from .models.learning import LearnsResidual
+from .models.trust import TRUST_OFF
 
 #: ``Trajectory.status`` values.
 OK, DIVERGED = "ok", "diverged"
@@ -113,10 +114,6 @@ def violation_summary(violation: np.ndarray | None) -> dict:
     reached = violation[1:]
     return {"state_bound_violation_max": float(reached.max()),
             "state_bound_violation_steps": int((reached > 1e-9).sum())}
-
-
-#: A step whose every trust weight is below this planned with (nearly) the nominal model.
-TRUST_OFF = 0.1
 
 
 def trust_summary(trust: np.ndarray | None) -> dict:

@@ -97,13 +97,14 @@ def test_checked_trust_keeps_the_rule_only_while_it_predicts_no_worse_than_one_s
 
 def test_checked_trust_tolerates_a_rule_a_little_worse_and_is_made_by_name():
     """Within ``tolerance`` of the better reference the rule's weights stay. The plant is the full model
-    plus noise and the rule proposes 0.9 of the second output's residual; the windows' errors are
+    plus noise and the rule proposes 0.05 of the second output's residual; the windows' errors are
     computed by hand (each weight's rollout from each window's first state, averaged over steps), and a
     tolerance just above their ratio keeps the rule's weights, one just below replaces them by the
-    rule's largest weight for both outputs (here the full residual). A weight shared already is kept."""
+    rule's largest weight for both outputs (here the full residual). Weights that drop no output
+    beside a kept one (below and at least ``TRUST_OFF``) are not checked."""
     g = torch.Generator().manual_seed(4)
     model = compensated_model(30)
-    w, one = torch.tensor([1.0, 0.9], dtype=f64), torch.ones(2, dtype=f64)
+    w, one = torch.tensor([1.0, 0.05], dtype=f64), torch.ones(2, dtype=f64)
     x = torch.tensor([0.5, -0.2], dtype=f64)
     s = model.esn.initial_state(z=model.z(x, torch.zeros(1, dtype=f64)))
     steps = []
@@ -130,10 +131,11 @@ def test_checked_trust_tolerates_a_rule_a_little_worse_and_is_made_by_name():
         for st in steps:
             got = t.observe(model, *st, None, None, None)
         assert torch.equal(got, want) and t.chosen == ("rule" if want is w else "highest")
-    uniform = CheckedTrust(Fixed(torch.full((2,), 0.9, dtype=f64)), horizon=4, weight=Q, tolerance=0.0)
-    uniform.start(2, f64)
-    for st in steps:                                                         # nothing to check it against
-        assert torch.equal(uniform.observe(model, *st, None, None, None), torch.full((2,), 0.9, dtype=f64))
+    for kept in ([0.9, 0.9], [1.0, 0.5], [0.05, 0.0]):                      # no output dropped beside a kept one
+        t = CheckedTrust(Fixed(torch.tensor(kept, dtype=f64)), horizon=4, weight=Q, tolerance=0.0)
+        t.start(2, f64)
+        for st in steps:                                                     # so nothing to check
+            assert torch.equal(t.observe(model, *st, None, None, None), torch.tensor(kept, dtype=f64))
     t = make_trust("checked", horizon=5, weight=np.eye(2), gain=1.5)
     assert isinstance(t, CheckedTrust) and isinstance(t.inner, OneStepTrust) and t.inner.gain == 1.5
     for bad, match in [(dict(tolerance=-1.0), "trust_tolerance"), (dict(weight=np.ones(3)), "square matrix"),

@@ -28,15 +28,16 @@ the nominal model predict the plant better than the nominal model alone?":
   readout was fitted on).
 
 - :class:`CheckedTrust`: another rule's weights ``w`` (the one-step rule's by default), checked
-  every step over the same window as :class:`HorizonTrust`, in the MPC's state weight ``Q``,
-  against one weight for every output: ``w``'s largest and its smallest. Per-output weights can
-  build a model that neither the readout nor the nominal model is (one output's residual
-  dropped while the outputs it was fitted with, and that it feeds, keep theirs), and such a
-  hybrid can plan far worse than both. ``w`` is kept while its open-loop error is within
-  ``1 + tolerance`` of the better shared weight's, and replaced by that one otherwise. The
-  check never leans on the residual further than the rule does for some output: an error
-  measured under the loop's own inputs says which model predicts them, not which plans well,
-  and raising a weight the rule lowered on every output was measured to cost on a reactor.
+  where they make a hybrid: some output's residual dropped (its weight below
+  :data:`TRUST_OFF`) while another's is kept. Such a model is neither the readout nor the
+  nominal model (a readout fitted on all its outputs with one of them removed, beside the
+  outputs it feeds), and it can plan far worse than both. Over the same window as
+  :class:`HorizonTrust`, in the MPC's state weight ``Q``, ``w`` is compared with one weight
+  for every output, its largest and its smallest; ``w`` is kept while its open-loop error is
+  within ``1 + tolerance`` of the better of them, and replaced by that one otherwise. The
+  window's error cannot judge weights in general: on a reactor, and on the spring-damper
+  under measurement noise, a larger shared weight predicted the window better and planned
+  worse. So only the hybrid, the failure it was built for, is checked.
 
 Both start at ``init`` and move smoothly (exponential averages), so a readout that keeps
 predicting well keeps ``tau = 1`` and one that makes predictions worse ends near 0: the
@@ -58,6 +59,11 @@ from ..errors import ConfigError
 
 #: :class:`OneStepTrust`'s default ``gain`` (see the module docstring).
 DEFAULT_GAIN = 1.25
+
+#: A weight below this (nearly) drops its output's residual: a step whose every weight is below it
+#: planned with about the nominal model, and one where some are and others are not, with a hybrid
+#: (:class:`CheckedTrust`).
+TRUST_OFF = 0.1
 
 
 class TrustRule(Mode):
@@ -289,22 +295,21 @@ class BothTrust(Trust):
 
 @_rule(TrustRule.CHECKED)
 class CheckedTrust(Trust):
-    """Another rule's weights ``w`` (the one-step rule's by default), checked against one weight for
-    every output, ``w``'s largest or smallest, over the last ``horizon`` measured steps (see the module
-    docstring).
+    """Another rule's weights ``w`` (the one-step rule's by default), checked where they drop some
+    output's residual and keep another's, against one weight for every output, ``w``'s largest or
+    smallest, over the last ``horizon`` measured steps (see the module docstring).
 
-    Every step each of ``w``, ``max(w) 1`` and ``min(w) 1`` predicts the window open loop under the
-    applied inputs (:class:`Window`, one batched rollout of three) and scores its mean error
-    ``e' Q e``, averaged exponentially over steps (the inner rule's ``memory``; each step's
+    At such a step each of ``w``, ``max(w) 1`` and ``min(w) 1`` predicts the window open loop under
+    the applied inputs (:class:`Window`, one batched rollout of three) and scores its mean error
+    ``e' Q e``, averaged exponentially over those steps (the inner rule's ``memory``; each step's
     candidates are scored as proposed); ``w`` is kept while ``J(w) <= (1 + tolerance) J_ref``, the
-    better shared weight's, and that weight is planned with otherwise. Averaged, a long record is
-    not overturned by the near-zero errors of a loop at rest. Where ``w`` is one weight for every
-    output already there is nothing to check: no rollout, the averages and the decision stay.
+    better shared weight's, and that weight is planned with otherwise. At any other step ``w`` is
+    planned with as it is, and nothing runs.
 
-    The rollouts lie between a measurement and its input, where the weights differ: about 2-6 ms
-    a step at 200 units (docs/benchmarks.md). Checked a step later, once the input was applied,
-    the decision came one step late, and on a four-tank plant that one step of a hybrid plan
-    cost a start 0.18 of its recovered fraction.
+    The rollouts lie between a measurement and its input: about 4 ms a step at 200 units on a
+    2-core machine (docs/benchmarks.md). Checked a step later, once the input was applied, the
+    decision came one step late, and on a four-tank plant that one step of a hybrid plan cost a
+    start 0.18 of its recovered fraction.
 
     Args:
         inner: the rule whose weights are checked (its ``shared`` applies before the check, this
@@ -354,8 +359,10 @@ class CheckedTrust(Trust):
         returns ``w``, or one weight for every output, its largest or smallest (:attr:`chosen`)."""
         self.window.push(x, u, s, x_next)
         w = w.to(self.tau.dtype)
-        if bool(w.max() != w.min()):                                         # else nothing to check
+        if float(w.min()) < TRUST_OFF <= float(w.max()):                    # a hybrid: some outputs dropped
             self._decide(model, w)
+        else:
+            self.chosen = "rule"
         if self.chosen == "rule":
             return w
         return (w.max() if self.chosen == "highest" else w.min()).expand_as(w).clone()
