@@ -101,7 +101,7 @@ def test_checked_trust_tolerates_a_rule_a_little_worse_and_is_made_by_name():
     computed by hand (each weight's rollout from each window's first state, averaged over steps), and a
     tolerance just above their ratio keeps the rule's weights, one just below replaces them by the
     rule's largest weight for both outputs (here the full residual). Weights that drop no output
-    beside a kept one (below and at least ``TRUST_OFF``) are not checked."""
+    (below ``TRUST_OFF``) beside one kept in full (above ``1 - TRUST_OFF``) are not checked."""
     g = torch.Generator().manual_seed(4)
     model = compensated_model(30)
     w, one = torch.tensor([1.0, 0.05], dtype=f64), torch.ones(2, dtype=f64)
@@ -131,7 +131,7 @@ def test_checked_trust_tolerates_a_rule_a_little_worse_and_is_made_by_name():
         for st in steps:
             got = t.observe(model, *st, None, None, None)
         assert torch.equal(got, want) and t.chosen == ("rule" if want is w else "highest")
-    for kept in ([0.9, 0.9], [1.0, 0.5], [0.05, 0.0]):                      # no output dropped beside a kept one
+    for kept in ([0.9, 0.9], [1.0, 0.5], [0.05, 0.0], [0.05, 0.5]):         # no output dropped beside a kept one
         t = CheckedTrust(Fixed(torch.tensor(kept, dtype=f64)), horizon=4, weight=Q, tolerance=0.0)
         t.start(2, f64)
         for st in steps:                                                     # so nothing to check
@@ -322,12 +322,12 @@ def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(le
     from esn_torch import RLS
     rules = {"one_step": lambda: OneStepTrust(memory=5.0, gain=0.5), "leverage": lambda: OneStepTrust(memory=5.0, leverage=0.3),
              "shared": lambda: OneStepTrust(memory=5.0, gain=0.5, shared=True), None: lambda: None,
-             "checked": lambda: CheckedTrust(OneStepTrust(memory=5.0, gain=0.5), horizon=4, tolerance=0.0)}
+             "checked": lambda: CheckedTrust(OneStepTrust(memory=5.0, gain=2.0), horizon=4, tolerance=0.0)}
     model = compensated_model(30, trust=rules[trust](),
                               learner=RLS(34, forgetting=0.98, ridge=1.0, dtype=f64) if learns else None)
     models = [model, copy.deepcopy(model)]
     models[1]._observe_compiled = lambda e, x_next: False
-    calls, chosen = [], set()
+    calls, chosen, moved = [], set(), False
     fused = models[0]._observe_compiled
     models[0]._observe_compiled = lambda e, x_next: calls.append(fused(e, x_next)) or calls[-1]
     g = torch.Generator().manual_seed(4)
@@ -350,6 +350,8 @@ def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(le
         if trust == "checked":
             assert a.trust.chosen == b.trust.chosen
             chosen.add(a.trust.chosen)
+        if trust:
+            moved = moved or not torch.equal(a.trust_weights, torch.ones(2, dtype=f64))
         if k != 12:
             x = x_next
     assert calls.count(True) == 24 and calls.count(False) == 1              # the NaN step fell back
@@ -357,6 +359,6 @@ def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(le
     if learns:
         assert (a.learner.updates, a.learner.skipped) == (b.learner.updates, b.learner.skipped) == (24, 1)
     if trust:
-        assert not torch.equal(a.trust_weights, torch.ones(2, dtype=f64))    # the weights did move
+        assert moved                                                         # the weights did move
     if trust == "checked":
         assert len(chosen) > 1                                               # and the check did decide

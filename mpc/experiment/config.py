@@ -93,12 +93,12 @@ class FitConfig:
                                         "--input-scaling) or 'cv' (the best of a small grid by the same "
                                         "held-out error as the ridge)", choices=ReservoirSelect)
     input_ridge_select: InputRidgeSelect = _f(
-        InputRidgeSelect.FIXED, "the input ridge factor: 'fixed' (--input-ridge-factor) or 'horizon' (of 1, 0.32 "
+        InputRidgeSelect.HORIZON, "the input ridge factor: 'fixed' (--input-ridge-factor) or 'horizon' (of 1, 0.32 "
         "and 0.1, the one whose readout predicts held-out training sequences best N steps ahead under their "
         "recorded inputs; with fewer than 3 sequences the configured one, since time blocks of one closed loop "
-        "do not test a new start). Not the default: with the one-step trust a four-tank plant then planned one "
-        "start with one tank's residual dropped and ended far worse than nominal; with --trust checked it does "
-        "not, but a reactor's protocol run then does (docs/benchmarks.md)",
+        "do not test a new start). A light input ridge wants --trust checked: with the one-step trust alone a "
+        "four-tank plant planned one start with one tank's residual dropped and ended far worse than nominal "
+        "(docs/benchmarks.md)",
         choices=InputRidgeSelect)
     washout: int = _f(0, "steps dropped at the start of each training sequence (the paper: 10, for a reservoir "
                          "started from zero; a warm start needs none)")
@@ -182,14 +182,15 @@ class ControlConfig:
                                   "once the planned inputs move less than this fraction of it (0 = no such test)")
     online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop")
     forgetting: float = _f(1.0, "RLS forgetting factor in (0, 1] for the online updates")
-    trust: TrustRule = _f(TrustRule.ONE_STEP, "how far the compensated model's plan leans on the residual, a weight per "
+    trust: TrustRule = _f(TrustRule.CHECKED, "how far the compensated model's plan leans on the residual, a weight per "
                                "output in [0, 1] earned online: 'horizon' (the weight whose open-loop predictions "
                                "over the last N measured steps erred least), 'one_step' (the least-squares weight "
                                "of the measured residual on the predicted one), 'both' (the smaller of the two), "
-                               "'checked' (the one-step weights; where they drop some output's residual and keep "
-                               "another's, kept only while over the last N steps they predict within "
-                               "--trust-tolerance of one weight for every output, their largest or smallest, in "
-                               "the state weight Q; that one otherwise) or 'off' (always the full residual)",
+                               "'checked' (the one-step weights; where they drop some output's residual, a weight "
+                               "under 0.1, beside one kept in full, over 0.9, kept only while over the last N steps "
+                               "they predict within --trust-tolerance of one weight for every output, their "
+                               "largest or smallest, in the state weight Q; that one otherwise) or 'off' (always "
+                               "the full residual)",
                     choices=TrustRule)
     trust_shared: bool = _f(False, "one trust weight for every output, the smallest of theirs (no output's residual "
                                    "dropped while the outputs it was fitted with keep theirs)")

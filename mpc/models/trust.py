@@ -17,7 +17,7 @@ the nominal model predict the plant better than the nominal model alone?":
   ``memory`` steps); ``tau_i`` is the minimiser of output ``i``'s averaged error, refined
   between grid points by a parabola. This is the error MPC plans with: a readout that is
   right one step ahead but wrong in what the inputs do over the horizon loses its trust.
-- :class:`OneStepTrust` (the default of the scripts): ``tau_i`` is ``gain`` times the
+- :class:`OneStepTrust`: ``tau_i`` is ``gain`` times the
   least-squares coefficient of the measured residual ``y_i`` on the predicted one ``d_i``,
   ``beta_i = sum rho^j d_i y_i / sum rho^j d_i^2``, clipped to [0, 1]. ``beta_i`` is the best
   one-step weight, but biased low when the predicted residual carries errors of its own (the
@@ -27,9 +27,9 @@ the nominal model predict the plant better than the nominal model alone?":
   readout's own covariance at the live features (large where the features leave the data the
   readout was fitted on).
 
-- :class:`CheckedTrust`: another rule's weights ``w`` (the one-step rule's by default), checked
-  where they make a hybrid: some output's residual dropped (its weight below
-  :data:`TRUST_OFF`) while another's is kept. Such a model is neither the readout nor the
+- :class:`CheckedTrust` (the default of the scripts): another rule's weights ``w`` (the one-step
+  rule's by default), checked where they make a hybrid: some output's residual dropped (its
+  weight below :data:`TRUST_OFF`) while another's is kept in full (above ``1 - TRUST_OFF``). Such a model is neither the readout nor the
   nominal model (a readout fitted on all its outputs with one of them removed, beside the
   outputs it feeds), and it can plan far worse than both. Over the same window as
   :class:`HorizonTrust`, in the MPC's state weight ``Q``, ``w`` is compared with one weight
@@ -37,7 +37,8 @@ the nominal model predict the plant better than the nominal model alone?":
   within ``1 + tolerance`` of the better of them, and replaced by that one otherwise. The
   window's error cannot judge weights in general: on a reactor, and on the spring-damper
   under measurement noise, a larger shared weight predicted the window better and planned
-  worse. So only the hybrid, the failure it was built for, is checked.
+  worse, and with weights all low a reactor run planned with the smaller one lost most of
+  its gain. So only the hybrid, the failure it was built for, is checked.
 
 Both start at ``init`` and move smoothly (exponential averages), so a readout that keeps
 predicting well keeps ``tau = 1`` and one that makes predictions worse ends near 0: the
@@ -60,9 +61,9 @@ from ..errors import ConfigError
 #: :class:`OneStepTrust`'s default ``gain`` (see the module docstring).
 DEFAULT_GAIN = 1.25
 
-#: A weight below this (nearly) drops its output's residual: a step whose every weight is below it
-#: planned with about the nominal model, and one where some are and others are not, with a hybrid
-#: (:class:`CheckedTrust`).
+#: A weight below this (nearly) drops its output's residual, one above ``1 - TRUST_OFF`` keeps it in
+#: full: a step whose every weight is below it planned with about the nominal model, and one with
+#: a dropped output beside a kept one, with a hybrid (:class:`CheckedTrust`).
 TRUST_OFF = 0.1
 
 
@@ -296,8 +297,9 @@ class BothTrust(Trust):
 @_rule(TrustRule.CHECKED)
 class CheckedTrust(Trust):
     """Another rule's weights ``w`` (the one-step rule's by default), checked where they drop some
-    output's residual and keep another's, against one weight for every output, ``w``'s largest or
-    smallest, over the last ``horizon`` measured steps (see the module docstring).
+    output's residual (below :data:`TRUST_OFF`) and keep another's in full (above ``1 - TRUST_OFF``),
+    against one weight for every output, ``w``'s largest or smallest, over the last ``horizon``
+    measured steps (see the module docstring).
 
     At such a step each of ``w``, ``max(w) 1`` and ``min(w) 1`` predicts the window open loop under
     the applied inputs (:class:`Window`, one batched rollout of three) and scores its mean error
@@ -359,7 +361,7 @@ class CheckedTrust(Trust):
         returns ``w``, or one weight for every output, its largest or smallest (:attr:`chosen`)."""
         self.window.push(x, u, s, x_next)
         w = w.to(self.tau.dtype)
-        if float(w.min()) < TRUST_OFF <= float(w.max()):                    # a hybrid: some outputs dropped
+        if float(w.min()) < TRUST_OFF and float(w.max()) > 1.0 - TRUST_OFF:  # a hybrid: dropped beside kept
             self._decide(model, w)
         else:
             self.chosen = "rule"
