@@ -214,8 +214,9 @@ def violation_line(metrics: dict) -> str | None:
 
 
 def trust_line(m: dict) -> str | None:
-    """One line on the compensated loop's trust weights (``None`` without a trust rule): their mean,
-    and a warning when the compensation was off (every weight below ``TRUST_OFF``) most of the time."""
+    """One line on the compensated loop's trust weights (``None`` without a trust rule): their mean, the
+    steps whose hybrid weights the check replaced, and a warning when the compensation was off
+    (every weight below ``TRUST_OFF``) most of the time."""
     if "trust_mean" not in m:
         return None
     mean = ", ".join(f"{v:.2f}" for v in m["trust_mean"])
@@ -223,7 +224,10 @@ def trust_line(m: dict) -> str | None:
     if off > 0.5:
         return (f"compensation mostly off: every trust weight below {TRUST_OFF} on {100 * off:.0f} % of the steps "
                 f"(mean weights {mean}); the learned residual did not predict better than the nominal model")
-    return f"trust weights: mean {mean}, off on {100 * off:.0f} % of the steps"
+    checked = m.get("trust_overrides", 0)
+    checked = f"; a hybrid (an output dropped beside one kept) planned with one shared weight on {checked} steps" \
+        if checked else ""
+    return f"trust weights: mean {mean}, off on {100 * off:.0f} % of the steps{checked}"
 
 
 if __name__ == "__main__":

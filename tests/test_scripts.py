@@ -353,3 +353,14 @@ def test_a_users_scenario_module_runs_through_both_scripts_and_the_test_set(tmp_
     assert m["diverged"] and m["recovered_fraction"] is None
     for name in m["diverged"]:
         assert m[name]["status"] == "diverged" and m[name]["cost"] is None and m[name]["diverged_at"] > 0
+
+
+def test_the_trust_line_counts_the_steps_a_check_replaced_a_hybrid():
+    sys.path.insert(0, str(ROOT))
+    import evaluate
+    m = {"trust_mean": [0.9, 0.8], "trust_off_fraction": 0.0}
+    assert evaluate.trust_line(m) == "trust weights: mean 0.90, 0.80, off on 0 % of the steps"
+    line = evaluate.trust_line(m | {"trust_overrides": 7})
+    assert line.endswith("planned with one shared weight on 7 steps")
+    assert evaluate.trust_line({}) is None
+    assert evaluate.trust_line(m | {"trust_off_fraction": 0.75}).startswith("compensation mostly off")

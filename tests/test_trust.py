@@ -327,7 +327,7 @@ def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(le
                               learner=RLS(34, forgetting=0.98, ridge=1.0, dtype=f64) if learns else None)
     models = [model, copy.deepcopy(model)]
     models[1]._observe_compiled = lambda e, x_next: False
-    calls, chosen, moved = [], set(), False
+    calls, chosen, moved, overrides = [], set(), False, 0
     fused = models[0]._observe_compiled
     models[0]._observe_compiled = lambda e, x_next: calls.append(fused(e, x_next)) or calls[-1]
     g = torch.Generator().manual_seed(4)
@@ -350,6 +350,7 @@ def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(le
         if trust == "checked":
             assert a.trust.chosen == b.trust.chosen
             chosen.add(a.trust.chosen)
+            overrides += k != 12 and a.trust.chosen != "rule"
         if trust:
             moved = moved or not torch.equal(a.trust_weights, torch.ones(2, dtype=f64))
         if k != 12:
@@ -361,4 +362,4 @@ def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(le
     if trust:
         assert moved                                                         # the weights did move
     if trust == "checked":
-        assert len(chosen) > 1                                               # and the check did decide
+        assert len(chosen) > 1 and a.stats.trust_overrides == overrides > 0  # the check did decide, counted

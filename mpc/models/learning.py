@@ -14,12 +14,14 @@ from .trust import CheckedTrust, OneStepTrust, Trust
 @dataclass
 class ModelStats:
     """A residual model's counters over a run: transitions not learned from (a non-finite part),
-    steps whose live context was held (a non-finite state or input), and input gains of the
-    linearisation raised to the nominal model's floor."""
+    steps whose live context was held (a non-finite state or input), input gains of the
+    linearisation raised to the nominal model's floor, and steps whose trust weights a check
+    replaced (:class:`~mpc.models.trust.CheckedTrust`: a hybrid planned with one shared weight)."""
 
     skipped_observations: int = 0
     held_states: int = 0
     input_gains_kept: int = 0
+    trust_overrides: int = 0
 
 
 @dataclass
@@ -179,7 +181,7 @@ class LearnsResidual:
         if self.learner is not None:
             self.learner.correct(self._readout(), y)
         if e.predicted is not None:
-            self._set_tau(self.trust.observe(self, x, u, e.context, x_next, e.predicted, y, e.leverage))
+            self._take_trust(self.trust.observe(self, x, u, e.context, x_next, e.predicted, y, e.leverage))
 
     def _observe_compiled(self, e: Expected, x_next: torch.Tensor) -> bool:
         """:meth:`observe`'s target, RLS correction and one-step trust in one compiled call
@@ -217,8 +219,14 @@ class LearnsResidual:
             rule.tau = torch.from_numpy(rule.share(tau))
             if rule is not trust:
                 trust.tau = trust.share(trust.checked(self, e.x, e.u, e.context, x_next, rule.tau))
-            self._set_tau(trust.tau)
+            self._take_trust(trust.tau)
         return True
+
+    def _take_trust(self, tau: torch.Tensor) -> None:
+        """Plan with the trust rule's new weights; count a step whose weights a check replaced."""
+        if getattr(self.trust, "chosen", "rule") != "rule":
+            self.stats.trust_overrides += 1
+        self._set_tau(tau)
 
     def _context(self) -> torch.Tensor | None:
         """The live context before a transition (the reservoir state), for the trust's history."""
