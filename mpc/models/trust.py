@@ -360,14 +360,16 @@ class CheckedTrust(Trust):
         """Take the transition into the window and check the inner rule's new weights ``w`` on it;
         returns ``w``, or one weight for every output, its largest or smallest (:attr:`chosen`)."""
         self.window.push(x, u, s, x_next)
-        w = w.to(self.tau.dtype)
-        if float(w.min()) < TRUST_OFF and float(w.max()) > 1.0 - TRUST_OFF:  # a hybrid: dropped beside kept
+        w = w if w.dtype == self.tau.dtype else w.to(self.tau.dtype)
+        a = as_array(w)                                                      # n_d numbers: numpy's reductions
+        lo, hi = float(a.min()), float(a.max())
+        if lo < TRUST_OFF and hi > 1.0 - TRUST_OFF:                          # a hybrid: dropped beside kept
             self._decide(model, w)
         else:
             self.chosen = "rule"
         if self.chosen == "rule":
             return w
-        return (w.max() if self.chosen == "highest" else w.min()).expand_as(w).clone()
+        return torch.full_like(w, hi if self.chosen == "highest" else lo)
 
     def _decide(self, model, w: torch.Tensor) -> None:
         scale = torch.stack([w, w.max().expand_as(w), w.min().expand_as(w)])   # (3, n_d)
