@@ -29,9 +29,10 @@ the nominal model predict the plant better than the nominal model alone?":
 
 - :class:`CheckedTrust` (the default of the scripts): another rule's weights ``w`` (the one-step
   rule's by default), checked where they make a hybrid: some output's residual dropped (its
-  weight below :data:`TRUST_OFF`) while another's is kept in full (above ``1 - TRUST_OFF``). Such a model is neither the readout nor the
-  nominal model (a readout fitted on all its outputs with one of them removed, beside the
-  outputs it feeds), and it can plan far worse than both. Over the same window as
+  weight below :data:`TRUST_OFF`) while another's is kept in full (above ``1 - TRUST_OFF``).
+  Such a model is neither the readout nor the nominal model (a readout fitted on all its
+  outputs with one of them removed, beside the outputs it feeds), and it can plan far worse
+  than both. Over the same window as
   :class:`HorizonTrust`, in the MPC's state weight ``Q``, ``w`` is compared with one weight
   for every output, its largest and its smallest; ``w`` is kept while its open-loop error is
   within ``1 + tolerance`` of the better of them, and replaced by that one otherwise. The
@@ -40,7 +41,7 @@ the nominal model predict the plant better than the nominal model alone?":
   worse, and with weights all low a reactor run planned with the smaller one lost most of
   its gain. So only the hybrid, the failure it was built for, is checked.
 
-Both start at ``init`` and move smoothly (exponential averages), so a readout that keeps
+The rules start at ``init`` and move smoothly (exponential averages), so a readout that keeps
 predicting well keeps ``tau = 1`` and one that makes predictions worse ends near 0: the
 compensated model is then the nominal one, never worse than it for long.
 
@@ -69,7 +70,8 @@ TRUST_OFF = 0.1
 
 class TrustRule(Mode):
     """How far the plan leans on the residual (``CompensatedModel(trust=...)``, ``--trust``): by
-    :class:`HorizonTrust`, by :class:`OneStepTrust`, or the full residual always (``"off"``)."""
+    :class:`HorizonTrust`, :class:`OneStepTrust`, :class:`BothTrust` or :class:`CheckedTrust`, or
+    the full residual always (``"off"``)."""
 
     HORIZON = "horizon"
     ONE_STEP = "one_step"
