@@ -224,7 +224,7 @@ class LearnsResidual:
 
     def _take_trust(self, tau: torch.Tensor) -> None:
         """Plan with the trust rule's new weights; count a step whose weights a check replaced."""
-        if getattr(self.trust, "chosen", "rule") != "rule":
+        if self.trust.chosen != "rule":
             self.stats.trust_overrides += 1
         self._set_tau(tau)
 

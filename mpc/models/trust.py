@@ -101,8 +101,9 @@ class Trust:
     """
 
     name = "base"
-    #: whether the rule needs :meth:`observe`'s history of reservoir states (a batched rollout)
-    needs_history = False
+    #: which weights were planned with at the last step: the rule's own (``"rule"``), or what a check
+    #: put in their place (:class:`CheckedTrust`)
+    chosen = "rule"
 
     def __init__(self, *, init: float = 1.0, memory: float = 20.0, shared: bool = False) -> None:
         if not isinstance(shared, bool):
@@ -232,18 +233,16 @@ class HorizonTrust(Trust):
         grid: grid points of ``tau`` in [0, 1] (>= 3), evenly spaced.
     """
 
-    needs_history = True
-
     def __init__(self, *, init: float = 1.0, memory: float = 20.0, horizon: int = 20, grid: int = 11,
                  shared: bool = False) -> None:
         super().__init__(init=init, memory=memory, shared=shared)
         self.window = Window(horizon)
         if isinstance(grid, bool) or not isinstance(grid, int) or grid < 3:
             raise ConfigError(f"trust_grid must be an int >= 3, got {grid!r}", field="trust_grid")
-        self.horizon, self.grid = horizon, grid
+        self.grid = grid
 
     def extra(self) -> str:
-        return super().extra() + f", horizon={self.horizon}, grid={self.grid}"
+        return super().extra() + f", horizon={self.window.horizon}, grid={self.grid}"
 
     def start(self, n_d: int, dtype: torch.dtype) -> torch.Tensor:
         self.taus = torch.linspace(0.0, 1.0, self.grid, dtype=dtype)        # (G,)
@@ -274,8 +273,6 @@ class BothTrust(Trust):
     Args: those of the two rules (``init`` and ``memory`` are shared).
     """
 
-    needs_history = True
-
     def __init__(self, *, init: float = 1.0, memory: float = 20.0, horizon: int = 20, grid: int = 11,
                  leverage: float = 0.0, gain: float = DEFAULT_GAIN, shared: bool = False) -> None:
         super().__init__(init=init, memory=memory, shared=shared)
@@ -283,7 +280,7 @@ class BothTrust(Trust):
         self.over_horizon = HorizonTrust(init=init, memory=memory, horizon=horizon, grid=grid)
 
     def extra(self) -> str:
-        return f"{self.one_step.extra()}, horizon={self.over_horizon.horizon}, grid={self.over_horizon.grid}"
+        return f"{self.one_step.extra()}, horizon={self.over_horizon.window.horizon}, grid={self.over_horizon.grid}"
 
     def start(self, n_d: int, dtype: torch.dtype) -> torch.Tensor:
         self.one_step.start(n_d, dtype)
@@ -324,8 +321,6 @@ class CheckedTrust(Trust):
         tolerance: how much worse than the better shared weight ``w`` may predict and be kept, >= 0.
     """
 
-    needs_history = True
-
     def __init__(self, inner: Trust | None = None, *, horizon: int = 20, weight=None, tolerance: float = 0.1,
                  shared: bool = False) -> None:
         inner = OneStepTrust() if inner is None else inner
@@ -341,8 +336,7 @@ class CheckedTrust(Trust):
                                         or not bool(torch.isfinite(self.weight).all())):
             raise ConfigError(f"the checked trust's weight must be a finite square matrix (Q), got shape "
                               f"{tuple(self.weight.shape)}", field="trust")
-        #: which weights were planned with at the last step: "rule", "highest" or "lowest"
-        self.chosen = "rule"
+        self.chosen = "rule"                                                 # or "highest", "lowest"
 
     def extra(self) -> str:
         return f"{self.inner!r}, horizon={self.window.horizon}, tolerance={self.tolerance}" + \
