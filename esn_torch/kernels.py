@@ -118,6 +118,10 @@ if numba is not None:
             for i in range(n):
                 r[i] += v[i] * s[c[i]]
 
+    #: For compiled loops elsewhere (a closed-loop rollout of a model around the reservoir): one
+    #: activation ``f(p)`` by its code, the vectorised tanh in place, and ``r <- W s``.
+    activate, tanh_inplace, recurrent_into = _act, _tanh_, _recurrent
+
     @numba.njit(nogil=True, cache=True, error_model="numpy")
     def _drive(cols, vals, s0, inp, a, code, out, acts, recurs):
         T, B, n = inp.shape

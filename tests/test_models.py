@@ -374,6 +374,32 @@ def test_compiled_finishing_equals_read_out_fold_floor_and_offsets(monkeypatch, 
     assert a.finite and not b.finite                                    # the kernel checked; numpy leaves it
 
 
+@pytest.mark.parametrize("kind", ["full", "reduced"])
+@pytest.mark.parametrize("activation", ["tanh", "sigmoid"])
+def test_compiled_predict_equals_the_stepped_definition(monkeypatch, kind, activation):
+    """mpc.models.kernels.predict (the trust check's rollouts) against ``predict``'s torch loop, the
+    definition stepped as is: several starts and reservoir states, with the trust weights the model
+    plans with and with a batch of residual weights, a guard and a reduced z among the cases."""
+    from mpc.models import kernels
+    model = _model(kind, activation)
+    model._set_tau(torch.full((model.esn.output_size,), 0.6, dtype=f64))
+    g = torch.Generator().manual_seed(4)
+    x0, U = torch.randn(3, 2, generator=g, dtype=f64) * 2, torch.randn(3, 9, 1, generator=g, dtype=f64) * 4
+    s0 = 0.4 * torch.randn(3, model.esn.reservoir_size, generator=g, dtype=f64)
+    scales = torch.rand(4, model.esn.output_size, generator=g, dtype=f64)
+    calls = []
+    real = kernels.predict
+    monkeypatch.setattr(kernels, "predict", lambda *a: calls.append(1) or real(*a))
+    out = {}
+    for compiled in (True, False):
+        monkeypatch.setattr(kernels, "ENABLED", compiled)
+        out[compiled] = model.predict(x0, U, s0), model.predict(x0, U, s0, scale=scales)
+    assert len(calls) == 2                                                  # the kernel ran, once per call
+    for a, b in zip(out[True], out[False]):
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
 def test_compiled_finishing_flags_a_non_finite_linearisation_and_the_controller_refuses_it():
     """A readout gone non-finite after the preparation: the compiled finishing says the stage models
     are not finite, and the controller's check raises as it does for an unchecked linearisation."""

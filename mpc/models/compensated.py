@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from esn_torch import ESN, RLS, Start
+from esn_torch import kernels as esn_kernels
 
 from ..arrays import on_host
 from ..errors import ConfigError, NonFiniteError, ShapeError, UnknownNameError
@@ -660,8 +661,16 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         """Open-loop predictions from many starts at once: ``x0 (B, n_x)``, reservoir states
         ``s0 (B, N_r)``, inputs ``U (B, N, n_u)`` -> ``X (B, N+1, n_x)``; with ``w_out (R, n_d, F)``
         the same for ``R`` readouts at once -> ``(R, B, N+1, n_x)``, and with ``scale (R, n_d)``
-        for ``R`` weights of the residual (in place of the trust weights) -> the same. The
-        definition stepped as is (``ESN.step``, ``features``, the guard), not the buffered rollout."""
+        for ``R`` weights of the residual (in place of the trust weights) -> the same.
+
+        Without ``w_out`` one compiled call on the folded matrices serves where it can
+        (:func:`mpc.models.kernels.predict`: float64 on the CPU, batched starts); the reference,
+        and the path elsewhere, is the definition stepped as is (``ESN.step``, ``features``, the
+        guard), not the buffered rollout."""
+        if w_out is None:
+            X = self._compiled_predict(x0, U, s0, scale)
+            if X is not None:
+                return X
         esn = self.esn
         W = (esn.w_out if w_out is None else w_out)
         lead, scale = self._prediction_batch(x0, w_out, scale)
@@ -677,6 +686,29 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
             x = self.nominal.stage(x, u) + self._planned_residual(d, scale)
             xs.append(x)
         return torch.stack(xs, dim=-2)
+
+    def _compiled_predict(self, x0, U, s0, scale) -> torch.Tensor | None:
+        """:meth:`predict` (no ``w_out``) by :func:`mpc.models.kernels.predict`, or ``None`` where it does
+        not serve: numba missing, an activation it lacks, anything not float64 on the CPU or needing
+        gradients, or starts not batched as ``x0 (B, n_x)``, ``s0 (B, N_r)``, ``U (B, L, n_u)``."""
+        esn, b = self.esn, self.residual_bound
+        if not (kernels.ENABLED and esn.act.name in esn_kernels.CODES and x0.dim() == 2 and U.dim() == 3
+                and s0.dim() == 2 and U.shape[0] == x0.shape[0] == s0.shape[0]
+                and type(self.nominal).stage is LinearModel.stage
+                and on_host(x0, U, s0, scale, b, esn.w_out, esn.vals, esn.w_in, self.B_n_full, self.B_z,
+                            self.nominal.A, self.nominal.B, self.nominal.c)):
+            return None
+        if scale is None:
+            S, B_n = np.ones((1, esn.output_size)), self.B_n.numpy()
+        else:
+            S, B_n = np.ascontiguousarray(scale.numpy()), self.B_n_full.numpy()
+        nom = self.nominal
+        X = kernels.predict(esn.cols.numpy(), esn.vals.numpy(), esn.w_in.numpy(), esn.bias.numpy(),
+                            esn.z_center.numpy(), esn.z_scale.numpy(), self.B_z.numpy(), esn.leak_rate,
+                            esn_kernels.CODES[esn.act.name], esn.w_out.numpy(), None if b is None else b.numpy(),
+                            nom.A.numpy(), nom.B.numpy(), nom.c.numpy(), B_n, S, np.ascontiguousarray(x0.numpy()),
+                            np.ascontiguousarray(s0.numpy()), np.ascontiguousarray(U.numpy()))
+        return torch.from_numpy(X if scale is not None else X[0])
 
     # ---------------------------------------------------------- linearisation
     def linearize(self, x0, U, X_guess=None):

@@ -307,8 +307,9 @@ class CheckedTrust(Trust):
     better shared weight's, and that weight is planned with otherwise. At any other step ``w`` is
     planned with as it is, and nothing runs.
 
-    The rollouts lie between a measurement and its input: about 4 ms a step at 200 units on a
-    2-core machine (docs/benchmarks.md). Checked a step later, once the input was applied, the
+    The rollouts lie between a measurement and its input, one compiled call where it serves
+    (:meth:`~mpc.models.CompensatedModel.predict`): 0.3-0.5 ms at 200 units on a 2-core machine,
+    against 5-10 ms for the torch loop (docs/benchmarks.md). Checked a step later, once the input was applied, the
     decision came one step late, and on a four-tank plant that one step of a hybrid plan cost a
     start 0.18 of its recovered fraction.
 
