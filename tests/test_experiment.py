@@ -130,6 +130,11 @@ def test_a_scenario_takes_its_matrices_in_any_float_form_and_checks_its_weights_
             replace(sc, state_range=bad)
     with pytest.raises(ShapeError, match="B_n must be finite"):
         replace(sc, B_n=torch.full((2, 2), float("nan")))
+    for bad in (0.0, -0.1, float("inf"), "0.1", True):
+        with pytest.raises(ConfigError, match="dt must be a finite number of seconds > 0"):
+            replace(sc, dt=bad)
+    with pytest.raises(ConfigError, match=r"dt is 0.05 but the plant steps 0.1 s; set dt=0.1"):
+        replace(sc, dt=0.05)                                            # the plant's own step disagrees
     with pytest.raises(ShapeError, match=r"scenario 'physical': Q must be \(2, 2\)"):   # before phase 1
         replace(sc, settings=replace(sc.settings, Q=np.eye(3)))
     with pytest.raises(ConfigError, match="scenario 'physical': u_min"):

@@ -62,7 +62,8 @@ class Scenario:
     ``train_x0`` are further initial states for phase-1 data, ``test_x0``
     initial states that training never sees; ``state_range (n_x,)`` (or one number) is each
     state's typical range, the unit of ``measurement_noise`` and
-    ``process_noise`` (Gaussian standard deviations as fractions of it).
+    ``process_noise`` (Gaussian standard deviations as fractions of it). ``dt`` is the
+    sampling time (s) of the time axes; a plant with a ``dt`` of its own must agree with it.
     ``state_names`` and ``input_names`` label plots and logs (default ``x0, x1, ..``
     and ``u0, ..``). The shapes are checked when it is made.
     """
@@ -115,6 +116,14 @@ class Scenario:
             raise ShapeError(f"scenario {self.name!r}: B_n must be ({nx}, n_d), got {tuple(self.B_n.shape)}")
         if self.B_z.dim() != 2 or self.B_z.shape[1] != nx + nu:
             raise ShapeError(f"scenario {self.name!r}: B_z must be (n_z, {nx + nu}), got {tuple(self.B_z.shape)}")
+        if isinstance(self.dt, bool) or not isinstance(self.dt, (int, float)) or not 0 < self.dt < float("inf"):
+            raise ConfigError(f"scenario {self.name!r}: dt must be a finite number of seconds > 0, got {self.dt!r}",
+                              field="dt")
+        plant_dt = getattr(self.plant, "dt", None)
+        if isinstance(plant_dt, (int, float)) and not isinstance(plant_dt, bool) and \
+                not np.isclose(plant_dt, self.dt, rtol=1e-9, atol=0.0):
+            raise ConfigError(f"scenario {self.name!r}: dt is {self.dt!r} but the plant steps {plant_dt!r} s; set "
+                              f"dt={plant_dt!r}", field="dt")
         if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1:
             raise ConfigError(f"scenario {self.name!r}: steps must be an int >= 1, got {self.steps!r}", field="steps")
         # Q, R, the bounds and a terminal matrix, before any work (a "dare" terminal is solved by the QP)
