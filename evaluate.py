@@ -183,7 +183,7 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
               f"{np.round(m['final_state'], 4).tolist()}")
     rf = metrics["recovered_fraction"]
     print(f"recovered fraction: {'-' if rf is None else f'{rf:.3f}'}")
-    for line in (trust_line(metrics["compensated"]), violation_line(metrics)):
+    for line in (trust_line(metrics["compensated"]), violation_line(metrics), worse_line(metrics)):
         if line:
             print(line)
     if ns.test:
@@ -195,6 +195,8 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
               f"{mean} +- {t['recovered_fraction_std'] or 0:.3f}, min {low}"
               + ("" if more is None else f"; {more} loops left the state bounds more than the nominal one")
               + (f"; {t['diverged']} loops diverged" if t["diverged"] else "")
+              + (f"; warning: {t['worse_than_nominal']} loops cost more than the nominal controller"
+                 if t.get("worse_than_nominal") else "")
               + "; per start: metrics.json")
     if metrics["diverged"]:
         sys.stderr.write(f"{PROG}: error: closed loop diverged: {', '.join(metrics['diverged'])} "
@@ -211,6 +213,16 @@ def violation_line(metrics: dict) -> str | None:
         return None
     parts = [f"{n} {m['state_bound_violation_max']:.3g} ({m['state_bound_violation_steps']} steps)" for n, m in runs.items()]
     return "state bounds left by at most: " + ", ".join(parts)
+
+
+def worse_line(metrics: dict) -> str | None:
+    """A warning when the compensated loop cost more than the nominal one (``None`` otherwise, and
+    where either diverged): the learned model then made control worse, and a user must hear it."""
+    comp, nom = metrics["compensated"].get("cost"), metrics["nominal"].get("cost")
+    if comp is None or nom is None or not comp > nom:
+        return None
+    return (f"warning: the compensated controller cost {comp:.2f}, more than the nominal controller's {nom:.2f}: "
+            "the learned model made control worse on this run")
 
 
 def trust_line(m: dict) -> str | None:

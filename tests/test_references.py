@@ -40,6 +40,9 @@ def test_summarise_against_hand_computed_means_and_counts():
     assert out["recovered_fraction_min"] == pytest.approx(0.5)
     assert out["nominal_cost_mean"] == pytest.approx(15.0) and out["oracle_cost_mean"] == pytest.approx(8.0)
     assert out["ridges"] == [1e-4, 1e-2]
+    assert out["worse_than_nominal"] == 0
+    worse = [dict(r, compensated=25.0) if r.get("state") == 1 and r.get("seed") == 2 else r for r in results]
+    assert summarise(worse)["worse_than_nominal"] == 1                  # 25 against the nominal 20
     # a diverged nominal loop counts and leaves its start without fractions
     results[0] = dict(results[0], nominal=None)
     out = summarise(results)

@@ -355,6 +355,16 @@ def test_a_users_scenario_module_runs_through_both_scripts_and_the_test_set(tmp_
         assert m[name]["status"] == "diverged" and m[name]["cost"] is None and m[name]["diverged_at"] > 0
 
 
+def test_a_run_the_learned_model_made_worse_says_so():
+    import evaluate
+    m = lambda comp, nom: {"compensated": {"cost": comp}, "nominal": {"cost": nom}}
+    assert evaluate.worse_line(m(90.0, 100.0)) is None
+    assert evaluate.worse_line(m(None, 100.0)) is None                   # diverged: its own error line
+    line = evaluate.worse_line(m(123.456, 100.0))
+    assert line.startswith("warning: the compensated controller cost 123.46, more than the nominal") and \
+        "100.00" in line
+
+
 def test_the_trust_line_counts_the_steps_a_check_replaced_a_hybrid():
     sys.path.insert(0, str(ROOT))
     import evaluate

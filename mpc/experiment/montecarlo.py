@@ -217,6 +217,7 @@ def summarise(results: list[dict]) -> dict:
             "recovered_fraction_mean": float(np.mean(all_rf)) if all_rf else None,
             "recovered_fraction_std": float(np.std(all_rf)) if all_rf else None,
             "recovered_fraction_min": float(np.min(all_rf)) if all_rf else None,
+            "worse_than_nominal": int(sum(v < 0 for v in all_rf)),
             "ridges": sorted({r["ridge"] for r in results if r["kind"] == JobKind.COMPENSATED and "ridge" in r}),
             "nominal_cost_mean": mean("nominal_cost"), "compensated_cost_mean": mean("compensated_cost_mean"),
             "oracle_cost_mean": mean("oracle_cost")}
