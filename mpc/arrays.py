@@ -9,8 +9,10 @@ import torch
 def on_host(*ts: torch.Tensor | None) -> bool:
     """Whether every tensor (``None`` counts as one) is float64 on the CPU and needs no gradient, so
     that ``t.numpy()`` is a view of it."""
-    return all(t is None or (t.dtype == torch.float64 and t.device.type == "cpu" and not t.requires_grad)
-               for t in ts)
+    for t in ts:                                                           # a loop, not all(genexpr): this runs
+        if t is not None and (t.dtype is not torch.float64 or not t.is_cpu or t.requires_grad):   # a dozen
+            return False                                                   # times a step
+    return True
 
 
 def as_array(t: torch.Tensor) -> np.ndarray:

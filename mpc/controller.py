@@ -162,6 +162,7 @@ class MPCController:
         if ref.shape[-1] != model.n_x or ref.ndim not in (1, 2):
             raise ShapeError(f"reference must be ({model.n_x},) or (T, {model.n_x}), got {ref.shape}")
         self.reference = ref
+        self._held_ref = None                                               # (reference, its (N+1, n_x) view)
         self.dtype = getattr(model, "dtype", torch.float64)
         self.reset()
 
@@ -178,8 +179,12 @@ class MPCController:
             self.fallback.reset()
 
     def _ref_window(self) -> np.ndarray:
+        """The reference over the horizon ``(N+1, n_x)`` (for a constant one, a broadcast view made once)."""
         if self.reference.ndim == 1:
-            return self.reference
+            held = self._held_ref
+            if held is None or held[0] is not self.reference:              # made again if it was replaced
+                held = self._held_ref = (self.reference, np.broadcast_to(self.reference, (self.N + 1, self.model.n_x)))
+            return held[1]
         idx = np.minimum(np.arange(self.k, self.k + self.N + 1), len(self.reference) - 1)
         return self.reference[idx]
 

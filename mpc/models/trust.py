@@ -358,8 +358,8 @@ class CheckedTrust(Trust):
         returns ``w``, or one weight for every output, its largest or smallest (:attr:`chosen`)."""
         self.window.push(x, u, s, x_next)
         w = w if w.dtype == self.tau.dtype else w.to(self.tau.dtype)
-        a = as_array(w)                                                      # n_d numbers: numpy's reductions
-        lo, hi = float(a.min()), float(a.max())
+        a = as_array(w).tolist()                                             # n_d numbers: Python's reductions
+        lo, hi = min(a), max(a)
         if lo < TRUST_OFF and hi > 1.0 - TRUST_OFF:                          # a hybrid: dropped beside kept
             self._decide(model, w)
         else:

@@ -67,7 +67,8 @@ def check_stage_data(A, B, c, r, N: int, nx: int, nu: int) -> np.ndarray:
             f"got {A.shape}, {B.shape}, {c.shape}"
         )
     try:
-        r = np.broadcast_to(r, (N + 1, nx))
+        if not (isinstance(r, np.ndarray) and r.shape == (N + 1, nx)):  # broadcast only where needed
+            r = np.broadcast_to(r, (N + 1, nx))
     except ValueError as err:
         raise ShapeError(f"reference must be ({nx},) or ({N + 1}, {nx}), got {np.shape(r)}") from err
     if kernels.ENABLED and A.dtype == B.dtype == c.dtype == r.dtype == np.float64:
