@@ -35,7 +35,7 @@ from .base import DynamicsModel, Linearization, check_xu, stage_jacobians
 from .fused import stage_jacobian
 from .learning import LearnsResidual, ModelStats
 from .linear import LinearModel
-from .trust import Trust
+from .trust import CheckedTrust, Trust
 
 
 @dataclass
@@ -793,6 +793,10 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         self._expected = None
         self.stats = ModelStats()
         self._start_trust()
+        if isinstance(self.trust, CheckedTrust):                           # its rollouts' compiled call loaded
+            dt, n_d = self.dtype, self.esn.output_size                     # (or compiled) now, not at a hybrid
+            self._compiled_predict(self.state.new_zeros(1, self.n_x), self.state.new_zeros(1, 1, self.n_u),
+                                   self.state[None], torch.ones(1, n_d, dtype=dt))   # step mid-run: 0.3 s once
 
     def advance(self, x, u) -> torch.Tensor:
         """The live reservoir state takes ``z = B_z [x; u]``; returns the features ``[1; s'; z~]``."""
