@@ -308,8 +308,8 @@ class CheckedTrust(Trust):
     planned with as it is, and nothing runs.
 
     The rollouts lie between a measurement and its input, one compiled call where it serves
-    (:meth:`~mpc.models.CompensatedModel.predict`): 0.3-0.5 ms at 200 units on a 2-core machine,
-    against 5-10 ms for the torch loop (docs/benchmarks.md). Checked a step later, once the input was applied, the
+    (:meth:`~mpc.models.CompensatedModel.predict`): 0.2-0.5 ms at 200 units on a 2-core machine,
+    against 4.4-10 ms for the torch loop (docs/benchmarks.md). Checked a step later, once the input was applied, the
     decision came one step late, and on a four-tank plant that one step of a hybrid plan cost a
     start 0.18 of its recovered fraction.
 
