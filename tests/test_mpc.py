@@ -193,3 +193,19 @@ def test_the_closed_loop_figure_labels_the_trust_weights_by_the_names_given():
     assert labels == ["compensated: angle", "compensated: rate"]
     fig = plotting.fig4({"compensated": tr}, 0.1)
     assert [t.get_text() for t in fig.axes[-1].get_legend().get_texts()] == ["compensated: output 0", "compensated: output 1"]
+
+
+def test_the_closed_loop_figure_draws_the_reference_and_the_finite_bounds():
+    from mpc.experiment import plotting
+    from mpc.loop import Trajectory
+    T = 4
+    tr = Trajectory(np.zeros((T + 1, 2)), np.zeros((T, 1)), np.zeros((T, 2)), np.zeros(T), np.zeros(T), np.zeros(0))
+    ref = np.array([[1.0, 0.0], [2.0, 0.5]])                              # time-varying, held after its end
+    fig = plotting.fig4({"compensated": tr}, 0.1, reference=ref,
+                        bounds={"x_min": [-3.0, -np.inf], "x_max": None, "u_min": -5.0, "u_max": 5.0})
+    x0_ax, x1_ax, u_ax = fig.axes[:3]
+    line = next(ln for ln in x0_ax.get_lines() if ln.get_label() == "reference")
+    assert line.get_ydata().tolist() == [1.0, 2.0, 2.0, 2.0, 2.0]
+    bound_lines = lambda ax: sorted(float(ln.get_ydata()[0]) for ln in ax.get_lines() if ln.get_label() == "bound")
+    assert bound_lines(x0_ax) == [-3.0] and bound_lines(x1_ax) == [] and bound_lines(u_ax) == [-5.0, 5.0]
+    assert "reference" in [t.get_text() for t in x0_ax.get_legend().get_texts()]

@@ -11,11 +11,20 @@ from matplotlib.figure import Figure
 COLORS = {"nominal": "tab:blue", "compensated": "tab:orange", "oracle": "tab:green", "phase1": "tab:gray"}
 
 
-def fig4(trajs: dict, dt: float, state_names=None, input_names=None, title: str = "", output_names=None) -> Figure:
+def _per_channel(v, n: int) -> np.ndarray | None:
+    """A bound (``None``, one number or ``n`` numbers) as ``n`` numbers, or ``None``."""
+    return None if v is None else np.broadcast_to(np.asarray(v, dtype=float), (n,))
+
+
+def fig4(trajs: dict, dt: float, state_names=None, input_names=None, title: str = "", output_names=None,
+         reference=None, bounds: dict | None = None) -> Figure:
     """Every state and every input over time, one panel each, a line per controller
     (``trajs``: name -> :class:`~mpc.Trajectory`); labelled with the scenario's names. A last
     panel shows the trust weights of the controllers that have them, one line per residual
-    output (labelled ``output_names``, by default ``output i``)."""
+    output (labelled ``output_names``, by default ``output i``). ``reference`` (``(n_x,)`` or
+    ``(T, n_x)``, held after its end) is drawn dashed in the state panels, and ``bounds``
+    (``x_min``, ``x_max``, ``u_min``, ``u_max``: each ``None``, one number or one per channel;
+    infinite ones are left out) dotted in their panels."""
     first = next(iter(trajs.values()))
     nx, nu = first.x.shape[1], first.u.shape[1]
     state_names = list(state_names or [f"x{i}" for i in range(nx)])
@@ -42,6 +51,17 @@ def fig4(trajs: dict, dt: float, state_names=None, input_names=None, title: str 
             axes[i].plot(t, tr.x[:, i], **kw)
         for j in range(nu):
             axes[nx + j].step(t[:len(tr.u)], tr.u[:, j], where="post", **kw)
+    T = max(len(tr.x) for tr in trajs.values())
+    if reference is not None:
+        r = np.asarray(reference, dtype=float)
+        r = np.broadcast_to(r, (T, nx)) if r.ndim == 1 else r[np.minimum(np.arange(T), len(r) - 1)]
+        for i in range(nx):
+            axes[i].plot(np.arange(T) * dt, r[:, i], "k--", lw=1.0, label="reference")
+    for key, first_panel, n in (("x_min", 0, nx), ("x_max", 0, nx), ("u_min", nx, nu), ("u_max", nx, nu)):
+        b = _per_channel((bounds or {}).get(key), n)
+        for i in range(n if b is not None else 0):
+            if np.isfinite(b[i]):
+                axes[first_panel + i].axhline(b[i], color="0.4", ls=":", lw=1.0, label="bound")
     for ax, lab in zip(axes, state_names + input_names):
         ax.set_ylabel(lab)
         ax.grid(alpha=0.3)
