@@ -43,7 +43,7 @@ def one_run(model: CompensatedModel, horizon: int, reps: int) -> tuple[float, fl
     s0 = 0.3 * torch.randn(1, model.esn.reservoir_size, generator=g, dtype=f64)
     scale = torch.tensor([[0.05, 1.0], [1.0, 1.0], [0.05, 0.05]], dtype=f64)
     times = {True: [], False: []}
-    out = {}
+    out, enabled = {}, kernels.ENABLED
     try:
         for k in range(reps + 2):
             for compiled in (True, False):
@@ -53,7 +53,7 @@ def one_run(model: CompensatedModel, horizon: int, reps: int) -> tuple[float, fl
                 if k >= 2:                                                 # two calls to warm up
                     times[compiled].append(time.perf_counter() - t)
     finally:
-        kernels.ENABLED = True
+        kernels.ENABLED = enabled
     err = float((out[True] - out[False]).abs().max())
     if not err < 1e-9:
         raise SystemExit(f"the compiled rollout differs from the torch loop by {err:.3g}")
@@ -61,6 +61,8 @@ def one_run(model: CompensatedModel, horizon: int, reps: int) -> tuple[float, fl
 
 
 def main() -> None:
+    if not kernels.ENABLED:
+        raise SystemExit("check_rollout.py compares the compiled rollout with the torch loop: it needs numba")
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[200, 300, 1500])
     ap.add_argument("--horizon", type=int, default=20)

@@ -14,7 +14,8 @@ that the compiler vectorises (``_tanh_``), several times cheaper than the C libr
 the GIL and without per-step Python; :func:`drive_read` does the same from the inputs themselves
 and reads the states out on the way (``y_k = G s_k+1 + D z~_k + d0``), keeping none of them;
 :func:`cell` is one step of one state, for loops whose next input depends on the state (a
-closed-loop rollout). Where numba is missing, or for a device,
+closed-loop rollout); :func:`affine_rollout` is a whole such loop, the readout fed back through
+an affine map into the next input (an ESN-compensated model predicting open loop). Where numba is missing, or for a device,
 dtype or activation it does not serve, :func:`usable` is false and :class:`~esn_torch.ESN` runs
 its plain torch loop, the reference these are tested against.
 """
@@ -118,10 +119,6 @@ if numba is not None:
             for i in range(n):
                 r[i] += v[i] * s[c[i]]
 
-    #: For compiled loops elsewhere (a closed-loop rollout of a model around the reservoir): one
-    #: activation ``f(p)`` by its code, the vectorised tanh in place, and ``r <- W s``.
-    activate, tanh_inplace, recurrent_into = _act, _tanh_, _recurrent
-
     @numba.njit(nogil=True, cache=True, error_model="numpy")
     def _drive(cols, vals, s0, inp, a, code, out, acts, recurs):
         T, B, n = inp.shape
@@ -202,6 +199,95 @@ if numba is not None:
                 recur[i] = r
             act[i] = t
             out[i] = s[i] + a * (t - s[i])
+
+
+def _affine_rollout(cols, vals, w_inT, bias, center, zscale, B_z, a, code, W, bound, A, B, c, B_n, S, x0, s0, U, X):
+    """The reservoir read out and fed back through an affine map (an ESN-compensated model's
+    open-loop rollouts: :meth:`mpc.models.CompensatedModel.predict`), once for each row of the residual's weights
+    ``S (R, n_d)``, from every start ``x0 (B, n_x)``, ``s0 (B, N_r)`` under ``U (B, L, n_u)`` into
+    ``X (R, B, L + 1, n_x)``; ``w_inT = W_in^T (n_z, N_r)`` and ``W = W_out (n_d, F)`` C-contiguous:
+
+        z~  = (B_z [x; u] - center) / zscale
+        s'  = lerp(s, f(W_r s + W_in z~ + bias), a)
+        d   = g(W [1; s'; z~]),              g = b tanh(. / b) (``bound`` (n_d,)) or the identity (empty)
+        x'  = A x + B u + c + B_n diag(S_r) d
+
+    (``z~`` in the features only where ``F = 1 + N_r + n_z``).
+    """
+    R, nd = S.shape
+    Bt, L, nu = U.shape
+    nx, n = x0.shape[1], s0.shape[1]
+    m, F = B_z.shape[0], W.shape[1]
+    nxu = nx + nu
+    guard, readout_z = bound.shape[0] > 0, F > 1 + n
+    s, r, xu, zn, d = np.empty(n), np.empty(n), np.empty(nxu), np.empty(m), np.empty(nd)
+    e, kb, part = np.empty(n), np.empty(n), np.empty(4)
+    for q in range(R):
+        for b in range(Bt):
+            s[:] = s0[b]
+            for i in range(nx):
+                X[q, b, 0, i] = x0[b, i]
+            for k in range(L):
+                for i in range(nx):
+                    xu[i] = X[q, b, k, i]
+                for j in range(nu):
+                    xu[nx + j] = U[b, k, j]
+                for p in range(m):
+                    acc = 0.0
+                    for j in range(nxu):
+                        acc += B_z[p, j] * xu[j]
+                    zn[p] = (acc - center[p]) / zscale[p]
+                _recurrent(cols, vals, s, r)                          # r = W_r s
+                for i in range(n):                                         # r <- pre, by columns:
+                    r[i] += bias[i]                                        # loops the compiler vectorises
+                for p in range(m):
+                    w, col = zn[p], w_inT[p]
+                    for i in range(n):
+                        r[i] += col[i] * w
+                if code == 0:
+                    _tanh_(r, e, kb)                                       # vectorised: exp per unit costs
+                else:
+                    for i in range(n):
+                        r[i] = _act(r[i], code)
+                for i in range(n):
+                    s[i] += a * (r[i] - s[i])
+                for o in range(nd):
+                    g = W[o]
+                    part[:] = 0.0                                          # W_state s by four partial
+                    for i in range(0, n - 3, 4):                           # sums: no single carried chain
+                        part[0] += g[1 + i] * s[i]
+                        part[1] += g[2 + i] * s[i + 1]
+                        part[2] += g[3 + i] * s[i + 2]
+                        part[3] += g[4 + i] * s[i + 3]
+                    acc = g[0] + ((part[0] + part[1]) + (part[2] + part[3]))
+                    for i in range(n - n % 4, n):
+                        acc += g[1 + i] * s[i]
+                    if readout_z:
+                        for p in range(m):
+                            acc += g[1 + n + p] * zn[p]
+                    if guard:
+                        acc = bound[o] * math.tanh(acc / bound[o])
+                    d[o] = acc * S[q, o]
+                for i in range(nx):
+                    acc = c[i]
+                    for j in range(nx):
+                        acc += A[i, j] * xu[j]
+                    for j in range(nu):
+                        acc += B[i, j] * xu[nx + j]
+                    for o in range(nd):
+                        acc += B_n[i, o] * d[o]
+                    X[q, b, k + 1, i] = acc
+
+
+if numba is not None:
+    _affine_rollout = numba.njit(cache=True, nogil=True, error_model="numpy")(_affine_rollout)
+
+
+def affine_rollout(cols, vals, w_inT, bias, center, zscale, B_z, a, code, W, bound, A, B, c, B_n, S, x0, s0, U,
+                   X) -> None:
+    """:func:`_affine_rollout` into ``X (R, B, L + 1, n_x)`` (float64 arrays; ``w_inT``, ``W`` C-contiguous;
+    ``bound`` empty for no guard)."""
+    _affine_rollout(cols, vals, w_inT, bias, center, zscale, B_z, a, code, W, bound, A, B, c, B_n, S, x0, s0, U, X)
 
 
 def drive(cols: np.ndarray, vals: np.ndarray, s0: torch.Tensor, inp: torch.Tensor, a: float, activation: str,

@@ -135,6 +135,7 @@ def test_a_scenario_takes_its_matrices_in_any_float_form_and_checks_its_weights_
             replace(sc, dt=bad)
     with pytest.raises(ConfigError, match=r"dt is 0.05 but the plant steps 0.1 s; set dt=0.1"):
         replace(sc, dt=0.05)                                            # the plant's own step disagrees
+    assert replace(sc, dt=np.float32(0.1)).dt == pytest.approx(0.1)     # numpy's numbers are numbers
     with pytest.raises(ShapeError, match=r"scenario 'physical': Q must be \(2, 2\)"):   # before phase 1
         replace(sc, settings=replace(sc.settings, Q=np.eye(3)))
     with pytest.raises(ConfigError, match="scenario 'physical': u_min"):

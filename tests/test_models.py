@@ -398,6 +398,15 @@ def test_compiled_predict_equals_the_stepped_definition(monkeypatch, kind, activ
     for a, b in zip(out[True], out[False]):
         assert a.shape == b.shape
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    monkeypatch.setattr(kernels, "ENABLED", True)
+    one = scales[:, :1]                                                     # (R, 1): broadcast by the torch loop
+    assert model.predict(x0, U, s0, scale=one).shape == out[True][1].shape  # where n_d > 1, the kernel's own
+    served = len(calls) - 2                                                 # shape where n_d = 1
+    assert served == (model.esn.output_size == 1)
+    for bad in ((x0[:, :1], U, s0), (x0, U.expand(-1, -1, 2), s0), (x0, U, s0[:, 1:])):   # wrong widths: not
+        with pytest.raises(RuntimeError):                                   # the kernel, which reads past them,
+            model.predict(*bad)                                             # but the loop, which raises
+    assert len(calls) == 2 + served
 
 
 def test_compiled_finishing_flags_a_non_finite_linearisation_and_the_controller_refuses_it():

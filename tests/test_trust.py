@@ -367,12 +367,15 @@ def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(le
 
 def test_a_reset_with_the_checked_trust_loads_its_compiled_rollout_before_the_run(monkeypatch):
     """The check's rollouts run between a measurement and its input: their compiled call is made (and
-    so loaded or compiled) at the reset, not at the first hybrid step of a run; not without a check."""
+    so loaded or compiled) at the reset, not at the first hybrid step of a run; not by a rule that does
+    not roll out."""
     from mpc.models import kernels
     calls = []
     real = kernels.predict
     monkeypatch.setattr(kernels, "predict", lambda *a: calls.append(a[-3].shape) or real(*a))
     compensated_model(trust=CheckedTrust()).reset(torch.zeros(2, dtype=torch.float64))
     assert calls == [(1, 2)]                                                # one start, before any step
+    compensated_model(trust=HorizonTrust()).reset(torch.zeros(2, dtype=torch.float64))
+    assert len(calls) == 2                                                  # every rule that rolls out
     compensated_model(trust=OneStepTrust()).reset(torch.zeros(2, dtype=torch.float64))
-    assert len(calls) == 1
+    assert len(calls) == 2

@@ -186,7 +186,7 @@ def summarise(results: list[dict]) -> dict:
     (loops that diverged are counted in ``diverged`` and left out of the means) and, where the
     MPC has state bounds, the largest violations of them (:func:`mpc.loop.bound_violation`)."""
     base = {r["state"]: r for r in results if r["kind"] == JobKind.BASELINE}
-    per_state, all_rf, diverged = [], [], 0
+    per_state, all_rf, diverged, worse = [], [], 0, 0
     for i in sorted(base):
         runs = [r for r in results if r["kind"] == JobKind.COMPENSATED and r["state"] == i]
         comp = [r["compensated"] for r in runs]
@@ -195,6 +195,8 @@ def summarise(results: list[dict]) -> dict:
         rf = [recovered_fraction(inf(base[i]["nominal"]), inf(c), inf(base[i]["oracle"])) for c in comp]
         rf = [v for v in rf if v is not None]
         ok = [c for c in comp if c is not None]
+        if base[i]["nominal"] is not None:                                # by the costs: a fraction's sign
+            worse += sum(c > base[i]["nominal"] for c in ok)               # flips where the oracle lost
         all_rf += rf
         viol = [r["compensated_violation"] for r in runs if r.get("compensated_violation") is not None]
         per_state.append({"x0": base[i]["x0"], "nominal_cost": base[i]["nominal"], "oracle_cost": base[i]["oracle"],
@@ -217,7 +219,7 @@ def summarise(results: list[dict]) -> dict:
             "recovered_fraction_mean": float(np.mean(all_rf)) if all_rf else None,
             "recovered_fraction_std": float(np.std(all_rf)) if all_rf else None,
             "recovered_fraction_min": float(np.min(all_rf)) if all_rf else None,
-            "worse_than_nominal": int(sum(v < 0 for v in all_rf)),
+            "worse_than_nominal": worse,
             "ridges": sorted({r["ridge"] for r in results if r["kind"] == JobKind.COMPENSATED and "ridge" in r}),
             "nominal_cost_mean": mean("nominal_cost"), "compensated_cost_mean": mean("compensated_cost_mean"),
             "oracle_cost_mean": mean("oracle_cost")}

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import numbers
 import os
 import sys
 import warnings
@@ -116,12 +117,13 @@ class Scenario:
             raise ShapeError(f"scenario {self.name!r}: B_n must be ({nx}, n_d), got {tuple(self.B_n.shape)}")
         if self.B_z.dim() != 2 or self.B_z.shape[1] != nx + nu:
             raise ShapeError(f"scenario {self.name!r}: B_z must be (n_z, {nx + nu}), got {tuple(self.B_z.shape)}")
-        if isinstance(self.dt, bool) or not isinstance(self.dt, (int, float)) or not 0 < self.dt < float("inf"):
+        real = lambda v: isinstance(v, numbers.Real) and not isinstance(v, bool)   # numpy's numbers too
+        if not real(self.dt) or not 0 < self.dt < float("inf"):
             raise ConfigError(f"scenario {self.name!r}: dt must be a finite number of seconds > 0, got {self.dt!r}",
                               field="dt")
+        self.dt = float(self.dt)
         plant_dt = getattr(self.plant, "dt", None)
-        if isinstance(plant_dt, (int, float)) and not isinstance(plant_dt, bool) and \
-                not np.isclose(plant_dt, self.dt, rtol=1e-9, atol=0.0):
+        if real(plant_dt) and not np.isclose(float(plant_dt), self.dt, rtol=1e-6, atol=0.0):
             raise ConfigError(f"scenario {self.name!r}: dt is {self.dt!r} but the plant steps {plant_dt!r} s; set "
                               f"dt={plant_dt!r}", field="dt")
         if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1:

@@ -35,7 +35,7 @@ from .base import DynamicsModel, Linearization, check_xu, stage_jacobians
 from .fused import stage_jacobian
 from .learning import LearnsResidual, ModelStats
 from .linear import LinearModel
-from .trust import CheckedTrust, Trust
+from .trust import Trust
 
 
 @dataclass
@@ -663,8 +663,8 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         the same for ``R`` readouts at once -> ``(R, B, N+1, n_x)``, and with ``scale (R, n_d)``
         for ``R`` weights of the residual (in place of the trust weights) -> the same.
 
-        Without ``w_out`` one compiled call on the folded matrices serves where it can
-        (:func:`mpc.models.kernels.predict`: float64 on the CPU, batched starts); the reference,
+        Without ``w_out`` one compiled call serves where it can (:func:`mpc.models.kernels.predict`:
+        float64 on the CPU, batched starts; see :meth:`_compiled_predict`); the reference,
         and the path elsewhere, is the definition stepped as is (``ESN.step``, ``features``, the
         guard), not the buffered rollout."""
         if w_out is None:
@@ -689,14 +689,21 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
 
     def _compiled_predict(self, x0, U, s0, scale) -> torch.Tensor | None:
         """:meth:`predict` (no ``w_out``) by :func:`mpc.models.kernels.predict`, or ``None`` where it does
-        not serve: numba missing, an activation it lacks, anything not float64 on the CPU or needing
-        gradients, or starts not batched as ``x0 (B, n_x)``, ``s0 (B, N_r)``, ``U (B, L, n_u)``."""
+        not serve (the torch loop then runs, and raises on what it cannot take): numba missing, an
+        activation it lacks, anything not float64 on the CPU or needing gradients, starts not
+        batched as exactly ``x0 (B, n_x)``, ``s0 (B, N_r)``, ``U (B, L, n_u)``, ``scale (R, n_d)``, or a
+        step the kernel does not know: a nominal model that is not :class:`LinearModel`'s stage, or a
+        model or network whose step, features or guard a subclass changed."""
         esn, b = self.esn, self.residual_bound
-        if not (kernels.ENABLED and esn.act.name in esn_kernels.CODES and x0.dim() == 2 and U.dim() == 3
-                and s0.dim() == 2 and U.shape[0] == x0.shape[0] == s0.shape[0]
-                and type(self.nominal).stage is LinearModel.stage
-                and on_host(x0, U, s0, scale, b, esn.w_out, esn.vals, esn.w_in, self.B_n_full, self.B_z,
-                            self.nominal.A, self.nominal.B, self.nominal.c)):
+        B = x0.shape[0] if x0.dim() == 2 else -1
+        if not (kernels.ENABLED and esn.act.name in esn_kernels.CODES
+                and x0.shape == (B, self.n_x) and s0.shape == (B, esn.reservoir_size)
+                and U.dim() == 3 and U.shape[0] == B and U.shape[2] == self.n_u
+                and (scale is None or (scale.dim() == 2 and scale.shape[1] == esn.output_size))
+                and self._steps_as_defined()
+                and on_host(x0, U, s0, scale, b, esn.w_out, esn.vals, esn.w_in, esn.bias, esn.z_center,
+                            esn.z_scale, self.B_n_full, self.B_n, self.B_z, self.nominal.A, self.nominal.B,
+                            self.nominal.c)):
             return None
         if scale is None:
             S, B_n = np.ones((1, esn.output_size)), self.B_n.numpy()
@@ -709,6 +716,16 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
                             nom.A.numpy(), nom.B.numpy(), nom.c.numpy(), B_n, S, np.ascontiguousarray(x0.numpy()),
                             np.ascontiguousarray(s0.numpy()), np.ascontiguousarray(U.numpy()))
         return torch.from_numpy(X if scale is not None else X[0])
+
+    def _steps_as_defined(self) -> bool:
+        """Whether this model's step is the one the compiled rollout computes: no subclass changed the
+        network's update, features or readout, this model's ``z``, guard or planned residual, or the
+        nominal model's stage."""
+        esn, me = type(self.esn), type(self)
+        return (all(getattr(esn, n) is getattr(ESN, n) for n in ("step", "update", "input_term", "recurrent",
+                                                                 "normalise", "features"))
+                and all(getattr(me, n) is getattr(LearnsResidual, n) for n in ("z", "guard", "_planned_residual"))
+                and type(self.nominal).stage is LinearModel.stage)
 
     # ---------------------------------------------------------- linearisation
     def linearize(self, x0, U, X_guess=None):
@@ -793,10 +810,10 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         self._expected = None
         self.stats = ModelStats()
         self._start_trust()
-        if isinstance(self.trust, CheckedTrust):                           # its rollouts' compiled call loaded
-            dt, n_d = self.dtype, self.esn.output_size                     # (or compiled) now, not at a hybrid
+        if self.trust is not None and self.trust.rolls_out:                # its rollouts' compiled call loaded
+            dt, n_d = self.dtype, self.esn.output_size                     # (or compiled) now, not at a step
             self._compiled_predict(self.state.new_zeros(1, self.n_x), self.state.new_zeros(1, 1, self.n_u),
-                                   self.state[None], torch.ones(1, n_d, dtype=dt))   # step mid-run: 0.3 s once
+                                   self.state[None], torch.ones(1, n_d, dtype=dt))   # mid-run: 0.3 s once
 
     def advance(self, x, u) -> torch.Tensor:
         """The live reservoir state takes ``z = B_z [x; u]``; returns the features ``[1; s'; z~]``."""

@@ -27,6 +27,8 @@ import math
 
 import numpy as np
 
+from esn_torch import kernels as esn_kernels
+
 try:
     import numba
 except ImportError:                                                        # pragma: no cover - numba is a dependency
@@ -181,100 +183,14 @@ def observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, rho, gain, shrink,
     return bool(ok)
 
 
-if numba is not None:
-    from esn_torch.kernels import activate as _activate
-    from esn_torch.kernels import recurrent_into as _recurrent_into
-    from esn_torch.kernels import tanh_inplace as _tanh_
-else:                                                                      # pragma: no cover
-    _activate = _recurrent_into = _tanh_ = None
-
-
-def _predict(cols, vals, w_inT, bias, center, zscale, B_z, a, code, W, bound, A, B, c, B_n, S, x0, s0, U, X):
-    """Open-loop rollouts of the compensated model, once for each row of the residual's weights
-    ``S (R, n_d)``, from every start ``x0 (B, n_x)``, ``s0 (B, N_r)`` under ``U (B, L, n_u)`` into
-    ``X (R, B, L + 1, n_x)``; ``w_inT = W_in^T (n_z, N_r)`` and ``W = W_out (n_d, F)`` C-contiguous:
-
-        z~  = (B_z [x; u] - center) / zscale
-        s'  = lerp(s, f(W_r s + W_in z~ + bias), a)
-        d   = g(W [1; s'; z~]),              g = b tanh(. / b) (``bound`` (n_d,)) or the identity (empty)
-        x'  = A x + B u + c + B_n diag(S_r) d
-
-    (``z~`` in the features only where ``F = 1 + N_r + n_z``).
-    """
-    R, nd = S.shape
-    Bt, L, nu = U.shape
-    nx, n = x0.shape[1], s0.shape[1]
-    m, F = B_z.shape[0], W.shape[1]
-    nxu = nx + nu
-    guard, readout_z = bound.shape[0] > 0, F > 1 + n
-    s, r, xu, zn, d = np.empty(n), np.empty(n), np.empty(nxu), np.empty(m), np.empty(nd)
-    e, kb, part = np.empty(n), np.empty(n), np.empty(4)
-    for q in range(R):
-        for b in range(Bt):
-            s[:] = s0[b]
-            for i in range(nx):
-                X[q, b, 0, i] = x0[b, i]
-            for k in range(L):
-                for i in range(nx):
-                    xu[i] = X[q, b, k, i]
-                for j in range(nu):
-                    xu[nx + j] = U[b, k, j]
-                for p in range(m):
-                    acc = 0.0
-                    for j in range(nxu):
-                        acc += B_z[p, j] * xu[j]
-                    zn[p] = (acc - center[p]) / zscale[p]
-                _recurrent_into(cols, vals, s, r)                          # r = W_r s
-                for i in range(n):                                         # r <- pre, by columns:
-                    r[i] += bias[i]                                        # loops the compiler vectorises
-                for p in range(m):
-                    w, col = zn[p], w_inT[p]
-                    for i in range(n):
-                        r[i] += col[i] * w
-                if code == 0:
-                    _tanh_(r, e, kb)                                       # vectorised: exp per unit costs
-                else:
-                    for i in range(n):
-                        r[i] = _activate(r[i], code)
-                for i in range(n):
-                    s[i] += a * (r[i] - s[i])
-                for o in range(nd):
-                    g = W[o]
-                    part[:] = 0.0                                          # W_state s by four partial
-                    for i in range(0, n - 3, 4):                           # sums: no single carried chain
-                        part[0] += g[1 + i] * s[i]
-                        part[1] += g[2 + i] * s[i + 1]
-                        part[2] += g[3 + i] * s[i + 2]
-                        part[3] += g[4 + i] * s[i + 3]
-                    acc = g[0] + ((part[0] + part[1]) + (part[2] + part[3]))
-                    for i in range(n - n % 4, n):
-                        acc += g[1 + i] * s[i]
-                    if readout_z:
-                        for p in range(m):
-                            acc += g[1 + n + p] * zn[p]
-                    if guard:
-                        acc = bound[o] * math.tanh(acc / bound[o])
-                    d[o] = acc * S[q, o]
-                for i in range(nx):
-                    acc = c[i]
-                    for j in range(nx):
-                        acc += A[i, j] * xu[j]
-                    for j in range(nu):
-                        acc += B[i, j] * xu[nx + j]
-                    for o in range(nd):
-                        acc += B_n[i, o] * d[o]
-                    X[q, b, k + 1, i] = acc
-
-
-if numba is not None:
-    _predict = numba.njit(cache=True, nogil=True, error_model="numpy")(_predict)
-
-
 def predict(cols, vals, w_in, bias, center, zscale, B_z, a, code, W, bound, A, B, c, B_n, S, x0, s0,
             U) -> np.ndarray:
-    """``X (R, B, L + 1, n_x)`` of ``_predict`` in a new float64 array (``w_in (N_r, n_z)`` as the network
-    keeps it; ``bound`` ``None``: no guard)."""
+    """``X (R, B, L + 1, n_x)``: open-loop rollouts of the compensated model (``w_in (N_r, n_z)`` as the
+    network keeps it; ``bound`` ``None``: no guard), by :func:`esn_torch.kernels.affine_rollout`, whose
+    loop it is (kept beside the reservoir helpers it inlines, so that numba's cache of it is
+    renewed with them)."""
     X = np.empty((S.shape[0], x0.shape[0], U.shape[1] + 1, x0.shape[1]))
-    _predict(cols, vals, np.ascontiguousarray(w_in.T), bias, center, zscale, B_z, float(a), int(code),
-             np.ascontiguousarray(W), _EMPTY1 if bound is None else bound, A, B, c, B_n, S, x0, s0, U, X)
+    esn_kernels.affine_rollout(cols, vals, np.ascontiguousarray(w_in.T), bias, center, zscale, B_z, float(a), int(code),
+                               np.ascontiguousarray(W), _EMPTY1 if bound is None else bound, A, B, c, B_n, S, x0, s0,
+                               U, X)
     return X

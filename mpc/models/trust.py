@@ -104,6 +104,8 @@ class Trust:
     #: which weights were planned with at the last step: the rule's own (``"rule"``), or what a check
     #: put in their place (:class:`CheckedTrust`)
     chosen = "rule"
+    #: whether the rule predicts its window open loop (:class:`Window`), between a measurement and its input
+    rolls_out = False
 
     def __init__(self, *, init: float = 1.0, memory: float = 20.0, shared: bool = False) -> None:
         if not isinstance(shared, bool):
@@ -233,6 +235,8 @@ class HorizonTrust(Trust):
         grid: grid points of ``tau`` in [0, 1] (>= 3), evenly spaced.
     """
 
+    rolls_out = True
+
     def __init__(self, *, init: float = 1.0, memory: float = 20.0, horizon: int = 20, grid: int = 11,
                  shared: bool = False) -> None:
         super().__init__(init=init, memory=memory, shared=shared)
@@ -272,6 +276,8 @@ class BothTrust(Trust):
 
     Args: those of the two rules (``init`` and ``memory`` are shared).
     """
+
+    rolls_out = True
 
     def __init__(self, *, init: float = 1.0, memory: float = 20.0, horizon: int = 20, grid: int = 11,
                  leverage: float = 0.0, gain: float = DEFAULT_GAIN, shared: bool = False) -> None:
@@ -321,6 +327,8 @@ class CheckedTrust(Trust):
             when ``None``).
         tolerance: how much worse than the better shared weight ``w`` may predict and be kept, >= 0.
     """
+
+    rolls_out = True
 
     def __init__(self, inner: Trust | None = None, *, horizon: int = 20, weight=None, tolerance: float = 0.1,
                  shared: bool = False) -> None:
