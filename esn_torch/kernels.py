@@ -285,7 +285,7 @@ if numba is not None:
 
 def affine_rollout(cols, vals, w_inT, bias, center, zscale, B_z, a, code, W, bound, A, B, c, B_n, S, x0, s0, U,
                    X) -> None:
-    """:func:`_affine_rollout` into ``X (R, B, L + 1, n_x)`` (float64 arrays; ``w_inT``, ``W`` C-contiguous;
+    """``_affine_rollout`` into ``X (R, B, L + 1, n_x)`` (float64 arrays; ``w_inT``, ``W`` C-contiguous;
     ``bound`` empty for no guard)."""
     _affine_rollout(cols, vals, w_inT, bias, center, zscale, B_z, a, code, W, bound, A, B, c, B_n, S, x0, s0, U, X)
 

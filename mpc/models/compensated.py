@@ -664,7 +664,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         for ``R`` weights of the residual (in place of the trust weights) -> the same.
 
         Without ``w_out`` one compiled call serves where it can (:func:`mpc.models.kernels.predict`:
-        float64 on the CPU, batched starts; see :meth:`_compiled_predict`); the reference,
+        float64 on the CPU, batched starts; see ``_compiled_predict``); the reference,
         and the path elsewhere, is the definition stepped as is (``ESN.step``, ``features``, the
         guard), not the buffered rollout."""
         if w_out is None:
