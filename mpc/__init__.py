@@ -25,6 +25,7 @@ from .errors import (
     ShapeError,
     SolverFailure,
     UnknownNameError,
+    UserCodeError,
 )
 from .loop import Trajectory, run_closed_loop
 from .models import (
@@ -60,6 +61,7 @@ __all__ = [
     "SolverFailure",
     "Trajectory",
     "UnknownNameError",
+    "UserCodeError",
     "linearize_at",
     "make_qp",
     "rk4",

@@ -10,5 +10,10 @@ class UnknownNameError(EsnMpcError, LookupError):
     """A name (scenario, backend, method) that is not registered."""
 
 
+class UserCodeError(EsnMpcError, RuntimeError):
+    """A user's own code that the library runs by name (a scenario's module or factory) raised: the
+    message names the exception and where in that code it was raised."""
+
+
 __all__ = ["CallOrderError", "ConfigError", "EsnMpcError", "NonFiniteError", "ShapeError", "SolverFailure",
-           "UnknownNameError"]
+           "UnknownNameError", "UserCodeError"]

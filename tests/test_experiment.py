@@ -149,6 +149,25 @@ def test_a_scenario_factory_that_needs_arguments_is_named_so(tmp_path, monkeypat
         get_scenario("needs_args_mod:held")
 
 
+def test_a_scenario_module_or_factory_that_fails_is_named_in_one_line(tmp_path, monkeypatch):
+    """A user's own code that raises (a syntax error, a missing import, a bug in the factory) gets one
+    line naming the exception and the place, not a traceback through the library."""
+    from mpc.errors import UserCodeError
+    (tmp_path / "syntax_mod.py").write_text("def f(:\n    pass\n")
+    (tmp_path / "dep_mod.py").write_text("import not_a_package_anywhere\n")
+    (tmp_path / "bug_mod.py").write_text("def f():\n    return undefined_name\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    for name, match in (("syntax_mod:f", r"importing module 'syntax_mod' raised SyntaxError: .* \(at syntax_mod.py:1\)"),
+                        ("dep_mod:f", r"raised ModuleNotFoundError: No module named 'not_a_package_anywhere' "
+                                      r"\(at dep_mod.py:1\)"),
+                        ("bug_mod:f", r"the factory raised NameError: name 'undefined_name' is not defined "
+                                      r"\(at bug_mod.py:2\)")):
+        with pytest.raises(UserCodeError, match=match):
+            get_scenario(name)
+    with pytest.raises(UnknownNameError, match="cannot import module 'no_such_mod_here'"):
+        get_scenario("no_such_mod_here:f")                              # the module itself is missing
+
+
 def test_registering_a_name_again_replaces_it_with_a_warning():
     make = lambda: replace(physical(), name="again")
     register_scenario("again")(make)

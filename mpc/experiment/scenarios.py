@@ -21,6 +21,7 @@ import inspect
 import numbers
 import os
 import sys
+import traceback
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -30,7 +31,7 @@ import torch
 
 from esn_torch.validate import Mode
 
-from ..errors import ConfigError, ShapeError, UnknownNameError
+from ..errors import ConfigError, EsnMpcError, ShapeError, UnknownNameError, UserCodeError
 from ..models import DynamicsModel, LinearModel, linearize_at
 from ..qp import MPCSettings
 from ..qp.settings import checked_weights
@@ -203,9 +204,16 @@ def _factory(name: str) -> Callable[[], Scenario]:
         module, _, attr = name.partition(":")
         try:
             mod = _import_here_too(module)
-        except ImportError as err:
+        except ModuleNotFoundError as err:
+            if err.name != module and not module.startswith(f"{err.name}."):   # one the module itself imports
+                raise UserCodeError(f"scenario {name!r}: importing module {module!r} raised "
+                                    f"{_raised_at(err)}") from None
             raise UnknownNameError(f"scenario {name!r}: cannot import module {module!r} ({err}); it must be "
                                    "importable (on PYTHONPATH or in the working directory)") from None
+        except EsnMpcError:
+            raise
+        except Exception as err:                                           # the user's code failed
+            raise UserCodeError(f"scenario {name!r}: importing module {module!r} raised {_raised_at(err)}") from None
         fn = getattr(mod, attr, None)
         if not callable(fn):
             raise UnknownNameError(f"scenario {name!r}: module {module!r} has no function {attr!r}")
@@ -215,6 +223,17 @@ def _factory(name: str) -> Callable[[], Scenario]:
         raise UnknownNameError(f"unknown scenario {name!r}; registered: {', '.join(scenario_names())} "
                                "(or name a factory as 'module:function')")
     return _REGISTRY[name]
+
+
+def _raised_at(err: BaseException) -> str:
+    """``"NameError: ... (at my_module.py:12)"``: the exception and the innermost place it was raised
+    (for a syntax error, the offending line), for one line on the command line."""
+    if isinstance(err, SyntaxError) and err.filename:
+        where = f"{os.path.basename(err.filename)}:{err.lineno}"
+        return f"{type(err).__name__}: {err.msg} (at {where})"
+    tb = traceback.extract_tb(err.__traceback__)
+    where = f" (at {os.path.basename(tb[-1].filename)}:{tb[-1].lineno})" if tb else ""
+    return f"{type(err).__name__}: {err}{where}"
 
 
 def _check_no_arguments(name: str, fn: Callable) -> None:
@@ -261,7 +280,13 @@ def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = N
     """Build the scenario ``name`` (registered, or ``module:function``), with the overrides that
     are given (``None`` keeps the scenario's own value): horizon, steps, noise, QP backend and
     the QP solver's time limit in seconds (OSQP or DAQP), and hard state bounds."""
-    sc = _factory(name)()
+    fn = _factory(name)
+    try:
+        sc = fn()
+    except EsnMpcError:                                                    # the library's own checks
+        raise
+    except Exception as err:                                               # the user's code failed
+        raise UserCodeError(f"scenario {name!r}: the factory raised {_raised_at(err)}") from None
     if not isinstance(sc, Scenario):
         raise ShapeError(f"scenario {name!r}: the factory returned {type(sc).__name__}, not a Scenario")
     changes = {}
