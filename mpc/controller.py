@@ -39,6 +39,7 @@ A failure in a later SQP iteration keeps the earlier iteration's plan.
 """
 from __future__ import annotations
 
+import copy
 import logging
 from dataclasses import dataclass, field
 
@@ -210,6 +211,32 @@ class MPCController:
             self.qp.load(A, B, c, self._ref_window())
         else:
             self.qp.load(A, B, c, self._ref_window(), H)
+
+    def warm_up(self, x) -> None:
+        """Run a step's whole path once from ``x (n_x,)`` and forget it, so that the first step of a
+        real-time loop does not also load the compiled kernels (or compile them) and set up the QP:
+        tens of milliseconds on a 2-core machine, seconds where numba compiles. The plain step, a
+        preparation and a prepared step run on this controller; the model's learning (``expect``,
+        ``observe``) on a copy of it. Afterwards the controller is as :meth:`reset` leaves it and the
+        model as it was (its counters too); only the QP's warm start remembers the step."""
+        x = torch.as_tensor(x, dtype=self.dtype)
+        if x.shape != (self.model.n_x,) or not bool(torch.isfinite(x).all()):
+            raise ShapeError(f"warm_up needs a finite state of shape ({self.model.n_x},), got {tuple(x.shape)}")
+        model = self.model
+        counters = copy.deepcopy(getattr(model, "stats", None))
+        try:
+            u = self(x)
+            with torch.no_grad():
+                if getattr(model, "learns", False):
+                    twin = copy.deepcopy(model)
+                    twin.expect(x, u)
+                    twin.observe(x, u, twin(x, u))
+                if self.prepare():
+                    self(x)
+        finally:
+            self.reset()
+            if counters is not None:
+                model.stats = counters
 
     def prepare(self, x_guess: torch.Tensor | None = None) -> bool:
         """Do ahead of the next measurement what of the next step does not need it.

@@ -246,3 +246,33 @@ def test_nonfinite_measurement_in_a_prepared_loop_falls_back_and_recovers():
     assert st["skipped_observations"] == 2 and st["held_states"] == 1   # two transitions spoilt, one held
     assert st["rls_updates"] == 12 - 2 and st["rls_skipped"] == 1
     assert st["prepared_steps"] == 12 - 1 - 2                          # not the first, nor after the NaN
+
+
+def test_a_warm_up_leaves_the_controller_and_the_model_as_they_were():
+    """``warm_up`` runs a plain, a prepared and a learning step and forgets them: the model's readout,
+    covariance, reservoir state and counters are unchanged, the controller is as reset leaves it, and
+    the loop that follows is the loop without it; a bad state is refused."""
+    import copy
+
+    from mpc.experiment import ExperimentConfig
+    from mpc.experiment.pipeline import collect_all, fit_esn, make_compensated, scenario_for
+    cfg = ExperimentConfig(scenario="physical").replace(reservoir_size=40, steps=25, horizon=8)
+    sc = scenario_for(cfg)
+    trajs, Zs, Ys = collect_all(cfg, sc)
+    f = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+    runs = []
+    for warm in (False, True):
+        ctrl = make_compensated(f.config, sc, copy.deepcopy(f.net), f.stats, torch.cat(Ys))
+        model = ctrl.model
+        model.reset(torch.as_tensor(sc.x0))
+        before = (model.esn.w_out.clone(), model.learner.covariance().clone(), model.state.clone(),
+                  copy.deepcopy(model.stats))
+        if warm:
+            ctrl.warm_up(torch.as_tensor(sc.x0))
+            assert torch.equal(model.esn.w_out, before[0]) and torch.equal(model.learner.covariance(), before[1])
+            assert torch.equal(model.state, before[2]) and model.stats == before[3]
+            assert ctrl.k == 0 and ctrl.stats.qp_solves == 0 and ctrl.states is None
+        runs.append(run_closed_loop(sc.plant, ctrl, sc.x0, sc.steps))
+    np.testing.assert_allclose(runs[1].x, runs[0].x, rtol=1e-7, atol=1e-9)
+    with pytest.raises(ShapeError, match=r"warm_up needs a finite state of shape \(2,\)"):
+        ctrl.warm_up(torch.tensor([float("nan"), 0.0]))
