@@ -216,24 +216,34 @@ class MPCController:
         """Run a step's whole path once from ``x (n_x,)`` and forget it, so that the first step of a
         real-time loop does not also load the compiled kernels (or compile them) and set up the QP:
         tens of milliseconds on a 2-core machine, seconds where numba compiles. The plain step, a
-        preparation and a prepared step run on this controller; the model's learning (``expect``,
-        ``observe``) on a copy of it. Afterwards the controller is as :meth:`reset` leaves it and the
-        model as it was (its counters too); only the QP's warm start remembers the step."""
+        preparation and a prepared step run on this controller (the dither left out); the model's
+        learning (``expect``, ``observe``) on a deep copy of it (skipped, with a warning, for a model
+        that cannot be copied). Afterwards the controller is as :meth:`reset` leaves it and the model
+        as it was (its counters too); only the QP's warm start and solve count remember the step."""
         x = torch.as_tensor(x, dtype=self.dtype)
         if x.shape != (self.model.n_x,) or not bool(torch.isfinite(x).all()):
             raise ShapeError(f"warm_up needs a finite state of shape ({self.model.n_x},), got {tuple(x.shape)}")
-        model = self.model
+        model, dither = self.model, self.dither
         counters = copy.deepcopy(getattr(model, "stats", None))
+        self.dither = None                                                  # a stateful dither is not advanced
         try:
             u = self(x)
-            with torch.no_grad():
-                if getattr(model, "learns", False):
+            if getattr(model, "learns", False):
+                try:
                     twin = copy.deepcopy(model)
-                    twin.expect(x, u)
-                    twin.observe(x, u, twin(x, u))
-                if self.prepare():
-                    self(x)
+                except Exception as err:                                   # noqa: BLE001 - any model of a user's
+                    log.warning("warm_up: the model cannot be copied (%s); its learning is not warmed up", err)
+                    twin = None
+                if twin is not None:
+                    with torch.no_grad():
+                        twin.expect(x, u)
+                        twin.observe(x, u, twin(x, u))
+            with torch.no_grad():                                          # as run_closed_loop prepares
+                prepared = self.prepare()
+            if prepared:
+                self(x)
         finally:
+            self.dither = dither
             self.reset()
             if counters is not None:
                 model.stats = counters

@@ -156,16 +156,21 @@ def test_a_scenario_module_or_factory_that_fails_is_named_in_one_line(tmp_path, 
     (tmp_path / "syntax_mod.py").write_text("def f(:\n    pass\n")
     (tmp_path / "dep_mod.py").write_text("import not_a_package_anywhere\n")
     (tmp_path / "bug_mod.py").write_text("def f():\n    return undefined_name\n")
+    (tmp_path / "np_mod.py").write_text("import numpy as np\n\n\ndef f():\n    return np.zeros(3).reshape(7)\n")
     monkeypatch.syspath_prepend(str(tmp_path))
-    for name, match in (("syntax_mod:f", r"importing module 'syntax_mod' raised SyntaxError: .* \(at syntax_mod.py:1\)"),
+    for name, match in (("syntax_mod:f", r"importing module 'syntax_mod' raised SyntaxError: .* \(at \S*syntax_mod.py:1\)"),
                         ("dep_mod:f", r"raised ModuleNotFoundError: No module named 'not_a_package_anywhere' "
-                                      r"\(at dep_mod.py:1\)"),
+                                      r"\(at \S*dep_mod.py:1\)"),
                         ("bug_mod:f", r"the factory raised NameError: name 'undefined_name' is not defined "
-                                      r"\(at bug_mod.py:2\)")):
-        with pytest.raises(UserCodeError, match=match):
+                                      r"\(at \S*bug_mod.py:2\)"),
+                        ("np_mod:f", r"ValueError: cannot reshape .* \(at \S*np_mod.py:5\)")):   # the user's line,
+        with pytest.raises(UserCodeError, match=match):                 # not numpy's
             get_scenario(name)
     with pytest.raises(UnknownNameError, match="cannot import module 'no_such_mod_here'"):
         get_scenario("no_such_mod_here:f")                              # the module itself is missing
+    for bad in (":f", ".rel:f", "mod:"):
+        with pytest.raises(UnknownNameError, match="name a factory as 'module:function'"):
+            get_scenario(bad)
 
 
 def test_registering_a_name_again_replaces_it_with_a_warning():

@@ -85,7 +85,6 @@ BAD = [
     (["--excitation", "1.5"], "--excitation must be"),
     (["--input-ridge-factor", "0"], "--input-ridge-factor must be"),
     (["--input-ridge-select", "cv"], "--input-ridge-select must be one of"),
-    (["--residual", "mlp", "--input-ridge-factor", "0.3"], "the 'mlp' residual has none"),
 ]
 
 

@@ -301,10 +301,6 @@ class ExperimentConfig:
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}",
                                   field=name)
-        if self.fitting.residual == Residual.MLP and self.esn.input_ridge_factor != 1.0:
-            raise ConfigError(f"input_ridge_factor weighs an ESN readout's direct input weights; the 'mlp' residual "
-                              f"has none, so {self.esn.input_ridge_factor!r} would do nothing: leave it at 1",
-                              field="input_ridge_factor")
         for (group, name), source in DERIVED.items():
             if getattr(getattr(self, group), name) != getattr(self, source):
                 raise ConfigError(f"{group}.{name} is the run's {source} ({getattr(self, source)!r}), got "

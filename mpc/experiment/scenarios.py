@@ -202,18 +202,21 @@ def scenario_names() -> list[str]:
 def _factory(name: str) -> Callable[[], Scenario]:
     if ":" in name:
         module, _, attr = name.partition(":")
+        if not module or module.startswith(".") or not attr:
+            raise UnknownNameError(f"scenario {name!r}: name a factory as 'module:function' (an absolute module "
+                                   "name, a function in it)")
         try:
             mod = _import_here_too(module)
         except ModuleNotFoundError as err:
             if err.name != module and not module.startswith(f"{err.name}."):   # one the module itself imports
                 raise UserCodeError(f"scenario {name!r}: importing module {module!r} raised "
-                                    f"{_raised_at(err)}") from None
+                                    f"{_raised_at(err)}") from err
             raise UnknownNameError(f"scenario {name!r}: cannot import module {module!r} ({err}); it must be "
                                    "importable (on PYTHONPATH or in the working directory)") from None
         except EsnMpcError:
             raise
         except Exception as err:                                           # the user's code failed
-            raise UserCodeError(f"scenario {name!r}: importing module {module!r} raised {_raised_at(err)}") from None
+            raise UserCodeError(f"scenario {name!r}: importing module {module!r} raised {_raised_at(err)}") from err
         fn = getattr(mod, attr, None)
         if not callable(fn):
             raise UnknownNameError(f"scenario {name!r}: module {module!r} has no function {attr!r}")
@@ -225,15 +228,28 @@ def _factory(name: str) -> Callable[[], Scenario]:
     return _REGISTRY[name]
 
 
+#: Where the library and the packages it runs on lie: a user's code is the frames outside them.
+_NOT_USER = (os.path.dirname(os.path.dirname(os.path.abspath(__file__))), os.path.dirname(os.__file__), "<frozen")
+
+
 def _raised_at(err: BaseException) -> str:
-    """``"NameError: ... (at my_module.py:12)"``: the exception and the innermost place it was raised
-    (for a syntax error, the offending line), for one line on the command line."""
+    """``"NameError: ... (at my_module.py:12)"``: the exception and the innermost place in the user's code
+    that raised it (frames outside the library, the standard library and installed packages; the
+    innermost frame where there is none; for a syntax error, the offending line), for one line on
+    the command line."""
+    text = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
     if isinstance(err, SyntaxError) and err.filename:
-        where = f"{os.path.basename(err.filename)}:{err.lineno}"
-        return f"{type(err).__name__}: {err.msg} (at {where})"
-    tb = traceback.extract_tb(err.__traceback__)
-    where = f" (at {os.path.basename(tb[-1].filename)}:{tb[-1].lineno})" if tb else ""
-    return f"{type(err).__name__}: {err}{where}"
+        return f"{type(err).__name__}: {err.msg} (at {_shown(err.filename)}:{err.lineno})"
+    frames = traceback.extract_tb(err.__traceback__)
+    mine = [f for f in frames if not f.filename.startswith(_NOT_USER) and "site-packages" not in f.filename]
+    frame = (mine or frames or [None])[-1]
+    return text if frame is None else f"{text} (at {_shown(frame.filename)}:{frame.lineno})"
+
+
+def _shown(path: str) -> str:
+    """``path`` relative to the working directory where it lies below it, else as it is."""
+    rel = os.path.relpath(path) if os.path.isabs(path) else path
+    return path if rel.startswith("..") else rel
 
 
 def _check_no_arguments(name: str, fn: Callable) -> None:
@@ -286,7 +302,7 @@ def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = N
     except EsnMpcError:                                                    # the library's own checks
         raise
     except Exception as err:                                               # the user's code failed
-        raise UserCodeError(f"scenario {name!r}: the factory raised {_raised_at(err)}") from None
+        raise UserCodeError(f"scenario {name!r}: the factory raised {_raised_at(err)}") from err
     if not isinstance(sc, Scenario):
         raise ShapeError(f"scenario {name!r}: the factory returned {type(sc).__name__}, not a Scenario")
     changes = {}
