@@ -201,7 +201,7 @@ if numba is not None:
             out[i] = s[i] + a * (t - s[i])
 
 
-def _affine_rollout(cols, vals, w_inT, bias, center, zscale, B_z, a, code, W, bound, A, B, c, B_n, S, x0, s0, U, X):
+def affine_rollout(cols, vals, w_inT, bias, center, zscale, B_z, a, code, W, bound, A, B, c, B_n, S, x0, s0, U, X):
     """The reservoir read out and fed back through an affine map (an ESN-compensated model's
     open-loop rollouts: :meth:`mpc.models.CompensatedModel.predict`), once for each row of the residual's weights
     ``S (R, n_d)``, from every start ``x0 (B, n_x)``, ``s0 (B, N_r)`` under ``U (B, L, n_u)`` into
@@ -280,14 +280,7 @@ def _affine_rollout(cols, vals, w_inT, bias, center, zscale, B_z, a, code, W, bo
 
 
 if numba is not None:
-    _affine_rollout = numba.njit(cache=True, nogil=True, error_model="numpy")(_affine_rollout)
-
-
-def affine_rollout(cols, vals, w_inT, bias, center, zscale, B_z, a, code, W, bound, A, B, c, B_n, S, x0, s0, U,
-                   X) -> None:
-    """``_affine_rollout`` into ``X (R, B, L + 1, n_x)`` (float64 arrays; ``w_inT``, ``W`` C-contiguous;
-    ``bound`` empty for no guard)."""
-    _affine_rollout(cols, vals, w_inT, bias, center, zscale, B_z, a, code, W, bound, A, B, c, B_n, S, x0, s0, U, X)
+    affine_rollout = numba.njit(cache=True, nogil=True, error_model="numpy")(affine_rollout)
 
 
 def drive(cols: np.ndarray, vals: np.ndarray, s0: torch.Tensor, inp: torch.Tensor, a: float, activation: str,
