@@ -8,12 +8,9 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
+from ..qp.settings import bound
+
 COLORS = {"nominal": "tab:blue", "compensated": "tab:orange", "oracle": "tab:green", "phase1": "tab:gray"}
-
-
-def _per_channel(v, n: int) -> np.ndarray | None:
-    """A bound (``None``, one number or ``n`` numbers) as ``n`` numbers, or ``None``."""
-    return None if v is None else np.broadcast_to(np.asarray(v, dtype=float), (n,))
 
 
 def fig4(trajs: dict, dt: float, state_names=None, input_names=None, title: str = "", output_names=None,
@@ -58,7 +55,7 @@ def fig4(trajs: dict, dt: float, state_names=None, input_names=None, title: str 
         for i in range(nx):
             axes[i].plot(np.arange(T) * dt, r[:, i], "k--", lw=1.0, label="reference")
     for key, first_panel, n in (("x_min", 0, nx), ("x_max", 0, nx), ("u_min", nx, nu), ("u_max", nx, nu)):
-        b = _per_channel((bounds or {}).get(key), n)
+        b = bound((bounds or {}).get(key), n, key)
         for i in range(n if b is not None else 0):
             if np.isfinite(b[i]):
                 axes[first_panel + i].axhline(b[i], color="0.4", ls=":", lw=1.0, label="bound")
