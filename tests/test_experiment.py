@@ -30,7 +30,7 @@ from mpc.experiment.pipeline import (
     scenario_for,
     warn_if_no_gap,
 )
-from mpc.experiment.plants import Actuated, Pendulum, SpringDamper, TwoMass
+from mpc.experiment.plants import Actuated, Pendulum, SpringDamper, Switching, TwoMass
 from mpc.experiment.scenarios import get_scenario, physical, register_scenario, scenario_ref, unregister_scenario
 
 f64 = torch.float64
@@ -136,6 +136,12 @@ def test_a_scenario_takes_its_matrices_in_any_float_form_and_checks_its_weights_
     with pytest.raises(ConfigError, match=r"dt is 0.05 but the plant steps 0.1 s; set dt=0.1"):
         replace(sc, dt=0.05)                                            # the plant's own step disagrees
     assert replace(sc, dt=np.float32(0.1)).dt == pytest.approx(0.1)     # numpy's numbers are numbers
+    for wrapped in (Actuated(sc.plant), Switching(sc.plant, sc.plant, 5)):  # wrappers say their plant's step
+        assert wrapped.dt == 0.1
+        with pytest.raises(ConfigError, match=r"dt is 0.05 but the plant steps 0.1 s"):
+            replace(sc, plant=wrapped, dt=0.05)
+    with pytest.raises(ValueError, match="the two plants step different times: 0.1 s and 0.05 s"):
+        Switching(sc.plant, SpringDamper(dt=0.05), 5)
     with pytest.raises(ShapeError, match=r"scenario 'physical': Q must be \(2, 2\)"):   # before phase 1
         replace(sc, settings=replace(sc.settings, Q=np.eye(3)))
     with pytest.raises(ConfigError, match="scenario 'physical': u_min"):

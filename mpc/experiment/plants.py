@@ -56,9 +56,17 @@ class Switching(DynamicsModel):
     def __init__(self, before: DynamicsModel, after: DynamicsModel, at: int) -> None:
         if (before.n_x, before.n_u) != (after.n_x, after.n_u):
             raise ValueError(f"the two plants differ in size: {(before.n_x, before.n_u)} and {(after.n_x, after.n_u)}")
+        steps = [getattr(p, "dt", None) for p in (before, after)]
+        if None not in steps and steps[0] != steps[1]:
+            raise ValueError(f"the two plants step different times: {steps[0]} s and {steps[1]} s")
         self.before, self.after, self.at = before, after, at
         self.n_x, self.n_u = before.n_x, before.n_u
         self.now = before
+
+    @property
+    def dt(self):
+        """The step of the wrapped plants, in seconds (``None`` when neither says one)."""
+        return getattr(self.before, "dt", None)
 
     def at_step(self, k: int) -> None:
         self.now = self.before if k < self.at else self.after
@@ -182,6 +190,11 @@ class Actuated(DynamicsModel):
     def __init__(self, base: DynamicsModel, delta: float = 2.0, u_sat: float = 25.0, beta: float = 5.0) -> None:
         self.base, self.delta, self.u_sat, self.beta = base, delta, u_sat, beta
         self.n_x, self.n_u = base.n_x, base.n_u
+
+    @property
+    def dt(self):
+        """The step of the plant behind the actuator, in seconds (``None`` when it says none)."""
+        return getattr(self.base, "dt", None)
 
     def actuator(self, u: torch.Tensor) -> torch.Tensor:
         sp = torch.nn.functional.softplus
