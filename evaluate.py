@@ -46,8 +46,9 @@ def build_parser() -> OneLineParser:
     p.add_argument("--overwrite", action="store_true", help="replace an earlier metrics.json of this run")
     p.add_argument("--test", action="store_true",
                    help="also evaluate on the scenario's unseen test states over --test-seeds (Monte Carlo)")
-    p.add_argument("--test-seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="ESN seeds of the test set")
-    p.add_argument("--workers", type=int, default=2, help="processes of the Monte Carlo runs")
+    p.add_argument("--test-seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4],
+                   help="ESN seeds of the test set, ints >= 0 (default: 0 1 2 3 4)")
+    p.add_argument("--workers", type=int, default=2, help="processes of the Monte Carlo runs (default: 2)")
     p.add_argument("--gap", metavar="SCENARIO", default=None,
                    help="only run the nominal and the oracle controller of SCENARIO and print their costs "
                         "(how much there is to recover, before any training)")
@@ -104,8 +105,12 @@ def show_gap(name: str, measurement_noise: float | None = None) -> int:
 
 def main(argv=None) -> int:
     ns = build_parser().parse_args(argv)
-    if ns.threads < 1 or ns.workers < 1:
-        return cli_config_error(PROG, ConfigError("--threads and --workers must be >= 1"))
+    for flag, n in (("--threads", ns.threads), ("--workers", ns.workers)):
+        if n < 1:
+            return cli_config_error(PROG, ConfigError(f"{flag} must be an int >= 1, got {n}"))
+    bad = [s for s in ns.test_seeds if s < 0]
+    if bad:
+        return cli_config_error(PROG, ConfigError(f"--test-seeds must be ints >= 0, got {bad[0]}"))
     with limited_threads(ns.threads):
         if ns.gap is not None:
             return show_gap(ns.gap, ns.measurement_noise)
@@ -195,7 +200,9 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
         more = t.get("violating_more_than_nominal")
         print(f"test set ({len(t['states'])} unseen states x {t['seeds']} seeds): recovered fraction "
               f"{mean} +- {t['recovered_fraction_std'] or 0:.3f}, min {low}"
-              + ("" if more is None else f"; {more} loops left the state bounds more than the nominal one")
+              + ("" if more is None else f"; {more} loops left the state bounds more than the nominal one "
+                 f"(by at most {_size(t.get('compensated_violation_max'))}; the nominal loops by at most "
+                 f"{_size(t.get('nominal_violation_max'))})")
               + (f"; {t['diverged']} loops diverged" if t["diverged"] else "")
               + (f"; warning: {t['worse_than_nominal']} loops cost more than the nominal controller"
                  if t.get("worse_than_nominal") else "")
@@ -205,6 +212,10 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
                          "(see metrics.json)\n")
         return 1
     return 0
+
+
+def _size(v) -> str:
+    return "-" if v is None else f"{v:.3g}"
 
 
 def violation_line(metrics: dict) -> str | None:

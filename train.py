@@ -80,7 +80,7 @@ def main(argv=None) -> int:
                 f"train_fraction {cfg.fitting.train_fraction} of {sc.steps} steps leaves nothing after washout "
                 f"{cfg.fitting.washout} for the held-out check", field="train_fraction")
         if ns.threads < 1:
-            raise esn_torch.ConfigError(f"threads must be an int >= 1, got {ns.threads}", field="threads")
+            raise esn_torch.ConfigError(f"--threads must be an int >= 1, got {ns.threads}", field="threads")
         name = re.sub(r"[^0-9A-Za-z_.-]+", "_", cfg.scenario)
         run_dir = new_run_dir(Path(ns.runs_root), f"{name}-s{cfg.seed}", ns.run_dir, ns.overwrite)
     except EsnMpcError as err:

@@ -130,6 +130,9 @@ def test_a_scenario_takes_its_matrices_in_any_float_form_and_checks_its_weights_
             replace(sc, state_range=bad)
     with pytest.raises(ShapeError, match="B_n must be finite"):
         replace(sc, B_n=torch.full((2, 2), float("nan")))
+    for dependent in (torch.zeros(2, 2), torch.ones(2, 2)):              # the residual would not reach the model
+        with pytest.raises(ShapeError, match=r"B_n must have independent columns \(rank n_d = 2, .*got rank [01]"):
+            replace(sc, B_n=dependent)
     for bad in (0.0, -0.1, float("inf"), "0.1", True):
         with pytest.raises(ConfigError, match="dt must be a finite number of seconds > 0"):
             replace(sc, dt=bad)
@@ -172,6 +175,10 @@ def test_a_scenario_module_or_factory_that_fails_is_named_in_one_line(tmp_path, 
                         ("np_mod:f", r"ValueError: cannot reshape .* \(at \S*np_mod.py:5\)")):   # the user's line,
         with pytest.raises(UserCodeError, match=match):                 # not numpy's
             get_scenario(name)
+    (tmp_path / "horizon_mod.py").write_text("from mpc import MPCSettings\n\n\ndef f():\n    return MPCSettings(horizon=0)\n")
+    with pytest.raises(ConfigError, match=r"^scenario 'horizon_mod:f': horizon must be an int >= 1, got 0$") as info:
+        get_scenario("horizon_mod:f")                                   # the scenario's setting, not the flag's
+    assert info.value.field is None
     with pytest.raises(UnknownNameError, match="cannot import module 'no_such_mod_here'"):
         get_scenario("no_such_mod_here:f")                              # the module itself is missing
     for bad in (":f", ".rel:f", "mod:"):

@@ -121,6 +121,19 @@ def test_the_gap_takes_measurement_noise_and_a_run_does_not(tmp_path, monkeypatc
                    "noise it was trained with")
 
 
+def test_bad_counts_of_the_test_set_are_refused_before_any_work(tmp_path, monkeypatch, capsys):
+    sys.path.insert(0, str(ROOT))
+    import evaluate
+
+    monkeypatch.chdir(tmp_path)                                         # no run to evaluate: refused first
+    for args, line in ((["--test", "--test-seeds", "0", "-1"], "--test-seeds must be ints >= 0, got -1"),
+                       (["--workers", "0"], "--workers must be an int >= 1, got 0"),
+                       (["--threads", "-2"], "--threads must be an int >= 1, got -2")):
+        assert evaluate.main(args) == 2
+        assert capsys.readouterr().err.strip() == f"evaluate.py: error: {line}"
+    assert not (tmp_path / "runs").exists()
+
+
 def test_tune_without_optuna_says_how_to_get_it(tmp_path, monkeypatch, capsys):
     sys.path.insert(0, str(ROOT))
     import tune

@@ -116,6 +116,10 @@ class Scenario:
             setattr(self, key, t)
         if self.B_n.dim() != 2 or self.B_n.shape[0] != nx:
             raise ShapeError(f"scenario {self.name!r}: B_n must be ({nx}, n_d), got {tuple(self.B_n.shape)}")
+        rank = int(torch.linalg.matrix_rank(self.B_n)) if self.B_n.numel() else 0
+        if rank < self.B_n.shape[1]:                                      # pinv(B_n) would lose residual
+            raise ShapeError(f"scenario {self.name!r}: B_n must have independent columns (rank n_d = "
+                             f"{self.B_n.shape[1]}, each a direction the residual enters by), got rank {rank}")
         if self.B_z.dim() != 2 or self.B_z.shape[1] != nx + nu:
             raise ShapeError(f"scenario {self.name!r}: B_z must be (n_z, {nx + nu}), got {tuple(self.B_z.shape)}")
         real = lambda v: isinstance(v, numbers.Real) and not isinstance(v, bool)   # numpy's numbers too
@@ -299,6 +303,9 @@ def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = N
     fn = _factory(name)
     try:
         sc = fn()
+    except ConfigError as err:                                             # a library check inside the factory:
+        msg = str(err)                                                     # the scenario's, not a flag's
+        raise ConfigError(msg if msg.startswith("scenario ") else f"scenario {name!r}: {msg}") from err
     except EsnMpcError:                                                    # the library's own checks
         raise
     except Exception as err:                                               # the user's code failed

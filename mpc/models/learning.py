@@ -68,6 +68,10 @@ class LearnsResidual:
             raise ShapeError(f"B_n must be ({self.n_x}, {n_out}), got {tuple(B_n.shape)}")
         if self.B_z.shape != (n_in, self.n_x + self.n_u):
             raise ShapeError(f"B_z must be ({n_in}, {self.n_x + self.n_u}), got {tuple(B_z.shape)}")
+        rank = int(torch.linalg.matrix_rank(self.B_n)) if self.B_n.numel() else 0
+        if rank < n_out:
+            raise ShapeError(f"B_n must have independent columns (rank {n_out}, each a direction the residual "
+                             f"enters by), got rank {rank}")
         self.B_n_full = self.B_n
         self.B_n_pinv = torch.linalg.pinv(self.B_n)
         if residual_bound is not None:
