@@ -21,7 +21,8 @@ def test_the_python_quickstart_runs_and_compensation_pays(capsys):
     ns: dict = {}
     exec(compile(quickstart, "README.md", "exec"), ns)
     assert ns["compensated"].cost < 0.9 * ns["phase1"].cost               # the learned residual helps
-    assert "nominal MPC cost" in capsys.readouterr().out
+    assert ns["recovered"] > 0.8 and ns["oracle"].cost < ns["phase1"].cost   # and closes most of the gap
+    assert "recovered fraction" in capsys.readouterr().out
 
 
 def test_the_scenario_module_example_runs_through_the_scripts(tmp_path):
