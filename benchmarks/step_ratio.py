@@ -13,14 +13,18 @@ runs with the code hot in the caches). Per step:
 
 - ``feedback``: ``controller(y)``, from the measurement to the input (the linearisation's
   part that needs the measurement or the new readout, the QP loaded and solved);
-- ``update``: ``model.observe``, the RLS correction that the next step waits for;
-- ``m2i = update + feedback``: measurement to input;
+- ``update``: ``model.observe``, the RLS correction that the next step waits for (with
+  ``learn_after_input`` it runs after the input is out, and the next step's preparation waits
+  for it instead);
+- ``m2i = update + feedback``: measurement to input (``feedback`` alone with ``learn_after_input``);
 - the ratios ``feedback / QP`` and ``m2i / QP`` of the same step; medians over all steps of
   all ``--reps`` runs are printed (per-step ratios, so a slow moment hits both sides).
 
 ``--with-reference-update`` adds each default controller with its update on the numpy and
 torch path (the reference of the compiled call), in the same interleaved run.
-``--with-previous`` adds the previous default controller (300 units, degree 3, spectral
+``--with-learn-after-input`` adds each default controller with ``learn_after_input`` (the model
+learns after the input is out, so measurement to input is the prepared QP's solve), in the same
+interleaved run. ``--with-previous`` adds the previous default controller (300 units, degree 3, spectral
 radius 1, leak rate 0.4, zero start, washout 10, cross-validated ridge, single shooting,
 Jacobians through the stage's graph, nothing prepared ahead) to every size, in the same
 interleaved run.
@@ -74,7 +78,7 @@ class Loop:
         self.esn0, self.stats0, self.Ys = esn, stats, Ys
         self.shadow = make_qp(sc.plant.n_x, sc.plant.n_u, sc.settings,
                               terminal_weight(sc.settings, sc.nominal.A.numpy(), sc.nominal.B.numpy()))
-        self.rows: list[tuple[float, float, float]] = []                  # (feedback, update, qp) ms
+        self.rows: list[tuple[float, ...]] = []     # (feedback, update in m2i, qp, update) ms
 
     def reset(self) -> None:
         import copy
@@ -86,7 +90,7 @@ class Loop:
         self.x = torch.as_tensor(self.sc.x0, dtype=torch.float64)
         self.ctrl.reset()
         self.model.reset(self.x)
-        self.k, self.update_ms = 0, 0.0
+        self.k, self.update_ms, self.pending = 0, 0.0, None
 
     def qp_alone(self) -> float | None:
         """The shadow QP loaded and solved with what the controller's QP got last, in ms."""
@@ -106,14 +110,23 @@ class Loop:
         u = ctrl(y)
         feedback = (time.perf_counter() - t0) * 1e3
         after = self.qp_alone()                                 # this step's QP, just after it
+        late = ctrl.learn_after_input                           # the update after the input: not in m2i
+        if self.pending is not None:
+            t0 = time.perf_counter()
+            model.observe(*self.pending)
+            self.update_ms = (time.perf_counter() - t0) * 1e3
+            self.pending = None
         if self.k and before is not None and after is not None:  # the first step builds the plan: not counted
-            self.rows.append((feedback, self.update_ms, 0.5 * (before + after)))
+            self.rows.append((feedback, 0.0 if late else self.update_ms, 0.5 * (before + after), self.update_ms))
         x_pred = model(y, u)
         model.expect(y, u)
         x_next = self.sc.plant.stage(self.x, u)
-        t0 = time.perf_counter()
-        model.observe(y, u, x_next)
-        self.update_ms = (time.perf_counter() - t0) * 1e3
+        if late:
+            self.pending = (y, u, x_next)
+        else:
+            t0 = time.perf_counter()
+            model.observe(y, u, x_next)
+            self.update_ms = (time.perf_counter() - t0) * 1e3
         self.k += 1
         if self.k < self.sc.steps:
             ctrl.prepare(x_pred)
@@ -122,7 +135,7 @@ class Loop:
     def summary(self) -> dict:
         a = np.array(self.rows)
         fb, up, qp = a[:, 0], a[:, 1], a[:, 2]
-        return {"feedback_ms": float(np.median(fb)), "update_ms": float(np.median(up)),
+        return {"feedback_ms": float(np.median(fb)), "update_ms": float(np.median(a[:, 3])),
                 "m2i_ms": float(np.median(fb + up)), "qp_ms": float(np.median(qp)),
                 "feedback_over_qp": float(np.median(fb / qp)), "m2i_over_qp": float(np.median((fb + up) / qp)),
                 "steps": len(a)}
@@ -138,6 +151,9 @@ def main() -> None:
     p.add_argument("--with-reference-update", action="store_true",
                    help="add each default controller with its update (target, RLS, trust) on the numpy and torch "
                         "path in place of the compiled call")
+    p.add_argument("--with-learn-after-input", action="store_true",
+                   help="add each default controller with learn_after_input (the readout folded in before the "
+                        "measurement, the model learning after the input), in the same interleaved run")
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="settings of the default rows")
     ns = p.parse_args()
     extra = overrides_from_strings(ns.set)
@@ -147,6 +163,9 @@ def main() -> None:
             for n in ns.sizes:
                 base = ExperimentConfig(scenario=ns.scenario).replace(backend=backend)
                 loops.append(Loop(f"{backend} default {n}", base.replace(reservoir_size=n, **extra)))
+                if ns.with_learn_after_input:
+                    loops.append(Loop(f"{backend} learn late {n}",
+                                      base.replace(reservoir_size=n, **(extra | {"learn_after_input": True}))))
                 if ns.with_reference_update:
                     loops.append(Loop(f"{backend} ref. update {n}", base.replace(reservoir_size=n, **extra),
                                       compiled_update=False))
@@ -170,7 +189,7 @@ def main() -> None:
                 cur, ref = (np.array(by[f"{backend} {kind} {n}"].rows) for kind in ("default", "ref. update"))
                 m = min(len(ref), len(cur))
                 print(f"{backend} {n}: compiled / reference update, median of step ratios: update "
-                      f"{np.median(cur[:m, 1] / ref[:m, 1]):.2f}, measurement to input "
+                      f"{np.median(cur[:m, 3] / ref[:m, 3]):.2f}, measurement to input "
                       f"{np.median((cur[:m, 0] + cur[:m, 1]) / (ref[:m, 0] + ref[:m, 1])):.2f}")
     if ns.with_previous:
         for backend in ns.backends:

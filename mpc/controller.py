@@ -23,7 +23,10 @@ from the measured state. The linearisation is taken at the predicted state
 instead of the measured one; the QP's affine model absorbs the difference to
 first order. Without a prepared step (the first, or after the plan was lost)
 a call does the whole step. Further SQP iterations linearise at the measured
-state as usual.
+state as usual. With ``learn_after_input`` the preparation folds the readout in
+and loads the QP as well, so the feedback is the QP solve alone, and the model
+learns from the measurement once the input is out: each plan then uses the
+readout of one transition before.
 
 The torch/numpy crossing happens once per iteration, in ``_solve_qp`` (and
 ``_load`` for a prepared step).
@@ -117,6 +120,11 @@ class MPCController:
             closed loop of :func:`mpc.run_closed_loop` does).
         dither: ``dither(k) -> (n_u,)`` an excitation added to the planned input of step ``k``
             (then clipped into the input bounds), for identification experiments; ``None``: none.
+        learn_after_input: with ``prepare_ahead``, let the preparation also fold the learning
+            model's readout in and load the QP, so that the feedback after a measurement is the QP
+            solve alone; the model then learns from the measurement once the input is out
+            (:func:`mpc.run_closed_loop` calls ``model.observe`` after the controller), so each
+            plan uses the readout and trust weights of one transition before.
 
     Shape:
         ``controller(x (n_x,))`` -> ``u (n_u,)``, tensors of the model's dtype.
@@ -124,7 +132,8 @@ class MPCController:
 
     def __init__(self, model: DynamicsModel, settings: MPCSettings, reference, *, sqp_iters: int = 1,
                  sqp_tol: float = 0.0, sqp_rel_tol: float = 0.0, terminal_model: LinearModel | None = None,
-                 qp: QP | None = None, fallback=None, prepare_ahead: bool = False, dither=None) -> None:
+                 qp: QP | None = None, fallback=None, prepare_ahead: bool = False, dither=None,
+                 learn_after_input: bool = False) -> None:
         if isinstance(sqp_iters, bool) or not isinstance(sqp_iters, int) or sqp_iters < 1:
             raise ConfigError(f"sqp_iters must be an int >= 1, got {sqp_iters!r}", field="sqp_iters")
         for name, tol in (("sqp_tol", sqp_tol), ("sqp_rel_tol", sqp_rel_tol)):
@@ -138,6 +147,12 @@ class MPCController:
         if not isinstance(prepare_ahead, bool):
             raise ConfigError(f"prepare_ahead must be a bool, got {prepare_ahead!r}", field="prepare_ahead")
         self.prepare_ahead = prepare_ahead
+        if not isinstance(learn_after_input, bool):
+            raise ConfigError(f"learn_after_input must be a bool, got {learn_after_input!r}", field="learn_after_input")
+        if learn_after_input and not prepare_ahead:
+            raise ConfigError("learn_after_input moves the readout's part of a step into its preparation, so it "
+                              "needs prepare_ahead=True", field="learn_after_input")
+        self.learn_after_input = learn_after_input
         if qp is None:
             lin = terminal_model or (model if isinstance(model, LinearModel) else None)
             P_f = terminal_weight(settings, *(() if lin is None else (lin.A.numpy(), lin.B.numpy())))
@@ -259,6 +274,9 @@ class MPCController:
         it once the model has taken the last transition (``model.observe``), as
         :func:`mpc.run_closed_loop` does.
 
+        With ``learn_after_input`` the readout is folded in here too and the QP loaded, so call it
+        before the model learns from the next measurement (:func:`mpc.run_closed_loop` does).
+
         Returns whether a step is prepared: not without ``prepare_ahead``, a plan or a
         finite guess, nor when the linearisation or the QP data fail (counted in
         ``stats.preparation_failures``; the next call then does the whole step).
@@ -275,6 +293,8 @@ class MPCController:
             return False
         try:
             part = self.model.prepare_linearization(x, U.to(x.dtype), X)
+            if self.learn_after_input and not isinstance(part, Linearization):
+                part = self.model.finish_linearization(part)               # the readout as it is now
             if isinstance(part, Linearization):                            # complete: load it now
                 self._load(part)
                 part = None

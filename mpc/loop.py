@@ -10,7 +10,15 @@ At each step ``k``:
     controller.prepare(x̂_{k+1})                    (with prepare_ahead; timed with prepare_ms)
 
 In a real-time loop the time from a measurement to its input is update_ms +
-step_ms; what is timed as prepare_ms runs while the plant moves. The stage cost
+step_ms; what is timed as prepare_ms runs while the plant moves. A controller
+with ``learn_after_input`` takes the measurement first, and the model learns
+from it after the input is out:
+
+    u_k = controller(y_k);  model.observe(y_{k-1}, u_{k-1}, y_k);  model.expect(y_k, u_k);
+    controller.prepare(x̂_{k+1});  x_{k+1} = plant(x_k, u_k), y_{k+1} = measure(x_{k+1})
+
+so the time from a measurement to its input is step_ms alone (the last
+transition is learned from after the loop). The stage cost
 ``(x_k - r)' Q (x_k - r) + (u_k - u_ref)' R (u_k - u_ref) [+ du_k' R_delta du_k]``
 is summed on the true trajectory for ``k = 0 .. steps-1``.
 
@@ -140,6 +148,13 @@ def stage_costs(x: np.ndarray, u: np.ndarray, r: np.ndarray, Q: np.ndarray, R: n
     return cost
 
 
+def _observe(model: DynamicsModel, y, u, y_next) -> float:
+    """``model.observe(y, u, y_next)``; its time in ms."""
+    t0 = time.perf_counter()
+    model.observe(y, u, y_next)
+    return (time.perf_counter() - t0) * 1e3
+
+
 def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: int, *,
                     callback=None, measure=None, disturb=None) -> Trajectory:
     """Run ``steps`` steps from ``x0``; the controller's model learns as it does (see the module docstring).
@@ -164,6 +179,8 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     ref = controller.reference if controller.reference.ndim == 1 else None
     w = controller.qp.weights
     ahead = controller.prepare_ahead
+    late = getattr(controller, "learn_after_input", False)             # observe after the input is out
+    pending = None                                                     # (y_k, u_k, y_k+1) not yet learned
     y = measure(0, x)
     ys = [y]
     controller.reset()
@@ -177,6 +194,11 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
         u = controller(y)
         step_ms.append((time.perf_counter() - t0) * 1e3)
         with torch.no_grad():
+            if pending is not None:
+                t = _observe(model, *pending)
+                if model.learns:
+                    update_ms.append(t)
+                pending = None
             x_pred = model(y, u)
             t1 = time.perf_counter()
             model.expect(y, u)
@@ -189,10 +211,12 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
                 break
             y_next = measure(k + 1, x_next)
             ys.append(y_next)
-            t1 = time.perf_counter()
-            model.observe(y, u, y_next)
-            if model.learns:
-                update_ms.append((time.perf_counter() - t1) * 1e3)
+            if late:
+                pending = (y, u, y_next)
+            else:
+                t = _observe(model, y, u, y_next)
+                if model.learns:
+                    update_ms.append(t)
             if k + 1 < steps and (ahead or model.learns):
                 t1 = time.perf_counter()
                 if ahead:
@@ -211,6 +235,11 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
                 rec["sqp_iterations"] = controller.stats.sqp_iterations[-1]
             callback(k, rec)
         x, y = x_next, y_next
+    if pending is not None:                                            # the last transition, learned too
+        with torch.no_grad():
+            t = _observe(model, *pending)
+        if model.learns:
+            update_ms.append(t)
     T = len(us)
     X = torch.stack(xs).numpy()
     U = torch.stack(us).numpy()

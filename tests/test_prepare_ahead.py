@@ -276,3 +276,79 @@ def test_a_warm_up_leaves_the_controller_and_the_model_as_they_were():
     np.testing.assert_allclose(runs[1].x, runs[0].x, rtol=1e-7, atol=1e-9)
     with pytest.raises(ShapeError, match=r"warm_up needs a finite state of shape \(2,\)"):
         ctrl.warm_up(torch.tensor([float("nan"), 0.0]))
+
+
+def test_learning_after_the_input_leaves_the_feedback_the_qp_solve_alone():
+    """With ``learn_after_input`` a prepared call does no model work (the readout is folded in by the
+    preparation), each transition is learned once the next input is out (the last one after the
+    loop), and what is learned is what the measured data give: a copy of the model fed the
+    run's measurements and inputs in order ends with the same readout."""
+    import copy
+    sc = get_scenario("physical", horizon=8, steps=6)
+    settings = MPCSettings(horizon=8, u_min=-20.0, u_max=20.0)
+    model = _compensated(shooting="multiple", jacobians="analytic")
+    model.learner = rls = model.esn.make_rls(None)
+    twin = copy.deepcopy(model)
+    ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal, prepare_ahead=True,
+                         learn_after_input=True)
+    seen, inside, work = [], [False], []
+
+    def counted(real):
+        def call(*args):
+            seen.append(ctrl.k)                                         # steps made before this update
+            return real(*args)
+        return call
+
+    def flagged(real):
+        def call(*args):
+            inside[0] = True
+            try:
+                return real(*args)
+            finally:
+                inside[0] = False
+        return call
+
+    def watched(real, name):
+        def call(*args):
+            work.append((name, inside[0]))
+            return real(*args)
+        return call
+
+    rls.correct, rls.corrected = counted(rls.correct), counted(rls.corrected)
+    ctrl._step = flagged(ctrl._step)
+    model.finish_linearization = watched(model.finish_linearization, "finish")
+    model.linearize = watched(model.linearize, "linearize")
+    traj = run_closed_loop(sc.plant, ctrl, sc.x0, 6)
+    assert seen == [2, 3, 4, 5, 6, 6] and traj.stats["rls_updates"] == 6 and len(traj.update_ms) == 6
+    assert traj.stats["prepared_steps"] == 5
+    assert work == [("linearize", True)] + [("finish", False)] * 5     # the first step is whole; then nothing
+    twin.reset(torch.as_tensor(traj.measured[0]))
+    with torch.no_grad():
+        for k in range(6):
+            y, u = torch.as_tensor(traj.measured[k]), torch.as_tensor(traj.u[k])
+            twin.expect(y, u)
+            twin.observe(y, u, torch.as_tensor(traj.measured[k + 1]))
+    torch.testing.assert_close(twin.esn.w_out, model.esn.w_out, rtol=0, atol=1e-12)
+
+
+def test_learning_after_the_input_changes_nothing_for_a_model_that_does_not_learn():
+    sc = get_scenario("physical", horizon=8, steps=12)
+    settings = MPCSettings(horizon=8, u_min=-20.0, u_max=20.0)
+    import copy
+    model = _compensated(shooting="multiple", jacobians="analytic")   # a random readout, held
+    runs = [run_closed_loop(sc.plant, MPCController(copy.deepcopy(model), settings, sc.reference,
+                                                    terminal_model=sc.nominal, prepare_ahead=True,
+                                                    learn_after_input=late), sc.x0, 12) for late in (False, True)]
+    np.testing.assert_allclose(runs[1].u, runs[0].u, rtol=0, atol=1e-12)
+
+
+def test_learning_after_the_input_needs_the_preparation():
+    sc = get_scenario("physical", horizon=8)
+    with pytest.raises(ConfigError, match="learn_after_input moves the readout's part of a step into its "
+                                          "preparation, so it needs prepare_ahead=True"):
+        MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference, learn_after_input=True)
+    with pytest.raises(ConfigError, match="learn_after_input must be a bool, got 1"):
+        MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference, prepare_ahead=True, learn_after_input=1)
+    from mpc.experiment import ExperimentConfig
+    with pytest.raises(ConfigError, match="learn_after_input .* needs the real-time split"):
+        ExperimentConfig().replace(learn_after_input=True, shooting="single")

@@ -166,6 +166,10 @@ class ControlConfig:
                                           "measurement (linearisation at the predicted state; the compensated "
                                           "model's reservoir pass) before it; needs --shooting multiple (default: "
                                           "on where the shooting allows it)", type=bool)
+    learn_after_input: bool = _f(False, "with the real-time split: fold the compensated model's readout in before "
+                                        "the measurement too, so that from the measurement to the input is the QP "
+                                        "solve alone; the model learns from each measurement once the input is "
+                                        "out, so each plan uses the readout of one transition before")
     qp_time_limit: float | None = _f(None, "wall-clock limit of each QP solve in seconds, OSQP's or DAQP's time_limit "
                                            "('none' = no limit); a solve cut short counts as failed and the "
                                            "controller falls back, so results then depend on the machine",
@@ -219,6 +223,7 @@ class ControlConfig:
         check_choice("jacobians", self.jacobians, tuple(JACOBIANS))
         check_choice("shooting", self.shooting, tuple(SHOOTINGS))
         _optional("prepare_ahead", self.prepare_ahead, _bool)
+        _bool("learn_after_input", self.learn_after_input)
         _optional("qp_time_limit", self.qp_time_limit, check_positive)
         check_int("sqp_iters", self.sqp_iters, 1)
         check_positive("sqp_tol", self.sqp_tol, allow_zero=True)
@@ -243,6 +248,10 @@ class ControlConfig:
             raise ConfigError("prepare_ahead needs shooting 'multiple': a single-shooting rollout of the compensated "
                               "model depends on the readout, which the update after each measurement changes",
                               field="prepare_ahead")
+        if self.learn_after_input and not self.prepares:
+            raise ConfigError("learn_after_input moves the readout's part of each step into its preparation, so it "
+                              "needs the real-time split: prepare_ahead with shooting 'multiple'",
+                              field="learn_after_input")
 
 
     @property

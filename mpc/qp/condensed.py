@@ -154,6 +154,11 @@ class CondensedQP:
         if self.nS:
             self.A_soft = Su[self.rows]
         self.rb = np.array(r[1:]).reshape(-1)                               # the reference of x_1 .. x_N (a copy)
+        if self.started:                                                    # DAQP factors P here, not in the solve
+            flag = self.model.update(H=P, A=self.A_soft if self.nS else None)
+            if flag < 0:
+                self.started = False
+                raise SolverFailure(f"DAQP could not take the QP data (exit flag {flag})")
         self.loaded = True
 
     def solve(self, A, B, c, x0, r, u_prev=None, H=None) -> QPSolution:
@@ -194,7 +199,7 @@ class CondensedQP:
         if not self.started:
             self._setup(q, lower, upper)
         else:
-            flag = self.model.update(H=self.P, f=q, A=self.A_soft if self.nS else None, bupper=upper, blower=lower)
+            flag = self.model.update(f=q, bupper=upper, blower=lower)     # P and the soft rows: at load
             if flag < 0:
                 raise SolverFailure(f"DAQP could not take the QP data (exit flag {flag})")
         v, _, flag, _ = self.model.solve()
