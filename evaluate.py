@@ -234,8 +234,9 @@ def worse_line(metrics: dict) -> str | None:
     comp, nom = metrics["compensated"].get("cost"), metrics["nominal"].get("cost")
     if comp is None or nom is None or not comp > nom:
         return None
-    return (f"warning: the compensated controller cost {comp:.2f}, more than the nominal controller's {nom:.2f}: "
-            "the learned model made control worse on this run")
+    more = f"{100 * (comp - nom) / abs(nom):.2g} % " if nom else ""
+    return (f"warning: the compensated controller cost {comp:.2f}, {more}more than the nominal controller's "
+            f"{nom:.2f}: the learned model made control worse on this run")
 
 
 def trust_line(m: dict) -> str | None:

@@ -374,8 +374,9 @@ def test_a_run_the_learned_model_made_worse_says_so():
     assert evaluate.worse_line(m(90.0, 100.0)) is None
     assert evaluate.worse_line(m(None, 100.0)) is None                   # diverged: its own error line
     line = evaluate.worse_line(m(123.456, 100.0))
-    assert line.startswith("warning: the compensated controller cost 123.46, more than the nominal") and \
+    assert line.startswith("warning: the compensated controller cost 123.46, 23 % more than the nominal") and \
         "100.00" in line
+    assert "0.001 % more than" in evaluate.worse_line(m(100.001, 100.0))      # the size, so a hair reads as one
 
 
 def test_the_trust_line_counts_the_steps_a_check_replaced_a_hybrid():
