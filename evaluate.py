@@ -201,7 +201,7 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
         print(f"test set ({len(t['states'])} unseen states x {t['seeds']} seeds): recovered fraction "
               f"{mean} +- {t['recovered_fraction_std'] or 0:.3f}, min {low}"
               + ("" if more is None else f"; {more} loops left the state bounds more than the nominal one "
-                 f"(by at most {_size(t.get('compensated_violation_max'))}; the nominal loops by at most "
+                 f"(largest violation: compensated {_size(t.get('compensated_violation_max'))}, nominal "
                  f"{_size(t.get('nominal_violation_max'))})")
               + (f"; {t['diverged']} loops diverged" if t["diverged"] else "")
               + (f"; warning: {t['worse_than_nominal']} loops cost more than the nominal controller"
@@ -234,7 +234,8 @@ def worse_line(metrics: dict) -> str | None:
     comp, nom = metrics["compensated"].get("cost"), metrics["nominal"].get("cost")
     if comp is None or nom is None or not comp > nom:
         return None
-    more = f"{100 * (comp - nom) / abs(nom):.2g} % " if nom else ""
+    pct = 100 * (comp - nom) / abs(nom) if nom else None
+    more = "" if pct is None else f"{pct:.0f} % " if pct >= 1 else f"{pct:.2g} % "
     return (f"warning: the compensated controller cost {comp:.2f}, {more}more than the nominal controller's "
             f"{nom:.2f}: the learned model made control worse on this run")
 

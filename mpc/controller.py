@@ -24,9 +24,9 @@ instead of the measured one; the QP's affine model absorbs the difference to
 first order. Without a prepared step (the first, or after the plan was lost)
 a call does the whole step. Further SQP iterations linearise at the measured
 state as usual. With ``learn_after_input`` the preparation folds the readout in
-and loads the QP as well, so the feedback is the QP solve alone, and the model
-learns from the measurement once the input is out: each plan then uses the
-readout of one transition before.
+and loads the QP as well, so the feedback is the QP solve alone (in a step's
+first SQP iteration), and the model learns from the measurement once the input
+is out: each plan then uses the readout of one transition before.
 
 The torch/numpy crossing happens once per iteration, in ``_solve_qp`` (and
 ``_load`` for a prepared step).
@@ -122,7 +122,8 @@ class MPCController:
             (then clipped into the input bounds), for identification experiments; ``None``: none.
         learn_after_input: with ``prepare_ahead``, let the preparation also fold the learning
             model's readout in and load the QP, so that the feedback after a measurement is the QP
-            solve alone; the model then learns from the measurement once the input is out
+            solve alone (further SQP iterations, where the plan still moves, linearise at the
+            measurement as usual); the model then learns from the measurement once the input is out
             (:func:`mpc.run_closed_loop` calls ``model.observe`` after the controller), so each
             plan uses the readout and trust weights of one transition before.
 
@@ -177,6 +178,9 @@ class MPCController:
         ref = np.asarray(reference, dtype=float)
         if ref.shape[-1] != model.n_x or ref.ndim not in (1, 2):
             raise ShapeError(f"reference must be ({model.n_x},) or (T, {model.n_x}), got {ref.shape}")
+        if not np.all(np.isfinite(ref)):
+            bad = np.argwhere(~np.isfinite(ref))[0].tolist()
+            raise ShapeError(f"reference must be finite, got {ref[tuple(bad)]} at index {tuple(bad)}")
         self.reference = ref
         self._held_ref = None                                               # (reference, its (N+1, n_x) view)
         self.dtype = getattr(model, "dtype", torch.float64)

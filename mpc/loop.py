@@ -169,7 +169,8 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
         raise ConfigError(f"steps must be an int >= 1, got {steps!r}", field="steps")
     x0 = np.asarray(x0, dtype=float)
     if x0.shape != (plant.n_x,) or not np.all(np.isfinite(x0)):
-        raise ShapeError(f"x0 must be finite of shape ({plant.n_x},), got {x0.tolist()}")
+        raise ShapeError(f"x0 must be finite of shape ({plant.n_x},), got "
+                         f"{x0.tolist() if x0.shape == (plant.n_x,) else f'shape {x0.shape}'}")
     measure = measure or (lambda k, x: x)
     disturb = disturb or (lambda k, x: x)
     model = controller.model

@@ -145,6 +145,7 @@ def test_a_scenario_takes_its_matrices_in_any_float_form_and_checks_its_weights_
             replace(sc, plant=wrapped, dt=0.05)
     with pytest.raises(ValueError, match="the two plants step different times: 0.1 s and 0.05 s"):
         Switching(sc.plant, SpringDamper(dt=0.05), 5)
+    assert Switching(sc.nominal, sc.plant, 5).dt == 0.1                 # whichever of the two says its step
     with pytest.raises(ShapeError, match=r"scenario 'physical': Q must be \(2, 2\)"):   # before phase 1
         replace(sc, settings=replace(sc.settings, Q=np.eye(3)))
     with pytest.raises(ConfigError, match="scenario 'physical': u_min"):

@@ -1,4 +1,6 @@
 """The controller and the closed loop: references, fallbacks, divergence, learning through the model."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -12,6 +14,7 @@ from mpc import (
     LinearModel,
     MPCController,
     MPCSettings,
+    ShapeError,
     SolverFailure,
     run_closed_loop,
 )
@@ -209,3 +212,21 @@ def test_the_closed_loop_figure_draws_the_reference_and_the_finite_bounds():
     bound_lines = lambda ax: sorted(float(ln.get_ydata()[0]) for ln in ax.get_lines() if ln.get_label() == "bound")
     assert bound_lines(x0_ax) == [-3.0] and bound_lines(x1_ax) == [] and bound_lines(u_ax) == [-5.0, 5.0]
     assert "reference" in [t.get_text() for t in x0_ax.get_legend().get_texts()]
+
+
+def test_a_reference_trajectory_pairs_row_k_with_step_k_and_holds_its_last_row():
+    sc = get_scenario("physical", horizon=5)
+    ref = np.stack([np.arange(8.0), -np.arange(8.0)], axis=1)             # (8, 2): shorter than 3 + 5 + 1 rows
+    ctrl = MPCController(sc.nominal, sc.settings, ref)
+    for k in range(4):
+        want = ref[np.minimum(np.arange(k, k + 6), 7)]                     # x_k .. x_k+N, the last row held
+        np.testing.assert_array_equal(ctrl._ref_window(), want)
+        ctrl(torch.zeros(2, dtype=torch.float64))
+    bad = ref.copy()
+    bad[5, 1] = np.nan
+    with pytest.raises(ShapeError, match=r"reference must be finite, got nan at index \(5, 1\)"):
+        MPCController(sc.nominal, sc.settings, bad)
+    with pytest.raises(ShapeError, match=r"scenario 'physical': reference must be finite, .* at index \(5, 1\)"):
+        replace(sc, reference=bad)
+    with pytest.raises(ShapeError, match=r"x0 must be finite of shape \(2,\), got shape \(8, 2\)$"):
+        run_closed_loop(sc.plant, ctrl, ref, 3)                            # a trajectory where a state goes

@@ -310,7 +310,7 @@ def test_learning_after_the_input_leaves_the_feedback_the_qp_solve_alone():
 
     def watched(real, name):
         def call(*args):
-            work.append((name, inside[0]))
+            work.append((name, inside[0], len(seen)))                  # transitions learned before it
             return real(*args)
         return call
 
@@ -321,7 +321,9 @@ def test_learning_after_the_input_leaves_the_feedback_the_qp_solve_alone():
     traj = run_closed_loop(sc.plant, ctrl, sc.x0, 6)
     assert seen == [2, 3, 4, 5, 6, 6] and traj.stats["rls_updates"] == 6 and len(traj.update_ms) == 6
     assert traj.stats["prepared_steps"] == 5
-    assert work == [("linearize", True)] + [("finish", False)] * 5     # the first step is whole; then nothing
+    # the first step is whole; each later one is finished before the measurement, with every
+    # transition but the last one learned (one transition old, not two)
+    assert work == [("linearize", True, 0)] + [("finish", False, k) for k in range(5)]
     twin.reset(torch.as_tensor(traj.measured[0]))
     with torch.no_grad():
         for k in range(6):

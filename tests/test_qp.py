@@ -448,3 +448,37 @@ def test_compiled_plan_and_data_checks_equal_the_numpy_ones(monkeypatch):
             bad[tuple(rng.integers(n) for n in bad.shape)] = rng.choice([np.nan, np.inf])
         for ref in (r, r[-1]):                                                # a trajectory, a set point
             assert kernels.all_finite(A, B, c, ref) == bool(np.isfinite(A.sum() + B.sum() + c.sum() + ref.sum()))
+
+
+@pytest.mark.parametrize("hard", [False, True])
+def test_daqp_any_order_of_loads_and_solves_matches_a_fresh_qp(hard):
+    """Loads in a row, several solves from one load, a load without a solve and a solve after a
+    failed one (DAQP's working set carried over each time) each give what a QP built for that one
+    problem gives."""
+    kw = dict(horizon=10, u_min=-1.0, u_max=1.5, x_min=[-2.5, -3.0], x_max=[2.5, 3.0], hard_state_bounds=hard)
+    qp = make_qp(2, 1, MPCSettings(backend="daqp", **kw))
+
+    def check(problem, x0):
+        A, B, c, _, r = problem
+        fresh = make_qp(2, 1, MPCSettings(backend="daqp", **kw)).solve(A, B, c, x0, r)
+        got = qp.solve_from(x0)
+        np.testing.assert_allclose(got.u, fresh.u, atol=1e-9)
+        np.testing.assert_allclose(got.x, fresh.x, atol=1e-9)
+
+    p = [ltv_problem(s) for s in range(4)]
+    x0s = [0.3 * ltv_problem(s)[3] for s in range(4)]
+    qp.load(*p[0][:3], p[0][4])                                        # the first load sets DAQP up
+    check(p[0], x0s[0])
+    check(p[0], x0s[1])                                                # another state, the same load
+    qp.load(*p[1][:3], p[1][4])
+    qp.load(*p[2][:3], p[2][4])                                        # two loads in a row: the last holds
+    check(p[2], x0s[2])
+    qp.load(*p[3][:3], p[3][4])                                        # a load no solve follows
+    qp.load(*p[1][:3], p[1][4])
+    check(p[1], x0s[3])
+    if hard:                                                           # a solve that fails, then others
+        with pytest.raises(SolverFailure, match="hard state bounds cannot be kept"):
+            qp.solve_from(np.array([40.0, 40.0]))
+        check(p[1], x0s[0])
+        qp.load(*p[2][:3], p[2][4])
+        check(p[2], x0s[1])

@@ -168,7 +168,7 @@ class ControlConfig:
                                           "on where the shooting allows it)", type=bool)
     learn_after_input: bool = _f(False, "with the real-time split: fold the compensated model's readout in before "
                                         "the measurement too, so that from the measurement to the input is the QP "
-                                        "solve alone; the model learns from each measurement once the input is "
+                                        "solve alone (in a step's first SQP iteration); the model learns from each measurement once the input is "
                                         "out, so each plan uses the readout of one transition before")
     qp_time_limit: float | None = _f(None, "wall-clock limit of each QP solve in seconds, OSQP's or DAQP's time_limit "
                                            "('none' = no limit); a solve cut short counts as failed and the "

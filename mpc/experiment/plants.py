@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from ..arrays import on_host
@@ -57,7 +58,7 @@ class Switching(DynamicsModel):
         if (before.n_x, before.n_u) != (after.n_x, after.n_u):
             raise ValueError(f"the two plants differ in size: {(before.n_x, before.n_u)} and {(after.n_x, after.n_u)}")
         steps = [getattr(p, "dt", None) for p in (before, after)]
-        if None not in steps and steps[0] != steps[1]:
+        if None not in steps and not np.isclose(steps[0], steps[1], rtol=1e-6, atol=0.0):
             raise ValueError(f"the two plants step different times: {steps[0]} s and {steps[1]} s")
         self.before, self.after, self.at = before, after, at
         self.n_x, self.n_u = before.n_x, before.n_u
@@ -66,7 +67,8 @@ class Switching(DynamicsModel):
     @property
     def dt(self):
         """The step of the wrapped plants, in seconds (``None`` when neither says one)."""
-        return getattr(self.before, "dt", None)
+        steps = [getattr(p, "dt", None) for p in (self.before, self.after)]
+        return next((dt for dt in steps if dt is not None), None)
 
     def at_step(self, k: int) -> None:
         self.now = self.before if k < self.at else self.after

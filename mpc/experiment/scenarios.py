@@ -103,6 +103,9 @@ class Scenario:
         ref = np.asarray(self.reference, dtype=float)
         if ref.ndim not in (1, 2) or ref.shape[-1] != nx:
             raise ShapeError(f"scenario {self.name!r}: reference must be ({nx},) or (T, {nx}), got {ref.shape}")
+        if not np.all(np.isfinite(ref)):
+            raise ShapeError(f"scenario {self.name!r}: reference must be finite, got a non-finite value at index "
+                             f"{tuple(np.argwhere(~np.isfinite(ref))[0].tolist())}")
         for key in ("B_n", "B_z"):                                        # every model multiplies them in float64
             v = getattr(self, key)
             try:
@@ -303,9 +306,9 @@ def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = N
     fn = _factory(name)
     try:
         sc = fn()
-    except ConfigError as err:                                             # a library check inside the factory:
+    except (ConfigError, ShapeError) as err:                               # a library check inside the factory:
         msg = str(err)                                                     # the scenario's, not a flag's
-        raise ConfigError(msg if msg.startswith("scenario ") else f"scenario {name!r}: {msg}") from err
+        raise type(err)(msg if msg.startswith("scenario ") else f"scenario {name!r}: {msg}") from err
     except EsnMpcError:                                                    # the library's own checks
         raise
     except Exception as err:                                               # the user's code failed

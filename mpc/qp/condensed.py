@@ -18,8 +18,9 @@ are DAQP's simple bounds; each soft state bound is one constraint row
 penalty ``w e + e^2 / (2 rho)`` on its violation ``e`` set to ``slack_l1 e + slack_l2 e^2``: the
 same penalty as the slack variables of the other backends (a state cannot violate both of its
 bounds at once); with ``hard_state_bounds`` the rows are plain constraints.
-:meth:`CondensedQP.load` forms ``P`` and the constraint rows (DAQP factors here);
-:meth:`CondensedQP.solve_from` forms only ``q`` and the row bounds from ``x_0``. DAQP keeps
+:meth:`CondensedQP.load` forms ``P`` and the constraint rows;
+:meth:`CondensedQP.solve_from` forms only ``q`` and the row bounds from ``x_0`` and hands
+everything to DAQP, which factors ``P`` there. DAQP keeps
 its working set between solves (a warm start). Selected by ``MPCSettings(backend="daqp")``; the
 tests check it against CVXPY/CLARABEL.
 """
@@ -114,7 +115,7 @@ class CondensedQP:
 
     def load(self, A, B, c, r, H=None) -> None:
         """Eliminate the states (one triangular solve), form ``P`` and the soft rows ``S_u[rows]``
-        and hand them to DAQP, which factors here."""
+        for :meth:`solve_from`, which hands them to DAQP."""
         N, nx, nu = self.N, self.n_x, self.n_u
         self.loaded = False
         r = check_stage_data(A, B, c, r, N, nx, nu)
@@ -154,11 +155,6 @@ class CondensedQP:
         if self.nS:
             self.A_soft = Su[self.rows]
         self.rb = np.array(r[1:]).reshape(-1)                               # the reference of x_1 .. x_N (a copy)
-        if self.started:                                                    # DAQP factors P here, not in the solve
-            flag = self.model.update(H=P, A=self.A_soft if self.nS else None)
-            if flag < 0:
-                self.started = False
-                raise SolverFailure(f"DAQP could not take the QP data (exit flag {flag})")
         self.loaded = True
 
     def solve(self, A, B, c, x0, r, u_prev=None, H=None) -> QPSolution:
@@ -199,7 +195,7 @@ class CondensedQP:
         if not self.started:
             self._setup(q, lower, upper)
         else:
-            flag = self.model.update(f=q, bupper=upper, blower=lower)     # P and the soft rows: at load
+            flag = self.model.update(H=self.P, f=q, A=self.A_soft if self.nS else None, bupper=upper, blower=lower)
             if flag < 0:
                 raise SolverFailure(f"DAQP could not take the QP data (exit flag {flag})")
         v, _, flag, _ = self.model.solve()
