@@ -131,6 +131,10 @@ def test_bad_counts_of_the_test_set_are_refused_before_any_work(tmp_path, monkey
                        (["--threads", "-2"], "--threads must be an int >= 1, got -2")):
         assert evaluate.main(args) == 2
         assert capsys.readouterr().err.strip() == f"evaluate.py: error: {line}"
+    with pytest.raises(SystemExit) as info:                             # a flag is spelt in full
+        evaluate.main(["--worker", "1"])
+    assert info.value.code == 2
+    assert capsys.readouterr().err.strip() == "evaluate.py: error: unrecognized arguments: --worker 1"
     assert not (tmp_path / "runs").exists()
 
 

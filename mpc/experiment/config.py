@@ -444,7 +444,13 @@ def parse_value(name: str, text: str):
 
 
 class OneLineParser(argparse.ArgumentParser):
-    """An argument parser whose errors are one line (``prog: error: ...``) and exit code 2."""
+    """An argument parser whose errors are one line (``prog: error: ...``) and exit code 2, and which
+    takes flags only as spelt in full (``--worker`` is refused, not read as ``--workers``: a
+    shortened flag could come to mean another one when flags are added)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message}\n")
