@@ -119,14 +119,14 @@ def main(argv=None) -> int:
                                                       "evaluated with the noise it was trained with"))
         try:                                             # everything that can be refused, before any work
             run_dir = Path(ns.run_dir) if ns.run_dir else latest_run(Path(ns.runs_root))
-            if (run_dir / "metrics.json").exists() and not ns.overwrite:
-                raise RunDirError(f"{run_dir / 'metrics.json'} exists; pass --overwrite to replace it")
             cfg, sc, esn, Z, Y, x0s = load_run(run_dir)
             overrides = {k: v for k, v in (("online", ns.online), ("forgetting", ns.forgetting), ("steps", ns.steps))
                          if v is not None}
-            if overrides:
+            if overrides:                                # a bad value is named before the run's state is
                 cfg = cfg.replace(**overrides)
                 sc = scenario_for(cfg)
+            if (run_dir / "metrics.json").exists() and not ns.overwrite:
+                raise RunDirError(f"{run_dir / 'metrics.json'} exists; pass --overwrite to replace it")
         except EsnMpcError as err:
             return cli_config_error(PROG, err)
         return run(cfg, sc, esn, Z, Y, x0s, run_dir, ns)

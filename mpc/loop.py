@@ -36,6 +36,7 @@ import torch
 from .controller import MPCController
 from .errors import ConfigError, ShapeError
 from .models import DynamicsModel
+from .models.base import checked_stage
 from .models.learning import LearnsResidual
 from .models.trust import TRUST_OFF
 
@@ -204,7 +205,7 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
             t1 = time.perf_counter()
             model.expect(y, u)
             t_expect = time.perf_counter() - t1
-            x_next = disturb(k, plant.stage(x, u))
+            x_next = disturb(k, checked_stage(plant, x, u))
             us.append(u)
             preds.append(x_pred)
             if not bool(torch.isfinite(x_next).all()):

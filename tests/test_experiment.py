@@ -152,6 +152,52 @@ def test_a_scenario_takes_its_matrices_in_any_float_form_and_checks_its_weights_
         replace(sc, settings=replace(sc.settings, u_min=5.0, u_max=-5.0))
 
 
+class _Truncating(SpringDamper):
+    """A user's plant with a bug: its step drops the last state from step ``bad_from`` on."""
+
+    bad_from = 0
+
+    def __init__(self):
+        super().__init__()
+        self.k = 0
+
+    def at_step(self, k):
+        self.k = k
+
+    def stage(self, x, u, ctx=None):
+        out = super().stage(x, u)
+        return out[..., :1] if self.k >= self.bad_from else out
+
+
+def test_a_plant_whose_step_has_the_wrong_shape_is_named_when_the_scenario_is_made_and_in_the_loop():
+    sc = physical()
+    with pytest.raises(ShapeError, match=r"scenario 'physical': _Truncating.stage\(x, u\) must return the next "
+                                         r"state, a tensor of shape \(2,\), got shape \(1,\)$"):
+        replace(sc, plant=_Truncating())
+    late = _Truncating()
+    late.bad_from = 3                                                   # passes the scenario's one-step probe
+    made = replace(sc, plant=late, steps=6)
+    ctrl = MPCController(made.nominal, made.settings, made.reference)
+    with pytest.raises(ShapeError, match=r"_Truncating.stage\(x, u\) must return the next state, a tensor of "
+                                         r"shape \(2,\), got shape \(1,\)$"):
+        run_closed_loop(made.plant, ctrl, made.x0, 6)
+
+
+def test_a_field_set_after_the_scenario_is_made_is_checked_and_a_refused_value_changes_nothing():
+    sc = physical()
+    with pytest.raises(ConfigError, match=r"scenario 'physical': dt is 0.05 but the plant steps 0.1 s"):
+        sc.dt = 0.05
+    with pytest.raises(ShapeError, match=r"scenario 'physical': x0 must be finite of shape \(2,\), "
+                                         r"got \[0.0, nan\]$"):      # the values, where the shape is right
+        sc.x0 = np.array([0.0, np.nan])
+    with pytest.raises(ConfigError, match="steps must be an int >= 1"):
+        sc.steps = 0
+    assert sc.dt == 0.1 and np.array_equal(sc.x0, physical().x0) and sc.steps == physical().steps
+    sc.B_n = [[1, 0], [0, 1]]                                           # kept as the check stores it
+    sc.steps = 7
+    assert sc.B_n.dtype == f64 and sc.steps == 7
+
+
 def test_a_scenario_factory_that_needs_arguments_is_named_so(tmp_path, monkeypatch):
     (tmp_path / "needs_args_mod.py").write_text("def held(y):\n    return y\n")
     monkeypatch.syspath_prepend(str(tmp_path))

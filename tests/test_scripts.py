@@ -285,6 +285,8 @@ def test_evaluate_is_deterministic_and_does_not_overwrite(trained):
     before = json.loads(first.read_text())
     res = run("evaluate.py", "--run-dir", str(run_dir), cwd=cwd)
     assert res.returncode == 2 and "--overwrite" in res.stderr
+    res = run("evaluate.py", "--run-dir", str(run_dir), "--steps", "0", cwd=cwd)   # the bad value comes first
+    assert res.returncode == 2 and "steps must be" in res.stderr and "--overwrite" not in res.stderr, res.stderr
     assert run("evaluate.py", "--run-dir", str(run_dir), "--overwrite", cwd=cwd).returncode == 0
     after = json.loads(first.read_text())
 

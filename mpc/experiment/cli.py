@@ -8,6 +8,7 @@ import warnings
 
 import torch
 from threadpoolctl import threadpool_limits
+from tqdm import tqdm
 
 from ..errors import ConfigError, EsnMpcError
 from .config import cli_message
@@ -55,6 +56,6 @@ def run_main(prog: str, main, argv=None) -> int:
     one_line_warnings(prog)
     try:
         return main(argv)
-    except EsnMpcError as err:
-        sys.stderr.write(f"{prog}: error: {err}\n")
+    except EsnMpcError as err:                          # below any progress bar, not on its line
+        tqdm.write(f"{prog}: error: {err}", file=sys.stderr)
         return 1

@@ -33,6 +33,7 @@ from esn_torch.validate import Mode
 
 from ..errors import ConfigError, EsnMpcError, ShapeError, UnknownNameError, UserCodeError
 from ..models import DynamicsModel, LinearModel, linearize_at
+from ..models.base import checked_stage
 from ..qp import MPCSettings
 from ..qp.settings import checked_weights
 from .plants import (
@@ -98,8 +99,9 @@ class Scenario:
         self.x0 = np.asarray(self.x0, dtype=float)
         for what, v in [("x0", self.x0)] + [(f"train_x0[{i}]", x) for i, x in enumerate(self.train_x0)] + \
                 [(f"test_x0[{i}]", x) for i, x in enumerate(self.test_x0)]:
-            if np.shape(v) != (nx,) or not np.all(np.isfinite(v)):
-                raise ShapeError(f"scenario {self.name!r}: {what} must be finite of shape ({nx},), got {np.shape(v)}")
+            if np.shape(v) != (nx,) or not np.all(np.isfinite(np.asarray(v, dtype=float))):
+                got = np.asarray(v, dtype=float).tolist() if np.shape(v) == (nx,) else f"shape {np.shape(v)}"
+                raise ShapeError(f"scenario {self.name!r}: {what} must be finite of shape ({nx},), got {got}")
         ref = np.asarray(self.reference, dtype=float)
         if ref.ndim not in (1, 2) or ref.shape[-1] != nx:
             raise ShapeError(f"scenario {self.name!r}: reference must be ({nx},) or (T, {nx}), got {ref.shape}")
@@ -158,6 +160,23 @@ class Scenario:
         if len(self.state_names) != nx or len(self.input_names) != nu:
             raise ShapeError(f"scenario {self.name!r}: {nx} state names and {nu} input names needed, got "
                              f"{len(self.state_names)} and {len(self.input_names)}")
+        # one step of the plant from x0 at the input at rest, so that a stage of the wrong shape
+        # fails here, not after phase 1 (the plant's own exceptions pass through)
+        self.plant.at_step(0)
+        with torch.no_grad():
+            try:
+                checked_stage(self.plant, torch.as_tensor(self.x0, dtype=torch.float64),
+                              torch.as_tensor(self.u_rest, dtype=torch.float64))
+            except ShapeError as err:
+                raise ShapeError(f"scenario {self.name!r}: {err}") from None
+        object.__setattr__(self, "_checked", True)
+
+    def __setattr__(self, key: str, value) -> None:
+        """A field set after the scenario is made is checked as if it were made with it (and kept as
+        the check stores it: ``dt`` a float, ``B_n`` a float64 tensor); a bad value changes nothing."""
+        if getattr(self, "_checked", False) and key in self.__dataclass_fields__:
+            value = getattr(replace(self, **{key: value}), key)
+        object.__setattr__(self, key, value)
 
     def training_states(self, which: str = "x0") -> list[np.ndarray]:
         """``"x0"``: the initial state alone (the paper's protocol); ``"all"``: ``x0`` and ``train_x0``."""

@@ -52,6 +52,17 @@ class Linearization:
     finite: bool = False
 
 
+def checked_stage(model: DynamicsModel, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """``model.stage(x, u)`` for a model whose code may be a user's (the plant): its result must be
+    the next state, a tensor shaped like ``x``, or a :class:`~mpc.errors.ShapeError` names the model."""
+    out = model.stage(x, u)
+    if not isinstance(out, torch.Tensor) or out.shape != x.shape:
+        got = f"shape {tuple(out.shape)}" if isinstance(out, torch.Tensor) else type(out).__name__
+        raise ShapeError(f"{type(model).__name__}.stage(x, u) must return the next state, a tensor of shape "
+                         f"{tuple(x.shape)}, got {got}")
+    return out
+
+
 def check_xu(model: DynamicsModel, x: torch.Tensor, u: torch.Tensor) -> None:
     if x.shape[-1] != model.n_x or u.shape[-1] != model.n_u:
         raise ShapeError(
