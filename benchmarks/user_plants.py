@@ -1,9 +1,9 @@
-"""Three plants written from the README alone, as a user brings one: the defaults were not chosen
+"""Four plants written from the README alone, as a user brings one: the defaults were not chosen
 on them, and they are not used to choose any. They check what the defaults do on plants of
 another kind (``docs/benchmarks.md``, *Plants no setting was chosen on*):
 
     python benchmarks/never_worse.py --scenarios benchmarks.user_plants:quad_tank benchmarks.user_plants:maglev \
-        benchmarks.user_plants:heater
+        benchmarks.user_plants:heater benchmarks.user_plants:ship
 
 - ``quad_tank``: the quadruple-tank level process (Johansson's constants, minimum-phase
   setting), ``x = [h1, h2, h3, h4]`` (cm), ``u = [v1, v2]`` pump voltages (V), dt = 10 s; the
@@ -18,6 +18,12 @@ another kind (``docs/benchmarks.md``, *Plants no setting was chosen on*):
   practitioner's Newton cooling with a datasheet coefficient and no radiation (about 40 % of
   the heat loss near the operating point missed), heater gains 15 % high, heat capacity 20 %
   high, coupling 25 % low; ``u_ref`` set, a set-point step from a warm board.
+- ``ship``: ship heading with a Norrbin (cubic) yaw damping and a rudder servo, course-unstable,
+  ``x = [heading (rad), yaw rate (rad/s), rudder angle (rad)]``, ``u`` the rudder command
+  (rad), dt = 0.5 s, a steady wind moment; the practitioner's linear Nomoto model (no cubic
+  term, no wind) with the gain 27 % low, time constant 25 % high, instability 40 % low and a
+  25 % faster servo; ``R_delta`` and soft yaw-rate bounds set, a heading trajectory (+0.6 rad,
+  then -0.3 rad).
 """
 from __future__ import annotations
 
@@ -196,3 +202,47 @@ def heater() -> Scenario:
                              np.array([85.0, 50.0, 80.0, 48.0]), np.array([40.0, 70.0, 45.0, 66.0])],
                     state_range=60.0, state_names=("T_heater1", "T_heater2", "T_sensor1", "T_sensor2"),
                     input_names=("Q1", "Q2"))
+
+
+SHIP_DT, SHIP_STEPS, SHIP_HORIZON = 0.5, 160, 30
+
+
+class NorrbinShip(DynamicsModel):
+    """``T r' = -n1 r - n3 r^3 + K delta + w``, ``T_r delta' = delta_c - delta`` (``n1 < 0``: course-unstable)."""
+
+    n_x, n_u = 3, 1
+    dt = SHIP_DT
+
+    def __init__(self, K=0.30, T=8.0, n1=-0.5, n3=100.0, T_r=2.0, wind=0.02):
+        self.K, self.T, self.n1, self.n3, self.T_r, self.wind = K, T, n1, n3, T_r, wind
+
+    def rhs(self, x, u):
+        r, delta = x[..., 1], x[..., 2]
+        r_dot = (-self.n1 * r - self.n3 * r ** 3 + self.K * delta + self.wind) / self.T
+        return torch.stack([r, r_dot, (u[..., 0] - delta) / self.T_r], dim=-1)
+
+    def stage(self, x, u, ctx=None):
+        return rk4(self.rhs, x, u, SHIP_DT, 2)
+
+
+def ship_practitioner(x, u):
+    """Linear Nomoto from a zig-zag test: K 27 % low, T 25 % high, n1 40 % low, T_r 25 % fast."""
+    K, T, n1, T_r = 0.22, 10.0, -0.3, 1.5
+    return torch.stack([x[1], (-n1 * x[1] + K * x[2]) / T, (u[0] - x[2]) / T_r])
+
+
+def ship() -> Scenario:
+    ref = np.zeros((SHIP_STEPS + SHIP_HORIZON, 3))                    # the horizon's rows past the run too
+    ref[:80, 0], ref[80:, 0] = 0.6, -0.3
+    nominal = linearize_at(ship_practitioner, np.zeros(3), np.zeros(1), dt=SHIP_DT)
+    settings = MPCSettings(horizon=SHIP_HORIZON, Q=np.diag([10.0, 1.0, 0.0]), R=np.array([[0.1]]),
+                           R_delta=np.array([[0.5]]), u_min=-0.6, u_max=0.6,
+                           x_min=[-np.inf, -0.2, -np.inf], x_max=[np.inf, 0.2, np.inf])
+    return Scenario(name="ship", description="Norrbin ship heading against a linear Nomoto model",
+                    plant=NorrbinShip(), nominal=nominal, settings=settings, x0=np.zeros(3), reference=ref,
+                    steps=SHIP_STEPS, dt=SHIP_DT, B_n=torch.eye(3, dtype=torch.float64),
+                    B_z=torch.eye(4, dtype=torch.float64),
+                    train_x0=[np.array([-0.4, 0.05, 0.0]), np.array([0.9, -0.05, 0.1])],
+                    test_x0=[np.array([0.3, 0.0, 0.0]), np.array([-0.2, 0.08, -0.1]), np.array([1.0, 0.0, 0.0])],
+                    state_names=("heading", "yaw_rate", "rudder"), input_names=("rudder_cmd",),
+                    state_range=[np.pi, 0.4, 1.2])

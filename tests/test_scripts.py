@@ -134,7 +134,11 @@ def test_bad_counts_of_the_test_set_are_refused_before_any_work(tmp_path, monkey
     with pytest.raises(SystemExit) as info:                             # a flag is spelt in full
         evaluate.main(["--worker", "1"])
     assert info.value.code == 2
-    assert capsys.readouterr().err.strip() == "evaluate.py: error: unrecognized arguments: --worker 1"
+    assert capsys.readouterr().err.strip() == ("evaluate.py: error: unrecognized arguments: --worker 1 "
+                                               "(did you mean --workers for --worker?)")
+    with pytest.raises(SystemExit):                                     # nothing near: no guess
+        evaluate.main(["--frobnicate"])
+    assert capsys.readouterr().err.strip() == "evaluate.py: error: unrecognized arguments: --frobnicate"
     assert not (tmp_path / "runs").exists()
 
 

@@ -18,6 +18,7 @@ line, JSON files and checkpoints) turns each into its member.
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
 import math
 import sys
@@ -453,6 +454,13 @@ class OneLineParser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
     def error(self, message: str):
+        if message.startswith("unrecognized arguments:"):                 # a misspelt flag: the nearest one
+            known = [o for a in self._actions for o in a.option_strings if o.startswith("--")]
+            near = [(w, difflib.get_close_matches(w.split("=")[0], known, n=1, cutoff=0.75))
+                    for w in message.split(":", 1)[1].split() if w.startswith("--")]
+            hints = [f"{m[0]} for {w.split('=')[0]}" for w, m in near if m]
+            if hints:
+                message += f" (did you mean {', '.join(hints)}?)"
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
