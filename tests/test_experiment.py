@@ -226,6 +226,11 @@ def test_a_scenario_module_or_factory_that_fails_is_named_in_one_line(tmp_path, 
     with pytest.raises(ConfigError, match=r"^scenario 'horizon_mod:f': horizon must be an int >= 1, got 0$") as info:
         get_scenario("horizon_mod:f")                                   # the scenario's setting, not the flag's
     assert info.value.field is None
+    (tmp_path / "named_mod.py").write_text("from dataclasses import replace\nimport numpy as np\n"
+                                           "from mpc.experiment.scenarios import physical\n\n\n"
+                                           "def f():\n    return replace(physical(), x0=np.array([0.0, np.nan]))\n")
+    with pytest.raises(ShapeError, match=r"^scenario 'physical' \(from 'named_mod:f'\): x0 must be finite"):
+        get_scenario("named_mod:f")                                     # its own name, and what was typed
     with pytest.raises(UnknownNameError, match="cannot import module 'no_such_mod_here'"):
         get_scenario("no_such_mod_here:f")                              # the module itself is missing
     for bad in (":f", ".rel:f", "mod:"):

@@ -20,6 +20,7 @@ import importlib
 import inspect
 import numbers
 import os
+import re
 import sys
 import traceback
 import warnings
@@ -327,7 +328,12 @@ def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = N
         sc = fn()
     except (ConfigError, ShapeError) as err:                               # a library check inside the factory:
         msg = str(err)                                                     # the scenario's, not a flag's
-        raise type(err)(msg if msg.startswith("scenario ") else f"scenario {name!r}: {msg}") from err
+        own = re.match(r"scenario ('[^']*'): ", msg)
+        if own is None:
+            msg = f"scenario {name!r}: {msg}"
+        elif own.group(1) != repr(name):                                   # its name and what was typed
+            msg = f"scenario {own.group(1)} (from {name!r}): {msg[own.end():]}"
+        raise type(err)(msg) from err
     except EsnMpcError:                                                    # the library's own checks
         raise
     except Exception as err:                                               # the user's code failed
