@@ -1,10 +1,11 @@
 """The experiment harness: scenarios and their registry, settings, the phases, Monte Carlo."""
 import concurrent.futures as cf
 import copy
+import dataclasses
 import multiprocessing as mp
 import textwrap
 import warnings
-from dataclasses import replace
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import pytest
@@ -196,6 +197,45 @@ def test_a_field_set_after_the_scenario_is_made_is_checked_and_a_refused_value_c
     sc.B_n = [[1, 0], [0, 1]]                                           # kept as the check stores it
     sc.steps = 7
     assert sc.B_n.dtype == f64 and sc.steps == 7
+
+
+@dataclass
+class _Labelled(Scenario):
+    """A user's subclass that sets fields in its own ``__post_init__``."""
+
+    label: str = "a"
+    shown: str = dataclasses.field(init=False, default="")
+
+    def __post_init__(self):
+        super().__post_init__()
+        self.description = self.description + " [labelled]"
+        self.shown = self.label.upper()
+
+
+def test_a_subclass_may_set_fields_in_its_post_init_and_its_fields_are_set_freely():
+    base = physical()
+    sub = _Labelled(**{f.name: getattr(base, f.name) for f in fields(Scenario)}, label="b")
+    assert sub.description.endswith(" [labelled]") and sub.shown == "B"
+    sub.shown, sub.steps = "C", 9                                       # its own field, then a checked one
+    assert (sub.shown, sub.steps) == ("C", 9)
+    with pytest.raises(ConfigError, match="steps must be an int >= 1"):
+        sub.steps = -1
+    assert sub.steps == 9 and replace(sub, steps=4).steps == 4
+
+
+class _Narrow(SpringDamper):
+    """A plant defined only for inputs in [1, 2]."""
+
+    def stage(self, x, u, ctx=None):
+        if bool(((u < 1.0) | (u > 2.0)).any()):
+            raise ValueError(f"input {u.tolist()} outside [1, 2]")
+        return super().stage(x, u)
+
+
+def test_the_scenarios_probe_step_takes_an_input_inside_the_bounds():
+    sc = physical()
+    made = replace(sc, plant=_Narrow(), settings=replace(sc.settings, u_min=1.0, u_max=2.0))   # u_ref unset: 0
+    assert made.plant.stage(torch.zeros(2, dtype=f64), torch.ones(1, dtype=f64)).shape == (2,)
 
 
 def test_a_scenario_factory_that_needs_arguments_is_named_so(tmp_path, monkeypatch):

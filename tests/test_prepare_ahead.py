@@ -278,15 +278,18 @@ def test_a_warm_up_leaves_the_controller_and_the_model_as_they_were():
         ctrl.warm_up(torch.tensor([float("nan"), 0.0]))
 
 
-def test_learning_after_the_input_leaves_the_feedback_the_qp_solve_alone():
+@pytest.mark.parametrize("trust", [None, "checked"])
+def test_learning_after_the_input_leaves_the_feedback_the_qp_solve_alone(trust):
     """With ``learn_after_input`` a prepared call does no model work (the readout is folded in by the
     preparation), each transition is learned once the next input is out (the last one after the
     loop), and what is learned is what the measured data give: a copy of the model fed the
-    run's measurements and inputs in order ends with the same readout."""
+    run's measurements and inputs in order ends with the same readout (and trust weights)."""
     import copy
+
+    from mpc.models.trust import make_trust
     sc = get_scenario("physical", horizon=8, steps=6)
     settings = MPCSettings(horizon=8, u_min=-20.0, u_max=20.0)
-    model = _compensated(shooting="multiple", jacobians="analytic")
+    model = _compensated(shooting="multiple", jacobians="analytic", trust=make_trust(trust, horizon=8))
     model.learner = rls = model.esn.make_rls(None)
     twin = copy.deepcopy(model)
     ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal, prepare_ahead=True,
@@ -331,6 +334,9 @@ def test_learning_after_the_input_leaves_the_feedback_the_qp_solve_alone():
             twin.expect(y, u)
             twin.observe(y, u, torch.as_tensor(traj.measured[k + 1]))
     torch.testing.assert_close(twin.esn.w_out, model.esn.w_out, rtol=0, atol=1e-12)
+    if trust is not None:
+        assert traj.trust is not None
+        torch.testing.assert_close(twin.trust_weights, model.trust_weights, rtol=0, atol=1e-12)
 
 
 def test_learning_after_the_input_changes_nothing_for_a_model_that_does_not_learn():

@@ -139,6 +139,9 @@ def test_bad_counts_of_the_test_set_are_refused_before_any_work(tmp_path, monkey
     with pytest.raises(SystemExit):                                     # nothing near: no guess
         evaluate.main(["--frobnicate"])
     assert capsys.readouterr().err.strip() == "evaluate.py: error: unrecognized arguments: --frobnicate"
+    with pytest.raises(SystemExit):                                     # a known flag after "--" is not misspelt
+        evaluate.main(["--", "--workers", "3"])
+    assert capsys.readouterr().err.strip() == "evaluate.py: error: unrecognized arguments: -- --workers 3"
     assert not (tmp_path / "runs").exists()
 
 

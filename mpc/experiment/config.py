@@ -457,7 +457,8 @@ class OneLineParser(argparse.ArgumentParser):
         if message.startswith("unrecognized arguments:"):                 # a misspelt flag: the nearest one
             known = [o for a in self._actions for o in a.option_strings if o.startswith("--")]
             near = [(w, difflib.get_close_matches(w.split("=")[0], known, n=1, cutoff=0.75))
-                    for w in message.split(":", 1)[1].split() if w.startswith("--")]
+                    for w in message.split(":", 1)[1].split()
+                    if w.startswith("--") and w.split("=")[0] not in known]     # a known one came after "--"
             hints = [f"{m[0]} for {w.split('=')[0]}" for w, m in near if m]
             if hints:
                 message += f" (did you mean {', '.join(hints)}?)"

@@ -25,7 +25,7 @@ import sys
 import traceback
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 import torch
@@ -165,19 +165,35 @@ class Scenario:
         # fails here, not after phase 1 (the plant's own exceptions pass through)
         self.plant.at_step(0)
         with torch.no_grad():
+            u = self.u_rest                                                # inside the input bounds
+            for bound, side in ((self.settings.u_min, np.maximum), (self.settings.u_max, np.minimum)):
+                if bound is not None:
+                    b = np.broadcast_to(np.asarray(bound, dtype=float), u.shape)
+                    u = np.where(np.isfinite(b), side(u, b), u)
             try:
                 checked_stage(self.plant, torch.as_tensor(self.x0, dtype=torch.float64),
-                              torch.as_tensor(self.u_rest, dtype=torch.float64))
+                              torch.as_tensor(u, dtype=torch.float64))
             except ShapeError as err:
                 raise ShapeError(f"scenario {self.name!r}: {err}") from None
         object.__setattr__(self, "_checked", True)
 
     def __setattr__(self, key: str, value) -> None:
-        """A field set after the scenario is made is checked as if it were made with it (and kept as
-        the check stores it: ``dt`` a float, ``B_n`` a float64 tensor); a bad value changes nothing."""
-        if getattr(self, "_checked", False) and key in self.__dataclass_fields__:
-            value = getattr(replace(self, **{key: value}), key)
+        """A field of this class set after the scenario is made is checked as if it were made with it
+        (and kept as the check stores it: ``dt`` a float, ``B_n`` a float64 tensor); a refused value
+        leaves the old one. The checks are this class's own (a subclass's ``__post_init__`` is not
+        run again), in place, so a subclass may set fields in its own ``__post_init__``."""
+        if not self.__dict__.get("_checked") or key not in _SCENARIO_FIELDS:
+            object.__setattr__(self, key, value)
+            return
+        old = self.__dict__[key]
+        object.__setattr__(self, "_checked", False)
         object.__setattr__(self, key, value)
+        try:
+            Scenario.__post_init__(self)                                   # sets _checked again
+        except BaseException:
+            object.__setattr__(self, key, old)
+            object.__setattr__(self, "_checked", True)
+            raise
 
     def training_states(self, which: str = "x0") -> list[np.ndarray]:
         """``"x0"``: the initial state alone (the paper's protocol); ``"all"``: ``x0`` and ``train_x0``."""
@@ -199,6 +215,9 @@ class Scenario:
         u = self.settings.u_ref
         return np.zeros(self.plant.n_u) if u is None else np.broadcast_to(np.asarray(u, float), (self.plant.n_u,)).copy()
 
+
+#: The fields :meth:`Scenario.__setattr__` checks when one is set after the scenario is made.
+_SCENARIO_FIELDS = frozenset(f.name for f in fields(Scenario))
 
 _REGISTRY: dict[str, Callable[[], Scenario]] = {}
 
@@ -328,7 +347,7 @@ def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = N
         sc = fn()
     except (ConfigError, ShapeError) as err:                               # a library check inside the factory:
         msg = str(err)                                                     # the scenario's, not a flag's
-        own = re.match(r"scenario ('[^']*'): ", msg)
+        own = re.match(r"scenario ('(?:[^'\\]|\\.)*'|\"(?:[^\"\\]|\\.)*\"): ", msg)   # repr's either quotes
         if own is None:
             msg = f"scenario {name!r}: {msg}"
         elif own.group(1) != repr(name):                                   # its name and what was typed
