@@ -35,6 +35,7 @@ from .models import (
     Linearization,
     LinearModel,
     OneStepTrust,
+    ResidualModel,
     linearize_at,
     rk4,
 )
@@ -57,6 +58,7 @@ __all__ = [
     "OneStepTrust",
     "OsqpQP",
     "QPSolution",
+    "ResidualModel",
     "ShapeError",
     "SolverFailure",
     "Trajectory",

@@ -469,6 +469,10 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
                  residual_bound: torch.Tensor | None = None, *, jacobians="autograd", shooting="single",
                  learner: RLS | None = None, u_rest: torch.Tensor | None = None, trust: Trust | None = None,
                  input_gain_floor: float | None = None) -> None:
+        if not isinstance(esn, ESN):
+            raise ConfigError(f"CompensatedModel takes an esn_torch.ESN (a reservoir, with memory), got "
+                              f"{type(esn).__name__}; a memoryless residual of your own (features(z), w_out, ...) "
+                              "goes into mpc.models.ResidualModel")
         self.esn = esn
         dt = esn.dtype
         self._set_residual(nominal, B_n, B_z, residual_bound, learner, n_in=esn.input_size, n_out=esn.output_size,

@@ -5,6 +5,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..errors import ConfigError, ShapeError
 from .base import DynamicsModel, Linearization, affine_stages, check_xu
 from .learning import LearnsResidual, ModelStats
 from .linear import LinearModel
@@ -42,6 +43,7 @@ class ResidualModel(LearnsResidual, DynamicsModel):
 
     def __init__(self, nominal: LinearModel, features, B_n: torch.Tensor, B_z: torch.Tensor,
                  residual_bound: torch.Tensor | None = None, *, learner=None, trust=None) -> None:
+        check_feature_map(features)
         self.features = features
         self._set_residual(nominal, B_n, B_z, residual_bound, learner, n_in=features.input_size,
                            n_out=features.output_size, n_features=features.n_features, dtype=features.w_out.dtype,
@@ -113,3 +115,38 @@ class ResidualModel(LearnsResidual, DynamicsModel):
 
     def _readout(self):
         return self.features.w_out
+
+
+def check_feature_map(fm) -> None:
+    """What :class:`ResidualModel` asks of a feature map ``fm``, checked with one call of its
+    ``features`` on a batch of two zero inputs: ``input_size``, ``output_size`` and ``n_features``
+    ints, ``w_out`` a float64 tensor ``(output_size, n_features)``, and ``features(z)`` mapping
+    ``(..., input_size) -> (..., n_features)`` in ``w_out``'s dtype by torch operations, so that
+    autograd gives its Jacobian (a detached or numpy result would plan with the nominal slopes)."""
+    name = type(fm).__name__
+    need = ("features", "w_out", "input_size", "output_size", "n_features")
+    missing = [a for a in need if not hasattr(fm, a)]
+    if missing:
+        raise ConfigError(f"a residual for ResidualModel needs {', '.join(need)}; {name} has no {', '.join(missing)}")
+    sizes = {a: getattr(fm, a) for a in need[2:]}
+    bad = {a: v for a, v in sizes.items() if isinstance(v, bool) or not isinstance(v, int) or v < 1}
+    if bad:
+        raise ConfigError(f"{name}: input_size, output_size and n_features must be ints >= 1, got {bad}")
+    W, n_in, n_out, F = fm.w_out, sizes["input_size"], sizes["output_size"], sizes["n_features"]
+    if not isinstance(W, torch.Tensor) or W.shape != (n_out, F):
+        got = f"shape {tuple(W.shape)}" if isinstance(W, torch.Tensor) else type(W).__name__
+        raise ShapeError(f"{name}.w_out must be a tensor (output_size, n_features) = ({n_out}, {F}), got {got}")
+    if W.dtype != torch.float64:
+        raise ShapeError(f"{name}.w_out must be float64, as the plant, the nominal model and the QP are; got {W.dtype}")
+    z = torch.zeros(2, n_in, dtype=W.dtype, device=W.device, requires_grad=True)
+    with torch.enable_grad():
+        phi = fm.features(z)
+    if not isinstance(phi, torch.Tensor) or phi.shape != (2, F):
+        got = f"shape {tuple(phi.shape)}" if isinstance(phi, torch.Tensor) else type(phi).__name__
+        raise ShapeError(f"{name}.features(z) must map (..., {n_in}) to (..., {F}) (n_features); for z of shape "
+                         f"(2, {n_in}) it gave {got}")
+    if phi.dtype != W.dtype:
+        raise ShapeError(f"{name}.features(z) must return {W.dtype}, as w_out is; got {phi.dtype}")
+    if not phi.requires_grad:
+        raise ConfigError(f"{name}.features(z) carries no gradient to z: it must be torch operations on z (no "
+                          ".detach(), numpy or torch.no_grad), or the plan is made with the nominal slopes")
