@@ -28,7 +28,7 @@ from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_thread
 from mpc.experiment.config import OneLineParser, add_config_args, parse_config
 from mpc.experiment.pipeline import scenario_for
 from mpc.experiment.tblog import RunLog, flat_hparams
-from mpc.experiment.tuning import OBJECTIVES, SPACE, run_study, write_best
+from mpc.experiment.tuning import OBJECTIVES, SPACE, open_study, run_study, write_best
 
 PROG = "tune.py"
 
@@ -40,7 +40,7 @@ def build_parser() -> OneLineParser:
     p.add_argument("--objective", default="closed_loop", choices=OBJECTIVES,
                    help="closed_loop (simulation only: each trial is a set of closed-loop experiments) or offline "
                         "(held-out N-step prediction error of the recorded data) (default: closed_loop)")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="reservoir seeds each trial is scored on")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="reservoir seeds each trial is scored on (default: 0 1 2)")
     p.add_argument("--storage", default=None,
                    help="Optuna storage URL (default: sqlite:///OUT_DIR/study.db); any URL Optuna accepts")
     p.add_argument("--study-name", default=None, help="study name (default: <scenario>-<objective>)")
@@ -66,11 +66,16 @@ def main(argv=None) -> int:
             raise ConfigError(f"trials must be an int >= 1, got {ns.trials}", field="trials")
         if not ns.seeds:
             raise ConfigError("seeds must name at least one seed", field="seeds")
+        for key in ("ridge_select", "reservoir_select"):                # the search sets them itself
+            if getattr(cfg.fitting, key) != "fixed":
+                raise ConfigError(f"{key} must be fixed in a search, which samples the ridge and the reservoir "
+                                  f"itself; got {getattr(cfg.fitting, key)}", field=key)
         scenario_for(cfg)
         name = ns.study_name or f"{cfg.scenario.replace(':', '_')}-{ns.objective}"
         out_dir = Path(ns.out_dir or Path("runs") / f"tune-{name}")
         out_dir.mkdir(parents=True, exist_ok=True)
         storage = ns.storage or f"sqlite:///{out_dir / 'study.db'}"
+        open_study(storage, name)                                           # a bad --storage, before any work
     except EsnMpcError as err:
         return cli_config_error(PROG, err)
     log = RunLog(out_dir)

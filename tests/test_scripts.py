@@ -157,6 +157,21 @@ def test_tune_without_optuna_says_how_to_get_it(tmp_path, monkeypatch, capsys):
     assert not (tmp_path / "runs").exists()
 
 
+def test_tune_refuses_what_the_search_would_override_and_a_bad_storage_before_any_work(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("optuna")
+    sys.path.insert(0, str(ROOT))
+    import tune
+
+    monkeypatch.chdir(tmp_path)
+    for args, line in ((["--ridge-select", "cv"], "--ridge-select must be fixed in a search, which samples the ridge "
+                                                  "and the reservoir itself; got cv"),
+                       (["--storage", "nodir/study.db"], "the storage must be a database URL such as "
+                                                         "sqlite:///runs/study.db, got 'nodir/study.db'")):
+        assert tune.main(["--trials", "1", *args]) == 2
+        assert capsys.readouterr().err.strip() == f"tune.py: error: {line}"
+    assert not list(tmp_path.glob("runs/*/study.db"))                   # no study was started
+
+
 def test_a_bad_setting_on_the_real_command_line_prints_no_traceback(tmp_path):
     res = run("train.py", "--leak-rate", "-1", cwd=tmp_path)
     assert res.returncode == 2 and res.stderr.strip() == "train.py: error: --leak-rate must be a finite number in " \

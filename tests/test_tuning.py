@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from mpc import ConfigError
 from mpc.experiment import ExperimentConfig
 from mpc.experiment.config import load_config_file
-from mpc.experiment.tuning import SPACE, Objective, run_study, write_best
+from mpc.experiment.tuning import SPACE, Objective, open_study, run_study, trial_config, write_best
 
 optuna = pytest.importorskip("optuna")
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,9 +34,20 @@ def test_a_study_is_shared_through_its_storage_and_its_best_settings_train(tmp_p
         assert 50 <= t.params["reservoir_size"] <= 1500 and t.params["start"] in ("zero", "warm")
     out = write_best(tmp_path / "best.json", again, base)
     data = json.loads((tmp_path / "best.json").read_text())
-    assert data["objective"] == again.best_value and data["config"]["ridge_select"] == "fixed"
+    assert data["objective"] == again.best_value
     cfg = ExperimentConfig.from_dict({}).replace(**load_config_file(tmp_path / "best.json"))
     assert cfg.esn.reservoir_size == out["config"]["reservoir_size"] and cfg.esn.ridge == out["config"]["ridge"]
+    # every setting the trial was scored with, the base's too (steps, horizon, backend, ...)
+    assert cfg == trial_config(base, again.best_trial.params) and cfg.control.steps == 12 and cfg.control.backend == "osqp"
+
+
+def test_a_storage_that_cannot_be_opened_is_one_line(tmp_path):
+    with pytest.raises(ConfigError, match=r"^the storage must be a database URL such as sqlite:///runs/study.db, "
+                                          r"got 'nodir/study.db'$"):
+        open_study("nodir/study.db", "s")
+    with pytest.raises(ConfigError, match=r"^cannot open the storage 'sqlite:///.*/nodir/x/study.db': .*unable to open "
+                                          r"database file$"):
+        open_study(f"sqlite:///{tmp_path / 'nodir' / 'x' / 'study.db'}", "s")
 
 
 def test_the_objectives_score_what_they_say():

@@ -326,6 +326,12 @@ class ExperimentConfig:
         """Rebuild from :meth:`to_dict` (or a partial dict); unknown keys raise :class:`ConfigError`."""
         return _build(cls, d, "")
 
+    def changed(self) -> dict:
+        """The settings that differ from the defaults, by their flat names (plain data: what a
+        ``--config`` file needs to give these settings)."""
+        mine, default = _flat(self.to_dict()), _flat(ExperimentConfig().to_dict())
+        return {k: v for k, v in mine.items() if v != default[k]}
+
     def replace(self, **changes) -> ExperimentConfig:
         """A copy with fields changed by their names (flat: ``ridge_select="fixed"`` finds ``fitting``)."""
         return self.from_dict(_merge(self.to_dict(), _nest(changes)))
@@ -401,6 +407,15 @@ def _merge(a: dict, b: dict) -> dict:
 
 def flag(name: str) -> str:
     return "--" + name.replace("_", "-")
+
+
+def _flat(d: dict) -> dict:
+    """:meth:`ExperimentConfig.to_dict`'s groups merged into one level (the fields derived from
+    another, such as the ESN's seed, left out)."""
+    out = {k: v for k, v in d.items() if k not in GROUPS}
+    for g in GROUPS:
+        out.update({k: v for k, v in d[g].items() if (g, k) not in DERIVED})
+    return out
 
 
 def _all_fields():

@@ -31,6 +31,7 @@ import torch
 from esn_torch.config import Start
 from esn_torch.validate import Mode
 
+from ..errors import ConfigError
 from ..loop import run_closed_loop
 from .config import ExperimentConfig
 from .pipeline import (
@@ -107,12 +108,7 @@ class Objective:
         return self._baselines
 
     def config(self, params: dict) -> ExperimentConfig:
-        """The base settings with a trial's: its ridge is used as is (``ridge_select="fixed"``); a warm
-        start needs no washout."""
-        extra = {"ridge_select": "fixed", "reservoir_select": "fixed"}
-        if params.get("start") == Start.WARM:
-            extra["washout"] = 0
-        return self.base.replace(**params, **extra)
+        return trial_config(self.base, params)
 
     def score(self, cfg: ExperimentConfig, seed: int) -> float:
         cfg = cfg.replace(seed=seed)
@@ -146,15 +142,28 @@ class Objective:
         return value
 
 
+def open_study(storage: str, study_name: str, sampler_seed: int = 0):
+    """Create the study in ``storage`` (an Optuna storage URL), or join it; a storage that cannot
+    be opened is a :class:`~mpc.ConfigError` of one line."""
+    import optuna
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    if not isinstance(storage, str) or "://" not in storage:
+        raise ConfigError(f"the storage must be a database URL such as sqlite:///runs/study.db, got {storage!r}",
+                          field="storage")
+    try:
+        return optuna.create_study(study_name=study_name, storage=storage, direction="minimize", load_if_exists=True,
+                                   sampler=optuna.samplers.TPESampler(seed=sampler_seed),
+                                   pruner=optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=0))
+    except Exception as err:                                               # SQLAlchemy's, Optuna's: one line
+        why = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ConfigError(f"cannot open the storage {storage!r}: {why}", field="storage") from None
+
+
 def run_study(base: ExperimentConfig, *, objective: str, trials: int, seeds, storage: str, study_name: str,
               timeout: float | None = None, sampler_seed: int = 0, on_trial=None):
     """Create (or join) the study and run ``trials`` trials in this process; returns the study."""
-    import optuna
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = open_study(storage, study_name, sampler_seed)
     logging.getLogger("mpc").setLevel(logging.ERROR)                        # fallbacks of bad trials
-    study = optuna.create_study(study_name=study_name, storage=storage, direction="minimize", load_if_exists=True,
-                                sampler=optuna.samplers.TPESampler(seed=sampler_seed),
-                                pruner=optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=0))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")                                    # ridge-at-edge etc. of sampled trials
         with torch.no_grad():
@@ -163,12 +172,22 @@ def run_study(base: ExperimentConfig, *, objective: str, trials: int, seeds, sto
     return study
 
 
+def trial_config(base: ExperimentConfig, params: dict) -> ExperimentConfig:
+    """The base settings with a trial's: its ridge and reservoir are used as they are
+    (``ridge_select`` and ``reservoir_select`` fixed); a warm start needs no washout."""
+    extra = {"ridge_select": "fixed", "reservoir_select": "fixed"}
+    if params.get("start") == Start.WARM:
+        extra["washout"] = 0
+    return base.replace(**params, **extra)
+
+
 def best_settings(study, base: ExperimentConfig) -> dict:
-    """The best trial as a settings file for ``train.py --config``: ``{"config": {...}, ...}``."""
+    """The best trial as a settings file for ``train.py --config``: ``{"config": {...}, ...}``, the
+    settings the trial was scored with (the base's that differ from the defaults, the scenario
+    always, and the trial's), so that training with the file trains what the search scored."""
     best = study.best_trial
-    settings = {**best.params, "ridge_select": "fixed", "reservoir_select": "fixed", "scenario": base.scenario}
-    if best.params.get("start") == Start.WARM:
-        settings["washout"] = 0
+    cfg = trial_config(base, best.params)
+    settings = {"scenario": cfg.scenario, **cfg.changed(), **best.params}
     return {"config": settings, "objective": best.value, "trial": best.number, "study": study.study_name,
             "trials": len(study.trials)}
 
