@@ -82,8 +82,8 @@ def main(argv=None) -> int:
 
     def on_trial(trial, params, value, values, pruned):
         w = log.writer(f"trial-{trial.number:04d}")
-        for i, v in enumerate(values):
-            w.add_scalar("tune/objective_so_far", v if i == 0 else sum(values[:i + 1]) / (i + 1), i)
+        for i in range(len(values)):
+            w.add_scalar("tune/objective_mean_over_seeds", sum(values[:i + 1]) / (i + 1), i)   # after i + 1 seeds
         metrics = {"tune/objective": value, "tune/pruned": float(pruned)}
         from torch.utils.tensorboard.summary import hparams
         for summary in hparams(flat_hparams(params), metrics):
