@@ -100,5 +100,7 @@ def test_a_readout_of_the_wrong_size_and_a_non_esn_in_the_compensated_model_are_
     with pytest.raises(ShapeError, match=r"Cubic.w_out must be a tensor \(output_size, n_features\) = \(3, 7\), got "
                                          r"shape \(2, 7\)"):
         ResidualModel(nominal, fm, B_n, B_z)
+    with pytest.raises(ShapeError, match=r"the learner's covariance P is torch.float32, the readout torch.float64"):
+        ResidualModel(nominal, Cubic(3, 2), B_n, B_z, learner=RLS(7, ridge=1e-2))   # RLS's default dtype
     with pytest.raises(ConfigError, match="CompensatedModel takes an esn_torch.ESN .* goes into mpc.models.ResidualModel"):
         CompensatedModel(nominal, Cubic(3, 2), B_n, B_z)

@@ -82,6 +82,10 @@ class LearnsResidual:
         self.residual_bound = residual_bound
         if learner is not None and learner.n_features != n_features:
             raise ShapeError(f"learner has {learner.n_features} features, the residual {n_features}")
+        P = getattr(learner, "P", None)
+        if isinstance(P, torch.Tensor) and P.dtype != dtype:               # an RLS made without dtype=
+            raise ShapeError(f"the learner's covariance P is {P.dtype}, the readout {dtype}: make it with "
+                             f"dtype={dtype} (esn_torch.RLS(n_features, ..., dtype=...))")
         self.learner = learner
         if trust is not None and not isinstance(trust, Trust):
             raise ConfigError(f"trust must be a mpc.models.trust.Trust or None, got {type(trust).__name__}",
