@@ -471,10 +471,10 @@ class OneLineParser(argparse.ArgumentParser):
     def error(self, message: str):
         if message.startswith("unrecognized arguments:"):                 # a misspelt flag: the nearest one
             known = [o for a in self._actions for o in a.option_strings if o.startswith("--")]
-            near = [(w, difflib.get_close_matches(w.split("=")[0], known, n=1, cutoff=0.75))
-                    for w in message.split(":", 1)[1].split()
-                    if w.startswith("--") and w.split("=")[0] not in known]     # a known one came after "--"
-            hints = [f"{m[0]} for {w.split('=')[0]}" for w, m in near if m]
+            typed = [w.split("=")[0] for w in message.split(":", 1)[1].split() if w.startswith("--")]
+            near = [(t, difflib.get_close_matches(t, known, n=1, cutoff=0.75))
+                    for t in typed if t not in known]                  # a known one came after "--"
+            hints = [f"{m[0]} for {t}" for t, m in near if m]
             if hints:
                 message += f" (did you mean {', '.join(hints)}?)"
         self.exit(2, f"{self.prog}: error: {message}\n")

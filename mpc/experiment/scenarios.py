@@ -141,7 +141,8 @@ class Scenario:
             raise ConfigError(f"scenario {self.name!r}: steps must be an int >= 1, got {self.steps!r}", field="steps")
         # Q, R, the bounds and a terminal matrix, before any work (a "dare" terminal is solved by the QP)
         try:
-            checked_weights(nx, nu, self.settings, np.zeros((nx, nx)) if isinstance(self.settings.terminal, str) else None)
+            w = checked_weights(nx, nu, self.settings,
+                                np.zeros((nx, nx)) if isinstance(self.settings.terminal, str) else None)
         except ConfigError as err:
             raise ConfigError(f"scenario {self.name!r}: {err}", field=err.field) from None
         except ShapeError as err:
@@ -161,15 +162,11 @@ class Scenario:
         if len(self.state_names) != nx or len(self.input_names) != nu:
             raise ShapeError(f"scenario {self.name!r}: {nx} state names and {nu} input names needed, got "
                              f"{len(self.state_names)} and {len(self.input_names)}")
-        # one step of the plant from x0 at the input at rest, so that a stage of the wrong shape
-        # fails here, not after phase 1 (the plant's own exceptions pass through)
+        # one step of the plant from x0 at the input at rest (inside the input bounds), so that a stage
+        # of the wrong shape fails here, not after phase 1 (the plant's own exceptions pass through)
         self.plant.at_step(0)
         with torch.no_grad():
-            u = self.u_rest                                                # inside the input bounds
-            for bound, side in ((self.settings.u_min, np.maximum), (self.settings.u_max, np.minimum)):
-                if bound is not None:
-                    b = np.broadcast_to(np.asarray(bound, dtype=float), u.shape)
-                    u = np.where(np.isfinite(b), side(u, b), u)
+            u = np.clip(w.u_ref, -np.inf if w.u_min is None else w.u_min, np.inf if w.u_max is None else w.u_max)
             try:
                 checked_stage(self.plant, torch.as_tensor(self.x0, dtype=torch.float64),
                               torch.as_tensor(u, dtype=torch.float64))
