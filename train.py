@@ -175,6 +175,9 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     print(f"run directory: {run_dir}")
     print(f"phase 1 cost {traj.cost:.2f}; residual rms {zero_rmse:.4f}; ESN train rmse {train_rmse:.4f}; "
           f"held-out rmse ({T - split} steps after {split}) {heldout:.4f}")
+    if cfg.fitting.denoise and cfg.control.online:
+        print("note: the residual was learned from smoothed measurements, but the compensated loop will learn online "
+              "from raw ones, whose noise biases it (--no-online keeps the phase-2 fit)")
     if gains is not None:
         strong = [p for p in gains["pairs"] if p["strength"] >= WEAK_COUPLING]
         weak = len(gains["pairs"]) - len(strong)

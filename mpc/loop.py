@@ -48,7 +48,9 @@ OK, DIVERGED = "ok", "diverged"
 class Trajectory:
     """Arrays of one closed-loop run: ``x (T+1, n_x)``, ``u (T, n_u)``, ``x_pred (T, n_x)``,
     ``stage_cost (T,)``, ``step_ms (T,)``, ``update_ms`` (updates made), ``prepare_ms``;
-    ``measured (T+1, n_x)`` what the controller saw; ``trust (T, n_d)`` the trust weights the
+    ``measured (T+1, n_x)`` what the controller saw; ``smoothed (T+1, n_x)`` the measurements as
+    smoothed before a residual was learned from them (:mod:`mpc.smoothing`; ``None`` where they were
+    not); ``trust (T, n_d)`` the trust weights the
     model planned each step with (``None`` for a model without them); ``bound_violation (T+1,)`` how
     far the true state lay outside the MPC's state bounds at each step (:func:`bound_violation`;
     ``None`` without bounds): soft bounds are not in the stage cost, so a cost alone does not show
@@ -68,6 +70,7 @@ class Trajectory:
     diverged_at: int | None = None
     trust: np.ndarray | None = None
     bound_violation: np.ndarray | None = None
+    smoothed: np.ndarray | None = None
 
     @property
     def diverged(self) -> bool:

@@ -103,6 +103,11 @@ class FitConfig:
         choices=InputRidgeSelect)
     washout: int = _f(0, "steps dropped at the start of each training sequence (the paper: 10, for a reservoir "
                          "started from zero; a warm start needs none)")
+    denoise: bool = _f(False, "smooth the phase-1 measurements before the residual is learned from them "
+                              "(mpc.smoothing: each state by the widest Savitzky-Golay window that removes no "
+                              "more than its sensor noise; needs measurement noise). On a ship plant under "
+                              "sensor noise, with --no-online, it turned a loss to the nominal controller into "
+                              "most of the gap closed, and it cost other plants (docs/benchmarks.md)")
     fit: Fit = _f(Fit.RIDGE, "readout fit: 'ridge' (closed form) or 'sgd' (Adam)", choices=Fit)
     sgd_epochs: int = _f(2000, "epochs of the SGD fit")
     sgd_lr: float = _f(1e-2, "Adam learning rate of the SGD fit")
@@ -121,6 +126,7 @@ class FitConfig:
         ReservoirSelect.parse("reservoir_select", self.reservoir_select)
         InputRidgeSelect.parse("input_ridge_select", self.input_ridge_select)
         check_int("washout", self.washout, 0)
+        _bool("denoise", self.denoise)
         Fit.parse("fit", self.fit)
         check_int("sgd_epochs", self.sgd_epochs, 1)
         check_positive("sgd_lr", self.sgd_lr)
@@ -185,7 +191,9 @@ class ControlConfig:
                              "than this (with --sqp-iters > 1; 0 = no such test)")
     sqp_rel_tol: float = _f(0.05, "as --sqp-tol, in units of each input's range (u_max - u_min): stop iterating "
                                   "once the planned inputs move less than this fraction of it (0 = no such test)")
-    online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop")
+    online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop (under measurement "
+                            "noise it learns from raw measurements, whose errors-in-variables bias --denoise "
+                            "removes from phase 2 alone)")
     forgetting: float = _f(1.0, "RLS forgetting factor in (0, 1] for the online updates")
     trust: TrustRule = _f(TrustRule.CHECKED, "how far the compensated model's plan leans on the residual, a weight per "
                                "output in [0, 1] earned online: 'horizon' (the weight whose open-loop predictions "

@@ -32,6 +32,7 @@ from ..errors import ConfigError
 from ..loop import Trajectory, run_closed_loop
 from ..models import ClosedFormJacobians, CompensatedModel, ResidualModel
 from ..models.trust import make_trust
+from ..smoothing import smooth_measurements
 from .config import ExperimentConfig, Fit, InputRidgeSelect, ReservoirSelect, Residual, RidgeSelect
 from .scenarios import Scenario, get_scenario
 
@@ -73,6 +74,9 @@ def scenario_for(cfg: ExperimentConfig) -> Scenario:
                       qp_time_limit=c.qp_time_limit, hard_state_bounds=c.hard_state_bounds)
     if cfg.excitation:
         dither(sc, cfg.excitation, cfg.excitation_hold, cfg.seed)          # refused now, not after phase 1
+    if cfg.fitting.denoise and not sc.measurement_noise:
+        raise ConfigError(f"denoise smooths each state by as much as its sensor noise, so scenario {sc.name!r} needs "
+                          "measurement_noise > 0 (a fraction of each state's range)", field="denoise")
     return sc
 
 
@@ -124,11 +128,13 @@ def dither(sc: Scenario, amplitude: float, hold: int, seed: int):
 
 
 def collect_all(cfg: ExperimentConfig, sc: Scenario, callback=None) -> tuple[list[Trajectory], list, list]:
-    """Phase 1 from every training start (``cfg.train_states``): trajectories and ``(Z_i, Y_i)``."""
+    """Phase 1 from every training start (``cfg.train_states``): trajectories and ``(Z_i, Y_i)``, the
+    measurements smoothed first with ``cfg.fitting.denoise`` (``Trajectory.smoothed``)."""
     trajs, Zs, Ys = [], [], []
     for i, x0 in enumerate(sc.training_states(cfg.train_states)):
         tr = collect(sc, None if callback is None else (lambda k, rec, i=i: callback(i, k, rec)), x0,
                      seed=training_noise_seed(cfg.seed, i), excitation=cfg.excitation, hold=cfg.excitation_hold)
+        tr = for_learning(cfg, sc, tr)
         Z, Y = residual_data(sc, tr)
         trajs.append(tr)
         Zs.append(Z)
@@ -136,12 +142,34 @@ def collect_all(cfg: ExperimentConfig, sc: Scenario, callback=None) -> tuple[lis
     return trajs, Zs, Ys
 
 
+def for_learning(cfg: ExperimentConfig, sc: Scenario, traj: Trajectory) -> Trajectory:
+    """``traj`` with its measurements smoothed (``Trajectory.smoothed``, by
+    :func:`mpc.smoothing.smooth_measurements` with the scenario's sensor noise) with
+    ``cfg.fitting.denoise``; ``traj`` itself elsewhere, and where a measurement is not finite (with a
+    warning)."""
+    if not cfg.fitting.denoise or traj.measured is None:
+        return traj
+    if not np.all(np.isfinite(traj.measured)):
+        warnings.warn(f"scenario {sc.name}: a phase-1 record holds non-finite measurements, so it is learned "
+                      "from as measured, not smoothed", ResultWarning, stacklevel=2)
+        return traj
+    S, _ = smooth_measurements(traj.measured, sc.measurement_noise * sc.state_range)
+    return replace(traj, smoothed=S)
+
+
+def learned_states(traj: Trajectory) -> np.ndarray:
+    """The states a residual is learned from: the smoothed measurements, else the measured, else
+    (noise-free) the true ones ``(T+1, n_x)``."""
+    return next(a for a in (traj.smoothed, traj.measured, traj.x) if a is not None)
+
+
 def residual_data(sc: Scenario, traj: Trajectory) -> tuple[torch.Tensor, torch.Tensor]:
     """``(Z (T, n_z), Y (T, n_d))`` from a trajectory: ESN inputs and residual targets.
 
-    Built from the *measured* states (what a real system logs; the true ones when noise-free).
+    Built from :func:`learned_states`: the *measured* states (what a real system logs; the true
+    ones when noise-free), smoothed where :func:`for_learning` smoothed them.
     """
-    X = torch.as_tensor(traj.x if traj.measured is None else traj.measured, dtype=torch.float64)
+    X = torch.as_tensor(learned_states(traj), dtype=torch.float64)
     U = torch.as_tensor(traj.u, dtype=torch.float64)
     X = X[:U.shape[0] + 1]
     Z = torch.cat([X[:-1], U], dim=-1) @ sc.B_z.T
@@ -150,13 +178,14 @@ def residual_data(sc: Scenario, traj: Trajectory) -> tuple[torch.Tensor, torch.T
 
 
 def first_states(trajs) -> list[np.ndarray]:
-    """The first measured state of each trajectory: where a warm-started reservoir settles."""
-    return [np.asarray(t.x[0] if t.measured is None else t.measured[0], dtype=float) for t in trajs]
+    """The first learned state of each trajectory (:func:`learned_states`): where a warm-started
+    reservoir settles."""
+    return [np.asarray(learned_states(t)[0], dtype=float) for t in trajs]
 
 
 def recorded(trajs) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Each trajectory's measured states and applied inputs, ``(X (T+1, n_x), U (T, n_u))``."""
-    return [(t.x if t.measured is None else t.measured, t.u) for t in trajs]
+    """Each trajectory's learned states and applied inputs, ``(X (T+1, n_x), U (T, n_u))``."""
+    return [(learned_states(t), t.u) for t in trajs]
 
 
 def start_inputs(sc: Scenario, x0s) -> list[torch.Tensor]:
@@ -670,6 +699,7 @@ def learn_over_episodes(cfg: ExperimentConfig, sc: Scenario, episodes: int, prog
             costs.append(tr.cost)
             if tr.diverged:
                 continue
+            tr = for_learning(cfg, sc, tr)
             Z, Y = residual_data(sc, tr)
             Zs.append(Z)
             Ys.append(Y)
