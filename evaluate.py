@@ -60,7 +60,8 @@ def build_parser() -> OneLineParser:
 
 
 def load_run(run_dir: Path):
-    """Checkpoint -> (config, scenario, fitted ESN, phase-1 data); clear errors on any mismatch."""
+    """Checkpoint -> (config, scenario, fitted ESN, phase-1 data ``Z, Y, x0s``, the online smoothing
+    windows or ``None``); clear errors on any mismatch."""
     ck = load_checkpoint(run_dir / "checkpoint.pt")
     try:
         cfg = ExperimentConfig.from_dict(ck["config"])
@@ -88,7 +89,8 @@ def load_run(run_dir: Path):
                 f"checkpoint reservoir buffer {name!r} differs from the one its config (seed {cfg.seed}) draws: "
                 "it was written by another config or library version"
             )
-    return cfg, sc, esn, Z, Y, [np.asarray(x) for x in x0s] if x0s is not None else None
+    return (cfg, sc, esn, Z, Y, [np.asarray(x) for x in x0s] if x0s is not None else None,
+            ck["data"].get("windows"))
 
 
 def show_gap(name: str, measurement_noise: float | None = None) -> int:
@@ -119,7 +121,7 @@ def main(argv=None) -> int:
                                                       "evaluated with the noise it was trained with"))
         try:                                             # everything that can be refused, before any work
             run_dir = Path(ns.run_dir) if ns.run_dir else latest_run(Path(ns.runs_root))
-            cfg, sc, esn, Z, Y, x0s = load_run(run_dir)
+            cfg, sc, esn, Z, Y, x0s, windows = load_run(run_dir)
             overrides = {k: v for k, v in (("online", ns.online), ("forgetting", ns.forgetting), ("steps", ns.steps))
                          if v is not None}
             if overrides:                                # a bad value is named before the run's state is
@@ -129,10 +131,10 @@ def main(argv=None) -> int:
                 raise RunDirError(f"{run_dir / 'metrics.json'} exists; pass --overwrite to replace it")
         except EsnMpcError as err:
             return cli_config_error(PROG, err)
-        return run(cfg, sc, esn, Z, Y, x0s, run_dir, ns)
+        return run(cfg, sc, esn, Z, Y, x0s, run_dir, ns, windows)
 
 
-def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
+def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
     torch.manual_seed(cfg.seed)
     if esn.memoryless:
         stats = esn.statistics(Z, Y)
@@ -144,7 +146,7 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns) -> int:
     bar = tqdm(total=len(CONTROLLERS) * sc.steps, desc="closed loops", unit="step", leave=False)
     callbacks = {n: log.closed_loop(n, sc.state_names, sc.input_names, on_step=lambda: bar.update(1))
                  for n in CONTROLLERS}
-    ev = evaluate(cfg, sc, esn, stats, Y, callbacks=callbacks)
+    ev = evaluate(cfg, sc, esn, stats, Y, callbacks=callbacks, windows=windows)
     bar.close()
     metrics = {"scenario": cfg.scenario, "steps": sc.steps, "online": cfg.control.online}
     metrics.update({name: ev[name].summary() for name in CONTROLLERS})

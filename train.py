@@ -27,7 +27,7 @@ from mpc.errors import EsnMpcError
 from mpc.experiment import plotting
 from mpc.experiment.checkpoint import save_checkpoint
 from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
-from mpc.experiment.config import OneLineParser, add_config_args, parse_config
+from mpc.experiment.config import OneLineParser, OnlineData, add_config_args, parse_config
 from mpc.experiment.pipeline import (
     build_residual,
     collect_all,
@@ -39,6 +39,7 @@ from mpc.experiment.pipeline import (
     input_gains,
     learn_over_episodes,
     scenario_for,
+    smoothing_windows,
     start_inputs,
 )
 from mpc.experiment.runs import mark_latest, new_run_dir, write_json
@@ -166,7 +167,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
         config=cfg.to_dict(),
         esn_state=esn.state_dict(),
         data={"Z": Zs, "Y": Ys, "x0": [torch.as_tensor(x) for x in x0s], "x": [torch.as_tensor(t.x) for t in trajs],
-              "u": [torch.as_tensor(t.u) for t in trajs]},
+              "u": [torch.as_tensor(t.u) for t in trajs], "windows": smoothing_windows(cfg, sc, trajs)},
         extra=summary,
     )
     write_json(run_dir / "train.json", {"config": cfg.to_dict(), "library_version": esn_torch.__version__, **summary})
@@ -175,9 +176,9 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     print(f"run directory: {run_dir}")
     print(f"phase 1 cost {traj.cost:.2f}; residual rms {zero_rmse:.4f}; ESN train rmse {train_rmse:.4f}; "
           f"held-out rmse ({T - split} steps after {split}) {heldout:.4f}")
-    if cfg.fitting.denoise and cfg.control.online:
+    if cfg.fitting.denoise and cfg.control.online and cfg.control.online_data == OnlineData.MEASURED:
         print("note: the residual was learned from smoothed measurements, but the compensated loop will learn online "
-              "from raw ones, whose noise biases it (--no-online keeps the phase-2 fit)")
+              "from raw ones, whose noise biases it (--online-data smoothed, or --no-online)")
     if gains is not None:
         strong = [p for p in gains["pairs"] if p["strength"] >= WEAK_COUPLING]
         weak = len(gains["pairs"]) - len(strong)

@@ -18,11 +18,18 @@ the smoothing removes no more than the noise, the discrepancy principle:
     w_i = max { w odd, 5 <= w <= max_window : mean_k (y_{k,i} - s_{k,i}(w))^2 <= target sigma_i^2 }
 
 and a state for which even ``w = 5`` removes more than that is left as measured.
+
+:class:`LaggedSmoother` gives the same smoothing online, ``lag = max_i (w_i - 1) / 2`` steps
+late, for a learner that updates from smoothed transitions during a run
+(``CompensatedModel.learn_from_smoothed``); :func:`record_windows` chooses its windows from
+the phase-1 records.
 """
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
-from scipy.signal import savgol_filter
+from scipy.signal import savgol_coeffs, savgol_filter
 
 from .errors import ConfigError, NonFiniteError, ShapeError
 
@@ -64,3 +71,60 @@ def smooth_measurements(Y, noise_std, *, target: float = 1.0,
                 break
             S[:, i], windows[i] = s, w
     return S, windows
+
+
+def record_windows(records, noise_std) -> np.ndarray:
+    """The windows ``(n_x,)`` for smoothing online like the records ``[(T_r, n_x), ...]`` were
+    smoothed: each state's narrowest over the records (0, as measured, if any record left it)."""
+    return np.min([smooth_measurements(Y, noise_std)[1] for Y in records], axis=0)
+
+
+class LaggedSmoother:
+    r"""Each state smoothed as :func:`smooth_measurements` smooths a whole record (the same values),
+    ``lag`` steps late: once sample ``k`` is pushed, sample ``k - lag`` is smoothed by its centred
+    window ``s_{j,i} = sum_m c_{i,m} y_{j+m,i}``, ``|m| <= (w_i - 1) / 2``. The first ``lag + 1``
+    samples come together when ``2 lag + 1`` are in, from the polynomial fitted over the first window
+    (``mode="interp"``). A window of 0 takes the sample as measured.
+
+    Args:
+        windows: one odd window >= 5 per state, or 0.
+
+    Shape: :meth:`push` takes ``y (n_x,)`` and returns the newly smoothed ``[(j, s_j (n_x,)), ...]``.
+    """
+
+    def __init__(self, windows) -> None:
+        w = np.asarray(windows)
+        if w.ndim != 1 or not np.issubdtype(w.dtype, np.integer) or \
+                not all(v == 0 or (v >= MIN_WINDOW and v % 2) for v in w.tolist()):
+            raise ConfigError(f"windows must be one int per state, each 0 or odd and >= {MIN_WINDOW}, got "
+                              f"{np.asarray(windows).tolist()}")
+        self.windows = w.astype(int)
+        self.half = (np.maximum(self.windows, 1) - 1) // 2                # (n_x,)
+        self.lag = int(self.half.max(initial=0))
+        self.coeffs = [savgol_coeffs(v, ORDER, use="dot") if v else None for v in self.windows.tolist()]
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every sample: a new record starts."""
+        self.buffer: deque = deque(maxlen=2 * self.lag + 1)
+        self.n = 0
+
+    def push(self, y) -> list[tuple[int, np.ndarray]]:
+        self.buffer.append(np.asarray(y, dtype=float))
+        self.n += 1
+        size = 2 * self.lag + 1
+        if self.n < size:
+            return []
+        B = np.stack(self.buffer)                                         # (2 lag + 1, n_x), oldest first
+        if self.n == size:                                                # the start, as on a whole record
+            S = B.copy()
+            for i, v in enumerate(self.windows.tolist()):
+                if v:
+                    S[:, i] = savgol_filter(B[:, i], v, ORDER, mode="interp")
+            return [(j, S[j]) for j in range(self.lag + 1)]
+        s = B[self.lag].copy()
+        for i, c in enumerate(self.coeffs):
+            if c is not None:
+                h = self.half[i]
+                s[i] = c @ B[self.lag - h:self.lag + h + 1, i]
+        return [(self.n - 1 - self.lag, s)]

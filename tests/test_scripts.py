@@ -290,7 +290,7 @@ def test_evaluate_accepts_a_reservoir_rescaled_with_other_rounding(trained, tmp_
     state["vals"] = state["vals"] * (1 + 4e-16)                         # a few ulps
     assert not torch.equal(state["vals"], ck["esn_state"]["vals"])
     save_checkpoint(other / "checkpoint.pt", config=ck["config"], esn_state=state, data=ck["data"])
-    _, _, esn, _, _, _ = evaluate.load_run(other)
+    _, _, esn, _, _, _, _ = evaluate.load_run(other)
     assert torch.equal(esn.vals, state["vals"])                         # the stored network is the one used
     state["vals"] = state["vals"] * (1 + 1e-6)                          # not rounding any more
     save_checkpoint(other / "checkpoint.pt", config=ck["config"], esn_state=state, data=ck["data"])

@@ -7,6 +7,8 @@ import pytest
 import torch
 from scipy.signal import savgol_filter
 
+from esn_torch import ESN, RLS
+from mpc import CompensatedModel
 from mpc.errors import ConfigError, NonFiniteError, ShapeError
 from mpc.experiment import ExperimentConfig, ResultWarning
 from mpc.experiment.pipeline import (
@@ -17,8 +19,10 @@ from mpc.experiment.pipeline import (
     make_compensated,
     residual_data,
     scenario_for,
+    smoothing_windows,
 )
-from mpc.smoothing import MIN_WINDOW, ORDER, smooth_measurements
+from mpc.experiment.scenarios import physical
+from mpc.smoothing import MIN_WINDOW, ORDER, LaggedSmoother, smooth_measurements
 
 TINY = dict(steps=30, horizon=4, reservoir_size=20, washout=2, oracle_sqp_iters=3, backend="osqp")
 
@@ -119,3 +123,106 @@ def test_a_record_with_a_non_finite_measurement_is_learned_from_as_measured_with
         out = for_learning(cfg, sc, tr)
     assert out is tr and any(issubclass(w.category, ResultWarning) and "non-finite" in str(w.message)
                              for w in caught)
+
+
+def test_the_lagged_smoother_gives_what_the_whole_record_smoothing_gives_lag_steps_late():
+    _, Y = noisy_record(T=200)
+    sigma = [0.05, 0.2]
+    S, windows = smooth_measurements(Y, sigma)
+    sm = LaggedSmoother(windows)
+    assert sm.lag == (max(windows) - 1) // 2
+    out = []
+    for k, y in enumerate(Y):
+        new = sm.push(y)
+        assert all(j <= k - sm.lag for j, _ in new)                       # never ahead of its lag
+        out += new
+    assert [j for j, _ in out] == list(range(len(Y) - sm.lag))
+    np.testing.assert_allclose(np.stack([s for _, s in out]), S[:len(out)], rtol=0, atol=1e-12)
+    for bad in ([4, 5], [6, 0], [5.0, 5.0], [[5, 5]]):
+        with pytest.raises(ConfigError, match="windows"):
+            LaggedSmoother(bad)
+
+
+def _learning_model(windows=None):
+    f64 = torch.float64
+    sc = physical()
+    esn = ESN(3, 2, 30, seed=0, dtype=f64)
+    esn.w_out.copy_(0.05 * torch.randn(esn.w_out.shape, generator=torch.Generator().manual_seed(1), dtype=f64))
+    rls = RLS(esn.n_features, ridge=1e-2, dtype=f64)
+    model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, learner=rls)
+    if windows is not None:
+        model.learn_from_smoothed(windows)
+    return sc, model
+
+
+def test_a_learner_of_smoothed_measurements_takes_the_smoothed_transitions_with_a_context_they_drive():
+    """The model's readout after a record, against RLS run by hand on the transitions of the record
+    smoothed whole, with the features of a reservoir driven by the smoothed states from the same start."""
+    f64 = torch.float64
+    rng = np.random.default_rng(3)
+    T = 60
+    U = torch.as_tensor(rng.uniform(-1, 1, (T, 1)))
+    sc, truth = _learning_model()
+    X = [torch.tensor([2.0, 0.0], dtype=f64)]
+    for k in range(T):
+        X.append(sc.plant.stage(X[-1], U[k]))
+    Ymeas = torch.stack(X) + torch.as_tensor(rng.standard_normal((T + 1, 2)) * [0.05, 0.2])
+    S, windows = smooth_measurements(Ymeas.numpy(), [0.05, 0.2])
+    assert windows.max() > 0
+
+    _, model = _learning_model(windows.tolist())
+    model.reset(Ymeas[0])
+    start = model.state.clone()
+    for k in range(T):
+        model.expect(Ymeas[k], U[k])
+        model.observe(Ymeas[k], U[k], Ymeas[k + 1])
+
+    _, ref = _learning_model()                                         # the same readout and RLS, by hand
+    lag = (windows.max() - 1) // 2
+    St, s = torch.as_tensor(S), start
+    for j in range(T - lag):                                            # transitions j -> j + 1 smoothed by now
+        z = ref.z(St[j], U[j])
+        s = ref.esn.step(z, s)
+        ref.learner.update(ref.esn.w_out, ref.esn.features(s, z), ref.target(St[j], U[j], St[j + 1]))
+    assert model.learner.updates == ref.learner.updates == T - lag
+    torch.testing.assert_close(model.esn.w_out, ref.esn.w_out, rtol=1e-9, atol=1e-12)
+
+
+def test_a_non_finite_measurement_restarts_the_smoothed_record_and_learns_nothing_from_it():
+    f64 = torch.float64
+    sc, model = _learning_model([5, 5])
+    x = torch.tensor([1.0, 0.0], dtype=f64)
+    model.reset(x)
+    u = torch.tensor([0.2], dtype=f64)
+    ys = [x + 0.01 * k for k in range(30)]
+    ys[10] = torch.tensor([float("nan"), 0.0], dtype=f64)
+    for k in range(29):
+        model.expect(ys[k], u)
+        model.observe(ys[k], u, ys[k + 1])
+    assert torch.isfinite(model.esn.w_out).all()
+    # 10 finite samples before the gap (7 transitions smoothed by the 2-step lag); after it the record
+    # restarts at the measurement after the first finite one, 18 samples (15)
+    assert model.learner.updates == 7 + 15
+
+
+def test_learning_from_smoothed_measurements_is_refused_where_it_cannot_work():
+    _, model = _learning_model()
+    with pytest.raises(ShapeError, match="one per state"):
+        model.learn_from_smoothed([5, 5, 5])
+    sc = physical()
+    no_learner = CompensatedModel(sc.nominal, ESN(3, 2, 10, seed=0, dtype=torch.float64), sc.B_n, sc.B_z)
+    with pytest.raises(ConfigError, match="needs a learner"):
+        no_learner.learn_from_smoothed([5, 5])
+    with pytest.raises(ConfigError, match="needs --online"):
+        ExperimentConfig().replace(online=False, online_data="smoothed")
+    with pytest.raises(ConfigError, match="needs measurement_noise"):
+        scenario_for(ExperimentConfig().replace(**TINY, online_data="smoothed"))
+    cfg = ExperimentConfig().replace(**TINY, measurement_noise=0.02, online_data="smoothed")
+    sc = scenario_for(cfg)
+    trajs, Zs, Ys = collect_all(cfg, sc)
+    fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+    with pytest.raises(ConfigError, match="smoothing windows"):
+        make_compensated(cfg, sc, fitted.net, fitted.stats, Ys)
+    windows = smoothing_windows(cfg, sc, trajs)
+    ctrl = make_compensated(cfg, sc, fitted.net, fitted.stats, Ys, windows)
+    assert ctrl.model.feed is not None and list(ctrl.model.feed.smoother.windows) == windows

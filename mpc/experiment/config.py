@@ -35,6 +35,15 @@ from ..qp import Backend
 from .scenarios import TrainStates
 
 
+class OnlineData(Mode):
+    """What the online learner learns from: each transition as measured ('measured'), or the
+    measurements smoothed as phase 2 smoothed them, ``lag`` steps late ('smoothed'; needs
+    measurement noise)."""
+
+    MEASURED = "measured"
+    SMOOTHED = "smoothed"
+
+
 class RidgeSelect(Mode):
     """How phase 2 chooses the readout's ridge penalty: by cross-validation of the one-step
     error ('cv'), of the N-step open-loop prediction error of the compensated model
@@ -194,6 +203,10 @@ class ControlConfig:
     online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop (under measurement "
                             "noise it learns from raw measurements, whose errors-in-variables bias --denoise "
                             "removes from phase 2 alone)")
+    online_data: OnlineData = _f(OnlineData.MEASURED, "what the online RLS learns from: 'measured' (each transition "
+                                 "as measured) or 'smoothed' (the measurements smoothed online as --denoise smooths "
+                                 "phase 1, with its windows, half the widest window late; needs measurement noise)",
+                                 choices=OnlineData)
     forgetting: float = _f(1.0, "RLS forgetting factor in (0, 1] for the online updates")
     trust: TrustRule = _f(TrustRule.CHECKED, "how far the compensated model's plan leans on the residual, a weight per "
                                "output in [0, 1] earned online: 'horizon' (the weight whose open-loop predictions "
@@ -238,6 +251,10 @@ class ControlConfig:
         check_positive("sqp_tol", self.sqp_tol, allow_zero=True)
         check_positive("sqp_rel_tol", self.sqp_rel_tol, allow_zero=True)
         _bool("online", self.online)
+        OnlineData.parse("online_data", self.online_data)
+        if self.online_data == OnlineData.SMOOTHED and not self.online:
+            raise ConfigError("online_data 'smoothed' is what the online learner learns from, so it needs --online",
+                              field="online_data")
         _bool("hard_state_bounds", self.hard_state_bounds)
         check_number("forgetting", self.forgetting, low=0.0, high=1.0, low_open=True)
         TrustRule.parse("trust", self.trust)

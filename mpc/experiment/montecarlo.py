@@ -44,6 +44,7 @@ from .pipeline import (
     noise,
     recovered_fraction,
     scenario_for,
+    smoothing_windows,
 )
 from .scenarios import scenario_ref
 
@@ -118,7 +119,7 @@ def _run_job(job: Job) -> dict:
     cfg = cfg.replace(seed=job.seed)
     fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
     esn = fitted.net
-    ctrl = make_compensated(fitted.config, sc, esn, fitted.stats, Ys)
+    ctrl = make_compensated(fitted.config, sc, esn, fitted.stats, Ys, smoothing_windows(cfg, sc, trajs))
     tr = run_closed_loop(sc.plant, ctrl, x0, sc.steps, **noise(sc, evaluation_noise_seed(job.state)))
     out["compensated"] = _cost(tr)
     out["compensated_violation"] = _violation(tr)

@@ -32,8 +32,8 @@ from ..errors import ConfigError
 from ..loop import Trajectory, run_closed_loop
 from ..models import ClosedFormJacobians, CompensatedModel, ResidualModel
 from ..models.trust import make_trust
-from ..smoothing import smooth_measurements
-from .config import ExperimentConfig, Fit, InputRidgeSelect, ReservoirSelect, Residual, RidgeSelect
+from ..smoothing import record_windows, smooth_measurements
+from .config import ExperimentConfig, Fit, InputRidgeSelect, OnlineData, ReservoirSelect, Residual, RidgeSelect
 from .scenarios import Scenario, get_scenario
 
 #: Floor on the per-input standard deviation used to normalise ESN inputs, so
@@ -74,6 +74,10 @@ def scenario_for(cfg: ExperimentConfig) -> Scenario:
                       qp_time_limit=c.qp_time_limit, hard_state_bounds=c.hard_state_bounds)
     if cfg.excitation:
         dither(sc, cfg.excitation, cfg.excitation_hold, cfg.seed)          # refused now, not after phase 1
+    if cfg.control.online_data == OnlineData.SMOOTHED and not sc.measurement_noise:
+        raise ConfigError(f"online_data 'smoothed' smooths each state by as much as its sensor noise, so scenario "
+                          f"{sc.name!r} needs measurement_noise > 0 (a fraction of each state's range)",
+                          field="online_data")
     if cfg.fitting.denoise and not sc.measurement_noise:
         raise ConfigError(f"denoise smooths each state by as much as its sensor noise, so scenario {sc.name!r} needs "
                           "measurement_noise > 0 (a fraction of each state's range)", field="denoise")
@@ -155,6 +159,18 @@ def for_learning(cfg: ExperimentConfig, sc: Scenario, traj: Trajectory) -> Traje
         return traj
     S, _ = smooth_measurements(traj.measured, sc.measurement_noise * sc.state_range)
     return replace(traj, smoothed=S)
+
+
+def smoothing_windows(cfg: ExperimentConfig, sc: Scenario, trajs) -> list[int] | None:
+    """The windows the online learner smooths with where ``cfg.control.online_data`` is
+    ``"smoothed"`` (:func:`mpc.smoothing.record_windows` over the phase-1 measurements), else ``None``."""
+    if cfg.control.online_data != OnlineData.SMOOTHED:
+        return None
+    records = [t.measured for t in trajs if t.measured is not None and np.all(np.isfinite(t.measured))]
+    if not records:
+        raise ConfigError("online_data 'smoothed' needs a finite phase-1 record of measurements to choose its windows",
+                          field="online_data")
+    return record_windows(records, sc.measurement_noise * sc.state_range).tolist()
 
 
 def learned_states(traj: Trajectory) -> np.ndarray:
@@ -544,12 +560,13 @@ def make_baselines(cfg: ExperimentConfig, sc: Scenario) -> Baselines:
 
 
 def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | None = None,
-                     Y=None) -> MPCController:
+                     Y=None, windows=None) -> MPCController:
     """MPC on the compensated model of ``esn``, falling back on the nominal controller.
 
     The model learns online (RLS from ``stats``, which continues the offline fit) when
     ``cfg.control.online``; it updates ``esn``'s readout in place, so pass a copy to keep
-    the fitted one. ``Y`` (the training targets) sets the residual guard.
+    the fitted one. ``Y`` (the training targets) sets the residual guard. ``windows``
+    (:func:`smoothing_windows`) are what a learner of smoothed measurements smooths with.
     """
     c = cfg.control
     learner = esn.make_rls(stats, forgetting=c.forgetting) if c.online else None
@@ -564,6 +581,11 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
                                  jacobians=c.jacobians, shooting=c.shooting, learner=learner,
                                  u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64), trust=trust,
                                  input_gain_floor=c.input_gain_floor)
+    if c.online_data == OnlineData.SMOOTHED:
+        if windows is None:
+            raise ConfigError("online_data 'smoothed' needs the smoothing windows of the phase-1 records "
+                              "(pipeline.smoothing_windows)", field="online_data")
+        model.learn_from_smoothed(windows)
     return MPCController(model, sc.settings, sc.reference, sqp_iters=c.sqp_iters, sqp_tol=c.sqp_tol,
                          sqp_rel_tol=c.sqp_rel_tol, terminal_model=sc.nominal,
                          fallback=nominal_controller(sc), prepare_ahead=c.prepares,
@@ -635,17 +657,18 @@ def baseline_gap(sc: Scenario, cfg: ExperimentConfig | None = None, x0=None) -> 
 
 
 def evaluate(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | None, Y=None, *, x0=None,
-             callbacks: dict | None = None, progress=None) -> Evaluation:
+             callbacks: dict | None = None, progress=None, windows=None) -> Evaluation:
     """Phase 3: the nominal, compensated and oracle closed loops from ``x0`` (default: the
     scenario's initial state), with the same noise draws.
 
     ``esn`` is not changed: the compensated loop adapts a copy online, returned as
     ``Evaluation.adapted``. ``stats`` (from phase 2) starts the online updates where the
-    offline fit ended; ``Y`` (the training targets) sets the residual guard. ``callbacks``
+    offline fit ended; ``Y`` (the training targets) sets the residual guard; ``windows`` as for
+    :func:`make_compensated`. ``callbacks``
     maps a controller name to ``callback(k, record)`` of :func:`run_closed_loop`.
     """
     adapted = copy.deepcopy(esn)
-    ctrls = {"compensated": make_compensated(cfg, sc, adapted, stats, Y)}
+    ctrls = {"compensated": make_compensated(cfg, sc, adapted, stats, Y, windows)}
     b = make_baselines(cfg, sc)
     ctrls["nominal"], ctrls["oracle"] = b.nominal, b.oracle
     x0 = sc.x0 if x0 is None else np.asarray(x0, float)

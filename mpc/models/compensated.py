@@ -813,7 +813,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         self.state = self.esn.initial_state(z=z0)
         self._expected = None
         self.stats = ModelStats()
-        self._start_trust()
+        self._start_run()
         if self.trust is not None and self.trust.rolls_out:                # its rollouts' compiled call loaded
             dt, n_d = self.dtype, self.esn.output_size                     # (or compiled) now, not at a step
             self._compiled_predict(self.state.new_zeros(1, self.n_x), self.state.new_zeros(1, 1, self.n_u),
@@ -824,6 +824,11 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         z = self.z(x, u)
         self.state = self.esn.step(z, self.state)
         return self.esn.features(self.state, z)
+
+    def features_at(self, context, x, u):
+        z = self.z(x, u)
+        s = self.esn.step(z, context)
+        return s, self.esn.features(s, z)
 
     def _readout(self) -> torch.Tensor:
         return self.esn.w_out

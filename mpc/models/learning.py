@@ -1,12 +1,14 @@
 """Online learning of a residual model's readout from measured transitions, shared by the residual models."""
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import torch
 
 from ..arrays import as_array, on_host
 from ..errors import ConfigError, ShapeError
+from ..smoothing import LaggedSmoother
 from . import kernels
 from .trust import CheckedTrust, OneStepTrust, Trust
 
@@ -40,6 +42,26 @@ class Expected:
     leverage: torch.Tensor | None = None
 
 
+class SmoothedFeed:
+    """The transitions a learner takes from smoothed measurements (:meth:`LearnsResidual.learn_from_smoothed`):
+    a :class:`~mpc.smoothing.LaggedSmoother`, the inputs not yet learned from, the last smoothed state
+    and the context (reservoir state) that the smoothed states drive, ``smoother.lag`` steps behind
+    the live one."""
+
+    def __init__(self, windows) -> None:
+        self.smoother = LaggedSmoother(windows)
+        self.start(None)
+
+    def start(self, context: torch.Tensor | None, waiting: bool = False) -> None:
+        """A new record from the next measurement, its context ``context`` (cloned); ``waiting``: from the
+        next finite measurement, with the live context then (after a non-finite one)."""
+        self.waiting = waiting
+        self.smoother.reset()
+        self.inputs: deque = deque()
+        self.previous: torch.Tensor | None = None
+        self.context = None if context is None else context.clone()
+
+
 class LearnsResidual:
     """``expect`` / ``observe`` for a model ``x_next = f_nom(x, u) + B_n d(...)`` whose readout ``w_out``
     a ``learner`` (an :class:`~esn_torch.RLS`, or ``None``) updates from measured transitions.
@@ -49,6 +71,11 @@ class LearnsResidual:
     features the readout sees for this transition. A non-finite measurement never reaches the
     live context or the learner: the context is held (``stats.held_states``) or the update
     skipped (``stats.skipped_observations``).
+
+    **Learning from smoothed measurements.** After :meth:`learn_from_smoothed` the learner does not
+    take the live transition (whose regressors carry the sensor noise, which biases what it learns:
+    :mod:`mpc.smoothing`) but the one ``lag`` steps back, smoothed, with the features of a second
+    context driven by the smoothed states; the trust rule still judges the live one.
 
     **Trust.** With a ``trust`` rule (:mod:`mpc.models.trust`) the model plans with
     ``B_n diag(tau)`` in place of ``B_n`` (``B_n_full`` keeps the full one): every measured
@@ -91,13 +118,54 @@ class LearnsResidual:
             raise ConfigError(f"trust must be a mpc.models.trust.Trust or None, got {type(trust).__name__}",
                               field="trust")
         self.trust = trust
-        self._start_trust()
+        self.feed: SmoothedFeed | None = None
+        self._start_run()
+
+    def learn_from_smoothed(self, windows) -> None:
+        """Let the learner learn from the measurements smoothed by ``windows`` (one per state, as
+        :class:`~mpc.smoothing.LaggedSmoother` takes them; ``None``: from the live ones again)."""
+        if windows is not None and self.learner is None:
+            raise ConfigError("learning from smoothed measurements needs a learner (online learning)", field="online")
+        if windows is not None and len(windows) != self.n_x:
+            raise ShapeError(f"windows must be one per state ({self.n_x}), got {list(windows)}")
+        self.feed = None if windows is None else SmoothedFeed(windows)
+        self._start_run()
+
+    def features_at(self, context, x, u) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """``(context', phi)``: the context after taking ``x, u`` from ``context``, and the features the
+        readout sees there (the live context is not touched)."""
+        raise NotImplementedError
+
+    def _learn_smoothed(self, ok: bool, x, u, x_next) -> None:
+        """Push the measured ``x_next`` into the feed and learn from every transition it completes."""
+        f = self.feed
+        if not ok or not bool(torch.isfinite(x_next).all()):
+            f.start(None, waiting=True)                                    # a new record after the gap
+            return
+        if f.waiting:
+            f.start(self._context())
+            f.smoother.push(as_array(x_next))
+            return
+        if f.smoother.n == 0:
+            f.smoother.push(as_array(x))
+        f.inputs.append(u)
+        W = self._readout()
+        for _, s in f.smoother.push(as_array(x_next)):
+            s = torch.from_numpy(s).to(W.dtype)
+            if f.previous is not None:
+                xs, us = f.previous, f.inputs.popleft()
+                f.context, phi = self.features_at(f.context, xs, us)
+                self.learner.update(W, phi, self.target(xs, us, s))
+            f.previous = s
 
     # ---------------------------------------------------------- trust
-    def _start_trust(self) -> None:
-        """``tau = trust.init`` (or 1 without a rule), and the planning ``B_n`` from it."""
+    def _start_run(self) -> None:
+        """``tau = trust.init`` (or 1 without a rule), the planning ``B_n`` from it, and the smoothed feed
+        from the live context."""
         tau = None if self.trust is None else self.trust.start(self.B_n_full.shape[1], self.B_n_full.dtype)
         self._set_tau(tau)
+        if self.feed is not None:
+            self.feed.start(self._context())
 
     def _set_tau(self, tau: torch.Tensor | None) -> None:
         """Plan with ``B_n = B_n_full diag(tau)`` (``tau`` ``None``: the full ``B_n``)."""
@@ -162,10 +230,11 @@ class LearnsResidual:
             return
         s = self._context()
         phi = self.advance(x, u)
-        if self.learner is not None:
+        live = self.learner is not None and self.feed is None              # the learner takes this transition
+        if live:
             self.learner.prepare(phi, self._readout())
         if self.trust is not None:                                         # the residual predicted, a priori
-            gain = None if self.learner is None else self.learner.gain
+            gain = self.learner.gain if live else None
             leverage = None if gain is None else gain[1] - self.learner.forgetting
             e.context, e.predicted, e.leverage = s, self.guard(phi @ self._readout().T), leverage
 
@@ -177,16 +246,22 @@ class LearnsResidual:
         if e is None or not (e.x is x or torch.equal(e.x, x)) or not (e.u is u or torch.equal(e.u, u)):
             self.expect(x, u)
         e, self._expected = self._expected, None
+        self._observe_live(e, x, u, x_next)
+        if self.feed is not None:
+            self._learn_smoothed(e.ok, x, u, x_next)
+
+    def _observe_live(self, e: Expected, x, u, x_next) -> None:
         if e.ok and self._observe_compiled(e, x_next):
             return
         ok = e.ok
+        live = self.learner is not None and self.feed is None
         y = self.target(x, u, x_next, e.nominal_next) if ok else None
         if not ok or not bool(torch.isfinite(y).all()):
             self.stats.skipped_observations += 1
-            if self.learner is not None and ok:
+            if live and ok:
                 self.learner.correct(self._readout(), y)                  # counted as skipped there, no change
             return
-        if self.learner is not None:
+        if live:
             self.learner.correct(self._readout(), y)
         if e.predicted is not None:
             self._take_trust(self.trust.observe(self, x, u, e.context, x_next, e.predicted, y, e.leverage))
@@ -198,7 +273,7 @@ class LearnsResidual:
         inside a checked trust, whose decision is then applied). Returns false, having
         changed nothing, elsewhere and where the measured residual is not finite: the numpy and
         torch path (the reference) then runs."""
-        learner, trust = self.learner, self.trust
+        learner, trust = (self.learner if self.feed is None else None), self.trust
         rule = trust.inner if type(trust) is CheckedTrust else trust        # the one-step rule it updates
         if not kernels.ENABLED or (learner is None and trust is None) or \
                 (rule is not None and type(rule) is not OneStepTrust):

@@ -108,10 +108,13 @@ class ResidualModel(LearnsResidual, DynamicsModel):
     def reset(self, x0=None) -> None:
         self._expected = None
         self.stats = ModelStats()
-        self._start_trust()
+        self._start_run()
 
     def advance(self, x, u):
         return self.features.features(self.z(x, u))
+
+    def features_at(self, context, x, u):
+        return None, self.features.features(self.z(x, u))
 
     def _readout(self):
         return self.features.w_out
