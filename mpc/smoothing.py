@@ -3,24 +3,28 @@ r"""Smoothing noisy measured states before a residual is learned from them.
 A residual learned from noisy measurements is biased, not just noisy. With ``y_k = x_k + e_k``,
 the target ``y_{k+1} - f_nom(y_k, u_k)`` holds ``-A e_k`` and the regressor ``y_k`` holds ``e_k``,
 so least squares learns a slope of about ``-A var(e) / (var(x) + var(e))`` on top of the true
-residual (the errors-in-variables attenuation). Where the closed loop settles, ``var(x)`` is
-small and the bias is large: on a course-unstable ship under 1 % sensor noise the learned yaw
-dynamics became stable (slope 0.85 where the plant's is 1.03), and the compensated MPC planned
-far worse than the nominal one. Smoothing the record first removes most of ``e_k``.
+residual (the errors-in-variables bias). Where the closed loop settles, ``var(x)`` is small and
+the bias is large: on a course-unstable ship under 1 % sensor noise the learned yaw dynamics
+became stable (slope 0.85 where the plant's is 1.03), and the compensated MPC planned far worse
+than the nominal one. Targets from smoothed states, ``s_{k+1} - f_nom(s_k, u_k)``, no longer hold
+``e_k``; the regressors stay as measured, which is what the reservoir sees in the closed loop,
+and their noise now only shrinks the learned residual towards zero (towards the nominal model),
+the way a ridge does. (Smoothed regressors as well lost that shrinkage: on a four-state reactor
+the learned model then reversed an input's effect, six times the nominal gain.)
 
 :func:`smooth_measurements` smooths each state by a Savitzky-Golay filter (a local cubic fitted
-over ``w`` samples, centred, so it needs the whole record: for phase 2, not for the live loop).
-It uses no model, so it does not pull the record towards the nominal model that the residual is
-meant to correct (a Kalman smoother on the nominal model does, and lost most of the gain on a
-spring-damper whose nominal model has no spring). Each state's window is the widest for which
-the smoothing removes no more than the noise, the discrepancy principle:
+over ``w`` samples, centred, so it needs the whole record: for phase 2). It uses no model, so it
+does not pull the record towards the nominal model that the residual is meant to correct (a
+Kalman smoother on the nominal model does, and lost most of the gain on a spring-damper whose
+nominal model has no spring). Each state's window is the widest for which the smoothing removes
+no more than the noise, the discrepancy principle:
 
     w_i = max { w odd, 5 <= w <= max_window : mean_k (y_{k,i} - s_{k,i}(w))^2 <= target sigma_i^2 }
 
 and a state for which even ``w = 5`` removes more than that is left as measured.
 
 :class:`LaggedSmoother` gives the same smoothing online, ``lag = max_i (w_i - 1) / 2`` steps
-late, for a learner that updates from smoothed transitions during a run
+late, for a learner that takes its targets from it during a run
 (``CompensatedModel.learn_from_smoothed``); :func:`record_windows` chooses its windows from
 the phase-1 records.
 """

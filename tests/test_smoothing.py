@@ -102,9 +102,9 @@ def test_the_pipeline_learns_from_smoothed_measurements_when_asked_and_refuses_i
     assert tr.smoothed is not None and tr.smoothed.shape == tr.measured.shape
     assert not np.array_equal(tr.smoothed, tr.measured)
     assert learned_states(tr) is tr.smoothed
-    Z, Y = residual_data(sc, tr)                                          # built from the smoothed states
-    X, U = torch.as_tensor(tr.smoothed), torch.as_tensor(tr.u)
-    torch.testing.assert_close(Z, torch.cat([X[:len(U)], U], dim=-1) @ sc.B_z.T)
+    Z, Y = residual_data(sc, tr)                       # inputs as measured, targets from the smoothed states
+    X, M, U = torch.as_tensor(tr.smoothed), torch.as_tensor(tr.measured), torch.as_tensor(tr.u)
+    torch.testing.assert_close(Z, torch.cat([M[:len(U)], U], dim=-1) @ sc.B_z.T)
     torch.testing.assert_close(Y, (X[1:len(U) + 1] - sc.nominal.stage(X[:len(U)], U)) @ torch.linalg.pinv(sc.B_n).T)
     torch.testing.assert_close(Zs[0], Z)
     fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
@@ -155,9 +155,9 @@ def _learning_model(windows=None):
     return sc, model
 
 
-def test_a_learner_of_smoothed_measurements_takes_the_smoothed_transitions_with_a_context_they_drive():
-    """The model's readout after a record, against RLS run by hand on the transitions of the record
-    smoothed whole, with the features of a reservoir driven by the smoothed states from the same start."""
+def test_a_learner_of_smoothed_measurements_takes_the_live_features_and_the_smoothed_targets_lag_steps_late():
+    """The model's readout after a record, against RLS run by hand on the record smoothed whole: the
+    features of the reservoir driven by the measurements, the targets of the smoothed states."""
     f64 = torch.float64
     rng = np.random.default_rng(3)
     T = 60
@@ -172,20 +172,20 @@ def test_a_learner_of_smoothed_measurements_takes_the_smoothed_transitions_with_
 
     _, model = _learning_model(windows.tolist())
     model.reset(Ymeas[0])
-    start = model.state.clone()
     for k in range(T):
         model.expect(Ymeas[k], U[k])
         model.observe(Ymeas[k], U[k], Ymeas[k + 1])
 
     _, ref = _learning_model()                                         # the same readout and RLS, by hand
+    ref.reset(Ymeas[0])
+    phis = [ref.advance(Ymeas[k], U[k]).clone() for k in range(T)]      # what the readout saw live
     lag = (windows.max() - 1) // 2
-    St, s = torch.as_tensor(S), start
+    St = torch.as_tensor(S)
     for j in range(T - lag):                                            # transitions j -> j + 1 smoothed by now
-        z = ref.z(St[j], U[j])
-        s = ref.esn.step(z, s)
-        ref.learner.update(ref.esn.w_out, ref.esn.features(s, z), ref.target(St[j], U[j], St[j + 1]))
+        ref.learner.update(ref.esn.w_out, phis[j], ref.target(St[j], U[j], St[j + 1]))
     assert model.learner.updates == ref.learner.updates == T - lag
     torch.testing.assert_close(model.esn.w_out, ref.esn.w_out, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(model.state, ref.state)                 # the live reservoir as without smoothing
 
 
 def test_a_non_finite_measurement_restarts_the_smoothed_record_and_learns_nothing_from_it():

@@ -36,9 +36,9 @@ from .scenarios import TrainStates
 
 
 class OnlineData(Mode):
-    """What the online learner learns from: each transition as measured ('measured'), or the
-    measurements smoothed as phase 2 smoothed them, ``lag`` steps late ('smoothed'; needs
-    measurement noise)."""
+    """What the online learner learns from: each transition as measured ('measured'), or with its
+    target from the measurements smoothed as phase 2 smoothed them, ``lag`` steps late ('smoothed';
+    needs measurement noise)."""
 
     MEASURED = "measured"
     SMOOTHED = "smoothed"
@@ -112,11 +112,10 @@ class FitConfig:
         choices=InputRidgeSelect)
     washout: int = _f(0, "steps dropped at the start of each training sequence (the paper: 10, for a reservoir "
                          "started from zero; a warm start needs none)")
-    denoise: bool = _f(False, "smooth the phase-1 measurements before the residual is learned from them "
-                              "(mpc.smoothing: each state by the widest Savitzky-Golay window that removes no "
-                              "more than its sensor noise; needs measurement noise). On a ship plant under "
-                              "sensor noise, with --no-online, it turned a loss to the nominal controller into "
-                              "most of the gap closed, and it cost other plants (docs/benchmarks.md)")
+    denoise: bool = _f(False, "learn the residual's targets from the phase-1 measurements smoothed (mpc.smoothing: "
+                              "each state by the widest Savitzky-Golay window that removes no more than its sensor "
+                              "noise; the inputs stay as measured), against the bias that noisy measurements give "
+                              "a learned residual; needs measurement noise (docs/benchmarks.md)")
     fit: Fit = _f(Fit.RIDGE, "readout fit: 'ridge' (closed form) or 'sgd' (Adam)", choices=Fit)
     sgd_epochs: int = _f(2000, "epochs of the SGD fit")
     sgd_lr: float = _f(1e-2, "Adam learning rate of the SGD fit")
@@ -201,12 +200,11 @@ class ControlConfig:
     sqp_rel_tol: float = _f(0.05, "as --sqp-tol, in units of each input's range (u_max - u_min): stop iterating "
                                   "once the planned inputs move less than this fraction of it (0 = no such test)")
     online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop (under measurement "
-                            "noise it learns from raw measurements, whose errors-in-variables bias --denoise "
-                            "removes from phase 2 alone)")
+                            "noise see --online-data)")
     online_data: OnlineData = _f(OnlineData.MEASURED, "what the online RLS learns from: 'measured' (each transition "
-                                 "as measured) or 'smoothed' (the measurements smoothed online as --denoise smooths "
-                                 "phase 1, with its windows, half the widest window late; needs measurement noise)",
-                                 choices=OnlineData)
+                                 "as measured) or 'smoothed' (each transition's target from the measurements smoothed "
+                                 "online as --denoise smooths phase 1, half the widest window late; needs "
+                                 "measurement noise)", choices=OnlineData)
     forgetting: float = _f(1.0, "RLS forgetting factor in (0, 1] for the online updates")
     trust: TrustRule = _f(TrustRule.CHECKED, "how far the compensated model's plan leans on the residual, a weight per "
                                "output in [0, 1] earned online: 'horizon' (the weight whose open-loop predictions "

@@ -174,33 +174,41 @@ def smoothing_windows(cfg: ExperimentConfig, sc: Scenario, trajs) -> list[int] |
 
 
 def learned_states(traj: Trajectory) -> np.ndarray:
-    """The states a residual is learned from: the smoothed measurements, else the measured, else
-    (noise-free) the true ones ``(T+1, n_x)``."""
+    """The states a residual's targets are learned from: the smoothed measurements, else the
+    measured, else (noise-free) the true ones ``(T+1, n_x)``."""
     return next(a for a in (traj.smoothed, traj.measured, traj.x) if a is not None)
+
+
+def seen_states(traj: Trajectory) -> np.ndarray:
+    """The states the controller saw, the residual's inputs: the measured ones, else (noise-free) the
+    true ones ``(T+1, n_x)``."""
+    return traj.x if traj.measured is None else traj.measured
 
 
 def residual_data(sc: Scenario, traj: Trajectory) -> tuple[torch.Tensor, torch.Tensor]:
     """``(Z (T, n_z), Y (T, n_d))`` from a trajectory: ESN inputs and residual targets.
 
-    Built from :func:`learned_states`: the *measured* states (what a real system logs; the true
-    ones when noise-free), smoothed where :func:`for_learning` smoothed them.
+    The inputs from the *measured* states (what a real system logs, and what the reservoir sees in
+    the closed loop; the true ones when noise-free); the targets from :func:`learned_states`, the
+    measured states smoothed where :func:`for_learning` smoothed them. Smoothed targets do not carry
+    the noise of the inputs, whose correlation with it biases the fit (:mod:`mpc.smoothing`).
     """
-    X = torch.as_tensor(learned_states(traj), dtype=torch.float64)
     U = torch.as_tensor(traj.u, dtype=torch.float64)
-    X = X[:U.shape[0] + 1]
-    Z = torch.cat([X[:-1], U], dim=-1) @ sc.B_z.T
+    X = torch.as_tensor(learned_states(traj), dtype=torch.float64)[:U.shape[0] + 1]
+    M = torch.as_tensor(seen_states(traj), dtype=torch.float64)[:U.shape[0]]
+    Z = torch.cat([M, U], dim=-1) @ sc.B_z.T
     mu = X[1:] - sc.nominal.stage(X[:-1], U)
     return Z.contiguous(), (mu @ torch.linalg.pinv(sc.B_n).T).contiguous()
 
 
 def first_states(trajs) -> list[np.ndarray]:
-    """The first learned state of each trajectory (:func:`learned_states`): where a warm-started
-    reservoir settles."""
-    return [np.asarray(learned_states(t)[0], dtype=float) for t in trajs]
+    """The first measured state of each trajectory: where a warm-started reservoir settles."""
+    return [np.asarray(seen_states(t)[0], dtype=float) for t in trajs]
 
 
 def recorded(trajs) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Each trajectory's learned states and applied inputs, ``(X (T+1, n_x), U (T, n_u))``."""
+    """Each trajectory's learned states (:func:`learned_states`) and applied inputs, ``(X (T+1, n_x),
+    U (T, n_u))``: what the open-loop predictions of a held-out check are scored against."""
     return [(learned_states(t), t.u) for t in trajs]
 
 

@@ -825,10 +825,5 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         self.state = self.esn.step(z, self.state)
         return self.esn.features(self.state, z)
 
-    def features_at(self, context, x, u):
-        z = self.z(x, u)
-        s = self.esn.step(z, context)
-        return s, self.esn.features(s, z)
-
     def _readout(self) -> torch.Tensor:
         return self.esn.w_out

@@ -43,23 +43,21 @@ class Expected:
 
 
 class SmoothedFeed:
-    """The transitions a learner takes from smoothed measurements (:meth:`LearnsResidual.learn_from_smoothed`):
-    a :class:`~mpc.smoothing.LaggedSmoother`, the inputs not yet learned from, the last smoothed state
-    and the context (reservoir state) that the smoothed states drive, ``smoother.lag`` steps behind
-    the live one."""
+    """The transitions a learner takes with smoothed targets (:meth:`LearnsResidual.learn_from_smoothed`):
+    a :class:`~mpc.smoothing.LaggedSmoother`, the live features and inputs of the transitions not yet
+    learned from (``smoother.lag`` steps of them) and the last smoothed state."""
 
     def __init__(self, windows) -> None:
         self.smoother = LaggedSmoother(windows)
-        self.start(None)
+        self.start()
 
-    def start(self, context: torch.Tensor | None, waiting: bool = False) -> None:
-        """A new record from the next measurement, its context ``context`` (cloned); ``waiting``: from the
-        next finite measurement, with the live context then (after a non-finite one)."""
+    def start(self, waiting: bool = False) -> None:
+        """A new record from the next measurement; ``waiting``: from the next finite one (after a
+        non-finite one)."""
         self.waiting = waiting
         self.smoother.reset()
-        self.inputs: deque = deque()
+        self.pending: deque = deque()                                     # (phi_j, u_j), oldest first
         self.previous: torch.Tensor | None = None
-        self.context = None if context is None else context.clone()
 
 
 class LearnsResidual:
@@ -72,10 +70,11 @@ class LearnsResidual:
     live context or the learner: the context is held (``stats.held_states``) or the update
     skipped (``stats.skipped_observations``).
 
-    **Learning from smoothed measurements.** After :meth:`learn_from_smoothed` the learner does not
-    take the live transition (whose regressors carry the sensor noise, which biases what it learns:
-    :mod:`mpc.smoothing`) but the one ``lag`` steps back, smoothed, with the features of a second
-    context driven by the smoothed states; the trust rule still judges the live one.
+    **Learning from smoothed targets.** After :meth:`learn_from_smoothed` the learner takes each
+    transition ``lag`` steps late: its features as the readout saw them live, and its target from
+    the smoothed measurements, so that the target no longer carries the sensor noise of the
+    regressors, whose correlation biases what it learns (:mod:`mpc.smoothing`); the trust rule still
+    judges the live transition.
 
     **Trust.** With a ``trust`` rule (:mod:`mpc.models.trust`) the model plans with
     ``B_n diag(tau)`` in place of ``B_n`` (``B_n_full`` keeps the full one): every measured
@@ -122,8 +121,8 @@ class LearnsResidual:
         self._start_run()
 
     def learn_from_smoothed(self, windows) -> None:
-        """Let the learner learn from the measurements smoothed by ``windows`` (one per state, as
-        :class:`~mpc.smoothing.LaggedSmoother` takes them; ``None``: from the live ones again)."""
+        """Let the learner learn with targets from the measurements smoothed by ``windows`` (one per
+        state, as :class:`~mpc.smoothing.LaggedSmoother` takes them; ``None``: as measured again)."""
         if windows is not None and self.learner is None:
             raise ConfigError("learning from smoothed measurements needs a learner (online learning)", field="online")
         if windows is not None and len(windows) != self.n_x:
@@ -131,31 +130,26 @@ class LearnsResidual:
         self.feed = None if windows is None else SmoothedFeed(windows)
         self._start_run()
 
-    def features_at(self, context, x, u) -> tuple[torch.Tensor | None, torch.Tensor]:
-        """``(context', phi)``: the context after taking ``x, u`` from ``context``, and the features the
-        readout sees there (the live context is not touched)."""
-        raise NotImplementedError
-
     def _learn_smoothed(self, ok: bool, x, u, x_next) -> None:
-        """Push the measured ``x_next`` into the feed and learn from every transition it completes."""
+        """Push the measured ``x_next`` into the feed and learn from every transition it completes: the
+        live features of transition ``j`` (what the readout saw then) against the target of the smoothed
+        states, ``pinv(B_n) (s_{j+1} - f_nom(s_j, u_j))``."""
         f = self.feed
         if not ok or not bool(torch.isfinite(x_next).all()):
-            f.start(None, waiting=True)                                    # a new record after the gap
+            f.start(waiting=True)                                          # a new record after the gap
             return
         if f.waiting:
-            f.start(self._context())
+            f.start()
             f.smoother.push(as_array(x_next))
             return
         if f.smoother.n == 0:
             f.smoother.push(as_array(x))
-        f.inputs.append(u)
         W = self._readout()
         for _, s in f.smoother.push(as_array(x_next)):
             s = torch.from_numpy(s).to(W.dtype)
             if f.previous is not None:
-                xs, us = f.previous, f.inputs.popleft()
-                f.context, phi = self.features_at(f.context, xs, us)
-                self.learner.update(W, phi, self.target(xs, us, s))
+                phi, u_j = f.pending.popleft()
+                self.learner.update(W, phi, self.target(f.previous, u_j, s))
             f.previous = s
 
     # ---------------------------------------------------------- trust
@@ -165,7 +159,7 @@ class LearnsResidual:
         tau = None if self.trust is None else self.trust.start(self.B_n_full.shape[1], self.B_n_full.dtype)
         self._set_tau(tau)
         if self.feed is not None:
-            self.feed.start(self._context())
+            self.feed.start()
 
     def _set_tau(self, tau: torch.Tensor | None) -> None:
         """Plan with ``B_n = B_n_full diag(tau)`` (``tau`` ``None``: the full ``B_n``)."""
@@ -233,6 +227,8 @@ class LearnsResidual:
         live = self.learner is not None and self.feed is None              # the learner takes this transition
         if live:
             self.learner.prepare(phi, self._readout())
+        elif self.feed is not None and not self.feed.waiting:               # ... or takes it smoothed, later
+            self.feed.pending.append((phi.clone(), u.clone()))
         if self.trust is not None:                                         # the residual predicted, a priori
             gain = self.learner.gain if live else None
             leverage = None if gain is None else gain[1] - self.learner.forgetting

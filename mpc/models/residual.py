@@ -113,9 +113,6 @@ class ResidualModel(LearnsResidual, DynamicsModel):
     def advance(self, x, u):
         return self.features.features(self.z(x, u))
 
-    def features_at(self, context, x, u):
-        return None, self.features.features(self.z(x, u))
-
     def _readout(self):
         return self.features.w_out
 
