@@ -32,12 +32,14 @@ from mpc.experiment.pipeline import (
     build_residual,
     collect_all,
     config_of,
+    denoises,
     esn_config,
     first_states,
     fit_esn,
     fit_readout,
     input_gains,
     learn_over_episodes,
+    online_data,
     scenario_for,
     smoothing_windows,
     start_inputs,
@@ -176,7 +178,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     print(f"run directory: {run_dir}")
     print(f"phase 1 cost {traj.cost:.2f}; residual rms {zero_rmse:.4f}; ESN train rmse {train_rmse:.4f}; "
           f"held-out rmse ({T - split} steps after {split}) {heldout:.4f}")
-    if cfg.fitting.denoise and cfg.control.online and cfg.control.online_data == OnlineData.MEASURED:
+    if denoises(cfg, sc) and cfg.control.online and online_data(cfg, sc) == OnlineData.MEASURED:
         print("note: the residual was learned from smoothed measurements, but the compensated loop will learn online "
               "from raw ones, whose noise biases it (--online-data smoothed, or --no-online)")
     if gains is not None:

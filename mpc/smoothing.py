@@ -33,7 +33,7 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
-from scipy.signal import savgol_coeffs, savgol_filter
+from scipy.signal import savgol_coeffs
 
 from .errors import ConfigError, NonFiniteError, ShapeError
 
@@ -41,10 +41,87 @@ from .errors import ConfigError, NonFiniteError, ShapeError
 ORDER, MIN_WINDOW, MAX_WINDOW = 3, 5, 61
 
 
-def smooth_measurements(Y, noise_std, *, target: float = 1.0,
+def _response(A, B, U) -> np.ndarray:
+    """The zero-state response ``v (len(U) + 1, n_x)`` of ``v_{t+1} = A v_t + B u_t``, ``v_0 = 0``."""
+    v = np.zeros((len(U) + 1, A.shape[0]))
+    for t in range(len(U)):
+        v[t + 1] = A @ v[t] + B @ U[t]
+    return v
+
+
+def window_terms(w: int, i: int, model=None) -> tuple[np.ndarray, np.ndarray | None]:
+    """The centred window of state ``i``: ``s_j = c . y_{j-h..j+h} + sum(g * u_{j-h..j+h-1})``,
+    ``h = (w - 1) / 2``: ``c (w,)`` the Savitzky-Golay weights and ``g (w - 1, n_u)`` (``None``
+    without a ``model``) the input terms that smooth ``y - v`` in place of ``y`` and add ``v_j``
+    back, ``v`` the response of ``model = (A, B)`` to the window's inputs from zero at its start."""
+    c = savgol_coeffs(w, ORDER, use="dot")
+    if model is None:
+        return c, None
+    A, B = model
+    h = (w - 1) // 2
+    H = [B]
+    for _ in range(w - 2):
+        H.append(A @ H[-1])
+    H = np.stack(H)[:, i, :]                                              # (w - 1, n_u): (A^r B)_i
+    g = np.zeros((w - 1, B.shape[1]))
+    for tp in range(w - 1):                                               # the input u_{j + t}
+        t = tp - h
+        if t <= -1:
+            g[tp] += H[-1 - t]                                            # its part of v_j
+        for m in range(t + 1, h + 1):                                     # ... less that of sum c_m v_{j+m}
+            g[tp] -= c[m + h] * H[m - 1 - t]
+    return c, g
+
+
+def _edge(y, U, i: int, model) -> np.ndarray:
+    """State ``i`` over one window at a record's edge: the cubic fitted to ``y - v`` (``v`` the
+    model's response from zero at the window's start; 0 without a model), plus ``v``."""
+    v = np.zeros(len(y)) if model is None else _response(*model, U)[:, i]
+    t = np.arange(len(y), dtype=float)
+    return np.polynomial.polynomial.polyval(t, np.polynomial.polynomial.polyfit(t, y - v, ORDER)) + v
+
+
+def smooth_state(y, i: int, w: int, U=None, model=None) -> np.ndarray:
+    """State ``i``'s record ``y (T,)`` smoothed by window ``w`` (see :func:`window_terms`; at the
+    record's first and last ``h`` samples the cubic fitted over its first and last window, as
+    ``scipy.signal.savgol_filter(mode="interp")``, which this is without a ``model``). ``U (T - 1,
+    n_u)``: the inputs between the samples, needed with a model."""
+    T, h = len(y), (w - 1) // 2
+    c, g = window_terms(w, i, model)
+    s = np.lib.stride_tricks.sliding_window_view(y, w) @ c                # (T - w + 1,): samples h .. T-1-h
+    if g is not None:
+        s = s + np.einsum("jtu,tu->j", np.lib.stride_tricks.sliding_window_view(U, (w - 1, U.shape[1]))[:, 0], g)
+    out = np.empty(T)
+    out[h:T - h] = s
+    Uw = None if model is None else U
+    out[:h] = _edge(y[:w], None if Uw is None else Uw[:w - 1], i, model)[:h]
+    out[T - h:] = _edge(y[T - w:], None if Uw is None else Uw[T - w:T - 1], i, model)[w - h:]
+    return out
+
+
+def _check_model(model, n_x: int, U, T: int):
+    if model is None:
+        return None
+    A, B = (np.asarray(m, dtype=float) for m in model)
+    if A.shape != (n_x, n_x) or B.ndim != 2 or B.shape[0] != n_x:
+        raise ShapeError(f"model must be (A (n_x, n_x), B (n_x, n_u)) with n_x = {n_x}, got shapes "
+                         f"{A.shape}, {B.shape}")
+    if U is not None and np.shape(U) != (T - 1, B.shape[1]):
+        raise ShapeError(f"U must hold the inputs between the samples, ({T - 1}, {B.shape[1]}), got {np.shape(U)}")
+    if U is None:
+        raise ShapeError("smoothing with a model needs the inputs U between the samples")
+    return A, B
+
+
+def smooth_measurements(Y, noise_std, *, U=None, model=None, target: float = 1.0,
                         max_window: int = MAX_WINDOW) -> tuple[np.ndarray, np.ndarray]:
     """Smooth the measured states ``Y (T, n_x)`` whose sensor noise has standard deviation
     ``noise_std`` (a number, or one per state; 0 leaves that state as it is).
+
+    With ``model = (A, B)`` (a linear model's matrices) and the inputs ``U (T - 1, n_u)`` between
+    the samples, what is smoothed is ``y`` less the model's response to the inputs within each
+    window, which is added back: a state that an input moves within a step keeps that step, and
+    the smoothed record does not carry an input's effect to the samples before it.
 
     Returns ``(S (T, n_x), windows (n_x,))``: the smoothed states and each state's window (0 where
     it was left as measured). ``target`` is the share of each state's noise variance the smoothing
@@ -63,6 +140,8 @@ def smooth_measurements(Y, noise_std, *, target: float = 1.0,
         raise ConfigError(f"noise_std must be a finite number >= 0 or one per state ({Y.shape[1]}), got {noise_std!r}")
     if isinstance(target, bool) or not isinstance(target, (int, float)) or not 0 < target < float("inf"):
         raise ConfigError(f"target must be a finite number > 0, got {target!r}")
+    model = _check_model(model, Y.shape[1], U, Y.shape[0])
+    U = None if model is None else np.asarray(U, dtype=float)
     S, windows = Y.copy(), np.zeros(Y.shape[1], dtype=int)
     widest = min(int(max_window), Y.shape[0] if Y.shape[0] % 2 else Y.shape[0] - 1)
     for i, sigma in enumerate(std):
@@ -70,65 +149,89 @@ def smooth_measurements(Y, noise_std, *, target: float = 1.0,
             continue
         allowed = target * sigma ** 2
         for w in range(MIN_WINDOW, widest + 1, 2):                         # the residual grows with w
-            s = savgol_filter(Y[:, i], w, ORDER, mode="interp")
+            s = smooth_state(Y[:, i], i, w, U, model)
             if np.mean((Y[:, i] - s) ** 2) > allowed:
                 break
             S[:, i], windows[i] = s, w
     return S, windows
 
 
-def record_windows(records, noise_std) -> np.ndarray:
-    """The windows ``(n_x,)`` for smoothing online like the records ``[(T_r, n_x), ...]`` were
-    smoothed: each state's narrowest over the records (0, as measured, if any record left it)."""
-    return np.min([smooth_measurements(Y, noise_std)[1] for Y in records], axis=0)
+def record_windows(records, noise_std, *, inputs=None, model=None) -> np.ndarray:
+    """The windows ``(n_x,)`` for smoothing online like the records ``[(T_r, n_x), ...]`` (with their
+    ``inputs [(T_r - 1, n_u), ...]`` where there is a ``model``) were smoothed: each state's narrowest
+    over the records (0, as measured, if any record left it)."""
+    inputs = [None] * len(records) if inputs is None else inputs
+    return np.min([smooth_measurements(Y, noise_std, U=U, model=model)[1] for Y, U in zip(records, inputs)], axis=0)
 
 
 class LaggedSmoother:
     r"""Each state smoothed as :func:`smooth_measurements` smooths a whole record (the same values),
     ``lag`` steps late: once sample ``k`` is pushed, sample ``k - lag`` is smoothed by its centred
-    window ``s_{j,i} = sum_m c_{i,m} y_{j+m,i}``, ``|m| <= (w_i - 1) / 2``. The first ``lag + 1``
-    samples come together when ``2 lag + 1`` are in, from the polynomial fitted over the first window
-    (``mode="interp"``). A window of 0 takes the sample as measured.
+    window (:func:`window_terms`). The first ``lag + 1`` samples come together when ``2 lag + 1``
+    are in, those before a state's first centred window from the cubic fitted over it. A window of
+    0 takes the sample as measured.
 
     Args:
         windows: one odd window >= 5 per state, or 0.
+        model: ``(A, B)`` whose response to the inputs is taken out before smoothing, or ``None``.
 
-    Shape: :meth:`push` takes ``y (n_x,)`` and returns the newly smoothed ``[(j, s_j (n_x,)), ...]``.
+    Shape: :meth:`push` takes ``y (n_x,)`` and the input ``u (n_u,)`` that led to it from the
+    previous sample (``None`` for the first), and returns the newly smoothed ``[(j, s_j (n_x,)), ...]``.
     """
 
-    def __init__(self, windows) -> None:
+    def __init__(self, windows, model=None) -> None:
         w = np.asarray(windows)
         if w.ndim != 1 or not np.issubdtype(w.dtype, np.integer) or \
                 not all(v == 0 or (v >= MIN_WINDOW and v % 2) for v in w.tolist()):
             raise ConfigError(f"windows must be one int per state, each 0 or odd and >= {MIN_WINDOW}, got "
                               f"{np.asarray(windows).tolist()}")
         self.windows = w.astype(int)
+        self.model = None if model is None else tuple(np.asarray(m, dtype=float) for m in model)
+        if self.model is not None and self.model[0].shape != (len(w), len(w)):
+            raise ShapeError(f"model A must be ({len(w)}, {len(w)}), got {self.model[0].shape}")
         self.half = (np.maximum(self.windows, 1) - 1) // 2                # (n_x,)
         self.lag = int(self.half.max(initial=0))
-        self.coeffs = [savgol_coeffs(v, ORDER, use="dot") if v else None for v in self.windows.tolist()]
+        self.terms = [window_terms(v, i, self.model) if v else None for i, v in enumerate(self.windows.tolist())]
         self.reset()
 
     def reset(self) -> None:
         """Forget every sample: a new record starts."""
         self.buffer: deque = deque(maxlen=2 * self.lag + 1)
+        self.inputs: deque = deque(maxlen=2 * self.lag)
         self.n = 0
 
-    def push(self, y) -> list[tuple[int, np.ndarray]]:
+    def _centred(self, Y, U, p: int, i: int) -> float:
+        c, g = self.terms[i]
+        h = self.half[i]
+        out = c @ Y[p - h:p + h + 1, i]
+        return out if g is None else out + float(np.sum(g * U[p - h:p + h]))
+
+    def push(self, y, u=None) -> list[tuple[int, np.ndarray]]:
+        if self.n and self.model is not None:
+            if u is None:
+                raise ShapeError("a smoother with a model needs the input that led to each sample after the first")
+            self.inputs.append(np.asarray(u, dtype=float))
+        elif self.n and self.lag:
+            self.inputs.append(np.zeros(0))
         self.buffer.append(np.asarray(y, dtype=float))
         self.n += 1
         size = 2 * self.lag + 1
         if self.n < size:
             return []
-        B = np.stack(self.buffer)                                         # (2 lag + 1, n_x), oldest first
+        Y = np.stack(self.buffer)                                         # (2 lag + 1, n_x), oldest first
+        U = np.stack(self.inputs) if self.model is not None and self.lag else None
         if self.n == size:                                                # the start, as on a whole record
-            S = B.copy()
+            S = Y[:self.lag + 1].copy()
             for i, v in enumerate(self.windows.tolist()):
-                if v:
-                    S[:, i] = savgol_filter(B[:, i], v, ORDER, mode="interp")
-            return [(j, S[j]) for j in range(self.lag + 1)]
-        s = B[self.lag].copy()
-        for i, c in enumerate(self.coeffs):
-            if c is not None:
+                if not v:
+                    continue
                 h = self.half[i]
-                s[i] = c @ B[self.lag - h:self.lag + h + 1, i]
+                S[:h, i] = _edge(Y[:v, i], None if U is None else U[:v - 1], i, self.model)[:h]
+                for p in range(h, self.lag + 1):
+                    S[p, i] = self._centred(Y, U, p, i)
+            return [(j, S[j]) for j in range(self.lag + 1)]
+        s = Y[self.lag].copy()
+        for i, v in enumerate(self.windows.tolist()):
+            if v:
+                s[i] = self._centred(Y, U, self.lag, i)
         return [(self.n - 1 - self.lag, s)]

@@ -384,7 +384,8 @@ def test_learning_over_episodes_adds_data_each_episode():
 
 
 def test_cross_validated_ridge_reaches_the_online_learner():
-    cfg = tiny(steps=20, reservoir_size=30, train_states="all", ridge_select="cv", measurement_noise=0.02)
+    cfg = tiny(steps=20, reservoir_size=30, train_states="all", ridge_select="cv", measurement_noise=0.02,
+               online_data="measured")
     sc = scenario_for(cfg)
     trajs, Zs, Ys = collect_all(cfg, sc)
     esn = build_residual(cfg, sc, Zs)

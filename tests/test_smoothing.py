@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from scipy.signal import savgol_filter
+from scipy.signal import savgol_coeffs, savgol_filter
 
 from esn_torch import ESN, RLS
 from mpc import CompensatedModel
@@ -13,16 +13,19 @@ from mpc.errors import ConfigError, NonFiniteError, ShapeError
 from mpc.experiment import ExperimentConfig, ResultWarning
 from mpc.experiment.pipeline import (
     collect_all,
+    denoises,
     fit_esn,
     for_learning,
+    input_response,
     learned_states,
     make_compensated,
+    online_data,
     residual_data,
     scenario_for,
     smoothing_windows,
 )
 from mpc.experiment.scenarios import physical
-from mpc.smoothing import MIN_WINDOW, ORDER, LaggedSmoother, smooth_measurements
+from mpc.smoothing import MIN_WINDOW, ORDER, LaggedSmoother, smooth_measurements, smooth_state, window_terms
 
 TINY = dict(steps=30, horizon=4, reservoir_size=20, washout=2, oracle_sqp_iters=3, backend="osqp")
 
@@ -89,15 +92,22 @@ def test_bad_input_is_refused_with_what_was_expected():
         smooth_measurements(Y, 0.1, target=0)
 
 
-def test_the_pipeline_learns_from_smoothed_measurements_when_asked_and_refuses_it_without_noise():
-    noisy = ExperimentConfig().replace(**TINY, measurement_noise=0.02)
-    with pytest.raises(ConfigError, match="needs measurement_noise > 0"):
-        scenario_for(noisy.replace(measurement_noise=0.0, denoise=True))
-    sc = scenario_for(noisy)
-    assert all(t.smoothed is None for t in collect_all(noisy, sc)[0])   # off by default
+def test_under_measurement_noise_the_pipeline_learns_from_smoothed_targets_by_default():
+    clean = ExperimentConfig().replace(**TINY)
+    noisy = clean.replace(measurement_noise=0.02)
+    sc_clean, sc = scenario_for(clean), scenario_for(noisy)
+    assert not denoises(clean, sc_clean) and online_data(clean, sc_clean) == "measured"
+    assert denoises(noisy, sc) and online_data(noisy, sc) == "smoothed"
+    assert not denoises(noisy.replace(denoise=False), sc)
+    assert online_data(noisy.replace(online_data="measured"), sc) == "measured"
+    assert online_data(noisy.replace(online=False), sc) == "measured"
+    for bad in (dict(denoise=True), dict(online_data="smoothed")):
+        with pytest.raises(ConfigError, match="needs measurement_noise > 0"):
+            scenario_for(clean.replace(**bad))
+    assert all(t.smoothed is None for t in collect_all(clean, sc_clean)[0])
+    assert all(t.smoothed is None for t in collect_all(noisy.replace(denoise=False), sc)[0])
 
-    cfg = noisy.replace(denoise=True)
-    trajs, Zs, Ys = collect_all(cfg, sc)
+    trajs, Zs, Ys = collect_all(noisy, sc)
     tr = trajs[0]
     assert tr.smoothed is not None and tr.smoothed.shape == tr.measured.shape
     assert not np.array_equal(tr.smoothed, tr.measured)
@@ -107,12 +117,17 @@ def test_the_pipeline_learns_from_smoothed_measurements_when_asked_and_refuses_i
     torch.testing.assert_close(Z, torch.cat([M[:len(U)], U], dim=-1) @ sc.B_z.T)
     torch.testing.assert_close(Y, (X[1:len(U) + 1] - sc.nominal.stage(X[:len(U)], U)) @ torch.linalg.pinv(sc.B_n).T)
     torch.testing.assert_close(Zs[0], Z)
-    fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
-    assert make_compensated(cfg.replace(online=False), sc, fitted.net, fitted.stats, Ys).model.learner is None
+    # the nominal model's response to the inputs is taken out of each window (a linear nominal model)
+    S, _ = smooth_measurements(tr.measured, 0.02 * sc.state_range, U=tr.u, model=input_response(sc))
+    np.testing.assert_array_equal(tr.smoothed, S)
+    fitted = fit_esn(noisy, sc, Zs, Ys, trajs=trajs)
+    windows = smoothing_windows(noisy, sc, trajs)
+    assert make_compensated(noisy, sc, fitted.net, fitted.stats, Ys, windows).model.feed is not None
+    assert make_compensated(noisy.replace(online=False), sc, fitted.net, fitted.stats, Ys).model.learner is None
 
 
 def test_a_record_with_a_non_finite_measurement_is_learned_from_as_measured_with_a_warning():
-    cfg = ExperimentConfig().replace(**TINY, measurement_noise=0.02, denoise=True)
+    cfg = ExperimentConfig().replace(**TINY, measurement_noise=0.02)
     sc = scenario_for(cfg)
     trajs, _, _ = collect_all(cfg, sc)
     measured = trajs[0].measured.copy()
@@ -215,14 +230,71 @@ def test_learning_from_smoothed_measurements_is_refused_where_it_cannot_work():
         no_learner.learn_from_smoothed([5, 5])
     with pytest.raises(ConfigError, match="needs --online"):
         ExperimentConfig().replace(online=False, online_data="smoothed")
-    with pytest.raises(ConfigError, match="needs measurement_noise"):
-        scenario_for(ExperimentConfig().replace(**TINY, online_data="smoothed"))
-    cfg = ExperimentConfig().replace(**TINY, measurement_noise=0.02, online_data="smoothed")
+    cfg = ExperimentConfig().replace(**TINY, measurement_noise=0.02)
     sc = scenario_for(cfg)
     trajs, Zs, Ys = collect_all(cfg, sc)
     fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+    with pytest.warns(ResultWarning, match="raw measurements"):
+        assert make_compensated(cfg, sc, fitted.net, fitted.stats, Ys).model.feed is None
     with pytest.raises(ConfigError, match="smoothing windows"):
-        make_compensated(cfg, sc, fitted.net, fitted.stats, Ys)
+        make_compensated(cfg.replace(online_data="smoothed"), sc, fitted.net, fitted.stats, Ys)
     windows = smoothing_windows(cfg, sc, trajs)
     ctrl = make_compensated(cfg, sc, fitted.net, fitted.stats, Ys, windows)
     assert ctrl.model.feed is not None and list(ctrl.model.feed.smoother.windows) == windows
+
+
+def _linear_record(T=200, seed=4):
+    rng = np.random.default_rng(seed)
+    A = np.array([[0.95, 0.1, 0.0], [0.0, 0.85, 0.1], [0.0, 0.0, 0.6]])
+    B = np.array([[0.0], [0.05], [0.4]])
+    U = np.repeat(rng.uniform(-1, 1, (T // 10, 1)), 10, axis=0)[:T - 1]   # steps every 10 samples
+    X = np.zeros((T, 3))
+    for k in range(T - 1):
+        X[k + 1] = A @ X[k] + B @ U[k]
+    return A, B, U, X
+
+
+def test_with_a_model_the_window_smooths_the_measurements_less_the_models_response_to_its_inputs():
+    A, B, U, X = _linear_record()
+    Y = X + np.random.default_rng(0).standard_normal(X.shape) * 0.01
+    w, i, j = 11, 2, 57
+    h = (w - 1) // 2
+    c, g = window_terms(w, i, (A, B))
+    v = np.zeros((w, 3))                                                 # by simulation, from the window's start
+    for t in range(w - 1):
+        v[t + 1] = A @ v[t] + B @ U[j - h + t]
+    by_hand = v[h, i] + savgol_coeffs(w, ORDER, use="dot") @ (Y[j - h:j + h + 1, i] - v[:, i])
+    assert c @ Y[j - h:j + h + 1, i] + np.sum(g * U[j - h:j + h]) == pytest.approx(by_hand, abs=1e-12)
+    np.testing.assert_allclose(smooth_state(Y[:, i], i, w, U, (A, B))[j], by_hand, atol=1e-12)
+    # without a model, scipy's own filter
+    np.testing.assert_allclose(smooth_state(Y[:, i], i, w), savgol_filter(Y[:, i], w, ORDER, mode="interp"),
+                               atol=1e-12)
+
+
+def test_an_input_step_survives_smoothing_with_the_model_and_is_smeared_without_it():
+    A, B, U, X = _linear_record()
+    for i in range(3):
+        with_model = np.abs(smooth_state(X[:, i], i, 21, U, (A, B)) - X[:, i]).max()
+        without = np.abs(smooth_state(X[:, i], i, 21) - X[:, i]).max()
+        assert with_model < 0.2 * without
+
+
+def test_the_lagged_smoother_with_a_model_gives_the_whole_record_smoothing():
+    A, B, U, X = _linear_record()
+    Y = X + np.random.default_rng(1).standard_normal(X.shape) * [0.01, 0.005, 0.02]
+    S, windows = smooth_measurements(Y, [0.01, 0.005, 0.02], U=U, model=(A, B))
+    assert windows.min() > 0
+    sm = LaggedSmoother(windows, (A, B))
+    out = []
+    for k in range(len(Y)):
+        out += sm.push(Y[k], None if k == 0 else U[k - 1])
+    assert [j for j, _ in out] == list(range(len(Y) - sm.lag))
+    np.testing.assert_allclose(np.stack([s for _, s in out]), S[:len(out)], atol=1e-12)
+    pushed = LaggedSmoother(windows, (A, B))
+    pushed.push(Y[0])
+    with pytest.raises(ShapeError, match="the input that led"):
+        pushed.push(Y[1])
+    with pytest.raises(ShapeError, match="inputs U"):
+        smooth_measurements(Y, 0.01, model=(A, B))
+    with pytest.raises(ShapeError, match=r"\(199, 1\)"):
+        smooth_measurements(Y, 0.01, U=U[:-1], model=(A, B))

@@ -112,10 +112,12 @@ class FitConfig:
         choices=InputRidgeSelect)
     washout: int = _f(0, "steps dropped at the start of each training sequence (the paper: 10, for a reservoir "
                          "started from zero; a warm start needs none)")
-    denoise: bool = _f(False, "learn the residual's targets from the phase-1 measurements smoothed (mpc.smoothing: "
-                              "each state by the widest Savitzky-Golay window that removes no more than its sensor "
-                              "noise; the inputs stay as measured), against the bias that noisy measurements give "
-                              "a learned residual; needs measurement noise (docs/benchmarks.md)")
+    denoise: bool | None = _f(None, "learn the residual's targets from the phase-1 measurements smoothed "
+                                    "(mpc.smoothing: each state, less the nominal model's response to the inputs, "
+                                    "by the widest Savitzky-Golay window that removes no more than its sensor noise; "
+                                    "the inputs stay as measured), against the bias that noisy measurements give a "
+                                    "learned residual (default: on where the scenario has measurement noise, which "
+                                    "it needs)", type=bool)
     fit: Fit = _f(Fit.RIDGE, "readout fit: 'ridge' (closed form) or 'sgd' (Adam)", choices=Fit)
     sgd_epochs: int = _f(2000, "epochs of the SGD fit")
     sgd_lr: float = _f(1e-2, "Adam learning rate of the SGD fit")
@@ -134,7 +136,7 @@ class FitConfig:
         ReservoirSelect.parse("reservoir_select", self.reservoir_select)
         InputRidgeSelect.parse("input_ridge_select", self.input_ridge_select)
         check_int("washout", self.washout, 0)
-        _bool("denoise", self.denoise)
+        _optional("denoise", self.denoise, _bool)
         Fit.parse("fit", self.fit)
         check_int("sgd_epochs", self.sgd_epochs, 1)
         check_positive("sgd_lr", self.sgd_lr)
@@ -201,10 +203,11 @@ class ControlConfig:
                                   "once the planned inputs move less than this fraction of it (0 = no such test)")
     online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop (under measurement "
                             "noise see --online-data)")
-    online_data: OnlineData = _f(OnlineData.MEASURED, "what the online RLS learns from: 'measured' (each transition "
-                                 "as measured) or 'smoothed' (each transition's target from the measurements smoothed "
-                                 "online as --denoise smooths phase 1, half the widest window late; needs "
-                                 "measurement noise)", choices=OnlineData)
+    online_data: OnlineData | None = _f(None, "what the online RLS learns from: 'measured' (each transition as "
+                                        "measured) or 'smoothed' (each transition's target from the measurements "
+                                        "smoothed online as --denoise smooths phase 1, half the widest window late; "
+                                        "needs measurement noise). Default: 'smoothed' where the scenario has "
+                                        "measurement noise, 'measured' elsewhere", choices=OnlineData)
     forgetting: float = _f(1.0, "RLS forgetting factor in (0, 1] for the online updates")
     trust: TrustRule = _f(TrustRule.CHECKED, "how far the compensated model's plan leans on the residual, a weight per "
                                "output in [0, 1] earned online: 'horizon' (the weight whose open-loop predictions "
@@ -249,7 +252,7 @@ class ControlConfig:
         check_positive("sqp_tol", self.sqp_tol, allow_zero=True)
         check_positive("sqp_rel_tol", self.sqp_rel_tol, allow_zero=True)
         _bool("online", self.online)
-        OnlineData.parse("online_data", self.online_data)
+        _optional("online_data", self.online_data, OnlineData.parse)
         if self.online_data == OnlineData.SMOOTHED and not self.online:
             raise ConfigError("online_data 'smoothed' is what the online learner learns from, so it needs --online",
                               field="online_data")

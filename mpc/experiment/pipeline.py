@@ -133,7 +133,7 @@ def dither(sc: Scenario, amplitude: float, hold: int, seed: int):
 
 def collect_all(cfg: ExperimentConfig, sc: Scenario, callback=None) -> tuple[list[Trajectory], list, list]:
     """Phase 1 from every training start (``cfg.train_states``): trajectories and ``(Z_i, Y_i)``, the
-    measurements smoothed first with ``cfg.fitting.denoise`` (``Trajectory.smoothed``)."""
+    measurements smoothed first where :func:`denoises` (``Trajectory.smoothed``)."""
     trajs, Zs, Ys = [], [], []
     for i, x0 in enumerate(sc.training_states(cfg.train_states)):
         tr = collect(sc, None if callback is None else (lambda k, rec, i=i: callback(i, k, rec)), x0,
@@ -148,29 +148,54 @@ def collect_all(cfg: ExperimentConfig, sc: Scenario, callback=None) -> tuple[lis
 
 def for_learning(cfg: ExperimentConfig, sc: Scenario, traj: Trajectory) -> Trajectory:
     """``traj`` with its measurements smoothed (``Trajectory.smoothed``, by
-    :func:`mpc.smoothing.smooth_measurements` with the scenario's sensor noise) with
-    ``cfg.fitting.denoise``; ``traj`` itself elsewhere, and where a measurement is not finite (with a
+    :func:`mpc.smoothing.smooth_measurements` with the scenario's sensor noise) where
+    :func:`denoises`; ``traj`` itself elsewhere, and where a measurement is not finite (with a
     warning)."""
-    if not cfg.fitting.denoise or traj.measured is None:
+    if not denoises(cfg, sc) or traj.measured is None:
         return traj
     if not np.all(np.isfinite(traj.measured)):
         warnings.warn(f"scenario {sc.name}: a phase-1 record holds non-finite measurements, so it is learned "
                       "from as measured, not smoothed", ResultWarning, stacklevel=2)
         return traj
-    S, _ = smooth_measurements(traj.measured, sc.measurement_noise * sc.state_range)
+    S, _ = smooth_measurements(traj.measured[:len(traj.u) + 1], sc.measurement_noise * sc.state_range, U=traj.u,
+                               model=input_response(sc))
     return replace(traj, smoothed=S)
 
 
-def smoothing_windows(cfg: ExperimentConfig, sc: Scenario, trajs) -> list[int] | None:
-    """The windows the online learner smooths with where ``cfg.control.online_data`` is
-    ``"smoothed"`` (:func:`mpc.smoothing.record_windows` over the phase-1 measurements), else ``None``."""
-    if cfg.control.online_data != OnlineData.SMOOTHED:
+def input_response(sc: Scenario) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(A, B)`` of the scenario's nominal model where it is linear (a :class:`~mpc.LinearModel`), whose
+    response to the inputs the smoothing takes out before it smooths (:mod:`mpc.smoothing`); else ``None``."""
+    A, B = getattr(sc.nominal, "A", None), getattr(sc.nominal, "B", None)
+    if not (isinstance(A, torch.Tensor) and isinstance(B, torch.Tensor)):
         return None
-    records = [t.measured for t in trajs if t.measured is not None and np.all(np.isfinite(t.measured))]
-    if not records:
+    return A.detach().cpu().double().numpy(), B.detach().cpu().double().numpy()
+
+
+def denoises(cfg: ExperimentConfig, sc: Scenario) -> bool:
+    """Whether phase 2 learns its targets from smoothed measurements: ``cfg.fitting.denoise``, by
+    default where the scenario has measurement noise."""
+    return bool(sc.measurement_noise) if cfg.fitting.denoise is None else cfg.fitting.denoise
+
+
+def online_data(cfg: ExperimentConfig, sc: Scenario) -> OnlineData:
+    """What the online learner learns from: ``cfg.control.online_data``, by default ``"smoothed"``
+    where the scenario has measurement noise and ``"measured"`` elsewhere."""
+    if cfg.control.online_data is not None:
+        return OnlineData(cfg.control.online_data)
+    return OnlineData.SMOOTHED if sc.measurement_noise and cfg.control.online else OnlineData.MEASURED
+
+
+def smoothing_windows(cfg: ExperimentConfig, sc: Scenario, trajs) -> list[int] | None:
+    """The windows the online learner smooths with where :func:`online_data` is ``"smoothed"``
+    (:func:`mpc.smoothing.record_windows` over the phase-1 measurements), else ``None``."""
+    if online_data(cfg, sc) != OnlineData.SMOOTHED:
+        return None
+    kept = [t for t in trajs if t.measured is not None and np.all(np.isfinite(t.measured))]
+    if not kept:
         raise ConfigError("online_data 'smoothed' needs a finite phase-1 record of measurements to choose its windows",
                           field="online_data")
-    return record_windows(records, sc.measurement_noise * sc.state_range).tolist()
+    return record_windows([t.measured[:len(t.u) + 1] for t in kept], sc.measurement_noise * sc.state_range,
+                          inputs=[t.u for t in kept], model=input_response(sc)).tolist()
 
 
 def learned_states(traj: Trajectory) -> np.ndarray:
@@ -589,11 +614,17 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
                                  jacobians=c.jacobians, shooting=c.shooting, learner=learner,
                                  u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64), trust=trust,
                                  input_gain_floor=c.input_gain_floor)
-    if c.online_data == OnlineData.SMOOTHED:
+    if learner is not None and online_data(cfg, sc) == OnlineData.SMOOTHED:
+        if windows is None and cfg.control.online_data is not None:
+            raise ConfigError("online_data 'smoothed' needs the smoothing windows of the phase-1 records: pass "
+                              "windows=smoothing_windows(cfg, sc, trajs)", field="online_data")
         if windows is None:
-            raise ConfigError("online_data 'smoothed' needs the smoothing windows of the phase-1 records "
-                              "(pipeline.smoothing_windows)", field="online_data")
-        model.learn_from_smoothed(windows)
+            warnings.warn(f"scenario {sc.name}: under measurement noise the online learner learns from smoothed "
+                          "targets, which needs the phase-1 records' smoothing windows; without them it learns from "
+                          "the raw measurements (pass windows=smoothing_windows(cfg, sc, trajs))", ResultWarning,
+                          stacklevel=2)
+        else:
+            model.learn_from_smoothed(windows, input_response(sc))
     return MPCController(model, sc.settings, sc.reference, sqp_iters=c.sqp_iters, sqp_tol=c.sqp_tol,
                          sqp_rel_tol=c.sqp_rel_tol, terminal_model=sc.nominal,
                          fallback=nominal_controller(sc), prepare_ahead=c.prepares,

@@ -47,8 +47,8 @@ class SmoothedFeed:
     a :class:`~mpc.smoothing.LaggedSmoother`, the live features and inputs of the transitions not yet
     learned from (``smoother.lag`` steps of them) and the last smoothed state."""
 
-    def __init__(self, windows) -> None:
-        self.smoother = LaggedSmoother(windows)
+    def __init__(self, windows, model=None) -> None:
+        self.smoother = LaggedSmoother(windows, model)
         self.start()
 
     def start(self, waiting: bool = False) -> None:
@@ -120,14 +120,15 @@ class LearnsResidual:
         self.feed: SmoothedFeed | None = None
         self._start_run()
 
-    def learn_from_smoothed(self, windows) -> None:
+    def learn_from_smoothed(self, windows, model=None) -> None:
         """Let the learner learn with targets from the measurements smoothed by ``windows`` (one per
-        state, as :class:`~mpc.smoothing.LaggedSmoother` takes them; ``None``: as measured again)."""
+        state) and ``model`` (``(A, B)`` or ``None``), as :class:`~mpc.smoothing.LaggedSmoother` takes
+        them; ``windows=None``: as measured again."""
         if windows is not None and self.learner is None:
             raise ConfigError("learning from smoothed measurements needs a learner (online learning)", field="online")
         if windows is not None and len(windows) != self.n_x:
             raise ShapeError(f"windows must be one per state ({self.n_x}), got {list(windows)}")
-        self.feed = None if windows is None else SmoothedFeed(windows)
+        self.feed = None if windows is None else SmoothedFeed(windows, model)
         self._start_run()
 
     def _learn_smoothed(self, ok: bool, x, u, x_next) -> None:
@@ -145,7 +146,7 @@ class LearnsResidual:
         if f.smoother.n == 0:
             f.smoother.push(as_array(x))
         W = self._readout()
-        for _, s in f.smoother.push(as_array(x_next)):
+        for _, s in f.smoother.push(as_array(x_next), as_array(u)):
             s = torch.from_numpy(s).to(W.dtype)
             if f.previous is not None:
                 phi, u_j = f.pending.popleft()
