@@ -207,6 +207,8 @@ class LaggedSmoother:
         return out if g is None else out + float(np.sum(g * U[p - h:p + h]))
 
     def push(self, y, u=None) -> list[tuple[int, np.ndarray]]:
+        """Take the measured ``y (n_x,)`` and the input ``u (n_u,)`` that led to it (``None`` for the
+        first sample); return the samples smoothed by it, ``[(j, s_j (n_x,)), ...]``."""
         if self.n and self.model is not None:
             if u is None:
                 raise ShapeError("a smoother with a model needs the input that led to each sample after the first")
