@@ -27,7 +27,16 @@ from mpc.experiment.checkpoint import CheckpointError, load_checkpoint
 from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
 from mpc.experiment.config import ExperimentConfig, OneLineParser
 from mpc.experiment.montecarlo import jobs_for_test_set, run_jobs, summarise
-from mpc.experiment.pipeline import CONTROLLERS, baseline_gap, build_residual, evaluate, scenario_for, start_inputs
+from mpc.experiment.pipeline import (
+    CONTROLLERS,
+    baseline_gap,
+    build_residual,
+    denoises,
+    evaluate,
+    online_data,
+    scenario_for,
+    start_inputs,
+)
 from mpc.experiment.runs import RunDirError, latest_run, write_json
 from mpc.experiment.tblog import EVALUATE_SUFFIX, RunLog, final_metrics
 from mpc.loop import TRUST_OFF
@@ -148,7 +157,9 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
                  for n in CONTROLLERS}
     ev = evaluate(cfg, sc, esn, stats, Y, callbacks=callbacks, windows=windows)
     bar.close()
-    metrics = {"scenario": cfg.scenario, "steps": sc.steps, "online": cfg.control.online}
+    metrics = {"scenario": cfg.scenario, "steps": sc.steps, "online": cfg.control.online,
+               "online_data": online_data(cfg, sc).value if cfg.control.online else None,
+               "denoised": denoises(cfg, sc)}
     metrics.update({name: ev[name].summary() for name in CONTROLLERS})
     metrics["recovered_fraction"] = ev.recovered_fraction
     metrics["diverged"] = [n for n in CONTROLLERS if ev[n].diverged]

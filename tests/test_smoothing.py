@@ -238,6 +238,8 @@ def test_learning_from_smoothed_measurements_is_refused_where_it_cannot_work():
         assert make_compensated(cfg, sc, fitted.net, fitted.stats, Ys).model.feed is None
     with pytest.raises(ConfigError, match="smoothing windows"):
         make_compensated(cfg.replace(online_data="smoothed"), sc, fitted.net, fitted.stats, Ys)
+    with pytest.raises(ConfigError, match="online-data measured"):
+        make_compensated(cfg.replace(trust_leverage=1.0), sc, fitted.net, fitted.stats, Ys, [5, 5])
     windows = smoothing_windows(cfg, sc, trajs)
     ctrl = make_compensated(cfg, sc, fitted.net, fitted.stats, Ys, windows)
     assert ctrl.model.feed is not None and list(ctrl.model.feed.smoother.windows) == windows

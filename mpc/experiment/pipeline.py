@@ -615,6 +615,10 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
                                  u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64), trust=trust,
                                  input_gain_floor=c.input_gain_floor)
     if learner is not None and online_data(cfg, sc) == OnlineData.SMOOTHED:
+        if c.trust_leverage:
+            raise ConfigError("trust_leverage weighs the trust by the RLS covariance at the live transition's features, "
+                              "which a learner of smoothed targets takes later: set --online-data measured with it",
+                              field="trust_leverage")
         if windows is None and cfg.control.online_data is not None:
             raise ConfigError("online_data 'smoothed' needs the smoothing windows of the phase-1 records: pass "
                               "windows=smoothing_windows(cfg, sc, trajs)", field="online_data")
