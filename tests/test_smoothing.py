@@ -196,9 +196,11 @@ def test_a_learner_of_smoothed_measurements_takes_the_live_features_and_the_smoo
     phis = [ref.advance(Ymeas[k], U[k]).clone() for k in range(T)]      # what the readout saw live
     lag = (windows.max() - 1) // 2
     St = torch.as_tensor(S)
-    for j in range(T - lag):                                            # transitions j -> j + 1 smoothed by now
+    # transitions j -> j + 1 smoothed by the last measurement, less the one it completed: learned at the
+    # next expect, once the next input is out
+    for j in range(T - lag - 1):
         ref.learner.update(ref.esn.w_out, phis[j], ref.target(St[j], U[j], St[j + 1]))
-    assert model.learner.updates == ref.learner.updates == T - lag
+    assert model.learner.updates == ref.learner.updates == T - lag - 1
     torch.testing.assert_close(model.esn.w_out, ref.esn.w_out, rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(model.state, ref.state)                 # the live reservoir as without smoothing
 
@@ -216,8 +218,9 @@ def test_a_non_finite_measurement_restarts_the_smoothed_record_and_learns_nothin
         model.observe(ys[k], u, ys[k + 1])
     assert torch.isfinite(model.esn.w_out).all()
     # 10 finite samples before the gap (7 transitions smoothed by the 2-step lag); after it the record
-    # restarts at the measurement after the first finite one, 18 samples (15)
-    assert model.learner.updates == 7 + 15
+    # restarts at the measurement after the first finite one, 18 samples (15, the last learned at the
+    # next expect)
+    assert model.learner.updates == 7 + 14
 
 
 def test_learning_from_smoothed_measurements_is_refused_where_it_cannot_work():

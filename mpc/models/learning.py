@@ -44,11 +44,13 @@ class Expected:
 
 class SmoothedFeed:
     """The transitions a learner takes with smoothed targets (:meth:`LearnsResidual.learn_from_smoothed`):
-    a :class:`~mpc.smoothing.LaggedSmoother`, the live features and inputs of the transitions not yet
-    learned from (``smoother.lag`` steps of them) and the last smoothed state."""
+    a :class:`~mpc.smoothing.LaggedSmoother`, the live features and inputs of the transitions whose
+    targets are not smoothed yet (``smoother.lag`` steps of them), the last smoothed state, and the
+    transitions ready to be learned (at the next :meth:`~LearnsResidual.expect`, once the input is out)."""
 
     def __init__(self, windows, model=None) -> None:
         self.smoother = LaggedSmoother(windows, model)
+        self.ready: list = []                                             # (phi_j, target_j) not yet learned
         self.start()
 
     def start(self, waiting: bool = False) -> None:
@@ -71,8 +73,9 @@ class LearnsResidual:
     skipped (``stats.skipped_observations``).
 
     **Learning from smoothed targets.** After :meth:`learn_from_smoothed` the learner takes each
-    transition ``lag`` steps late: its features as the readout saw them live, and its target from
-    the smoothed measurements, so that the target no longer carries the sensor noise of the
+    transition ``lag`` steps late (its update at the :meth:`expect` after the measurement that
+    completed it): its features as the readout saw them live, and its target from the smoothed
+    measurements, so that the target no longer carries the sensor noise of the
     regressors, whose correlation biases what it learns (:mod:`mpc.smoothing`); the trust rule still
     judges the live transition.
 
@@ -145,13 +148,23 @@ class LearnsResidual:
             return
         if f.smoother.n == 0:
             f.smoother.push(as_array(x))
-        W = self._readout()
+        dtype = self._readout().dtype
         for _, s in f.smoother.push(as_array(x_next), as_array(u)):
-            s = torch.from_numpy(s).to(W.dtype)
+            s = torch.from_numpy(s).to(dtype)
             if f.previous is not None:
                 phi, u_j = f.pending.popleft()
-                self.learner.update(W, phi, self.target(f.previous, u_j, s))
+                f.ready.append((phi, self.target(f.previous, u_j, s)))
             f.previous = s
+
+    def _learn_ready(self) -> None:
+        """The RLS updates of the smoothed transitions completed by the last measurement: done here, in
+        :meth:`expect`, after the input is out, so that they add nothing to the time from a
+        measurement to its input."""
+        f = self.feed
+        W = self._readout()
+        for phi, y in f.ready:
+            self.learner.update(W, phi, y)
+        f.ready.clear()
 
     # ---------------------------------------------------------- trust
     def _start_run(self) -> None:
@@ -161,6 +174,7 @@ class LearnsResidual:
         self._set_tau(tau)
         if self.feed is not None:
             self.feed.start()
+            self.feed.ready.clear()
 
     def _set_tau(self, tau: torch.Tensor | None) -> None:
         """Plan with ``B_n = B_n_full diag(tau)`` (``tau`` ``None``: the full ``B_n``)."""
@@ -218,6 +232,8 @@ class LearnsResidual:
     def expect(self, x, u) -> None:
         """Take the applied input into the live context and prepare the learner's update with the
         features (no measurement needed). A non-finite ``x`` or ``u`` holds the context."""
+        if self.feed is not None and self.feed.ready:
+            self._learn_ready()
         ok = bool(torch.isfinite(x).all()) and bool(torch.isfinite(u).all())
         self._expected = e = Expected(x, u, ok, self.nominal.stage(x, u) if ok else None)
         if not ok:
