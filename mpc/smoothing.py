@@ -37,8 +37,11 @@ from scipy.signal import savgol_coeffs
 
 from .errors import ConfigError, NonFiniteError, ShapeError
 
-#: The local polynomial's degree and the narrowest and widest windows tried.
-ORDER, MIN_WINDOW, MAX_WINDOW = 3, 5, 61
+#: The local polynomial's degree and the narrowest and widest windows tried. The widest bounds the
+#: online learner's lag at 10 steps: on twelve plants under 1 % noise a cap of 21 recovered as much as
+#: one of 61 on every row, and more on two (a heater's protocol runs 0.899 against 0.723, a ship's
+#: 0.942 against 0.915), whose windows had been wider.
+ORDER, MIN_WINDOW, MAX_WINDOW = 3, 5, 21
 
 
 def _response(A, B, U) -> np.ndarray:

@@ -25,7 +25,7 @@ from mpc.experiment.pipeline import (
     smoothing_windows,
 )
 from mpc.experiment.scenarios import physical
-from mpc.smoothing import MIN_WINDOW, ORDER, LaggedSmoother, smooth_measurements, smooth_state, window_terms
+from mpc.smoothing import MAX_WINDOW, MIN_WINDOW, ORDER, LaggedSmoother, smooth_measurements, smooth_state, window_terms
 
 TINY = dict(steps=30, horizon=4, reservoir_size=20, washout=2, oracle_sqp_iters=3, backend="osqp")
 
@@ -39,8 +39,9 @@ def noisy_record(T=300, sigma=(0.05, 0.2), seed=0):
 def test_each_state_gets_the_widest_window_that_removes_no_more_than_its_noise():
     X, Y = noisy_record()
     sigma = np.array([0.05, 0.2])
-    S, windows = smooth_measurements(Y, sigma)
-    assert np.all(windows >= MIN_WINDOW)
+    assert smooth_measurements(Y, sigma)[1].max() <= MAX_WINDOW               # the default cap
+    S, windows = smooth_measurements(Y, sigma, max_window=61)
+    assert np.all(windows >= MIN_WINDOW) and np.all(windows < 61)
     for i, w in enumerate(windows):                                       # by scipy's filter directly
         np.testing.assert_allclose(S[:, i], savgol_filter(Y[:, i], w, ORDER, mode="interp"))
         assert np.mean((Y[:, i] - S[:, i]) ** 2) <= sigma[i] ** 2
