@@ -416,3 +416,20 @@ def test_the_trust_line_counts_the_steps_a_check_replaced_a_hybrid():
     assert line.endswith("planned with one shared weight on 7 steps")
     assert evaluate.trust_line({}) is None
     assert evaluate.trust_line(m | {"trust_off_fraction": 0.75}).startswith("compensation mostly off")
+
+
+@pytest.mark.slow
+def test_a_noisy_run_learns_from_smoothed_targets_with_the_windows_its_checkpoint_keeps(tmp_path):
+    res = run("train.py", *TINY, "--measurement-noise", "0.02", "--run-dir", "runs/noisy", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    run_dir = tmp_path / "runs" / "noisy"
+    sys.path.insert(0, str(ROOT))
+    import evaluate
+
+    windows = evaluate.load_run(run_dir)[6]
+    assert len(windows) == 2 and all(w == 0 or (w >= 5 and w % 2) for w in windows) and max(windows) > 0
+    res = run("evaluate.py", "--run-dir", "runs/noisy", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    m = json.loads((run_dir / "metrics.json").read_text())
+    assert m["denoised"] is True and m["online_data"] == "smoothed" and m["compensated"]["status"] == "ok"
+    assert m["compensated"]["update_ms_median"] is not None
