@@ -13,9 +13,13 @@ the way a ridge does. (Smoothed regressors as well lost that shrinkage: on a fou
 the learned model then reversed an input's effect, six times the nominal gain.)
 
 :func:`smooth_measurements` smooths each state by a Savitzky-Golay filter (a local cubic fitted
-over ``w`` samples, centred, so it needs the whole record: for phase 2). It uses no model, so it
-does not pull the record towards the nominal model that the residual is meant to correct (a
-Kalman smoother on the nominal model does, and lost most of the gain on a spring-damper whose
+over ``w`` samples, centred, so it needs the whole record: for phase 2). Given the nominal
+model's ``(A, B)`` it smooths the measurements less that model's response to the inputs inside
+each window (from zero at the window's start) and adds the response back, so that a state an
+input moves within a step keeps its step (a centred window otherwise carries the step into the
+samples before it, and the learned input gain with it: on that reactor, reversed). It does not
+pull the record towards the nominal model's own dynamics, which the residual is meant to correct
+(a Kalman smoother on the nominal model does, and lost most of the gain on a spring-damper whose
 nominal model has no spring). Each state's window is the widest for which the smoothing removes
 no more than the noise, the discrepancy principle:
 
