@@ -100,9 +100,8 @@ def smooth_state(y, i: int, w: int, U=None, model=None) -> np.ndarray:
         s = s + np.einsum("jtu,tu->j", np.lib.stride_tricks.sliding_window_view(U, (w - 1, U.shape[1]))[:, 0], g)
     out = np.empty(T)
     out[h:T - h] = s
-    Uw = None if model is None else U
-    out[:h] = _edge(y[:w], None if Uw is None else Uw[:w - 1], i, model)[:h]
-    out[T - h:] = _edge(y[T - w:], None if Uw is None else Uw[T - w:T - 1], i, model)[w - h:]
+    out[:h] = _edge(y[:w], None if model is None else U[:w - 1], i, model)[:h]
+    out[T - h:] = _edge(y[T - w:], None if model is None else U[T - w:T - 1], i, model)[w - h:]
     return out
 
 
@@ -216,12 +215,10 @@ class LaggedSmoother:
     def push(self, y, u=None) -> list[tuple[int, np.ndarray]]:
         """Take the measured ``y (n_x,)`` and the input ``u (n_u,)`` that led to it (``None`` for the
         first sample); return the samples smoothed by it, ``[(j, s_j (n_x,)), ...]``."""
-        if self.n and self.model is not None:
+        if self.n and self.model is not None:                              # the inputs matter with a model only
             if u is None:
                 raise ShapeError("a smoother with a model needs the input that led to each sample after the first")
             self.inputs.append(np.asarray(u, dtype=float))
-        elif self.n and self.lag:
-            self.inputs.append(np.zeros(0))
         self.buffer.append(np.asarray(y, dtype=float))
         self.n += 1
         size = 2 * self.lag + 1

@@ -74,14 +74,19 @@ def scenario_for(cfg: ExperimentConfig) -> Scenario:
                       qp_time_limit=c.qp_time_limit, hard_state_bounds=c.hard_state_bounds)
     if cfg.excitation:
         dither(sc, cfg.excitation, cfg.excitation_hold, cfg.seed)          # refused now, not after phase 1
-    if cfg.control.online_data == OnlineData.SMOOTHED and not sc.measurement_noise:
-        raise ConfigError(f"online_data 'smoothed' smooths each state by as much as its sensor noise, so scenario "
-                          f"{sc.name!r} needs measurement_noise > 0 (a fraction of each state's range)",
-                          field="online_data")
-    if cfg.fitting.denoise and not sc.measurement_noise:
-        raise ConfigError(f"denoise smooths each state by as much as its sensor noise, so scenario {sc.name!r} needs "
-                          "measurement_noise > 0 (a fraction of each state's range)", field="denoise")
+    for name, asked in (("online_data 'smoothed'", cfg.control.online_data == OnlineData.SMOOTHED),
+                        ("denoise", bool(cfg.fitting.denoise))):
+        if asked and not sc.measurement_noise:
+            raise ConfigError(f"{name} smooths each state by as much as its sensor noise, so scenario {sc.name!r} "
+                              "needs measurement_noise > 0 (a fraction of each state's range)",
+                              field=name.split()[0])
     return sc
+
+
+def sensor_noise(sc: Scenario) -> np.ndarray:
+    """The standard deviation of each state's measurement noise ``(n_x,)``: ``measurement_noise``
+    times ``state_range``."""
+    return sc.measurement_noise * np.asarray(sc.state_range, dtype=float)
 
 
 def noise(sc: Scenario, seed: int) -> dict:
@@ -157,8 +162,7 @@ def for_learning(cfg: ExperimentConfig, sc: Scenario, traj: Trajectory) -> Traje
         warnings.warn(f"scenario {sc.name}: a phase-1 record holds non-finite measurements, so it is learned "
                       "from as measured, not smoothed", ResultWarning, stacklevel=2)
         return traj
-    S, _ = smooth_measurements(traj.measured[:len(traj.u) + 1], sc.measurement_noise * sc.state_range, U=traj.u,
-                               model=input_response(sc))
+    S, _ = smooth_measurements(traj.measured[:len(traj.u) + 1], sensor_noise(sc), U=traj.u, model=input_response(sc))
     return replace(traj, smoothed=S)
 
 
@@ -194,8 +198,8 @@ def smoothing_windows(cfg: ExperimentConfig, sc: Scenario, trajs) -> list[int] |
     if not kept:
         raise ConfigError("online_data 'smoothed' needs a finite phase-1 record of measurements to choose its windows",
                           field="online_data")
-    return record_windows([t.measured[:len(t.u) + 1] for t in kept], sc.measurement_noise * sc.state_range,
-                          inputs=[t.u for t in kept], model=input_response(sc)).tolist()
+    return record_windows([t.measured[:len(t.u) + 1] for t in kept], sensor_noise(sc), inputs=[t.u for t in kept],
+                          model=input_response(sc)).tolist()
 
 
 def learned_states(traj: Trajectory) -> np.ndarray:

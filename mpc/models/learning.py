@@ -123,6 +123,11 @@ class LearnsResidual:
         self.feed: SmoothedFeed | None = None
         self._start_run()
 
+    @property
+    def _learns_live(self) -> bool:
+        """Whether the learner takes each transition as measured (it has no smoothed feed)."""
+        return self.learner is not None and self.feed is None
+
     def learn_from_smoothed(self, windows, model=None) -> None:
         """Let the learner learn with targets from the measurements smoothed by ``windows`` (one per
         state) and ``model`` (``(A, B)`` or ``None``), as :class:`~mpc.smoothing.LaggedSmoother` takes
@@ -241,7 +246,7 @@ class LearnsResidual:
             return
         s = self._context()
         phi = self.advance(x, u)
-        live = self.learner is not None and self.feed is None              # the learner takes this transition
+        live = self._learns_live                                           # the learner takes this transition
         if live:
             self.learner.prepare(phi, self._readout())
         elif self.feed is not None and not self.feed.waiting:               # ... or takes it smoothed, later
@@ -267,7 +272,7 @@ class LearnsResidual:
         if e.ok and self._observe_compiled(e, x_next):
             return
         ok = e.ok
-        live = self.learner is not None and self.feed is None
+        live = self._learns_live
         y = self.target(x, u, x_next, e.nominal_next) if ok else None
         if not ok or not bool(torch.isfinite(y).all()):
             self.stats.skipped_observations += 1
@@ -286,7 +291,7 @@ class LearnsResidual:
         inside a checked trust, whose decision is then applied). Returns false, having
         changed nothing, elsewhere and where the measured residual is not finite: the numpy and
         torch path (the reference) then runs."""
-        learner, trust = (self.learner if self.feed is None else None), self.trust
+        learner, trust = (self.learner if self._learns_live else None), self.trust
         rule = trust.inner if type(trust) is CheckedTrust else trust        # the one-step rule it updates
         if not kernels.ENABLED or (learner is None and trust is None) or \
                 (rule is not None and type(rule) is not OneStepTrust):
