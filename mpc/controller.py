@@ -105,7 +105,9 @@ class MPCController:
     Args:
         model: the prediction model (nominal, compensated or the true plant).
         settings: QP settings (horizon, weights, bounds, solver).
-        reference: ``(n_x,)`` setpoint or ``(T, n_x)`` trajectory.
+        reference: ``(n_x,)`` setpoint or ``(T, n_x)`` trajectory (row ``k + j`` is the target of the
+            plan's stage ``j`` at step ``k``; past its last row the last row is held;
+            :func:`mpc.loop.run_closed_loop` warns where a run outlasts it).
         sqp_iters: most QP solves per step (1 = real-time iteration); a :class:`~mpc.models.LinearModel`
             plans with one, since its linearisation does not depend on the point.
         sqp_tol: stop iterating once ``max |U_new - U_old|`` falls below this (0: no such test).

@@ -28,6 +28,7 @@ A loop whose true state stops being finite has **diverged**: it ends there, with
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -182,6 +183,10 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     x = torch.as_tensor(x0, dtype=dtype)
     xs, us, preds, step_ms, update_ms, prepare_ms, taus = [x], [], [], [], [], [], []
     ref = controller.reference if controller.reference.ndim == 1 else None
+    if ref is None and len(controller.reference) < steps + 1:
+        warnings.warn(f"the reference trajectory has {len(controller.reference)} rows for a run of {steps} steps: "
+                      f"from step {len(controller.reference) - 1} on it is held at its last row", UserWarning,
+                      stacklevel=2)
     w = controller.qp.weights
     ahead = controller.prepare_ahead
     late = getattr(controller, "learn_after_input", False)             # observe after the input is out

@@ -1,4 +1,5 @@
 """The controller and the closed loop: references, fallbacks, divergence, learning through the model."""
+import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -230,3 +231,14 @@ def test_a_reference_trajectory_pairs_row_k_with_step_k_and_holds_its_last_row()
         replace(sc, reference=bad)
     with pytest.raises(ShapeError, match=r"x0 must be finite of shape \(2,\), got shape \(8, 2\)$"):
         run_closed_loop(sc.plant, ctrl, ref, 3)                            # a trajectory where a state goes
+
+
+def test_a_run_that_outlasts_its_reference_trajectory_says_so():
+    sc = get_scenario("physical", horizon=5)
+    ref = np.zeros((4, 2))
+    with pytest.warns(UserWarning, match=r"the reference trajectory has 4 rows for a run of 6 steps: from step 3 on "
+                                         r"it is held at its last row"):
+        run_closed_loop(sc.nominal, MPCController(sc.nominal, sc.settings, ref), sc.x0, 6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        run_closed_loop(sc.nominal, MPCController(sc.nominal, sc.settings, np.zeros((7, 2))), sc.x0, 6)
