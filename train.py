@@ -53,6 +53,31 @@ PROG = "train.py"
 WEAK_COUPLING = 0.1
 
 
+def gain_report(gains: dict, floor: float | None) -> list[str]:
+    """The lines ``train.py`` prints of :func:`mpc.experiment.pipeline.input_gains`: the strong pairs'
+    ratios, a warning for a strong pair whose effect the learned model reverses, and a note for weak
+    ones (under ``WEAK_COUPLING`` of the input's largest nominal gain), whose reversal moves the plan little."""
+    strong = [p for p in gains["pairs"] if p["strength"] >= WEAK_COUPLING]
+    weak = len(gains["pairs"]) - len(strong)
+    lines = ["input gains of the learned model along the data, against the nominal model's: " + "; ".join(
+        f"{p['state']} / {p['input']} {p['median_ratio']:.2f}x, same sign on {100 * p['same_sign']:.0f} %"
+        for p in strong) + (f" ({weak} weaker couplings, under {WEAK_COUPLING:.0%} of the input's largest "
+                            "nominal gain, not shown: train.json has them)" if weak else "")]
+    flipped = [f"{p['state']} / {p['input']}" for p in strong if p["same_sign"] < 0.5]
+    weak_flipped = len(gains["flipped"]) - len(flipped)
+    if flipped:
+        kept = ("the trust weights alone will have to catch it online (--input-gain-floor is off)" if floor is None
+                else f"the plan does not believe it, since --input-gain-floor keeps each input gain at least {floor:g} "
+                     "times the nominal model's, and the trust weights shrink what mispredicts online")
+        lines.append(f"warning: the learned model reverses the effect of the input on {', '.join(flipped)} "
+                     f"along most of the data (feedback-correlated data? try --excitation); {kept}")
+    if weak_flipped:
+        lines.append(f"note: the learned model also reverses {weak_flipped} weaker coupling{'s' * (weak_flipped > 1)} "
+                     f"(under {WEAK_COUPLING:.0%} of the input's largest nominal gain; train.json has them), "
+                     "which move the plan little")
+    return lines
+
+
 def build_parser() -> OneLineParser:
     p = OneLineParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_args(p)
@@ -176,25 +201,15 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     log.close()
     mark_latest(runs_root, run_dir)
     print(f"run directory: {run_dir}")
-    print(f"phase 1 cost {traj.cost:.2f}; residual rms {zero_rmse:.4f}; ESN train rmse {train_rmse:.4f}; "
+    drawn = " (under phase 1's own draw of the sensor noise: evaluate.py's nominal run takes another)" \
+        if sc.measurement_noise else ""
+    print(f"phase 1 cost {traj.cost:.2f}{drawn}; residual rms {zero_rmse:.4f}; ESN train rmse {train_rmse:.4f}; "
           f"held-out rmse ({T - split} steps after {split}) {heldout:.4f}")
     if denoises(cfg, sc) and cfg.control.online and online_data(cfg, sc) == OnlineData.MEASURED:
         print("note: the residual was learned from smoothed measurements, but the compensated loop will learn online "
               "from raw ones, whose noise biases it (--online-data smoothed, or --no-online)")
     if gains is not None:
-        strong = [p for p in gains["pairs"] if p["strength"] >= WEAK_COUPLING]
-        weak = len(gains["pairs"]) - len(strong)
-        print("input gains of the learned model along the data, against the nominal model's: " + "; ".join(
-            f"{p['state']} / {p['input']} {p['median_ratio']:.2f}x, same sign on {100 * p['same_sign']:.0f} %"
-            for p in strong) + (f" ({weak} weaker couplings, under {WEAK_COUPLING:.0%} of the input's largest "
-                                "nominal gain, not shown: train.json has them)" if weak else ""))
-        if gains["flipped"]:
-            floor = cfg.control.input_gain_floor
-            kept = ("the trust weights alone will have to catch it online (--input-gain-floor is off)" if floor is None
-                    else f"the plan does not believe it, since --input-gain-floor keeps each input gain at least {floor:g} "
-                         "times the nominal model's, and the trust weights shrink what mispredicts online")
-            print(f"warning: the learned model reverses the effect of the input on {', '.join(gains['flipped'])} "
-                  f"along most of the data (feedback-correlated data? try --excitation); {kept}")
+        print("\n".join(gain_report(gains, cfg.control.input_gain_floor)))
     return 0
 
 

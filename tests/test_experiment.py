@@ -149,8 +149,10 @@ def test_a_scenario_takes_its_matrices_in_any_float_form_and_checks_its_weights_
     assert Switching(sc.nominal, sc.plant, 5).dt == 0.1                 # whichever of the two says its step
     with pytest.raises(ShapeError, match=r"scenario 'physical': Q must be \(2, 2\)"):   # before phase 1
         replace(sc, settings=replace(sc.settings, Q=np.eye(3)))
-    with pytest.raises(ConfigError, match="scenario 'physical': u_min"):
-        replace(sc, settings=replace(sc.settings, u_min=5.0, u_max=-5.0))
+    with pytest.raises(ConfigError, match=r"^u_min 5.0 exceeds u_max -5.0$"):           # by the settings themselves
+        replace(sc.settings, u_min=5.0, u_max=-5.0)
+    with pytest.raises((ConfigError, ShapeError), match="scenario 'physical': u_min must be"):   # by the sizes
+        replace(sc, settings=replace(sc.settings, u_min=[1.0, 2.0]))
 
 
 class _Truncating(SpringDamper):

@@ -8,8 +8,9 @@ import torch
 from conftest import compensated_model
 
 from esn_torch import ESN
-from mpc import CompensatedModel, DynamicsModel, LinearModel, UnknownNameError, linearize_at
+from mpc import CompensatedModel, ConfigError, DynamicsModel, LinearModel, UnknownNameError, linearize_at
 from mpc.experiment.plants import Pendulum, SpringDamper, euler_spring_damper
+from mpc.experiment.scenarios import get_scenario
 from mpc.models import FusedStage, stage_jacobians
 
 f64 = torch.float64
@@ -238,6 +239,29 @@ def test_linearize_at_a_discrete_step_is_its_jacobian():
     torch.testing.assert_close(lin.A, A_fd, rtol=1e-7, atol=1e-8)
     torch.testing.assert_close(lin.B, B_fd, rtol=1e-7, atol=1e-8)
     torch.testing.assert_close(lin.stage(x, u), plant.stage(x, u), rtol=1e-12, atol=1e-12)
+
+
+def test_a_step_written_through_numpy_is_refused_where_mpc_would_lose_its_gradient():
+    def f(x, u):                                                        # the input's term through numpy: detached
+        heat = torch.as_tensor(np.tanh(u.detach().numpy()[..., 0] / 15.0))
+        return torch.stack([-x[..., 0] + heat, x[..., 0] - x[..., 1]], dim=-1)
+
+    with pytest.raises(ConfigError, match=r"f does not pass gradients in u_op\[0\]: autograd gives it no effect "
+                                          r"where a finite difference gives 0\.0\d+; write f in torch"):
+        linearize_at(f, [1.0, 1.0], [2.0], dt=0.1)
+    flat = lambda x, u: torch.stack([-x[..., 0] + torch.clamp(u[..., 0], max=1.0), -x[..., 1]], dim=-1)
+    assert linearize_at(flat, [1.0, 1.0], [2.0], dt=0.1).B.abs().max() == 0     # saturated: no effect, rightly
+
+    class Detached(DynamicsModel):
+        n_x, n_u = 2, 1
+
+        def stage(self, x, u, ctx=None):
+            return x + 0.1 * f(x, u)
+
+    sc = get_scenario("physical")
+    with pytest.raises(ConfigError, match=r"scenario 'physical': the plant's step does not pass gradients in "
+                                          r"'force F' at x0: autograd gives it no effect where a finite difference"):
+        replace(sc, plant=Detached())
 
 
 def test_generic_linearisation_of_a_linear_model_is_exact():

@@ -251,6 +251,11 @@ def test_bad_mpc_settings_raise():
         make_qp(2, 1, MPCSettings(solver_options={"eps_abs": 1e-9}))
     with pytest.raises(ConfigError, match="time_limit"):
         MPCSettings(time_limit=-1.0)
+    with pytest.raises(ConfigError, match=r"^u_min 3.0 exceeds u_max 1.0$"):
+        MPCSettings(u_min=3.0, u_max=1.0)                                # refused when made, before any model
+    with pytest.raises(ConfigError, match=r"^x_min \[0. 2.\] exceeds x_max 1.0$"):
+        MPCSettings(x_min=[0.0, 2.0], x_max=1.0)
+    MPCSettings(u_min=[0.0, 0.0], u_max=[1.0, 2.0, 3.0])                 # shapes: checked with the model's sizes
     with pytest.raises(ConfigError, match="positive semidefinite"):
         CvxpyQP(2, 1, MPCSettings(Q=np.diag([1.0, -0.1])))
     with pytest.raises(ConfigError, match="positive definite"):

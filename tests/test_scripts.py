@@ -68,7 +68,8 @@ BAD = [
     (["--reservoir-size", "-1"], "--reservoir-size must be"),
     (["--horizon", "-5"], "--horizon must be"),
     (["--ridge", "nan"], "--ridge must be a finite number"),
-    (["--ridge", "abc"], "--ridge must be a float"),
+    (["--ridge", "abc"], "--ridge must be a number"),
+    (["--reservoir-size", "abc"], "--reservoir-size must be an int, got 'abc'"),
     (["--degree", "400"], "--degree must be"),
     (["--shooting", "single", "--prepare-ahead"], "--prepare-ahead needs shooting 'multiple'"),
     (["--scenario", "nope"], "unknown scenario 'nope'"),
@@ -134,8 +135,8 @@ def test_bad_counts_of_the_test_set_are_refused_before_any_work(tmp_path, monkey
     with pytest.raises(SystemExit) as info:                             # a flag is spelt in full
         evaluate.main(["--worker", "1"])
     assert info.value.code == 2
-    assert capsys.readouterr().err.strip() == ("evaluate.py: error: unrecognized arguments: --worker 1 "
-                                               "(did you mean --workers for --worker?)")
+    assert capsys.readouterr().err.strip() == ("evaluate.py: error: unrecognized arguments: --worker 1; "
+                                               "did you mean --workers?")
     with pytest.raises(SystemExit):                                     # nothing near: no guess
         evaluate.main(["--frobnicate"])
     assert capsys.readouterr().err.strip() == "evaluate.py: error: unrecognized arguments: --frobnicate"
@@ -433,3 +434,22 @@ def test_a_noisy_run_learns_from_smoothed_targets_with_the_windows_its_checkpoin
     m = json.loads((run_dir / "metrics.json").read_text())
     assert m["denoised"] is True and m["online_data"] == "smoothed" and m["compensated"]["status"] == "ok"
     assert m["compensated"]["update_ms_median"] is not None
+
+
+def test_the_gain_report_warns_of_a_reversed_strong_coupling_and_notes_a_weak_one():
+    sys.path.insert(0, str(ROOT))
+    import train
+
+    def pair(state, strength, same_sign):
+        return {"state": state, "input": "u", "nominal": 1.0, "strength": strength, "median_ratio": 1.0,
+                "same_sign": same_sign}
+
+    weak = {"pairs": [pair("a", 1.0, 0.9), pair("b", 0.05, 0.1)], "flipped": ["b / u"]}
+    lines = train.gain_report(weak, 0.5)
+    assert len(lines) == 2 and "a / u 1.00x, same sign on 90 %" in lines[0] and "b / u" not in lines[0]
+    assert lines[1].startswith("note: the learned model also reverses 1 weaker coupling (under 10% ")
+    strong = {"pairs": [pair("a", 1.0, 0.2), pair("b", 0.05, 0.1)], "flipped": ["a / u", "b / u"]}
+    lines = train.gain_report(strong, None)
+    assert lines[1].startswith("warning: the learned model reverses the effect of the input on a / u along")
+    assert "--input-gain-floor is off" in lines[1] and lines[2].startswith("note:")
+    assert train.gain_report({"pairs": [pair("a", 1.0, 1.0)], "flipped": []}, 0.5)[1:] == []

@@ -478,7 +478,8 @@ def parse_value(name: str, text: str):
     try:
         value = kind(text)
     except ValueError:
-        raise ConfigError(f"{name} must be a {kind.__name__}{' or none' if default is None else ''}, "
+        what = {int: "an int", float: "a number", str: "a string"}.get(kind, f"a {kind.__name__}")
+        raise ConfigError(f"{name} must be {what}{' or none' if default is None else ''}, "
                           f"got {text!r}", field=name) from None
     if isinstance(value, float) and math.isnan(value):
         raise ConfigError(f"{name} must be a finite number, got {text!r}", field=name)
@@ -500,9 +501,9 @@ class OneLineParser(argparse.ArgumentParser):
             typed = [w.split("=")[0] for w in message.split(":", 1)[1].split() if w.startswith("--")]
             near = [(t, difflib.get_close_matches(t, known, n=1, cutoff=0.75))
                     for t in typed if t not in known]                  # a known one came after "--"
-            hints = [f"{m[0]} for {t}" for t, m in near if m]
+            hints = [f"{m[0]}" if len(near) == 1 else f"{m[0]} (for {t})" for t, m in near if m]
             if hints:
-                message += f" (did you mean {', '.join(hints)}?)"
+                message += f"; did you mean {' and '.join(hints)}?"
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 

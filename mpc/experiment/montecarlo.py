@@ -155,7 +155,9 @@ def run_jobs(jobs: list[Job], executor: cf.Executor | None = None, max_workers: 
     try:
         futures = [executor.submit(run_job, j) for j in jobs]
         results = []
-        for fut in tqdm(cf.as_completed(futures), total=len(futures), desc="monte carlo", disable=not progress):
+        base = sum(j.kind == JobKind.BASELINE for j in jobs)
+        desc = f"monte carlo: {base} baseline + {len(jobs) - base} compensated jobs"
+        for fut in tqdm(cf.as_completed(futures), total=len(futures), desc=desc, disable=not progress):
             results.append(fut.result())
     finally:
         if own:

@@ -34,7 +34,7 @@ from esn_torch.validate import Mode
 
 from ..errors import ConfigError, EsnMpcError, ShapeError, UnknownNameError, UserCodeError
 from ..models import DynamicsModel, LinearModel, linearize_at
-from ..models.base import checked_stage
+from ..models.base import checked_stage, undifferentiated
 from ..qp import MPCSettings
 from ..qp.settings import checked_weights
 from .plants import (
@@ -172,6 +172,18 @@ class Scenario:
                               torch.as_tensor(u, dtype=torch.float64))
             except ShapeError as err:
                 raise ShapeError(f"scenario {self.name!r}: {err}") from None
+        x, u = torch.as_tensor(self.x0, dtype=torch.float64), torch.as_tensor(u, dtype=torch.float64)
+        for what, model in (("the plant", self.plant), ("the nominal model", self.nominal)):
+            if isinstance(model, LinearModel):
+                continue
+            gaps = undifferentiated(lambda a, b, m=model: m.stage(a, b), x, u)
+            if gaps:
+                kind, i, fd = gaps[0]
+                name = (self.state_names if kind == "x" else self.input_names)[i]
+                raise ConfigError(f"scenario {self.name!r}: {what}'s step does not pass gradients in {name!r} at x0: "
+                                  f"autograd gives it no effect where a finite difference gives {fd:.3g}; MPC "
+                                  "linearises by autograd, so write the step in torch (no numpy, no .detach())",
+                                  field="plant" if model is self.plant else "nominal")
         object.__setattr__(self, "_checked", True)
 
     def __setattr__(self, key: str, value) -> None:

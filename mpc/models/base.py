@@ -63,6 +63,34 @@ def checked_stage(model: DynamicsModel, x: torch.Tensor, u: torch.Tensor) -> tor
     return out
 
 
+def undifferentiated(f, x: torch.Tensor, u: torch.Tensor) -> list[tuple[str, int, float]]:
+    """The columns of ``d f(x, u) / d [x; u]`` that autograd gives as exactly zero where ``f`` does
+    change with that variable: both one-sided finite differences (step ``1e-6 (1 + |v|)``) nonzero,
+    of one sign and within a factor of two of each other, so a kink or a flat stretch is not one.
+    Such a column is what a numpy call or a ``.detach()`` inside ``f`` gives: MPC linearises by
+    autograd and would plan as if that variable did nothing. Returns ``[("x" | "u", index, the
+    finite difference's largest entry), ...]``; ``x (n_x,)``, ``u (n_u,)`` float64."""
+    Jx, Ju = torch.autograd.functional.jacobian(lambda a, b: f(a, b), (x, u))
+    gaps = []
+    with torch.no_grad():
+        f0 = f(x, u)
+        scale = 1.0 + float(f0.abs().max())
+        for kind, v, J in (("x", x, Jx), ("u", u, Ju)):
+            for i in range(v.shape[0]):
+                if bool(J[:, i].any()):
+                    continue
+                h = 1e-6 * (1.0 + abs(float(v[i])))
+                e = torch.zeros_like(v)
+                e[i] = h
+                args = (lambda d: (x + d, u)) if kind == "x" else (lambda d: (x, u + d))
+                up, down = (f(*args(e)) - f0) / h, (f0 - f(*args(-e))) / h
+                k = int(torch.argmax(up.abs()))
+                a, b = float(up[k]), float(down[k])
+                if abs(a) > 1e-7 * scale and a * b > 0 and 0.5 <= a / b <= 2.0:
+                    gaps.append((kind, i, (a + b) / 2))
+    return gaps
+
+
 def check_xu(model: DynamicsModel, x: torch.Tensor, u: torch.Tensor) -> None:
     if x.shape[-1] != model.n_x or u.shape[-1] != model.n_u:
         raise ShapeError(

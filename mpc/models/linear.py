@@ -10,7 +10,7 @@ import torch
 from esn_torch.validate import Mode
 
 from ..errors import ConfigError, NonFiniteError, ShapeError
-from .base import DynamicsModel, Linearization, check_xu
+from .base import DynamicsModel, Linearization, check_xu, undifferentiated
 
 #: How :func:`linearize_at` discretises a continuous-time linearisation over ``dt``.
 
@@ -98,6 +98,12 @@ def linearize_at(f: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x_op, 
     f0 = f(x0, u0).detach()
     if f0.shape != x0.shape:
         raise ShapeError(f"f(x_op, u_op) must have the shape of x_op {tuple(x0.shape)}, got {tuple(f0.shape)}")
+    gaps = undifferentiated(f, x0, u0)
+    if gaps:
+        kind, i, fd = gaps[0]
+        raise ConfigError(f"f does not pass gradients in {'x_op' if kind == 'x' else 'u_op'}[{i}]: autograd gives it "
+                          f"no effect where a finite difference gives {fd:.3g}; write f in torch (no numpy, no "
+                          ".detach()), since its Jacobians come from autograd")
     Ac, Bc = torch.autograd.functional.jacobian(f, (x0, u0))
     e = f0 - Ac @ x0 - Bc @ u0
     if dt is None:

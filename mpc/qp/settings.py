@@ -115,6 +115,14 @@ class MPCSettings:
         if not isinstance(self.accept_inaccurate, bool):
             raise ConfigError(f"accept_inaccurate must be a bool, got {self.accept_inaccurate!r}",
                               field="accept_inaccurate")
+        for lo, hi in (("u_min", "u_max"), ("x_min", "x_max")):             # the sizes come with the model
+            a, b = getattr(self, lo), getattr(self, hi)
+            try:
+                crossed = a is not None and b is not None and bool(np.any(np.asarray(a, float) > np.asarray(b, float)))
+            except (TypeError, ValueError):                                # checked against the sizes later
+                crossed = False
+            if crossed:
+                raise ConfigError(f"{lo} {np.asarray(a, float)} exceeds {hi} {np.asarray(b, float)}", field=lo)
 
     def options(self) -> dict:
         """The solver options: for OSQP its accurate defaults, the time limit, then ``solver_options``."""
