@@ -136,6 +136,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     T = Z.shape[0]
 
     # Phase 2: the readout on all phase-1 data (one sequence per training start).
+    configured_ridge = cfg.esn.ridge
     fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
     esn, ridge_cv = fitted.net, fitted.selection
     gains = input_gains(cfg, sc, esn, Ys, trajs)
@@ -205,6 +206,9 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
         if sc.measurement_noise else ""
     print(f"phase 1 cost {traj.cost:.2f}{drawn}; residual rms {zero_rmse:.4f}; ESN train rmse {train_rmse:.4f}; "
           f"held-out rmse ({T - split} steps after {split}) {heldout:.4f}")
+    if "evidence_ridge" in ridge_cv and esn.ridge > configured_ridge:
+        print(f"ridge {configured_ridge:g} raised to {esn.ridge:.3g}, where the evidence of the targets peaks: they are "
+              "noisier than --ridge assumes (--ridge-select fixed keeps it)")
     if denoises(cfg, sc) and cfg.control.online and online_data(cfg, sc) == OnlineData.MEASURED:
         print("note: the residual was learned from smoothed measurements, but the compensated loop will learn online "
               "from raw ones, whose noise biases it (--online-data smoothed, or --no-online)")

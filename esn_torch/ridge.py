@@ -154,6 +154,34 @@ def scaled(stats: Statistics, d: torch.Tensor) -> Statistics:
                       list(stats.last_states), stats.target_sq)
 
 
+#: Penalties the evidence is evaluated at: 1e-3 to 1e5, four a decade.
+EVIDENCE_RIDGES = tuple(10.0 ** (e / 4) for e in range(-12, 21))
+
+
+def log_evidence(stats: Statistics, ridges=EVIDENCE_RIDGES, shape: torch.Tensor | None = None) -> torch.Tensor:
+    r"""The log marginal likelihood (the evidence) of the data behind ``stats`` for each penalty
+    ``beta`` of ``ridges``, ``(len(ridges),)``, up to a constant: each output ``y (T,)`` a Gaussian
+    prior ``w ~ N(0, s^2 / beta I)`` on its readout and noise ``N(0, s^2)``, ``s^2`` the one that
+    maximises it (per output), so that ``beta`` is the noise's variance over the prior's:
+
+        log p(y | beta) = -T/2 log(y'y - sum_i c_i^2 / (l_i + beta)) - 1/2 sum_i log(1 + l_i / beta)
+
+    with ``G = V diag(l) V'`` and ``c = V' C`` (one eigendecomposition serves every ``beta``);
+    summed over the outputs. ``shape (F,)``: the penalty is ``beta * shape`` per feature. Needs
+    ``stats.target_sq``. Noisier targets move its maximum to larger penalties."""
+    if stats.target_sq is None:
+        raise ShapeError("the evidence needs the targets' sum of squares (Statistics.target_sq)")
+    if shape is not None:
+        stats = scaled(stats, shape.rsqrt())
+    lam, V = torch.linalg.eigh(stats.gram)
+    lam = lam.clamp_min(0.0)
+    c2 = (V.T @ stats.cross) ** 2                                          # (F, O)
+    b = torch.as_tensor(list(ridges), dtype=lam.dtype, device=lam.device)
+    resid = stats.target_sq[None, :] - (c2[None] / (lam[None, :, None] + b[:, None, None])).sum(1)   # (R, O)
+    fit = -0.5 * stats.count * torch.log(resid.clamp_min(torch.finfo(lam.dtype).tiny)).sum(1)
+    return fit - 0.5 * c2.shape[1] * torch.log1p(lam[None, :] / b[:, None]).sum(1)
+
+
 def cross_validate(folds: list[Statistics], ridges, shape: torch.Tensor | None = None) -> torch.Tensor:
     """Held-out mean squared error ``(len(ridges),)`` of the ridge readout, per sample and output.
     ``shape (F,)``: the penalty is ``beta * shape`` per feature (default: ``beta`` on every one).

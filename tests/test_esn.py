@@ -586,3 +586,48 @@ def test_ridge_solve_on_scipy_and_where_the_factor_fails():
     flat.gram.fill_(1.0)                                                 # rank one
     flat.cross.fill_(1.0)
     torch.testing.assert_close(ridge_solve(flat, 1e-30), torch.full((1, 4), 0.25, dtype=f64))
+
+
+def _data_evidence(Phi, Y, beta, shape):
+    """The reference: the Gaussian marginal likelihood in the T-dimensional data space,
+    ``y ~ N(0, s^2 (I + Phi diag(1 / (beta shape)) Phi'))``, ``s^2`` profiled per output."""
+    T = Phi.shape[0]
+    M = np.eye(T) + (Phi / (beta * shape)) @ Phi.T
+    out = 0.0
+    for y in Y.T:
+        out += -T / 2 * np.log(y @ np.linalg.solve(M, y)) - 0.5 * np.linalg.slogdet(M)[1]
+    return out
+
+
+def test_the_evidence_matches_the_marginal_likelihood_and_finds_the_noise_over_prior_ratio():
+    from esn_torch.ridge import log_evidence
+    gen = np.random.default_rng(0)
+    T, F, tau, sigma = 400, 12, 1.0, 0.5
+    Phi = gen.standard_normal((T, F))
+    Y = Phi @ (tau * gen.standard_normal((F, 2))) + sigma * gen.standard_normal((T, 2))
+    stats = Statistics.zeros(F, 2, dtype=f64, device="cpu")
+    stats.add(torch.from_numpy(Phi), torch.from_numpy(Y))
+    betas = [0.01, 0.1, 0.25, 1.0, 10.0, 100.0]
+    shape = np.linspace(0.5, 2.0, F)
+    for s in (None, shape):
+        got = log_evidence(stats, betas, None if s is None else torch.from_numpy(s)).numpy()
+        want = np.array([_data_evidence(Phi, Y, b, np.ones(F) if s is None else s) for b in betas])
+        np.testing.assert_allclose(got - got[0], want - want[0], rtol=1e-9, atol=1e-6)   # up to a constant
+    grid = 10.0 ** np.arange(-3, 3.01, 0.125)
+    best = grid[int(np.argmax(log_evidence(stats, grid).numpy()))]
+    assert sigma ** 2 / tau ** 2 / 3 < best < 3 * sigma ** 2 / tau ** 2          # beta = noise / prior variance
+    with pytest.raises(ShapeError, match="target_sq"):
+        log_evidence(Statistics(stats.gram, stats.cross, stats.count), betas)
+
+
+def test_the_evidence_raises_the_ridge_for_noisy_targets_and_leaves_it_for_clean_ones():
+    from mpc.experiment.pipeline import evidence_fit
+    g = torch.Generator().manual_seed(1)
+    u = torch.randn(300, 1, generator=g, dtype=f64)
+    y = torch.sin(u.cumsum(0) * 0.1)                                    # a function of the inputs alone
+    for noise, raised in ((0.0, False), (0.5, True)):
+        esn = ESN(1, 1, 40, seed=0, ridge=1e-3, dtype=f64)
+        target = y + noise * torch.randn(y.shape, generator=g, dtype=f64)
+        stats, info = evidence_fit(esn, u, target, washout=20)
+        assert (esn.ridge > 1e-3) is raised and esn.ridge == max(1e-3, info["evidence_ridge"])
+        torch.testing.assert_close(esn.w_out, ridge_solve(stats, esn.penalty(esn.ridge)), rtol=0, atol=0)

@@ -47,11 +47,14 @@ class OnlineData(Mode):
 class RidgeSelect(Mode):
     """How phase 2 chooses the readout's ridge penalty: by cross-validation of the one-step
     error ('cv'), of the N-step open-loop prediction error of the compensated model
-    ('horizon', what MPC plans with), or the configured ``ridge`` ('fixed')."""
+    ('horizon', what MPC plans with), the configured ``ridge`` ('fixed'), or the configured one
+    raised to the penalty that maximises the data's evidence where that is larger ('evidence':
+    noisier targets ask for more)."""
 
     CV = "cv"
     HORIZON = "horizon"
     FIXED = "fixed"
+    EVIDENCE = "evidence"
 
 
 class ReservoirSelect(Mode):
@@ -95,7 +98,9 @@ class InputRidgeSelect(Mode):
 class FitConfig:
     """Phase 2: how the readout is fitted."""
 
-    ridge_select: RidgeSelect = _f(RidgeSelect.FIXED, "readout penalty: 'fixed' (--ridge), 'cv' (chosen from 1e-6 to 1e3 by the held-out one-step error "
+    ridge_select: RidgeSelect = _f(RidgeSelect.EVIDENCE, "readout penalty: 'evidence' (--ridge, raised to the penalty that "
+                                 "maximises the data's marginal likelihood where that is larger: noisy targets, as under "
+                                 "process noise, ask for more; noise-free data leave --ridge), 'fixed' (--ridge), 'cv' (chosen from 1e-6 to 1e3 by the held-out one-step error "
                                  "of the training sequences, or of time blocks for fewer than 3), 'horizon' (by "
                                  "the held-out N-step open-loop prediction error of the compensated model, what "
                                  "MPC plans with)", choices=RidgeSelect)
@@ -148,12 +153,13 @@ class FitConfig:
         check_int("mlp_epochs", self.mlp_epochs, 1)
         if self.residual == Residual.MLP and (self.ridge_select == RidgeSelect.HORIZON
                                               or self.reservoir_select == ReservoirSelect.CV):
-            raise ConfigError("the 'mlp' residual has no reservoir and is fitted with ridge_select 'cv' or 'fixed'",
+            raise ConfigError("the 'mlp' residual has no reservoir and is fitted with ridge_select 'cv', 'fixed' or "
+                              "'evidence'",
                               field="residual")
         if self.residual == Residual.MLP and self.fit == Fit.SGD:
             raise ConfigError("the 'mlp' residual trains its features by Adam and fits its readout in closed form "
                               "(fit 'ridge')", field="fit")
-        if self.reservoir_select == ReservoirSelect.CV and self.ridge_select == RidgeSelect.FIXED:
+        if self.reservoir_select == ReservoirSelect.CV and self.ridge_select in (RidgeSelect.FIXED, RidgeSelect.EVIDENCE):
             raise ConfigError("reservoir_select 'cv' compares held-out errors, so it needs ridge_select 'cv' or "
                               "'horizon'", field="reservoir_select")
 

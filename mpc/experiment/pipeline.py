@@ -283,8 +283,9 @@ def fit_readout(cfg: ExperimentConfig, esn: ResidualNet, Z, Y, starts=None, sc: 
                 xus=None) -> ReadoutFit:
     """Phase 2: fit ``W_out`` on ``(Z, Y)`` (tensors or lists of sequences).
 
-    With ``cfg.fitting.ridge_select == "cv"`` the penalty is chosen by :meth:`ESN.fit_cv` (the
-    held-out one-step error), with ``"horizon"`` by :func:`horizon_cv` (the held-out N-step
+    With ``cfg.fitting.ridge_select == "evidence"`` (the default) the configured ridge is raised to
+    the evidence's choice where that is larger (:func:`evidence_fit`); with ``"cv"`` the penalty is
+    chosen by :meth:`ESN.fit_cv` (the held-out one-step error), with ``"horizon"`` by :func:`horizon_cv` (the held-out N-step
     open-loop prediction error of the compensated model, which needs the scenario ``sc`` and the
     recorded states and inputs ``xus``), and left in ``esn.ridge`` (the RLS updater then uses it
     too). A penalty at the edge of the grid gives a :class:`ResultWarning`. ``starts``: the
@@ -299,6 +300,11 @@ def fit_readout(cfg: ExperimentConfig, esn: ResidualNet, Z, Y, starts=None, sc: 
             esn.fit_sgd(Z, Y, epochs=fc.sgd_epochs, lr=fc.sgd_lr, seed=cfg.seed, **kw)
             return ReadoutFit(esn.statistics(Z, Y, **kw), {})
         return ReadoutFit(esn.fit(Z, Y, **kw), {})
+    if fc.ridge_select == RidgeSelect.EVIDENCE:
+        fit = ReadoutFit(*evidence_fit(esn, Z, Y, **kw))
+        if fc.fit == Fit.SGD:
+            esn.fit_sgd(Z, Y, epochs=fc.sgd_epochs, lr=fc.sgd_lr, seed=cfg.seed, **kw)
+        return fit
     if fc.ridge_select == RidgeSelect.CV:
         stats, info = esn.fit_cv(Z, Y, **kw)
     else:
@@ -313,6 +319,25 @@ def fit_readout(cfg: ExperimentConfig, esn: ResidualNet, Z, Y, starts=None, sc: 
     if fc.fit == Fit.SGD:
         esn.fit_sgd(Z, Y, epochs=fc.sgd_epochs, lr=fc.sgd_lr, seed=cfg.seed, **kw)
     return ReadoutFit(stats, info)
+
+
+@torch.no_grad()
+def evidence_fit(esn: ResidualNet, Z, Y, **kw) -> tuple[Statistics, dict]:
+    """The readout at ``max(esn.ridge, beta_e)``, ``beta_e`` the penalty of
+    :data:`esn_torch.ridge.EVIDENCE_RIDGES` with the largest evidence
+    (:func:`esn_torch.ridge.log_evidence`); sets ``esn.ridge`` to it. The configured ridge is a
+    floor: on noise-free data the evidence peaks far below it, and a lighter readout plans worse;
+    noisy targets move the peak above it. Returns the statistics and ``{"ridge",
+    "evidence_ridge", "evidence_ridges", "log_evidence"}``."""
+    from esn_torch.ridge import EVIDENCE_RIDGES, log_evidence
+    stats = esn.statistics(Z, Y, **kw)
+    shape = esn.penalty(1.0) if hasattr(esn, "penalty") else 1.0
+    logev = log_evidence(stats, EVIDENCE_RIDGES, shape if isinstance(shape, torch.Tensor) else None)
+    best = float(EVIDENCE_RIDGES[int(torch.argmax(torch.nan_to_num(logev, nan=-float("inf"))))])
+    esn.ridge = max(float(esn.ridge), best)
+    esn.w_out.copy_(ridge_solve(stats, esn.penalty(esn.ridge) if hasattr(esn, "penalty") else esn.ridge))
+    return stats, {"ridge": esn.ridge, "evidence_ridge": best, "evidence_ridges": list(EVIDENCE_RIDGES),
+                   "log_evidence": logev.tolist()}
 
 
 #: Penalties the horizon criterion scores: 1e-6 to 1e3, one per decade (each is a batch of
