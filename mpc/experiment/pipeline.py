@@ -331,11 +331,12 @@ def evidence_fit(esn: ResidualNet, Z, Y, **kw) -> tuple[Statistics, dict]:
     "evidence_ridge", "evidence_ridges", "log_evidence"}``."""
     from esn_torch.ridge import EVIDENCE_RIDGES, log_evidence
     stats = esn.statistics(Z, Y, **kw)
-    shape = esn.penalty(1.0) if hasattr(esn, "penalty") else 1.0
+    penalty = getattr(esn, "penalty", lambda ridge: ridge)               # the MLP's: the ridge on every feature
+    shape = penalty(1.0)
     logev = log_evidence(stats, EVIDENCE_RIDGES, shape if isinstance(shape, torch.Tensor) else None)
     best = float(EVIDENCE_RIDGES[int(torch.argmax(torch.nan_to_num(logev, nan=-float("inf"))))])
     esn.ridge = max(float(esn.ridge), best)
-    esn.w_out.copy_(ridge_solve(stats, esn.penalty(esn.ridge) if hasattr(esn, "penalty") else esn.ridge))
+    esn.w_out.copy_(ridge_solve(stats, penalty(esn.ridge)))
     return stats, {"ridge": esn.ridge, "evidence_ridge": best, "evidence_ridges": list(EVIDENCE_RIDGES),
                    "log_evidence": logev.tolist()}
 

@@ -63,14 +63,15 @@ def checked_stage(model: DynamicsModel, x: torch.Tensor, u: torch.Tensor) -> tor
     return out
 
 
-def undifferentiated(f, x: torch.Tensor, u: torch.Tensor) -> list[tuple[str, int, float]]:
+def undifferentiated(f, x: torch.Tensor, u: torch.Tensor, jacobians=None) -> list[tuple[str, int, float]]:
     """The columns of ``d f(x, u) / d [x; u]`` that autograd gives as exactly zero where ``f`` does
     change with that variable: both one-sided finite differences (step ``1e-6 (1 + |v|)``) nonzero,
     of one sign and within a factor of two of each other, so a kink or a flat stretch is not one.
     Such a column is what a numpy call or a ``.detach()`` inside ``f`` gives: MPC linearises by
     autograd and would plan as if that variable did nothing. Returns ``[("x" | "u", index, the
-    finite difference's largest entry), ...]``; ``x (n_x,)``, ``u (n_u,)`` float64."""
-    Jx, Ju = torch.autograd.functional.jacobian(lambda a, b: f(a, b), (x, u))
+    finite difference's largest entry), ...]``; ``x (n_x,)``, ``u (n_u,)`` float64; ``jacobians``: the
+    autograd Jacobians ``(d f / d x, d f / d u)`` where the caller has them already."""
+    Jx, Ju = torch.autograd.functional.jacobian(f, (x, u)) if jacobians is None else jacobians
     gaps = []
     with torch.no_grad():
         f0 = f(x, u)

@@ -98,13 +98,13 @@ def linearize_at(f: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x_op, 
     f0 = f(x0, u0).detach()
     if f0.shape != x0.shape:
         raise ShapeError(f"f(x_op, u_op) must have the shape of x_op {tuple(x0.shape)}, got {tuple(f0.shape)}")
-    gaps = undifferentiated(f, x0, u0)
+    Ac, Bc = torch.autograd.functional.jacobian(f, (x0, u0))
+    gaps = undifferentiated(f, x0, u0, (Ac, Bc))
     if gaps:
         kind, i, fd = gaps[0]
         raise ConfigError(f"f does not pass gradients in {'x_op' if kind == 'x' else 'u_op'}[{i}]: autograd gives it "
                           f"no effect where a finite difference gives {fd:.3g}; write f in torch (no numpy, no "
                           ".detach()), since its Jacobians come from autograd")
-    Ac, Bc = torch.autograd.functional.jacobian(f, (x0, u0))
     e = f0 - Ac @ x0 - Bc @ u0
     if dt is None:
         return LinearModel(Ac, Bc, e)

@@ -231,10 +231,6 @@ def checked_weights(n_x: int, n_u: int, settings: MPCSettings, P_f=None) -> Weig
     u_ref = np.zeros(n_u) if settings.u_ref is None else bound(settings.u_ref, n_u, "u_ref")
     if not np.all(np.isfinite(u_ref)):
         raise ConfigError(f"u_ref must be finite, got {u_ref.tolist()}", field="u_ref")
-    u_min, u_max = bound(settings.u_min, n_u, "u_min"), bound(settings.u_max, n_u, "u_max")
-    if u_min is not None and u_max is not None and np.any(u_min > u_max):
-        raise ConfigError(f"u_min {u_min} exceeds u_max {u_max}", field="u_min")
-    x_min, x_max = bound(settings.x_min, n_x, "x_min"), bound(settings.x_max, n_x, "x_max")
-    if x_min is not None and x_max is not None and np.any(x_min > x_max):
-        raise ConfigError(f"x_min {x_min} exceeds x_max {x_max}", field="x_min")
+    u_min, u_max = bound(settings.u_min, n_u, "u_min"), bound(settings.u_max, n_u, "u_max")   # crossed bounds:
+    x_min, x_max = bound(settings.x_min, n_x, "x_min"), bound(settings.x_max, n_x, "x_max")   # refused by MPCSettings
     return Weights(Q, R, P_f, R_delta, u_ref, u_min, u_max, x_min, x_max)
