@@ -28,6 +28,7 @@ from mpc.experiment.pipeline import (
     learn_over_episodes,
     make_compensated,
     noise,
+    residual_data,
     scenario_for,
     warn_if_no_gap,
 )
@@ -51,6 +52,20 @@ def test_scenario_builds_and_runs(name):
     ctrl = MPCController(sc.nominal, sc.settings, sc.reference, terminal_model=sc.nominal)
     traj = run_closed_loop(sc.plant, ctrl, sc.x0, 6)
     assert np.all(np.isfinite(traj.x)) and traj.stats["solver_failures"] == 0
+
+
+@pytest.mark.parametrize("name, rows", [("benchmarks.residual_rows:ship_rates", [1, 2]),
+                                        ("benchmarks.residual_rows:two_mass_velocities", [2, 3])])
+def test_residual_on_some_states_learns_their_rows_alone(name, rows):
+    sc = get_scenario(name)
+    ctrl = MPCController(sc.nominal, sc.settings, sc.reference, terminal_model=sc.nominal)
+    traj = run_closed_loop(sc.plant, ctrl, sc.x0, 5)
+    Z, Y = residual_data(sc, traj)
+    X, U = torch.as_tensor(traj.x), torch.as_tensor(traj.u)
+    mu = X[1:] - sc.nominal.stage(X[:-1], U)                             # every state's residual
+    assert Y.shape == (5, len(rows))
+    torch.testing.assert_close(Y, mu[:, rows])
+    assert float((sc.B_n @ Y.T).T[:, [i for i in range(sc.plant.n_x) if i not in rows]].abs().max()) == 0.0
 
 
 @pytest.mark.parametrize("plant", [Pendulum(), TwoMass(), Actuated(SpringDamper())], ids=["pendulum", "two_mass", "deadzone"])
