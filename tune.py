@@ -66,7 +66,8 @@ def main(argv=None) -> int:
             raise ConfigError(f"trials must be an int >= 1, got {ns.trials}", field="trials")
         if not ns.seeds:
             raise ConfigError("seeds must name at least one seed", field="seeds")
-        for key, allowed in (("ridge_select", ("fixed", "evidence")), ("reservoir_select", ("fixed",))):
+        for key, allowed in (("ridge_select", ("fixed", "evidence", "evidence_rows")),
+                             ("reservoir_select", ("fixed",))):
             if getattr(cfg.fitting, key) not in allowed:                # the search sets them itself (fixed)
                 raise ConfigError(f"{key} must be fixed in a search, which samples the ridge and the reservoir "
                                   f"itself; got {getattr(cfg.fitting, key)}", field=key)

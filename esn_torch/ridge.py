@@ -158,16 +158,18 @@ def scaled(stats: Statistics, d: torch.Tensor) -> Statistics:
 EVIDENCE_RIDGES = tuple(10.0 ** (e / 4) for e in range(-12, 21))
 
 
-def log_evidence(stats: Statistics, ridges=EVIDENCE_RIDGES, shape: torch.Tensor | None = None) -> torch.Tensor:
+def log_evidence(stats: Statistics, ridges=EVIDENCE_RIDGES, shape: torch.Tensor | None = None, *,
+                 per_output: bool = False) -> torch.Tensor:
     r"""The log marginal likelihood (the evidence) of the data behind ``stats`` for each penalty
-    ``beta`` of ``ridges``, ``(len(ridges),)``, up to a constant: each output ``y (T,)`` a Gaussian
+    ``beta`` of ``ridges``, ``(len(ridges),)`` (``(len(ridges), O)``, each output's own, with
+    ``per_output``), up to a constant: each output ``y (T,)`` a Gaussian
     prior ``w ~ N(0, s^2 / beta I)`` on its readout and noise ``N(0, s^2)``, ``s^2`` the one that
     maximises it (per output), so that ``beta`` is the noise's variance over the prior's:
 
         log p(y | beta) = -T/2 log(y'y - sum_i c_i^2 / (l_i + beta)) - 1/2 sum_i log(1 + l_i / beta)
 
     with ``G = V diag(l) V'`` and ``c = V' C`` (one eigendecomposition serves every ``beta``);
-    summed over the outputs. ``shape (F,)``: the penalty is ``beta * shape`` per feature. Needs
+    summed over the outputs unless ``per_output``. ``shape (F,)``: the penalty is ``beta * shape`` per feature. Needs
     ``stats.target_sq``. Noisier targets move its maximum to larger penalties."""
     if stats.target_sq is None:
         raise ShapeError("the evidence needs the targets' sum of squares (Statistics.target_sq)")
@@ -178,8 +180,9 @@ def log_evidence(stats: Statistics, ridges=EVIDENCE_RIDGES, shape: torch.Tensor 
     c2 = (V.T @ stats.cross) ** 2                                          # (F, O)
     b = torch.as_tensor(list(ridges), dtype=lam.dtype, device=lam.device)
     resid = stats.target_sq[None, :] - (c2[None] / (lam[None, :, None] + b[:, None, None])).sum(1)   # (R, O)
-    fit = -0.5 * stats.count * torch.log(resid.clamp_min(torch.finfo(lam.dtype).tiny)).sum(1)
-    return fit - 0.5 * c2.shape[1] * torch.log1p(lam[None, :] / b[:, None]).sum(1)
+    fit = -0.5 * stats.count * torch.log(resid.clamp_min(torch.finfo(lam.dtype).tiny))      # (R, O)
+    out = fit - 0.5 * torch.log1p(lam[None, :] / b[:, None]).sum(1, keepdim=True)
+    return out if per_output else out.sum(1)
 
 
 def cross_validate(folds: list[Statistics], ridges, shape: torch.Tensor | None = None) -> torch.Tensor:

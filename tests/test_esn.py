@@ -618,6 +618,11 @@ def test_the_evidence_matches_the_marginal_likelihood_and_finds_the_noise_over_p
     assert sigma ** 2 / tau ** 2 / 3 < best < 3 * sigma ** 2 / tau ** 2          # beta = noise / prior variance
     with pytest.raises(ShapeError, match="target_sq"):
         log_evidence(Statistics(stats.gram, stats.cross, stats.count), betas)
+    each = log_evidence(stats, betas, per_output=True).numpy()                    # (R, O): each output's own
+    for o in range(2):
+        want = np.array([_data_evidence(Phi, Y[:, o:o + 1], b, np.ones(F)) for b in betas])
+        np.testing.assert_allclose(each[:, o] - each[0, o], want - want[0], rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(each.sum(1), log_evidence(stats, betas).numpy(), rtol=1e-12)
 
 
 def test_the_evidence_raises_the_ridge_for_noisy_targets_and_leaves_it_for_clean_ones():
@@ -631,3 +636,20 @@ def test_the_evidence_raises_the_ridge_for_noisy_targets_and_leaves_it_for_clean
         stats, info = evidence_fit(esn, u, target, washout=20)
         assert (esn.ridge > 1e-3) is raised and esn.ridge == max(1e-3, info["evidence_ridge"])
         torch.testing.assert_close(esn.w_out, ridge_solve(stats, esn.penalty(esn.ridge)), rtol=0, atol=0)
+
+
+def test_the_evidence_fits_an_output_of_pure_noise_at_its_own_larger_ridge():
+    from mpc.experiment.pipeline import evidence_fit
+    g = torch.Generator().manual_seed(2)
+    u = torch.randn(300, 1, generator=g, dtype=f64)
+    signal = torch.sin(u.cumsum(0) * 0.1)                               # what the features predict
+    noise = 0.3 * torch.randn(300, 1, generator=g, dtype=f64)           # what they cannot
+    esn = ESN(1, 2, 40, seed=0, ridge=1e-3, dtype=f64)
+    _, plain = evidence_fit(esn, u, torch.cat([signal, noise], 1), washout=20)
+    assert plain["output_ridges"] == [esn.ridge, esn.ridge]                      # one penalty unless asked
+    stats, info = evidence_fit(esn, u, torch.cat([signal, noise], 1), washout=20, per_output=True)
+    shared, rows = esn.ridge, info["output_ridges"]
+    assert shared == max(1e-3, info["evidence_ridge"]) and rows[0] == shared and rows[1] > 1e3 * shared
+    for o, ridge in enumerate(rows):                                     # each row: the closed form at its ridge
+        torch.testing.assert_close(esn.w_out[o], ridge_solve(stats, esn.penalty(ridge))[o], rtol=0, atol=0)
+    assert float(esn.w_out[1].abs().max()) < 1e-2 * float(esn.w_out[0].abs().max())

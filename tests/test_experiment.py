@@ -457,7 +457,7 @@ def test_modes_are_parsed_once_where_settings_come_in():
     plain = cfg.to_dict()                                                 # plain data for JSON and checkpoints
     assert type(plain["fitting"]["ridge_select"]) is str and type(plain["esn"]["start"]) is str
     assert ExperimentConfig.from_dict(json.loads(json.dumps(plain))) == cfg
-    with pytest.raises(ConfigError, match="ridge_select must be one of 'cv', 'horizon', 'fixed', 'evidence'; got 'best'"):
+    with pytest.raises(ConfigError, match="ridge_select must be one of 'cv', 'horizon', 'fixed', 'evidence', 'evidence_rows'; got 'best'"):
         ExperimentConfig().replace(ridge_select="best")
     # the run's seed is the reservoir's: set where the config is built, refused where it disagrees
     assert ExperimentConfig().replace(seed=4).esn.seed == 4

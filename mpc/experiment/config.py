@@ -49,12 +49,14 @@ class RidgeSelect(Mode):
     error ('cv'), of the N-step open-loop prediction error of the compensated model
     ('horizon', what MPC plans with), the configured ``ridge`` ('fixed'), or the configured one
     raised to the penalty that maximises the data's evidence where that is larger ('evidence':
-    noisier targets ask for more)."""
+    noisier targets ask for more), and then each output's readout row raised to where its own
+    evidence peaks ('evidence_rows')."""
 
     CV = "cv"
     HORIZON = "horizon"
     FIXED = "fixed"
     EVIDENCE = "evidence"
+    EVIDENCE_ROWS = "evidence_rows"
 
 
 class ReservoirSelect(Mode):
@@ -100,7 +102,8 @@ class FitConfig:
 
     ridge_select: RidgeSelect = _f(RidgeSelect.EVIDENCE, "readout penalty: 'evidence' (--ridge, raised to the penalty that "
                                  "maximises the data's marginal likelihood where that is larger: noisy targets, as under "
-                                 "process noise, ask for more; noise-free data leave --ridge), 'fixed' (--ridge), 'cv' (chosen from 1e-6 to 1e3 by the held-out one-step error "
+                                 "process noise, ask for more; noise-free data leave --ridge), 'evidence_rows' (that, then each output's row at "
+                                 "the larger penalty where its own targets' evidence peaks), 'fixed' (--ridge), 'cv' (chosen from 1e-6 to 1e3 by the held-out one-step error "
                                  "of the training sequences, or of time blocks for fewer than 3), 'horizon' (by "
                                  "the held-out N-step open-loop prediction error of the compensated model, what "
                                  "MPC plans with)", choices=RidgeSelect)
@@ -153,13 +156,14 @@ class FitConfig:
         check_int("mlp_epochs", self.mlp_epochs, 1)
         if self.residual == Residual.MLP and (self.ridge_select == RidgeSelect.HORIZON
                                               or self.reservoir_select == ReservoirSelect.CV):
-            raise ConfigError("the 'mlp' residual has no reservoir and is fitted with ridge_select 'cv', 'fixed' or "
-                              "'evidence'",
+            raise ConfigError("the 'mlp' residual has no reservoir and is fitted with ridge_select 'cv', 'fixed', "
+                              "'evidence' or 'evidence_rows'",
                               field="residual")
         if self.residual == Residual.MLP and self.fit == Fit.SGD:
             raise ConfigError("the 'mlp' residual trains its features by Adam and fits its readout in closed form "
                               "(fit 'ridge')", field="fit")
-        if self.reservoir_select == ReservoirSelect.CV and self.ridge_select in (RidgeSelect.FIXED, RidgeSelect.EVIDENCE):
+        if self.reservoir_select == ReservoirSelect.CV and self.ridge_select in (RidgeSelect.FIXED, RidgeSelect.EVIDENCE,
+                                                                            RidgeSelect.EVIDENCE_ROWS):
             raise ConfigError("reservoir_select 'cv' compares held-out errors, so it needs ridge_select 'cv' or "
                               "'horizon'", field="reservoir_select")
 

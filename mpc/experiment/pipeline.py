@@ -300,8 +300,8 @@ def fit_readout(cfg: ExperimentConfig, esn: ResidualNet, Z, Y, starts=None, sc: 
             esn.fit_sgd(Z, Y, epochs=fc.sgd_epochs, lr=fc.sgd_lr, seed=cfg.seed, **kw)
             return ReadoutFit(esn.statistics(Z, Y, **kw), {})
         return ReadoutFit(esn.fit(Z, Y, **kw), {})
-    if fc.ridge_select == RidgeSelect.EVIDENCE:
-        fit = ReadoutFit(*evidence_fit(esn, Z, Y, **kw))
+    if fc.ridge_select in (RidgeSelect.EVIDENCE, RidgeSelect.EVIDENCE_ROWS):
+        fit = ReadoutFit(*evidence_fit(esn, Z, Y, per_output=fc.ridge_select == RidgeSelect.EVIDENCE_ROWS, **kw))
         if fc.fit == Fit.SGD:
             esn.fit_sgd(Z, Y, epochs=fc.sgd_epochs, lr=fc.sgd_lr, seed=cfg.seed, **kw)
         return fit
@@ -322,23 +322,40 @@ def fit_readout(cfg: ExperimentConfig, esn: ResidualNet, Z, Y, starts=None, sc: 
 
 
 @torch.no_grad()
-def evidence_fit(esn: ResidualNet, Z, Y, **kw) -> tuple[Statistics, dict]:
+def evidence_fit(esn: ResidualNet, Z, Y, *, per_output: bool = False, **kw) -> tuple[Statistics, dict]:
     """The readout at ``max(esn.ridge, beta_e)``, ``beta_e`` the penalty of
     :data:`esn_torch.ridge.EVIDENCE_RIDGES` with the largest evidence
     (:func:`esn_torch.ridge.log_evidence`); sets ``esn.ridge`` to it. The configured ridge is a
     floor: on noise-free data the evidence peaks far below it, and a lighter readout plans worse;
-    noisy targets move the peak above it. Returns the statistics and ``{"ridge",
-    "evidence_ridge", "evidence_ridges", "log_evidence"}``."""
+    noisy targets move the peak above it.
+
+    With ``per_output`` each output's row is then fitted at the larger of that and its own
+    evidence's peak: an output whose targets hold nothing the features predict (the heading of a
+    ship whose nominal heading equation is exact, under process noise) has its evidence rise to
+    the grid's top and its row shrunk to about zero, where one penalty for every output left it
+    fitting the noise. ``esn.ridge``, which the online RLS continues from, stays the shared
+    penalty. Not the default: over thirteen plants it helped some and cost others
+    (docs/benchmarks.md). Returns the
+    statistics and ``{"ridge", "evidence_ridge", "evidence_ridges", "log_evidence",
+    "output_ridges"}``."""
     from esn_torch.ridge import EVIDENCE_RIDGES, log_evidence
     stats = esn.statistics(Z, Y, **kw)
     penalty = getattr(esn, "penalty", lambda ridge: ridge)               # the MLP's: the ridge on every feature
     shape = penalty(1.0)
-    logev = log_evidence(stats, EVIDENCE_RIDGES, shape if isinstance(shape, torch.Tensor) else None)
-    best = float(EVIDENCE_RIDGES[int(torch.argmax(torch.nan_to_num(logev, nan=-float("inf"))))])
+    logev = torch.nan_to_num(log_evidence(stats, EVIDENCE_RIDGES, shape if isinstance(shape, torch.Tensor) else None,
+                                          per_output=True), nan=-float("inf"))          # (R, n_d)
+    best = float(EVIDENCE_RIDGES[int(torch.argmax(logev.sum(1)))])
     esn.ridge = max(float(esn.ridge), best)
-    esn.w_out.copy_(ridge_solve(stats, penalty(esn.ridge)))
+    rows = [esn.ridge if not per_output or float(stats.target_sq[o]) == 0.0
+            else max(esn.ridge, float(EVIDENCE_RIDGES[int(i)]))
+            for o, i in enumerate(torch.argmax(logev, 0).tolist())]       # an output of zeros has a row of zeros
+    W = torch.empty_like(esn.w_out)
+    for ridge in sorted(set(rows)):                                      # one solve per distinct penalty
+        which = [o for o, r in enumerate(rows) if r == ridge]
+        W[which] = ridge_solve(stats, penalty(ridge))[which]
+    esn.w_out.copy_(W)
     return stats, {"ridge": esn.ridge, "evidence_ridge": best, "evidence_ridges": list(EVIDENCE_RIDGES),
-                   "log_evidence": logev.tolist()}
+                   "log_evidence": logev.sum(1).tolist(), "output_ridges": rows}
 
 
 #: Penalties the horizon criterion scores: 1e-6 to 1e3, one per decade (each is a batch of
