@@ -182,8 +182,7 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
                         title=f"{cfg.scenario}: closed loop on the true plant (Fig. 4)",
                         reference=sc.reference, bounds={k: getattr(sc.settings, k) for k in ("x_min", "x_max",
                                                                                            "u_min", "u_max")},
-                        output_names=sc.state_names if sc.n_d == sc.plant.n_x
-                        and torch.equal(sc.B_n, torch.eye(sc.n_d, dtype=sc.B_n.dtype)) else None)
+                        output_names=sc.output_names)
     log.writer().add_figure("fig4_closed_loop", fig)
     plotting.save(fig, run_dir / "fig4_closed_loop.png")
     log.hparams(cfg.to_dict(), final_metrics(metrics))

@@ -211,9 +211,8 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
               "noisier than --ridge assumes (--ridge-select fixed keeps it)")
     own = [o for o, r in enumerate(ridge_cv.get("output_ridges") or []) if r > esn.ridge]
     if own:
-        names = sc.state_names if sc.n_d == sc.plant.n_x and sc.state_names else [f"output {o}" for o in range(sc.n_d)]
         print("readout rows fitted at a larger ridge of their own, where their targets' evidence peaks: "
-              + ", ".join(f"{names[o]} {ridge_cv['output_ridges'][o]:.3g}" for o in own)
+              + ", ".join(f"{sc.output_names[o]} {ridge_cv['output_ridges'][o]:.3g}" for o in own)
               + " (their targets hold more noise than the features predict)")
     if denoises(cfg, sc) and cfg.control.online and online_data(cfg, sc) == OnlineData.MEASURED:
         print("note: the residual was learned from smoothed measurements, but the compensated loop will learn online "

@@ -162,8 +162,7 @@ class FitConfig:
         if self.residual == Residual.MLP and self.fit == Fit.SGD:
             raise ConfigError("the 'mlp' residual trains its features by Adam and fits its readout in closed form "
                               "(fit 'ridge')", field="fit")
-        if self.reservoir_select == ReservoirSelect.CV and self.ridge_select in (RidgeSelect.FIXED, RidgeSelect.EVIDENCE,
-                                                                            RidgeSelect.EVIDENCE_ROWS):
+        if self.reservoir_select == ReservoirSelect.CV and self.ridge_select not in (RidgeSelect.CV, RidgeSelect.HORIZON):
             raise ConfigError("reservoir_select 'cv' compares held-out errors, so it needs ridge_select 'cv' or "
                               "'horizon'", field="reservoir_select")
 

@@ -219,6 +219,14 @@ class Scenario:
         return self.B_z.shape[0]
 
     @property
+    def output_names(self) -> tuple:
+        """A name for each of the residual's outputs: the states' where ``B_n`` is the identity,
+        ``output i`` otherwise."""
+        if self.n_d == self.B_n.shape[0] and torch.equal(self.B_n, torch.eye(self.n_d, dtype=self.B_n.dtype)):
+            return tuple(self.state_names)
+        return tuple(f"output {i}" for i in range(self.n_d))
+
+    @property
     def u_rest(self) -> np.ndarray:
         """The input at rest: the MPC's input reference, or zero."""
         u = self.settings.u_ref
