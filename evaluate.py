@@ -122,6 +122,10 @@ def main(argv=None) -> int:
     bad = [s for s in ns.test_seeds if s < 0]
     if bad:
         return cli_config_error(PROG, ConfigError(f"--test-seeds must be ints >= 0, got {bad[0]}"))
+    if ns.steps is not None and ns.steps < 1:                       # before the run is looked up
+        return cli_config_error(PROG, ConfigError(f"--steps must be an int >= 1, got {ns.steps}"))
+    if ns.forgetting is not None and not 0.0 < ns.forgetting <= 1.0:
+        return cli_config_error(PROG, ConfigError(f"--forgetting must be in (0, 1], got {ns.forgetting}"))
     with limited_threads(ns.threads):
         if ns.gap is not None:
             return show_gap(ns.gap, ns.measurement_noise)

@@ -51,6 +51,10 @@ from mpc.experiment.tblog import RunLog
 PROG = "train.py"
 #: Input gains weaker than this share of the input's largest nominal gain are listed in train.json, not printed.
 WEAK_COUPLING = 0.1
+#: A strong pair whose learned gain is this many times the nominal model's (median along the data) is
+#: warned of: a nominal model tens of percent off gives ratios near 1, so this is a readout fitted on
+#: too little or too narrow data, which the plan would believe.
+OUTSIZED_GAIN = 10.0
 
 
 def gain_report(gains: dict, floor: float | None) -> list[str]:
@@ -71,6 +75,12 @@ def gain_report(gains: dict, floor: float | None) -> list[str]:
                      "times the nominal model's, and the trust weights shrink what mispredicts online")
         lines.append(f"warning: the learned model reverses the effect of the input on {', '.join(flipped)} "
                      f"along most of the data (feedback-correlated data? try --excitation); {kept}")
+    outsized = [f"{p['state']} / {p['input']} {p['median_ratio']:.3g}x" for p in strong
+                if p["same_sign"] >= 0.5 and abs(p["median_ratio"]) > OUTSIZED_GAIN]
+    if outsized:
+        lines.append(f"warning: the learned model's input gain is more than {OUTSIZED_GAIN:g} times the nominal "
+                     f"model's along the data on {', '.join(outsized)}: a readout fitted on too little or too "
+                     "narrow data (more --steps, a larger --ridge, or --excitation); the plan will believe it")
     if weak_flipped:
         lines.append(f"note: the learned model also reverses {weak_flipped} weaker coupling{'s' * (weak_flipped > 1)} "
                      f"(under {WEAK_COUPLING:.0%} of the input's largest nominal gain; train.json has them), "
@@ -148,6 +158,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     pred = check.predict_sequence(Z, None if start is None else start[0])
     wo = cfg.fitting.washout
     heldout = rmse(pred[split:], Y[split:])
+    heldout_zero = rmse(torch.zeros_like(Y[split:]), Y[split:])
     split_train = rmse(pred[wo:split], Y[wo:split])
     fig = plotting.fig5(Y.numpy(), pred.numpy(), split, wo, sc.dt, names=sc.state_names if sc.n_d == sc.plant.n_x
                         else None, title=f"{cfg.scenario}: ESN residual prediction, {split} training steps (Fig. 5)")
@@ -180,6 +191,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
         "train_rmse": train_rmse,
         "residual_rms": zero_rmse,
         "heldout_rmse": heldout,
+        "heldout_residual_rms": heldout_zero,
         "heldout_train_rmse": split_train,
         "heldout_split": split,
         "spectral_radius_measured": None if esn.memoryless else esn.measured_spectral_radius(),
@@ -205,7 +217,12 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     drawn = " (under phase 1's own draw of the sensor noise: evaluate.py's nominal run takes another)" \
         if sc.measurement_noise else ""
     print(f"phase 1 cost {traj.cost:.2f}{drawn}; residual rms {zero_rmse:.4f}; ESN train rmse {train_rmse:.4f}; "
-          f"held-out rmse ({T - split} steps after {split}) {heldout:.4f}")
+          f"held-out rmse ({T - split} steps after {split}) {heldout:.4f}, against {heldout_zero:.4f} for predicting "
+          "no residual")
+    if heldout_zero < 0.1 * zero_rmse:
+        print(f"note: the held-out steps barely move (their residual rms is {heldout_zero:.2g}, against {zero_rmse:.2g} "
+              "over the record), so the held-out rmse says little about the fit: the record settled before "
+              f"step {split} (--train-fraction)")
     if "evidence_ridge" in ridge_cv and esn.ridge > configured_ridge:
         print(f"ridge {configured_ridge:g} raised to {esn.ridge:.3g}, where the evidence of the targets peaks: they are "
               "noisier than --ridge assumes (--ridge-select fixed keeps it)")

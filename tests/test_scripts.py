@@ -28,6 +28,7 @@ def trained(tmp_path_factory):
     cwd = tmp_path_factory.mktemp("work")
     res = run("train.py", *TINY, "--run-dir", "runs/tiny", cwd=cwd)
     assert res.returncode == 0, res.stderr
+    (cwd / "train.out").write_text(res.stdout)
     return cwd, cwd / "runs" / "tiny"
 
 
@@ -52,6 +53,8 @@ def test_train_then_evaluate_latest(trained):
     assert m["oracle"]["prediction_rmse"] < 1e-9
     train = json.loads((run_dir / "train.json").read_text())
     assert train["config"]["esn"]["ridge"] == train["ridge"]            # the chosen (or fixed) penalty is stored
+    out = (cwd / "train.out").read_text()                               # the held-out error beside predicting nothing
+    assert f"against {train['heldout_residual_rms']:.4f} for predicting no residual" in out
     assert (run_dir / "fig4_closed_loop.png").is_file()
     assert "recovered fraction" in res.stdout
 
@@ -129,7 +132,9 @@ def test_bad_counts_of_the_test_set_are_refused_before_any_work(tmp_path, monkey
     monkeypatch.chdir(tmp_path)                                         # no run to evaluate: refused first
     for args, line in ((["--test", "--test-seeds", "0", "-1"], "--test-seeds must be ints >= 0, got -1"),
                        (["--workers", "0"], "--workers must be an int >= 1, got 0"),
-                       (["--threads", "-2"], "--threads must be an int >= 1, got -2")):
+                       (["--threads", "-2"], "--threads must be an int >= 1, got -2"),
+                       (["--steps", "0"], "--steps must be an int >= 1, got 0"),
+                       (["--forgetting", "1.5"], "--forgetting must be in (0, 1], got 1.5")):
         assert evaluate.main(args) == 2
         assert capsys.readouterr().err.strip() == f"evaluate.py: error: {line}"
     with pytest.raises(SystemExit) as info:                             # a flag is spelt in full
@@ -453,3 +458,19 @@ def test_the_gain_report_warns_of_a_reversed_strong_coupling_and_notes_a_weak_on
     assert lines[1].startswith("warning: the learned model reverses the effect of the input on a / u along")
     assert "--input-gain-floor is off" in lines[1] and lines[2].startswith("note:")
     assert train.gain_report({"pairs": [pair("a", 1.0, 1.0)], "flipped": []}, 0.5)[1:] == []
+    huge = pair("a", 1.0, 1.0) | {"median_ratio": 133215.64}                 # a readout fitted on 5 steps
+    lines = train.gain_report({"pairs": [huge, pair("b", 0.05, 1.0) | {"median_ratio": 50.0}], "flipped": []}, 0.5)
+    assert len(lines) == 2 and lines[1].startswith("warning: the learned model's input gain is more than 10 times the "
+                                                   "nominal model's along the data on a / u 1.33e+05x: ")
+    assert "b / u" not in lines[1]                                       # a weak coupling's ratio means little
+
+
+def test_optional_settings_take_none_on_the_command_line():
+    from mpc.experiment.config import parse_value
+
+    for name in ("input_gain_floor", "guard_factor", "qp_time_limit", "episodes"):   # set by default or not
+        assert parse_value(name, "none") is None and parse_value(name, " None") is None
+    with pytest.raises(esn_torch.ConfigError, match=r"^guard_factor must be a number or none, got 'off'$"):
+        parse_value("guard_factor", "off")
+    with pytest.raises(esn_torch.ConfigError, match=r"^ridge must be a number, got 'none'$"):
+        parse_value("ridge", "none")

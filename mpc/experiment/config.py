@@ -475,7 +475,8 @@ def parse_value(name: str, text: str):
         raise ConfigError(f"unknown setting {name!r}; expected one of {', '.join(sorted(FIELD_GROUP))}", field=name)
     default = _default(f)
     kind = f.metadata.get("type", type(default))
-    if default is None and text.strip().lower() == "none":
+    optional = default is None or "None" in str(f.type)                 # a field typed ``X | None``
+    if optional and text.strip().lower() == "none":
         return None
     mode = mode_of(f)
     if mode is not None:
@@ -488,7 +489,7 @@ def parse_value(name: str, text: str):
         value = kind(text)
     except ValueError:
         what = {int: "an int", float: "a number", str: "a string"}.get(kind, f"a {kind.__name__}")
-        raise ConfigError(f"{name} must be {what}{' or none' if default is None else ''}, "
+        raise ConfigError(f"{name} must be {what}{' or none' if optional else ''}, "
                           f"got {text!r}", field=name) from None
     if isinstance(value, float) and math.isnan(value):
         raise ConfigError(f"{name} must be a finite number, got {text!r}", field=name)
