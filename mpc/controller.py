@@ -333,8 +333,9 @@ class MPCController:
         log.warning("step %d: %s; no plan left, applying the safe input", self.k, why)
         return self._safe_input(x)
 
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        """The input for the measured state ``x (n_x,)`` (see the module docstring)."""
+    def __call__(self, x) -> torch.Tensor:
+        """The input for the measured state ``x (n_x,)`` (a tensor, or anything ``numpy.asarray`` takes;
+        see the module docstring)."""
         u = self._step(x)
         if self.dither is not None:
             d = torch.as_tensor(self.dither(self.k - 1), dtype=u.dtype).reshape(u.shape)
@@ -348,10 +349,14 @@ class MPCController:
                   for b, edge in ((self.bounds.lo, -np.inf), (self.bounds.hi, np.inf)))
         return torch.minimum(torch.maximum(u, lo), hi)
 
-    def _step(self, x: torch.Tensor) -> torch.Tensor:
-        if not isinstance(x, torch.Tensor) or x.shape != (self.model.n_x,):
-            raise ShapeError(f"x must be a tensor of shape ({self.model.n_x},), got "
-                             f"{tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__}")
+    def _step(self, x) -> torch.Tensor:
+        if not isinstance(x, torch.Tensor):                                 # a list or an array, as run_closed_loop takes
+            try:
+                x = torch.as_tensor(np.asarray(x, dtype=float), dtype=self.dtype)
+            except (TypeError, ValueError):
+                raise ShapeError(f"x must be a state of shape ({self.model.n_x},), got {type(x).__name__}") from None
+        if x.shape != (self.model.n_x,):
+            raise ShapeError(f"x must be a state of shape ({self.model.n_x},), got shape {tuple(x.shape)}")
         prepared, self.prepared = self.prepared, None
         u, iters = self._plan(x, prepared if prepared is not None and prepared.step == self.k else None)
         self.stats.sqp_iterations.append(iters)

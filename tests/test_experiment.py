@@ -201,6 +201,36 @@ def test_a_plant_whose_step_has_the_wrong_shape_is_named_when_the_scenario_is_ma
         run_closed_loop(made.plant, ctrl, made.x0, 6)
 
 
+class _FirstAxis(SpringDamper):
+    """Steps one state right but indexes the first axis (``x[0]`` for ``x[..., 0]``): a batch goes wrong."""
+
+    def stage(self, x, u, ctx=None):
+        return torch.stack([x[0] + 0.1 * x[1], x[1] + 0.1 * (u[0] - x[0])])
+
+
+def test_a_plant_that_cannot_step_a_batch_is_named_when_the_scenario_is_made():
+    sc = physical()
+    with pytest.raises(ShapeError, match=r"scenario 'physical': the plant's step \(_FirstAxis.stage\) must step a "
+                                         r"batch of states \(\.\.\., 2\) -> \(\.\.\., 2\), indexing the last axis .*"
+                                         r"on a batch of 2 states its row 0 is"):
+        replace(sc, plant=_FirstAxis())
+    with pytest.raises(ShapeError, match=r"the nominal model's step \(_FirstAxis.stage\) must step a batch"):
+        replace(sc, nominal=_FirstAxis())
+
+
+class _Short(SpringDamper):
+    def stage(self, x, u, ctx=None):
+        return x[..., :1] + u
+
+
+def test_a_model_of_the_wrong_shape_is_named_when_a_controller_linearises_it():
+    sc = physical()
+    ctrl = MPCController(_Short(), sc.settings, sc.reference)           # as the oracle plans with the plant
+    with pytest.raises(ShapeError, match=r"_Short.stage\(x, u\) must return the next state, a tensor of shape "
+                                         r"\(2,\), got shape \(1,\)$"):
+        ctrl(torch.as_tensor(sc.x0, dtype=torch.float64))
+
+
 def test_a_field_set_after_the_scenario_is_made_is_checked_and_a_refused_value_changes_nothing():
     sc = physical()
     with pytest.raises(ConfigError, match=r"scenario 'physical': dt is 0.05 but the plant steps 0.1 s"):

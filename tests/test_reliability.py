@@ -209,7 +209,8 @@ def test_bad_inputs_get_typed_errors(fitted):
     cfg, sc, esn, stats, Y = fitted
     ctrl = MPCController(sc.nominal, sc.settings, sc.reference)
     cases = [
-        (ShapeError, r"x must be a tensor of shape \(2,\)", lambda: ctrl(torch.zeros(3, dtype=f64))),
+        (ShapeError, r"x must be a state of shape \(2,\), got shape \(3,\)", lambda: ctrl(torch.zeros(3, dtype=f64))),
+        (ShapeError, r"x must be a state of shape \(2,\), got dict", lambda: ctrl({"x": 1.0})),
         (ShapeError, "x0", lambda: run_closed_loop(sc.plant, ctrl, [1.0, 2.0, 3.0], 5)),
         (ShapeError, "x0", lambda: run_closed_loop(sc.plant, ctrl, [1.0, float("nan")], 5)),
         (ConfigError, "steps", lambda: run_closed_loop(sc.plant, ctrl, sc.x0, 0)),
@@ -226,6 +227,9 @@ def test_bad_inputs_get_typed_errors(fitted):
         with pytest.raises(kind, match=match) as info:
             call()
         assert isinstance(info.value, EsnMpcError), f"{kind.__name__} must derive from the one base class"
+    u_list = MPCController(sc.nominal, sc.settings, sc.reference)(list(sc.x0))   # a list, as run_closed_loop takes
+    u_tensor = MPCController(sc.nominal, sc.settings, sc.reference)(torch.as_tensor(sc.x0, dtype=f64))
+    assert torch.equal(u_list, u_tensor)
 
 
 # --------------------------------------------------------------------- properties

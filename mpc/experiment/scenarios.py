@@ -34,7 +34,7 @@ from esn_torch.validate import Mode
 
 from ..errors import ConfigError, EsnMpcError, ShapeError, UnknownNameError, UserCodeError
 from ..models import DynamicsModel, LinearModel, linearize_at
-from ..models.base import checked_stage, undifferentiated
+from ..models.base import check_batched, checked_stage, undifferentiated
 from ..qp import MPCSettings
 from ..qp.settings import checked_weights
 from .plants import (
@@ -176,6 +176,11 @@ class Scenario:
         for what, model in (("the plant", self.plant), ("the nominal model", self.nominal)):
             if isinstance(model, LinearModel):
                 continue
+            try:
+                with torch.no_grad():
+                    check_batched(model, x, u, f"{what}'s step ({type(model).__name__}.stage)")
+            except ShapeError as err:
+                raise ShapeError(f"scenario {self.name!r}: {err}") from None
             gaps = undifferentiated(lambda a, b, m=model: m.stage(a, b), x, u)
             if gaps:
                 kind, i, fd = gaps[0]

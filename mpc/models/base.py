@@ -63,6 +63,33 @@ def checked_stage(model: DynamicsModel, x: torch.Tensor, u: torch.Tensor) -> tor
     return out
 
 
+def check_batched(model: DynamicsModel, x: torch.Tensor, u: torch.Tensor, what: str) -> None:
+    """That ``model.stage`` steps a batch of states ``(..., n_x)`` as it steps each alone: two states
+    near ``x (n_x,)`` (``u (n_u,)`` for both) stepped together must give ``(2, n_x)``, each row the
+    single step's. A step that indexes the first axis (``x[0]`` for ``x[..., 0]``) passes a single
+    step and fails later, where the library steps whole records at once; this names it first."""
+    sign = torch.ones_like(x)
+    sign[1::2] = -1.0
+    X = torch.stack([x, x + 1e-3 * (1.0 + x.abs()) * sign])
+    U = torch.stack([u, u])
+    singles = [model.stage(X[i], U[i]) for i in range(2)]
+    fix = (f"{what} must step a batch of states (..., {x.shape[0]}) -> (..., {x.shape[0]}), indexing the last axis "
+           "(x[..., i], u[..., j], torch.stack(..., dim=-1))")
+    try:
+        out = model.stage(X, U)
+    except (RuntimeError, IndexError, ValueError) as err:
+        raise ShapeError(f"{fix}; on a batch of 2 states it raised {type(err).__name__}: "
+                         f"{str(err).splitlines()[0] if str(err) else ''}") from None
+    if not isinstance(out, torch.Tensor) or out.shape != X.shape:
+        got = f"shape {tuple(out.shape)}" if isinstance(out, torch.Tensor) else type(out).__name__
+        raise ShapeError(f"{fix}; on a batch of 2 states it gave {got}, not {tuple(X.shape)}")
+    for i, single in enumerate(singles):
+        scale = 1e-9 * (1.0 + float(single.abs().max()))
+        if not torch.allclose(out[i], single, rtol=1e-6, atol=scale):
+            raise ShapeError(f"{fix}; on a batch of 2 states its row {i} is {out[i].tolist()}, but stepped "
+                             f"alone that state gives {single.tolist()}")
+
+
 def undifferentiated(f, x: torch.Tensor, u: torch.Tensor, jacobians=None) -> list[tuple[str, int, float]]:
     """The columns of ``d f(x, u) / d [x; u]`` that autograd gives as exactly zero where ``f`` does
     change with that variable: both one-sided finite differences (step ``1e-6 (1 + |v|)``) nonzero,
@@ -172,11 +199,17 @@ class DynamicsModel:
         ``c_k`` and the QP closes them).
         """
         check_xu(self, x0, U)
-        if X_guess is not None and self.memoryless:
-            X, ctx = torch.cat([x0[None], X_guess[1:].to(x0.dtype)]), None
-        else:
-            X, ctx = self.rollout(x0, U)
-        return affine_stages(X, U, *self.stage_jacobians(X[:-1], U, ctx))
+        try:
+            if X_guess is not None and self.memoryless:
+                X, ctx = torch.cat([x0[None], X_guess[1:].to(x0.dtype)]), None
+            else:
+                X, ctx = self.rollout(x0, U)
+            return affine_stages(X, U, *self.stage_jacobians(X[:-1], U, ctx))
+        except (IndexError, RuntimeError):                                 # a user's stage of the wrong shape?
+            with torch.no_grad():
+                checked_stage(self, x0, U[0])                              # names it, if so
+                check_batched(self, x0, U[0], f"{type(self).__name__}.stage")
+            raise
 
     def stage_jacobians(self, X: torch.Tensor, U: torch.Tensor, ctx) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``A (N, n_x, n_x)``, ``B (N, n_x, n_u)`` and ``f (N, n_x)`` of :meth:`stage` at ``X (N, n_x)``,
