@@ -18,17 +18,19 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 import numpy as np
 
 from mpc.experiment import ExperimentConfig
-from mpc.experiment.cli import limited_threads
+from mpc.experiment.cli import limited_threads, run_main
 from mpc.experiment.config import overrides_from_strings
 from mpc.experiment.montecarlo import PROTOCOL_STATE, jobs_for_test_set, run_jobs, summarise
+from mpc.experiment.pipeline import scenario_for
 from mpc.experiment.scenarios import get_scenario, scenario_names
 
 
-def main() -> None:
+def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenarios", nargs="+", default=None, help="default: every registered scenario")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
@@ -37,12 +39,13 @@ def main() -> None:
     p.add_argument("--measurement-noise", type=float, default=None, help="fraction of each state's range")
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="ExperimentConfig overrides")
     p.add_argument("--json", default=None)
-    ns = p.parse_args()
+    ns = p.parse_args(argv)
     extra = overrides_from_strings(ns.set)
     names = ns.scenarios or scenario_names()
     jobs, groups = [], []
     for name in names:
         base = ExperimentConfig(scenario=name).replace(**{"measurement_noise": ns.measurement_noise, **extra})
+        scenario_for(base)                                                   # a bad setting: refused before any run
         jobs += jobs_for_test_set(base.replace(train_states="x0"), ns.seeds, states=[PROTOCOL_STATE])
         groups.append((name, "protocol"))
         if get_scenario(name).test_x0 and not ns.no_unseen:
@@ -75,6 +78,7 @@ def main() -> None:
     if ns.json:
         with open(ns.json, "w") as fh:
             json.dump({"settings": extra, "seeds": ns.seeds, "table": table}, fh, indent=2)
+    return 0
 
 
 def _num(v, digits: int) -> str:
@@ -82,4 +86,4 @@ def _num(v, digits: int) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_main("never_worse.py", main))

@@ -85,6 +85,7 @@ BAD = [
     (["--trust-memory", "0.5"], "--trust-memory must be"),
     (["--trust-leverage", "-1"], "--trust-leverage must be"),
     (["--trust", "horizon", "--trust-leverage", "2"], "--trust-leverage weighs the 'one_step' trust"),
+    (["--measurement-noise", "0.01", "--trust-leverage", "1"], "set --online-data measured with it"),
     (["--input-gain-floor", "-0.5"], "--input-gain-floor must be"),
     (["--excitation", "1.5"], "--excitation must be"),
     (["--input-ridge-factor", "0"], "--input-ridge-factor must be"),
@@ -474,3 +475,17 @@ def test_optional_settings_take_none_on_the_command_line():
         parse_value("guard_factor", "off")
     with pytest.raises(esn_torch.ConfigError, match=r"^ridge must be a number, got 'none'$"):
         parse_value("ridge", "none")
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--scenarios", "nope"], "unknown scenario 'nope'"),
+    (["--scenarios", "paper", "--measurement-noise", "0.01"], "has no state_range"),
+    (["--measurement-noise", "0.01", "--set", "trust_leverage=1"], "set --online-data measured with it"),
+    (["--set", "ridge=-1"], "ridge must be"),
+])
+def test_never_worse_refuses_a_bad_setting_in_one_line_before_any_run(tmp_path, args, message):
+    args = ["--scenarios", "physical", "--seeds", "0", *args] if "--scenarios" not in args else ["--seeds", "0", *args]
+    res = run("benchmarks/never_worse.py", *args, cwd=tmp_path)
+    err = res.stderr.strip()
+    assert res.returncode == 1 and message in err, err
+    assert len(err.splitlines()) == 1 and err.startswith("never_worse.py: error: ") and res.stdout == ""

@@ -80,7 +80,16 @@ def scenario_for(cfg: ExperimentConfig) -> Scenario:
             raise ConfigError(f"{name} smooths each state by as much as its sensor noise, so scenario {sc.name!r} "
                               "needs measurement_noise > 0 (a fraction of each state's range)",
                               field=name.split()[0])
+    check_leverage(cfg, sc)
     return sc
+
+
+def check_leverage(cfg: ExperimentConfig, sc: Scenario) -> None:
+    """Refuse ``trust_leverage`` where the online learner learns from smoothed targets."""
+    if cfg.control.trust_leverage and online_data(cfg, sc) == OnlineData.SMOOTHED:
+        raise ConfigError("trust_leverage weighs the trust by the RLS covariance at the live transition's features, "
+                          "which a learner of smoothed targets takes later: set --online-data measured with it",
+                          field="trust_leverage")
 
 
 def sensor_noise(sc: Scenario) -> np.ndarray:
@@ -662,10 +671,7 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
                                  u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64), trust=trust,
                                  input_gain_floor=c.input_gain_floor)
     if learner is not None and online_data(cfg, sc) == OnlineData.SMOOTHED:
-        if c.trust_leverage:
-            raise ConfigError("trust_leverage weighs the trust by the RLS covariance at the live transition's features, "
-                              "which a learner of smoothed targets takes later: set --online-data measured with it",
-                              field="trust_leverage")
+        check_leverage(cfg, sc)                                             # scenario_for refused it already
         if windows is None and cfg.control.online_data is not None:
             raise ConfigError("online_data 'smoothed' needs the smoothing windows of the phase-1 records: pass "
                               "windows=smoothing_windows(cfg, sc, trajs)", field="online_data")
