@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 
 import numpy as np
@@ -19,7 +20,7 @@ from tqdm import tqdm
 
 from mpc import run_closed_loop
 from mpc.experiment import ExperimentConfig
-from mpc.experiment.cli import limited_threads
+from mpc.experiment.cli import limited_threads, run_main
 from mpc.experiment.config import overrides_from_strings
 from mpc.experiment.pipeline import (
     collect_all,
@@ -48,7 +49,7 @@ CONFIGS = {
 }
 
 
-def main() -> None:
+def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenario", default="physical")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
@@ -56,10 +57,14 @@ def main() -> None:
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="config overrides on top of each --configs entry, e.g. shooting=multiple")
     p.add_argument("--json", default=None, help="write the results here")
-    ns = p.parse_args()
+    ns = p.parse_args(argv)
     extra = overrides_from_strings(ns.set)
+    base = ExperimentConfig(scenario=ns.scenario)
+    for name in ns.configs:                                                 # a bad setting: refused before any run
+        scenario_for(base.replace(**{**CONFIGS[name], **extra}))
     with limited_threads(1):
         run(ns, extra)
+    return 0
 
 
 def run(ns, extra) -> None:
@@ -95,4 +100,4 @@ def run(ns, extra) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_main("recovered_fraction.py", main))

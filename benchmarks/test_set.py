@@ -9,14 +9,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from mpc.experiment import ExperimentConfig
-from mpc.experiment.cli import limited_threads
+from mpc.experiment.cli import limited_threads, run_main
 from mpc.experiment.config import overrides_from_strings
 from mpc.experiment.montecarlo import jobs_for_test_set, run_jobs, summarise
+from mpc.experiment.pipeline import scenario_for
 
 
-def main() -> None:
+def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenarios", nargs="+", default=["physical", "deadzone", "pendulum", "two_mass"])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
@@ -25,12 +27,13 @@ def main() -> None:
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="further ExperimentConfig fields, e.g. ridge_select=cv reservoir_size=500")
     p.add_argument("--json", default=None)
-    ns = p.parse_args()
+    ns = p.parse_args(argv)
     extra = overrides_from_strings(ns.set)
     jobs, table = [], {}
     for name in ns.scenarios:
         cfg = ExperimentConfig(scenario=name).replace(train_states="all",
                                                       measurement_noise=ns.measurement_noise, **{"backend": "osqp", **extra})
+        scenario_for(cfg)                                                    # a bad setting: refused before any run
         jobs += jobs_for_test_set(cfg, ns.seeds)
     with limited_threads(1):
         results = run_jobs(jobs, max_workers=ns.workers)
@@ -47,7 +50,8 @@ def main() -> None:
     if ns.json:
         with open(ns.json, "w") as fh:
             json.dump(table, fh, indent=2)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_main("test_set.py", main))
