@@ -160,13 +160,34 @@ def _observe(model: DynamicsModel, y, u, y_next) -> float:
     return (time.perf_counter() - t0) * 1e3
 
 
+def _hook(name: str, fn, n_x: int):
+    """``fn(k, x)`` whose result is taken as a float64 tensor ``(n_x,)`` (a tensor, an array or a list),
+    or a one-line :class:`ShapeError` naming the hook; the identity where ``fn`` is ``None``."""
+    if fn is None:
+        return lambda k, x: x
+
+    def hooked(k, x):
+        out = fn(k, x)
+        try:
+            y = torch.as_tensor(out, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError):
+            y = None
+        if y is None or y.shape != (n_x,):
+            got = f"shape {tuple(y.shape)}" if y is not None else type(out).__name__
+            raise ShapeError(f"{name}(k, x) must return a state of shape ({n_x},) (a tensor or an array), got {got}")
+        return y
+
+    return hooked
+
+
 def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: int, *,
                     callback=None, measure=None, disturb=None) -> Trajectory:
     """Run ``steps`` steps from ``x0``; the controller's model learns as it does (see the module docstring).
 
-    ``measure(k, x) -> y`` turns the true state into what the controller and
-    the learner see (default: ``y = x``; for sensor noise or injected faults);
-    ``disturb(k, x_next) -> x_next`` perturbs the plant's step (process noise).
+    ``measure(k, x) -> y`` turns the true state ``x (n_x,)`` (a float64 tensor) into what the
+    controller and the learner see (default: ``y = x``; for sensor noise or injected faults);
+    ``disturb(k, x_next) -> x_next`` perturbs the plant's step (process noise). Either may return
+    a tensor, an array or a list of ``n_x`` numbers.
     ``callback(k, record)`` is called after each step with a dict of that
     step's numbers (for logging); it must not change anything.
     """
@@ -176,8 +197,8 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     if x0.shape != (plant.n_x,) or not np.all(np.isfinite(x0)):
         raise ShapeError(f"x0 must be finite of shape ({plant.n_x},), got "
                          f"{x0.tolist() if x0.shape == (plant.n_x,) else f'shape {x0.shape}'}")
-    measure = measure or (lambda k, x: x)
-    disturb = disturb or (lambda k, x: x)
+    measure = _hook("measure", measure, plant.n_x)
+    disturb = _hook("disturb", disturb, plant.n_x)
     model = controller.model
     dtype = torch.float64
     x = torch.as_tensor(x0, dtype=dtype)

@@ -330,3 +330,16 @@ def test_qp_time_limit_must_be_positive_and_finite(limit):
     with pytest.raises(ConfigError, match="time_limit") as info:
         get_scenario("physical", qp_time_limit=limit)
     assert info.value.field == "qp_time_limit"
+
+
+def test_a_measurement_hook_may_return_an_array_and_a_wrong_one_is_named():
+    sc = get_scenario("physical", horizon=8, steps=10)
+    ctrl = make_baselines(ExperimentConfig().replace(horizon=8, steps=10), sc).nominal
+    rng = np.random.default_rng(0)
+    noisy = lambda k, x: np.asarray(x) + 0.01 * rng.standard_normal(2)    # numpy, as a user writes it
+    tr = run_closed_loop(sc.plant, ctrl, sc.x0, 10, measure=noisy)
+    assert np.all(np.isfinite(tr.x)) and not np.allclose(tr.measured, tr.x)
+    with pytest.raises(ShapeError, match=r"measure\(k, x\) must return a state of shape \(2,\) .*got shape \(3,\)"):
+        run_closed_loop(sc.plant, ctrl, sc.x0, 10, measure=lambda k, x: np.zeros(3))
+    with pytest.raises(ShapeError, match=r"disturb\(k, x\) must return a state of shape \(2,\) .*got NoneType"):
+        run_closed_loop(sc.plant, ctrl, sc.x0, 10, disturb=lambda k, x: None)
