@@ -55,8 +55,8 @@ def build_parser() -> OneLineParser:
     p.add_argument("--overwrite", action="store_true", help="replace an earlier metrics.json of this run")
     p.add_argument("--test", action="store_true",
                    help="also evaluate on the scenario's unseen test states over --test-seeds (Monte Carlo)")
-    p.add_argument("--test-seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4],
-                   help="ESN seeds of the test set, ints >= 0 (default: 0 1 2 3 4)")
+    p.add_argument("--test-seeds", type=int, nargs="+", default=None,
+                   help="with --test: ESN seeds of the test set, ints >= 0 (default: 0 1 2 3 4)")
     p.add_argument("--workers", type=int, default=2, help="processes of the Monte Carlo runs (default: 2)")
     p.add_argument("--gap", metavar="SCENARIO", default=None,
                    help="only run the nominal and the oracle controller of SCENARIO and print their costs "
@@ -119,6 +119,10 @@ def main(argv=None) -> int:
     for flag, n in (("--threads", ns.threads), ("--workers", ns.workers)):
         if n < 1:
             return cli_config_error(PROG, ConfigError(f"{flag} must be an int >= 1, got {n}"))
+    if ns.test_seeds is not None and not ns.test:
+        return cli_config_error(PROG, ConfigError("--test-seeds goes with --test (the seeds of the unseen test states' "
+                                                  "runs)"))
+    ns.test_seeds = [0, 1, 2, 3, 4] if ns.test_seeds is None else ns.test_seeds
     bad = [s for s in ns.test_seeds if s < 0]
     if bad:
         return cli_config_error(PROG, ConfigError(f"--test-seeds must be ints >= 0, got {bad[0]}"))
@@ -204,6 +208,9 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
         print(f"{n:<12} {m['cost']:>10.2f} {m['prediction_rmse']:>11.4f} {ms(m['step_ms_median']):>8} "
               f"{ms(m.get('sqp_iterations_mean')):>8} {ms(m['update_ms_median']):>10} {ms(m['prepare_ms_median']):>11}  "
               f"{np.round(m['final_state'], 4).tolist()}")
+    if sc.measurement_noise:
+        print("(pred. rmse: each step's prediction from the measured state against the true next state, so under "
+              "sensor noise not even the oracle's is 0)")
     rf = metrics["recovered_fraction"]
     print(f"recovered fraction: {'-' if rf is None else f'{rf:.3f}'}")
     for line in (trust_line(metrics["compensated"]), violation_line(metrics), worse_line(metrics)):

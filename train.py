@@ -47,6 +47,7 @@ from mpc.experiment.pipeline import (
 from mpc.experiment.runs import mark_latest, new_run_dir, write_json
 from mpc.experiment.scenarios import scenario_names
 from mpc.experiment.tblog import RunLog
+from mpc.models.trust import TrustRule
 
 PROG = "train.py"
 #: Input gains weaker than this share of the input's largest nominal gain are listed in train.json, not printed.
@@ -57,9 +58,10 @@ WEAK_COUPLING = 0.1
 OUTSIZED_GAIN = 10.0
 
 
-def gain_report(gains: dict, floor: float | None) -> list[str]:
+def gain_report(gains: dict, floor: float | None, trust: bool = True) -> list[str]:
     """The lines ``train.py`` prints of :func:`mpc.experiment.pipeline.input_gains`: the strong pairs'
-    ratios, a warning for a strong pair whose effect the learned model reverses, and a note for weak
+    ratios, a warning for a strong pair whose effect the learned model reverses (saying what keeps
+    the plan from it: the input-gain ``floor``, the ``trust`` weights, or nothing), and a note for weak
     ones (under ``WEAK_COUPLING`` of the input's largest nominal gain), whose reversal moves the plan little."""
     strong = [p for p in gains["pairs"] if p["strength"] >= WEAK_COUPLING]
     weak = len(gains["pairs"]) - len(strong)
@@ -70,9 +72,13 @@ def gain_report(gains: dict, floor: float | None) -> list[str]:
     flipped = [f"{p['state']} / {p['input']}" for p in strong if p["same_sign"] < 0.5]
     weak_flipped = len(gains["flipped"]) - len(flipped)
     if flipped:
-        kept = ("the trust weights alone will have to catch it online (--input-gain-floor is off)" if floor is None
-                else f"the plan does not believe it, since --input-gain-floor keeps each input gain at least {floor:g} "
-                     "times the nominal model's, and the trust weights shrink what mispredicts online")
+        if floor is None:
+            kept = ("the trust weights alone will have to catch it online (--input-gain-floor is off)" if trust
+                    else "nothing keeps the plan from believing it (--input-gain-floor and --trust are off)")
+        else:
+            kept = (f"the plan does not believe it, since --input-gain-floor keeps each input gain at least {floor:g} "
+                    "times the nominal model's" + (", and the trust weights shrink what mispredicts online" if trust
+                                                   else ""))
         lines.append(f"warning: the learned model reverses the effect of the input on {', '.join(flipped)} "
                      f"along most of the data (feedback-correlated data? try --excitation); {kept}")
     outsized = [f"{p['state']} / {p['input']} {p['median_ratio']:.3g}x" for p in strong
@@ -235,7 +241,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
         print("note: the residual was learned from smoothed measurements, but the compensated loop will learn online "
               "from raw ones, whose noise biases it (--online-data smoothed, or --no-online)")
     if gains is not None:
-        print("\n".join(gain_report(gains, cfg.control.input_gain_floor)))
+        print("\n".join(gain_report(gains, cfg.control.input_gain_floor, cfg.control.trust != TrustRule.OFF)))
     return 0
 
 

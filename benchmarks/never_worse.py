@@ -10,7 +10,8 @@ the compensated loop from each test start); the recovered fraction's mean and mi
 seeds (and starts); ``more viol.``, the compensated loops whose true state, after the start, left
 the MPC's state bounds by more than the nominal loop's from the same start (by 10 % of it; ``-``:
 no bounds); the compensated loop's QP solves per step and step time (medians over the runs: what
-further SQP iterations cost, ``--set sqp_iters=3 sqp_tol=0.001``). The last line is the
+further SQP iterations cost, ``--set sqp_iters=3 sqp_tol=0.001``); ``mostly off``, the compensated
+loops whose trust weights were all under 0.1 (the residual off) on more than half of the steps. The last line is the
 minimum over every run. Uses each scenario's QP backend (DAQP for the built-in ones;
 ``--set backend=osqp`` for another).
 """
@@ -24,21 +25,23 @@ import numpy as np
 
 from mpc.experiment import ExperimentConfig
 from mpc.experiment.cli import limited_threads, run_main
-from mpc.experiment.config import overrides_from_strings
+from mpc.experiment.config import OneLineParser, overrides_from_strings
 from mpc.experiment.montecarlo import PROTOCOL_STATE, jobs_for_test_set, run_jobs, summarise
 from mpc.experiment.pipeline import scenario_for
 from mpc.experiment.scenarios import get_scenario, scenario_names
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(prog="never_worse.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenarios", nargs="+", default=None, help="default: every registered scenario")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4],
+                   help="ESN seeds (and noise draws) of every run (default: 0 1 2 3 4)")
+    p.add_argument("--workers", type=int, default=2, help="processes running the loops (default: 2)")
     p.add_argument("--no-unseen", action="store_true", help="the protocol runs only")
-    p.add_argument("--measurement-noise", type=float, default=None, help="fraction of each state's range")
+    p.add_argument("--measurement-noise", type=float, default=None,
+                   help="sensor noise std, a fraction of each state's range (0.01 for one percent)")
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="ExperimentConfig overrides")
-    p.add_argument("--json", default=None)
+    p.add_argument("--json", default=None, help="write the table here")
     ns = p.parse_args(argv)
     extra = overrides_from_strings(ns.set)
     names = ns.scenarios or scenario_names()

@@ -79,6 +79,7 @@ BAD = [
     (["--steps", "10", "--washout", "10"], "--train-fraction 0.7 of 10 steps leaves nothing after washout 10"),
     (["--qp-time-limit", "0"], "--qp-time-limit must be"),
     (["--measurement-noise", "0.1", "--scenario", "paper"], "state_range"),
+    (["--measurement-noise", "2"], "--measurement-noise must be a finite number in [0, 1), got 2.0"),
     (["--config", "nowhere.json"], "cannot read --config"),
     (["--trust", "sometimes"], "--trust must be one of"),
     (["--trust-init", "1.5"], "--trust-init must be"),
@@ -135,7 +136,9 @@ def test_bad_counts_of_the_test_set_are_refused_before_any_work(tmp_path, monkey
                        (["--workers", "0"], "--workers must be an int >= 1, got 0"),
                        (["--threads", "-2"], "--threads must be an int >= 1, got -2"),
                        (["--steps", "0"], "--steps must be an int >= 1, got 0"),
-                       (["--forgetting", "1.5"], "--forgetting must be in (0, 1], got 1.5")):
+                       (["--forgetting", "1.5"], "--forgetting must be in (0, 1], got 1.5"),
+                       (["--test-seeds", "0", "1"], "--test-seeds goes with --test (the seeds of the unseen test "
+                                                    "states' runs)")):
         assert evaluate.main(args) == 2
         assert capsys.readouterr().err.strip() == f"evaluate.py: error: {line}"
     with pytest.raises(SystemExit) as info:                             # a flag is spelt in full
@@ -458,6 +461,8 @@ def test_the_gain_report_warns_of_a_reversed_strong_coupling_and_notes_a_weak_on
     lines = train.gain_report(strong, None)
     assert lines[1].startswith("warning: the learned model reverses the effect of the input on a / u along")
     assert "--input-gain-floor is off" in lines[1] and lines[2].startswith("note:")
+    assert "nothing keeps the plan from believing it" in train.gain_report(strong, None, trust=False)[1]
+    assert "trust" not in train.gain_report(strong, 0.5, trust=False)[1].split(";")[-1]
     assert train.gain_report({"pairs": [pair("a", 1.0, 1.0)], "flipped": []}, 0.5)[1:] == []
     huge = pair("a", 1.0, 1.0) | {"median_ratio": 133215.64}                 # a readout fitted on 5 steps
     lines = train.gain_report({"pairs": [huge, pair("b", 0.05, 1.0) | {"median_ratio": 50.0}], "flipped": []}, 0.5)

@@ -318,10 +318,10 @@ class ExperimentConfig:
     seed: int = _f(0, "seed of the reservoir weights, the noise and SGD")
     train_states: TrainStates = _f(TrainStates.X0, "phase-1 starts: 'x0' (the paper's) or 'all' (x0 and the scenario's "
                                  "further training starts)", choices=TrainStates)
-    measurement_noise: float | None = _f(None, "Gaussian sensor noise, std as a fraction of each state's range "
-                                               "(default: the scenario's, none for the built-in ones)", type=float)
-    process_noise: float | None = _f(None, "Gaussian process noise per step, std as a fraction of each state's "
-                                           "range (default: the scenario's)", type=float)
+    measurement_noise: float | None = _f(None, "Gaussian sensor noise, std as a fraction in [0, 1) of each "
+                                               "state's range, 0.01 for one percent (default: the scenario's, none for the built-in ones)", type=float)
+    process_noise: float | None = _f(None, "Gaussian process noise per step, std as a fraction in [0, 1) of "
+                                           "each state's range (default: the scenario's)", type=float)
     excitation: float = _f(0.0, "phase-1 identification experiment: a random-sign dither added to the nominal "
                                 "controller's input, this fraction of each input's range (u_max - u_min), held "
                                 "--excitation-hold steps, clipped into the bounds (0 = the paper's protocol)")
@@ -337,8 +337,8 @@ class ExperimentConfig:
             raise ConfigError(f"scenario must be a non-empty name, got {self.scenario!r}", field="scenario")
         check_int("seed", self.seed, 0)
         TrainStates.parse("train_states", self.train_states)
-        _optional("measurement_noise", self.measurement_noise, lambda n, v: check_positive(n, v, allow_zero=True))
-        _optional("process_noise", self.process_noise, lambda n, v: check_positive(n, v, allow_zero=True))
+        for name in ("measurement_noise", "process_noise"):                # a fraction: 0.01 is 1 %
+            _optional(name, getattr(self, name), lambda n, v: check_number(n, v, low=0.0, high=1.0, high_open=True))
         _optional("episodes", self.episodes, lambda n, v: check_int(n, v, 1))
         check_number("excitation", self.excitation, low=0.0, high=1.0)
         check_int("excitation_hold", self.excitation_hold, 1)

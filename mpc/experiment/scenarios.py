@@ -17,6 +17,7 @@ so that Monte Carlo workers, which never import your script, find it.
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import inspect
 import numbers
 import os
@@ -291,9 +292,26 @@ def _factory(name: str) -> Callable[[], Scenario]:
         _check_no_arguments(name, fn)
         return fn
     if name not in _REGISTRY:
+        if _is_module(name):
+            raise UnknownNameError(f"unknown scenario {name!r}; {name!r} is a module: name the function in it that "
+                                   f"makes your scenario, as '{name}:function'")
         raise UnknownNameError(f"unknown scenario {name!r}; registered: {', '.join(scenario_names())} "
                                "(or name a factory as 'module:function')")
     return _REGISTRY[name]
+
+
+def _is_module(name: str) -> bool:
+    """Whether ``name`` is an importable module, also from the working directory as
+    :func:`_import_here_too` imports (found, not imported; its parents are, for a dotted name)."""
+    if not re.fullmatch(r"[A-Za-z_][\w.]*", name):
+        return False
+    try:
+        if importlib.util.find_spec(name) is not None:
+            return True
+    except (ImportError, ValueError):
+        return False
+    first = name.partition(".")[0]
+    return "." not in name and os.path.isfile(os.path.join(os.getcwd(), f"{first}.py"))
 
 
 #: Where the library and the packages it runs on lie: a user's code is the frames outside them.
