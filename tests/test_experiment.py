@@ -141,8 +141,10 @@ def test_a_scenario_takes_its_matrices_in_any_float_form_and_checks_its_weights_
     with pytest.raises(ShapeError, match="B_z must be a matrix of numbers, got str"):
         replace(sc, B_z="eye")
     assert np.array_equal(replace(sc, state_range=3.0).state_range, [3.0, 3.0])   # one number for every state
-    for bad in ([1.0], [0.0, 1.0], "wide"):
-        with pytest.raises(ShapeError, match=r"state_range must be one finite number > 0 per state, shape \(2,\)"):
+    assert np.array_equal(replace(sc, state_range=[0.0, 1.0]).state_range, [0.0, 1.0])   # a state measured exactly
+    for bad in ([1.0], [0.0, 0.0], [-1.0, 1.0], "wide"):
+        with pytest.raises(ShapeError, match=r"state_range must be one finite number >= 0 per state, not all 0, "
+                                             r"shape \(2,\)"):
             replace(sc, state_range=bad)
     with pytest.raises(ShapeError, match="B_n must be finite"):
         replace(sc, B_n=torch.full((2, 2), float("nan")))

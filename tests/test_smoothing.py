@@ -304,3 +304,23 @@ def test_the_lagged_smoother_with_a_model_gives_the_whole_record_smoothing():
         smooth_measurements(Y, 0.01, model=(A, B))
     with pytest.raises(ShapeError, match=r"\(199, 1\)"):
         smooth_measurements(Y, 0.01, U=U[:-1], model=(A, B))
+
+
+def test_a_state_measured_exactly_takes_no_noise_and_is_learned_from_as_measured():
+    from mpc.experiment.scenarios import register_scenario, unregister_scenario
+
+    register_scenario("exact_velocity")(lambda: replace(physical(), name="exact_velocity",
+                                                        state_range=np.array([2.0, 0.0])))
+    try:
+        cfg = ExperimentConfig(scenario="exact_velocity").replace(**TINY, measurement_noise=0.02)
+        sc = scenario_for(cfg)
+        trajs, Zs, Ys = collect_all(cfg, sc)
+        t = trajs[0]
+        assert np.array_equal(t.measured[:, 1], t.x[:, 1]) and not np.allclose(t.measured[:, 0], t.x[:, 0])
+        assert np.array_equal(t.smoothed[:, 1], t.measured[:, 1])          # nothing to smooth away
+        windows = smoothing_windows(cfg, sc, trajs)
+        fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+        ctrl = make_compensated(cfg, sc, fitted.net, fitted.stats, Ys, windows)
+        assert ctrl.model.feed is not None
+    finally:
+        unregister_scenario("exact_velocity")

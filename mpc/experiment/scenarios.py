@@ -67,7 +67,8 @@ class Scenario:
     ``train_x0`` are further initial states for phase-1 data, ``test_x0``
     initial states that training never sees; ``state_range (n_x,)`` (or one number) is each
     state's typical range, the unit of ``measurement_noise`` and
-    ``process_noise`` (Gaussian standard deviations as fractions of it). ``dt`` is the
+    ``process_noise`` (Gaussian standard deviations as fractions of it; 0 for a state that
+    takes no noise, one measured exactly). ``dt`` is the
     sampling time (s) of the time axes; a plant with a ``dt`` of its own must agree with it.
     ``state_names`` and ``input_names`` label plots and logs (default ``x0, x1, ..``
     and ``u0, ..``). The shapes are checked when it is made.
@@ -154,9 +155,9 @@ class Scenario:
             except (TypeError, ValueError):
                 r = np.full(0, np.nan)
             r = np.full(nx, float(r)) if r.ndim == 0 else r
-            if r.shape != (nx,) or not np.all(np.isfinite(r)) or not np.all(r > 0):
-                raise ShapeError(f"scenario {self.name!r}: state_range must be one finite number > 0 per state, "
-                                 f"shape ({nx},), got {np.asarray(self.state_range).tolist()}")
+            if r.shape != (nx,) or not np.all(np.isfinite(r)) or not np.all(r >= 0) or not np.any(r > 0):
+                raise ShapeError(f"scenario {self.name!r}: state_range must be one finite number >= 0 per state, "
+                                 f"not all 0, shape ({nx},), got {np.asarray(self.state_range).tolist()}")
             self.state_range = r.copy()
         self.state_names = tuple(self.state_names) or tuple(f"x{i}" for i in range(nx))
         self.input_names = tuple(self.input_names) or tuple(f"u{i}" for i in range(nu))
