@@ -53,6 +53,9 @@ def build_parser() -> OneLineParser:
     p.add_argument("--forgetting", type=float, default=None, help="RLS forgetting factor (default: as trained)")
     p.add_argument("--steps", type=int, default=None, help="closed-loop steps (default: as trained)")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier metrics.json of this run")
+    p.add_argument("--fail-if-worse", action="store_true",
+                   help="exit with code 3 when the compensated controller costs more than the nominal one (on the "
+                        "run, or on a loop of --test), for a script or CI that must not take such a model")
     p.add_argument("--test", action="store_true",
                    help="also evaluate on the scenario's unseen test states over --test-seeds (Monte Carlo)")
     p.add_argument("--test-seeds", type=int, nargs="+", default=None,
@@ -234,6 +237,11 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
         sys.stderr.write(f"{PROG}: error: closed loop diverged: {', '.join(metrics['diverged'])} "
                          "(see metrics.json)\n")
         return 1
+    worse = (worse_line(metrics) is not None) + (metrics["test"].get("worse_than_nominal", 0) if ns.test else 0)
+    if ns.fail_if_worse and worse:
+        sys.stderr.write(f"{PROG}: error: the compensated controller cost more than the nominal one on {worse} "
+                         "loop(s) (--fail-if-worse)\n")
+        return 3
     return 0
 
 

@@ -494,3 +494,25 @@ def test_never_worse_refuses_a_bad_setting_in_one_line_before_any_run(tmp_path, 
     err = res.stderr.strip()
     assert res.returncode == 1 and message in err, err
     assert len(err.splitlines()) == 1 and err.startswith("never_worse.py: error: ") and res.stdout == ""
+
+
+@pytest.mark.slow
+def test_evaluate_fails_if_worse_exactly_when_the_compensated_loop_cost_more(trained):
+    cwd, run_dir = trained
+    res = run("evaluate.py", "--run-dir", str(run_dir), "--overwrite", "--fail-if-worse", cwd=cwd)
+    m = json.loads((run_dir / "metrics.json").read_text())
+    worse = m["compensated"]["cost"] > m["nominal"]["cost"]
+    assert res.returncode == (3 if worse else 0), res.stderr
+    assert ("--fail-if-worse" in res.stderr) == worse
+
+
+@pytest.mark.slow
+def test_evaluate_fail_if_worse_returns_3_on_a_worse_run(trained, monkeypatch, capsys):
+    sys.path.insert(0, str(ROOT))
+    import evaluate
+
+    cwd, run_dir = trained
+    monkeypatch.chdir(cwd)
+    monkeypatch.setattr(evaluate, "worse_line", lambda metrics: "warning: the compensated controller cost more")
+    assert evaluate.main(["--run-dir", str(run_dir), "--overwrite", "--fail-if-worse"]) == 3
+    assert capsys.readouterr().err.strip().endswith("on 1 loop(s) (--fail-if-worse)")
