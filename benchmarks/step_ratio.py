@@ -24,7 +24,9 @@ runs with the code hot in the caches). Per step:
 torch path (the reference of the compiled call), in the same interleaved run.
 ``--with-learn-after-input`` adds each default controller with ``learn_after_input`` (the model
 learns after the input is out, so measurement to input is the prepared QP's solve), in the same
-interleaved run. ``--with-previous`` adds the previous default controller (300 units, degree 3, spectral
+interleaved run. ``--with-jacobians-ahead`` adds each with ``jacobians_ahead`` (the Jacobians
+prepared with the readout before the update; measurement to input is the update, the offsets,
+the QP's linear term and its solve). ``--with-previous`` adds the previous default controller (300 units, degree 3, spectral
 radius 1, leak rate 0.4, zero start, washout 10, cross-validated ridge, single shooting,
 Jacobians through the stage's graph, nothing prepared ahead) to every size, in the same
 interleaved run.
@@ -53,6 +55,8 @@ class Recording:
 
     def __init__(self, qp) -> None:
         self.qp, self.loaded, self.start = qp, None, None
+        if hasattr(qp, "load_offsets"):                                   # only where the QP has it
+            self.load_offsets = self._load_offsets
 
     def __getattr__(self, name):
         return getattr(self.qp, name)
@@ -60,6 +64,10 @@ class Recording:
     def load(self, *args):
         self.loaded = args
         return self.qp.load(*args)
+
+    def _load_offsets(self, c):
+        self.loaded = (*self.loaded[:2], c, *self.loaded[3:])              # the shadow loads it all
+        return self.qp.load_offsets(c)
 
     def solve_from(self, *args):
         self.start = args
@@ -120,6 +128,9 @@ class Loop:
             self.rows.append((feedback, 0.0 if late else self.update_ms, 0.5 * (before + after), self.update_ms))
         x_pred = model(y, u)
         model.expect(y, u)
+        early = ctrl.jacobians_ahead                            # prepared before the model learns
+        if early and self.k + 1 < self.sc.steps:
+            ctrl.prepare(x_pred)
         x_next = self.sc.plant.stage(self.x, u)
         if late:
             self.pending = (y, u, x_next)
@@ -128,7 +139,7 @@ class Loop:
             model.observe(y, u, x_next)
             self.update_ms = (time.perf_counter() - t0) * 1e3
         self.k += 1
-        if self.k < self.sc.steps:
+        if self.k < self.sc.steps and not early:
             ctrl.prepare(x_pred)
         self.x = x_next
 
@@ -154,6 +165,9 @@ def main() -> None:
     p.add_argument("--with-learn-after-input", action="store_true",
                    help="add each default controller with learn_after_input (the readout folded in before the "
                         "measurement, the model learning after the input), in the same interleaved run")
+    p.add_argument("--with-jacobians-ahead", action="store_true",
+                   help="add each default controller with jacobians_ahead (the readout folded into the Jacobians "
+                        "before the measurement, the offsets formed again after the update), in the same run")
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="settings of the default rows")
     ns = p.parse_args()
     extra = overrides_from_strings(ns.set)
@@ -166,6 +180,9 @@ def main() -> None:
                 if ns.with_learn_after_input:
                     loops.append(Loop(f"{backend} learn late {n}",
                                       base.replace(reservoir_size=n, **(extra | {"learn_after_input": True}))))
+                if ns.with_jacobians_ahead:
+                    loops.append(Loop(f"{backend} jac. ahead {n}",
+                                      base.replace(reservoir_size=n, **(extra | {"jacobians_ahead": True}))))
                 if ns.with_reference_update:
                     loops.append(Loop(f"{backend} ref. update {n}", base.replace(reservoir_size=n, **extra),
                                       compiled_update=False))

@@ -26,7 +26,13 @@ a call does the whole step. Further SQP iterations linearise at the measured
 state as usual. With ``learn_after_input`` the preparation folds the readout in
 and loads the QP as well, so the feedback is the QP solve alone (in a step's
 first SQP iteration), and the model learns from the measurement once the input
-is out: each plan then uses the readout of one transition before.
+is out: each plan then uses the readout of one transition before. With
+``jacobians_ahead`` the preparation folds the readout into the stage Jacobians and
+loads the QP too, but the model learns from the measurement before the call as usual,
+and the call forms the stages' offsets again from the readout as it is now
+(:meth:`~mpc.models.CompensatedModel.fresh_offsets`) and hands the QP only those
+(``load_offsets``, where the QP has it): each plan predicts with the new readout
+along slopes of the one before.
 
 The torch/numpy crossing happens once per iteration, in ``_solve_qp`` (and
 ``_load`` for a prepared step).
@@ -44,7 +50,7 @@ from __future__ import annotations
 
 import copy
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -93,10 +99,14 @@ class ControllerStats:
 class Prepared:
     """What :meth:`MPCController.prepare` left for the step ``step``: ``rest`` the model's part that
     needs the readout (:meth:`~mpc.models.CompensatedModel.finish_linearization`), or ``None``
-    when the QP holds the stage models already."""
+    when the QP holds the stage models already; with ``jacobians_ahead``, the linearisation loaded
+    (``lin``) and ``offsets() -> c (N, n_x)``, which forms its offsets again from the readout as it is
+    then (:meth:`~mpc.models.CompensatedModel.fresh_offsets`)."""
 
     step: int
     rest: object = None
+    lin: Linearization | None = None
+    offsets: object = None
 
 
 class MPCController:
@@ -128,6 +138,11 @@ class MPCController:
             measurement as usual); the model then learns from the measurement once the input is out
             (:func:`mpc.run_closed_loop` calls ``model.observe`` after the controller), so each
             plan uses the readout and trust weights of one transition before.
+        jacobians_ahead: with ``prepare_ahead``, let the preparation fold the readout into the stage
+            Jacobians and load the QP, and the call (after the model has learned from the
+            measurement) form only the offsets again, from the readout as it is then, so that the
+            feedback is the offsets, the QP's linear term and its solve; needs a model with
+            ``fresh_offsets`` (:class:`~mpc.models.CompensatedModel`), not with ``learn_after_input``.
 
     Shape:
         ``controller(x (n_x,))`` -> ``u (n_u,)``, tensors of the model's dtype.
@@ -136,7 +151,7 @@ class MPCController:
     def __init__(self, model: DynamicsModel, settings: MPCSettings, reference, *, sqp_iters: int = 1,
                  sqp_tol: float = 0.0, sqp_rel_tol: float = 0.0, terminal_model: LinearModel | None = None,
                  qp: QP | None = None, fallback=None, prepare_ahead: bool = False, dither=None,
-                 learn_after_input: bool = False) -> None:
+                 learn_after_input: bool = False, jacobians_ahead: bool = False) -> None:
         if isinstance(sqp_iters, bool) or not isinstance(sqp_iters, int) or sqp_iters < 1:
             raise ConfigError(f"sqp_iters must be an int >= 1, got {sqp_iters!r}", field="sqp_iters")
         for name, tol in (("sqp_tol", sqp_tol), ("sqp_rel_tol", sqp_rel_tol)):
@@ -156,6 +171,19 @@ class MPCController:
             raise ConfigError("learn_after_input moves the readout's part of a step into its preparation, so it "
                               "needs prepare_ahead=True", field="learn_after_input")
         self.learn_after_input = learn_after_input
+        if not isinstance(jacobians_ahead, bool):
+            raise ConfigError(f"jacobians_ahead must be a bool, got {jacobians_ahead!r}", field="jacobians_ahead")
+        why = None
+        if jacobians_ahead and learn_after_input:
+            why = "jacobians_ahead and learn_after_input exclude each other (the model learns before the call or after it)"
+        elif jacobians_ahead and not prepare_ahead:
+            why = "jacobians_ahead folds the readout into the Jacobians in the preparation, so it needs prepare_ahead=True"
+        elif jacobians_ahead and not hasattr(model, "fresh_offsets"):
+            why = (f"jacobians_ahead needs a model that forms the offsets again (a CompensatedModel); "
+                   f"{type(model).__name__} does not")
+        if why:
+            raise ConfigError(why, field="jacobians_ahead")
+        self.jacobians_ahead = jacobians_ahead
         if qp is None:
             lin = terminal_model or (model if isinstance(model, LinearModel) else None)
             P_f = terminal_weight(settings, *(() if lin is None else (lin.A.numpy(), lin.B.numpy())))
@@ -233,6 +261,15 @@ class MPCController:
         else:
             self.qp.load(A, B, c, self._ref_window(), H)
 
+    def _load_offsets(self, prepared: Prepared) -> None:
+        """Hand the QP the offsets formed again for the prepared linearisation, whose Jacobians it holds
+        already (the whole linearisation, with them, where the QP cannot take offsets alone)."""
+        c = prepared.offsets()
+        load = getattr(self.qp, "load_offsets", None)
+        if load is None:
+            return self._load(replace(prepared.lin, c=torch.from_numpy(c), finite=False))
+        load(c)
+
     def warm_up(self, x) -> None:
         """Run a step's whole path once from ``x (n_x,)`` and forget it, so that the first step of a
         real-time loop does not also load the compiled kernels (or compile them) and set up the QP:
@@ -297,10 +334,13 @@ class MPCController:
         if not bool(torch.isfinite(x).all()):
             self.stats.preparation_failures += 1
             return False
+        lin = offsets = None
         try:
             part = self.model.prepare_linearization(x, U.to(x.dtype), X)
-            if self.learn_after_input and not isinstance(part, Linearization):
-                part = self.model.finish_linearization(part)               # the readout as it is now
+            if (self.learn_after_input or self.jacobians_ahead) and not isinstance(part, Linearization):
+                stages, part = part, self.model.finish_linearization(part)  # the readout as it is now
+                if self.jacobians_ahead:
+                    lin, offsets = part, self.model.fresh_offsets(stages, part)
             if isinstance(part, Linearization):                            # complete: load it now
                 self._load(part)
                 part = None
@@ -308,7 +348,7 @@ class MPCController:
             self.stats.preparation_failures += 1
             log.warning("step %d: preparation failed (%s); the step will linearise at its measurement", self.k, err)
             return False
-        self.prepared = Prepared(self.k, part)
+        self.prepared = Prepared(self.k, part, lin, offsets)
         return True
 
     def _safe_input(self, x: torch.Tensor) -> torch.Tensor:
@@ -385,6 +425,8 @@ class MPCController:
                 if iters == 1 and prepared is not None:                    # see prepare()
                     if prepared.rest is not None:
                         self._load(self.model.finish_linearization(prepared.rest))
+                    elif prepared.offsets is not None:                     # the offsets of the new readout
+                        self._load_offsets(prepared)
                     U_new, X_new = self._solve_qp(x0, None)
                     self.stats.prepared_steps += 1
                 else:

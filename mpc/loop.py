@@ -18,7 +18,14 @@ from it after the input is out:
     controller.prepare(x̂_{k+1});  x_{k+1} = plant(x_k, u_k), y_{k+1} = measure(x_{k+1})
 
 so the time from a measurement to its input is step_ms alone (the last
-transition is learned from after the loop). The stage cost
+transition is learned from after the loop). A controller with ``jacobians_ahead``
+is prepared before the model learns from the measurement, and the model learns
+before the next call as usual:
+
+    u_k = controller(y_k);  model.expect(y_k, u_k);  controller.prepare(x̂_{k+1});
+    x_{k+1} = plant(x_k, u_k), y_{k+1} = measure(x_{k+1});  model.observe(y_k, u_k, y_{k+1})
+
+so the time from a measurement to its input is update_ms + step_ms, as by default. The stage cost
 ``(x_k - r)' Q (x_k - r) + (u_k - u_ref)' R (u_k - u_ref) [+ du_k' R_delta du_k]``
 is summed on the true trajectory for ``k = 0 .. steps-1``.
 
@@ -211,6 +218,7 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     w = controller.qp.weights
     ahead = controller.prepare_ahead
     late = getattr(controller, "learn_after_input", False)             # observe after the input is out
+    early = getattr(controller, "jacobians_ahead", False)              # prepare before the model learns
     pending = None                                                     # (y_k, u_k, y_k+1) not yet learned
     y = measure(0, x)
     ys = [y]
@@ -233,6 +241,8 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
             x_pred = model(y, u)
             t1 = time.perf_counter()
             model.expect(y, u)
+            if early and k + 1 < steps:
+                controller.prepare(x_pred)
             t_expect = time.perf_counter() - t1
             x_next = disturb(k, checked_stage(plant, x, u))
             us.append(u)
@@ -250,7 +260,7 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
                     update_ms.append(t)
             if k + 1 < steps and (ahead or model.learns):
                 t1 = time.perf_counter()
-                if ahead:
+                if ahead and not early:
                     controller.prepare(x_pred)
                 prepare_ms.append((time.perf_counter() - t1 + t_expect) * 1e3)
         xs.append(x_next)

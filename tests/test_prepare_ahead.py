@@ -360,3 +360,88 @@ def test_learning_after_the_input_needs_the_preparation():
     from mpc.experiment import ExperimentConfig
     with pytest.raises(ConfigError, match="learn_after_input .* needs the real-time split"):
         ExperimentConfig().replace(learn_after_input=True, shooting="single")
+
+
+@pytest.mark.parametrize("backend", ["daqp", "osqp"])                  # the offsets alone, and the whole load
+def test_jacobians_ahead_solves_the_prepared_slopes_with_the_offsets_of_the_readout_of_the_call(backend):
+    """With ``jacobians_ahead`` the prepared call's input is the QP of the Jacobians at the guess with
+    the readout of the preparation, and offsets such that each stage predicts what the readout of
+    the call predicts at its point, solved from the measurement (by a second QP object here)."""
+    sc = get_scenario("physical", horizon=10)
+    settings = MPCSettings(horizon=10, u_min=-20.0, u_max=20.0, backend=backend)
+    model = _compensated(shooting="multiple", jacobians="analytic")
+    ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal, prepare_ahead=True,
+                         jacobians_ahead=True)
+    assert hasattr(ctrl.qp, "load_offsets") == (backend == "daqp")
+    x = torch.tensor([3.0, -1.0], dtype=f64)
+    ctrl(x)
+    U = torch.cat([ctrl.plan[1:], ctrl.plan[-1:]])
+    X = torch.cat([ctrl.states[1:], ctrl.states[-1:]])
+    guess, measured = torch.tensor([2.5, -1.6], dtype=f64), torch.tensor([2.6, -1.5], dtype=f64)
+    assert ctrl.prepare(guess)
+    before = model.linearize(guess, U, X)                              # the preparation's readout
+    model.esn.w_out.add_(0.05 * torch.randn(model.esn.w_out.shape, generator=torch.Generator().manual_seed(5),
+                                            dtype=f64))
+    after = model.linearize(guess, U, X)                               # the call's readout
+    xu = torch.cat([after.x[:-1], after.u], dim=1)
+    J0, J1 = torch.cat([before.A, before.B], -1), torch.cat([after.A, after.B], -1)
+    c = after.c + torch.matmul(J1 - J0, xu[:, :, None])[:, :, 0]         # fx of the call's readout - J0 xu
+    qp = make_qp(2, 1, settings, ctrl.qp.P_f)
+    ref = qp.solve(before.A.numpy(), before.B.numpy(), c.numpy(), measured.numpy(), sc.reference)
+    full = make_qp(2, 1, settings, ctrl.qp.P_f).solve(after.A.numpy(), after.B.numpy(), after.c.numpy(),
+                                                      measured.numpy(), sc.reference)
+    u = ctrl(measured)
+    np.testing.assert_allclose(u.numpy(), ref.u[0], atol=1e-6)
+    assert not np.allclose(full.u[0], ref.u[0], atol=1e-4)              # the call's own slopes plan otherwise
+    assert ctrl.stats.prepared_steps == 1 and ctrl.stats.qp_solves == 2
+
+
+def test_fresh_offsets_compiled_and_by_the_readout_agree(monkeypatch):
+    from mpc.models import kernels
+    model = _compensated(shooting="multiple", jacobians="analytic")
+    g = torch.Generator().manual_seed(3)
+    x0, U, X = (torch.randn(*s, generator=g, dtype=f64) for s in ((2,), (7, 1), (8, 2)))
+    lin = model.finish_linearization(model.prepare_linearization(x0, U, X))
+    compiled = model.fresh_offsets(model.prepare_linearization(x0, U, X), lin)
+    monkeypatch.setattr(kernels, "ENABLED", False)
+    reference = model.fresh_offsets(model.prepare_linearization(x0, U, X), lin)
+    np.testing.assert_allclose(compiled(), lin.c.numpy(), rtol=0, atol=1e-12)   # the same readout: the same offsets
+    model.esn.w_out.mul_(1.5)
+    np.testing.assert_allclose(compiled(), reference(), rtol=0, atol=1e-12)
+    assert not np.allclose(compiled(), lin.c.numpy(), atol=1e-6)
+
+
+def test_jacobians_ahead_loop_prepares_before_the_model_learns():
+    """In the loop a controller with ``jacobians_ahead`` is prepared before each update and called after
+    it: every transition is learned before the next call, as without it."""
+    sc = get_scenario("physical", horizon=8, steps=6)
+    settings = MPCSettings(horizon=8, u_min=-20.0, u_max=20.0, backend="daqp")
+    model = _compensated(shooting="multiple", jacobians="analytic")
+    model.learner = rls = model.esn.make_rls(None)
+    ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal, prepare_ahead=True,
+                         jacobians_ahead=True)
+    order = []
+    real_prepare, real_correct = ctrl.prepare, rls.corrected
+    ctrl.prepare = lambda *a: (order.append("prepare"), real_prepare(*a))[1]
+    rls.corrected = lambda: (order.append("learn"), real_correct())[1]
+    traj = run_closed_loop(sc.plant, ctrl, sc.x0, 6)
+    assert order == ["prepare", "learn"] * 5 + ["learn"]
+    assert traj.stats["prepared_steps"] == 5 and traj.stats["rls_updates"] == 6
+
+
+def test_jacobians_ahead_settings_are_checked():
+    from mpc.experiment import ExperimentConfig
+    sc = get_scenario("physical", horizon=8)
+    with pytest.raises(ConfigError, match="jacobians_ahead folds the readout .* needs prepare_ahead=True"):
+        MPCController(_compensated(shooting="multiple"), MPCSettings(horizon=8), sc.reference, jacobians_ahead=True)
+    with pytest.raises(ConfigError, match="jacobians_ahead and learn_after_input exclude each other"):
+        MPCController(_compensated(shooting="multiple"), MPCSettings(horizon=8), sc.reference, prepare_ahead=True,
+                      learn_after_input=True, jacobians_ahead=True)
+    with pytest.raises(ConfigError, match="needs a model that forms the offsets again .* LinearModel does not"):
+        MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference, prepare_ahead=True, jacobians_ahead=True)
+    for bad, match in (({"shooting": "single"}, "needs the real-time split"),
+                       ({"jacobians": "memory"}, "couple the stages"),
+                       ({"residual": "linear"}, "is linearised at the measurement"),
+                       ({"learn_after_input": True}, "exclude each other")):
+        with pytest.raises(ConfigError, match=match):
+            ExperimentConfig().replace(jacobians_ahead=True, **bad)

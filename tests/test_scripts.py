@@ -80,6 +80,7 @@ BAD = [
     (["--qp-time-limit", "0"], "--qp-time-limit must be"),
     (["--measurement-noise", "0.1", "--scenario", "paper"], "state_range"),
     (["--measurement-noise", "2"], "--measurement-noise must be a finite number in [0, 1), got 2.0"),
+    (["--jacobians-ahead", "--learn-after-input"], "--jacobians-ahead and learn_after_input exclude each other"),
     (["--config", "nowhere.json"], "cannot read --config"),
     (["--trust", "sometimes"], "--trust must be one of"),
     (["--trust-init", "1.5"], "--trust-init must be"),

@@ -196,6 +196,11 @@ class ControlConfig:
                                         "the measurement too, so that from the measurement to the input is the QP "
                                         "solve alone (in a step's first SQP iteration); the model learns from each measurement once the input is "
                                         "out, so each plan uses the readout of one transition before")
+    jacobians_ahead: bool = _f(False, "with the real-time split: fold the compensated model's readout into the stage "
+                                      "Jacobians before the measurement and load the QP; after it the model learns "
+                                      "and only the stages' offsets take the new readout, so that from the "
+                                      "measurement to the input is the update, the offsets and the QP solve (the "
+                                      "slopes of each plan are those of the readout one transition before)")
     qp_time_limit: float | None = _f(None, "wall-clock limit of each QP solve in seconds, OSQP's or DAQP's time_limit "
                                            "('none' = no limit); a solve cut short counts as failed and the "
                                            "controller falls back, so results then depend on the machine",
@@ -256,6 +261,7 @@ class ControlConfig:
         check_choice("shooting", self.shooting, tuple(SHOOTINGS))
         _optional("prepare_ahead", self.prepare_ahead, _bool)
         _bool("learn_after_input", self.learn_after_input)
+        _bool("jacobians_ahead", self.jacobians_ahead)
         _optional("qp_time_limit", self.qp_time_limit, check_positive)
         check_int("sqp_iters", self.sqp_iters, 1)
         check_positive("sqp_tol", self.sqp_tol, allow_zero=True)
@@ -288,6 +294,17 @@ class ControlConfig:
             raise ConfigError("learn_after_input moves the readout's part of each step into its preparation, so it "
                               "needs the real-time split: prepare_ahead with shooting 'multiple'",
                               field="learn_after_input")
+        if self.jacobians_ahead and not self.prepares:
+            raise ConfigError("jacobians_ahead folds the readout into the Jacobians in each step's preparation, so it "
+                              "needs the real-time split: prepare_ahead with shooting 'multiple'",
+                              field="jacobians_ahead")
+        if self.jacobians_ahead and JACOBIANS[self.jacobians].memory:
+            raise ConfigError(f"jacobians_ahead forms each stage's offset apart from the others'; the "
+                              f"{self.jacobians!r} Jacobians couple the stages through the reservoir's memory",
+                              field="jacobians_ahead")
+        if self.jacobians_ahead and self.learn_after_input:
+            raise ConfigError("jacobians_ahead and learn_after_input exclude each other (the model learns from the "
+                              "measurement before the input or after it)", field="jacobians_ahead")
 
 
     @property
@@ -346,6 +363,10 @@ class ExperimentConfig:
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}",
                                   field=name)
+        if self.control.jacobians_ahead and self.fitting.residual != Residual.ESN:
+            raise ConfigError(f"jacobians_ahead folds the ESN's readout into its Jacobians ahead; the "
+                              f"{Residual(self.fitting.residual).value!r} residual is linearised at the measurement",
+                              field="jacobians_ahead")
         for (group, name), source in DERIVED.items():
             if getattr(getattr(self, group), name) != getattr(self, source):
                 raise ConfigError(f"{group}.{name} is the run's {source} ({getattr(self, source)!r}), got "

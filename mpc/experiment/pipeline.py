@@ -685,7 +685,7 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
     return MPCController(model, sc.settings, sc.reference, sqp_iters=c.sqp_iters, sqp_tol=c.sqp_tol,
                          sqp_rel_tol=c.sqp_rel_tol, terminal_model=sc.nominal,
                          fallback=nominal_controller(sc), prepare_ahead=c.prepares,
-                         learn_after_input=c.learn_after_input)
+                         learn_after_input=c.learn_after_input, jacobians_ahead=c.jacobians_ahead)
 
 
 def recovered_fraction(nominal: float, compensated: float, oracle: float) -> float | None:

@@ -20,6 +20,7 @@ and record what the Jacobians need in a :class:`Stages`.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -29,7 +30,7 @@ from esn_torch import ESN, RLS, Start
 from esn_torch import kernels as esn_kernels
 
 from ..arrays import on_host
-from ..errors import ConfigError, NonFiniteError, ShapeError, UnknownNameError
+from ..errors import ConfigError, NonFiniteError, ShapeError, SolverFailure, UnknownNameError
 from . import kernels
 from .base import DynamicsModel, Linearization, check_xu, stage_jacobians
 from .fused import stage_jacobian
@@ -767,6 +768,38 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         J = torch.from_numpy(J)
         nx = self.n_x
         return Linearization(rec.X, rec.U, J[..., :nx], J[..., nx:], torch.from_numpy(c), None, finite=kept >= 0)
+
+    def fresh_offsets(self, rec: Stages, lin: Linearization) -> Callable[[], np.ndarray]:
+        """For ``lin``, the stage Jacobians of the pass ``rec`` finished earlier
+        (:meth:`finish_linearization`): a function that forms the offsets ``c (N, n_x)`` again from the
+        readout and trust weights as they are when it is called, ``c_k = fx_k - [A_k B_k] xu_k``, so
+        that each stage's prediction at its point is the current model's while its slopes stay those
+        of the earlier readout. What does not change is gathered here, before the measurement; the
+        call is one compiled pass where it serves (else :meth:`read_out`). :class:`SolverFailure` from
+        the call where an offset is not finite."""
+        if lin.H is not None:
+            raise ConfigError("fresh offsets keep the Jacobians of one stage apart from the others'; the "
+                              f"{self.jacobians.name} Jacobians couple the stages", field="jacobians")
+        J = torch.cat([lin.A, lin.B], dim=-1)                               # (N, n_x, n_xu)
+        if kernels.ENABLED and rec.nom is not None and on_host(rec.Phi, rec.nom, J, rec.xu, self.esn.w_out,
+                                                               self.B_n_full, self.residual_bound):
+            Phi, nom, Jn, xu = (np.ascontiguousarray(a.numpy()) for a in (rec.Phi, rec.nom, J, rec.xu))
+            bound = None if self.residual_bound is None else self.residual_bound.numpy()
+
+            def compiled() -> np.ndarray:
+                c, finite = kernels.offsets(Phi, self.esn.w_out.numpy(), nom, self.B_n.numpy(), bound, Jn, xu)
+                if not finite:
+                    raise SolverFailure("the model's offsets are not finite")
+                return c
+            return compiled
+
+        def reference() -> np.ndarray:
+            c = self.read_out(rec).fx - torch.matmul(J, rec.xu[:, :, None])[:, :, 0]
+            c = c.detach().cpu().double().numpy()
+            if not np.isfinite(c.sum()):
+                raise SolverFailure("the model's offsets are not finite")
+            return c
+        return reference
 
     def _linearization(self, rec: Stages, read_out: bool = False) -> Linearization:
         """The :class:`Linearization` of a pass (read out first where ``read_out``): its Jacobians, the

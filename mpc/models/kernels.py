@@ -194,3 +194,40 @@ def predict(cols, vals, w_in, bias, center, zscale, B_z, a, code, W, bound, A, B
                                np.ascontiguousarray(W), _EMPTY1 if bound is None else bound, A, B, c, B_n, S, x0, s0,
                                U, X)
     return X
+
+
+def _offsets(Phi, W, nom, B_n, bound, J, xu, c):
+    """Fill ``c (N, n_x)`` with ``fx_k - J_k xu_k``, ``fx_k = nom_k + B_n diag(b) tanh(W phi_k / b)`` (``B_n W
+    phi_k`` without a guard: ``bound`` empty): the offsets of stage Jacobians ``J (N, n_x, n_xu)`` fixed
+    earlier, with the readout ``W (n_d, F)`` as it is now. Returns whether ``c`` is finite."""
+    N, nxu = xu.shape
+    nd, F = W.shape
+    nx = nom.shape[1]
+    guard = bound.shape[0] > 0
+    h = np.empty(nd)
+    finite = True
+    for k in range(N):
+        for o in range(nd):
+            acc = 0.0
+            for f in range(F):
+                acc += W[o, f] * Phi[k, f]
+            h[o] = bound[o] * math.tanh(acc / bound[o]) if guard else acc
+        for i in range(nx):
+            acc = nom[k, i]
+            for o in range(nd):
+                acc += B_n[i, o] * h[o]
+            for j in range(nxu):
+                acc -= J[k, i, j] * xu[k, j]
+            c[k, i] = acc
+            finite = finite and math.isfinite(acc)
+    return finite
+
+
+if numba is not None:
+    _offsets = numba.njit(cache=True, nogil=True, error_model="numpy")(_offsets)
+
+
+def offsets(Phi, W, nom, B_n, bound, J, xu):
+    """``(c, finite)`` of ``_offsets`` in a new float64 array (``bound``: ``None`` for no guard)."""
+    c = np.empty((xu.shape[0], nom.shape[1]))
+    return c, bool(_offsets(Phi, W, nom, B_n, _EMPTY1 if bound is None else bound, J, xu, c))

@@ -31,7 +31,7 @@ import time
 import numpy as np
 import scipy.linalg
 
-from ..errors import ConfigError, SolverFailure
+from ..errors import ConfigError, ShapeError, SolverFailure
 from . import kernels
 from .protocol import QPSolution, check_memory, check_plan, check_stage_data, check_vector, plan_bounds
 from .settings import MPCSettings, checked_weights
@@ -100,6 +100,7 @@ class CondensedQP:
         self.A_soft = np.zeros((0, nU))
         self.started = False
         self.solves, self.loaded = 0, False
+        self.A_loaded: np.ndarray | None = None
 
     @staticmethod
     def _options(settings: MPCSettings) -> dict:
@@ -120,6 +121,7 @@ class CondensedQP:
         self.loaded = False
         r = check_stage_data(A, B, c, r, N, nx, nu)
         H = check_memory(H, self.memory, N, nx, nu)
+        self.A_loaded = None if H is not None else np.array(A, dtype=np.float64)   # for load_offsets
         if H is None and kernels.ENABLED:
             f64 = np.float64
             self.Sx, Su, self.s, self.G, P, finite = kernels.condense(
@@ -149,6 +151,27 @@ class CondensedQP:
         QSu *= 2.0
         self.G = QSu.T                                                      # q = G (base - r) + q0
         self._loaded(Su, P, r)
+
+    def load_offsets(self, c) -> None:
+        """Take new offsets ``c (N, n_x)`` for the stage models loaded last (their ``A``, ``B`` kept): only
+        ``s`` of the condensing changes (:func:`~mpc.qp.kernels.offsets_term`), not ``P`` or ``G``."""
+        if not self.loaded or self.A_loaded is None:
+            raise SolverFailure("load_offsets needs stage models without memory terms loaded first")
+        c = np.asarray(c, dtype=np.float64)
+        if c.shape != (self.N, self.n_x):
+            raise ShapeError(f"c must have shape ({self.N}, {self.n_x}), got {c.shape}")
+        if kernels.ENABLED:
+            s, finite = kernels.offsets_term(self.A_loaded, c)
+        else:
+            s = np.empty(self.N * self.n_x)
+            x = np.zeros(self.n_x)
+            for k in range(self.N):
+                x = self.A_loaded[k] @ x + c[k] if k else c[0].copy()
+                s[k * self.n_x:(k + 1) * self.n_x] = x
+            finite = bool(np.isfinite(s).all())
+        if not finite:
+            raise SolverFailure("the condensed QP's offsets are not finite (the predicted states overflow)")
+        self.s = s
 
     def _loaded(self, Su: np.ndarray, P: np.ndarray, r: np.ndarray) -> None:
         self.Su, self.P = Su, P

@@ -190,3 +190,33 @@ def condense(A, B, c, Q, P_f, Rb2):
     G, P = np.empty((nU, M)), np.empty((nU, nU))
     finite = _condense(A, B, c, Q, P_f, Rb2, Sx, Su, s, G, P)
     return Sx, Su, s, G, P, bool(finite)
+
+
+def _offsets_term(A, c, s):
+    """Fill ``s (N n_x,)`` by ``s[0] = c_0``, ``s[k] = A_k s[k-1] + c_k`` (the module docstring's ``s``
+    alone, for offsets ``c (N, n_x)`` of stage models whose ``A (N, n_x, n_x)`` are loaded already).
+    Returns whether ``s`` is finite."""
+    N, nx = c.shape
+    finite = True
+    for i in range(nx):
+        s[i] = c[0, i]
+    for k in range(1, N):
+        r0, p0 = k * nx, (k - 1) * nx
+        for i in range(nx):
+            acc = c[k, i]
+            for m in range(nx):
+                acc += A[k, i, m] * s[p0 + m]
+            s[r0 + i] = acc
+    for i in range(N * nx):
+        finite = finite and np.isfinite(s[i])
+    return finite
+
+
+if numba is not None:
+    _offsets_term = numba.njit(cache=True, nogil=True)(_offsets_term)
+
+
+def offsets_term(A, c):
+    """``(s, finite)`` of ``_offsets_term`` in a new float64 array."""
+    s = np.empty(c.shape[0] * c.shape[1])
+    return s, bool(_offsets_term(A, c, s))
