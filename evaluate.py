@@ -135,6 +135,9 @@ def main(argv=None) -> int:
         return cli_config_error(PROG, ConfigError(f"--forgetting must be in (0, 1], got {ns.forgetting}"))
     with limited_threads(ns.threads):
         if ns.gap is not None:
+            if ns.fail_if_worse:
+                return cli_config_error(PROG, ConfigError("--fail-if-worse goes with a trained run, not --gap (which "
+                                                          "runs no compensated controller)"))
             return show_gap(ns.gap, ns.measurement_noise)
         if ns.measurement_noise is not None:
             return cli_config_error(PROG, ConfigError("--measurement-noise goes with --gap: a trained run is "
@@ -238,9 +241,11 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
                          "(see metrics.json)\n")
         return 1
     worse = (worse_line(metrics) is not None) + (metrics["test"].get("worse_than_nominal", 0) if ns.test else 0)
-    if ns.fail_if_worse and worse:
-        sys.stderr.write(f"{PROG}: error: the compensated controller cost more than the nominal one on {worse} "
-                         "loop(s) (--fail-if-worse)\n")
+    lost = metrics["test"].get("compensated_diverged", 0) if ns.test else 0
+    if ns.fail_if_worse and (worse or lost):
+        what = [f"cost more than the nominal one on {worse} loop(s)"] * bool(worse) + \
+            [f"diverged on {lost} loop(s) of the test set"] * bool(lost)
+        sys.stderr.write(f"{PROG}: error: the compensated controller {' and '.join(what)} (--fail-if-worse)\n")
         return 3
     return 0
 

@@ -181,6 +181,9 @@ class MPCController:
         elif jacobians_ahead and not hasattr(model, "fresh_offsets"):
             why = (f"jacobians_ahead needs a model that forms the offsets again (a CompensatedModel); "
                    f"{type(model).__name__} does not")
+        elif jacobians_ahead and model.memory:
+            why = ("jacobians_ahead forms each stage's offset apart from the others'; a model linearised through "
+                   "its memory couples the stages")
         if why:
             raise ConfigError(why, field="jacobians_ahead")
         self.jacobians_ahead = jacobians_ahead
@@ -318,7 +321,10 @@ class MPCController:
         :func:`mpc.run_closed_loop` does.
 
         With ``learn_after_input`` the readout is folded in here too and the QP loaded, so call it
-        before the model learns from the next measurement (:func:`mpc.run_closed_loop` does).
+        before the model learns from the next measurement (:func:`mpc.run_closed_loop` does). With
+        ``jacobians_ahead`` the same, and the model learns before the call, whose offsets then take
+        the readout as it is (call it after ``model.expect`` and before ``model.observe``, as
+        :func:`mpc.run_closed_loop` does).
 
         Returns whether a step is prepared: not without ``prepare_ahead``, a plan or a
         finite guess, nor when the linearisation or the QP data fail (counted in

@@ -325,8 +325,8 @@ def test_a_scenario_module_or_factory_that_fails_is_named_in_one_line(tmp_path, 
     for bad in (":f", ".rel:f", "mod:"):
         with pytest.raises(UnknownNameError, match="name a factory as 'module:function'"):
             get_scenario(bad)
-    with pytest.raises(UnknownNameError, match="'named_mod' is a module: name the function in it that makes your "
-                                               "scenario, as 'named_mod:function'"):
+    with pytest.raises(UnknownNameError, match="registered: .*; 'named_mod' is a module: name the function in it that "
+                                               "makes your scenario, as 'named_mod:function'"):
         get_scenario("named_mod")                                       # the module without its function
 
 

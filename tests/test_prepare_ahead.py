@@ -362,8 +362,8 @@ def test_learning_after_the_input_needs_the_preparation():
         ExperimentConfig().replace(learn_after_input=True, shooting="single")
 
 
-@pytest.mark.parametrize("backend", ["daqp", "osqp"])                  # the offsets alone, and the whole load
-def test_jacobians_ahead_solves_the_prepared_slopes_with_the_offsets_of_the_readout_of_the_call(backend):
+@pytest.mark.parametrize("backend, change", [("daqp", "readout"), ("osqp", "readout"), ("daqp", "trust")])
+def test_jacobians_ahead_solves_the_prepared_slopes_with_the_offsets_of_the_readout_of_the_call(backend, change):
     """With ``jacobians_ahead`` the prepared call's input is the QP of the Jacobians at the guess with
     the readout of the preparation, and offsets such that each stage predicts what the readout of
     the call predicts at its point, solved from the measurement (by a second QP object here)."""
@@ -380,8 +380,11 @@ def test_jacobians_ahead_solves_the_prepared_slopes_with_the_offsets_of_the_read
     guess, measured = torch.tensor([2.5, -1.6], dtype=f64), torch.tensor([2.6, -1.5], dtype=f64)
     assert ctrl.prepare(guess)
     before = model.linearize(guess, U, X)                              # the preparation's readout
-    model.esn.w_out.add_(0.05 * torch.randn(model.esn.w_out.shape, generator=torch.Generator().manual_seed(5),
-                                            dtype=f64))
+    if change == "readout":                                            # as an RLS update would, in place
+        model.esn.w_out.add_(0.05 * torch.randn(model.esn.w_out.shape, generator=torch.Generator().manual_seed(5),
+                                                dtype=f64))
+    else:                                                              # new trust weights: a new B_n
+        model._set_tau(torch.tensor([0.3, 0.8], dtype=f64))
     after = model.linearize(guess, U, X)                               # the call's readout
     xu = torch.cat([after.x[:-1], after.u], dim=1)
     J0, J1 = torch.cat([before.A, before.B], -1), torch.cat([after.A, after.B], -1)
@@ -439,9 +442,38 @@ def test_jacobians_ahead_settings_are_checked():
                       learn_after_input=True, jacobians_ahead=True)
     with pytest.raises(ConfigError, match="needs a model that forms the offsets again .* LinearModel does not"):
         MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference, prepare_ahead=True, jacobians_ahead=True)
+    memory = _compensated(shooting="multiple", jacobians="memory")
+    with pytest.raises(ConfigError, match="a model linearised through its memory couples the stages"):
+        MPCController(memory, MPCSettings(horizon=8), sc.reference, prepare_ahead=True, jacobians_ahead=True,
+                      qp=make_qp(2, 1, MPCSettings(horizon=8), memory=True))
     for bad, match in (({"shooting": "single"}, "needs the real-time split"),
                        ({"jacobians": "memory"}, "couple the stages"),
                        ({"residual": "linear"}, "is linearised at the measurement"),
                        ({"learn_after_input": True}, "exclude each other")):
         with pytest.raises(ConfigError, match=match):
             ExperimentConfig().replace(jacobians_ahead=True, **bad)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_condensed_load_offsets_is_a_load_with_the_new_offsets(compiled, monkeypatch):
+    from mpc.qp import kernels
+    monkeypatch.setattr(kernels, "ENABLED", compiled)
+    settings = MPCSettings(horizon=10, u_min=-1.0, u_max=2.0, backend="daqp")
+    qp, fresh = make_qp(2, 1, settings), make_qp(2, 1, settings)
+    with pytest.raises(SolverFailure, match="load_offsets needs stage models loaded first"):
+        qp.load_offsets(np.zeros((10, 2)))
+    A, B, c, x0, r = ltv_problem(0)
+    c1 = ltv_problem(1)[2]
+    qp.load(A, B, c, r)
+    qp.load_offsets(c1)
+    a, b = qp.solve_from(x0), fresh.solve(A, B, c1, x0, r)
+    np.testing.assert_allclose(a.u, b.u, atol=1e-9)
+    np.testing.assert_allclose(a.x, b.x, atol=1e-9)
+    with pytest.raises(ShapeError, match=r"c must have shape \(10, 2\)"):
+        qp.load_offsets(np.zeros((9, 2)))
+    bad = A.copy()
+    bad[3, 0, 1] = np.inf
+    with pytest.raises(SolverFailure):
+        qp.load(bad, B, c, r)
+    with pytest.raises(SolverFailure, match="load_offsets needs stage models loaded first"):   # not the stale A
+        qp.load_offsets(c1)

@@ -27,7 +27,7 @@ def test_summarise_against_hand_computed_means_and_counts():
     out = summarise(results)
     rf0 = [(10 - 7) / 4, (10 - 8) / 4]                                    # 0.75, 0.5; the None one left out
     rf1 = [(20 - 12) / 10, (20 - 11) / 10, (20 - 15) / 10]                # 0.8, 0.9, 0.5
-    assert out["diverged"] == 1
+    assert out["diverged"] == 1 and out["compensated_diverged"] == 1
     assert out["seeds"] == 3
     s0, s1 = out["states"]
     assert s0["compensated_cost_mean"] == pytest.approx(7.5) and s0["compensated_cost_std"] == pytest.approx(0.5)
@@ -49,7 +49,7 @@ def test_summarise_against_hand_computed_means_and_counts():
     # a diverged nominal loop counts and leaves its start without fractions
     results[0] = dict(results[0], nominal=None)
     out = summarise(results)
-    assert out["diverged"] == 2
+    assert out["diverged"] == 2 and out["compensated_diverged"] == 1
     assert out["states"][0]["recovered_fraction_mean"] is None
     assert out["recovered_fraction_mean"] == pytest.approx(np.mean(rf1))
 

@@ -139,7 +139,9 @@ def test_bad_counts_of_the_test_set_are_refused_before_any_work(tmp_path, monkey
                        (["--steps", "0"], "--steps must be an int >= 1, got 0"),
                        (["--forgetting", "1.5"], "--forgetting must be in (0, 1], got 1.5"),
                        (["--test-seeds", "0", "1"], "--test-seeds goes with --test (the seeds of the unseen test "
-                                                    "states' runs)")):
+                                                    "states' runs)"),
+                       (["--gap", "physical", "--fail-if-worse"], "--fail-if-worse goes with a trained run, not "
+                                                                  "--gap (which runs no compensated controller)")):
         assert evaluate.main(args) == 2
         assert capsys.readouterr().err.strip() == f"evaluate.py: error: {line}"
     with pytest.raises(SystemExit) as info:                             # a flag is spelt in full

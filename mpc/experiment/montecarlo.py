@@ -189,10 +189,11 @@ def summarise(results: list[dict]) -> dict:
     (loops that diverged are counted in ``diverged`` and left out of the means) and, where the
     MPC has state bounds, the largest violations of them (:func:`mpc.loop.bound_violation`)."""
     base = {r["state"]: r for r in results if r["kind"] == JobKind.BASELINE}
-    per_state, all_rf, diverged, worse = [], [], 0, 0
+    per_state, all_rf, diverged, worse, comp_diverged = [], [], 0, 0, 0
     for i in sorted(base):
         runs = [r for r in results if r["kind"] == JobKind.COMPENSATED and r["state"] == i]
         comp = [r["compensated"] for r in runs]
+        comp_diverged += sum(c is None for c in comp)
         diverged += sum(c is None for c in comp) + (base[i]["nominal"] is None) + (base[i]["oracle"] is None)
         inf = lambda v: np.inf if v is None else v
         rf = [recovered_fraction(inf(base[i]["nominal"]), inf(c), inf(base[i]["oracle"])) for c in comp]
@@ -218,7 +219,7 @@ def summarise(results: list[dict]) -> dict:
     mean = lambda key: float(np.mean([s[key] for s in per_state if s[key] is not None]))
     top = lambda vals: max((v for v in vals if v is not None), default=None)
     return {"states": per_state, **_violations(results, base, top), "seeds": len([r for r in results if r["kind"] == JobKind.COMPENSATED]) // max(1, len(base)),
-            "diverged": diverged,
+            "diverged": diverged, "compensated_diverged": comp_diverged,
             "recovered_fraction_mean": float(np.mean(all_rf)) if all_rf else None,
             "recovered_fraction_std": float(np.std(all_rf)) if all_rf else None,
             "recovered_fraction_min": float(np.min(all_rf)) if all_rf else None,

@@ -293,11 +293,9 @@ def _factory(name: str) -> Callable[[], Scenario]:
         _check_no_arguments(name, fn)
         return fn
     if name not in _REGISTRY:
-        if _is_module(name):
-            raise UnknownNameError(f"unknown scenario {name!r}; {name!r} is a module: name the function in it that "
-                                   f"makes your scenario, as '{name}:function'")
-        raise UnknownNameError(f"unknown scenario {name!r}; registered: {', '.join(scenario_names())} "
-                               "(or name a factory as 'module:function')")
+        hint = (f"; {name!r} is a module: name the function in it that makes your scenario, as '{name}:function'"
+                if _is_module(name) else " (or name a factory as 'module:function')")
+        raise UnknownNameError(f"unknown scenario {name!r}; registered: {', '.join(scenario_names())}{hint}")
     return _REGISTRY[name]
 
 
@@ -309,7 +307,7 @@ def _is_module(name: str) -> bool:
     try:
         if importlib.util.find_spec(name) is not None:
             return True
-    except (ImportError, ValueError):
+    except Exception:                                                      # noqa: BLE001 - a parent that fails to import
         return False
     first = name.partition(".")[0]
     return "." not in name and os.path.isfile(os.path.join(os.getcwd(), f"{first}.py"))

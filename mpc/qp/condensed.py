@@ -156,7 +156,8 @@ class CondensedQP:
         """Take new offsets ``c (N, n_x)`` for the stage models loaded last (their ``A``, ``B`` kept): only
         ``s`` of the condensing changes (:func:`~mpc.qp.kernels.offsets_term`), not ``P`` or ``G``."""
         if not self.loaded or self.A_loaded is None:
-            raise SolverFailure("load_offsets needs stage models without memory terms loaded first")
+            raise SolverFailure("load_offsets needs stage models loaded first (by a load that succeeded, without "
+                                "memory terms)")
         c = np.asarray(c, dtype=np.float64)
         if c.shape != (self.N, self.n_x):
             raise ShapeError(f"c must have shape ({self.N}, {self.n_x}), got {c.shape}")

@@ -36,7 +36,9 @@ class QP(Protocol):
         ``solve_from(x0 (n_x,), u_prev (n_u,) | None)`` solves from the measured state
         (``u_prev``, the input applied last, matters only with ``R_delta``);
         ``solve(A, B, c, x0, r, u_prev, H)`` is both. Every failure to give a usable plan
-        raises :class:`~mpc.SolverFailure`.
+        raises :class:`~mpc.SolverFailure`. A QP may also offer ``load_offsets(c (N, n_x))``, new
+        offsets for the stage models loaded last (:class:`~mpc.qp.CondensedQP` does); a controller
+        with ``jacobians_ahead`` uses it where it is there and loads the whole stage models elsewhere.
     """
 
     n_x: int
