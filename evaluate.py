@@ -13,6 +13,7 @@ diverges is reported as such, and the exit code is then 1.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -154,6 +155,9 @@ def main(argv=None) -> int:
                 raise RunDirError(f"{run_dir / 'metrics.json'} exists; pass --overwrite to replace it")
         except EsnMpcError as err:
             return cli_config_error(PROG, err)
+        if not ns.test and _has_test(run_dir / "metrics.json"):
+            print(f"note: {run_dir / 'metrics.json'} held test-set results; this evaluation replaces it without "
+                  "them (--test runs them again)")
         return run(cfg, sc, esn, Z, Y, x0s, run_dir, ns, windows)
 
 
@@ -250,6 +254,14 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
     return 0
 
 
+def _has_test(path: Path) -> bool:
+    """Whether the metrics file at ``path`` holds a test-set block (false where it is missing or unreadable)."""
+    try:
+        return "test" in json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+
+
 def _size(v) -> str:
     return "-" if v is None else f"{v:.3g}"
 
@@ -288,7 +300,8 @@ def trust_line(m: dict) -> str | None:
         return (f"compensation mostly off: every trust weight below {TRUST_OFF} on {100 * off:.0f} % of the steps "
                 f"(mean weights {mean}); the learned residual did not predict better than the nominal model")
     checked = m.get("trust_overrides", 0)
-    checked = f"; a hybrid (an output dropped beside one kept) planned with one shared weight on {checked} steps" \
+    checked = (f"; on {checked} steps the weights would have dropped one output's residual while keeping another's, "
+               "and the plan used one weight for all outputs instead (it predicted better)") \
         if checked else ""
     return f"trust weights: mean {mean}, off on {100 * off:.0f} % of the steps{checked}"
 

@@ -223,8 +223,8 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     drawn = " (under phase 1's own draw of the sensor noise: evaluate.py's nominal run takes another)" \
         if sc.measurement_noise else ""
     print(f"phase 1 cost {traj.cost:.2f}{drawn}; residual rms {zero_rmse:.4f}; ESN train rmse {train_rmse:.4f}; "
-          f"held-out rmse ({T - split} steps after {split}) {heldout:.4f}, against {heldout_zero:.4f} for predicting "
-          "no residual")
+          f"held-out rmse ({T - split} steps after {split}{' of the record from x0' if len(trajs) > 1 else ''}) "
+          f"{heldout:.4f}, against {heldout_zero:.4f} for predicting no residual")
     if heldout_zero < 0.1 * zero_rmse:
         print(f"note: the held-out steps barely move (their residual rms is {heldout_zero:.2g}, against {zero_rmse:.2g} "
               "over the record), so the held-out rmse says little about the fit: the record settled before "

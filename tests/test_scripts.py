@@ -519,3 +519,17 @@ def test_evaluate_fail_if_worse_returns_3_on_a_worse_run(trained, monkeypatch, c
     monkeypatch.setattr(evaluate, "worse_line", lambda metrics: "warning: the compensated controller cost more")
     assert evaluate.main(["--run-dir", str(run_dir), "--overwrite", "--fail-if-worse"]) == 3
     assert capsys.readouterr().err.strip().endswith("on 1 loop(s) (--fail-if-worse)")
+
+
+@pytest.mark.slow
+def test_evaluate_says_when_it_replaces_test_set_results_without_them(trained):
+    cwd, run_dir = trained
+    metrics = run_dir / "metrics.json"
+    if not metrics.exists():
+        assert run("evaluate.py", "--run-dir", str(run_dir), cwd=cwd).returncode == 0
+    m = json.loads(metrics.read_text())
+    metrics.write_text(json.dumps({**m, "test": {"recovered_fraction_mean": 0.5}}))
+    res = run("evaluate.py", "--run-dir", str(run_dir), "--overwrite", cwd=cwd)
+    assert res.returncode == 0, res.stderr
+    assert "held test-set results; this evaluation replaces it without them" in res.stdout
+    assert "test" not in json.loads(metrics.read_text())

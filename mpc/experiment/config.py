@@ -549,7 +549,7 @@ def add_config_args(parser: argparse.ArgumentParser) -> None:
         default = _default(f)
         shown = "none" if default is None else default
         help = f.metadata.get("help", "")
-        if "(default:" not in help:                                      # the field's help may say it already
+        if "(default:" not in help and "Default:" not in help:            # the field's help may say it already
             help += f" (default: {shown})"
         if "choices" in f.metadata:
             help += f"; one of {', '.join(f.metadata['choices'])}"

@@ -94,7 +94,8 @@ class LearnsResidual:
         self.n_x, self.n_u = nominal.n_x, nominal.n_u
         self.B_n, self.B_z = B_n.to(dtype), B_z.to(dtype)
         if self.B_n.shape != (self.n_x, n_out):
-            raise ShapeError(f"B_n must be ({self.n_x}, {n_out}), got {tuple(B_n.shape)}")
+            raise ShapeError(f"B_n must be ({self.n_x}, {n_out}): the nominal model's {self.n_x} states by the "
+                             f"residual's {n_out} outputs, got {tuple(B_n.shape)}")
         if self.B_z.shape != (n_in, self.n_x + self.n_u):
             raise ShapeError(f"B_z must be ({n_in}, {self.n_x + self.n_u}), got {tuple(B_z.shape)}")
         rank = int(torch.linalg.matrix_rank(self.B_n)) if self.B_n.numel() else 0
