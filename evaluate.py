@@ -300,8 +300,8 @@ def trust_line(m: dict) -> str | None:
         return (f"compensation mostly off: every trust weight below {TRUST_OFF} on {100 * off:.0f} % of the steps "
                 f"(mean weights {mean}); the learned residual did not predict better than the nominal model")
     checked = m.get("trust_overrides", 0)
-    checked = (f"; on {checked} steps the weights would have dropped one output's residual while keeping another's, "
-               "and the plan used one weight for all outputs instead (it predicted better)") \
+    checked = (f"; on {checked} steps the weights would have weighed the outputs' residuals far apart, and the plan "
+               "used one weight for all outputs instead (it predicted better)") \
         if checked else ""
     return f"trust weights: mean {mean}, off on {100 * off:.0f} % of the steps{checked}"
 

@@ -100,8 +100,8 @@ def test_checked_trust_tolerates_a_rule_a_little_worse_and_is_made_by_name():
     plus noise and the rule proposes 0.05 of the second output's residual; the windows' errors are
     computed by hand (each weight's rollout from each window's first state, averaged over steps), and a
     tolerance just above their ratio keeps the rule's weights, one just below replaces them by the
-    rule's largest weight for both outputs (here the full residual). Weights that drop no output
-    (below ``TRUST_OFF``) beside one kept in full (above ``1 - TRUST_OFF``) are not checked."""
+    rule's largest weight for both outputs (here the full residual). Weights within ``spread`` of
+    each other are not checked; weights further apart than it are, a dropped output or not."""
     g = torch.Generator().manual_seed(4)
     model = compensated_model(30)
     w, one = torch.tensor([1.0, 0.05], dtype=f64), torch.ones(2, dtype=f64)
@@ -131,15 +131,23 @@ def test_checked_trust_tolerates_a_rule_a_little_worse_and_is_made_by_name():
         for st in steps:
             got = t.observe(model, *st, None, None, None)
         assert torch.equal(got, want) and t.chosen == ("rule" if want is w else "highest")
-    for kept in ([0.9, 0.9], [1.0, 0.5], [0.05, 0.0], [0.05, 0.5]):         # no output dropped beside a kept one
+    for kept in ([0.9, 0.9], [1.0, 0.75], [0.05, 0.0], [0.05, 0.3]):        # within the spread 0.3
         t = CheckedTrust(Fixed(torch.tensor(kept, dtype=f64)), horizon=4, weight=Q, tolerance=0.0)
         t.start(2, f64)
         for st in steps:                                                     # so nothing to check
             assert torch.equal(t.observe(model, *st, None, None, None), torch.tensor(kept, dtype=f64))
+        assert not t.err.any()
+    apart = torch.tensor([1.0, 0.5], dtype=f64)                             # no output dropped, but far apart
+    for spread, checked in ((0.3, True), (0.6, False)):
+        t = CheckedTrust(Fixed(apart), horizon=4, weight=Q, tolerance=0.0, spread=spread)
+        t.start(2, f64)
+        for st in steps:
+            t.observe(model, *st, None, None, None)
+        assert bool(t.err.any()) == checked                                  # the window was scored, or not
     t = make_trust("checked", horizon=5, weight=np.eye(2), gain=1.5)
     assert isinstance(t, CheckedTrust) and isinstance(t.inner, OneStepTrust) and t.inner.gain == 1.5
     for bad, match in [(dict(tolerance=-1.0), "trust_tolerance"), (dict(weight=np.ones(3)), "square matrix"),
-                       (dict(inner=t), "another rule")]:
+                       (dict(inner=t), "another rule"), (dict(spread=1.0), r"spread must be a number in \[0, 1\)")]:
         with pytest.raises(ConfigError, match=match):
             CheckedTrust(**bad)
 

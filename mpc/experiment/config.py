@@ -227,8 +227,8 @@ class ControlConfig:
                                "output in [0, 1] earned online: 'horizon' (the weight whose open-loop predictions "
                                "over the last N measured steps erred least), 'one_step' (the least-squares weight "
                                "of the measured residual on the predicted one), 'both' (the smaller of the two), "
-                               "'checked' (the one-step weights; where they drop some output's residual, a weight "
-                               "under 0.1, beside one kept in full, over 0.9, kept only while over the last N steps "
+                               "'checked' (the one-step weights; where two outputs' weights differ by more than 0.3, "
+                               "as where one output's residual is dropped beside another's kept, kept only while over the last N steps "
                                "they predict within --trust-tolerance of one weight for every output, their "
                                "largest or smallest, in the state weight Q; that one otherwise) or 'off' (always "
                                "the full residual)",

@@ -28,18 +28,19 @@ the nominal model predict the plant better than the nominal model alone?":
   readout was fitted on).
 
 - :class:`CheckedTrust` (the default of the scripts): another rule's weights ``w`` (the one-step
-  rule's by default), checked where they make a hybrid: some output's residual dropped (its
-  weight below :data:`TRUST_OFF`) while another's is kept in full (above ``1 - TRUST_OFF``).
-  Such a model is neither the readout nor the nominal model (a readout fitted on all its
-  outputs with one of them removed, beside the outputs it feeds), and it can plan far worse
-  than both. Over the same window as
+  rule's by default), checked where they make a hybrid: two outputs' weights more than
+  ``spread`` (:data:`CHECK_SPREAD`) apart, such as some output's residual dropped (its weight
+  below :data:`TRUST_OFF`) while another's is kept in full. Such a model is neither the readout
+  nor the nominal model (a readout fitted on all its outputs with part of one removed, beside
+  the outputs it feeds), and it can plan far worse than both. Over the same window as
   :class:`HorizonTrust`, in the MPC's state weight ``Q``, ``w`` is compared with one weight
   for every output, its largest and its smallest; ``w`` is kept while its open-loop error is
   within ``1 + tolerance`` of the better of them, and replaced by that one otherwise. The
   window's error cannot judge weights in general: on a reactor, and on the spring-damper
   under measurement noise, a larger shared weight predicted the window better and planned
   worse, and with weights all low a reactor run planned with the smaller one lost most of
-  its gain. So only the hybrid, the failure it was built for, is checked.
+  its gain. So only the hybrid, the failure it was built for, is checked (weights within
+  ``spread`` of each other are not).
 
 The rules start at ``init`` and move smoothly (exponential averages), so a readout that keeps
 predicting well keeps ``tau = 1`` and one that makes predictions worse ends near 0: the
@@ -66,6 +67,13 @@ DEFAULT_GAIN = 1.25
 #: full: a step whose every weight is below it planned with about the nominal model, and one with
 #: a dropped output beside a kept one, with a hybrid (:class:`CheckedTrust`).
 TRUST_OFF = 0.1
+
+#: :class:`CheckedTrust` checks the weights where two outputs' differ by more than this: on a
+#: two-link arm written from the README the one-step weights held one position's residual at
+#: about 0.6 beside the others' at 1, and the loop from unseen starts cost more than the nominal
+#: controller (recovered -0.843, one start -3.7); checked from this spread 0.968 (min 0.891),
+#: every other plant measured within 0.005 of checking only a dropped output beside a kept one.
+CHECK_SPREAD = 0.3
 
 
 class TrustRule(Mode):
@@ -301,10 +309,10 @@ class BothTrust(Trust):
 
 @_rule(TrustRule.CHECKED)
 class CheckedTrust(Trust):
-    """Another rule's weights ``w`` (the one-step rule's by default), checked where they drop some
-    output's residual (below :data:`TRUST_OFF`) and keep another's in full (above ``1 - TRUST_OFF``),
-    against one weight for every output, ``w``'s largest or smallest, over the last ``horizon``
-    measured steps (see the module docstring).
+    """Another rule's weights ``w`` (the one-step rule's by default), checked where two outputs'
+    weights differ by more than ``spread`` (a hybrid, such as an output's residual dropped beside
+    another's kept), against one weight for every output, ``w``'s largest or smallest, over the
+    last ``horizon`` measured steps (see the module docstring).
 
     At such a step each of ``w``, ``max(w) 1`` and ``min(w) 1`` predicts the window open loop under
     the applied inputs (:class:`Window`, one batched rollout of three) and scores its mean error
@@ -326,12 +334,14 @@ class CheckedTrust(Trust):
         weight: ``Q (n_x, n_x)``, symmetric positive semidefinite, the MPC's state weight (identity
             when ``None``).
         tolerance: how much worse than the better shared weight ``w`` may predict and be kept, >= 0.
+        spread: the largest difference between two outputs' weights that is planned with unchecked,
+            in [0, 1).
     """
 
     rolls_out = True
 
     def __init__(self, inner: Trust | None = None, *, horizon: int = 20, weight=None, tolerance: float = 0.1,
-                 shared: bool = False) -> None:
+                 spread: float = CHECK_SPREAD, shared: bool = False) -> None:
         inner = OneStepTrust() if inner is None else inner
         if not isinstance(inner, Trust) or isinstance(inner, CheckedTrust):
             raise ConfigError(f"a checked trust checks another rule (a Trust), got {inner!r}", field="trust")
@@ -339,7 +349,10 @@ class CheckedTrust(Trust):
         if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not 0.0 <= tolerance < float("inf"):
             raise ConfigError(f"trust_tolerance must be a finite number >= 0, got {tolerance!r}",
                               field="trust_tolerance")
+        if isinstance(spread, bool) or not isinstance(spread, (int, float)) or not 0.0 <= spread < 1.0:
+            raise ConfigError(f"the checked trust's spread must be a number in [0, 1), got {spread!r}", field="trust")
         self.inner, self.tolerance, self.window = inner, float(tolerance), Window(horizon)
+        self.spread = float(spread)
         self.weight = None if weight is None else torch.as_tensor(np.asarray(weight, dtype=float))
         if self.weight is not None and (self.weight.ndim != 2 or self.weight.shape[0] != self.weight.shape[1]
                                         or not bool(torch.isfinite(self.weight).all())):
@@ -348,7 +361,7 @@ class CheckedTrust(Trust):
         self.chosen = "rule"                                                 # or "highest", "lowest"
 
     def extra(self) -> str:
-        return f"{self.inner!r}, horizon={self.window.horizon}, tolerance={self.tolerance}" + \
+        return f"{self.inner!r}, horizon={self.window.horizon}, tolerance={self.tolerance}, spread={self.spread}" + \
             (", shared=True" if self.shared else "")
 
     def start(self, n_d: int, dtype: torch.dtype) -> torch.Tensor:
@@ -368,7 +381,7 @@ class CheckedTrust(Trust):
         w = w if w.dtype == self.tau.dtype else w.to(self.tau.dtype)
         a = as_array(w).tolist()                                             # n_d numbers: Python's reductions
         lo, hi = min(a), max(a)
-        if lo < TRUST_OFF and hi > 1.0 - TRUST_OFF:                          # a hybrid: dropped beside kept
+        if hi - lo > self.spread:                                            # a hybrid: outputs weighed apart
             self._decide(model, w)
         else:
             self.chosen = "rule"
