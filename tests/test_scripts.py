@@ -426,7 +426,8 @@ def test_the_trust_line_counts_the_steps_a_check_replaced_a_hybrid():
     m = {"trust_mean": [0.9, 0.8], "trust_off_fraction": 0.0}
     assert evaluate.trust_line(m) == "trust weights: mean 0.90, 0.80, off on 0 % of the steps"
     line = evaluate.trust_line(m | {"trust_overrides": 7})
-    assert line.endswith("planned with one shared weight on 7 steps")
+    assert line.endswith("; on 7 steps the weights would have weighed the outputs' residuals far apart, and the "
+                         "plan used one weight for all outputs instead (it predicted better)")
     assert evaluate.trust_line({}) is None
     assert evaluate.trust_line(m | {"trust_off_fraction": 0.75}).startswith("compensation mostly off")
 
