@@ -311,12 +311,18 @@ def test_evaluate_accepts_a_reservoir_rescaled_with_other_rounding(trained, tmp_
         evaluate.load_run(other)
 
 
+def evaluated(cwd, run_dir) -> Path:
+    """The run's metrics.json, evaluating it first where no earlier test did."""
+    path = run_dir / "metrics.json"
+    if not path.exists():
+        assert run("evaluate.py", "--run-dir", str(run_dir), cwd=cwd).returncode == 0
+    return path
+
+
 @pytest.mark.slow
 def test_evaluate_is_deterministic_and_does_not_overwrite(trained):
     cwd, run_dir = trained
-    first = run_dir / "metrics.json"
-    if not first.exists():
-        assert run("evaluate.py", "--run-dir", str(run_dir), cwd=cwd).returncode == 0
+    first = evaluated(cwd, run_dir)
     before = json.loads(first.read_text())
     res = run("evaluate.py", "--run-dir", str(run_dir), cwd=cwd)
     assert res.returncode == 2 and "--overwrite" in res.stderr
@@ -525,9 +531,7 @@ def test_evaluate_fail_if_worse_returns_3_on_a_worse_run(trained, monkeypatch, c
 @pytest.mark.slow
 def test_evaluate_says_when_it_replaces_test_set_results_without_them(trained):
     cwd, run_dir = trained
-    metrics = run_dir / "metrics.json"
-    if not metrics.exists():
-        assert run("evaluate.py", "--run-dir", str(run_dir), cwd=cwd).returncode == 0
+    metrics = evaluated(cwd, run_dir)
     m = json.loads(metrics.read_text())
     metrics.write_text(json.dumps({**m, "test": {"recovered_fraction_mean": 0.5}}))
     res = run("evaluate.py", "--run-dir", str(run_dir), "--overwrite", cwd=cwd)
