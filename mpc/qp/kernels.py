@@ -27,6 +27,30 @@ except ImportError:                                                        # pra
 ENABLED = numba is not None
 
 
+def _offsets_term(A, c, s):
+    """Fill ``s (N n_x,)`` by ``s[0] = c_0``, ``s[k] = A_k s[k-1] + c_k`` (the module docstring's ``s``
+    alone, for offsets ``c (N, n_x)`` of stage models whose ``A (N, n_x, n_x)`` are loaded already).
+    Returns whether ``s`` is finite."""
+    N, nx = c.shape
+    finite = True
+    for i in range(nx):
+        s[i] = c[0, i]
+    for k in range(1, N):
+        r0, p0 = k * nx, (k - 1) * nx
+        for i in range(nx):
+            acc = c[k, i]
+            for m in range(nx):
+                acc += A[k, i, m] * s[p0 + m]
+            s[r0 + i] = acc
+    for i in range(N * nx):
+        finite = finite and np.isfinite(s[i])
+    return finite
+
+
+if numba is not None:
+    _offsets_term = numba.njit(cache=True, nogil=True)(_offsets_term)
+
+
 def _condense(A, B, c, Q, P_f, Rb2, Sx, Su, s, G, P):
     """Fill ``Sx (N n_x, n_x)``, ``Su (N n_x, N n_u)``, ``s (N n_x,)``, ``G (N n_u, N n_x)`` and
     ``P (N n_u, N n_u)`` from ``A (N, n_x, n_x)``, ``B (N, n_x, n_u)``, ``c (N, n_x)``, the weights
@@ -39,7 +63,6 @@ def _condense(A, B, c, Q, P_f, Rb2, Sx, Su, s, G, P):
             Sx[i, j] = A[0, i, j]
         for j in range(nu):
             Su[i, j] = B[0, i, j]
-        s[i] = c[0, i]
     for k in range(1, N):
         r0, p0, width = k * nx, (k - 1) * nx, k * nu
         for i in range(nx):
@@ -55,10 +78,7 @@ def _condense(A, B, c, Q, P_f, Rb2, Sx, Su, s, G, P):
                 Su[r0 + i, j] = acc
             for j in range(nu):
                 Su[r0 + i, width + j] = B[k, i, j]
-            acc = c[k, i]
-            for m in range(nx):
-                acc += A[k, i, m] * s[p0 + m]
-            s[r0 + i] = acc
+    _offsets_term(A, c, s)                                                 # s, by its own recursion
     for k in range(N):
         W = P_f if k == N - 1 else Q
         r0, width = k * nx, (k + 1) * nu
@@ -190,30 +210,6 @@ def condense(A, B, c, Q, P_f, Rb2):
     G, P = np.empty((nU, M)), np.empty((nU, nU))
     finite = _condense(A, B, c, Q, P_f, Rb2, Sx, Su, s, G, P)
     return Sx, Su, s, G, P, bool(finite)
-
-
-def _offsets_term(A, c, s):
-    """Fill ``s (N n_x,)`` by ``s[0] = c_0``, ``s[k] = A_k s[k-1] + c_k`` (the module docstring's ``s``
-    alone, for offsets ``c (N, n_x)`` of stage models whose ``A (N, n_x, n_x)`` are loaded already).
-    Returns whether ``s`` is finite."""
-    N, nx = c.shape
-    finite = True
-    for i in range(nx):
-        s[i] = c[0, i]
-    for k in range(1, N):
-        r0, p0 = k * nx, (k - 1) * nx
-        for i in range(nx):
-            acc = c[k, i]
-            for m in range(nx):
-                acc += A[k, i, m] * s[p0 + m]
-            s[r0 + i] = acc
-    for i in range(N * nx):
-        finite = finite and np.isfinite(s[i])
-    return finite
-
-
-if numba is not None:
-    _offsets_term = numba.njit(cache=True, nogil=True)(_offsets_term)
 
 
 def offsets_term(A, c):
