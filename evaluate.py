@@ -233,11 +233,15 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
         more = t.get("violating_more_than_nominal")
         print(f"test set ({len(t['states'])} unseen states x {t['seeds']} seeds): recovered fraction "
               f"{mean} +- {t['recovered_fraction_std'] or 0:.3f}, min {low}"
-              + ("" if more is None else f"; {more} loops left the state bounds more than the nominal one "
+              + ("" if more is None else f"; {_loops(more)} left the state bounds more than the nominal one "
                  f"(largest violation: compensated {_size(t.get('compensated_violation_max'))}, nominal "
                  f"{_size(t.get('nominal_violation_max'))})")
-              + (f"; {t['diverged']} loops diverged" if t["diverged"] else "")
-              + (f"; warning: {t['worse_than_nominal']} loops cost more than the nominal controller"
+              + (f"; {_loops(t['diverged'])} diverged" if t["diverged"] else "")
+              + (f" over the starts with a yardstick; {len(t['no_yardstick'])} without one left out (nominal within "
+                 f"1 % of the oracle, or the oracle lost; the compensated controller cost "
+                 f"{t['no_yardstick_cost_ratio']:.3f} times the nominal one there)"
+                 if t.get("no_yardstick_cost_ratio") is not None else "")
+              + (f"; warning: {_loops(t['worse_than_nominal'])} cost more than the nominal controller"
                  if t.get("worse_than_nominal") else "")
               + "; per start: metrics.json")
     if metrics["diverged"]:
@@ -260,6 +264,10 @@ def _has_test(path: Path) -> bool:
         return "test" in json.loads(path.read_text())
     except (OSError, ValueError):
         return False
+
+
+def _loops(n: int) -> str:
+    return f"{n} loop" if n == 1 else f"{n} loops"
 
 
 def _size(v) -> str:

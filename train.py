@@ -222,6 +222,8 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     print(f"run directory: {run_dir}")
     drawn = " (under phase 1's own draw of the sensor noise: evaluate.py's nominal run takes another)" \
         if sc.measurement_noise else ""
+    if cfg.excitation:
+        drawn += " (the nominal controller with the dither added, so not evaluate.py's nominal cost)"
     print(f"phase 1 cost {traj.cost:.2f}{drawn}; residual rms {zero_rmse:.4f}; ESN train rmse {train_rmse:.4f}; "
           f"held-out rmse ({T - split} steps after {split}{' of the record from x0' if len(trajs) > 1 else ''}) "
           f"{heldout:.4f}, against {heldout_zero:.4f} for predicting no residual")

@@ -71,13 +71,17 @@ def main(argv=None) -> int:
             t[key] = float(np.median(vals)) if vals else None
         table[f"{name}/{kind}"] = t
         n = t["seeds"] * len(t["states"])
-        worst.append(t["recovered_fraction_min"] if t["diverged"] == 0 else -np.inf)
+        if t["diverged"] or t["recovered_fraction_min"] is not None:
+            worst.append(t["recovered_fraction_min"] if t["diverged"] == 0 else -np.inf)
         print(f"{name:<{w}} {kind:<9} {n:>3} {t['nominal_cost_mean']:>9.2f} {t['compensated_cost_mean']:>9.2f} "
-              f"{t['oracle_cost_mean']:>9.2f} {t['recovered_fraction_mean']:>7.3f} {t['recovered_fraction_min']:>7.3f} "
+              f"{t['oracle_cost_mean']:>9.2f} {_num(t['recovered_fraction_mean'], 3):>7} {_num(t['recovered_fraction_min'], 3):>7} "
               f"{t['mostly_off']:>10} {t.get('violating_more_than_nominal', '-'):>10} "
               f"{_num(t['qp_per_step'], 2):>8} {_num(t['step_ms'], 2):>7}"
-              + (f"  ({t['diverged']} loops diverged)" if t["diverged"] else ""))
-    print(f"minimum over every run: {min(worst):.3f}")
+              + (f"  ({t['diverged']} loops diverged)" if t["diverged"] else "")
+              + (f"  (starts {t['no_yardstick']} without a yardstick left out: compensated "
+                 f"{t['no_yardstick_cost_ratio']:.3f} x nominal there)" if t.get("no_yardstick_cost_ratio") is not None
+                 else ""))
+    print(f"minimum over every run: {_num(min(worst) if worst else None, 3)}")
     if ns.json:
         with open(ns.json, "w") as fh:
             json.dump({"settings": extra, "seeds": ns.seeds, "table": table}, fh, indent=2)

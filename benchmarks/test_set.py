@@ -45,12 +45,17 @@ def main(argv=None) -> int:
         table[name] = t
         print(f"{name:<{w}} {len(t['states']):>6} {t['seeds']:>5} {t['nominal_cost_mean']:>9.2f} "
               f"{t['compensated_cost_mean']:>9.2f} {t['oracle_cost_mean']:>9.2f} "
-              f"{t['recovered_fraction_mean']:>15.3f} {t['recovered_fraction_std']:>6.3f}"
-              + (f"  ({t['diverged']} loops diverged)" if t["diverged"] else ""))
+              f"{_num(t['recovered_fraction_mean']):>15} {_num(t['recovered_fraction_std']):>6}"
+              + (f"  ({t['diverged']} loops diverged)" if t["diverged"] else "")
+              + (f"  (starts {t['no_yardstick']} without a yardstick left out)" if t["no_yardstick"] else ""))
     if ns.json:
         with open(ns.json, "w") as fh:
             json.dump(table, fh, indent=2)
     return 0
+
+
+def _num(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
 
 
 if __name__ == "__main__":

@@ -108,6 +108,15 @@ def test_paper_nominal_is_the_printed_matrix():
     torch.testing.assert_close(sc.plant.stage(x, u), true_A @ x + sc.nominal.B @ u)
 
 
+def test_the_residual_outputs_are_named_by_the_states_their_columns_of_b_n_select():
+    sc = physical()
+    assert sc.output_names == tuple(sc.state_names)                                   # B_n = I
+    rates = replace(sc, B_n=torch.tensor([[0.0], [1.0]], dtype=torch.float64))        # the velocity's row alone
+    assert rates.output_names == (sc.state_names[1],)
+    mixed = replace(sc, B_n=torch.tensor([[1.0], [0.5]], dtype=torch.float64))        # enters both rows
+    assert mixed.output_names == ("output 0",)
+
+
 def test_scenario_settings_are_checked_and_kept_unless_given():
     with pytest.raises(ConfigError, match="measurement_noise"):
         get_scenario("physical", measurement_noise=-0.1)
@@ -394,7 +403,9 @@ def test_the_test_set_runs_with_a_residual_that_has_no_reservoir(residual):
     results = run_jobs(jobs, executor=cf.ThreadPoolExecutor(max_workers=1), progress=False)
     comp = [r for r in results if r["kind"] == "compensated"]
     assert len(comp) == 1 and comp[0]["compensated"] > 0
-    assert summarise(results)["recovered_fraction_mean"] is not None
+    with warnings.catch_warnings():                                     # 8 steps: a gap within 1 % is no yardstick
+        warnings.simplefilter("ignore", ResultWarning)
+        assert summarise(results)["states"][0]["recovered_fraction_mean"] is not None
 
 
 def test_monte_carlo_on_a_dask_cluster_equals_the_process_pool():

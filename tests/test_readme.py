@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 BLOCKS = re.findall(r"```python\n(.*?)```", README, flags=re.DOTALL)
@@ -22,6 +24,17 @@ def test_the_python_quickstart_runs_and_compensation_pays(capsys):
     exec(compile(quickstart, "README.md", "exec"), ns)
     assert ns["compensated"].cost < 0.9 * ns["phase1"].cost               # the learned residual helps
     assert ns["recovered"] > 0.8 and ns["oracle"].cost < ns["phase1"].cost   # and closes most of the gap
+    assert "recovered fraction" in capsys.readouterr().out
+
+
+def test_the_scripts_controller_from_python_gives_the_scripts_figures(capsys):
+    block = next(b for b in BLOCKS if "fit_esn(" in b)
+    ns: dict = {}
+    exec(compile(block, "README.md", "exec"), ns)
+    costs = ns["run"].costs
+    assert costs["nominal"] == pytest.approx(1380.74, abs=0.01)          # the results table's physical row
+    assert costs["oracle"] == pytest.approx(1173.44, abs=0.01)
+    assert ns["run"].recovered_fraction > 0.95                          # its seeds' mean (min): 0.977 (0.976)
     assert "recovered fraction" in capsys.readouterr().out
 
 

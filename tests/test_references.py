@@ -83,8 +83,29 @@ def test_summarise_names_the_test_states_where_the_oracle_lost():
         {"kind": "compensated", "scenario": "s", "state": 0, "seed": 0, "compensated": 7.0},
         {"kind": "compensated", "scenario": "s", "state": 1, "seed": 0, "compensated": 15.0},
     ]
-    with pytest.warns(ResultWarning, match=r"on test states \[1\] the oracle"):
-        summarise(results)
+    with pytest.warns(ResultWarning, match=r"test states \[1\] have no yardstick \(the oracle .* on \[1\]\)"):
+        out = summarise(results)
+    assert out["no_yardstick"] == [1] and out["no_yardstick_cost_ratio"] == pytest.approx(15.0 / 20.0)
+    assert out["recovered_fraction_mean"] == pytest.approx((10 - 7) / 4)  # state 1 left out of the mean
+    assert out["recovered_fraction_min"] == pytest.approx((10 - 7) / 4)
+    assert [st["yardstick"] for st in out["states"]] == [True, False]
+
+
+def test_summarise_leaves_a_start_whose_gap_is_within_one_percent_out_of_the_mean():
+    """A 0.5 % gap: one compensated loop 2 % dearer than nominal reads -4 there, a whole-unit swing
+    of the mean it is left out of; the count by costs still has it."""
+    results = [
+        {"kind": "baseline", "scenario": "s", "state": 0, "x0": [1.0], "nominal": 10.0, "oracle": 6.0},
+        {"kind": "baseline", "scenario": "s", "state": 1, "x0": [2.0], "nominal": 100.5, "oracle": 100.0},
+        {"kind": "compensated", "scenario": "s", "state": 0, "seed": 0, "compensated": 7.0},
+        {"kind": "compensated", "scenario": "s", "state": 1, "seed": 0, "compensated": 102.5},
+    ]
+    with pytest.warns(ResultWarning, match=r"within 1 % of the oracle on \[1\]"):
+        out = summarise(results)
+    assert out["states"][1]["recovered_fraction_mean"] == pytest.approx(-4.0)   # kept per start
+    assert out["recovered_fraction_mean"] == pytest.approx(0.75) and out["recovered_fraction_min"] == pytest.approx(0.75)
+    assert out["worse_than_nominal"] == 1 and out["no_yardstick"] == [1]
+    assert out["no_yardstick_cost_ratio"] == pytest.approx(102.5 / 100.5)
 
 
 def test_rk4_against_the_matrix_exponential_and_its_order():

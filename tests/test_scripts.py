@@ -353,8 +353,12 @@ def test_evaluate_test_set_mode(tmp_path):
     assert len(t["states"]) == 8 and t["seeds"] == 2
     for name in ("nominal", "compensated", "oracle"):                  # steps after the first were prepared
         assert m[name]["prepared_steps"] == 11 and m[name]["prepare_ms_median"] > 0
-    for key in ("recovered_fraction_mean", "recovered_fraction_std"):
-        assert np.isfinite(t[key])
+    assert all(np.isfinite(st["recovered_fraction_mean"]) for st in t["states"])
+    measured = [st for st in t["states"] if st["yardstick"]]              # 12 steps: some gaps within 1 %
+    assert len(measured) == 8 - len(t["no_yardstick"])
+    assert (t["recovered_fraction_mean"] is None) == (not measured)
+    if t["no_yardstick"]:
+        assert "without one left out" in res.stdout
     assert (tmp_path / "runs" / "ts" / "test_set.png").is_file()
 
 

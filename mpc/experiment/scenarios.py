@@ -227,11 +227,14 @@ class Scenario:
 
     @property
     def output_names(self) -> tuple:
-        """A name for each of the residual's outputs: the states' where ``B_n`` is the identity,
-        ``output i`` otherwise."""
-        if self.n_d == self.B_n.shape[0] and torch.equal(self.B_n, torch.eye(self.n_d, dtype=self.B_n.dtype)):
-            return tuple(self.state_names)
-        return tuple(f"output {i}" for i in range(self.n_d))
+        """A name for each of the residual's outputs: the state's where its column of ``B_n`` is a
+        column of the identity (the output enters that state's equation alone), ``output i`` otherwise."""
+        names = []
+        for i, col in enumerate(self.B_n.T):
+            hit = torch.nonzero(col).flatten()
+            one = len(hit) == 1 and float(col[hit[0]]) == 1.0 and self.state_names is not None
+            names.append(self.state_names[int(hit[0])] if one else f"output {i}")
+        return tuple(names)
 
     @property
     def u_rest(self) -> np.ndarray:
