@@ -20,8 +20,22 @@ input moves within a step keeps its step (a centred window otherwise carries the
 samples before it, and the learned input gain with it: on that reactor, reversed). It does not
 pull the record towards the nominal model's own dynamics, which the residual is meant to correct
 (a Kalman smoother on the nominal model does, and lost most of the gain on a spring-damper whose
-nominal model has no spring). Each state's window is the widest for which the smoothing removes
-no more than the noise, the discrepancy principle:
+nominal model has no spring).
+
+The nominal response is right in shape more often than in size: where a dead zone or static
+friction swallows a small input, or a valve is weaker than modelled, the plant moves less than
+the nominal model says, and a record smoothed with the nominal response moves as the model says
+(the learned residual then loses the dead zone). So each window fits the response's gain ``g``
+with the cubic, with a prior ``g ~ N(1, gain_prior^2)`` on the nominal gain and the sensor noise
+``sigma``: with ``r`` the response over the window and ``r_perp`` its part off the cubics,
+
+    g = (r_perp . y + kappa) / (r_perp . r_perp + kappa),   kappa = (sigma / gain_prior)^2,
+
+and the window's centre is the cubic's value of ``y - g r`` plus ``g r``. Where the inputs barely
+move within the window (``r_perp`` small against the noise), ``g`` stays at the nominal 1.
+
+Each state's window is the widest for which the smoothing removes no more than the noise, the
+discrepancy principle:
 
     w_i = max { w odd, 5 <= w <= max_window : mean_k (y_{k,i} - s_{k,i}(w))^2 <= target sigma_i^2 }
 
@@ -46,6 +60,12 @@ from .errors import ConfigError, NonFiniteError, ShapeError
 #: one of 61 on every row, and more on two (a heater's protocol runs 0.899 against 0.723, a ship's
 #: 0.942 against 0.915), whose windows had been wider.
 ORDER, MIN_WINDOW, MAX_WINDOW = 3, 5, 21
+
+#: The prior standard deviation of each window's gain on the nominal model's input response, around
+#: 1 (the module docstring). Over seventeen plants under 1 % sensor noise the fitted gain took the
+#: worst run from 0.108 to 0.385 (a dead zone's unseen starts 0.839 -> 0.938) against the nominal
+#: gain held (``gain_prior=None``); docs/benchmarks.md.
+GAIN_PRIOR = 1.0
 
 
 def _response(A, B, U) -> np.ndarray:
@@ -80,6 +100,31 @@ def window_terms(w: int, i: int, model=None) -> tuple[np.ndarray, np.ndarray | N
     return c, g
 
 
+def response_terms(w: int, i: int, model) -> tuple[np.ndarray, np.ndarray]:
+    """For the fitted gain: ``L (w, (w - 1) n_u)``, state ``i``'s response over a window of ``w``
+    samples to its ``w - 1`` inputs (flattened, oldest first) from zero at its start, and ``Q (w, w)``
+    the projection off the cubics (``r_perp = Q r``)."""
+    A, B = model
+    H = [B]
+    for _ in range(w - 2):
+        H.append(A @ H[-1])
+    H = np.stack(H)[:, i, :]                                              # (w - 1, n_u): (A^r B)_i
+    L = np.zeros((w, w - 1, B.shape[1]))
+    for t in range(1, w):                                                 # r_t = sum_{tau < t} H_{t-1-tau} u_tau
+        L[t, :t] = H[t - 1::-1]
+    h = (w - 1) // 2
+    P = np.vander(np.arange(-h, h + 1, dtype=float), ORDER + 1)
+    return L.reshape(w, -1), np.eye(w) - P @ np.linalg.pinv(P)
+
+
+def fitted_gain(Yw, Rw, Q, sigma: float, gain_prior: float) -> np.ndarray:
+    """Each window's gain on the response (the module docstring): ``Yw, Rw (n, w)`` the windows'
+    samples and responses; ``(n,)``."""
+    kappa = (sigma / gain_prior) ** 2
+    Rp = Rw @ Q.T
+    return (np.sum(Rp * Yw, -1) + kappa) / (np.sum(Rp * Rp, -1) + kappa)
+
+
 def _edge(y, U, i: int, model) -> np.ndarray:
     """State ``i`` over one window at a record's edge: the cubic fitted to ``y - v`` (``v`` the
     model's response from zero at the window's start; 0 without a model), plus ``v``."""
@@ -88,16 +133,25 @@ def _edge(y, U, i: int, model) -> np.ndarray:
     return np.polynomial.polynomial.polyval(t, np.polynomial.polynomial.polyfit(t, y - v, ORDER)) + v
 
 
-def smooth_state(y, i: int, w: int, U=None, model=None) -> np.ndarray:
+def smooth_state(y, i: int, w: int, U=None, model=None, sigma: float | None = None,
+                 gain_prior: float | None = GAIN_PRIOR) -> np.ndarray:
     """State ``i``'s record ``y (T,)`` smoothed by window ``w`` (see :func:`window_terms`; at the
     record's first and last ``h`` samples the cubic fitted over its first and last window, as
     ``scipy.signal.savgol_filter(mode="interp")``, which this is without a ``model``). ``U (T - 1,
-    n_u)``: the inputs between the samples, needed with a model."""
+    n_u)``: the inputs between the samples, needed with a model. With ``sigma`` (the state's noise
+    std) and ``gain_prior`` each window fits the response's gain (:func:`fitted_gain`); else the
+    nominal response is taken as it is."""
     T, h = len(y), (w - 1) // 2
     c, g = window_terms(w, i, model)
-    s = np.lib.stride_tricks.sliding_window_view(y, w) @ c                # (T - w + 1,): samples h .. T-1-h
+    Yw = np.lib.stride_tricks.sliding_window_view(y, w)                   # (T - w + 1, w)
+    s = Yw @ c                                                            # samples h .. T-1-h
     if g is not None:
-        s = s + np.einsum("jtu,tu->j", np.lib.stride_tricks.sliding_window_view(U, (w - 1, U.shape[1]))[:, 0], g)
+        Uw = np.lib.stride_tricks.sliding_window_view(U, (w - 1, U.shape[1]))[:, 0].reshape(T - w + 1, -1)
+        d = Uw @ g.reshape(-1)                                            # the response's part of each centre
+        if sigma is not None and gain_prior is not None:
+            L, Q = response_terms(w, i, model)
+            d = d * fitted_gain(Yw, Uw @ L.T, Q, sigma, gain_prior)
+        s = s + d
     out = np.empty(T)
     out[h:T - h] = s
     out[:h] = _edge(y[:w], None if model is None else U[:w - 1], i, model)[:h]
@@ -120,7 +174,8 @@ def _check_model(model, n_x: int, U, T: int):
 
 
 def smooth_measurements(Y, noise_std, *, U=None, model=None, target: float = 1.0,
-                        max_window: int = MAX_WINDOW) -> tuple[np.ndarray, np.ndarray]:
+                        max_window: int = MAX_WINDOW,
+                        gain_prior: float | None = GAIN_PRIOR) -> tuple[np.ndarray, np.ndarray]:
     """Smooth the measured states ``Y (T, n_x)`` whose sensor noise has standard deviation
     ``noise_std`` (a number, or one per state; 0 leaves that state as it is).
 
@@ -131,7 +186,8 @@ def smooth_measurements(Y, noise_std, *, U=None, model=None, target: float = 1.0
 
     Returns ``(S (T, n_x), windows (n_x,))``: the smoothed states and each state's window (0 where
     it was left as measured). ``target`` is the share of each state's noise variance the smoothing
-    may remove on average (see the module docstring).
+    may remove on average; ``gain_prior`` the prior std of each window's gain on the model's response
+    (``None``: the response as the model gives it); see the module docstring.
     """
     Y = np.asarray(Y, dtype=float)
     if Y.ndim != 2:
@@ -146,6 +202,7 @@ def smooth_measurements(Y, noise_std, *, U=None, model=None, target: float = 1.0
         raise ConfigError(f"noise_std must be a finite number >= 0 or one per state ({Y.shape[1]}), got {noise_std!r}")
     if isinstance(target, bool) or not isinstance(target, (int, float)) or not 0 < target < float("inf"):
         raise ConfigError(f"target must be a finite number > 0, got {target!r}")
+    _check_gain_prior(gain_prior)
     model = _check_model(model, Y.shape[1], U, Y.shape[0])
     U = None if model is None else np.asarray(U, dtype=float)
     S, windows = Y.copy(), np.zeros(Y.shape[1], dtype=int)
@@ -155,19 +212,27 @@ def smooth_measurements(Y, noise_std, *, U=None, model=None, target: float = 1.0
             continue
         allowed = target * sigma ** 2
         for w in range(MIN_WINDOW, widest + 1, 2):                         # the residual grows with w
-            s = smooth_state(Y[:, i], i, w, U, model)
+            s = smooth_state(Y[:, i], i, w, U, model, sigma, gain_prior)
             if np.mean((Y[:, i] - s) ** 2) > allowed:
                 break
             S[:, i], windows[i] = s, w
     return S, windows
 
 
-def record_windows(records, noise_std, *, inputs=None, model=None) -> np.ndarray:
+def record_windows(records, noise_std, *, inputs=None, model=None, gain_prior: float | None = GAIN_PRIOR) -> np.ndarray:
     """The windows ``(n_x,)`` for smoothing online like the records ``[(T_r, n_x), ...]`` (with their
     ``inputs [(T_r - 1, n_u), ...]`` where there is a ``model``) were smoothed: each state's narrowest
     over the records (0, as measured, if any record left it)."""
     inputs = [None] * len(records) if inputs is None else inputs
-    return np.min([smooth_measurements(Y, noise_std, U=U, model=model)[1] for Y, U in zip(records, inputs)], axis=0)
+    return np.min([smooth_measurements(Y, noise_std, U=U, model=model, gain_prior=gain_prior)[1]
+                   for Y, U in zip(records, inputs)], axis=0)
+
+
+def _check_gain_prior(gain_prior) -> None:
+    if gain_prior is not None and (isinstance(gain_prior, bool) or not isinstance(gain_prior, (int, float))
+                                   or not 0 < gain_prior < float("inf")):
+        raise ConfigError(f"gain_prior must be a finite number > 0 or None (the nominal response as it is), "
+                          f"got {gain_prior!r}", field="denoise_gain_prior")
 
 
 class LaggedSmoother:
@@ -180,12 +245,16 @@ class LaggedSmoother:
     Args:
         windows: one odd window >= 5 per state, or 0.
         model: ``(A, B)`` whose response to the inputs is taken out before smoothing, or ``None``.
+        noise_std: each state's sensor noise std (a number or one per state), with which each
+            window fits the response's gain as :func:`smooth_measurements` does; ``None``: the
+            response as the model gives it.
+        gain_prior: the prior std of that gain (``None``: the response as the model gives it).
 
     Shape: :meth:`push` takes ``y (n_x,)`` and the input ``u (n_u,)`` that led to it from the
     previous sample (``None`` for the first), and returns the newly smoothed ``[(j, s_j (n_x,)), ...]``.
     """
 
-    def __init__(self, windows, model=None) -> None:
+    def __init__(self, windows, model=None, noise_std=None, gain_prior: float | None = GAIN_PRIOR) -> None:
         w = np.asarray(windows)
         if w.ndim != 1 or not np.issubdtype(w.dtype, np.integer) or \
                 not all(v == 0 or (v >= MIN_WINDOW and v % 2) for v in w.tolist()):
@@ -198,6 +267,17 @@ class LaggedSmoother:
         self.half = (np.maximum(self.windows, 1) - 1) // 2                # (n_x,)
         self.lag = int(self.half.max(initial=0))
         self.terms = [window_terms(v, i, self.model) if v else None for i, v in enumerate(self.windows.tolist())]
+        _check_gain_prior(gain_prior)
+        self.sigma = None
+        if noise_std is not None and gain_prior is not None and self.model is not None:
+            std = np.asarray(noise_std, dtype=float)
+            self.sigma = np.full(len(w), float(std)) if std.ndim == 0 else std
+            if self.sigma.shape != (len(w),) or not np.all(np.isfinite(self.sigma)) or np.any(self.sigma < 0):
+                raise ConfigError(f"noise_std must be a finite number >= 0 or one per state ({len(w)}), got "
+                                  f"{np.asarray(noise_std).tolist()}")
+        self.gain_prior = gain_prior
+        self.responses = [response_terms(v, i, self.model) if v and self.sigma is not None else None
+                          for i, v in enumerate(self.windows.tolist())]
         self.reset()
 
     def reset(self) -> None:
@@ -209,8 +289,16 @@ class LaggedSmoother:
     def _centred(self, Y, U, p: int, i: int) -> float:
         c, g = self.terms[i]
         h = self.half[i]
-        out = c @ Y[p - h:p + h + 1, i]
-        return out if g is None else out + float(np.sum(g * U[p - h:p + h]))
+        y = Y[p - h:p + h + 1, i]
+        out = c @ y
+        if g is None:
+            return out
+        u = U[p - h:p + h]
+        d = float(np.sum(g * u))
+        if self.responses[i] is not None:
+            L, Q = self.responses[i]
+            d *= float(fitted_gain(y[None], (L @ u.reshape(-1))[None], Q, self.sigma[i], self.gain_prior)[0])
+        return out + d
 
     def push(self, y, u=None) -> list[tuple[int, np.ndarray]]:
         """Take the measured ``y (n_x,)`` and the input ``u (n_u,)`` that led to it (``None`` for the

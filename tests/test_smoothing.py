@@ -25,7 +25,17 @@ from mpc.experiment.pipeline import (
     smoothing_windows,
 )
 from mpc.experiment.scenarios import physical
-from mpc.smoothing import MAX_WINDOW, MIN_WINDOW, ORDER, LaggedSmoother, smooth_measurements, smooth_state, window_terms
+from mpc.smoothing import (
+    MAX_WINDOW,
+    MIN_WINDOW,
+    ORDER,
+    LaggedSmoother,
+    fitted_gain,
+    response_terms,
+    smooth_measurements,
+    smooth_state,
+    window_terms,
+)
 
 TINY = dict(steps=30, horizon=4, reservoir_size=20, washout=2, oracle_sqp_iters=3, backend="osqp")
 
@@ -271,7 +281,7 @@ def test_with_a_model_the_window_smooths_the_measurements_less_the_models_respon
         v[t + 1] = A @ v[t] + B @ U[j - h + t]
     by_hand = v[h, i] + savgol_coeffs(w, ORDER, use="dot") @ (Y[j - h:j + h + 1, i] - v[:, i])
     assert c @ Y[j - h:j + h + 1, i] + np.sum(g * U[j - h:j + h]) == pytest.approx(by_hand, abs=1e-12)
-    np.testing.assert_allclose(smooth_state(Y[:, i], i, w, U, (A, B))[j], by_hand, atol=1e-12)
+    np.testing.assert_allclose(smooth_state(Y[:, i], i, w, U, (A, B))[j], by_hand, atol=1e-12)   # no sigma: gain 1
     # without a model, scipy's own filter
     np.testing.assert_allclose(smooth_state(Y[:, i], i, w), savgol_filter(Y[:, i], w, ORDER, mode="interp"),
                                atol=1e-12)
@@ -285,17 +295,56 @@ def test_an_input_step_survives_smoothing_with_the_model_and_is_smeared_without_
         assert with_model < 0.2 * without
 
 
+def test_each_window_fits_the_gain_of_the_models_response_by_least_squares_with_its_prior():
+    """Against a regression by hand: the window's samples on the cubics and the response, with the
+    prior ``g ~ N(1, prior^2)`` as one more row; a plant moving at half the model's gain gives about 0.5."""
+    A, B, U, X = _linear_record()
+    half = np.zeros_like(X)
+    for k in range(len(U)):
+        half[k + 1] = A @ half[k] + 0.5 * B @ U[k]
+    sigma, w, i = 0.002, 21, 2
+    Y = half + np.random.default_rng(3).standard_normal(X.shape) * sigma
+    h, L, Q = (w - 1) // 2, *response_terms(w, i, (A, B))
+    P = np.vander(np.arange(-h, h + 1, dtype=float), ORDER + 1)
+    for j, prior in ((57, 1.0), (103, 1.0), (57, 1e-4)):
+        y, u = Y[j - h:j + h + 1, i], U[j - h:j + h]
+        r = L @ u.reshape(-1)
+        v = np.zeros(w)                                                    # the response by simulation
+        z = np.zeros(3)
+        for t in range(w - 1):
+            z = A @ z + B @ u[t]
+            v[t + 1] = z[i]
+        np.testing.assert_allclose(r, v, atol=1e-12)
+        kappa = (sigma / prior) ** 2                                       # one prior row: sqrt(kappa) (g - 1) = 0
+        M = np.vstack([np.c_[P, r], np.r_[np.zeros(ORDER + 1), np.sqrt(kappa)]])
+        coef = np.linalg.lstsq(M, np.r_[y, np.sqrt(kappa)], rcond=None)[0]
+        g = fitted_gain(y[None], r[None], Q, sigma, prior)[0]
+        assert g == pytest.approx(coef[-1], abs=1e-9)
+        if prior == 1.0:
+            assert g == pytest.approx(0.5, abs=0.1)                         # the plant's gain, not the model's
+            smoothed = smooth_state(Y[:, i], i, w, U, (A, B), sigma, prior)[j]
+            assert smoothed == pytest.approx(coef[:ORDER + 1] @ P[h] + coef[-1] * r[h], abs=1e-9)
+        else:
+            assert g == pytest.approx(1.0, abs=0.05)                        # a tight prior keeps the model's
+    S_fit, _ = smooth_measurements(Y, sigma, U=U, model=(A, B))
+    S_nom, _ = smooth_measurements(Y, sigma, U=U, model=(A, B), gain_prior=None)
+    assert np.abs(S_fit - half).mean() < np.abs(S_nom - half).mean()       # closer to the true states (0.81x)
+    with pytest.raises(ConfigError, match="gain_prior must be"):
+        smooth_measurements(Y, sigma, U=U, model=(A, B), gain_prior=0.0)
+
+
 def test_the_lagged_smoother_with_a_model_gives_the_whole_record_smoothing():
     A, B, U, X = _linear_record()
     Y = X + np.random.default_rng(1).standard_normal(X.shape) * [0.01, 0.005, 0.02]
-    S, windows = smooth_measurements(Y, [0.01, 0.005, 0.02], U=U, model=(A, B))
-    assert windows.min() > 0
-    sm = LaggedSmoother(windows, (A, B))
-    out = []
-    for k in range(len(Y)):
-        out += sm.push(Y[k], None if k == 0 else U[k - 1])
-    assert [j for j, _ in out] == list(range(len(Y) - sm.lag))
-    np.testing.assert_allclose(np.stack([s for _, s in out]), S[:len(out)], atol=1e-12)
+    for prior in (None, 1.0):                                            # the nominal response, and fitted gains
+        S, windows = smooth_measurements(Y, [0.01, 0.005, 0.02], U=U, model=(A, B), gain_prior=prior)
+        assert windows.min() > 0
+        sm = LaggedSmoother(windows, (A, B), [0.01, 0.005, 0.02], gain_prior=prior)
+        out = []
+        for k in range(len(Y)):
+            out += sm.push(Y[k], None if k == 0 else U[k - 1])
+        assert [j for j, _ in out] == list(range(len(Y) - sm.lag))
+        np.testing.assert_allclose(np.stack([s for _, s in out]), S[:len(out)], atol=1e-12)
     pushed = LaggedSmoother(windows, (A, B))
     pushed.push(Y[0])
     with pytest.raises(ShapeError, match="the input that led"):

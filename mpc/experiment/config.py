@@ -32,6 +32,7 @@ from esn_torch.validate import setting as _f
 from ..models import JACOBIANS, SHOOTINGS
 from ..models.trust import DEFAULT_GAIN, TrustRule
 from ..qp import Backend
+from ..smoothing import GAIN_PRIOR
 from .scenarios import TrainStates
 
 
@@ -126,6 +127,11 @@ class FitConfig:
                                     "the inputs stay as measured), against the bias that noisy measurements give a "
                                     "learned residual (default: on where the scenario has measurement noise, which "
                                     "it needs)", type=bool)
+    denoise_gain_prior: float | None = _f(GAIN_PRIOR, "the smoothing fits, in each window, the gain of the "
+                                                      "nominal model's input response, with this prior std around "
+                                                      "1 (a plant that moves less than the model says, as through "
+                                                      "a dead zone, keeps that in its smoothed record); 'none' = "
+                                                      "the nominal response as it is", type=float)
     fit: Fit = _f(Fit.RIDGE, "readout fit: 'ridge' (closed form) or 'sgd' (Adam)", choices=Fit)
     sgd_epochs: int = _f(2000, "epochs of the SGD fit")
     sgd_lr: float = _f(1e-2, "Adam learning rate of the SGD fit")
@@ -145,6 +151,7 @@ class FitConfig:
         InputRidgeSelect.parse("input_ridge_select", self.input_ridge_select)
         check_int("washout", self.washout, 0)
         _optional("denoise", self.denoise, _bool)
+        _optional("denoise_gain_prior", self.denoise_gain_prior, check_positive)
         Fit.parse("fit", self.fit)
         check_int("sgd_epochs", self.sgd_epochs, 1)
         check_positive("sgd_lr", self.sgd_lr)

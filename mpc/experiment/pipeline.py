@@ -171,7 +171,8 @@ def for_learning(cfg: ExperimentConfig, sc: Scenario, traj: Trajectory) -> Traje
         warnings.warn(f"scenario {sc.name}: a phase-1 record holds non-finite measurements, so it is learned "
                       "from as measured, not smoothed", ResultWarning, stacklevel=2)
         return traj
-    S, _ = smooth_measurements(traj.measured[:len(traj.u) + 1], sensor_noise(sc), U=traj.u, model=input_response(sc))
+    S, _ = smooth_measurements(traj.measured[:len(traj.u) + 1], sensor_noise(sc), U=traj.u, model=input_response(sc),
+                               gain_prior=cfg.fitting.denoise_gain_prior)
     return replace(traj, smoothed=S)
 
 
@@ -208,7 +209,7 @@ def smoothing_windows(cfg: ExperimentConfig, sc: Scenario, trajs) -> list[int] |
         raise ConfigError("online_data 'smoothed' needs a finite phase-1 record of measurements to choose its windows",
                           field="online_data")
     return record_windows([t.measured[:len(t.u) + 1] for t in kept], sensor_noise(sc), inputs=[t.u for t in kept],
-                          model=input_response(sc)).tolist()
+                          model=input_response(sc), gain_prior=cfg.fitting.denoise_gain_prior).tolist()
 
 
 def learned_states(traj: Trajectory) -> np.ndarray:
@@ -681,7 +682,7 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
                           "the raw measurements (pass windows=smoothing_windows(cfg, sc, trajs))", ResultWarning,
                           stacklevel=2)
         else:
-            model.learn_from_smoothed(windows, input_response(sc))
+            model.learn_from_smoothed(windows, input_response(sc), sensor_noise(sc), cfg.fitting.denoise_gain_prior)
     return MPCController(model, sc.settings, sc.reference, sqp_iters=c.sqp_iters, sqp_tol=c.sqp_tol,
                          sqp_rel_tol=c.sqp_rel_tol, terminal_model=sc.nominal,
                          fallback=nominal_controller(sc), prepare_ahead=c.prepares,

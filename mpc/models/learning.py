@@ -8,7 +8,7 @@ import torch
 
 from ..arrays import as_array, on_host
 from ..errors import ConfigError, ShapeError
-from ..smoothing import LaggedSmoother
+from ..smoothing import GAIN_PRIOR, LaggedSmoother
 from . import kernels
 from .trust import CheckedTrust, OneStepTrust, Trust
 
@@ -48,8 +48,8 @@ class SmoothedFeed:
     targets are not smoothed yet (``smoother.lag`` steps of them), the last smoothed state, and the
     transitions ready to be learned (at the next :meth:`~LearnsResidual.expect`, once the input is out)."""
 
-    def __init__(self, windows, model=None) -> None:
-        self.smoother = LaggedSmoother(windows, model)
+    def __init__(self, windows, model=None, noise_std=None, gain_prior=GAIN_PRIOR) -> None:
+        self.smoother = LaggedSmoother(windows, model, noise_std, gain_prior)
         self.ready: list = []                                             # (phi_j, target_j) not yet learned
         self.start()
 
@@ -129,15 +129,17 @@ class LearnsResidual:
         """Whether the learner takes each transition as measured (it has no smoothed feed)."""
         return self.learner is not None and self.feed is None
 
-    def learn_from_smoothed(self, windows, model=None) -> None:
+    def learn_from_smoothed(self, windows, model=None, noise_std=None, gain_prior=GAIN_PRIOR) -> None:
         """Let the learner learn with targets from the measurements smoothed by ``windows`` (one per
-        state) and ``model`` (``(A, B)`` or ``None``), as :class:`~mpc.smoothing.LaggedSmoother` takes
-        them; ``windows=None``: as measured again."""
+        state), ``model`` (``(A, B)`` or ``None``), the sensor noise ``noise_std`` and ``gain_prior``,
+        as :class:`~mpc.smoothing.LaggedSmoother` takes them (give the ``noise_std`` and ``gain_prior``
+        the record was smoothed with, so that online and offline smoothing agree); ``windows=None``:
+        as measured again."""
         if windows is not None and self.learner is None:
             raise ConfigError("learning from smoothed measurements needs a learner (online learning)", field="online")
         if windows is not None and len(windows) != self.n_x:
             raise ShapeError(f"windows must be one per state ({self.n_x}), got {list(windows)}")
-        self.feed = None if windows is None else SmoothedFeed(windows, model)
+        self.feed = None if windows is None else SmoothedFeed(windows, model, noise_std, gain_prior)
         self._start_run()
 
     def _learn_smoothed(self, ok: bool, x, u, x_next) -> None:
