@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,7 @@ from mpc.experiment.config import ExperimentConfig, OneLineParser
 from mpc.experiment.montecarlo import jobs_for_test_set, run_jobs, summarise
 from mpc.experiment.pipeline import (
     CONTROLLERS,
+    ResultWarning,
     baseline_gap,
     build_residual,
     denoises,
@@ -183,7 +185,13 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
     metrics["diverged"] = [n for n in CONTROLLERS if ev[n].diverged]
     if ns.test:
         results = run_jobs(jobs_for_test_set(cfg, ns.test_seeds, threads=ns.threads), max_workers=ns.workers)
-        metrics["test"] = t = summarise(results)
+        with warnings.catch_warnings(record=True) as said:              # shown with the test set's line
+            warnings.simplefilter("always", ResultWarning)
+            metrics["test"] = t = summarise(results)
+        test_warnings = [w for w in said if issubclass(w.category, ResultWarning)]
+        for w in said:
+            if w not in test_warnings:
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
         fig = plotting.test_set(t, title=f"{cfg.scenario}: unseen test states")
         log.writer().add_figure("test_set", fig)
         plotting.save(fig, run_dir / "test_set.png")
@@ -228,22 +236,23 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
             print(line)
     if ns.test:
         t = metrics["test"]
-        mean = "-" if t["recovered_fraction_mean"] is None else f"{t['recovered_fraction_mean']:.3f}"
-        low = "-" if t["recovered_fraction_min"] is None else f"{t['recovered_fraction_min']:.3f}"
         more = t.get("violating_more_than_nominal")
-        print(f"test set ({len(t['states'])} unseen states x {t['seeds']} seeds): recovered fraction "
-              f"{mean} +- {t['recovered_fraction_std'] or 0:.3f}, min {low}"
+        fraction = "no start with a yardstick" if t["recovered_fraction_mean"] is None else \
+            f"{t['recovered_fraction_mean']:.3f} +- {t['recovered_fraction_std']:.3f}, min {t['recovered_fraction_min']:.3f}"
+        print(f"test set ({len(t['states'])} unseen states x {t['seeds']} seeds): recovered fraction {fraction}"
               + ("" if more is None else f"; {_loops(more)} left the state bounds more than the nominal one "
                  f"(largest violation: compensated {_size(t.get('compensated_violation_max'))}, nominal "
                  f"{_size(t.get('nominal_violation_max'))})")
               + (f"; {_loops(t['diverged'])} diverged" if t["diverged"] else "")
-              + (f" over the starts with a yardstick; {len(t['no_yardstick'])} without one left out (nominal within "
-                 f"1 % of the oracle, or the oracle lost; the compensated controller cost "
-                 f"{t['no_yardstick_cost_ratio']:.3f} times the nominal one there)"
-                 if t.get("no_yardstick_cost_ratio") is not None else "")
+              + (("" if t["recovered_fraction_mean"] is None else " over the starts with a yardstick")
+                 + f"; {len(t['no_yardstick'])} without one (nominal within 1 % of the oracle, or the oracle lost) "
+                 f"left out, where the compensated controller cost {t['no_yardstick_cost_ratio']:.3f} times the "
+                 "nominal one" if t.get("no_yardstick_cost_ratio") is not None else "")
               + (f"; warning: {_loops(t['worse_than_nominal'])} cost more than the nominal controller"
                  if t.get("worse_than_nominal") else "")
               + "; per start: metrics.json")
+        for w in test_warnings:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     if metrics["diverged"]:
         sys.stderr.write(f"{PROG}: error: closed loop diverged: {', '.join(metrics['diverged'])} "
                          "(see metrics.json)\n")

@@ -31,6 +31,7 @@ def test_summarise_against_hand_computed_means_and_counts():
     assert out["seeds"] == 3
     s0, s1 = out["states"]
     assert s0["compensated_cost_mean"] == pytest.approx(7.5) and s0["compensated_cost_std"] == pytest.approx(0.5)
+    assert s0["seeds"] == [0, 1, 2] and s0["compensated_costs"] == [7.0, 8.0, None]   # each seed's, in order
     assert s0["recovered_fraction_mean"] == pytest.approx(0.625) and s0["recovered_fraction_std"] == pytest.approx(0.125)
     assert s1["compensated_cost_mean"] == pytest.approx(38 / 3)
     assert s1["recovered_fraction_mean"] == pytest.approx(np.mean(rf1))

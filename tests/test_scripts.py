@@ -358,7 +358,7 @@ def test_evaluate_test_set_mode(tmp_path):
     assert len(measured) == 8 - len(t["no_yardstick"])
     assert (t["recovered_fraction_mean"] is None) == (not measured)
     if t["no_yardstick"]:
-        assert "without one left out" in res.stdout
+        assert "without one (nominal within 1 % of the oracle" in res.stdout
     assert (tmp_path / "runs" / "ts" / "test_set.png").is_file()
 
 

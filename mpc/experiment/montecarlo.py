@@ -196,6 +196,7 @@ def summarise(results: list[dict]) -> dict:
     (loops that diverged are counted in ``diverged`` and left out of the means) and, where the
     MPC has state bounds, the largest violations of them (:func:`mpc.loop.bound_violation`).
 
+    Per state: each seed's compensated cost (``None`` where it diverged) beside the means.
     A start has a yardstick where the oracle beats the nominal controller by more than
     :data:`~mpc.experiment.pipeline.MIN_RELATIVE_GAP` (:func:`has_yardstick`). Elsewhere its
     fractions are kept per state but left out of the overall mean, spread and minimum (one start
@@ -206,7 +207,8 @@ def summarise(results: list[dict]) -> dict:
     per_state, all_rf, diverged, worse, comp_diverged = [], [], 0, 0, 0
     unmeasured, ratios = [], []
     for i in sorted(base):
-        runs = [r for r in results if r["kind"] == JobKind.COMPENSATED and r["state"] == i]
+        runs = sorted((r for r in results if r["kind"] == JobKind.COMPENSATED and r["state"] == i),
+                      key=lambda r: r["seed"])
         comp = [r["compensated"] for r in runs]
         comp_diverged += sum(c is None for c in comp)
         diverged += sum(c is None for c in comp) + (base[i]["nominal"] is None) + (base[i]["oracle"] is None)
@@ -226,6 +228,7 @@ def summarise(results: list[dict]) -> dict:
                           "yardstick": has_yardstick(base[i]["nominal"], base[i]["oracle"]),
                           "nominal_violation": base[i].get("nominal_violation"),
                           "compensated_violation_max": max(viol) if viol else None,
+                          "seeds": [r["seed"] for r in runs], "compensated_costs": comp,
                           "compensated_cost_mean": float(np.mean(ok)) if ok else None,
                           "compensated_cost_std": float(np.std(ok)) if ok else None,
                           "recovered_fraction_mean": float(np.mean(rf)) if rf else None,
