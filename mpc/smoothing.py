@@ -276,8 +276,11 @@ class LaggedSmoother:
                 raise ConfigError(f"noise_std must be a finite number >= 0 or one per state ({len(w)}), got "
                                   f"{np.asarray(noise_std).tolist()}")
         self.gain_prior = gain_prior
-        self.responses = [response_terms(v, i, self.model) if v and self.sigma is not None else None
-                          for i, v in enumerate(self.windows.tolist())]
+        self.responses = [None] * len(w)                                  # (Q L, kappa): r_perp = Q L u
+        for i, v in enumerate(self.windows.tolist()):
+            if v and self.sigma is not None:
+                L, Q = response_terms(v, i, self.model)
+                self.responses[i] = (Q @ L, (self.sigma[i] / gain_prior) ** 2)
         self.reset()
 
     def reset(self) -> None:
@@ -295,9 +298,10 @@ class LaggedSmoother:
             return out
         u = U[p - h:p + h]
         d = float(np.sum(g * u))
-        if self.responses[i] is not None:
-            L, Q = self.responses[i]
-            d *= float(fitted_gain(y[None], (L @ u.reshape(-1))[None], Q, self.sigma[i], self.gain_prior)[0])
+        if self.responses[i] is not None:                                 # fitted_gain for one window
+            QL, kappa = self.responses[i]
+            rp = QL @ u.reshape(-1)
+            d *= (rp @ y + kappa) / (rp @ rp + kappa)
         return out + d
 
     def push(self, y, u=None) -> list[tuple[int, np.ndarray]]:
