@@ -28,9 +28,10 @@ from mpc.experiment import plotting
 from mpc.experiment.checkpoint import CheckpointError, load_checkpoint
 from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
 from mpc.experiment.config import ExperimentConfig, OneLineParser
-from mpc.experiment.montecarlo import jobs_for_test_set, run_jobs, summarise
+from mpc.experiment.montecarlo import has_yardstick, jobs_for_test_set, run_jobs, summarise
 from mpc.experiment.pipeline import (
     CONTROLLERS,
+    MIN_RELATIVE_GAP,
     ResultWarning,
     baseline_gap,
     build_residual,
@@ -230,7 +231,7 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
         print("(pred. rmse: each step's prediction from the measured state against the true next state, so under "
               "sensor noise not even the oracle's is 0)")
     rf = metrics["recovered_fraction"]
-    print(f"recovered fraction: {'-' if rf is None else f'{rf:.3f}'}")
+    print(f"recovered fraction: {'-' if rf is None else f'{rf:.3f}'}" + _yardstick_note(metrics))
     for line in (trust_line(metrics["compensated"]), violation_line(metrics), worse_line(metrics)):
         if line:
             print(line)
@@ -273,6 +274,16 @@ def _has_test(path: Path) -> bool:
         return "test" in json.loads(path.read_text())
     except (OSError, ValueError):
         return False
+
+
+def _yardstick_note(metrics: dict) -> str:
+    """What the run's recovered fraction is worth where it has no yardstick (else nothing)."""
+    J = {n: metrics[n]["cost"] for n in CONTROLLERS}
+    if metrics["recovered_fraction"] is None or has_yardstick(J["nominal"], J["oracle"]):
+        return ""
+    close = abs(J["nominal"] - J["oracle"]) <= MIN_RELATIVE_GAP * abs(J["oracle"])
+    return (f" (no yardstick: the nominal controller {f'is within {100 * MIN_RELATIVE_GAP:g} % of' if close else 'costs less than'} the oracle; "
+            f"the compensated controller cost {J['compensated'] / J['nominal']:.3f} times the nominal one)")
 
 
 def _loops(n: int) -> str:

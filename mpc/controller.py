@@ -143,6 +143,7 @@ class MPCController:
             measurement) form only the offsets again, from the readout as it is then, so that the
             feedback is the offsets, the QP's linear term and its solve; needs a model with
             ``fresh_offsets`` (:class:`~mpc.models.CompensatedModel`), not with ``learn_after_input``.
+        name: what the controller's log messages call it (default: its model's class name).
 
     Shape:
         ``controller(x (n_x,))`` -> ``u (n_u,)``, tensors of the model's dtype.
@@ -151,13 +152,14 @@ class MPCController:
     def __init__(self, model: DynamicsModel, settings: MPCSettings, reference, *, sqp_iters: int = 1,
                  sqp_tol: float = 0.0, sqp_rel_tol: float = 0.0, terminal_model: LinearModel | None = None,
                  qp: QP | None = None, fallback=None, prepare_ahead: bool = False, dither=None,
-                 learn_after_input: bool = False, jacobians_ahead: bool = False) -> None:
+                 learn_after_input: bool = False, jacobians_ahead: bool = False, name: str | None = None) -> None:
         if isinstance(sqp_iters, bool) or not isinstance(sqp_iters, int) or sqp_iters < 1:
             raise ConfigError(f"sqp_iters must be an int >= 1, got {sqp_iters!r}", field="sqp_iters")
-        for name, tol in (("sqp_tol", sqp_tol), ("sqp_rel_tol", sqp_rel_tol)):
+        for what, tol in (("sqp_tol", sqp_tol), ("sqp_rel_tol", sqp_rel_tol)):
             if isinstance(tol, bool) or not (isinstance(tol, (int, float)) and np.isfinite(tol) and tol >= 0):
-                raise ConfigError(f"{name} must be a finite number >= 0, got {tol!r}", field=name)
+                raise ConfigError(f"{what} must be a finite number >= 0, got {tol!r}", field=what)
         self.model, self.settings, self.sqp_tol = model, settings, float(sqp_tol)
+        self.name = type(model).__name__ if name is None else str(name)
         self.sqp_iters = 1 if isinstance(model, LinearModel) else sqp_iters
         self.sqp_rel_tol = float(sqp_rel_tol)
         self.fallback = fallback
@@ -293,7 +295,7 @@ class MPCController:
                 try:
                     twin = copy.deepcopy(model)
                 except Exception as err:                                   # noqa: BLE001 - any model of a user's
-                    log.warning("warm_up: the model cannot be copied (%s); its learning is not warmed up", err)
+                    log.warning("%s, warm_up: the model cannot be copied (%s); its learning is not warmed up", self.name, err)
                     twin = None
                 if twin is not None:
                     with torch.no_grad():
@@ -352,7 +354,7 @@ class MPCController:
                 part = None
         except SolverFailure as err:
             self.stats.preparation_failures += 1
-            log.warning("step %d: preparation failed (%s); the step will linearise at its measurement", self.k, err)
+            log.warning("%s, step %d: preparation failed (%s); the step will linearise at its measurement", self.name, self.k, err)
             return False
         self.prepared = Prepared(self.k, part, lin, offsets)
         return True
@@ -367,16 +369,16 @@ class MPCController:
         self.stats.fallbacks += 1
         self.streak += 1
         if self.streak < self.N:
-            log.warning("step %d: %s; applying the shifted previous plan", self.k, why)
+            log.warning("%s, step %d: %s; applying the shifted previous plan", self.name, self.k, why)
             self.plan, self.states = self._shifted()
             return self.plan[0].clone()
         self.plan.zero_()
         self.states = None
         if self.fallback is not None and bool(torch.isfinite(x).all()):
-            log.warning("step %d: %s; no plan left, applying the fallback controller", self.k, why)
+            log.warning("%s, step %d: %s; no plan left, applying the fallback controller", self.name, self.k, why)
             self.stats.fallback_controller += 1
             return torch.as_tensor(self.fallback(x), dtype=torch.float64).reshape(self.model.n_u)
-        log.warning("step %d: %s; no plan left, applying the safe input", self.k, why)
+        log.warning("%s, step %d: %s; no plan left, applying the safe input", self.name, self.k, why)
         return self._safe_input(x)
 
     def __call__(self, x) -> torch.Tensor:
@@ -443,7 +445,7 @@ class MPCController:
                 self.stats.solver_failures += 1
                 if iters == 1:
                     return self._fall_back(x, str(err)), iters
-                log.warning("step %d: %s in SQP iteration %d; keeping iteration %d", self.k, err, iters, iters - 1)
+                log.warning("%s, step %d: %s in SQP iteration %d; keeping iteration %d", self.name, self.k, err, iters, iters - 1)
                 break
             done = iters == self.sqp_iters or (
                 (self.sqp_tol > 0 or self.sqp_rel_tol > 0) and self._settled(U_new, U))

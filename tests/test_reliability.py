@@ -83,14 +83,16 @@ def test_injected_solver_failures_and_nan_measurements_are_survived(fitted, monk
     esn.w_out.copy_(w0)
 
 
-def test_fallback_chain_shifted_plan_then_nominal_then_safe_input(fitted, monkeypatch):
+def test_fallback_chain_shifted_plan_then_nominal_then_safe_input(fitted, monkeypatch, caplog):
     cfg, sc, esn, stats, Y = fitted
     ctrl = make_compensated(cfg, sc, esn, stats, Y)
     x = torch.as_tensor(sc.x0, dtype=f64)
     u_good = ctrl(x)
     monkeypatch.setattr(ctrl.qp, "solve_from", lambda *a: (_ for _ in ()).throw(SolverFailure("down")))
     plan = ctrl.plan.clone()
-    used = [ctrl(x) for _ in range(ctrl.N + 2)]
+    with caplog.at_level("WARNING", logger="mpc.controller"):
+        used = [ctrl(x) for _ in range(ctrl.N + 2)]
+    assert "compensated, step 1: " in caplog.text and "applying the shifted previous plan" in caplog.text
     for i in range(ctrl.N - 1):                                          # the shifted plan while it lasts
         torch.testing.assert_close(used[i], plan[i + 1])
     assert ctrl.stats.fallback_controller == 3                         # then the nominal controller

@@ -542,3 +542,15 @@ def test_evaluate_says_when_it_replaces_test_set_results_without_them(trained):
     assert res.returncode == 0, res.stderr
     assert "held test-set results; this evaluation replaces it without them" in res.stdout
     assert "test" not in json.loads(metrics.read_text())
+
+
+def test_a_runs_recovered_fraction_without_a_yardstick_says_so_with_the_cost_ratio():
+    sys.path.insert(0, str(ROOT))
+    import evaluate
+
+    run = lambda nominal, compensated, oracle: {"nominal": {"cost": nominal}, "compensated": {"cost": compensated},
+                                                "oracle": {"cost": oracle}, "recovered_fraction": -0.99}
+    lost = evaluate._yardstick_note(run(467.89, 134.58, 804.61))        # the oracle lost the plant
+    assert "no yardstick: the nominal controller costs less than the oracle" in lost and "0.288 times" in lost
+    assert "is within 1 % of the oracle" in evaluate._yardstick_note(run(100.5, 102.0, 100.0))
+    assert evaluate._yardstick_note(run(120.0, 110.0, 100.0)) == ""          # a gap of 20 %: nothing to add

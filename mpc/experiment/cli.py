@@ -39,9 +39,10 @@ def limited_threads(n: int):
 
 
 def one_line_warnings(prog: str) -> None:
-    """Show warnings as ``prog: warning: message`` lines on stderr."""
+    """Show warnings as ``prog: warning: message`` lines on stderr, through ``tqdm.write`` so that a
+    warning raised under a progress bar gets a line of its own instead of being drawn over."""
     def show(message, category, filename, lineno, file=None, line=None):
-        (file or sys.stderr).write(f"{prog}: warning: {message}\n")
+        tqdm.write(f"{prog}: warning: {message}", file=file or sys.stderr)
     warnings.showwarning = show
 
 

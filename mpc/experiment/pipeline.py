@@ -115,10 +115,10 @@ def noise(sc: Scenario, seed: int) -> dict:
 
 
 def nominal_controller(sc: Scenario, *, sqp_iters: int = 1, sqp_tol: float = 0.0, sqp_rel_tol: float = 0.0,
-                       prepare_ahead: bool = False) -> MPCController:
+                       prepare_ahead: bool = False, name: str = "nominal") -> MPCController:
     """MPC on the scenario's nominal model (its terminal model too)."""
     return MPCController(sc.nominal, sc.settings, sc.reference, terminal_model=sc.nominal, sqp_iters=sqp_iters,
-                         sqp_tol=sqp_tol, sqp_rel_tol=sqp_rel_tol, prepare_ahead=prepare_ahead)
+                         sqp_tol=sqp_tol, sqp_rel_tol=sqp_rel_tol, prepare_ahead=prepare_ahead, name=name)
 
 
 def collect(sc: Scenario, callback=None, x0=None, seed: int = 0, excitation: float = 0.0,
@@ -590,9 +590,10 @@ def config_of(cfg: ExperimentConfig, esn) -> ExperimentConfig:
 def input_gains(cfg: ExperimentConfig, sc: Scenario, esn, Y, trajs) -> dict | None:
     """The compensated model's input gains ``B_k = d x_{k+1} / d u_k`` along the phase-1 data (the
     reservoir driven by the recorded states and inputs, as in training) against the nominal
-    model's ``B``: per (state, input) pair with a nominal gain, the median ratio, the share of
+    model's ``B``: per (state, input) pair with a nominal gain, of the states whose equations the
+    residual enters (a row ``B_n`` leaves out keeps the nominal gain), the median ratio, the share of
     steps with the nominal gain's sign and ``strength``, the nominal gain over the input's largest
-    (a ratio to a weak cross-coupling can be large and mean little). A learned model that flips an input's effect is wrong in
+    among those states (a ratio to a weak cross-coupling can be large and mean little). A learned model that flips an input's effect is wrong in
     what MPC relies on most, whatever its fit. ``None`` for a residual without a reservoir pass
     (the 'mlp' baseline)."""
     if esn.memoryless:
@@ -608,15 +609,16 @@ def input_gains(cfg: ExperimentConfig, sc: Scenario, esn, Y, trajs) -> dict | No
         gains.append(J[..., sc.plant.n_x:])                                # (T, n_x, n_u)
     B = torch.cat(gains)
     B0 = sc.nominal.B
+    learned = [i for i in range(sc.plant.n_x) if bool((sc.B_n[i] != 0).any())]   # the rows the residual enters
     pairs = []
-    for i in range(sc.plant.n_x):
+    for i in learned:
         for j in range(sc.plant.n_u):
             b0 = float(B0[i, j])
             if abs(b0) <= 1e-9 * float(B0.abs().max()):
                 continue
             r = B[:, i, j] / b0
             pairs.append({"state": sc.state_names[i], "input": sc.input_names[j], "nominal": b0,
-                          "strength": abs(b0) / float(B0[:, j].abs().max()),
+                          "strength": abs(b0) / float(B0[learned, j].abs().max()),
                           "median_ratio": float(np.median(r.numpy())), "same_sign": float((r > 0).double().mean())})
     return {"pairs": pairs, "flipped": [f"{p['state']} / {p['input']}" for p in pairs if p["same_sign"] < 0.5]}
 
@@ -645,7 +647,8 @@ def make_baselines(cfg: ExperimentConfig, sc: Scenario) -> Baselines:
         nominal=nominal_controller(sc, sqp_iters=c.sqp_iters, sqp_tol=c.sqp_tol, sqp_rel_tol=c.sqp_rel_tol,
                                    prepare_ahead=c.prepares),
         oracle=MPCController(sc.plant, sc.settings, sc.reference, terminal_model=sc.nominal,
-                             sqp_iters=c.oracle_sqp_iters, sqp_tol=c.oracle_sqp_tol, prepare_ahead=c.prepares),
+                             sqp_iters=c.oracle_sqp_iters, sqp_tol=c.oracle_sqp_tol, prepare_ahead=c.prepares,
+                             name="oracle"),
     )
 
 
@@ -685,8 +688,8 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
             model.learn_from_smoothed(windows, input_response(sc), sensor_noise(sc), cfg.fitting.denoise_gain_prior)
     return MPCController(model, sc.settings, sc.reference, sqp_iters=c.sqp_iters, sqp_tol=c.sqp_tol,
                          sqp_rel_tol=c.sqp_rel_tol, terminal_model=sc.nominal,
-                         fallback=nominal_controller(sc), prepare_ahead=c.prepares,
-                         learn_after_input=c.learn_after_input, jacobians_ahead=c.jacobians_ahead)
+                         fallback=nominal_controller(sc, name="compensated's fallback"), prepare_ahead=c.prepares,
+                         learn_after_input=c.learn_after_input, jacobians_ahead=c.jacobians_ahead, name="compensated")
 
 
 def recovered_fraction(nominal: float, compensated: float, oracle: float) -> float | None:
