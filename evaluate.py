@@ -33,6 +33,7 @@ from mpc.experiment.pipeline import (
     CONTROLLERS,
     MIN_RELATIVE_GAP,
     ResultWarning,
+    WorseThanNominal,
     baseline_gap,
     build_residual,
     denoises,
@@ -176,7 +177,9 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
     bar = tqdm(total=len(CONTROLLERS) * sc.steps, desc="closed loops", unit="step", leave=False)
     callbacks = {n: log.closed_loop(n, sc.state_names, sc.input_names, on_step=lambda: bar.update(1))
                  for n in CONTROLLERS}
-    ev = evaluate(cfg, sc, esn, stats, Y, callbacks=callbacks, windows=windows)
+    with warnings.catch_warnings():                                     # said after the table, by worse_line
+        warnings.simplefilter("ignore", WorseThanNominal)
+        ev = evaluate(cfg, sc, esn, stats, Y, callbacks=callbacks, windows=windows)
     bar.close()
     metrics = {"scenario": cfg.scenario, "steps": sc.steps, "online": cfg.control.online,
                "online_data": online_data(cfg, sc).value if cfg.control.online else None,

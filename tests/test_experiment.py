@@ -594,6 +594,34 @@ def test_compensation_beats_the_nominal_controller_end_to_end():
     assert ev.recovered_fraction > 0.3, J
 
 
+def test_evaluate_warns_in_python_when_the_compensated_loop_cost_more_than_the_nominal_one(monkeypatch):
+    """What evaluate.py prints as a line, a Python caller hears as a WorseThanNominal warning."""
+    import mpc.experiment.pipeline as pipeline
+    from mpc.experiment import WorseThanNominal
+    cfg = tiny(steps=8)
+    sc = scenario_for(cfg)
+    trajs, Zs, Ys = collect_all(cfg, sc)
+    fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+    real = pipeline.run_closed_loop
+
+    def scaled(factor):                                                 # the compensated loop's cost scaled
+        def run(plant, ctrl, *a, **kw):
+            tr = real(plant, ctrl, *a, **kw)
+            if ctrl.name == "compensated":
+                tr.stage_cost = tr.stage_cost * factor
+            return tr
+        return run
+    monkeypatch.setattr(pipeline, "run_closed_loop", scaled(1e3))
+    with pytest.warns(WorseThanNominal, match="the compensated controller cost .* more than the nominal"):
+        ev = pipeline.evaluate(fitted.config, sc, fitted.net, fitted.stats, Ys)
+    assert ev.costs["compensated"] > ev.costs["nominal"]
+    monkeypatch.setattr(pipeline, "run_closed_loop", scaled(1e-3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", WorseThanNominal)                # cheaper than nominal: no warning
+        ev = pipeline.evaluate(fitted.config, sc, fitted.net, fitted.stats, Ys)
+    assert ev.costs["compensated"] < ev.costs["nominal"]
+
+
 @pytest.mark.parametrize("factor", [1.0, 0.1])
 def test_horizon_criterion_equals_explicit_refits_and_rollouts(factor):
     """The N-step open-loop criterion against a direct computation: for each time block and

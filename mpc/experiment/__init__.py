@@ -14,6 +14,7 @@ from .pipeline import (
     CONTROLLERS,
     Evaluation,
     ResultWarning,
+    WorseThanNominal,
     baseline_gap,
     build_residual,
     collect,
@@ -32,7 +33,7 @@ from .runs import RunDirError
 from .scenarios import Scenario, get_scenario, register_scenario, scenario_names, unregister_scenario
 
 __all__ = ["CONTROLLERS", "CheckpointError", "ControlConfig", "Evaluation", "ExperimentConfig", "FitConfig",
-           "ResultWarning", "RunDirError", "Scenario", "baseline_gap", "build_residual", "collect", "collect_all",
+           "ResultWarning", "RunDirError", "WorseThanNominal", "Scenario", "baseline_gap", "build_residual", "collect", "collect_all",
            "evaluate", "first_states", "fit_esn", "fit_readout", "get_scenario", "load_checkpoint",
            "make_baselines", "make_compensated", "recovered_fraction", "register_scenario", "residual_data",
            "save_checkpoint", "scenario_for", "scenario_names", "unregister_scenario"]

@@ -66,6 +66,10 @@ class ResultWarning(UserWarning):
     """A result that means less than it seems (a tiny gap, a penalty at the edge of its grid)."""
 
 
+class WorseThanNominal(ResultWarning):
+    """The compensated controller cost more than the nominal one: the learned model made control worse."""
+
+
 def scenario_for(cfg: ExperimentConfig) -> Scenario:
     """The scenario of ``cfg``, with the settings ``cfg`` gives (and the scenario's own for the rest)."""
     c = cfg.control
@@ -759,7 +763,9 @@ def baseline_gap(sc: Scenario, cfg: ExperimentConfig | None = None, x0=None) -> 
 def evaluate(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | None, Y=None, *, x0=None,
              callbacks: dict | None = None, progress=None, windows=None) -> Evaluation:
     """Phase 3: the nominal, compensated and oracle closed loops from ``x0`` (default: the
-    scenario's initial state), with the same noise draws.
+    scenario's initial state), with the same noise draws. Warns (:class:`WorseThanNominal`) when the
+    compensated loop cost more than the nominal one, and (:class:`ResultWarning`) when the
+    recovered fraction has no yardstick.
 
     ``esn`` is not changed: the compensated loop adapts a copy online, returned as
     ``Evaluation.adapted``. ``stats`` (from phase 2) starts the online updates where the
@@ -781,6 +787,11 @@ def evaluate(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | 
         if progress is not None:
             progress.update(1)
     warn_if_no_gap(out["nominal"].cost, out["oracle"].cost, f"scenario {sc.name}: ")
+    nom, comp = out["nominal"], out["compensated"]
+    if not (nom.diverged or comp.diverged) and comp.cost > nom.cost:
+        warnings.warn(f"scenario {sc.name}: the compensated controller cost {comp.cost:.2f}, more than the nominal "
+                      f"controller's {nom.cost:.2f}: the learned model made control worse on this run",
+                      WorseThanNominal, stacklevel=2)
     return Evaluation(out, adapted)
 
 
