@@ -63,6 +63,10 @@ def gain_report(gains: dict, floor: float | None, trust: bool = True) -> list[st
     ratios, a warning for a strong pair whose effect the learned model reverses (saying what keeps
     the plan from it: the input-gain ``floor``, the ``trust`` weights, or nothing), and a note for weak
     ones (under ``WEAK_COUPLING`` of the input's largest nominal gain), whose reversal moves the plan little."""
+    if not gains["pairs"]:
+        return ["input gains of the learned model along the data: nothing to check, since no input moves a state "
+                "the residual enters within one step in the nominal model (an input acting through a delay or "
+                "another state); neither this check nor --input-gain-floor acts on such an input"]
     strong = [p for p in gains["pairs"] if p["strength"] >= WEAK_COUPLING]
     weak = len(gains["pairs"]) - len(strong)
     lines = ["input gains of the learned model along the data, against the nominal model's: " + "; ".join(

@@ -483,6 +483,8 @@ def test_the_gain_report_warns_of_a_reversed_strong_coupling_and_notes_a_weak_on
     assert len(lines) == 2 and lines[1].startswith("warning: the learned model's input gain is more than 10 times the "
                                                    "nominal model's along the data on a / u 1.33e+05x: ")
     assert "b / u" not in lines[1]                                       # a weak coupling's ratio means little
+    nothing = train.gain_report({"pairs": [], "flipped": []}, 0.5)      # the input acts through a delay only
+    assert nothing == [nothing[0]] and "nothing to check" in nothing[0] and not nothing[0].endswith(": ")
 
 
 def test_optional_settings_take_none_on_the_command_line():
