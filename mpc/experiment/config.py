@@ -253,9 +253,11 @@ class ControlConfig:
                                      "better of one weight for every output, their largest or their smallest (>= 0)")
     trust_leverage: float = _f(0.0, "'one_step' trust: divide the weight by 1 + this x phi' P phi, the readout's "
                                     "covariance at the live features (needs --online; 0 = off)")
-    input_gain_floor: float | None = _f(0.5, "keep each input gain of the compensated model's linearisation at "
+    input_gain_floor: float | None = _f(0.7, "keep each input gain of the compensated model's linearisation at "
                                               "least this times the nominal model's, in its direction, so the plan "
-                                              "never believes an input acts against the nominal model's sign "
+                                              "never believes an input acts against the nominal model's sign, nor "
+                                              "that it is so weak that MPC must push far harder than the nominal "
+                                              "controller did (a car's saturating tyres: docs/benchmarks.md) "
                                               "('none' = as learned)", type=float)
     oracle_sqp_iters: int = _f(30, "most SQP iterations per step of the oracle")
     oracle_sqp_tol: float = _f(1e-6, "the oracle iterates until its plan moves less than this")
