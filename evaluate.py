@@ -28,7 +28,7 @@ from mpc.experiment import plotting
 from mpc.experiment.checkpoint import CheckpointError, load_checkpoint
 from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
 from mpc.experiment.config import ExperimentConfig, OneLineParser
-from mpc.experiment.montecarlo import has_yardstick, jobs_for_test_set, run_jobs, summarise
+from mpc.experiment.montecarlo import jobs_for_test_set, run_jobs, summarise
 from mpc.experiment.pipeline import (
     CONTROLLERS,
     MIN_RELATIVE_GAP,
@@ -38,6 +38,7 @@ from mpc.experiment.pipeline import (
     build_residual,
     denoises,
     evaluate,
+    missing_yardstick,
     online_data,
     scenario_for,
     start_inputs,
@@ -249,7 +250,8 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
                  f"{_size(t.get('nominal_violation_max'))})")
               + (f"; {_loops(t['diverged'])} diverged" if t["diverged"] else "")
               + (("" if t["recovered_fraction_mean"] is None else " over the starts with a yardstick")
-                 + f"; {len(t['no_yardstick'])} without one (nominal within 1 % of the oracle, or the oracle lost) "
+                 + f"; {len(t['no_yardstick'])} without one (nominal within {100 * MIN_RELATIVE_GAP:g} % of the oracle, or "
+                 "the oracle lost) "
                  f"left out, where the compensated controller cost {t['no_yardstick_cost_ratio']:.3f} times the "
                  "nominal one" if t.get("no_yardstick_cost_ratio") is not None else "")
               + (f"; warning: {_loops(t['worse_than_nominal'])} cost more than the nominal controller"
@@ -282,10 +284,11 @@ def _has_test(path: Path) -> bool:
 def _yardstick_note(metrics: dict) -> str:
     """What the run's recovered fraction is worth where it has no yardstick (else nothing)."""
     J = {n: metrics[n]["cost"] for n in CONTROLLERS}
-    if metrics["recovered_fraction"] is None or has_yardstick(J["nominal"], J["oracle"]):
+    why = missing_yardstick(J["nominal"], J["oracle"])
+    if metrics["recovered_fraction"] is None or why is None:
         return ""
-    close = abs(J["nominal"] - J["oracle"]) <= MIN_RELATIVE_GAP * abs(J["oracle"])
-    return (f" (no yardstick: the nominal controller {f'is within {100 * MIN_RELATIVE_GAP:g} % of' if close else 'costs less than'} the oracle; "
+    how = f"is within {100 * MIN_RELATIVE_GAP:g} % of" if why == "close" else "costs less than"
+    return (f" (no yardstick: the nominal controller {how} the oracle; "
             f"the compensated controller cost {J['compensated'] / J['nominal']:.3f} times the nominal one)")
 
 

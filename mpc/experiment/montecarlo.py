@@ -41,6 +41,7 @@ from .pipeline import (
     fit_esn,
     make_baselines,
     make_compensated,
+    missing_yardstick,
     noise,
     recovered_fraction,
     scenario_for,
@@ -165,13 +166,6 @@ def run_jobs(jobs: list[Job], executor: cf.Executor | None = None, max_workers: 
     return sorted(results, key=lambda r: (r["scenario"], r["kind"], r["state"], r["seed"]))
 
 
-def has_yardstick(nominal: float | None, oracle: float | None) -> bool:
-    """Whether a start's recovered fractions measure anything: both baselines finished and the
-    oracle beat the nominal controller by more than :data:`~mpc.experiment.pipeline.MIN_RELATIVE_GAP`
-    of its cost (a smaller gap makes the fraction mostly noise; an oracle that costs more did not work)."""
-    return nominal is not None and oracle is not None and nominal - oracle > MIN_RELATIVE_GAP * abs(oracle)
-
-
 #: A compensated loop "leaves the state bounds more" than the nominal one from the same start when its
 #: largest violation exceeds the nominal loop's by more than this share of it (and 1e-6).
 MORE_VIOLATION = 0.1
@@ -198,14 +192,14 @@ def summarise(results: list[dict]) -> dict:
 
     Per state: each seed's compensated cost (``None`` where it diverged) beside the means.
     A start has a yardstick where the oracle beats the nominal controller by more than
-    :data:`~mpc.experiment.pipeline.MIN_RELATIVE_GAP` (:func:`has_yardstick`). Elsewhere its
+    :data:`~mpc.experiment.pipeline.MIN_RELATIVE_GAP` (:func:`~mpc.experiment.pipeline.missing_yardstick`). Elsewhere its
     fractions are kept per state but left out of the overall mean, spread and minimum (one start
     with a 0.5 % gap would otherwise swing them by whole units), and named in ``no_yardstick``
     with the compensated loops' mean cost over the nominal one's there (``no_yardstick_cost_ratio``);
     ``worse_than_nominal`` counts by the costs on every start."""
     base = {r["state"]: r for r in results if r["kind"] == JobKind.BASELINE}
     per_state, all_rf, diverged, worse, comp_diverged = [], [], 0, 0, 0
-    unmeasured, ratios = [], []
+    unmeasured, ratios = {}, []                                          # start -> why it has no yardstick
     for i in sorted(base):
         runs = sorted((r for r in results if r["kind"] == JobKind.COMPENSATED and r["state"] == i),
                       key=lambda r: r["seed"])
@@ -218,14 +212,15 @@ def summarise(results: list[dict]) -> dict:
         ok = [c for c in comp if c is not None]
         if base[i]["nominal"] is not None:                                # by the costs: a fraction's sign
             worse += sum(c > base[i]["nominal"] for c in ok)               # flips where the oracle lost
-        if has_yardstick(base[i]["nominal"], base[i]["oracle"]):
+        why = missing_yardstick(base[i]["nominal"], base[i]["oracle"])
+        if why is None:
             all_rf += rf
-        elif base[i]["nominal"] is not None and base[i]["oracle"] is not None:
-            unmeasured.append(i)
+        elif why != "missing":
+            unmeasured[i] = why
             ratios += [c / base[i]["nominal"] for c in ok]
         viol = [r["compensated_violation"] for r in runs if r.get("compensated_violation") is not None]
         per_state.append({"x0": base[i]["x0"], "nominal_cost": base[i]["nominal"], "oracle_cost": base[i]["oracle"],
-                          "yardstick": has_yardstick(base[i]["nominal"], base[i]["oracle"]),
+                          "yardstick": why is None,
                           "nominal_violation": base[i].get("nominal_violation"),
                           "compensated_violation_max": max(viol) if viol else None,
                           "seeds": [r["seed"] for r in runs], "compensated_costs": comp,
@@ -233,13 +228,13 @@ def summarise(results: list[dict]) -> dict:
                           "compensated_cost_std": float(np.std(ok)) if ok else None,
                           "recovered_fraction_mean": float(np.mean(rf)) if rf else None,
                           "recovered_fraction_std": float(np.std(rf)) if rf else None})
-    lost = [i for i in unmeasured if base[i]["oracle"] - base[i]["nominal"] > MIN_RELATIVE_GAP * abs(base[i]["nominal"])]
-    close = [i for i in unmeasured if i not in lost]
+    lost = [i for i, why in unmeasured.items() if why == "lost"]
+    close = [i for i, why in unmeasured.items() if why == "close"]
     if unmeasured:
-        why = [f"the oracle (MPC on the true plant) costs more than the nominal controller on {lost}"] * bool(lost) + \
-              [f"the nominal controller is within {100 * MIN_RELATIVE_GAP:g} % of the oracle on {close}"] * bool(close)
+        reasons = [f"the oracle (MPC on the true plant) costs more than the nominal controller on {lost}"] * bool(lost) + \
+            [f"the nominal controller is within {100 * MIN_RELATIVE_GAP:g} % of the oracle on {close}"] * bool(close)
         there = f"; there the compensated controller cost {np.mean(ratios):.3f} times the nominal one" if ratios else ""
-        warnings.warn(f"test states {unmeasured} have no yardstick ({'; '.join(why)}), so their recovered fractions "
+        warnings.warn(f"test states {list(unmeasured)} have no yardstick ({'; '.join(reasons)}), so their recovered fractions "
                       f"are left out of the mean and minimum{there}", ResultWarning, stacklevel=2)
     mean = lambda key: float(np.mean([s[key] for s in per_state if s[key] is not None]))
     top = lambda vals: max((v for v in vals if v is not None), default=None)
@@ -248,7 +243,7 @@ def summarise(results: list[dict]) -> dict:
             "recovered_fraction_mean": float(np.mean(all_rf)) if all_rf else None,
             "recovered_fraction_std": float(np.std(all_rf)) if all_rf else None,
             "recovered_fraction_min": float(np.min(all_rf)) if all_rf else None,
-            "worse_than_nominal": worse, "no_yardstick": unmeasured,
+            "worse_than_nominal": worse, "no_yardstick": list(unmeasured),
             "no_yardstick_cost_ratio": float(np.mean(ratios)) if ratios else None,
             "ridges": sorted({r["ridge"] for r in results if r["kind"] == JobKind.COMPENSATED and "ridge" in r}),
             "nominal_cost_mean": mean("nominal_cost"), "compensated_cost_mean": mean("compensated_cost_mean"),

@@ -705,18 +705,30 @@ def recovered_fraction(nominal: float, compensated: float, oracle: float) -> flo
     return None if gap == 0 else (nominal - compensated) / gap
 
 
+def missing_yardstick(nominal: float | None, oracle: float | None) -> str | None:
+    """Why the recovered fraction of these baseline costs measures nothing, or ``None`` where it
+    does (the oracle beats the nominal controller by more than :data:`MIN_RELATIVE_GAP` of its
+    cost): ``"close"``, the nominal controller within that of the oracle (the fraction is mostly
+    noise); ``"lost"``, the oracle costs more (MPC on the true plant did not work); ``"missing"``,
+    a baseline that did not finish (``None`` or not finite)."""
+    if nominal is None or oracle is None or not (np.isfinite(nominal) and np.isfinite(oracle)):
+        return "missing"
+    if nominal - oracle > MIN_RELATIVE_GAP * abs(oracle):
+        return None
+    return "close" if abs(nominal - oracle) <= MIN_RELATIVE_GAP * abs(oracle) else "lost"
+
+
 def warn_if_no_gap(nominal: float, oracle: float, what: str = "") -> None:
     """A :class:`ResultWarning` when the nominal controller is within :data:`MIN_RELATIVE_GAP` of the
     oracle, or when the oracle costs more than the nominal controller by more than that: MPC on the
     true plant then did not work (its QPs failed, or it lost the plant), so neither can the
-    recovered fraction, whose yardstick it is."""
-    if not (np.isfinite(nominal) and np.isfinite(oracle)):
-        return
-    if abs(nominal - oracle) <= MIN_RELATIVE_GAP * abs(oracle):
+    recovered fraction, whose yardstick it is (:func:`missing_yardstick`)."""
+    why = missing_yardstick(nominal, oracle)
+    if why == "close":
         warnings.warn(f"{what}the nominal controller is within {100 * MIN_RELATIVE_GAP:g} % of the oracle "
                       f"({nominal:.4g} against {oracle:.4g}): there is no gap to close, and the recovered "
                       "fraction is mostly noise", ResultWarning, stacklevel=2)
-    elif oracle - nominal > MIN_RELATIVE_GAP * abs(nominal):
+    elif why == "lost":
         warnings.warn(f"{what}the oracle (MPC on the true plant) costs more than the nominal controller "
                       f"({oracle:.4g} against {nominal:.4g}): it did not work here (look for QP failures in the "
                       "log; a plant whose dynamics are singular or unbounded near the states the plans visit "
