@@ -117,12 +117,12 @@ def response_terms(w: int, i: int, model) -> tuple[np.ndarray, np.ndarray]:
     return L.reshape(w, -1), np.eye(w) - P @ np.linalg.pinv(P)
 
 
-def fitted_gain(Yw, Rw, Q, sigma: float, gain_prior: float) -> np.ndarray:
-    """Each window's gain on the response (the module docstring): ``Yw, Rw (n, w)`` the windows'
-    samples and responses; ``(n,)``."""
+def fitted_gain(Yw, Rp, sigma: float, gain_prior: float):
+    """Each window's gain on the response (the module docstring): ``Yw, Rp (..., w)`` the windows'
+    samples and the responses' parts off the cubics (``Q r``, :func:`response_terms`); ``(...)``."""
     kappa = (sigma / gain_prior) ** 2
-    Rp = Rw @ Q.T
-    return (np.sum(Rp * Yw, -1) + kappa) / (np.sum(Rp * Rp, -1) + kappa)
+    dot = lambda a, b: (a[..., None, :] @ b[..., :, None])[..., 0, 0]   # one window's in ~1 us, as a batch's
+    return (dot(Rp, Yw) + kappa) / (dot(Rp, Rp) + kappa)
 
 
 def _edge(y, U, i: int, model) -> np.ndarray:
@@ -150,7 +150,7 @@ def smooth_state(y, i: int, w: int, U=None, model=None, sigma: float | None = No
         d = Uw @ g.reshape(-1)                                            # the response's part of each centre
         if sigma is not None and gain_prior is not None:
             L, Q = response_terms(w, i, model)
-            d = d * fitted_gain(Yw, Uw @ L.T, Q, sigma, gain_prior)
+            d = d * fitted_gain(Yw, Uw @ (Q @ L).T, sigma, gain_prior)
         s = s + d
     out = np.empty(T)
     out[h:T - h] = s
@@ -195,11 +195,7 @@ def smooth_measurements(Y, noise_std, *, U=None, model=None, target: float = 1.0
     if not np.all(np.isfinite(Y)):
         raise NonFiniteError(f"smooth_measurements needs finite measured states; rows "
                              f"{np.flatnonzero(~np.isfinite(Y).all(axis=1))[:5].tolist()} are not")
-    std = np.asarray(noise_std, dtype=float)
-    if std.ndim == 0:
-        std = np.full(Y.shape[1], float(std))
-    if std.shape != (Y.shape[1],) or not np.all(np.isfinite(std)) or np.any(std < 0):
-        raise ConfigError(f"noise_std must be a finite number >= 0 or one per state ({Y.shape[1]}), got {noise_std!r}")
+    std = _per_state(noise_std, Y.shape[1])
     if isinstance(target, bool) or not isinstance(target, (int, float)) or not 0 < target < float("inf"):
         raise ConfigError(f"target must be a finite number > 0, got {target!r}")
     _check_gain_prior(gain_prior)
@@ -226,6 +222,15 @@ def record_windows(records, noise_std, *, inputs=None, model=None, gain_prior: f
     inputs = [None] * len(records) if inputs is None else inputs
     return np.min([smooth_measurements(Y, noise_std, U=U, model=model, gain_prior=gain_prior)[1]
                    for Y, U in zip(records, inputs)], axis=0)
+
+
+def _per_state(noise_std, n: int) -> np.ndarray:
+    """``noise_std`` (a number, or one per state) as ``(n,)``, each finite and >= 0."""
+    std = np.asarray(noise_std, dtype=float)
+    std = np.full(n, float(std)) if std.ndim == 0 else std
+    if std.shape != (n,) or not np.all(np.isfinite(std)) or np.any(std < 0):
+        raise ConfigError(f"noise_std must be a finite number >= 0 or one per state ({n}), got {noise_std!r}")
+    return std
 
 
 def _check_gain_prior(gain_prior) -> None:
@@ -268,19 +273,14 @@ class LaggedSmoother:
         self.lag = int(self.half.max(initial=0))
         self.terms = [window_terms(v, i, self.model) if v else None for i, v in enumerate(self.windows.tolist())]
         _check_gain_prior(gain_prior)
-        self.sigma = None
-        if noise_std is not None and gain_prior is not None and self.model is not None:
-            std = np.asarray(noise_std, dtype=float)
-            self.sigma = np.full(len(w), float(std)) if std.ndim == 0 else std
-            if self.sigma.shape != (len(w),) or not np.all(np.isfinite(self.sigma)) or np.any(self.sigma < 0):
-                raise ConfigError(f"noise_std must be a finite number >= 0 or one per state ({len(w)}), got "
-                                  f"{np.asarray(noise_std).tolist()}")
+        fits = noise_std is not None and gain_prior is not None and self.model is not None
+        self.sigma = _per_state(noise_std, len(w)) if fits else None
         self.gain_prior = gain_prior
-        self.responses = [None] * len(w)                                  # (Q L, kappa): r_perp = Q L u
+        self.responses = [None] * len(w)                                  # Q L: r_perp = Q L u
         for i, v in enumerate(self.windows.tolist()):
-            if v and self.sigma is not None:
+            if v and fits:
                 L, Q = response_terms(v, i, self.model)
-                self.responses[i] = (Q @ L, (self.sigma[i] / gain_prior) ** 2)
+                self.responses[i] = Q @ L
         self.reset()
 
     def reset(self) -> None:
@@ -298,10 +298,8 @@ class LaggedSmoother:
             return out
         u = U[p - h:p + h]
         d = float(np.sum(g * u))
-        if self.responses[i] is not None:                                 # fitted_gain for one window
-            QL, kappa = self.responses[i]
-            rp = QL @ u.reshape(-1)
-            d *= (rp @ y + kappa) / (rp @ rp + kappa)
+        if self.responses[i] is not None:
+            d *= float(fitted_gain(y, self.responses[i] @ u.reshape(-1), self.sigma[i], self.gain_prior))
         return out + d
 
     def push(self, y, u=None) -> list[tuple[int, np.ndarray]]:

@@ -318,7 +318,7 @@ def test_each_window_fits_the_gain_of_the_models_response_by_least_squares_with_
         kappa = (sigma / prior) ** 2                                       # one prior row: sqrt(kappa) (g - 1) = 0
         M = np.vstack([np.c_[P, r], np.r_[np.zeros(ORDER + 1), np.sqrt(kappa)]])
         coef = np.linalg.lstsq(M, np.r_[y, np.sqrt(kappa)], rcond=None)[0]
-        g = fitted_gain(y[None], r[None], Q, sigma, prior)[0]
+        g = fitted_gain(y[None], (Q @ r)[None], sigma, prior)[0]
         assert g == pytest.approx(coef[-1], abs=1e-9)
         if prior == 1.0:
             assert g == pytest.approx(0.5, abs=0.1)                         # the plant's gain, not the model's

@@ -232,7 +232,7 @@ class Scenario:
         names = []
         for i, col in enumerate(self.B_n.T):
             hit = torch.nonzero(col).flatten()
-            one = len(hit) == 1 and float(col[hit[0]]) == 1.0 and self.state_names is not None
+            one = len(hit) == 1 and float(col[hit[0]]) == 1.0
             names.append(self.state_names[int(hit[0])] if one else f"output {i}")
         return tuple(names)
 
