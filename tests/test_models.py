@@ -78,6 +78,37 @@ def test_compensated_stage_and_rollout_equal_the_definition(kind, activation):
         assert (raw.rollout(x0, U)[0] - X).abs().max() > 1e-3
 
 
+def test_the_input_part_is_formed_again_when_what_it_is_made_of_changes():
+    """The cached input part against ESN.affine_input computed afresh, after in-place changes of the
+    input weights, a new normalisation and a replaced nominal offset; under autograd it is not kept."""
+    model = _model("full")
+
+    def fresh():
+        W_xu, b_pre = model.esn.affine_input(model.B_z)
+        return W_xu, b_pre, torch.cat([model.nominal.A, model.nominal.B], dim=1), model.nominal.c
+
+    def check():
+        f = model.input_part()
+        for got, want in zip((f.W_xu, f.b_pre, f.M, f.m0), fresh()):
+            torch.testing.assert_close(got, want, rtol=0, atol=0)
+        return f
+
+    f0 = check()
+    assert model.input_part() is f0                                      # nothing changed: kept
+    with torch.no_grad():
+        model.esn.w_in.mul_(1.5)                                         # in place
+    check()
+    model.esn.set_input_normalisation(torch.zeros(3, dtype=f64), torch.full((3,), 4.0, dtype=f64))
+    check()
+    model.nominal.c = torch.tensor([0.5, 0.25], dtype=f64)               # replaced
+    f1 = check()
+    model.B_z = model.B_z.clone().requires_grad_()
+    with torch.enable_grad():
+        f2 = model.input_part()
+        assert f2.W_xu.requires_grad and model.input_part() is not f2    # a graph is never reused
+    assert f1 is not f2
+
+
 @pytest.mark.parametrize("which", ["plant", "autograd", "analytic", "fused", "graph"])
 def test_jacobians_match_finite_differences(which):
     model = SpringDamper() if which == "plant" else compensated_model(

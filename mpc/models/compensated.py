@@ -526,9 +526,20 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         return self.with_readout(self.input_part())
 
     def input_part(self) -> Folded:
-        """:meth:`folded` without the readout's ``D, d0, G``: what RLS does not change."""
-        W_xu, b_pre = self.esn.affine_input(self.B_z)
-        return Folded(W_xu, b_pre, torch.cat([self.nominal.A, self.nominal.B], dim=1), self.nominal.c)
+        """:meth:`folded` without the readout's ``D, d0, G``: what RLS does not change. Formed again
+        only when one of the tensors it is made of was replaced or changed in place (their version
+        counters), or where it must carry gradients; else the last one is returned (two matrix
+        products and a concatenation saved at each of a step's two calls)."""
+        esn, nom = self.esn, self.nominal
+        parts = (esn.w_in, esn.bias, esn.z_scale, esn.z_center, self.B_z, nom.A, nom.B, nom.c)
+        held = getattr(self, "_input_part", None)
+        if held is not None and all(a is b and a._version == v for a, (b, v) in zip(parts, held[0])):
+            return held[1]
+        W_xu, b_pre = esn.affine_input(self.B_z)
+        f = Folded(W_xu, b_pre, torch.cat([nom.A, nom.B], dim=1), nom.c)
+        grad = torch.is_grad_enabled() and any(t.requires_grad for t in parts)
+        self._input_part = None if grad else (tuple((t, t._version) for t in parts), f)
+        return f
 
     def with_readout(self, f: Folded) -> Folded:
         """``f`` with ``D, d0, G`` from the readout as it is now."""
