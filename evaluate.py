@@ -118,8 +118,9 @@ def show_gap(name: str, measurement_noise: float | None = None) -> int:
     except EsnMpcError as err:
         return cli_config_error(PROG, err)
     g = baseline_gap(sc, cfg)
+    ratio = "-" if g["ratio"] is None else f"{g['ratio']:.4f}"
     print(f"scenario {name}: nominal cost {g['nominal']:.2f}, oracle cost {g['oracle']:.2f}, "
-          f"nominal / oracle = {g['ratio']:.4f} (from x0 = {sc.x0.tolist()}, {sc.steps} steps)")
+          f"nominal / oracle = {ratio} (from x0 = {sc.x0.tolist()}, {sc.steps} steps)")
     return 0
 
 
@@ -243,7 +244,8 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
         t = metrics["test"]
         more = t.get("violating_more_than_nominal")
         fraction = "no start with a yardstick" if t["recovered_fraction_mean"] is None else \
-            f"{t['recovered_fraction_mean']:.3f} +- {t['recovered_fraction_std']:.3f}, min {t['recovered_fraction_min']:.3f}"
+            f"{t['recovered_fraction_mean']:.3f} +- {t['recovered_fraction_std']:.3f}, min {t['recovered_fraction_min']:.3f}, " \
+            f"{t['recovered_fraction_pooled']:.3f} of the summed gap (each start weighed by its gap)"
         print(f"test set ({len(t['states'])} unseen states x {t['seeds']} seeds): recovered fraction {fraction}"
               + ("" if more is None else f"; {_loops(more)} left the state bounds more than the nominal one "
                  f"(largest violation: compensated {_size(t.get('compensated_violation_max'))}, nominal "

@@ -235,7 +235,14 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
         print(f"note: the held-out steps barely move (their residual rms is {heldout_zero:.2g}, against {zero_rmse:.2g} "
               "over the record), so the held-out rmse says little about the fit: the record settled before "
               f"step {split} (--train-fraction)")
-    if "evidence_ridge" in ridge_cv and esn.ridge > configured_ridge:
+    scale = max([1.0] + [float(np.abs(np.asarray(t.x)).max()) for t in trajs])
+    nothing = all(float(y.abs().max()) <= 1e-12 * scale for y in Ys)   # the nominal model is exact along the data
+    if nothing:
+        print("note: the residual targets are zero along every phase-1 record (the nominal model predicts each "
+              "step exactly there"
+              + (", and phase 1 never left the reference: a start at rest on it" if traj.cost == 0 else "")
+              + "): there is nothing to learn, and the readout is about zero")
+    elif "evidence_ridge" in ridge_cv and esn.ridge > configured_ridge:
         print(f"ridge {configured_ridge:g} raised to {esn.ridge:.3g}, where the evidence of the targets peaks: they are "
               "noisier than --ridge assumes (--ridge-select fixed keeps it)")
     own = [o for o, r in enumerate(ridge_cv.get("output_ridges") or []) if r > esn.ridge]

@@ -8,7 +8,8 @@ Per scenario: the paper's protocol (phase 1 from ``x0`` alone, the compensated l
 and, where the scenario has test starts, the unseen starts (phase 1 from its training starts,
 the compensated loop from each test start); the recovered fraction's mean and minimum over
 seeds (and starts); ``more viol.``, the compensated loops whose true state, after the start, left
-the MPC's state bounds by more than the nominal loop's from the same start (by 10 % of it; ``-``:
+the MPC's state bounds by more than the nominal loop's from the same start (by 10 % of it and 1 % of the
+bounded states' scale; ``-``:
 no bounds); the compensated loop's QP solves per step and step time (medians over the runs: what
 further SQP iterations cost, ``--set sqp_iters=3 sqp_tol=0.001``); ``mostly off``, the compensated
 loops whose trust weights were all under 0.1 (the residual off) on more than half of the steps. The last line is the

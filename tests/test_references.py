@@ -40,6 +40,7 @@ def test_summarise_against_hand_computed_means_and_counts():
     assert out["recovered_fraction_std"] == pytest.approx(np.std(every))
     assert out["recovered_fraction_min"] == pytest.approx(0.5)
     assert out["nominal_cost_mean"] == pytest.approx(15.0) and out["oracle_cost_mean"] == pytest.approx(8.0)
+    assert out["recovered_fraction_pooled"] == pytest.approx((3 + 2 + 8 + 9 + 5) / (2 * 4 + 3 * 10))
     assert out["ridges"] == [1e-4, 1e-2]
     assert out["worse_than_nominal"] == 0
     worse = [dict(r, compensated=25.0) if r.get("state") == 1 and r.get("seed") == 2 else r for r in results]
@@ -72,6 +73,8 @@ def test_summarise_counts_the_compensated_loops_that_left_the_state_bounds_more_
     assert out["states"][0]["compensated_violation_max"] == 0.3 and out["states"][1]["nominal_violation"] == 0.0
     results[0] = dict(results[0], nominal=None, nominal_violation=None)  # a diverged nominal loop: no yardstick
     assert summarise(results)["violating_more_than_nominal"] == 1       # (1, 1) alone
+    results[1] = dict(results[1], violation_floor=0.06)                  # 1 % of the state's scale: 0.05 is none
+    assert summarise(results)["violating_more_than_nominal"] == 0
     for r in results:                                                   # no bounds: nothing to say
         r.pop("compensated_violation", None)
     assert "violating_more_than_nominal" not in summarise(results)
@@ -107,6 +110,40 @@ def test_summarise_leaves_a_start_whose_gap_is_within_one_percent_out_of_the_mea
     assert out["recovered_fraction_mean"] == pytest.approx(0.75) and out["recovered_fraction_min"] == pytest.approx(0.75)
     assert out["worse_than_nominal"] == 1 and out["no_yardstick"] == [1]
     assert out["no_yardstick_cost_ratio"] == pytest.approx(102.5 / 100.5)
+
+
+def test_summarise_takes_a_start_at_the_reference_whose_costs_are_zero():
+    """A start at rest on the reference: nominal and oracle cost 0, no yardstick and no cost ratio
+    (nothing to divide by); the other start's figures stand."""
+    results = [
+        {"kind": "baseline", "scenario": "s", "state": 0, "x0": [1.0], "nominal": 10.0, "oracle": 6.0},
+        {"kind": "baseline", "scenario": "s", "state": 1, "x0": [0.0], "nominal": 0.0, "oracle": 0.0},
+        {"kind": "compensated", "scenario": "s", "state": 0, "seed": 0, "compensated": 7.0},
+        {"kind": "compensated", "scenario": "s", "state": 1, "seed": 0, "compensated": 0.0},
+    ]
+    with pytest.warns(ResultWarning, match=r"no yardstick"):
+        out = summarise(results)
+    assert out["no_yardstick"] == [1] and out["no_yardstick_cost_ratio"] is None
+    assert out["recovered_fraction_mean"] == pytest.approx(0.75) and out["recovered_fraction_pooled"] == pytest.approx(0.75)
+
+
+def test_the_violation_floor_is_a_share_of_the_bounded_states_scale():
+    from dataclasses import replace
+
+    from mpc import MPCSettings
+    from mpc.experiment.montecarlo import VIOLATION_FLOOR, violation_floor
+    from mpc.experiment.scenarios import get_scenario
+    sc = get_scenario("physical")
+    assert violation_floor(sc) == 1e-6                                   # no state bounds
+    st = sc.settings
+    bounded = lambda **kw: replace(sc, settings=MPCSettings(horizon=st.horizon, Q=st.Q, R=st.R, u_min=st.u_min,
+                                                            u_max=st.u_max, **kw))
+    assert violation_floor(bounded(x_min=[-np.inf, -5.0], x_max=[np.inf, 3.0])) == pytest.approx(
+        VIOLATION_FLOOR * sc.state_range[1])                             # the velocity's range, 60
+    no_range = replace(bounded(x_min=[-np.inf, -5.0], x_max=[np.inf, 3.0]), state_range=None)
+    assert violation_floor(no_range) == pytest.approx(VIOLATION_FLOOR * 8.0)   # the bounds' width
+    one_side = replace(bounded(x_min=[-2.0, -np.inf]), state_range=None)
+    assert violation_floor(one_side) == pytest.approx(VIOLATION_FLOOR * 2.0)
 
 
 def test_rk4_against_the_matrix_exponential_and_its_order():

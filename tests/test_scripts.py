@@ -128,6 +128,29 @@ def test_the_gap_takes_measurement_noise_and_a_run_does_not(tmp_path, monkeypatc
                    "noise it was trained with")
 
 
+def test_a_start_at_rest_on_the_reference_has_nothing_to_learn_and_no_gap(tmp_path, monkeypatch, capsys):
+    """x0 on the reference: every cost is 0. train.py says there is nothing to learn (not that the targets
+    are noisy), and the gap prints no ratio where it would divide by the oracle's cost of 0."""
+    sys.path.insert(0, str(ROOT))
+    import evaluate
+    import train
+
+    (tmp_path / "atref.py").write_text(textwrap.dedent("""
+        from dataclasses import replace
+        import numpy as np
+        from mpc.experiment.scenarios import get_scenario
+        def at_ref():
+            return replace(get_scenario("physical"), name="at_ref", x0=np.zeros(2), steps=25)
+    """))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert train.main(["--scenario", "atref:at_ref", *TINY[2:]]) == 0
+    out = capsys.readouterr().out
+    assert "there is nothing to learn" in out and "noisier than --ridge assumes" not in out
+    assert evaluate.main(["--gap", "atref:at_ref"]) == 0
+    assert "nominal / oracle = - (from x0 = [0.0, 0.0]" in capsys.readouterr().out
+
+
 def test_bad_counts_of_the_test_set_are_refused_before_any_work(tmp_path, monkeypatch, capsys):
     sys.path.insert(0, str(ROOT))
     import evaluate

@@ -115,6 +115,7 @@ def _run_job(job: Job) -> dict:
             tr = run_closed_loop(sc.plant, getattr(b, name), x0, sc.steps, **noise(sc, evaluation_noise_seed(job.state)))
             out[name] = _cost(tr)
             out[f"{name}_violation"] = _violation(tr)
+        out["violation_floor"] = violation_floor(sc)
         return out
     Zs, Ys, trajs = _phase1(job.config)
     cfg = cfg.replace(seed=job.seed)
@@ -167,8 +168,34 @@ def run_jobs(jobs: list[Job], executor: cf.Executor | None = None, max_workers: 
 
 
 #: A compensated loop "leaves the state bounds more" than the nominal one from the same start when its
-#: largest violation exceeds the nominal loop's by more than this share of it (and 1e-6).
+#: largest violation exceeds the nominal loop's by more than this share of it, and by more than
+#: :data:`VIOLATION_FLOOR` of the bounded states' scale (:func:`violation_floor`).
 MORE_VIOLATION = 0.1
+
+#: The share of a bounded state's scale below which a violation counts as none (a crane's swing
+#: 2e-4 rad past a soft bound of 0.3 rad).
+VIOLATION_FLOOR = 0.01
+
+
+def violation_floor(sc) -> float:
+    """The violation of the state bounds that counts as none: :data:`VIOLATION_FLOOR` times the
+    smallest scale of a bounded state, its ``state_range`` where the scenario has one, else the
+    bounds' width, else the bound's size (1e-6 at least)."""
+    lo, hi = sc.settings.x_min, sc.settings.x_max
+    n = sc.plant.n_x
+    lo = np.full(n, -np.inf) if lo is None else np.broadcast_to(np.asarray(lo, dtype=float), (n,))
+    hi = np.full(n, np.inf) if hi is None else np.broadcast_to(np.asarray(hi, dtype=float), (n,))
+    rng = None if sc.state_range is None else np.broadcast_to(np.asarray(sc.state_range, dtype=float), (n,))
+    scales = []
+    for i in np.flatnonzero(np.isfinite(lo) | np.isfinite(hi)):
+        if rng is not None and rng[i] > 0:
+            scales.append(rng[i])
+        elif np.isfinite(lo[i]) and np.isfinite(hi[i]) and hi[i] > lo[i]:
+            scales.append(hi[i] - lo[i])
+        else:
+            scales.append(abs(lo[i]) if np.isfinite(lo[i]) else abs(hi[i]))
+    scales = [s for s in scales if s > 0]
+    return max(1e-6, VIOLATION_FLOOR * min(scales)) if scales else 1e-6
 
 
 def _violations(results: list[dict], base: dict, top) -> dict:
@@ -178,7 +205,8 @@ def _violations(results: list[dict], base: dict, top) -> dict:
     if not comp:
         return {}
     nom = lambda r: base.get(r["state"], {}).get("nominal_violation")
-    more = sum(r["compensated_violation"] > (1 + MORE_VIOLATION) * nom(r) + 1e-6
+    floor = lambda r: base.get(r["state"], {}).get("violation_floor", 1e-6)
+    more = sum(r["compensated_violation"] > (1 + MORE_VIOLATION) * nom(r) + floor(r)
                for r in comp if nom(r) is not None)                   # a diverged nominal loop: no yardstick
     return {"nominal_violation_max": top(b.get("nominal_violation") for b in base.values()),
             "compensated_violation_max": top(r["compensated_violation"] for r in comp),
@@ -196,10 +224,14 @@ def summarise(results: list[dict]) -> dict:
     fractions are kept per state but left out of the overall mean, spread and minimum (one start
     with a 0.5 % gap would otherwise swing them by whole units), and named in ``no_yardstick``
     with the compensated loops' mean cost over the nominal one's there (``no_yardstick_cost_ratio``);
-    ``worse_than_nominal`` counts by the costs on every start."""
+    ``worse_than_nominal`` counts by the costs on every start. ``recovered_fraction_pooled`` is the
+    share of the summed gap closed over those starts, ``sum (J_nom - J_comp) / sum (J_nom - J_oracle)``
+    (each start weighed by its gap, so that a start near rest, whose gap is a few hundredths,
+    cannot swing it as it swings the mean)."""
     base = {r["state"]: r for r in results if r["kind"] == JobKind.BASELINE}
     per_state, all_rf, diverged, worse, comp_diverged = [], [], 0, 0, 0
     unmeasured, ratios = {}, []                                          # start -> why it has no yardstick
+    closed = gap = 0.0                                                   # summed over the starts with one
     for i in sorted(base):
         runs = sorted((r for r in results if r["kind"] == JobKind.COMPENSATED and r["state"] == i),
                       key=lambda r: r["seed"])
@@ -215,9 +247,11 @@ def summarise(results: list[dict]) -> dict:
         why = missing_yardstick(base[i]["nominal"], base[i]["oracle"])
         if why is None:
             all_rf += rf
+            closed += sum(base[i]["nominal"] - c for c in ok)
+            gap += len(ok) * (base[i]["nominal"] - base[i]["oracle"])
         elif why != "missing":
             unmeasured[i] = why
-            ratios += [c / base[i]["nominal"] for c in ok]
+            ratios += [c / base[i]["nominal"] for c in ok if base[i]["nominal"] > 0]   # none at a cost of 0
         viol = [r["compensated_violation"] for r in runs if r.get("compensated_violation") is not None]
         per_state.append({"x0": base[i]["x0"], "nominal_cost": base[i]["nominal"], "oracle_cost": base[i]["oracle"],
                           "yardstick": why is None,
@@ -243,6 +277,7 @@ def summarise(results: list[dict]) -> dict:
             "recovered_fraction_mean": float(np.mean(all_rf)) if all_rf else None,
             "recovered_fraction_std": float(np.std(all_rf)) if all_rf else None,
             "recovered_fraction_min": float(np.min(all_rf)) if all_rf else None,
+            "recovered_fraction_pooled": closed / gap if gap > 0 else None,
             "worse_than_nominal": worse, "no_yardstick": list(unmeasured),
             "no_yardstick_cost_ratio": float(np.mean(ratios)) if ratios else None,
             "ridges": sorted({r["ridge"] for r in results if r["kind"] == JobKind.COMPENSATED and "ridge" in r}),

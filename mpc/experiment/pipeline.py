@@ -759,7 +759,8 @@ class Evaluation:
 
 def baseline_gap(sc: Scenario, cfg: ExperimentConfig | None = None, x0=None) -> dict:
     """The nominal and the oracle controller in closed loop from ``x0`` (default the scenario's):
-    their costs and ``ratio = nominal / oracle``, before any ESN exists. Warns when there is no gap."""
+    their costs and ``ratio = nominal / oracle`` (``None`` where the oracle costs nothing, a start at
+    the reference), before any ESN exists. Warns when there is no gap."""
     cfg = cfg or ExperimentConfig(scenario=sc.name)
     b = make_baselines(cfg, sc)
     x0 = sc.x0 if x0 is None else np.asarray(x0, float)
@@ -768,8 +769,8 @@ def baseline_gap(sc: Scenario, cfg: ExperimentConfig | None = None, x0=None) -> 
         out[name] = run_closed_loop(sc.plant, getattr(b, name), x0, sc.steps, **noise(sc, evaluation_noise_seed(cfg.seed)))
     J = {n: t.cost for n, t in out.items()}
     warn_if_no_gap(J["nominal"], J["oracle"], f"scenario {sc.name}: ")
-    return {"nominal": J["nominal"], "oracle": J["oracle"], "ratio": J["nominal"] / J["oracle"],
-            "trajectories": out}
+    ratio = J["nominal"] / J["oracle"] if J["oracle"] > 0 else None         # None: an oracle at no cost at all
+    return {"nominal": J["nominal"], "oracle": J["oracle"], "ratio": ratio, "trajectories": out}
 
 
 def evaluate(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | None, Y=None, *, x0=None,
