@@ -195,7 +195,7 @@ def smooth_measurements(Y, noise_std, *, U=None, model=None, target: float = 1.0
     if not np.all(np.isfinite(Y)):
         raise NonFiniteError(f"smooth_measurements needs finite measured states; rows "
                              f"{np.flatnonzero(~np.isfinite(Y).all(axis=1))[:5].tolist()} are not")
-    std = _per_state(noise_std, Y.shape[1])
+    std = per_state_std(noise_std, Y.shape[1])
     if isinstance(target, bool) or not isinstance(target, (int, float)) or not 0 < target < float("inf"):
         raise ConfigError(f"target must be a finite number > 0, got {target!r}")
     _check_gain_prior(gain_prior)
@@ -224,12 +224,14 @@ def record_windows(records, noise_std, *, inputs=None, model=None, gain_prior: f
                    for Y, U in zip(records, inputs)], axis=0)
 
 
-def _per_state(noise_std, n: int) -> np.ndarray:
-    """``noise_std`` (a number, or one per state) as ``(n,)``, each finite and >= 0."""
-    std = np.asarray(noise_std, dtype=float)
+def per_state_std(noise_std, n: int, name: str = "noise_std") -> np.ndarray:
+    """``noise_std`` (a number, or one per state; ``None``: 0) as ``(n,)``, each finite and >= 0
+    (:class:`ConfigError` naming it ``name`` otherwise)."""
+    std = np.zeros(n) if noise_std is None else np.asarray(noise_std, dtype=float)
     std = np.full(n, float(std)) if std.ndim == 0 else std
     if std.shape != (n,) or not np.all(np.isfinite(std)) or np.any(std < 0):
-        raise ConfigError(f"noise_std must be a finite number >= 0 or one per state ({n}), got {noise_std!r}")
+        raise ConfigError(f"{name} must be a finite number >= 0 or one per state ({n}), got {noise_std!r}",
+                          field=name)
     return std
 
 
@@ -274,7 +276,7 @@ class LaggedSmoother:
         self.terms = [window_terms(v, i, self.model) if v else None for i, v in enumerate(self.windows.tolist())]
         _check_gain_prior(gain_prior)
         fits = noise_std is not None and gain_prior is not None and self.model is not None
-        self.sigma = _per_state(noise_std, len(w)) if fits else None
+        self.sigma = per_state_std(noise_std, len(w)) if fits else None
         self.gain_prior = gain_prior
         self.responses = [None] * len(w)                                  # Q L: r_perp = Q L u
         for i, v in enumerate(self.windows.tolist()):

@@ -489,3 +489,12 @@ def test_plan_change_against_numpy():
     for flag, ref in ((True, shifted), (False, prev)):
         big, rel = kernels.plan_change(new, prev, flag, scale)
         assert big == np.abs(new - ref).max() and rel == pytest.approx((np.abs(new - ref) / scale).max(), rel=1e-15)
+
+
+def test_numpy_B_n_and_B_z_are_taken_as_a_scenario_takes_them():
+    esn = ESN(3, 2, 20, seed=0, dtype=f64)
+    model = CompensatedModel(euler_spring_damper(1, 10, 0.5, 0.1), esn, np.eye(2), np.eye(3))
+    assert model.B_n.dtype == f64 and torch.equal(model.B_z, torch.eye(3, dtype=f64))
+    from mpc import ShapeError
+    with pytest.raises(ShapeError, match="B_n must be a matrix"):
+        CompensatedModel(euler_spring_damper(1, 10, 0.5, 0.1), esn, "eye", np.eye(3))

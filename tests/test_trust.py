@@ -31,6 +31,57 @@ def test_one_step_trust_is_the_weighted_least_squares_coefficient():
     assert torch.allclose(rules[1].tau, (1.25 * ls).clamp(0, 1), atol=1e-12) and rules[1].gain == 1.25
 
 
+def test_one_step_trust_under_noise_is_the_posterior_mean_of_its_coefficient():
+    """With the measured residual's noise variance ``v`` and a prior ``beta ~ N(1, p^2)``, the weight is
+    the posterior mean: against a least-squares fit with one pseudo-observation of ``beta = 1`` of
+    weight ``v / p^2`` at the run's start, before the 12 transitions, forgotten with them
+    (exponentially weighted, the newest weighing 1)."""
+    g = torch.Generator().manual_seed(3)
+    d = 0.3 * torch.randn(12, 2, generator=g, dtype=f64)
+    y = d * torch.tensor([0.3, -0.2], dtype=f64) + 0.5 * torch.randn(12, 2, generator=g, dtype=f64)
+    y[0] = -3.0 * d[0]                                                   # a first transition against the residual
+    v, p = np.array([0.25, 0.04]), 0.8
+    rule, plain = OneStepTrust(memory=6.0, gain=1.0, prior=p), OneStepTrust(memory=6.0, gain=1.0)
+    rule.expect_noise(v)
+    first = []
+    for t in (rule, plain):
+        t.start(2, f64)
+        for k in range(12):
+            t.observe(None, None, None, None, None, d[k], y[k], None)
+            if k == 0:
+                first.append(t.tau.clone())
+    w = ((1 - 1 / 6.0) ** np.arange(12, -1, -1))[:, None]                 # the prior first, 12 steps old
+    for o in range(2):
+        rows = np.sqrt(w[:, 0]) * np.concatenate([[np.sqrt(v[o]) / p], d[:, o].numpy()])
+        rhs = np.sqrt(w[:, 0]) * np.concatenate([[np.sqrt(v[o]) / p], y[:, o].numpy()])
+        beta = np.linalg.lstsq(rows[:, None], rhs, rcond=None)[0][0]
+        assert abs(float(rule.tau[o]) - min(max(beta, 0.0), 1.0)) < 1e-12
+    assert bool((first[0] >= first[1]).all()) and bool((first[0] > first[1]).any())   # held up at the start
+    rule.expect_noise(None)
+    rule.start(2, f64)
+    assert np.array_equal(rule.kappa, np.zeros(2))                          # noise-free: the plain rule
+    with pytest.raises(ConfigError, match="trust_prior"):
+        OneStepTrust(prior=0.0)
+    with pytest.raises(ConfigError, match="one per output"):
+        rule.expect_noise([1.0, 2.0, 3.0])
+        rule.start(2, f64)
+
+
+def test_the_measured_residuals_noise_variance_against_draws():
+    """``expect_noise``: the variance of ``pinv(B_n) (n' - A n + w)`` formed in closed form against
+    200,000 draws of the sensor and process noise (the spring-damper's Euler model, whose A couples the states)."""
+    reduced = compensated_model(20, trust=OneStepTrust())
+    std = np.array([0.2, 0.6])
+    reduced.expect_noise(std, [0.0, 0.1])
+    A = reduced.nominal.A.numpy()
+    n = np.random.default_rng(0).standard_normal((2, 200_000, 2)) * std
+    w = np.random.default_rng(1).standard_normal((200_000, 2)) * [0.0, 0.1]   # the plant's own noise
+    draws = (n[1] - n[0] @ A.T + w) @ reduced.B_n_pinv.numpy().T             # (draws, n_d)
+    assert np.allclose(reduced.trust.noise_var, draws.var(0), rtol=0.02)
+    with pytest.raises(ConfigError, match="sensor_std"):
+        reduced.expect_noise([0.1, 0.2, 0.3])
+
+
 def test_a_shared_weight_is_the_smallest_of_the_outputs_own_and_both_is_the_smaller_rule():
     g = torch.Generator().manual_seed(2)
     d = torch.randn(40, 3, generator=g, dtype=f64)
@@ -246,6 +297,22 @@ def test_a_wrong_readout_ends_no_worse_than_nominal(fitted, rule):
     assert tr.summary()["trust_off_fraction"] > 0.8
 
 
+def test_a_wrong_readout_under_sensor_noise_ends_no_worse_than_nominal(fitted):
+    """The negated readout under 1 % sensor noise, the checked trust with its prior on the one-step
+    coefficient weighed against the noise (the default): the prior does not keep a readout that the
+    evidence condemns."""
+    cfg, sc, esn, stats, Ys, _ = fitted
+    from mpc.experiment.pipeline import noise
+    noisy = scenario_for(cfg.replace(measurement_noise=0.01))
+    wrong = copy.deepcopy(esn)
+    wrong.w_out.neg_()
+    nominal = run_closed_loop(noisy.plant, make_baselines(cfg, noisy).nominal, noisy.x0, noisy.steps, **noise(noisy, 0))
+    ctrl = make_compensated(cfg, noisy, wrong, stats, Ys)
+    assert (ctrl.model.trust.inner.noise_var > 0).all()
+    tr = run_closed_loop(noisy.plant, ctrl, noisy.x0, noisy.steps, **noise(noisy, 0))
+    assert tr.cost <= 1.02 * nominal.cost and float(tr.trust[10:].max()) < 0.1
+
+
 @pytest.mark.parametrize("rule", ["one_step", "horizon", "checked"])
 def test_a_good_readout_keeps_its_trust(fitted, rule):
     cfg, sc, esn, stats, Ys, nominal = fitted
@@ -321,7 +388,7 @@ def test_input_gain_floor_keeps_the_nominal_direction():
 
 
 @pytest.mark.parametrize("learns, trust", [(True, "one_step"), (True, "leverage"), (True, "shared"), (True, None),
-                                          (False, "one_step"), (True, "checked")])
+                                          (False, "one_step"), (True, "checked"), (True, "noisy")])
 def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(learns, trust):
     """A model that observes through the compiled kernel (target, RLS correction, one-step trust in
     one call) against a copy that takes the numpy/torch path, transition by transition: the same
@@ -330,9 +397,14 @@ def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(le
     from esn_torch import RLS
     rules = {"one_step": lambda: OneStepTrust(memory=5.0, gain=0.5), "leverage": lambda: OneStepTrust(memory=5.0, leverage=0.3),
              "shared": lambda: OneStepTrust(memory=5.0, gain=0.5, shared=True), None: lambda: None,
-             "checked": lambda: CheckedTrust(OneStepTrust(memory=5.0, gain=2.0), horizon=4, tolerance=0.0)}
+             "checked": lambda: CheckedTrust(OneStepTrust(memory=5.0, gain=2.0), horizon=4, tolerance=0.0),
+             "noisy": lambda: OneStepTrust(memory=5.0, gain=0.5, prior=0.5)}
     model = compensated_model(30, trust=rules[trust](),
                               learner=RLS(34, forgetting=0.98, ridge=1.0, dtype=f64) if learns else None)
+    if trust == "noisy":                                                   # the prior's weight in the kernel too
+        model.expect_noise([0.02, 0.05])
+        model.reset(torch.tensor([0.5, -0.2], dtype=f64))
+        assert (model.trust.kappa > 0).all()
     models = [model, copy.deepcopy(model)]
     models[1]._observe_compiled = lambda e, x_next: False
     calls, chosen, moved, overrides = [], set(), False, 0

@@ -30,7 +30,7 @@ from esn_torch.validate import Mode, check_choice, check_int, check_number, chec
 from esn_torch.validate import setting as _f
 
 from ..models import JACOBIANS, SHOOTINGS
-from ..models.trust import DEFAULT_GAIN, TrustRule
+from ..models.trust import DEFAULT_GAIN, TRUST_PRIOR, TrustRule
 from ..qp import Backend
 from ..smoothing import GAIN_PRIOR
 from .scenarios import TrainStates
@@ -248,6 +248,11 @@ class ControlConfig:
                                  "measured residual on the predicted one, clipped to [0, 1] (1: the best one-step "
                                  "weight, which the predicted residual's own error biases low; 2: the largest weight "
                                  "that predicts no worse than the nominal model one step ahead)")
+    trust_prior: float | None = _f(TRUST_PRIOR, "'one_step' trust under sensor or process noise: the width of the prior "
+                                                "beta ~ N(1, this^2) on its coefficient at the run's start, weighed "
+                                                "against the noise the measured residual carries and forgotten with "
+                                                "the transitions, so that the first noisy ones do not drop the residual "
+                                                "('none' = no prior; no effect without noise)", type=float)
     trust_tolerance: float = _f(0.1, "'checked' trust: keep one-step weights that drop an output while their "
                                      "open-loop error over the last N steps is at most 1 + this times that of the "
                                      "better of one weight for every output, their largest or their smallest (>= 0)")
@@ -288,6 +293,7 @@ class ControlConfig:
         check_number("trust_memory", self.trust_memory, low=1.0)
         check_positive("trust_leverage", self.trust_leverage, allow_zero=True)
         check_positive("trust_gain", self.trust_gain)
+        _optional("trust_prior", self.trust_prior, check_positive)
         check_positive("trust_tolerance", self.trust_tolerance, allow_zero=True)
         _optional("input_gain_floor", self.input_gain_floor, lambda n, v: check_positive(n, v, allow_zero=True))
         if self.trust_leverage and self.trust not in (TrustRule.ONE_STEP, TrustRule.BOTH, TrustRule.CHECKED):

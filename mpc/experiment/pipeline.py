@@ -669,7 +669,7 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
     learner = esn.make_rls(stats, forgetting=c.forgetting) if c.online else None
     trust = make_trust(c.trust, init=c.trust_init, memory=c.trust_memory, horizon=sc.settings.horizon,
                        shared=c.trust_shared, leverage=c.trust_leverage, gain=c.trust_gain, weight=sc.settings.Q,
-                       tolerance=c.trust_tolerance)
+                       tolerance=c.trust_tolerance, prior=c.trust_prior)
     if esn.memoryless:
         model = ResidualModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y), learner=learner,
                               trust=trust)
@@ -678,6 +678,9 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
                                  jacobians=c.jacobians, shooting=c.shooting, learner=learner,
                                  u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64), trust=trust,
                                  input_gain_floor=c.input_gain_floor)
+    if sc.measurement_noise or sc.process_noise:                            # what the one-step trust weighs against
+        std = lambda level: level * np.asarray(sc.state_range, dtype=float) if level else None
+        model.expect_noise(std(sc.measurement_noise), std(sc.process_noise), at=(sc.x0, sc.u_rest))
     if learner is not None and online_data(cfg, sc) == OnlineData.SMOOTHED:
         check_leverage(cfg, sc)                                             # scenario_for refused it already
         if windows is None and cfg.control.online_data is not None:

@@ -133,15 +133,15 @@ def finish(Phi, W, nom, B_n, bound, dphi, M, xu, sign, floor):
     return J, fx, h, c, int(kept)
 
 
-def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, rho, gain, shrink, tau, y):
+def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, shrink, tau, y):
     """One measured transition of a model that learns by RLS and weighs its residual by the one-step
     trust, in one call (the numpy twins are :meth:`~mpc.models.learning.LearnsResidual.target`,
     :meth:`esn_torch.RLS.correct` and :meth:`~mpc.models.trust.OneStepTrust.observe`):
 
         y     = pinv (x_next - nom)                       the measured residual (n_d,)
         W    += (y - W phi) g' / denom                     (skipped with an empty ``W``)
-        dy    = rho dy + d y,   dd = rho dd + d d          (skipped with an empty ``dy``)
-        tau_o = clip(gain dy_o / dd_o, 0, 1) / shrink      where dd_o > 0
+        dy    = rho dy + d y,   dd = rho dd + d d,   kappa = rho kappa    (skipped with an empty ``dy``)
+        tau_o = clip(gain (dy_o + kappa_o) / (dd_o + kappa_o), 0, 1) / shrink   where dd_o + kappa_o > 0
 
     Returns false, with nothing changed, where ``y`` is not finite."""
     nd, nx = pinv.shape
@@ -162,8 +162,9 @@ def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, rho, gain, shrink
         for o in range(nd):
             dy[o] = dy[o] * rho + d[o] * y[o]
             dd[o] = dd[o] * rho + d[o] * d[o]
-            if dd[o] > 0:
-                t = gain * dy[o] / dd[o]
+            kappa[o] = kappa[o] * rho
+            if dd[o] + kappa[o] > 0:
+                t = gain * (dy[o] + kappa[o]) / (dd[o] + kappa[o])
                 tau[o] = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
             tau[o] /= shrink
     return True
@@ -173,12 +174,14 @@ if numba is not None:
     _observe = numba.njit(cache=True, nogil=True)(_observe)
 
 
-def observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, rho, gain, shrink, tau) -> bool:
+def observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, shrink, tau) -> bool:
     """Whether ``_observe`` took the transition (``W``, ``dy``, ``dd`` and ``tau`` updated in place;
-    ``W`` ``None`` for no learner, ``dy`` ``None`` for no trust)."""
+    ``W`` ``None`` for no learner, ``dy`` ``None`` for no trust, when ``kappa`` is ``None`` too; ``kappa``,
+    the trust's prior weight, is forgotten in place like ``dy`` and ``dd``)."""
     ok = _observe(x_next, nom, pinv, _EMPTY1 if w_phi is None else w_phi, _EMPTY1 if g is None else g,
                   1.0 if denom is None else denom, _EMPTY2 if W is None else W, _EMPTY1 if d is None else d,
-                  _EMPTY1 if dy is None else dy, _EMPTY1 if dd is None else dd, rho, gain, shrink,
+                  _EMPTY1 if dy is None else dy, _EMPTY1 if dd is None else dd, _EMPTY1 if kappa is None else kappa,
+                  rho, gain, shrink,
                   _EMPTY1 if tau is None else tau, np.empty(pinv.shape[0]))
     return bool(ok)
 

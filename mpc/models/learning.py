@@ -4,11 +4,12 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from ..arrays import as_array, on_host
 from ..errors import ConfigError, ShapeError
-from ..smoothing import GAIN_PRIOR, LaggedSmoother
+from ..smoothing import GAIN_PRIOR, LaggedSmoother, per_state_std
 from . import kernels
 from .trust import CheckedTrust, OneStepTrust, Trust
 
@@ -40,6 +41,17 @@ class Expected:
     context: torch.Tensor | None = None
     predicted: torch.Tensor | None = None
     leverage: torch.Tensor | None = None
+
+
+def _matrix(name: str, M, dtype: torch.dtype) -> torch.Tensor:
+    """``M`` (a tensor, an array or nested lists) as a 2-D tensor of ``dtype``; :class:`ShapeError` otherwise."""
+    try:
+        t = torch.as_tensor(np.asarray(M, dtype=float) if not isinstance(M, torch.Tensor) else M).to(dtype)
+    except (TypeError, ValueError, RuntimeError):
+        raise ShapeError(f"{name} must be a matrix (a torch.Tensor or a numpy array), got {type(M).__name__}") from None
+    if t.dim() != 2:
+        raise ShapeError(f"{name} must be a matrix (2-D), got shape {tuple(t.shape)}")
+    return t
 
 
 class SmoothedFeed:
@@ -92,7 +104,7 @@ class LearnsResidual:
         of ``n_features`` features (or ``None``) and a ``trust`` rule (or ``None``), all in ``dtype``."""
         self.nominal = nominal
         self.n_x, self.n_u = nominal.n_x, nominal.n_u
-        self.B_n, self.B_z = B_n.to(dtype), B_z.to(dtype)
+        self.B_n, self.B_z = (_matrix(name, M, dtype) for name, M in (("B_n", B_n), ("B_z", B_z)))
         if self.B_n.shape != (self.n_x, n_out):
             raise ShapeError(f"B_n must be ({self.n_x}, {n_out}): the nominal model's {self.n_x} states by the "
                              f"residual's {n_out} outputs, got {tuple(B_n.shape)}")
@@ -141,6 +153,32 @@ class LearnsResidual:
             raise ShapeError(f"windows must be one per state ({self.n_x}), got {list(windows)}")
         self.feed = None if windows is None else SmoothedFeed(windows, model, noise_std, gain_prior)
         self._start_run()
+
+    def expect_noise(self, sensor_std=None, process_std=None, at=None) -> None:
+        """Tell the trust rule the noise on what the model learns from, for the runs started after it
+        (:meth:`~mpc.models.CompensatedModel.reset`): the sensors' ``sensor_std`` and the plant's
+        ``process_std`` (a number, or one std per state, each; ``None``: none). The measured residual
+        ``y = pinv(B_n) (x_next - f_nom(x, u))`` then carries the noise ``pinv(B_n) (n' - A n + w)``,
+        of variance ``diag(pinv(B_n) (S + A S A' + W) pinv(B_n)')`` with ``S = diag(sensor_std^2)``,
+        ``W = diag(process_std^2)`` and ``A`` the nominal model's state Jacobian (its ``A``, or at
+        ``at = (x, u)`` where it is not linear; the identity where neither is known), which the
+        one-step trust weighs its evidence against (:mod:`mpc.models.trust`)."""
+        if self.trust is None:
+            return
+        if sensor_std is None and process_std is None:
+            self.trust.expect_noise(None)
+            return
+        dt = self.B_n_pinv.dtype
+        S, W = (torch.diag(torch.as_tensor(per_state_std(v, self.n_x, name), dtype=dt) ** 2)
+                for name, v in (("sensor_std", sensor_std), ("process_std", process_std)))
+        A = getattr(self.nominal, "A", None)
+        if not isinstance(A, torch.Tensor) and at is not None:
+            x, u = (torch.as_tensor(np.asarray(v, dtype=float), dtype=dt).reshape(1, -1) for v in at)
+            with torch.enable_grad():
+                A = self.nominal.stage_jacobians(x, u, None)[0][0]
+        A = torch.eye(self.n_x, dtype=dt) if not isinstance(A, torch.Tensor) else A.detach().to(dt)
+        P = self.B_n_pinv
+        self.trust.expect_noise(torch.diagonal(P @ (S + A @ S @ A.T + W) @ P.T).numpy().copy())
 
     def _learn_smoothed(self, ok: bool, x, u, x_next) -> None:
         """Push the measured ``x_next`` into the feed and learn from every transition it completes: the
@@ -308,13 +346,13 @@ class LearnsResidual:
                 return False
             g, denom, w_phi = step
             W = W.numpy()
-        shrink, tau, dy, dd, rho, gain = 1.0, None, None, None, 0.0, 0.0
+        shrink, tau, dy, dd, kappa, rho, gain = 1.0, None, None, None, None, 0.0, 0.0
         if rule is not None:
             if rule.leverage and e.leverage is not None:
                 shrink = 1.0 + rule.leverage * float(e.leverage)
-            tau, dy, dd, rho, gain = as_array(rule.tau).copy(), rule.dy, rule.dd, rule.rho, rule.gain
+            tau, dy, dd, kappa, rho, gain = as_array(rule.tau).copy(), rule.dy, rule.dd, rule.kappa, rule.rho, rule.gain
         ok = kernels.observe(x_next.numpy(), e.nominal_next.numpy(), self.B_n_pinv.numpy(), w_phi, g, denom, W,
-                                   None if trust is None else e.predicted.numpy(), dy, dd, rho, gain, shrink, tau)
+                             None if trust is None else e.predicted.numpy(), dy, dd, kappa, rho, gain, shrink, tau)
         if not ok:
             return False
         if learner is not None:

@@ -22,7 +22,15 @@ the nominal model predict the plant better than the nominal model alone?":
   ``beta_i = sum rho^j d_i y_i / sum rho^j d_i^2``, clipped to [0, 1]. ``beta_i`` is the best
   one-step weight, but biased low when the predicted residual carries errors of its own (the
   errors-in-variables attenuation); every weight up to ``2 beta_i`` predicts no worse than the
-  nominal model one step ahead, so a ``gain`` in (1, 2) leans a little past ``beta_i``. With
+  nominal model one step ahead, so a ``gain`` in (1, 2) leans a little past ``beta_i``. Under
+  noise (:meth:`Trust.expect_noise`) ``beta_i`` is the posterior mean under a prior
+  ``beta_i ~ N(1, prior^2)`` taken as one pseudo-transition at the run's start and forgotten
+  with the transitions, ``(sum rho^j d_i y_i + rho^n kappa_i) / (sum rho^j d_i^2 + rho^n kappa_i)``
+  after ``n`` transitions, with ``kappa_i = v_i / prior^2`` and ``v_i`` the variance that the
+  noise alone (of the sensors, or of the plant itself) gives the measured ``y_i``: the first
+  noisy transitions of a run no longer drop a residual that the evidence does not condemn,
+  and after a few memories the weight rests on the measurements alone (a prior that stayed
+  held a small but harmful residual in; docs/benchmarks.md); without noise ``kappa = 0``. With
   ``leverage > 0`` the weight is further divided by ``1 + leverage * phi' P phi``, the
   readout's own covariance at the live features (large where the features leave the data the
   readout was fitted on).
@@ -62,6 +70,11 @@ from ..errors import ConfigError
 
 #: :class:`OneStepTrust`'s default ``gain`` (see the module docstring).
 DEFAULT_GAIN = 1.25
+
+#: :class:`OneStepTrust`'s default ``prior``: the width of the prior ``beta ~ N(1, prior^2)`` on its
+#: coefficient under sensor noise (the same width as the smoothing's prior on its input gain,
+#: :data:`mpc.smoothing.GAIN_PRIOR`).
+TRUST_PRIOR = 1.0
 
 #: A weight below this (nearly) drops its output's residual, one above ``1 - TRUST_OFF`` keeps it in
 #: full: a step whose every weight is below it planned with about the nominal model, and one with
@@ -132,6 +145,12 @@ class Trust:
     def extra(self) -> str:
         return f"init={self.init}, memory={self.memory}" + (", shared=True" if self.shared else "")
 
+    def expect_noise(self, variance) -> None:
+        """Take ``variance (n_d,)``, the variance that noise alone (of the sensors or of the plant)
+        gives each output's measured residual (:meth:`~mpc.models.learning.LearnsResidual.expect_noise`
+        forms it), for the runs started after it; ``None``: noise-free. Only the one-step rule uses it (see the module
+        docstring); the others pass it on to the one-step rule they hold."""
+
     def share(self, tau):
         """``tau`` itself, or with ``shared`` every entry its smallest (in place for an array, a new
         tensor otherwise): one weight for every output, so that no output's residual is dropped
@@ -171,8 +190,13 @@ class OneStepTrust(Trust):
     module docstring), times ``1 / (1 + leverage * phi' P phi)`` when ``leverage > 0``."""
 
     def __init__(self, *, init: float = 1.0, memory: float = 20.0, leverage: float = 0.0,
-                 gain: float = DEFAULT_GAIN, shared: bool = False) -> None:
+                 gain: float = DEFAULT_GAIN, shared: bool = False, prior: float | None = TRUST_PRIOR) -> None:
         super().__init__(init=init, memory=memory, shared=shared)
+        if prior is not None and (isinstance(prior, bool) or not isinstance(prior, (int, float))
+                                  or not 0.0 < prior < float("inf")):
+            raise ConfigError(f"trust_prior must be a finite number > 0 or None, got {prior!r}", field="trust_prior")
+        self.prior = None if prior is None else float(prior)
+        self.noise_var: np.ndarray | None = None
         if isinstance(gain, bool) or not isinstance(gain, (int, float)) or not 0.0 < gain < float("inf"):
             raise ConfigError(f"trust_gain must be a finite number > 0, got {gain!r}", field="trust_gain")
         self.gain = float(gain)
@@ -181,11 +205,27 @@ class OneStepTrust(Trust):
         self.leverage = float(leverage)
 
     def extra(self) -> str:
-        return super().extra() + f", gain={self.gain}, leverage={self.leverage}"
+        return super().extra() + f", gain={self.gain}, leverage={self.leverage}, prior={self.prior}"
+
+    def expect_noise(self, variance) -> None:
+        if variance is None:
+            self.noise_var = None
+            return
+        v = np.array(variance, dtype=float).reshape(-1)
+        if not (np.isfinite(v).all() and (v >= 0).all()):
+            raise ConfigError(f"the measured residual's noise variance must be finite and >= 0, got {v.tolist()}",
+                              field="measurement_noise")
+        self.noise_var = v
 
     def start(self, n_d: int, dtype: torch.dtype) -> torch.Tensor:
         self.dy = np.zeros(n_d)                                             # sum rho^j d y
         self.dd = np.zeros(n_d)                                             # sum rho^j d^2
+        v = self.noise_var
+        if v is not None and v.shape != (n_d,):
+            raise ConfigError(f"the measured residual's noise variance must be one per output ({n_d}), got "
+                              f"{v.shape[0]}", field="measurement_noise")
+        self.kappa = np.zeros(n_d) if v is None or self.prior is None else v / self.prior ** 2   # the prior's weight,
+        # forgotten with the transitions (times rho at each)
         return super().start(n_d, dtype)
 
     def weights(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
@@ -195,9 +235,11 @@ class OneStepTrust(Trust):
         self.dy += d * y
         self.dd *= self.rho
         self.dd += d * d
-        seen = self.dd > 0
+        self.kappa *= self.rho                                              # the prior, as old as the run
+        dy, dd = self.dy + self.kappa, self.dd + self.kappa                # beta ~ N(1, prior^2)
+        seen = dd > 0
         tau = as_array(self.tau).copy()
-        tau[seen] = np.clip(self.gain * self.dy[seen] / self.dd[seen], 0.0, 1.0)
+        tau[seen] = np.clip(self.gain * dy[seen] / dd[seen], 0.0, 1.0)
         if self.leverage and leverage is not None:
             tau /= 1.0 + self.leverage * float(leverage)
         t = torch.from_numpy(tau)
@@ -288,13 +330,17 @@ class BothTrust(Trust):
     rolls_out = True
 
     def __init__(self, *, init: float = 1.0, memory: float = 20.0, horizon: int = 20, grid: int = 11,
-                 leverage: float = 0.0, gain: float = DEFAULT_GAIN, shared: bool = False) -> None:
+                 leverage: float = 0.0, gain: float = DEFAULT_GAIN, shared: bool = False,
+                 prior: float | None = TRUST_PRIOR) -> None:
         super().__init__(init=init, memory=memory, shared=shared)
-        self.one_step = OneStepTrust(init=init, memory=memory, leverage=leverage, gain=gain)
+        self.one_step = OneStepTrust(init=init, memory=memory, leverage=leverage, gain=gain, prior=prior)
         self.over_horizon = HorizonTrust(init=init, memory=memory, horizon=horizon, grid=grid)
 
     def extra(self) -> str:
         return f"{self.one_step.extra()}, horizon={self.over_horizon.window.horizon}, grid={self.over_horizon.grid}"
+
+    def expect_noise(self, variance) -> None:
+        self.one_step.expect_noise(variance)
 
     def start(self, n_d: int, dtype: torch.dtype) -> torch.Tensor:
         self.one_step.start(n_d, dtype)
@@ -364,6 +410,9 @@ class CheckedTrust(Trust):
         return f"{self.inner!r}, horizon={self.window.horizon}, tolerance={self.tolerance}, spread={self.spread}" + \
             (", shared=True" if self.shared else "")
 
+    def expect_noise(self, variance) -> None:
+        self.inner.expect_noise(variance)
+
     def start(self, n_d: int, dtype: torch.dtype) -> torch.Tensor:
         self.inner.start(n_d, dtype)
         self.window.clear()
@@ -418,7 +467,7 @@ def _argmin_on_grid(taus: torch.Tensor, err: torch.Tensor) -> torch.Tensor:
 
 def make_trust(rule, *, init: float = 1.0, memory: float = 20.0, horizon: int = 20, leverage: float = 0.0,
                gain: float = DEFAULT_GAIN, grid: int = 11, shared: bool = False, weight=None,
-               tolerance: float = 0.1) -> Trust | None:
+               tolerance: float = 0.1, prior: float | None = TRUST_PRIOR) -> Trust | None:
     """A trust rule by name (``"horizon"``, ``"one_step"``, ``"both"``, ``"checked"``: the one-step rule
     checked in the state weight ``weight``; ``"off"`` or ``None``: none), or ``rule`` itself when it is
     a :class:`Trust` already."""
@@ -430,9 +479,10 @@ def make_trust(rule, *, init: float = 1.0, memory: float = 20.0, horizon: int = 
     if rule == TrustRule.HORIZON:
         return HorizonTrust(init=init, memory=memory, horizon=horizon, grid=grid, shared=shared)
     if rule == TrustRule.CHECKED:
-        return CheckedTrust(OneStepTrust(init=init, memory=memory, leverage=leverage, gain=gain, shared=shared),
+        return CheckedTrust(OneStepTrust(init=init, memory=memory, leverage=leverage, gain=gain, shared=shared,
+                                         prior=prior),
                             horizon=horizon, weight=weight, tolerance=tolerance)
     if rule == TrustRule.BOTH:
         return BothTrust(init=init, memory=memory, horizon=horizon, grid=grid, leverage=leverage, gain=gain,
-                         shared=shared)
-    return OneStepTrust(init=init, memory=memory, leverage=leverage, gain=gain, shared=shared)
+                         shared=shared, prior=prior)
+    return OneStepTrust(init=init, memory=memory, leverage=leverage, gain=gain, shared=shared, prior=prior)
