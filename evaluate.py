@@ -236,7 +236,11 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
         print("(pred. rmse: each step's prediction from the measured state against the true next state, so under "
               "sensor noise not even the oracle's is 0)")
     rf = metrics["recovered_fraction"]
-    print(f"recovered fraction: {'-' if rf is None else f'{rf:.3f}'}" + _yardstick_note(metrics))
+    note = _yardstick_note(metrics)
+    if not note and rf is not None and rf > 1.05 and sc.measurement_noise:
+        note = (" (above 1: under sensor noise the oracle plans from the same noisy measurements, so it bounds "
+                "nothing here; compare the costs)")
+    print(f"recovered fraction: {'-' if rf is None else f'{rf:.3f}'}" + note)
     for line in (trust_line(metrics["compensated"]), violation_line(metrics), worse_line(metrics)):
         if line:
             print(line)
@@ -256,6 +260,9 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
                  "the oracle lost) "
                  f"left out, where the compensated controller cost {t['no_yardstick_cost_ratio']:.3f} times the "
                  "nominal one" if t.get("no_yardstick_cost_ratio") is not None else "")
+              + ("; above 1 under sensor noise: the oracle plans from the same noisy measurements and bounds "
+                 "nothing, so compare the costs" if sc.measurement_noise and (t["recovered_fraction_mean"] or 0) > 1.05
+                 else "")
               + (f"; warning: {_loops(t['worse_than_nominal'])} cost more than the nominal controller"
                  if t.get("worse_than_nominal") else "")
               + "; per start: metrics.json")

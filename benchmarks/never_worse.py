@@ -79,7 +79,7 @@ def main(argv=None) -> int:
               f"{t['mostly_off']:>10} {t.get('violating_more_than_nominal', '-'):>10} "
               f"{_num(t['qp_per_step'], 2):>8} {_num(t['step_ms'], 2):>7}"
               + (f"  ({t['diverged']} loops diverged)" if t["diverged"] else "")
-              + (f"  (starts {t['no_yardstick']} without a yardstick left out: compensated "
+              + (f"  (starts {['x0' if i == -1 else i for i in t['no_yardstick']]} without a yardstick left out: compensated "
                  f"{t['no_yardstick_cost_ratio']:.3f} x nominal there)" if t.get("no_yardstick_cost_ratio") is not None
                  else ""))
     print(f"minimum over every run: {_num(min(worst) if worst else None, 3)}")

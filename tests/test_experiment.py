@@ -780,3 +780,34 @@ def test_a_scenario_module_in_the_working_directory_is_found_from_a_script_run_e
     with pytest.raises(UnknownNameError, match="cannot import module 'no_such_mod_here'"):
         get_scenario("no_such_mod_here:mine")
     sys.modules.pop("cwd_scenario_mod", None)
+
+
+@pytest.mark.parametrize("bad", [1.0, -0.1, float("nan"), "1%"])
+def test_a_scenarios_noise_is_a_fraction_checked_when_it_is_made_and_set(bad):
+    """A scenario's noise levels are fractions of each state's range in [0, 1), as the flags take them: a
+    percent given as 1, a negative or a non-number is refused at once, on the field and when set later."""
+    from dataclasses import replace
+
+    from mpc.experiment.scenarios import get_scenario
+    sc = get_scenario("physical")
+    for key in ("measurement_noise", "process_noise"):
+        with pytest.raises(ConfigError, match=rf"{key} must be a number in \[0, 1\)"):
+            replace(sc, **{key: bad})
+        with pytest.raises(ConfigError, match=key):
+            setattr(sc, key, bad)
+        assert getattr(sc, key) == 0.0                                   # the old value kept
+    with pytest.raises(ConfigError, match="has no state_range"):
+        replace(get_scenario("paper"), measurement_noise=0.01)
+
+
+def test_the_warning_of_an_oracle_that_lost_says_what_its_counters_show():
+    from types import SimpleNamespace
+
+    from mpc.experiment import ResultWarning
+    from mpc.experiment.pipeline import warn_if_no_gap
+    oracle = SimpleNamespace(sqp_iters=30, stats=SimpleNamespace(sqp_iterations=[30, 30, 4], solver_failures=0))
+    with pytest.warns(ResultWarning, match=r"\(0 QP failures; its SQP stopped at its cap of 30 iterations without "
+                                           r"settling on 2 of 3 steps"):
+        warn_if_no_gap(663.5, 707.0, "scenario s: ", oracle)
+    with pytest.warns(ResultWarning, match=r"\(look for QP failures in the log;"):
+        warn_if_no_gap(663.5, 707.0, "scenario s: ")

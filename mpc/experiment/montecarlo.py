@@ -262,13 +262,15 @@ def summarise(results: list[dict]) -> dict:
                           "compensated_cost_std": float(np.std(ok)) if ok else None,
                           "recovered_fraction_mean": float(np.mean(rf)) if rf else None,
                           "recovered_fraction_std": float(np.std(rf)) if rf else None})
+    named = lambda idx: "[" + ", ".join("x0" if i == PROTOCOL_STATE else str(i) for i in idx) + "]"   # x0: the protocol's
     lost = [i for i, why in unmeasured.items() if why == "lost"]
     close = [i for i, why in unmeasured.items() if why == "close"]
     if unmeasured:
-        reasons = [f"the oracle (MPC on the true plant) costs more than the nominal controller on {lost}"] * bool(lost) + \
-            [f"the nominal controller is within {100 * MIN_RELATIVE_GAP:g} % of the oracle on {close}"] * bool(close)
+        reasons = [f"the oracle (MPC on the true plant) costs more than the nominal controller on {named(lost)}"] * \
+            bool(lost) + [f"the nominal controller is within {100 * MIN_RELATIVE_GAP:g} % of the oracle on {named(close)}"] * \
+            bool(close)
         there = f"; there the compensated controller cost {np.mean(ratios):.3f} times the nominal one" if ratios else ""
-        warnings.warn(f"test states {list(unmeasured)} have no yardstick ({'; '.join(reasons)}), so their recovered fractions "
+        warnings.warn(f"test states {named(unmeasured)} have no yardstick ({'; '.join(reasons)}), so their recovered fractions "
                       f"are left out of the mean and minimum{there}", ResultWarning, stacklevel=2)
     mean = lambda key: float(np.mean([s[key] for s in per_state if s[key] is not None]))
     top = lambda vals: max((v for v in vals if v is not None), default=None)

@@ -678,9 +678,8 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
                                  jacobians=c.jacobians, shooting=c.shooting, learner=learner,
                                  u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64), trust=trust,
                                  input_gain_floor=c.input_gain_floor)
-    if sc.measurement_noise or sc.process_noise:                            # what the one-step trust weighs against
-        std = lambda level: level * np.asarray(sc.state_range, dtype=float) if level else None
-        model.expect_noise(std(sc.measurement_noise), std(sc.process_noise), at=(sc.x0, sc.u_rest))
+    if sc.measurement_noise:                                                # what the one-step trust weighs against:
+        model.expect_noise(sensor_noise(sc), at=(sc.x0, sc.u_rest))        # the sensors' noise (docs/benchmarks.md)
     if learner is not None and online_data(cfg, sc) == OnlineData.SMOOTHED:
         check_leverage(cfg, sc)                                             # scenario_for refused it already
         if windows is None and cfg.control.online_data is not None:
@@ -721,11 +720,28 @@ def missing_yardstick(nominal: float | None, oracle: float | None) -> str | None
     return "close" if abs(nominal - oracle) <= MIN_RELATIVE_GAP * abs(oracle) else "lost"
 
 
-def warn_if_no_gap(nominal: float, oracle: float, what: str = "") -> None:
+def _why_the_oracle_lost(ctrl) -> str:
+    """What the oracle controller ``ctrl``'s counters say of its run: its QP failures, and the steps
+    whose SQP stopped at its cap without settling."""
+    st = getattr(ctrl, "stats", None)
+    if st is None:
+        return "look for QP failures in the log"
+    iters, cap = list(st.sqp_iterations), getattr(ctrl, "sqp_iters", None)
+    capped = sum(i >= cap for i in iters) if cap and cap > 1 else 0
+    parts = [f"{st.solver_failures} QP failure{'s' * (st.solver_failures != 1)}"]
+    if iters and capped:
+        parts.append(f"its SQP stopped at its cap of {cap} iterations without settling on {capped} of "
+                     f"{len(iters)} steps (a plant whose input has no effect somewhere, such as a^1.5 at a = 0, "
+                     "makes the plans swing between iterations)")
+    return "; ".join(parts)
+
+
+def warn_if_no_gap(nominal: float, oracle: float, what: str = "", oracle_ctrl=None) -> None:
     """A :class:`ResultWarning` when the nominal controller is within :data:`MIN_RELATIVE_GAP` of the
     oracle, or when the oracle costs more than the nominal controller by more than that: MPC on the
-    true plant then did not work (its QPs failed, or it lost the plant), so neither can the
-    recovered fraction, whose yardstick it is (:func:`missing_yardstick`)."""
+    true plant then did not work (its QPs failed, its SQP did not settle, or it lost the plant), so
+    neither can the recovered fraction, whose yardstick it is (:func:`missing_yardstick`). With the
+    oracle's controller ``oracle_ctrl`` the warning says which of those its counters show."""
     why = missing_yardstick(nominal, oracle)
     if why == "close":
         warnings.warn(f"{what}the nominal controller is within {100 * MIN_RELATIVE_GAP:g} % of the oracle "
@@ -733,8 +749,8 @@ def warn_if_no_gap(nominal: float, oracle: float, what: str = "") -> None:
                       "fraction is mostly noise", ResultWarning, stacklevel=2)
     elif why == "lost":
         warnings.warn(f"{what}the oracle (MPC on the true plant) costs more than the nominal controller "
-                      f"({oracle:.4g} against {nominal:.4g}): it did not work here (look for QP failures in the "
-                      "log; a plant whose dynamics are singular or unbounded near the states the plans visit "
+                      f"({oracle:.4g} against {nominal:.4g}): it did not work here ({_why_the_oracle_lost(oracle_ctrl)}; "
+                      "a plant whose dynamics are singular or unbounded near the states the plans visit "
                       "defeats its linearisations), so the recovered fraction has no yardstick",
                       ResultWarning, stacklevel=2)
 
@@ -771,7 +787,7 @@ def baseline_gap(sc: Scenario, cfg: ExperimentConfig | None = None, x0=None) -> 
     for name in ("nominal", "oracle"):
         out[name] = run_closed_loop(sc.plant, getattr(b, name), x0, sc.steps, **noise(sc, evaluation_noise_seed(cfg.seed)))
     J = {n: t.cost for n, t in out.items()}
-    warn_if_no_gap(J["nominal"], J["oracle"], f"scenario {sc.name}: ")
+    warn_if_no_gap(J["nominal"], J["oracle"], f"scenario {sc.name}: ", b.oracle)
     ratio = J["nominal"] / J["oracle"] if J["oracle"] > 0 else None         # None: an oracle at no cost at all
     return {"nominal": J["nominal"], "oracle": J["oracle"], "ratio": ratio, "trajectories": out}
 
@@ -802,7 +818,7 @@ def evaluate(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | 
                                     **noise(sc, evaluation_noise_seed(cfg.seed)))   # the same noise for all three
         if progress is not None:
             progress.update(1)
-    warn_if_no_gap(out["nominal"].cost, out["oracle"].cost, f"scenario {sc.name}: ")
+    warn_if_no_gap(out["nominal"].cost, out["oracle"].cost, f"scenario {sc.name}: ", b.oracle)
     nom, comp = out["nominal"], out["compensated"]
     if not (nom.diverged or comp.diverged) and comp.cost > nom.cost:
         warnings.warn(f"scenario {sc.name}: the compensated controller cost {comp.cost:.2f}, more than the nominal "

@@ -159,6 +159,15 @@ class Scenario:
                 raise ShapeError(f"scenario {self.name!r}: state_range must be one finite number >= 0 per state, "
                                  f"not all 0, shape ({nx},), got {np.asarray(self.state_range).tolist()}")
             self.state_range = r.copy()
+        for key in ("measurement_noise", "process_noise"):               # fractions of state_range, as the flags
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not 0.0 <= float(v) < 1.0:
+                raise ConfigError(f"scenario {self.name!r}: {key} must be a number in [0, 1), a fraction of each "
+                                  f"state's range (0.01 for one percent), got {v!r}", field=key)
+            object.__setattr__(self, key, float(v))
+            if v and self.state_range is None:
+                raise ConfigError(f"scenario {self.name!r} has no state_range, so {key} cannot be scaled (it is a "
+                                  "fraction of each state's range)", field=key)
         self.state_names = tuple(self.state_names) or tuple(f"x{i}" for i in range(nx))
         self.input_names = tuple(self.input_names) or tuple(f"u{i}" for i in range(nu))
         if len(self.state_names) != nx or len(self.input_names) != nu:
