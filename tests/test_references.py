@@ -80,13 +80,18 @@ def test_summarise_counts_the_compensated_loops_that_left_the_state_bounds_more_
     assert "violating_more_than_nominal" not in summarise(results)
 
 
-def test_summarise_names_the_test_states_where_the_oracle_lost():
-    results = [
-        {"kind": "baseline", "scenario": "s", "state": 0, "seed": -1, "x0": [1.0], "nominal": 10.0, "oracle": 6.0},
-        {"kind": "baseline", "scenario": "s", "state": 1, "seed": -1, "x0": [2.0], "nominal": 20.0, "oracle": 3e9},
+def _beside_a_good_start(nominal: float, oracle: float, compensated: float) -> list[dict]:
+    """Start 0 (nominal 10, oracle 6, compensated 7: recovers 0.75) and start 1 with these costs, one seed."""
+    return [
+        {"kind": "baseline", "scenario": "s", "state": 0, "x0": [1.0], "nominal": 10.0, "oracle": 6.0},
+        {"kind": "baseline", "scenario": "s", "state": 1, "x0": [2.0], "nominal": nominal, "oracle": oracle},
         {"kind": "compensated", "scenario": "s", "state": 0, "seed": 0, "compensated": 7.0},
-        {"kind": "compensated", "scenario": "s", "state": 1, "seed": 0, "compensated": 15.0},
+        {"kind": "compensated", "scenario": "s", "state": 1, "seed": 0, "compensated": compensated},
     ]
+
+
+def test_summarise_names_the_test_states_where_the_oracle_lost():
+    results = _beside_a_good_start(20.0, 3e9, 15.0)
     with pytest.warns(ResultWarning, match=r"test states \[1\] have no yardstick \(the oracle .* on \[1\]\)"):
         out = summarise(results)
     assert out["no_yardstick"] == [1] and out["no_yardstick_cost_ratio"] == pytest.approx(15.0 / 20.0)
@@ -98,12 +103,7 @@ def test_summarise_names_the_test_states_where_the_oracle_lost():
 def test_summarise_leaves_a_start_whose_gap_is_within_one_percent_out_of_the_mean():
     """A 0.5 % gap: one compensated loop 2 % dearer than nominal reads -4 there, a whole-unit swing
     of the mean it is left out of; the count by costs still has it."""
-    results = [
-        {"kind": "baseline", "scenario": "s", "state": 0, "x0": [1.0], "nominal": 10.0, "oracle": 6.0},
-        {"kind": "baseline", "scenario": "s", "state": 1, "x0": [2.0], "nominal": 100.5, "oracle": 100.0},
-        {"kind": "compensated", "scenario": "s", "state": 0, "seed": 0, "compensated": 7.0},
-        {"kind": "compensated", "scenario": "s", "state": 1, "seed": 0, "compensated": 102.5},
-    ]
+    results = _beside_a_good_start(100.5, 100.0, 102.5)
     with pytest.warns(ResultWarning, match=r"within 1 % of the oracle on \[1\]"):
         out = summarise(results)
     assert out["states"][1]["recovered_fraction_mean"] == pytest.approx(-4.0)   # kept per start
@@ -115,12 +115,7 @@ def test_summarise_leaves_a_start_whose_gap_is_within_one_percent_out_of_the_mea
 def test_summarise_takes_a_start_at_the_reference_whose_costs_are_zero():
     """A start at rest on the reference: nominal and oracle cost 0, no yardstick and no cost ratio
     (nothing to divide by); the other start's figures stand."""
-    results = [
-        {"kind": "baseline", "scenario": "s", "state": 0, "x0": [1.0], "nominal": 10.0, "oracle": 6.0},
-        {"kind": "baseline", "scenario": "s", "state": 1, "x0": [0.0], "nominal": 0.0, "oracle": 0.0},
-        {"kind": "compensated", "scenario": "s", "state": 0, "seed": 0, "compensated": 7.0},
-        {"kind": "compensated", "scenario": "s", "state": 1, "seed": 0, "compensated": 0.0},
-    ]
+    results = _beside_a_good_start(0.0, 0.0, 0.0)
     with pytest.warns(ResultWarning, match=r"no yardstick"):
         out = summarise(results)
     assert out["no_yardstick"] == [1] and out["no_yardstick_cost_ratio"] is None
