@@ -86,6 +86,8 @@ BAD = [
     (["--trust-init", "1.5"], "--trust-init must be"),
     (["--trust-memory", "0.5"], "--trust-memory must be"),
     (["--trust-leverage", "-1"], "--trust-leverage must be"),
+    (["--trust-prior", "0"], "--trust-prior must be a finite number > 0"),
+    (["--trust-prior", "wide"], "--trust-prior must be a number"),
     (["--trust", "horizon", "--trust-leverage", "2"], "--trust-leverage weighs the 'one_step' trust"),
     (["--measurement-noise", "0.01", "--trust-leverage", "1"], "set --online-data measured with it"),
     (["--input-gain-floor", "-0.5"], "--input-gain-floor must be"),
