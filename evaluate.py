@@ -236,10 +236,7 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
         print("(pred. rmse: each step's prediction from the measured state against the true next state, so under "
               "sensor noise not even the oracle's is 0)")
     rf = metrics["recovered_fraction"]
-    note = _yardstick_note(metrics)
-    if not note and rf is not None and rf > 1.05 and sc.measurement_noise:
-        note = (" (above 1: under sensor noise the oracle plans from the same noisy measurements, so it bounds "
-                "nothing here; compare the costs)")
+    note = _yardstick_note(metrics) or (f" ({NOISY_ORACLE})" if _above_a_noisy_oracle(rf, sc) else "")
     print(f"recovered fraction: {'-' if rf is None else f'{rf:.3f}'}" + note)
     for line in (trust_line(metrics["compensated"]), violation_line(metrics), worse_line(metrics)):
         if line:
@@ -260,9 +257,7 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
                  "the oracle lost) "
                  f"left out, where the compensated controller cost {t['no_yardstick_cost_ratio']:.3f} times the "
                  "nominal one" if t.get("no_yardstick_cost_ratio") is not None else "")
-              + ("; above 1 under sensor noise: the oracle plans from the same noisy measurements and bounds "
-                 "nothing, so compare the costs" if sc.measurement_noise and (t["recovered_fraction_mean"] or 0) > 1.05
-                 else "")
+              + (f"; {NOISY_ORACLE}" if _above_a_noisy_oracle(t["recovered_fraction_mean"], sc) else "")
               + (f"; warning: {_loops(t['worse_than_nominal'])} cost more than the nominal controller"
                  if t.get("worse_than_nominal") else "")
               + "; per start: metrics.json")
@@ -288,6 +283,16 @@ def _has_test(path: Path) -> bool:
         return "test" in json.loads(path.read_text())
     except (OSError, ValueError):
         return False
+
+
+#: Said of a recovered fraction above 1 under sensor noise.
+NOISY_ORACLE = ("above 1: under sensor noise the oracle plans from the same noisy measurements, so it bounds nothing "
+                "here; compare the costs")
+
+
+def _above_a_noisy_oracle(fraction: float | None, sc) -> bool:
+    """Whether ``fraction`` is above 1 (by more than 0.05) on a scenario with sensor noise."""
+    return bool(sc.measurement_noise) and fraction is not None and fraction > 1.05
 
 
 def _yardstick_note(metrics: dict) -> str:

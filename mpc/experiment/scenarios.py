@@ -424,13 +424,8 @@ def get_scenario(name: str, *, horizon: int | None = None, steps: int | None = N
     if steps is not None:
         sc.steps = steps
     for key, val in (("measurement_noise", measurement_noise), ("process_noise", process_noise)):
-        if val is not None:
-            if not (val >= 0 and np.isfinite(val)):
-                raise ConfigError(f"{key} must be a finite number >= 0, got {val!r}", field=key)
-            setattr(sc, key, float(val))
-    if (sc.measurement_noise or sc.process_noise) and sc.state_range is None:
-        raise ConfigError(f"scenario {name!r} has no state_range, so noise cannot be scaled",
-                          field="measurement_noise" if sc.measurement_noise else "process_noise")
+        if val is not None:                                                # checked by the scenario, as its fields
+            setattr(sc, key, val)
     return sc
 
 
