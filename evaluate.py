@@ -28,7 +28,7 @@ from mpc.experiment import plotting
 from mpc.experiment.checkpoint import CheckpointError, load_checkpoint
 from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
 from mpc.experiment.config import ExperimentConfig, OneLineParser
-from mpc.experiment.montecarlo import jobs_for_test_set, run_jobs, summarise
+from mpc.experiment.montecarlo import MORE_VIOLATION, VIOLATION_FLOOR, jobs_for_test_set, run_jobs, summarise
 from mpc.experiment.pipeline import (
     CONTROLLERS,
     MIN_RELATIVE_GAP,
@@ -40,6 +40,7 @@ from mpc.experiment.pipeline import (
     evaluate,
     missing_yardstick,
     online_data,
+    outside_bounds_line,
     scenario_for,
     start_inputs,
 )
@@ -117,6 +118,9 @@ def show_gap(name: str, measurement_noise: float | None = None) -> int:
         sc = scenario_for(cfg)
     except EsnMpcError as err:
         return cli_config_error(PROG, err)
+    outside = outside_bounds_line(sc)
+    if outside:
+        print(outside)
     g = baseline_gap(sc, cfg)
     ratio = "-" if g["ratio"] is None else f"{g['ratio']:.4f}"
     print(f"scenario {name}: nominal cost {g['nominal']:.2f}, oracle cost {g['oracle']:.2f}, "
@@ -231,7 +235,7 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
             continue
         print(f"{n:<12} {m['cost']:>10.2f} {m['prediction_rmse']:>11.4f} {ms(m['step_ms_median']):>8} "
               f"{ms(m.get('sqp_iterations_mean')):>8} {ms(m['update_ms_median']):>10} {ms(m['prepare_ms_median']):>11}  "
-              f"{np.round(m['final_state'], 4).tolist()}")
+              f"{(np.round(m['final_state'], 4) + 0.0).tolist()}")                      # + 0.0: no -0.0
     if sc.measurement_noise:
         print("(pred. rmse: each step's prediction from the measured state against the true next state, so under "
               "sensor noise not even the oracle's is 0)")
@@ -243,24 +247,8 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
             print(line)
     if ns.test:
         t = metrics["test"]
-        more = t.get("violating_more_than_nominal")
-        fraction = "no start with a yardstick" if t["recovered_fraction_mean"] is None else \
-            f"{t['recovered_fraction_mean']:.3f} +- {t['recovered_fraction_std']:.3f}, min {t['recovered_fraction_min']:.3f}, " \
-            f"{t['recovered_fraction_pooled']:.3f} of the summed gap (each start weighed by its gap)"
-        print(f"test set ({len(t['states'])} unseen states x {t['seeds']} seeds): recovered fraction {fraction}"
-              + ("" if more is None else f"; {_loops(more)} left the state bounds more than the nominal one "
-                 f"(largest violation: compensated {_size(t.get('compensated_violation_max'))}, nominal "
-                 f"{_size(t.get('nominal_violation_max'))})")
-              + (f"; {_loops(t['diverged'])} diverged" if t["diverged"] else "")
-              + (("" if t["recovered_fraction_mean"] is None else " over the starts with a yardstick")
-                 + f"; {len(t['no_yardstick'])} without one (nominal within {100 * MIN_RELATIVE_GAP:g} % of the oracle, or "
-                 "the oracle lost) "
-                 f"left out, where the compensated controller cost {t['no_yardstick_cost_ratio']:.3f} times the "
-                 "nominal one" if t.get("no_yardstick_cost_ratio") is not None else "")
-              + (f"; {NOISY_ORACLE}" if _above_a_noisy_oracle(t["recovered_fraction_mean"], sc) else "")
-              + (f"; warning: {_loops(t['worse_than_nominal'])} cost more than the nominal controller"
-                 if t.get("worse_than_nominal") else "")
-              + "; per start: metrics.json")
+        for line in test_lines(t, sc):
+            print(line)
         for w in test_warnings:
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     if metrics["diverged"]:
@@ -304,6 +292,43 @@ def _yardstick_note(metrics: dict) -> str:
     how = f"is within {100 * MIN_RELATIVE_GAP:g} % of" if why == "close" else "costs less than"
     return (f" (no yardstick: the nominal controller {how} the oracle; "
             f"the compensated controller cost {J['compensated'] / J['nominal']:.3f} times the nominal one)")
+
+
+def test_lines(t: dict, sc) -> list[str]:
+    """What the test set's summary (``metrics["test"]``) says, a line each: the recovered fraction over
+    the starts with a yardstick; the starts without one, and what the compensated loops cost there;
+    the state bounds; the loops that diverged; a warning of its own for loops that cost more than
+    the nominal controller (counted by the costs, on every start)."""
+    n_runs = len(t["states"]) * t["seeds"]
+    head = f"test set ({len(t['states'])} unseen states x {t['seeds']} seeds): recovered fraction "
+    if t["recovered_fraction_mean"] is None:
+        head += "-: no start with a yardstick"
+    else:
+        head += (f"{t['recovered_fraction_mean']:.3f} +- {t['recovered_fraction_std']:.3f}, min "
+                 f"{t['recovered_fraction_min']:.3f}, {t['recovered_fraction_pooled']:.3f} of the summed gap (each start "
+                 f"weighed by its gap), over the {len(t['states']) - len(t['no_yardstick'])} starts with a yardstick")
+        if _above_a_noisy_oracle(t["recovered_fraction_mean"], sc):
+            head += f"; {NOISY_ORACLE}"
+    lines = [head]
+    if t["no_yardstick"]:
+        ratio = t.get("no_yardstick_cost_ratio")
+        lines.append(f"  {len(t['no_yardstick'])} starts without a yardstick (nominal within {100 * MIN_RELATIVE_GAP:g} % "
+                     "of the oracle, or the oracle lost), left out of those figures"
+                     + ("" if ratio is None else f": there the compensated controller cost {ratio:.3f} times the "
+                        "nominal one"))
+    more = t.get("violating_more_than_nominal")
+    if more is not None:
+        lines.append(f"  state bounds, every start: {_loops(more)} of {n_runs} left them by more than the nominal loop "
+                     f"from the same start (by {100 * MORE_VIOLATION:g} % of it and {100 * VIOLATION_FLOOR:g} % of the "
+                     f"bounded states' scale); largest violation: compensated "
+                     f"{_size(t.get('compensated_violation_max'))}, nominal {_size(t.get('nominal_violation_max'))}")
+    if t["diverged"]:
+        lines.append(f"  {_loops(t['diverged'])} diverged")
+    if t.get("worse_than_nominal"):
+        lines.append(f"warning: on the test set {t['worse_than_nominal']} of {n_runs} compensated loops cost more than "
+                     "the nominal controller from the same start (metrics.json: compensated_over_nominal per start)")
+    lines.append("  per start: metrics.json")
+    return lines
 
 
 def _loops(n: int) -> str:

@@ -40,6 +40,7 @@ from mpc.experiment.pipeline import (
     input_gains,
     learn_over_episodes,
     online_data,
+    outside_bounds_line,
     scenario_for,
     smoothing_windows,
     start_inputs,
@@ -133,6 +134,9 @@ def main(argv=None) -> int:
         run_dir = new_run_dir(Path(ns.runs_root), f"{name}-s{cfg.seed}", ns.run_dir, ns.overwrite)
     except EsnMpcError as err:
         return cli_config_error(PROG, err)
+    outside = outside_bounds_line(sc)
+    if outside:
+        print(outside)
     with limited_threads(ns.threads):
         return train(cfg, sc, run_dir, Path(ns.runs_root), split)
 
@@ -228,9 +232,9 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
         if sc.measurement_noise else ""
     if cfg.excitation:
         drawn += " (the nominal controller with the dither added, so not evaluate.py's nominal cost)"
-    print(f"phase 1 cost {traj.cost:.2f}{drawn}; residual rms {zero_rmse:.4f}; ESN train rmse {train_rmse:.4f}; "
+    print(f"phase 1 cost {traj.cost:.2f}{drawn}; residual rms {zero_rmse:.4g}; ESN train rmse {train_rmse:.4g}; "
           f"held-out rmse ({T - split} steps after {split}{' of the record from x0' if len(trajs) > 1 else ''}) "
-          f"{heldout:.4f}, against {heldout_zero:.4f} for predicting no residual")
+          f"{heldout:.4g}, against {heldout_zero:.4g} for predicting no residual")
     if heldout_zero < 0.1 * zero_rmse:
         print(f"note: the held-out steps barely move (their residual rms is {heldout_zero:.2g}, against {zero_rmse:.2g} "
               "over the record), so the held-out rmse says little about the fit: the record settled before "

@@ -296,6 +296,18 @@ def test_the_scenarios_probe_step_takes_an_input_inside_the_bounds():
     assert made.plant.stage(torch.zeros(2, dtype=f64), torch.ones(1, dtype=f64)).shape == (2,)
 
 
+def test_starts_outside_the_state_bounds_are_named_and_the_scripts_warn_of_them():
+    from mpc.experiment.pipeline import outside_bounds_line
+    sc = physical()
+    assert sc.starts_outside_bounds() == [] and outside_bounds_line(sc) is None      # no state bounds
+    sc = replace(sc, settings=replace(sc.settings, x_min=np.array([-9.0, -np.inf]), x_max=np.array([9.0, 20.0])),
+                 test_x0=[np.array([0.0, 25.0]), np.array([1.0, 1.0])])
+    assert sc.starts_outside_bounds() == ["x0: position s = 10 > x_max 9", "test_x0[0]: velocity v = 25 > x_max 20"]
+    line = outside_bounds_line(sc)
+    assert line.startswith("warning: scenario physical: 2 starts outside the MPC's (soft) state bounds")
+    assert "test_x0[0]: velocity v = 25 > x_max 20" in line
+
+
 def test_a_scenario_factory_that_needs_arguments_is_named_so(tmp_path, monkeypatch):
     (tmp_path / "needs_args_mod.py").write_text("def held(y):\n    return y\n")
     monkeypatch.syspath_prepend(str(tmp_path))

@@ -100,6 +100,19 @@ def test_summarise_names_the_test_states_where_the_oracle_lost():
     assert [st["yardstick"] for st in out["states"]] == [True, False]
 
 
+def test_summarise_gives_no_per_start_fraction_where_the_oracle_lost():
+    """Nominal 450, oracle 1350, compensated 730 (62 % dearer than nominal): the fraction's formula
+    gives +0.31 there, a gain that is a loss. The start gives no fraction, and its cost ratio says it."""
+    results = _beside_a_good_start(450.0, 1350.0, 730.0)
+    with pytest.warns(ResultWarning, match="no yardstick"):
+        out = summarise(results)
+    lost = out["states"][1]
+    assert lost["recovered_fraction_mean"] is None and lost["recovered_fraction_std"] is None
+    assert lost["compensated_over_nominal"] == pytest.approx(730.0 / 450.0)
+    assert out["states"][0]["compensated_over_nominal"] == pytest.approx(0.7)
+    assert out["worse_than_nominal"] == 1
+
+
 def test_summarise_leaves_a_start_whose_gap_is_within_one_percent_out_of_the_mean():
     """A 0.5 % gap: one compensated loop 2 % dearer than nominal reads -4 there, a whole-unit swing
     of the mean it is left out of; the count by costs still has it."""

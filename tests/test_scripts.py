@@ -378,12 +378,18 @@ def test_evaluate_test_set_mode(tmp_path):
     assert len(t["states"]) == 8 and t["seeds"] == 2
     for name in ("nominal", "compensated", "oracle"):                  # steps after the first were prepared
         assert m[name]["prepared_steps"] == 11 and m[name]["prepare_ms_median"] > 0
-    assert all(np.isfinite(st["recovered_fraction_mean"]) for st in t["states"])
+    from mpc.experiment.pipeline import missing_yardstick
+    lost = [st for st in t["states"] if missing_yardstick(st["nominal_cost"], st["oracle_cost"]) == "lost"]
+    assert all(st["recovered_fraction_mean"] is None for st in lost)
+    assert all(np.isfinite(st["recovered_fraction_mean"]) for st in t["states"] if st not in lost)
+    assert all(np.isclose(st["compensated_over_nominal"], st["compensated_cost_mean"] / st["nominal_cost"])
+               for st in t["states"])
     measured = [st for st in t["states"] if st["yardstick"]]              # 12 steps: some gaps within 1 %
     assert len(measured) == 8 - len(t["no_yardstick"])
     assert (t["recovered_fraction_mean"] is None) == (not measured)
     if t["no_yardstick"]:
-        assert "without one (nominal within 1 % of the oracle" in res.stdout
+        assert "starts without a yardstick (nominal within 1 % of the oracle" in res.stdout
+    assert ("warning: on the test set" in res.stdout) == bool(t["worse_than_nominal"])
     assert (tmp_path / "runs" / "ts" / "test_set.png").is_file()
 
 

@@ -218,11 +218,14 @@ def summarise(results: list[dict]) -> dict:
     (loops that diverged are counted in ``diverged`` and left out of the means) and, where the
     MPC has state bounds, the largest violations of them (:func:`mpc.loop.bound_violation`).
 
-    Per state: each seed's compensated cost (``None`` where it diverged) beside the means.
+    Per state: each seed's compensated cost (``None`` where it diverged) beside the means, and the
+    compensated loops' mean cost over the nominal loop's (``compensated_over_nominal``; below 1: the
+    learned model helped there, whatever the oracle did).
     A start has a yardstick where the oracle beats the nominal controller by more than
     :data:`~mpc.experiment.pipeline.MIN_RELATIVE_GAP` (:func:`~mpc.experiment.pipeline.missing_yardstick`). Elsewhere its
     fractions are kept per state but left out of the overall mean, spread and minimum (one start
-    with a 0.5 % gap would otherwise swing them by whole units), and named in ``no_yardstick``
+    with a 0.5 % gap would otherwise swing them by whole units), and ``None`` where the oracle lost
+    (its negative gap flips their sign: a loop worse than the nominal one would show a gain), and named in ``no_yardstick``
     with the compensated loops' mean cost over the nominal one's there (``no_yardstick_cost_ratio``);
     ``worse_than_nominal`` counts by the costs on every start. ``recovered_fraction_pooled`` is the
     share of the summed gap closed over those starts, ``sum (J_nom - J_comp) / sum (J_nom - J_oracle)``
@@ -240,11 +243,11 @@ def summarise(results: list[dict]) -> dict:
         diverged += sum(c is None for c in comp) + (base[i]["nominal"] is None) + (base[i]["oracle"] is None)
         inf = lambda v: np.inf if v is None else v
         rf = [recovered_fraction(inf(base[i]["nominal"]), inf(c), inf(base[i]["oracle"])) for c in comp]
-        rf = [v for v in rf if v is not None]
+        why = missing_yardstick(base[i]["nominal"], base[i]["oracle"])
+        rf = [v for v in rf if v is not None] if why != "lost" else []     # a lost oracle flips its sign
         ok = [c for c in comp if c is not None]
         if base[i]["nominal"] is not None:                                # by the costs: a fraction's sign
-            worse += sum(c > base[i]["nominal"] for c in ok)               # flips where the oracle lost
-        why = missing_yardstick(base[i]["nominal"], base[i]["oracle"])
+            worse += sum(c > base[i]["nominal"] for c in ok)
         if why is None:
             all_rf += rf
             closed += sum(base[i]["nominal"] - c for c in ok)
@@ -260,6 +263,8 @@ def summarise(results: list[dict]) -> dict:
                           "seeds": [r["seed"] for r in runs], "compensated_costs": comp,
                           "compensated_cost_mean": float(np.mean(ok)) if ok else None,
                           "compensated_cost_std": float(np.std(ok)) if ok else None,
+                          "compensated_over_nominal": float(np.mean(ok)) / base[i]["nominal"]
+                          if ok and base[i]["nominal"] is not None and base[i]["nominal"] > 0 else None,
                           "recovered_fraction_mean": float(np.mean(rf)) if rf else None,
                           "recovered_fraction_std": float(np.std(rf)) if rf else None})
     named = lambda idx: "[" + ", ".join("x0" if i == PROTOCOL_STATE else str(i) for i in idx) + "]"   # x0: the protocol's

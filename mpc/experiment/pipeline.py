@@ -88,6 +88,18 @@ def scenario_for(cfg: ExperimentConfig) -> Scenario:
     return sc
 
 
+def outside_bounds_line(sc: Scenario) -> str | None:
+    """A warning line naming the scenario's starts that lie outside the MPC's state bounds
+    (:meth:`Scenario.starts_outside_bounds`), or ``None``: the bounds are soft, so the loops run, but
+    each begins by leaving them, and its cost and violations say more of the start than of the
+    controller."""
+    out = sc.starts_outside_bounds()
+    if not out:
+        return None
+    return (f"warning: scenario {sc.name}: {len(out)} start{'s' * (len(out) > 1)} outside the MPC's (soft) state "
+            f"bounds, whose loops begin by leaving them: {'; '.join(out)}")
+
+
 def check_leverage(cfg: ExperimentConfig, sc: Scenario) -> None:
     """Refuse ``trust_leverage`` where the online learner learns from smoothed targets."""
     if cfg.control.trust_leverage and online_data(cfg, sc) == OnlineData.SMOOTHED:

@@ -220,6 +220,24 @@ class Scenario:
             object.__setattr__(self, "_checked", True)
             raise
 
+    def starts_outside_bounds(self) -> list[str]:
+        """Each start (``x0``, ``train_x0[i]``, ``test_x0[i]``) outside the MPC's state bounds, with the
+        states it leaves them on: ``["x0: r = 0.8 > x_max 0.5", ...]`` (empty where none is, or without
+        bounds). The bounds are soft, so such a start is allowed; its loops begin by leaving them."""
+        nx = self.plant.n_x
+        lo, hi = (np.broadcast_to(np.asarray(np.inf * sgn if b is None else b, dtype=float), (nx,))
+                  for b, sgn in ((self.settings.x_min, -1), (self.settings.x_max, 1)))
+        out = []
+        for what, x in [("x0", self.x0)] + [(f"train_x0[{i}]", x) for i, x in enumerate(self.train_x0)] + \
+                [(f"test_x0[{i}]", x) for i, x in enumerate(self.test_x0)]:
+            x = np.asarray(x, dtype=float)
+            parts = [f"{self.state_names[i]} = {x[i]:.4g} {'<' if x[i] < lo[i] else '>'} "
+                     f"{'x_min' if x[i] < lo[i] else 'x_max'} {lo[i] if x[i] < lo[i] else hi[i]:.4g}"
+                     for i in range(nx) if x[i] < lo[i] or x[i] > hi[i]]
+            if parts:
+                out.append(f"{what}: {', '.join(parts)}")
+        return out
+
     def training_states(self, which: str = "x0") -> list[np.ndarray]:
         """``"x0"``: the initial state alone (the paper's protocol); ``"all"``: ``x0`` and ``train_x0``."""
         if TrainStates.parse("train_states", which) == TrainStates.X0:
