@@ -289,8 +289,10 @@ def _yardstick_note(metrics: dict) -> str:
     why = missing_yardstick(J["nominal"], J["oracle"])
     if metrics["recovered_fraction"] is None or why is None:
         return ""
-    how = f"is within {100 * MIN_RELATIVE_GAP:g} % of" if why == "close" else "costs less than"
-    return (f" (no yardstick: the nominal controller {how} the oracle; "
+    how = (f"is within {100 * MIN_RELATIVE_GAP:g} % of the oracle" if why == "close" else
+           "costs less than the oracle: the MPC's design fails on the true plant from this start, so a model closer "
+           "to it can cost more")
+    return (f" (no yardstick: the nominal controller {how}; "
             f"the compensated controller cost {J['compensated'] / J['nominal']:.3f} times the nominal one)")
 
 

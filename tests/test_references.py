@@ -92,7 +92,7 @@ def _beside_a_good_start(nominal: float, oracle: float, compensated: float) -> l
 
 def test_summarise_names_the_test_states_where_the_oracle_lost():
     results = _beside_a_good_start(20.0, 3e9, 15.0)
-    with pytest.warns(ResultWarning, match=r"test states \[1\] have no yardstick \(the oracle .* on \[1\]\)"):
+    with pytest.warns(ResultWarning, match=r"test states \[1\] have no yardstick \(the oracle .* on \[1\]: from there the MPC.s design"):
         out = summarise(results)
     assert out["no_yardstick"] == [1] and out["no_yardstick_cost_ratio"] == pytest.approx(15.0 / 20.0)
     assert out["recovered_fraction_mean"] == pytest.approx((10 - 7) / 4)  # state 1 left out of the mean

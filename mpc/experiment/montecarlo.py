@@ -271,7 +271,9 @@ def summarise(results: list[dict]) -> dict:
     lost = [i for i, why in unmeasured.items() if why == "lost"]
     close = [i for i, why in unmeasured.items() if why == "close"]
     if unmeasured:
-        reasons = [f"the oracle (MPC on the true plant) costs more than the nominal controller on {named(lost)}"] * \
+        reasons = [f"the oracle (MPC on the true plant) costs more than the nominal controller on {named(lost)}: "
+                   "from there the MPC's design (horizon, weights, bounds) fails on the true plant, so a model "
+                   "closer to it can cost more; check it with evaluate.py --gap and the oracle's loops"] * \
             bool(lost) + [f"the nominal controller is within {100 * MIN_RELATIVE_GAP:g} % of the oracle on {named(close)}"] * \
             bool(close)
         there = f"; there the compensated controller cost {np.mean(ratios):.3f} times the nominal one" if ratios else ""
