@@ -24,7 +24,9 @@ runs with the code hot in the caches). Per step:
 torch path (the reference of the compiled call), in the same interleaved run.
 ``--with-learn-after-input`` adds each default controller with ``learn_after_input`` (the model
 learns after the input is out, so measurement to input is the prepared QP's solve), in the same
-interleaved run. ``--with-jacobians-ahead`` adds each with ``jacobians_ahead`` (the Jacobians
+interleaved run. ``--with-fold-ahead`` adds each with ``fold_ahead`` (the readout's products
+prepared for the readout the update will give; measurement to input is the update and the
+finishing from ``s`` alone, the condensing and the solve). ``--with-jacobians-ahead`` adds each with ``jacobians_ahead`` (the Jacobians
 prepared with the readout before the update; measurement to input is the update, the offsets,
 the QP's linear term and its solve). ``--with-previous`` adds the previous default controller (300 units, degree 3, spectral
 radius 1, leak rate 0.4, zero start, washout 10, cross-validated ridge, single shooting,
@@ -128,7 +130,7 @@ class Loop:
             self.rows.append((feedback, 0.0 if late else self.update_ms, 0.5 * (before + after), self.update_ms))
         x_pred = model(y, u)
         model.expect(y, u)
-        early = ctrl.jacobians_ahead                            # prepared before the model learns
+        early = ctrl.prepares_before_learning                   # prepared before the model learns
         if early and self.k + 1 < self.sc.steps:
             ctrl.prepare(x_pred)
         x_next = self.sc.plant.stage(self.x, u)
@@ -168,6 +170,9 @@ def main() -> None:
     p.add_argument("--with-jacobians-ahead", action="store_true",
                    help="add each default controller with jacobians_ahead (the readout folded into the Jacobians "
                         "before the measurement, the offsets formed again after the update), in the same run")
+    p.add_argument("--with-fold-ahead", action="store_true",
+                   help="add each default controller with fold_ahead (the readout's products formed before the "
+                        "measurement for the readout its RLS update will give), in the same run")
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="settings of the default rows")
     ns = p.parse_args()
     extra = overrides_from_strings(ns.set)
@@ -180,6 +185,9 @@ def main() -> None:
                 if ns.with_learn_after_input:
                     loops.append(Loop(f"{backend} learn late {n}",
                                       base.replace(reservoir_size=n, **(extra | {"learn_after_input": True}))))
+                if ns.with_fold_ahead:
+                    loops.append(Loop(f"{backend} fold ahead {n}",
+                                      base.replace(reservoir_size=n, **(extra | {"fold_ahead": True}))))
                 if ns.with_jacobians_ahead:
                     loops.append(Loop(f"{backend} jac. ahead {n}",
                                       base.replace(reservoir_size=n, **(extra | {"jacobians_ahead": True}))))

@@ -32,7 +32,13 @@ loads the QP too, but the model learns from the measurement before the call as u
 and the call forms the stages' offsets again from the readout as it is now
 (:meth:`~mpc.models.CompensatedModel.fresh_offsets`) and hands the QP only those
 (``load_offsets``, where the QP has it): each plan predicts with the new readout
-along slopes of the one before.
+along slopes of the one before. With ``fold_ahead`` the preparation also forms the readout's
+products over the features, with the readout before the measurement and the gain of the RLS
+update the measurement completes (``W <- W + s g'``), and the call the updated readout's from
+them and ``s``: the same plan as the default's, to rounding, with no work after the measurement
+that grows with the reservoir (:meth:`~mpc.models.CompensatedModel.prepare_linearization`).
+Both ``jacobians_ahead`` and ``fold_ahead`` prepare before the model learns from the
+measurement, as a real-time loop runs (:attr:`MPCController.prepares_before_learning`).
 
 The torch/numpy crossing happens once per iteration, in ``_solve_qp`` (and
 ``_load`` for a prepared step).
@@ -143,6 +149,11 @@ class MPCController:
             measurement) form only the offsets again, from the readout as it is then, so that the
             feedback is the offsets, the QP's linear term and its solve; needs a model with
             ``fresh_offsets`` (:class:`~mpc.models.CompensatedModel`), not with ``learn_after_input``.
+        fold_ahead: with ``prepare_ahead``, let the preparation, which then runs before the model
+            learns from the measurement, form the readout's products over the features for the readout
+            as the measurement will update it (see above); needs a model whose preparation takes
+            ``ahead`` (:class:`~mpc.models.CompensatedModel`), not with ``learn_after_input`` or
+            ``jacobians_ahead``.
         name: what the controller's log messages call it (default: its model's class name).
 
     Shape:
@@ -152,7 +163,8 @@ class MPCController:
     def __init__(self, model: DynamicsModel, settings: MPCSettings, reference, *, sqp_iters: int = 1,
                  sqp_tol: float = 0.0, sqp_rel_tol: float = 0.0, terminal_model: LinearModel | None = None,
                  qp: QP | None = None, fallback=None, prepare_ahead: bool = False, dither=None,
-                 learn_after_input: bool = False, jacobians_ahead: bool = False, name: str | None = None) -> None:
+                 learn_after_input: bool = False, jacobians_ahead: bool = False, fold_ahead: bool = False,
+                 name: str | None = None) -> None:
         if isinstance(sqp_iters, bool) or not isinstance(sqp_iters, int) or sqp_iters < 1:
             raise ConfigError(f"sqp_iters must be an int >= 1, got {sqp_iters!r}", field="sqp_iters")
         for what, tol in (("sqp_tol", sqp_tol), ("sqp_rel_tol", sqp_rel_tol)):
@@ -189,6 +201,19 @@ class MPCController:
         if why:
             raise ConfigError(why, field="jacobians_ahead")
         self.jacobians_ahead = jacobians_ahead
+        if not isinstance(fold_ahead, bool):
+            raise ConfigError(f"fold_ahead must be a bool, got {fold_ahead!r}", field="fold_ahead")
+        if fold_ahead and (learn_after_input or jacobians_ahead):
+            why = (f"fold_ahead and {'learn_after_input' if learn_after_input else 'jacobians_ahead'} exclude each "
+                   "other (each folds the readout in its own way)")
+        elif fold_ahead and not prepare_ahead:
+            why = "fold_ahead forms the readout's products in the preparation, so it needs prepare_ahead=True"
+        elif fold_ahead and not hasattr(model, "_products_ahead"):
+            why = (f"fold_ahead needs a model whose preparation forms the readout's products (a CompensatedModel); "
+                   f"{type(model).__name__} does not")
+        if why:
+            raise ConfigError(why, field="fold_ahead")
+        self.fold_ahead = fold_ahead
         if qp is None:
             lin = terminal_model or (model if isinstance(model, LinearModel) else None)
             P_f = terminal_weight(settings, *(() if lin is None else (lin.A.numpy(), lin.B.numpy())))
@@ -311,6 +336,13 @@ class MPCController:
             if counters is not None:
                 model.stats = counters
 
+    @property
+    def prepares_before_learning(self) -> bool:
+        """Whether :meth:`prepare` must run before the model learns from the next measurement
+        (``jacobians_ahead``, ``fold_ahead``: it uses the readout), as :func:`mpc.run_closed_loop` then
+        orders the step."""
+        return self.jacobians_ahead or self.fold_ahead
+
     def prepare(self, x_guess: torch.Tensor | None = None) -> bool:
         """Do ahead of the next measurement what of the next step does not need it.
 
@@ -344,7 +376,7 @@ class MPCController:
             return False
         lin = offsets = None
         try:
-            part = self.model.prepare_linearization(x, U.to(x.dtype), X)
+            part = self.model.prepare_linearization(x, U.to(x.dtype), X, **({"ahead": True} if self.fold_ahead else {}))
             if (self.learn_after_input or self.jacobians_ahead) and not isinstance(part, Linearization):
                 stages, part = part, self.model.finish_linearization(part)  # the readout as it is now
                 if self.jacobians_ahead:

@@ -19,8 +19,8 @@ from it after the input is out:
 
 so the time from a measurement to its input is step_ms alone (the last
 transition is learned from after the loop). A controller with ``jacobians_ahead``
-is prepared before the model learns from the measurement, and the model learns
-before the next call as usual:
+or ``fold_ahead`` (``prepares_before_learning``) is prepared before the model learns
+from the measurement, and the model learns before the next call as usual:
 
     u_k = controller(y_k);  model.expect(y_k, u_k);  controller.prepare(x̂_{k+1});
     x_{k+1} = plant(x_k, u_k), y_{k+1} = measure(x_{k+1});  model.observe(y_k, u_k, y_{k+1})
@@ -218,7 +218,7 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     w = controller.qp.weights
     ahead = controller.prepare_ahead
     late = getattr(controller, "learn_after_input", False)             # observe after the input is out
-    early = getattr(controller, "jacobians_ahead", False)              # prepare before the model learns
+    early = getattr(controller, "prepares_before_learning", False)     # prepare before the model learns
     pending = None                                                     # (y_k, u_k, y_k+1) not yet learned
     y = measure(0, x)
     ys = [y]

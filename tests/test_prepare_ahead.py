@@ -477,3 +477,102 @@ def test_condensed_load_offsets_is_a_load_with_the_new_offsets(compiled, monkeyp
         qp.load(bad, B, c, r)
     with pytest.raises(SolverFailure, match="load_offsets needs stage models loaded first"):   # not the stale A
         qp.load_offsets(c1)
+
+
+def test_the_products_formed_ahead_give_the_updated_readouts_finishing():
+    """``W0 + s g'``'s finishing from the products of ``[W0; g]`` formed before ``s`` is known equals the
+    finishing of the updated readout itself (the reference, :func:`~mpc.models.kernels.finish`), and the
+    bitwise check of the update tells that readout from any other."""
+    from mpc.models import kernels
+    model = _compensated(shooting="multiple", jacobians="analytic")
+    gen = torch.Generator().manual_seed(11)
+    x0, U, X = (torch.randn(*s, generator=gen, dtype=f64) for s in ((2,), (7, 1), (8, 2)))
+    rec = model.prepare_linearization(x0, U, X)
+    W0 = model.esn.w_out.numpy().copy()
+    g = torch.randn(W0.shape[1], generator=gen, dtype=f64).numpy()
+    s = np.array([0.3, -0.7])
+    W1 = W0.copy()
+    W1 += np.multiply.outer(s, g)                                     # as the RLS correction forms it
+    assert kernels.updated_by(W1, W0, s, g) and not kernels.updated_by(W1, W0, 1.001 * s, g)
+    assert not kernels.updated_by(W0, W0, s, g) and kernels.updated_by(W0, W0, None, None)
+    d0, inner0 = kernels.ahead_products(rec.Phi.numpy(), W0, g, rec.dphi.numpy())
+    b = model.residual_bound.numpy()
+    sign, floor = (t.numpy() for t in model._gain_floor) if model.input_gain_floor is not None else (None, None)
+    rest = (rec.nom.numpy(), model.B_n.numpy(), b)
+    tail = (rec.f.M.numpy(), rec.xu.numpy(), sign, floor)
+    after = kernels.finish_after(d0, inner0, s, *rest, *tail)
+    ref = kernels.finish(rec.Phi.numpy(), W1, *rest, rec.dphi.numpy(), *tail)
+    for a, r in zip(after[:4], ref[:4]):
+        np.testing.assert_allclose(a, r, rtol=1e-12, atol=1e-12)
+    assert after[4] == ref[4]
+    still = kernels.finish_after(*kernels.ahead_products(rec.Phi.numpy(), W0, None, rec.dphi.numpy()), None, *rest, *tail)
+    for a, r in zip(still[:4], kernels.finish(rec.Phi.numpy(), W0, *rest, rec.dphi.numpy(), *tail)[:4]):
+        np.testing.assert_allclose(a, r, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("jacobians", ["autograd", "analytic"])
+def test_fold_ahead_plans_as_the_default_and_finishes_from_the_products_formed_ahead(jacobians):
+    """A learning loop with ``fold_ahead``: prepared before each update, called after it, every call
+    finished from the products formed ahead (the readout checked to be the prepared one plus the
+    update), and the inputs those of the default controller to rounding."""
+    from mpc.models.compensated import CompensatedModel
+    sc = get_scenario("physical", horizon=8, steps=12)
+    settings = MPCSettings(horizon=8, u_min=-20.0, u_max=20.0, backend="daqp")
+    runs, used = {}, []
+    for ahead in (False, True):
+        torch.manual_seed(4)                                            # the same readout and live state
+        model = _compensated(shooting="multiple", jacobians=jacobians)
+        model.learner = model.esn.make_rls(None)
+        ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal, prepare_ahead=True,
+                             fold_ahead=ahead)
+        assert ctrl.prepares_before_learning == ahead
+        real = model._ahead_s
+        model._ahead_s = lambda rec, W, real=real: (used.append(rec.ahead is not None and real(rec, W) is not None),
+                                                     real(rec, W))[1]
+        runs[ahead] = run_closed_loop(sc.plant, ctrl, sc.x0, 12)
+        assert runs[ahead].stats["prepared_steps"] == 11 and runs[ahead].stats["rls_updates"] == 12
+    assert isinstance(model, CompensatedModel)
+    assert used[:11] == [False] * 11 and used[11:] == [True] * 11          # the default forms nothing ahead
+    np.testing.assert_allclose(runs[True].u, runs[False].u, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(runs[True].x, runs[False].x, rtol=0, atol=1e-10)
+
+
+def test_fold_ahead_falls_back_to_the_whole_fold_when_the_readout_changed_otherwise():
+    """A readout changed after the preparation by anything but the pending update is folded in whole."""
+    sc = get_scenario("physical", horizon=8)
+    settings = MPCSettings(horizon=8, u_min=-20.0, u_max=20.0, backend="daqp")
+    model = _compensated(shooting="multiple", jacobians="analytic")
+    ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal, prepare_ahead=True,
+                         fold_ahead=True)
+    ctrl(torch.tensor([3.0, -1.0], dtype=f64))
+    U = torch.cat([ctrl.plan[1:], ctrl.plan[-1:]])
+    X = torch.cat([ctrl.states[1:], ctrl.states[-1:]])
+    guess = torch.tensor([2.5, -1.6], dtype=f64)
+    rec = model.prepare_linearization(guess, U, X, ahead=True)
+    assert rec.ahead is not None and rec.ahead[1] is None                # no update pending: W's products only
+    model.esn.w_out.mul_(1.2)                                            # not an RLS update
+    assert model._ahead_s(rec, model.esn.w_out.numpy()) is None
+    lin = model.finish_linearization(rec)
+    ref = model.linearize(guess, U, X)
+    for a, r in ((lin.A, ref.A), (lin.B, ref.B), (lin.c, ref.c)):
+        np.testing.assert_allclose(a.numpy(), r.numpy(), rtol=1e-12, atol=1e-12)
+
+
+def test_fold_ahead_settings_are_checked():
+    from mpc.experiment import ExperimentConfig
+    sc = get_scenario("physical", horizon=8)
+    with pytest.raises(ConfigError, match="fold_ahead forms the readout's products in the preparation, so it needs"):
+        MPCController(_compensated(shooting="multiple"), MPCSettings(horizon=8), sc.reference, fold_ahead=True)
+    with pytest.raises(ConfigError, match="fold_ahead and jacobians_ahead exclude each other"):
+        MPCController(_compensated(shooting="multiple"), MPCSettings(horizon=8), sc.reference, prepare_ahead=True,
+                      jacobians_ahead=True, fold_ahead=True)
+    with pytest.raises(ConfigError, match="fold_ahead needs a model whose preparation .* LinearModel does not"):
+        MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference, prepare_ahead=True, fold_ahead=True)
+    with pytest.raises(ConfigError, match="fold_ahead must be a bool"):
+        MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference, prepare_ahead=True, fold_ahead=1)
+    for bad, match in (({"shooting": "single"}, "needs the real-time split"),
+                       ({"jacobians": "memory"}, "read out at the measurement"),
+                       ({"residual": "linear"}, "is linearised at the measurement"),
+                       ({"learn_after_input": True}, "exclude each other")):
+        with pytest.raises(ConfigError, match=match):
+            ExperimentConfig().replace(fold_ahead=True, **bad)

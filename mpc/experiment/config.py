@@ -208,6 +208,13 @@ class ControlConfig:
                                       "and only the stages' offsets take the new readout, so that from the "
                                       "measurement to the input is the update, the offsets and the QP solve (the "
                                       "slopes of each plan are those of the readout one transition before)")
+    fold_ahead: bool | None = _f(None, "with the real-time split: prepare each step before the model learns from "
+                                       "the measurement, with the readout's products over the features formed for the "
+                                       "readout that the RLS update will give (W + s g', g known before the "
+                                       "measurement), so that after the measurement nothing grows with the reservoir; "
+                                       "the plans are those without it, to rounding (default: on where it serves: the "
+                                       "real-time split, an ESN residual, 'autograd' or 'analytic' Jacobians, neither "
+                                       "--learn-after-input nor --jacobians-ahead)", type=bool)
     qp_time_limit: float | None = _f(None, "wall-clock limit of each QP solve in seconds, OSQP's or DAQP's time_limit "
                                            "('none' = no limit); a solve cut short counts as failed and the "
                                            "controller falls back, so results then depend on the machine",
@@ -276,6 +283,7 @@ class ControlConfig:
         _optional("prepare_ahead", self.prepare_ahead, _bool)
         _bool("learn_after_input", self.learn_after_input)
         _bool("jacobians_ahead", self.jacobians_ahead)
+        _optional("fold_ahead", self.fold_ahead, _bool)
         _optional("qp_time_limit", self.qp_time_limit, check_positive)
         check_int("sqp_iters", self.sqp_iters, 1)
         check_positive("sqp_tol", self.sqp_tol, allow_zero=True)
@@ -320,6 +328,17 @@ class ControlConfig:
         if self.jacobians_ahead and self.learn_after_input:
             raise ConfigError("jacobians_ahead and learn_after_input exclude each other (the model learns from the "
                               "measurement before the input or after it)", field="jacobians_ahead")
+        if self.fold_ahead is True and not self.prepares:
+            raise ConfigError("fold_ahead forms the readout's products in each step's preparation, so it needs the "
+                              "real-time split: prepare_ahead with shooting 'multiple'", field="fold_ahead")
+        if self.fold_ahead is True and (self.learn_after_input or self.jacobians_ahead):
+            other = "learn_after_input" if self.learn_after_input else "jacobians_ahead"
+            raise ConfigError(f"fold_ahead and {other} exclude each other (each folds the readout in its own way)",
+                              field="fold_ahead")
+        if self.fold_ahead is True and not JACOBIANS[self.jacobians].folds_readout:
+            raise ConfigError(f"fold_ahead forms the products that a strategy folding the readout into prepared "
+                              f"sensitivities uses ('autograd' or 'analytic'); the {self.jacobians!r} Jacobians read "
+                              "out at the measurement", field="fold_ahead")
 
 
     @property
@@ -327,6 +346,16 @@ class ControlConfig:
         """Whether the controllers prepare each step ahead (``prepare_ahead``, or by default
         wherever the compensated model's shooting allows it)."""
         return SHOOTINGS[self.shooting].preparable if self.prepare_ahead is None else self.prepare_ahead
+
+    @property
+    def folds_ahead(self) -> bool:
+        """Whether the compensated controller forms the readout's products ahead (``fold_ahead``, or by
+        default wherever the real-time split serves it), given an ESN residual (the residual's kind is
+        the fitting's: :func:`~mpc.experiment.pipeline.make_compensated` asks both)."""
+        if self.fold_ahead is not None:
+            return self.fold_ahead
+        return (self.prepares and not self.learn_after_input and not self.jacobians_ahead
+                and JACOBIANS[self.jacobians].folds_readout)
 
 
 def _bool(name: str, value) -> None:
@@ -378,6 +407,10 @@ class ExperimentConfig:
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}",
                                   field=name)
+        if self.control.fold_ahead is True and self.fitting.residual != Residual.ESN:
+            raise ConfigError(f"fold_ahead forms the ESN readout's products ahead; the "
+                              f"{Residual(self.fitting.residual).value!r} residual is linearised at the measurement",
+                              field="fold_ahead")
         if self.control.jacobians_ahead and self.fitting.residual != Residual.ESN:
             raise ConfigError(f"jacobians_ahead folds the ESN's readout into its Jacobians ahead; the "
                               f"{Residual(self.fitting.residual).value!r} residual is linearised at the measurement",

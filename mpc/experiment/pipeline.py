@@ -707,7 +707,8 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
     return MPCController(model, sc.settings, sc.reference, sqp_iters=c.sqp_iters, sqp_tol=c.sqp_tol,
                          sqp_rel_tol=c.sqp_rel_tol, terminal_model=sc.nominal,
                          fallback=nominal_controller(sc, name="compensated's fallback"), prepare_ahead=c.prepares,
-                         learn_after_input=c.learn_after_input, jacobians_ahead=c.jacobians_ahead, name="compensated")
+                         learn_after_input=c.learn_after_input, jacobians_ahead=c.jacobians_ahead,
+                         fold_ahead=c.folds_ahead and cfg.fitting.residual == Residual.ESN, name="compensated")
 
 
 def recovered_fraction(nominal: float, compensated: float, oracle: float) -> float | None:

@@ -78,7 +78,9 @@ class Stages:
     ``dphi (F - 1, N, n_xu)`` those of all features but the constant (``Q_k`` and, with the input
     in the readout, ``S B_z``; feature-major, so that the readout folds in by one 2-D product),
     and for :class:`FusedFunctionJacobians` ``S (N, N_r)`` the states ``s_k`` and ``P (N, N_r)``
-    the pre-activations less their input terms, ``W s_k + b_pre``.
+    the pre-activations less their input terms, ``W s_k + b_pre``. ``ahead``: what a preparation
+    with ``ahead=True`` formed with the readout before the measurement
+    (:meth:`CompensatedModel.prepare_linearization`).
     """
 
     X: torch.Tensor
@@ -96,6 +98,7 @@ class Stages:
     dphi: torch.Tensor | None = None
     S: torch.Tensor | None = None
     P: torch.Tensor | None = None
+    ahead: tuple | None = None
 
     @property
     def states(self) -> torch.Tensor:
@@ -749,13 +752,38 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         check_xu(self, x0, U)
         return self._linearization(self.shooting.stages(self, x0, U, X_guess))
 
-    def prepare_linearization(self, x0, U, X_guess) -> Stages:
-        """What of the linearisation needs no readout, before the measurement (multiple shooting only)."""
+    def prepare_linearization(self, x0, U, X_guess, ahead: bool = False) -> Stages:
+        """What of the linearisation needs no readout, before the measurement (multiple shooting only).
+
+        With ``ahead`` (called before the model learns from the measurement, as the real-time loop
+        order has it), also the readout's products over the ``F`` features, with the readout ``W``
+        as it is and with the gain ``g`` of the RLS update that the measurement will complete,
+        ``W <- W + s g'``: ``d = Phi W'``, ``W[:, 1:] dphi`` and the same of ``g`` (one compiled
+        pass, :func:`mpc.models.kernels.ahead_products`). :meth:`finish_linearization` then forms the
+        updated readout's from them and the update's ``s (n_d,)`` alone: after the measurement no
+        work grows with ``F``. It checks that the readout is ``W + s g'`` to the bit first, and
+        folds it in whole where it is not (another change, or none of the compiled path)."""
         check_xu(self, x0, U)
         if not self.preparable:
             raise ConfigError(f"{self.shooting.name} shooting cannot be prepared before the measurement: its "
                               "rollout depends on the readout; use shooting='multiple'", field="shooting")
-        return self.shooting.prepare(self, x0, U, X_guess)
+        rec = self.shooting.prepare(self, x0, U, X_guess)
+        if ahead:
+            self._products_ahead(rec)
+        return rec
+
+    def _products_ahead(self, rec: Stages) -> None:
+        """``rec.ahead = (W0, g, d0, inner0)`` where the compiled finishing serves (see
+        :meth:`prepare_linearization`); nothing elsewhere."""
+        W = self.esn.w_out
+        if not (kernels.ENABLED and self.jacobians.folds_readout and rec.nom is not None and rec.dphi is not None
+                and on_host(rec.Phi, W, rec.dphi) and W.is_contiguous()):
+            return
+        step = self.learner.prepared_step if self._learns_live else None
+        g = None if step is None else np.array(step[0])                     # the pending update's gain
+        W0 = W.numpy().copy()
+        d0, inner0 = kernels.ahead_products(rec.Phi.numpy(), W0, g, rec.dphi.numpy())
+        rec.ahead = (W0, g, d0, inner0)
 
     def finish_linearization(self, prepared: Stages) -> Linearization:
         """The stages' readouts, Jacobians and offsets with the readout as it is now (compiled in one
@@ -770,15 +798,32 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         if not (kernels.ENABLED and on_host(rec.Phi, W, rec.nom, self.B_n, b, rec.dphi, rec.f.M, rec.xu, sign,
                                             floor)):
             return None
-        J, fx, h, c, kept = kernels.finish(
-            rec.Phi.numpy(), W.numpy(), rec.nom.numpy(), self.B_n.numpy(), None if b is None else b.numpy(),
-            rec.dphi.numpy(), rec.f.M.numpy(), rec.xu.numpy(), None if sign is None else sign.numpy(),
-            None if floor is None else floor.numpy())
+        rest = (rec.nom.numpy(), self.B_n.numpy(), None if b is None else b.numpy())
+        tail = (rec.f.M.numpy(), rec.xu.numpy(), None if sign is None else sign.numpy(),
+                None if floor is None else floor.numpy())
+        ahead = self._ahead_s(rec, W.numpy())
+        if ahead is not None:                                              # W0 + s g': nothing over F
+            J, fx, h, c, kept = kernels.finish_after(rec.ahead[2], rec.ahead[3], ahead, *rest, *tail)
+        else:
+            J, fx, h, c, kept = kernels.finish(rec.Phi.numpy(), W.numpy(), *rest, rec.dphi.numpy(), *tail)
         self.stats.input_gains_kept += max(kept, 0)
         rec.h, rec.fx = torch.from_numpy(h), torch.from_numpy(fx)
         J = torch.from_numpy(J)
         nx = self.n_x
         return Linearization(rec.X, rec.U, J[..., :nx], J[..., nx:], torch.from_numpy(c), None, finite=kept >= 0)
+
+    def _ahead_s(self, rec: Stages, W: np.ndarray) -> np.ndarray | None:
+        """The update's ``s (n_d,)`` where the readout ``W`` is the prepared ``W0 + s g'`` to the bit (zeros
+        where it is ``W0`` itself), else ``None`` (no products prepared, or the readout changed otherwise)."""
+        if rec.ahead is None:
+            return None
+        W0, g, _, _ = rec.ahead
+        s = self._update_s
+        if s is not None and g is not None and kernels.updated_by(W, W0, s, g):
+            return s
+        if np.array_equal(W, W0):
+            return np.zeros(W.shape[0])
+        return None
 
     def fresh_offsets(self, rec: Stages, lin: Linearization) -> Callable[[], np.ndarray]:
         """For ``lin``, the stage Jacobians of the pass ``rec`` finished earlier

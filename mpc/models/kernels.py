@@ -121,6 +121,94 @@ if numba is not None:
     _read_and_finish = numba.njit(cache=True, nogil=True, error_model="numpy")(_read_and_finish)
 
 
+def _products(Phi, W, dphi, d, inner):
+    """``d = Phi W' (N, R)`` and ``inner = W[:, 1:] dphi (R, N, n_xu)`` for ``R`` rows ``W (R, F)``, as
+    :func:`_read_and_finish` forms them (the same loops, so the same bits)."""
+    N, nxu = d.shape[0], inner.shape[2]
+    R, F = W.shape
+    d[:, :] = Phi @ W.T
+    L = N * nxu
+    flat = dphi.reshape(F - 1, L)
+    io2 = inner.reshape(R, L)
+    io2[:, :] = 0.0
+    for o in range(R):
+        io = io2[o]
+        for f in range(F - 1):
+            w = W[o, f + 1]
+            df = flat[f]
+            for m in range(L):
+                io[m] += w * df[m]
+
+
+def _finish_after(d0, inner0, s, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c):
+    """:func:`_finish` for the readout ``W + s g'``, from products formed before ``s`` was known:
+    ``d0 (N, n_d + 1)`` and ``inner0 (n_d + 1, N, n_xu)`` hold those of ``W``'s ``n_d`` rows and, last,
+    of ``g`` (:func:`_products` on ``[W; g]``), so ``d = d0[:, :n_d] + d0[:, n_d] s'`` and
+    ``inner_o = inner0_o + s_o inner0_{n_d}``."""
+    N, R = d0.shape
+    nd = R - 1
+    nxu = xu.shape[1]
+    d = np.empty((N, nd))
+    inner = np.empty((nd, N, nxu))
+    for k in range(N):
+        for o in range(nd):
+            d[k, o] = d0[k, o] + d0[k, nd] * s[o]
+            for j in range(nxu):
+                inner[o, k, j] = inner0[o, k, j] + s[o] * inner0[nd, k, j]
+    return _finish(d, inner, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c)
+
+
+def _updated_by(W, W0, s, g):
+    """Whether ``W (n_d, F)`` is ``W0 + s g'`` to the bit, as :func:`_observe` and
+    :meth:`esn_torch.RLS.correct` form it (``W0[o, j] + s_o g_j``)."""
+    nd, F = W.shape
+    for o in range(nd):
+        for j in range(F):
+            if W[o, j] != W0[o, j] + s[o] * g[j]:
+                return False
+    return True
+
+
+if numba is not None:
+    _products = numba.njit(cache=True, nogil=True, error_model="numpy")(_products)
+    _finish_after = numba.njit(cache=True, nogil=True)(_finish_after)
+    _updated_by = numba.njit(cache=True, nogil=True)(_updated_by)
+
+
+def ahead_products(Phi, W, g, dphi):
+    """``(d0 (N, R), inner0 (R, N, n_xu))``: :func:`_products` of the rows ``[W; g]`` (``R = n_d + 1``;
+    ``g (F,)`` the RLS gain of the pending update) or of ``W`` alone (``g`` ``None``, ``R = n_d``)."""
+    Wg = np.ascontiguousarray(W if g is None else np.vstack([W, g[None, :]]))
+    N, nxu = dphi.shape[1], dphi.shape[2]
+    d0, inner0 = np.empty((N, Wg.shape[0])), np.empty((Wg.shape[0], N, nxu))
+    _products(Phi, Wg, np.ascontiguousarray(dphi), d0, inner0)
+    return d0, inner0
+
+
+def updated_by(W, W0, s, g) -> bool:
+    """Whether ``W`` is ``W0 + s g'`` to the bit (``g`` ``None``: whether ``W`` is ``W0``)."""
+    if g is None:
+        return bool(np.array_equal(W, W0))
+    return bool(_updated_by(W, W0, s, g))
+
+
+def finish_after(d0, inner0, s, nom, B_n, bound, M, xu, sign, floor):
+    """``(J, fx, h, c, kept)`` of :func:`finish` for the readout ``W + s g'``, from
+    :func:`ahead_products` of ``[W; g]`` (``s (n_d,)`` the update's coefficients); of ``W`` itself
+    where ``d0`` has ``n_d`` columns only (then ``s`` is not read)."""
+    N, nxu = xu.shape
+    nx, nd = nom.shape[1], B_n.shape[1]
+    J, fx, h, c = np.empty((N, nx, nxu)), np.empty((N, nx)), np.empty((N, nd)), np.empty((N, nx))
+    b = _EMPTY1 if bound is None else bound
+    sg = _EMPTY2 if sign is None else sign
+    fl = _EMPTY2 if floor is None else floor
+    if d0.shape[1] == nd:
+        kept = _finish(d0, inner0, nom, B_n, b, M, xu, sg, fl, J, fx, h, c)
+    else:
+        kept = _finish_after(d0, inner0, s, nom, B_n, b, M, xu, sg, fl, J, fx, h, c)
+    return J, fx, h, c, int(kept)
+
+
 def finish(Phi, W, nom, B_n, bound, dphi, M, xu, sign, floor):
     """``(J, fx, h, c, kept)`` of ``_finish`` in new float64 arrays (``dphi`` C-contiguous), the readout's two products included
     (``bound``, ``sign``/``floor``: ``None`` for no guard, no floor); ``kept`` is -1 where ``J`` or ``c``
@@ -133,13 +221,13 @@ def finish(Phi, W, nom, B_n, bound, dphi, M, xu, sign, floor):
     return J, fx, h, c, int(kept)
 
 
-def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, shrink, tau, y):
+def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, shrink, tau, y, s_out):
     """One measured transition of a model that learns by RLS and weighs its residual by the one-step
     trust, in one call (the numpy twins are :meth:`~mpc.models.learning.LearnsResidual.target`,
     :meth:`esn_torch.RLS.correct` and :meth:`~mpc.models.trust.OneStepTrust.observe`):
 
         y     = pinv (x_next - nom)                       the measured residual (n_d,)
-        W    += (y - W phi) g' / denom                     (skipped with an empty ``W``)
+        W    += s g',  s = (y - W phi) / denom             (skipped with an empty ``W``; ``s`` into ``s_out``)
         dy    = rho dy + d y,   dd = rho dd + d d,   kappa = rho kappa    (skipped with an empty ``dy``)
         tau_o = clip(gain (dy_o + kappa_o) / (dd_o + kappa_o), 0, 1) / shrink   where dd_o + kappa_o > 0
 
@@ -156,6 +244,7 @@ def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain,
         F = W.shape[1]
         for o in range(nd):
             s = (y[o] - w_phi[o]) / denom
+            s_out[o] = s
             for j in range(F):
                 W[o, j] += s * g[j]
     if dy.shape[0] > 0:
@@ -174,15 +263,17 @@ if numba is not None:
     _observe = numba.njit(cache=True, nogil=True)(_observe)
 
 
-def observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, shrink, tau) -> bool:
+def observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, shrink, tau, s_out=None) -> bool:
     """Whether ``_observe`` took the transition (``W``, ``dy``, ``dd`` and ``tau`` updated in place;
     ``W`` ``None`` for no learner, ``dy`` ``None`` for no trust, when ``kappa`` is ``None`` too; ``kappa``,
-    the trust's prior weight, is forgotten in place like ``dy`` and ``dd``)."""
+    the trust's prior weight, is forgotten in place like ``dy`` and ``dd``; the correction's coefficients
+    ``s (n_d,)`` into ``s_out`` where given)."""
+    nd = pinv.shape[0]
     ok = _observe(x_next, nom, pinv, _EMPTY1 if w_phi is None else w_phi, _EMPTY1 if g is None else g,
                   1.0 if denom is None else denom, _EMPTY2 if W is None else W, _EMPTY1 if d is None else d,
                   _EMPTY1 if dy is None else dy, _EMPTY1 if dd is None else dd, _EMPTY1 if kappa is None else kappa,
                   rho, gain, shrink,
-                  _EMPTY1 if tau is None else tau, np.empty(pinv.shape[0]))
+                  _EMPTY1 if tau is None else tau, np.empty(nd), np.empty(nd) if s_out is None else s_out)
     return bool(ok)
 
 

@@ -218,6 +218,7 @@ class LearnsResidual:
         from the live context."""
         tau = None if self.trust is None else self.trust.start(self.B_n_full.shape[1], self.B_n_full.dtype)
         self._set_tau(tau)
+        self._update_s = None          # the last live RLS correction's W += s g' coefficients, this transition
         if self.feed is not None:
             self.feed.start()
             self.feed.ready.clear()
@@ -282,6 +283,7 @@ class LearnsResidual:
             self._learn_ready()
         ok = bool(torch.isfinite(x).all()) and bool(torch.isfinite(u).all())
         self._expected = e = Expected(x, u, ok, self.nominal.stage(x, u) if ok else None)
+        self._update_s = None
         if not ok:
             self.stats.held_states += 1
             return
@@ -321,7 +323,10 @@ class LearnsResidual:
                 self.learner.correct(self._readout(), y)                  # counted as skipped there, no change
             return
         if live:
-            self.learner.correct(self._readout(), y)
+            denom = self.learner.gain[1] if self.learner.gain is not None else None
+            err = self.learner.correct(self._readout(), y)
+            if denom is not None:
+                self._update_s = err.detach().cpu().double().numpy() / denom   # as correct() formed it
         if e.predicted is not None:
             self._take_trust(self.trust.observe(self, x, u, e.context, x_next, e.predicted, y, e.leverage))
 
@@ -351,12 +356,15 @@ class LearnsResidual:
             if rule.leverage and e.leverage is not None:
                 shrink = 1.0 + rule.leverage * float(e.leverage)
             tau, dy, dd, kappa, rho, gain = as_array(rule.tau).copy(), rule.dy, rule.dd, rule.kappa, rule.rho, rule.gain
+        s_out = None if learner is None else np.empty(self.B_n_pinv.shape[0])
         ok = kernels.observe(x_next.numpy(), e.nominal_next.numpy(), self.B_n_pinv.numpy(), w_phi, g, denom, W,
-                             None if trust is None else e.predicted.numpy(), dy, dd, kappa, rho, gain, shrink, tau)
+                             None if trust is None else e.predicted.numpy(), dy, dd, kappa, rho, gain, shrink, tau,
+                             s_out)
         if not ok:
             return False
         if learner is not None:
             learner.corrected()
+            self._update_s = s_out
         if rule is not None:
             rule.tau = torch.from_numpy(rule.share(tau))
             if rule is not trust:
