@@ -97,7 +97,7 @@ _EMPTY2 = np.zeros((0, 0))
 
 
 def _read_and_finish(Phi, W, dphi, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c):
-    """:func:`_finish` with its two products over the ``F`` features formed first, in the same call:
+    """``_finish`` with its two products over the ``F`` features formed first, in the same call:
     ``d = Phi W'`` by BLAS (numba calls it without Python) and ``inner = W[:, 1:] dphi`` as an update of
     the whole ``(N, n_xu)`` block per feature, a loop the compiler vectorises (faster here than BLAS
     for a short ``W``)."""
@@ -123,7 +123,7 @@ if numba is not None:
 
 def _products(Phi, W, dphi, d, inner):
     """``d = Phi W' (N, R)`` and ``inner = W[:, 1:] dphi (R, N, n_xu)`` for ``R`` rows ``W (R, F)``, as
-    :func:`_read_and_finish` forms them (the same loops, so the same bits)."""
+    ``_read_and_finish`` forms them (the same loops)."""
     N, nxu = d.shape[0], inner.shape[2]
     R, F = W.shape
     d[:, :] = Phi @ W.T
@@ -141,9 +141,9 @@ def _products(Phi, W, dphi, d, inner):
 
 
 def _finish_after(d0, inner0, s, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c):
-    """:func:`_finish` for the readout ``W + s g'``, from products formed before ``s`` was known:
+    """``_finish`` for the readout ``W + s g'``, from products formed before ``s`` was known:
     ``d0 (N, n_d + 1)`` and ``inner0 (n_d + 1, N, n_xu)`` hold those of ``W``'s ``n_d`` rows and, last,
-    of ``g`` (:func:`_products` on ``[W; g]``), so ``d = d0[:, :n_d] + d0[:, n_d] s'`` and
+    of ``g`` (``_products`` on ``[W; g]``), so ``d = d0[:, :n_d] + d0[:, n_d] s'`` and
     ``inner_o = inner0_o + s_o inner0_{n_d}``."""
     N, R = d0.shape
     nd = R - 1
@@ -159,7 +159,7 @@ def _finish_after(d0, inner0, s, nom, B_n, bound, M, xu, sign, floor, J, fx, h, 
 
 
 def _updated_by(W, W0, s, g):
-    """Whether ``W (n_d, F)`` is ``W0 + s g'`` to the bit, as :func:`_observe` and
+    """Whether ``W (n_d, F)`` is ``W0 + s g'`` to the bit, as ``_observe`` and
     :meth:`esn_torch.RLS.correct` form it (``W0[o, j] + s_o g_j``)."""
     nd, F = W.shape
     for o in range(nd):
@@ -176,7 +176,7 @@ if numba is not None:
 
 
 def ahead_products(Phi, W, g, dphi):
-    """``(d0 (N, R), inner0 (R, N, n_xu))``: :func:`_products` of the rows ``[W; g]`` (``R = n_d + 1``;
+    """``(d0 (N, R), inner0 (R, N, n_xu))``: ``_products`` of the rows ``[W; g]`` (``R = n_d + 1``;
     ``g (F,)`` the RLS gain of the pending update) or of ``W`` alone (``g`` ``None``, ``R = n_d``)."""
     Wg = np.ascontiguousarray(W if g is None else np.vstack([W, g[None, :]]))
     N, nxu = dphi.shape[1], dphi.shape[2]
