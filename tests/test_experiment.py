@@ -13,7 +13,7 @@ import torch
 
 from esn_torch import ConfigError, ShapeError
 from esn_torch.fitting import DEFAULT_RIDGES
-from mpc import LinearModel, MPCController, UnknownNameError, run_closed_loop
+from mpc import LinearModel, MPCController, MPCSettings, UnknownNameError, run_closed_loop
 from mpc.experiment import ExperimentConfig, ResultWarning, Scenario, scenario_names
 from mpc.experiment.montecarlo import jobs_for_test_set, run_jobs, summarise
 from mpc.experiment.pipeline import (
@@ -177,8 +177,13 @@ def test_a_scenario_takes_its_matrices_in_any_float_form_and_checks_its_weights_
         replace(sc, settings=replace(sc.settings, Q=np.eye(3)))
     with pytest.raises(ConfigError, match=r"^u_min 5.0 exceeds u_max -5.0$"):           # by the settings themselves
         replace(sc.settings, u_min=5.0, u_max=-5.0)
-    with pytest.raises((ConfigError, ShapeError), match="scenario 'physical': u_min must be"):   # by the sizes
-        replace(sc, settings=replace(sc.settings, u_min=[1.0, 2.0]))
+    with pytest.raises(ConfigError, match=r"^R and u_min disagree on the number of inputs \(R 1, as by default, "
+                                          r"u_min 2\)$"):                                   # by the settings too
+        replace(sc.settings, u_min=[1.0, 2.0])
+    with pytest.raises(ConfigError, match=r"Q and x_max disagree on the number of states \(Q 3, x_max 2\)"):
+        MPCSettings(Q=np.eye(3), x_max=[1.0, 2.0])
+    with pytest.raises((ConfigError, ShapeError), match="scenario 'physical': "):          # by the sizes
+        replace(sc, settings=replace(sc.settings, u_min=[1.0, 2.0], R=np.eye(2)))
 
 
 class _Truncating(SpringDamper):

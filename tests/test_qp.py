@@ -255,7 +255,10 @@ def test_bad_mpc_settings_raise():
         MPCSettings(u_min=3.0, u_max=1.0)                                # refused when made, before any model
     with pytest.raises(ConfigError, match=r"^x_min \[0. 2.\] exceeds x_max 1.0$"):
         MPCSettings(x_min=[0.0, 2.0], x_max=1.0)
-    MPCSettings(u_min=[0.0, 0.0], u_max=[1.0, 2.0, 3.0])                 # shapes: checked with the model's sizes
+    with pytest.raises(ConfigError, match=r"^R, u_min and u_max disagree on the number of inputs \(R 1, as by "
+                                          r"default, u_min 2, u_max 3\)$"):            # sizes that disagree: when made
+        MPCSettings(u_min=[0.0, 0.0], u_max=[1.0, 2.0, 3.0])
+    MPCSettings(R=np.eye(3), u_min=0.0, u_max=[1.0, 2.0, 3.0])          # agreeing: checked with the model's sizes
     with pytest.raises(ConfigError, match="positive semidefinite"):
         CvxpyQP(2, 1, MPCSettings(Q=np.diag([1.0, -0.1])))
     with pytest.raises(ConfigError, match="positive definite"):
@@ -264,8 +267,10 @@ def test_bad_mpc_settings_raise():
         OsqpQP(2, 1, MPCSettings(R_delta=np.array([[-1.0]])))
     with pytest.raises(ShapeError, match="Q must be"):
         CvxpyQP(3, 1, MPCSettings())
-    with pytest.raises(ShapeError, match="u_ref"):
-        CvxpyQP(2, 1, MPCSettings(u_ref=[1.0, 2.0]))
+    with pytest.raises(ConfigError, match="R and u_ref disagree"):      # the settings themselves refuse it
+        MPCSettings(u_ref=[1.0, 2.0])
+    with pytest.raises(ShapeError, match=r"R \(1, 1\), got \(2, 2\), \(2, 2\)"):   # agreeing, not the QP's size
+        CvxpyQP(2, 1, MPCSettings(R=np.eye(2), u_ref=[1.0, 2.0]))
     with pytest.raises(ConfigError, match="u_min"):
         CvxpyQP(2, 1, MPCSettings(u_min=1.0, u_max=-1.0))
     qp = CvxpyQP(2, 1, MPCSettings(horizon=5))

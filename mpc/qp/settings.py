@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 
 import numpy as np
 import scipy.linalg
@@ -115,6 +115,22 @@ class MPCSettings:
         if not isinstance(self.accept_inaccurate, bool):
             raise ConfigError(f"accept_inaccurate must be a bool, got {self.accept_inaccurate!r}",
                               field="accept_inaccurate")
+        for group in (("R", "R_delta", "u_min", "u_max", "u_ref"), ("Q", "x_min", "x_max")):   # one per input, or state
+            sizes = {}
+            for name in group:
+                try:
+                    v = np.asarray(getattr(self, name), dtype=float)
+                except (TypeError, ValueError):                            # checked against the sizes later
+                    continue
+                if v.ndim == 2 or (v.ndim == 1 and v.shape[0] != 1):      # a number, or one of them, fits any size
+                    sizes[name] = v.shape[0]
+            if len(set(sizes.values())) > 1:
+                defaults = {f.name: f.default_factory() for f in fields(self) if f.default_factory is not MISSING}
+                given = lambda n: n not in defaults or not np.array_equal(np.asarray(getattr(self, n)), defaults[n])
+                what = ", ".join(f"{n} {sizes[n]}" + ("" if given(n) else ", as by default") for n in sizes)
+                names = list(sizes)
+                raise ConfigError(f"{', '.join(names[:-1])} and {names[-1]} disagree on the number of "
+                                  f"{'inputs' if group[0] == 'R' else 'states'} ({what})", field=next(iter(sizes)))
         for lo, hi in (("u_min", "u_max"), ("x_min", "x_max")):             # the sizes come with the model
             a, b = getattr(self, lo), getattr(self, hi)
             try:
