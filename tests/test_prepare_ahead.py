@@ -558,21 +558,26 @@ def test_fold_ahead_falls_back_to_the_whole_fold_when_the_readout_changed_otherw
         np.testing.assert_allclose(a.numpy(), r.numpy(), rtol=1e-12, atol=1e-12)
 
 
-def test_fold_ahead_settings_are_checked():
-    from mpc.experiment import ExperimentConfig
+@pytest.mark.parametrize("model, kw, match", [
+    ("compensated", {}, "fold_ahead forms the readout's products in the preparation, so it needs prepare_ahead"),
+    ("compensated", {"prepare_ahead": True, "jacobians_ahead": True}, "fold_ahead and jacobians_ahead exclude"),
+    ("compensated", {"prepare_ahead": True, "learn_after_input": True}, "fold_ahead and learn_after_input exclude"),
+    ("nominal", {"prepare_ahead": True}, "fold_ahead needs a model whose preparation .* LinearModel does not"),
+    ("compensated", {"prepare_ahead": True, "fold_ahead": 1}, "fold_ahead must be a bool, got 1"),
+])
+def test_fold_ahead_controllers_are_checked(model, kw, match):
     sc = get_scenario("physical", horizon=8)
-    with pytest.raises(ConfigError, match="fold_ahead forms the readout's products in the preparation, so it needs"):
-        MPCController(_compensated(shooting="multiple"), MPCSettings(horizon=8), sc.reference, fold_ahead=True)
-    with pytest.raises(ConfigError, match="fold_ahead and jacobians_ahead exclude each other"):
-        MPCController(_compensated(shooting="multiple"), MPCSettings(horizon=8), sc.reference, prepare_ahead=True,
-                      jacobians_ahead=True, fold_ahead=True)
-    with pytest.raises(ConfigError, match="fold_ahead needs a model whose preparation .* LinearModel does not"):
-        MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference, prepare_ahead=True, fold_ahead=True)
-    with pytest.raises(ConfigError, match="fold_ahead must be a bool"):
-        MPCController(sc.nominal, MPCSettings(horizon=8), sc.reference, prepare_ahead=True, fold_ahead=1)
-    for bad, match in (({"shooting": "single"}, "needs the real-time split"),
-                       ({"jacobians": "memory"}, "read out at the measurement"),
-                       ({"residual": "linear"}, "is linearised at the measurement"),
-                       ({"learn_after_input": True}, "exclude each other")):
-        with pytest.raises(ConfigError, match=match):
-            ExperimentConfig().replace(fold_ahead=True, **bad)
+    m = _compensated(shooting="multiple") if model == "compensated" else sc.nominal
+    with pytest.raises(ConfigError, match=match):
+        MPCController(m, MPCSettings(horizon=8), sc.reference, **({"fold_ahead": True} | kw))
+
+
+@pytest.mark.parametrize("bad, match", [({"shooting": "single"}, "needs the real-time split"),
+                                        ({"jacobians": "memory"}, "read out at the measurement"),
+                                        ({"residual": "linear"}, "is linearised at the measurement"),
+                                        ({"learn_after_input": True}, "exclude each other"),
+                                        ({"fold_ahead": 1}, "fold_ahead must be true or false")])
+def test_fold_ahead_settings_are_checked(bad, match):
+    from mpc.experiment import ExperimentConfig
+    with pytest.raises(ConfigError, match=match):
+        ExperimentConfig().replace(**({"fold_ahead": True} | bad))

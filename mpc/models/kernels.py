@@ -96,34 +96,9 @@ _EMPTY1 = np.zeros(0)
 _EMPTY2 = np.zeros((0, 0))
 
 
-def _read_and_finish(Phi, W, dphi, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c):
-    """``_finish`` with its two products over the ``F`` features formed first, in the same call:
-    ``d = Phi W'`` by BLAS (numba calls it without Python) and ``inner = W[:, 1:] dphi`` as an update of
-    the whole ``(N, n_xu)`` block per feature, a loop the compiler vectorises (faster here than BLAS
-    for a short ``W``)."""
-    N, nxu = xu.shape
-    nd, F = W.shape
-    d = Phi @ W.T                                                          # (N, n_d), BLAS from here
-    L = N * nxu
-    flat = dphi.reshape(F - 1, L)                                          # contiguous: a view
-    inner = np.zeros((nd, L))
-    for o in range(nd):
-        io = inner[o]
-        for f in range(F - 1):
-            w = W[o, f + 1]
-            df = flat[f]
-            for m in range(L):
-                io[m] += w * df[m]
-    return _finish(d, inner.reshape(nd, N, nxu), nom, B_n, bound, M, xu, sign, floor, J, fx, h, c)
-
-
-if numba is not None:
-    _read_and_finish = numba.njit(cache=True, nogil=True, error_model="numpy")(_read_and_finish)
-
-
 def _products(Phi, W, dphi, d, inner):
     """``d = Phi W' (N, R)`` and ``inner = W[:, 1:] dphi (R, N, n_xu)`` for ``R`` rows ``W (R, F)``, as
-    ``_read_and_finish`` forms them (the same loops)."""
+    ``_read_and_finish`` and :func:`ahead_products` form them)."""
     N, nxu = d.shape[0], inner.shape[2]
     R, F = W.shape
     d[:, :] = Phi @ W.T
@@ -138,6 +113,26 @@ def _products(Phi, W, dphi, d, inner):
             df = flat[f]
             for m in range(L):
                 io[m] += w * df[m]
+
+
+if numba is not None:
+    _products = numba.njit(cache=True, nogil=True, error_model="numpy")(_products)
+
+
+def _read_and_finish(Phi, W, dphi, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c):
+    """``_finish`` with its two products over the ``F`` features formed first, in the same call
+    (``_products``): ``d = Phi W'`` by BLAS (numba calls it without Python) and ``inner = W[:, 1:] dphi``
+    as an update of the whole ``(N, n_xu)`` block per feature, a loop the compiler vectorises
+    (faster here than BLAS for a short ``W``)."""
+    N, nxu = xu.shape
+    nd = W.shape[0]
+    d, inner = np.empty((N, nd)), np.empty((nd, N, nxu))
+    _products(Phi, W, dphi, d, inner)
+    return _finish(d, inner, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c)
+
+
+if numba is not None:
+    _read_and_finish = numba.njit(cache=True, nogil=True, error_model="numpy")(_read_and_finish)
 
 
 def _finish_after(d0, inner0, s, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c):
@@ -170,7 +165,6 @@ def _updated_by(W, W0, s, g):
 
 
 if numba is not None:
-    _products = numba.njit(cache=True, nogil=True, error_model="numpy")(_products)
     _finish_after = numba.njit(cache=True, nogil=True)(_finish_after)
     _updated_by = numba.njit(cache=True, nogil=True)(_updated_by)
 
