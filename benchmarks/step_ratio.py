@@ -26,7 +26,8 @@ torch path (the reference of the compiled call), in the same interleaved run.
 learns after the input is out, so measurement to input is the prepared QP's solve), in the same
 interleaved run. ``--with-fold-ahead`` adds each with ``fold_ahead`` (the readout's products
 prepared for the readout the update will give; measurement to input is the update and the
-finishing from ``s`` alone, the condensing and the solve). ``--with-jacobians-ahead`` adds each with ``jacobians_ahead`` (the Jacobians
+finishing from ``s`` alone, the condensing and the solve); it is the default, so compare it
+with ``--set fold_ahead=false`` for the default rows. ``--with-jacobians-ahead`` adds each with ``jacobians_ahead`` (the Jacobians
 prepared with the readout before the update; measurement to input is the update, the offsets,
 the QP's linear term and its solve). ``--with-previous`` adds the previous default controller (300 units, degree 3, spectral
 radius 1, leak rate 0.4, zero start, washout 10, cross-validated ridge, single shooting,
@@ -172,7 +173,8 @@ def main() -> None:
                         "before the measurement, the offsets formed again after the update), in the same run")
     p.add_argument("--with-fold-ahead", action="store_true",
                    help="add each default controller with fold_ahead (the readout's products formed before the "
-                        "measurement for the readout its RLS update will give), in the same run")
+                        "measurement for the readout its RLS update will give), in the same run; fold_ahead is the "
+                        "default, so give --set fold_ahead=false for the default rows")
     p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="settings of the default rows")
     ns = p.parse_args()
     extra = overrides_from_strings(ns.set)

@@ -35,8 +35,8 @@ and the call forms the stages' offsets again from the readout as it is now
 along slopes of the one before. With ``fold_ahead`` the preparation also forms the readout's
 products over the features, with the readout before the measurement and the gain of the RLS
 update the measurement completes (``W <- W + s g'``), and the call the updated readout's from
-them and ``s``: the same plan as the default's, to rounding, with no work after the measurement
-that grows with the reservoir (:meth:`~mpc.models.CompensatedModel.prepare_linearization`).
+them and ``s``: the same plan as without it, to rounding, with no product over the reservoir's
+features after the measurement (:meth:`~mpc.models.CompensatedModel.prepare_linearization`).
 Both ``jacobians_ahead`` and ``fold_ahead`` prepare before the model learns from the
 measurement, as a real-time loop runs (:attr:`MPCController.prepares_before_learning`).
 
@@ -211,6 +211,9 @@ class MPCController:
         elif fold_ahead and not hasattr(model, "_products_ahead"):
             why = (f"fold_ahead needs a model whose preparation forms the readout's products (a CompensatedModel); "
                    f"{type(model).__name__} does not")
+        elif fold_ahead and not model.jacobians.folds_readout:
+            why = (f"fold_ahead forms the products that Jacobians folding the readout into prepared sensitivities "
+                   f"use ('autograd' or 'analytic'); the {model.jacobians.name!r} Jacobians read out at the measurement")
         if why:
             raise ConfigError(why, field="fold_ahead")
         self.fold_ahead = fold_ahead
@@ -358,7 +361,10 @@ class MPCController:
         before the model learns from the next measurement (:func:`mpc.run_closed_loop` does). With
         ``jacobians_ahead`` the same, and the model learns before the call, whose offsets then take
         the readout as it is (call it after ``model.expect`` and before ``model.observe``, as
-        :func:`mpc.run_closed_loop` does).
+        :func:`mpc.run_closed_loop` does). With ``fold_ahead`` likewise after ``model.expect`` and
+        before ``model.observe``: the readout's products are formed for the update that the
+        measurement completes (called after ``observe`` instead, it gives the same step, but the
+        readout's products then wait for the measurement).
 
         Returns whether a step is prepared: not without ``prepare_ahead``, a plan or a
         finite guess, nor when the linearisation or the QP data fail (counted in

@@ -510,8 +510,8 @@ def test_the_products_formed_ahead_give_the_updated_readouts_finishing():
         np.testing.assert_allclose(a, r, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("jacobians", ["autograd", "analytic"])
-def test_fold_ahead_plans_as_the_default_and_finishes_from_the_products_formed_ahead(jacobians):
+@pytest.mark.parametrize("jacobians, floor", [("autograd", None), ("analytic", None), ("autograd", 0.7)])
+def test_fold_ahead_plans_as_the_default_and_finishes_from_the_products_formed_ahead(jacobians, floor):
     """A learning loop with ``fold_ahead``: prepared before each update, called after it, every call
     finished from the products formed ahead (the readout checked to be the prepared one plus the
     update), and the inputs those of the default controller to rounding."""
@@ -521,18 +521,24 @@ def test_fold_ahead_plans_as_the_default_and_finishes_from_the_products_formed_a
     runs, used = {}, []
     for ahead in (False, True):
         torch.manual_seed(4)                                            # the same readout and live state
-        model = _compensated(shooting="multiple", jacobians=jacobians)
+        model = _compensated(shooting="multiple", jacobians=jacobians, input_gain_floor=floor)
         model.learner = model.esn.make_rls(None)
         ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal, prepare_ahead=True,
                              fold_ahead=ahead)
         assert ctrl.prepares_before_learning == ahead
         real = model._ahead_s
-        model._ahead_s = lambda rec, W, real=real: (used.append(rec.ahead is not None and real(rec, W) is not None),
-                                                     real(rec, W))[1]
+
+        def spy(rec, W, real=real):
+            s = real(rec, W)
+            used.append(rec.ahead is not None and s is not None and bool(np.any(s != 0)))   # an update taken
+            return s
+        model._ahead_s = spy
         runs[ahead] = run_closed_loop(sc.plant, ctrl, sc.x0, 12)
         assert runs[ahead].stats["prepared_steps"] == 11 and runs[ahead].stats["rls_updates"] == 12
     assert isinstance(model, CompensatedModel)
     assert used[:11] == [False] * 11 and used[11:] == [True] * 11          # the default forms nothing ahead
+    if floor is not None:
+        assert model.stats.input_gains_kept > 0                              # the floor's branch ran
     np.testing.assert_allclose(runs[True].u, runs[False].u, rtol=0, atol=1e-10)
     np.testing.assert_allclose(runs[True].x, runs[False].x, rtol=0, atol=1e-10)
 
@@ -549,7 +555,7 @@ def test_fold_ahead_falls_back_to_the_whole_fold_when_the_readout_changed_otherw
     X = torch.cat([ctrl.states[1:], ctrl.states[-1:]])
     guess = torch.tensor([2.5, -1.6], dtype=f64)
     rec = model.prepare_linearization(guess, U, X, ahead=True)
-    assert rec.ahead is not None and rec.ahead[1] is None                # no update pending: W's products only
+    assert rec.ahead is not None and not rec.ahead[1].any()              # no update pending: a gain of 0
     model.esn.w_out.mul_(1.2)                                            # not an RLS update
     assert model._ahead_s(rec, model.esn.w_out.numpy()) is None
     lin = model.finish_linearization(rec)
@@ -564,10 +570,12 @@ def test_fold_ahead_falls_back_to_the_whole_fold_when_the_readout_changed_otherw
     ("compensated", {"prepare_ahead": True, "learn_after_input": True}, "fold_ahead and learn_after_input exclude"),
     ("nominal", {"prepare_ahead": True}, "fold_ahead needs a model whose preparation .* LinearModel does not"),
     ("compensated", {"prepare_ahead": True, "fold_ahead": 1}, "fold_ahead must be a bool, got 1"),
+    ("graph", {"prepare_ahead": True}, "the 'graph' Jacobians read out at the measurement"),
 ])
 def test_fold_ahead_controllers_are_checked(model, kw, match):
     sc = get_scenario("physical", horizon=8)
-    m = _compensated(shooting="multiple") if model == "compensated" else sc.nominal
+    m = sc.nominal if model == "nominal" else _compensated(shooting="multiple", **(
+        {"jacobians": model} if model != "compensated" else {}))
     with pytest.raises(ConfigError, match=match):
         MPCController(m, MPCSettings(horizon=8), sc.reference, **({"fold_ahead": True} | kw))
 

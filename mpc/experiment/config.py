@@ -211,7 +211,7 @@ class ControlConfig:
     fold_ahead: bool | None = _f(None, "with the real-time split: prepare each step before the model learns from "
                                        "the measurement, with the readout's products over the features formed for the "
                                        "readout that the RLS update will give (W + s g', g known before the "
-                                       "measurement), so that after the measurement nothing grows with the reservoir; "
+                                       "measurement), so that after the measurement no product over the features is left; "
                                        "the plans are those without it, to rounding (default: on where it serves: the "
                                        "real-time split, an ESN residual, 'autograd' or 'analytic' Jacobians, neither "
                                        "--learn-after-input nor --jacobians-ahead)", type=bool)

@@ -758,11 +758,12 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         With ``ahead`` (called before the model learns from the measurement, as the real-time loop
         order has it), also the readout's products over the ``F`` features, with the readout ``W``
         as it is and with the gain ``g`` of the RLS update that the measurement will complete,
-        ``W <- W + s g'``: ``d = Phi W'``, ``W[:, 1:] dphi`` and the same of ``g`` (one compiled
-        pass, :func:`mpc.models.kernels.ahead_products`). :meth:`finish_linearization` then forms the
-        updated readout's from them and the update's ``s (n_d,)`` alone: after the measurement no
-        work grows with ``F``. It checks that the readout is ``W + s g'`` to the bit first, and
-        folds it in whole where it is not (another change, or none of the compiled path)."""
+        ``W <- W + s g'`` (``g = 0`` where none is pending): ``d = Phi W'``, ``W[:, 1:] dphi`` and the
+        same of ``g`` (one compiled pass, :func:`mpc.models.kernels.ahead_products`).
+        :meth:`finish_linearization` then forms the updated readout's from them and the update's
+        ``s (n_d,)``: no product over the features after the measurement. It checks that the readout
+        is ``W + s g'`` to the bit first, and folds it in whole where it is not (another change, or
+        none of the compiled path)."""
         check_xu(self, x0, U)
         if not self.preparable:
             raise ConfigError(f"{self.shooting.name} shooting cannot be prepared before the measurement: its "
@@ -780,8 +781,8 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
                 and on_host(rec.Phi, W, rec.dphi) and W.is_contiguous()):
             return
         step = self.learner.prepared_step if self._learns_live else None
-        g = None if step is None else np.array(step[0])                     # the pending update's gain
         W0 = W.numpy().copy()
+        g = np.zeros(W0.shape[1]) if step is None else np.array(step[0])  # the pending update's gain (0: none)
         d0, inner0 = kernels.ahead_products(rec.Phi.numpy(), W0, g, rec.dphi.numpy())
         rec.ahead = (W0, g, d0, inner0)
 
@@ -814,16 +815,13 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
 
     def _ahead_s(self, rec: Stages, W: np.ndarray) -> np.ndarray | None:
         """The update's ``s (n_d,)`` where the readout ``W`` is the prepared ``W0 + s g'`` to the bit (zeros
-        where it is ``W0`` itself), else ``None`` (no products prepared, or the readout changed otherwise)."""
+        where no update came, and ``W`` is ``W0`` itself), else ``None`` (no products prepared, or the
+        readout changed otherwise). One compiled path for both, so that a warm-up runs it."""
         if rec.ahead is None:
             return None
         W0, g, _, _ = rec.ahead
-        s = self._update_s
-        if s is not None and g is not None and kernels.updated_by(W, W0, s, g):
-            return s
-        if np.array_equal(W, W0):
-            return np.zeros(W.shape[0])
-        return None
+        s = self._update_s if self._update_s is not None else np.zeros(W.shape[0])   # no update: W0 itself
+        return s if kernels.updated_by(W, W0, s, g) else None
 
     def fresh_offsets(self, rec: Stages, lin: Linearization) -> Callable[[], np.ndarray]:
         """For ``lin``, the stage Jacobians of the pass ``rec`` finished earlier
@@ -860,7 +858,8 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
     def _linearization(self, rec: Stages, read_out: bool = False) -> Linearization:
         """The :class:`Linearization` of a pass (read out first where ``read_out``): its Jacobians, the
         input-gain floor, the offsets; in one compiled call where the strategy folds the readout,
-        so that a prepared step and one linearised at once give the same bits."""
+        so that a prepared step and one linearised at once give the same bits (to rounding where the
+        products were formed ahead, :meth:`prepare_linearization`)."""
         if self.jacobians.folds_readout and rec.nom is not None:
             if rec.dphi is None:
                 self.jacobians.prepare(self, rec)
