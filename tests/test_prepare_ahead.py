@@ -494,7 +494,7 @@ def test_the_products_formed_ahead_give_the_updated_readouts_finishing():
     W1 = W0.copy()
     W1 += np.multiply.outer(s, g)                                     # as the RLS correction forms it
     assert kernels.updated_by(W1, W0, s, g) and not kernels.updated_by(W1, W0, 1.001 * s, g)
-    assert not kernels.updated_by(W0, W0, s, g) and kernels.updated_by(W0, W0, None, None)
+    assert not kernels.updated_by(W0, W0, s, g) and kernels.updated_by(W0, W0, np.zeros(2), g)
     d0, inner0 = kernels.ahead_products(rec.Phi.numpy(), W0, g, rec.dphi.numpy())
     b = model.residual_bound.numpy()
     sign, floor = (t.numpy() for t in model._gain_floor) if model.input_gain_floor is not None else (None, None)
@@ -505,7 +505,8 @@ def test_the_products_formed_ahead_give_the_updated_readouts_finishing():
     for a, r in zip(after[:4], ref[:4]):
         np.testing.assert_allclose(a, r, rtol=1e-12, atol=1e-12)
     assert after[4] == ref[4]
-    still = kernels.finish_after(*kernels.ahead_products(rec.Phi.numpy(), W0, None, rec.dphi.numpy()), None, *rest, *tail)
+    still = kernels.finish_after(*kernels.ahead_products(rec.Phi.numpy(), W0, np.zeros_like(g), rec.dphi.numpy()),
+                                 np.zeros(2), *rest, *tail)                          # no update pending
     for a, r in zip(still[:4], kernels.finish(rec.Phi.numpy(), W0, *rest, rec.dphi.numpy(), *tail)[:4]):
         np.testing.assert_allclose(a, r, rtol=1e-12, atol=1e-12)
 

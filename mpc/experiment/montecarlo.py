@@ -32,6 +32,7 @@ from tqdm import tqdm
 from esn_torch.validate import Mode
 
 from ..loop import run_closed_loop, trust_summary, violation_summary
+from ..qp.settings import state_box
 from .config import ExperimentConfig
 from .pipeline import (
     MIN_RELATIVE_GAP,
@@ -181,10 +182,8 @@ def violation_floor(sc) -> float:
     """The violation of the state bounds that counts as none: :data:`VIOLATION_FLOOR` times the
     smallest scale of a bounded state, its ``state_range`` where the scenario has one, else the
     bounds' width, else the bound's size (1e-6 at least)."""
-    lo, hi = sc.settings.x_min, sc.settings.x_max
     n = sc.plant.n_x
-    lo = np.full(n, -np.inf) if lo is None else np.broadcast_to(np.asarray(lo, dtype=float), (n,))
-    hi = np.full(n, np.inf) if hi is None else np.broadcast_to(np.asarray(hi, dtype=float), (n,))
+    lo, hi = state_box(sc.settings, n)
     rng = None if sc.state_range is None else np.broadcast_to(np.asarray(sc.state_range, dtype=float), (n,))
     scales = []
     for i in np.flatnonzero(np.isfinite(lo) | np.isfinite(hi)):

@@ -37,7 +37,7 @@ from ..errors import ConfigError, EsnMpcError, ShapeError, UnknownNameError, Use
 from ..models import DynamicsModel, LinearModel, linearize_at
 from ..models.base import check_batched, checked_stage, undifferentiated
 from ..qp import MPCSettings
-from ..qp.settings import checked_weights
+from ..qp.settings import checked_weights, state_box
 from .plants import (
     CSTR,
     Actuated,
@@ -225,8 +225,7 @@ class Scenario:
         states it leaves them on: ``["x0: r = 0.8 > x_max 0.5", ...]`` (empty where none is, or without
         bounds). The bounds are soft, so such a start is allowed; its loops begin by leaving them."""
         nx = self.plant.n_x
-        lo, hi = (np.broadcast_to(np.asarray(np.inf * sgn if b is None else b, dtype=float), (nx,))
-                  for b, sgn in ((self.settings.x_min, -1), (self.settings.x_max, 1)))
+        lo, hi = state_box(self.settings, nx)
         out = []
         for what, x in [("x0", self.x0)] + [(f"train_x0[{i}]", x) for i, x in enumerate(self.train_x0)] + \
                 [(f"test_x0[{i}]", x) for i, x in enumerate(self.test_x0)]:

@@ -802,11 +802,12 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         rest = (rec.nom.numpy(), self.B_n.numpy(), None if b is None else b.numpy())
         tail = (rec.f.M.numpy(), rec.xu.numpy(), None if sign is None else sign.numpy(),
                 None if floor is None else floor.numpy())
-        ahead = self._ahead_s(rec, W.numpy())
-        if ahead is not None:                                              # W0 + s g': nothing over F
-            J, fx, h, c, kept = kernels.finish_after(rec.ahead[2], rec.ahead[3], ahead, *rest, *tail)
+        Wn = W.numpy()
+        s = self._ahead_s(rec, Wn)
+        if s is not None:                                                  # W0 + s g': no product over F
+            J, fx, h, c, kept = kernels.finish_after(rec.ahead[2], rec.ahead[3], s, *rest, *tail)
         else:
-            J, fx, h, c, kept = kernels.finish(rec.Phi.numpy(), W.numpy(), *rest, rec.dphi.numpy(), *tail)
+            J, fx, h, c, kept = kernels.finish(rec.Phi.numpy(), Wn, *rest, rec.dphi.numpy(), *tail)
         self.stats.input_gains_kept += max(kept, 0)
         rec.h, rec.fx = torch.from_numpy(h), torch.from_numpy(fx)
         J = torch.from_numpy(J)

@@ -170,9 +170,9 @@ if numba is not None:
 
 
 def ahead_products(Phi, W, g, dphi):
-    """``(d0 (N, R), inner0 (R, N, n_xu))``: ``_products`` of the rows ``[W; g]`` (``R = n_d + 1``;
-    ``g (F,)`` the RLS gain of the pending update) or of ``W`` alone (``g`` ``None``, ``R = n_d``)."""
-    Wg = np.ascontiguousarray(W if g is None else np.vstack([W, g[None, :]]))
+    """``(d0 (N, n_d + 1), inner0 (n_d + 1, N, n_xu))``: ``_products`` of the rows ``[W; g]`` (``g (F,)``
+    the RLS gain of the pending update, zeros for none)."""
+    Wg = np.vstack([W, g[None, :]])
     N, nxu = dphi.shape[1], dphi.shape[2]
     d0, inner0 = np.empty((N, Wg.shape[0])), np.empty((Wg.shape[0], N, nxu))
     _products(Phi, Wg, np.ascontiguousarray(dphi), d0, inner0)
@@ -180,26 +180,18 @@ def ahead_products(Phi, W, g, dphi):
 
 
 def updated_by(W, W0, s, g) -> bool:
-    """Whether ``W`` is ``W0 + s g'`` to the bit (``g`` ``None``: whether ``W`` is ``W0``)."""
-    if g is None:
-        return bool(np.array_equal(W, W0))
+    """Whether ``W`` is ``W0 + s g'`` to the bit."""
     return bool(_updated_by(W, W0, s, g))
 
 
 def finish_after(d0, inner0, s, nom, B_n, bound, M, xu, sign, floor):
     """``(J, fx, h, c, kept)`` of :func:`finish` for the readout ``W + s g'``, from
-    :func:`ahead_products` of ``[W; g]`` (``s (n_d,)`` the update's coefficients); of ``W`` itself
-    where ``d0`` has ``n_d`` columns only (then ``s`` is not read)."""
+    :func:`ahead_products` of ``[W; g]`` (``s (n_d,)`` the update's coefficients)."""
     N, nxu = xu.shape
     nx, nd = nom.shape[1], B_n.shape[1]
     J, fx, h, c = np.empty((N, nx, nxu)), np.empty((N, nx)), np.empty((N, nd)), np.empty((N, nx))
-    b = _EMPTY1 if bound is None else bound
-    sg = _EMPTY2 if sign is None else sign
-    fl = _EMPTY2 if floor is None else floor
-    if d0.shape[1] == nd:
-        kept = _finish(d0, inner0, nom, B_n, b, M, xu, sg, fl, J, fx, h, c)
-    else:
-        kept = _finish_after(d0, inner0, s, nom, B_n, b, M, xu, sg, fl, J, fx, h, c)
+    kept = _finish_after(d0, inner0, s, nom, B_n, _EMPTY1 if bound is None else bound, M, xu,
+                         _EMPTY2 if sign is None else sign, _EMPTY2 if floor is None else floor, J, fx, h, c)
     return J, fx, h, c, int(kept)
 
 

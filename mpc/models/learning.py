@@ -323,10 +323,10 @@ class LearnsResidual:
                 self.learner.correct(self._readout(), y)                  # counted as skipped there, no change
             return
         if live:
-            denom = self.learner.gain[1] if self.learner.gain is not None else None
+            gain = self.learner.gain                                       # (g, denom) of the prepared step
             err = self.learner.correct(self._readout(), y)
-            if denom is not None:
-                self._update_s = err.detach().cpu().double().numpy() / denom   # as correct() formed it
+            if gain is not None:
+                self._update_s = err.detach().cpu().double().numpy() / gain[1]   # as correct() formed it
         if e.predicted is not None:
             self._take_trust(self.trust.observe(self, x, u, e.context, x_next, e.predicted, y, e.leverage))
 

@@ -191,6 +191,12 @@ def bound(b, n: int, name: str) -> np.ndarray | None:
     return arr
 
 
+def state_box(settings: MPCSettings, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The state bounds ``(lo, hi)`` as ``(n,)`` arrays, -inf / inf where a side is unbounded (:func:`bound`)."""
+    lo, hi = bound(settings.x_min, n, "x_min"), bound(settings.x_max, n, "x_max")
+    return np.full(n, -np.inf) if lo is None else lo, np.full(n, np.inf) if hi is None else hi
+
+
 def terminal_weight(settings: MPCSettings, A: np.ndarray | None = None, B: np.ndarray | None = None) -> np.ndarray:
     """``P_f`` from ``settings.terminal``; ``"dare"`` needs the nominal ``A, B``."""
     term = settings.terminal
