@@ -9,7 +9,7 @@ input terms ``inp`` ``(T, B, N_r)``,
 
 with ``f`` one of :data:`CODES` (tanh as ``sign(p) (1 - e) / (1 + e)``, ``e = exp(-2 |p|)``, within
 2.3e-16 of the correctly rounded value; in :func:`drive` through an ``expm1`` of plain arithmetic
-that the compiler vectorises (``_tanh_``), several times cheaper than the C library's
+that the compiler vectorises (``_tanh_lerp_``, which takes the leaky step in its last pass), several times cheaper than the C library's
 ``tanh``). :func:`drive` runs all ``T`` steps (keeping ``t_k`` and ``r_k`` where asked) without
 the GIL and without per-step Python; :func:`drive_read` does the same from the inputs themselves
 and reads the states out on the way (``y_k = G s_k+1 + D z~_k + d0``), keeping none of them;
@@ -61,14 +61,15 @@ if numba is not None:
 
     # error_model="numpy": a float division by zero gives inf, as in numpy, instead of a check
     # that raises; the check is a branch per element, and it kept the loops from vectorising.
-    @numba.njit(nogil=True, cache=True, error_model="numpy")
-    def _tanh_(p, e, kb):
-        """``p <- tanh(p)`` in place for a contiguous ``p (n,)`` (``e``, ``kb`` float64 work arrays), as
-        ``-sign(p) m / (2 + m)``, ``m = exp(-2 |p|) - 1`` (its argument clamped at -40, where tanh is 1
-        to double precision; ``m`` without cancellation near 0, so the relative error stays small
-        there too): loops of plain arithmetic that the compiler vectorises. The polynomial is
-        evaluated by Estrin's scheme (pairs, then powers ``r^2, r^4, r^8``): a dependency chain of
-        depth 5 instead of Horner's 13."""
+    @numba.njit(nogil=True, cache=True, error_model="numpy", inline="always")
+    def _tanh_lerp_(p, e, kb, s, a):
+        """``p <- tanh(p)`` and the leaky step ``s <- s + a (p - s)`` in place for contiguous ``p, s
+        (n,)`` (``e``, ``kb`` float64 work arrays). The tanh as ``-sign(p) m / (2 + m)``, ``m =
+        exp(-2 |p|) - 1`` (its argument clamped at -40, where tanh is 1 to double precision; ``m``
+        without cancellation near 0, so the relative error stays small there too): loops of plain
+        arithmetic that the compiler vectorises, the leaky step in the last of them. The
+        polynomial is evaluated by Estrin's scheme (pairs, then powers ``r^2, r^4, r^8``): a
+        dependency chain of depth 5 instead of Horner's 13."""
         n = p.shape[0]
         kv = kb.view(np.int64)
         for i in range(n):
@@ -81,15 +82,55 @@ if numba is not None:
             b1 = (c1 + c2 * r) + (c3 + c4 * r) * r2
             b5 = (c5 + c6 * r) + (c7 + c8 * r) * r2
             b9 = (c9 + c10 * r) + (c11 + c12 * r) * r2
-            e[i] = ((b1 + b5 * r4) + (b9 + c13 * r4) * (r4 * r4)) * r      # exp(r) - 1, no cancellation
+            e[i] = ((b1 + b5 * r4) + (b9 + c13 * r4) * (r4 * r4)) * r
             kb[i] = t
-        for i in range(n):                                                 # 2^k from k in t's low bits
+        for i in range(n):
             kv[i] = (kv[i] - _MAGIC_BITS + 1023) << 52
         for i in range(n):
-            s = kb[i]
-            m = s * e[i] + (s - 1.0)                                        # exp(x) - 1 = 2^k (exp(r) - 1) + 2^k - 1
-            t = -m / (2.0 + m)                                              # tanh(|p|) = -expm1(x) / (2 + expm1(x))
-            p[i] = t if p[i] >= 0 else -t
+            q = kb[i]
+            m = q * e[i] + (q - 1.0)
+            t = -m / (2.0 + m)
+            t = t if p[i] >= 0 else -t
+            p[i] = t
+            s[i] += a * (t - s[i])
+
+    @numba.njit(nogil=True, cache=True, inline="always")
+    def _dot(g, off, s):
+        """``sum_i g[off + i] s[i]`` over ``s (n,)`` in eight partial sums (no single carried chain;
+        a fixed order, so the same inputs give the same bits)."""
+        n = s.shape[0]
+        t0 = t1 = t2 = t3 = t4 = t5 = t6 = t7 = 0.0
+        for i in range(0, n - 7, 8):
+            j = off + i
+            t0 += g[j] * s[i]
+            t1 += g[j + 1] * s[i + 1]
+            t2 += g[j + 2] * s[i + 2]
+            t3 += g[j + 3] * s[i + 3]
+            t4 += g[j + 4] * s[i + 4]
+            t5 += g[j + 5] * s[i + 5]
+            t6 += g[j + 6] * s[i + 6]
+            t7 += g[j + 7] * s[i + 7]
+        t = ((t0 + t1) + (t2 + t3)) + ((t4 + t5) + (t6 + t7))
+        for i in range(n - n % 8, n):
+            t += g[off + i] * s[i]
+        return t
+
+    @numba.njit(nogil=True, cache=True, inline="always")
+    def _recurrent_onto(cols, vals, s, base, r):
+        """``r <- base + W s`` (``base`` may be ``r``), the degree 3 unrolled as in ``_recurrent``."""
+        n, d = r.shape[0], cols.shape[0]
+        if d == 3:
+            c0, c1, c2, v0, v1, v2 = cols[0], cols[1], cols[2], vals[0], vals[1], vals[2]
+            for i in range(n):
+                r[i] = base[i] + ((v0[i] * s[c0[i]] + v1[i] * s[c1[i]]) + v2[i] * s[c2[i]])
+            return
+        c, v = cols[0], vals[0]
+        for i in range(n):
+            r[i] = base[i] + v[i] * s[c[i]]
+        for j in range(1, d):
+            c, v = cols[j], vals[j]
+            for i in range(n):
+                r[i] += v[i] * s[c[i]]
 
     @numba.njit(nogil=True, cache=True, inline="always")
     def _act(p, code):
@@ -129,61 +170,49 @@ if numba is not None:
         for b in range(B):
             prev[:] = s0[b]
             for k in range(T):
-                _recurrent(cols, vals, prev, r)                            # r = W s_k
-                if keep_recurs:
-                    recurs[k, b] = r
                 x = inp[k, b]
-                for i in range(n):                                         # pre = inp_k + W s_k
-                    pre[i] = x[i] + r[i]
-                if code == 0:
-                    _tanh_(pre, e, kb)
+                if keep_recurs:
+                    _recurrent(cols, vals, prev, r)                        # r = W s_k
+                    recurs[k, b] = r
+                    for i in range(n):                                     # pre = inp_k + W s_k
+                        pre[i] = x[i] + r[i]
+                else:
+                    _recurrent_onto(cols, vals, prev, x, pre)
+                if code == 0:                                              # s_k+1 = lerp(s_k, f(pre), a)
+                    _tanh_lerp_(pre, e, kb, prev, a)
                 else:
                     for i in range(n):
                         pre[i] = _act(pre[i], code)
+                        prev[i] += a * (pre[i] - prev[i])
                 if keep_acts:
                     acts[k, b] = pre
-                for i in range(n):                                         # s_k+1 = lerp(s_k, f(pre), a)
-                    prev[i] += a * (pre[i] - prev[i])
                 out[k, b] = prev
 
     @numba.njit(nogil=True, cache=True, error_model="numpy")
-    def _drive_read(cols, vals, w_in, bias, zn, s0, a, code, G, Dz, d0, y, last):
+    def _drive_read(cols, vals, w_inT, bias, zn, s0, a, code, G, Dz, d0, y, last):
         T, B, m = zn.shape
         n, O = s0.shape[1], G.shape[0]
-        prev, pre, r = np.empty(n), np.empty(n), np.empty(n)
+        prev, pre = np.empty(n), np.empty(n)
         e, kb = np.empty(n), np.empty(n)
-        acc = np.empty(4)
         for b in range(B):
             prev[:] = s0[b]
             for k in range(T):
-                _recurrent(cols, vals, prev, r)
-                for i in range(n):                                         # pre = (W_in z~ + b) + W s_k
-                    u = bias[i]
-                    for q in range(m):
-                        u += w_in[i, q] * zn[k, b, q]
-                    pre[i] = u + r[i]
+                _recurrent_onto(cols, vals, prev, bias, pre)               # pre = b + W s_k
+                for q in range(m):                                         #     + W_in z~_k, by columns
+                    w, col = zn[k, b, q], w_inT[q]
+                    for i in range(n):
+                        pre[i] += col[i] * w
                 if code == 0:
-                    _tanh_(pre, e, kb)
+                    _tanh_lerp_(pre, e, kb, prev, a)
                 else:
                     for i in range(n):
                         pre[i] = _act(pre[i], code)
-                for i in range(n):
-                    prev[i] += a * (pre[i] - prev[i])
+                        prev[i] += a * (pre[i] - prev[i])
                 for o in range(O):                                         # y = G s + D z~ + d0
-                    acc[:] = 0.0                                           # four partial sums: no
-                    g = G[o]                                               # single carried chain
-                    for i in range(0, n - 3, 4):
-                        acc[0] += g[i] * prev[i]
-                        acc[1] += g[i + 1] * prev[i + 1]
-                        acc[2] += g[i + 2] * prev[i + 2]
-                        acc[3] += g[i + 3] * prev[i + 3]
-                    t = (acc[0] + acc[1]) + (acc[2] + acc[3])
-                    for i in range(n - n % 4, n):
-                        t += g[i] * prev[i]
                     u = d0[o]
                     for q in range(m):
                         u += Dz[o, q] * zn[k, b, q]
-                    y[k, b, o] = u + t
+                    y[k, b, o] = u + _dot(G[o], 0, prev)
             last[b] = prev
 
     @numba.njit(nogil=True, cache=True)
@@ -221,7 +250,7 @@ def affine_rollout(cols, vals, w_inT, bias, center, zscale, B_z, a, code, W, bou
     nxu = nx + nu
     guard, readout_z = bound.shape[0] > 0, F > 1 + n
     s, r, xu, zn, d = np.empty(n), np.empty(n), np.empty(nxu), np.empty(m), np.empty(nd)
-    e, kb, part = np.empty(n), np.empty(n), np.empty(4)
+    e, kb = np.empty(n), np.empty(n)
     for q in range(R):
         for b in range(Bt):
             s[:] = s0[b]
@@ -237,31 +266,20 @@ def affine_rollout(cols, vals, w_inT, bias, center, zscale, B_z, a, code, W, bou
                     for j in range(nxu):
                         acc += B_z[p, j] * xu[j]
                     zn[p] = (acc - center[p]) / zscale[p]
-                _recurrent(cols, vals, s, r)                          # r = W_r s
-                for i in range(n):                                         # r <- pre, by columns:
-                    r[i] += bias[i]                                        # loops the compiler vectorises
-                for p in range(m):
-                    w, col = zn[p], w_inT[p]
+                _recurrent_onto(cols, vals, s, bias, r)                    # r <- pre = bias + W_r s
+                for p in range(m):                                         #   + W_in z~, by columns:
+                    w, col = zn[p], w_inT[p]                               # loops the compiler vectorises
                     for i in range(n):
                         r[i] += col[i] * w
                 if code == 0:
-                    _tanh_(r, e, kb)                                       # vectorised: exp per unit costs
+                    _tanh_lerp_(r, e, kb, s, a)                            # vectorised: exp per unit costs
                 else:
                     for i in range(n):
                         r[i] = _act(r[i], code)
-                for i in range(n):
-                    s[i] += a * (r[i] - s[i])
+                        s[i] += a * (r[i] - s[i])
                 for o in range(nd):
                     g = W[o]
-                    part[:] = 0.0                                          # W_state s by four partial
-                    for i in range(0, n - 3, 4):                           # sums: no single carried chain
-                        part[0] += g[1 + i] * s[i]
-                        part[1] += g[2 + i] * s[i + 1]
-                        part[2] += g[3 + i] * s[i + 2]
-                        part[3] += g[4 + i] * s[i + 3]
-                    acc = g[0] + ((part[0] + part[1]) + (part[2] + part[3]))
-                    for i in range(n - n % 4, n):
-                        acc += g[1 + i] * s[i]
+                    acc = g[0] + _dot(g, 1, s)                             # W_state s
                     if readout_z:
                         for p in range(m):
                             acc += g[1 + n + p] * zn[p]
@@ -283,12 +301,19 @@ if numba is not None:
     affine_rollout = numba.njit(cache=True, nogil=True, error_model="numpy")(affine_rollout)
 
 
+def unsigned(cols: np.ndarray) -> np.ndarray:
+    """``cols`` as unsigned integers, the same memory (the indices are never negative): numba then
+    indexes without the wrap-around of negative indices, a select per connection that kept the
+    gather a fifth slower."""
+    return cols.view(np.uint64) if cols.dtype == np.int64 else cols
+
+
 def drive(cols: np.ndarray, vals: np.ndarray, s0: torch.Tensor, inp: torch.Tensor, a: float, activation: str,
           out: torch.Tensor, acts: torch.Tensor | None, recurs: torch.Tensor | None) -> None:
     """The loop of the module docstring over ``inp (T, B, N_r)`` from ``s0 (B, N_r)`` into ``out``
     (and ``acts``, ``recurs`` when given; all ``(T, B, N_r)``, any strides; ``acts`` may be ``inp``)."""
     none = _NONE[vals.dtype.type]
-    _drive(cols, vals, s0.numpy(), inp.numpy(), float(a), CODES[activation], out.numpy(),
+    _drive(unsigned(cols), vals, s0.numpy(), inp.numpy(), float(a), CODES[activation], out.numpy(),
            none if acts is None else acts.numpy(), none if recurs is None else recurs.numpy())
 
 
@@ -299,8 +324,8 @@ def drive_read(cols: np.ndarray, vals: np.ndarray, w_in: torch.Tensor, bias: tor
     states read out, ``y_k = G s_k+1 + Dz z~_k + d0``: ``zn (T, B, m)`` from ``s0 (B, N_r)`` into
     ``y (T, B, O)`` and ``last (B, N_r)``, no ``(T, N_r)`` array formed (float32 or float64 in and out;
     the arithmetic in float64)."""
-    _drive_read(cols, vals, w_in.numpy(), bias.numpy(), zn.numpy(), s0.numpy(), float(a), CODES[activation],
-                G.numpy(), Dz.numpy(), d0.numpy(), y.numpy(), last.numpy())
+    _drive_read(unsigned(cols), vals, np.ascontiguousarray(w_in.numpy().T), bias.numpy(), zn.numpy(), s0.numpy(),
+                float(a), CODES[activation], G.numpy(), Dz.numpy(), d0.numpy(), y.numpy(), last.numpy())
 
 
 def cell(cols: np.ndarray, vals: np.ndarray, s: torch.Tensor, inp: torch.Tensor, a: float, code: int,
@@ -308,7 +333,7 @@ def cell(cols: np.ndarray, vals: np.ndarray, s: torch.Tensor, inp: torch.Tensor,
     """One step of one state ``s (N_r,)``: ``act <- f(inp + W s)``, ``out <- lerp(s, act, a)``,
     ``recur <- W s`` when given (``act`` may be ``inp``; ``out`` must not be ``s``)."""
     r = act.numpy() if recur is None else recur.numpy()
-    _cell(cols, vals, s.numpy(), inp.numpy(), float(a), code, act.numpy(), out.numpy(), r, recur is not None)
+    _cell(unsigned(cols), vals, s.numpy(), inp.numpy(), float(a), code, act.numpy(), out.numpy(), r, recur is not None)
 
 
 def warm_up() -> None:
@@ -316,13 +341,13 @@ def warm_up() -> None:
     if numba is None:
         return
     for dt in (np.float64, np.float32):
-        cols, vals = np.zeros((1, 2), dtype=np.int64), np.zeros((1, 2), dtype=dt)
+        cols, vals = unsigned(np.zeros((1, 2), dtype=np.int64)), np.zeros((1, 2), dtype=dt)
         z = np.zeros((1, 1, 2), dtype=dt)
         _drive(cols, vals, z[0], z, 0.5, 0, z.copy(), _NONE[dt], _NONE[dt])
         v = np.zeros(2, dtype=dt)
         _cell(cols, vals, v, v, 0.5, 0, v.copy(), v.copy(), v.copy(), False)
-    cols, w_in, s = np.zeros((1, 2), dtype=np.int64), np.zeros((2, 1)), np.zeros((1, 2))
+    cols, w_inT, s = unsigned(np.zeros((1, 2), dtype=np.int64)), np.zeros((1, 2)), np.zeros((1, 2))
     w_out = np.zeros((1, 4))                                               # [bias, state (2), input], as views
     for w_z in (np.zeros((1, 1)), w_out[:, 3:]):
-        _drive_read(cols, np.zeros((1, 2)), w_in, np.zeros(2), np.zeros((1, 1, 1)), s, 0.5, 0, w_out[:, 1:3], w_z,
+        _drive_read(cols, np.zeros((1, 2)), w_inT, np.zeros(2), np.zeros((1, 1, 1)), s, 0.5, 0, w_out[:, 1:3], w_z,
                     w_out[:, 0], np.zeros((1, 1, 1)), s.copy())

@@ -536,15 +536,17 @@ def test_statistics_in_chunks_equal_the_explicit_features(compiled, monkeypatch)
 
 def test_compiled_tanh_against_numpy_over_its_whole_range():
     """The compiled loop's vectorised tanh (``exp`` by range reduction and a polynomial, ``2^k`` in the
-    exponent bits) against numpy's, from 0 and subnormals through the clamp at ``exp(-40)`` to 1e300."""
+    exponent bits; the leaky step taken in its last pass) against numpy's, from 0 and subnormals through the clamp at ``exp(-40)`` to 1e300."""
     if not kernels.ENABLED:
         pytest.skip("numba is not installed")
     rng = np.random.default_rng(0)
     p = np.concatenate([rng.standard_normal(4000) * 3, rng.uniform(-25, 25, 2000), 10.0 ** rng.uniform(-300, 300, 2000),
                         -(10.0 ** rng.uniform(-300, 300, 2000)), [0.0, -0.0, 5e-324, 19.0, 20.0, 21.0, -1e300]])
-    got = p.copy()
-    kernels._tanh_(got, np.empty_like(p), np.empty_like(p))
+    got, s0 = p.copy(), rng.uniform(-1, 1, p.size)
+    s = s0.copy()
+    kernels._tanh_lerp_(got, np.empty_like(p), np.empty_like(p), s, 0.3)
     ref = np.tanh(p)
+    np.testing.assert_allclose(s, s0 + 0.3 * (got - s0), rtol=0, atol=1e-15)    # the leaky step on the way
     assert np.abs(got - ref).max() <= 4.5e-16                          # two ulps of 1
     small = (np.abs(p) < 1.0) & (p != 0)
     assert (np.abs(got - ref)[small] / np.abs(ref[small])).max() < 1e-14   # relative, near zero too
