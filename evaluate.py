@@ -27,7 +27,7 @@ from mpc.errors import ConfigError, EsnMpcError
 from mpc.experiment import plotting
 from mpc.experiment.checkpoint import CheckpointError, load_checkpoint
 from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
-from mpc.experiment.config import ExperimentConfig, OneLineParser
+from mpc.experiment.config import ExperimentConfig, OneLineParser, TrainStates
 from mpc.experiment.montecarlo import MORE_VIOLATION, VIOLATION_FLOOR, jobs_for_test_set, run_jobs, summarise
 from mpc.experiment.pipeline import (
     CONTROLLERS,
@@ -162,7 +162,9 @@ def main(argv=None) -> int:
                 cfg = cfg.replace(**overrides)
                 sc = scenario_for(cfg)
             if (run_dir / "metrics.json").exists() and not ns.overwrite:
-                raise RunDirError(f"{run_dir / 'metrics.json'} exists; pass --overwrite to replace it")
+                raise RunDirError(f"{run_dir / 'metrics.json'} exists; pass --overwrite to replace it"
+                                  + (" (this run's closed loops run again beside the test set, to the same figures: "
+                                     "they start from the same seed)" if ns.test else ""))
         except EsnMpcError as err:
             return cli_config_error(PROG, err)
         if not ns.test and _has_test(run_dir / "metrics.json"):
@@ -180,7 +182,8 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
         stats = esn.statistics(Z, Y, washout=cfg.fitting.washout, starts=starts)
     log = RunLog(run_dir, suffix=EVALUATE_SUFFIX)
     log.clear_evaluation(list(CONTROLLERS) + ["test"])
-    bar = tqdm(total=len(CONTROLLERS) * sc.steps, desc="closed loops", unit="step", leave=False)
+    bar = tqdm(total=len(CONTROLLERS) * sc.steps, desc="closed loops", unit="step", leave=False,
+               disable=None)                                       # no bar where stderr is not a terminal
     callbacks = {n: log.closed_loop(n, sc.state_names, sc.input_names, on_step=lambda: bar.update(1))
                  for n in CONTROLLERS}
     with warnings.catch_warnings():                                     # said after the table, by worse_line
@@ -242,12 +245,12 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
     rf = metrics["recovered_fraction"]
     note = _yardstick_note(metrics) or (f" ({NOISY_ORACLE})" if _above_a_noisy_oracle(rf, sc) else "")
     print(f"recovered fraction: {'-' if rf is None else f'{rf:.3f}'}" + note)
-    for line in (trust_line(metrics["compensated"]), violation_line(metrics), worse_line(metrics)):
+    for line in (trust_line(metrics["compensated"]), violation_line(metrics, sc), worse_line(metrics)):
         if line:
             print(line)
     if ns.test:
         t = metrics["test"]
-        for line in test_lines(t, sc):
+        for line in test_lines(t, sc, cfg):
             print(line)
         for w in test_warnings:
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
@@ -296,7 +299,7 @@ def _yardstick_note(metrics: dict) -> str:
             f"the compensated controller cost {J['compensated'] / J['nominal']:.3f} times the nominal one)")
 
 
-def test_lines(t: dict, sc) -> list[str]:
+def test_lines(t: dict, sc, cfg=None) -> list[str]:
     """What the test set's summary (``metrics["test"]``) says, a line each: the recovered fraction over
     the starts with a yardstick; the starts without one, and what the compensated loops cost there;
     the state bounds; the loops that diverged; a warning of its own for loops that cost more than
@@ -312,6 +315,9 @@ def test_lines(t: dict, sc) -> list[str]:
         if _above_a_noisy_oracle(t["recovered_fraction_mean"], sc):
             head += f"; {NOISY_ORACLE}"
     lines = [head]
+    if cfg is not None and cfg.train_states == TrainStates.X0 and sc.train_x0:
+        lines.append("  each seed's network learned from phase 1 from x0 alone, as this run's did "
+                     f"(train.py --train-states all adds the {len(sc.train_x0)} training starts)")
     if t["no_yardstick"]:
         ratio = t.get("no_yardstick_cost_ratio")
         lines.append(f"  {len(t['no_yardstick'])} starts without a yardstick (nominal within {100 * MIN_RELATIVE_GAP:g} % "
@@ -323,7 +329,8 @@ def test_lines(t: dict, sc) -> list[str]:
         lines.append(f"  state bounds, every start: {_loops(more)} of {n_runs} left them by more than the nominal loop "
                      f"from the same start (by {100 * MORE_VIOLATION:g} % of it and {100 * VIOLATION_FLOOR:g} % of the "
                      f"bounded states' scale); largest violation: compensated "
-                     f"{_size(t.get('compensated_violation_max'))}, nominal {_size(t.get('nominal_violation_max'))}")
+                     f"{_size(t.get('compensated_violation_max'))}{_in(sc, t.get('compensated_violation_state'))}, "
+                     f"nominal {_size(t.get('nominal_violation_max'))}{_in(sc, t.get('nominal_violation_state'))}")
     if t["diverged"]:
         lines.append(f"  {_loops(t['diverged'])} diverged")
     if t.get("worse_than_nominal"):
@@ -341,13 +348,23 @@ def _size(v) -> str:
     return "-" if v is None else f"{v:.3g}"
 
 
-def violation_line(metrics: dict) -> str | None:
+def _in(sc, state: int | None) -> str:
+    """`` in <the state's name>`` for a violation's state index (nothing for ``None``), in its own units."""
+    if state is None:
+        return ""
+    names = sc.state_names if sc is not None and sc.state_names else None
+    return f" in {names[state]}" if names and state < len(names) else f" in state {state}"
+
+
+def violation_line(metrics: dict, sc=None) -> str | None:
     """One line on how far each controller's true state left the MPC's state bounds (``None`` without
-    bounds): soft bounds are not in the cost, so a lower cost could hide a larger violation."""
+    bounds), in the units of the state that left them farthest (named): soft bounds are not in the
+    cost, so a lower cost could hide a larger violation."""
     runs = {n: metrics[n] for n in CONTROLLERS if "state_bound_violation_max" in metrics[n]}
     if not runs:
         return None
-    parts = [f"{n} {m['state_bound_violation_max']:.3g} ({m['state_bound_violation_steps']} steps)" for n, m in runs.items()]
+    parts = [f"{n} {m['state_bound_violation_max']:.3g}{_in(sc, m.get('state_bound_violation_state'))} "
+             f"({m['state_bound_violation_steps']} steps)" for n, m in runs.items()]
     return "state bounds left by at most: " + ", ".join(parts)
 
 

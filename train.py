@@ -150,7 +150,8 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
 
     # Phase 1: nominal MPC on the true plant, from each training start.
     starts = sc.training_states(cfg.train_states)
-    bar = tqdm(total=sc.steps * len(starts), desc="phase 1: nominal MPC", unit="step", leave=False)
+    bar = tqdm(total=sc.steps * len(starts), desc="phase 1: nominal MPC", unit="step", leave=False,
+               disable=None)                                       # no bar where stderr is not a terminal
     loggers = [log.closed_loop("phase1" if i == 0 else f"phase1_start{i}", sc.state_names, sc.input_names,
                                on_step=lambda: bar.update(1)) for i in range(len(starts))]
     trajs, Zs, Ys = collect_all(cfg, sc, callback=lambda i, k, rec: loggers[i](k, rec))
@@ -182,7 +183,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     episode_records = None
     if cfg.episodes:
         # Learning over episodes: the checkpoint then holds the final refit on all data.
-        ebar = tqdm(total=cfg.episodes, desc="episodes", leave=False)
+        ebar = tqdm(total=cfg.episodes, desc="episodes", leave=False, disable=None)
         ep = learn_over_episodes(cfg, sc, cfg.episodes, progress=ebar)
         episode_records, esn, Zs, Ys, x0s = ep.records, ep.net, ep.Zs, ep.Ys, ep.x0s
         ebar.close()
@@ -236,9 +237,16 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
           f"held-out rmse ({T - split} steps after {split}{' of the record from x0' if len(trajs) > 1 else ''}) "
           f"{heldout:.4g}, against {heldout_zero:.4g} for predicting no residual")
     if heldout_zero < 0.1 * zero_rmse:
+        worse = (f", and a readout fitted on the steps before them predicts a settled state it had not seen (rmse "
+                 f"{heldout:.2g}, {100 * heldout / zero_rmse:.2g} % of the record's residual rms) where no residual is "
+                 "right" if heldout > heldout_zero else "")
         print(f"note: the held-out steps barely move (their residual rms is {heldout_zero:.2g}, against {zero_rmse:.2g} "
-              "over the record), so the held-out rmse says little about the fit: the record settled before "
-              f"step {split} (--train-fraction)")
+              f"over the record): the record settled before step {split}{worse}. So the held-out rmse says little "
+              "about the fit, which takes the whole record (--train-fraction)")
+    elif heldout > heldout_zero:
+        print(f"warning: the readout fitted on the steps before {split} predicts the held-out steps worse than "
+              "predicting no residual: the trust weights will have to hold the compensation back "
+              "(--train-fraction, --train-states all for more data)")
     scale = max([1.0] + [float(np.abs(np.asarray(t.x)).max()) for t in trajs])
     nothing = all(float(y.abs().max()) <= 1e-12 * scale for y in Ys)   # the nominal model is exact along the data
     if nothing:

@@ -79,7 +79,7 @@ def run(ns, extra) -> None:
     results = {"scenario": ns.scenario, "nominal": J_nom, "oracle": J_orc, "configs": {}}
     for name in ns.configs:
         rows, overrides = [], {**CONFIGS[name], **extra}
-        for seed in tqdm(ns.seeds, desc=name, leave=False):
+        for seed in tqdm(ns.seeds, desc=name, leave=False, disable=None):
             cfg = base.replace(seed=seed, **overrides)
             sc = scenario_for(cfg)
             trajs, Zs, Ys = collect_all(cfg, sc)

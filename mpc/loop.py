@@ -62,7 +62,8 @@ class Trajectory:
     model planned each step with (``None`` for a model without them); ``bound_violation (T+1,)`` how
     far the true state lay outside the MPC's state bounds at each step (:func:`bound_violation`;
     ``None`` without bounds): soft bounds are not in the stage cost, so a cost alone does not show
-    a controller that buys it by leaving them. ``status`` is ``"ok"`` or ``"diverged"`` (the true
+    a controller that buys it by leaving them; ``bound_violation_state`` the state that left them
+    farthest after the start (its index; ``None`` where none did). ``status`` is ``"ok"`` or ``"diverged"`` (the true
     state left the finite numbers after ``diverged_at`` steps, and ``T`` is that)."""
 
     x: np.ndarray
@@ -79,6 +80,7 @@ class Trajectory:
     trust: np.ndarray | None = None
     bound_violation: np.ndarray | None = None
     smoothed: np.ndarray | None = None
+    bound_violation_state: int | None = None
 
     @property
     def diverged(self) -> bool:
@@ -109,31 +111,57 @@ class Trajectory:
             **{k: v for k, v in self.stats.items() if k != "sqp_iterations"},
             "sqp_iterations_mean": float(np.mean(self.stats.get("sqp_iterations", [0]) or [0])),
             **trust_summary(self.trust),
-            **violation_summary(self.bound_violation),
+            **violation_summary(self.bound_violation, self.bound_violation_state),
         }
+
+
+#: A state outside its bound by no more than this counts as inside (rounding at an active bound).
+VIOLATION_TOL = 1e-9
+
+
+def _outside(x: np.ndarray, lo: np.ndarray | None, hi: np.ndarray | None) -> np.ndarray | None:
+    """``(T, n_x)``: how far each state of ``x (T, n_x)`` lies below ``lo`` or above ``hi`` (negative
+    inside; ``-inf`` where neither side binds); ``None`` where no bound is finite."""
+    n = x.shape[1]
+    lo = np.full(n, -np.inf) if lo is None else lo
+    hi = np.full(n, np.inf) if hi is None else hi
+    if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
+        return None
+    return np.maximum(lo - x, x - hi)
 
 
 def bound_violation(x: np.ndarray, lo: np.ndarray | None, hi: np.ndarray | None) -> np.ndarray | None:
     """``(T,)``: for each row of ``x (T, n_x)`` the largest amount by which a state lies below ``lo`` or
     above ``hi`` (``(n_x,)`` each, ``None`` or infinite entries do not bind), 0 inside the bounds;
     ``None`` where no bound is finite."""
-    n = x.shape[1]
-    lo = np.full(n, -np.inf) if lo is None else lo
-    hi = np.full(n, np.inf) if hi is None else hi
-    if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
+    out = _outside(x, lo, hi)
+    return None if out is None else np.maximum(out.max(1), 0.0)
+
+
+def worst_bound_state(x: np.ndarray, lo: np.ndarray | None, hi: np.ndarray | None) -> int | None:
+    """The index of the state of ``x (T+1, n_x)`` that left the bounds farthest after the start
+    (row 0), by more than :data:`VIOLATION_TOL`; ``None`` where none did or no bound is finite."""
+    out = _outside(x[1:], lo, hi)
+    if out is None or not out.size or not out.max() > VIOLATION_TOL:
         return None
-    return np.maximum(np.maximum(lo - x, x - hi).max(1), 0.0)             # -inf where a side is unbounded
+    return int(np.unravel_index(np.argmax(out), out.shape)[1])
 
 
-def violation_summary(violation: np.ndarray | None) -> dict:
+def violation_summary(violation: np.ndarray | None, state: int | None = None) -> dict:
     """``state_bound_violation_max`` and ``state_bound_violation_steps`` (steps outside the bounds by more
-    than 1e-9) of a :func:`bound_violation` record ``(T+1,)``, over the states the controller reached
-    (after the start, which it is given); empty for ``None``."""
+    than :data:`VIOLATION_TOL`; a largest violation within it counts as 0) of a :func:`bound_violation`
+    record ``(T+1,)``, over the states the controller reached (after the start, which it is given),
+    and ``state_bound_violation_state``, the index of the state that left them farthest where given;
+    empty for ``None``."""
     if violation is None or len(violation) < 2:
         return {}
     reached = violation[1:]
-    return {"state_bound_violation_max": float(reached.max()),
-            "state_bound_violation_steps": int((reached > 1e-9).sum())}
+    top = float(reached.max())
+    out = {"state_bound_violation_max": top if top > VIOLATION_TOL else 0.0,
+           "state_bound_violation_steps": int((reached > VIOLATION_TOL).sum())}
+    if state is not None:
+        out["state_bound_violation_state"] = state
+    return out
 
 
 def trust_summary(trust: np.ndarray | None) -> dict:
@@ -294,4 +322,5 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
         stats["rls_updates"], stats["rls_skipped"] = learner.updates, learner.skipped
     return Trajectory(X, U, torch.stack(preds).numpy()[:len(X) - 1], costs, np.asarray(step_ms),
                       np.asarray(update_ms), stats, torch.stack(ys).numpy(), np.asarray(prepare_ms), status,
-                      diverged_at, np.asarray(taus[:T]) if taus else None, bound_violation(X, w.x_min, w.x_max))
+                      diverged_at, np.asarray(taus[:T]) if taus else None, bound_violation(X, w.x_min, w.x_max),
+                      bound_violation_state=worst_bound_state(X, w.x_min, w.x_max))

@@ -21,7 +21,7 @@ from mpc import (
 )
 from mpc.experiment.plants import euler_spring_damper
 from mpc.experiment.scenarios import get_scenario
-from mpc.loop import bound_violation, violation_summary
+from mpc.loop import bound_violation, violation_summary, worst_bound_state
 from mpc.models import MultipleShooting, SingleShooting
 
 f64 = torch.float64
@@ -129,6 +129,17 @@ def test_bound_violation_against_values_worked_out_by_hand():
     np.testing.assert_allclose(bound_violation(x, lo, hi), [0.0, 0.5, 1.0, 1.5])
     np.testing.assert_allclose(bound_violation(x, None, np.array([np.inf, 0.0])), [0.0, 0.0, 0.0, 9.0])
     assert bound_violation(x, None, None) is None and bound_violation(x, np.full(2, -np.inf), None) is None
+    assert worst_bound_state(x, lo, hi) == 0                             # -2.5 below -1 is the farthest out
+    assert worst_bound_state(x, None, np.array([np.inf, 0.0])) == 1 and worst_bound_state(x, None, None) is None
+    assert worst_bound_state(x[:2], np.array([-1.0, -2.0]), np.array([2.0, 1.0])) is None   # only the start
+
+
+def test_a_violation_within_rounding_is_none():
+    """A state that sits on its bound to rounding (3.6e-15 over it) has left it by 0 on 0 steps, not by
+    3.6e-15."""
+    assert violation_summary(np.array([0.0, 3.6e-15, 0.0])) == {"state_bound_violation_max": 0.0,
+                                                                "state_bound_violation_steps": 0}
+    assert violation_summary(np.array([0.0, 0.3]), 1)["state_bound_violation_state"] == 1
 
 
 def test_a_loop_records_how_far_the_true_state_left_the_state_bounds():
@@ -140,6 +151,7 @@ def test_a_loop_records_how_far_the_true_state_left_the_state_bounds():
     s = traj.summary()
     assert speed_over.max() > 0 and s["state_bound_violation_max"] == pytest.approx(speed_over[1:].max())
     assert s["state_bound_violation_steps"] == int((speed_over[1:] > 1e-9).sum())
+    assert s["state_bound_violation_state"] == 1                         # the speed, not the position
     assert violation_summary(np.array([5.0, 0.0, 0.2, 0.0])) == {"state_bound_violation_max": 0.2,
                                                                  "state_bound_violation_steps": 1}   # not the start
     free = run_closed_loop(lin, MPCController(lin, MPCSettings(horizon=10), np.zeros(2)), [10.0, 0.0], 5)

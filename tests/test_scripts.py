@@ -114,6 +114,19 @@ def test_bad_settings_fail_at_once_with_one_line(tmp_path, monkeypatch, capsys, 
     assert not (tmp_path / "runs").exists()                            # before any work
 
 
+def test_the_violation_line_names_the_state_that_left_the_bounds_farthest():
+    sys.path.insert(0, str(ROOT))
+    from evaluate import violation_line
+    from mpc.experiment.scenarios import get_scenario
+    sc = get_scenario("physical")
+    metrics = {"nominal": {"state_bound_violation_max": 0.0, "state_bound_violation_steps": 0},
+               "compensated": {"state_bound_violation_max": 2.5, "state_bound_violation_steps": 3,
+                               "state_bound_violation_state": 1},
+               "oracle": {}}
+    assert violation_line(metrics, sc) == ("state bounds left by at most: nominal 0 (0 steps), compensated 2.5 in "
+                                           f"{sc.state_names[1]} (3 steps)")
+
+
 def test_the_gap_takes_measurement_noise_and_a_run_does_not(tmp_path, monkeypatch, capsys):
     sys.path.insert(0, str(ROOT))
     import evaluate

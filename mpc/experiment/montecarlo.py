@@ -116,6 +116,7 @@ def _run_job(job: Job) -> dict:
             tr = run_closed_loop(sc.plant, getattr(b, name), x0, sc.steps, **noise(sc, evaluation_noise_seed(job.state)))
             out[name] = _cost(tr)
             out[f"{name}_violation"] = _violation(tr)
+            out[f"{name}_violation_state"] = tr.bound_violation_state
         out["violation_floor"] = violation_floor(sc)
         return out
     Zs, Ys, trajs = _phase1(job.config)
@@ -126,6 +127,7 @@ def _run_job(job: Job) -> dict:
     tr = run_closed_loop(sc.plant, ctrl, x0, sc.steps, **noise(sc, evaluation_noise_seed(job.state)))
     out["compensated"] = _cost(tr)
     out["compensated_violation"] = _violation(tr)
+    out["compensated_violation_state"] = tr.bound_violation_state
     out["ridge"] = esn.ridge
     out["trust_off_fraction"] = trust_summary(tr.trust).get("trust_off_fraction")
     summary = tr.summary()
@@ -160,7 +162,8 @@ def run_jobs(jobs: list[Job], executor: cf.Executor | None = None, max_workers: 
         results = []
         base = sum(j.kind == JobKind.BASELINE for j in jobs)
         desc = f"monte carlo: {base} baseline + {len(jobs) - base} compensated jobs"
-        for fut in tqdm(cf.as_completed(futures), total=len(futures), desc=desc, disable=not progress):
+        for fut in tqdm(cf.as_completed(futures), total=len(futures), desc=desc,
+                        disable=None if progress else True):       # None: only on a terminal
             results.append(fut.result())
     finally:
         if own:
@@ -208,8 +211,19 @@ def _violations(results: list[dict], base: dict, top) -> dict:
     more = sum(r["compensated_violation"] > (1 + MORE_VIOLATION) * nom(r) + floor(r)
                for r in comp if nom(r) is not None)                   # a diverged nominal loop: no yardstick
     return {"nominal_violation_max": top(b.get("nominal_violation") for b in base.values()),
+            "nominal_violation_state": _worst_state(base.values(), "nominal"),
             "compensated_violation_max": top(r["compensated_violation"] for r in comp),
+            "compensated_violation_state": _worst_state(comp, "compensated"),
             "violating_more_than_nominal": int(more)}
+
+
+def _worst_state(results, name: str) -> int | None:
+    """The state that left the bounds farthest in the loop of ``results`` whose ``{name}_violation`` is
+    the largest (``None`` where no loop left them)."""
+    rows = [r for r in results if r.get(f"{name}_violation") is not None]
+    if not rows:
+        return None
+    return max(rows, key=lambda r: r[f"{name}_violation"]).get(f"{name}_violation_state")
 
 
 def summarise(results: list[dict]) -> dict:
