@@ -28,7 +28,15 @@ from mpc.experiment import plotting
 from mpc.experiment.checkpoint import CheckpointError, load_checkpoint
 from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
 from mpc.experiment.config import ExperimentConfig, OneLineParser, TrainStates
-from mpc.experiment.montecarlo import MORE_VIOLATION, VIOLATION_FLOOR, jobs_for_test_set, run_jobs, summarise
+from mpc.experiment.montecarlo import (
+    MORE_VIOLATION,
+    VIOLATION_FLOOR,
+    bounds_bought,
+    jobs_for_test_set,
+    run_jobs,
+    summarise,
+    violation_floor,
+)
 from mpc.experiment.pipeline import (
     CONTROLLERS,
     MIN_RELATIVE_GAP,
@@ -243,7 +251,8 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
         print("(pred. rmse: each step's prediction from the measured state against the true next state, so under "
               "sensor noise not even the oracle's is 0)")
     rf = metrics["recovered_fraction"]
-    note = _yardstick_note(metrics) or (f" ({NOISY_ORACLE})" if _above_a_noisy_oracle(rf, sc) else "")
+    note = _yardstick_note(metrics) or (f" ({NOISY_ORACLE})" if _above_a_noisy_oracle(rf, sc) else "") or \
+        _bounds_note(metrics, sc)
     print(f"recovered fraction: {'-' if rf is None else f'{rf:.3f}'}" + note)
     for line in (trust_line(metrics["compensated"]), violation_line(metrics, sc), worse_line(metrics)):
         if line:
@@ -276,9 +285,23 @@ def _has_test(path: Path) -> bool:
         return False
 
 
+#: Said of a recovered fraction above 1 bought by leaving the soft state bounds.
+BOUGHT = ("above 1, with the compensated loop outside the state bounds farther than the oracle's: the cost does not "
+          "count soft bounds (the line below)")
+
 #: Said of a recovered fraction above 1 under sensor noise.
 NOISY_ORACLE = ("above 1: under sensor noise the oracle plans from the same noisy measurements, so it bounds nothing "
                 "here; compare the costs")
+
+
+def _bounds_note(metrics: dict, sc) -> str:
+    """:data:`BOUGHT` where the run's fraction is above 1 and its compensated loop left the state bounds
+    farther than the oracle's (:func:`~mpc.experiment.montecarlo.bounds_bought`), else nothing."""
+    rf = metrics["recovered_fraction"]
+    bought = rf is not None and rf > 1.0 and bounds_bought(metrics["compensated"].get("state_bound_violation_max"),
+                                                           metrics["oracle"].get("state_bound_violation_max"),
+                                                           violation_floor(sc))
+    return f" ({BOUGHT})" if bought else ""
 
 
 def _above_a_noisy_oracle(fraction: float | None, sc) -> bool:
@@ -331,6 +354,10 @@ def test_lines(t: dict, sc, cfg=None) -> list[str]:
                      f"bounded states' scale); largest violation: compensated "
                      f"{_size(t.get('compensated_violation_max'))}{_in(sc, t.get('compensated_violation_state'))}, "
                      f"nominal {_size(t.get('nominal_violation_max'))}{_in(sc, t.get('nominal_violation_state'))}")
+    if t.get("above_oracle_outside_bounds"):
+        idx = t["above_oracle_outside_bounds"]
+        lines.append(f"  start{'s' if len(idx) > 1 else ''} {', '.join(map(str, idx))}: above 1, with the compensated "
+                     "loops outside the state bounds farther than the oracle's: the cost does not count soft bounds")
     if t["diverged"]:
         lines.append(f"  {_loops(t['diverged'])} diverged")
     if t.get("worse_than_nominal"):

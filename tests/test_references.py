@@ -7,7 +7,7 @@ import scipy.linalg
 import torch
 
 from mpc.experiment import ResultWarning
-from mpc.experiment.montecarlo import summarise
+from mpc.experiment.montecarlo import bounds_bought, summarise
 from mpc.experiment.plants import CSTR, Pendulum, SpringDamper, TwoMass
 from mpc.models import rk4
 
@@ -78,6 +78,21 @@ def test_summarise_counts_the_compensated_loops_that_left_the_state_bounds_more_
     for r in results:                                                   # no bounds: nothing to say
         r.pop("compensated_violation", None)
     assert "violating_more_than_nominal" not in summarise(results)
+
+
+def test_summarise_names_the_starts_above_the_oracle_by_leaving_the_state_bounds():
+    """A fraction above 1 whose loops left the soft bounds farther than the oracle's (10 % of it and the
+    floor) is named; one above 1 within the oracle's bounds, or below 1 outside them, is not."""
+    results = [
+        {"kind": "baseline", "scenario": "s", "state": i, "nominal": 10.0, "oracle": 6.0, "x0": [float(i)],
+         "nominal_violation": 0.0, "oracle_violation": 0.5, "violation_floor": 0.01} for i in range(3)]
+    for state, cost, v in ((0, 5.0, 0.9), (1, 5.0, 0.52), (2, 7.0, 0.9)):   # above 1 out / in, below 1 out
+        results.append({"kind": "compensated", "scenario": "s", "state": state, "seed": 0, "compensated": cost,
+                        "compensated_violation": v})
+    out = summarise(results)
+    assert out["above_oracle_outside_bounds"] == [0]
+    assert out["states"][0]["oracle_violation"] == 0.5
+    assert bounds_bought(0.9, 0.5, 0.01) and not bounds_bought(0.55, 0.5, 0.01) and not bounds_bought(None, 0.5, 0.01)
 
 
 def _beside_a_good_start(nominal: float, oracle: float, compensated: float) -> list[dict]:

@@ -125,6 +125,12 @@ def test_the_violation_line_names_the_state_that_left_the_bounds_farthest():
                "oracle": {}}
     assert violation_line(metrics, sc) == ("state bounds left by at most: nominal 0 (0 steps), compensated 2.5 in "
                                            f"{sc.state_names[1]} (3 steps)")
+    from evaluate import BOUGHT, _bounds_note
+    metrics["oracle"] = {"state_bound_violation_max": 0.0, "state_bound_violation_steps": 0}
+    assert _bounds_note({**metrics, "recovered_fraction": 1.2}, sc) == f" ({BOUGHT})"   # above 1 by leaving them
+    assert _bounds_note({**metrics, "recovered_fraction": 0.9}, sc) == ""
+    metrics["oracle"]["state_bound_violation_max"] = 2.5                # as far out as the oracle: no note
+    assert _bounds_note({**metrics, "recovered_fraction": 1.2}, sc) == ""
 
 
 def test_the_gap_takes_measurement_noise_and_a_run_does_not(tmp_path, monkeypatch, capsys):

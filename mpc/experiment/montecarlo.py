@@ -217,6 +217,13 @@ def _violations(results: list[dict], base: dict, top) -> dict:
             "violating_more_than_nominal": int(more)}
 
 
+def bounds_bought(compensated: float | None, oracle: float | None, floor: float) -> bool:
+    """Whether a compensated loop's largest state-bound violation exceeds the oracle's by more than
+    :data:`MORE_VIOLATION` of it and ``floor``: a cost below the oracle's is then bought by leaving
+    the soft bounds, which the cost does not count."""
+    return compensated is not None and oracle is not None and compensated > (1 + MORE_VIOLATION) * oracle + floor
+
+
 def _worst_state(results, name: str) -> int | None:
     """The state that left the bounds farthest in the loop of ``results`` whose ``{name}_violation`` is
     the largest (``None`` where no loop left them)."""
@@ -240,7 +247,9 @@ def summarise(results: list[dict]) -> dict:
     with a 0.5 % gap would otherwise swing them by whole units), and ``None`` where the oracle lost
     (its negative gap flips their sign: a loop worse than the nominal one would show a gain), and named in ``no_yardstick``
     with the compensated loops' mean cost over the nominal one's there (``no_yardstick_cost_ratio``);
-    ``worse_than_nominal`` counts by the costs on every start. ``recovered_fraction_pooled`` is the
+    ``worse_than_nominal`` counts by the costs on every start. ``above_oracle_outside_bounds`` names the starts
+    with a yardstick whose mean fraction is above 1 while their compensated loops left the state
+    bounds farther than the oracle (:func:`bounds_bought`). ``recovered_fraction_pooled`` is the
     share of the summed gap closed over those starts, ``sum (J_nom - J_comp) / sum (J_nom - J_oracle)``
     (each start weighed by its gap, so that a start near rest, whose gap is a few hundredths,
     cannot swing it as it swings the mean)."""
@@ -272,6 +281,7 @@ def summarise(results: list[dict]) -> dict:
         per_state.append({"x0": base[i]["x0"], "nominal_cost": base[i]["nominal"], "oracle_cost": base[i]["oracle"],
                           "yardstick": why is None,
                           "nominal_violation": base[i].get("nominal_violation"),
+                          "oracle_violation": base[i].get("oracle_violation"),
                           "compensated_violation_max": max(viol) if viol else None,
                           "seeds": [r["seed"] for r in runs], "compensated_costs": comp,
                           "compensated_cost_mean": float(np.mean(ok)) if ok else None,
@@ -280,6 +290,10 @@ def summarise(results: list[dict]) -> dict:
                           if ok and base[i]["nominal"] is not None and base[i]["nominal"] > 0 else None,
                           "recovered_fraction_mean": float(np.mean(rf)) if rf else None,
                           "recovered_fraction_std": float(np.std(rf)) if rf else None})
+    above = [i for i, st in zip(sorted(base), per_state) if st["yardstick"] and st["recovered_fraction_mean"] is not None
+             and st["recovered_fraction_mean"] > 1.0 and bounds_bought(st["compensated_violation_max"],
+                                                                     st["oracle_violation"],
+                                                                     base[i].get("violation_floor", 1e-6))]
     named = lambda idx: "[" + ", ".join("x0" if i == PROTOCOL_STATE else str(i) for i in idx) + "]"   # x0: the protocol's
     lost = [i for i, why in unmeasured.items() if why == "lost"]
     close = [i for i, why in unmeasured.items() if why == "close"]
@@ -300,7 +314,7 @@ def summarise(results: list[dict]) -> dict:
             "recovered_fraction_std": float(np.std(all_rf)) if all_rf else None,
             "recovered_fraction_min": float(np.min(all_rf)) if all_rf else None,
             "recovered_fraction_pooled": closed / gap if gap > 0 else None,
-            "worse_than_nominal": worse, "no_yardstick": list(unmeasured),
+            "worse_than_nominal": worse, "no_yardstick": list(unmeasured), "above_oracle_outside_bounds": above,
             "no_yardstick_cost_ratio": float(np.mean(ratios)) if ratios else None,
             "ridges": sorted({r["ridge"] for r in results if r["kind"] == JobKind.COMPENSATED and "ridge" in r}),
             "nominal_cost_mean": mean("nominal_cost"), "compensated_cost_mean": mean("compensated_cost_mean"),
