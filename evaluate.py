@@ -332,7 +332,7 @@ def test_lines(t: dict, sc, cfg=None) -> list[str]:
     if t["recovered_fraction_mean"] is None:
         head += "-: no start with a yardstick"
     else:
-        head += (f"{t['recovered_fraction_mean']:.3f} +- {t['recovered_fraction_std']:.3f}, min "
+        head += (f"{t['recovered_fraction_mean']:.3f} +- {t['recovered_fraction_std']:.3f} (over every start and seed), min "
                  f"{t['recovered_fraction_min']:.3f}, {t['recovered_fraction_pooled']:.3f} of the summed gap (each start "
                  f"weighed by its gap), over the {len(t['states']) - len(t['no_yardstick'])} starts with a yardstick")
         if _above_a_noisy_oracle(t["recovered_fraction_mean"], sc):
@@ -340,7 +340,8 @@ def test_lines(t: dict, sc, cfg=None) -> list[str]:
     lines = [head]
     if cfg is not None and cfg.train_states == TrainStates.X0 and sc.train_x0:
         lines.append("  each seed's network learned from phase 1 from x0 alone, as this run's did "
-                     f"(train.py --train-states all adds the {len(sc.train_x0)} training starts)")
+                     f"(train.py --train-states all adds the {len(sc.train_x0)} training starts, as "
+                     "benchmarks/never_worse.py's unseen starts do, so its figures differ)")
     if t["no_yardstick"]:
         ratio = t.get("no_yardstick_cost_ratio")
         lines.append(f"  {len(t['no_yardstick'])} starts without a yardstick (nominal within {100 * MIN_RELATIVE_GAP:g} % "

@@ -59,11 +59,12 @@ WEAK_COUPLING = 0.1
 OUTSIZED_GAIN = 10.0
 
 
-def gain_report(gains: dict, floor: float | None, trust: bool = True) -> list[str]:
+def gain_report(gains: dict, floor: float | None, trust: bool = True, excitation: float = 0.0) -> list[str]:
     """The lines ``train.py`` prints of :func:`mpc.experiment.pipeline.input_gains`: the strong pairs'
     ratios, a warning for a strong pair whose effect the learned model reverses (saying what keeps
-    the plan from it: the input-gain ``floor``, the ``trust`` weights, or nothing), and a note for weak
-    ones (under ``WEAK_COUPLING`` of the input's largest nominal gain), whose reversal moves the plan little."""
+    the plan from it: the input-gain ``floor``, the ``trust`` weights, or nothing; a dither suggested
+    only where phase 1 had none, ``excitation`` 0), and a note for weak ones (under ``WEAK_COUPLING`` of
+    the input's largest nominal gain), whose reversal moves the plan little."""
     if not gains["pairs"]:
         return ["input gains of the learned model along the data: nothing to check, since no input moves a state "
                 "the residual enters within one step in the nominal model (an input acting through a delay or "
@@ -72,8 +73,9 @@ def gain_report(gains: dict, floor: float | None, trust: bool = True) -> list[st
     weak = len(gains["pairs"]) - len(strong)
     lines = ["input gains of the learned model along the data, against the nominal model's: " + "; ".join(
         f"{p['state']} / {p['input']} {p['median_ratio']:.2f}x, same sign on {100 * p['same_sign']:.0f} %"
-        for p in strong) + (f" ({weak} weaker couplings, under {WEAK_COUPLING:.0%} of the input's largest "
-                            "nominal gain, not shown: train.json has them)" if weak else "")]
+        for p in strong) + (f" ({weak} weaker coupling{'s' * (weak > 1)}, under {WEAK_COUPLING:.0%} of the input's "
+                            "largest nominal gain, not shown: train.json has "
+                            f"{'them' if weak > 1 else 'it'})" if weak else "")]
     flipped = [f"{p['state']} / {p['input']}" for p in strong if p["same_sign"] < 0.5]
     weak_flipped = len(gains["flipped"]) - len(flipped)
     if flipped:
@@ -84,8 +86,10 @@ def gain_report(gains: dict, floor: float | None, trust: bool = True) -> list[st
             kept = (f"the plan does not believe it, since --input-gain-floor keeps each input gain at least {floor:g} "
                     "times the nominal model's" + (", and the trust weights shrink what mispredicts online" if trust
                                                    else ""))
+        why = "feedback-correlated data? try --excitation" if not excitation else \
+            f"with phase 1's dither of {excitation:g} too: a larger one, or more --steps"
         lines.append(f"warning: the learned model reverses the effect of the input on {', '.join(flipped)} "
-                     f"along most of the data (feedback-correlated data? try --excitation); {kept}")
+                     f"along most of the data ({why}); {kept}")
     outsized = [f"{p['state']} / {p['input']} {p['median_ratio']:.3g}x" for p in strong
                 if p["same_sign"] >= 0.5 and abs(p["median_ratio"]) > OUTSIZED_GAIN]
     if outsized:
@@ -244,9 +248,10 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
               f"over the record): the record settled before step {split}{worse}. So the held-out rmse says little "
               "about the fit, which takes the whole record (--train-fraction)")
     elif heldout > heldout_zero:
+        more = "--train-fraction" + (", --train-states all" if len(trajs) == 1 and sc.train_x0 else "")
         print(f"warning: the readout fitted on the steps before {split} predicts the held-out steps worse than "
-              "predicting no residual: the trust weights will have to hold the compensation back "
-              "(--train-fraction, --train-states all for more data)")
+              f"predicting no residual: the trust weights will have to hold the compensation back ({more} for "
+              "more data)")
     scale = max([1.0] + [float(np.abs(np.asarray(t.x)).max()) for t in trajs])
     nothing = all(float(y.abs().max()) <= 1e-12 * scale for y in Ys)   # the nominal model is exact along the data
     if nothing:
@@ -266,7 +271,8 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
         print("note: the residual was learned from smoothed measurements, but the compensated loop will learn online "
               "from raw ones, whose noise biases it (--online-data smoothed, or --no-online)")
     if gains is not None:
-        print("\n".join(gain_report(gains, cfg.control.input_gain_floor, cfg.control.trust != TrustRule.OFF)))
+        print("\n".join(gain_report(gains, cfg.control.input_gain_floor, cfg.control.trust != TrustRule.OFF,
+                                     cfg.excitation)))
     return 0
 
 

@@ -526,6 +526,9 @@ def test_the_gain_report_warns_of_a_reversed_strong_coupling_and_notes_a_weak_on
     assert lines[1].startswith("warning: the learned model reverses the effect of the input on a / u along")
     assert "--input-gain-floor is off" in lines[1] and lines[2].startswith("note:")
     assert "nothing keeps the plan from believing it" in train.gain_report(strong, None, trust=False)[1]
+    assert "try --excitation" in lines[1] and "(1 weaker coupling, " in lines[0] and "has it)" in lines[0]
+    dithered = train.gain_report(strong, 0.5, excitation=0.1)[1]          # a dither already on: not "try" it
+    assert "try --excitation" not in dithered and "with phase 1's dither of 0.1 too" in dithered
     assert "trust" not in train.gain_report(strong, 0.5, trust=False)[1].split(";")[-1]
     assert train.gain_report({"pairs": [pair("a", 1.0, 1.0)], "flipped": []}, 0.5)[1:] == []
     huge = pair("a", 1.0, 1.0) | {"median_ratio": 133215.64}                 # a readout fitted on 5 steps
