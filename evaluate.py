@@ -30,6 +30,7 @@ from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_thread
 from mpc.experiment.config import ExperimentConfig, OneLineParser, TrainStates
 from mpc.experiment.montecarlo import (
     MORE_VIOLATION,
+    PROTOCOL_STATE,
     VIOLATION_FLOOR,
     bounds_bought,
     jobs_for_test_set,
@@ -287,7 +288,7 @@ def _has_test(path: Path) -> bool:
 
 #: Said of a recovered fraction above 1 bought by leaving the soft state bounds.
 BOUGHT = ("above 1, with the compensated loop outside the state bounds farther than the oracle's: the cost does not "
-          "count soft bounds (the line below)")
+          "count soft bounds (the state-bounds line below)")
 
 #: Said of a recovered fraction above 1 under sensor noise.
 NOISY_ORACLE = ("above 1: under sensor noise the oracle plans from the same noisy measurements, so it bounds nothing "
@@ -356,9 +357,9 @@ def test_lines(t: dict, sc, cfg=None) -> list[str]:
                      f"{_size(t.get('compensated_violation_max'))}{_in(sc, t.get('compensated_violation_state'))}, "
                      f"nominal {_size(t.get('nominal_violation_max'))}{_in(sc, t.get('nominal_violation_state'))}")
     if t.get("above_oracle_outside_bounds"):
-        idx = t["above_oracle_outside_bounds"]
-        lines.append(f"  start{'s' if len(idx) > 1 else ''} {', '.join(map(str, idx))}: above 1, with the compensated "
-                     "loops outside the state bounds farther than the oracle's: the cost does not count soft bounds")
+        idx = ["x0" if i == PROTOCOL_STATE else str(i) for i in t["above_oracle_outside_bounds"]]
+        lines.append(f"  start{'s' if len(idx) > 1 else ''} {', '.join(idx)}: loops above 1 that left the state "
+                     "bounds farther than the oracle's: the cost does not count soft bounds")
     if t["diverged"]:
         lines.append(f"  {_loops(t['diverged'])} diverged")
     if t.get("worse_than_nominal"):
@@ -386,8 +387,9 @@ def _in(sc, state: int | None) -> str:
 
 def violation_line(metrics: dict, sc=None) -> str | None:
     """One line on how far each controller's true state left the MPC's state bounds (``None`` without
-    bounds), in the units of the state that left them farthest (named): soft bounds are not in the
-    cost, so a lower cost could hide a larger violation."""
+    bounds): the largest violation, named by its state, in whose units it is (states in other units
+    are compared as they are): soft bounds are not in the cost, so a lower cost could hide a larger
+    violation."""
     runs = {n: metrics[n] for n in CONTROLLERS if "state_bound_violation_max" in metrics[n]}
     if not runs:
         return None

@@ -240,20 +240,23 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     print(f"phase 1 cost {traj.cost:.2f}{drawn}; residual rms {zero_rmse:.4g}; ESN train rmse {train_rmse:.4g}; "
           f"held-out rmse ({T - split} steps after {split}{' of the record from x0' if len(trajs) > 1 else ''}) "
           f"{heldout:.4g}, against {heldout_zero:.4g} for predicting no residual")
-    if heldout_zero < 0.1 * zero_rmse:
+    scale = max([1.0] + [float(np.abs(np.asarray(t.x)).max()) for t in trajs])
+    nothing = all(float(y.abs().max()) <= 1e-12 * scale for y in Ys)   # the nominal model is exact along the data
+    if nothing:
+        pass                                                            # said below: nothing to learn
+    elif heldout_zero < 0.1 * zero_rmse:
         worse = (f", and a readout fitted on the steps before them predicts a settled state it had not seen (rmse "
-                 f"{heldout:.2g}, {100 * heldout / zero_rmse:.2g} % of the record's residual rms) where no residual is "
+                 f"{heldout:.2g}, {100 * heldout / zero_rmse:.0f} % of the record's residual rms) where no residual is "
                  "right" if heldout > heldout_zero else "")
         print(f"note: the held-out steps barely move (their residual rms is {heldout_zero:.2g}, against {zero_rmse:.2g} "
               f"over the record): the record settled before step {split}{worse}. So the held-out rmse says little "
               "about the fit, which takes the whole record (--train-fraction)")
     elif heldout > heldout_zero:
         more = "--train-fraction" + (", --train-states all" if len(trajs) == 1 and sc.train_x0 else "")
+        held = ("the trust weights will have to hold the compensation back" if cfg.control.trust != TrustRule.OFF
+                else "with --trust off nothing holds the compensation back")
         print(f"warning: the readout fitted on the steps before {split} predicts the held-out steps worse than "
-              f"predicting no residual: the trust weights will have to hold the compensation back ({more} for "
-              "more data)")
-    scale = max([1.0] + [float(np.abs(np.asarray(t.x)).max()) for t in trajs])
-    nothing = all(float(y.abs().max()) <= 1e-12 * scale for y in Ys)   # the nominal model is exact along the data
+              f"predicting no residual: {held} ({more} for more data)")
     if nothing:
         print("note: the residual targets are zero along every phase-1 record (the nominal model predicts each "
               "step exactly there"

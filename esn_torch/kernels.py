@@ -116,23 +116,6 @@ if numba is not None:
         return t
 
     @numba.njit(nogil=True, cache=True, inline="always")
-    def _recurrent_onto(cols, vals, s, base, r):
-        """``r <- base + W s`` (``base`` may be ``r``), the degree 3 unrolled as in ``_recurrent``."""
-        n, d = r.shape[0], cols.shape[0]
-        if d == 3:
-            c0, c1, c2, v0, v1, v2 = cols[0], cols[1], cols[2], vals[0], vals[1], vals[2]
-            for i in range(n):
-                r[i] = base[i] + ((v0[i] * s[c0[i]] + v1[i] * s[c1[i]]) + v2[i] * s[c2[i]])
-            return
-        c, v = cols[0], vals[0]
-        for i in range(n):
-            r[i] = base[i] + v[i] * s[c[i]]
-        for j in range(1, d):
-            c, v = cols[j], vals[j]
-            for i in range(n):
-                r[i] += v[i] * s[c[i]]
-
-    @numba.njit(nogil=True, cache=True, inline="always")
     def _act(p, code):
         if code == 0:                                                      # tanh through exp: 2.5x libm's
             e = math.exp(-2.0 * abs(p))                                    # tanh here, within 2.3e-16
@@ -159,6 +142,21 @@ if numba is not None:
             c, v = cols[j], vals[j]
             for i in range(n):
                 r[i] += v[i] * s[c[i]]
+
+    @numba.njit(nogil=True, cache=True, inline="always")
+    def _recurrent_onto(cols, vals, s, base, r):
+        """``r <- base + W s`` into a float64 ``r`` (``base`` must not be ``r``): ``W s`` summed as
+        ``_recurrent`` sums it (the degree 3 unrolled), then ``base`` added in float64, so that the
+        states are those of ``_recurrent`` followed by the addition, bit for bit, in float32 too."""
+        n, d = r.shape[0], cols.shape[0]
+        if d == 3:
+            c0, c1, c2, v0, v1, v2 = cols[0], cols[1], cols[2], vals[0], vals[1], vals[2]
+            for i in range(n):
+                r[i] = base[i] + float((v0[i] * s[c0[i]] + v1[i] * s[c1[i]]) + v2[i] * s[c2[i]])
+            return
+        _recurrent(cols, vals, s, r)
+        for i in range(n):
+            r[i] = base[i] + r[i]
 
     @numba.njit(nogil=True, cache=True, error_model="numpy")
     def _drive(cols, vals, s0, inp, a, code, out, acts, recurs):
@@ -346,8 +344,11 @@ def warm_up() -> None:
         _drive(cols, vals, z[0], z, 0.5, 0, z.copy(), _NONE[dt], _NONE[dt])
         v = np.zeros(2, dtype=dt)
         _cell(cols, vals, v, v, 0.5, 0, v.copy(), v.copy(), v.copy(), False)
-    cols, w_inT, s = unsigned(np.zeros((1, 2), dtype=np.int64)), np.zeros((1, 2)), np.zeros((1, 2))
-    w_out = np.zeros((1, 4))                                               # [bias, state (2), input], as views
-    for w_z in (np.zeros((1, 1)), w_out[:, 3:]):
-        _drive_read(cols, np.zeros((1, 2)), w_inT, np.zeros(2), np.zeros((1, 1, 1)), s, 0.5, 0, w_out[:, 1:3], w_z,
-                    w_out[:, 0], np.zeros((1, 1, 1)), s.copy())
+    cols = unsigned(np.zeros((1, 2), dtype=np.int64))
+    for dt in (np.float64, np.float32):
+        w_inT, s = np.zeros((1, 2), dtype=dt), np.zeros((1, 2), dtype=dt)
+        for O in (1, 2):                                                   # a row is contiguous, two are not
+            w_out = np.zeros((O, 4), dtype=dt)                            # [bias, state (2), input], as views
+            for w_z in (np.zeros((O, 1), dtype=dt), w_out[:, 3:]):
+                _drive_read(cols, np.zeros((1, 2), dtype=dt), w_inT, np.zeros(2, dtype=dt), np.zeros((1, 1, 1), dtype=dt),
+                            s, 0.5, 0, w_out[:, 1:3], w_z, w_out[:, 0], np.zeros((1, 1, O), dtype=dt), s.copy())

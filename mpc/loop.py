@@ -62,8 +62,8 @@ class Trajectory:
     model planned each step with (``None`` for a model without them); ``bound_violation (T+1,)`` how
     far the true state lay outside the MPC's state bounds at each step (:func:`bound_violation`;
     ``None`` without bounds): soft bounds are not in the stage cost, so a cost alone does not show
-    a controller that buys it by leaving them; ``bound_violation_state`` the state that left them
-    farthest after the start (its index; ``None`` where none did). ``status`` is ``"ok"`` or ``"diverged"`` (the true
+    a controller that buys it by leaving them; ``bound_violation_state`` the index of the state of
+    the largest of those amounts after the start, each in its own units (``None`` where none left). ``status`` is ``"ok"`` or ``"diverged"`` (the true
     state left the finite numbers after ``diverged_at`` steps, and ``T`` is that)."""
 
     x: np.ndarray
@@ -139,8 +139,9 @@ def bound_violation(x: np.ndarray, lo: np.ndarray | None, hi: np.ndarray | None)
 
 
 def worst_bound_state(x: np.ndarray, lo: np.ndarray | None, hi: np.ndarray | None) -> int | None:
-    """The index of the state of ``x (T+1, n_x)`` that left the bounds farthest after the start
-    (row 0), by more than :data:`VIOLATION_TOL`; ``None`` where none did or no bound is finite."""
+    """The index of the state of ``x (T+1, n_x)`` whose violation of the bounds after the start (row 0)
+    is the largest, each state's in its own units as :func:`bound_violation` takes them, where it
+    exceeds :data:`VIOLATION_TOL`; ``None`` where none does or no bound is finite."""
     out = _outside(x[1:], lo, hi)
     if out is None or not out.size or not out.max() > VIOLATION_TOL:
         return None
@@ -151,7 +152,7 @@ def violation_summary(violation: np.ndarray | None, state: int | None = None) ->
     """``state_bound_violation_max`` and ``state_bound_violation_steps`` (steps outside the bounds by more
     than :data:`VIOLATION_TOL`; a largest violation within it counts as 0) of a :func:`bound_violation`
     record ``(T+1,)``, over the states the controller reached (after the start, which it is given),
-    and ``state_bound_violation_state``, the index of the state that left them farthest where given;
+    and ``state_bound_violation_state``, the index of the state of that largest violation, where given;
     empty for ``None``."""
     if violation is None or len(violation) < 2:
         return {}

@@ -225,8 +225,8 @@ def bounds_bought(compensated: float | None, oracle: float | None, floor: float)
 
 
 def _worst_state(results, name: str) -> int | None:
-    """The state that left the bounds farthest in the loop of ``results`` whose ``{name}_violation`` is
-    the largest (``None`` where no loop left them)."""
+    """The state of the largest violation in the loop of ``results`` whose ``{name}_violation`` is the
+    largest (``None`` where no loop left the bounds)."""
     rows = [r for r in results if r.get(f"{name}_violation") is not None]
     if not rows:
         return None
@@ -248,8 +248,9 @@ def summarise(results: list[dict]) -> dict:
     (its negative gap flips their sign: a loop worse than the nominal one would show a gain), and named in ``no_yardstick``
     with the compensated loops' mean cost over the nominal one's there (``no_yardstick_cost_ratio``);
     ``worse_than_nominal`` counts by the costs on every start. ``above_oracle_outside_bounds`` names the starts
-    with a yardstick whose mean fraction is above 1 while their compensated loops left the state
-    bounds farther than the oracle (:func:`bounds_bought`). ``recovered_fraction_pooled`` is the
+    with a yardstick where a compensated loop recovered more than 1 and left the state bounds
+    farther than the oracle (:func:`bounds_bought`, each by its largest violation in the units of
+    the state it was in). ``recovered_fraction_pooled`` is the
     share of the summed gap closed over those starts, ``sum (J_nom - J_comp) / sum (J_nom - J_oracle)``
     (each start weighed by its gap, so that a start near rest, whose gap is a few hundredths,
     cannot swing it as it swings the mean)."""
@@ -290,10 +291,10 @@ def summarise(results: list[dict]) -> dict:
                           if ok and base[i]["nominal"] is not None and base[i]["nominal"] > 0 else None,
                           "recovered_fraction_mean": float(np.mean(rf)) if rf else None,
                           "recovered_fraction_std": float(np.std(rf)) if rf else None})
-    above = [i for i, st in zip(sorted(base), per_state) if st["yardstick"] and st["recovered_fraction_mean"] is not None
-             and st["recovered_fraction_mean"] > 1.0 and bounds_bought(st["compensated_violation_max"],
-                                                                     st["oracle_violation"],
-                                                                     base[i].get("violation_floor", 1e-6))]
+    above = [i for i, st in zip(sorted(base), per_state) if st["yardstick"] and any(
+        r["compensated"] is not None and recovered_fraction(base[i]["nominal"], r["compensated"], base[i]["oracle"]) > 1.0
+        and bounds_bought(r.get("compensated_violation"), st["oracle_violation"], base[i].get("violation_floor", 1e-6))
+        for r in results if r["kind"] == JobKind.COMPENSATED and r["state"] == i)]
     named = lambda idx: "[" + ", ".join("x0" if i == PROTOCOL_STATE else str(i) for i in idx) + "]"   # x0: the protocol's
     lost = [i for i, why in unmeasured.items() if why == "lost"]
     close = [i for i, why in unmeasured.items() if why == "close"]
