@@ -73,7 +73,8 @@ def build_parser() -> OneLineParser:
                    help="exit with code 3 when the compensated controller costs more than the nominal one (on the "
                         "run, or on a loop of --test), for a script or CI that must not take such a model")
     p.add_argument("--test", action="store_true",
-                   help="also evaluate on the scenario's unseen test states over --test-seeds (Monte Carlo)")
+                   help="also evaluate on the scenario's unseen test states over --test-seeds (Monte Carlo); with "
+                        "--gap: the gap from each test state too")
     p.add_argument("--test-seeds", type=int, nargs="+", default=None,
                    help="with --test: ESN seeds of the test set, ints >= 0 (default: 0 1 2 3 4)")
     p.add_argument("--workers", type=int, default=2, help="processes of the Monte Carlo runs (default: 2)")
@@ -121,12 +122,15 @@ def load_run(run_dir: Path):
             ck["data"].get("windows"))
 
 
-def show_gap(name: str, measurement_noise: float | None = None) -> int:
+def show_gap(name: str, measurement_noise: float | None = None, test: bool = False, workers: int = 2,
+             threads: int = 1) -> int:
     try:
         cfg = ExperimentConfig(scenario=name).replace(measurement_noise=measurement_noise)
         sc = scenario_for(cfg)
     except EsnMpcError as err:
         return cli_config_error(PROG, err)
+    if test and not sc.test_x0:
+        return cli_config_error(PROG, ConfigError(f"--gap {name} --test: the scenario has no test states (test_x0)"))
     outside = outside_bounds_line(sc)
     if outside:
         print(outside)
@@ -134,7 +138,31 @@ def show_gap(name: str, measurement_noise: float | None = None) -> int:
     ratio = "-" if g["ratio"] is None else f"{g['ratio']:.4f}"
     print(f"scenario {name}: nominal cost {g['nominal']:.2f}, oracle cost {g['oracle']:.2f}, "
           f"nominal / oracle = {ratio} (from x0 = {sc.x0.tolist()}, {sc.steps} steps)")
+    if test:
+        for line in gap_lines(run_jobs(jobs_for_test_set(cfg, [], threads=threads), max_workers=workers), sc):
+            print(line)
     return 0
+
+
+def gap_lines(results: list[dict], sc) -> list[str]:
+    """A line per test state of the nominal and oracle loops of ``results`` (baseline jobs): their costs,
+    whether the start has a yardstick, and how far each left the state bounds."""
+    lines = []
+    for r in sorted(results, key=lambda r: r["state"]):
+        nom, orc = r["nominal"], r["oracle"]
+        cost = lambda v: "diverged" if v is None else f"{v:.2f}"
+        why = missing_yardstick(nom, orc)
+        judged = {None: "a yardstick", "close": f"no yardstick (within {100 * MIN_RELATIVE_GAP:g} %)",
+                  "lost": "no yardstick (the oracle lost)"}.get(why, "no yardstick")
+        ratio = f", nominal / oracle = {nom / orc:.4f}" if why is None and orc > 0 else ""
+        line = (f"  test state {r['state']} {(np.round(r['x0'], 4) + 0.0).tolist()}: nominal {cost(nom)}, oracle "
+                f"{cost(orc)}{ratio}; {judged}")
+        if r.get("nominal_violation") is not None or r.get("oracle_violation") is not None:
+            line += (f"; state bounds left by at most: nominal {_size(r.get('nominal_violation'))}"
+                     f"{_in(sc, r.get('nominal_violation_state'))}, oracle {_size(r.get('oracle_violation'))}"
+                     f"{_in(sc, r.get('oracle_violation_state'))}")
+        lines.append(line)
+    return lines
 
 
 def main(argv=None) -> int:
@@ -158,7 +186,7 @@ def main(argv=None) -> int:
             if ns.fail_if_worse:
                 return cli_config_error(PROG, ConfigError("--fail-if-worse goes with a trained run, not --gap (which "
                                                           "runs no compensated controller)"))
-            return show_gap(ns.gap, ns.measurement_noise)
+            return show_gap(ns.gap, ns.measurement_noise, ns.test, ns.workers, ns.threads)
         if ns.measurement_noise is not None:
             return cli_config_error(PROG, ConfigError("--measurement-noise goes with --gap: a trained run is "
                                                       "evaluated with the noise it was trained with"))

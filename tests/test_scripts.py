@@ -149,6 +149,25 @@ def test_the_gap_takes_measurement_noise_and_a_run_does_not(tmp_path, monkeypatc
                    "noise it was trained with")
 
 
+def test_the_gap_of_the_test_states_a_line_each(monkeypatch, capsys):
+    """``--gap NAME --test`` adds a line per test state (its costs, whether it has a yardstick, how far each
+    loop left the bounds); a scenario without test states is refused in one line, before any loop runs."""
+    sys.path.insert(0, str(ROOT))
+    import evaluate
+    from mpc.experiment.scenarios import get_scenario
+    sc = get_scenario("two_mass")
+    results = [{"state": 1, "x0": [0.5, -0.0], "nominal": 12.0, "oracle": 10.0, "nominal_violation": 0.25,
+                "nominal_violation_state": 1, "oracle_violation": 0.0, "oracle_violation_state": None},
+               {"state": 0, "x0": [1.0, 2.0], "nominal": 9.0, "oracle": 10.0}]
+    lines = evaluate.gap_lines(results, sc)
+    assert lines[0] == "  test state 0 [1.0, 2.0]: nominal 9.00, oracle 10.00; no yardstick (the oracle lost)"
+    assert lines[1] == (f"  test state 1 [0.5, 0.0]: nominal 12.00, oracle 10.00, nominal / oracle = 1.2000; a "
+                        f"yardstick; state bounds left by at most: nominal 0.25 in {sc.state_names[1]}, oracle 0")
+    assert evaluate.main(["--gap", "paper", "--test"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "evaluate.py: error: --gap paper --test: the scenario has no test states (test_x0)"
+
+
 def test_a_start_at_rest_on_the_reference_has_nothing_to_learn_and_no_gap(tmp_path, monkeypatch, capsys):
     """x0 on the reference: every cost is 0. train.py says there is nothing to learn (not that the targets
     are noisy), and the gap prints no ratio where it would divide by the oracle's cost of 0."""
