@@ -7,13 +7,14 @@ unseen starts, with their minimum, in parallel processes.
 Per scenario: the paper's protocol (phase 1 from ``x0`` alone, the compensated loop from ``x0``)
 and, where the scenario has test starts, the unseen starts (phase 1 from its training starts,
 the compensated loop from each test start); the recovered fraction's mean and minimum over
-seeds (and starts); ``more viol.``, the compensated loops whose true state, after the start, left
+seeds (and starts); ``worse``, the compensated loops that cost more than the nominal loop from
+the same start (by the costs, on every start, with or without a yardstick); ``more viol.``, the compensated loops whose true state, after the start, left
 the MPC's state bounds by more than the nominal loop's from the same start (by 10 % of it and 1 % of the
 bounded states' scale; ``-``:
 no bounds); the compensated loop's QP solves per step and step time (medians over the runs: what
 further SQP iterations cost, ``--set sqp_iters=3 sqp_tol=0.001``); ``mostly off``, the compensated
 loops whose trust weights were all under 0.1 (the residual off) on more than half of the steps. The last line is the
-minimum over every run. Uses each scenario's QP backend (DAQP for the built-in ones;
+minimum over every run, and the count of loops worse than the nominal controller. Uses each scenario's QP backend (DAQP for the built-in ones;
 ``--set backend=osqp`` for another).
 """
 from __future__ import annotations
@@ -60,7 +61,8 @@ def main(argv=None) -> int:
     table, worst = {}, []
     w = max([12] + [len(n) + 1 for n in names])                          # a user's module:function is long
     print(f"{'scenario':<{w}} {'runs':<9} {'n':>3} {'nominal':>9} {'compens.':>9} {'oracle':>9} {'mean':>7} {'min':>7} "
-          f"{'mostly off':>10} {'more viol.':>10} {'QPs/step':>8} {'step ms':>7}")
+          f"{'worse':>5} {'mostly off':>10} {'more viol.':>10} {'QPs/step':>8} {'step ms':>7}")
+    worse = total = 0
     for name, kind in groups:
         rows = [r for r in results if r["scenario"] == name and (r["state"] == PROTOCOL_STATE) == (kind == "protocol")]
         t = summarise(rows)
@@ -72,17 +74,19 @@ def main(argv=None) -> int:
             t[key] = float(np.median(vals)) if vals else None
         table[f"{name}/{kind}"] = t
         n = t["seeds"] * len(t["states"])
+        worse, total = worse + t["worse_than_nominal"], total + n
         if t["diverged"] or t["recovered_fraction_min"] is not None:
             worst.append(t["recovered_fraction_min"] if t["diverged"] == 0 else -np.inf)
         print(f"{name:<{w}} {kind:<9} {n:>3} {t['nominal_cost_mean']:>9.2f} {t['compensated_cost_mean']:>9.2f} "
               f"{t['oracle_cost_mean']:>9.2f} {_num(t['recovered_fraction_mean'], 3):>7} {_num(t['recovered_fraction_min'], 3):>7} "
-              f"{t['mostly_off']:>10} {t.get('violating_more_than_nominal', '-'):>10} "
+              f"{t['worse_than_nominal']:>5} {t['mostly_off']:>10} {t.get('violating_more_than_nominal', '-'):>10} "
               f"{_num(t['qp_per_step'], 2):>8} {_num(t['step_ms'], 2):>7}"
               + (f"  ({t['diverged']} loops diverged)" if t["diverged"] else "")
               + (f"  (starts {['x0' if i == -1 else i for i in t['no_yardstick']]} without a yardstick left out: compensated "
                  f"{t['no_yardstick_cost_ratio']:.3f} x nominal there)" if t.get("no_yardstick_cost_ratio") is not None
                  else ""))
-    print(f"minimum over every run: {_num(min(worst) if worst else None, 3)}")
+    print(f"minimum over every run: {_num(min(worst) if worst else None, 3)}; {worse} of {total} compensated loops cost "
+          "more than the nominal controller from the same start")
     if ns.json:
         with open(ns.json, "w") as fh:
             json.dump({"settings": extra, "seeds": ns.seeds, "table": table}, fh, indent=2)
