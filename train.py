@@ -242,16 +242,14 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
           f"{heldout:.4g}, against {heldout_zero:.4g} for predicting no residual")
     scale = max([1.0] + [float(np.abs(np.asarray(t.x)).max()) for t in trajs])
     nothing = all(float(y.abs().max()) <= 1e-12 * scale for y in Ys)   # the nominal model is exact along the data
-    if nothing:
-        pass                                                            # said below: nothing to learn
-    elif heldout_zero < 0.1 * zero_rmse:
+    if not nothing and heldout_zero < 0.1 * zero_rmse:                  # (nothing to learn: said below)
         worse = (f", and a readout fitted on the steps before them predicts a settled state it had not seen (rmse "
                  f"{heldout:.2g}, {100 * heldout / zero_rmse:.0f} % of the record's residual rms) where no residual is "
                  "right" if heldout > heldout_zero else "")
         print(f"note: the held-out steps barely move (their residual rms is {heldout_zero:.2g}, against {zero_rmse:.2g} "
               f"over the record): the record settled before step {split}{worse}. So the held-out rmse says little "
               "about the fit, which takes the whole record (--train-fraction)")
-    elif heldout > heldout_zero:
+    elif not nothing and heldout > heldout_zero:
         more = "--train-fraction" + (", --train-states all" if len(trajs) == 1 and sc.train_x0 else "")
         held = ("the trust weights will have to hold the compensation back" if cfg.control.trust != TrustRule.OFF
                 else "with --trust off nothing holds the compensation back")

@@ -256,7 +256,7 @@ def summarise(results: list[dict]) -> dict:
     cannot swing it as it swings the mean)."""
     base = {r["state"]: r for r in results if r["kind"] == JobKind.BASELINE}
     per_state, all_rf, diverged, worse, comp_diverged = [], [], 0, 0, 0
-    unmeasured, ratios = {}, []                                          # start -> why it has no yardstick
+    unmeasured, ratios, above = {}, [], []                               # start -> why it has no yardstick
     closed = gap = 0.0                                                   # summed over the starts with one
     for i in sorted(base):
         runs = sorted((r for r in results if r["kind"] == JobKind.COMPENSATED and r["state"] == i),
@@ -265,7 +265,7 @@ def summarise(results: list[dict]) -> dict:
         comp_diverged += sum(c is None for c in comp)
         diverged += sum(c is None for c in comp) + (base[i]["nominal"] is None) + (base[i]["oracle"] is None)
         inf = lambda v: np.inf if v is None else v
-        rf = [recovered_fraction(inf(base[i]["nominal"]), inf(c), inf(base[i]["oracle"])) for c in comp]
+        rf = rf_all = [recovered_fraction(inf(base[i]["nominal"]), inf(c), inf(base[i]["oracle"])) for c in comp]
         why = missing_yardstick(base[i]["nominal"], base[i]["oracle"])
         rf = [v for v in rf if v is not None] if why != "lost" else []     # a lost oracle flips its sign
         ok = [c for c in comp if c is not None]
@@ -279,6 +279,11 @@ def summarise(results: list[dict]) -> dict:
             unmeasured[i] = why
             ratios += [c / base[i]["nominal"] for c in ok if base[i]["nominal"] > 0]   # none at a cost of 0
         viol = [r["compensated_violation"] for r in runs if r.get("compensated_violation") is not None]
+        if why is None and any(v is not None and v > 1.0 and bounds_bought(r.get("compensated_violation"),
+                                                                       base[i].get("oracle_violation"),
+                                                                       base[i].get("violation_floor", 1e-6))
+                               for v, r in zip(rf_all, runs)):          # a loop above 1 by leaving the bounds
+            above.append(i)
         per_state.append({"x0": base[i]["x0"], "nominal_cost": base[i]["nominal"], "oracle_cost": base[i]["oracle"],
                           "yardstick": why is None,
                           "nominal_violation": base[i].get("nominal_violation"),
@@ -291,10 +296,6 @@ def summarise(results: list[dict]) -> dict:
                           if ok and base[i]["nominal"] is not None and base[i]["nominal"] > 0 else None,
                           "recovered_fraction_mean": float(np.mean(rf)) if rf else None,
                           "recovered_fraction_std": float(np.std(rf)) if rf else None})
-    above = [i for i, st in zip(sorted(base), per_state) if st["yardstick"] and any(
-        r["compensated"] is not None and recovered_fraction(base[i]["nominal"], r["compensated"], base[i]["oracle"]) > 1.0
-        and bounds_bought(r.get("compensated_violation"), st["oracle_violation"], base[i].get("violation_floor", 1e-6))
-        for r in results if r["kind"] == JobKind.COMPENSATED and r["state"] == i)]
     named = lambda idx: "[" + ", ".join("x0" if i == PROTOCOL_STATE else str(i) for i in idx) + "]"   # x0: the protocol's
     lost = [i for i, why in unmeasured.items() if why == "lost"]
     close = [i for i, why in unmeasured.items() if why == "close"]

@@ -184,27 +184,28 @@ def updated_by(W, W0, s, g) -> bool:
     return bool(_updated_by(W, W0, s, g))
 
 
-def finish_after(d0, inner0, s, nom, B_n, bound, M, xu, sign, floor):
-    """``(J, fx, h, c, kept)`` of :func:`finish` for the readout ``W + s g'``, from
-    :func:`ahead_products` of ``[W; g]`` (``s (n_d,)`` the update's coefficients)."""
+def _finished(kernel, head, nom, B_n, bound, M, xu, sign, floor):
+    """``(J, fx, h, c, kept)`` of ``kernel(*head, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c)`` (a
+    finishing) in new float64 arrays, ``None`` for no guard or no floor as the empty arrays it takes."""
     N, nxu = xu.shape
     nx, nd = nom.shape[1], B_n.shape[1]
     J, fx, h, c = np.empty((N, nx, nxu)), np.empty((N, nx)), np.empty((N, nd)), np.empty((N, nx))
-    kept = _finish_after(d0, inner0, s, nom, B_n, _EMPTY1 if bound is None else bound, M, xu,
-                         _EMPTY2 if sign is None else sign, _EMPTY2 if floor is None else floor, J, fx, h, c)
+    kept = kernel(*head, nom, B_n, _EMPTY1 if bound is None else bound, M, xu, _EMPTY2 if sign is None else sign,
+                  _EMPTY2 if floor is None else floor, J, fx, h, c)
     return J, fx, h, c, int(kept)
+
+
+def finish_after(d0, inner0, s, nom, B_n, bound, M, xu, sign, floor):
+    """``(J, fx, h, c, kept)`` of :func:`finish` for the readout ``W + s g'``, from
+    :func:`ahead_products` of ``[W; g]`` (``s (n_d,)`` the update's coefficients)."""
+    return _finished(_finish_after, (d0, inner0, s), nom, B_n, bound, M, xu, sign, floor)
 
 
 def finish(Phi, W, nom, B_n, bound, dphi, M, xu, sign, floor):
     """``(J, fx, h, c, kept)`` of ``_finish`` in new float64 arrays (``dphi`` C-contiguous), the readout's two products included
     (``bound``, ``sign``/``floor``: ``None`` for no guard, no floor); ``kept`` is -1 where ``J`` or ``c``
     is not finite."""
-    N, nxu = xu.shape
-    nx, nd = nom.shape[1], W.shape[0]
-    J, fx, h, c = np.empty((N, nx, nxu)), np.empty((N, nx)), np.empty((N, nd)), np.empty((N, nx))
-    kept = _read_and_finish(Phi, W, dphi, nom, B_n, _EMPTY1 if bound is None else bound, M, xu,
-                            _EMPTY2 if sign is None else sign, _EMPTY2 if floor is None else floor, J, fx, h, c)
-    return J, fx, h, c, int(kept)
+    return _finished(_read_and_finish, (Phi, W, dphi), nom, B_n, bound, M, xu, sign, floor)
 
 
 def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, shrink, tau, y, s_out):
