@@ -37,6 +37,7 @@ from mpc.experiment.montecarlo import (
     run_jobs,
     summarise,
     violation_floor,
+    violation_floors,
 )
 from mpc.experiment.pipeline import (
     CONTROLLERS,
@@ -327,9 +328,11 @@ def _bounds_note(metrics: dict, sc) -> str:
     """:data:`BOUGHT` where the run's fraction is above 1 and its compensated loop left the state bounds
     farther than the oracle's (:func:`~mpc.experiment.montecarlo.bounds_bought`), else nothing."""
     rf = metrics["recovered_fraction"]
-    bought = rf is not None and rf > 1.0 and bounds_bought(metrics["compensated"].get("state_bound_violation_max"),
-                                                           metrics["oracle"].get("state_bound_violation_max"),
-                                                           violation_floor(sc))
+    c, o = metrics["compensated"], metrics["oracle"]
+    per_state = "state_bound_violation_by_state"
+    args = (c.get(per_state), o.get(per_state), violation_floors(sc)) if per_state in c and per_state in o else \
+        (c.get("state_bound_violation_max"), o.get("state_bound_violation_max"), violation_floor(sc))
+    bought = rf is not None and rf > 1.0 and bounds_bought(*args)
     return f" ({BOUGHT})" if bought else ""
 
 
@@ -380,8 +383,8 @@ def test_lines(t: dict, sc, cfg=None) -> list[str]:
     more = t.get("violating_more_than_nominal")
     if more is not None:
         lines.append(f"  state bounds, every start: {_loops(more)} of {n_runs} left them by more than the nominal loop "
-                     f"from the same start (by {100 * MORE_VIOLATION:g} % of it and {100 * VIOLATION_FLOOR:g} % of the "
-                     f"bounded states' scale); largest violation: compensated "
+                     f"from the same start (some state by {100 * MORE_VIOLATION:g} % of its violation there and "
+                     f"{100 * VIOLATION_FLOOR:g} % of its scale); largest violation for its scale: compensated "
                      f"{_size(t.get('compensated_violation_max'))}{_in(sc, t.get('compensated_violation_state'))}, "
                      f"nominal {_size(t.get('nominal_violation_max'))}{_in(sc, t.get('nominal_violation_state'))}")
     if t.get("above_oracle_outside_bounds"):
@@ -415,9 +418,8 @@ def _in(sc, state: int | None) -> str:
 
 def violation_line(metrics: dict, sc=None) -> str | None:
     """One line on how far each controller's true state left the MPC's state bounds (``None`` without
-    bounds): the largest violation, named by its state, in whose units it is (states in other units
-    are compared as they are): soft bounds are not in the cost, so a lower cost could hide a larger
-    violation."""
+    bounds): the largest violation for its bounds' scale, named by its state, in whose units it is:
+    soft bounds are not in the cost, so a lower cost could hide a larger violation."""
     runs = {n: metrics[n] for n in CONTROLLERS if "state_bound_violation_max" in metrics[n]}
     if not runs:
         return None

@@ -62,9 +62,12 @@ class Trajectory:
     model planned each step with (``None`` for a model without them); ``bound_violation (T+1,)`` how
     far the true state lay outside the MPC's state bounds at each step (:func:`bound_violation`;
     ``None`` without bounds): soft bounds are not in the stage cost, so a cost alone does not show
-    a controller that buys it by leaving them; ``bound_violation_state`` the index of the state of
-    the largest of those amounts after the start, each in its own units (``None`` where none left). ``status`` is ``"ok"`` or ``"diverged"`` (the true
-    state left the finite numbers after ``diverged_at`` steps, and ``T`` is that)."""
+    a controller that buys it by leaving them; ``bound_violation_by_state (n_x,)`` each state's
+    largest violation after the start, in its own units (0 inside its bounds or without any;
+    :func:`state_violations`), and ``bound_violation_state`` the state whose violation is the
+    largest for its bounds' scale (:func:`violation_scale`; ``None`` where none left). ``status`` is
+    ``"ok"`` or ``"diverged"`` (the true state left the finite numbers after ``diverged_at`` steps,
+    and ``T`` is that)."""
 
     x: np.ndarray
     u: np.ndarray
@@ -81,6 +84,7 @@ class Trajectory:
     bound_violation: np.ndarray | None = None
     smoothed: np.ndarray | None = None
     bound_violation_state: int | None = None
+    bound_violation_by_state: np.ndarray | None = None
 
     @property
     def diverged(self) -> bool:
@@ -111,7 +115,7 @@ class Trajectory:
             **{k: v for k, v in self.stats.items() if k != "sqp_iterations"},
             "sqp_iterations_mean": float(np.mean(self.stats.get("sqp_iterations", [0]) or [0])),
             **trust_summary(self.trust),
-            **violation_summary(self.bound_violation, self.bound_violation_state),
+            **violation_summary(self.bound_violation, self.bound_violation_state, self.bound_violation_by_state),
         }
 
 
@@ -138,30 +142,60 @@ def bound_violation(x: np.ndarray, lo: np.ndarray | None, hi: np.ndarray | None)
     return None if out is None else np.maximum(out.max(1), 0.0)
 
 
-def worst_bound_state(x: np.ndarray, lo: np.ndarray | None, hi: np.ndarray | None) -> int | None:
-    """The index of the state of ``x (T+1, n_x)`` whose violation of the bounds after the start (row 0)
-    is the largest, each state's in its own units as :func:`bound_violation` takes them, where it
-    exceeds :data:`VIOLATION_TOL`; ``None`` where none does or no bound is finite."""
+def state_violations(x: np.ndarray, lo: np.ndarray | None, hi: np.ndarray | None) -> np.ndarray | None:
+    """``(n_x,)``: each state's largest violation of its bounds over the rows of ``x (T+1, n_x)`` after
+    the start (row 0), in its own units; 0 inside the bounds, without bounds and within
+    :data:`VIOLATION_TOL`. ``None`` where no bound is finite."""
     out = _outside(x[1:], lo, hi)
-    if out is None or not out.size or not out.max() > VIOLATION_TOL:
+    if out is None:
         return None
-    return int(np.unravel_index(np.argmax(out), out.shape)[1])
+    top = np.maximum(out.max(0), 0.0) if len(out) else np.zeros(x.shape[1])
+    top[top <= VIOLATION_TOL] = 0.0
+    return top
 
 
-def violation_summary(violation: np.ndarray | None, state: int | None = None) -> dict:
+def violation_scale(lo: np.ndarray | None, hi: np.ndarray | None, n: int, state_range=None) -> np.ndarray:
+    """``(n,)``: the scale by which violations of different states' bounds are compared: a state's
+    ``state_range`` where given (a number or one per state, > 0), else its bounds' width, else
+    the size of its one finite bound; 0 where none is known (a lone bound at 0, no bound)."""
+    lo = np.full(n, -np.inf) if lo is None else np.asarray(lo, dtype=float)
+    hi = np.full(n, np.inf) if hi is None else np.asarray(hi, dtype=float)
+    one = np.where(np.isfinite(lo), np.abs(lo), np.where(np.isfinite(hi), np.abs(hi), 0.0))
+    width = np.where(np.isfinite(lo) & np.isfinite(hi), hi - lo, 0.0)
+    scale = np.where(width > 0, width, one)
+    if state_range is not None:
+        rng = np.broadcast_to(np.asarray(state_range, dtype=float), (n,))
+        scale = np.where(rng > 0, rng, scale)
+    return scale
+
+
+def worst_bound_state(by_state: np.ndarray | None, scale: np.ndarray) -> int | None:
+    """The state whose violation in ``by_state (n_x,)`` (:func:`state_violations`) is the largest for
+    its ``scale (n_x,)`` (:func:`violation_scale`): a position 0.05 m past a bound 0.1 m wide before
+    a pressure 1,000 Pa past one 9 MPa wide. ``None`` where none is outside."""
+    if by_state is None or not (by_state > 0).any():
+        return None
+    return int(np.argmax(by_state / np.where(scale > 0, scale, 1.0)))   # no scale known: its own units
+
+
+def violation_summary(violation: np.ndarray | None, state: int | None = None,
+                      by_state: np.ndarray | None = None) -> dict:
     """``state_bound_violation_max`` and ``state_bound_violation_steps`` (steps outside the bounds by more
     than :data:`VIOLATION_TOL`; a largest violation within it counts as 0) of a :func:`bound_violation`
-    record ``(T+1,)``, over the states the controller reached (after the start, which it is given),
-    and ``state_bound_violation_state``, the index of the state of that largest violation, where given;
-    empty for ``None``."""
+    record ``(T+1,)``, over the states the controller reached (after the start, which it is given);
+    with ``state`` (:func:`worst_bound_state`) and ``by_state`` (:func:`state_violations`) the maximum
+    is that state's, in its units, and ``state_bound_violation_state`` and
+    ``state_bound_violation_by_state`` are given too; empty for ``None``."""
     if violation is None or len(violation) < 2:
         return {}
     reached = violation[1:]
-    top = float(reached.max())
+    top = float(reached.max()) if state is None or by_state is None else float(by_state[state])
     out = {"state_bound_violation_max": top if top > VIOLATION_TOL else 0.0,
            "state_bound_violation_steps": int((reached > VIOLATION_TOL).sum())}
     if state is not None:
         out["state_bound_violation_state"] = state
+    if by_state is not None:
+        out["state_bound_violation_by_state"] = [float(v) for v in by_state]
     return out
 
 
@@ -315,6 +349,7 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     U = torch.stack(us).numpy()
     r = ref if ref is not None else controller.reference[np.minimum(np.arange(T), len(controller.reference) - 1)]
     costs = stage_costs(X[:T], U, r, w.Q, w.R, w.u_ref, w.R_delta)
+    by_state = state_violations(X, w.x_min, w.x_max)
     stats = asdict(controller.stats)
     if isinstance(model, LearnsResidual):
         stats.update(asdict(model.stats))
@@ -324,4 +359,5 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     return Trajectory(X, U, torch.stack(preds).numpy()[:len(X) - 1], costs, np.asarray(step_ms),
                       np.asarray(update_ms), stats, torch.stack(ys).numpy(), np.asarray(prepare_ms), status,
                       diverged_at, np.asarray(taus[:T]) if taus else None, bound_violation(X, w.x_min, w.x_max),
-                      bound_violation_state=worst_bound_state(X, w.x_min, w.x_max))
+                      bound_violation_state=worst_bound_state(by_state, violation_scale(w.x_min, w.x_max, X.shape[1])),
+                      bound_violation_by_state=by_state)

@@ -21,7 +21,7 @@ from mpc import (
 )
 from mpc.experiment.plants import euler_spring_damper
 from mpc.experiment.scenarios import get_scenario
-from mpc.loop import bound_violation, violation_summary, worst_bound_state
+from mpc.loop import bound_violation, state_violations, violation_scale, violation_summary, worst_bound_state
 from mpc.models import MultipleShooting, SingleShooting
 
 f64 = torch.float64
@@ -129,9 +129,27 @@ def test_bound_violation_against_values_worked_out_by_hand():
     np.testing.assert_allclose(bound_violation(x, lo, hi), [0.0, 0.5, 1.0, 1.5])
     np.testing.assert_allclose(bound_violation(x, None, np.array([np.inf, 0.0])), [0.0, 0.0, 0.0, 9.0])
     assert bound_violation(x, None, None) is None and bound_violation(x, np.full(2, -np.inf), None) is None
-    assert worst_bound_state(x, lo, hi) == 0                             # -2.5 below -1 is the farthest out
-    assert worst_bound_state(x, None, np.array([np.inf, 0.0])) == 1 and worst_bound_state(x, None, None) is None
-    assert worst_bound_state(x[:2], np.array([-1.0, -2.0]), np.array([2.0, 1.0])) is None   # only the start
+    worst = lambda x, lo, hi: worst_bound_state(state_violations(x, lo, hi), violation_scale(lo, hi, 2))
+    np.testing.assert_allclose(state_violations(x, lo, hi), [1.5, 1.0])   # each state's largest, after the start
+    assert worst(x, lo, hi) == 0                                         # 1.5 of a width 2 before 1.0 of a bound 2
+    assert worst(x, None, np.array([np.inf, 0.0])) == 1 and worst(x, None, None) is None
+    assert worst(x[:2], np.array([-1.0, -2.0]), np.array([2.0, 1.0])) is None   # only the start
+
+
+def test_states_in_other_units_are_compared_for_their_bounds_scale():
+    """A position 0.05 m past a bound +-0.1 m is named before a pressure 2,000 Pa past +-9 MPa, and the
+    largest violation is the position's, in metres (by raw size the pressure hid it)."""
+    x = np.array([[0.0, 0.0], [0.15, 9.002e6], [0.0, 0.0]])
+    lo, hi = np.array([-0.1, -9e6]), np.array([0.1, 9e6])
+    by = state_violations(x, lo, hi)
+    np.testing.assert_allclose(by, [0.05, 2000.0], rtol=1e-9)
+    state = worst_bound_state(by, violation_scale(lo, hi, 2))
+    assert state == 0
+    s = violation_summary(bound_violation(x, lo, hi), state, by)
+    assert s["state_bound_violation_max"] == pytest.approx(0.05) and s["state_bound_violation_state"] == 0
+    assert s["state_bound_violation_by_state"] == pytest.approx([0.05, 2000.0])
+    np.testing.assert_allclose(violation_scale(np.array([-1.0, 0.0, -np.inf]), np.array([3.0, np.inf, np.inf]), 3,
+                                               [np.nan, 5.0, 0.0]), [4.0, 5.0, 0.0])   # width, range, none
 
 
 def test_a_violation_within_rounding_is_none():

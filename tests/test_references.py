@@ -80,6 +80,31 @@ def test_summarise_counts_the_compensated_loops_that_left_the_state_bounds_more_
     assert "violating_more_than_nominal" not in summarise(results)
 
 
+def test_a_violation_of_one_state_does_not_hide_behind_another_states_in_larger_units():
+    """Per state, in its own units: a compensated loop 0.05 m past a position bound counts as leaving
+    the bounds more than a nominal loop 2,000 Pa past a pressure bound (by their largest violations
+    it would not), and as buying a fraction above 1 beside an oracle that kept the position in."""
+    from mpc.experiment.montecarlo import farther_out
+    floors = [0.002, 1.8e5]                                              # 1 % of +-0.1 m and of +-9 MPa
+    assert farther_out([0.05, 0.0], [0.0, 2000.0], floors) and not farther_out(0.05, 2000.0, 0.002)
+    assert not farther_out([0.001, 1e5], [0.0, 0.0], floors)             # within each state's floor
+    assert not farther_out([0.05, 0.0], None, floors) and not farther_out([0.05, 0.0], 0.0, floors)
+    results = [{"kind": "baseline", "scenario": "s", "state": 0, "nominal": 10.0, "oracle": 6.0, "x0": [0.0, 0.0],
+                "nominal_violation": 2000.0, "nominal_violation_state": 1, "nominal_violation_by_state": [0.0, 2000.0],
+                "oracle_violation": 2000.0, "oracle_violation_state": 1, "oracle_violation_by_state": [0.0, 2000.0],
+                "violation_floor": 0.002, "violation_floors": floors},
+               {"kind": "compensated", "scenario": "s", "state": 0, "seed": 0, "compensated": 5.0,
+                "compensated_violation": 0.05, "compensated_violation_state": 0,
+                "compensated_violation_by_state": [0.05, 0.0]}]
+    out = summarise(results)
+    assert out["violating_more_than_nominal"] == 1 and out["above_oracle_outside_bounds"] == [0]
+    assert out["compensated_violation_max"] == 0.05 and out["compensated_violation_state"] == 0
+    results[1]["compensated_violation_by_state"] = [0.0, 2100.0]         # within 10 % of the nominal loop's
+    results[1].update(compensated_violation=2100.0, compensated_violation_state=1)
+    out = summarise(results)
+    assert out["violating_more_than_nominal"] == 0 and out["above_oracle_outside_bounds"] == []
+
+
 def test_summarise_names_the_starts_above_the_oracle_by_leaving_the_state_bounds():
     """A fraction above 1 whose loops left the soft bounds farther than the oracle's (10 % of it and the
     floor) is named; one above 1 within the oracle's bounds, or below 1 outside them, is not."""
@@ -167,6 +192,10 @@ def test_the_violation_floor_is_a_share_of_the_bounded_states_scale():
     assert violation_floor(no_range) == pytest.approx(VIOLATION_FLOOR * 8.0)   # the bounds' width
     one_side = replace(bounded(x_min=[-2.0, -np.inf]), state_range=None)
     assert violation_floor(one_side) == pytest.approx(VIOLATION_FLOOR * 2.0)
+    from mpc.experiment.montecarlo import violation_floors
+    np.testing.assert_allclose(violation_floors(no_range), [1e-6, VIOLATION_FLOOR * 8.0])   # per state
+    at_zero = replace(bounded(x_min=[0.0, -np.inf]), state_range=None)    # a lone bound at 0: no scale known
+    assert violation_floor(at_zero) == 1e-6
 
 
 def test_rk4_against_the_matrix_exponential_and_its_order():

@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from esn_torch.validate import Mode
 
-from ..loop import run_closed_loop, trust_summary, violation_summary
+from ..loop import run_closed_loop, trust_summary, violation_scale, violation_summary
 from ..qp.settings import state_box
 from .config import ExperimentConfig
 from .pipeline import (
@@ -100,9 +100,15 @@ def _cost(tr) -> float | None:
     return None if tr.diverged else tr.cost
 
 
-def _violation(tr) -> float | None:
-    """The largest state-bound violation of a loop after its start (``None``: no bounds, or it diverged)."""
-    return None if tr.diverged else violation_summary(tr.bound_violation).get("state_bound_violation_max")
+def _violations_of(tr, out: dict, name: str) -> None:
+    """A loop's state-bound violations after its start into ``out``: ``{name}_violation`` the largest for
+    its bounds' scale, in the units of its state ``{name}_violation_state``, and
+    ``{name}_violation_by_state`` each state's largest (``None`` each: no bounds, or it diverged)."""
+    by = None if tr.diverged or tr.bound_violation_by_state is None else tr.bound_violation_by_state
+    s = violation_summary(tr.bound_violation, tr.bound_violation_state, by) if by is not None else {}
+    out[f"{name}_violation"] = s.get("state_bound_violation_max")
+    out[f"{name}_violation_state"] = tr.bound_violation_state
+    out[f"{name}_violation_by_state"] = s.get("state_bound_violation_by_state")
 
 
 def _run_job(job: Job) -> dict:
@@ -115,9 +121,9 @@ def _run_job(job: Job) -> dict:
         for name in ("nominal", "oracle"):                                # the same draws for each controller
             tr = run_closed_loop(sc.plant, getattr(b, name), x0, sc.steps, **noise(sc, evaluation_noise_seed(job.state)))
             out[name] = _cost(tr)
-            out[f"{name}_violation"] = _violation(tr)
-            out[f"{name}_violation_state"] = tr.bound_violation_state
+            _violations_of(tr, out, name)
         out["violation_floor"] = violation_floor(sc)
+        out["violation_floors"] = violation_floors(sc).tolist()
         return out
     Zs, Ys, trajs = _phase1(job.config)
     cfg = cfg.replace(seed=job.seed)
@@ -126,8 +132,7 @@ def _run_job(job: Job) -> dict:
     ctrl = make_compensated(fitted.config, sc, esn, fitted.stats, Ys, smoothing_windows(cfg, sc, trajs))
     tr = run_closed_loop(sc.plant, ctrl, x0, sc.steps, **noise(sc, evaluation_noise_seed(job.state)))
     out["compensated"] = _cost(tr)
-    out["compensated_violation"] = _violation(tr)
-    out["compensated_violation_state"] = tr.bound_violation_state
+    _violations_of(tr, out, "compensated")
     out["ridge"] = esn.ridge
     out["trust_off_fraction"] = trust_summary(tr.trust).get("trust_off_fraction")
     summary = tr.summary()
@@ -171,9 +176,10 @@ def run_jobs(jobs: list[Job], executor: cf.Executor | None = None, max_workers: 
     return sorted(results, key=lambda r: (r["scenario"], r["kind"], r["state"], r["seed"]))
 
 
-#: A compensated loop "leaves the state bounds more" than the nominal one from the same start when its
-#: largest violation exceeds the nominal loop's by more than this share of it, and by more than
-#: :data:`VIOLATION_FLOOR` of the bounded states' scale (:func:`violation_floor`).
+#: A compensated loop "leaves the state bounds more" than the nominal one from the same start when
+#: some state's largest violation exceeds the nominal loop's violation of that state by more than
+#: this share of it, and by more than :data:`VIOLATION_FLOOR` of that state's scale
+#: (:func:`violation_floors`): each state is compared in its own units.
 MORE_VIOLATION = 0.1
 
 #: The share of a bounded state's scale below which a violation counts as none (a crane's swing
@@ -181,56 +187,81 @@ MORE_VIOLATION = 0.1
 VIOLATION_FLOOR = 0.01
 
 
-def violation_floor(sc) -> float:
-    """The violation of the state bounds that counts as none: :data:`VIOLATION_FLOOR` times the
-    smallest scale of a bounded state, its ``state_range`` where the scenario has one, else the
-    bounds' width, else the bound's size (1e-6 at least)."""
+def violation_floors(sc) -> np.ndarray:
+    """``(n_x,)``: each state's violation of its bounds that counts as none, :data:`VIOLATION_FLOOR`
+    times its scale (:func:`mpc.loop.violation_scale`: its ``state_range`` where the scenario has one,
+    else its bounds' width, else its bound's size; 1e-6 at least)."""
     n = sc.plant.n_x
     lo, hi = state_box(sc.settings, n)
-    rng = None if sc.state_range is None else np.broadcast_to(np.asarray(sc.state_range, dtype=float), (n,))
-    scales = []
-    for i in np.flatnonzero(np.isfinite(lo) | np.isfinite(hi)):
-        if rng is not None and rng[i] > 0:
-            scales.append(rng[i])
-        elif np.isfinite(lo[i]) and np.isfinite(hi[i]) and hi[i] > lo[i]:
-            scales.append(hi[i] - lo[i])
-        else:
-            scales.append(abs(lo[i]) if np.isfinite(lo[i]) else abs(hi[i]))
-    scales = [s for s in scales if s > 0]
-    return max(1e-6, VIOLATION_FLOOR * min(scales)) if scales else 1e-6
+    return np.maximum(1e-6, VIOLATION_FLOOR * violation_scale(lo, hi, n, sc.state_range))
 
 
-def _violations(results: list[dict], base: dict, top) -> dict:
+def violation_floor(sc) -> float:
+    """The smallest of the bounded states' :func:`violation_floors` (1e-6 without bounds)."""
+    n = sc.plant.n_x
+    lo, hi = state_box(sc.settings, n)
+    bounded = np.isfinite(lo) | np.isfinite(hi)
+    return float(violation_floors(sc)[bounded].min()) if bounded.any() else 1e-6
+
+
+def farther_out(a, b, floor) -> bool:
+    """Whether a loop left the state bounds farther than another: some state's violation in ``a``
+    exceeds its violation in ``b`` by more than :data:`MORE_VIOLATION` of it and its ``floor``
+    (per state, :func:`violation_floors`). Each is one per state, or a single number each (the
+    largest violations, for records without the states'); ``False`` where either is ``None``."""
+    if a is None or b is None:
+        return False
+    a, b, floor = (np.asarray(v, dtype=float) for v in (a, b, floor))
+    if a.shape != b.shape:                                                 # one per state against a number
+        return False
+    return bool((a > (1 + MORE_VIOLATION) * b + floor).any())
+
+
+def _violations(results: list[dict], base: dict) -> dict:
     """The largest state-bound violation of the nominal loops and of the compensated ones, and how many
     compensated loops left the bounds by more than the nominal loop from their start (empty without bounds)."""
     comp = [r for r in results if r["kind"] == JobKind.COMPENSATED and r.get("compensated_violation") is not None]
     if not comp:
         return {}
-    nom = lambda r: base.get(r["state"], {}).get("nominal_violation")
-    floor = lambda r: base.get(r["state"], {}).get("violation_floor", 1e-6)
-    more = sum(r["compensated_violation"] > (1 + MORE_VIOLATION) * nom(r) + floor(r)
-               for r in comp if nom(r) is not None)                   # a diverged nominal loop: no yardstick
-    return {"nominal_violation_max": top(b.get("nominal_violation") for b in base.values()),
-            "nominal_violation_state": _worst_state(base.values(), "nominal"),
-            "compensated_violation_max": top(r["compensated_violation"] for r in comp),
-            "compensated_violation_state": _worst_state(comp, "compensated"),
+    more = sum(farther_out(*_against(r, base.get(r["state"], {}), "nominal"))
+               for r in comp)                                         # a diverged nominal loop: no yardstick
+    nom_top, nom_state = _worst(base.values(), "nominal", base)
+    comp_top, comp_state = _worst(comp, "compensated", base)
+    return {"nominal_violation_max": nom_top, "nominal_violation_state": nom_state,
+            "compensated_violation_max": comp_top, "compensated_violation_state": comp_state,
             "violating_more_than_nominal": int(more)}
 
 
-def bounds_bought(compensated: float | None, oracle: float | None, floor: float) -> bool:
-    """Whether a compensated loop's largest state-bound violation exceeds the oracle's by more than
-    :data:`MORE_VIOLATION` of it and ``floor``: a cost below the oracle's is then bought by leaving
-    the soft bounds, which the cost does not count."""
-    return compensated is not None and oracle is not None and compensated > (1 + MORE_VIOLATION) * oracle + floor
+def _against(run: dict, base: dict, name: str) -> tuple:
+    """``(a, b, floor)`` for :func:`farther_out`: the compensated ``run``'s violations against the
+    ``name`` loop's of the same start (``base``), one per state where both have them."""
+    a, b = run.get("compensated_violation_by_state"), base.get(f"{name}_violation_by_state")
+    if a is not None and b is not None and base.get("violation_floors") is not None:
+        return a, b, base["violation_floors"]
+    return run.get("compensated_violation"), base.get(f"{name}_violation"), base.get("violation_floor", 1e-6)
 
 
-def _worst_state(results, name: str) -> int | None:
-    """The state of the largest violation in the loop of ``results`` whose ``{name}_violation`` is the
-    largest (``None`` where no loop left the bounds)."""
+def bounds_bought(compensated, oracle, floor) -> bool:
+    """Whether a compensated loop left the state bounds farther than the oracle (:func:`farther_out`:
+    one violation per state each, with each state's floor, or the largest ones and one floor): a
+    cost below the oracle's is then bought by leaving the soft bounds, which the cost does not count."""
+    return farther_out(compensated, oracle, floor)
+
+
+def _worst(results, name: str, base: dict) -> tuple[float | None, int | None]:
+    """The largest violation for its bounds' scale over the loops of ``results`` (``{name}_violation``,
+    each loop's in the units of its state), and its state; ``(None, None)`` without bounds. The loops
+    are compared by their violation over that state's floor (:func:`violation_floors`, from the
+    baseline record of their start in ``base``) where it is known."""
     rows = [r for r in results if r.get(f"{name}_violation") is not None]
     if not rows:
-        return None
-    return max(rows, key=lambda r: r[f"{name}_violation"]).get(f"{name}_violation_state")
+        return None, None
+
+    def scaled(r):
+        i, floors = r.get(f"{name}_violation_state"), base.get(r["state"], {}).get("violation_floors")
+        return r[f"{name}_violation"] / floors[i] if i is not None and floors is not None else r[f"{name}_violation"]
+    worst = max(rows, key=scaled)
+    return worst[f"{name}_violation"], worst.get(f"{name}_violation_state")
 
 
 def summarise(results: list[dict]) -> dict:
@@ -278,17 +309,14 @@ def summarise(results: list[dict]) -> dict:
         elif why != "missing":
             unmeasured[i] = why
             ratios += [c / base[i]["nominal"] for c in ok if base[i]["nominal"] > 0]   # none at a cost of 0
-        viol = [r["compensated_violation"] for r in runs if r.get("compensated_violation") is not None]
-        if why is None and any(v is not None and v > 1.0 and bounds_bought(r.get("compensated_violation"),
-                                                                       base[i].get("oracle_violation"),
-                                                                       base[i].get("violation_floor", 1e-6))
+        if why is None and any(v is not None and v > 1.0 and bounds_bought(*_against(r, base[i], "oracle"))
                                for v, r in zip(rf_all, runs)):          # a loop above 1 by leaving the bounds
             above.append(i)
         per_state.append({"x0": base[i]["x0"], "nominal_cost": base[i]["nominal"], "oracle_cost": base[i]["oracle"],
                           "yardstick": why is None,
                           "nominal_violation": base[i].get("nominal_violation"),
                           "oracle_violation": base[i].get("oracle_violation"),
-                          "compensated_violation_max": max(viol) if viol else None,
+                          "compensated_violation_max": _worst(runs, "compensated", base)[0],
                           "seeds": [r["seed"] for r in runs], "compensated_costs": comp,
                           "compensated_cost_mean": float(np.mean(ok)) if ok else None,
                           "compensated_cost_std": float(np.std(ok)) if ok else None,
@@ -309,8 +337,7 @@ def summarise(results: list[dict]) -> dict:
         warnings.warn(f"test states {named(unmeasured)} have no yardstick ({'; '.join(reasons)}), so their recovered fractions "
                       f"are left out of the mean and minimum{there}", ResultWarning, stacklevel=2)
     mean = lambda key: float(np.mean([s[key] for s in per_state if s[key] is not None]))
-    top = lambda vals: max((v for v in vals if v is not None), default=None)
-    return {"states": per_state, **_violations(results, base, top), "seeds": len([r for r in results if r["kind"] == JobKind.COMPENSATED]) // max(1, len(base)),
+    return {"states": per_state, **_violations(results, base), "seeds": len([r for r in results if r["kind"] == JobKind.COMPENSATED]) // max(1, len(base)),
             "diverged": diverged, "compensated_diverged": comp_diverged,
             "recovered_fraction_mean": float(np.mean(all_rf)) if all_rf else None,
             "recovered_fraction_std": float(np.std(all_rf)) if all_rf else None,
