@@ -64,16 +64,6 @@ class _Step:
     w_phi: torch.Tensor | None = None
 
 
-@dataclass
-class _Pending:
-    """The covariance update a :meth:`RLS.correct` left for :meth:`RLS.commit`: ``P_s -= g g' / (c denom)``."""
-
-    g: torch.Tensor
-    g_np: np.ndarray | None
-    denom: float
-    c: float
-
-
 class RLS(torch.nn.Module):
     """Online least-squares updater of a readout owned by someone else.
 
@@ -110,7 +100,7 @@ class RLS(torch.nn.Module):
         self.register_buffer("scale", torch.ones((), dtype=torch.float64, device=device))
         self._work: torch.Tensor | None = None
         self._prepared: _Step | None = None
-        self._pending: _Pending | None = None
+        self._pending: _Step | None = None                               # corrected, P not updated yet
         self.updates = 0
         self.skipped = 0
 
@@ -208,8 +198,7 @@ class RLS(torch.nn.Module):
         update waits for :meth:`commit`, as after :meth:`correct`."""
         if self._prepared is None or self._prepared.g_np is None:
             raise CallOrderError("corrected() needs a step prepared on the BLAS path first")
-        p, self._prepared = self._prepared, None
-        self._pending = _Pending(p.g, p.g_np, p.denom, float(self.scale))
+        self._pending, self._prepared = self._prepared, None
         self.updates += 1
 
     def correct(self, weight: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -238,7 +227,7 @@ class RLS(torch.nn.Module):
             with torch.no_grad():
                 err = y - (weight @ p.phi if p.w_phi is None else p.w_phi)  # (O,)
                 weight.addr_(err, p.g, alpha=1.0 / p.denom)                 # W += err k^T
-        self._pending = _Pending(p.g, p.g_np, p.denom, float(self.scale))
+        self._pending = p
         self.updates += 1
         return err
 
@@ -248,7 +237,9 @@ class RLS(torch.nn.Module):
         if self._pending is None:
             return
         q, self._pending = self._pending, None
-        g, g_np, denom, c = q.g, q.g_np, q.denom, q.c
+        g, g_np, denom = q.g, q.g_np, q.denom
+        c = float(self.scale)                                              # as at the correction: only commit,
+        # reset (which drops the pending step) and a loaded state change it
         kernels = self._blas()
         if g_np is not None and kernels is not None:
             Pt = self.P.numpy().T

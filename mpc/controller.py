@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -294,6 +295,16 @@ class MPCController:
         else:
             self.qp.load(A, B, c, self._ref_window(), H)
 
+    def _finish(self, rest) -> None:
+        """Load the prepared linearisation finished with the readout as it is now: as arrays where the
+        model gives them (:meth:`~mpc.models.CompensatedModel.finish_arrays`: no tensors between the
+        measurement and the QP), else as its :class:`Linearization`."""
+        arrays = getattr(self.model, "finish_arrays", None)
+        arrays = None if arrays is None else arrays(rest)
+        if arrays is None:
+            return self._load(self.model.finish_linearization(rest))
+        self.qp.load(*arrays, self._ref_window())
+
     def _load_offsets(self, prepared: Prepared) -> None:
         """Hand the QP the offsets formed again for the prepared linearisation, whose Jacobians it holds
         already (the whole linearisation, with them, where the QP cannot take offsets alone)."""
@@ -461,7 +472,7 @@ class MPCController:
     def _plan(self, x: torch.Tensor, prepared: Prepared | None) -> tuple[torch.Tensor, int]:
         """The input of this step and the SQP iterations it took (see the module docstring)."""
         x0 = as_array(x)
-        if not np.isfinite(x0.sum()):
+        if not math.isfinite(x0.sum()):
             self.stats.nonfinite_measurements += 1
             return self._fall_back(x, "non-finite measurement"), 0
         U = X = None
@@ -470,7 +481,7 @@ class MPCController:
             try:
                 if iters == 1 and prepared is not None:                    # see prepare()
                     if prepared.rest is not None:
-                        self._load(self.model.finish_linearization(prepared.rest))
+                        self._finish(prepared.rest)
                     elif prepared.offsets is not None:                     # the offsets of the new readout
                         self._load_offsets(prepared)
                     U_new, X_new = self._solve_qp(x0, None)

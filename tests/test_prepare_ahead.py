@@ -590,3 +590,50 @@ def test_fold_ahead_settings_are_checked(bad, match):
     from mpc.experiment import ExperimentConfig
     with pytest.raises(ConfigError, match=match):
         ExperimentConfig().replace(**({"fold_ahead": True} | bad))
+
+
+@pytest.mark.parametrize("floor", [None, 0.7])
+def test_the_finishing_as_arrays_is_the_linearisation_to_the_bit(floor):
+    """``finish_arrays`` gives ``finish_linearization``'s ``A, B, c`` with the same bits, for a pass prepared
+    ahead and its pending update taken; ``None`` where the products were not formed ahead or the
+    readout changed otherwise (the controller then loads the linearisation)."""
+    import copy
+    sc = get_scenario("physical", horizon=8)
+    model = _compensated(shooting="multiple", jacobians="analytic", input_gain_floor=floor)
+    model.learner = model.esn.make_rls(None)
+    gen = torch.Generator().manual_seed(5)
+    x0, U, X = (torch.randn(*s, generator=gen, dtype=f64) for s in ((2,), (8, 1), (9, 2)))
+    model.reset(x0)
+    u = torch.tensor([0.4], dtype=f64)
+    model.expect(x0, u)                                                  # an update pending: its gain ahead
+    rec = model.prepare_linearization(x0, U, X, ahead=True)
+    twin = copy.deepcopy(model), copy.deepcopy(rec)
+    model.observe(x0, u, sc.plant.stage(x0, u))
+    twin[0].observe(x0, u, sc.plant.stage(x0, u))
+    A, B, c = model.finish_arrays(rec)
+    lin = twin[0].finish_linearization(twin[1])
+    for a, r in ((A, lin.A), (B, lin.B), (c, lin.c)):
+        assert np.array_equal(a, r.numpy())
+    assert model.stats.input_gains_kept == twin[0].stats.input_gains_kept
+    assert model.finish_arrays(model.prepare_linearization(x0, U, X)) is None   # nothing formed ahead
+    model.esn.w_out.mul_(1.1)                                            # not the update: the whole fold
+    assert model.finish_arrays(rec) is None
+
+
+def test_trust_weights_that_did_not_move_keep_the_planning_input_matrix():
+    """Along a learning loop with the checked trust, the model plans with ``B_n_full diag(tau)`` of the
+    weights it reports at every step, whether or not they moved (unmoved weights keep ``B_n``)."""
+    from mpc.models.trust import make_trust
+    sc = get_scenario("physical", horizon=8, steps=30)
+    settings = MPCSettings(horizon=8, u_min=-20.0, u_max=20.0, backend="daqp")
+    model = _compensated(shooting="multiple", jacobians="analytic", trust=make_trust("checked"))
+    model.learner = model.esn.make_rls(None)
+    ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal, prepare_ahead=True,
+                         fold_ahead=True)
+    seen = []
+
+    def check(k, rec):
+        assert torch.equal(model.B_n, model.B_n_full * model.trust_weights)
+        seen.append(rec["trust"].tolist())
+    run_closed_loop(sc.plant, ctrl, sc.x0, 30, callback=check)
+    assert any(a == b for a, b in zip(seen, seen[1:])) and any(a != b for a, b in zip(seen, seen[1:]))

@@ -80,7 +80,8 @@ class Stages:
     and for :class:`FusedFunctionJacobians` ``S (N, N_r)`` the states ``s_k`` and ``P (N, N_r)``
     the pre-activations less their input terms, ``W s_k + b_pre``. ``ahead``: what a preparation
     with ``ahead=True`` formed with the readout before the measurement
-    (:meth:`CompensatedModel.prepare_linearization`).
+    (:meth:`CompensatedModel.prepare_linearization`), and ``host`` the arrays its finishing reads
+    (``nom``, the guard's bound, ``M``, ``xu``, the input-gain floor's sign and floor; numpy views).
     """
 
     X: torch.Tensor
@@ -99,6 +100,7 @@ class Stages:
     S: torch.Tensor | None = None
     P: torch.Tensor | None = None
     ahead: tuple | None = None
+    host: tuple | None = None
 
     @property
     def states(self) -> torch.Tensor:
@@ -785,6 +787,36 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         g = np.zeros(W0.shape[1]) if step is None else np.array(step[0])  # the pending update's gain (0: none)
         d0, inner0 = kernels.ahead_products(rec.Phi.numpy(), W0, g, rec.dphi.numpy())
         rec.ahead = (W0, g, d0, inner0)
+        b = self.residual_bound
+        sign, floor = self._gain_floor if self.input_gain_floor is not None else (None, None)
+        if on_host(rec.nom, b, rec.f.M, rec.xu, sign, floor):             # what the finishing reads, as it is now
+            rec.host = tuple(None if t is None else t.numpy() for t in (rec.nom, b, rec.f.M, rec.xu, sign, floor))
+
+    def finish_arrays(self, rec: Stages) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """:meth:`finish_linearization`'s ``A (N, n_x, n_x)``, ``B (N, n_x, n_u)`` and ``c (N, n_x)`` as
+        float64 arrays, for a pass whose readout's products were formed ahead
+        (:meth:`prepare_linearization` with ``ahead``) and a readout that is their update to the bit:
+        the same compiled finishing, without the tensors around it, since it lies between a
+        measurement and its input. ``None`` where that does not hold (call
+        :meth:`finish_linearization`); :class:`SolverFailure` where a Jacobian or an offset is not
+        finite."""
+        host = rec.host
+        if host is None or rec.ahead is None or not kernels.ENABLED:
+            return None
+        W, B_n = self._host_view(self.esn.w_out), self._host_view(self.B_n)
+        if W is None or B_n is None:
+            return None
+        s = self._ahead_s(rec, W)
+        if s is None:
+            return None
+        nom, bound, M, xu, sign, floor = host
+        J, fx, h, c, kept = kernels.finish_after(rec.ahead[2], rec.ahead[3], s, nom, B_n, bound, M, xu, sign, floor)
+        if kept < 0:
+            raise SolverFailure("the model's linearisation is not finite")
+        self.stats.input_gains_kept += kept
+        rec.h, rec.fx = torch.from_numpy(h), torch.from_numpy(fx)
+        nx = self.n_x
+        return J[..., :nx], J[..., nx:], c
 
     def finish_linearization(self, prepared: Stages) -> Linearization:
         """The stages' readouts, Jacobians and offsets with the readout as it is now (compiled in one

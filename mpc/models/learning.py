@@ -226,6 +226,7 @@ class LearnsResidual:
     def _set_tau(self, tau: torch.Tensor | None) -> None:
         """Plan with ``B_n = B_n_full diag(tau)`` (``tau`` ``None``: the full ``B_n``)."""
         self.B_n = self.B_n_full if tau is None else self.B_n_full * tau
+        self._tau_planned = tau
 
     @property
     def trust_weights(self) -> torch.Tensor | None:
@@ -299,10 +300,17 @@ class LearnsResidual:
             leverage = None if gain is None else gain[1] - self.learner.forgetting
             e.context, e.predicted, e.leverage = s, self.guard(phi @ self._readout().T), leverage
 
-    @torch.no_grad()
     def observe(self, x, u, x_next) -> None:
         """Complete the learner's update with the measured target (:meth:`expect` first, unless
-        done for this ``x, u``). A transition with a non-finite part is not learned from."""
+        done for this ``x, u``). A transition with a non-finite part is not learned from. Runs
+        without gradients: in a ``no_grad`` context only where they are on, since it lies between a
+        measurement and its input, where :func:`~mpc.run_closed_loop` has them off already."""
+        if torch.is_grad_enabled():
+            with torch.no_grad():
+                return self._observe(x, u, x_next)
+        return self._observe(x, u, x_next)
+
+    def _observe(self, x, u, x_next) -> None:
         e = self._expected
         if e is None or not (e.x is x or torch.equal(e.x, x)) or not (e.u is u or torch.equal(e.u, u)):
             self.expect(x, u)
@@ -336,28 +344,34 @@ class LearnsResidual:
         RLS prepared on its BLAS path (or none) and the one-step trust (or none, or the one
         inside a checked trust, whose decision is then applied). Returns false, having
         changed nothing, elsewhere and where the measured residual is not finite: the numpy and
-        torch path (the reference) then runs."""
-        learner, trust = (self.learner if self._learns_live else None), self.trust
+        torch path (the reference) then runs.
+
+        It lies between a measurement and its input, so it reads the arrays that do not change
+        within a run through views made once (:meth:`_host_view`) and plans with the new trust
+        weights without forming ``B_n`` again where they did not move."""
+        learner, trust = (self.learner if self.feed is None else None), self.trust
         rule = trust.inner if type(trust) is CheckedTrust else trust        # the one-step rule it updates
         if not kernels.ENABLED or (learner is None and trust is None) or \
                 (rule is not None and type(rule) is not OneStepTrust):
             return False
-        if not on_host(x_next, e.nominal_next, self.B_n_pinv, e.predicted):
+        pinv = self._host_view(self.B_n_pinv)
+        if pinv is None or not on_host(x_next, e.nominal_next, e.predicted):
             return False
         g = denom = w_phi = W = None
         if learner is not None:
-            step, W = learner.prepared_step, self._readout()
-            if step is None or not on_host(W) or not W.is_contiguous():
+            step = learner.prepared_step
+            W = self._host_view(self._readout())
+            if step is None or W is None or not W.flags.c_contiguous:
                 return False
             g, denom, w_phi = step
-            W = W.numpy()
         shrink, tau, dy, dd, kappa, rho, gain = 1.0, None, None, None, None, 0.0, 0.0
         if rule is not None:
             if rule.leverage and e.leverage is not None:
                 shrink = 1.0 + rule.leverage * float(e.leverage)
-            tau, dy, dd, kappa, rho, gain = as_array(rule.tau).copy(), rule.dy, rule.dd, rule.kappa, rule.rho, rule.gain
-        s_out = None if learner is None else np.empty(self.B_n_pinv.shape[0])
-        ok = kernels.observe(x_next.numpy(), e.nominal_next.numpy(), self.B_n_pinv.numpy(), w_phi, g, denom, W,
+            old = rule.tau
+            tau, dy, dd, kappa, rho, gain = as_array(old).copy(), rule.dy, rule.dd, rule.kappa, rule.rho, rule.gain
+        s_out = None if learner is None else np.empty(pinv.shape[0])
+        ok = kernels.observe(x_next.numpy(), e.nominal_next.numpy(), pinv, w_phi, g, denom, W,
                              None if trust is None else e.predicted.numpy(), dy, dd, kappa, rho, gain, shrink, tau,
                              s_out)
         if not ok:
@@ -366,11 +380,36 @@ class LearnsResidual:
             learner.corrected()
             self._update_s = s_out
         if rule is not None:
+            values = tau.tolist()
+            same = values == old.tolist()                                   # unmoved (clipped at 1, say)
+            shared = rule.shared
             rule.tau = torch.from_numpy(rule.share(tau))
             if rule is not trust:
-                trust.tau = trust.share(trust.checked(self, e.x, e.u, e.context, x_next, rule.tau))
-            self._take_trust(trust.tau)
+                trust.tau = trust.share(trust.checked(self, e.x, e.u, e.context, x_next, rule.tau,
+                                                      None if shared else values))
+            if trust.chosen != "rule":
+                self.stats.trust_overrides += 1
+            if not (same and trust.tau is rule.tau and self._tau_planned is old):
+                self._set_tau(trust.tau)
+            else:
+                self._tau_planned = trust.tau                              # the same numbers as planned with
         return True
+
+    def _host_view(self, t: torch.Tensor) -> np.ndarray | None:
+        """``t.numpy()`` where :func:`~mpc.arrays.on_host` (else ``None``), held per tensor: made again only
+        for another tensor, or where the held view no longer lies on the tensor's memory (a copy of
+        the model)."""
+        views = self.__dict__.setdefault("_host_views", {})
+        held = views.get(id(t))
+        if held is not None and held[0] is t and held[2] == t.data_ptr() and not t.requires_grad:
+            return held[1]
+        if not on_host(t):
+            return None
+        if len(views) > 8:                                                 # replaced tensors: forget them
+            views.clear()
+        a = t.numpy()
+        views[id(t)] = (t, a, a.ctypes.data)
+        return a
 
     def _take_trust(self, tau: torch.Tensor) -> None:
         """Plan with the trust rule's new weights; count a step whose weights a check replaced."""

@@ -423,12 +423,13 @@ class CheckedTrust(Trust):
     def weights(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
         return self.checked(model, x, u, s, x_next, self.inner.observe(model, x, u, s, x_next, d, y, leverage))
 
-    def checked(self, model, x, u, s, x_next, w: torch.Tensor) -> torch.Tensor:
-        """Take the transition into the window and check the inner rule's new weights ``w`` on it;
-        returns ``w``, or one weight for every output, its largest or smallest (:attr:`chosen`)."""
+    def checked(self, model, x, u, s, x_next, w: torch.Tensor, values: list | None = None) -> torch.Tensor:
+        """Take the transition into the window and check the inner rule's new weights ``w`` on it
+        (``values``: ``w.tolist()`` where the caller has it); returns ``w``, or one weight for every
+        output, its largest or smallest (:attr:`chosen`)."""
         self.window.push(x, u, s, x_next)
         w = w if w.dtype == self.tau.dtype else w.to(self.tau.dtype)
-        a = as_array(w).tolist()                                             # n_d numbers: Python's reductions
+        a = as_array(w).tolist() if values is None else values               # n_d numbers: Python's reductions
         lo, hi = min(a), max(a)
         if hi - lo > self.spread:                                            # a hybrid: outputs weighed apart
             self._decide(model, w)
