@@ -24,7 +24,6 @@ from tqdm import tqdm
 
 from esn_torch import Start
 from mpc.errors import ConfigError, EsnMpcError
-from mpc.experiment import plotting
 from mpc.experiment.checkpoint import CheckpointError, load_checkpoint
 from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
 from mpc.experiment.config import ExperimentConfig, OneLineParser, TrainStates
@@ -212,6 +211,8 @@ def main(argv=None) -> int:
 
 
 def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
+    from mpc.experiment import plotting  # matplotlib loads here, after every check that can refuse
+
     torch.manual_seed(cfg.seed)
     if esn.memoryless:
         stats = esn.statistics(Z, Y)

@@ -24,7 +24,6 @@ from tqdm import tqdm
 import esn_torch
 from esn_torch import Start
 from mpc.errors import EsnMpcError
-from mpc.experiment import plotting
 from mpc.experiment.checkpoint import save_checkpoint
 from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
 from mpc.experiment.config import OneLineParser, OnlineData, add_config_args, parse_config
@@ -146,6 +145,8 @@ def main(argv=None) -> int:
 
 
 def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
+    from mpc.experiment import plotting  # matplotlib loads here, after every check that can refuse
+
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     log = RunLog(run_dir)

@@ -51,7 +51,6 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
-from scipy.signal import savgol_coeffs
 
 from .errors import ConfigError, NonFiniteError, ShapeError
 
@@ -81,6 +80,8 @@ def window_terms(w: int, i: int, model=None) -> tuple[np.ndarray, np.ndarray | N
     ``h = (w - 1) / 2``: ``c (w,)`` the Savitzky-Golay weights and ``g (w - 1, n_u)`` (``None``
     without a ``model``) the input terms that smooth ``y - v`` in place of ``y`` and add ``v_j``
     back, ``v`` the response of ``model = (A, B)`` to the window's inputs from zero at its start."""
+    from scipy.signal import savgol_coeffs  # here: scipy.signal takes a second to import
+
     c = savgol_coeffs(w, ORDER, use="dot")
     if model is None:
         return c, None

@@ -24,19 +24,30 @@ from __future__ import annotations
 import time
 import warnings
 
-import cvxpy as cp
 import numpy as np
 
 from ..errors import ConfigError, SolverFailure
 from .protocol import QPSolution, check_memory, check_plan, check_stage_data, check_vector, plan_bounds
 from .settings import MPCSettings, checked_weights, sym_sqrt
 
-#: ``Parameter.save_value`` stores a value without CVXPY's validation (CVXPY 1.x).
-_SAVE_VALUE = callable(getattr(cp.Parameter, "save_value", None))
+#: The ``cvxpy`` module, imported by the first :class:`CvxpyQP` (it takes about a second, which a
+#: program that solves with another backend, or refuses its settings, need not wait for).
+cp = None
+
+#: ``Parameter.save_value`` stores a value without CVXPY's validation (CVXPY 1.x); set with ``cp``.
+_SAVE_VALUE = False
 
 
-def _store(param: cp.Parameter, value: np.ndarray) -> None:
-    """Write a checked value into ``param`` (see :meth:`CvxpyQP.load`)."""
+def _import_cvxpy() -> None:
+    global cp, _SAVE_VALUE
+    if cp is None:
+        import cvxpy
+        _SAVE_VALUE = callable(getattr(cvxpy.Parameter, "save_value", None))
+        cp = cvxpy
+
+
+def _store(param, value: np.ndarray) -> None:
+    """Write a checked value into ``param`` (a ``cvxpy.Parameter``; see :meth:`CvxpyQP.load`)."""
     if _SAVE_VALUE:
         param.save_value(np.array(value, dtype=np.float64))
     else:                                                                  # pragma: no cover - older CVXPY
@@ -48,6 +59,7 @@ class CvxpyQP:
 
     def __init__(self, n_x: int, n_u: int, settings: MPCSettings, P_f: np.ndarray | None = None, *,
                  memory: bool = False) -> None:
+        _import_cvxpy()
         N = settings.horizon
         self.memory = bool(memory)
         w = checked_weights(n_x, n_u, settings, P_f)
