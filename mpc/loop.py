@@ -119,19 +119,24 @@ class Trajectory:
         }
 
 
-#: A state outside its bound by no more than this counts as inside (rounding at an active bound).
+#: A state outside its bound by no more than this, times the bound's size where that is above 1,
+#: counts as inside (rounding at an active bound: 1e-9 of a pressure bound of 9e6 Pa is 9e-3 Pa).
 VIOLATION_TOL = 1e-9
 
 
 def _outside(x: np.ndarray, lo: np.ndarray | None, hi: np.ndarray | None) -> np.ndarray | None:
     """``(T, n_x)``: how far each state of ``x (T, n_x)`` lies below ``lo`` or above ``hi`` (negative
-    inside; ``-inf`` where neither side binds); ``None`` where no bound is finite."""
+    inside, 0 within :data:`VIOLATION_TOL` of the bound's scale; ``-inf`` where neither side binds);
+    ``None`` where no bound is finite."""
     n = x.shape[1]
     lo = np.full(n, -np.inf) if lo is None else lo
     hi = np.full(n, np.inf) if hi is None else hi
     if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
         return None
-    return np.maximum(lo - x, x - hi)
+    out = np.maximum(lo - x, x - hi)
+    size = np.maximum(np.where(np.isfinite(lo), np.abs(lo), 0.0), np.where(np.isfinite(hi), np.abs(hi), 0.0))
+    tol = VIOLATION_TOL * np.maximum(1.0, size)                            # rounding, in the bound's own scale
+    return np.where(out > tol, out, np.minimum(out, 0.0))
 
 
 def bound_violation(x: np.ndarray, lo: np.ndarray | None, hi: np.ndarray | None) -> np.ndarray | None:

@@ -8,7 +8,7 @@ import torch
 from conftest import compensated_model
 
 from esn_torch import ESN
-from mpc import CompensatedModel, ConfigError, DynamicsModel, LinearModel, UnknownNameError, linearize_at
+from mpc import CompensatedModel, ConfigError, DynamicsModel, LinearModel, ShapeError, UnknownNameError, linearize_at
 from mpc.experiment.plants import Pendulum, SpringDamper, euler_spring_damper
 from mpc.experiment.scenarios import get_scenario
 from mpc.models import FusedStage, stage_jacobians
@@ -270,6 +270,14 @@ def test_linearize_at_a_discrete_step_is_its_jacobian():
     torch.testing.assert_close(lin.A, A_fd, rtol=1e-7, atol=1e-8)
     torch.testing.assert_close(lin.B, B_fd, rtol=1e-7, atol=1e-8)
     torch.testing.assert_close(lin.stage(x, u), plant.stage(x, u), rtol=1e-12, atol=1e-12)
+
+
+def test_an_operating_point_of_the_wrong_size_is_refused_with_both_sizes():
+    f = lambda x, u: torch.stack([x[1], -x[0] + u[0] - 0.5 * u[1]])      # two states, two inputs
+    with pytest.raises(ShapeError, match=r"f\(x_op, u_op\) failed with x_op of 2 states and u_op of 1 inputs "
+                                         r"\(do they match f\?\): IndexError"):
+        linearize_at(f, [1.0, 0.0], [0.5], dt=0.1)
+    assert linearize_at(f, [1.0, 0.0], [0.5, 0.2], dt=0.1).B.shape == (2, 2)
 
 
 def test_a_step_written_through_numpy_is_refused_where_mpc_would_lose_its_gradient():

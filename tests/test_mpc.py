@@ -158,6 +158,10 @@ def test_a_violation_within_rounding_is_none():
     assert violation_summary(np.array([0.0, 3.6e-15, 0.0])) == {"state_bound_violation_max": 0.0,
                                                                 "state_bound_violation_steps": 0}
     assert violation_summary(np.array([0.0, 0.3]), 1)["state_bound_violation_state"] == 1
+    x = np.array([[0.0, 0.0], [0.1 + 1e-12, 9e6 + 1e-4], [0.0, 9e6 + 1.0]])   # rounding at 9 MPa is 1e-4 Pa
+    lo, hi = np.array([-0.1, -9e6]), np.array([0.1, 9e6])
+    np.testing.assert_allclose(bound_violation(x, lo, hi), [0.0, 0.0, 1.0])    # within 1e-9 of the bound's size
+    np.testing.assert_allclose(state_violations(x, lo, hi), [0.0, 1.0])
 
 
 def test_a_loop_records_how_far_the_true_state_left_the_state_bounds():

@@ -95,7 +95,11 @@ def linearize_at(f: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x_op, 
         raise ShapeError(f"x_op and u_op must be vectors, got shapes {tuple(x0.shape)} and {tuple(u0.shape)}")
     if not (bool(torch.isfinite(x0).all()) and bool(torch.isfinite(u0).all())):
         raise NonFiniteError("x_op and u_op must be finite")
-    f0 = f(x0, u0).detach()
+    try:
+        f0 = f(x0, u0).detach()
+    except (IndexError, RuntimeError, ValueError) as err:                  # the wrong number of states or inputs
+        raise ShapeError(f"f(x_op, u_op) failed with x_op of {x0.shape[0]} states and u_op of {u0.shape[0]} "
+                         f"inputs (do they match f?): {type(err).__name__}: {err}") from err
     if f0.shape != x0.shape:
         raise ShapeError(f"f(x_op, u_op) must have the shape of x_op {tuple(x0.shape)}, got {tuple(f0.shape)}")
     Ac, Bc = torch.autograd.functional.jacobian(f, (x0, u0))
