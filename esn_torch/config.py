@@ -36,6 +36,8 @@ class ESNConfig:
     degree: int = _f(7, "incoming connections per reservoir unit (the paper: 3, its 'sparsity = 3')")
     spectral_radius: float = _f(0.8, "spectral radius of the reservoir matrix (the paper: 1)")
     leak_rate: float = _f(0.05, "leak rate a in (0, 1] (the paper: 0.4)")
+    fast_units: float = _f(0.0, "share of the reservoir's units, in [0, 1), that step with leak rate 1 (memoryless: "
+                                "they answer the input at once) beside the others' leak_rate")
     input_scaling: float = _f(1.5, "scale of the input weights (inputs are normalised to zero mean, unit std)")
     bias_scaling: float = _f(0.2, "scale of the reservoir bias")
     ridge: float = _f(8.0, "ridge penalty beta of the readout (the paper: 1e-4; with a selected ridge, "
@@ -53,6 +55,7 @@ class ESNConfig:
         check_int("degree", self.degree, 1, self.reservoir_size or None)     # no reservoir: unused
         check_positive("spectral_radius", self.spectral_radius)
         check_number("leak_rate", self.leak_rate, low=0.0, high=1.0, low_open=True)
+        check_number("fast_units", self.fast_units, low=0.0, high=1.0, high_open=True)
         check_positive("input_scaling", self.input_scaling)
         check_positive("bias_scaling", self.bias_scaling, allow_zero=True)
         check_positive("ridge", self.ridge)

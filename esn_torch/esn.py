@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 from dataclasses import fields
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -23,6 +24,8 @@ WARMUP_TOL = 1e-10
 WARMUP_MAX_STEPS = 1000
 #: Convergence is checked every this many steps (a check costs as much as a step).
 WARMUP_CHECK_EVERY = 25
+#: The random stream that picks the fast units (``fast_units``) from the seed, apart from the weights'.
+FAST_UNITS_STREAM = 0xFA57
 
 
 class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
@@ -32,6 +35,11 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
     ``z~ = (z - z_center) / z_scale``, input term ``i(z) = W_in z~ + b``):
 
         s(t+1) = (1 - a) s(t) + a f(W s(t) + i(z(t)))
+
+    with ``a = leak_rate`` for every unit, or, with ``fast_units = q > 0``, ``a_i = 1`` for
+    ``round(q N_r)`` units drawn from ``seed`` (memoryless: they answer the input at once) and
+    ``leak_rate`` for the rest (:attr:`leak`, :attr:`leak_units`): a slow reservoir that carries
+    the recent history beside a few units that react to the input as it comes.
 
     Readout on the features ``phi = [1; s(t+1); z~(t)]`` (the input part only
     when ``input_to_readout``), ``W_out = [w_bias, W_state, W_input]``:
@@ -88,6 +96,7 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         degree: int = ESNConfig.degree,
         spectral_radius: float = ESNConfig.spectral_radius,
         leak_rate: float = ESNConfig.leak_rate,
+        fast_units: float = ESNConfig.fast_units,
         input_scaling: float = ESNConfig.input_scaling,
         bias_scaling: float = ESNConfig.bias_scaling,
         ridge: float = ESNConfig.ridge,
@@ -103,7 +112,8 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         check_int("input_size", input_size, 1)
         check_int("output_size", output_size, 1)
         cfg = ESNConfig(reservoir_size=reservoir_size, degree=degree, spectral_radius=spectral_radius,
-                        leak_rate=leak_rate, input_scaling=input_scaling, bias_scaling=bias_scaling, ridge=ridge,
+                        leak_rate=leak_rate, fast_units=fast_units, input_scaling=input_scaling,
+                        bias_scaling=bias_scaling, ridge=ridge,
                         input_to_readout=input_to_readout, input_ridge_factor=input_ridge_factor,
                         activation=activation, seed=seed, start=start)
         self.input_size = input_size
@@ -112,6 +122,7 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
             setattr(self, f.name, getattr(cfg, f.name))
         self.start = Start.parse("start", start)
         self.spectral_radius, self.leak_rate = float(spectral_radius), float(leak_rate)
+        self.fast_units = float(fast_units)
         self.input_scaling, self.bias_scaling, self.ridge = float(input_scaling), float(bias_scaling), float(ridge)
         self.input_ridge_factor = float(input_ridge_factor)
         self.act = ACTIVATIONS[activation]
@@ -124,6 +135,8 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         self.register_buffer("z_center", torch.zeros(m, dtype=dtype, device=device))
         self.register_buffer("z_scale", torch.ones(m, dtype=dtype, device=device))
         self.register_buffer("w_out", torch.zeros(output_size, self.n_features, dtype=dtype, device=device))
+        # each unit's leak rate: drawn from the seed with the rest, so not saved in a state dict
+        self.register_buffer("leak_units", torch.zeros(n, dtype=dtype, device=device), persistent=False)
         self.reset_parameters()
 
     @classmethod
@@ -153,6 +166,19 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         self.w_in.copy_((torch.rand(shape, generator=gen, dtype=torch.float64) * 2 - 1) * self.input_scaling)
         self.bias.copy_((torch.rand(self.reservoir_size, generator=gen, dtype=torch.float64) * 2 - 1) * self.bias_scaling)
         self.w_out.zero_()
+        n = self.reservoir_size
+        rates = np.full(n, self.leak_rate)
+        fast = int(round(self.fast_units * n))
+        if fast:                                                           # its own stream: W, W_in, b as without
+            rates[np.random.default_rng([self.seed, FAST_UNITS_STREAM]).permutation(n)[:fast]] = 1.0
+        self._leak_rates = rates                                           # float64, as the compiled loops take it
+        self.leak_units.copy_(torch.from_numpy(rates))
+
+    @property
+    def leak(self) -> float | torch.Tensor:
+        """The leak rate of the update: ``leak_rate`` where every unit has it, else ``leak_units (N_r,)``
+        (``fast_units`` of them at 1)."""
+        return self.leak_units if self.fast_units and self.reservoir_size else self.leak_rate
 
     def extra_repr(self) -> str:
         return f"input_size={self.input_size}, output_size={self.output_size}, " + ", ".join(
@@ -223,7 +249,7 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
 
     def update(self, state: torch.Tensor, inp: torch.Tensor) -> torch.Tensor:
         """``lerp(s, f(W s + inp), a)`` for input terms ``inp (..., N_r)``. Pure, differentiable."""
-        return torch.lerp(state, self.act.f(self.recurrent(state) + inp), self.leak_rate)
+        return torch.lerp(state, self.act.f(self.recurrent(state) + inp), self.leak)
 
     def step(self, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """One leaky update: ``(..., n_in), (..., N_r) -> (..., N_r)``. Pure; no checks (hot path)."""
@@ -338,7 +364,7 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         w_z = zb.new_zeros(self.output_size, m) if w_z is None else w_z      # on z~, not z
         y, last = zb.new_empty(T, B, self.output_size), s.new_empty(B, self.reservoir_size)
         kernels.drive_read(self.cols.numpy(), self.vals.numpy(), self.w_in, self.bias, self.normalise(zb).contiguous(),
-                           s.contiguous(), self.leak_rate, self.act.name, self.readout_state, w_z, self.readout_bias,
+                           s.contiguous(), self._leak_rates, self.act.name, self.readout_state, w_z, self.readout_bias,
                            y, last)
         return y, last
 

@@ -7,7 +7,7 @@ input terms ``inp`` ``(T, B, N_r)``,
     t_k    = f(inp_k + r_k)
     s_k+1  = lerp(s_k, t_k, a)    = s_k + a (t_k - s_k)
 
-with ``f`` one of :data:`CODES` (tanh as ``sign(p) (1 - e) / (1 + e)``, ``e = exp(-2 |p|)``, within
+(``a (N_r,)`` each unit's leak rate; a number where the wrappers take one for every unit) with ``f`` one of :data:`CODES` (tanh as ``sign(p) (1 - e) / (1 + e)``, ``e = exp(-2 |p|)``, within
 2.3e-16 of the correctly rounded value; in :func:`drive` through an ``expm1`` of plain arithmetic
 that the compiler vectorises (``_tanh_lerp_``, which takes the leaky step in its last pass), several times cheaper than the C library's
 ``tanh``). :func:`drive` runs all ``T`` steps (keeping ``t_k`` and ``r_k`` where asked) without
@@ -64,7 +64,7 @@ if numba is not None:
     @numba.njit(nogil=True, cache=True, error_model="numpy", inline="always")
     def _tanh_lerp_(p, e, kb, s, a):
         """``p <- tanh(p)`` and the leaky step ``s <- s + a (p - s)`` in place for contiguous ``p, s
-        (n,)`` (``e``, ``kb`` float64 work arrays). The tanh as ``-sign(p) m / (2 + m)``, ``m =
+        (n,)`` (``a (n,)`` each unit's leak rate; ``e``, ``kb`` float64 work arrays). The tanh as ``-sign(p) m / (2 + m)``, ``m =
         exp(-2 |p|) - 1`` (its argument clamped at -40, where tanh is 1 to double precision; ``m``
         without cancellation near 0, so the relative error stays small there too): loops of plain
         arithmetic that the compiler vectorises, the leaky step in the last of them. The
@@ -92,7 +92,7 @@ if numba is not None:
             t = -m / (2.0 + m)
             t = t if p[i] >= 0 else -t
             p[i] = t
-            s[i] += a * (t - s[i])
+            s[i] += a[i] * (t - s[i])
 
     @numba.njit(nogil=True, cache=True, inline="always")
     def _dot(g, off, s):
@@ -181,7 +181,7 @@ if numba is not None:
                 else:
                     for i in range(n):
                         pre[i] = _act(pre[i], code)
-                        prev[i] += a * (pre[i] - prev[i])
+                        prev[i] += a[i] * (pre[i] - prev[i])
                 if keep_acts:
                     acts[k, b] = pre
                 out[k, b] = prev
@@ -205,7 +205,7 @@ if numba is not None:
                 else:
                     for i in range(n):
                         pre[i] = _act(pre[i], code)
-                        prev[i] += a * (pre[i] - prev[i])
+                        prev[i] += a[i] * (pre[i] - prev[i])
                 for o in range(O):                                         # y = G s + D z~ + d0
                     u = d0[o]
                     for q in range(m):
@@ -225,7 +225,7 @@ if numba is not None:
             if keep_recur:
                 recur[i] = r
             act[i] = t
-            out[i] = s[i] + a * (t - s[i])
+            out[i] = s[i] + a[i] * (t - s[i])
 
 
 def affine_rollout(cols, vals, w_inT, bias, center, zscale, B_z, a, code, W, bound, A, B, c, B_n, S, x0, s0, U, X):
@@ -274,7 +274,7 @@ def affine_rollout(cols, vals, w_inT, bias, center, zscale, B_z, a, code, W, bou
                 else:
                     for i in range(n):
                         r[i] = _act(r[i], code)
-                        s[i] += a * (r[i] - s[i])
+                        s[i] += a[i] * (r[i] - s[i])
                 for o in range(nd):
                     g = W[o]
                     acc = g[0] + _dot(g, 1, s)                             # W_state s
@@ -299,6 +299,14 @@ if numba is not None:
     affine_rollout = numba.njit(cache=True, nogil=True, error_model="numpy")(affine_rollout)
 
 
+def leak_rates(a, n: int) -> np.ndarray:
+    """Each unit's leak rate as the float64 ``(n,)`` array the loops take: ``a`` a number (every unit's)
+    or one per unit."""
+    if isinstance(a, np.ndarray) and a.dtype == np.float64 and a.shape == (n,) and a.flags.c_contiguous:
+        return a
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=np.float64), (n,)))
+
+
 def unsigned(cols: np.ndarray) -> np.ndarray:
     """``cols`` as unsigned integers, the same memory (the indices are never negative): numba then
     indexes without the wrap-around of negative indices, a select per connection that kept the
@@ -306,32 +314,33 @@ def unsigned(cols: np.ndarray) -> np.ndarray:
     return cols.view(np.uint64) if cols.dtype == np.int64 else cols
 
 
-def drive(cols: np.ndarray, vals: np.ndarray, s0: torch.Tensor, inp: torch.Tensor, a: float, activation: str,
+def drive(cols: np.ndarray, vals: np.ndarray, s0: torch.Tensor, inp: torch.Tensor, a, activation: str,
           out: torch.Tensor, acts: torch.Tensor | None, recurs: torch.Tensor | None) -> None:
     """The loop of the module docstring over ``inp (T, B, N_r)`` from ``s0 (B, N_r)`` into ``out``
     (and ``acts``, ``recurs`` when given; all ``(T, B, N_r)``, any strides; ``acts`` may be ``inp``)."""
     none = _NONE[vals.dtype.type]
-    _drive(unsigned(cols), vals, s0.numpy(), inp.numpy(), float(a), CODES[activation], out.numpy(),
+    _drive(unsigned(cols), vals, s0.numpy(), inp.numpy(), leak_rates(a, vals.shape[1]), CODES[activation], out.numpy(),
            none if acts is None else acts.numpy(), none if recurs is None else recurs.numpy())
 
 
 def drive_read(cols: np.ndarray, vals: np.ndarray, w_in: torch.Tensor, bias: torch.Tensor, zn: torch.Tensor,
-               s0: torch.Tensor, a: float, activation: str, G: torch.Tensor, Dz: torch.Tensor, d0: torch.Tensor,
+               s0: torch.Tensor, a, activation: str, G: torch.Tensor, Dz: torch.Tensor, d0: torch.Tensor,
                y: torch.Tensor, last: torch.Tensor) -> None:
     """The loop of the module docstring with its input terms ``W_in z~_k + b`` formed on the way and its
     states read out, ``y_k = G s_k+1 + Dz z~_k + d0``: ``zn (T, B, m)`` from ``s0 (B, N_r)`` into
     ``y (T, B, O)`` and ``last (B, N_r)``, no ``(T, N_r)`` array formed (float32 or float64 in and out;
     the arithmetic in float64)."""
     _drive_read(unsigned(cols), vals, np.ascontiguousarray(w_in.numpy().T), bias.numpy(), zn.numpy(), s0.numpy(),
-                float(a), CODES[activation], G.numpy(), Dz.numpy(), d0.numpy(), y.numpy(), last.numpy())
+                leak_rates(a, vals.shape[1]), CODES[activation], G.numpy(), Dz.numpy(), d0.numpy(), y.numpy(), last.numpy())
 
 
-def cell(cols: np.ndarray, vals: np.ndarray, s: torch.Tensor, inp: torch.Tensor, a: float, code: int,
+def cell(cols: np.ndarray, vals: np.ndarray, s: torch.Tensor, inp: torch.Tensor, a, code: int,
          act: torch.Tensor, out: torch.Tensor, recur: torch.Tensor | None) -> None:
     """One step of one state ``s (N_r,)``: ``act <- f(inp + W s)``, ``out <- lerp(s, act, a)``,
     ``recur <- W s`` when given (``act`` may be ``inp``; ``out`` must not be ``s``)."""
     r = act.numpy() if recur is None else recur.numpy()
-    _cell(unsigned(cols), vals, s.numpy(), inp.numpy(), float(a), code, act.numpy(), out.numpy(), r, recur is not None)
+    _cell(unsigned(cols), vals, s.numpy(), inp.numpy(), leak_rates(a, vals.shape[1]), code, act.numpy(), out.numpy(), r,
+          recur is not None)
 
 
 def warm_up() -> None:
@@ -341,9 +350,9 @@ def warm_up() -> None:
     for dt in (np.float64, np.float32):
         cols, vals = unsigned(np.zeros((1, 2), dtype=np.int64)), np.zeros((1, 2), dtype=dt)
         z = np.zeros((1, 1, 2), dtype=dt)
-        _drive(cols, vals, z[0], z, 0.5, 0, z.copy(), _NONE[dt], _NONE[dt])
+        _drive(cols, vals, z[0], z, np.full(2, 0.5), 0, z.copy(), _NONE[dt], _NONE[dt])
         v = np.zeros(2, dtype=dt)
-        _cell(cols, vals, v, v, 0.5, 0, v.copy(), v.copy(), v.copy(), False)
+        _cell(cols, vals, v, v, np.full(2, 0.5), 0, v.copy(), v.copy(), v.copy(), False)
     cols = unsigned(np.zeros((1, 2), dtype=np.int64))
     for dt in (np.float64, np.float32):
         w_inT, s = np.zeros((1, 2), dtype=dt), np.zeros((1, 2), dtype=dt)
@@ -351,4 +360,4 @@ def warm_up() -> None:
             w_out = np.zeros((O, 4), dtype=dt)                            # [bias, state (2), input], as views
             for w_z in (np.zeros((O, 1), dtype=dt), w_out[:, 3:]):
                 _drive_read(cols, np.zeros((1, 2), dtype=dt), w_inT, np.zeros(2, dtype=dt), np.zeros((1, 1, 1), dtype=dt),
-                            s, 0.5, 0, w_out[:, 1:3], w_z, w_out[:, 0], np.zeros((1, 1, O), dtype=dt), s.copy())
+                            s, np.full(2, 0.5), 0, w_out[:, 1:3], w_z, w_out[:, 0], np.zeros((1, 1, O), dtype=dt), s.copy())

@@ -10,7 +10,8 @@ from . import kernels
 
 
 class ReservoirLoop:
-    """``drive`` and ``cell`` for a network with ``cols``, ``vals``, ``act``, ``leak_rate`` and
+    """``drive`` and ``cell`` for a network with ``cols``, ``vals``, ``act``, ``leak`` (and ``_leak_rates``,
+    its float64 array for the compiled loops) and
     ``reservoir_size`` (see :class:`~esn_torch.ESN`)."""
 
     def recurrent_kernel(self, like: torch.Tensor) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
@@ -43,12 +44,13 @@ class ReservoirLoop:
         ``out`` must not be ``s``. No autograd; nothing is allocated per call. A single
         state on the CPU takes the whole step in one compiled call (:func:`esn_torch.kernels.cell`).
         """
-        f_, a = self.act.f_, self.leak_rate
+        f_, a = self.act.f_, self.leak
         if like.dim() == 1 and self._compiled(like):
             cols, vals, code = self.cols.numpy(), self.vals.numpy(), kernels.CODES[self.act.name]
+            rates = self._leak_rates
 
             def compiled(s, inp, act, out, recur=None):
-                kernels.cell(cols, vals, s, inp, a, code, act, out, recur)
+                kernels.cell(cols, vals, s, inp, rates, code, act, out, recur)
 
             return compiled
         recurrent = self.recurrent_kernel(like)                               # the torch loop's buffers
@@ -95,7 +97,7 @@ class ReservoirLoop:
             return out
         if feedback is None and state.dim() in (1, 2) and self._compiled(state):   # one compiled call
             as3 = (lambda t: t.detach().unsqueeze(1)) if state.dim() == 1 else (lambda t: t.detach())
-            kernels.drive(self.cols.numpy(), self.vals.numpy(), as3(state[None])[0], as3(inp), self.leak_rate,
+            kernels.drive(self.cols.numpy(), self.vals.numpy(), as3(state[None])[0], as3(inp), self._leak_rates,
                           self.act.name, as3(out), None if acts is None else as3(acts),
                           None if recurs is None else as3(recurs))
             return out

@@ -164,16 +164,16 @@ def test_batched_sequences_equal_separate_runs():
     assert yhat.shape == (50, 2, 2) and last.shape == (2, 40)
 
 
-@pytest.mark.parametrize("degree", [3, 5])
+@pytest.mark.parametrize("degree, fast", [(3, 0.0), (5, 0.0), (3, 0.3)])
 @pytest.mark.parametrize("compiled", [True, False])
 @pytest.mark.parametrize("activation", ["tanh", "sigmoid", "identity"])
-def test_buffered_reservoir_loop_equals_the_update(activation, compiled, degree, monkeypatch):
+def test_buffered_reservoir_loop_equals_the_update(activation, compiled, degree, fast, monkeypatch):
     """``drive`` (the in-place loop every pass uses) is ``update``: the torch loop bit for bit batched,
     to rounding for a single state and for the compiled loop (``W s`` summed in another order, its
     tanh through exp; degree 3 unrolled, any other one connection at a time); ``run_reservoir`` with
     and without autograd, and ``step``, agree with it."""
     monkeypatch.setattr(kernels, "ENABLED", compiled)
-    esn = make(40, activation=activation, spectral_radius=0.9, degree=degree)
+    esn = make(40, activation=activation, spectral_radius=0.9, degree=degree, fast_units=fast)
     z = torch.randn(30, 3, 2, dtype=f64)
     s0 = 0.2 * torch.randn(3, 40, dtype=f64)
     inp = esn.input_term(z)
@@ -544,7 +544,7 @@ def test_compiled_tanh_against_numpy_over_its_whole_range():
                         -(10.0 ** rng.uniform(-300, 300, 2000)), [0.0, -0.0, 5e-324, 19.0, 20.0, 21.0, -1e300]])
     got, s0 = p.copy(), rng.uniform(-1, 1, p.size)
     s = s0.copy()
-    kernels._tanh_lerp_(got, np.empty_like(p), np.empty_like(p), s, 0.3)
+    kernels._tanh_lerp_(got, np.empty_like(p), np.empty_like(p), s, np.full(p.shape[0], 0.3))
     ref = np.tanh(p)
     np.testing.assert_allclose(s, s0 + 0.3 * (got - s0), rtol=0, atol=1e-15)    # the leaky step on the way
     assert np.abs(got - ref).max() <= 4.5e-16                          # two ulps of 1
@@ -655,3 +655,26 @@ def test_the_evidence_fits_an_output_of_pure_noise_at_its_own_larger_ridge():
     for o, ridge in enumerate(rows):                                     # each row: the closed form at its ridge
         torch.testing.assert_close(esn.w_out[o], ridge_solve(stats, esn.penalty(ridge))[o], rtol=0, atol=0)
     assert float(esn.w_out[1].abs().max()) < 1e-2 * float(esn.w_out[0].abs().max())
+
+
+def test_fast_units_step_with_leak_rate_one_beside_the_others():
+    """``fast_units``: ``round(q N_r)`` units drawn from the seed step with leak rate 1, the rest with
+    ``leak_rate``; the weights are those of the network without them, the rates are rebuilt from the
+    settings (not kept in a state dict), and a share outside [0, 1) is refused in one line."""
+    slow, mixed = make(40, leak_rate=0.1), make(40, leak_rate=0.1, fast_units=0.25)
+    assert slow.leak == 0.1 and isinstance(mixed.leak, torch.Tensor)
+    assert int((mixed.leak_units == 1.0).sum()) == 10 and int((mixed.leak_units == 0.1).sum()) == 30
+    for name in ("cols", "vals", "w_in", "bias"):
+        assert torch.equal(getattr(slow, name), getattr(mixed, name)), name
+    assert "leak_units" not in mixed.state_dict()
+    again = ESN.from_config(2, 2, mixed.config(), dtype=f64)
+    assert torch.equal(again.leak_units, mixed.leak_units)
+    assert not torch.equal(make(40, leak_rate=0.1, fast_units=0.25, seed=1).leak_units, mixed.leak_units)
+    s, inp = 0.3 * torch.randn(40, dtype=f64), torch.randn(40, dtype=f64)
+    t = torch.tanh(mixed.recurrent(s) + inp)
+    fast = mixed.leak_units == 1.0
+    torch.testing.assert_close(mixed.update(s, inp)[fast], t[fast], rtol=0, atol=0)   # memoryless units
+    torch.testing.assert_close(mixed.update(s, inp)[~fast], (s + 0.1 * (t - s))[~fast], rtol=1e-15, atol=1e-15)
+    for bad in (1.0, -0.1, "half"):
+        with pytest.raises(ConfigError, match="fast_units must be"):
+            make(40, fast_units=bad)

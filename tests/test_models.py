@@ -38,8 +38,9 @@ def _model(kind, activation="tanh"):
     n_d < n_x, no input to the readout, an affine nominal model."""
     g = torch.Generator().manual_seed(5)
     nominal = euler_spring_damper(1, 10, 0.5, 0.1)
-    if kind == "full":
-        esn = ESN(3, 2, 50, seed=3, dtype=f64, activation=activation)
+    if kind in ("full", "fast"):                                        # fast: a fifth of the units at leak 1
+        esn = ESN(3, 2, 50, seed=3, dtype=f64, activation=activation,
+                  **({"fast_units": 0.2, "leak_rate": 0.3} if kind == "fast" else {}))
         B_n, B_z, bound = torch.eye(2, dtype=f64), torch.eye(3, dtype=f64), torch.tensor([0.05, 0.3], dtype=f64)
         nominal = LinearModel(nominal.A, nominal.B, torch.tensor([0.2, -0.1], dtype=f64))
     else:
@@ -53,7 +54,7 @@ def _model(kind, activation="tanh"):
     return model
 
 
-@pytest.mark.parametrize("kind", ["full", "reduced"])
+@pytest.mark.parametrize("kind", ["full", "reduced", "fast"])
 @pytest.mark.parametrize("activation", ["tanh", "sigmoid"])
 def test_compensated_stage_and_rollout_equal_the_definition(kind, activation):
     """The folded stage, the buffered rollout and the differentiable rollout against the model's
@@ -129,7 +130,7 @@ def test_jacobians_match_finite_differences(which):
         torch.testing.assert_close(lin.A[k] @ X[k] + lin.B[k] @ U[k] + lin.c[k], f(X[k], U[k]))
 
 
-@pytest.mark.parametrize("kind", ["full", "reduced"])
+@pytest.mark.parametrize("kind", ["full", "reduced", "fast"])
 @pytest.mark.parametrize("activation", ["tanh", "sigmoid", "identity"])
 def test_analytic_and_function_jacobians_match_autograd_through_the_graph(kind, activation):
     """The closed form, forward-mode autograd of the reservoir with the readout folded in, and autograd
@@ -326,7 +327,7 @@ def _total_sensitivities(lin, nx, nu):
     return S
 
 
-@pytest.mark.parametrize("kind", ["full", "reduced"])
+@pytest.mark.parametrize("kind", ["full", "reduced", "fast"])
 def test_memory_jacobians_are_the_exact_sensitivities_of_the_rollout(kind):
     """Single shooting: (A, B, H) give the total derivatives of the whole rollout through the
     reservoir's memory, against autograd of the differentiable rollout; the stage-wise form
@@ -437,7 +438,7 @@ def test_compiled_finishing_equals_read_out_fold_floor_and_offsets(monkeypatch, 
     assert a.finite and not b.finite                                    # the kernel checked; numpy leaves it
 
 
-@pytest.mark.parametrize("kind", ["full", "reduced"])
+@pytest.mark.parametrize("kind", ["full", "reduced", "fast"])
 @pytest.mark.parametrize("activation", ["tanh", "sigmoid"])
 def test_compiled_predict_equals_the_stepped_definition(monkeypatch, kind, activation):
     """mpc.models.kernels.predict (the trust check's rollouts) against ``predict``'s torch loop, the

@@ -224,7 +224,7 @@ class AutogradJacobians(Jacobians):
         with torch.enable_grad():
             pre = torch.addmm(rec.R + f.b_pre, rec.xu, f.W_xu.T).requires_grad_(True)   # (N, N_r)
             (slope,) = torch.autograd.grad(esn.act.f(pre).sum(), pre)
-        rec.Q = (slope * esn.leak_rate)[:, :, None] * f.W_xu[None]          # (N, N_r, n_xu)
+        rec.Q = (slope * esn.leak)[:, :, None] * f.W_xu[None]          # (N, N_r, n_xu)
         rec.dphi = feature_sensitivities(model, rec.Q)
 
     def __call__(self, model: CompensatedModel, rec: Stages):
@@ -259,7 +259,7 @@ class FusedFunctionJacobians(Jacobians):
         nr = rec.R.shape[1]
         kept = (rec.T, rec.Phi[:, 1:1 + nr], rec.Q)
         return stage_jacobian(rec.xu, rec.S, rec.P, f, model.B_n, model.residual_bound,
-                              model.esn.act, model.esn.leak_rate, kept=kept)
+                              model.esn.act, model.esn.leak, kept=kept)
 
 
 class GraphJacobians(Jacobians):
@@ -295,7 +295,7 @@ class ClosedFormJacobians(Jacobians):
     @staticmethod
     def prepare(model: CompensatedModel, rec: Stages) -> None:
         """``rec.Q``, before the readout is known."""
-        slopes = model.esn.act.slope(rec.T).mul_(model.esn.leak_rate)      # a f'(pre_k) (N, N_r)
+        slopes = model.esn.act.slope(rec.T).mul_(model.esn.leak)      # a f'(pre_k) (N, N_r)
         rec.Q = slopes[:, :, None] * rec.f.W_xu[None]
         rec.dphi = feature_sensitivities(model, rec.Q)
 
@@ -371,7 +371,9 @@ def memory_terms(model: CompensatedModel, rec: Stages) -> torch.Tensor:
     f = model.with_readout(rec.f)
     N, nr = rec.T.shape
     nxu = f.W_xu.shape[1]
-    a = esn.leak_rate
+    a = esn.leak                                                            # a number, or one per unit:
+    if isinstance(a, torch.Tensor):                                         # as a column, by the units' rows
+        a = a[:, None]
     slopes = esn.act.slope(rec.T)                                           # f'(pre_k) (N, N_r)
     gp = torch.ones_like(rec.h) if model.residual_bound is None else 1 - rec.h * rec.h   # g'_k (N, n_d)
     H = rec.X.new_zeros(N, model.n_x, N * nxu)
@@ -382,7 +384,10 @@ def memory_terms(model: CompensatedModel, rec: Stages) -> torch.Tensor:
         if k:
             T = Tm[:, :k * nxu]                                            # the nonzero blocks, j < k
             WT = (T.index_select(0, cols).view(*esn.cols.shape, -1) * vals).sum(0)   # W T (N_r, k n_xu)
-            T.mul_(1 - a).addcmul_(WT, slopes[k][:, None], value=a)          # F_k T_k
+            if isinstance(a, torch.Tensor):
+                T.mul_(1 - a).addcmul_(WT, slopes[k][:, None] * a)          # F_k T_k
+            else:
+                T.mul_(1 - a).addcmul_(WT, slopes[k][:, None], value=a)
             H[k, :, :k * nxu] = (model.B_n * gp[k]) @ (f.G @ T)             # B_n diag(g'_k) G F_k T_k
         Tm[:, k * nxu:(k + 1) * nxu] = W_xu_a * slopes[k][:, None]          # Gam_k
     return H
@@ -554,7 +559,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
     def fused_stage(self, f: Folded, xu, s, recur):
         """The stage on the folded matrices, from ``s`` and ``recur = W s``: ``(..., n_xu) -> (..., n_x)``."""
         pre = recur + f.b_pre + xu @ f.W_xu.T                             # (..., N_r)
-        s_next = torch.lerp(s, self.esn.act.f(pre), self.esn.leak_rate)
+        s_next = torch.lerp(s, self.esn.act.f(pre), self.esn.leak)
         d = self.guard(xu @ f.D.T + f.d0 + s_next @ f.G.T)                 # (..., n_d)
         return xu @ f.M.T + f.m0 + d @ self.B_n.T                          # (..., n_x)
 
@@ -673,7 +678,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
             ss.append(s)
             rs.append(recur)
             xs.append(self.fused_stage(f, xu, s, recur))
-            s = torch.lerp(s, self.esn.act.f(recur + f.b_pre + xu @ f.W_xu.T), self.esn.leak_rate)
+            s = torch.lerp(s, self.esn.act.f(recur + f.b_pre + xu @ f.W_xu.T), self.esn.leak)
         return torch.stack(xs), (torch.stack(ss), torch.stack(rs))
 
     @torch.no_grad()
@@ -732,7 +737,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
             S, B_n = np.ascontiguousarray(scale.numpy()), self.B_n_full.numpy()
         nom = self.nominal
         X = kernels.predict(esn.cols.numpy(), esn.vals.numpy(), esn.w_in.numpy(), esn.bias.numpy(),
-                            esn.z_center.numpy(), esn.z_scale.numpy(), self.B_z.numpy(), esn.leak_rate,
+                            esn.z_center.numpy(), esn.z_scale.numpy(), self.B_z.numpy(), esn._leak_rates,
                             esn_kernels.CODES[esn.act.name], esn.w_out.numpy(), None if b is None else b.numpy(),
                             nom.A.numpy(), nom.B.numpy(), nom.c.numpy(), B_n, S, np.ascontiguousarray(x0.numpy()),
                             np.ascontiguousarray(s0.numpy()), np.ascontiguousarray(U.numpy()))

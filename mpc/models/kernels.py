@@ -271,7 +271,8 @@ def predict(cols, vals, w_in, bias, center, zscale, B_z, a, code, W, bound, A, B
     loop it is (kept beside the reservoir helpers it inlines, so that numba's cache of it is
     renewed with them)."""
     X = np.empty((S.shape[0], x0.shape[0], U.shape[1] + 1, x0.shape[1]))
-    esn_kernels.affine_rollout(esn_kernels.unsigned(cols), vals, np.ascontiguousarray(w_in.T), bias, center, zscale, B_z, float(a), int(code),
+    esn_kernels.affine_rollout(esn_kernels.unsigned(cols), vals, np.ascontiguousarray(w_in.T), bias, center, zscale, B_z,
+                               esn_kernels.leak_rates(a, vals.shape[1]), int(code),
                                np.ascontiguousarray(W), _EMPTY1 if bound is None else bound, A, B, c, B_n, S, x0, s0,
                                U, X)
     return X
