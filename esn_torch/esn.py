@@ -38,7 +38,7 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
 
     with ``a = leak_rate`` for every unit, or, with ``fast_units = q > 0``, ``a_i = 1`` for
     ``round(q N_r)`` units drawn from ``seed`` (memoryless: they answer the input at once) and
-    ``leak_rate`` for the rest (:attr:`leak`, :attr:`leak_units`): a slow reservoir that carries
+    ``leak_rate`` for the rest (:attr:`leak`, the buffer ``leak_units``): a slow reservoir that carries
     the recent history beside a few units that react to the input as it comes.
 
     Readout on the features ``phi = [1; s(t+1); z~(t)]`` (the input part only
