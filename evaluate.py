@@ -227,7 +227,10 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
                  for n in CONTROLLERS}
     with warnings.catch_warnings():                                     # said after the table, by worse_line
         warnings.simplefilter("ignore", WorseThanNominal)
-        ev = evaluate(cfg, sc, esn, stats, Y, callbacks=callbacks, windows=windows)
+        try:
+            ev = evaluate(cfg, sc, esn, stats, Y, callbacks=callbacks, windows=windows)
+        finally:                                                        # the steps are written once the loops
+            log.flush()                                                 # are done, or have failed
     bar.close()
     metrics = {"scenario": cfg.scenario, "steps": sc.steps, "online": cfg.control.online,
                "online_data": online_data(cfg, sc).value if cfg.control.online else None,

@@ -159,7 +159,10 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
                disable=None)                                       # no bar where stderr is not a terminal
     loggers = [log.closed_loop("phase1" if i == 0 else f"phase1_start{i}", sc.state_names, sc.input_names,
                                on_step=lambda: bar.update(1)) for i in range(len(starts))]
-    trajs, Zs, Ys = collect_all(cfg, sc, callback=lambda i, k, rec: loggers[i](k, rec))
+    try:
+        trajs, Zs, Ys = collect_all(cfg, sc, callback=lambda i, k, rec: loggers[i](k, rec))
+    finally:                                                            # the steps are written once the loops
+        log.flush()                                                     # are done, or have failed
     bar.close()
     x0s = first_states(trajs)
     traj, Z, Y = trajs[0], Zs[0], Ys[0]                    # the x0 run: Fig. 5 and the summary

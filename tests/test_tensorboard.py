@@ -98,3 +98,21 @@ def test_an_evaluation_run_again_replaces_its_logs(logged, tmp_path):
     after = sorted(p.name for p in (run_dir / "tb").iterdir())
     assert len(after) == len(before)                                     # one evaluation's event file, not two
     assert len(scalars(events(run_dir / "tb" / "compensated"), "closed_loop/stage_cost")) == 15
+
+
+def test_a_closed_loop_is_written_after_its_steps_not_between_them(tmp_path):
+    """The callback only keeps the steps' numbers; ``flush`` writes them, every tag at its step."""
+    import numpy as np
+
+    from mpc.experiment.tblog import RunLog
+    log = RunLog(tmp_path)
+    cb = log.closed_loop("nominal", ("position s",), ("force F",))
+    for k in range(3):
+        cb(k, {"stage_cost": 1.0 + k, "prediction_error": 0.5, "x": np.array([0.1 * k]), "u": np.array([-k])})
+    assert not (tmp_path / "tb" / "nominal").exists() or not events(tmp_path / "tb" / "nominal").Tags()["tensors"]
+    log.flush()
+    log.close()
+    acc = events(tmp_path / "tb" / "nominal")
+    assert scalars(acc, "closed_loop/stage_cost") == [1.0, 2.0, 3.0]
+    assert scalars(acc, "closed_loop/force_F") == [0.0, -1.0, -2.0]
+    assert [e.step for e in acc.Tensors("closed_loop/position_s")] == [0, 1, 2]

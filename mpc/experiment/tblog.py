@@ -56,6 +56,7 @@ class RunLog:
         self.root = Path(run_dir) / "tb"
         self.suffix = suffix
         self._writers: dict[str, SummaryWriter] = {}
+        self._steps: list[tuple[SummaryWriter, list]] = []                # closed-loop rows not written yet
 
     def writer(self, name: str | None = None) -> SummaryWriter:
         """The writer of the run's own TensorBoard run (``name=None``) or of ``<run>/tb/<name>``."""
@@ -74,25 +75,36 @@ class RunLog:
 
     def closed_loop(self, name: str, state_names, input_names, on_step=None):
         """A ``callback(k, record)`` for :func:`~mpc.run_closed_loop` that logs the step's stage cost,
-        prediction error, states and inputs to ``<run>/tb/<name>`` under ``closed_loop/...``."""
+        prediction error, states and inputs (trust weights and SQP iterations where given) to
+        ``<run>/tb/<name>`` under ``closed_loop/...``. During the loop it only keeps the step's numbers:
+        they are written by :meth:`flush` (or :meth:`close`), so that forming TensorBoard's records,
+        tens of microseconds each, and its writer's thread do not run between the loop's steps and
+        slow the steps it times."""
         w = self.writer(name)
         s_tags = [f"closed_loop/{tag(n)}" for n in state_names]
         u_tags = [f"closed_loop/{tag(n)}" for n in input_names]
+        rows: list = []
+        self._steps.append((w, rows))
 
         def log_step(k, rec):
-            w.add_scalar("closed_loop/stage_cost", rec["stage_cost"], k)
-            w.add_scalar("closed_loop/prediction_error", rec["prediction_error"], k)
-            for t, v in zip(s_tags, rec["x"]):
-                w.add_scalar(t, float(v), k)
-            for t, v in zip(u_tags, rec["u"]):
-                w.add_scalar(t, float(v), k)
-            for i, v in enumerate(rec.get("trust", ())):
-                w.add_scalar(f"closed_loop/trust_{i}", float(v), k)
+            row = [("closed_loop/stage_cost", rec["stage_cost"]), ("closed_loop/prediction_error", rec["prediction_error"])]
+            row += [(t, float(v)) for t, v in zip(s_tags, rec["x"])]
+            row += [(t, float(v)) for t, v in zip(u_tags, rec["u"])]
+            row += [(f"closed_loop/trust_{i}", float(v)) for i, v in enumerate(rec.get("trust", ()))]
             if "sqp_iterations" in rec:
-                w.add_scalar("closed_loop/sqp_iterations", rec["sqp_iterations"], k)
+                row.append(("closed_loop/sqp_iterations", rec["sqp_iterations"]))
+            rows.append((k, row))
             if on_step is not None:
                 on_step()
         return log_step
+
+    def flush(self) -> None:
+        """Write the closed-loop steps kept so far (:meth:`closed_loop`)."""
+        for w, rows in self._steps:
+            for k, row in rows:
+                for t, v in row:
+                    w.add_scalar(t, v, k)
+            rows.clear()
 
     def hparams(self, settings: dict, metrics: dict) -> None:
         """One HParams row for this run: ``settings`` (flattened) and ``metrics`` (name -> number;
@@ -106,6 +118,7 @@ class RunLog:
             w.add_scalar(k, v, 0)
 
     def close(self) -> None:
+        self.flush()
         for w in self._writers.values():
             w.close()
         self._writers.clear()
