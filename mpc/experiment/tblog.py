@@ -77,7 +77,7 @@ class RunLog:
         """A ``callback(k, record)`` for :func:`~mpc.run_closed_loop` that logs the step's stage cost,
         prediction error, states and inputs (trust weights and SQP iterations where given) to
         ``<run>/tb/<name>`` under ``closed_loop/...``. During the loop it only keeps the step's numbers:
-        they are written by :meth:`flush` (or :meth:`close`), so that forming TensorBoard's records,
+        they are written by :meth:`flush` (or ``close``), so that forming TensorBoard's records,
         tens of microseconds each, and its writer's thread do not run between the loop's steps and
         slow the steps it times."""
         w = self.writer(name)
