@@ -154,9 +154,7 @@ def state_violations(x: np.ndarray, lo: np.ndarray | None, hi: np.ndarray | None
     out = _outside(x[1:], lo, hi)
     if out is None:
         return None
-    top = np.maximum(out.max(0), 0.0) if len(out) else np.zeros(x.shape[1])
-    top[top <= VIOLATION_TOL] = 0.0
-    return top
+    return np.maximum(out.max(0), 0.0) if len(out) else np.zeros(x.shape[1])   # within rounding: 0 already
 
 
 def violation_scale(lo: np.ndarray | None, hi: np.ndarray | None, n: int, state_range=None) -> np.ndarray:

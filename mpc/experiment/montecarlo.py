@@ -107,7 +107,7 @@ def _violations_of(tr, out: dict, name: str) -> None:
     by = None if tr.diverged or tr.bound_violation_by_state is None else tr.bound_violation_by_state
     s = violation_summary(tr.bound_violation, tr.bound_violation_state, by) if by is not None else {}
     out[f"{name}_violation"] = s.get("state_bound_violation_max")
-    out[f"{name}_violation_state"] = tr.bound_violation_state
+    out[f"{name}_violation_state"] = s.get("state_bound_violation_state")
     out[f"{name}_violation_by_state"] = s.get("state_bound_violation_by_state")
 
 

@@ -792,10 +792,27 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         g = np.zeros(W0.shape[1]) if step is None else np.array(step[0])  # the pending update's gain (0: none)
         d0, inner0 = kernels.ahead_products(rec.Phi.numpy(), W0, g, rec.dphi.numpy())
         rec.ahead = (W0, g, d0, inner0)
-        b = self.residual_bound
+        rec.host = self._finishing_arrays(rec)                              # what the finishing reads, as it is now
+
+    def _finishing_arrays(self, rec: Stages) -> tuple | None:
+        """``(nom, bound, M, xu, sign, floor)`` that the compiled finishing reads besides the readout and
+        ``B_n``, as numpy views (``None`` for no guard, no floor), or ``None`` where one is not on the host."""
         sign, floor = self._gain_floor if self.input_gain_floor is not None else (None, None)
-        if on_host(rec.nom, b, rec.f.M, rec.xu, sign, floor):             # what the finishing reads, as it is now
-            rec.host = tuple(None if t is None else t.numpy() for t in (rec.nom, b, rec.f.M, rec.xu, sign, floor))
+        parts = (rec.nom, self.residual_bound, rec.f.M, rec.xu, sign, floor)
+        return tuple(None if t is None else t.numpy() for t in parts) if on_host(*parts) else None
+
+    def _finish_ahead(self, rec: Stages, host: tuple, W: np.ndarray, B_n: np.ndarray) -> tuple | None:
+        """``(J, c, kept)`` of the compiled finishing from the products formed ahead, where the readout
+        ``W`` is their update to the bit (:meth:`_ahead_s`), with ``rec.h`` and ``rec.fx`` set and the
+        kept input gains counted; ``None`` elsewhere. ``kept`` is -1 where ``J`` or ``c`` is not finite."""
+        s = self._ahead_s(rec, W)
+        if s is None:
+            return None
+        nom, bound, M, xu, sign, floor = host
+        J, fx, h, c, kept = kernels.finish_after(rec.ahead[2], rec.ahead[3], s, nom, B_n, bound, M, xu, sign, floor)
+        self.stats.input_gains_kept += max(kept, 0)
+        rec.h, rec.fx = torch.from_numpy(h), torch.from_numpy(fx)
+        return J, c, kept
 
     def finish_arrays(self, rec: Stages) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """:meth:`finish_linearization`'s ``A (N, n_x, n_x)``, ``B (N, n_x, n_u)`` and ``c (N, n_x)`` as
@@ -805,21 +822,15 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         measurement and its input. ``None`` where that does not hold (call
         :meth:`finish_linearization`); :class:`SolverFailure` where a Jacobian or an offset is not
         finite."""
-        host = rec.host
-        if host is None or rec.ahead is None or not kernels.ENABLED:
+        if rec.host is None or rec.ahead is None or not kernels.ENABLED:
             return None
         W, B_n = self._host_view(self.esn.w_out), self._host_view(self.B_n)
-        if W is None or B_n is None:
+        done = None if W is None or B_n is None else self._finish_ahead(rec, rec.host, W, B_n)
+        if done is None:
             return None
-        s = self._ahead_s(rec, W)
-        if s is None:
-            return None
-        nom, bound, M, xu, sign, floor = host
-        J, fx, h, c, kept = kernels.finish_after(rec.ahead[2], rec.ahead[3], s, nom, B_n, bound, M, xu, sign, floor)
+        J, c, kept = done
         if kept < 0:
             raise SolverFailure("the model's linearisation is not finite")
-        self.stats.input_gains_kept += kept
-        rec.h, rec.fx = torch.from_numpy(h), torch.from_numpy(fx)
         nx = self.n_x
         return J[..., :nx], J[..., nx:], c
 
@@ -831,22 +842,20 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
     def _compiled_linearization(self, rec: Stages) -> Linearization | None:
         """:meth:`finish_linearization` by :func:`mpc.models.kernels.finish`, or ``None`` where it does
         not serve (numba missing, tensors not float64 on the CPU or needing gradients)."""
-        W, b = self.esn.w_out, self.residual_bound
-        sign, floor = self._gain_floor if self.input_gain_floor is not None else (None, None)
-        if not (kernels.ENABLED and on_host(rec.Phi, W, rec.nom, self.B_n, b, rec.dphi, rec.f.M, rec.xu, sign,
-                                            floor)):
+        W = self.esn.w_out
+        host = self._finishing_arrays(rec) if kernels.ENABLED else None
+        if host is None or not on_host(rec.Phi, W, self.B_n, rec.dphi):
             return None
-        rest = (rec.nom.numpy(), self.B_n.numpy(), None if b is None else b.numpy())
-        tail = (rec.f.M.numpy(), rec.xu.numpy(), None if sign is None else sign.numpy(),
-                None if floor is None else floor.numpy())
-        Wn = W.numpy()
-        s = self._ahead_s(rec, Wn)
-        if s is not None:                                                  # W0 + s g': no product over F
-            J, fx, h, c, kept = kernels.finish_after(rec.ahead[2], rec.ahead[3], s, *rest, *tail)
+        Wn, B_n = W.numpy(), self.B_n.numpy()
+        done = self._finish_ahead(rec, host, Wn, B_n)                       # W0 + s g': no product over F
+        if done is not None:
+            J, c, kept = done
         else:
-            J, fx, h, c, kept = kernels.finish(rec.Phi.numpy(), Wn, *rest, rec.dphi.numpy(), *tail)
-        self.stats.input_gains_kept += max(kept, 0)
-        rec.h, rec.fx = torch.from_numpy(h), torch.from_numpy(fx)
+            nom, bound, M, xu, sign, floor = host
+            J, fx, h, c, kept = kernels.finish(rec.Phi.numpy(), Wn, nom, B_n, bound, rec.dphi.numpy(), M, xu, sign,
+                                               floor)
+            self.stats.input_gains_kept += max(kept, 0)
+            rec.h, rec.fx = torch.from_numpy(h), torch.from_numpy(fx)
         J = torch.from_numpy(J)
         nx = self.n_x
         return Linearization(rec.X, rec.U, J[..., :nx], J[..., nx:], torch.from_numpy(c), None, finite=kept >= 0)
