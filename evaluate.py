@@ -400,7 +400,7 @@ def test_lines(t: dict, sc, cfg=None) -> list[str]:
     if t.get("worse_than_nominal"):
         lines.append(f"warning: on the test set {t['worse_than_nominal']} of {n_runs} compensated loops cost more than "
                      "the nominal controller from the same start (metrics.json: compensated_over_nominal per start)")
-    lines.append("  per start: metrics.json")
+    lines.append("  each start's costs and fractions: metrics.json, under test.states")
     return lines
 
 

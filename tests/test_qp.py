@@ -273,6 +273,17 @@ def test_bad_mpc_settings_raise():
         CvxpyQP(2, 1, MPCSettings(R=np.eye(2), u_ref=[1.0, 2.0]))
     with pytest.raises(ConfigError, match="u_min"):
         CvxpyQP(2, 1, MPCSettings(u_min=1.0, u_max=-1.0))
+    with pytest.raises(ConfigError, match=r"^u_ref \[1.5\] lies outside the input bounds \(u_min \[0.05\], "
+                                          r"u_max \[0.85\]\): R charges"):
+        make_qp(2, 1, MPCSettings(u_ref=1.5, u_min=0.05, u_max=0.85))
+    with pytest.raises(ConfigError, match=r"u_ref \[-1.0\] lies outside .* u_max \[inf\]"):     # one side bounded
+        make_qp(2, 1, MPCSettings(u_ref=-1.0, u_min=0.0))
+    make_qp(2, 1, MPCSettings(u_ref=0.85, u_min=0.05, u_max=0.85))     # on a bound: inside
+    make_qp(2, 1, MPCSettings(u_min=0.05, u_max=0.85))                 # unset (zero, below u_min): R charges u itself
+    with pytest.raises(ShapeError, match=r"got \(2, 2\), \(\) \(a weight is a matrix, np.diag"):
+        make_qp(2, 1, MPCSettings(R=0.1))                               # a number: refused, saying what a weight is
+    with pytest.raises(ShapeError, match=r"R_delta must be \(1, 1\), got \(\) \(a matrix"):
+        make_qp(2, 1, MPCSettings(R_delta=1.0))
     qp = CvxpyQP(2, 1, MPCSettings(horizon=5))
     with pytest.raises(ShapeError, match="expected A"):
         qp.solve(np.zeros((4, 2, 2)), np.zeros((5, 2, 1)), np.zeros((5, 2)), np.zeros(2), np.zeros(2))

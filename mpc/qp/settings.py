@@ -209,6 +209,10 @@ def terminal_weight(settings: MPCSettings, A: np.ndarray | None = None, B: np.nd
     return np.asarray(term, dtype=float)
 
 
+def _side(b: np.ndarray | None, unbounded: float, n: int) -> list:
+    return np.full(n, unbounded).tolist() if b is None else b.tolist()
+
+
 @dataclass(frozen=True)
 class Weights:
     """The checked weights and bounds of one QP, as arrays (what both backends build from)."""
@@ -226,10 +230,11 @@ class Weights:
 
 def checked_weights(n_x: int, n_u: int, settings: MPCSettings, P_f=None) -> Weights:
     """Check ``Q`` (PSD), ``R`` (PD), ``P_f`` and ``R_delta`` (PSD), bounds and ``u_ref`` against the sizes."""
-    Q = np.asarray(settings.Q, float)
-    R = np.asarray(settings.R, float)
+    Q, R = np.asarray(settings.Q, float), np.asarray(settings.R, float)
     if Q.shape != (n_x, n_x) or R.shape != (n_u, n_u):
-        raise ShapeError(f"Q must be ({n_x}, {n_x}) and R ({n_u}, {n_u}), got {Q.shape}, {R.shape}")
+        number = " (a weight is a matrix, np.diag([...]) for one per state or input, not a number)" \
+            if 0 in (Q.ndim, R.ndim) else ""
+        raise ShapeError(f"Q must be ({n_x}, {n_x}) and R ({n_u}, {n_u}), got {Q.shape}, {R.shape}{number}")
     P_f = terminal_weight(settings) if P_f is None else np.asarray(P_f, float)
     if P_f.shape != (n_x, n_x):
         raise ShapeError(f"terminal weight must be ({n_x}, {n_x}), got {P_f.shape}")
@@ -239,7 +244,8 @@ def checked_weights(n_x: int, n_u: int, settings: MPCSettings, P_f=None) -> Weig
     if settings.R_delta is not None:
         R_delta = np.asarray(settings.R_delta, float)
         if R_delta.shape != (n_u, n_u):
-            raise ShapeError(f"R_delta must be ({n_u}, {n_u}), got {R_delta.shape}")
+            raise ShapeError(f"R_delta must be ({n_u}, {n_u}), got {R_delta.shape}"
+                             + (" (a matrix, np.diag([...]), not a number)" if R_delta.ndim == 0 else ""))
         sym_sqrt(R_delta, "R_delta", definite=False)
     # The input penalty sum u_k' R u_k + (u_k - u_{k-1})' R_delta (u_k - u_{k-1}) is positive definite
     # in U when R is, or when R is PSD and R_delta PD (the differences are an invertible map of U).
@@ -255,4 +261,10 @@ def checked_weights(n_x: int, n_u: int, settings: MPCSettings, P_f=None) -> Weig
         raise ConfigError(f"u_ref must be finite, got {u_ref.tolist()}", field="u_ref")
     u_min, u_max = bound(settings.u_min, n_u, "u_min"), bound(settings.u_max, n_u, "u_max")   # crossed bounds:
     x_min, x_max = bound(settings.x_min, n_x, "x_min"), bound(settings.x_max, n_x, "x_max")   # refused by MPCSettings
+    outside = settings.u_ref is not None and ((u_min is not None and np.any(u_ref < u_min)) or
+                                              (u_max is not None and np.any(u_ref > u_max)))
+    if outside:                                                       # R would pull every input to a bound
+        raise ConfigError(f"u_ref {u_ref.tolist()} lies outside the input bounds (u_min {_side(u_min, -np.inf, n_u)}, "
+                          f"u_max {_side(u_max, np.inf, n_u)}): R charges u - u_ref, so it would pull every input to a "
+                          "bound; give the input that holds the reference, inside them", field="u_ref")
     return Weights(Q, R, P_f, R_delta, u_ref, u_min, u_max, x_min, x_max)
