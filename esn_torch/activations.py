@@ -21,6 +21,16 @@ class Activation:
     slope: Callable[[torch.Tensor], torch.Tensor]
     slope_: Callable[[torch.Tensor], torch.Tensor]
 
+    def __reduce__(self):
+        """Pickled by name (its functions are lambdas): a network saved whole (``torch.save(esn)``,
+        ``pickle``) loads with this module's entry."""
+        return activation, (self.name,)
+
+
+def activation(name: str) -> Activation:
+    """The table's entry ``name``."""
+    return ACTIVATIONS[name]
+
 
 def _identity_(t: torch.Tensor) -> torch.Tensor:
     return t

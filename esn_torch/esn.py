@@ -26,6 +26,14 @@ WARMUP_MAX_STEPS = 1000
 WARMUP_CHECK_EVERY = 25
 #: The random stream that picks the fast units (``fast_units``) from the seed, apart from the weights'.
 FAST_UNITS_STREAM = 0xFA57
+#: Settings that a state dict's buffers do not carry and that change what the network computes
+#: (``seed`` only through the fast units' positions): a state dict saved under others is refused.
+STEPPING_SETTINGS = ("leak_rate", "fast_units", "activation", "start")
+#: Settings that the buffers embody (the weights' draw) or a fit leaves (the ridge chosen): taken
+#: from a state dict that has them, so that :meth:`ESN.config` rebuilds the network loaded.
+TAKEN_SETTINGS = ("spectral_radius", "input_scaling", "bias_scaling", "seed", "ridge", "input_ridge_factor")
+#: The key under which ``nn.Module.state_dict`` keeps :meth:`ESN.get_extra_state`.
+EXTRA_STATE_KEY = "_extra_state"
 
 
 class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
@@ -187,6 +195,35 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
     def config(self) -> ESNConfig:
         """The settings that rebuild this network (with the same seed); ``ridge`` as chosen by a fit."""
         return ESNConfig(**{f.name: getattr(self, f.name) for f in fields(ESNConfig)})
+
+    def get_extra_state(self) -> dict:
+        """What a state dict keeps beside the buffers: the settings (:meth:`config`), so that
+        loading it into a network that steps otherwise is refused (:meth:`set_extra_state`)."""
+        return {"config": self.config().as_dict()}
+
+    def set_extra_state(self, state) -> None:
+        """Check a state dict's settings against this network's: one that steps otherwise (another
+        leak rate, share of fast units and their seed, activation or start) raises
+        :class:`~esn_torch.ConfigError` naming each; the settings of the weights' draw and the ridge a
+        fit chose are taken over (the sizes are checked by the buffers' shapes)."""
+        saved = state.get("config", {}) if isinstance(state, dict) else {}
+        mine = self.config().as_dict()
+        names = STEPPING_SETTINGS + (("seed",) if mine["fast_units"] else ())
+        differ = [f"{k} {saved[k]!r} saved, {mine[k]!r} here" for k in names if k in saved and saved[k] != mine[k]]
+        if differ:
+            raise ConfigError(f"the state dict is of a network with other settings ({'; '.join(differ)}): build "
+                              "the network with the saved ones (ESN.from_config) before loading it", field=names[0])
+        for k in TAKEN_SETTINGS:
+            if k in saved:
+                setattr(self, k, type(mine[k])(saved[k]))
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                              error_msgs) -> None:
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                                      error_msgs)
+        key = prefix + EXTRA_STATE_KEY                                     # a state dict saved without the
+        if key not in state_dict and key in missing_keys:                  # settings (older) loads as before
+            missing_keys.remove(key)
 
     def measured_spectral_radius(self) -> float:
         """Spectral radius of the stored ``W``, recomputed from the buffers."""

@@ -374,6 +374,45 @@ def test_buffers_not_parameters_and_repr():
     assert "reservoir_size=25" in text and "leak_rate=0.3" in text
 
 
+def test_saved_whole_or_by_state_dict_and_checked_when_loaded():
+    """``torch.save`` / ``pickle`` of the whole network give the same outputs; a state dict keeps the
+    settings its buffers do not carry: loading it into a network that steps otherwise is refused in
+    one line, the ridge a fit chose is taken over, and one saved without them still loads."""
+    import io
+    import pickle
+    z, y = lti_data(120)
+    esn = make(30, leak_rate=0.3, ridge=2.0)
+    esn.fit(z, y, washout=5)
+    want = esn(z)[0]
+    for back in (pickle.loads(pickle.dumps(esn)), _torch_roundtrip(esn, io)):
+        assert torch.equal(back(z)[0], want) and back.act is esn.act
+    sd = esn.state_dict()
+    with pytest.raises(ConfigError, match=r"^the state dict is of a network with other settings \(leak_rate 0.3 "
+                                          r"saved, 0.5 here\): build the network with the saved ones"):
+        make(30, leak_rate=0.5).load_state_dict(sd)
+    with pytest.raises(ConfigError, match=r"\(fast_units 0.0 saved, 0.2 here\)"):
+        make(30, leak_rate=0.3, fast_units=0.2).load_state_dict(sd)
+    fast = make(30, leak_rate=0.3, fast_units=0.2).state_dict()
+    with pytest.raises(ConfigError, match=r"\(seed 0 saved, 1 here\)"):        # where the fast units lie
+        make(30, leak_rate=0.3, fast_units=0.2, seed=1).load_state_dict(fast)
+    other = make(30, leak_rate=0.3, seed=1, input_scaling=9.0)          # without fast units the buffers hold the draw
+    other.load_state_dict(sd)
+    assert torch.equal(other(z)[0], want) and other.config() == esn.config()   # ... and its settings are taken over
+    same = make(30, leak_rate=0.3, ridge=8.0)
+    same.load_state_dict(sd)
+    assert same.ridge == 2.0 and torch.equal(same(z)[0], want)
+    older = make(30, leak_rate=0.3)
+    older.load_state_dict({k: v for k, v in sd.items() if k != "_extra_state"})   # no settings: as before
+    assert torch.equal(older(z)[0], want)
+
+
+def _torch_roundtrip(esn, io):
+    buf = io.BytesIO()
+    torch.save(esn, buf)
+    buf.seek(0)
+    return torch.load(buf, weights_only=False)
+
+
 def test_sgd_fit_approaches_ridge():
     esn = make(20, ridge=1e-2)
     z, y = lti_data(200)

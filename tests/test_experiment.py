@@ -245,6 +245,16 @@ def test_a_model_of_the_wrong_shape_is_named_when_a_controller_linearises_it():
     with pytest.raises(ShapeError, match=r"_Short.stage\(x, u\) must return the next state, a tensor of shape "
                                          r"\(2,\), got shape \(1,\)$"):
         ctrl(torch.as_tensor(sc.x0, dtype=torch.float64))
+    ctrl = MPCController(_Numpy(), sc.settings, sc.reference)           # numpy out: its next stage gets numpy
+    with pytest.raises(ShapeError, match=r"_Numpy.stage\(x, u\) must return the next state, a tensor of shape "
+                                         r"\(2,\), got ndarray$"):
+        ctrl(torch.as_tensor(sc.x0, dtype=torch.float64))
+
+
+class _Numpy(SpringDamper):
+    def stage(self, x, u, ctx=None):
+        x = torch.as_tensor(x)
+        return (x + 0.1 * torch.cat([x[..., 1:], u], dim=-1).sin()).detach().numpy()
 
 
 def test_a_field_set_after_the_scenario_is_made_is_checked_and_a_refused_value_changes_nothing():
@@ -573,7 +583,7 @@ def test_evaluate_leaves_the_esn_alone_and_returns_the_adapted_copy():
         warnings.simplefilter("ignore", ResultWarning)
         ev = evaluate(cfg, sc, esn, stats, Ys, x0=[-4.0, 2.0])
     for k, v in esn.state_dict().items():
-        assert torch.equal(v, before[k]), k
+        assert (torch.equal(v, before[k]) if torch.is_tensor(v) else v == before[k]), k
     assert not torch.equal(ev.adapted.w_out, esn.w_out)                  # the copy learned online
     np.testing.assert_allclose(ev["nominal"].x[0], [-4.0, 2.0])
     assert set(ev.costs) == {"nominal", "compensated", "oracle"}

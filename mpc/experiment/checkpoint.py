@@ -59,7 +59,7 @@ def save_checkpoint(path: Path, *, config: dict, esn_state: dict, data: dict, ex
     payload = {
         "library_version": esn_torch.__version__ if library_version is None else library_version,
         "config": config,
-        "esn_state": {k: v.detach().cpu() for k, v in esn_state.items()},
+        "esn_state": {k: v.detach().cpu() if torch.is_tensor(v) else v for k, v in esn_state.items()},
         "data": data,
         "extra": extra or {},
     }

@@ -205,7 +205,7 @@ class DynamicsModel:
             else:
                 X, ctx = self.rollout(x0, U)
             return affine_stages(X, U, *self.stage_jacobians(X[:-1], U, ctx))
-        except (IndexError, RuntimeError):                                 # a user's stage of the wrong shape?
+        except (IndexError, RuntimeError, TypeError, AttributeError):      # a user's stage of the wrong shape or type?
             with torch.no_grad():
                 checked_stage(self, x0, U[0])                              # names it, if so
                 check_batched(self, x0, U[0], f"{type(self).__name__}.stage")
