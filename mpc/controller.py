@@ -156,6 +156,11 @@ class MPCController:
             ``ahead`` (:class:`~mpc.models.CompensatedModel`), not with ``learn_after_input`` or
             ``jacobians_ahead``.
         name: what the controller's log messages call it (default: its model's class name).
+        input_reference: ``(n_u,)`` or ``(T, n_u)`` trajectory of the inputs ``R`` charges against (row
+            ``k + j`` for the plan's stage ``j`` at step ``k``; past its last row the last row is held),
+            in place of ``settings.u_ref`` at every stage: for a set point that moves, the input that
+            holds each (default ``None``: ``settings.u_ref``). Needs a QP with
+            ``load_input_reference`` (every backend here).
 
     Shape:
         ``controller(x (n_x,))`` -> ``u (n_u,)``, tensors of the model's dtype.
@@ -165,7 +170,7 @@ class MPCController:
                  sqp_tol: float = 0.0, sqp_rel_tol: float = 0.0, terminal_model: LinearModel | None = None,
                  qp: QP | None = None, fallback=None, prepare_ahead: bool = False, dither=None,
                  learn_after_input: bool = False, jacobians_ahead: bool = False, fold_ahead: bool = False,
-                 name: str | None = None) -> None:
+                 name: str | None = None, input_reference=None) -> None:
         if isinstance(sqp_iters, bool) or not isinstance(sqp_iters, int) or sqp_iters < 1:
             raise ConfigError(f"sqp_iters must be an int >= 1, got {sqp_iters!r}", field="sqp_iters")
         for what, tol in (("sqp_tol", sqp_tol), ("sqp_rel_tol", sqp_rel_tol)):
@@ -247,8 +252,42 @@ class MPCController:
             raise ShapeError(f"reference must be finite, got {ref[tuple(bad)]} at index {tuple(bad)}")
         self.reference = ref
         self._held_ref = None                                               # (reference, its (N+1, n_x) view)
+        self.input_reference = None if input_reference is None else self._input_reference(input_reference)
+        self._u_ref_loaded: int | None = None                               # the step whose window the QP holds
         self.dtype = getattr(model, "dtype", torch.float64)
         self.reset()
+
+    def _input_reference(self, input_reference) -> np.ndarray:
+        n_u = self.model.n_u
+        a = np.asarray(input_reference, dtype=float)
+        if a.shape[-1:] != (n_u,) or a.ndim not in (1, 2) or not len(a):
+            raise ShapeError(f"input_reference must be ({n_u},) or (T, {n_u}), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            bad = np.argwhere(~np.isfinite(a))[0].tolist()
+            raise ShapeError(f"input_reference must be finite, got {a[tuple(bad)]} at index {tuple(bad)}")
+        outside = np.argwhere((a < self.bounds.lo) | (a > self.bounds.hi))
+        if len(outside):
+            i = tuple(outside[0].tolist())
+            raise ConfigError(f"input_reference {a[i]} at index {i} lies outside the input bounds (u_min "
+                              f"{self.bounds.lo.tolist()}, u_max {self.bounds.hi.tolist()}): R would pull the input "
+                              "to a bound", field="input_reference")
+        if not callable(getattr(self.qp, "load_input_reference", None)):
+            raise ConfigError(f"an input_reference needs a QP with load_input_reference(u_ref (N, n_u)); "
+                              f"{type(self.qp).__name__} has none", field="input_reference")
+        return a.reshape(-1, n_u)
+
+    def input_reference_at(self, k) -> np.ndarray:
+        """The input ``R`` charges against at step ``k`` (an int, or an array of them: ``(len(k), n_u)``)."""
+        if self.input_reference is None:
+            u_ref = self.qp.weights.u_ref
+            return u_ref.copy() if np.ndim(k) == 0 else np.tile(u_ref, (len(k), 1))
+        return self.input_reference[np.minimum(k, len(self.input_reference) - 1)]
+
+    def _load_input_reference(self) -> None:
+        """Hand the QP the input reference over the horizon of step ``k``, where it has one that moves."""
+        if self.input_reference is not None and self._u_ref_loaded != self.k:
+            self.qp.load_input_reference(self.input_reference_at(np.arange(self.k, self.k + self.N)))
+            self._u_ref_loaded = self.k
 
     def reset(self) -> None:
         """Forget the previous plan and the counters."""
@@ -257,7 +296,8 @@ class MPCController:
         self.k = 0
         self.streak = self.N                                               # steps since the last good plan
         self.prepared: Prepared | None = None
-        self.u_last = self.qp.weights.u_ref.copy()                          # the input applied last
+        self.u_last = self.input_reference_at(0)                            # the input applied last
+        self._u_ref_loaded = None
         self.stats = ControllerStats()
         if self.fallback is not None and hasattr(self.fallback, "reset"):
             self.fallback.reset()
@@ -290,6 +330,7 @@ class MPCController:
 
     def _load(self, lin: Linearization) -> None:
         A, B, c, H = stage_arrays(lin)
+        self._load_input_reference()
         if H is None:
             self.qp.load(A, B, c, self._ref_window())
         else:
@@ -303,6 +344,7 @@ class MPCController:
         arrays = None if arrays is None else arrays(rest)
         if arrays is None:
             return self._load(self.model.finish_linearization(rest))
+        self._load_input_reference()
         self.qp.load(*arrays, self._ref_window())
 
     def _load_offsets(self, prepared: Prepared) -> None:
@@ -409,8 +451,8 @@ class MPCController:
         return True
 
     def _safe_input(self, x: torch.Tensor) -> torch.Tensor:
-        """The input reference (zero by default), clipped into the input bounds."""
-        return self._clip(torch.as_tensor(self.qp.weights.u_ref.copy(), dtype=torch.float64))
+        """The input reference of this step (zero by default), clipped into the input bounds."""
+        return self._clip(torch.as_tensor(self.input_reference_at(self.k), dtype=torch.float64))
 
     def _fall_back(self, x: torch.Tensor, why: str) -> torch.Tensor:
         """No new plan this step: the shifted previous plan while it lasts, then the fallback

@@ -26,8 +26,9 @@ from the measurement, and the model learns before the next call as usual:
     x_{k+1} = plant(x_k, u_k), y_{k+1} = measure(x_{k+1});  model.observe(y_k, u_k, y_{k+1})
 
 so the time from a measurement to its input is update_ms + step_ms, as by default. The stage cost
-``(x_k - r)' Q (x_k - r) + (u_k - u_ref)' R (u_k - u_ref) [+ du_k' R_delta du_k]``
-is summed on the true trajectory for ``k = 0 .. steps-1``.
+``(x_k - r)' Q (x_k - r) + (u_k - u_ref,k)' R (u_k - u_ref,k) [+ du_k' R_delta du_k]``
+is summed on the true trajectory for ``k = 0 .. steps-1`` (``u_ref,k`` the controller's input reference at
+step ``k``: ``settings.u_ref`` unless it was given one).
 
 A loop whose true state stops being finite has **diverged**: it ends there, with
 ``status = "diverged"`` and the step, never a NaN cost.
@@ -215,12 +216,14 @@ def stage_costs(x: np.ndarray, u: np.ndarray, r: np.ndarray, Q: np.ndarray, R: n
                 u_ref: np.ndarray | None = None, R_delta: np.ndarray | None = None,
                 u_before: np.ndarray | None = None) -> np.ndarray:
     """The cost of each step ``(T,)`` for ``x (T, n_x)``, ``u (T, n_u)``: the MPC's stage cost, with
-    the input change of the first row taken from ``u_before`` (default ``u_ref``, or zero)."""
+    the input change of the first row taken from ``u_before`` (default ``u_ref``'s first row, or
+    zero); ``u_ref`` ``(n_u,)`` or one row a step ``(T, n_u)``."""
     e = x - r
     du = u if u_ref is None else u - u_ref
     cost = np.einsum("ti,ij,tj->t", e, Q, e) + np.einsum("ti,ij,tj->t", du, R, du)
     if R_delta is not None and len(u):
-        before = u_before if u_before is not None else u_ref if u_ref is not None else np.zeros(u.shape[1])
+        first = None if u_ref is None else np.asarray(u_ref, dtype=float).reshape(-1, u.shape[1])[0]
+        before = u_before if u_before is not None else first if first is not None else np.zeros(u.shape[1])
         steps = np.diff(u, axis=0, prepend=np.asarray(before, dtype=float)[None])
         cost = cost + np.einsum("ti,ij,tj->t", steps, R_delta, steps)
     return cost
@@ -282,6 +285,7 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
                       f"from step {len(controller.reference) - 1} on it is held at its last row", UserWarning,
                       stacklevel=2)
     w = controller.qp.weights
+    u_refs = getattr(controller, "input_reference_at", lambda k: w.u_ref)   # the input R charges against at k
     ahead = controller.prepare_ahead
     late = getattr(controller, "learn_after_input", False)             # observe after the input is out
     early = getattr(controller, "prepares_before_learning", False)     # prepare before the model learns
@@ -332,8 +336,8 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
         xs.append(x_next)
         if callback is not None:
             r_k = ref if ref is not None else controller.reference[min(k, len(controller.reference) - 1)]
-            cost_k = stage_costs(x.numpy()[None], u.numpy()[None], np.asarray(r_k)[None], w.Q, w.R, w.u_ref,
-                                 w.R_delta, us[-2].numpy() if k else None)
+            cost_k = stage_costs(x.numpy()[None], u.numpy()[None], np.asarray(r_k)[None], w.Q, w.R,
+                                 u_refs(k), w.R_delta, us[-2].numpy() if k else None)
             rec = {"x": x.numpy(), "u": u.numpy(), "stage_cost": float(cost_k[0]),
                    "prediction_error": float(torch.linalg.norm(x_pred - x_next))}
             if taus:
@@ -351,7 +355,7 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     X = torch.stack(xs).numpy()
     U = torch.stack(us).numpy()
     r = ref if ref is not None else controller.reference[np.minimum(np.arange(T), len(controller.reference) - 1)]
-    costs = stage_costs(X[:T], U, r, w.Q, w.R, w.u_ref, w.R_delta)
+    costs = stage_costs(X[:T], U, r, w.Q, w.R, u_refs(np.arange(T)), w.R_delta)
     by_state = state_violations(X, w.x_min, w.x_max)
     stats = asdict(controller.stats)
     if isinstance(model, LearnsResidual):

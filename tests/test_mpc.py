@@ -276,3 +276,36 @@ def test_a_run_that_outlasts_its_reference_trajectory_says_so():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         run_closed_loop(sc.nominal, MPCController(sc.nominal, sc.settings, np.zeros((7, 2))), sc.x0, 6)
+
+
+def test_an_input_reference_trajectory_holds_a_moving_set_point_without_offset():
+    """``input_reference (T, n_u)``: on ``x+ = 0.5 x + 0.5 u`` the input that holds ``x = r`` is ``u = r``;
+    charged against the held ``u_ref = 0``, each set point is missed by the offset the weights trade,
+    against a trajectory of the holding inputs it is met. The loop's cost charges row ``k`` at step
+    ``k`` (worked out again here), the QP gets the window of each step (held past the last row), a
+    trajectory equal to ``u_ref`` gives the same loop as none, and bad ones are refused in one line."""
+    f64 = torch.float64
+    lin = LinearModel(torch.tensor([[0.5]], dtype=f64), torch.tensor([[0.5]], dtype=f64))
+    settings = MPCSettings(horizon=10, Q=np.array([[1.0]]), R=np.array([[0.5]]), terminal="Q", u_min=-5.0, u_max=5.0,
+                           R_delta=np.array([[0.1]]))
+    T = 80
+    ref = np.where(np.arange(T + 10) < 40, 1.0, 2.0)[:, None]
+    held = run_closed_loop(lin, MPCController(lin, settings, ref), [0.0], T)
+    ctrl = MPCController(lin, settings, ref, input_reference=ref[:T - 5])   # the last row held past it
+    moving = run_closed_loop(lin, ctrl, [0.0], T)
+    assert abs(held.x[29, 0] - 1.0) > 0.05 and abs(held.x[-1, 0] - 2.0) > 0.05   # offset under u_ref = 0
+    assert abs(moving.x[29, 0] - 1.0) < 1e-6 and abs(moving.x[-1, 0] - 2.0) < 1e-6   # (29: before the preview)
+    U, X = moving.u, moving.x[:T]
+    du = np.diff(U, axis=0, prepend=ref[:1])                          # the first step's rate from u_ref's row 0
+    want = (X - ref[:T]) ** 2 + 0.5 * (U - ref[np.minimum(np.arange(T), T - 6)]) ** 2 + 0.1 * du ** 2
+    np.testing.assert_allclose(moving.stage_cost, want[:, 0], rtol=1e-12)
+    np.testing.assert_array_equal(ctrl.input_reference_at(np.arange(T - 7, T)), ref[[T - 7, T - 6] + [T - 6] * 5])
+    same = run_closed_loop(lin, MPCController(lin, settings, ref, input_reference=np.zeros(1)), [0.0], T)
+    np.testing.assert_allclose(same.u, held.u, atol=1e-9)
+    assert same.cost == pytest.approx(held.cost, rel=1e-12)
+    with pytest.raises(ShapeError, match=r"^input_reference must be \(1,\) or \(T, 1\), got \(80, 2\)$"):
+        MPCController(lin, settings, ref, input_reference=np.zeros((80, 2)))
+    with pytest.raises(ConfigError, match=r"^input_reference 6.0 at index \(3, 0\) lies outside the input bounds"):
+        MPCController(lin, settings, ref, input_reference=np.where(np.arange(10) == 3, 6.0, 1.0)[:, None])
+    with pytest.raises(ShapeError, match=r"input_reference must be finite, got nan at index \(2, 0\)"):
+        MPCController(lin, settings, ref, input_reference=np.where(np.arange(10) == 2, np.nan, 1.0)[:, None])

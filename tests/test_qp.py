@@ -1,4 +1,6 @@
 """The MPC QP against independent references: Riccati, a fresh QP, a second solver, the other backend."""
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -107,6 +109,45 @@ def test_input_rate_penalty_backends_agree_with_active_bounds(backend, wide):
         if wide:                                                        # the last input matters
             moved += int(np.abs(fast.solve(*prob, u_prev + 1.0).u[0] - b.u[0]).max() > 1e-2)
     assert active > 0 or (wide and moved > 0)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_an_input_reference_per_stage_enters_every_backend(backend):
+    """``load_input_reference(u_ref (N, n_u))``: stage ``k``'s ``R`` charges ``u_k - u_ref_k``. Against the
+    problem written out stage by stage in CVXPY and solved by CLARABEL from scratch (two inputs, a
+    coupled ``R``, ``R_delta``, input bounds); the settings' ``u_ref`` at every stage gives back the plan
+    of no call; a window of the wrong shape is refused."""
+    import cvxpy as cp
+    N, nx, nu = 8, 2, 2
+    A, B, c, x0, r = ltv_problem(3, N, nx, nu)
+    Q, R, Rd = np.diag([2.0, 0.5]), np.array([[0.4, 0.1], [0.1, 0.3]]), np.diag([0.5, 1.0])
+    kw = dict(horizon=N, Q=Q, R=R, R_delta=Rd, u_min=[-1.0, -2.0], u_max=[1.5, 2.0], u_ref=[0.2, -0.1])
+    Ur = np.stack([np.linspace(-0.5, 1.2, N), np.linspace(1.0, -1.5, N)], axis=1)
+    u_prev = np.array([0.3, -0.4])
+    opts = dict(solver="CLARABEL", solver_options=dict(tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11)) \
+        if backend == "cvxpy" else {}
+    qp = make_qp(nx, nu, MPCSettings(backend=backend, **kw, **opts))
+    held = qp.solve(A, B, c, x0, r, u_prev)
+    qp.load_input_reference(Ur)
+    got = qp.solve(A, B, c, x0, r, u_prev)
+    x, u = cp.Variable((N + 1, nx)), cp.Variable((N, nu))
+    cost = cp.quad_form(x[N] - r[N], Q)
+    for k in range(N):
+        cost += cp.quad_form(x[k] - r[k], Q) + cp.quad_form(u[k] - Ur[k], R) + \
+            cp.quad_form(u[k] - (u_prev if k == 0 else u[k - 1]), Rd)
+    cons = [x[0] == x0, u >= np.array(kw["u_min"]), u <= np.array(kw["u_max"])]
+    cons += [x[k + 1] == A[k] @ x[k] + B[k] @ u[k] + c[k] for k in range(N)]
+    with warnings.catch_warnings():                                     # the stage-by-stage form: SciPy's backend
+        warnings.simplefilter("ignore", UserWarning)
+        cp.Problem(cp.Minimize(cost), cons).solve(solver="CLARABEL", tol_gap_abs=1e-11, tol_gap_rel=1e-11,
+                                                  tol_feas=1e-11)
+    np.testing.assert_allclose(got.u, u.value, atol=2e-5)               # OSQP's own tolerance here
+    assert np.abs(got.u - held.u).max() > 0.05                          # the window moved the plan
+    assert np.any(np.isclose(got.u, kw["u_max"], atol=1e-6) | np.isclose(got.u, kw["u_min"], atol=1e-6))
+    qp.load_input_reference(np.tile(kw["u_ref"], (N, 1)))
+    np.testing.assert_allclose(qp.solve(A, B, c, x0, r, u_prev).u, held.u, atol=1e-7)
+    with pytest.raises(ShapeError, match=r"^the input reference of the horizon must be \(8, 2\), got \(7, 2\)$"):
+        qp.load_input_reference(Ur[:-1])
 
 
 def test_reused_qp_matches_freshly_built_one():

@@ -33,7 +33,15 @@ import scipy.linalg
 
 from ..errors import ConfigError, ShapeError, SolverFailure
 from . import kernels
-from .protocol import QPSolution, check_memory, check_plan, check_stage_data, check_vector, plan_bounds
+from .protocol import (
+    QPSolution,
+    check_input_reference,
+    check_memory,
+    check_plan,
+    check_stage_data,
+    check_vector,
+    plan_bounds,
+)
 from .settings import MPCSettings, checked_weights
 
 try:
@@ -151,6 +159,11 @@ class CondensedQP:
         QSu *= 2.0
         self.G = QSu.T                                                      # q = G (base - r) + q0
         self._loaded(Su, P, r)
+
+    def load_input_reference(self, u_ref) -> None:
+        """The input each stage's ``R`` charges ``u_k`` against for the following solves, ``u_ref (N, n_u)``
+        (by default ``settings.u_ref`` at every stage): only the linear term's ``q0 = -2 Rb U_ref`` changes."""
+        self.q0 = -2 * (check_input_reference(u_ref, self.N, self.n_u) @ self.R.T).ravel()
 
     def load_offsets(self, c) -> None:
         """Take new offsets ``c (N, n_x)`` for the stage models loaded last (their ``A``, ``B`` kept): only

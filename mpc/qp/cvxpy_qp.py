@@ -27,7 +27,15 @@ import warnings
 import numpy as np
 
 from ..errors import ConfigError, SolverFailure
-from .protocol import QPSolution, check_memory, check_plan, check_stage_data, check_vector, plan_bounds
+from .protocol import (
+    QPSolution,
+    check_input_reference,
+    check_memory,
+    check_plan,
+    check_stage_data,
+    check_vector,
+    plan_bounds,
+)
 from .settings import MPCSettings, checked_weights, sym_sqrt
 
 #: The ``cvxpy`` module, imported by the first :class:`CvxpyQP` (it takes about a second, which a
@@ -91,7 +99,9 @@ class CvxpyQP:
         else:
             cons = [x[:, 0] == self.x0, x[:, 1:] == cp.vstack(nxt).T]
         err = x - self.r
-        du = u if not np.any(w.u_ref) else u - w.u_ref[:, None]
+        self.u_ref = cp.Parameter((n_u, N), name="u_ref")                  # each stage's; settings.u_ref at each
+        self.u_ref.value = np.repeat(w.u_ref[:, None], N, axis=1)
+        du = u - self.u_ref
         terms = [cp.vec(Qh @ err[:, :N], order="F"), Ph @ err[:, N], cp.vec(Rh @ du, order="F")]
         self.u_prev = None
         if w.R_delta is not None:
@@ -141,6 +151,11 @@ class CvxpyQP:
         for param, v in zip((self.A, self.B, self.c, self.r), values):
             _store(param, v)
         self.loaded = True
+
+    def load_input_reference(self, u_ref) -> None:
+        """The input each stage's ``R`` charges ``u_k`` against for the following solves, ``u_ref (N, n_u)``
+        (by default ``settings.u_ref`` at every stage)."""
+        _store(self.u_ref, check_input_reference(u_ref, self.N, self.n_u).T)
 
     def solve(self, A, B, c, x0, r, u_prev=None, H=None) -> QPSolution:
         """:meth:`load`, then :meth:`solve_from`."""

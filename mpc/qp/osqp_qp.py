@@ -20,7 +20,15 @@ import osqp
 import scipy.sparse as sp
 
 from ..errors import SolverFailure
-from .protocol import QPSolution, check_memory, check_plan, check_stage_data, check_vector, plan_bounds
+from .protocol import (
+    QPSolution,
+    check_input_reference,
+    check_memory,
+    check_plan,
+    check_stage_data,
+    check_vector,
+    plan_bounds,
+)
 from .settings import MPCSettings, checked_weights
 
 _SOLVED = ("solved", "solved inaccurate")
@@ -157,6 +165,15 @@ class OsqpQP:
             self._r = r.copy()
         self.solver.update(Ax=self.coo_vals[self.perm])
         self.loaded = True
+
+    def load_input_reference(self, u_ref) -> None:
+        """The input each stage's ``R`` charges ``u_k`` against for the following solves, ``u_ref (N, n_u)``
+        (by default ``settings.u_ref`` at every stage): the inputs' entries of ``q``, sent at once."""
+        nX, nU, nu = self.nX, self.nU, self.n_u
+        self.q[nX:nX + nU] = -2 * (check_input_reference(u_ref, self.N, nu) @ self.weights.R.T).ravel()
+        self.q_u0 = self.q[nX:nX + nu].copy()
+        self._u_prev = None                                               # u_0's rate term: by the next solve
+        self.solver.update(q=self.q)
 
     def solve(self, A, B, c, x0, r, u_prev=None, H=None) -> QPSolution:
         """:meth:`load`, then :meth:`solve_from`."""

@@ -39,6 +39,9 @@ class QP(Protocol):
         raises :class:`~mpc.SolverFailure`. A QP may also offer ``load_offsets(c (N, n_x))``, new
         offsets for the stage models loaded last (:class:`~mpc.qp.CondensedQP` does); a controller
         with ``jacobians_ahead`` uses it where it is there and loads the whole stage models elsewhere.
+        ``load_input_reference(u_ref (N, n_u))`` sets the input each stage's ``R`` charges against
+        for the following solves (``settings.u_ref`` at every stage until then); every backend here
+        has it, and a controller given an input reference trajectory needs it.
     """
 
     n_x: int
@@ -83,6 +86,16 @@ def check_stage_data(A, B, c, r, N: int, nx: int, nu: int) -> np.ndarray:
                 raise SolverFailure(f"QP data {name} holds non-finite values")
         raise SolverFailure("QP data overflow: their sum is not finite")
     return r
+
+
+def check_input_reference(u_ref, N: int, nu: int) -> np.ndarray:
+    """``u_ref`` as a finite float64 ``(N, n_u)`` array (a :class:`~mpc.ShapeError` says what came)."""
+    a = np.asarray(u_ref, dtype=np.float64)
+    if a.shape != (N, nu):
+        raise ShapeError(f"the input reference of the horizon must be ({N}, {nu}), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ShapeError(f"the input reference must be finite, got {a[~np.isfinite(a)][0]} in it")
+    return a
 
 
 def check_memory(H, memory: bool, N: int, nx: int, nu: int):
