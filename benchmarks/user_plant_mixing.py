@@ -69,4 +69,5 @@ def mixing() -> Scenario:
                     test_x0=[np.array([0.8, 50.0]), np.array([1.3, 25.0]), np.array([0.3, 45.0]),
                              np.array([1.7, 35.0])],
                     state_names=("level", "temperature"), input_names=("hot flow", "cold flow"),
-                    state_range=[2.0, 55.0])
+                    state_range=[2.0, 55.0],
+                    input_reference=np.array([holding_flows(*row) for row in ref]))

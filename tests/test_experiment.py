@@ -26,8 +26,10 @@ from mpc.experiment.pipeline import (
     fit_esn,
     fit_readout,
     learn_over_episodes,
+    make_baselines,
     make_compensated,
     noise,
+    nominal_controller,
     residual_data,
     scenario_for,
     warn_if_no_gap,
@@ -838,3 +840,31 @@ def test_the_warning_of_an_oracle_that_lost_says_what_its_counters_show():
         warn_if_no_gap(663.5, 707.0, "scenario s: ", oracle)
     with pytest.warns(ResultWarning, match=r"\(look for QP failures in the log;"):
         warn_if_no_gap(663.5, 707.0, "scenario s: ")
+
+
+def test_a_scenarios_input_reference_reaches_every_controller_and_is_checked():
+    """``Scenario(input_reference=...)``: the nominal, compensated and oracle controllers all charge
+    ``R`` against it (their loops' costs too), the warm start takes its first row as the input at
+    rest, and a wrong shape, a non-finite value or a value outside the input bounds is refused."""
+    base = physical()
+    u = np.linspace(-2.0, 2.0, base.steps + 25)[:, None]
+    sc = replace(base, input_reference=u)
+    cfg = tiny(steps=6, horizon=5)
+    b = make_baselines(cfg, sc)
+    trajs, Zs, Ys = collect_all(cfg, sc)
+    fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
+    comp = make_compensated(fitted.config, sc, fitted.net, fitted.stats, Ys)
+    for ctrl in (b.nominal, b.oracle, nominal_controller(sc), comp):
+        np.testing.assert_array_equal(ctrl.input_reference_at(np.arange(3)), u[:3])
+    tr = run_closed_loop(sc.plant, b.nominal, sc.x0, 6)
+    du = tr.u - u[:6]
+    np.testing.assert_allclose(tr.stage_cost, np.einsum("ti,ij,tj->t", tr.x[:6] - sc.reference, sc.settings.Q,
+                                                        tr.x[:6] - sc.reference) + 0.1 * du[:, 0] ** 2, rtol=1e-12)
+    np.testing.assert_array_equal(sc.u_rest, u[0])
+    with pytest.raises(ShapeError, match=r"scenario 'physical': input_reference must be \(1,\) or \(T, 1\), got \(4, 2\)"):
+        replace(base, input_reference=np.zeros((4, 2)))
+    with pytest.raises(ShapeError, match=r"input_reference must be finite, got a non-finite value at index \(1, 0\)"):
+        replace(base, input_reference=np.array([[0.0], [np.nan]]))
+    with pytest.raises(ConfigError, match=r"scenario 'physical': input_reference 99.0 at index \(0, 0\) lies outside "
+                                          r"the input bounds"):
+        replace(base, input_reference=np.array([[99.0]]))

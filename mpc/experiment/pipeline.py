@@ -134,6 +134,7 @@ def nominal_controller(sc: Scenario, *, sqp_iters: int = 1, sqp_tol: float = 0.0
                        prepare_ahead: bool = False, name: str = "nominal") -> MPCController:
     """MPC on the scenario's nominal model (its terminal model too)."""
     return MPCController(sc.nominal, sc.settings, sc.reference, terminal_model=sc.nominal, sqp_iters=sqp_iters,
+                         input_reference=sc.input_reference,
                          sqp_tol=sqp_tol, sqp_rel_tol=sqp_rel_tol, prepare_ahead=prepare_ahead, name=name)
 
 
@@ -663,6 +664,7 @@ def make_baselines(cfg: ExperimentConfig, sc: Scenario) -> Baselines:
         nominal=nominal_controller(sc, sqp_iters=c.sqp_iters, sqp_tol=c.sqp_tol, sqp_rel_tol=c.sqp_rel_tol,
                                    prepare_ahead=c.prepares),
         oracle=MPCController(sc.plant, sc.settings, sc.reference, terminal_model=sc.nominal,
+                             input_reference=sc.input_reference,
                              sqp_iters=c.oracle_sqp_iters, sqp_tol=c.oracle_sqp_tol, prepare_ahead=c.prepares,
                              name="oracle"),
     )
@@ -705,6 +707,7 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
         else:
             model.learn_from_smoothed(windows, input_response(sc), sensor_noise(sc), cfg.fitting.denoise_gain_prior)
     return MPCController(model, sc.settings, sc.reference, sqp_iters=c.sqp_iters, sqp_tol=c.sqp_tol,
+                         input_reference=sc.input_reference,
                          sqp_rel_tol=c.sqp_rel_tol, terminal_model=sc.nominal,
                          fallback=nominal_controller(sc, name="compensated's fallback"), prepare_ahead=c.prepares,
                          learn_after_input=c.learn_after_input, jacobians_ahead=c.jacobians_ahead,

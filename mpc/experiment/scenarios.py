@@ -71,7 +71,10 @@ class Scenario:
     takes no noise, one measured exactly). ``dt`` is the
     sampling time (s) of the time axes; a plant with a ``dt`` of its own must agree with it.
     ``state_names`` and ``input_names`` label plots and logs (default ``x0, x1, ..``
-    and ``u0, ..``). The shapes are checked when it is made.
+    and ``u0, ..``). ``input_reference`` ``(T, n_u)`` (or ``(n_u,)``): the input that holds each
+    row of a moving ``reference``, which every controller's ``R`` charges against in place of
+    ``settings.u_ref`` (:class:`~mpc.MPCController`'s ``input_reference``; ``None``: ``u_ref``).
+    The shapes are checked when it is made.
     """
 
     name: str
@@ -93,6 +96,7 @@ class Scenario:
     process_noise: float = 0.0
     state_names: tuple = ()
     input_names: tuple = ()
+    input_reference: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         nx, nu = self.plant.n_x, self.plant.n_u
@@ -111,6 +115,22 @@ class Scenario:
         if not np.all(np.isfinite(ref)):
             raise ShapeError(f"scenario {self.name!r}: reference must be finite, got a non-finite value at index "
                              f"{tuple(np.argwhere(~np.isfinite(ref))[0].tolist())}")
+        if self.input_reference is not None:
+            uref = np.asarray(self.input_reference, dtype=float)
+            if uref.ndim not in (1, 2) or uref.shape[-1] != nu or not len(uref):
+                raise ShapeError(f"scenario {self.name!r}: input_reference must be ({nu},) or (T, {nu}), got "
+                                 f"{uref.shape}")
+            if not np.all(np.isfinite(uref)):
+                raise ShapeError(f"scenario {self.name!r}: input_reference must be finite, got a non-finite value at "
+                                 f"index {tuple(np.argwhere(~np.isfinite(uref))[0].tolist())}")
+            lo, hi = (np.broadcast_to(np.asarray(b if b is not None else edge, float), (nu,))
+                      for b, edge in ((self.settings.u_min, -np.inf), (self.settings.u_max, np.inf)))
+            out = np.argwhere((uref < lo) | (uref > hi))
+            if len(out):
+                raise ConfigError(f"scenario {self.name!r}: input_reference {uref[tuple(out[0])]} at index "
+                                  f"{tuple(out[0].tolist())} lies outside the input bounds (u_min {lo.tolist()}, "
+                                  f"u_max {hi.tolist()})", field="input_reference")
+            self.input_reference = uref
         for key in ("B_n", "B_z"):                                        # every model multiplies them in float64
             v = getattr(self, key)
             try:
@@ -264,8 +284,8 @@ class Scenario:
 
     @property
     def u_rest(self) -> np.ndarray:
-        """The input at rest: the MPC's input reference, or zero."""
-        u = self.settings.u_ref
+        """The input at rest: the MPC's input reference (at the first step), or zero."""
+        u = self.settings.u_ref if self.input_reference is None else self.input_reference.reshape(-1, self.plant.n_u)[0]
         return np.zeros(self.plant.n_u) if u is None else np.broadcast_to(np.asarray(u, float), (self.plant.n_u,)).copy()
 
 
