@@ -281,7 +281,7 @@ class MPCController:
         if self.input_reference is None:
             u_ref = self.qp.weights.u_ref
             return u_ref.copy() if np.ndim(k) == 0 else np.tile(u_ref, (len(k), 1))
-        return self.input_reference[np.minimum(k, len(self.input_reference) - 1)]
+        return self.input_reference[np.minimum(k, len(self.input_reference) - 1)].copy()
 
     def _load_input_reference(self) -> None:
         """Hand the QP the input reference over the horizon of step ``k``, where it has one that moves."""
