@@ -36,6 +36,8 @@ class Statistics:
 
     @classmethod
     def zeros(cls, n_features: int, n_outputs: int, *, dtype: torch.dtype, device: torch.device) -> Statistics:
+        """Empty sums for ``F = n_features`` features and ``O = n_outputs`` targets, to :meth:`add` samples
+        to: ``gram (F, F)``, ``cross (F, O)``, ``target_sq (O,)`` zero, no samples counted."""
         return cls(
             torch.zeros(n_features, n_features, dtype=dtype, device=device),
             torch.zeros(n_features, n_outputs, dtype=dtype, device=device),
