@@ -27,6 +27,7 @@ from mpc.errors import ConfigError, EsnMpcError
 from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
 from mpc.experiment.config import OneLineParser, add_config_args, parse_config
 from mpc.experiment.pipeline import scenario_for
+from mpc.experiment.runs import make_dir
 from mpc.experiment.tblog import RunLog, flat_hparams
 from mpc.experiment.tuning import OBJECTIVES, SPACE, open_study, run_study, write_best
 
@@ -71,10 +72,17 @@ def main(argv=None) -> int:
             if getattr(cfg.fitting, key) not in allowed:                # the search sets them itself (fixed)
                 raise ConfigError(f"{key} must be fixed in a search, which samples the ridge and the reservoir "
                                   f"itself; got {getattr(cfg.fitting, key)}", field=key)
+        searched = [k for k in cfg.changed() if k in SPACE]
+        if searched:                                                       # the search would override them
+            flags = ", ".join(f"--{k.replace('_', '-')}" for k in searched)
+            it = "it" if len(searched) == 1 else "them"
+            raise ConfigError(f"tune.py searches {it}{'' if len(searched) == 1 else f' ({flags})'} (its space: "
+                              f"{', '.join(sorted(SPACE))}), so each trial would replace the value given; drop {it}",
+                              field=searched[0])
         scenario_for(cfg)
         name = ns.study_name or f"{cfg.scenario.replace(':', '_')}-{ns.objective}"
         out_dir = Path(ns.out_dir or Path("runs") / f"tune-{name}")
-        out_dir.mkdir(parents=True, exist_ok=True)
+        make_dir(out_dir, "output folder")
         storage = ns.storage or f"sqlite:///{out_dir / 'study.db'}"
         open_study(storage, name)                                           # a bad --storage, before any work
     except EsnMpcError as err:

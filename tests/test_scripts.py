@@ -242,10 +242,32 @@ def test_tune_refuses_what_the_search_would_override_and_a_bad_storage_before_an
     for args, line in ((["--ridge-select", "cv"], "--ridge-select must be fixed in a search, which samples the ridge "
                                                   "and the reservoir itself; got cv"),
                        (["--storage", "nodir/study.db"], "the storage must be a database URL such as "
-                                                         "sqlite:///runs/study.db, got 'nodir/study.db'")):
+                                                         "sqlite:///runs/study.db, got 'nodir/study.db'"),
+                       (["--reservoir-size", "100"], "--reservoir-size: tune.py searches it (its space: degree, "
+                                                     "input_scaling, leak_rate, reservoir_size, ridge, "
+                                                     "spectral_radius, start), so each trial would replace the value "
+                                                     "given; drop it"),
+                       (["--out-dir", "afile/t"], "cannot make the output folder afile/t: Not a directory")):
+        (tmp_path / "afile").write_text("")
         assert tune.main(["--trials", "1", *args]) == 2
         assert capsys.readouterr().err.strip() == f"tune.py: error: {line}"
     assert not list(tmp_path.glob("runs/*/study.db"))                   # no study was started
+
+
+def test_a_runs_root_that_cannot_be_made_and_a_config_file_of_the_wrong_kind_are_one_line(tmp_path):
+    (tmp_path / "afile").write_text("")
+    res = run("train.py", "--runs-root", "afile/runs", cwd=tmp_path)
+    assert res.returncode == 2 and res.stderr.strip().startswith("train.py: error: cannot make the run directory "
+                                                                 "afile/runs/"), res.stderr
+    assert res.stderr.strip().endswith(": Not a directory")
+    (tmp_path / "typo.json").write_text('{"config": {"reservoir_sise": 100}}')
+    (tmp_path / "quoted.json").write_text('{"config": {"online": "false"}}')
+    res = run("train.py", "--config", "typo.json", cwd=tmp_path)
+    assert res.returncode == 2 and "unknown setting 'reservoir_sise' (did you mean 'reservoir_size'?)" in res.stderr
+    res = run("train.py", "--config", "quoted.json", cwd=tmp_path)
+    assert res.returncode == 2 and res.stderr.strip().endswith("must be true or false, got 'false' (in a JSON file: "
+                                                               "true or false, without quotes)"), res.stderr
+    assert not (tmp_path / "runs").exists()
 
 
 def test_a_bad_setting_on_the_real_command_line_prints_no_traceback(tmp_path):

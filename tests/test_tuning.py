@@ -41,6 +41,21 @@ def test_a_study_is_shared_through_its_storage_and_its_best_settings_train(tmp_p
     assert cfg == trial_config(base, again.best_trial.params) and cfg.control.steps == 12 and cfg.control.backend == "osqp"
 
 
+def test_a_process_that_joins_a_study_proposes_settings_of_its_own(tmp_path):
+    """The sampler of a study with trials is seeded past them: a second process does not score the
+    study's first settings again (a fresh study is seeded as before, so a search is repeatable)."""
+    storage = f"sqlite:///{tmp_path / 'study.db'}"
+    first = open_study(storage, "s")
+    for _ in range(2):
+        t = first.ask()
+        first.tell(t, t.suggest_float("a", 0.0, 1.0))
+    scored = [t.params["a"] for t in first.trials]
+    again = open_study(storage, "s").ask().suggest_float("a", 0.0, 1.0)
+    assert again not in scored
+    fresh = open_study(f"sqlite:///{tmp_path / 'other.db'}", "s").ask().suggest_float("a", 0.0, 1.0)
+    assert fresh == scored[0]
+
+
 def test_a_storage_that_cannot_be_opened_is_one_line(tmp_path):
     with pytest.raises(ConfigError, match=r"^the storage must be a database URL such as sqlite:///runs/study.db, "
                                           r"got 'nodir/study.db'$"):

@@ -360,7 +360,14 @@ class ControlConfig:
 
 def _bool(name: str, value) -> None:
     if not isinstance(value, bool):
-        raise ConfigError(f"{name} must be true or false, got {value!r}", field=name)
+        quoted = " (in a JSON file: true or false, without quotes)" if isinstance(value, str) else ""
+        raise ConfigError(f"{name} must be true or false, got {value!r}{quoted}", field=name)
+
+
+def _unknown(name: str, known) -> str:
+    """``unknown setting 'name'``, the nearest known one where there is one."""
+    near = difflib.get_close_matches(name, list(known), n=1)
+    return f"unknown setting {name!r}" + (f" (did you mean {near[0]!r}?)" if near else "")
 
 
 GROUPS = {"esn": ESNConfig, "fitting": FitConfig, "control": ControlConfig}
@@ -449,8 +456,11 @@ def _build(cls, d: dict, where: str):
     names = {f.name: f for f in fields(cls)}
     unknown = sorted(set(d) - set(names))
     if unknown:
-        raise ConfigError(f"unknown setting(s) {', '.join(where + k for k in unknown)}; expected some of "
-                          f"{', '.join(sorted(names))}", field=unknown[0])
+        near = [difflib.get_close_matches(k, list(names), n=1) for k in unknown]
+        hint = "; ".join(f"did you mean {where + m[0]!r} for {where + k!r}?" for k, m in zip(unknown, near) if m)
+        raise ConfigError(f"unknown setting(s) {', '.join(where + k for k in unknown)}"
+                          + (f" ({hint})" if hint else "") + f"; expected some of {', '.join(sorted(names))}",
+                          field=unknown[0])
     kw = {}
     for k, v in d.items():
         mode = mode_of(names[k])
@@ -496,7 +506,7 @@ def _nest(flat: dict) -> dict:
             out.setdefault(k, {}).update(v)
             continue
         if k not in FIELD_GROUP:
-            raise ConfigError(f"unknown setting {k!r}; expected one of {', '.join(sorted(FIELD_GROUP))}", field=k)
+            raise ConfigError(f"{_unknown(k, FIELD_GROUP)}; expected one of {', '.join(sorted(FIELD_GROUP))}", field=k)
         g = FIELD_GROUP[k]
         (out if g is None else out.setdefault(g, {}))[k] = v
     return out
@@ -541,7 +551,8 @@ def parse_value(name: str, text: str):
     """A command-line (or ``--set``) string as the value of field ``name``."""
     f = dict(_all_fields()).get(name)
     if f is None:
-        raise ConfigError(f"unknown setting {name!r}; expected one of {', '.join(sorted(FIELD_GROUP))}", field=name)
+        raise ConfigError(f"{_unknown(name, FIELD_GROUP)}; expected one of {', '.join(sorted(FIELD_GROUP))}",
+                          field=name)
     default = _default(f)
     kind = f.metadata.get("type", type(default))
     optional = default is None or "None" in str(f.type)                 # a field typed ``X | None``

@@ -19,14 +19,23 @@ class RunDirError(EsnMpcError, RuntimeError):
 def new_run_dir(root: Path, name: str, explicit: str | None, overwrite: bool) -> Path:
     """``explicit`` or ``root/<name>-<timestamp>``; refuses an existing non-empty one unless ``overwrite``."""
     path = Path(explicit) if explicit else Path(root) / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    if path.exists() and any(path.iterdir()) and not overwrite:
+    if path.exists() and path.is_dir() and any(path.iterdir()) and not overwrite:
         raise RunDirError(f"run directory {path} exists and is not empty; pass --overwrite or another --run-dir")
-    path.mkdir(parents=True, exist_ok=True)
+    make_dir(path, "run directory")
     return path
 
 
+def make_dir(path: Path, what: str) -> None:
+    """``path`` made with its parents; one that cannot be (no permission, a file in the way) is a
+    :class:`RunDirError` of one line."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise RunDirError(f"cannot make the {what} {path}: {err.strerror or err}") from None
+
+
 def mark_latest(root: Path, run_dir: Path) -> None:
-    Path(root).mkdir(parents=True, exist_ok=True)
+    make_dir(Path(root), "runs folder")
     atomic_write_bytes(Path(root) / LATEST, (os.path.abspath(run_dir) + "\n").encode())
 
 

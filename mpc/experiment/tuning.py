@@ -151,12 +151,15 @@ def open_study(storage: str, study_name: str, sampler_seed: int = 0):
         raise ConfigError(f"the storage must be a database URL such as sqlite:///runs/study.db, got {storage!r}",
                           field="storage")
     try:
-        return optuna.create_study(study_name=study_name, storage=storage, direction="minimize", load_if_exists=True,
-                                   sampler=optuna.samplers.TPESampler(seed=sampler_seed),
-                                   pruner=optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=0))
+        study = optuna.create_study(study_name=study_name, storage=storage, direction="minimize", load_if_exists=True,
+                                    sampler=optuna.samplers.TPESampler(seed=sampler_seed),
+                                    pruner=optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=0))
     except Exception as err:                                               # SQLAlchemy's, Optuna's: one line
         why = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise ConfigError(f"cannot open the storage {storage!r}: {why}", field="storage") from None
+    if study.trials:                     # a process that joins a study proposes settings of its own: with the
+        study.sampler = optuna.samplers.TPESampler(seed=sampler_seed + len(study.trials))   # first seed, those of
+    return study                         # the study's first trials again
 
 
 def run_study(base: ExperimentConfig, *, objective: str, trials: int, seeds, storage: str, study_name: str,
