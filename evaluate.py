@@ -186,6 +186,10 @@ def main(argv=None) -> int:
             if ns.fail_if_worse:
                 return cli_config_error(PROG, ConfigError("--fail-if-worse goes with a trained run, not --gap (which "
                                                           "runs no compensated controller)"))
+            for flag, given in (("--run-dir", ns.run_dir), ("--overwrite", ns.overwrite)):
+                if given:                                                   # silently ignored otherwise
+                    return cli_config_error(PROG, ConfigError(f"{flag} goes with a trained run, not --gap (which "
+                                                              "reads no run and writes nothing)"))
             return show_gap(ns.gap, ns.measurement_noise, ns.test, ns.workers, ns.threads)
         if ns.measurement_noise is not None:
             return cli_config_error(PROG, ConfigError("--measurement-noise goes with --gap: a trained run is "

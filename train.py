@@ -26,7 +26,7 @@ from esn_torch import Start
 from mpc.errors import EsnMpcError
 from mpc.experiment.checkpoint import save_checkpoint
 from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
-from mpc.experiment.config import OneLineParser, OnlineData, add_config_args, parse_config
+from mpc.experiment.config import OneLineParser, OnlineData, Residual, add_config_args, parse_config
 from mpc.experiment.pipeline import (
     build_residual,
     collect_all,
@@ -102,6 +102,11 @@ def gain_report(gains: dict, floor: float | None, trust: bool = True, excitation
     return lines
 
 
+#: The settings of the ESN's reservoir, which the memoryless residuals do not use.
+RESERVOIR_SETTINGS = ("reservoir_size", "degree", "spectral_radius", "leak_rate", "fast_units", "input_scaling",
+                      "bias_scaling")
+
+
 def build_parser() -> OneLineParser:
     p = OneLineParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_args(p)
@@ -133,6 +138,10 @@ def main(argv=None) -> int:
                 f"{cfg.fitting.washout} for the held-out check", field="train_fraction")
         if ns.threads < 1:
             raise esn_torch.ConfigError(f"--threads must be an int >= 1, got {ns.threads}", field="threads")
+        unused = [k for k in RESERVOIR_SETTINGS if k in cfg.changed()] if cfg.fitting.residual != Residual.ESN else []
+        if unused:                                                         # silently ignored otherwise
+            raise esn_torch.ConfigError(f"sets the ESN's reservoir, which the {Residual(cfg.fitting.residual).value!r} "
+                                        "residual has none of: drop it, or learn with --residual esn", field=unused[0])
         name = re.sub(r"[^0-9A-Za-z_.-]+", "_", cfg.scenario)
         run_dir = new_run_dir(Path(ns.runs_root), f"{name}-s{cfg.seed}", ns.run_dir, ns.overwrite)
     except EsnMpcError as err:

@@ -283,6 +283,9 @@ def test_help_documents_the_settings(tmp_path):
         assert flag in res.stdout
     res = run("evaluate.py", "--workers", "0", cwd=tmp_path)
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
+    res = run("evaluate.py", "--gap", "physical", "--overwrite", cwd=tmp_path)     # would be ignored
+    assert res.returncode == 2 and res.stderr.strip() == "evaluate.py: error: --overwrite goes with a trained run, " \
+        "not --gap (which reads no run and writes nothing)"
 
 
 def _payload(path, **kw):
@@ -363,8 +366,13 @@ def test_evaluate_bad_run_dirs_fail_with_one_line_and_write_nothing(trained, tmp
 
 @pytest.mark.slow
 def test_the_mlp_baseline_runs_through_both_scripts(tmp_path):
-    """The scripts call every residual learner the same way: the MLP baseline trains and evaluates."""
-    res = run("train.py", *TINY, "--residual", "mlp", "--mlp-width", "8", "--mlp-epochs", "50", "--run-dir",
+    """The scripts call every residual learner the same way: the MLP baseline trains and evaluates; a
+    reservoir's setting beside it is refused in one line (it would be ignored)."""
+    res = run("train.py", *TINY, "--residual", "mlp", cwd=tmp_path)
+    assert res.returncode == 2 and res.stderr.strip() == "train.py: error: --reservoir-size: sets the ESN's " \
+        "reservoir, which the 'mlp' residual has none of: drop it, or learn with --residual esn", res.stderr
+    no_reservoir = [a for a in TINY if a not in ("--reservoir-size", "40")]
+    res = run("train.py", *no_reservoir, "--residual", "mlp", "--mlp-width", "8", "--mlp-epochs", "50", "--run-dir",
               "runs/mlp", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     res = run("evaluate.py", "--run-dir", "runs/mlp", cwd=tmp_path)
