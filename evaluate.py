@@ -99,10 +99,11 @@ def load_run(run_dir: Path):
     sc = scenario_for(cfg)
     Z, Y, x0s = ck["data"]["Z"], ck["data"]["Y"], ck["data"].get("x0")
     esn = build_residual(cfg, sc, Z)
-    fresh = {k: v.clone() for k, v in esn.state_dict().items() if torch.is_tensor(v)}
-    stored = ck["esn_state"]
-    wrong = sorted(set(fresh) ^ {k for k, v in stored.items() if torch.is_tensor(v)}) + [f"{k} {tuple(stored[k].shape)} stored, {tuple(v.shape)} expected"
-                                               for k, v in fresh.items() if k in stored and stored[k].shape != v.shape]
+    fresh = {k: v.clone() for k, v in esn.state_dict().items() if torch.is_tensor(v)}   # the buffers (not the
+    stored = ck["esn_state"]                                                           # settings beside them)
+    tensors = {k for k, v in stored.items() if torch.is_tensor(v)}
+    wrong = sorted(set(fresh) ^ tensors) + [f"{k} {tuple(stored[k].shape)} stored, {tuple(v.shape)} expected"
+                                            for k, v in fresh.items() if k in tensors and stored[k].shape != v.shape]
     if wrong:
         raise CheckpointError(f"checkpoint ESN does not match its config (reservoir_size "
                               f"{cfg.esn.reservoir_size}): {'; '.join(wrong)}")

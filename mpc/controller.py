@@ -67,7 +67,7 @@ from .errors import ConfigError, ShapeError, SolverFailure
 from .models import DynamicsModel, Linearization, LinearModel
 from .qp import QP, MPCSettings, make_qp, terminal_weight
 from .qp.kernels import plan_change
-from .qp.protocol import plan_bounds
+from .qp.protocol import check_input_trajectory, plan_bounds
 
 log = logging.getLogger(__name__)
 
@@ -253,28 +253,15 @@ class MPCController:
         self.reference = ref
         self._held_ref = None                                               # (reference, its (N+1, n_x) view)
         self.input_reference = None if input_reference is None else self._input_reference(input_reference)
-        self._u_ref_loaded: int | None = None                               # the step whose window the QP holds
         self.dtype = getattr(model, "dtype", torch.float64)
         self.reset()
 
     def _input_reference(self, input_reference) -> np.ndarray:
-        n_u = self.model.n_u
-        a = np.asarray(input_reference, dtype=float)
-        if a.shape[-1:] != (n_u,) or a.ndim not in (1, 2) or not len(a):
-            raise ShapeError(f"input_reference must be ({n_u},) or (T, {n_u}), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            bad = np.argwhere(~np.isfinite(a))[0].tolist()
-            raise ShapeError(f"input_reference must be finite, got {a[tuple(bad)]} at index {tuple(bad)}")
-        outside = np.argwhere((a < self.bounds.lo) | (a > self.bounds.hi))
-        if len(outside):
-            i = tuple(outside[0].tolist())
-            raise ConfigError(f"input_reference {a[i]} at index {i} lies outside the input bounds (u_min "
-                              f"{self.bounds.lo.tolist()}, u_max {self.bounds.hi.tolist()}): R would pull the input "
-                              "to a bound", field="input_reference")
+        a = check_input_trajectory(input_reference, self.bounds, self.model.n_u)
         if not callable(getattr(self.qp, "load_input_reference", None)):
             raise ConfigError(f"an input_reference needs a QP with load_input_reference(u_ref (N, n_u)); "
                               f"{type(self.qp).__name__} has none", field="input_reference")
-        return a.reshape(-1, n_u)
+        return a
 
     def input_reference_at(self, k) -> np.ndarray:
         """The input ``R`` charges against at step ``k`` (an int, or an array of them: ``(len(k), n_u)``)."""
@@ -297,7 +284,7 @@ class MPCController:
         self.streak = self.N                                               # steps since the last good plan
         self.prepared: Prepared | None = None
         self.u_last = self.input_reference_at(0)                            # the input applied last
-        self._u_ref_loaded = None
+        self._u_ref_loaded: int | None = None                               # the step whose window the QP holds
         self.stats = ControllerStats()
         if self.fallback is not None and hasattr(self.fallback, "reset"):
             self.fallback.reset()

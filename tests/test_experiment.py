@@ -863,7 +863,8 @@ def test_a_scenarios_input_reference_reaches_every_controller_and_is_checked():
     np.testing.assert_array_equal(sc.u_rest, u[0])
     with pytest.raises(ShapeError, match=r"scenario 'physical': input_reference must be \(1,\) or \(T, 1\), got \(4, 2\)"):
         replace(base, input_reference=np.zeros((4, 2)))
-    with pytest.raises(ShapeError, match=r"input_reference must be finite, got a non-finite value at index \(1, 0\)"):
+    with pytest.raises(ShapeError, match=r"^scenario 'physical': input_reference must be finite, got nan at index "
+                                         r"\(1, 0\)$"):
         replace(base, input_reference=np.array([[0.0], [np.nan]]))
     with pytest.raises(ConfigError, match=r"scenario 'physical': input_reference 99.0 at index \(0, 0\) lies outside "
                                           r"the input bounds"):

@@ -37,6 +37,7 @@ from ..errors import ConfigError, EsnMpcError, ShapeError, UnknownNameError, Use
 from ..models import DynamicsModel, LinearModel, linearize_at
 from ..models.base import check_batched, checked_stage, undifferentiated
 from ..qp import MPCSettings
+from ..qp.protocol import check_input_trajectory, plan_bounds
 from ..qp.settings import checked_weights, state_box
 from .plants import (
     CSTR,
@@ -115,22 +116,14 @@ class Scenario:
         if not np.all(np.isfinite(ref)):
             raise ShapeError(f"scenario {self.name!r}: reference must be finite, got a non-finite value at index "
                              f"{tuple(np.argwhere(~np.isfinite(ref))[0].tolist())}")
-        if self.input_reference is not None:
-            uref = np.asarray(self.input_reference, dtype=float)
-            if uref.ndim not in (1, 2) or uref.shape[-1] != nu or not len(uref):
-                raise ShapeError(f"scenario {self.name!r}: input_reference must be ({nu},) or (T, {nu}), got "
-                                 f"{uref.shape}")
-            if not np.all(np.isfinite(uref)):
-                raise ShapeError(f"scenario {self.name!r}: input_reference must be finite, got a non-finite value at "
-                                 f"index {tuple(np.argwhere(~np.isfinite(uref))[0].tolist())}")
-            lo, hi = (np.broadcast_to(np.asarray(b if b is not None else edge, float), (nu,))
-                      for b, edge in ((self.settings.u_min, -np.inf), (self.settings.u_max, np.inf)))
-            out = np.argwhere((uref < lo) | (uref > hi))
-            if len(out):
-                raise ConfigError(f"scenario {self.name!r}: input_reference {uref[tuple(out[0])]} at index "
-                                  f"{tuple(out[0].tolist())} lies outside the input bounds (u_min {lo.tolist()}, "
-                                  f"u_max {hi.tolist()})", field="input_reference")
-            self.input_reference = uref
+        if self.input_reference is not None:                              # as the controllers will check it
+            try:
+                self.input_reference = check_input_trajectory(
+                    self.input_reference, plan_bounds(self.settings.u_min, self.settings.u_max, nu), nu)
+            except ShapeError as err:
+                raise ShapeError(f"scenario {self.name!r}: {err}") from None
+            except ConfigError as err:
+                raise ConfigError(f"scenario {self.name!r}: {err}", field=err.field) from None
         for key in ("B_n", "B_z"):                                        # every model multiplies them in float64
             v = getattr(self, key)
             try:
@@ -285,7 +278,7 @@ class Scenario:
     @property
     def u_rest(self) -> np.ndarray:
         """The input at rest: the MPC's input reference (at the first step), or zero."""
-        u = self.settings.u_ref if self.input_reference is None else self.input_reference.reshape(-1, self.plant.n_u)[0]
+        u = self.settings.u_ref if self.input_reference is None else self.input_reference[0]
         return np.zeros(self.plant.n_u) if u is None else np.broadcast_to(np.asarray(u, float), (self.plant.n_u,)).copy()
 
 

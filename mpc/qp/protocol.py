@@ -6,7 +6,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ..errors import ShapeError, SolverFailure
+from ..errors import ConfigError, ShapeError, SolverFailure
 from . import kernels
 from .settings import MPCSettings, Weights, bound
 
@@ -96,6 +96,24 @@ def check_input_reference(u_ref, N: int, nu: int) -> np.ndarray:
     if not np.isfinite(a).all():
         raise ShapeError(f"the input reference must be finite, got {a[~np.isfinite(a)][0]} in it")
     return a
+
+
+def check_input_trajectory(u_ref, bounds: PlanBounds, nu: int) -> np.ndarray:
+    """An input reference ``(n_u,)`` or ``(T, n_u)`` as a ``(T, n_u)`` float64 array, finite and inside
+    ``bounds`` (:func:`plan_bounds`); a :class:`ShapeError` or :class:`ConfigError` says what came."""
+    a = np.asarray(u_ref, dtype=float)
+    if a.shape[-1:] != (nu,) or a.ndim not in (1, 2) or not len(a):
+        raise ShapeError(f"input_reference must be ({nu},) or (T, {nu}), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        bad = tuple(np.argwhere(~np.isfinite(a))[0].tolist())
+        raise ShapeError(f"input_reference must be finite, got {a[bad]} at index {bad}")
+    outside = np.argwhere((a < bounds.lo) | (a > bounds.hi))
+    if len(outside):
+        i = tuple(outside[0].tolist())
+        raise ConfigError(f"input_reference {a[i]} at index {i} lies outside the input bounds (u_min "
+                          f"{bounds.lo.tolist()}, u_max {bounds.hi.tolist()}): R would pull the input to a bound",
+                          field="input_reference")
+    return a.reshape(-1, nu)
 
 
 def check_memory(H, memory: bool, N: int, nx: int, nu: int):
