@@ -84,6 +84,8 @@ def test_one_hparams_row_per_run_with_the_final_metrics(logged):
         assert final[f"metrics/{name}_cost"] == pytest.approx(metrics[name]["cost"], rel=1e-6)
         assert final[f"metrics/{name}_solver_failures"] == metrics[name]["solver_failures"]
     assert final["metrics/compensated_step_ms"] == pytest.approx(metrics["compensated"]["step_ms_median"], rel=1e-5)
+    mean_trust = sum(metrics["compensated"]["trust_mean"]) / len(metrics["compensated"]["trust_mean"])
+    assert final["metrics/compensated_trust_mean"] == pytest.approx(mean_trust, rel=1e-6)
     experiment = plugin_data_pb2.HParamsPluginData.FromString(
         acc.SummaryMetadata("_hparams_/experiment").plugin_data.content).experiment
     assert {m.name.tag for m in experiment.metric_infos} == set(final)

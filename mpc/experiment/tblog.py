@@ -127,7 +127,8 @@ class RunLog:
 def final_metrics(metrics: dict) -> dict:
     """The HParams metrics of an evaluation's ``metrics.json``: the three costs, the recovered
     fraction, the compensated step and update times, solver failures and fallbacks of each
-    controller, and the test set's mean and std when there is one."""
+    controller, the compensated run's trust weight (its mean over steps and outputs) and share of
+    steps with the residual off, and the test set's mean and std when there is one."""
     out = {"metrics/recovered_fraction": metrics.get("recovered_fraction")}
     for name in ("nominal", "compensated", "oracle"):
         m = metrics.get(name, {})
@@ -138,6 +139,8 @@ def final_metrics(metrics: dict) -> dict:
     out["metrics/compensated_update_ms"] = metrics.get("compensated", {}).get("update_ms_median")
     out["metrics/compensated_prediction_rmse"] = metrics.get("compensated", {}).get("prediction_rmse")
     out["metrics/compensated_trust_off_fraction"] = metrics.get("compensated", {}).get("trust_off_fraction")
+    trust = metrics.get("compensated", {}).get("trust_mean")
+    out["metrics/compensated_trust_mean"] = sum(trust) / len(trust) if trust else None
     test = metrics.get("test")
     if test:
         out["metrics/test_recovered_fraction_mean"] = test.get("recovered_fraction_mean")
