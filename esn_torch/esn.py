@@ -296,7 +296,9 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         check_tensor(name, z, last=self.input_size, ndims=(2, 3))
         if z.dtype != self.vals.dtype or z.device != self.vals.device:
             raise ShapeError(
-                f"{name} has dtype {z.dtype} on {z.device}, the network {self.vals.dtype} on {self.vals.device}"
+                f"{name} has dtype {z.dtype} on {z.device}, the network {self.vals.dtype} on {self.vals.device}: "
+                f"convert it with .to(dtype={self.vals.dtype}, device='{self.vals.device}'), or build the network "
+                f"with dtype={z.dtype}"
             )
         return (z.unsqueeze(1), True) if z.dim() == 2 else (z, False)
 

@@ -452,7 +452,7 @@ def test_bad_inputs_raise():
         esn(torch.randn(10, 3, dtype=f64))
     with pytest.raises(NonFiniteError, match="non-finite"):
         esn(torch.tensor([[float("nan"), 0.0]], dtype=f64))
-    with pytest.raises(ShapeError, match="dtype"):
+    with pytest.raises(ShapeError, match=r"dtype.*convert it with .to\(dtype=torch.float64"):
         esn(torch.randn(10, 2, dtype=torch.float32))
     with pytest.raises(ShapeError, match="washout"):
         esn.fit(torch.randn(10, 2, dtype=f64), torch.randn(10, 2, dtype=f64), washout=10)
