@@ -228,7 +228,8 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
     log.clear_evaluation(list(CONTROLLERS) + ["test"])
     bar = tqdm(total=len(CONTROLLERS) * sc.steps, desc="closed loops", unit="step", leave=False,
                disable=None)                                       # no bar where stderr is not a terminal
-    callbacks = {n: log.closed_loop(n, sc.state_names, sc.input_names, on_step=lambda: bar.update(1))
+    callbacks = {n: log.closed_loop(n, sc.state_names, sc.input_names, on_step=lambda: bar.update(1),
+                                    output_names=sc.output_names)
                  for n in CONTROLLERS}
     with warnings.catch_warnings():                                     # said after the table, by worse_line
         warnings.simplefilter("ignore", WorseThanNominal)

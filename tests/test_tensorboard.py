@@ -53,7 +53,7 @@ def test_each_controller_is_its_own_run_with_the_same_tags(logged):
     tb = run_dir / "tb"
     expected = {"closed_loop/stage_cost", "closed_loop/prediction_error", "closed_loop/position_s",
                 "closed_loop/velocity_v", "closed_loop/force_F", "closed_loop/sqp_iterations"}
-    trust = {"closed_loop/trust_0", "closed_loop/trust_1"}                # the compensated model's weights
+    trust = {"closed_loop/trust_position_s", "closed_loop/trust_velocity_v"}   # the compensated model's, by output
     for name in ("nominal", "compensated", "oracle", "phase1"):
         acc = events(tb / name)
         assert scalar_tags(acc) == expected | (trust if name == "compensated" else set()), name
@@ -61,7 +61,7 @@ def test_each_controller_is_its_own_run_with_the_same_tags(logged):
         assert len(costs) == 15
         if name != "phase1":                                           # the logged costs sum to the run's cost
             assert sum(costs) == pytest.approx(metrics[name]["cost"], rel=1e-5)
-    weights = scalars(events(tb / "compensated"), "closed_loop/trust_1")
+    weights = scalars(events(tb / "compensated"), "closed_loop/trust_velocity_v")
     assert len(weights) == 15 and all(0.0 <= w <= 1.0 for w in weights)
     assert sum(weights) / len(weights) == pytest.approx(metrics["compensated"]["trust_mean"][1], rel=1e-6)
     # the run's own run holds no closed-loop tags: one chart overlays the controllers

@@ -73,16 +73,18 @@ class RunLog:
         for name in names:
             shutil.rmtree(self.root / name, ignore_errors=True)
 
-    def closed_loop(self, name: str, state_names, input_names, on_step=None):
+    def closed_loop(self, name: str, state_names, input_names, on_step=None, output_names=None):
         """A ``callback(k, record)`` for :func:`~mpc.run_closed_loop` that logs the step's stage cost,
         prediction error, states and inputs (trust weights and SQP iterations where given) to
-        ``<run>/tb/<name>`` under ``closed_loop/...``. During the loop it only keeps the step's numbers:
+        ``<run>/tb/<name>`` under ``closed_loop/...``; the trust weight of the residual's output
+        ``i`` as ``closed_loop/trust_<output_names[i]>`` (default ``trust_<i>``). During the loop it only keeps the step's numbers:
         they are written by :meth:`flush` (or ``close``), so that forming TensorBoard's records,
         tens of microseconds each, and its writer's thread do not run between the loop's steps and
         slow the steps it times."""
         w = self.writer(name)
         s_tags = [f"closed_loop/{tag(n)}" for n in state_names]
         u_tags = [f"closed_loop/{tag(n)}" for n in input_names]
+        t_tags = [f"closed_loop/trust_{tag(n)}" for n in output_names] if output_names is not None else None
         rows: list = []
         self._steps.append((w, rows))
 
@@ -90,7 +92,8 @@ class RunLog:
             row = [("closed_loop/stage_cost", rec["stage_cost"]), ("closed_loop/prediction_error", rec["prediction_error"])]
             row += [(t, float(v)) for t, v in zip(s_tags, rec["x"])]
             row += [(t, float(v)) for t, v in zip(u_tags, rec["u"])]
-            row += [(f"closed_loop/trust_{i}", float(v)) for i, v in enumerate(rec.get("trust", ()))]
+            row += [(t_tags[i] if t_tags is not None else f"closed_loop/trust_{i}", float(v))
+                    for i, v in enumerate(rec.get("trust", ()))]
             if "sqp_iterations" in rec:
                 row.append(("closed_loop/sqp_iterations", rec["sqp_iterations"]))
             rows.append((k, row))
