@@ -5,7 +5,7 @@ Public names: :class:`ESN` and its settings :class:`ESNConfig`, :class:`RLS`,
 """
 from .activations import ACTIVATIONS, Activation
 from .config import ESNConfig, Start
-from .errors import CallOrderError, ConfigError, EsnMpcError, NonFiniteError, ShapeError
+from .errors import CallOrderError, ConfigError, DataWarning, EsnMpcError, NonFiniteError, ShapeError
 from .esn import ESN
 from .mlp import MLPFeatures
 from .residual import ResidualNet
@@ -13,5 +13,5 @@ from .ridge import Statistics, ridge_solve
 from .rls import RLS
 
 __version__ = "0.3.0"
-__all__ = ["ACTIVATIONS", "ESN", "RLS", "Activation", "CallOrderError", "ConfigError", "ESNConfig", "EsnMpcError",
+__all__ = ["ACTIVATIONS", "ESN", "RLS", "Activation", "CallOrderError", "ConfigError", "DataWarning", "ESNConfig", "EsnMpcError",
            "MLPFeatures", "NonFiniteError", "ResidualNet", "ShapeError", "Start", "Statistics", "__version__", "ridge_solve"]

@@ -35,3 +35,8 @@ class NonFiniteError(EsnMpcError, ValueError):
 
 class CallOrderError(EsnMpcError, RuntimeError):
     """A method was called before the one it needs (``RLS.correct`` before ``RLS.prepare``)."""
+
+
+class DataWarning(UserWarning):
+    """The data cannot support part of what is asked of them: an input that did not move in the
+    data a normalisation is taken from, a readout fitted under another normalisation."""

@@ -15,7 +15,7 @@ from .errors import ConfigError, ShapeError
 from .fitting import DEFAULT_RIDGES, STATISTICS_CHUNK, ReadoutFitting, fold_layout
 from .loop import ReservoirLoop
 from .reservoir import make_reservoir, spectral_radius
-from .validate import check_int, check_tensor, set_input_normalisation
+from .validate import check_int, check_tensor, set_input_normalisation, set_input_normalisation_from
 
 #: The warm start (:meth:`ESN.warm_state`) iterates the update with the input held until the
 #: state moves less than this in a step (a fixed point to the precision the features need) ...
@@ -230,8 +230,14 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         return spectral_radius(self.cols, self.vals, self.reservoir_size) if self.reservoir_size else 0.0
 
     def set_input_normalisation(self, center: torch.Tensor, scale: torch.Tensor) -> None:
-        """Inputs are fed as ``(z - center) / scale``; ``scale`` must be > 0."""
+        """Inputs are fed as ``(z - center) / scale``, ``center, scale (n_in,)``; each ``scale`` at
+        least ``1e-6 max(1, |center|)`` (:func:`~esn_torch.validate.set_input_normalisation`)."""
         set_input_normalisation(self, center, scale)
+
+    def set_input_normalisation_from(self, Z: torch.Tensor) -> list[int]:
+        """Normalise by the data ``Z (..., n_in)``: its mean and standard deviation, an input that did
+        not move in them held at scale ``max(1, |center|)`` with a warning; returns those inputs."""
+        return set_input_normalisation_from(self, Z)
 
     def normalise(self, z: torch.Tensor) -> torch.Tensor:
         return (z - self.z_center) / self.z_scale

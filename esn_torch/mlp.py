@@ -17,7 +17,7 @@ from .errors import ConfigError, ShapeError
 from .fitting import DEFAULT_RIDGES, fold_layout
 from .ridge import Statistics, fit_selected, regularised, ridge_solve
 from .rls import RLS
-from .validate import check_int, check_positive, check_tensor, set_input_normalisation
+from .validate import check_int, check_positive, check_tensor, set_input_normalisation, set_input_normalisation_from
 
 
 class MLPFeatures(nn.Module):
@@ -83,8 +83,14 @@ class MLPFeatures(nn.Module):
         return f"input_size={self.input_size}, output_size={self.output_size}, hidden={self.hidden}, ridge={self.ridge}"
 
     def set_input_normalisation(self, center: torch.Tensor, scale: torch.Tensor) -> None:
-        """Inputs are fed as ``(z - center) / scale``; ``scale`` must be > 0."""
+        """Inputs are fed as ``(z - center) / scale``, ``center, scale (n_in,)``; each ``scale`` at
+        least ``1e-6 max(1, |center|)`` (:func:`~esn_torch.validate.set_input_normalisation`)."""
         set_input_normalisation(self, center, scale)
+
+    def set_input_normalisation_from(self, Z: torch.Tensor) -> list[int]:
+        """Normalise by the data ``Z (..., n_in)``: its mean and standard deviation, an input that did
+        not move in them held at scale ``max(1, |center|)`` with a warning; returns those inputs."""
+        return set_input_normalisation_from(self, Z)
 
     def features(self, z: torch.Tensor) -> torch.Tensor:
         """``[1; h(z~)]``: ``(..., n_in) -> (..., F)``."""

@@ -7,12 +7,13 @@ takes one of a few names is a :class:`Mode`, parsed once where the setting comes
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import field
 from enum import Enum
 
 import torch
 
-from .errors import ConfigError, NonFiniteError, ShapeError
+from .errors import ConfigError, DataWarning, NonFiniteError, ShapeError
 
 
 def check_number(name: str, value, *, low: float | None = None, high: float | None = None,
@@ -113,13 +114,59 @@ def check_tensor(name: str, x: object, *, last: int | None = None, ndims: tuple[
         raise NonFiniteError(f"{name} holds non-finite values (NaN or inf)")
     return x
 
+#: The smallest input scale a normalisation takes, relative to ``max(1, |center|)``: an input that did
+#: not move in the data has a standard deviation of rounding size, and ``(z - center) / scale`` would
+#: then blow up its first move (and the model's input gain with it) by ``1 / scale``.
+MIN_INPUT_SCALE = 1e-6
+
+
+def scale_floor(center: torch.Tensor) -> torch.Tensor:
+    """``MIN_INPUT_SCALE * max(1, |center|)``, per input."""
+    return MIN_INPUT_SCALE * center.abs().clamp_min(1.0)
+
+
 @torch.no_grad()
 def set_input_normalisation(module, center, scale) -> None:
-    """Check ``center, scale (n_in,)`` (``scale > 0``) and copy them into ``module.z_center``,
-    ``module.z_scale`` (a module with an ``input_size``)."""
+    """Check ``center, scale (n_in,)`` (each ``scale`` at least ``MIN_INPUT_SCALE * max(1, |center|)``)
+    and copy them into ``module.z_center``, ``module.z_scale`` (a module with an ``input_size``
+    and a readout ``w_out``). A readout already fitted (non-zero) under another normalisation no
+    longer fits its inputs: that is warned (:class:`DataWarning`), to fit again."""
     center = check_tensor("center", center, last=module.input_size, ndims=(1,))
     scale = check_tensor("scale", scale, last=module.input_size, ndims=(1,))
     if not bool((scale > 0).all()):
         raise ConfigError(f"scale must be > 0, got {scale.tolist()}", field="scale")
+    tiny = torch.nonzero(scale < scale_floor(center)).flatten().tolist()
+    if tiny:
+        i = tiny[0]
+        raise ConfigError(f"scale[{i}] is {float(scale[i]):.3g}, below {MIN_INPUT_SCALE:g} x max(1, |center|): an input "
+                          f"that barely moved in the data, whose first move (z - center) / scale would be blown up; "
+                          f"set_input_normalisation_from(Z) holds such an input's scale, or give it its range",
+                          field="scale")
+    changed = not (torch.equal(module.z_center, center.to(module.z_center)) and torch.equal(module.z_scale, scale.to(module.z_scale)))
+    if changed and bool(module.w_out.any()):
+        warnings.warn("the readout was fitted under the previous input normalisation and no longer fits the inputs: "
+                      "fit it again", DataWarning, stacklevel=3)
     module.z_center.copy_(center)
     module.z_scale.copy_(scale)
+
+
+@torch.no_grad()
+def set_input_normalisation_from(module, Z) -> list[int]:
+    """Normalise by the data ``Z (..., n_in)``: ``center`` its mean, ``scale`` its standard deviation
+    over every row; an input whose deviation is below :func:`scale_floor` (it did not move in the
+    data) gets ``max(1, |center|)`` instead, with a :class:`DataWarning`: the readout learns nothing
+    of it from ``Z``, and online learning only once it moves. Returns those inputs' indices."""
+    Z = check_tensor("Z", Z, last=module.input_size)
+    flat = Z.reshape(-1, module.input_size)
+    if flat.shape[0] < 2:
+        raise ShapeError(f"Z must have at least 2 rows to take a standard deviation from, got shape {tuple(Z.shape)}")
+    center, std = flat.mean(0), flat.std(0)
+    still = std < scale_floor(center)
+    held = torch.nonzero(still).flatten().tolist()
+    if held:
+        warnings.warn(f"input{'s' if len(held) > 1 else ''} {', '.join(map(str, held))} did not move in the data "
+                      f"(std {', '.join(f'{float(std[i]):.2g}' for i in held)}): scale held at max(1, |center|); "
+                      f"the readout learns nothing of {'them' if len(held) > 1 else 'it'} from these data",
+                      DataWarning, stacklevel=3)
+    set_input_normalisation(module, center, torch.where(still, center.abs().clamp_min(1.0), std))
+    return held

@@ -47,9 +47,12 @@ Nothing stops the loop: when a step yields no plan (the QP is infeasible,
 inaccurate or fails, the linearisation is not finite, or the measurement is
 not finite) the controller applies the shifted previous plan while it lasts
 (``N - 1`` steps), then the ``fallback`` controller (for the compensated
-controller: the nominal one), then a zero input clipped into the bounds. The
-events are counted in ``stats`` (``solver_failures``, ``fallbacks``,
-``fallback_controller``, ``nonfinite_measurements``) and logged as warnings.
+controller: the nominal one), then the step's input reference (``u_ref``, zero
+without one) clipped into the bounds. The events are counted in ``stats``
+(``solver_failures``, ``fallbacks``, ``fallback_controller``,
+``nonfinite_measurements``); the first :data:`WARNINGS_PER_RUN` of a run are
+logged as warnings, the rest at DEBUG level (a failing QP would otherwise
+write a line every step).
 A failure in a later SQP iteration keeps the earlier iteration's plan.
 """
 from __future__ import annotations
@@ -70,6 +73,9 @@ from .qp.kernels import plan_change
 from .qp.protocol import check_input_trajectory, plan_bounds
 
 log = logging.getLogger(__name__)
+
+#: Warnings a controller logs per run (from :meth:`MPCController.reset`); later events go to DEBUG.
+WARNINGS_PER_RUN = 5
 
 
 def stage_arrays(lin: Linearization) -> tuple:
@@ -286,6 +292,7 @@ class MPCController:
         self.u_last = self.input_reference_at(0)                            # the input applied last
         self._u_ref_loaded: int | None = None                               # the step whose window the QP holds
         self.stats = ControllerStats()
+        self._warnings = 0
         if self.fallback is not None and hasattr(self.fallback, "reset"):
             self.fallback.reset()
 
@@ -432,10 +439,20 @@ class MPCController:
                 part = None
         except SolverFailure as err:
             self.stats.preparation_failures += 1
-            log.warning("%s, step %d: preparation failed (%s); the step will linearise at its measurement", self.name, self.k, err)
+            self._warn("%s, step %d: preparation failed (%s); the step will linearise at its measurement", self.name, self.k, err)
             return False
         self.prepared = Prepared(self.k, part, lin, offsets)
         return True
+
+    def _warn(self, fmt: str, *args) -> None:
+        """Log a step's event: a warning for the first :data:`WARNINGS_PER_RUN` of the run, then DEBUG."""
+        self._warnings += 1
+        if self._warnings < WARNINGS_PER_RUN:
+            log.warning(fmt, *args)
+        elif self._warnings == WARNINGS_PER_RUN:
+            log.warning(fmt + " (further events of this run are logged at DEBUG level; counted in its stats)", *args)
+        else:
+            log.debug(fmt, *args)
 
     def _safe_input(self, x: torch.Tensor) -> torch.Tensor:
         """The input reference of this step (zero by default), clipped into the input bounds."""
@@ -443,20 +460,20 @@ class MPCController:
 
     def _fall_back(self, x: torch.Tensor, why: str) -> torch.Tensor:
         """No new plan this step: the shifted previous plan while it lasts, then the fallback
-        controller (if it can use ``x``), then a zero input clipped into the bounds."""
+        controller (if it can use ``x``), then the step's input reference clipped into the bounds."""
         self.stats.fallbacks += 1
         self.streak += 1
         if self.streak < self.N:
-            log.warning("%s, step %d: %s; applying the shifted previous plan", self.name, self.k, why)
+            self._warn("%s, step %d: %s; applying the shifted previous plan", self.name, self.k, why)
             self.plan, self.states = self._shifted()
             return self.plan[0].clone()
         self.plan.zero_()
         self.states = None
         if self.fallback is not None and bool(torch.isfinite(x).all()):
-            log.warning("%s, step %d: %s; no plan left, applying the fallback controller", self.name, self.k, why)
+            self._warn("%s, step %d: %s; no plan left, applying the fallback controller", self.name, self.k, why)
             self.stats.fallback_controller += 1
             return torch.as_tensor(self.fallback(x), dtype=torch.float64).reshape(self.model.n_u)
-        log.warning("%s, step %d: %s; no plan left, applying the safe input", self.name, self.k, why)
+        self._warn("%s, step %d: %s; no plan left, applying the safe input", self.name, self.k, why)
         return self._safe_input(x)
 
     def __call__(self, x) -> torch.Tensor:
@@ -523,7 +540,7 @@ class MPCController:
                 self.stats.solver_failures += 1
                 if iters == 1:
                     return self._fall_back(x, str(err)), iters
-                log.warning("%s, step %d: %s in SQP iteration %d; keeping iteration %d", self.name, self.k, err, iters, iters - 1)
+                self._warn("%s, step %d: %s in SQP iteration %d; keeping iteration %d", self.name, self.k, err, iters, iters - 1)
                 break
             done = iters == self.sqp_iters or (
                 (self.sqp_tol > 0 or self.sqp_rel_tol > 0) and self._settled(U_new, U))

@@ -1,4 +1,6 @@
 """ESN against independent references: lstsq ridge, dense eigenvalues, the Woodbury identity."""
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -717,3 +719,36 @@ def test_fast_units_step_with_leak_rate_one_beside_the_others():
     for bad in (1.0, -0.1, "half"):
         with pytest.raises(ConfigError, match="fast_units must be"):
             make(40, fast_units=bad)
+
+
+def test_an_input_that_did_not_move_is_held_not_blown_up():
+    """A constant input's std is rounding: refused as a scale, held at max(1, |center|) from data."""
+    from esn_torch import DataWarning
+    z, y = lti_data(80)
+    z = torch.cat([z, torch.full((80, 1), 3.7, dtype=f64) + 1e-15 * torch.randn(80, 1, dtype=f64)], 1)
+    esn = ESN(3, 2, 20, dtype=f64)
+    with pytest.raises(ConfigError, match=r"scale\[2\] is .*barely moved.*set_input_normalisation_from"):
+        esn.set_input_normalisation(z.mean(0), z.std(0))
+    with pytest.warns(DataWarning, match="input 2 did not move"):
+        held = esn.set_input_normalisation_from(z)
+    assert held == [2]
+    torch.testing.assert_close(esn.z_scale, torch.cat([z[:, :2].std(0), torch.tensor([3.7], dtype=f64)]))
+    torch.testing.assert_close(esn.z_center, z.mean(0))
+    esn.fit(z, y)
+    # its first move changes the prediction by an amount of its own size, not by 1 / 1e-15
+    moved = z.clone()
+    moved[:, 2] += 0.1
+    assert float((esn(moved)[0] - esn(z)[0]).abs().max()) < 1.0
+
+
+def test_a_new_normalisation_after_a_fit_is_warned():
+    from esn_torch import DataWarning
+    z, y = lti_data(60)
+    esn = ESN(2, 2, 20, dtype=f64)
+    esn.set_input_normalisation_from(z)
+    esn.fit(z, y)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        esn.set_input_normalisation(esn.z_center.clone(), esn.z_scale.clone())      # the same: nothing said
+    with pytest.warns(DataWarning, match="fit it again"):
+        esn.set_input_normalisation(z.mean(0) + 1.0, z.std(0))

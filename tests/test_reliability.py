@@ -93,6 +93,10 @@ def test_fallback_chain_shifted_plan_then_nominal_then_safe_input(fitted, monkey
     with caplog.at_level("WARNING", logger="mpc.controller"):
         used = [ctrl(x) for _ in range(ctrl.N + 2)]
     assert "compensated, step 1: " in caplog.text and "applying the shifted previous plan" in caplog.text
+    # one line a step only at first
+    from mpc.controller import WARNINGS_PER_RUN
+    warned = [r for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == WARNINGS_PER_RUN < ctrl.N + 2 and "further events" in warned[-1].getMessage()
     for i in range(ctrl.N - 1):                                          # the shifted plan while it lasts
         torch.testing.assert_close(used[i], plan[i + 1])
     assert ctrl.stats.fallback_controller == 3                         # then the nominal controller

@@ -292,7 +292,7 @@ def build_residual(cfg: ExperimentConfig, sc: Scenario, Z):
                               dtype=torch.float64)
     else:
         learner = ESN.from_config(sc.n_z, sc.n_d, esn_config(cfg, sc), dtype=torch.float64)
-    learner.set_input_normalisation(Z.mean(0), Z.std(0).clamp_min(MIN_INPUT_STD))
+    learner.set_input_normalisation_from(Z)
     return learner
 
 

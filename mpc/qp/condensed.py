@@ -51,6 +51,17 @@ except ImportError:                                                        # pra
 
 #: DAQP's exit flags that carry a solution: optimal, optimal with soft constraints violated.
 _SOLVED = (1, 2)
+#: What DAQP's failure flags mean (its ``constants.h``), for the messages.
+_FLAGS = {-1: "infeasible", -2: "the active-set method cycled", -3: "unbounded below", -4: "iteration limit reached",
+          -5: "not convex (the Hessian is not positive definite)", -6: "initial working set overdetermined",
+          -7: "time limit reached", -8: "not supported"}
+
+
+def _flag(flag: int) -> str:
+    """``"exit flag -4, iteration limit reached"``."""
+    return f"exit flag {flag}" + (f", {_FLAGS[flag]}" if flag in _FLAGS else "")
+
+
 #: DAQP's flag for a soft constraint row.
 _SOFT = 8
 #: What DAQP reads as an infinite bound.
@@ -234,13 +245,13 @@ class CondensedQP:
         else:
             flag = self.model.update(H=self.P, f=q, A=self.A_soft if self.nS else None, bupper=upper, blower=lower)
             if flag < 0:
-                raise SolverFailure(f"DAQP could not take the QP data (exit flag {flag})")
+                raise SolverFailure(f"DAQP could not take the QP data ({_flag(flag)})")
         v, _, flag, _ = self.model.solve()
         elapsed = time.perf_counter() - t0
         if flag not in _SOLVED:
             self.started = False                                            # start the next solve afresh
             hint = ": the hard state bounds cannot be kept from this state" if flag == -1 and self.hard else ""
-            raise SolverFailure(f"DAQP returned exit flag {flag}{hint}")
+            raise SolverFailure(f"DAQP returned {_flag(flag)}{hint}")
         U = np.asarray(v, dtype=np.float64).reshape(self.N, self.n_u)
         check_plan(U, self._bounds, "DAQP")
         X = np.empty((self.N + 1, self.n_x))
@@ -258,7 +269,7 @@ class CondensedQP:
         m.settings = self.options
         flag, _ = m.setup(self.P, q, self.A_soft, upper, lower, self.sense)
         if flag < 0:
-            raise SolverFailure(f"DAQP setup failed (exit flag {flag})")
+            raise SolverFailure(f"DAQP setup failed ({_flag(flag)})")
         if self.nS and not self.hard:
             l1, l2 = float(self.settings.slack_l1), float(self.settings.slack_l2)
             n = self.nU + self.nS
