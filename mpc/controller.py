@@ -182,6 +182,14 @@ class MPCController:
         for what, tol in (("sqp_tol", sqp_tol), ("sqp_rel_tol", sqp_rel_tol)):
             if isinstance(tol, bool) or not (isinstance(tol, (int, float)) and np.isfinite(tol) and tol >= 0):
                 raise ConfigError(f"{what} must be a finite number >= 0, got {tol!r}", field=what)
+        if not isinstance(model, DynamicsModel):
+            raise ConfigError(f"model must be a mpc.models.DynamicsModel (LinearModel(A, B, c) for matrices, as tensors), "
+                              f"got {type(model).__name__}", field="model")
+        if isinstance(model, LinearModel) and model.A.dtype != torch.float64:
+            raise ConfigError(f"the controller plans in float64; the model's A, B and c are {model.A.dtype}: "
+                              "LinearModel(A.double(), B.double(), c.double())", field="model")
+        if not isinstance(settings, MPCSettings):
+            raise ConfigError(f"settings must be a mpc.MPCSettings, got {type(settings).__name__}", field="settings")
         self.model, self.settings, self.sqp_tol = model, settings, float(sqp_tol)
         self.name = type(model).__name__ if name is None else str(name)
         self.sqp_iters = 1 if isinstance(model, LinearModel) else sqp_iters
@@ -251,8 +259,8 @@ class MPCController:
         #: each input's range, the unit of ``sqp_rel_tol`` (1 where an input lacks a bound)
         self.input_range = np.where(np.isfinite(span) & (span > 0), span, 1.0)
         ref = np.asarray(reference, dtype=float)
-        if ref.shape[-1] != model.n_x or ref.ndim not in (1, 2):
-            raise ShapeError(f"reference must be ({model.n_x},) or (T, {model.n_x}), got {ref.shape}")
+        if ref.ndim not in (1, 2) or ref.shape[-1] != model.n_x or (ref.ndim == 2 and len(ref) == 0):
+            raise ShapeError(f"reference must be ({model.n_x},) or (T, {model.n_x}) with T >= 1, got {ref.shape}")
         if not np.all(np.isfinite(ref)):
             bad = np.argwhere(~np.isfinite(ref))[0].tolist()
             raise ShapeError(f"reference must be finite, got {ref[tuple(bad)]} at index {tuple(bad)}")
@@ -483,8 +491,10 @@ class MPCController:
         if self.dither is not None:
             d = torch.as_tensor(self.dither(self.k - 1), dtype=u.dtype).reshape(u.shape)
             u = self._clip(u + d)
-        self.u_last = as_array(u).copy()
-        return u
+        a = as_array(u).copy()
+        np.clip(a, self.bounds.lo, self.bounds.hi, out=a)                  # a solver's rounding past a bound
+        self.u_last = a
+        return torch.from_numpy(a.copy()).to(u.dtype)
 
     def _clip(self, u: torch.Tensor) -> torch.Tensor:
         """``u`` clipped into the input bounds (a non-finite bound does not bind)."""

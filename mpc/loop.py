@@ -284,6 +284,10 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
         warnings.warn(f"the reference trajectory has {len(controller.reference)} rows for a run of {steps} steps: "
                       f"from step {len(controller.reference) - 1} on it is held at its last row", UserWarning,
                       stacklevel=2)
+    u_traj = getattr(controller, "input_reference", None)
+    if u_traj is not None and len(u_traj) < steps:
+        warnings.warn(f"the input reference trajectory has {len(u_traj)} rows for a run of {steps} steps: "
+                      f"from step {len(u_traj) - 1} on it is held at its last row", UserWarning, stacklevel=2)
     w = controller.qp.weights
     u_refs = getattr(controller, "input_reference_at", lambda k: w.u_ref)   # the input R charges against at k
     ahead = controller.prepare_ahead

@@ -208,14 +208,16 @@ class _Truncating(SpringDamper):
 def test_a_plant_whose_step_has_the_wrong_shape_is_named_when_the_scenario_is_made_and_in_the_loop():
     sc = physical()
     with pytest.raises(ShapeError, match=r"scenario 'physical': _Truncating.stage\(x, u\) must return the next "
-                                         r"state, a tensor of shape \(2,\), got shape \(1,\)$"):
+                                         r"state, a tensor of shape \(2,\) and dtype torch.float64 \(that of x\), "
+                                         r"got shape \(1,\), torch.float64$"):
         replace(sc, plant=_Truncating())
     late = _Truncating()
     late.bad_from = 3                                                   # passes the scenario's one-step probe
     made = replace(sc, plant=late, steps=6)
     ctrl = MPCController(made.nominal, made.settings, made.reference)
     with pytest.raises(ShapeError, match=r"_Truncating.stage\(x, u\) must return the next state, a tensor of "
-                                         r"shape \(2,\), got shape \(1,\)$"):
+                                         r"shape \(2,\) and dtype torch.float64 \(that of x\), got shape \(1,\), "
+                                         r"torch.float64$"):
         run_closed_loop(made.plant, ctrl, made.x0, 6)
 
 
@@ -245,11 +247,12 @@ def test_a_model_of_the_wrong_shape_is_named_when_a_controller_linearises_it():
     sc = physical()
     ctrl = MPCController(_Short(), sc.settings, sc.reference)           # as the oracle plans with the plant
     with pytest.raises(ShapeError, match=r"_Short.stage\(x, u\) must return the next state, a tensor of shape "
-                                         r"\(2,\), got shape \(1,\)$"):
+                                         r"\(2,\) and dtype torch.float64 \(that of x\), got shape \(1,\), "
+                                         r"torch.float64$"):
         ctrl(torch.as_tensor(sc.x0, dtype=torch.float64))
     ctrl = MPCController(_Numpy(), sc.settings, sc.reference)           # numpy out: its next stage gets numpy
     with pytest.raises(ShapeError, match=r"_Numpy.stage\(x, u\) must return the next state, a tensor of shape "
-                                         r"\(2,\), got ndarray$"):
+                                         r"\(2,\) and dtype torch.float64 \(that of x\), got ndarray$"):
         ctrl(torch.as_tensor(sc.x0, dtype=torch.float64))
 
 

@@ -309,3 +309,41 @@ def test_an_input_reference_trajectory_holds_a_moving_set_point_without_offset()
         MPCController(lin, settings, ref, input_reference=np.where(np.arange(10) == 3, 6.0, 1.0)[:, None])
     with pytest.raises(ShapeError, match=r"input_reference must be finite, got nan at index \(2, 0\)"):
         MPCController(lin, settings, ref, input_reference=np.where(np.arange(10) == 2, np.nan, 1.0)[:, None])
+
+
+def test_what_a_new_user_gets_wrong_first_is_named_in_one_line():
+    """A model of matrices, a float32 model, an empty reference, u_ref outside the bounds, a mixed
+    float32 residual, a numpy f: each refused before any step, naming what was expected."""
+    from mpc.experiment.plants import SpringDamper
+    from mpc.models import linearize_at
+    nom = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    s = MPCSettings(horizon=5, Q=np.eye(2), R=np.eye(1) * 0.1, u_min=-1, u_max=1)
+    with pytest.raises(ConfigError, match="model must be a mpc.models.DynamicsModel .*got tuple"):
+        MPCController((nom.A, nom.B), s, reference=np.zeros(2))
+    with pytest.raises(ConfigError, match="plans in float64.*torch.float32"):
+        MPCController(LinearModel(nom.A.float(), nom.B.float()), s, reference=np.zeros(2))
+    with pytest.raises(ShapeError, match="share one floating dtype"):
+        LinearModel(nom.A.float(), nom.B)
+    with pytest.raises(ShapeError, match=r"with T >= 1, got \(0, 2\)"):
+        MPCController(nom, s, reference=np.zeros((0, 2)))
+    with pytest.raises(ConfigError, match=r"u_ref \[5.0\] lies outside the input bounds"):
+        MPCSettings(horizon=5, Q=np.eye(2), R=np.eye(1), u_min=-1, u_max=1, u_ref=[5.0])
+    with pytest.raises(ShapeError, match="the nominal model is torch.float64, the residual torch.float32"):
+        CompensatedModel(nom, ESN(3, 2, 10, dtype=torch.float32), torch.eye(2, dtype=torch.float64),
+                         torch.eye(3, dtype=torch.float64))
+    with pytest.raises(ConfigError, match="nominal model must be a mpc.models.LinearModel"):
+        CompensatedModel(SpringDamper(), ESN(3, 2, 10, dtype=torch.float64), torch.eye(2, dtype=torch.float64),
+                         torch.eye(3, dtype=torch.float64))
+    with pytest.raises(ShapeError, match="must return a torch tensor .*got ndarray"):
+        linearize_at(lambda x, u: np.zeros(2), [0.0, 0.0], [0.0])
+
+
+def test_the_applied_input_keeps_its_bounds_exactly_and_a_short_input_reference_is_warned():
+    nom = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    s = MPCSettings(horizon=5, Q=np.eye(2), R=np.eye(1) * 0.1, u_min=-1, u_max=1)
+    ctrl = MPCController(nom, s, reference=np.zeros(2))
+    for _ in range(3):                                                   # saturated: the solver's rounding past 1
+        assert -1.0 <= float(ctrl(torch.tensor([50.0, 0.0], dtype=torch.float64))) <= 1.0
+    ctrl = MPCController(nom, s, reference=np.zeros(2), input_reference=np.zeros((2, 1)))
+    with pytest.warns(UserWarning, match="the input reference trajectory has 2 rows for a run of 10 steps"):
+        run_closed_loop(nom, ctrl, [1.0, 0.0], 10)

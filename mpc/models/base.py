@@ -56,10 +56,10 @@ def checked_stage(model: DynamicsModel, x: torch.Tensor, u: torch.Tensor) -> tor
     """``model.stage(x, u)`` for a model whose code may be a user's (the plant): its result must be
     the next state, a tensor shaped like ``x``, or a :class:`~mpc.errors.ShapeError` names the model."""
     out = model.stage(x, u)
-    if not isinstance(out, torch.Tensor) or out.shape != x.shape:
-        got = f"shape {tuple(out.shape)}" if isinstance(out, torch.Tensor) else type(out).__name__
+    if not isinstance(out, torch.Tensor) or out.shape != x.shape or out.dtype != x.dtype:
+        got = (f"shape {tuple(out.shape)}, {out.dtype}" if isinstance(out, torch.Tensor) else type(out).__name__)
         raise ShapeError(f"{type(model).__name__}.stage(x, u) must return the next state, a tensor of shape "
-                         f"{tuple(x.shape)}, got {got}")
+                         f"{tuple(x.shape)} and dtype {x.dtype} (that of x), got {got}")
     return out
 
 

@@ -11,6 +11,7 @@ from ..arrays import as_array, on_host
 from ..errors import ConfigError, ShapeError
 from ..smoothing import GAIN_PRIOR, LaggedSmoother, per_state_std
 from . import kernels
+from .linear import LinearModel
 from .trust import CheckedTrust, OneStepTrust, Trust
 
 
@@ -102,6 +103,13 @@ class LearnsResidual:
         """Check and set ``nominal``, ``n_x``, ``n_u``, ``B_n (n_x, n_out)``, ``B_z (n_in, n_x + n_u)``,
         ``B_n_pinv``, the guard's ``residual_bound`` ``(n_out,)`` (> 0, or ``None``) and a ``learner``
         of ``n_features`` features (or ``None``) and a ``trust`` rule (or ``None``), all in ``dtype``."""
+        if not isinstance(nominal, LinearModel):
+            raise ConfigError(f"the nominal model must be a mpc.models.LinearModel (x+ = A x + B u + c; "
+                              f"mpc.models.linearize_at makes one of a model of your own), got {type(nominal).__name__}",
+                              field="nominal")
+        if nominal.A.dtype != dtype:
+            raise ShapeError(f"the nominal model is {nominal.A.dtype}, the residual {dtype}: build both in one dtype "
+                             f"(ESN(..., dtype={nominal.A.dtype}))")
         self.nominal = nominal
         self.n_x, self.n_u = nominal.n_x, nominal.n_u
         self.B_n, self.B_z = (_matrix(name, M, dtype) for name, M in (("B_n", B_n), ("B_z", B_z)))

@@ -43,6 +43,8 @@ class LinearModel(DynamicsModel):
         if c.shape != (A.shape[0],):
             raise ShapeError(f"c must be ({A.shape[0]},), got {tuple(c.shape)}")
         for name, t in (("A", A), ("B", B), ("c", c)):
+            if not t.is_floating_point() or t.dtype != A.dtype:
+                raise ShapeError(f"A, B and c must share one floating dtype, got {A.dtype}, {B.dtype}, {c.dtype}")
             if not bool(torch.isfinite(t).all()):
                 raise NonFiniteError(f"{name} holds non-finite values")
         self.A, self.B, self.c = A, B, c
@@ -96,10 +98,14 @@ def linearize_at(f: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x_op, 
     if not (bool(torch.isfinite(x0).all()) and bool(torch.isfinite(u0).all())):
         raise NonFiniteError("x_op and u_op must be finite")
     try:
-        f0 = f(x0, u0).detach()
+        f0 = f(x0, u0)
     except (IndexError, RuntimeError, ValueError) as err:                  # the wrong number of states or inputs
         raise ShapeError(f"f(x_op, u_op) failed with x_op of {x0.shape[0]} states and u_op of {u0.shape[0]} "
                          f"inputs (do they match f?): {type(err).__name__}: {err}") from err
+    if not isinstance(f0, torch.Tensor):
+        raise ShapeError(f"f(x, u) must return a torch tensor (written in torch, so autograd gives its Jacobians), "
+                         f"got {type(f0).__name__}")
+    f0 = f0.detach()
     if f0.shape != x0.shape:
         raise ShapeError(f"f(x_op, u_op) must have the shape of x_op {tuple(x0.shape)}, got {tuple(f0.shape)}")
     Ac, Bc = torch.autograd.functional.jacobian(f, (x0, u0))

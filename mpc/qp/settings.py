@@ -139,6 +139,17 @@ class MPCSettings:
                 crossed = False
             if crossed:
                 raise ConfigError(f"{lo} {np.asarray(a, float)} exceeds {hi} {np.asarray(b, float)}", field=lo)
+        if self.u_ref is not None:                                          # the sizes come with the model
+            try:
+                ref = np.asarray(self.u_ref, float)
+                below = self.u_min is not None and bool(np.any(ref < np.asarray(self.u_min, float)))
+                above = self.u_max is not None and bool(np.any(ref > np.asarray(self.u_max, float)))
+            except (TypeError, ValueError):                                # checked against the sizes later
+                below = above = False
+            if below or above:
+                raise ConfigError(f"u_ref {ref.tolist()} lies outside the input bounds (u_min {self.u_min}, u_max "
+                                  f"{self.u_max}): R charges u - u_ref, so it would pull every input to a bound; give "
+                                  "the input that holds the reference, inside them", field="u_ref")
 
     def options(self) -> dict:
         """The solver options: for OSQP its accurate defaults, the time limit, then ``solver_options``."""
