@@ -26,7 +26,7 @@ from esn_torch import Start
 from mpc.errors import ConfigError, EsnMpcError
 from mpc.experiment.checkpoint import CheckpointError, load_checkpoint
 from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
-from mpc.experiment.config import ExperimentConfig, OneLineParser, TrainStates
+from mpc.experiment.config import ExperimentConfig, OneLineParser, TrainStates, int_arg
 from mpc.experiment.montecarlo import (
     MORE_VIOLATION,
     PROTOCOL_STATE,
@@ -50,10 +50,11 @@ from mpc.experiment.pipeline import (
     missing_yardstick,
     online_data,
     outside_bounds_line,
+    probe_changes,
     scenario_for,
     start_inputs,
 )
-from mpc.experiment.runs import RunDirError, latest_run, write_json
+from mpc.experiment.runs import RunDirError, RunLock, latest_run, write_json
 from mpc.experiment.tblog import EVALUATE_SUFFIX, RunLog, final_metrics
 from mpc.loop import TRUST_OFF
 
@@ -67,7 +68,7 @@ def build_parser() -> OneLineParser:
     p.add_argument("--online", action=argparse.BooleanOptionalAction, default=None,
                    help="online RLS updates of the readout (default: as trained)")
     p.add_argument("--forgetting", type=float, default=None, help="RLS forgetting factor (default: as trained)")
-    p.add_argument("--steps", type=int, default=None, help="closed-loop steps (default: as trained)")
+    p.add_argument("--steps", type=int_arg, default=None, help="closed-loop steps (default: as trained)")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier metrics.json of this run")
     p.add_argument("--fail-if-worse", action="store_true",
                    help="exit with code 3 when the compensated controller costs more than the nominal one (on the "
@@ -75,9 +76,9 @@ def build_parser() -> OneLineParser:
     p.add_argument("--test", action="store_true",
                    help="also evaluate on the scenario's unseen test states over --test-seeds (Monte Carlo); with "
                         "--gap: the gap from each test state too")
-    p.add_argument("--test-seeds", type=int, nargs="+", default=None,
+    p.add_argument("--test-seeds", type=int_arg, nargs="+", default=None,
                    help="with --test: ESN seeds of the test set, ints >= 0 (default: 0 1 2 3 4)")
-    p.add_argument("--workers", type=int, default=2, help="processes of the Monte Carlo runs (default: 2)")
+    p.add_argument("--workers", type=int_arg, default=2, help="processes of the Monte Carlo runs (default: 2)")
     p.add_argument("--gap", metavar="SCENARIO", default=None,
                    help="only run the nominal and the oracle controller of SCENARIO and print their costs "
                         "(how much there is to recover, before any training)")
@@ -97,6 +98,16 @@ def load_run(run_dir: Path):
     except ConfigError as err:
         raise CheckpointError(f"checkpoint config does not fit this version: {err}") from err
     sc = scenario_for(cfg)
+    probe = ck.get("extra", {}).get("scenario_probe")
+    if probe:
+        sizes, values = probe_changes(probe, sc)
+        if sizes:
+            raise CheckpointError(f"scenario {cfg.scenario!r} has changed since this run was trained ({'; '.join(sizes)}): "
+                                  "train it again")
+        if values:
+            warnings.warn(f"scenario {cfg.scenario!r} has changed since this run was trained (changed: "
+                          f"{', '.join(values)}): the model was fitted to the scenario as it was", ResultWarning,
+                          stacklevel=2)
     Z, Y, x0s = ck["data"]["Z"], ck["data"]["Y"], ck["data"].get("x0")
     esn = build_residual(cfg, sc, Z)
     fresh = {k: v.clone() for k, v in esn.state_dict().items() if torch.is_tensor(v)}   # the buffers (not the
@@ -178,6 +189,9 @@ def main(argv=None) -> int:
     bad = [s for s in ns.test_seeds if s < 0]
     if bad:
         return cli_config_error(PROG, ConfigError(f"--test-seeds must be ints >= 0, got {bad[0]}"))
+    twice = sorted({s for s in ns.test_seeds if ns.test_seeds.count(s) > 1})
+    if twice:                                                       # the same runs again: a spread of nothing
+        return cli_config_error(PROG, ConfigError(f"--test-seeds must differ, got {twice[0]} twice"))
     if ns.steps is not None and ns.steps < 1:                       # before the run is looked up
         return cli_config_error(PROG, ConfigError(f"--steps must be an int >= 1, got {ns.steps}"))
     if ns.forgetting is not None and not 0.0 < ns.forgetting <= 1.0:
@@ -197,22 +211,31 @@ def main(argv=None) -> int:
                                                       "evaluated with the noise it was trained with"))
         try:                                             # everything that can be refused, before any work
             run_dir = Path(ns.run_dir) if ns.run_dir else latest_run(Path(ns.runs_root))
+            if run_dir.exists() and not run_dir.is_dir():
+                raise RunDirError(f"--run-dir {run_dir} is a file, not a run directory")
             cfg, sc, esn, Z, Y, x0s, windows = load_run(run_dir)
             overrides = {k: v for k, v in (("online", ns.online), ("forgetting", ns.forgetting), ("steps", ns.steps))
                          if v is not None}
             if overrides:                                # a bad value is named before the run's state is
                 cfg = cfg.replace(**overrides)
                 sc = scenario_for(cfg)
+            if ns.test and not sc.test_x0:
+                raise ConfigError(f"--test runs the scenario's unseen test starts, and {sc.name!r} has none "
+                                  "(Scenario(test_x0=[...]) gives them)")
             if (run_dir / "metrics.json").exists() and not ns.overwrite:
                 raise RunDirError(f"{run_dir / 'metrics.json'} exists; pass --overwrite to replace it"
                                   + (" (this run's closed loops run again beside the test set, to the same figures: "
                                      "they start from the same seed)" if ns.test else ""))
+            lock = RunLock(run_dir).acquire()
         except EsnMpcError as err:
             return cli_config_error(PROG, err)
-        if not ns.test and _has_test(run_dir / "metrics.json"):
-            print(f"note: {run_dir / 'metrics.json'} held test-set results; this evaluation replaces it without "
-                  "them (--test runs them again)")
-        return run(cfg, sc, esn, Z, Y, x0s, run_dir, ns, windows)
+        with lock:
+            if not ns.test and _has_test(run_dir / "metrics.json"):
+                print(f"note: {run_dir / 'metrics.json'} held test-set results; this evaluation replaces it without "
+                      "them (--test runs them again)")
+            if not ns.test:
+                (run_dir / "test_set.png").unlink(missing_ok=True)         # of an earlier --test, no longer this run's
+            return run(cfg, sc, esn, Z, Y, x0s, run_dir, ns, windows)
 
 
 def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:

@@ -41,6 +41,7 @@ from mpc.experiment.pipeline import (
     online_data,
     outside_bounds_line,
     scenario_for,
+    scenario_probe,
     smoothing_windows,
     start_inputs,
 )
@@ -136,21 +137,26 @@ def main(argv=None) -> int:
             raise esn_torch.ConfigError(
                 f"train_fraction {cfg.fitting.train_fraction} of {sc.steps} steps leaves nothing after washout "
                 f"{cfg.fitting.washout} for the held-out check", field="train_fraction")
+        if cfg.train_states == "all" and not sc.train_x0:                  # silently x0 alone otherwise
+            raise esn_torch.ConfigError(f"--train-states all adds the scenario's training starts to x0, and "
+                                        f"{sc.name!r} has none (Scenario(train_x0=[...]) gives them)",
+                                        field="train_states")
         if ns.threads < 1:
             raise esn_torch.ConfigError(f"--threads must be an int >= 1, got {ns.threads}", field="threads")
         unused = [k for k in RESERVOIR_SETTINGS if k in cfg.changed()] if cfg.fitting.residual != Residual.ESN else []
         if unused:                                                         # silently ignored otherwise
             raise esn_torch.ConfigError(f"sets the ESN's reservoir, which the {Residual(cfg.fitting.residual).value!r} "
                                         "residual has none of: drop it, or learn with --residual esn", field=unused[0])
-        name = re.sub(r"[^0-9A-Za-z_.-]+", "_", cfg.scenario)
-        run_dir = new_run_dir(Path(ns.runs_root), f"{name}-s{cfg.seed}", ns.run_dir, ns.overwrite)
+        name = re.sub(r"[^0-9A-Za-z_.-]+", "_", sc.name)
+        run_dir, lock = new_run_dir(Path(ns.runs_root), f"{name}-s{cfg.seed}", ns.run_dir, ns.overwrite)
     except EsnMpcError as err:
         return cli_config_error(PROG, err)
-    outside = outside_bounds_line(sc)
-    if outside:
-        print(outside)
-    with limited_threads(ns.threads):
-        return train(cfg, sc, run_dir, Path(ns.runs_root), split)
+    with lock:
+        outside = outside_bounds_line(sc)
+        if outside:
+            print(outside)
+        with limited_threads(ns.threads):
+            return train(cfg, sc, run_dir, Path(ns.runs_root), split)
 
 
 def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
@@ -231,6 +237,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
         "ridge": esn.ridge,
         "ridge_cv": ridge_cv or None,
         "input_gains": gains,
+        "scenario_probe": scenario_probe(sc),
     }
     for k in ("train_rmse", "heldout_rmse", "residual_rms"):
         w.add_scalar(f"fit/{k}", summary[k], 0)
@@ -256,12 +263,9 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     scale = max([1.0] + [float(np.abs(np.asarray(t.x)).max()) for t in trajs])
     nothing = all(float(y.abs().max()) <= 1e-12 * scale for y in Ys)   # the nominal model is exact along the data
     if not nothing and heldout_zero < 0.1 * zero_rmse:                  # (nothing to learn: said below)
-        worse = (f", and a readout fitted on the steps before them predicts a settled state it had not seen (rmse "
-                 f"{heldout:.2g}, {100 * heldout / zero_rmse:.0f} % of the record's residual rms) where no residual is "
-                 "right" if heldout > heldout_zero else "")
-        print(f"note: the held-out steps barely move (their residual rms is {heldout_zero:.2g}, against {zero_rmse:.2g} "
-              f"over the record): the record settled before step {split}{worse}. So the held-out rmse says little "
-              "about the fit, which takes the whole record (--train-fraction)")
+        print(f"note: the record settled before step {split} (the held-out residual rms is {heldout_zero:.2g}, "
+              f"against {zero_rmse:.2g} over the whole record), so the held-out rmse says little; the fit takes the "
+              "whole record")
     elif not nothing and heldout > heldout_zero:
         more = "--train-fraction" + (", --train-states all" if len(trajs) == 1 and sc.train_x0 else "")
         held = ("the trust weights will have to hold the compensation back" if cfg.control.trust != TrustRule.OFF

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from mpc.errors import ConfigError, EsnMpcError
 from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
-from mpc.experiment.config import OneLineParser, add_config_args, parse_config
+from mpc.experiment.config import OneLineParser, add_config_args, int_arg, parse_config
 from mpc.experiment.pipeline import scenario_for
 from mpc.experiment.runs import make_dir
 from mpc.experiment.tblog import RunLog, flat_hparams
@@ -37,11 +37,11 @@ PROG = "tune.py"
 def build_parser() -> OneLineParser:
     p = OneLineParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_config_args(p)
-    p.add_argument("--trials", type=int, default=30, help="trials this process runs (default: 30)")
+    p.add_argument("--trials", type=int_arg, default=30, help="trials this process runs (default: 30)")
     p.add_argument("--objective", default="closed_loop", choices=OBJECTIVES,
                    help="closed_loop (simulation only: each trial is a set of closed-loop experiments) or offline "
                         "(held-out N-step prediction error of the recorded data) (default: closed_loop)")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="reservoir seeds each trial is scored on (default: 0 1 2)")
+    p.add_argument("--seeds", type=int_arg, nargs="+", default=[0, 1, 2], help="reservoir seeds each trial is scored on (default: 0 1 2)")
     p.add_argument("--storage", default=None,
                    help="Optuna storage URL (default: sqlite:///OUT_DIR/study.db); any URL Optuna accepts")
     p.add_argument("--study-name", default=None, help="study name (default: <scenario>-<objective>)")

@@ -66,6 +66,73 @@ def test_train_refuses_to_overwrite_a_run(trained):
     assert res.returncode == 2 and "exists and is not empty" in res.stderr and "Traceback" not in res.stderr
 
 
+def test_a_run_directory_is_held_by_one_process_and_overwrite_leaves_no_earlier_result(tmp_path):
+    """Another live process's lock refuses a second train; a dead one's is taken over; --overwrite
+    removes the files an earlier run wrote (a user's own file stays); results are world-readable
+    where the umask allows, as the figures are."""
+    from mpc.experiment.runs import RunDirError, new_run_dir
+    d = tmp_path / "run"
+    d.mkdir()
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (d / ".lock").write_text(f"{sleeper.pid}\n")
+        with pytest.raises(RunDirError, match=f"is in use by process {sleeper.pid}"):
+            new_run_dir(tmp_path, "x", str(d), overwrite=True)
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    for name in ("metrics.json", "test_set.png", "notes.txt"):
+        (d / name).write_text("old")
+    (d / "tb").mkdir()
+    path, lock = new_run_dir(tmp_path, "x", str(d), overwrite=True)     # the dead process's lock taken over
+    assert sorted(p.name for p in path.iterdir()) == [".lock", "notes.txt"]
+    with lock:
+        with pytest.raises(RunDirError, match="in use by process"):
+            _lock_in_child(path)
+    assert not (path / ".lock").exists()
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(RunDirError, match="is a file, not a directory"):
+        new_run_dir(tmp_path, "x", str(f), overwrite=False)
+    from mpc.experiment.runs import write_json
+    old = os.umask(0o022)
+    try:
+        write_json(tmp_path / "m.json", {"a": 1})
+    finally:
+        os.umask(old)
+    assert (tmp_path / "m.json").stat().st_mode & 0o777 == 0o644
+
+
+def _lock_in_child(path):
+    """Try the lock from another process: its refusal, raised here."""
+    from mpc.experiment.runs import RunDirError
+    code = f"from mpc.experiment.runs import RunLock; RunLock({str(path)!r}).acquire()"
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    if res.returncode:
+        raise RunDirError(res.stderr.strip().splitlines()[-1])
+
+
+@pytest.mark.slow
+def test_ctrl_c_ends_a_script_in_one_line(tmp_path):
+    import signal
+    import time
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), "--steps", "5000", "--run-dir", "runs/int"],
+                            cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))   # as from a terminal
+    deadline = time.time() + 120
+    while not (tmp_path / "runs" / "int" / ".lock").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(2)                                                        # into phase 1 (of 5000 steps)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and err.strip().splitlines()[-1] == "train.py: interrupted", err
+    assert "Traceback" not in err
+    assert not (tmp_path / "runs" / "int" / "checkpoint.pt").exists()
+    assert not (tmp_path / "runs" / "int" / ".lock").exists()
+
+
 BAD = [
     (["--leak-rate", "-1"], "--leak-rate must be"),
     (["--reservoir-size", "-1"], "--reservoir-size must be"),
@@ -512,6 +579,8 @@ def test_a_users_scenario_module_runs_through_both_scripts_and_the_test_set(tmp_
     # the same checkpoint against the runaway plant: every loop diverges, said so, exit code 1
     res = run("evaluate.py", "--overwrite", cwd=tmp_path, env={"TANK_RUNAWAY": "1"})
     assert res.returncode == 1 and "diverged" in res.stderr and "Traceback" not in res.stderr
+    changed = next(line for line in res.stderr.splitlines() if "has changed since this run was trained" in line)
+    assert "the nominal model's A" in changed and "the plant's step from x0)" in changed   # its rhs changed
     m = json.loads((tmp_path / "runs" / "tank" / "metrics.json").read_text())
     assert m["diverged"] and m["recovered_fraction"] is None
     for name in m["diverged"]:

@@ -38,10 +38,18 @@ class CheckpointError(EsnMpcError, RuntimeError):
     """A checkpoint that is missing, corrupted, truncated or of another version."""
 
 
+def _umask() -> int:
+    """The process's file-mode mask (read by setting it, then put back)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_umask())                                  # as open() would make it, not mkstemp's 0600
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()

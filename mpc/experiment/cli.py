@@ -11,7 +11,7 @@ from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from ..errors import ConfigError, EsnMpcError
-from .config import cli_message
+from .config import cli_message, int_arg
 
 #: BLAS and torch threads of the scripts by default. On a small machine numpy's and scipy's
 #: OpenBLAS threads keep spinning after each call and stall torch's small operations in the
@@ -21,7 +21,7 @@ DEFAULT_THREADS = 1
 
 
 def add_threads_arg(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--threads", type=int, default=DEFAULT_THREADS, metavar="N",
+    parser.add_argument("--threads", type=int_arg, default=DEFAULT_THREADS, metavar="N",
                         help=f"BLAS and torch threads (default: {DEFAULT_THREADS}; more helps only large "
                              "reservoirs' fits on an otherwise idle machine)")
 
@@ -53,10 +53,15 @@ def cli_config_error(prog: str, err: EsnMpcError) -> int:
 
 
 def run_main(prog: str, main, argv=None) -> int:
-    """Run ``main(argv)``; an :class:`~mpc.EsnMpcError` ends it with one line and exit code 1."""
+    """Run ``main(argv)``; an :class:`~mpc.EsnMpcError` ends it with one line and exit code 1, Ctrl-C
+    with one line and exit code 130 (what a run had not finished is not written: results are written
+    whole, at the end)."""
     one_line_warnings(prog)
     try:
         return main(argv)
     except EsnMpcError as err:                          # below any progress bar, not on its line
         tqdm.write(f"{prog}: error: {err}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        tqdm.write(f"{prog}: interrupted", file=sys.stderr)
+        return 130

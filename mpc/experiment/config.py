@@ -21,6 +21,7 @@ import argparse
 import difflib
 import json
 import math
+import re
 import sys
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
@@ -576,6 +577,14 @@ def parse_value(name: str, text: str):
     return value
 
 
+def int_arg(value: str) -> int:
+    """An argparse ``type`` for an int flag whose refusal reads as the settings' do."""
+    try:
+        return int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an int, got {value!r}") from None
+
+
 class OneLineParser(argparse.ArgumentParser):
     """An argument parser whose errors are one line (``prog: error: ...``) and exit code 2, and which
     takes flags only as spelt in full (``--worker`` is refused, not read as ``--workers``: a
@@ -592,8 +601,14 @@ class OneLineParser(argparse.ArgumentParser):
             near = [(t, difflib.get_close_matches(t, known, n=1, cutoff=0.75))
                     for t in typed if t not in known]                  # a known one came after "--"
             hints = [f"{m[0]}" if len(near) == 1 else f"{m[0]} (for {t})" for t, m in near if m]
-            if hints:
+            settings = {flag(name) for name, _ in _all_fields()} - set(known)
+            trained = [t for t in typed if t in settings]
+            if trained:                                                    # evaluate.py: the run holds them
+                message += (f"; {trained[0]} is a training setting, which {self.prog} reads from the run (set it "
+                            "with train.py)")
+            elif hints:
                 message += f"; did you mean {' and '.join(hints)}?"
+        message = re.sub(r"^argument (--[\w-]+)(?:/-\w)?: ", r"\1 ", message)   # "--steps must be an int, ..."
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
@@ -625,6 +640,10 @@ def config_from_args(ns: argparse.Namespace) -> ExperimentConfig:
     base: dict = {}
     if getattr(ns, "config", None):
         base = load_config_file(ns.config)
+        try:                                                           # named as the file's, not as a flag's
+            ExperimentConfig.from_dict(_nest(base))
+        except ConfigError as err:
+            raise ConfigError(f"--config {ns.config}: {err}", field="config") from None
     given = {}
     for name, _field in _all_fields():
         v = getattr(ns, name, None)

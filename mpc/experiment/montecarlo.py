@@ -21,6 +21,8 @@ import concurrent.futures as cf
 import functools
 import json
 import multiprocessing as mp
+import os
+import signal
 import warnings
 from dataclasses import dataclass
 
@@ -155,13 +157,20 @@ def jobs_for_test_set(cfg: ExperimentConfig, seeds, states=None, threads: int = 
     return jobs
 
 
+def _quiet_interrupt() -> None:
+    """A worker's Ctrl-C ends it at once and without a traceback: the parent, which gets the same
+    signal, says it in one line."""
+    signal.signal(signal.SIGINT, lambda *_: os._exit(130))
+
+
 def run_jobs(jobs: list[Job], executor: cf.Executor | None = None, max_workers: int | None = None,
              progress: bool = True) -> list[dict]:
     """Run ``jobs`` on ``executor`` (default: a spawned process pool), with a progress bar."""
     own = executor is None
     # "spawn", not fork: a process forked after torch has started its OpenMP
     # threads can deadlock on its first parallel op.
-    executor = executor or cf.ProcessPoolExecutor(max_workers=max_workers, mp_context=mp.get_context("spawn"))
+    executor = executor or cf.ProcessPoolExecutor(max_workers=max_workers, mp_context=mp.get_context("spawn"),
+                                                  initializer=_quiet_interrupt)
     try:
         futures = [executor.submit(run_job, j) for j in jobs]
         results = []

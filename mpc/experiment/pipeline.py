@@ -257,6 +257,31 @@ def residual_data(sc: Scenario, traj: Trajectory) -> tuple[torch.Tensor, torch.T
     return Z.contiguous(), (mu @ torch.linalg.pinv(sc.B_n).T).contiguous()
 
 
+@torch.no_grad()
+def scenario_probe(sc: Scenario) -> dict:
+    """What a trained run's checkpoint keeps of its scenario, to tell whether the scenario has changed
+    since (:func:`probe_changes`): the sizes, the nominal model, ``B_n``, ``B_z``, ``dt`` and the
+    plant's step from ``x0`` under the rest input (which moves where the plant's code or parameters do)."""
+    x0 = torch.as_tensor(sc.x0, dtype=torch.float64)
+    u = torch.as_tensor(sc.u_rest, dtype=torch.float64)
+    return {"n_x": sc.plant.n_x, "n_u": sc.plant.n_u, "n_z": sc.n_z, "n_d": sc.n_d, "dt": float(sc.dt),
+            "nominal_A": sc.nominal.A.tolist(), "nominal_B": sc.nominal.B.tolist(), "nominal_c": sc.nominal.c.tolist(),
+            "B_n": sc.B_n.tolist(), "B_z": sc.B_z.tolist(), "plant_step": sc.plant.stage(x0, u).tolist()}
+
+
+def probe_changes(stored: dict, sc: Scenario) -> tuple[list[str], list[str]]:
+    """``(sizes, values)``: what differs between a stored :func:`scenario_probe` and ``sc`` now, as
+    short phrases; the sizes make the stored network unusable, the values make it another problem."""
+    now = scenario_probe(sc)
+    sizes = [f"{k} {stored[k]} then, {now[k]} now" for k in ("n_x", "n_u", "n_z", "n_d") if stored.get(k, now[k]) != now[k]]
+    names = {"nominal_A": "the nominal model's A", "nominal_B": "its B", "nominal_c": "its c", "B_n": "B_n", "B_z": "B_z",
+             "dt": "dt", "plant_step": "the plant's step from x0"}
+    values = [] if sizes else [
+        names[k] for k in names if k in stored
+        and not np.allclose(np.asarray(stored[k], float), np.asarray(now[k], float), rtol=1e-9, atol=1e-12)]
+    return sizes, values
+
+
 def first_states(trajs) -> list[np.ndarray]:
     """The first measured state of each trajectory: where a warm-started reservoir settles."""
     return [np.asarray(seen_states(t)[0], dtype=float) for t in trajs]
