@@ -347,3 +347,16 @@ def test_the_applied_input_keeps_its_bounds_exactly_and_a_short_input_reference_
     ctrl = MPCController(nom, s, reference=np.zeros(2), input_reference=np.zeros((2, 1)))
     with pytest.warns(UserWarning, match="the input reference trajectory has 2 rows for a run of 10 steps"):
         run_closed_loop(nom, ctrl, [1.0, 0.0], 10)
+
+
+def test_a_compensated_model_that_cannot_compensate_is_warned():
+    """An unfitted readout with nothing to learn it is the nominal model in disguise."""
+    from esn_torch import DataWarning
+    nom = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    I2, I3 = torch.eye(2, dtype=torch.float64), torch.eye(3, dtype=torch.float64)
+    with pytest.warns(DataWarning, match="readout is zero .* this model is the nominal one"):
+        CompensatedModel(nom, ESN(3, 2, 10, dtype=torch.float64), I2, I3)
+    esn = ESN(3, 2, 10, dtype=torch.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DataWarning)
+        CompensatedModel(nom, esn, I2, I3, learner=esn.make_rls())          # learning from scratch online

@@ -19,6 +19,7 @@ and record what the Jacobians need in a :class:`Stages`.
 """
 from __future__ import annotations
 
+import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -26,7 +27,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from esn_torch import ESN, RLS, Start
+from esn_torch import ESN, RLS, DataWarning, Start
 from esn_torch import kernels as esn_kernels
 
 from ..arrays import on_host
@@ -488,6 +489,9 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         dt = esn.dtype
         self._set_residual(nominal, B_n, B_z, residual_bound, learner, n_in=esn.input_size, n_out=esn.output_size,
                            n_features=esn.n_features, dtype=dt, trust=trust)
+        if learner is None and not bool(esn.w_out.any()):
+            warnings.warn("the ESN's readout is zero (not fitted) and no learner updates it: this model is the nominal "
+                          "one; fit it (esn.fit) or give it a learner (esn.make_rls(stats))", DataWarning, stacklevel=2)
         if input_gain_floor is not None and not (isinstance(input_gain_floor, (int, float))
                                                  and not isinstance(input_gain_floor, bool)
                                                  and 0.0 <= input_gain_floor < float("inf")):
