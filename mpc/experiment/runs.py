@@ -28,7 +28,7 @@ LOCK = ".lock"
 class RunLock:
     """A run directory held by this process while it writes there: ``.lock`` made exclusively, with
     the pid in it. One held by a live process is a :class:`RunDirError`; one a dead process left
-    (killed) is taken over. A context manager; :meth:`RunLock.release` removes it."""
+    (killed) is taken over. A context manager; ``release()`` removes it."""
 
     def __init__(self, run_dir: Path) -> None:
         self.path, self.held = Path(run_dir) / LOCK, False
