@@ -62,7 +62,8 @@ PROG = "evaluate.py"
 
 
 def build_parser() -> OneLineParser:
-    p = OneLineParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                      reads_run=True)
     p.add_argument("--run-dir", default=None, help="run directory of train.py (default: the latest)")
     p.add_argument("--runs-root", default="runs", help="folder holding the LATEST marker")
     p.add_argument("--online", action=argparse.BooleanOptionalAction, default=None,
@@ -109,7 +110,7 @@ def load_run(run_dir: Path):
                           f"{', '.join(values)}): the model was fitted to the scenario as it was", ResultWarning,
                           stacklevel=2)
     Z, Y, x0s = ck["data"]["Z"], ck["data"]["Y"], ck["data"].get("x0")
-    esn = build_residual(cfg, sc, Z)
+    esn = build_residual(cfg, sc, Z, quiet=True)          # its normalisation comes from the checkpoint
     fresh = {k: v.clone() for k, v in esn.state_dict().items() if torch.is_tensor(v)}   # the buffers (not the
     stored = ck["esn_state"]                                                           # settings beside them)
     tensors = {k for k, v in stored.items() if torch.is_tensor(v)}
@@ -209,10 +210,13 @@ def main(argv=None) -> int:
         if ns.measurement_noise is not None:
             return cli_config_error(PROG, ConfigError("--measurement-noise goes with --gap: a trained run is "
                                                       "evaluated with the noise it was trained with"))
+        lock = None
         try:                                             # everything that can be refused, before any work
             run_dir = Path(ns.run_dir) if ns.run_dir else latest_run(Path(ns.runs_root))
             if run_dir.exists() and not run_dir.is_dir():
                 raise RunDirError(f"--run-dir {run_dir} is a file, not a run directory")
+            if run_dir.is_dir():                         # held before the run is read: no writer beside it
+                lock = RunLock(run_dir).acquire()
             cfg, sc, esn, Z, Y, x0s, windows = load_run(run_dir)
             overrides = {k: v for k, v in (("online", ns.online), ("forgetting", ns.forgetting), ("steps", ns.steps))
                          if v is not None}
@@ -226,15 +230,14 @@ def main(argv=None) -> int:
                 raise RunDirError(f"{run_dir / 'metrics.json'} exists; pass --overwrite to replace it"
                                   + (" (this run's closed loops run again beside the test set, to the same figures: "
                                      "they start from the same seed)" if ns.test else ""))
-            lock = RunLock(run_dir).acquire()
         except EsnMpcError as err:
+            if lock is not None:
+                lock.release()
             return cli_config_error(PROG, err)
         with lock:
             if not ns.test and _has_test(run_dir / "metrics.json"):
                 print(f"note: {run_dir / 'metrics.json'} held test-set results; this evaluation replaces it without "
                       "them (--test runs them again)")
-            if not ns.test:
-                (run_dir / "test_set.png").unlink(missing_ok=True)         # of an earlier --test, no longer this run's
             return run(cfg, sc, esn, Z, Y, x0s, run_dir, ns, windows)
 
 
@@ -287,6 +290,8 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
             if s["recovered_fraction_mean"] is not None:
                 log.writer("test/compensated").add_scalar("test/recovered_fraction", s["recovered_fraction_mean"], i)
     write_json(run_dir / "metrics.json", metrics)
+    if not ns.test:
+        (run_dir / "test_set.png").unlink(missing_ok=True)                 # an earlier --test's, not this run's
 
     fig = plotting.fig4(ev.trajectories, sc.dt, sc.state_names, sc.input_names,
                         title=f"{cfg.scenario}: closed loop on the true plant (Fig. 4)",

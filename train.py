@@ -132,6 +132,9 @@ def main(argv=None) -> int:
     try:                                                 # everything that can be refused, before any work
         sc = scenario_for(cfg)
         esn_config(cfg, sc)
+        if sc.steps < 2:
+            raise esn_torch.ConfigError(f"steps must be >= 2 for a fit (phase 1's record), got {sc.steps}",
+                                        field="steps")
         split = int(round(cfg.fitting.train_fraction * sc.steps))
         if split <= cfg.fitting.washout:
             raise esn_torch.ConfigError(

@@ -872,3 +872,17 @@ def test_a_scenarios_input_reference_reaches_every_controller_and_is_checked():
     with pytest.raises(ConfigError, match=r"scenario 'physical': input_reference 99.0 at index \(0, 0\) lies outside "
                                           r"the input bounds"):
         replace(base, input_reference=np.array([[99.0]]))
+
+
+def test_the_scenario_probe_sees_a_changed_plant_and_not_a_switching_plant_left_switched():
+    from mpc.experiment.pipeline import probe_changes, scenario_probe
+    from mpc.experiment.scenarios import get_scenario
+    sc = replace(get_scenario("drift"), x0=np.array([1.0, 0.5]))
+    stored = scenario_probe(sc)
+    sc.plant.at_step(200)                                              # as phase 1 leaves it: after the change
+    assert probe_changes(stored, sc) == ([], [])
+    other = replace(sc, plant=SpringDamper(1.0, 12.0, 0.5, k3=0.05, fc=2.0, v_c=0.1, dt=0.1, substeps=10))
+    assert probe_changes(stored, other) == ([], ["the plant's step from x0"])
+    bigger = replace(get_scenario("two_mass"))
+    sizes, _ = probe_changes(stored, bigger)
+    assert sizes and sizes[0] == "n_x 2 then, 4 now"

@@ -354,7 +354,7 @@ def test_a_compensated_model_that_cannot_compensate_is_warned():
     from esn_torch import DataWarning
     nom = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
     I2, I3 = torch.eye(2, dtype=torch.float64), torch.eye(3, dtype=torch.float64)
-    with pytest.warns(DataWarning, match="readout is zero .* this model is the nominal one"):
+    with pytest.warns(DataWarning, match="readout is zero .* this model plans as the nominal one"):
         CompensatedModel(nom, ESN(3, 2, 10, dtype=torch.float64), I2, I3)
     esn = ESN(3, 2, 10, dtype=torch.float64)
     with warnings.catch_warnings():

@@ -67,34 +67,36 @@ def test_train_refuses_to_overwrite_a_run(trained):
 
 
 def test_a_run_directory_is_held_by_one_process_and_overwrite_leaves_no_earlier_result(tmp_path):
-    """Another live process's lock refuses a second train; a dead one's is taken over; --overwrite
-    removes the files an earlier run wrote (a user's own file stays); results are world-readable
-    where the umask allows, as the figures are."""
-    from mpc.experiment.runs import RunDirError, new_run_dir
+    """Another process holding the run directory refuses a second writer; a lock dies with its
+    process; --overwrite removes the files an earlier run wrote (a user's own file stays); results
+    are world-readable where the umask allows, as the figures are."""
+    from mpc.experiment.runs import RunDirError, RunLock, new_run_dir, write_json
     d = tmp_path / "run"
     d.mkdir()
-    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    code = f"from mpc.experiment.runs import RunLock; RunLock({str(d)!r}).acquire(); print('held', flush=True); " \
+           "import time; time.sleep(60)"
+    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                              env={**os.environ, "PYTHONPATH": str(ROOT)})
     try:
-        (d / ".lock").write_text(f"{sleeper.pid}\n")
-        with pytest.raises(RunDirError, match=f"is in use by process {sleeper.pid}"):
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(RunDirError, match=f"is in use by process {holder.pid}; wait for it"):
             new_run_dir(tmp_path, "x", str(d), overwrite=True)
     finally:
-        sleeper.kill()
-        sleeper.wait()
+        holder.kill()
+        holder.wait()
     for name in ("metrics.json", "test_set.png", "notes.txt"):
         (d / name).write_text("old")
     (d / "tb").mkdir()
-    path, lock = new_run_dir(tmp_path, "x", str(d), overwrite=True)     # the dead process's lock taken over
+    path, lock = new_run_dir(tmp_path, "x", str(d), overwrite=True)     # the killed holder's lock died with it
     assert sorted(p.name for p in path.iterdir()) == [".lock", "notes.txt"]
     with lock:
         with pytest.raises(RunDirError, match="in use by process"):
             _lock_in_child(path)
-    assert not (path / ".lock").exists()
+    RunLock(path).acquire().release()                                   # free again
     f = tmp_path / "file"
     f.write_text("x")
     with pytest.raises(RunDirError, match="is a file, not a directory"):
         new_run_dir(tmp_path, "x", str(f), overwrite=False)
-    from mpc.experiment.runs import write_json
     old = os.umask(0o022)
     try:
         write_json(tmp_path / "m.json", {"a": 1})
@@ -130,7 +132,8 @@ def test_ctrl_c_ends_a_script_in_one_line(tmp_path):
     assert proc.returncode == 130 and err.strip().splitlines()[-1] == "train.py: interrupted", err
     assert "Traceback" not in err
     assert not (tmp_path / "runs" / "int" / "checkpoint.pt").exists()
-    assert not (tmp_path / "runs" / "int" / ".lock").exists()
+    from mpc.experiment.runs import RunLock
+    RunLock(tmp_path / "runs" / "int").acquire().release()             # let go on the way out
 
 
 BAD = [
@@ -335,6 +338,36 @@ def test_a_runs_root_that_cannot_be_made_and_a_config_file_of_the_wrong_kind_are
     assert res.returncode == 2 and res.stderr.strip().endswith("must be true or false, got 'false' (in a JSON file: "
                                                                "true or false, without quotes)"), res.stderr
     assert not (tmp_path / "runs").exists()
+
+
+def test_a_config_file_is_judged_with_the_flags_and_its_own_mistake_is_named_as_its():
+    """Flags override the file: a file valid only with them is taken; a bad value in the file is the
+    file's; a flag's is the flag's. A training flag given to evaluate.py says it is read from the run."""
+    import tempfile
+
+    from mpc.experiment.config import ExperimentConfig, OneLineParser, add_config_args, config_from_args, parse_config
+    with tempfile.TemporaryDirectory() as d:
+        both = Path(d) / "both.json"
+        both.write_text('{"trust": "off", "trust_leverage": 0.5}')
+        bad = Path(d) / "bad.json"
+        bad.write_text('{"ridge": "abc"}')
+        p = OneLineParser(prog="t")
+        add_config_args(p)
+        cfg = config_from_args(p.parse_args(["--config", str(both), "--trust", "one_step"]))
+        assert cfg.control.trust == "one_step" and cfg.control.trust_leverage == 0.5
+        with pytest.raises(esn_torch.ConfigError, match=rf"^--config {bad}: ridge must be a number, got str 'abc'"):
+            config_from_args(p.parse_args(["--config", str(bad)]))
+        assert config_from_args(p.parse_args(["--config", str(bad), "--ridge", "2"])).esn.ridge == 2.0
+        with pytest.raises(SystemExit):
+            parse_config(p, ["--config", str(both), "--ridge", "abc"])
+        assert isinstance(cfg, ExperimentConfig)
+    res = run("evaluate.py", "--scenario", "cstr", cwd=ROOT)
+    assert res.returncode == 2 and res.stderr.strip().endswith(
+        "--scenario is a training setting, which evaluate.py reads from the run (set it with train.py)")
+    res = run("evaluate.py", "--test", "--test-seeds", "1", "1", cwd=ROOT)
+    assert res.returncode == 2 and res.stderr.strip() == "evaluate.py: error: --test-seeds must differ, got 1 twice"
+    res = run("evaluate.py", "--steps", "abc", cwd=ROOT)
+    assert res.returncode == 2 and res.stderr.strip() == "evaluate.py: error: --steps must be an int, got 'abc'"
 
 
 def test_a_bad_setting_on_the_real_command_line_prints_no_traceback(tmp_path):

@@ -588,11 +588,13 @@ def int_arg(value: str) -> int:
 class OneLineParser(argparse.ArgumentParser):
     """An argument parser whose errors are one line (``prog: error: ...``) and exit code 2, and which
     takes flags only as spelt in full (``--worker`` is refused, not read as ``--workers``: a
-    shortened flag could come to mean another one when flags are added)."""
+    shortened flag could come to mean another one when flags are added). ``reads_run``: the script
+    reads the training settings from a run, so a training flag given to it says so."""
 
-    def __init__(self, *args, **kwargs) -> None:
+    def __init__(self, *args, reads_run: bool = False, **kwargs) -> None:
         kwargs.setdefault("allow_abbrev", False)
         super().__init__(*args, **kwargs)
+        self.reads_run = reads_run                     # a script that takes the training settings from a run
 
     def error(self, message: str):
         if message.startswith("unrecognized arguments:"):                 # a misspelt flag: the nearest one
@@ -602,7 +604,7 @@ class OneLineParser(argparse.ArgumentParser):
                     for t in typed if t not in known]                  # a known one came after "--"
             hints = [f"{m[0]}" if len(near) == 1 else f"{m[0]} (for {t})" for t, m in near if m]
             settings = {flag(name) for name, _ in _all_fields()} - set(known)
-            trained = [t for t in typed if t in settings]
+            trained = [t for t in typed if t in settings] if self.reads_run else []
             if trained:                                                    # evaluate.py: the run holds them
                 message += (f"; {trained[0]} is a training setting, which {self.prog} reads from the run (set it "
                             "with train.py)")
@@ -640,16 +642,20 @@ def config_from_args(ns: argparse.Namespace) -> ExperimentConfig:
     base: dict = {}
     if getattr(ns, "config", None):
         base = load_config_file(ns.config)
-        try:                                                           # named as the file's, not as a flag's
-            ExperimentConfig.from_dict(_nest(base))
-        except ConfigError as err:
-            raise ConfigError(f"--config {ns.config}: {err}", field="config") from None
     given = {}
     for name, _field in _all_fields():
         v = getattr(ns, name, None)
         if v is not None:
             given[name] = v if isinstance(v, bool) else parse_value(name, v)
-    return ExperimentConfig.from_dict(_merge(_nest(base), _nest(given)))
+    try:
+        return ExperimentConfig.from_dict(_merge(_nest(base), _nest(given)))
+    except ConfigError as err:
+        if base and err.field not in given:                            # the file's value, not a flag's
+            try:
+                ExperimentConfig.from_dict(_nest(base))
+            except ConfigError as own:
+                raise ConfigError(f"--config {ns.config}: {own}", field="config") from None
+        raise
 
 
 def load_config_file(path) -> dict:

@@ -31,6 +31,7 @@ import torch
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
+from esn_torch import DataWarning
 from esn_torch.validate import Mode
 
 from ..loop import run_closed_loop, trust_summary, violation_scale, violation_summary
@@ -91,7 +92,8 @@ def run_job(job: Job) -> dict:
     """Run one job (see the module docstring); returns its costs (``None`` for a loop that diverged)."""
     threads = torch.get_num_threads()
     try:
-        with threadpool_limits(limits=job.threads):
+        with threadpool_limits(limits=job.threads), warnings.catch_warnings():
+            warnings.simplefilter("ignore", DataWarning)                   # the trained run said it once
             torch.set_num_threads(job.threads)
             return _run_job(job)
     finally:

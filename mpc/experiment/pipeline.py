@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from esn_torch import ESN, MLPFeatures, ResidualNet, Statistics, ridge_solve
+from esn_torch import ESN, DataWarning, MLPFeatures, ResidualNet, Statistics, ridge_solve
 from esn_torch.config import Start
 from esn_torch.validate import check_int
 
@@ -264,6 +264,8 @@ def scenario_probe(sc: Scenario) -> dict:
     plant's step from ``x0`` under the rest input (which moves where the plant's code or parameters do)."""
     x0 = torch.as_tensor(sc.x0, dtype=torch.float64)
     u = torch.as_tensor(sc.u_rest, dtype=torch.float64)
+    if hasattr(sc.plant, "at_step"):                                   # a plant that changes: as it starts
+        sc.plant.at_step(0)
     return {"n_x": sc.plant.n_x, "n_u": sc.plant.n_u, "n_z": sc.n_z, "n_d": sc.n_d, "dt": float(sc.dt),
             "nominal_A": sc.nominal.A.tolist(), "nominal_B": sc.nominal.B.tolist(), "nominal_c": sc.nominal.c.tolist(),
             "B_n": sc.B_n.tolist(), "B_z": sc.B_z.tolist(), "plant_step": sc.plant.stage(x0, u).tolist()}
@@ -306,10 +308,11 @@ def esn_config(cfg: ExperimentConfig, sc: Scenario):
     return replace(esn, reservoir_size=0, input_to_readout=True) if cfg.fitting.residual == Residual.LINEAR else esn
 
 
-def build_residual(cfg: ExperimentConfig, sc: Scenario, Z):
+def build_residual(cfg: ExperimentConfig, sc: Scenario, Z, *, quiet: bool = False):
     """The unfitted residual learner of ``cfg.fitting.residual``, inputs normalised by the statistics
     of ``Z`` (a tensor or a list): an :class:`~esn_torch.ESN` ('esn'; 'linear' is one without a
-    reservoir) or an :class:`~esn_torch.MLPFeatures` ('mlp')."""
+    reservoir) or an :class:`~esn_torch.MLPFeatures` ('mlp'). ``quiet``: an input that did not move
+    in ``Z`` is not warned of (a run trained already said so)."""
     Z = torch.cat(list(Z)) if isinstance(Z, (list, tuple)) else Z
     if cfg.fitting.residual == Residual.MLP:
         fc = cfg.fitting
@@ -317,7 +320,10 @@ def build_residual(cfg: ExperimentConfig, sc: Scenario, Z):
                               dtype=torch.float64)
     else:
         learner = ESN.from_config(sc.n_z, sc.n_d, esn_config(cfg, sc), dtype=torch.float64)
-    learner.set_input_normalisation_from(Z)
+    with warnings.catch_warnings():
+        if quiet:                                                      # said when the run was trained
+            warnings.simplefilter("ignore", DataWarning)
+        learner.set_input_normalisation_from(Z)
     return learner
 
 
@@ -640,8 +646,10 @@ def input_gains(cfg: ExperimentConfig, sc: Scenario, esn, Y, trajs) -> dict | No
     (the 'mlp' baseline)."""
     if esn.memoryless:
         return None
-    model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y),
-                             u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64))
+    with warnings.catch_warnings():                                     # a readout of zeros is fine here
+        warnings.simplefilter("ignore", DataWarning)
+        model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y),
+                                 u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64))
     gains = []
     for X, U in recorded(trajs):
         X, U = torch.as_tensor(X, dtype=torch.float64), torch.as_tensor(U, dtype=torch.float64)

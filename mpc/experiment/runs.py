@@ -8,6 +8,11 @@ import time
 from pathlib import Path
 
 from ..errors import EsnMpcError
+
+try:
+    import fcntl
+except ImportError:                                                        # pragma: no cover - not POSIX: no lock
+    fcntl = None
 from .checkpoint import atomic_write_bytes
 
 LATEST = "LATEST"
@@ -26,36 +31,44 @@ LOCK = ".lock"
 
 
 class RunLock:
-    """A run directory held by this process while it writes there: ``.lock`` made exclusively, with
-    the pid in it. One held by a live process is a :class:`RunDirError`; one a dead process left
-    (killed) is taken over. A context manager; ``release()`` removes it."""
+    """A run directory held by this process while it writes there: an exclusive ``flock`` on its
+    ``.lock`` file (the pid inside, for the message), which the kernel lets go when the process
+    ends however it ends, so no lock outlives its process. One held by another process is a
+    :class:`RunDirError`. A context manager; ``release()`` lets it go (the empty file stays)."""
 
     def __init__(self, run_dir: Path) -> None:
-        self.path, self.held = Path(run_dir) / LOCK, False
+        self.path, self.fd = Path(run_dir) / LOCK, None
+
+    @property
+    def held(self) -> bool:
+        return self.fd is not None
 
     def acquire(self) -> RunLock:
-        for _ in range(2):
-            try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                pid = _pid_in(self.path)
-                if pid is not None and pid != os.getpid() and _alive(pid):
-                    raise RunDirError(f"run directory {self.path.parent} is in use by process {pid}; wait for it to "
-                                      "finish, or pass another --run-dir") from None
-                self.path.unlink(missing_ok=True)                          # left by a process that is gone
-                continue
-            except OSError as err:
-                raise RunDirError(f"cannot write in the run directory {self.path.parent}: {err.strerror or err}") from None
-            with os.fdopen(fd, "w") as fh:
-                fh.write(f"{os.getpid()}\n")
-            self.held = True
+        if fcntl is None:                                                  # pragma: no cover - not POSIX
             return self
-        raise RunDirError(f"cannot take the run directory {self.path.parent}: its {LOCK} keeps coming back")
+        try:
+            fd = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o644)
+        except OSError as err:
+            raise RunDirError(f"cannot write in the run directory {self.path.parent}: {err.strerror or err}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            pid = _pid_in(self.path)
+            raise RunDirError(f"run directory {self.path.parent} is in use by "
+                              f"{f'process {pid}' if pid else 'another process'}; wait for it to finish, or pass "
+                              "another --run-dir") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self.fd = fd
+        return self
 
     def release(self) -> None:
-        if self.held and _pid_in(self.path) == os.getpid():
-            self.path.unlink(missing_ok=True)
-        self.held = False
+        if self.fd is not None:
+            os.ftruncate(self.fd, 0)
+            fcntl.flock(self.fd, fcntl.LOCK_UN)
+            os.close(self.fd)
+            self.fd = None
 
     def __enter__(self) -> RunLock:
         return self if self.held else self.acquire()
@@ -69,16 +82,6 @@ def _pid_in(path: Path) -> int | None:
         return int(path.read_text().strip())
     except (OSError, ValueError):
         return None
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:                                                # alive, another user's
-        return True
-    return True
 
 
 def new_run_dir(root: Path, name: str, explicit: str | None, overwrite: bool) -> tuple[Path, RunLock]:

@@ -490,8 +490,9 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         self._set_residual(nominal, B_n, B_z, residual_bound, learner, n_in=esn.input_size, n_out=esn.output_size,
                            n_features=esn.n_features, dtype=dt, trust=trust)
         if learner is None and not bool(esn.w_out.any()):
-            warnings.warn("the ESN's readout is zero (not fitted) and no learner updates it: this model is the nominal "
-                          "one; fit it (esn.fit) or give it a learner (esn.make_rls(stats))", DataWarning, stacklevel=2)
+            warnings.warn("the ESN's readout is zero (not fitted, or fitted to zero residuals) and no learner updates "
+                          "it: this model plans as the nominal one (esn.fit fits it; learner=esn.make_rls(stats) learns "
+                          "online)", DataWarning, stacklevel=2)
         if input_gain_floor is not None and not (isinstance(input_gain_floor, (int, float))
                                                  and not isinstance(input_gain_floor, bool)
                                                  and 0.0 <= input_gain_floor < float("inf")):

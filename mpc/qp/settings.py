@@ -147,9 +147,11 @@ class MPCSettings:
             except (TypeError, ValueError):                                # checked against the sizes later
                 below = above = False
             if below or above:
-                raise ConfigError(f"u_ref {ref.tolist()} lies outside the input bounds (u_min {self.u_min}, u_max "
-                                  f"{self.u_max}): R charges u - u_ref, so it would pull every input to a bound; give "
-                                  "the input that holds the reference, inside them", field="u_ref")
+                side = lambda b, edge: [edge] if b is None else np.atleast_1d(np.asarray(b, float)).tolist()   # noqa: E731
+                raise ConfigError(f"u_ref {np.atleast_1d(ref).tolist()} lies outside the input bounds (u_min "
+                                  f"{side(self.u_min, -np.inf)}, u_max {side(self.u_max, np.inf)}): R charges u - u_ref, so it would "
+                                  "pull every input to a bound; give the input that holds the reference, inside them",
+                                  field="u_ref")
 
     def options(self) -> dict:
         """The solver options: for OSQP its accurate defaults, the time limit, then ``solver_options``."""
