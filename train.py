@@ -48,6 +48,7 @@ from mpc.experiment.pipeline import (
 from mpc.experiment.runs import mark_latest, new_run_dir, write_json
 from mpc.experiment.scenarios import scenario_names
 from mpc.experiment.tblog import RunLog
+from mpc.models import LinearModel
 from mpc.models.trust import TrustRule
 
 PROG = "train.py"
@@ -132,6 +133,10 @@ def main(argv=None) -> int:
     try:                                                 # everything that can be refused, before any work
         sc = scenario_for(cfg)
         esn_config(cfg, sc)
+        if not isinstance(sc.nominal, LinearModel):                        # phase 3 plans with its A and B
+            raise esn_torch.ConfigError(f"scenario {sc.name!r}: the compensated model needs a linear nominal model "
+                                        f"(mpc.models.LinearModel; linearize_at makes one), got "
+                                        f"{type(sc.nominal).__name__}", field="scenario")
         if sc.steps < 2:
             raise esn_torch.ConfigError(f"steps must be >= 2 for a fit (phase 1's record), got {sc.steps}",
                                         field="steps")

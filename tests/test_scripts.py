@@ -340,6 +340,23 @@ def test_a_runs_root_that_cannot_be_made_and_a_config_file_of_the_wrong_kind_are
     assert not (tmp_path / "runs").exists()
 
 
+def test_train_refuses_a_nonlinear_nominal_model_before_phase_1(tmp_path):
+    """The compensated model plans with the nominal A and B: a nonlinear nominal model (which evaluate.py
+    --gap can still run) is refused by train.py in one line, before any work."""
+    (tmp_path / "nonlin.py").write_text(textwrap.dedent('''
+        from dataclasses import replace
+        from mpc.experiment.scenarios import physical
+        def scenario():
+            base = physical()
+            return replace(base, name="nonlin", nominal=base.plant)
+    '''))
+    res = run("train.py", "--scenario", "nonlin:scenario", cwd=tmp_path)
+    assert res.returncode == 2 and res.stderr.strip() == (
+        "train.py: error: --scenario 'nonlin': the compensated model needs a linear nominal model "
+        "(mpc.models.LinearModel; linearize_at makes one), got SpringDamper"), res.stderr
+    assert not (tmp_path / "runs").exists()
+
+
 def test_a_config_file_is_judged_with_the_flags_and_its_own_mistake_is_named_as_its():
     """Flags override the file: a file valid only with them is taken; a bad value in the file is the
     file's; a flag's is the flag's. A training flag given to evaluate.py says it is read from the run."""

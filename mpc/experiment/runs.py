@@ -34,7 +34,7 @@ class RunLock:
     """A run directory held by this process while it writes there: an exclusive ``flock`` on its
     ``.lock`` file (the pid inside, for the message), which the kernel lets go when the process
     ends however it ends, so no lock outlives its process. One held by another process is a
-    :class:`RunDirError`. A context manager; ``release()`` lets it go (the empty file stays)."""
+    :class:`RunDirError`. A context manager; ``release()`` lets it go and removes the file."""
 
     def __init__(self, run_dir: Path) -> None:
         self.path, self.fd = Path(run_dir) / LOCK, None
@@ -64,8 +64,8 @@ class RunLock:
         return self
 
     def release(self) -> None:
-        if self.fd is not None:
-            os.ftruncate(self.fd, 0)
+        if self.fd is not None:                                            # removed while still held, so no
+            self.path.unlink(missing_ok=True)                             # writer finds it and takes it meanwhile
             fcntl.flock(self.fd, fcntl.LOCK_UN)
             os.close(self.fd)
             self.fd = None

@@ -101,9 +101,6 @@ class Scenario:
 
     def __post_init__(self) -> None:
         nx, nu = self.plant.n_x, self.plant.n_u
-        if not isinstance(self.nominal, LinearModel):
-            raise ConfigError(f"scenario {self.name!r}: the nominal model must be a mpc.models.LinearModel (x+ = A x + "
-                              f"B u + c; linearize_at makes one), got {type(self.nominal).__name__}", field="nominal")
         if (self.nominal.n_x, self.nominal.n_u) != (nx, nu):
             raise ShapeError(f"scenario {self.name!r}: the nominal model has (n_x, n_u) = "
                              f"({self.nominal.n_x}, {self.nominal.n_u}), the plant ({nx}, {nu})")
