@@ -60,10 +60,13 @@ from __future__ import annotations
 import copy
 import logging
 import math
+import warnings
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
+
+from esn_torch import DataWarning
 
 from .arrays import as_array
 from .errors import ConfigError, ShapeError, SolverFailure
@@ -71,6 +74,7 @@ from .models import DynamicsModel, Linearization, LinearModel
 from .qp import QP, MPCSettings, make_qp, terminal_weight
 from .qp.kernels import plan_change
 from .qp.protocol import check_input_trajectory, plan_bounds
+from .qp.settings import Weights
 
 log = logging.getLogger(__name__)
 
@@ -190,6 +194,10 @@ class MPCController:
                               "LinearModel(A.double(), B.double(), c.double())", field="model")
         if not isinstance(settings, MPCSettings):
             raise ConfigError(f"settings must be a mpc.MPCSettings, got {type(settings).__name__}", field="settings")
+        if getattr(model, "plans_as_nominal", False):
+            warnings.warn(f"{type(model).__name__}: the ESN's readout is zero (not fitted, or fitted to zero residuals) "
+                          "and no learner updates it, so this controller plans with the nominal model (esn.fit fits "
+                          "it; learner=esn.make_rls(stats) learns online)", DataWarning, stacklevel=2)
         self.model, self.settings, self.sqp_tol = model, settings, float(sqp_tol)
         self.name = type(model).__name__ if name is None else str(name)
         self.sqp_iters = 1 if isinstance(model, LinearModel) else sqp_iters
@@ -241,8 +249,13 @@ class MPCController:
             lin = terminal_model or (model if isinstance(model, LinearModel) else None)
             P_f = terminal_weight(settings, *(() if lin is None else (lin.A.numpy(), lin.B.numpy())))
             qp = make_qp(model.n_x, model.n_u, settings, P_f, memory=model.memory)
-        if not isinstance(qp, QP):
-            raise ConfigError(f"qp must implement mpc.qp.QP (load, solve_from, solve); {type(qp).__name__} does not",
+        missing = [a for a in ("n_x", "n_u", "N", "settings", "weights", "memory", "u_min", "u_max", "load",
+                               "solve_from", "solve") if not hasattr(qp, a)]
+        if missing or not isinstance(getattr(qp, "weights", None), Weights):
+            what = (f"has no {', '.join(missing)}" if missing else
+                    f"has weights of {type(qp.weights).__name__}, not mpc.qp.settings.Weights")
+            raise ConfigError(f"qp must implement mpc.qp.QP (its attributes set as its docstring says: weights = "
+                              f"checked_weights(n_x, n_u, settings), u_min, u_max, ...); {type(qp).__name__} {what}",
                               field="qp")
         if model.memory and not qp.memory:
             raise ConfigError(f"{type(model).__name__} is linearised through its memory, so its QP must be built "

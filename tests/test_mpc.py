@@ -349,14 +349,17 @@ def test_the_applied_input_keeps_its_bounds_exactly_and_a_short_input_reference_
         run_closed_loop(nom, ctrl, [1.0, 0.0], 10)
 
 
-def test_a_compensated_model_that_cannot_compensate_is_warned():
-    """An unfitted readout with nothing to learn it is the nominal model in disguise."""
+def test_a_controller_that_cannot_compensate_is_warned():
+    """An unfitted readout with nothing to learn it is the nominal model in disguise: the controller
+    built on it says so (the model alone, as the library builds it for predictions, does not)."""
     from esn_torch import DataWarning
     nom = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    s = MPCSettings(horizon=5, Q=np.eye(2), R=np.eye(1) * 0.1)
     I2, I3 = torch.eye(2, dtype=torch.float64), torch.eye(3, dtype=torch.float64)
-    with pytest.warns(DataWarning, match="readout is zero .* this model plans as the nominal one"):
-        CompensatedModel(nom, ESN(3, 2, 10, dtype=torch.float64), I2, I3)
-    esn = ESN(3, 2, 10, dtype=torch.float64)
+    esn = ESN(3, 2, 10, dtype=torch.float64, start="zero")
     with warnings.catch_warnings():
         warnings.simplefilter("error", DataWarning)
-        CompensatedModel(nom, esn, I2, I3, learner=esn.make_rls())          # learning from scratch online
+        model = CompensatedModel(nom, esn, I2, I3)
+        MPCController(CompensatedModel(nom, esn, I2, I3, learner=esn.make_rls()), s, np.zeros(2))   # learns online
+    with pytest.warns(DataWarning, match="readout is zero .* plans with the nominal model"):
+        MPCController(model, s, np.zeros(2))

@@ -544,3 +544,41 @@ def test_daqp_any_order_of_loads_and_solves_matches_a_fresh_qp(hard):
         check(p[1], x0s[0])
         qp.load(*p[2][:3], p[2][4])
         check(p[2], x0s[1])
+
+
+def test_a_qp_of_your_own_built_as_the_protocol_says_plans_as_the_library_s():
+    """A backend written from the QP docstring alone (here it hands the problem to the CVXPY backend)
+    is taken by the controller; one that lacks the bounds or the checked weights is refused in one line."""
+    from dataclasses import replace
+
+    from mpc.qp.settings import checked_weights
+    nom = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    s = MPCSettings(horizon=6, Q=np.eye(2), R=np.eye(1) * 0.1, u_min=-2, u_max=2)
+
+    class Mine:
+        memory = False
+
+        def __init__(self):
+            self.n_x, self.n_u, self.N, self.settings = 2, 1, s.horizon, s
+            self.weights = checked_weights(2, 1, s)
+            self.u_min, self.u_max = self.weights.u_min, self.weights.u_max
+            self.inner = CvxpyQP(2, 1, s)
+
+        def load(self, A, B, c, r, H=None):
+            self.inner.load(A, B, c, r)
+
+        def solve_from(self, x0, u_prev=None):
+            return self.inner.solve_from(x0, u_prev)
+
+        def solve(self, A, B, c, x0, r, u_prev=None, H=None):
+            self.load(A, B, c, r)
+            return self.solve_from(x0, u_prev)
+
+    x = torch.tensor([3.0, 0.0], dtype=torch.float64)
+    mine = MPCController(nom, s, reference=np.zeros(2), qp=Mine())(x)
+    ref = MPCController(nom, replace(s, backend="cvxpy"), reference=np.zeros(2))(x)
+    torch.testing.assert_close(mine, ref)
+    bare = Mine()
+    del bare.u_min
+    with pytest.raises(ConfigError, match="Mine has no u_min"):
+        MPCController(nom, s, reference=np.zeros(2), qp=bare)

@@ -646,10 +646,8 @@ def input_gains(cfg: ExperimentConfig, sc: Scenario, esn, Y, trajs) -> dict | No
     (the 'mlp' baseline)."""
     if esn.memoryless:
         return None
-    with warnings.catch_warnings():                                     # a readout of zeros is fine here
-        warnings.simplefilter("ignore", DataWarning)
-        model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y),
-                                 u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64))
+    model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y),
+                             u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64))
     gains = []
     for X, U in recorded(trajs):
         X, U = torch.as_tensor(X, dtype=torch.float64), torch.as_tensor(U, dtype=torch.float64)

@@ -19,7 +19,6 @@ and record what the Jacobians need in a :class:`Stages`.
 """
 from __future__ import annotations
 
-import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -27,7 +26,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from esn_torch import ESN, RLS, DataWarning, Start
+from esn_torch import ESN, RLS, Start
 from esn_torch import kernels as esn_kernels
 
 from ..arrays import on_host
@@ -489,10 +488,6 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         dt = esn.dtype
         self._set_residual(nominal, B_n, B_z, residual_bound, learner, n_in=esn.input_size, n_out=esn.output_size,
                            n_features=esn.n_features, dtype=dt, trust=trust)
-        if learner is None and not bool(esn.w_out.any()):
-            warnings.warn("the ESN's readout is zero (not fitted, or fitted to zero residuals) and no learner updates "
-                          "it: this model plans as the nominal one (esn.fit fits it; learner=esn.make_rls(stats) learns "
-                          "online)", DataWarning, stacklevel=2)
         if input_gain_floor is not None and not (isinstance(input_gain_floor, (int, float))
                                                  and not isinstance(input_gain_floor, bool)
                                                  and 0.0 <= input_gain_floor < float("inf")):
@@ -516,6 +511,11 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
     @property
     def dtype(self) -> torch.dtype:
         return self.esn.dtype
+
+    @property
+    def plans_as_nominal(self) -> bool:
+        """Whether the residual is zero and stays so: a readout of zeros and no learner."""
+        return self.learner is None and not bool(self.esn.w_out.any())
 
     def _set_tau(self, tau: torch.Tensor | None) -> None:
         super()._set_tau(tau)

@@ -42,6 +42,12 @@ class QP(Protocol):
         ``load_input_reference(u_ref (N, n_u))`` sets the input each stage's ``R`` charges against
         for the following solves (``settings.u_ref`` at every stage until then); every backend here
         has it, and a controller given an input reference trajectory needs it.
+
+    A backend of your own sets ``weights = checked_weights(n_x, n_u, settings)``
+    (:func:`~mpc.qp.settings.checked_weights`: the checked ``Q``, ``R``, ``P_f``, ``R_delta``,
+    ``u_ref`` and bounds), ``u_min``, ``u_max`` (``weights.u_min``, ``weights.u_max``: ``None`` or
+    ``(n_u,)``), ``N = settings.horizon`` and ``memory`` (``False`` unless it takes ``H``), and is
+    handed to ``MPCController(..., qp=...)``.
     """
 
     n_x: int
@@ -50,6 +56,8 @@ class QP(Protocol):
     settings: MPCSettings
     weights: Weights
     memory: bool
+    u_min: np.ndarray | None
+    u_max: np.ndarray | None
 
     def load(self, A: np.ndarray, B: np.ndarray, c: np.ndarray, r: np.ndarray,
              H: np.ndarray | None = None) -> None: ...
