@@ -582,3 +582,12 @@ def test_a_qp_of_your_own_built_as_the_protocol_says_plans_as_the_library_s():
     del bare.u_min
     with pytest.raises(ConfigError, match="Mine has no u_min"):
         MPCController(nom, s, reference=np.zeros(2), qp=bare)
+
+
+@pytest.mark.parametrize("backend", ["osqp", "cvxpy"])
+def test_a_misspelt_solver_option_is_a_setting_error_not_a_failing_plan(backend):
+    """A typo in solver_options would fail every solve, each one falling back: it is refused instead."""
+    nom = euler_spring_damper(1.0, 10.0, 0.5, 0.1)
+    s = MPCSettings(horizon=5, Q=np.eye(2), R=np.eye(1) * 0.1, backend=backend, solver_options={"eps_abz": 1e-3})
+    with pytest.raises(ConfigError, match=r"solver_options \['eps_abz'\]: OSQP says .*eps_abz"):
+        MPCController(nom, s, reference=np.zeros(2))(torch.tensor([1.0, 0.0], dtype=torch.float64))

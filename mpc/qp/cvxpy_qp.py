@@ -176,6 +176,9 @@ class CvxpyQP:
                 warnings.filterwarnings("ignore", message="Solution may be inaccurate", category=UserWarning)
                 self.problem.solve(solver=self.settings.solver, warm_start=True, **self.solver_options)
         except cp.error.SolverError as err:
+            if self.settings.solver_options and "nrecognized setting" in str(err):   # a misspelt option, not a QP
+                raise ConfigError(f"solver_options {sorted(self.settings.solver_options)}: {self.settings.solver} "
+                                  f"says {err}", field="solver_options") from None
             raise SolverFailure(f"{self.settings.solver} failed: {err}") from err
         elapsed = time.perf_counter() - t0
         status = self.problem.status

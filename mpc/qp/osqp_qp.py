@@ -19,7 +19,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from ..errors import SolverFailure
+from ..errors import ConfigError, SolverFailure
 from .protocol import (
     QPSolution,
     check_input_reference,
@@ -141,7 +141,11 @@ class OsqpQP:
         self.h_idx = np.concatenate(h_idx) if h_idx else np.zeros(0, dtype=np.int64)
         A = sp.csc_matrix((self.coo_vals[self.perm], tagged.indices, tagged.indptr), shape=tagged.shape)
         self.solver = osqp.OSQP()
-        self.solver.setup(self.P, self.q, A, self.l, self.u, **settings.options())
+        try:
+            self.solver.setup(self.P, self.q, A, self.l, self.u, **settings.options())
+        except (ValueError, TypeError) as err:                             # a misspelt solver option
+            raise ConfigError(f"solver_options {sorted(settings.solver_options)}: OSQP says {err}",
+                              field="solver_options") from None
         self.solves, self.loaded, self._r, self._u_prev = 0, False, None, None
 
     def load(self, A, B, c, r, H=None) -> None:
