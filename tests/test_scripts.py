@@ -777,3 +777,11 @@ def test_a_runs_recovered_fraction_without_a_yardstick_says_so_with_the_cost_rat
     assert "no yardstick: the nominal controller costs less than the oracle" in lost and "0.288 times" in lost
     assert "is within 1 % of the oracle" in evaluate._yardstick_note(run(100.5, 102.0, 100.0))
     assert evaluate._yardstick_note(run(120.0, 110.0, 100.0)) == ""          # a gap of 20 %: nothing to add
+
+
+def test_a_monte_carlo_worker_warns_in_one_line_and_ends_quietly_on_ctrl_c():
+    code = ("import os, signal, warnings; from mpc.experiment.montecarlo import _quiet_interrupt; _quiet_interrupt(); "
+            "warnings.warn('a start left its bounds'); os.kill(os.getpid(), signal.SIGINT)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert res.returncode == 130 and res.stderr == "worker: warning: a start left its bounds\n", res.stderr

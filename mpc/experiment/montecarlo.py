@@ -23,6 +23,7 @@ import json
 import multiprocessing as mp
 import os
 import signal
+import sys
 import warnings
 from dataclasses import dataclass
 
@@ -161,8 +162,9 @@ def jobs_for_test_set(cfg: ExperimentConfig, seeds, states=None, threads: int = 
 
 def _quiet_interrupt() -> None:
     """A worker's Ctrl-C ends it at once and without a traceback: the parent, which gets the same
-    signal, says it in one line."""
+    signal, says it in one line. Its warnings are one line each, as the scripts' own."""
     signal.signal(signal.SIGINT, lambda *_: os._exit(130))
+    warnings.showwarning = lambda message, category, *_a, **_k: sys.stderr.write(f"worker: warning: {message}\n")
 
 
 def run_jobs(jobs: list[Job], executor: cf.Executor | None = None, max_workers: int | None = None,
