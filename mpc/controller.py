@@ -501,11 +501,10 @@ class MPCController:
         """The input for the measured state ``x (n_x,)`` (a tensor, or anything ``numpy.asarray`` takes;
         see the module docstring)."""
         u = self._step(x)
-        if self.dither is not None:
-            d = torch.as_tensor(self.dither(self.k - 1), dtype=u.dtype).reshape(u.shape)
-            u = self._clip(u + d)
         a = as_array(u).copy()
-        np.clip(a, self.bounds.lo, self.bounds.hi, out=a)                  # a solver's rounding past a bound
+        if self.dither is not None:
+            a += np.asarray(self.dither(self.k - 1), dtype=float).reshape(a.shape)
+        np.clip(a, self.bounds.lo, self.bounds.hi, out=a)                  # the dither, or a solver's rounding
         self.u_last = a
         return torch.from_numpy(a.copy()).to(u.dtype)
 

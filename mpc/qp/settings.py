@@ -222,10 +222,6 @@ def terminal_weight(settings: MPCSettings, A: np.ndarray | None = None, B: np.nd
     return np.asarray(term, dtype=float)
 
 
-def _side(b: np.ndarray | None, unbounded: float, n: int) -> list:
-    return np.full(n, unbounded).tolist() if b is None else b.tolist()
-
-
 @dataclass(frozen=True)
 class Weights:
     """The checked weights and bounds of one QP, as arrays (what both backends build from)."""
@@ -272,12 +268,7 @@ def checked_weights(n_x: int, n_u: int, settings: MPCSettings, P_f=None) -> Weig
     u_ref = np.zeros(n_u) if settings.u_ref is None else bound(settings.u_ref, n_u, "u_ref")
     if not np.all(np.isfinite(u_ref)):
         raise ConfigError(f"u_ref must be finite, got {u_ref.tolist()}", field="u_ref")
-    u_min, u_max = bound(settings.u_min, n_u, "u_min"), bound(settings.u_max, n_u, "u_max")   # crossed bounds:
-    x_min, x_max = bound(settings.x_min, n_x, "x_min"), bound(settings.x_max, n_x, "x_max")   # refused by MPCSettings
-    outside = settings.u_ref is not None and ((u_min is not None and np.any(u_ref < u_min)) or
-                                              (u_max is not None and np.any(u_ref > u_max)))
-    if outside:                                                       # R would pull every input to a bound
-        raise ConfigError(f"u_ref {u_ref.tolist()} lies outside the input bounds (u_min {_side(u_min, -np.inf, n_u)}, "
-                          f"u_max {_side(u_max, np.inf, n_u)}): R charges u - u_ref, so it would pull every input to a "
-                          "bound; give the input that holds the reference, inside them", field="u_ref")
+    # crossed bounds, and a u_ref outside them, are refused when the MPCSettings is made
+    u_min, u_max = bound(settings.u_min, n_u, "u_min"), bound(settings.u_max, n_u, "u_max")
+    x_min, x_max = bound(settings.x_min, n_x, "x_min"), bound(settings.x_max, n_x, "x_max")
     return Weights(Q, R, P_f, R_delta, u_ref, u_min, u_max, x_min, x_max)
