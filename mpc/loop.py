@@ -280,14 +280,11 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     x = torch.as_tensor(x0, dtype=dtype)
     xs, us, preds, step_ms, update_ms, prepare_ms, taus = [x], [], [], [], [], [], []
     ref = controller.reference if controller.reference.ndim == 1 else None
-    if ref is None and len(controller.reference) < steps + 1:
-        warnings.warn(f"the reference trajectory has {len(controller.reference)} rows for a run of {steps} steps: "
-                      f"from step {len(controller.reference) - 1} on it is held at its last row", UserWarning,
-                      stacklevel=2)
-    u_traj = getattr(controller, "input_reference", None)
-    if u_traj is not None and len(u_traj) < steps:
-        warnings.warn(f"the input reference trajectory has {len(u_traj)} rows for a run of {steps} steps: "
-                      f"from step {len(u_traj) - 1} on it is held at its last row", UserWarning, stacklevel=2)
+    for what, traj, rows in (("reference", None if ref is not None else controller.reference, steps + 1),
+                             ("input reference", getattr(controller, "input_reference", None), steps)):
+        if traj is not None and len(traj) < rows:                        # held at its last row past its end
+            warnings.warn(f"the {what} trajectory has {len(traj)} rows for a run of {steps} steps: from step "
+                          f"{len(traj) - 1} on it is held at its last row", UserWarning, stacklevel=2)
     w = controller.qp.weights
     u_refs = getattr(controller, "input_reference_at", lambda k: w.u_ref)   # the input R charges against at k
     ahead = controller.prepare_ahead

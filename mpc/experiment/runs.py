@@ -8,12 +8,12 @@ import time
 from pathlib import Path
 
 from ..errors import EsnMpcError
+from .checkpoint import atomic_write_bytes
 
 try:
     import fcntl
 except ImportError:                                                        # pragma: no cover - not POSIX: no lock
     fcntl = None
-from .checkpoint import atomic_write_bytes
 
 LATEST = "LATEST"
 
