@@ -25,7 +25,7 @@ from tqdm import tqdm
 from esn_torch import Start
 from mpc.errors import ConfigError, EsnMpcError
 from mpc.experiment.checkpoint import CheckpointError, load_checkpoint
-from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
+from mpc.experiment.cli import add_threads_arg, cli_config_error, run_main
 from mpc.experiment.config import ExperimentConfig, OneLineParser, TrainStates, int_arg
 from mpc.experiment.montecarlo import (
     MORE_VIOLATION,
@@ -57,6 +57,7 @@ from mpc.experiment.pipeline import (
 from mpc.experiment.runs import RunDirError, RunLock, latest_run, write_json
 from mpc.experiment.tblog import EVALUATE_SUFFIX, RunLog, final_metrics
 from mpc.loop import TRUST_OFF
+from mpc.threads import limited_threads
 
 PROG = "evaluate.py"
 

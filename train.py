@@ -25,7 +25,7 @@ import esn_torch
 from esn_torch import Start
 from mpc.errors import EsnMpcError
 from mpc.experiment.checkpoint import save_checkpoint
-from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
+from mpc.experiment.cli import add_threads_arg, cli_config_error, run_main
 from mpc.experiment.config import OneLineParser, OnlineData, Residual, add_config_args, parse_config
 from mpc.experiment.pipeline import (
     build_residual,
@@ -50,6 +50,7 @@ from mpc.experiment.scenarios import scenario_names
 from mpc.experiment.tblog import RunLog
 from mpc.models import LinearModel
 from mpc.models.trust import TrustRule
+from mpc.threads import limited_threads
 
 PROG = "train.py"
 #: Input gains weaker than this share of the input's largest nominal gain are listed in train.json, not printed.

@@ -24,12 +24,13 @@ import sys
 from pathlib import Path
 
 from mpc.errors import ConfigError, EsnMpcError
-from mpc.experiment.cli import add_threads_arg, cli_config_error, limited_threads, run_main
+from mpc.experiment.cli import add_threads_arg, cli_config_error, run_main
 from mpc.experiment.config import OneLineParser, add_config_args, int_arg, parse_config
 from mpc.experiment.pipeline import scenario_for
 from mpc.experiment.runs import make_dir
 from mpc.experiment.tblog import RunLog, flat_hparams
 from mpc.experiment.tuning import OBJECTIVES, SPACE, open_study, run_study, write_best
+from mpc.threads import limited_threads
 
 PROG = "tune.py"
 

@@ -22,9 +22,9 @@ import torch
 
 from esn_torch import ESN
 from mpc import CompensatedModel
-from mpc.experiment.cli import limited_threads
 from mpc.experiment.plants import euler_spring_damper
 from mpc.models import kernels
+from mpc.threads import limited_threads
 
 
 def model_of(size: int) -> CompensatedModel:

@@ -33,9 +33,9 @@ import torch
 
 from esn_torch import ESN
 from mpc import CompensatedModel, MPCController, MPCSettings
-from mpc.experiment.cli import limited_threads
 from mpc.experiment.scenarios import get_scenario
 from mpc.models import JACOBIANS, SHOOTINGS, stage_jacobians
+from mpc.threads import limited_threads
 
 
 def median_ms(fn, reps: int) -> float:

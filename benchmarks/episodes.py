@@ -12,9 +12,9 @@ import argparse
 import json
 
 from mpc.experiment import ExperimentConfig
-from mpc.experiment.cli import limited_threads
 from mpc.experiment.config import overrides_from_strings
 from mpc.experiment.pipeline import learn_over_episodes, scenario_for
+from mpc.threads import limited_threads
 
 
 def main() -> None:

@@ -41,10 +41,10 @@ import torch
 
 from mpc import run_closed_loop
 from mpc.experiment import ExperimentConfig
-from mpc.experiment.cli import limited_threads
 from mpc.experiment.config import overrides_from_strings
 from mpc.experiment.pipeline import collect_all, fit_esn, make_baselines, make_compensated, scenario_for
 from mpc.models import JACOBIANS
+from mpc.threads import limited_threads
 
 VARIANTS = {"stage/rti": ("analytic", 1), "memory/rti": ("memory", 1), "stage/sqp": ("analytic", None),
             "memory/sqp": ("memory", None)}

@@ -26,11 +26,12 @@ import sys
 import numpy as np
 
 from mpc.experiment import ExperimentConfig
-from mpc.experiment.cli import limited_threads, run_main
+from mpc.experiment.cli import run_main
 from mpc.experiment.config import OneLineParser, overrides_from_strings
 from mpc.experiment.montecarlo import PROTOCOL_STATE, jobs_for_test_set, run_jobs, summarise
 from mpc.experiment.pipeline import scenario_for
 from mpc.experiment.scenarios import get_scenario, scenario_names
+from mpc.threads import limited_threads
 
 
 def main(argv=None) -> int:

@@ -20,8 +20,8 @@ import time
 import numpy as np
 
 from mpc import SolverFailure
-from mpc.experiment.cli import limited_threads
 from mpc.qp import MPCSettings, make_qp
+from mpc.threads import limited_threads
 
 TIGHT = dict(tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11, tol_ktratio=1e-9)
 SHAPES = {"2x1 N=20": (2, 1, 20, False), "2x1 N=20 +soft": (2, 1, 20, True), "4x2 N=20 +soft": (4, 2, 20, True)}

@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from mpc import run_closed_loop
 from mpc.experiment import ExperimentConfig
-from mpc.experiment.cli import limited_threads, run_main
+from mpc.experiment.cli import run_main
 from mpc.experiment.config import overrides_from_strings
 from mpc.experiment.pipeline import (
     collect_all,
@@ -30,6 +30,7 @@ from mpc.experiment.pipeline import (
     recovered_fraction,
     scenario_for,
 )
+from mpc.threads import limited_threads
 
 #: The paper's ESN: 1500 units, degree 3, spectral radius 1, leak rate 0.4, input scaling 1.
 PAPER_ESN = {"reservoir_size": 1500, "degree": 3, "spectral_radius": 1.0, "leak_rate": 0.4, "input_scaling": 1.0}

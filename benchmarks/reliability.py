@@ -30,9 +30,9 @@ from esn_torch import ESN, RLS
 from mpc import CompensatedModel, CvxpyQP, EsnMpcError, MPCController, MPCSettings, SolverFailure, run_closed_loop
 from mpc.experiment import ExperimentConfig
 from mpc.experiment.checkpoint import load_checkpoint, save_checkpoint
-from mpc.experiment.cli import limited_threads
 from mpc.experiment.pipeline import build_residual, collect, fit_readout, make_compensated, residual_data
 from mpc.experiment.scenarios import get_scenario
+from mpc.threads import limited_threads
 
 TYPED = (EsnMpcError,)                        # every error the library raises on purpose
 f64 = torch.float64

@@ -43,10 +43,10 @@ import numpy as np
 import torch
 
 from mpc.experiment import ExperimentConfig
-from mpc.experiment.cli import limited_threads
 from mpc.experiment.config import overrides_from_strings
 from mpc.experiment.pipeline import collect_all, fit_esn, make_compensated, scenario_for
 from mpc.qp import make_qp, terminal_weight
+from mpc.threads import limited_threads
 
 PREVIOUS = {"reservoir_size": 300, "degree": 3, "spectral_radius": 1.0, "leak_rate": 0.4, "input_scaling": 1.0,
             "start": "zero", "washout": 10, "ridge_select": "cv", "shooting": "single", "prepare_ahead": False,

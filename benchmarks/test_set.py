@@ -12,10 +12,11 @@ import json
 import sys
 
 from mpc.experiment import ExperimentConfig
-from mpc.experiment.cli import limited_threads, run_main
+from mpc.experiment.cli import run_main
 from mpc.experiment.config import overrides_from_strings
 from mpc.experiment.montecarlo import jobs_for_test_set, run_jobs, summarise
 from mpc.experiment.pipeline import scenario_for
+from mpc.threads import limited_threads
 
 
 def main(argv=None) -> int:

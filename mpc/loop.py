@@ -48,6 +48,7 @@ from .models import DynamicsModel
 from .models.base import checked_stage
 from .models.learning import LearnsResidual
 from .models.trust import TRUST_OFF
+from .threads import LOOP_THREADS, check_threads, limited_threads
 
 #: ``Trajectory.status`` values.
 OK, DIVERGED = "ok", "diverged"
@@ -257,7 +258,7 @@ def _hook(name: str, fn, n_x: int):
 
 
 def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: int, *,
-                    callback=None, measure=None, disturb=None) -> Trajectory:
+                    callback=None, measure=None, disturb=None, threads: int | None = LOOP_THREADS) -> Trajectory:
     """Run ``steps`` steps from ``x0``; the controller's model learns as it does (see the module docstring).
 
     ``measure(k, x) -> y`` turns the true state ``x (n_x,)`` (a float64 tensor) into what the
@@ -266,7 +267,11 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     a tensor, an array or a list of ``n_x`` numbers.
     ``callback(k, record)`` is called after each step with a dict of that
     step's numbers (for logging); it must not change anything.
+    ``threads``: BLAS and torch threads while the loop runs (process-wide; restored after it). One,
+    by default: a step's operations are small, and more threads only wait for each other where other
+    processes share the cores (:mod:`mpc.threads`); ``None`` leaves them as they are.
     """
+    check_threads(threads)
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ConfigError(f"steps must be an int >= 1, got {steps!r}", field="steps")
     x0 = np.asarray(x0, dtype=float)
@@ -290,68 +295,69 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     ahead = controller.prepare_ahead
     late = getattr(controller, "learn_after_input", False)             # observe after the input is out
     early = getattr(controller, "prepares_before_learning", False)     # prepare before the model learns
-    pending = None                                                     # (y_k, u_k, y_k+1) not yet learned
-    y = measure(0, x)
-    ys = [y]
-    controller.reset()
-    model.reset(y)                                                     # from what a real system knows
-    status, diverged_at = OK, None
-    for k in range(steps):
-        if model.trust_weights is not None:
-            taus.append(model.trust_weights.detach().cpu().double().numpy().copy())
-        plant.at_step(k)
-        t0 = time.perf_counter()
-        u = controller(y)
-        step_ms.append((time.perf_counter() - t0) * 1e3)
-        with torch.no_grad():
-            if pending is not None:
-                t = _observe(model, *pending)
-                if model.learns:
-                    update_ms.append(t)
-                pending = None
-            x_pred = model(y, u)
-            t1 = time.perf_counter()
-            model.expect(y, u)
-            if early and k + 1 < steps:
-                controller.prepare(x_pred)
-            t_expect = time.perf_counter() - t1
-            x_next = disturb(k, checked_stage(plant, x, u))
-            us.append(u)
-            preds.append(x_pred)
-            if not bool(torch.isfinite(x_next).all()):
-                status, diverged_at = DIVERGED, k + 1
-                break
-            y_next = measure(k + 1, x_next)
-            ys.append(y_next)
-            if late:
-                pending = (y, u, y_next)
-            else:
-                t = _observe(model, y, u, y_next)
-                if model.learns:
-                    update_ms.append(t)
-            if k + 1 < steps and (ahead or model.learns):
+    with limited_threads(threads):
+        pending = None                                                     # (y_k, u_k, y_k+1) not yet learned
+        y = measure(0, x)
+        ys = [y]
+        controller.reset()
+        model.reset(y)                                                     # from what a real system knows
+        status, diverged_at = OK, None
+        for k in range(steps):
+            if model.trust_weights is not None:
+                taus.append(model.trust_weights.detach().cpu().double().numpy().copy())
+            plant.at_step(k)
+            t0 = time.perf_counter()
+            u = controller(y)
+            step_ms.append((time.perf_counter() - t0) * 1e3)
+            with torch.no_grad():
+                if pending is not None:
+                    t = _observe(model, *pending)
+                    if model.learns:
+                        update_ms.append(t)
+                    pending = None
+                x_pred = model(y, u)
                 t1 = time.perf_counter()
-                if ahead and not early:
+                model.expect(y, u)
+                if early and k + 1 < steps:
                     controller.prepare(x_pred)
-                prepare_ms.append((time.perf_counter() - t1 + t_expect) * 1e3)
-        xs.append(x_next)
-        if callback is not None:
-            r_k = ref if ref is not None else controller.reference[min(k, len(controller.reference) - 1)]
-            cost_k = stage_costs(x.numpy()[None], u.numpy()[None], np.asarray(r_k)[None], w.Q, w.R,
-                                 u_refs(k), w.R_delta, us[-2].numpy() if k else None)
-            rec = {"x": x.numpy(), "u": u.numpy(), "stage_cost": float(cost_k[0]),
-                   "prediction_error": float(torch.linalg.norm(x_pred - x_next))}
-            if taus:
-                rec["trust"] = taus[-1]
-            if controller.stats.sqp_iterations:
-                rec["sqp_iterations"] = controller.stats.sqp_iterations[-1]
-            callback(k, rec)
-        x, y = x_next, y_next
-    if pending is not None:                                            # the last transition, learned too
-        with torch.no_grad():
-            t = _observe(model, *pending)
-        if model.learns:
-            update_ms.append(t)
+                t_expect = time.perf_counter() - t1
+                x_next = disturb(k, checked_stage(plant, x, u))
+                us.append(u)
+                preds.append(x_pred)
+                if not bool(torch.isfinite(x_next).all()):
+                    status, diverged_at = DIVERGED, k + 1
+                    break
+                y_next = measure(k + 1, x_next)
+                ys.append(y_next)
+                if late:
+                    pending = (y, u, y_next)
+                else:
+                    t = _observe(model, y, u, y_next)
+                    if model.learns:
+                        update_ms.append(t)
+                if k + 1 < steps and (ahead or model.learns):
+                    t1 = time.perf_counter()
+                    if ahead and not early:
+                        controller.prepare(x_pred)
+                    prepare_ms.append((time.perf_counter() - t1 + t_expect) * 1e3)
+            xs.append(x_next)
+            if callback is not None:
+                r_k = ref if ref is not None else controller.reference[min(k, len(controller.reference) - 1)]
+                cost_k = stage_costs(x.numpy()[None], u.numpy()[None], np.asarray(r_k)[None], w.Q, w.R,
+                                     u_refs(k), w.R_delta, us[-2].numpy() if k else None)
+                rec = {"x": x.numpy(), "u": u.numpy(), "stage_cost": float(cost_k[0]),
+                       "prediction_error": float(torch.linalg.norm(x_pred - x_next))}
+                if taus:
+                    rec["trust"] = taus[-1]
+                if controller.stats.sqp_iterations:
+                    rec["sqp_iterations"] = controller.stats.sqp_iterations[-1]
+                callback(k, rec)
+            x, y = x_next, y_next
+        if pending is not None:                                            # the last transition, learned too
+            with torch.no_grad():
+                t = _observe(model, *pending)
+            if model.learns:
+                update_ms.append(t)
     T = len(us)
     X = torch.stack(xs).numpy()
     U = torch.stack(us).numpy()

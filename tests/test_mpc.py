@@ -112,6 +112,34 @@ class Runaway(DynamicsModel):
         return 3.0 * x + u
 
 
+def test_the_loop_runs_on_one_thread_and_gives_the_threads_back():
+    """The per-step work is small: by default BLAS and torch run on one thread inside the loop
+    (where a busy machine's other processes would stall a parallel region), as they were after it."""
+    from threadpoolctl import threadpool_info
+
+    sc = get_scenario("physical", horizon=5, steps=3)
+    seen = []
+
+    def record(k, rec):
+        seen.append((torch.get_num_threads(), {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}))
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        run_closed_loop(sc.plant, MPCController(sc.nominal, sc.settings, sc.reference), sc.x0, 3, callback=record)
+        assert seen and all(t == 1 and b <= {1} for t, b in seen)
+        assert torch.get_num_threads() == 2
+        seen.clear()
+        run_closed_loop(sc.plant, MPCController(sc.nominal, sc.settings, sc.reference), sc.x0, 3, callback=record,
+                        threads=None)
+        assert all(t == 2 for t, _ in seen)
+        for bad in (0, 1.5, True, "2"):
+            with pytest.raises(ConfigError, match=r"threads must be an int >= 1 or None, got"):
+                run_closed_loop(sc.plant, MPCController(sc.nominal, sc.settings, sc.reference), sc.x0, 3, threads=bad)
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_a_diverging_loop_stops_and_says_so():
     settings = MPCSettings(horizon=5, Q=np.eye(1), R=np.eye(1), u_min=-1.0, u_max=1.0)
     ctrl = MPCController(Runaway(), settings, np.zeros(1))

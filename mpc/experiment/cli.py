@@ -2,40 +2,23 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
 import warnings
 
-import torch
-from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from ..errors import ConfigError, EsnMpcError
+from ..threads import LOOP_THREADS
 from .config import cli_message, int_arg
 
-#: BLAS and torch threads of the scripts by default. On a small machine numpy's and scipy's
-#: OpenBLAS threads keep spinning after each call and stall torch's small operations in the
-#: control loop, and with other busy processes every parallel region waits for a descheduled
-#: thread; the control loop's work is small, so one thread is as fast and far steadier.
-DEFAULT_THREADS = 1
+#: BLAS and torch threads of the scripts by default (why one: :mod:`mpc.threads`).
+DEFAULT_THREADS = LOOP_THREADS
 
 
 def add_threads_arg(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int_arg, default=DEFAULT_THREADS, metavar="N",
                         help=f"BLAS and torch threads (default: {DEFAULT_THREADS}; more helps only large "
                              "reservoirs' fits on an otherwise idle machine)")
-
-
-@contextlib.contextmanager
-def limited_threads(n: int):
-    """Limit BLAS (threadpoolctl) and torch to ``n`` threads inside the block."""
-    before = torch.get_num_threads()
-    with threadpool_limits(limits=n):
-        torch.set_num_threads(n)
-        try:
-            yield
-        finally:
-            torch.set_num_threads(before)
 
 
 def one_line_warnings(prog: str) -> None:

@@ -1,0 +1,43 @@
+"""Thread limits for the work of a control loop.
+
+Each control step is many small operations (vectors and matrices of a few hundred entries). On a
+small machine numpy's and SciPy's OpenBLAS threads keep spinning after each call and stall
+torch's small operations, and with other busy processes every parallel region waits for a
+descheduled thread: a closed loop on a 2-core machine with two other busy processes took 18-22
+times as long with the libraries' default threads as with one (docs/benchmarks.md, *Threads*).
+One thread is as fast on an idle machine and far steadier on a busy one.
+"""
+from __future__ import annotations
+
+import contextlib
+
+import torch
+from threadpoolctl import threadpool_limits
+
+from .errors import ConfigError
+
+#: BLAS and torch threads of a closed loop (:func:`mpc.run_closed_loop`) and of the scripts by default.
+LOOP_THREADS = 1
+
+
+def check_threads(threads) -> int | None:
+    """``threads`` as given: an int >= 1, or ``None`` (leave the libraries' threads as they are)."""
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise ConfigError(f"threads must be an int >= 1 or None, got {threads!r}", field="threads")
+    return threads
+
+
+@contextlib.contextmanager
+def limited_threads(n: int | None):
+    """Limit BLAS (threadpoolctl) and torch to ``n`` threads inside the block (process-wide while it
+    runs); ``None``: leave them as they are."""
+    if check_threads(n) is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    with threadpool_limits(limits=n):
+        torch.set_num_threads(n)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(before)
