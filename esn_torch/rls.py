@@ -12,7 +12,13 @@ With forgetting, ``P`` is stored as ``P = c * P_s`` with a scalar ``c``
 (the ``scale`` buffer): the division by ``lam`` then scales ``c`` only, and
 the update is ``g_s = P_s phi``, ``g = c g_s``, ``P_s <- P_s - (c / denom)
 g_s g_s^T``, ``c <- c / lam`` -- no pass over the whole matrix per step. ``c``
-is folded back into ``P_s`` only when it leaves ``[1e-100, 1e100]``.
+is folded back into ``P_s`` only when it leaves ``[1 / b, b]``, ``b`` of :data:`FOLD_AT` for
+``P``'s dtype (``P_s`` shrinks as ``c`` grows, and a float32 ``P_s`` would underflow long before
+``c`` reached a float64's bound).
+
+A step whose features are not finite, or whose ``lam + phi^T g`` is not a finite number > 0
+(``P`` no longer positive definite: rounding in float32 on collinear features can do it), is
+skipped: the readout and ``P`` are left as they were, and it is counted in ``skipped``.
 
 **In three parts, for a real-time loop.** Only the weight update needs the
 target ``y``; the gain and the covariance update need only ``phi``, which a
@@ -49,6 +55,11 @@ from .errors import CallOrderError, ShapeError
 from .validate import check_int, check_number, check_positive
 
 _BLAS = {torch.float64: (blas.dsymv, blas.dsyr), torch.float32: (blas.ssymv, blas.ssyr)}
+
+#: ``P = c P_s``: ``c`` is folded into ``P_s`` when it leaves ``[1 / b, b]``, ``b`` by ``P``'s dtype (a
+#: dtype not listed: :data:`FOLD_OTHER`), far inside the range where ``P_s`` could under- or overflow.
+FOLD_AT = {torch.float64: 1e100, torch.float32: 1e10, torch.bfloat16: 1e10}
+FOLD_OTHER = 1e2
 
 
 @dataclass
@@ -174,6 +185,9 @@ class RLS(torch.nn.Module):
         else:
             g_np, g = None, (self.P @ phi) * c                             # (F,)
         denom = self.forgetting + float(torch.dot(phi, g))
+        if not (denom > 0.0 and math.isfinite(denom)):                    # P lost its definiteness
+            self._prepared = _Step(phi)
+            return
         self._prepared = _Step(phi, g, g_np, denom, None if weight is None else weight @ phi)
 
     @property
@@ -259,7 +273,8 @@ class RLS(torch.nn.Module):
             if trace > self.max_trace:                                     # no wind-up in unexcited directions
                 c *= self.max_trace / trace
                 self.rescales += 1
-            if not 1e-100 <= c <= 1e100:                                   # fold c into P_s (rare)
+            b = FOLD_AT.get(self.P.dtype, FOLD_OTHER)
+            if not 1.0 / b <= c <= b:                                      # fold c into P_s (rare)
                 # On the BLAS path this stays in numpy (single-threaded): a
                 # multi-threaded torch op right after an OpenBLAS call competes with
                 # OpenBLAS's still-spinning threads for the cores.

@@ -459,3 +459,130 @@ def test_a_reset_with_the_checked_trust_loads_its_compiled_rollout_before_the_ru
     assert len(calls) == 2                                                  # every rule that rolls out
     compensated_model(trust=OneStepTrust()).reset(torch.zeros(2, dtype=torch.float64))
     assert len(calls) == 2
+
+
+def _one_step(t, d, y, leverage=None):
+    return t.observe(None, None, None, None, None, torch.tensor(d, dtype=f64), torch.tensor(y, dtype=f64), leverage)
+
+
+def test_an_output_without_evidence_keeps_its_own_weight_not_the_shared_or_divided_one():
+    """An output whose predicted residual has been exactly 0 keeps its own weight (``init``): shared
+    weights do not ratchet down through it, nor does the leverage's division compound on it."""
+    t = OneStepTrust(shared=True, gain=1.0, memory=5.0)
+    t.start(2, f64)
+    _one_step(t, [0.0, 1.0], [0.0, -1.0])                                # one bad transition on output 1
+    for _ in range(60):                                                  # then output 1 predicted right
+        tau = _one_step(t, [0.0, 1.0], [0.0, 1.0])
+    own = float(np.clip(t.dy[1] / t.dd[1], 0, 1))
+    assert own > 0.99 and np.allclose(tau.tolist(), [own, own])          # min(init = 1, own)
+    t = OneStepTrust(leverage=1.0, gain=1.0, memory=5.0)
+    t.start(2, f64)
+    for _ in range(10):
+        tau = _one_step(t, [0.0, 1.0], [0.0, 1.0], leverage=0.5)
+    np.testing.assert_allclose(tau.tolist(), [1 / 1.5, 1 / 1.5])        # (init or beta) / (1 + 1 * 0.5), once
+    tau = _one_step(t, [0.0, 1.0], [0.0, 1.0], leverage=-0.5)            # an indefinite P's phi' P phi
+    np.testing.assert_allclose(tau.tolist(), [1.0, 1.0])                 # no division by less than 1
+
+
+def test_a_gap_in_the_measurements_starts_the_trust_window_afresh():
+    """After a non-finite measurement the two transitions through it are skipped; the window must not
+    then predict across the gap. The plant is the model at ``tau = 1``, so every honest window error
+    at ``tau = 1`` is 0, and the weights stay 1."""
+    from mpc.experiment.plants import euler_spring_damper
+    from mpc.models import ResidualModel
+
+    class Feat:
+        input_size, output_size, n_features = 3, 2, 5
+
+        def __init__(self):
+            self.w_out = torch.tensor([[0.0, 0.05, 0.0, 0.1, 0.2], [0.01, -0.1, 0.05, 0.2, -0.3]], dtype=f64)
+
+        def features(self, z):
+            return torch.cat([torch.ones_like(z[..., :1]), z, torch.tanh(3 * z[..., :1])], -1)
+
+    nominal, I2, I3 = euler_spring_damper(1, 10, 0.5, 0.1), torch.eye(2, dtype=f64), torch.eye(3, dtype=f64)
+    for rule in (HorizonTrust(horizon=5, memory=5.0), CheckedTrust(horizon=5)):
+        m = ResidualModel(nominal, Feat(), I2, I3, trust=rule)
+        truth = ResidualModel(nominal, Feat(), I2, I3)
+        g = torch.Generator().manual_seed(0)
+        x, prev, worst = torch.tensor([0.5, -0.2], dtype=f64), None, 0.0
+        for k in range(20):
+            u = torch.randn(1, generator=g, dtype=f64)
+            x_true = truth.stage(x, u)
+            y = torch.full_like(x, float("nan")) if k == 9 else x_true
+            xm = x if prev is None else prev
+            m.expect(xm, u)
+            m.observe(xm, u, y)
+            prev, x = y, x_true
+            if rule.window.hist:
+                worst = max(worst, float(rule.window.errors(m, torch.ones(1, 2, dtype=f64)).abs().max()))
+        assert m.stats.skipped_observations == 2 and worst < 1e-12
+        assert m.trust_weights.tolist() == [1.0, 1.0]
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_non_finite_predicted_residual_is_skipped_not_learned_into_the_trust(compiled):
+    """Features of a user's own that are not finite at one state (``log1p`` of a state below -1):
+    that transition is skipped and counted, and the trust goes on judging the others (it drops the
+    residual of output 1 once its sign turns), on the compiled path and the numpy one."""
+    from mpc.experiment.plants import euler_spring_damper
+    from mpc.models import ResidualModel
+
+    class Feat:
+        input_size, output_size, n_features = 3, 2, 5
+
+        def __init__(self):
+            self.w_out = torch.zeros(2, 5, dtype=f64)
+            self.w_out[1, 1] = 0.1
+
+        def features(self, z):
+            return torch.cat([torch.ones_like(z[..., :1]), z, torch.log1p(z[..., :1])], -1)
+
+    m = ResidualModel(euler_spring_damper(1, 10, 0.5, 0.1), Feat(), torch.eye(2, dtype=f64), torch.eye(3, dtype=f64),
+                      trust=OneStepTrust(memory=5.0))
+    if not compiled:
+        m._observe_compiled = lambda e, x_next: False
+    g = torch.Generator().manual_seed(0)
+    x = torch.tensor([0.5, -0.2], dtype=f64)
+    for k in range(40):
+        u = torch.randn(1, generator=g, dtype=f64)
+        xin = torch.tensor([-1.5, 0.0], dtype=f64) if k == 2 else x
+        m.expect(xin, u)
+        x_next = m.nominal.stage(xin, u) + torch.tensor([0.0, (1.0 if k < 10 else -1.0) * 0.1 * float(xin[0])], dtype=f64)
+        m.observe(xin, u, x_next)
+        x = x_next.clamp(-0.9, 0.9)
+    assert m.stats.skipped_observations == 1 and np.isfinite(m.trust.dd).all()
+    assert m.trust_weights.tolist()[1] < 0.1
+
+
+def test_smoothed_targets_with_no_smoothing_learn_what_the_live_learner_learns():
+    """``learn_from_smoothed`` with every window 0 (each sample as measured, lag 0): the same
+    features paired with the same raw targets as a live learner, one ``expect`` later."""
+    from esn_torch import ESN, RLS
+    from mpc import CompensatedModel
+    from mpc.experiment.plants import euler_spring_damper
+
+    def model(windows):
+        esn = ESN(3, 2, 20, seed=0, dtype=f64)
+        esn.w_out.copy_(0.05 * torch.randn(esn.w_out.shape, generator=torch.Generator().manual_seed(1), dtype=f64))
+        m = CompensatedModel(euler_spring_damper(1, 10, 0.5, 0.1), esn, torch.eye(2, dtype=f64),
+                             torch.eye(3, dtype=f64), learner=RLS(esn.n_features, ridge=1e-2, dtype=f64))
+        if windows is not None:
+            m.learn_from_smoothed(windows)
+        return m
+
+    rng = np.random.default_rng(0)
+    plant = euler_spring_damper(1.3, 10, 0.7, 0.1)
+    X = [torch.tensor([1.0, 0.0], dtype=f64)]
+    U = torch.as_tensor(rng.uniform(-1, 1, (30, 1)))
+    for k in range(30):
+        X.append(plant.stage(X[-1], U[k]))
+    live, smooth = model(None), model([0, 0])
+    for m in (live, smooth):
+        m.reset(X[0])
+        for k in range(30):
+            m.expect(X[k], U[k])
+            m.observe(X[k], U[k], X[k + 1])
+    smooth.expect(X[30], U[0])                                           # learns the transitions made ready
+    assert smooth.learner.updates == live.learner.updates == 30
+    torch.testing.assert_close(smooth.esn.w_out, live.esn.w_out, rtol=0, atol=1e-12)

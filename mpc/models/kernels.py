@@ -208,7 +208,7 @@ def finish(Phi, W, nom, B_n, bound, dphi, M, xu, sign, floor):
     return _finished(_read_and_finish, (Phi, W, dphi), nom, B_n, bound, M, xu, sign, floor)
 
 
-def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, shrink, tau, y, s_out):
+def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, tau, y, s_out):
     """One measured transition of a model that learns by RLS and weighs its residual by the one-step
     trust, in one call (the numpy twins are :meth:`~mpc.models.learning.LearnsResidual.target`,
     :meth:`esn_torch.RLS.correct` and :meth:`~mpc.models.trust.OneStepTrust.observe`):
@@ -216,7 +216,7 @@ def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain,
         y     = pinv (x_next - nom)                       the measured residual (n_d,)
         W    += s g',  s = (y - W phi) / denom             (skipped with an empty ``W``; ``s`` into ``s_out``)
         dy    = rho dy + d y,   dd = rho dd + d d,   kappa = rho kappa    (skipped with an empty ``dy``)
-        tau_o = clip(gain (dy_o + kappa_o) / (dd_o + kappa_o), 0, 1) / shrink   where dd_o + kappa_o > 0
+        tau_o = clip(gain (dy_o + kappa_o) / (dd_o + kappa_o), 0, 1)   where dd_o + kappa_o > 0 (else kept)
 
     Returns false, with nothing changed, where ``y`` is not finite."""
     nd, nx = pinv.shape
@@ -242,7 +242,6 @@ def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain,
             if dd[o] + kappa[o] > 0:
                 t = gain * (dy[o] + kappa[o]) / (dd[o] + kappa[o])
                 tau[o] = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
-            tau[o] /= shrink
     return True
 
 
@@ -250,7 +249,7 @@ if numba is not None:
     _observe = numba.njit(cache=True, nogil=True)(_observe)
 
 
-def observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, shrink, tau, s_out=None) -> bool:
+def observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, tau, s_out=None) -> bool:
     """Whether ``_observe`` took the transition (``W``, ``dy``, ``dd`` and ``tau`` updated in place;
     ``W`` ``None`` for no learner, ``dy`` ``None`` for no trust, when ``kappa`` is ``None`` too; ``kappa``,
     the trust's prior weight, is forgotten in place like ``dy`` and ``dd``; the correction's coefficients
@@ -259,8 +258,7 @@ def observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, 
     ok = _observe(x_next, nom, pinv, _EMPTY1 if w_phi is None else w_phi, _EMPTY1 if g is None else g,
                   1.0 if denom is None else denom, _EMPTY2 if W is None else W, _EMPTY1 if d is None else d,
                   _EMPTY1 if dy is None else dy, _EMPTY1 if dd is None else dd, _EMPTY1 if kappa is None else kappa,
-                  rho, gain, shrink,
-                  _EMPTY1 if tau is None else tau, np.empty(nd), np.empty(nd) if s_out is None else s_out)
+                  rho, gain, _EMPTY1 if tau is None else tau, np.empty(nd), np.empty(nd) if s_out is None else s_out)
     return bool(ok)
 
 

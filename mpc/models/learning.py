@@ -1,6 +1,7 @@
 """Online learning of a residual model's readout from measured transitions, shared by the residual models."""
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -33,7 +34,9 @@ class Expected:
     """What :meth:`LearnsResidual.expect` prepared for the next :meth:`~LearnsResidual.observe`:
     the transition's ``x, u``, whether both are finite, ``f_nom(x, u)`` (the target's base) and,
     for a trust rule, the live context ``context`` before the transition, the residual
-    ``predicted`` a priori and the RLS ``leverage`` ``phi' P phi`` (``None`` without RLS)."""
+    ``predicted`` a priori and the RLS ``leverage`` ``phi' P phi`` (``None`` without RLS), and whether
+    that residual was finite (``finite_features``: the features a model of a user's own forms may not be;
+    the transition is then not learned from, nor judged by the trust)."""
 
     x: torch.Tensor
     u: torch.Tensor
@@ -42,6 +45,7 @@ class Expected:
     context: torch.Tensor | None = None
     predicted: torch.Tensor | None = None
     leverage: torch.Tensor | None = None
+    finite_features: bool = True
 
 
 def _matrix(name: str, M, dtype: torch.dtype) -> torch.Tensor:
@@ -196,14 +200,16 @@ class LearnsResidual:
         if not ok or not bool(torch.isfinite(x_next).all()):
             f.start(waiting=True)                                          # a new record after the gap
             return
+        smoothed = []                                                      # (j, s_j): with lag 0 every push gives one
         if f.waiting:
             f.start()
-            f.smoother.push(as_array(x_next))
-            return
-        if f.smoother.n == 0:
-            f.smoother.push(as_array(x))
+            smoothed += f.smoother.push(as_array(x_next))
+        else:
+            if f.smoother.n == 0:
+                smoothed += f.smoother.push(as_array(x))
+            smoothed += f.smoother.push(as_array(x_next), as_array(u))
         dtype = self._readout().dtype
-        for _, s in f.smoother.push(as_array(x_next), as_array(u)):
+        for _, s in smoothed:
             s = torch.from_numpy(s).to(dtype)
             if f.previous is not None:
                 phi, u_j = f.pending.popleft()
@@ -306,7 +312,11 @@ class LearnsResidual:
         if self.trust is not None:                                         # the residual predicted, a priori
             gain = self.learner.gain if live else None
             leverage = None if gain is None else gain[1] - self.learner.forgetting
-            e.context, e.predicted, e.leverage = s, self.guard(phi @ self._readout().T), leverage
+            predicted = self.guard(phi @ self._readout().T)
+            if math.isfinite(float(predicted.sum())):
+                e.context, e.predicted, e.leverage = s, predicted, leverage
+            else:
+                e.finite_features = False
 
     def observe(self, x, u, x_next) -> None:
         """Complete the learner's update with the measured target (:meth:`expect` first, unless
@@ -328,12 +338,12 @@ class LearnsResidual:
             self._learn_smoothed(e.ok, x, u, x_next)
 
     def _observe_live(self, e: Expected, x, u, x_next) -> None:
-        if e.ok and self._observe_compiled(e, x_next):
+        if e.ok and e.finite_features and self._observe_compiled(e, x_next):
             return
         ok = e.ok
         live = self._learns_live
         y = self.target(x, u, x_next, e.nominal_next) if ok else None
-        if not ok or not bool(torch.isfinite(y).all()):
+        if not ok or not e.finite_features or not bool(torch.isfinite(y).all()):
             self.stats.skipped_observations += 1
             if live and ok:
                 self.learner.correct(self._readout(), y)                  # counted as skipped there, no change
@@ -372,22 +382,23 @@ class LearnsResidual:
             if step is None or W is None or not W.flags.c_contiguous:
                 return False
             g, denom, w_phi = step
-        shrink, tau, dy, dd, kappa, rho, gain = 1.0, None, None, None, None, 0.0, 0.0
+        shrink, raw, dy, dd, kappa, rho, gain = 1.0, None, None, None, None, 0.0, 0.0
         if rule is not None:
             if rule.leverage and e.leverage is not None:
-                shrink = 1.0 + rule.leverage * float(e.leverage)
+                shrink = 1.0 + rule.leverage * max(float(e.leverage), 0.0)
             old = rule.tau
-            tau, dy, dd, kappa, rho, gain = as_array(old).copy(), rule.dy, rule.dd, rule.kappa, rule.rho, rule.gain
+            raw, dy, dd, kappa, rho, gain = rule.raw.copy(), rule.dy, rule.dd, rule.kappa, rule.rho, rule.gain
         s_out = None if learner is None else np.empty(pinv.shape[0])
         ok = kernels.observe(x_next.numpy(), e.nominal_next.numpy(), pinv, w_phi, g, denom, W,
-                             None if trust is None else e.predicted.numpy(), dy, dd, kappa, rho, gain, shrink, tau,
-                             s_out)
+                             None if trust is None else e.predicted.numpy(), dy, dd, kappa, rho, gain, raw, s_out)
         if not ok:
             return False
         if learner is not None:
             learner.corrected()
             self._update_s = s_out
         if rule is not None:
+            rule.raw = raw
+            tau = raw / shrink if shrink != 1.0 else raw.copy()
             values = tau.tolist()
             same = values == old.tolist()                                   # unmoved (clipped at 1, say)
             shared = rule.shared

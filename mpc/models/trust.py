@@ -50,9 +50,14 @@ the nominal model predict the plant better than the nominal model alone?":
   its gain. So only the hybrid, the failure it was built for, is checked (weights within
   ``spread`` of each other are not).
 
-The rules start at ``init`` and move smoothly (exponential averages), so a readout that keeps
-predicting well keeps ``tau = 1`` and one that makes predictions worse ends near 0: the
-compensated model is then the nominal one, never worse than it for long.
+The rules start at ``init``. What they average (``d y`` and ``d^2`` for the one-step rule, the
+window's errors for the others) is averaged exponentially over about ``memory`` steps, but the
+weights themselves are not smoothed: without noise one transition can take a one-step weight
+from 1 to 0. A readout that keeps predicting well keeps ``tau = 1`` and one that makes
+predictions worse ends near 0: the compensated model is then the nominal one, never worse than
+it for long. An output with no evidence yet (its predicted residual exactly 0 so far) keeps its
+own last weight, ``init`` at first, not one that sharing or the leverage made of it. A gap in the
+measurements (a skipped transition) starts the window of the open-loop rules afresh.
 
 Shape: ``tau (n_d,)``; :meth:`Trust.observe` takes one measured transition.
 """
@@ -226,6 +231,8 @@ class OneStepTrust(Trust):
                               f"{v.shape[0]}", field="measurement_noise")
         self.kappa = np.zeros(n_d) if v is None or self.prior is None else v / self.prior ** 2   # the prior's weight,
         # forgotten with the transitions (times rho at each)
+        self.raw = np.full(n_d, self.init)                                  # each output's own weight: unshared,
+        # before the leverage's division (an output without evidence keeps it)
         return super().start(n_d, dtype)
 
     def weights(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
@@ -238,10 +245,10 @@ class OneStepTrust(Trust):
         self.kappa *= self.rho                                              # the prior, as old as the run
         dy, dd = self.dy + self.kappa, self.dd + self.kappa                # beta ~ N(1, prior^2)
         seen = dd > 0
-        tau = as_array(self.tau).copy()
-        tau[seen] = np.clip(self.gain * dy[seen] / dd[seen], 0.0, 1.0)
-        if self.leverage and leverage is not None:
-            tau /= 1.0 + self.leverage * float(leverage)
+        self.raw[seen] = np.clip(self.gain * dy[seen] / dd[seen], 0.0, 1.0)
+        tau = self.raw.copy()
+        if self.leverage and leverage is not None:                         # phi' P phi, >= 0 but for rounding
+            tau /= 1.0 + self.leverage * max(float(leverage), 0.0)
         t = torch.from_numpy(tau)
         return t if t.dtype == self.tau.dtype else t.to(self.tau.dtype)
 
@@ -265,6 +272,12 @@ class Window:
         self.hist: deque = deque(maxlen=self.horizon)                       # (x, u, s, x_next)
 
     def push(self, x, u, s, x_next) -> None:
+        """Take a transition; one that does not start where the last ended (a gap: transitions
+        skipped for a non-finite measurement) starts the window afresh."""
+        if self.hist:
+            last = self.hist[-1][3]
+            if last is not x and not torch.equal(last, x):
+                self.hist.clear()
         self.hist.append((x, u, s, x_next))
 
     def errors(self, model, scale: torch.Tensor) -> torch.Tensor:
