@@ -59,6 +59,7 @@ _BLAS = {torch.float64: (blas.dsymv, blas.dsyr), torch.float32: (blas.ssymv, bla
 #: ``P = c P_s``: ``c`` is folded into ``P_s`` when it leaves ``[1 / b, b]``, ``b`` by ``P``'s dtype (a
 #: dtype not listed: :data:`FOLD_OTHER`), far inside the range where ``P_s`` could under- or overflow.
 FOLD_AT = {torch.float64: 1e100, torch.float32: 1e10, torch.bfloat16: 1e10}
+#: The fold bound of a dtype not in :data:`FOLD_AT` (float16).
 FOLD_OTHER = 1e2
 
 

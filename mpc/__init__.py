@@ -9,7 +9,8 @@ The control library (what a user bringing a plant needs, with :mod:`esn_torch`):
   one weight for every output over the horizon);
 - the QP: :class:`MPCSettings`, the :class:`QP` protocol and its backends
   :class:`CvxpyQP` and :class:`OsqpQP` (:func:`make_qp`);
-- :class:`MPCController` and :func:`run_closed_loop` (a :class:`Trajectory`);
+- :class:`MPCController` and :func:`run_closed_loop` (a :class:`Trajectory`), and
+  :func:`recovered_fraction`, which warns where it has no yardstick;
 - the errors (one hierarchy, base :class:`EsnMpcError`).
 
 The experiment harness (scenarios, the paper's three phases, run directories,
@@ -28,6 +29,7 @@ from .errors import (
     UserCodeError,
 )
 from .loop import Trajectory, run_closed_loop
+from .metrics import ResultWarning, recovered_fraction
 from .models import (
     CheckedTrust,
     CompensatedModel,
@@ -58,6 +60,7 @@ __all__ = [
     "OneStepTrust",
     "OsqpQP",
     "QPSolution",
+    "ResultWarning",
     "ResidualModel",
     "ShapeError",
     "SolverFailure",
@@ -66,6 +69,7 @@ __all__ = [
     "UserCodeError",
     "linearize_at",
     "make_qp",
+    "recovered_fraction",
     "rk4",
     "run_closed_loop",
 ]

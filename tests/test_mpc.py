@@ -391,3 +391,58 @@ def test_a_controller_that_cannot_compensate_is_warned():
         MPCController(CompensatedModel(nom, esn, I2, I3, learner=esn.make_rls()), s, np.zeros(2))   # learns online
     with pytest.warns(DataWarning, match="readout is zero .* plans with the nominal model"):
         MPCController(model, s, np.zeros(2))
+
+
+def test_a_plant_stepped_in_numpy_is_refused_as_an_oracle_in_one_line():
+    """The oracle's MPC linearises the plant by autograd: a step through numpy is named, not a torch
+    traceback from inside autograd."""
+
+    class NumpyPlant(DynamicsModel):
+        n_x, n_u = 2, 1
+
+        def stage(self, x, u, ctx=None):
+            a, b = x.detach().numpy(), u.detach().numpy()
+            return torch.as_tensor(np.stack([a[..., 0] + 0.1 * a[..., 1], a[..., 1] + 0.1 * (b[..., 0] - a[..., 0])], -1))
+
+    plant = NumpyPlant()
+    ctrl = MPCController(plant, MPCSettings(horizon=5, u_min=-1, u_max=1), np.zeros(2), sqp_iters=3)
+    with pytest.raises(ShapeError, match=r"^NumpyPlant.stage\(x, u\) must be written in torch, .* does not depend on x"):
+        run_closed_loop(plant, ctrl, [1.0, 0.0], 3)
+
+
+def test_rk4_refuses_substeps_that_are_not_a_positive_int():
+    from mpc import rk4
+
+    x, u = torch.ones(2, dtype=f64), torch.zeros(1, dtype=f64)
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ConfigError, match=r"rk4's substeps must be an int >= 1, got"):
+            rk4(lambda x, u: -x, x, u, 0.1, bad)
+    torch.testing.assert_close(rk4(lambda x, u: -x, x, u, 0.1, np.int64(4)), x * np.exp(-0.1), rtol=1e-8, atol=0)
+
+
+def test_recovered_fraction_by_hand_and_its_warnings():
+    """The formula on costs and on trajectories; ``None`` with a warning where the oracle lost or
+    there is no gap; a warning where the gap is under 1 %, and where a fraction above 1 was bought
+    by leaving the state bounds farther than the oracle."""
+    from types import SimpleNamespace
+
+    from mpc import ResultWarning, recovered_fraction
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert recovered_fraction(100.0, 60.0, 50.0) == pytest.approx(0.8)
+        assert recovered_fraction(100.0, float("inf"), 50.0) is None     # a loop that diverged
+    with pytest.warns(ResultWarning, match=r"the oracle \(MPC on the true plant\) costs more .* no yardstick"):
+        assert recovered_fraction(100.0, 90.0, 120.0) is None
+    with pytest.warns(ResultWarning, match=r"within 1 % of the oracle .* mostly noise"):
+        assert recovered_fraction(100.0, 99.9, 99.5) == pytest.approx(0.2)
+    with pytest.warns(ResultWarning, match="no gap to close"):
+        assert recovered_fraction(100.0, 90.0, 100.0) is None
+    x = np.array([[0.0, 0.0], [1.0, 2.0], [2.0, 4.0]])
+    loop = lambda cost, viol: SimpleNamespace(cost=cost, x=x, bound_violation_by_state=np.array(viol))
+    with pytest.warns(ResultWarning, match=r"recovered 1.500, more than the oracle, and left the state bounds farther "
+                                           r"than it \(state 1: 0.5 against 0\)"):
+        assert recovered_fraction(loop(100.0, [0, 0]), loop(25.0, [0.0, 0.5]), loop(50.0, [0, 0])) == 1.5
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                                   # 0.01 of state 1's span of 4: none
+        assert recovered_fraction(loop(100.0, [0, 0]), loop(25.0, [0.0, 0.03]), loop(50.0, [0, 0])) == 1.5

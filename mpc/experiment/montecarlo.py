@@ -36,6 +36,7 @@ from esn_torch import DataWarning
 from esn_torch.validate import Mode
 
 from ..loop import run_closed_loop, trust_summary, violation_scale, violation_summary
+from ..metrics import MORE_VIOLATION, VIOLATION_FLOOR
 from ..qp.settings import state_box
 from .config import ExperimentConfig
 from .pipeline import (
@@ -189,17 +190,6 @@ def run_jobs(jobs: list[Job], executor: cf.Executor | None = None, max_workers: 
     return sorted(results, key=lambda r: (r["scenario"], r["kind"], r["state"], r["seed"]))
 
 
-#: A compensated loop "leaves the state bounds more" than the nominal one from the same start when
-#: some state's largest violation exceeds the nominal loop's violation of that state by more than
-#: this share of it, and by more than :data:`VIOLATION_FLOOR` of that state's scale
-#: (:func:`violation_floors`): each state is compared in its own units.
-MORE_VIOLATION = 0.1
-
-#: The share of a bounded state's scale below which a violation counts as none (a crane's swing
-#: 2e-4 rad past a soft bound of 0.3 rad).
-VIOLATION_FLOOR = 0.01
-
-
 def violation_floors(sc) -> np.ndarray:
     """``(n_x,)``: each state's violation of its bounds that counts as none, :data:`VIOLATION_FLOOR`
     times its scale (:func:`mpc.loop.violation_scale`: its ``state_range`` where the scenario has one,
@@ -286,7 +276,7 @@ def summarise(results: list[dict]) -> dict:
     compensated loops' mean cost over the nominal loop's (``compensated_over_nominal``; below 1: the
     learned model helped there, whatever the oracle did).
     A start has a yardstick where the oracle beats the nominal controller by more than
-    :data:`~mpc.experiment.pipeline.MIN_RELATIVE_GAP` (:func:`~mpc.experiment.pipeline.missing_yardstick`). Elsewhere its
+    :data:`~mpc.metrics.MIN_RELATIVE_GAP` (:func:`~mpc.metrics.missing_yardstick`). Elsewhere its
     fractions are kept per state but left out of the overall mean, spread and minimum (one start
     with a 0.5 % gap would otherwise swing them by whole units), and ``None`` where the oracle lost
     (its negative gap flips their sign: a loop worse than the nominal one would show a gain), and named in ``no_yardstick``

@@ -30,6 +30,7 @@ from esn_torch.validate import check_int
 from ..controller import MPCController
 from ..errors import ConfigError
 from ..loop import Trajectory, run_closed_loop
+from ..metrics import MIN_RELATIVE_GAP, ResultWarning, missing_yardstick  # noqa: F401 - the harness names them here too
 from ..models import ClosedFormJacobians, CompensatedModel, ResidualModel
 from ..models.trust import make_trust
 from ..smoothing import record_windows, smooth_measurements
@@ -56,15 +57,6 @@ def evaluation_noise_seed(k: int) -> int:
     """The noise seed of the evaluation runs numbered ``k`` (a run's seed, or a test start's index),
     the same draws for every controller."""
     return EVAL_NOISE_SEED + k
-
-#: A nominal controller within this fraction of the oracle's cost leaves no gap worth
-#: closing: the recovered fraction is then mostly noise, and a warning says so.
-MIN_RELATIVE_GAP = 0.01
-
-
-class ResultWarning(UserWarning):
-    """A result that means less than it seems (a tiny gap, a penalty at the edge of its grid)."""
-
 
 class WorseThanNominal(ResultWarning):
     """The compensated controller cost more than the nominal one: the learned model made control worse."""
@@ -746,25 +738,14 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
 
 
 def recovered_fraction(nominal: float, compensated: float, oracle: float) -> float | None:
-    """``(J_nom - J_comp) / (J_nom - J_oracle)``: 1 = the whole gap closed, 0 = none; ``None`` when
-    a loop diverged (an infinite cost) or there is no gap."""
+    """``(J_nom - J_comp) / (J_nom - J_oracle)`` as it is: 1 = the whole gap closed, 0 = none; ``None``
+    when a loop diverged (an infinite cost) or there is no gap. The yardstick is judged apart
+    (:func:`~mpc.metrics.missing_yardstick`), over a test set's starts; :func:`mpc.recovered_fraction`
+    is the one that warns of it."""
     if not all(np.isfinite([nominal, compensated, oracle])):
         return None
     gap = nominal - oracle
     return None if gap == 0 else (nominal - compensated) / gap
-
-
-def missing_yardstick(nominal: float | None, oracle: float | None) -> str | None:
-    """Why the recovered fraction of these baseline costs measures nothing, or ``None`` where it
-    does (the oracle beats the nominal controller by more than :data:`MIN_RELATIVE_GAP` of its
-    cost): ``"close"``, the nominal controller within that of the oracle (the fraction is mostly
-    noise); ``"lost"``, the oracle costs more (MPC on the true plant did not work); ``"missing"``,
-    a baseline that did not finish (``None`` or not finite)."""
-    if nominal is None or oracle is None or not (np.isfinite(nominal) and np.isfinite(oracle)):
-        return "missing"
-    if nominal - oracle > MIN_RELATIVE_GAP * abs(oracle):
-        return None
-    return "close" if abs(nominal - oracle) <= MIN_RELATIVE_GAP * abs(oracle) else "lost"
 
 
 def _why_the_oracle_lost(ctrl) -> str:

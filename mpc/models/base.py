@@ -18,11 +18,12 @@ once the next state is measured; the closed loop calls both for every model.
 """
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 import torch
 
-from ..errors import ShapeError
+from ..errors import ConfigError, ShapeError
 
 
 @dataclass
@@ -61,6 +62,26 @@ def checked_stage(model: DynamicsModel, x: torch.Tensor, u: torch.Tensor) -> tor
         raise ShapeError(f"{type(model).__name__}.stage(x, u) must return the next state, a tensor of shape "
                          f"{tuple(x.shape)} and dtype {x.dtype} (that of x), got {got}")
     return out
+
+
+def check_differentiable(model: DynamicsModel, x: torch.Tensor, u: torch.Tensor) -> None:
+    """That autograd can differentiate ``model.stage`` at ``x (n_x,)``, ``u (n_u,)``: a step through
+    numpy or ``math`` (``x.numpy()``, ``float(x)``) breaks the graph, and the linearisation of a
+    model (an oracle on a plant of a user's own) is by autograd; this names it."""
+    xg, ug = x.detach().clone().requires_grad_(True), u.detach().clone().requires_grad_(True)
+    why = None
+    with torch.enable_grad():
+        try:
+            out = model.stage(xg, ug)
+        except (RuntimeError, TypeError) as err:
+            why = f"it raised {type(err).__name__}: {str(err).splitlines()[0].rstrip('.') if str(err) else ''}"
+        else:
+            if isinstance(out, torch.Tensor) and not out.requires_grad:
+                why = "its result does not depend on x or u in autograd's graph"
+    if why is not None:
+        raise ShapeError(f"{type(model).__name__}.stage(x, u) must be written in torch, so that autograd gives the "
+                         f"Jacobians its linearisation needs (as the oracle's MPC linearises the plant), but on inputs "
+                         f"that require grad {why}; write the step in torch operations (no .numpy(), float() or math)")
 
 
 def check_batched(model: DynamicsModel, x: torch.Tensor, u: torch.Tensor, what: str) -> None:
@@ -209,6 +230,7 @@ class DynamicsModel:
             with torch.no_grad():
                 checked_stage(self, x0, U[0])                              # names it, if so
                 check_batched(self, x0, U[0], f"{type(self).__name__}.stage")
+            check_differentiable(self, x0, U[0])
             raise
 
     def stage_jacobians(self, X: torch.Tensor, U: torch.Tensor, ctx) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -283,7 +305,9 @@ def stage_jacobians(stage, X: torch.Tensor, U: torch.Tensor, ctx, *, one_pass: b
 
 
 def rk4(derivative, x: torch.Tensor, u: torch.Tensor, dt: float, substeps: int) -> torch.Tensor:
-    """``substeps`` classical RK4 steps of ``x' = derivative(x, u)`` over ``dt`` (``u`` held)."""
+    """``substeps`` (an int >= 1) classical RK4 steps of ``x' = derivative(x, u)`` over ``dt`` (``u`` held)."""
+    if isinstance(substeps, bool) or not isinstance(substeps, numbers.Integral) or substeps < 1:
+        raise ConfigError(f"rk4's substeps must be an int >= 1, got {substeps!r}", field="substeps")
     h = dt / substeps
     for _ in range(substeps):
         k1 = derivative(x, u)

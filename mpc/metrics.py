@@ -1,0 +1,106 @@
+r"""How much of the nominal controller's gap to the oracle a compensated controller closes.
+
+    recovered = (J_nom - J_comp) / (J_nom - J_oracle)
+
+1 is the whole gap closed, 0 none, below 0 worse than the nominal controller. Above 1 the
+compensated loop beat the oracle, which is the same MPC on the true plant over the same horizon,
+not the best controller of it. The fraction measures something only where the oracle beats the
+nominal controller by more than :data:`MIN_RELATIVE_GAP` of its cost (:func:`missing_yardstick`).
+"""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+#: A nominal controller within this fraction of the oracle's cost leaves no gap worth
+#: closing: the recovered fraction is then mostly noise, and a warning says so.
+MIN_RELATIVE_GAP = 0.01
+
+#: A loop "leaves the state bounds more" than another when some state's largest violation exceeds
+#: the other loop's violation of that state by more than this share of it, and by more than
+#: :data:`VIOLATION_FLOOR` of that state's scale: each state is compared in its own units.
+MORE_VIOLATION = 0.1
+
+#: The share of a bounded state's scale below which a violation counts as none (a crane's swing
+#: 2e-4 rad past a soft bound of 0.3 rad).
+VIOLATION_FLOOR = 0.01
+
+
+class ResultWarning(UserWarning):
+    """A result that means less than it seems (a tiny gap, a yardstick that lost, a penalty at the edge
+    of its grid)."""
+
+
+def missing_yardstick(nominal: float | None, oracle: float | None) -> str | None:
+    """Why the recovered fraction of these baseline costs measures nothing, or ``None`` where it
+    does (the oracle beats the nominal controller by more than :data:`MIN_RELATIVE_GAP` of its
+    cost): ``"close"``, the nominal controller within that of the oracle (the fraction is mostly
+    noise); ``"lost"``, the oracle costs more (MPC on the true plant did not work); ``"missing"``,
+    a baseline that did not finish (``None`` or not finite)."""
+    if nominal is None or oracle is None or not (np.isfinite(nominal) and np.isfinite(oracle)):
+        return "missing"
+    if nominal - oracle > MIN_RELATIVE_GAP * abs(oracle):
+        return None
+    return "close" if abs(nominal - oracle) <= MIN_RELATIVE_GAP * abs(oracle) else "lost"
+
+
+def _cost(v) -> float:
+    return float(v.cost if hasattr(v, "cost") else v)
+
+
+def recovered_fraction(nominal, compensated, oracle, *, warn: bool = True) -> float | None:
+    """``(J_nom - J_comp) / (J_nom - J_oracle)`` of three closed loops: their
+    :class:`~mpc.Trajectory` s, or their costs.
+
+    ``None`` where a loop diverged (an infinite cost), where there is no gap, and where the oracle
+    costs more than the nominal controller (its sign would make a loop worse than the nominal
+    one look like a gain). With ``warn``, a :class:`ResultWarning` says why a fraction is ``None``
+    or means little: the oracle lost, or the nominal controller is within
+    :data:`MIN_RELATIVE_GAP` of it (the fraction is then mostly noise); and, given trajectories,
+    where a fraction above 1 was bought by leaving the state bounds farther than the oracle (soft
+    bounds are not in the cost)."""
+    J_nom, J_comp, J_orc = _cost(nominal), _cost(compensated), _cost(oracle)
+    why = missing_yardstick(J_nom, J_orc)
+    if why == "missing" or not np.isfinite(J_comp) or J_nom == J_orc:
+        if warn and why != "missing" and np.isfinite(J_comp):
+            warnings.warn("the nominal controller and the oracle cost the same: there is no gap to close",
+                          ResultWarning, stacklevel=2)
+        return None
+    if why == "lost":
+        if warn:
+            warnings.warn(f"the oracle (MPC on the true plant) costs more than the nominal controller ({J_orc:.4g} "
+                          f"against {J_nom:.4g}): the recovered fraction has no yardstick (look for the oracle's QP "
+                          "failures, or an SQP that did not settle)", ResultWarning, stacklevel=2)
+        return None
+    fraction = (J_nom - J_comp) / (J_nom - J_orc)
+    if warn and why == "close":
+        warnings.warn(f"the nominal controller is within {100 * MIN_RELATIVE_GAP:g} % of the oracle ({J_nom:.4g} "
+                      f"against {J_orc:.4g}): there is no gap to close, and the recovered fraction is mostly noise",
+                      ResultWarning, stacklevel=2)
+    if warn and fraction > 1.0:
+        out = _left_bounds_farther(compensated, oracle)
+        if out is not None:
+            i, a, b = out
+            warnings.warn(f"the compensated loop recovered {fraction:.3f}, more than the oracle, and left the state "
+                          f"bounds farther than it (state {i}: {a:.4g} against {b:.4g}), which the cost does not "
+                          "count", ResultWarning, stacklevel=2)
+    return fraction
+
+
+def _left_bounds_farther(compensated, oracle) -> tuple[int, float, float] | None:
+    """``(state, violation, oracle's violation)`` of the state whose bound ``compensated`` left farther
+    than ``oracle`` (by :data:`MORE_VIOLATION` of it and :data:`VIOLATION_FLOOR` of the state's span
+    over both loops), or ``None``: also where they are costs, not trajectories, or have no bounds."""
+    a = getattr(compensated, "bound_violation_by_state", None)
+    b = getattr(oracle, "bound_violation_by_state", None)
+    if a is None or b is None:
+        return None
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    X = np.concatenate([np.asarray(compensated.x, dtype=float), np.asarray(oracle.x, dtype=float)])
+    floor = VIOLATION_FLOOR * np.maximum(np.ptp(X, axis=0), 1e-6)
+    worse = np.flatnonzero(a > (1 + MORE_VIOLATION) * b + floor)
+    if not worse.size:
+        return None
+    i = int(worse[np.argmax((a - b)[worse] / floor[worse])])
+    return i, float(a[i]), float(b[i])
