@@ -9,7 +9,8 @@ each rep runs ``mpc.run_closed_loop`` on the scenario's plant once with ``thread
 and once with ``threads=None`` (BLAS and torch as the process found them: one thread per core),
 alternated, in a process that never limited its threads itself. ``--busy B`` first starts ``B``
 processes that spin on the CPU (a machine shared with other work) and stops them after. Printed:
-the median wall time of a loop (s) for each setting, and the median of the per-rep ratios.
+the median wall time of a loop (s) for each setting, the median of the per-rep ratios, and the
+largest relative difference of the two loops' costs (threaded BLAS sums in another order).
 """
 from __future__ import annotations
 
@@ -52,26 +53,26 @@ def main(argv=None) -> int:
     loop(1), loop(None)                                                    # compile and load the kernels
     print(f"{ns.scenario}, {sc.steps} steps, {fitted.net.n_features - 1 - fitted.net.input_size} units: "
           f"wall time of a closed loop (s), median of {ns.reps}")
-    print(f"{'busy':>4} {'threads=1':>10} {'default':>10} {'default / 1':>12}  costs equal")
+    print(f"{'busy':>4} {'threads=1':>10} {'default':>10} {'default / 1':>12} {'cost diff':>10}")
     for busy in ns.busy:
         spinners = [mp.Process(target=_spin, daemon=True) for _ in range(busy)]
         for s in spinners:
             s.start()
         try:
             time.sleep(0.5 if busy else 0.0)
-            one, default, same = [], [], True
+            one, default, diff = [], [], 0.0
             for _ in range(ns.reps):
                 (a, ca), (b, cb) = loop(1), loop(None)
                 one.append(a)
                 default.append(b)
-                same &= ca == cb
+                diff = max(diff, abs(ca - cb) / abs(ca))
         finally:
             for s in spinners:
                 s.terminate()
             for s in spinners:
                 s.join()
         ratio = np.median(np.asarray(default) / np.asarray(one))
-        print(f"{busy:>4} {np.median(one):>10.3f} {np.median(default):>10.3f} {ratio:>11.2f}x  {same}")
+        print(f"{busy:>4} {np.median(one):>10.3f} {np.median(default):>10.3f} {ratio:>11.2f}x {diff:>10.1e}")
     return 0
 
 

@@ -3,9 +3,9 @@
 Each control step is many small operations (vectors and matrices of a few hundred entries). On a
 small machine numpy's and SciPy's OpenBLAS threads keep spinning after each call and stall
 torch's small operations, and with other busy processes every parallel region waits for a
-descheduled thread: a closed loop on a 2-core machine with two other busy processes took 18-22
-times as long with the libraries' default threads as with one (docs/benchmarks.md, *Threads*).
-One thread is as fast on an idle machine and far steadier on a busy one.
+descheduled thread: a closed loop on a 2-core machine took 3.6-5.3 times as long with the
+libraries' default threads as with one, and 6.6-8.5 times beside two busy processes
+(docs/benchmarks.md, *Threads*).
 """
 from __future__ import annotations
 

@@ -886,3 +886,32 @@ def test_the_scenario_probe_sees_a_changed_plant_and_not_a_switching_plant_left_
     bigger = replace(get_scenario("two_mass"))
     sizes, _ = probe_changes(stored, bigger)
     assert sizes and sizes[0] == "n_x 2 then, 4 now"
+
+
+def test_a_phase1_record_that_lost_the_plant_is_learned_from_until_it_was_lost():
+    """An unstable plant whose bounded input can hold it only near the origin: from one training start
+    the nominal controller loses it (the state runs away), and that record is learned from only up to
+    the step where it was three times as far from the reference as it started; ``keep_lost_records``
+    learns from all of it; a record that recovers is kept whole."""
+    from mpc import LinearModel
+    from mpc.experiment import ResultWarning, Scenario
+    from mpc.experiment.pipeline import LOST_CUT, lost_the_plant
+
+    plant = LinearModel(torch.tensor([[1.1]], dtype=torch.float64), torch.tensor([[0.05]], dtype=torch.float64))
+    sc = Scenario(name="runaway", description="x+ = 1.1 x + 0.05 u, |u| <= 1", plant=plant, nominal=plant,
+                  settings=MPCSettings(horizon=5, Q=np.eye(1), R=np.eye(1) * 0.01, u_min=-1.0, u_max=1.0),
+                  x0=np.array([0.3]), reference=np.zeros(1), steps=40, B_n=torch.eye(1, dtype=torch.float64),
+                  B_z=torch.eye(2, dtype=torch.float64), train_x0=[np.array([2.0])])
+    cfg = ExperimentConfig(scenario="runaway", train_states="all")
+    with pytest.warns(ResultWarning, match=r"lost the plant in phase 1 from start 1 \[2.0\] \(its state went .* times "
+                                           r"as far .*: the residual is learned from its first (\d+) steps"):
+        trajs, Zs, Ys = collect_all(cfg, sc)
+    kept, head = trajs[1], len(Zs[1])
+    assert len(Zs[0]) == 40 and lost_the_plant(sc, trajs[0]) is None and 2 <= head < 40
+    assert len(kept.u) == head and np.abs(kept.x[:head]).max() <= LOST_CUT * 2.0 < abs(kept.x[head, 0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ResultWarning)
+        trajs, Zs, Ys = collect_all(cfg.replace(keep_lost_records=True), sc)
+    assert [len(Z) for Z in Zs] == [40, 40]
+    with pytest.raises(ConfigError, match="keep_lost_records must be true or false, got 'yes'"):
+        cfg.replace(keep_lost_records="yes")

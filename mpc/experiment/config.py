@@ -395,6 +395,9 @@ class ExperimentConfig:
                                 "controller's input, this fraction of each input's range (u_max - u_min), held "
                                 "--excitation-hold steps, clipped into the bounds (0 = the paper's protocol)")
     excitation_hold: int = _f(3, "steps each sign of the phase-1 dither is held")
+    keep_lost_records: bool = _f(False, "fit the residual on phase-1 records in which the nominal controller lost "
+                                        "the plant too (by default they are left out, with a warning: "
+                                        "mpc.experiment.pipeline.lost_the_plant)")
     episodes: int | None = _f(None, "learning over episodes after phase 2: run, add data, refit, this many "
                                     "times ('none' = off)", type=int)
     esn: ESNConfig = field(default_factory=ESNConfig)
@@ -411,6 +414,9 @@ class ExperimentConfig:
         _optional("episodes", self.episodes, lambda n, v: check_int(n, v, 1))
         check_number("excitation", self.excitation, low=0.0, high=1.0)
         check_int("excitation_hold", self.excitation_hold, 1)
+        if not isinstance(self.keep_lost_records, bool):
+            raise ConfigError(f"keep_lost_records must be true or false, got {self.keep_lost_records!r}",
+                              field="keep_lost_records")
         for name, cls in GROUPS.items():
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}",

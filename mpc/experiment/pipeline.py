@@ -156,17 +156,103 @@ def dither(sc: Scenario, amplitude: float, hold: int, seed: int):
 
 def collect_all(cfg: ExperimentConfig, sc: Scenario, callback=None) -> tuple[list[Trajectory], list, list]:
     """Phase 1 from every training start (``cfg.train_states``): trajectories and ``(Z_i, Y_i)``, the
-    measurements smoothed first where :func:`denoises` (``Trajectory.smoothed``)."""
-    trajs, Zs, Ys = [], [], []
+    measurements smoothed first where :func:`denoises` (``Trajectory.smoothed``).
+
+    A record in which the nominal controller lost the plant (:func:`lost_the_plant`) is learned from
+    only up to :func:`lost_from`, the step at which its state had gone :data:`LOST_CUT` times as far
+    from the reference as it started, with a :class:`ResultWarning` naming it, unless
+    ``cfg.keep_lost_records`` or every record lost the plant: the residual is learned where the
+    controller works. On a cart-pole written from the README one training start of four let the
+    pole fall, and a residual fitted on the spinning pole planned the upright one as a stable
+    pendulum (docs/benchmarks.md, *Records that lost the plant*)."""
+    trajs, Zs, Ys, lost = [], [], [], []
     for i, x0 in enumerate(sc.training_states(cfg.train_states)):
         tr = collect(sc, None if callback is None else (lambda k, rec, i=i: callback(i, k, rec)), x0,
                      seed=training_noise_seed(cfg.seed, i), excitation=cfg.excitation, hold=cfg.excitation_hold)
+        why = lost_the_plant(sc, tr)
+        if why is not None:
+            lost.append((i, x0, why))
         tr = for_learning(cfg, sc, tr)
         Z, Y = residual_data(sc, tr)
         trajs.append(tr)
         Zs.append(Z)
         Ys.append(Y)
+    if not lost or cfg.keep_lost_records:
+        return trajs, Zs, Ys
+    named = lambda i, x0, why: f"start {i} {np.round(x0, 4).tolist()} ({why})"
+    if len(lost) == len(trajs):
+        warnings.warn(f"scenario {sc.name}: the nominal controller lost the plant in every phase-1 record, from "
+                      f"{'; '.join(named(*v) for v in lost)}, so the residual is learned from all of them: check the "
+                      "scenario (its MPC settings, starts and nominal model) before relying on it", ResultWarning,
+                      stacklevel=2)
+        return trajs, Zs, Ys
+    parts = []
+    for i, x0, why in lost:
+        k = lost_from(sc, trajs[i])
+        trajs[i], Zs[i], Ys[i] = _first_steps(trajs[i], k), Zs[i][:k], Ys[i][:k]
+        parts.append(f"{named(i, x0, why)}: the residual is learned from its first {k} steps, until its state was "
+                     f"{LOST_CUT:g} times as far from the reference as it started")
+    warnings.warn(f"scenario {sc.name}: the nominal controller lost the plant in phase 1 from {'; '.join(parts)} "
+                  "(keep_lost_records / --keep-lost-records learns from all of it)", ResultWarning, stacklevel=2)
     return trajs, Zs, Ys
+
+
+#: A phase-1 record lost the plant where its largest distance from the reference (in the MPC's ``Q``)
+#: exceeds this many times its start's (or the reference's own travel, the larger) and it ends at
+#: more than :data:`LOST_AT_END` of that largest distance: still far off when the run ends. Over the
+#: registered scenarios and nineteen plants written from the README the largest ratio of a record
+#: that recovered was 3.6 (a reactor's ignition); a cart-pole whose pole fell reached 14.4, and a car
+#: that spun out of a slalom 7.2.
+LOST_FACTOR = 5.0
+LOST_AT_END = 0.5
+#: Such a record is learned from until its distance first exceeded this many times that scale.
+LOST_CUT = 3.0
+
+
+def _distances(sc: Scenario, traj: Trajectory) -> tuple[np.ndarray, float]:
+    """``(d (T+1,), scale)``: the true state's distance from the reference at each step of ``traj``,
+    ``sqrt((x - r)' Q (x - r))``, and its scale, the larger of the start's and the reference's own
+    travel from its start (1e-12 at least)."""
+    X = np.asarray(traj.x, dtype=float)
+    R = np.asarray(sc.reference, dtype=float)
+    R = np.broadcast_to(R, X.shape) if R.ndim == 1 else R[np.minimum(np.arange(len(X)), len(R) - 1)]
+    Q = np.asarray(sc.settings.Q, dtype=float)
+    Q = np.diag(Q) if Q.ndim == 1 else Q
+    dist = lambda E: np.sqrt(np.maximum(np.einsum("ki,ij,kj->k", E, Q, E), 0.0))
+    d = dist(X - R)
+    return d, max(float(d[0]), float(dist(R - R[0]).max()), 1e-12)
+
+
+def lost_the_plant(sc: Scenario, traj: Trajectory) -> str | None:
+    """Why the controller lost the plant in ``traj`` (a loop of ``sc``), or ``None`` where it did not:
+    it diverged, or its true state went :data:`LOST_FACTOR` times farther from the reference than it
+    started (or than the reference itself travels) and was still more than :data:`LOST_AT_END` of
+    that far off at the end."""
+    if traj.diverged:
+        return f"the loop diverged at step {traj.diverged_at}"
+    d, scale = _distances(sc, traj)
+    peak = float(d.max())
+    if peak > LOST_FACTOR * scale and d[-1] > LOST_AT_END * peak:
+        return (f"its state went {peak / scale:.1f} times as far from the reference as it started and ended "
+                f"{d[-1] / scale:.1f} times as far, cost {traj.cost:.4g}")
+    return None
+
+
+def lost_from(sc: Scenario, traj: Trajectory) -> int:
+    """The first step of ``traj`` whose state was more than :data:`LOST_CUT` times as far from the
+    reference as the scale of :func:`lost_the_plant` (at least 2, so that a record keeps a transition;
+    its length where it never was)."""
+    d, scale = _distances(sc, traj)
+    far = np.flatnonzero(d > LOST_CUT * scale)
+    return len(traj.u) if not far.size else max(int(far[0]), 2)
+
+
+def _first_steps(traj: Trajectory, k: int) -> Trajectory:
+    """``traj``'s first ``k`` steps (states ``0 .. k``), for learning from."""
+    head = lambda a, n: None if a is None else a[:n]
+    return replace(traj, x=traj.x[:k + 1], u=traj.u[:k], x_pred=traj.x_pred[:k], stage_cost=traj.stage_cost[:k],
+                   step_ms=traj.step_ms[:k], measured=head(traj.measured, k + 1), smoothed=head(traj.smoothed, k + 1),
+                   trust=head(traj.trust, k), bound_violation=head(traj.bound_violation, k + 1))
 
 
 def for_learning(cfg: ExperimentConfig, sc: Scenario, traj: Trajectory) -> Trajectory:
