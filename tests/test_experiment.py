@@ -915,3 +915,20 @@ def test_a_phase1_record_that_lost_the_plant_is_learned_from_until_it_was_lost()
     assert [len(Z) for Z in Zs] == [40, 40]
     with pytest.raises(ConfigError, match="keep_lost_records must be true or false, got 'yes'"):
         cfg.replace(keep_lost_records="yes")
+
+
+def test_a_plant_whose_step_is_not_finite_is_named_when_the_scenario_is_made():
+    """A plant stepping to NaN from x0: one line saying so, not an error from inside a batch check."""
+    from dataclasses import replace
+
+    from mpc import DynamicsModel, NonFiniteError
+
+    class NanPlant(DynamicsModel):
+        n_x, n_u = 2, 1
+
+        def stage(self, x, u, ctx=None):
+            return x * float("nan")
+
+    with pytest.raises(NonFiniteError, match=r"^scenario 'physical': the plant's step from x0 at the input at rest "
+                                              r"\[0.0\] is not finite, got \[nan, nan\]$"):
+        replace(get_scenario("physical"), plant=NanPlant())

@@ -33,7 +33,7 @@ import torch
 
 from esn_torch.validate import Mode
 
-from ..errors import ConfigError, EsnMpcError, ShapeError, UnknownNameError, UserCodeError
+from ..errors import ConfigError, EsnMpcError, NonFiniteError, ShapeError, UnknownNameError, UserCodeError
 from ..models import DynamicsModel, LinearModel, linearize_at
 from ..models.base import check_batched, checked_stage, undifferentiated
 from ..qp import MPCSettings
@@ -192,10 +192,13 @@ class Scenario:
         with torch.no_grad():
             u = np.clip(w.u_ref, -np.inf if w.u_min is None else w.u_min, np.inf if w.u_max is None else w.u_max)
             try:
-                checked_stage(self.plant, torch.as_tensor(self.x0, dtype=torch.float64),
-                              torch.as_tensor(u, dtype=torch.float64))
+                step = checked_stage(self.plant, torch.as_tensor(self.x0, dtype=torch.float64),
+                                     torch.as_tensor(u, dtype=torch.float64))
             except ShapeError as err:
                 raise ShapeError(f"scenario {self.name!r}: {err}") from None
+        if not bool(torch.isfinite(step).all()):
+            raise NonFiniteError(f"scenario {self.name!r}: the plant's step from x0 at the input at rest {u.tolist()} "
+                                 f"is not finite, got {step.tolist()}")
         x, u = torch.as_tensor(self.x0, dtype=torch.float64), torch.as_tensor(u, dtype=torch.float64)
         for what, model in (("the plant", self.plant), ("the nominal model", self.nominal)):
             if isinstance(model, LinearModel):

@@ -105,6 +105,8 @@ def check_batched(model: DynamicsModel, x: torch.Tensor, u: torch.Tensor, what: 
         got = f"shape {tuple(out.shape)}" if isinstance(out, torch.Tensor) else type(out).__name__
         raise ShapeError(f"{fix}; on a batch of 2 states it gave {got}, not {tuple(X.shape)}")
     for i, single in enumerate(singles):
+        if not bool(torch.isfinite(single).all()):                         # nothing to compare (a step that
+            continue                                                        # overflows: the caller names it)
         scale = 1e-9 * (1.0 + float(single.abs().max()))
         if not torch.allclose(out[i], single, rtol=1e-6, atol=scale):
             raise ShapeError(f"{fix}; on a batch of 2 states its row {i} is {out[i].tolist()}, but stepped "
