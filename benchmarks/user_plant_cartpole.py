@@ -69,9 +69,3 @@ def cartpole() -> Scenario:
         state_names=("cart position", "cart velocity", "angle", "rate"), input_names=("force",),
     )
 
-
-def cartpole_kept() -> Scenario:
-    """``cartpole`` without the training start from which the nominal controller loses the pole (-15 deg)."""
-    from dataclasses import replace
-    sc = cartpole()
-    return replace(sc, name="cartpole_kept", train_x0=[sc.train_x0[1], sc.train_x0[2]])
