@@ -204,6 +204,7 @@ def collect_all(cfg: ExperimentConfig, sc: Scenario, callback=None) -> tuple[lis
 #: that recovered was 3.6 (a reactor's ignition); a cart-pole whose pole fell reached 14.4, and a car
 #: that spun out of a slalom 7.2.
 LOST_FACTOR = 5.0
+#: ... and it is still lost at the end where it ends more than this share of its largest distance away.
 LOST_AT_END = 0.5
 #: Such a record is learned from until its distance first exceeded this many times that scale.
 LOST_CUT = 3.0
