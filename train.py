@@ -184,13 +184,16 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     loggers = [log.closed_loop("phase1" if i == 0 else f"phase1_start{i}", sc.state_names, sc.input_names,
                                on_step=lambda: bar.update(1)) for i in range(len(starts))]
     try:
-        trajs, Zs, Ys = collect_all(cfg, sc, callback=lambda i, k, rec: loggers[i](k, rec))
+        whole: list = []                                               # the records as they ran
+        trajs, Zs, Ys = collect_all(cfg, sc, callback=lambda i, k, rec: loggers[i](k, rec), whole=whole)
     finally:                                                            # the steps are written once the loops
         log.flush()                                                     # are done, or have failed
     bar.close()
     x0s = first_states(trajs)
-    traj, Z, Y = trajs[0], Zs[0], Ys[0]                    # the x0 run: Fig. 5 and the summary
+    Z, Y = Zs[0], Ys[0]                                    # the x0 run: Fig. 5 and the summary
     T = Z.shape[0]
+    if T < sc.steps:                                        # it diverged: learned up to its last finite state
+        split = max(int(round(cfg.fitting.train_fraction * T)), min(T - 1, cfg.fitting.washout + 1))
 
     # Phase 2: the readout on all phase-1 data (one sequence per training start).
     configured_ridge = cfg.esn.ridge
@@ -234,7 +237,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     zero_rmse = rmse(torch.zeros_like(Y[wo:]), Y[wo:])
     summary = {
         "scenario": cfg.scenario,
-        "phase1_cost": traj.cost,
+        "phase1_cost": whole[0].cost,
         "train_rmse": train_rmse,
         "residual_rms": zero_rmse,
         "heldout_rmse": heldout,
@@ -266,7 +269,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
         if sc.measurement_noise else ""
     if cfg.excitation:
         drawn += " (the nominal controller with the dither added, so not evaluate.py's nominal cost)"
-    print(f"phase 1 cost {traj.cost:.2f}{drawn}; residual rms {zero_rmse:.4g}; ESN train rmse {train_rmse:.4g}; "
+    print(f"phase 1 cost {whole[0].cost:.2f}{drawn}; residual rms {zero_rmse:.4g}; ESN train rmse {train_rmse:.4g}; "
           f"held-out rmse ({T - split} steps after {split}{' of the record from x0' if len(trajs) > 1 else ''}) "
           f"{heldout:.4g}, against {heldout_zero:.4g} for predicting no residual")
     scale = max([1.0] + [float(np.abs(np.asarray(t.x)).max()) for t in trajs])
@@ -284,7 +287,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     if nothing:
         print("note: the residual targets are zero along every phase-1 record (the nominal model predicts each "
               "step exactly there"
-              + (", and phase 1 never left the reference: a start at rest on it" if traj.cost == 0 else "")
+              + (", and phase 1 never left the reference: a start at rest on it" if whole[0].cost == 0 else "")
               + "): there is nothing to learn, and the readout is about zero")
     elif "evidence_ridge" in ridge_cv and esn.ridge > configured_ridge:
         print(f"ridge {configured_ridge:g} raised to {esn.ridge:.3g}, where the evidence of the targets peaks: they are "

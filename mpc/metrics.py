@@ -62,6 +62,8 @@ def recovered_fraction(nominal, compensated, oracle, *, warn: bool = True) -> fl
     bounds are not in the cost)."""
     J_nom, J_comp, J_orc = _cost(nominal), _cost(compensated), _cost(oracle)
     why = missing_yardstick(J_nom, J_orc)
+    if why == "close" and J_orc > J_nom:                                  # lost, by however little
+        why = "lost"
     if why == "missing" or not np.isfinite(J_comp) or J_nom == J_orc:
         if warn and why != "missing" and np.isfinite(J_comp):
             warnings.warn("the nominal controller and the oracle cost the same: there is no gap to close",

@@ -10,6 +10,7 @@ libraries' default threads as with one, and 6.6-8.5 times beside two busy proces
 from __future__ import annotations
 
 import contextlib
+import threading
 
 import torch
 from threadpoolctl import threadpool_limits
@@ -27,17 +28,33 @@ def check_threads(threads) -> int | None:
     return threads
 
 
+_LOCK = threading.Lock()
+_held = {"depth": 0, "undo": None}                                         # the outermost block's limits
+
+
 @contextlib.contextmanager
 def limited_threads(n: int | None):
     """Limit BLAS (threadpoolctl) and torch to ``n`` threads inside the block (process-wide while it
-    runs); ``None``: leave them as they are."""
+    runs); ``None``: leave them as they are. Blocks nest, in one thread or across Python threads:
+    the outermost one sets the limits (a script's ``--threads``) and the last to end restores what
+    was there before it."""
     if check_threads(n) is None:
         yield
         return
-    before = torch.get_num_threads()
-    with threadpool_limits(limits=n):
-        torch.set_num_threads(n)
-        try:
-            yield
-        finally:
-            torch.set_num_threads(before)
+    with _LOCK:
+        if _held["depth"] == 0:
+            before = torch.get_num_threads()
+            limits = threadpool_limits(limits=n)
+            torch.set_num_threads(n)
+            _held["undo"] = (limits, before)
+        _held["depth"] += 1
+    try:
+        yield
+    finally:
+        with _LOCK:
+            _held["depth"] -= 1
+            if _held["depth"] == 0:
+                limits, before = _held["undo"]
+                _held["undo"] = None
+                limits.restore_original_limits()
+                torch.set_num_threads(before)

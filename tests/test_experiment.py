@@ -932,3 +932,55 @@ def test_a_plant_whose_step_is_not_finite_is_named_when_the_scenario_is_made():
     with pytest.raises(NonFiniteError, match=r"^scenario 'physical': the plant's step from x0 at the input at rest "
                                               r"\[0.0\] is not finite, got \[nan, nan\]$"):
         replace(get_scenario("physical"), plant=NanPlant())
+
+
+def _runaway(train_x0, horizon=5, **kw):
+    from mpc import LinearModel
+    from mpc.experiment import Scenario
+
+    plant = LinearModel(torch.tensor([[1.1]], dtype=torch.float64), torch.tensor([[0.05]], dtype=torch.float64))
+    return Scenario(name="runaway", description="x+ = 1.1 x + 0.05 u, |u| <= 1", plant=plant, nominal=plant,
+                    settings=MPCSettings(horizon=horizon, Q=np.eye(1), R=np.eye(1) * 0.01, u_min=-1.0, u_max=1.0),
+                    reference=np.zeros(1), steps=40, B_n=torch.eye(1, dtype=torch.float64),
+                    B_z=torch.eye(2, dtype=torch.float64), train_x0=train_x0, **{"x0": np.array([0.3]), **kw})
+
+
+def test_lost_records_x0_kept_whole_a_start_on_the_reference_is_not_lost_and_a_short_head_is_left_out():
+    """x0's record is the protocol's: kept whole, with a warning, where it lost the plant (so the
+    summary's cost and held-out split stay its own); records that start on the reference and only
+    wander are not lost (the calmest record sets the scale); a record lost within a horizon of its
+    start is left out."""
+    from mpc.experiment import ResultWarning
+
+    cfg = ExperimentConfig(scenario="runaway", train_states="all")
+    whole = []
+    with pytest.warns(ResultWarning, match=r"from x0 \[2.0\] \(.*\): the protocol's record, learned from whole"):
+        trajs, Zs, Ys = collect_all(cfg, _runaway([np.array([0.3])], x0=np.array([2.0])), whole=whole)
+    assert [len(Z) for Z in Zs] == [40, 40] and whole[0].cost == trajs[0].cost
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ResultWarning)
+        sc = replace(_runaway([np.array([0.0])], x0=np.array([0.0])), process_noise=0.01, state_range=np.ones(1))
+        _, Zs, _ = collect_all(cfg, sc)
+    assert [len(Z) for Z in Zs] == [40, 40]
+    with pytest.warns(ResultWarning, match=r"start 1 \[40.0\] \(.*\): left out, lost within a horizon of its start"):
+        trajs, Zs, Ys = collect_all(cfg, _runaway([np.array([40.0])], horizon=20), whole=whole)
+    assert len(Zs) == 1 and len(whole) == 4                             # lost by step 12, within 20
+
+
+def test_a_phase1_record_that_diverged_is_learned_from_up_to_its_last_finite_state():
+    from mpc import DynamicsModel
+    from mpc.experiment import ResultWarning
+
+    class Blowup(DynamicsModel):                                           # x+ = x^2: finite, then inf
+        n_x, n_u = 1, 1
+
+        def stage(self, x, u, ctx=None):
+            return x * x + 0.0 * u
+
+    base = _runaway([np.array([30.0])])
+    sc = replace(base, plant=Blowup())
+    cfg = ExperimentConfig(scenario="runaway", train_states="all")
+    with pytest.warns(ResultWarning, match=r"start 1 \[30.0\] \(the loop diverged at step \d+\)"):
+        trajs, Zs, Ys = collect_all(cfg, sc)
+    assert all(t.status == "ok" and len(t.x) == len(t.u) + 1 for t in trajs)
+    assert all(bool(torch.isfinite(Y).all()) for Y in Ys)

@@ -438,6 +438,8 @@ def test_recovered_fraction_by_hand_and_its_warnings():
         assert recovered_fraction(100.0, 99.9, 99.5) == pytest.approx(0.2)
     with pytest.warns(ResultWarning, match="no gap to close"):
         assert recovered_fraction(100.0, 90.0, 100.0) is None
+    with pytest.warns(ResultWarning, match=r"the oracle .* costs more"):    # by less than 1 %: still no yardstick
+        assert recovered_fraction(100.0, 110.0, 100.5) is None
     x = np.array([[0.0, 0.0], [1.0, 2.0], [2.0, 4.0]])
     loop = lambda cost, viol: SimpleNamespace(cost=cost, x=x, bound_violation_by_state=np.array(viol))
     with pytest.warns(ResultWarning, match=r"recovered 1.500, more than the oracle, and left the state bounds farther "
@@ -446,3 +448,50 @@ def test_recovered_fraction_by_hand_and_its_warnings():
     with warnings.catch_warnings():
         warnings.simplefilter("error")                                   # 0.01 of state 1's span of 4: none
         assert recovered_fraction(loop(100.0, [0, 0]), loop(25.0, [0.0, 0.03]), loop(50.0, [0, 0])) == 1.5
+
+
+def test_thread_limits_nest_across_python_threads_and_the_outermost_one_rules():
+    """Loops in two Python threads at once (a thread pool of Monte Carlo jobs): the libraries' threads
+    come back as they were when both are done; inside a script's ``limited_threads(2)`` a loop keeps 2."""
+    import threading
+
+    from threadpoolctl import threadpool_info
+
+    from mpc.threads import limited_threads
+
+    blas = lambda: {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+    before, torch_before = blas(), torch.get_num_threads()
+    entered, go = threading.Barrier(2), threading.Event()
+
+    def hold():
+        with limited_threads(1):
+            entered.wait()
+            go.wait()
+
+    t = threading.Thread(target=hold)
+    t.start()
+    with limited_threads(1):
+        entered.wait()
+        go.set()
+        t.join()
+    assert blas() == before and torch.get_num_threads() == torch_before
+    sc = get_scenario("physical", horizon=5, steps=2)
+    seen = []
+    with limited_threads(2):
+        run_closed_loop(sc.plant, MPCController(sc.nominal, sc.settings, sc.reference), sc.x0, 2,
+                        callback=lambda k, rec: seen.append(torch.get_num_threads()))
+    assert seen == [2, 2] and torch.get_num_threads() == torch_before
+
+
+def test_a_failing_closed_form_jacobian_is_not_blamed_on_autograd():
+    """A model whose own ``stage_jacobians`` raises: its error, not the advice to write the step in torch."""
+
+    class OwnJacobians(LinearModel):
+        linearize = DynamicsModel.linearize
+
+        def stage_jacobians(self, X, U, ctx):
+            raise RuntimeError("a bug in my closed-form Jacobians")
+
+    model = OwnJacobians(torch.eye(2, dtype=f64), torch.ones(2, 1, dtype=f64))
+    with pytest.raises(RuntimeError, match="a bug in my closed-form Jacobians"):
+        model.linearize(torch.zeros(2, dtype=f64), torch.zeros(3, 1, dtype=f64))

@@ -29,7 +29,7 @@ from esn_torch.validate import check_int
 
 from ..controller import MPCController
 from ..errors import ConfigError
-from ..loop import Trajectory, run_closed_loop
+from ..loop import OK, Trajectory, run_closed_loop
 from ..metrics import MIN_RELATIVE_GAP, ResultWarning, missing_yardstick  # noqa: F401 - the harness names them here too
 from ..models import ClosedFormJacobians, CompensatedModel, ResidualModel
 from ..models.trust import make_trust
@@ -154,52 +154,62 @@ def dither(sc: Scenario, amplitude: float, hold: int, seed: int):
     return lambda k: scale * signs[min(k // hold, len(signs) - 1)]
 
 
-def collect_all(cfg: ExperimentConfig, sc: Scenario, callback=None) -> tuple[list[Trajectory], list, list]:
+def collect_all(cfg: ExperimentConfig, sc: Scenario, callback=None, *,
+                whole: list | None = None) -> tuple[list[Trajectory], list, list]:
     """Phase 1 from every training start (``cfg.train_states``): trajectories and ``(Z_i, Y_i)``, the
-    measurements smoothed first where :func:`denoises` (``Trajectory.smoothed``).
+    measurements smoothed first where :func:`denoises` (``Trajectory.smoothed``). ``whole``: a list
+    that takes each record as it ran (for its cost), where the returned ones may be cut.
 
-    A record in which the nominal controller lost the plant (:func:`lost_the_plant`) is learned from
-    only up to :func:`lost_from`, the step at which its state had gone :data:`LOST_CUT` times as far
-    from the reference as it started, with a :class:`ResultWarning` naming it, unless
-    ``cfg.keep_lost_records`` or every record lost the plant: the residual is learned where the
-    controller works. On a cart-pole written from the README one training start of four let the
-    pole fall, and a residual fitted on the spinning pole planned the upright one as a stable
-    pendulum (docs/benchmarks.md, *Records that lost the plant*)."""
-    trajs, Zs, Ys, lost = [], [], [], []
+    What is learned from is where the controller works. A record that diverged is learned from up
+    to its last finite state. A record from a further training start (not ``x0``'s, which is the
+    protocol's and is kept whole) in which the nominal controller lost the plant
+    (:func:`lost_the_plant`) is learned from only up to :func:`lost_from`, the step at which its
+    state had gone :data:`LOST_CUT` times as far from the reference as the records' scale, and
+    left out where that leaves less than a horizon (and the washout); a :class:`ResultWarning`
+    names each, and ``cfg.keep_lost_records`` learns from all of it. On a cart-pole written from
+    the README one training start of four let the pole fall, and a residual fitted on the
+    spinning pole planned the upright one as a stable pendulum (docs/benchmarks.md, *Records that
+    lost the plant*)."""
+    runs = []
     for i, x0 in enumerate(sc.training_states(cfg.train_states)):
-        tr = collect(sc, None if callback is None else (lambda k, rec, i=i: callback(i, k, rec)), x0,
-                     seed=training_noise_seed(cfg.seed, i), excitation=cfg.excitation, hold=cfg.excitation_hold)
-        why = lost_the_plant(sc, tr)
-        if why is not None:
-            lost.append((i, x0, why))
+        runs.append(collect(sc, None if callback is None else (lambda k, rec, i=i: callback(i, k, rec)), x0,
+                            seed=training_noise_seed(cfg.seed, i), excitation=cfg.excitation,
+                            hold=cfg.excitation_hold))
+    if whole is not None:
+        whole.extend(runs)
+    typical = float(min(_distances(sc, tr)[0].max() for tr in runs))    # the calmest record's
+    heads, notes = [], []
+    for i, tr in enumerate(runs):
+        k = len(tr.x) - 1 if tr.diverged else len(tr.u)                  # the finite part
+        why = None if cfg.keep_lost_records else lost_the_plant(sc, tr, typical)
+        if why is not None and i == 0:
+            notes.append(f"x0 {np.round(tr.x[0], 4).tolist()} ({why}): the protocol's record, learned from whole")
+        elif why is not None:
+            k = min(k, lost_from(sc, tr, typical))
+            named = f"start {i} {np.round(tr.x[0], 4).tolist()} ({why})"
+            if k < cfg.fitting.washout + sc.settings.horizon:
+                notes.append(f"{named}: left out, lost within a horizon of its start")
+                continue
+            notes.append(f"{named}: the residual is learned from its first {k} steps, until its state was "
+                         f"{LOST_CUT:g} times as far from the reference as the records' scale")
+        heads.append(tr if k == len(tr.u) and not tr.diverged else _first_steps(tr, k))
+    if notes:
+        warnings.warn(f"scenario {sc.name}: the nominal controller lost the plant in phase 1 from {'; '.join(notes)} "
+                      "(keep_lost_records / --keep-lost-records learns from all of it)", ResultWarning, stacklevel=2)
+    trajs, Zs, Ys = [], [], []
+    for tr in heads:
         tr = for_learning(cfg, sc, tr)
         Z, Y = residual_data(sc, tr)
         trajs.append(tr)
         Zs.append(Z)
         Ys.append(Y)
-    if not lost or cfg.keep_lost_records:
-        return trajs, Zs, Ys
-    named = lambda i, x0, why: f"start {i} {np.round(x0, 4).tolist()} ({why})"
-    if len(lost) == len(trajs):
-        warnings.warn(f"scenario {sc.name}: the nominal controller lost the plant in every phase-1 record, from "
-                      f"{'; '.join(named(*v) for v in lost)}, so the residual is learned from all of them: check the "
-                      "scenario (its MPC settings, starts and nominal model) before relying on it", ResultWarning,
-                      stacklevel=2)
-        return trajs, Zs, Ys
-    parts = []
-    for i, x0, why in lost:
-        k = lost_from(sc, trajs[i])
-        trajs[i], Zs[i], Ys[i] = _first_steps(trajs[i], k), Zs[i][:k], Ys[i][:k]
-        parts.append(f"{named(i, x0, why)}: the residual is learned from its first {k} steps, until its state was "
-                     f"{LOST_CUT:g} times as far from the reference as it started")
-    warnings.warn(f"scenario {sc.name}: the nominal controller lost the plant in phase 1 from {'; '.join(parts)} "
-                  "(keep_lost_records / --keep-lost-records learns from all of it)", ResultWarning, stacklevel=2)
     return trajs, Zs, Ys
 
 
 #: A phase-1 record lost the plant where its largest distance from the reference (in the MPC's ``Q``)
-#: exceeds this many times its start's (or the reference's own travel, the larger) and it ends at
-#: more than :data:`LOST_AT_END` of that largest distance: still far off when the run ends. Over the
+#: exceeds this many times its scale, the largest of its start's distance, the reference's own
+#: travel and the smallest over the records of their largest distances, and it ends at more than
+#: :data:`LOST_AT_END` of that largest distance: still far off when the run ends. Over the
 #: registered scenarios and nineteen plants written from the README the largest ratio of a record
 #: that recovered was 3.6 (a reactor's ignition); a cart-pole whose pole fell reached 14.4, and a car
 #: that spun out of a slalom 7.2.
@@ -211,49 +221,52 @@ LOST_CUT = 3.0
 
 
 def _distances(sc: Scenario, traj: Trajectory) -> tuple[np.ndarray, float]:
-    """``(d (T+1,), scale)``: the true state's distance from the reference at each step of ``traj``,
-    ``sqrt((x - r)' Q (x - r))``, and its scale, the larger of the start's and the reference's own
-    travel from its start (1e-12 at least)."""
+    """``(d (T+1,), scale)``: the true state's distance from the reference at each finite step of
+    ``traj``, ``sqrt((x - r)' Q (x - r))``, and its scale, the larger of the start's and the
+    reference's own travel from its start."""
     X = np.asarray(traj.x, dtype=float)
+    X = X[:np.flatnonzero(~np.isfinite(X).all(1))[0]] if not np.isfinite(X).all() else X
     R = np.asarray(sc.reference, dtype=float)
     R = np.broadcast_to(R, X.shape) if R.ndim == 1 else R[np.minimum(np.arange(len(X)), len(R) - 1)]
     Q = np.asarray(sc.settings.Q, dtype=float)
     Q = np.diag(Q) if Q.ndim == 1 else Q
     dist = lambda E: np.sqrt(np.maximum(np.einsum("ki,ij,kj->k", E, Q, E), 0.0))
     d = dist(X - R)
-    return d, max(float(d[0]), float(dist(R - R[0]).max()), 1e-12)
+    return d, max(float(d[0]), float(dist(R - R[0]).max()))
 
 
-def lost_the_plant(sc: Scenario, traj: Trajectory) -> str | None:
+def lost_the_plant(sc: Scenario, traj: Trajectory, typical: float = 0.0) -> str | None:
     """Why the controller lost the plant in ``traj`` (a loop of ``sc``), or ``None`` where it did not:
-    it diverged, or its true state went :data:`LOST_FACTOR` times farther from the reference than it
-    started (or than the reference itself travels) and was still more than :data:`LOST_AT_END` of
-    that far off at the end."""
+    it diverged, or its true state went :data:`LOST_FACTOR` times farther from the reference than its
+    scale (its start's distance, the reference's own travel or ``typical``, the calmest record's
+    largest distance, whichever is largest: a start on the reference and a little noise is not a
+    loss) and was still more than :data:`LOST_AT_END` of that far off at the end."""
     if traj.diverged:
         return f"the loop diverged at step {traj.diverged_at}"
     d, scale = _distances(sc, traj)
+    scale = max(scale, typical, 1e-12)
     peak = float(d.max())
     if peak > LOST_FACTOR * scale and d[-1] > LOST_AT_END * peak:
-        return (f"its state went {peak / scale:.1f} times as far from the reference as it started and ended "
-                f"{d[-1] / scale:.1f} times as far, cost {traj.cost:.4g}")
+        return (f"its state went {peak / scale:.1f} times as far from the reference as the records' scale and "
+                f"ended {d[-1] / scale:.1f} times as far, cost {traj.cost:.4g}")
     return None
 
 
-def lost_from(sc: Scenario, traj: Trajectory) -> int:
+def lost_from(sc: Scenario, traj: Trajectory, typical: float = 0.0) -> int:
     """The first step of ``traj`` whose state was more than :data:`LOST_CUT` times as far from the
-    reference as the scale of :func:`lost_the_plant` (at least 2, so that a record keeps a transition;
-    its length where it never was)."""
+    reference as the scale of :func:`lost_the_plant` (its finite length where it never was)."""
     d, scale = _distances(sc, traj)
-    far = np.flatnonzero(d > LOST_CUT * scale)
-    return len(traj.u) if not far.size else max(int(far[0]), 2)
+    far = np.flatnonzero(d > LOST_CUT * max(scale, typical, 1e-12))
+    return len(d) - 1 if not far.size else int(far[0])
 
 
 def _first_steps(traj: Trajectory, k: int) -> Trajectory:
-    """``traj``'s first ``k`` steps (states ``0 .. k``), for learning from."""
+    """``traj``'s first ``k`` steps (states ``0 .. k``), for learning from: a loop that ran well so far."""
     head = lambda a, n: None if a is None else a[:n]
     return replace(traj, x=traj.x[:k + 1], u=traj.u[:k], x_pred=traj.x_pred[:k], stage_cost=traj.stage_cost[:k],
                    step_ms=traj.step_ms[:k], measured=head(traj.measured, k + 1), smoothed=head(traj.smoothed, k + 1),
-                   trust=head(traj.trust, k), bound_violation=head(traj.bound_violation, k + 1))
+                   trust=head(traj.trust, k), bound_violation=head(traj.bound_violation, k + 1), status=OK,
+                   diverged_at=None)
 
 
 def for_learning(cfg: ExperimentConfig, sc: Scenario, traj: Trajectory) -> Trajectory:
@@ -965,11 +978,12 @@ def learn_over_episodes(cfg: ExperimentConfig, sc: Scenario, episodes: int, prog
     the learning) from every training start, and adds those transitions.
     """
     check_int("episodes", episodes, 1)
-    trajs, Zs, Ys = collect_all(cfg, sc)
+    whole: list = []
+    trajs, Zs, Ys = collect_all(cfg, sc, whole=whole)
     trajs = list(trajs)
     starts = sc.training_states(cfg.train_states)
-    records = [{"episode": 0, "controller": "nominal", "cost": float(sum(t.cost for t in trajs)),
-                "costs": [t.cost for t in trajs], "samples": int(sum(z.shape[0] for z in Zs))}]
+    records = [{"episode": 0, "controller": "nominal", "cost": float(sum(t.cost for t in whole)),
+                "costs": [t.cost for t in whole], "samples": int(sum(z.shape[0] for z in Zs))}]
     no_online = replace(cfg, control=replace(cfg.control, online=False))
     for ep in range(1, episodes + 1):
         fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)

@@ -228,11 +228,15 @@ class DynamicsModel:
             else:
                 X, ctx = self.rollout(x0, U)
             return affine_stages(X, U, *self.stage_jacobians(X[:-1], U, ctx))
-        except (IndexError, RuntimeError, TypeError, AttributeError):      # a user's stage of the wrong shape or type?
-            with torch.no_grad():
+        except (IndexError, RuntimeError, TypeError, AttributeError) as err:   # a user's stage of the wrong shape
+            with torch.no_grad():                                              # or type?
                 checked_stage(self, x0, U[0])                              # names it, if so
                 check_batched(self, x0, U[0], f"{type(self).__name__}.stage")
-            check_differentiable(self, x0, U[0])
+            if type(self).stage_jacobians is DynamicsModel.stage_jacobians:   # autograd's Jacobians
+                try:
+                    check_differentiable(self, x0, U[0])
+                except ShapeError as named:
+                    raise named from err
             raise
 
     def stage_jacobians(self, X: torch.Tensor, U: torch.Tensor, ctx) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
