@@ -202,6 +202,9 @@ def smooth_measurements(Y, noise_std, *, U=None, model=None, target: float = 1.0
     _check_gain_prior(gain_prior)
     model = _check_model(model, Y.shape[1], U, Y.shape[0])
     U = None if model is None else np.asarray(U, dtype=float)
+    if U is not None and not np.all(np.isfinite(U)):
+        raise NonFiniteError(f"smooth_measurements needs finite inputs U; rows "
+                             f"{np.flatnonzero(~np.isfinite(U.reshape(len(U), -1)).all(axis=1))[:5].tolist()} are not")
     S, windows = Y.copy(), np.zeros(Y.shape[1], dtype=int)
     widest = min(int(max_window), Y.shape[0] if Y.shape[0] % 2 else Y.shape[0] - 1)
     for i, sigma in enumerate(std):
@@ -221,8 +224,13 @@ def record_windows(records, noise_std, *, inputs=None, model=None, gain_prior: f
     ``inputs [(T_r - 1, n_u), ...]`` where there is a ``model``) were smoothed: each state's narrowest
     over the records (0, as measured, if any record left it)."""
     inputs = [None] * len(records) if inputs is None else inputs
-    return np.min([smooth_measurements(Y, noise_std, U=U, model=model, gain_prior=gain_prior)[1]
-                   for Y, U in zip(records, inputs)], axis=0)
+    windows = []
+    for i, (Y, U) in enumerate(zip(records, inputs)):
+        try:
+            windows.append(smooth_measurements(Y, noise_std, U=U, model=model, gain_prior=gain_prior)[1])
+        except NonFiniteError as err:
+            raise NonFiniteError(f"record {i}: {err}") from None
+    return np.min(windows, axis=0)
 
 
 def per_state_std(noise_std, n: int, name: str = "noise_std") -> np.ndarray:

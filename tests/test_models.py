@@ -507,3 +507,24 @@ def test_numpy_B_n_and_B_z_are_taken_as_a_scenario_takes_them():
     from mpc import ShapeError
     with pytest.raises(ShapeError, match="B_n must be a matrix"):
         CompensatedModel(euler_spring_damper(1, 10, 0.5, 0.1), esn, "eye", np.eye(3))
+
+
+def test_a_run_starting_far_outside_the_training_inputs_is_warned():
+    """The network's input at the run's start many training standard deviations away (a ``z`` built in
+    another order than for the fit): a DataWarning naming the input; a start inside the data: none."""
+    import warnings
+
+    from esn_torch import ESN, DataWarning
+    from mpc import CompensatedModel
+    from mpc.experiment.plants import euler_spring_damper
+
+    f64 = torch.float64
+    esn = ESN(3, 2, 20, seed=0, dtype=f64)
+    Z = torch.randn(200, 3, dtype=f64, generator=torch.Generator().manual_seed(0))
+    esn.set_input_normalisation_from(Z)
+    m = CompensatedModel(euler_spring_damper(1, 10, 0.5, 0.1), esn, torch.eye(2, dtype=f64), torch.eye(3, dtype=f64))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DataWarning)
+        m.reset(torch.tensor([1.0, -1.0], dtype=f64))
+    with pytest.warns(DataWarning, match=r"the network's input 1 at the run's start \(60\) lies \d+ standard deviations"):
+        m.reset(torch.tensor([1.0, 60.0], dtype=f64))

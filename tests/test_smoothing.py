@@ -373,3 +373,19 @@ def test_a_state_measured_exactly_takes_no_noise_and_is_learned_from_as_measured
         assert ctrl.model.feed is not None
     finally:
         unregister_scenario("exact_velocity")
+
+
+def test_a_non_finite_input_or_state_is_refused_with_its_rows_and_record():
+    from mpc import NonFiniteError
+    from mpc.smoothing import record_windows, smooth_measurements
+
+    rng = np.random.default_rng(0)
+    A, B = np.array([[1.0, 0.1], [0.0, 0.9]]), np.array([[0.0], [0.1]])
+    Y, U = rng.standard_normal((30, 2)), rng.standard_normal((29, 1))
+    U[7] = np.nan
+    with pytest.raises(NonFiniteError, match=r"^smooth_measurements needs finite inputs U; rows \[7\] are not$"):
+        smooth_measurements(Y, 0.1, U=U, model=(A, B))
+    Y2 = Y.copy()
+    Y2[3] = np.inf
+    with pytest.raises(NonFiniteError, match=r"^record 1: smooth_measurements needs finite measured states; rows \[3\]"):
+        record_windows([Y, Y2], 0.1, inputs=[np.zeros((29, 1)), np.zeros((29, 1))], model=(A, B))

@@ -19,6 +19,7 @@ and record what the Jacobians need in a :class:`Stages`.
 """
 from __future__ import annotations
 
+import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -26,7 +27,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from esn_torch import ESN, RLS, Start
+from esn_torch import ESN, RLS, DataWarning, Start
 from esn_torch import kernels as esn_kernels
 
 from ..arrays import on_host
@@ -169,6 +170,12 @@ class MultipleShooting(Shooting):
 
 
 SHOOTINGS = {"single": SingleShooting, "multiple": MultipleShooting}
+
+#: :meth:`CompensatedModel.reset` warns where the network's input at a run's start lies more than this
+#: many standard deviations of its training inputs from their mean (up to 17 at the registered
+#: scenarios' unseen starts, whose records settle: their spreads are small; a ``z`` built in another
+#: input order than for the fit lay 107 away).
+FAR_INPUT = 25.0
 
 
 # ------------------------------------------------------------------ Jacobians
@@ -948,6 +955,8 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         if x0 is not None and not bool(torch.isfinite(x0).all()):
             raise NonFiniteError(f"the initial state of a run must be finite, got {x0.tolist()}")
         z0 = None if x0 is None else self.z(x0, self.u_rest)
+        if z0 is not None:
+            self._warn_if_far(z0)
         if self.esn.start == Start.WARM and z0 is None:
             raise ConfigError("a warm-started reservoir needs the run's initial state: reset(x0)", field="start")
         self.state = self.esn.initial_state(z=z0)
@@ -958,6 +967,19 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
             dt, n_d = self.dtype, self.esn.output_size                     # (or compiled) now, not at a step
             self._compiled_predict(self.state.new_zeros(1, self.n_x), self.state.new_zeros(1, 1, self.n_u),
                                    self.state[None], torch.ones(1, n_d, dtype=dt))   # mid-run: 0.3 s once
+
+    def _warn_if_far(self, z0: torch.Tensor) -> None:
+        """A :class:`~esn_torch.DataWarning` where the network's input at a run's start lies more than
+        :data:`FAR_INPUT` standard deviations of its training inputs from their mean (the input
+        normalisation's): the residual is extrapolated there, or ``z`` is not built as it was for
+        the fit (another ``B_z``, an input order of its own). The registered scenarios' starts lie
+        within 18 of them."""
+        zn = self.esn.normalise(z0).abs()
+        i = int(zn.argmax())
+        if float(zn[i]) > FAR_INPUT:
+            warnings.warn(f"the network's input {i} at the run's start ({float(z0[i]):.4g}) lies {float(zn[i]):.0f} "
+                          "standard deviations of its training inputs from their mean: its residual is extrapolated "
+                          "there (is z = B_z [x; u] built as it was for the fit?)", DataWarning, stacklevel=3)
 
     def advance(self, x, u) -> torch.Tensor:
         """The live reservoir state takes ``z = B_z [x; u]``; returns the features ``[1; s'; z~]``."""
