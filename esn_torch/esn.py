@@ -34,6 +34,8 @@ STEPPING_SETTINGS = ("leak_rate", "fast_units", "activation", "start")
 TAKEN_SETTINGS = ("spectral_radius", "input_scaling", "bias_scaling", "seed", "ridge", "input_ridge_factor")
 #: The key under which ``nn.Module.state_dict`` keeps :meth:`ESN.get_extra_state`.
 EXTRA_STATE_KEY = "_extra_state"
+#: Settings that size the network's buffers: a state dict of other ones is refused by name.
+SIZE_SETTINGS = ("reservoir_size", "degree", "input_to_readout")
 
 
 class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
@@ -219,6 +221,16 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
                               error_msgs) -> None:
+        extra = state_dict.get(prefix + EXTRA_STATE_KEY)                   # the sizes named, before torch's
+        saved = extra.get("config", {}) if isinstance(extra, dict) else {}  # "size mismatch for cols"
+        mine = self.config().as_dict()
+        differ = [f"{k} {saved[k]!r} saved, {mine[k]!r} here" for k in SIZE_SETTINGS if k in saved and saved[k] != mine[k]]
+        w_out = state_dict.get(prefix + "w_out")
+        if not differ and isinstance(w_out, torch.Tensor) and w_out.shape != self.w_out.shape:
+            differ.append(f"a readout (outputs, features) of {tuple(w_out.shape)} saved, {tuple(self.w_out.shape)} here")
+        if differ:
+            raise ConfigError(f"the state dict is of a network of other sizes ({'; '.join(differ)}): build the network "
+                              "with the saved settings (ESN.from_config) before loading it", field="reservoir_size")
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
                                       error_msgs)
         key = prefix + EXTRA_STATE_KEY                                     # a state dict saved without the

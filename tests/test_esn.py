@@ -752,3 +752,20 @@ def test_a_new_normalisation_after_a_fit_is_warned():
         esn.set_input_normalisation(esn.z_center.clone(), esn.z_scale.clone())      # the same: nothing said
     with pytest.warns(DataWarning, match="fit it again"):
         esn.set_input_normalisation(z.mean(0) + 1.0, z.std(0))
+
+
+def test_a_state_dict_of_other_sizes_is_refused_by_name():
+    """Another reservoir size, degree, direct-input readout or input count: one ConfigError naming
+    what differs, not torch's "size mismatch for cols"."""
+    a = ESN(3, 2, 50, degree=3, seed=0, dtype=f64)
+    for kw, what in ((dict(reservoir_size=40), r"reservoir_size 50 saved, 40 here"),
+                     (dict(degree=5), r"degree 3 saved, 5 here"),
+                     (dict(input_to_readout=False), r"input_to_readout True saved, False here"),
+                     (dict(input_size=4), r"a readout \(outputs, features\) of \(2, 54\) saved, \(2, 55\) here")):
+        args = {"input_size": 3, "reservoir_size": 50, "degree": 3, **kw}
+        b = ESN(args.pop("input_size"), 2, args.pop("reservoir_size"), seed=0, dtype=f64, **args)
+        with pytest.raises(ConfigError, match=rf"^the state dict is of a network of other sizes \({what}\)"):
+            b.load_state_dict(a.state_dict())
+    c = ESN(3, 2, 50, degree=3, seed=0, dtype=f64)
+    c.load_state_dict(a.state_dict())
+    assert torch.equal(c.w_out, a.w_out)
