@@ -154,6 +154,24 @@ class ESN(ReadoutFitting, ReservoirLoop, nn.Module):
         """The network of ``config`` (``kw``: ``dtype``, ``device``)."""
         return cls(input_size, output_size, **config.as_dict(), **kw)
 
+    @classmethod
+    def from_state_dict(cls, state_dict: dict, **kw) -> ESN:
+        """The network a state dict was saved from (``torch.save(esn.state_dict())``), built from the
+        settings it keeps and loaded: its sizes from the readout ``w_out (n_out, F)``, ``F = 1 + N_r
+        (+ n_in)`` (``kw``: ``dtype``, ``device``; the dtype is the readout's by default)."""
+        extra, w_out = state_dict.get(EXTRA_STATE_KEY), state_dict.get("w_out")
+        if not isinstance(extra, dict) or "config" not in extra or not isinstance(w_out, torch.Tensor):
+            raise ConfigError("the state dict holds no network settings (one saved by an older version, or not an "
+                              "ESN's): build the network with ESN.from_config and load it into that", field="config")
+        config = ESNConfig(**extra["config"])
+        n_in = w_out.shape[1] - 1 - config.reservoir_size
+        if not config.input_to_readout:
+            raise ConfigError("a network without input_to_readout does not keep its input size in its state dict: "
+                              "build it with ESN.from_config and load it into that", field="input_to_readout")
+        net = cls.from_config(n_in, w_out.shape[0], config, **{"dtype": w_out.dtype, **kw})
+        net.load_state_dict(state_dict)
+        return net
+
     # ------------------------------------------------------------------ setup
     @property
     def n_features(self) -> int:

@@ -769,3 +769,17 @@ def test_a_state_dict_of_other_sizes_is_refused_by_name():
     c = ESN(3, 2, 50, degree=3, seed=0, dtype=f64)
     c.load_state_dict(a.state_dict())
     assert torch.equal(c.w_out, a.w_out)
+
+
+def test_a_network_rebuilt_from_its_state_dict_alone_predicts_as_it_did(tmp_path):
+    """Saved, then loaded in a process that knows nothing of it: sizes and settings from the file."""
+    esn = ESN(3, 2, 40, degree=3, leak_rate=0.3, seed=4, dtype=f64)
+    Z = torch.randn(60, 3, dtype=f64, generator=torch.Generator().manual_seed(0))
+    esn.set_input_normalisation_from(Z)
+    esn.fit(Z, torch.randn(60, 2, dtype=f64, generator=torch.Generator().manual_seed(1)))
+    torch.save(esn.state_dict(), tmp_path / "esn.pt")
+    back = ESN.from_state_dict(torch.load(tmp_path / "esn.pt"))
+    assert back.config() == esn.config() and back.dtype == f64
+    torch.testing.assert_close(back(Z)[0], esn(Z)[0], rtol=0, atol=0)
+    with pytest.raises(ConfigError, match="holds no network settings"):
+        ESN.from_state_dict({"w_out": esn.w_out})
