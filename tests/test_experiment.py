@@ -984,3 +984,13 @@ def test_a_phase1_record_that_diverged_is_learned_from_up_to_its_last_finite_sta
         trajs, Zs, Ys = collect_all(cfg, sc)
     assert all(t.status == "ok" and len(t.x) == len(t.u) + 1 for t in trajs)
     assert all(bool(torch.isfinite(Y).all()) for Y in Ys)
+
+
+def test_the_test_set_figure_goes_symmetric_log_where_one_start_is_far_below_zero():
+    from mpc.experiment import plotting
+
+    state = lambda m: {"x0": [0.0, 1.0], "recovered_fraction_mean": m, "recovered_fraction_std": 0.01}
+    calm = plotting.test_set({"states": [state(0.9), state(0.8), state(None)], "recovered_fraction_mean": 0.85})
+    assert calm.axes[0].get_yscale() == "linear"
+    wild = plotting.test_set({"states": [state(0.9), state(-786.0)], "recovered_fraction_mean": None})
+    assert wild.axes[0].get_yscale() == "symlog" and "symmetric log" in wild.axes[0].get_ylabel()

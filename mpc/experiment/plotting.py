@@ -96,20 +96,28 @@ def save(fig: Figure, path) -> None:
     fig.savefig(path, dpi=110)
 
 
+#: :func:`test_set` draws its axis symmetric-log, linear within +-1, where a start's fraction lies below this
+#: (one start at -786 flattened the others' bars to nothing).
+SYMLOG_BELOW = -3.0
+
+
 def test_set(test: dict, title: str = "") -> Figure:
-    """Recovered fraction per unseen test state (mean and std over seeds)."""
+    """Recovered fraction per unseen test state (mean and std over seeds); the axis symmetric-log
+    (linear within +-1) where a start lies below :data:`SYMLOG_BELOW`."""
     states = test["states"]
     fig = Figure(figsize=(8, 3.5))
     ax = fig.subplots()
     idx = np.arange(len(states))
     val = lambda s, k: np.nan if s[k] is None else s[k]
-    ax.bar(idx, [val(s, "recovered_fraction_mean") for s in states],
-           yerr=[val(s, "recovered_fraction_std") for s in states], color="tab:orange", capsize=3)
+    means = np.array([val(s, "recovered_fraction_mean") for s in states], dtype=float)
+    ax.bar(idx, means, yerr=[val(s, "recovered_fraction_std") for s in states], color="tab:orange", capsize=3)
+    if np.isfinite(means).any() and np.nanmin(means) < SYMLOG_BELOW:
+        ax.set_yscale("symlog", linthresh=1.0)
     if test["recovered_fraction_mean"] is not None:
         ax.axhline(test["recovered_fraction_mean"], color="k", lw=1, label=f"mean {test['recovered_fraction_mean']:.3f}")
         ax.legend()
     ax.set_xticks(idx, [str(np.round(s["x0"], 2).tolist()) for s in states], rotation=30, fontsize=7)
-    ax.set_ylabel("recovered fraction")
+    ax.set_ylabel("recovered fraction" + (" (symmetric log)" if ax.get_yscale() == "symlog" else ""))
     ax.grid(alpha=0.3, axis="y")
     fig.suptitle(title or "unseen test states")
     fig.tight_layout()
