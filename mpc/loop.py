@@ -213,6 +213,13 @@ def trust_summary(trust: np.ndarray | None) -> dict:
             "trust_off_fraction": float((trust.max(1) < TRUST_OFF).mean())}
 
 
+def reference_rows(reference, T: int, n_x: int) -> np.ndarray:
+    """``(T, n_x)``: the reference of steps ``0 .. T-1``: a constant one ``(n_x,)`` at every step, a
+    trajectory ``(T_r, n_x)`` held at its last row past its end, as the controller holds it."""
+    r = np.asarray(reference, dtype=float)
+    return np.broadcast_to(r, (T, n_x)) if r.ndim == 1 else r[np.minimum(np.arange(T), len(r) - 1)]
+
+
 def stage_costs(x: np.ndarray, u: np.ndarray, r: np.ndarray, Q: np.ndarray, R: np.ndarray,
                 u_ref: np.ndarray | None = None, R_delta: np.ndarray | None = None,
                 u_before: np.ndarray | None = None) -> np.ndarray:
@@ -361,8 +368,8 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     T = len(us)
     X = torch.stack(xs).numpy()
     U = torch.stack(us).numpy()
-    r = ref if ref is not None else controller.reference[np.minimum(np.arange(T), len(controller.reference) - 1)]
-    costs = stage_costs(X[:T], U, r, w.Q, w.R, u_refs(np.arange(T)), w.R_delta)
+    costs = stage_costs(X[:T], U, reference_rows(controller.reference, T, X.shape[1]), w.Q, w.R, u_refs(np.arange(T)),
+                        w.R_delta)
     by_state = state_violations(X, w.x_min, w.x_max)
     stats = asdict(controller.stats)
     if isinstance(model, LearnsResidual):

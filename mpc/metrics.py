@@ -90,9 +90,28 @@ def recovered_fraction(nominal, compensated, oracle, *, warn: bool = True) -> fl
     return fraction
 
 
+def farther_states(a, b, floor) -> np.ndarray:
+    """The states whose violation of their bounds in ``a`` exceeds that in ``b`` by more than
+    :data:`MORE_VIOLATION` of it and by ``floor`` (each one per state, or a single number each: the
+    largest violations, for records without the states'); none where either is ``None`` or they
+    are one per state against a number."""
+    if a is None or b is None:
+        return np.zeros(0, dtype=int)
+    a, b, floor = (np.asarray(v, dtype=float) for v in (a, b, floor))
+    if a.shape != b.shape:                                                 # one per state against a number
+        return np.zeros(0, dtype=int)
+    return np.flatnonzero(np.atleast_1d(a > (1 + MORE_VIOLATION) * b + floor))
+
+
+def farther_out(a, b, floor) -> bool:
+    """Whether a loop left the state bounds farther than another (:func:`farther_states`; ``floor``
+    per state is :func:`mpc.experiment.montecarlo.violation_floors` in the harness)."""
+    return bool(farther_states(a, b, floor).size)
+
+
 def _left_bounds_farther(compensated, oracle) -> tuple[int, float, float] | None:
     """``(state, violation, oracle's violation)`` of the state whose bound ``compensated`` left farther
-    than ``oracle`` (by :data:`MORE_VIOLATION` of it and :data:`VIOLATION_FLOOR` of the state's span
+    than ``oracle`` (:func:`farther_states`, each state's floor :data:`VIOLATION_FLOOR` of its span
     over both loops), or ``None``: also where they are costs, not trajectories, or have no bounds."""
     a = getattr(compensated, "bound_violation_by_state", None)
     b = getattr(oracle, "bound_violation_by_state", None)
@@ -101,7 +120,7 @@ def _left_bounds_farther(compensated, oracle) -> tuple[int, float, float] | None
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     X = np.concatenate([np.asarray(compensated.x, dtype=float), np.asarray(oracle.x, dtype=float)])
     floor = VIOLATION_FLOOR * np.maximum(np.ptp(X, axis=0), 1e-6)
-    worse = np.flatnonzero(a > (1 + MORE_VIOLATION) * b + floor)
+    worse = farther_states(a, b, floor)
     if not worse.size:
         return None
     i = int(worse[np.argmax((a - b)[worse] / floor[worse])])

@@ -36,7 +36,7 @@ from esn_torch import DataWarning
 from esn_torch.validate import Mode
 
 from ..loop import run_closed_loop, trust_summary, violation_scale, violation_summary
-from ..metrics import MORE_VIOLATION, VIOLATION_FLOOR
+from ..metrics import MORE_VIOLATION, VIOLATION_FLOOR, farther_out  # noqa: F401 - evaluate.py names them here
 from ..qp.settings import state_box
 from .config import ExperimentConfig
 from .pipeline import (
@@ -207,19 +207,6 @@ def violation_floor(sc) -> float:
     return float(violation_floors(sc)[bounded].min()) if bounded.any() else 1e-6
 
 
-def farther_out(a, b, floor) -> bool:
-    """Whether a loop left the state bounds farther than another: some state's violation in ``a``
-    exceeds its violation in ``b`` by more than :data:`MORE_VIOLATION` of it and its ``floor``
-    (per state, :func:`violation_floors`). Each is one per state, or a single number each (the
-    largest violations, for records without the states'); ``False`` where either is ``None``."""
-    if a is None or b is None:
-        return False
-    a, b, floor = (np.asarray(v, dtype=float) for v in (a, b, floor))
-    if a.shape != b.shape:                                                 # one per state against a number
-        return False
-    return bool((a > (1 + MORE_VIOLATION) * b + floor).any())
-
-
 def _violations(results: list[dict], base: dict) -> dict:
     """The largest state-bound violation of the nominal loops and of the compensated ones, and how many
     compensated loops left the bounds by more than the nominal loop from their start (empty without bounds)."""
@@ -236,7 +223,7 @@ def _violations(results: list[dict], base: dict) -> dict:
 
 
 def _against(run: dict, base: dict, name: str) -> tuple:
-    """``(a, b, floor)`` for :func:`farther_out`: the compensated ``run``'s violations against the
+    """``(a, b, floor)`` for :func:`~mpc.metrics.farther_out`: the compensated ``run``'s violations against the
     ``name`` loop's of the same start (``base``), one per state where both have them."""
     a, b = run.get("compensated_violation_by_state"), base.get(f"{name}_violation_by_state")
     if a is not None and b is not None and base.get("violation_floors") is not None:
@@ -245,7 +232,7 @@ def _against(run: dict, base: dict, name: str) -> tuple:
 
 
 def bounds_bought(compensated, oracle, floor) -> bool:
-    """Whether a compensated loop left the state bounds farther than the oracle (:func:`farther_out`:
+    """Whether a compensated loop left the state bounds farther than the oracle (:func:`~mpc.metrics.farther_out`:
     one violation per state each, with each state's floor, or the largest ones and one floor): a
     cost below the oracle's is then bought by leaving the soft bounds, which the cost does not count."""
     return farther_out(compensated, oracle, floor)

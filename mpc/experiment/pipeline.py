@@ -29,7 +29,7 @@ from esn_torch.validate import check_int
 
 from ..controller import MPCController
 from ..errors import ConfigError
-from ..loop import OK, Trajectory, run_closed_loop
+from ..loop import OK, Trajectory, reference_rows, run_closed_loop
 from ..metrics import MIN_RELATIVE_GAP, ResultWarning, missing_yardstick  # noqa: F401 - the harness names them here too
 from ..models import ClosedFormJacobians, CompensatedModel, ResidualModel
 from ..models.trust import make_trust
@@ -220,19 +220,18 @@ LOST_AT_END = 0.5
 LOST_CUT = 3.0
 
 
-def _distances(sc: Scenario, traj: Trajectory) -> tuple[np.ndarray, float]:
+def _distances(sc: Scenario, traj: Trajectory, typical: float = 0.0) -> tuple[np.ndarray, float]:
     """``(d (T+1,), scale)``: the true state's distance from the reference at each finite step of
-    ``traj``, ``sqrt((x - r)' Q (x - r))``, and its scale, the larger of the start's and the
-    reference's own travel from its start."""
+    ``traj``, ``sqrt((x - r)' Q (x - r))``, and its scale, the largest of the start's, the
+    reference's own travel from its start and ``typical`` (1e-12 at least)."""
     X = np.asarray(traj.x, dtype=float)
     X = X[:np.flatnonzero(~np.isfinite(X).all(1))[0]] if not np.isfinite(X).all() else X
-    R = np.asarray(sc.reference, dtype=float)
-    R = np.broadcast_to(R, X.shape) if R.ndim == 1 else R[np.minimum(np.arange(len(X)), len(R) - 1)]
+    R = reference_rows(sc.reference, len(X), X.shape[1])
     Q = np.asarray(sc.settings.Q, dtype=float)
     Q = np.diag(Q) if Q.ndim == 1 else Q
     dist = lambda E: np.sqrt(np.maximum(np.einsum("ki,ij,kj->k", E, Q, E), 0.0))
     d = dist(X - R)
-    return d, max(float(d[0]), float(dist(R - R[0]).max()))
+    return d, max(float(d[0]), float(dist(R - R[0]).max()), typical, 1e-12)
 
 
 def lost_the_plant(sc: Scenario, traj: Trajectory, typical: float = 0.0) -> str | None:
@@ -243,8 +242,7 @@ def lost_the_plant(sc: Scenario, traj: Trajectory, typical: float = 0.0) -> str 
     loss) and was still more than :data:`LOST_AT_END` of that far off at the end."""
     if traj.diverged:
         return f"the loop diverged at step {traj.diverged_at}"
-    d, scale = _distances(sc, traj)
-    scale = max(scale, typical, 1e-12)
+    d, scale = _distances(sc, traj, typical)
     peak = float(d.max())
     if peak > LOST_FACTOR * scale and d[-1] > LOST_AT_END * peak:
         return (f"its state went {peak / scale:.1f} times as far from the reference as the records' scale and "
@@ -255,8 +253,8 @@ def lost_the_plant(sc: Scenario, traj: Trajectory, typical: float = 0.0) -> str 
 def lost_from(sc: Scenario, traj: Trajectory, typical: float = 0.0) -> int:
     """The first step of ``traj`` whose state was more than :data:`LOST_CUT` times as far from the
     reference as the scale of :func:`lost_the_plant` (its finite length where it never was)."""
-    d, scale = _distances(sc, traj)
-    far = np.flatnonzero(d > LOST_CUT * max(scale, typical, 1e-12))
+    d, scale = _distances(sc, traj, typical)
+    far = np.flatnonzero(d > LOST_CUT * scale)
     return len(d) - 1 if not far.size else int(far[0])
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
+from ..loop import reference_rows
 from ..qp.settings import bound
 
 COLORS = {"nominal": "tab:blue", "compensated": "tab:orange", "oracle": "tab:green", "phase1": "tab:gray"}
@@ -50,8 +51,7 @@ def fig4(trajs: dict, dt: float, state_names=None, input_names=None, title: str 
             axes[nx + j].step(t[:len(tr.u)], tr.u[:, j], where="post", **kw)
     T = max(len(tr.x) for tr in trajs.values())
     if reference is not None:
-        r = np.asarray(reference, dtype=float)
-        r = np.broadcast_to(r, (T, nx)) if r.ndim == 1 else r[np.minimum(np.arange(T), len(r) - 1)]
+        r = reference_rows(reference, T, nx)
         for i in range(nx):
             axes[i].plot(np.arange(T) * dt, r[:, i], "k--", lw=1.0, label="reference")
     for key, first_panel, n in (("x_min", 0, nx), ("x_max", 0, nx), ("u_min", nx, nu), ("u_max", nx, nu)):
