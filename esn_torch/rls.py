@@ -211,10 +211,11 @@ class RLS(torch.nn.Module):
     def corrected(self) -> None:
         """Take the prepared step (:attr:`prepared_step`) as corrected by the caller; its covariance
         update waits for :meth:`commit`, as after :meth:`correct`."""
-        if self._prepared is None or self._prepared.g_np is None:
-            raise CallOrderError("corrected() needs a step prepared on the BLAS path first")
-        self._pending, self._prepared = self._prepared, None
-        self.updates += 1
+        d = self.__dict__                                                  # plain attributes (_PLAIN), set
+        p = d["_prepared"]                                                 # as object.__setattr__ would: this
+        if p is None or p.g_np is None:                                    # lies between a measurement and
+            raise CallOrderError("corrected() needs a step prepared on the BLAS path first")   # its input
+        d["_pending"], d["_prepared"], d["updates"] = p, None, d["updates"] + 1
 
     def correct(self, weight: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """The part that needs the target: ``W += (y - W phi) k^T`` in place with the prepared

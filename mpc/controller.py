@@ -327,15 +327,15 @@ class MPCController:
         idx = np.minimum(np.arange(self.k, self.k + self.N + 1), len(self.reference) - 1)
         return self.reference[idx]
 
-    def _solve_qp(self, x0: np.ndarray, lin: Linearization | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def _solve_qp(self, x0: np.ndarray, lin: Linearization | None) -> tuple[np.ndarray, np.ndarray]:
         """The numpy boundary: the measured ``x0 (n_x,)`` and tensors in, the plan ``U (N, n_u)``,
-        ``X (N+1, n_x)`` out (float64). ``lin=None``: the QP holds its stage models already (loaded
-        by a preparation)."""
+        ``X (N+1, n_x)`` out (float64 arrays; :meth:`_plan` makes them tensors once the step's iterations
+        are done). ``lin=None``: the QP holds its stage models already (loaded by a preparation)."""
         if lin is not None:
             self._load(lin)
         sol = self.qp.solve_from(x0, self.u_last)
         self.stats.qp_solves += 1
-        return torch.from_numpy(sol.u), torch.from_numpy(sol.x)
+        return sol.u, sol.x
 
     def _shifted(self) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The previous plan and its predicted states shifted by one stage (last one repeated)."""
@@ -500,13 +500,14 @@ class MPCController:
     def __call__(self, x) -> torch.Tensor:
         """The input for the measured state ``x (n_x,)`` (a tensor, or anything ``numpy.asarray`` takes;
         see the module docstring)."""
-        u = self._step(x)
-        a = as_array(u).copy()
+        a, dtype = self._step(x)                                           # a fresh float64 (n_u,) array
         if self.dither is not None:
             a += np.asarray(self.dither(self.k - 1), dtype=float).reshape(a.shape)
-        np.clip(a, self.bounds.lo, self.bounds.hi, out=a)                  # the dither, or a solver's rounding
+        lo, hi = self.bounds.lo, self.bounds.hi                             # the dither, or a solver's rounding:
+        np.minimum(np.maximum(a, lo, out=a), hi, out=a)                    # np.clip's value, without its wrappers
         self.u_last = a
-        return torch.from_numpy(a.copy()).to(u.dtype)
+        u = torch.from_numpy(a.copy())
+        return u if dtype is torch.float64 else u.to(dtype)
 
     def _clip(self, u: torch.Tensor) -> torch.Tensor:
         """``u`` clipped into the input bounds (a non-finite bound does not bind)."""
@@ -514,7 +515,8 @@ class MPCController:
                   for b, edge in ((self.bounds.lo, -np.inf), (self.bounds.hi, np.inf)))
         return torch.minimum(torch.maximum(u, lo), hi)
 
-    def _step(self, x) -> torch.Tensor:
+    def _step(self, x) -> tuple[np.ndarray, torch.dtype]:
+        """The step's input as a fresh float64 ``(n_u,)`` array (its values in ``x``'s dtype) and that dtype."""
         if not isinstance(x, torch.Tensor):                                 # a list or an array, as run_closed_loop takes
             try:
                 x = torch.as_tensor(np.asarray(x, dtype=float), dtype=self.dtype)
@@ -526,19 +528,25 @@ class MPCController:
         u, iters = self._plan(x, prepared if prepared is not None and prepared.step == self.k else None)
         self.stats.sqp_iterations.append(iters)
         self.k += 1
-        return u if u.dtype == x.dtype else u.to(x.dtype)
+        dtype = x.dtype
+        if isinstance(u, torch.Tensor):                                     # a fallback's
+            return as_array(u if u.dtype is dtype else u.to(dtype)).copy(), dtype
+        if dtype is not torch.float64:                                      # the plan's, in x's dtype
+            u = as_array(torch.from_numpy(u).to(dtype)).copy()
+        return u, dtype
 
-    def _settled(self, U_new: torch.Tensor, U: torch.Tensor | None) -> bool:
+    def _settled(self, U_new: np.ndarray, U: np.ndarray | None) -> bool:
         """Whether the plan ``U_new (N, n_u)`` moved less than a tolerance from ``U`` (the previous
         iteration's plan; ``None``: this step's first iteration, whose points were the previous plan
         shifted). One compiled call (:func:`mpc.qp.kernels.plan_change`): it runs between the solve and
         the input on every step that may iterate."""
         shifted = U is None                                                 # the shifted plan, unbuilt
-        big, rel = plan_change(U_new.numpy(), (self.plan if shifted else U).numpy(), shifted, self.input_range)
+        big, rel = plan_change(U_new, self.plan.numpy() if shifted else U, shifted, self.input_range)
         return (self.sqp_tol > 0 and big < self.sqp_tol) or (self.sqp_rel_tol > 0 and rel < self.sqp_rel_tol)
 
-    def _plan(self, x: torch.Tensor, prepared: Prepared | None) -> tuple[torch.Tensor, int]:
-        """The input of this step and the SQP iterations it took (see the module docstring)."""
+    def _plan(self, x: torch.Tensor, prepared: Prepared | None) -> tuple[np.ndarray | torch.Tensor, int]:
+        """The input of this step (the plan's as a fresh array, a fallback's as a tensor) and the SQP
+        iterations it took (see the module docstring)."""
         x0 = as_array(x)
         if not math.isfinite(x0.sum()):
             self.stats.nonfinite_measurements += 1
@@ -555,9 +563,11 @@ class MPCController:
                     U_new, X_new = self._solve_qp(x0, None)
                     self.stats.prepared_steps += 1
                 else:
-                    if U is None:
-                        U, X = self._shifted()
-                    U_new, X_new = self._solve_qp(x0, self.model.linearize(x, U.to(x.dtype), X))
+                    if U is None:                                           # the first iteration's points
+                        Ut, Xt = self._shifted()
+                    else:                                                   # the last iteration's plan
+                        Ut, Xt = torch.from_numpy(U), torch.from_numpy(X)
+                    U_new, X_new = self._solve_qp(x0, self.model.linearize(x, Ut.to(x.dtype), Xt))
             except SolverFailure as err:
                 self.stats.solver_failures += 1
                 if iters == 1:
@@ -569,5 +579,5 @@ class MPCController:
             U, X = U_new, X_new
             if done:
                 break
-        self.plan, self.states, self.streak = U, X, 0
-        return U[0].clone(), iters
+        self.plan, self.states, self.streak = torch.from_numpy(U), torch.from_numpy(X), 0
+        return U[0].copy(), iters

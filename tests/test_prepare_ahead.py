@@ -1,5 +1,7 @@
 """Steps prepared ahead of their measurement (``prepare_ahead=True``): the QP's two phases, the
 controller's preparation against an independent linearisation and solve, the loop's order."""
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -516,10 +518,12 @@ def test_fold_ahead_plans_as_the_default_and_finishes_from_the_products_formed_a
     """A learning loop with ``fold_ahead``: prepared before each update, called after it, every call
     finished from the products formed ahead (the readout checked to be the prepared one plus the
     update), and the inputs those of the default controller to rounding."""
+    from mpc.models import kernels
     from mpc.models.compensated import CompensatedModel
     sc = get_scenario("physical", horizon=8, steps=12)
     settings = MPCSettings(horizon=8, u_min=-20.0, u_max=20.0, backend="daqp")
-    runs, used = {}, []
+    runs, used = {}, {False: [], True: []}
+    real = kernels.finish_after_from
     for ahead in (False, True):
         torch.manual_seed(4)                                            # the same readout and live state
         model = _compensated(shooting="multiple", jacobians=jacobians, input_gain_floor=floor)
@@ -527,17 +531,19 @@ def test_fold_ahead_plans_as_the_default_and_finishes_from_the_products_formed_a
         ctrl = MPCController(model, settings, sc.reference, terminal_model=sc.nominal, prepare_ahead=True,
                              fold_ahead=ahead)
         assert ctrl.prepares_before_learning == ahead
-        real = model._ahead_s
 
-        def spy(rec, W, real=real):
-            s = real(rec, W)
-            used.append(rec.ahead is not None and s is not None and bool(np.any(s != 0)))   # an update taken
-            return s
-        model._ahead_s = spy
-        runs[ahead] = run_closed_loop(sc.plant, ctrl, sc.x0, 12)
+        def spy(W, s, B_n, args, ahead=ahead):
+            kept = real(W, s, B_n, args)
+            used[ahead].append(kept != kernels.NOT_THE_UPDATE and bool(np.any(s != 0)))   # an update taken
+            return kept
+        kernels.finish_after_from = spy
+        try:
+            runs[ahead] = run_closed_loop(sc.plant, ctrl, sc.x0, 12)
+        finally:
+            kernels.finish_after_from = real
         assert runs[ahead].stats["prepared_steps"] == 11 and runs[ahead].stats["rls_updates"] == 12
     assert isinstance(model, CompensatedModel)
-    assert used[:11] == [False] * 11 and used[11:] == [True] * 11          # the default forms nothing ahead
+    assert used == {False: [], True: [True] * 11}                        # the default forms nothing ahead
     if floor is not None:
         assert model.stats.input_gains_kept > 0                              # the floor's branch ran
     np.testing.assert_allclose(runs[True].u, runs[False].u, rtol=0, atol=1e-10)
@@ -559,6 +565,8 @@ def test_fold_ahead_falls_back_to_the_whole_fold_when_the_readout_changed_otherw
     assert rec.ahead is not None and not rec.ahead[1].any()              # no update pending: a gain of 0
     model.esn.w_out.mul_(1.2)                                            # not an RLS update
     assert model._ahead_s(rec, model.esn.w_out.numpy()) is None
+    assert model.finish_arrays(rec) is None                              # nor in the compiled finishing's check
+    assert copy.deepcopy(rec).finishing is None                          # views of this model: a copy drops them
     lin = model.finish_linearization(rec)
     ref = model.linearize(guess, U, X)
     for a, r in ((lin.A, ref.A), (lin.B, ref.B), (lin.c, ref.c)):

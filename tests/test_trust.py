@@ -387,13 +387,15 @@ def test_input_gain_floor_keeps_the_nominal_direction():
         compensated_model(30, input_gain_floor=-1.0)
 
 
+@pytest.mark.parametrize("grad", [True, False])
 @pytest.mark.parametrize("learns, trust", [(True, "one_step"), (True, "leverage"), (True, "shared"), (True, None),
                                           (False, "one_step"), (True, "checked"), (True, "noisy")])
-def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(learns, trust):
+def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(learns, trust, grad):
     """A model that observes through the compiled kernel (target, RLS correction, one-step trust in
     one call) against a copy that takes the numpy/torch path, transition by transition: the same
     readout, covariance, trust weights and planning ``B_n``; a non-finite measurement falls back to
-    that path (the update skipped and counted) in both."""
+    that path (the update skipped and counted) in both. Without gradients (as in a closed loop)
+    ``observe`` calls the kernel directly, and on the non-finite step once more on the whole path."""
     from esn_torch import RLS
     rules = {"one_step": lambda: OneStepTrust(memory=5.0, gain=0.5), "leverage": lambda: OneStepTrust(memory=5.0, leverage=0.3),
              "shared": lambda: OneStepTrust(memory=5.0, gain=0.5, shared=True), None: lambda: None,
@@ -417,9 +419,10 @@ def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(le
         x_next = models[1].nominal.stage(x, u) + 0.05 * torch.randn(2, generator=g, dtype=f64) + 0.1 * x
         if k == 12:
             x_next = torch.tensor([float("nan"), 0.0], dtype=f64)
-        for m in models:
-            m.expect(x, u)
-            m.observe(x, u, x_next)
+        with torch.set_grad_enabled(grad):
+            for m in models:
+                m.expect(x, u)
+                m.observe(x, u, x_next)
         a, b = models
         torch.testing.assert_close(a.esn.w_out, b.esn.w_out, rtol=1e-13, atol=1e-15)
         if learns:
@@ -435,7 +438,7 @@ def test_compiled_observe_equals_the_target_rls_correction_and_trust_it_fuses(le
             moved = moved or not torch.equal(a.trust_weights, torch.ones(2, dtype=f64))
         if k != 12:
             x = x_next
-    assert calls.count(True) == 24 and calls.count(False) == 1              # the NaN step fell back
+    assert calls.count(True) == 24 and calls.count(False) == (1 if grad else 2)   # the NaN step fell back
     assert a.stats == b.stats and a.stats.skipped_observations == 1
     if learns:
         assert (a.learner.updates, a.learner.skipped) == (b.learner.updates, b.learner.skipped) == (24, 1)
@@ -586,3 +589,31 @@ def test_smoothed_targets_with_no_smoothing_learn_what_the_live_learner_learns()
     smooth.expect(X[30], U[0])                                           # learns the transitions made ready
     assert smooth.learner.updates == live.learner.updates == 30
     torch.testing.assert_close(smooth.esn.w_out, live.esn.w_out, rtol=0, atol=1e-12)
+
+
+def test_a_copy_made_between_expect_and_observe_learns_as_the_original():
+    """The compiled update's arguments gathered by ``expect`` are views of the model's arrays; a deep
+    copy made before the measurement drops them (and takes the reference path once), so that each
+    model learns into its own readout and trust."""
+    from esn_torch import RLS
+    model = compensated_model(30, trust=CheckedTrust(OneStepTrust(memory=5.0, gain=0.5), horizon=4),
+                              learner=RLS(34, forgetting=0.98, ridge=1.0, dtype=f64))
+    g = torch.Generator().manual_seed(2)
+    x = torch.tensor([0.5, -0.2], dtype=f64)
+    with torch.no_grad():
+        for k in range(6):
+            u = torch.randn(1, generator=g, dtype=f64)
+            x_next = model.nominal.stage(x, u) + 0.05 * torch.randn(2, generator=g, dtype=f64) + 0.1 * x
+            model.expect(x, u)
+            if k == 3:
+                twin = copy.deepcopy(model)
+                assert model._expected.fast is not None and twin._expected.fast is None
+                before = model.esn.w_out.clone()
+                twin.observe(x, u, x_next)
+                assert torch.equal(model.esn.w_out, before)                  # the twin wrote into its own
+            model.observe(x, u, x_next)
+            if k == 3:
+                torch.testing.assert_close(twin.esn.w_out, model.esn.w_out, rtol=1e-13, atol=1e-15)
+                torch.testing.assert_close(twin.trust_weights, model.trust_weights, rtol=1e-13, atol=1e-15)
+                assert twin.learner.updates == model.learner.updates == 4
+            x = x_next

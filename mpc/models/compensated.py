@@ -82,7 +82,8 @@ class Stages:
     the pre-activations less their input terms, ``W s_k + b_pre``. ``ahead``: what a preparation
     with ``ahead=True`` formed with the readout before the measurement
     (:meth:`CompensatedModel.prepare_linearization`), and ``host`` the arrays its finishing reads
-    (``nom``, the guard's bound, ``M``, ``xu``, the input-gain floor's sign and floor; numpy views).
+    (``nom``, the guard's bound, ``M``, ``xu``, the input-gain floor's sign and floor; numpy views);
+    ``finishing`` what :meth:`CompensatedModel.finish_arrays` hands the compiled finishing, gathered then.
     """
 
     X: torch.Tensor
@@ -102,6 +103,10 @@ class Stages:
     P: torch.Tensor | None = None
     ahead: tuple | None = None
     host: tuple | None = None
+    finishing: tuple | None = None
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "finishing": None}                         # views: a copy takes the other path
 
     @property
     def states(self) -> torch.Tensor:
@@ -804,7 +809,13 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         g = np.zeros(W0.shape[1]) if step is None else np.array(step[0])  # the pending update's gain (0: none)
         d0, inner0 = kernels.ahead_products(rec.Phi.numpy(), W0, g, rec.dphi.numpy())
         rec.ahead = (W0, g, d0, inner0)
-        rec.host = self._finishing_arrays(rec)                              # what the finishing reads, as it is now
+        rec.host = host = self._finishing_arrays(rec)                       # what the finishing reads, as it is now
+        if host is not None:                                                # ... and finish_arrays hands it
+            nom, bound, M, xu, sign, floor = host
+            J, fx, h, c, args = kernels.finish_after_args(W0, g, d0, inner0, nom, self.B_n, bound, M, xu, sign, floor)
+            nx = self.n_x
+            rec.finishing = (W, W.numpy(), J[..., :nx], J[..., nx:], c, torch.from_numpy(fx), torch.from_numpy(h),
+                             np.zeros(W0.shape[0]), args)
 
     def _finishing_arrays(self, rec: Stages) -> tuple | None:
         """``(nom, bound, M, xu, sign, floor)`` that the compiled finishing reads besides the readout and
@@ -831,20 +842,28 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         float64 arrays, for a pass whose readout's products were formed ahead
         (:meth:`prepare_linearization` with ``ahead``) and a readout that is their update to the bit:
         the same compiled finishing, without the tensors around it, since it lies between a
-        measurement and its input. ``None`` where that does not hold (call
+        measurement and its input (what it reads but ``s``, ``B_n`` and the readout was gathered with
+        the products, ``rec.finishing``). ``None`` where that does not hold (call
         :meth:`finish_linearization`); :class:`SolverFailure` where a Jacobian or an offset is not
         finite."""
-        if rec.host is None or rec.ahead is None or not kernels.ENABLED:
+        fin = rec.finishing
+        if fin is None or not kernels.ENABLED:
             return None
-        W, B_n = self._host_view(self.esn.w_out), self._host_view(self.B_n)
-        done = None if W is None or B_n is None else self._finish_ahead(rec, rec.host, W, B_n)
-        if done is None:
+        Wt, W, A, B, c, fx, h, no_update, args = fin
+        held, B_n = self.__dict__.get("_B_n_host"), self.B_n               # (B_n, its view), made again where
+        if held is None or held[0] is not B_n:                              # the trust weights moved
+            held = self._B_n_host = (B_n, self._host_view(B_n))
+        B_n, s = held[1], self._update_s
+        if B_n is None or self.esn.w_out is not Wt:
             return None
-        J, c, kept = done
+        kept = kernels.finish_after_from(W, no_update if s is None else s, B_n, args)
+        if kept == kernels.NOT_THE_UPDATE:                                  # the readout changed otherwise
+            return None
+        self.stats.input_gains_kept += max(kept, 0)
+        rec.h, rec.fx = h, fx                                               # views of what the kernel wrote
         if kept < 0:
             raise SolverFailure("the model's linearisation is not finite")
-        nx = self.n_x
-        return J[..., :nx], J[..., nx:], c
+        return A, B, c
 
     def finish_linearization(self, prepared: Stages) -> Linearization:
         """The stages' readouts, Jacobians and offsets with the readout as it is now (compiled in one

@@ -168,6 +168,21 @@ if numba is not None:
     _finish_after = numba.njit(cache=True, nogil=True)(_finish_after)
     _updated_by = numba.njit(cache=True, nogil=True)(_updated_by)
 
+#: What :func:`finish_after_from` returns where the readout is not the prepared update to the bit.
+NOT_THE_UPDATE = -2
+
+
+def _finish_after_checked(W, W0, s, g, d0, inner0, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c):
+    """``_finish_after`` where ``W`` is ``W0 + s g'`` to the bit (``_updated_by``), else
+    :data:`NOT_THE_UPDATE` with nothing written."""
+    if not _updated_by(W, W0, s, g):
+        return NOT_THE_UPDATE
+    return _finish_after(d0, inner0, s, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c)
+
+
+if numba is not None:
+    _finish_after_checked = numba.njit(cache=True, nogil=True)(_finish_after_checked)
+
 
 def ahead_products(Phi, W, g, dphi):
     """``(d0 (N, n_d + 1), inner0 (n_d + 1, N, n_xu))``: ``_products`` of the rows ``[W; g]`` (``g (F,)``
@@ -201,6 +216,28 @@ def finish_after(d0, inner0, s, nom, B_n, bound, M, xu, sign, floor):
     return _finished(_finish_after, (d0, inner0, s), nom, B_n, bound, M, xu, sign, floor)
 
 
+def finish_after_args(W0, g, d0, inner0, nom, B_n, bound, M, xu, sign, floor) -> tuple:
+    """``(J, fx, h, c, args)``: the new float64 arrays :func:`finish_after_from` writes and the arguments it
+    hands ``_finish_after_checked`` besides the readout, ``s`` and ``B_n`` (``B_n`` here only for its
+    shape), gathered before the measurement (``W0``, ``g``, ``d0``, ``inner0`` as :func:`ahead_products`
+    took and gave them)."""
+    N, nxu = xu.shape
+    nx, nd = nom.shape[1], B_n.shape[1]
+    J, fx, h, c = np.empty((N, nx, nxu)), np.empty((N, nx)), np.empty((N, nd)), np.empty((N, nx))
+    args = (W0, g, d0, inner0, nom, _EMPTY1 if bound is None else bound, M, xu, _EMPTY2 if sign is None else sign,
+            _EMPTY2 if floor is None else floor, J, fx, h, c)
+    return J, fx, h, c, args
+
+
+def finish_after_from(W, s, B_n, args: tuple) -> int:
+    """:func:`finish_after` into the arrays of :func:`finish_after_args` (``args``) for the readout ``W``,
+    where it is the prepared ``W0 + s g'`` to the bit (``s (n_d,)`` the update's coefficients, zeros for
+    none), and ``B_n``; returns ``kept`` (-1 where ``J`` or ``c`` is not finite), or
+    :data:`NOT_THE_UPDATE` with nothing written."""
+    W0, g, d0, inner0, nom, bound, M, xu, sign, floor, J, fx, h, c = args
+    return int(_finish_after_checked(W, W0, s, g, d0, inner0, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c))
+
+
 def finish(Phi, W, nom, B_n, bound, dphi, M, xu, sign, floor):
     """``(J, fx, h, c, kept)`` of ``_finish`` in new float64 arrays (``dphi`` C-contiguous), the readout's two products included
     (``bound``, ``sign``/``floor``: ``None`` for no guard, no floor); ``kept`` is -1 where ``J`` or ``c``
@@ -208,7 +245,8 @@ def finish(Phi, W, nom, B_n, bound, dphi, M, xu, sign, floor):
     return _finished(_read_and_finish, (Phi, W, dphi), nom, B_n, bound, M, xu, sign, floor)
 
 
-def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, tau, y, s_out):
+def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, tau, y, s_out, shrink, shared,
+             old, tau_out, gap):
     """One measured transition of a model that learns by RLS and weighs its residual by the one-step
     trust, in one call (the numpy twins are :meth:`~mpc.models.learning.LearnsResidual.target`,
     :meth:`esn_torch.RLS.correct` and :meth:`~mpc.models.trust.OneStepTrust.observe`):
@@ -217,15 +255,18 @@ def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain,
         W    += s g',  s = (y - W phi) / denom             (skipped with an empty ``W``; ``s`` into ``s_out``)
         dy    = rho dy + d y,   dd = rho dd + d d,   kappa = rho kappa    (skipped with an empty ``dy``)
         tau_o = clip(gain (dy_o + kappa_o) / (dd_o + kappa_o), 0, 1)   where dd_o + kappa_o > 0 (else kept)
+        w     = tau / shrink,  each entry min(w) where ``shared``          into ``tau_out`` (the planned weights)
 
-    Returns false, with nothing changed, where ``y`` is not finite."""
+    Returns 0, with nothing changed, where ``y`` is not finite; else 1, plus 2 where ``w`` before the
+    sharing differs from ``old`` (the weights planned with) and 4 where ``max(w) - min(w) > gap`` (a
+    hybrid, for the checked trust); 1 without a trust."""
     nd, nx = pinv.shape
     for o in range(nd):
         acc = 0.0
         for i in range(nx):
             acc += pinv[o, i] * (x_next[i] - nom[i])
         if not math.isfinite(acc):
-            return False
+            return 0
         y[o] = acc
     if W.shape[0] > 0:
         F = W.shape[1]
@@ -234,19 +275,54 @@ def _observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain,
             s_out[o] = s
             for j in range(F):
                 W[o, j] += s * g[j]
-    if dy.shape[0] > 0:
+    if dy.shape[0] == 0:
+        return 1
+    same = True
+    for o in range(nd):
+        dy[o] = dy[o] * rho + d[o] * y[o]
+        dd[o] = dd[o] * rho + d[o] * d[o]
+        kappa[o] = kappa[o] * rho
+        if dd[o] + kappa[o] > 0:
+            t = gain * (dy[o] + kappa[o]) / (dd[o] + kappa[o])
+            tau[o] = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+        w = tau[o] / shrink if shrink != 1.0 else tau[o]
+        tau_out[o] = w
+        same = same and w == old[o]
+    lo, hi = tau_out[0], tau_out[0]
+    for o in range(1, nd):
+        lo, hi = min(lo, tau_out[o]), max(hi, tau_out[o])
+    if shared:
         for o in range(nd):
-            dy[o] = dy[o] * rho + d[o] * y[o]
-            dd[o] = dd[o] * rho + d[o] * d[o]
-            kappa[o] = kappa[o] * rho
-            if dd[o] + kappa[o] > 0:
-                t = gain * (dy[o] + kappa[o]) / (dd[o] + kappa[o])
-                tau[o] = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
-    return True
+            tau_out[o] = lo
+        hi = lo
+    return 1 + (0 if same else 2) + (4 if hi - lo > gap else 0)
 
 
 if numba is not None:
     _observe = numba.njit(cache=True, nogil=True)(_observe)
+
+
+def observe_args(nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, tau, s_out=None, shrink=1.0,
+                 shared=False, old=None, gap=math.inf) -> tuple:
+    """``(args, tau_out)``: the arguments of ``_observe`` after ``x_next``, gathered before the measurement
+    (:func:`observe_from` takes them), and the new array it writes the planned weights into. ``W``
+    ``None`` for no learner, ``dy`` ``None`` for no trust, when ``kappa``, ``tau`` and ``old`` are ``None``
+    too; ``s_out`` receives the correction's coefficients ``s (n_d,)`` where given."""
+    nd = pinv.shape[0]
+    tau_out = np.empty(nd)
+    args = (nom, pinv, _EMPTY1 if w_phi is None else w_phi, _EMPTY1 if g is None else g,
+            1.0 if denom is None else denom, _EMPTY2 if W is None else W, _EMPTY1 if d is None else d,
+            _EMPTY1 if dy is None else dy, _EMPTY1 if dd is None else dd, _EMPTY1 if kappa is None else kappa,
+            rho, gain, _EMPTY1 if tau is None else tau, np.empty(nd), np.empty(nd) if s_out is None else s_out,
+            float(shrink), bool(shared) and nd > 1, _EMPTY1 if old is None else old, tau_out, float(gap))
+    return args, tau_out
+
+
+def observe_from(x_next, args: tuple) -> int:
+    """``_observe``'s code for the transition to ``x_next (n_x,)`` with :func:`observe_args`' ``args``
+    (``W``, ``dy``, ``dd``, ``kappa`` and ``tau`` updated in place): 0 not taken, else 1 plus 2 where the
+    weights moved and 4 where they make a hybrid."""
+    return int(_observe(x_next, *args))
 
 
 def observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, tau, s_out=None) -> bool:
@@ -254,12 +330,9 @@ def observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, 
     ``W`` ``None`` for no learner, ``dy`` ``None`` for no trust, when ``kappa`` is ``None`` too; ``kappa``,
     the trust's prior weight, is forgotten in place like ``dy`` and ``dd``; the correction's coefficients
     ``s (n_d,)`` into ``s_out`` where given)."""
-    nd = pinv.shape[0]
-    ok = _observe(x_next, nom, pinv, _EMPTY1 if w_phi is None else w_phi, _EMPTY1 if g is None else g,
-                  1.0 if denom is None else denom, _EMPTY2 if W is None else W, _EMPTY1 if d is None else d,
-                  _EMPTY1 if dy is None else dy, _EMPTY1 if dd is None else dd, _EMPTY1 if kappa is None else kappa,
-                  rho, gain, _EMPTY1 if tau is None else tau, np.empty(nd), np.empty(nd) if s_out is None else s_out)
-    return bool(ok)
+    old = None if tau is None else tau.copy()
+    return observe_from(x_next, observe_args(nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, tau,
+                                             s_out, old=old)[0]) > 0
 
 
 def predict(cols, vals, w_in, bias, center, zscale, B_z, a, code, W, bound, A, B, c, B_n, S, x0, s0,

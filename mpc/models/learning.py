@@ -50,6 +50,12 @@ class Expected:
     predicted: torch.Tensor | None = None
     leverage: torch.Tensor | None = None
     finite_features: bool = True
+    #: the compiled update's arguments (gathered by ``LearnsResidual.expect``): views of this model's
+    #: arrays, so a copy of the model (a deep copy, a pickle) drops them and takes the reference path once
+    fast: tuple | None = None
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "fast": None}
 
 
 def _matrix(name: str, M, dtype: torch.dtype) -> torch.Tensor:
@@ -321,12 +327,21 @@ class LearnsResidual:
                 e.context, e.predicted, e.leverage = s, predicted, leverage
             else:
                 e.finite_features = False
+        if e.finite_features:
+            e.fast = self._compiled_update(e)
 
     def observe(self, x, u, x_next) -> None:
         """Complete the learner's update with the measured target (:meth:`expect` first, unless
         done for this ``x, u``). A transition with a non-finite part is not learned from. Runs
         without gradients: in a ``no_grad`` context only where they are on, since it lies between a
         measurement and its input, where :func:`~mpc.run_closed_loop` has them off already."""
+        e = self._expected
+        if e is not None and e.fast is not None and e.x is x and e.u is u and self.feed is None \
+                and not torch.is_grad_enabled():                           # the compiled update, called
+            self._expected = None                                          # without the layers below
+            if self._observe_compiled(e, x_next):
+                return
+            self._expected = e                                             # not taken: the whole path
         if torch.is_grad_enabled():
             with torch.no_grad():
                 return self._observe(x, u, x_next)
@@ -360,62 +375,78 @@ class LearnsResidual:
         if e.predicted is not None:
             self._take_trust(self.trust.observe(self, x, u, e.context, x_next, e.predicted, y, e.leverage))
 
-    def _observe_compiled(self, e: Expected, x_next: torch.Tensor) -> bool:
-        """:meth:`observe`'s target, RLS correction and one-step trust in one compiled call
-        (:func:`mpc.models.kernels.observe`) where it serves: numba present, float64 on the CPU, an
-        RLS prepared on its BLAS path (or none) and the one-step trust (or none, or the one
-        inside a checked trust, whose decision is then applied). Returns false, having
-        changed nothing, elsewhere and where the measured residual is not finite: the numpy and
-        torch path (the reference) then runs.
-
-        It lies between a measurement and its input, so it reads the arrays that do not change
-        within a run through views made once (:meth:`_host_view`) and plans with the new trust
-        weights without forming ``B_n`` again where they did not move."""
+    def _compiled_update(self, e: Expected) -> tuple | None:
+        """What :meth:`_observe_compiled` hands :func:`mpc.models.kernels.observe_from` besides the measured
+        ``x_next``, gathered by :meth:`expect`, before the measurement: ``(W, args, s_out, old, planned)``
+        (``args`` the kernel's arguments after ``x_next``, ``W`` the readout tensor whose view they hold,
+        ``old`` the weights planned with, ``planned`` the new weights' tensor that the kernel fills, ``None``
+        without a trust rule), or ``None`` where the compiled call does not serve: numba missing, not float64 on the CPU,
+        an RLS not prepared on its BLAS path, a rule other than the one-step trust (alone or inside a
+        checked trust)."""
         learner, trust = (self.learner if self.feed is None else None), self.trust
         rule = trust.inner if type(trust) is CheckedTrust else trust        # the one-step rule it updates
         if not kernels.ENABLED or (learner is None and trust is None) or \
                 (rule is not None and type(rule) is not OneStepTrust):
-            return False
+            return None
         pinv = self._host_view(self.B_n_pinv)
-        if pinv is None or not on_host(x_next, e.nominal_next, e.predicted):
-            return False
-        g = denom = w_phi = W = None
+        if pinv is None or not on_host(e.nominal_next, e.predicted):
+            return None
+        g = denom = w_phi = W = Wt = None
         if learner is not None:
             step = learner.prepared_step
-            W = self._host_view(self._readout())
+            Wt = self._readout()
+            W = self._host_view(Wt)
             if step is None or W is None or not W.flags.c_contiguous:
-                return False
+                return None
             g, denom, w_phi = step
-        shrink, raw, dy, dd, kappa, rho, gain = 1.0, None, None, None, None, 0.0, 0.0
+        shrink, raw, dy, dd, kappa, rho, gain, old, shared = 1.0, None, None, None, None, 0.0, 0.0, None, False
         if rule is not None:
             if rule.leverage and e.leverage is not None:
                 shrink = 1.0 + rule.leverage * max(float(e.leverage), 0.0)
             old = rule.tau
-            raw, dy, dd, kappa, rho, gain = rule.raw.copy(), rule.dy, rule.dd, rule.kappa, rule.rho, rule.gain
+            raw, dy, dd, kappa, rho, gain, shared = rule.raw, rule.dy, rule.dd, rule.kappa, rule.rho, rule.gain, rule.shared
         s_out = None if learner is None else np.empty(pinv.shape[0])
-        ok = kernels.observe(x_next.numpy(), e.nominal_next.numpy(), pinv, w_phi, g, denom, W,
-                             None if trust is None else e.predicted.numpy(), dy, dd, kappa, rho, gain, raw, s_out)
-        if not ok:
+        gap = trust.spread if rule is not trust else math.inf                # what the check calls a hybrid
+        args, tau_out = kernels.observe_args(
+            e.nominal_next.numpy(), pinv, w_phi, g, denom, W, None if trust is None else e.predicted.numpy(), dy, dd,
+            kappa, rho, gain, raw, s_out, shrink, shared, None if old is None else old.numpy(), gap)
+        return Wt, args, s_out, old, None if old is None else torch.from_numpy(tau_out)
+
+    def _observe_compiled(self, e: Expected, x_next: torch.Tensor) -> bool:
+        """:meth:`observe`'s target, RLS correction and one-step trust in one compiled call
+        (:func:`mpc.models.kernels.observe`) where it serves (:func:`mpc.models.kernels.observe_from` on what
+        :meth:`_compiled_update` gathered before the measurement, and an ``x_next`` on the host). Returns false, having changed nothing,
+        elsewhere and where the measured residual is not finite: the numpy and torch path (the
+        reference) then runs.
+
+        It lies between a measurement and its input, so all it reads but ``x_next`` was gathered by
+        :meth:`expect`, and it plans with the new trust weights without forming ``B_n`` again where
+        they did not move."""
+        fast = e.fast
+        if fast is None or not on_host(x_next):
             return False
-        if learner is not None:
-            learner.corrected()
+        Wt, args, s_out, old, planned = fast
+        if Wt is not None and self._readout() is not Wt:                   # the readout replaced since expect
+            return False
+        code = kernels.observe_from(x_next.numpy(), args)
+        if not code:
+            return False
+        if Wt is not None:
+            self.learner.corrected()
             self._update_s = s_out
-        if rule is not None:
-            rule.raw = raw
-            tau = raw / shrink if shrink != 1.0 else raw.copy()
-            values = tau.tolist()
-            same = values == old.tolist()                                   # unmoved (clipped at 1, say)
-            shared = rule.shared
-            rule.tau = torch.from_numpy(rule.share(tau))
-            if rule is not trust:
-                trust.tau = trust.share(trust.checked(self, e.x, e.u, e.context, x_next, rule.tau,
-                                                      None if shared else values))
-            if trust.chosen != "rule":
-                self.stats.trust_overrides += 1
-            if not (same and trust.tau is rule.tau and self._tau_planned is old):
-                self._set_tau(trust.tau)
-            else:
-                self._tau_planned = trust.tau                              # the same numbers as planned with
+        if old is None:
+            return True
+        trust = self.trust
+        rule = trust.inner if type(trust) is CheckedTrust else trust
+        rule.tau = planned                                                  # the kernel's weights
+        if rule is not trust:
+            trust.tau = trust.share(trust.checked(self, e.x, e.u, e.context, x_next, planned, hybrid=code & 4 > 0))
+        if trust.chosen != "rule":
+            self.stats.trust_overrides += 1
+        if not (not code & 2 and trust.tau is planned and self._tau_planned is old):
+            self._set_tau(trust.tau)
+        else:
+            self._tau_planned = trust.tau                                  # the same numbers as planned with
         return True
 
     def _host_view(self, t: torch.Tensor) -> np.ndarray | None:

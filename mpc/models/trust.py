@@ -436,21 +436,23 @@ class CheckedTrust(Trust):
     def weights(self, model, x, u, s, x_next, d, y, leverage) -> torch.Tensor:
         return self.checked(model, x, u, s, x_next, self.inner.observe(model, x, u, s, x_next, d, y, leverage))
 
-    def checked(self, model, x, u, s, x_next, w: torch.Tensor, values: list | None = None) -> torch.Tensor:
+    def checked(self, model, x, u, s, x_next, w: torch.Tensor, hybrid: bool | None = None) -> torch.Tensor:
         """Take the transition into the window and check the inner rule's new weights ``w`` on it
-        (``values``: ``w.tolist()`` where the caller has it); returns ``w``, or one weight for every
-        output, its largest or smallest (:attr:`chosen`)."""
+        (``hybrid``: whether ``max(w) - min(w) > spread``, where the caller knows); returns ``w``, or one
+        weight for every output, its largest or smallest (:attr:`chosen`)."""
         self.window.push(x, u, s, x_next)
         w = w if w.dtype == self.tau.dtype else w.to(self.tau.dtype)
-        a = as_array(w).tolist() if values is None else values               # n_d numbers: Python's reductions
-        lo, hi = min(a), max(a)
-        if hi - lo > self.spread:                                            # a hybrid: outputs weighed apart
-            self._decide(model, w)
-        else:
+        if hybrid is None:
+            a = as_array(w).tolist()                                         # n_d numbers: Python's reductions
+            hybrid = max(a) - min(a) > self.spread
+        if not hybrid:                                                       # outputs weighed alike
             self.chosen = "rule"
+            return w
+        self._decide(model, w)
         if self.chosen == "rule":
             return w
-        return torch.full_like(w, hi if self.chosen == "highest" else lo)
+        a = as_array(w).tolist()
+        return torch.full_like(w, max(a) if self.chosen == "highest" else min(a))
 
     def _decide(self, model, w: torch.Tensor) -> None:
         scale = torch.stack([w, w.max().expand_as(w), w.min().expand_as(w)])   # (3, n_d)
