@@ -10,7 +10,16 @@ from conftest import compensated_model
 from mpc import ConfigError, run_closed_loop
 from mpc.experiment import ExperimentConfig
 from mpc.experiment.pipeline import collect_all, fit_esn, make_baselines, make_compensated, scenario_for
-from mpc.models.trust import BothTrust, CheckedTrust, HorizonTrust, OneStepTrust, Trust, _argmin_on_grid, make_trust
+from mpc.models.trust import (
+    BothTrust,
+    CheckedTrust,
+    HorizonTrust,
+    OneStepTrust,
+    Trust,
+    Window,
+    _argmin_on_grid,
+    make_trust,
+)
 
 f64 = torch.float64
 
@@ -617,3 +626,25 @@ def test_a_copy_made_between_expect_and_observe_learns_as_the_original():
                 torch.testing.assert_close(twin.trust_weights, model.trust_weights, rtol=1e-13, atol=1e-15)
                 assert twin.learner.updates == model.learner.updates == 4
             x = x_next
+
+
+def test_a_transition_pushed_later_gives_the_window_it_would_have_given_at_once():
+    """``Window.push(..., later=True)`` holds a transition until the next flush or push (or ``errors``):
+    the same transitions in the same order, a gap restarting the window as it would have (the checked
+    trust holds those of the steps it does not check, and ``expect`` flushes them)."""
+    g = torch.Generator().manual_seed(1)
+    xs = [torch.randn(2, generator=g, dtype=f64) for _ in range(9)]
+    us = [torch.randn(1, generator=g, dtype=f64) for _ in range(8)]
+    now, held = Window(4), Window(4)
+    for k in range(8):
+        x = xs[k] if k != 5 else xs[k] + 1.0                            # a gap before step 5
+        now.push(x, us[k], None, xs[k + 1])
+        held.push(x, us[k], None, xs[k + 1], later=k % 3 != 0)
+        if k % 2:
+            held.flush()
+        if held.pending is not None:                                      # as the window would be flushed
+            held = copy.copy(held)
+            held.hist = copy.copy(held.hist)
+            held.flush()
+        assert len(held.hist) == len(now.hist) and all(a[3] is b[3] for a, b in zip(held.hist, now.hist))
+    assert len(now.hist) == 3                                             # restarted at the gap

@@ -852,7 +852,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         Wt, W, A, B, c, fx, h, no_update, args = fin
         held, B_n = self.__dict__.get("_B_n_host"), self.B_n               # (B_n, its view), made again where
         if held is None or held[0] is not B_n:                              # the trust weights moved
-            held = self._B_n_host = (B_n, self._host_view(B_n))
+            held = self._B_n_host = (B_n, B_n.numpy() if on_host(B_n) else None)
         B_n, s = held[1], self._update_s
         if B_n is None or self.esn.w_out is not Wt:
             return None

@@ -306,6 +306,9 @@ class LearnsResidual:
         features (no measurement needed). A non-finite ``x`` or ``u`` holds the context."""
         if self.feed is not None and self.feed.ready:
             self._learn_ready()
+        window = getattr(self.trust, "window", None)
+        if window is not None:                                             # a transition the check held: the
+            window.flush()                                                 # input is out, its time is free
         ok = bool(torch.isfinite(x).all()) and bool(torch.isfinite(u).all())
         self._expected = e = Expected(x, u, ok, self.nominal.stage(x, u) if ok else None)
         self._update_s = None

@@ -270,17 +270,33 @@ class Window:
 
     def clear(self) -> None:
         self.hist: deque = deque(maxlen=self.horizon)                       # (x, u, s, x_next)
+        self.pending: tuple | None = None                                   # pushed later, see push
 
-    def push(self, x, u, s, x_next) -> None:
+    def push(self, x, u, s, x_next, later: bool = False) -> None:
         """Take a transition; one that does not start where the last ended (a gap: transitions
-        skipped for a non-finite measurement) starts the window afresh."""
-        if self.hist:
-            last = self.hist[-1][3]
+        skipped for a non-finite measurement) starts the window afresh. ``later``: hold it until the
+        next :meth:`flush`, push or :meth:`errors` (the same window then; :meth:`flush` can run where
+        time does not count, after the input is out)."""
+        if self.pending is not None:
+            self.flush()
+        if later:
+            self.pending = (x, u, s, x_next)
+            return
+        hist = self.hist
+        if hist:
+            last = hist[-1][3]
             if last is not x and not torch.equal(last, x):
-                self.hist.clear()
-        self.hist.append((x, u, s, x_next))
+                hist.clear()
+        hist.append((x, u, s, x_next))
+
+    def flush(self) -> None:
+        """Push the transition held by ``push(..., later=True)``, if one is."""
+        held, self.pending = self.pending, None
+        if held is not None:
+            self.push(*held)
 
     def errors(self, model, scale: torch.Tensor) -> torch.Tensor:
+        self.flush()
         x0, _, s0, _ = self.hist[0]
         U = torch.stack([h[1] for h in self.hist])[None]                     # (1, L, n_u)
         X = torch.stack([h[3] for h in self.hist])                           # (L, n_x) measured
@@ -440,11 +456,11 @@ class CheckedTrust(Trust):
         """Take the transition into the window and check the inner rule's new weights ``w`` on it
         (``hybrid``: whether ``max(w) - min(w) > spread``, where the caller knows); returns ``w``, or one
         weight for every output, its largest or smallest (:attr:`chosen`)."""
-        self.window.push(x, u, s, x_next)
         w = w if w.dtype == self.tau.dtype else w.to(self.tau.dtype)
         if hybrid is None:
             a = as_array(w).tolist()                                         # n_d numbers: Python's reductions
             hybrid = max(a) - min(a) > self.spread
+        self.window.push(x, u, s, x_next, later=not hybrid)                 # read only for a hybrid's check
         if not hybrid:                                                       # outputs weighed alike
             self.chosen = "rule"
             return w
