@@ -29,8 +29,9 @@ class ShapeError(EsnMpcError, ValueError):
     """An argument has the wrong type, number of dimensions, size, dtype or device."""
 
 
-class NonFiniteError(EsnMpcError, ValueError):
-    """An argument holds NaN or infinity where finite values are required."""
+class NonFiniteError(ShapeError):
+    """An argument holds NaN or infinity where finite values are required (a kind of
+    :class:`ShapeError`, so that code catching a bad argument as one catches this too)."""
 
 
 class CallOrderError(EsnMpcError, RuntimeError):

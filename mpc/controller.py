@@ -69,7 +69,7 @@ import torch
 from esn_torch import DataWarning
 
 from .arrays import as_array
-from .errors import ConfigError, ShapeError, SolverFailure
+from .errors import ConfigError, NonFiniteError, ShapeError, SolverFailure
 from .models import DynamicsModel, Linearization, LinearModel
 from .qp import QP, MPCSettings, make_qp, terminal_weight
 from .qp.kernels import plan_change
@@ -276,7 +276,7 @@ class MPCController:
             raise ShapeError(f"reference must be ({model.n_x},) or (T, {model.n_x}) with T >= 1, got {ref.shape}")
         if not np.all(np.isfinite(ref)):
             bad = np.argwhere(~np.isfinite(ref))[0].tolist()
-            raise ShapeError(f"reference must be finite, got {ref[tuple(bad)]} at index {tuple(bad)}")
+            raise NonFiniteError(f"reference must be finite, got {ref[tuple(bad)]} at index {tuple(bad)}")
         self.reference = ref
         self._held_ref = None                                               # (reference, its (N+1, n_x) view)
         self.input_reference = None if input_reference is None else self._input_reference(input_reference)
@@ -380,8 +380,10 @@ class MPCController:
         that cannot be copied). Afterwards the controller is as :meth:`reset` leaves it and the model
         as it was (its counters too); only the QP's warm start and solve count remember the step."""
         x = torch.as_tensor(x, dtype=self.dtype)
-        if x.shape != (self.model.n_x,) or not bool(torch.isfinite(x).all()):
+        if x.shape != (self.model.n_x,):
             raise ShapeError(f"warm_up needs a finite state of shape ({self.model.n_x},), got {tuple(x.shape)}")
+        if not bool(torch.isfinite(x).all()):
+            raise NonFiniteError(f"warm_up needs a finite state of shape ({self.model.n_x},), got {x.tolist()}")
         model, dither = self.model, self.dither
         counters = copy.deepcopy(getattr(model, "stats", None))
         self.dither = None                                                  # a stateful dither is not advanced

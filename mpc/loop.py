@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from .controller import MPCController
-from .errors import ConfigError, ShapeError
+from .errors import ConfigError, NonFiniteError, ShapeError
 from .models import DynamicsModel
 from .models.base import checked_stage
 from .models.learning import LearnsResidual
@@ -283,8 +283,9 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
         raise ConfigError(f"steps must be an int >= 1, got {steps!r}", field="steps")
     x0 = np.asarray(x0, dtype=float)
     if x0.shape != (plant.n_x,) or not np.all(np.isfinite(x0)):
-        raise ShapeError(f"x0 must be finite of shape ({plant.n_x},), got "
-                         f"{x0.tolist() if x0.shape == (plant.n_x,) else f'shape {x0.shape}'}")
+        kind = ShapeError if x0.shape != (plant.n_x,) else NonFiniteError
+        raise kind(f"x0 must be finite of shape ({plant.n_x},), got "
+                   f"{x0.tolist() if x0.shape == (plant.n_x,) else f'shape {x0.shape}'}")
     measure = _hook("measure", measure, plant.n_x)
     disturb = _hook("disturb", disturb, plant.n_x)
     model = controller.model

@@ -495,3 +495,22 @@ def test_a_failing_closed_form_jacobian_is_not_blamed_on_autograd():
     model = OwnJacobians(torch.eye(2, dtype=f64), torch.ones(2, 1, dtype=f64))
     with pytest.raises(RuntimeError, match="a bug in my closed-form Jacobians"):
         model.linearize(torch.zeros(2, dtype=f64), torch.zeros(3, 1, dtype=f64))
+
+
+def test_a_non_finite_start_or_reference_is_a_non_finite_error_and_still_a_shape_error():
+    """NaN where a finite value is needed raises :class:`NonFiniteError` (a kind of ``ShapeError``, so
+    code catching a bad argument as one still does); a wrong shape stays a plain ``ShapeError``."""
+    from mpc import NonFiniteError, ShapeError
+    from mpc.experiment.scenarios import get_scenario
+    sc = get_scenario("physical", steps=5)
+    ctrl = MPCController(sc.nominal, sc.settings, sc.reference)
+    with pytest.raises(NonFiniteError, match=r"x0 must be finite of shape \(2,\), got \[nan, 0.0\]"):
+        run_closed_loop(sc.plant, ctrl, [float("nan"), 0.0], 5)
+    with pytest.raises(ShapeError) as err:
+        run_closed_loop(sc.plant, ctrl, [0.0, 0.0, 0.0], 5)
+    assert type(err.value) is ShapeError
+    with pytest.raises(NonFiniteError, match="reference must be finite"):
+        MPCController(sc.nominal, sc.settings, [0.0, float("inf")])
+    with pytest.raises(NonFiniteError, match="warm_up needs a finite state"):
+        ctrl.warm_up([float("nan"), 0.0])
+    assert issubclass(NonFiniteError, ShapeError) and issubclass(NonFiniteError, ValueError)

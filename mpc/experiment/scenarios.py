@@ -109,19 +109,20 @@ class Scenario:
                 [(f"test_x0[{i}]", x) for i, x in enumerate(self.test_x0)]:
             if np.shape(v) != (nx,) or not np.all(np.isfinite(np.asarray(v, dtype=float))):
                 got = np.asarray(v, dtype=float).tolist() if np.shape(v) == (nx,) else f"shape {np.shape(v)}"
-                raise ShapeError(f"scenario {self.name!r}: {what} must be finite of shape ({nx},), got {got}")
+                kind = ShapeError if np.shape(v) != (nx,) else NonFiniteError
+                raise kind(f"scenario {self.name!r}: {what} must be finite of shape ({nx},), got {got}")
         ref = np.asarray(self.reference, dtype=float)
         if ref.ndim not in (1, 2) or ref.shape[-1] != nx:
             raise ShapeError(f"scenario {self.name!r}: reference must be ({nx},) or (T, {nx}), got {ref.shape}")
         if not np.all(np.isfinite(ref)):
-            raise ShapeError(f"scenario {self.name!r}: reference must be finite, got a non-finite value at index "
+            raise NonFiniteError(f"scenario {self.name!r}: reference must be finite, got a non-finite value at index "
                              f"{tuple(np.argwhere(~np.isfinite(ref))[0].tolist())}")
         if self.input_reference is not None:                              # as the controllers will check it
             try:
                 self.input_reference = check_input_trajectory(
                     self.input_reference, plan_bounds(self.settings.u_min, self.settings.u_max, nu), nu)
-            except ShapeError as err:
-                raise ShapeError(f"scenario {self.name!r}: {err}") from None
+            except ShapeError as err:                                      # NonFiniteError kept as such
+                raise type(err)(f"scenario {self.name!r}: {err}") from None
             except ConfigError as err:
                 raise ConfigError(f"scenario {self.name!r}: {err}", field=err.field) from None
         for key in ("B_n", "B_z"):                                        # every model multiplies them in float64
@@ -133,7 +134,7 @@ class Scenario:
                 raise ShapeError(f"scenario {self.name!r}: {key} must be a matrix of numbers, got "
                                  f"{type(v).__name__}") from None
             if not bool(torch.isfinite(t).all()):
-                raise ShapeError(f"scenario {self.name!r}: {key} must be finite")
+                raise NonFiniteError(f"scenario {self.name!r}: {key} must be finite")
             setattr(self, key, t)
         if self.B_n.dim() != 2 or self.B_n.shape[0] != nx:
             raise ShapeError(f"scenario {self.name!r}: B_n must be ({nx}, n_d), got {tuple(self.B_n.shape)}")
@@ -160,8 +161,8 @@ class Scenario:
                                 np.zeros((nx, nx)) if isinstance(self.settings.terminal, str) else None)
         except ConfigError as err:
             raise ConfigError(f"scenario {self.name!r}: {err}", field=err.field) from None
-        except ShapeError as err:
-            raise ShapeError(f"scenario {self.name!r}: {err}") from None
+        except ShapeError as err:                                          # NonFiniteError kept as such
+            raise type(err)(f"scenario {self.name!r}: {err}") from None
         if self.state_range is not None:                                  # one number, or one per state
             try:
                 r = np.asarray(self.state_range, dtype=float)
@@ -194,8 +195,8 @@ class Scenario:
             try:
                 step = checked_stage(self.plant, torch.as_tensor(self.x0, dtype=torch.float64),
                                      torch.as_tensor(u, dtype=torch.float64))
-            except ShapeError as err:
-                raise ShapeError(f"scenario {self.name!r}: {err}") from None
+            except ShapeError as err:                                      # NonFiniteError kept as such
+                raise type(err)(f"scenario {self.name!r}: {err}") from None
         if not bool(torch.isfinite(step).all()):
             raise NonFiniteError(f"scenario {self.name!r}: the plant's step from x0 at the input at rest {u.tolist()} "
                                  f"is not finite, got {step.tolist()}")
@@ -206,8 +207,8 @@ class Scenario:
             try:
                 with torch.no_grad():
                     check_batched(model, x, u, f"{what}'s step ({type(model).__name__}.stage)")
-            except ShapeError as err:
-                raise ShapeError(f"scenario {self.name!r}: {err}") from None
+            except ShapeError as err:                                      # NonFiniteError kept as such
+                raise type(err)(f"scenario {self.name!r}: {err}") from None
             gaps = undifferentiated(lambda a, b, m=model: m.stage(a, b), x, u)
             if gaps:
                 kind, i, fd = gaps[0]

@@ -6,7 +6,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ..errors import ConfigError, ShapeError, SolverFailure
+from ..errors import ConfigError, NonFiniteError, ShapeError, SolverFailure
 from . import kernels
 from .settings import MPCSettings, Weights, bound
 
@@ -102,7 +102,7 @@ def check_input_reference(u_ref, N: int, nu: int) -> np.ndarray:
     if a.shape != (N, nu):
         raise ShapeError(f"the input reference of the horizon must be ({N}, {nu}), got {a.shape}")
     if not np.isfinite(a).all():
-        raise ShapeError(f"the input reference must be finite, got {a[~np.isfinite(a)][0]} in it")
+        raise NonFiniteError(f"the input reference must be finite, got {a[~np.isfinite(a)][0]} in it")
     return a
 
 
@@ -114,7 +114,7 @@ def check_input_trajectory(u_ref, bounds: PlanBounds, nu: int) -> np.ndarray:
         raise ShapeError(f"input_reference must be ({nu},) or (T, {nu}), got {a.shape}")
     if not np.all(np.isfinite(a)):
         bad = tuple(np.argwhere(~np.isfinite(a))[0].tolist())
-        raise ShapeError(f"input_reference must be finite, got {a[bad]} at index {bad}")
+        raise NonFiniteError(f"input_reference must be finite, got {a[bad]} at index {bad}")
     outside = np.argwhere((a < bounds.lo) | (a > bounds.hi))
     if len(outside):
         i = tuple(outside[0].tolist())
