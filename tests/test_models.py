@@ -528,3 +528,20 @@ def test_a_run_starting_far_outside_the_training_inputs_is_warned():
         m.reset(torch.tensor([1.0, -1.0], dtype=f64))
     with pytest.warns(DataWarning, match=r"the network's input 1 at the run's start \(60\) lies \d+ standard deviations"):
         m.reset(torch.tensor([1.0, 60.0], dtype=f64))
+
+
+def test_a_linear_stage_of_other_dtype_or_shape_is_refused_in_the_models_terms():
+    """``LinearModel.stage`` with a float32 state, a state of the wrong size or a list: one
+    ``ShapeError`` that names what the model takes and what came (not torch's matmul message)."""
+    from mpc import ShapeError
+    from mpc.models import LinearModel
+    m = LinearModel(torch.eye(2, dtype=torch.float64), torch.ones(2, 1, dtype=torch.float64))
+    u = torch.zeros(1, dtype=torch.float64)
+    with pytest.raises(ShapeError, match=r"x \(\.\.\., 2\) and u \(\.\.\., 1\) of the model's dtype torch.float64, "
+                                         r"got x torch.float32 of shape \(2,\)"):
+        m.stage(torch.zeros(2), u)
+    with pytest.raises(ShapeError, match=r"got x torch.float64 of shape \(3,\)"):
+        m.stage(torch.zeros(3, dtype=torch.float64), u)
+    with pytest.raises(ShapeError, match="got x a list"):
+        m.stage([0.0, 0.0], [0.0])
+    assert torch.equal(m.stage(torch.ones(2, dtype=torch.float64), u), torch.ones(2, dtype=torch.float64))

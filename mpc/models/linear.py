@@ -51,7 +51,19 @@ class LinearModel(DynamicsModel):
         self.n_x, self.n_u = B.shape
 
     def stage(self, x, u, ctx=None):
-        return x @ self.A.T + u @ self.B.T + self.c
+        try:
+            return x @ self.A.T + u @ self.B.T + self.c
+        except (RuntimeError, TypeError):                                   # said in the model's terms, off the
+            raise ShapeError(self._bad_stage(x, u)) from None              # hot path (it costs nothing there)
+
+    def _bad_stage(self, x, u) -> str:
+        """What of ``stage(x, u)``'s arguments does not fit this model."""
+        def what(t):
+            if not isinstance(t, torch.Tensor):
+                return f"a {type(t).__name__}"
+            return f"{t.dtype} of shape {tuple(t.shape)}"
+        return (f"LinearModel.stage takes tensors x (..., {self.n_x}) and u (..., {self.n_u}) of the model's dtype "
+                f"{self.A.dtype}, got x {what(x)} and u {what(u)}")
 
     def rollout(self, x0, U):
         """``X (N+1, n_x)`` under ``U (N, n_u)``: the input terms ``B u_k + c`` of all stages in
