@@ -67,7 +67,10 @@ class Trajectory:
     a controller that buys it by leaving them; ``bound_violation_by_state (n_x,)`` each state's
     largest violation after the start, in its own units (0 inside its bounds or without any;
     :func:`state_violations`), and ``bound_violation_state`` the state whose violation is the
-    largest for its bounds' scale (:func:`violation_scale`; ``None`` where none left). ``status`` is
+    largest for its bounds' scale (:func:`violation_scale`; ``None`` where none left). ``stats``: the
+    controller's counters (:class:`~mpc.controller.ControllerStats`) and, for a model that learns a
+    residual, its own (:class:`~mpc.models.learning.ModelStats`) with ``rls_updates`` and
+    ``rls_skipped`` (0 without a learner). ``status`` is
     ``"ok"`` or ``"diverged"`` (the true state left the finite numbers after ``diverged_at`` steps,
     and ``T`` is that)."""
 
@@ -373,10 +376,11 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
                         w.R_delta)
     by_state = state_violations(X, w.x_min, w.x_max)
     stats = asdict(controller.stats)
-    if isinstance(model, LearnsResidual):
-        stats.update(asdict(model.stats))
     learner = getattr(model, "learner", None)
-    if learner is not None:
+    if isinstance(model, LearnsResidual):                                  # the same keys with a learner or none
+        stats.update(asdict(model.stats))
+        stats["rls_updates"], stats["rls_skipped"] = (0, 0) if learner is None else (learner.updates, learner.skipped)
+    elif learner is not None:
         stats["rls_updates"], stats["rls_skipped"] = learner.updates, learner.skipped
     return Trajectory(X, U, torch.stack(preds).numpy()[:len(X) - 1], costs, np.asarray(step_ms),
                       np.asarray(update_ms), stats, torch.stack(ys).numpy(), np.asarray(prepare_ms), status,

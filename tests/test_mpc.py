@@ -514,3 +514,17 @@ def test_a_non_finite_start_or_reference_is_a_non_finite_error_and_still_a_shape
     with pytest.raises(NonFiniteError, match="warm_up needs a finite state"):
         ctrl.warm_up([float("nan"), 0.0])
     assert issubclass(NonFiniteError, ShapeError) and issubclass(NonFiniteError, ValueError)
+
+
+def test_a_compensated_loop_without_a_learner_reports_the_same_stats_keys():
+    """A model that learns a residual reports ``rls_updates`` / ``rls_skipped`` whether it has a
+    learner or not (0 without one), so that two runs' stats line up in one table."""
+    sc = get_scenario("physical", horizon=8, steps=5)
+    esn = ESN(3, 2, 20, seed=1, dtype=f64, ridge=0.5, start="zero")
+    g = torch.Generator().manual_seed(0)
+    esn.fit(torch.randn(30, 3, generator=g, dtype=f64), 0.1 * torch.randn(30, 2, generator=g, dtype=f64))
+    runs = [run_closed_loop(sc.plant, MPCController(CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, learner=lrn),
+                                                    sc.settings, sc.reference), sc.x0, 5)
+            for lrn in (None, esn.make_rls(None))]
+    assert runs[0].stats.keys() == runs[1].stats.keys()
+    assert (runs[0].stats["rls_updates"], runs[0].stats["rls_skipped"]) == (0, 0) and runs[1].stats["rls_updates"] == 5
