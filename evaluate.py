@@ -57,6 +57,7 @@ from mpc.experiment.pipeline import (
 from mpc.experiment.runs import RunDirError, RunLock, latest_run, write_json
 from mpc.experiment.tblog import EVALUATE_SUFFIX, RunLog, final_metrics
 from mpc.loop import TRUST_OFF
+from mpc.metrics import ABOVE_ORACLE, FAR_ABOVE_ORACLE
 from mpc.threads import limited_threads
 
 PROG = "evaluate.py"
@@ -321,7 +322,7 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
               "sensor noise not even the oracle's is 0)")
     rf = metrics["recovered_fraction"]
     note = _yardstick_note(metrics) or (f" ({NOISY_ORACLE})" if _above_a_noisy_oracle(rf, sc) else "") or \
-        _bounds_note(metrics, sc)
+        _bounds_note(metrics, sc) or (f" ({ABOVE_ORACLE})" if rf is not None and rf > FAR_ABOVE_ORACLE else "")
     print(f"recovered fraction: {'-' if rf is None else f'{rf:.3f}'}" + note)
     for line in (trust_line(metrics["compensated"]), violation_line(metrics, sc), worse_line(metrics)):
         if line:
@@ -387,7 +388,8 @@ def _yardstick_note(metrics: dict) -> str:
     if metrics["recovered_fraction"] is None or why is None:
         return ""
     how = (f"is within {100 * MIN_RELATIVE_GAP:g} % of the oracle" if why == "close" else
-           "costs less than the oracle: the MPC's design fails on the true plant from this start, so a model closer "
+           "costs less than the oracle: MPC on the true plant does not work from this start (its QPs fail or its SQP "
+           "lands elsewhere, which --oracle-sqp-iters changes, or the MPC's design fails there), so a model closer "
            "to it can cost more")
     return (f" (no yardstick: the nominal controller {how}; "
             f"the compensated controller cost {J['compensated'] / J['nominal']:.3f} times the nominal one)")
@@ -430,6 +432,10 @@ def test_lines(t: dict, sc, cfg=None) -> list[str]:
         idx = ["x0" if i == PROTOCOL_STATE else str(i) for i in t["above_oracle_outside_bounds"]]
         lines.append(f"  start{'s' if len(idx) > 1 else ''} {', '.join(idx)}: loops above 1 that left the state "
                      "bounds farther than the oracle's: the cost does not count soft bounds")
+    if t.get("far_above_oracle"):
+        idx = ["x0" if i == PROTOCOL_STATE else str(i) for i in t["far_above_oracle"]]
+        lines.append(f"  start{'s' if len(idx) > 1 else ''} {', '.join(idx)}: recovered fractions above "
+                     f"{FAR_ABOVE_ORACLE:g} on average, {ABOVE_ORACLE}")
     if t["diverged"]:
         lines.append(f"  {_loops(t['diverged'])} diverged")
     if t.get("worse_than_nominal"):

@@ -278,10 +278,28 @@ class MPCController:
             bad = np.argwhere(~np.isfinite(ref))[0].tolist()
             raise NonFiniteError(f"reference must be finite, got {ref[tuple(bad)]} at index {tuple(bad)}")
         self.reference = ref
+        self._warn_if_outside_bounds(ref, qp.weights)
         self._held_ref = None                                               # (reference, its (N+1, n_x) view)
         self.input_reference = None if input_reference is None else self._input_reference(input_reference)
         self.dtype = getattr(model, "dtype", torch.float64)
         self.reset()
+
+    def _warn_if_outside_bounds(self, ref: np.ndarray, w: Weights) -> None:
+        """A :class:`~esn_torch.DataWarning` where the reference leaves the (soft) state bounds: the
+        tracking cost and the bounds' penalty then pull each plan apart, and it settles between them."""
+        if w.x_min is None and w.x_max is None:
+            return
+        rows = np.atleast_2d(ref)
+        lo = np.full(rows.shape[1], -np.inf) if w.x_min is None else w.x_min
+        hi = np.full(rows.shape[1], np.inf) if w.x_max is None else w.x_max
+        out = np.argwhere((rows < lo) | (rows > hi))
+        if len(out):
+            k, i = out[0].tolist()
+            where = f"its row {k}" if ref.ndim == 2 else "it"
+            warnings.warn(f"{self.name}: the reference leaves the state bounds ({where} has state {i} = "
+                          f"{rows[k, i]:.4g}, bounds [{lo[i]:.4g}, {hi[i]:.4g}]): the tracking cost and the soft "
+                          "bounds' penalty pull each plan apart, and it settles between them", DataWarning,
+                          stacklevel=3)
 
     def _input_reference(self, input_reference) -> np.ndarray:
         a = check_input_trajectory(input_reference, self.bounds, self.model.n_u)

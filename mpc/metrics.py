@@ -26,6 +26,16 @@ MORE_VIOLATION = 0.1
 #: 2e-4 rad past a soft bound of 0.3 rad).
 VIOLATION_FLOOR = 0.01
 
+#: A recovered fraction above this says more of the oracle than of the model: the compensated loop
+#: closed half as much again as the whole gap, so the oracle (MPC on the true plant, its SQP started
+#: from its last plan) is far from the best controller from that start, and a warning says so.
+FAR_ABOVE_ORACLE = 1.5
+
+#: What is said of a recovered fraction above :data:`FAR_ABOVE_ORACLE`.
+ABOVE_ORACLE = ("far above 1: the oracle (MPC on the true plant, its SQP started from its last plan) is far from the "
+                "best controller from here (its SQP iterations, horizon or weights: evaluate.py --gap, "
+                "--oracle-sqp-iters), so the fraction says little of the model; compare the costs")
+
 
 class ResultWarning(UserWarning):
     """A result that means less than it seems (a tiny gap, a yardstick that lost, a penalty at the edge
@@ -87,6 +97,9 @@ def recovered_fraction(nominal, compensated, oracle, *, warn: bool = True) -> fl
             warnings.warn(f"the compensated loop recovered {fraction:.3f}, more than the oracle, and left the state "
                           f"bounds farther than it (state {i}: {a:.4g} against {b:.4g}), which the cost does not "
                           "count", ResultWarning, stacklevel=2)
+        elif fraction > FAR_ABOVE_ORACLE:
+            warnings.warn(f"the compensated loop recovered {fraction:.3f} of the gap, {ABOVE_ORACLE}", ResultWarning,
+                          stacklevel=2)
     return fraction
 
 

@@ -528,3 +528,18 @@ def test_a_compensated_loop_without_a_learner_reports_the_same_stats_keys():
             for lrn in (None, esn.make_rls(None))]
     assert runs[0].stats.keys() == runs[1].stats.keys()
     assert (runs[0].stats["rls_updates"], runs[0].stats["rls_skipped"]) == (0, 0) and runs[1].stats["rls_updates"] == 5
+
+
+def test_a_reference_outside_the_state_bounds_is_warned_of():
+    """The soft state bounds and a reference beyond them pull each plan apart: said once, naming the
+    row, the state and its bounds; a reference inside them, or no bounds, says nothing."""
+    from esn_torch import DataWarning
+    sc = get_scenario("physical")
+    bounded = replace(sc.settings, x_min=[-5.0, -np.inf], x_max=[12.0, np.inf])
+    with pytest.warns(DataWarning, match=r"reference leaves the state bounds \(its row 3 has state 0 = 13, "
+                                         r"bounds \[-5, 12\]\)"):
+        MPCController(sc.nominal, bounded, np.array([[0.0, 0.0]] * 3 + [[13.0, 0.0]]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        MPCController(sc.nominal, bounded, [11.0, 0.0])
+        MPCController(sc.nominal, sc.settings, [13.0, 0.0])

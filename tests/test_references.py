@@ -42,7 +42,9 @@ def test_summarise_against_hand_computed_means_and_counts():
     assert out["nominal_cost_mean"] == pytest.approx(15.0) and out["oracle_cost_mean"] == pytest.approx(8.0)
     assert out["recovered_fraction_pooled"] == pytest.approx((3 + 2 + 8 + 9 + 5) / (2 * 4 + 3 * 10))
     assert out["ridges"] == [1e-4, 1e-2]
-    assert out["worse_than_nominal"] == 0
+    assert out["worse_than_nominal"] == 0 and out["far_above_oracle"] == []
+    far = [dict(r, oracle=19.0) if r.get("state") == 1 else r for r in results]   # fractions 8, 9, 5 there
+    assert summarise(far)["far_above_oracle"] == [1]
     worse = [dict(r, compensated=25.0) if r.get("state") == 1 and r.get("seed") == 2 else r for r in results]
     assert summarise(worse)["worse_than_nominal"] == 1                  # 25 against the nominal 20
     lost = [dict(r, oracle=30.0) if r.get("state") == 1 else r for r in worse]   # an oracle worse than nominal:
@@ -132,7 +134,7 @@ def _beside_a_good_start(nominal: float, oracle: float, compensated: float) -> l
 
 def test_summarise_names_the_test_states_where_the_oracle_lost():
     results = _beside_a_good_start(20.0, 3e9, 15.0)
-    with pytest.warns(ResultWarning, match=r"test states \[1\] have no yardstick \(the oracle .* on \[1\]: from there the MPC.s design"):
+    with pytest.warns(ResultWarning, match=r"test states \[1\] have no yardstick \(the oracle .* on \[1\]: from there MPC on the true plant does not work"):
         out = summarise(results)
     assert out["no_yardstick"] == [1] and out["no_yardstick_cost_ratio"] == pytest.approx(15.0 / 20.0)
     assert out["recovered_fraction_mean"] == pytest.approx((10 - 7) / 4)  # state 1 left out of the mean
@@ -275,3 +277,18 @@ def test_cstr_against_the_textbook_reactor_solved_by_radau():
                                             rtol=1e-11, atol=1e-11).y[:, -1]
             np.testing.assert_allclose(x.numpy(), ref, rtol=1e-5, atol=1e-3)
         assert abs(ref[1] - 350.0) > 5.0, "the run must leave the steady state for the check to mean anything"
+
+
+def test_a_fraction_far_above_one_is_warned_of_as_the_oracles():
+    """A compensated loop that closes far more than the whole gap says more of the oracle than of the
+    model: above FAR_ABOVE_ORACLE the fraction comes with a warning; at 1.2 it does not."""
+    import warnings
+
+    from mpc import ResultWarning, recovered_fraction
+    from mpc.metrics import FAR_ABOVE_ORACLE
+    with pytest.warns(ResultWarning, match="far above 1: the oracle"):
+        assert recovered_fraction(100.0, 60.0, 90.0) == pytest.approx(4.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rf = recovered_fraction(100.0, 88.0, 90.0)
+    assert rf == pytest.approx(1.2) and rf < FAR_ABOVE_ORACLE

@@ -36,7 +36,7 @@ from esn_torch import DataWarning
 from esn_torch.validate import Mode
 
 from ..loop import run_closed_loop, trust_summary, violation_scale, violation_summary
-from ..metrics import MORE_VIOLATION, VIOLATION_FLOOR, farther_out  # noqa: F401 - evaluate.py names them here
+from ..metrics import FAR_ABOVE_ORACLE, MORE_VIOLATION, VIOLATION_FLOOR, farther_out  # noqa: F401 - evaluate.py names them here
 from ..qp.settings import state_box
 from .config import ExperimentConfig
 from .pipeline import (
@@ -271,13 +271,15 @@ def summarise(results: list[dict]) -> dict:
     ``worse_than_nominal`` counts by the costs on every start. ``above_oracle_outside_bounds`` names the starts
     with a yardstick where a compensated loop recovered more than 1 and left the state bounds
     farther than the oracle (:func:`bounds_bought`, each by its largest violation in the units of
-    the state it was in). ``recovered_fraction_pooled`` is the
+    the state it was in); ``far_above_oracle`` the other starts with a yardstick whose mean fraction is
+    above :data:`~mpc.metrics.FAR_ABOVE_ORACLE` (the oracle far from the best controller there).
+    ``recovered_fraction_pooled`` is the
     share of the summed gap closed over those starts, ``sum (J_nom - J_comp) / sum (J_nom - J_oracle)``
     (each start weighed by its gap, so that a start near rest, whose gap is a few hundredths,
     cannot swing it as it swings the mean)."""
     base = {r["state"]: r for r in results if r["kind"] == JobKind.BASELINE}
     per_state, all_rf, diverged, worse, comp_diverged = [], [], 0, 0, 0
-    unmeasured, ratios, above = {}, [], []                               # start -> why it has no yardstick
+    unmeasured, ratios, above, far = {}, [], [], []                      # start -> why it has no yardstick
     closed = gap = 0.0                                                   # summed over the starts with one
     for i in sorted(base):
         runs = sorted((r for r in results if r["kind"] == JobKind.COMPENSATED and r["state"] == i),
@@ -302,6 +304,8 @@ def summarise(results: list[dict]) -> dict:
         if why is None and any(v is not None and v > 1.0 and bounds_bought(*_against(r, base[i], "oracle"))
                                for v, r in zip(rf_all, runs)):          # a loop above 1 by leaving the bounds
             above.append(i)
+        elif why is None and rf and np.mean(rf) > FAR_ABOVE_ORACLE:      # ... or an oracle far from the best
+            far.append(i)
         per_state.append({"x0": base[i]["x0"], "nominal_cost": base[i]["nominal"], "oracle_cost": base[i]["oracle"],
                           "yardstick": why is None,
                           "nominal_violation": base[i].get("nominal_violation"),
@@ -319,8 +323,9 @@ def summarise(results: list[dict]) -> dict:
     close = [i for i, why in unmeasured.items() if why == "close"]
     if unmeasured:
         reasons = [f"the oracle (MPC on the true plant) costs more than the nominal controller on {named(lost)}: "
-                   "from there the MPC's design (horizon, weights, bounds) fails on the true plant, so a model "
-                   "closer to it can cost more; check it with evaluate.py --gap and the oracle's loops"] * \
+                   "from there MPC on the true plant does not work (its QPs fail or its SQP lands elsewhere, which "
+                   "--oracle-sqp-iters changes, or the MPC's design, horizon, weights and bounds, fails there), so a "
+                   "model closer to it can cost more; check it with evaluate.py --gap and the oracle's loops"] * \
             bool(lost) + [f"the nominal controller is within {100 * MIN_RELATIVE_GAP:g} % of the oracle on {named(close)}"] * \
             bool(close)
         there = f"; there the compensated controller cost {np.mean(ratios):.3f} times the nominal one" if ratios else ""
@@ -334,6 +339,7 @@ def summarise(results: list[dict]) -> dict:
             "recovered_fraction_min": float(np.min(all_rf)) if all_rf else None,
             "recovered_fraction_pooled": closed / gap if gap > 0 else None,
             "worse_than_nominal": worse, "no_yardstick": list(unmeasured), "above_oracle_outside_bounds": above,
+            "far_above_oracle": far,
             "no_yardstick_cost_ratio": float(np.mean(ratios)) if ratios else None,
             "ridges": sorted({r["ridge"] for r in results if r["kind"] == JobKind.COMPENSATED and "ridge" in r}),
             "nominal_cost_mean": mean("nominal_cost"), "compensated_cost_mean": mean("compensated_cost_mean"),

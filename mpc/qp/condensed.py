@@ -53,7 +53,9 @@ except ImportError:                                                        # pra
 _SOLVED = (1, 2)
 #: What DAQP's failure flags mean (its ``constants.h``), for the messages.
 _FLAGS = {-1: "infeasible", -2: "the active-set method cycled", -3: "unbounded below", -4: "iteration limit reached",
-          -5: "not convex (the Hessian is not positive definite)", -6: "initial working set overdetermined",
+          -5: "its factorisation of the condensed Hessian failed (not positive definite to working precision: "
+              "stage models that amplify the inputs over the horizon make it ill-conditioned; a shorter horizon, a "
+              "larger R or the osqp backend may solve it)", -6: "initial working set overdetermined",
           -7: "time limit reached", -8: "not supported"}
 
 
