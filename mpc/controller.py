@@ -353,7 +353,7 @@ class MPCController:
             self._load(lin)
         sol = self.qp.solve_from(x0, self.u_last)
         self.stats.qp_solves += 1
-        return sol.u, sol.x
+        return np.asarray(sol.u, dtype=np.float64), np.asarray(sol.x, dtype=np.float64)   # views where float64
 
     def _shifted(self) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The previous plan and its predicted states shifted by one stage (last one repeated)."""
@@ -585,6 +585,7 @@ class MPCController:
                 else:
                     if U is None:                                           # the first iteration's points
                         Ut, Xt = self._shifted()
+                        U = Ut.numpy()                                      # (a copy) for the stopping test
                     else:                                                   # the last iteration's plan
                         Ut, Xt = torch.from_numpy(U), torch.from_numpy(X)
                     U_new, X_new = self._solve_qp(x0, self.model.linearize(x, Ut.to(x.dtype), Xt))

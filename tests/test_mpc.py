@@ -543,3 +543,55 @@ def test_a_reference_outside_the_state_bounds_is_warned_of():
         warnings.simplefilter("error")
         MPCController(sc.nominal, bounded, [11.0, 0.0])
         MPCController(sc.nominal, sc.settings, [13.0, 0.0])
+
+
+class _UserQP:
+    """A QP of a user's own around the built-in one, returning its plans as float32 (``"f32"``) or in
+    two buffers it writes again at every solve (``"reuse"``)."""
+
+    def __init__(self, inner, mode):
+        self.inner, self.mode, self.bu, self.bx = inner, mode, None, None
+        for k in ("n_x", "n_u", "N", "settings", "weights", "memory", "u_min", "u_max"):
+            setattr(self, k, getattr(inner, k))
+
+    def load(self, *a, **k):
+        return self.inner.load(*a, **k)
+
+    def load_input_reference(self, u):
+        return self.inner.load_input_reference(u)
+
+    def solve(self, *a, **k):
+        raise NotImplementedError
+
+    def solve_from(self, x0, u_prev=None):
+        from mpc.qp.protocol import QPSolution
+        s = self.inner.solve_from(x0, u_prev)
+        if self.mode == "f32":
+            return QPSolution(s.u.astype(np.float32), s.x.astype(np.float32), s.status, s.solve_time)
+        if self.bu is None:
+            self.bu, self.bx = np.empty_like(s.u), np.empty_like(s.x)
+        self.bu[:], self.bx[:] = s.u, s.x
+        return QPSolution(self.bu, self.bx, s.status, s.solve_time)
+
+
+def test_a_users_qp_returning_float32_plans_gives_float64_inputs_and_the_loop_runs():
+    """The controller plans in float64 whatever dtype a QP's plan comes in; a QP writing its plans
+    into the same buffers each solve takes the SQP's first stopping test against the points it was
+    linearised at, as a QP returning new arrays does (with at most two iterations, the only test)."""
+    from mpc.experiment.plants import euler_spring_damper
+    from mpc.qp import make_qp
+    plant = euler_spring_damper(1.3, 10, 0.7, 0.1)
+    st = MPCSettings(horizon=10, u_min=-2.0, u_max=2.0)
+    runs = {}
+    for mode in ("plain", "f32", "reuse"):
+        torch.manual_seed(0)
+        model = compensated_model(30)
+        inner = make_qp(model.n_x, model.n_u, st)
+        ctrl = MPCController(model, st, np.array([1.0, 0.0]), qp=inner if mode == "plain" else _UserQP(inner, mode),
+                             sqp_iters=2, sqp_tol=1.5)
+        runs[mode] = run_closed_loop(plant, ctrl, [0.0, 0.0], 8)
+        assert runs[mode].u.dtype == np.float64 and ctrl.u_last.dtype == np.float64
+    assert runs["reuse"].stats["sqp_iterations"] == runs["plain"].stats["sqp_iterations"]
+    assert 1 in runs["plain"].stats["sqp_iterations"] and 2 in runs["plain"].stats["sqp_iterations"]
+    np.testing.assert_array_equal(runs["reuse"].u, runs["plain"].u)
+    np.testing.assert_allclose(runs["f32"].u, runs["plain"].u, atol=1e-5)

@@ -623,9 +623,11 @@ def test_the_finishing_as_arrays_is_the_linearisation_to_the_bit(floor):
     for a, r in ((A, lin.A), (B, lin.B), (c, lin.c)):
         assert np.array_equal(a, r.numpy())
     assert model.stats.input_gains_kept == twin[0].stats.input_gains_kept
+    assert model.finish_arrays(rec) is None                              # its buffers served one call
     assert model.finish_arrays(model.prepare_linearization(x0, U, X)) is None   # nothing formed ahead
+    again = model.prepare_linearization(x0, U, X, ahead=True)
     model.esn.w_out.mul_(1.1)                                            # not the update: the whole fold
-    assert model.finish_arrays(rec) is None
+    assert model.finish_arrays(again) is None
 
 
 def test_trust_weights_that_did_not_move_keep_the_planning_input_matrix():

@@ -648,3 +648,37 @@ def test_a_transition_pushed_later_gives_the_window_it_would_have_given_at_once(
             held.flush()
         assert len(held.hist) == len(now.hist) and all(a[3] is b[3] for a, b in zip(held.hist, now.hist))
     assert len(now.hist) == 3                                             # restarted at the gap
+
+
+@pytest.mark.parametrize("between", ["restart", "trust"])
+def test_what_replaces_the_trust_between_expect_and_observe_is_what_observe_learns_with(between):
+    """A restart of the trust's averages (``learn_from_smoothed`` starts a run) or a new trust rule
+    between ``expect`` and ``observe``: the compiled update, whose arguments ``expect`` gathered,
+    does not write into the arrays replaced; the step learns as the numpy and torch path does."""
+    from esn_torch import RLS
+    models = []
+    for compiled in (True, False):
+        torch.manual_seed(0)
+        m = compensated_model(30, trust=OneStepTrust(memory=5.0, gain=0.5),
+                              learner=RLS(34, forgetting=0.98, ridge=1.0, dtype=f64))
+        if not compiled:
+            m._observe_compiled = lambda e, x_next: False
+        models.append(m)
+    g = torch.Generator().manual_seed(2)
+    x = torch.tensor([0.5, -0.2], dtype=f64)
+    with torch.no_grad():
+        for k in range(6):
+            u = torch.randn(1, generator=g, dtype=f64)
+            x_next = models[0].nominal.stage(x, u) + 0.05 * torch.randn(2, generator=g, dtype=f64) + 0.3 * x
+            for m in models:
+                m.expect(x, u)
+                if k == 5 and between == "restart":
+                    m.learn_from_smoothed(None)
+                elif k == 5:
+                    m.trust = OneStepTrust(memory=3.0, gain=0.8)
+                    m.trust.start(2, f64)
+                m.observe(x, u, x_next)
+            x = x_next
+    a, b = (m.trust for m in models)
+    assert a.raw.tolist() == b.raw.tolist() and a.dd.tolist() == b.dd.tolist() and torch.equal(a.tau, b.tau)
+    torch.testing.assert_close(models[0].esn.w_out, models[1].esn.w_out, rtol=1e-13, atol=1e-15)

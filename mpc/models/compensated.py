@@ -843,16 +843,16 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         (:meth:`prepare_linearization` with ``ahead``) and a readout that is their update to the bit:
         the same compiled finishing, without the tensors around it, since it lies between a
         measurement and its input (what it reads but ``s``, ``B_n`` and the readout was gathered with
-        the products, ``rec.finishing``). ``None`` where that does not hold (call
-        :meth:`finish_linearization`); :class:`SolverFailure` where a Jacobian or an offset is not
-        finite."""
-        fin = rec.finishing
+        the products, ``rec.finishing``, whose buffers the arrays are: a second call on the same pass
+        gives ``None``). ``None`` where that does not hold (call :meth:`finish_linearization`);
+        :class:`SolverFailure` where a Jacobian or an offset is not finite."""
+        fin, rec.finishing = rec.finishing, None                            # its buffers serve one call
         if fin is None or not kernels.ENABLED:
             return None
         Wt, W, A, B, c, fx, h, no_update, args = fin
         held, B_n = self.__dict__.get("_B_n_host"), self.B_n               # (B_n, its view), made again where
-        if held is None or held[0] is not B_n:                              # the trust weights moved
-            held = self._B_n_host = (B_n, B_n.numpy() if on_host(B_n) else None)
+        if held is None or held[0] is not B_n or held[2] != B_n.data_ptr():  # the trust weights moved (or a copy)
+            held = self._B_n_host = (B_n, B_n.numpy(), B_n.data_ptr()) if on_host(B_n) else (B_n, None, None)
         B_n, s = held[1], self._update_s
         if B_n is None or self.esn.w_out is not Wt:
             return None

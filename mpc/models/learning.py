@@ -242,6 +242,7 @@ class LearnsResidual:
         from the live context."""
         tau = None if self.trust is None else self.trust.start(self.B_n_full.shape[1], self.B_n_full.dtype)
         self._set_tau(tau)
+        self._expected = None          # a transition expected before the restart is not learned after it
         self._update_s = None          # the last live RLS correction's W += s g' coefficients, this transition
         if self.feed is not None:
             self.feed.start()
@@ -380,12 +381,13 @@ class LearnsResidual:
 
     def _compiled_update(self, e: Expected) -> tuple | None:
         """What :meth:`_observe_compiled` hands :func:`mpc.models.kernels.observe_from` besides the measured
-        ``x_next``, gathered by :meth:`expect`, before the measurement: ``(W, args, s_out, old, planned)``
-        (``args`` the kernel's arguments after ``x_next``, ``W`` the readout tensor whose view they hold,
-        ``old`` the weights planned with, ``planned`` the new weights' tensor that the kernel fills, ``None``
-        without a trust rule), or ``None`` where the compiled call does not serve: numba missing, not float64 on the CPU,
-        an RLS not prepared on its BLAS path, a rule other than the one-step trust (alone or inside a
-        checked trust)."""
+        ``x_next``, gathered by :meth:`expect`, before the measurement: ``(W, args, s_out, old, planned,
+        held)`` (``args`` the kernel's arguments after ``x_next``, ``W`` the readout tensor whose view they
+        hold, ``old`` the weights planned with, ``planned`` the new weights' tensor that the kernel fills,
+        ``None`` without a trust rule; ``held`` the learner, trust and rule's weights they were gathered
+        from), or ``None`` where the compiled call does not serve: numba missing, not float64 on the
+        CPU, an RLS not prepared on its BLAS path, a rule other than the one-step trust (alone or inside
+        a checked trust)."""
         learner, trust = (self.learner if self.feed is None else None), self.trust
         rule = trust.inner if type(trust) is CheckedTrust else trust        # the one-step rule it updates
         if not kernels.ENABLED or (learner is None and trust is None) or \
@@ -413,14 +415,15 @@ class LearnsResidual:
         args, tau_out = kernels.observe_args(
             e.nominal_next.numpy(), pinv, w_phi, g, denom, W, None if trust is None else e.predicted.numpy(), dy, dd,
             kappa, rho, gain, raw, s_out, shrink, shared, None if old is None else old.numpy(), gap)
-        return Wt, args, s_out, old, None if old is None else torch.from_numpy(tau_out)
+        return Wt, args, s_out, old, None if old is None else torch.from_numpy(tau_out), (learner, trust, raw)
 
     def _observe_compiled(self, e: Expected, x_next: torch.Tensor) -> bool:
         """:meth:`observe`'s target, RLS correction and one-step trust in one compiled call
-        (:func:`mpc.models.kernels.observe`) where it serves (:func:`mpc.models.kernels.observe_from` on what
-        :meth:`_compiled_update` gathered before the measurement, and an ``x_next`` on the host). Returns false, having changed nothing,
-        elsewhere and where the measured residual is not finite: the numpy and torch path (the
-        reference) then runs.
+        (:func:`mpc.models.kernels.observe_from` on what :meth:`_compiled_update` gathered before the
+        measurement) where it serves: an ``x_next`` on the host, and the readout, learner, trust rule
+        and its averages those it was gathered from (not replaced, nor a smoothed feed set, since).
+        Returns false, having changed nothing, elsewhere and where the measured residual is not
+        finite: the numpy and torch path (the reference) then runs.
 
         It lies between a measurement and its input, so all it reads but ``x_next`` was gathered by
         :meth:`expect`, and it plans with the new trust weights without forming ``B_n`` again where
@@ -428,8 +431,11 @@ class LearnsResidual:
         fast = e.fast
         if fast is None or not on_host(x_next):
             return False
-        Wt, args, s_out, old, planned = fast
-        if Wt is not None and self._readout() is not Wt:                   # the readout replaced since expect
+        Wt, args, s_out, old, planned, (learner, trust, raw) = fast
+        if Wt is not None and (self._readout() is not Wt or self.learner is not learner or self.feed is not None):
+            return False                                                    # replaced since expect: the whole path
+        rule = None if trust is None else trust.inner if type(trust) is CheckedTrust else trust
+        if self.trust is not trust or (rule is not None and rule.raw is not raw):
             return False
         code = kernels.observe_from(x_next.numpy(), args)
         if not code:
@@ -439,8 +445,6 @@ class LearnsResidual:
             self._update_s = s_out
         if old is None:
             return True
-        trust = self.trust
-        rule = trust.inner if type(trust) is CheckedTrust else trust
         rule.tau = planned                                                  # the kernel's weights
         if rule is not trust:
             trust.tau = trust.share(trust.checked(self, e.x, e.u, e.context, x_next, planned, hybrid=code & 4 > 0))

@@ -16,7 +16,9 @@ BOUND_CHECK_TOL = 1e-5
 
 @dataclass
 class QPSolution:
-    """``u (N, n_u)``, ``x (N+1, n_x)``, the largest slack, solver status and wall time (s)."""
+    """``u (N, n_u)``, ``x (N+1, n_x)``, the largest slack, solver status and wall time (s). The arrays
+    belong to the caller (the controller keeps them as its plan): new ones each solve, never a buffer
+    that a later solve writes into."""
 
     u: np.ndarray
     x: np.ndarray
