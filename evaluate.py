@@ -22,9 +22,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from esn_torch import Start
 from mpc.errors import ConfigError, EsnMpcError
-from mpc.experiment.checkpoint import CheckpointError, load_checkpoint
+from mpc.experiment import trained
 from mpc.experiment.cli import add_threads_arg, cli_config_error, run_main
 from mpc.experiment.config import ExperimentConfig, OneLineParser, TrainStates, int_arg
 from mpc.experiment.montecarlo import (
@@ -44,15 +43,12 @@ from mpc.experiment.pipeline import (
     ResultWarning,
     WorseThanNominal,
     baseline_gap,
-    build_residual,
     denoises,
     evaluate,
     missing_yardstick,
     online_data,
     outside_bounds_line,
-    probe_changes,
     scenario_for,
-    start_inputs,
 )
 from mpc.experiment.runs import RunDirError, RunLock, latest_run, write_json
 from mpc.experiment.tblog import EVALUATE_SUFFIX, RunLog, final_metrics
@@ -94,47 +90,9 @@ def build_parser() -> OneLineParser:
 
 def load_run(run_dir: Path):
     """Checkpoint -> (config, scenario, fitted ESN, phase-1 data ``Z, Y, x0s``, the online smoothing
-    windows or ``None``); clear errors on any mismatch."""
-    ck = load_checkpoint(run_dir / "checkpoint.pt")
-    try:
-        cfg = ExperimentConfig.from_dict(ck["config"])
-    except ConfigError as err:
-        raise CheckpointError(f"checkpoint config does not fit this version: {err}") from err
-    sc = scenario_for(cfg)
-    probe = ck.get("extra", {}).get("scenario_probe")
-    if probe:
-        sizes, values = probe_changes(probe, sc)
-        if sizes:
-            raise CheckpointError(f"scenario {cfg.scenario!r} has changed since this run was trained ({'; '.join(sizes)}): "
-                                  "train it again")
-        if values:
-            warnings.warn(f"scenario {cfg.scenario!r} has changed since this run was trained (changed: "
-                          f"{', '.join(values)}): the model was fitted to the scenario as it was", ResultWarning,
-                          stacklevel=2)
-    Z, Y, x0s = ck["data"]["Z"], ck["data"]["Y"], ck["data"].get("x0")
-    esn = build_residual(cfg, sc, Z, quiet=True)          # its normalisation comes from the checkpoint
-    fresh = {k: v.clone() for k, v in esn.state_dict().items() if torch.is_tensor(v)}   # the buffers (not the
-    stored = ck["esn_state"]                                                           # settings beside them)
-    tensors = {k for k, v in stored.items() if torch.is_tensor(v)}
-    wrong = sorted(set(fresh) ^ tensors) + [f"{k} {tuple(stored[k].shape)} stored, {tuple(v.shape)} expected"
-                                            for k, v in fresh.items() if k in tensors and stored[k].shape != v.shape]
-    if wrong:
-        raise CheckpointError(f"checkpoint ESN does not match its config (reservoir_size "
-                              f"{cfg.esn.reservoir_size}): {'; '.join(wrong)}")
-    esn.load_state_dict(stored, strict=True)
-    # The draw is exact except for ``vals``' rescaling by a computed spectral radius, whose last
-    # bits depend on the LAPACK build and its thread count; another seed or version differs at O(1).
-    for name in esn.seeded_buffers:
-        stored = esn.state_dict()[name]
-        same = (torch.equal(fresh[name], stored) if name != "vals"
-                else torch.allclose(fresh[name], stored, rtol=1e-10, atol=0.0))
-        if not same:
-            raise CheckpointError(
-                f"checkpoint reservoir buffer {name!r} differs from the one its config (seed {cfg.seed}) draws: "
-                "it was written by another config or library version"
-            )
-    return (cfg, sc, esn, Z, Y, [np.asarray(x) for x in x0s] if x0s is not None else None,
-            ck["data"].get("windows"))
+    windows or ``None``): :func:`mpc.experiment.load_run`'s fields; clear errors on any mismatch."""
+    r = trained.load_run(run_dir)
+    return r.config, r.scenario, r.esn, r.Z, r.Y, r.x0s, r.windows
 
 
 def show_gap(name: str, measurement_noise: float | None = None, test: bool = False, workers: int = 2,
@@ -247,11 +205,7 @@ def run(cfg, sc, esn, Z, Y, x0s, run_dir: Path, ns, windows=None) -> int:
     from mpc.experiment import plotting  # matplotlib loads here, after every check that can refuse
 
     torch.manual_seed(cfg.seed)
-    if esn.memoryless:
-        stats = esn.statistics(Z, Y)
-    else:
-        starts = start_inputs(sc, x0s) if esn.start == Start.WARM else None
-        stats = esn.statistics(Z, Y, washout=cfg.fitting.washout, starts=starts)
+    stats = trained.TrainedRun(cfg, sc, esn, Z, Y, x0s, windows).statistics()
     log = RunLog(run_dir, suffix=EVALUATE_SUFFIX)
     log.clear_evaluation(list(CONTROLLERS) + ["test"])
     bar = tqdm(total=len(CONTROLLERS) * sc.steps, desc="closed loops", unit="step", leave=False,

@@ -59,6 +59,25 @@ def test_train_then_evaluate_latest(trained):
     assert "recovered fraction" in res.stdout
 
 
+def test_a_trained_run_loads_into_a_loop_of_ones_own_as_evaluate_runs_it(trained):
+    """``mpc.experiment.load_run`` takes a run of train.py into Python: its controller, run from the
+    scenario's x0 in a loop of one's own, costs what evaluate.py's compensated loop costs, and the
+    run's network stays as fitted."""
+    import mpc
+    from mpc.experiment import latest_run, load_run
+    cwd, run_dir = trained
+    res = run("evaluate.py", "--run-dir", str(run_dir), "--overwrite", cwd=cwd)
+    assert res.returncode == 0, res.stderr
+    want = json.loads((run_dir / "metrics.json").read_text())["compensated"]["cost"]
+    r = load_run(latest_run(cwd / "runs"))
+    assert r.scenario.name == "physical" and r.config.esn.reservoir_size == 40
+    fitted = r.esn.w_out.clone()
+    torch.manual_seed(r.config.seed)                                    # as evaluate.py seeds its loops
+    traj = mpc.run_closed_loop(r.scenario.plant, r.controller(), r.scenario.x0, r.scenario.steps)
+    assert traj.cost == pytest.approx(want, rel=1e-9) and traj.stats["rls_updates"] > 0
+    assert torch.equal(r.esn.w_out, fitted)
+
+
 @pytest.mark.slow
 def test_train_refuses_to_overwrite_a_run(trained):
     cwd, _ = trained
