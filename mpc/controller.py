@@ -173,7 +173,8 @@ class MPCController:
             ``load_input_reference`` (every backend here).
 
     Shape:
-        ``controller(x (n_x,))`` -> ``u (n_u,)``, tensors of the model's dtype.
+        ``controller(x (n_x,))`` -> ``u (n_u,)``: ``x`` a tensor of any dtype (planned in the model's; an
+        array or a list as the model's dtype), ``u`` a tensor of ``x``'s.
     """
 
     def __init__(self, model: DynamicsModel, settings: MPCSettings, reference, *, sqp_iters: int = 1,
@@ -544,11 +545,13 @@ class MPCController:
                 raise ShapeError(f"x must be a state of shape ({self.model.n_x},), got {type(x).__name__}") from None
         if x.shape != (self.model.n_x,):
             raise ShapeError(f"x must be a state of shape ({self.model.n_x},), got shape {tuple(x.shape)}")
+        dtype = x.dtype                                                     # the input comes back in it
+        if dtype is not self.dtype:                                         # torch's float32 default, say:
+            x = x.to(self.dtype)                                            # planned in the model's
         prepared, self.prepared = self.prepared, None
         u, iters = self._plan(x, prepared if prepared is not None and prepared.step == self.k else None)
         self.stats.sqp_iterations.append(iters)
         self.k += 1
-        dtype = x.dtype
         if isinstance(u, torch.Tensor):                                     # a fallback's
             return as_array(u if u.dtype is dtype else u.to(dtype)).copy(), dtype
         if dtype is not torch.float64:                                      # the plan's, in x's dtype

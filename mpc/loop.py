@@ -1,5 +1,8 @@
 """The closed loop: controller, true plant, and the model's online learning.
 
+A run starts with ``controller.reset()`` and ``controller.model.reset(y_0)`` (the measured start:
+the model's live reservoir settled on it and the input reference, its counters and trust weights
+restarted; a loop of one's own that leaves it out starts from where the last run left the model).
 At each step ``k``:
 
     u_k      = controller(y_k)                      (timed: step_ms)
@@ -284,7 +287,10 @@ def run_closed_loop(plant: DynamicsModel, controller: MPCController, x0, steps: 
     check_threads(threads)
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ConfigError(f"steps must be an int >= 1, got {steps!r}", field="steps")
-    x0 = np.asarray(x0, dtype=float)
+    try:
+        x0 = np.asarray(x0, dtype=float)
+    except (TypeError, ValueError):
+        raise ShapeError(f"x0 must be a state of {plant.n_x} numbers, got {x0!r}") from None
     if x0.shape != (plant.n_x,) or not np.all(np.isfinite(x0)):
         kind = ShapeError if x0.shape != (plant.n_x,) else NonFiniteError
         raise kind(f"x0 must be finite of shape ({plant.n_x},), got "

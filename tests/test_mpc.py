@@ -595,3 +595,17 @@ def test_a_users_qp_returning_float32_plans_gives_float64_inputs_and_the_loop_ru
     assert 1 in runs["plain"].stats["sqp_iterations"] and 2 in runs["plain"].stats["sqp_iterations"]
     np.testing.assert_array_equal(runs["reuse"].u, runs["plain"].u)
     np.testing.assert_allclose(runs["f32"].u, runs["plain"].u, atol=1e-5)
+
+
+def test_a_float32_state_is_planned_in_the_models_dtype_and_a_bad_start_is_named():
+    """``controller(x)`` with torch's default float32 plans in float64 and answers in float32 (the
+    same input, rounded); ``run_closed_loop`` names a start that is not numbers."""
+    from mpc import ShapeError
+    sc = get_scenario("physical")
+    ctrl = MPCController(sc.nominal, sc.settings, sc.reference)
+    u32 = ctrl(torch.tensor([10.0, 0.0]))
+    ctrl.reset()
+    u64 = ctrl(torch.tensor([10.0, 0.0], dtype=f64))
+    assert u32.dtype == torch.float32 and u64.dtype == f64 and float(u32) == pytest.approx(float(u64), rel=1e-6)
+    with pytest.raises(ShapeError, match="x0 must be a state of 2 numbers, got 'abc'"):
+        run_closed_loop(sc.plant, ctrl, "abc", 5)

@@ -804,3 +804,20 @@ def test_a_monte_carlo_worker_warns_in_one_line_and_ends_quietly_on_ctrl_c():
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert res.returncode == 130 and res.stderr == "worker: warning: a start left its bounds\n", res.stderr
+
+
+def test_load_run_refuses_what_is_not_a_run_directory_in_one_line(tmp_path):
+    from mpc.experiment import ExperimentConfig, RunDirError, load_run
+    with pytest.raises(RunDirError, match="load_run takes a run directory's path, got NoneType"):
+        load_run(None)
+    (tmp_path / "metrics.json").write_text("{}")
+    with pytest.raises(RunDirError, match=r"metrics.json is a file, not a run directory of train.py"):
+        load_run(tmp_path / "metrics.json")
+    with pytest.raises(RunDirError, match="is not there"):
+        load_run(tmp_path / "nowhere")
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_run(tmp_path)
+    cfg = ExperimentConfig().replace(ridge=30.0, sqp_iters=2)            # a group's setting by its flat name
+    assert (cfg.ridge, cfg.sqp_iters) == (cfg.esn.ridge, cfg.control.sqp_iters) == (30.0, 2)
+    with pytest.raises(AttributeError, match="no attribute 'ridgee'"):
+        cfg.ridgee

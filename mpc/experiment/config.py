@@ -454,6 +454,14 @@ class ExperimentConfig:
         """A copy with fields changed by their names (flat: ``ridge_select="fixed"`` finds ``fitting``)."""
         return self.from_dict(_merge(self.to_dict(), _nest(changes)))
 
+    def __getattr__(self, name: str):
+        """A group's setting read by its flat name, as :meth:`replace` takes it: ``cfg.ridge`` is
+        ``cfg.esn.ridge``, ``cfg.sqp_iters`` is ``cfg.control.sqp_iters``."""
+        group = None if name.startswith("_") else FIELD_GROUP.get(name)
+        if group is None:                                                  # not a group's (or not a setting)
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        return getattr(object.__getattribute__(self, group), name)
+
 
 def _build(cls, d: dict, where: str):
     """``cls`` from the mapping ``d``: each mode's name parsed into its member, each group built

@@ -14,6 +14,7 @@ values warned), the network's buffers against the reservoir its config draws.
 from __future__ import annotations
 
 import copy
+import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +36,7 @@ from .pipeline import (
     scenario_for,
     start_inputs,
 )
+from .runs import RunDirError
 from .scenarios import Scenario
 
 
@@ -71,10 +73,16 @@ class TrainedRun:
 
 def load_run(run_dir) -> TrainedRun:
     """The run directory ``run_dir`` (its ``checkpoint.pt``) as a :class:`TrainedRun`;
-    :class:`~mpc.experiment.CheckpointError` where the checkpoint does not fit this version, its
+    :class:`~mpc.experiment.RunDirError` where ``run_dir`` is no directory;
+    :class:`~mpc.experiment.CheckpointError` where its checkpoint is missing or does not fit this version, its
     scenario's sizes changed or its reservoir is not the one its config draws (a
     :class:`~mpc.experiment.ResultWarning` where only the scenario's values changed)."""
+    if not isinstance(run_dir, (str, os.PathLike)):
+        raise RunDirError(f"load_run takes a run directory's path, got {type(run_dir).__name__}")
     run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunDirError(f"{run_dir} is {'a file' if run_dir.exists() else 'not there'}, not a run directory of "
+                          "train.py")
     ck = load_checkpoint(run_dir / "checkpoint.pt")
     try:
         cfg = ExperimentConfig.from_dict(ck["config"])
