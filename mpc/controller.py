@@ -287,7 +287,9 @@ class MPCController:
 
     def _warn_if_outside_bounds(self, ref: np.ndarray, w: Weights) -> None:
         """A :class:`~esn_torch.DataWarning` where the reference leaves the (soft) state bounds: the
-        tracking cost and the bounds' penalty then pull each plan apart, and it settles between them."""
+        tracking cost and the bounds' penalty then pull each plan apart, and it settles between them
+        (said from one place, so that the nominal, compensated and oracle controllers of one
+        reference say it once)."""
         if w.x_min is None and w.x_max is None:
             return
         rows = np.atleast_2d(ref)
@@ -297,10 +299,10 @@ class MPCController:
         if len(out):
             k, i = out[0].tolist()
             where = f"its row {k}" if ref.ndim == 2 else "it"
-            warnings.warn(f"{self.name}: the reference leaves the state bounds ({where} has state {i} = "
-                          f"{rows[k, i]:.4g}, bounds [{lo[i]:.4g}, {hi[i]:.4g}]): the tracking cost and the soft "
-                          "bounds' penalty pull each plan apart, and it settles between them", DataWarning,
-                          stacklevel=3)
+            warnings.warn(f"the reference leaves the state bounds ({where} has state {i} = {rows[k, i]:.4g}, "
+                          f"bounds [{lo[i]:.4g}, {hi[i]:.4g}]): the tracking cost and the soft bounds' penalty pull "
+                          "each plan apart, and it settles between them", DataWarning,
+                          stacklevel=2)                                    # one place: said once, not per controller
 
     def _input_reference(self, input_reference) -> np.ndarray:
         a = check_input_trajectory(input_reference, self.bounds, self.model.n_u)
