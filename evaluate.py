@@ -53,7 +53,7 @@ from mpc.experiment.pipeline import (
 from mpc.experiment.runs import RunDirError, RunLock, latest_run, write_json
 from mpc.experiment.tblog import EVALUATE_SUFFIX, RunLog, final_metrics
 from mpc.loop import TRUST_OFF
-from mpc.metrics import ABOVE_ORACLE, FAR_ABOVE_ORACLE
+from mpc.metrics import ABOVE_ORACLE, FAR_ABOVE_ORACLE, ORACLE_LOST
 from mpc.threads import limited_threads
 
 PROG = "evaluate.py"
@@ -342,9 +342,7 @@ def _yardstick_note(metrics: dict) -> str:
     if metrics["recovered_fraction"] is None or why is None:
         return ""
     how = (f"is within {100 * MIN_RELATIVE_GAP:g} % of the oracle" if why == "close" else
-           "costs less than the oracle: MPC on the true plant does not work from this start (its QPs fail or its SQP "
-           "lands elsewhere, which --oracle-sqp-iters changes, or the MPC's design fails there), so a model closer "
-           "to it can cost more")
+           f"costs less than the oracle: from this start {ORACLE_LOST}")
     return (f" (no yardstick: the nominal controller {how}; "
             f"the compensated controller cost {J['compensated'] / J['nominal']:.3f} times the nominal one)")
 

@@ -31,6 +31,11 @@ VIOLATION_FLOOR = 0.01
 #: from its last plan) is far from the best controller from that start, and a warning says so.
 FAR_ABOVE_ORACLE = 1.5
 
+#: What is said where the oracle costs more than the nominal controller from a start ("from there ...").
+ORACLE_LOST = ("MPC on the true plant does not work (its QPs fail or its SQP lands elsewhere, which --oracle-sqp-iters "
+               "changes, or the MPC's design, horizon, weights and bounds, fails there), so a model closer to it can "
+               "cost more")
+
 #: What is said of a recovered fraction above :data:`FAR_ABOVE_ORACLE`.
 ABOVE_ORACLE = ("far above 1: the oracle (MPC on the true plant, its SQP started from its last plan) is far from the "
                 "best controller from here (its SQP iterations, horizon or weights: evaluate.py --gap, "

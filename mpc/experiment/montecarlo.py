@@ -36,7 +36,7 @@ from esn_torch import DataWarning
 from esn_torch.validate import Mode
 
 from ..loop import run_closed_loop, trust_summary, violation_scale, violation_summary
-from ..metrics import FAR_ABOVE_ORACLE, MORE_VIOLATION, VIOLATION_FLOOR, farther_out  # noqa: F401 - evaluate.py names them here
+from ..metrics import FAR_ABOVE_ORACLE, MORE_VIOLATION, ORACLE_LOST, VIOLATION_FLOOR, farther_out  # noqa: F401 - evaluate.py names them here
 from ..qp.settings import state_box
 from .config import ExperimentConfig
 from .pipeline import (
@@ -323,9 +323,7 @@ def summarise(results: list[dict]) -> dict:
     close = [i for i, why in unmeasured.items() if why == "close"]
     if unmeasured:
         reasons = [f"the oracle (MPC on the true plant) costs more than the nominal controller on {named(lost)}: "
-                   "from there MPC on the true plant does not work (its QPs fail or its SQP lands elsewhere, which "
-                   "--oracle-sqp-iters changes, or the MPC's design, horizon, weights and bounds, fails there), so a "
-                   "model closer to it can cost more; check it with evaluate.py --gap and the oracle's loops"] * \
+                   f"from there {ORACLE_LOST}; check it with evaluate.py --gap and the oracle's loops"] * \
             bool(lost) + [f"the nominal controller is within {100 * MIN_RELATIVE_GAP:g} % of the oracle on {named(close)}"] * \
             bool(close)
         there = f"; there the compensated controller cost {np.mean(ratios):.3f} times the nominal one" if ratios else ""

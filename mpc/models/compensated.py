@@ -850,10 +850,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         if fin is None or not kernels.ENABLED:
             return None
         Wt, W, A, B, c, fx, h, no_update, args = fin
-        held, B_n = self.__dict__.get("_B_n_host"), self.B_n               # (B_n, its view), made again where
-        if held is None or held[0] is not B_n or held[2] != B_n.data_ptr():  # the trust weights moved (or a copy)
-            held = self._B_n_host = (B_n, B_n.numpy(), B_n.data_ptr()) if on_host(B_n) else (B_n, None, None)
-        B_n, s = held[1], self._update_s
+        B_n, s = self._host_view(self.B_n), self._update_s
         if B_n is None or self.esn.w_out is not Wt:
             return None
         kept = kernels.finish_after_from(W, no_update if s is None else s, B_n, args)

@@ -1,5 +1,5 @@
 r"""What a compensated model does after the measurement, compiled with numba: the measured
-transition's learning (:func:`observe`: target, RLS correction and one-step trust in one call),
+transition's learning (:func:`observe_from`: target, RLS correction and one-step trust in one call),
 the linearisation's finishing (:func:`finish`: read-out, fold, input-gain floor and offsets of a
 prepared pass in one call), and the open-loop rollouts that the checked trust scores
 (:func:`predict`: every start and every weighting of the residual in one call).
@@ -199,14 +199,20 @@ def updated_by(W, W0, s, g) -> bool:
     return bool(_updated_by(W, W0, s, g))
 
 
-def _finished(kernel, head, nom, B_n, bound, M, xu, sign, floor):
-    """``(J, fx, h, c, kept)`` of ``kernel(*head, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c)`` (a
-    finishing) in new float64 arrays, ``None`` for no guard or no floor as the empty arrays it takes."""
+def _outputs(nom, B_n, bound, xu, sign, floor) -> tuple:
+    """``(J, fx, h, c, bound, sign, floor)``: new float64 arrays a finishing writes, and ``None`` for no
+    guard or no floor as the empty arrays it takes."""
     N, nxu = xu.shape
     nx, nd = nom.shape[1], B_n.shape[1]
-    J, fx, h, c = np.empty((N, nx, nxu)), np.empty((N, nx)), np.empty((N, nd)), np.empty((N, nx))
-    kept = kernel(*head, nom, B_n, _EMPTY1 if bound is None else bound, M, xu, _EMPTY2 if sign is None else sign,
-                  _EMPTY2 if floor is None else floor, J, fx, h, c)
+    return (np.empty((N, nx, nxu)), np.empty((N, nx)), np.empty((N, nd)), np.empty((N, nx)),
+            _EMPTY1 if bound is None else bound, _EMPTY2 if sign is None else sign, _EMPTY2 if floor is None else floor)
+
+
+def _finished(kernel, head, nom, B_n, bound, M, xu, sign, floor):
+    """``(J, fx, h, c, kept)`` of ``kernel(*head, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c)`` (a
+    finishing) in new float64 arrays (:func:`_outputs`)."""
+    J, fx, h, c, bound, sign, floor = _outputs(nom, B_n, bound, xu, sign, floor)
+    kept = kernel(*head, nom, B_n, bound, M, xu, sign, floor, J, fx, h, c)
     return J, fx, h, c, int(kept)
 
 
@@ -221,12 +227,8 @@ def finish_after_args(W0, g, d0, inner0, nom, B_n, bound, M, xu, sign, floor) ->
     hands ``_finish_after_checked`` besides the readout, ``s`` and ``B_n`` (``B_n`` here only for its
     shape), gathered before the measurement (``W0``, ``g``, ``d0``, ``inner0`` as :func:`ahead_products`
     took and gave them)."""
-    N, nxu = xu.shape
-    nx, nd = nom.shape[1], B_n.shape[1]
-    J, fx, h, c = np.empty((N, nx, nxu)), np.empty((N, nx)), np.empty((N, nd)), np.empty((N, nx))
-    args = (W0, g, d0, inner0, nom, _EMPTY1 if bound is None else bound, M, xu, _EMPTY2 if sign is None else sign,
-            _EMPTY2 if floor is None else floor, J, fx, h, c)
-    return J, fx, h, c, args
+    J, fx, h, c, bound, sign, floor = _outputs(nom, B_n, bound, xu, sign, floor)
+    return J, fx, h, c, (W0, g, d0, inner0, nom, bound, M, xu, sign, floor, J, fx, h, c)
 
 
 def finish_after_from(W, s, B_n, args: tuple) -> int:
@@ -323,16 +325,6 @@ def observe_from(x_next, args: tuple) -> int:
     (``W``, ``dy``, ``dd``, ``kappa`` and ``tau`` updated in place): 0 not taken, else 1 plus 2 where the
     weights moved and 4 where they make a hybrid."""
     return int(_observe(x_next, *args))
-
-
-def observe(x_next, nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, tau, s_out=None) -> bool:
-    """Whether ``_observe`` took the transition (``W``, ``dy``, ``dd`` and ``tau`` updated in place;
-    ``W`` ``None`` for no learner, ``dy`` ``None`` for no trust, when ``kappa`` is ``None`` too; ``kappa``,
-    the trust's prior weight, is forgotten in place like ``dy`` and ``dd``; the correction's coefficients
-    ``s (n_d,)`` into ``s_out`` where given)."""
-    old = None if tau is None else tau.copy()
-    return observe_from(x_next, observe_args(nom, pinv, w_phi, g, denom, W, d, dy, dd, kappa, rho, gain, tau,
-                                             s_out, old=old)[0]) > 0
 
 
 def predict(cols, vals, w_in, bias, center, zscale, B_z, a, code, W, bound, A, B, c, B_n, S, x0, s0,

@@ -457,8 +457,8 @@ class CheckedTrust(Trust):
         (``hybrid``: whether ``max(w) - min(w) > spread``, where the caller knows); returns ``w``, or one
         weight for every output, its largest or smallest (:attr:`chosen`)."""
         w = w if w.dtype == self.tau.dtype else w.to(self.tau.dtype)
+        a = None if hybrid is not None else as_array(w).tolist()           # n_d numbers: Python's reductions
         if hybrid is None:
-            a = as_array(w).tolist()                                         # n_d numbers: Python's reductions
             hybrid = max(a) - min(a) > self.spread
         self.window.push(x, u, s, x_next, later=not hybrid)                 # read only for a hybrid's check
         if not hybrid:                                                       # outputs weighed alike
@@ -467,7 +467,7 @@ class CheckedTrust(Trust):
         self._decide(model, w)
         if self.chosen == "rule":
             return w
-        a = as_array(w).tolist()
+        a = as_array(w).tolist() if a is None else a
         return torch.full_like(w, max(a) if self.chosen == "highest" else min(a))
 
     def _decide(self, model, w: torch.Tensor) -> None:
