@@ -53,7 +53,7 @@ from mpc.experiment.pipeline import (
 from mpc.experiment.runs import RunDirError, RunLock, latest_run, write_json
 from mpc.experiment.tblog import EVALUATE_SUFFIX, RunLog, final_metrics
 from mpc.loop import TRUST_OFF
-from mpc.metrics import ABOVE_ORACLE, FAR_ABOVE_ORACLE, ORACLE_LOST
+from mpc.metrics import ABOVE_ORACLE, FAR_ABOVE_ORACLE, ORACLE_LOST, costs_more, same_cost
 from mpc.threads import limited_threads
 
 PROG = "evaluate.py"
@@ -338,6 +338,9 @@ def _above_a_noisy_oracle(fraction: float | None, sc) -> bool:
 def _yardstick_note(metrics: dict) -> str:
     """What the run's recovered fraction is worth where it has no yardstick (else nothing)."""
     J = {n: metrics[n]["cost"] for n in CONTROLLERS}
+    if None not in J.values() and same_cost(J["nominal"], J["oracle"]):
+        return (" (no gap: the nominal controller and the oracle cost the same, to rounding; the compensated "
+                f"controller cost {J['compensated'] / J['nominal']:.3f} times the nominal one)")
     why = missing_yardstick(J["nominal"], J["oracle"])
     if metrics["recovered_fraction"] is None or why is None:
         return ""
@@ -429,7 +432,7 @@ def worse_line(metrics: dict) -> str | None:
     """A warning when the compensated loop cost more than the nominal one (``None`` otherwise, and
     where either diverged): the learned model then made control worse, and a user must hear it."""
     comp, nom = metrics["compensated"].get("cost"), metrics["nominal"].get("cost")
-    if comp is None or nom is None or not comp > nom:
+    if comp is None or nom is None or not costs_more(comp, nom):
         return None
     pct = 100 * (comp - nom) / abs(nom) if nom else None
     more = "" if pct is None else f"{pct:.0f} % " if pct >= 1 else f"{pct:.2g} % "

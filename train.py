@@ -202,7 +202,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
     gains = input_gains(cfg, sc, esn, Ys, trajs)
     # Held-out check (the paper's Fig. 5): fit on the first steps, predict the rest, with the
     # reservoir phase 2 chose (the readout and its penalty see only the first steps).
-    check = build_residual(config_of(cfg, esn), sc, Z)
+    check = build_residual(config_of(cfg, esn), sc, Z, quiet=True)   # the fit above said what did not move
     start = start_inputs(sc, x0s[:1]) if check.start == Start.WARM else None
     fit_readout(cfg, check, Z[:split], Y[:split], starts=start)
     pred = check.predict_sequence(Z, None if start is None else start[0])

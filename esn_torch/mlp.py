@@ -87,10 +87,11 @@ class MLPFeatures(nn.Module):
         least ``1e-6 max(1, |center|)`` (:func:`~esn_torch.validate.set_input_normalisation`)."""
         set_input_normalisation(self, center, scale)
 
-    def set_input_normalisation_from(self, Z: torch.Tensor) -> list[int]:
+    def set_input_normalisation_from(self, Z: torch.Tensor, names=None) -> list[int]:
         """Normalise by the data ``Z (..., n_in)``: its mean and standard deviation, an input that did
-        not move in them held at scale ``max(1, |center|)`` with a warning; returns those inputs."""
-        return set_input_normalisation_from(self, Z)
+        not move in them held at scale ``max(1, |center|)`` with a warning (naming it by ``names``,
+        one per input, where given); returns those inputs."""
+        return set_input_normalisation_from(self, Z, names)
 
     def features(self, z: torch.Tensor) -> torch.Tensor:
         """``[1; h(z~)]``: ``(..., n_in) -> (..., F)``."""

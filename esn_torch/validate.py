@@ -151,11 +151,12 @@ def set_input_normalisation(module, center, scale) -> None:
 
 
 @torch.no_grad()
-def set_input_normalisation_from(module, Z) -> list[int]:
+def set_input_normalisation_from(module, Z, names=None) -> list[int]:
     """Normalise by the data ``Z (..., n_in)``: ``center`` its mean, ``scale`` its standard deviation
     over every row; an input whose deviation is below :func:`scale_floor` (it did not move in the
-    data) gets ``max(1, |center|)`` instead, with a :class:`DataWarning`: the readout learns nothing
-    of it from ``Z``, and online learning only once it moves. Returns those inputs' indices."""
+    data) gets ``max(1, |center|)`` instead, with a :class:`DataWarning` (naming it by ``names``, one
+    per input, where given): the readout learns nothing of it from ``Z``, and online learning only
+    once it moves. Returns those inputs' indices."""
     Z = check_tensor("Z", Z, last=module.input_size)
     flat = Z.reshape(-1, module.input_size)
     if flat.shape[0] < 2:
@@ -164,7 +165,10 @@ def set_input_normalisation_from(module, Z) -> list[int]:
     still = std < scale_floor(center)
     held = torch.nonzero(still).flatten().tolist()
     if held:
-        warnings.warn(f"input{'s' if len(held) > 1 else ''} {', '.join(map(str, held))} did not move in the data "
+        if names is not None and len(names) != module.input_size:
+            raise ShapeError(f"names must name the {module.input_size} inputs, got {len(names)}")
+        which = ", ".join(str(i) if names is None else f"{i} ({names[i]})" for i in held)
+        warnings.warn(f"input{'s' if len(held) > 1 else ''} {which} did not move in the data "
                       f"(std {', '.join(f'{float(std[i]):.2g}' for i in held)}): scale held at max(1, |center|); "
                       f"the readout learns nothing of {'them' if len(held) > 1 else 'it'} from these data",
                       DataWarning, stacklevel=3)

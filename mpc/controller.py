@@ -10,6 +10,21 @@ Each call ``u = controller(x)``:
    moves less than ``sqp_tol``, or less than ``sqp_rel_tol`` of each input's range),
 4. returns the first input of the plan.
 
+**The iterations' line search** (``line_search=True``, the default): the QP's plan is the
+minimiser of the problem on the model's linearisation, which a far-moving plan can leave; a
+full step can then cost more on the model than the plan it came from (a magnetic levitation's
+oracle lost the ball that way, its 30 iterations taking every step). So every iteration after
+the first whose step does not contract (it moves the plan further, relative to each input's
+range, than the iteration before moved it: a Newton-type iteration that converges contracts), by
+more than :data:`LINE_SEARCH_MOVE` of the range, is
+judged by the problem's cost (:func:`mpc.qp.cost.plan_cost`) along the model's own rollout
+from the measured state: the step is taken whole where it does not raise that cost, else
+halved up to :data:`LINE_SEARCH_HALVINGS` times, and where no part of it lowers the cost the
+iterations stop at the plan before it. The rollout is sequential (``N`` calls of the model), so
+only such steps pay for it. A step taken whole gives the plan it gave without
+the search (the iterations of a step whose plans keep lowering the cost are unchanged; a whole
+step within :data:`LINE_SEARCH_RTOL` of the cost, rounding, is taken too).
+
 **Preparing ahead** (``prepare_ahead=True``, the real-time iteration's split
 into a preparation and a feedback phase): between two measurements,
 :meth:`MPCController.prepare` does what of the *next* step does not need its
@@ -72,6 +87,7 @@ from .arrays import as_array
 from .errors import ConfigError, NonFiniteError, ShapeError, SolverFailure
 from .models import DynamicsModel, Linearization, LinearModel
 from .qp import QP, MPCSettings, make_qp, terminal_weight
+from .qp.cost import plan_cost
 from .qp.kernels import plan_change
 from .qp.protocol import check_input_trajectory, plan_bounds
 from .qp.settings import Weights
@@ -80,6 +96,18 @@ log = logging.getLogger(__name__)
 
 #: Warnings a controller logs per run (from :meth:`MPCController.reset`); later events go to DEBUG.
 WARNINGS_PER_RUN = 5
+
+#: Halvings of an SQP iteration's step that the line search tries after the whole step (1/2, 1/4,
+#: 1/8 of it) before it stops the iterations: each costs one rollout of the model.
+LINE_SEARCH_HALVINGS = 3
+
+#: Steps that move the plan by less than this share of each input's range are taken whole: they
+#: cannot throw the plan far, and near a converged plan the steps stop contracting at rounding's scale.
+LINE_SEARCH_MOVE = 0.01
+
+#: A whole step is taken where it raises the cost by no more than this fraction of it: near a
+#: converged plan the steps move the cost by rounding alone, which must not stop the iterations.
+LINE_SEARCH_RTOL = 1e-9
 
 
 def stage_arrays(lin: Linearization) -> tuple:
@@ -165,6 +193,9 @@ class MPCController:
             as the measurement will update it (see above); needs a model whose preparation takes
             ``ahead`` (:class:`~mpc.models.CompensatedModel`), not with ``learn_after_input`` or
             ``jacobians_ahead``.
+        line_search: judge every SQP iteration after the first by the problem's cost along the
+            model's rollout, halving a step that raises it (see the module docstring); ``False``
+            takes every step whole.
         name: what the controller's log messages call it (default: its model's class name).
         input_reference: ``(n_u,)`` or ``(T, n_u)`` trajectory of the inputs ``R`` charges against (row
             ``k + j`` for the plan's stage ``j`` at step ``k``; past its last row the last row is held),
@@ -181,7 +212,7 @@ class MPCController:
                  sqp_tol: float = 0.0, sqp_rel_tol: float = 0.0, terminal_model: LinearModel | None = None,
                  qp: QP | None = None, fallback=None, prepare_ahead: bool = False, dither=None,
                  learn_after_input: bool = False, jacobians_ahead: bool = False, fold_ahead: bool = False,
-                 name: str | None = None, input_reference=None) -> None:
+                 name: str | None = None, input_reference=None, line_search: bool = True) -> None:
         if isinstance(sqp_iters, bool) or not isinstance(sqp_iters, int) or sqp_iters < 1:
             raise ConfigError(f"sqp_iters must be an int >= 1, got {sqp_iters!r}", field="sqp_iters")
         for what, tol in (("sqp_tol", sqp_tol), ("sqp_rel_tol", sqp_rel_tol)):
@@ -203,6 +234,9 @@ class MPCController:
         self.name = type(model).__name__ if name is None else str(name)
         self.sqp_iters = 1 if isinstance(model, LinearModel) else sqp_iters
         self.sqp_rel_tol = float(sqp_rel_tol)
+        if not isinstance(line_search, bool):
+            raise ConfigError(f"line_search must be a bool, got {line_search!r}", field="line_search")
+        self.line_search = line_search
         self.fallback = fallback
         self.dither = dither
         if not isinstance(prepare_ahead, bool):
@@ -560,14 +594,49 @@ class MPCController:
             u = as_array(torch.from_numpy(u).to(dtype)).copy()
         return u, dtype
 
-    def _settled(self, U_new: np.ndarray, U: np.ndarray | None) -> bool:
-        """Whether the plan ``U_new (N, n_u)`` moved less than a tolerance from ``U`` (the previous
-        iteration's plan; ``None``: this step's first iteration, whose points were the previous plan
-        shifted). One compiled call (:func:`mpc.qp.kernels.plan_change`): it runs between the solve and
-        the input on every step that may iterate."""
+    def _moved(self, U_new: np.ndarray, U: np.ndarray | None) -> tuple[float, float]:
+        """How far the plan ``U_new (N, n_u)`` moved from ``U`` (the previous iteration's plan; ``None``:
+        this step's first iteration, whose points were the previous plan shifted): ``max |U_new - U|``
+        and the same in units of each input's range. One compiled call
+        (:func:`mpc.qp.kernels.plan_change`): it runs between the solve and the input on every step
+        that may iterate."""
         shifted = U is None                                                 # the shifted plan, unbuilt
-        big, rel = plan_change(U_new, self.plan.numpy() if shifted else U, shifted, self.input_range)
+        return plan_change(U_new, self.plan.numpy() if shifted else U, shifted, self.input_range)
+
+    def _settled(self, moved: tuple[float, float]) -> bool:
+        """Whether a plan that moved by ``moved`` (:meth:`_moved`) moved less than a tolerance."""
+        big, rel = moved
         return (self.sqp_tol > 0 and big < self.sqp_tol) or (self.sqp_rel_tol > 0 and rel < self.sqp_rel_tol)
+
+    def _rollout_cost(self, x: torch.Tensor, U: np.ndarray) -> tuple[float, np.ndarray]:
+        """The problem's cost (:func:`~mpc.qp.cost.plan_cost`) of the plan ``U (N, n_u)`` along the
+        model's rollout from ``x``, and the rollout's states ``(N+1, n_x)``."""
+        with torch.no_grad():
+            X, _ = self.model.rollout(x, torch.from_numpy(U).to(x.dtype))
+        X = np.asarray(as_array(X), dtype=np.float64)
+        u_ref = self.input_reference_at(np.arange(self.k, self.k + self.N))
+        s = self.settings
+        return plan_cost(self.qp.weights, X, U, self._ref_window(), u_ref, self.u_last, s.slack_l1, s.slack_l2), X
+
+    def _searched(self, x: torch.Tensor, U: np.ndarray, U_new: np.ndarray, X_new: np.ndarray,
+                  cost: float | None) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """The line search of the module docstring from the plan ``U`` (its cost ``cost``, or ``None``:
+        not judged yet) toward the QP's ``U_new, X_new``: the step's plan, the states to linearise at
+        next (the QP's for a whole step, the rollout's for a part) and its cost; ``None`` where no
+        part of the step lowers the cost."""
+        if cost is None:
+            cost = self._rollout_cost(x, U)[0]
+        new = self._rollout_cost(x, U_new)[0]
+        if new <= cost + LINE_SEARCH_RTOL * abs(cost):
+            return U_new, X_new, new
+        dU, alpha = U_new - U, 1.0
+        for _ in range(LINE_SEARCH_HALVINGS):
+            alpha /= 2
+            U_a = U + alpha * dU                                            # between two plans within the bounds
+            new, X_a = self._rollout_cost(x, U_a)
+            if new < cost:
+                return U_a, X_a, new
+        return None
 
     def _plan(self, x: torch.Tensor, prepared: Prepared | None) -> tuple[np.ndarray | torch.Tensor, int]:
         """The input of this step (the plan's as a fresh array, a fallback's as a tensor) and the SQP
@@ -577,6 +646,8 @@ class MPCController:
             self.stats.nonfinite_measurements += 1
             return self._fall_back(x, "non-finite measurement"), 0
         U = X = None
+        cost = None                                                         # U's along the rollout, once judged
+        last_move = math.inf                                                # the last iteration's, relative
         iters = 0
         for iters in range(1, self.sqp_iters + 1):
             try:
@@ -600,8 +671,17 @@ class MPCController:
                     return self._fall_back(x, str(err)), iters
                 self._warn("%s, step %d: %s in SQP iteration %d; keeping iteration %d", self.name, self.k, err, iters, iters - 1)
                 break
-            done = iters == self.sqp_iters or (
-                (self.sqp_tol > 0 or self.sqp_rel_tol > 0) and self._settled(U_new, U))
+            moved = self._moved(U_new, U) if self.sqp_iters > 1 else None
+            if iters > 1 and self.line_search and moved[1] > max(last_move, LINE_SEARCH_MOVE):   # does not contract
+                step = self._searched(x, U, U_new, X_new, cost)
+                if step is None:                                            # no part of the step lowers the cost
+                    break
+                if step[0] is not U_new:                                    # a part of it
+                    moved = self._moved(step[0], U)
+                U_new, X_new, cost = step
+            if moved is not None:
+                last_move = moved[1]
+            done = iters == self.sqp_iters or ((self.sqp_tol > 0 or self.sqp_rel_tol > 0) and self._settled(moved))
             U, X = U_new, X_new
             if done:
                 break

@@ -17,6 +17,11 @@ import numpy as np
 #: closing: the recovered fraction is then mostly noise, and a warning says so.
 MIN_RELATIVE_GAP = 0.01
 
+#: Two costs within this fraction of each other are the same cost: the sum of a run's stage costs
+#: in float64, which the same inputs reached through other rounding (a loop whose controllers all
+#: hold an input at its bound) give to about 1e-12 apart. Neither "worse" nor a gap is read into less.
+COST_RTOL = 1e-9
+
 #: A loop "leaves the state bounds more" than another when some state's largest violation exceeds
 #: the other loop's violation of that state by more than this share of it, and by more than
 #: :data:`VIOLATION_FLOOR` of that state's scale: each state is compared in its own units.
@@ -60,6 +65,16 @@ def missing_yardstick(nominal: float | None, oracle: float | None) -> str | None
     return "close" if abs(nominal - oracle) <= MIN_RELATIVE_GAP * abs(oracle) else "lost"
 
 
+def costs_more(a: float, b: float) -> bool:
+    """Whether the cost ``a`` is more than ``b`` by more than :data:`COST_RTOL` of the larger (rounding)."""
+    return a - b > COST_RTOL * max(abs(a), abs(b))
+
+
+def same_cost(a: float, b: float) -> bool:
+    """Whether the costs ``a`` and ``b`` are the same to :data:`COST_RTOL` (both finite)."""
+    return bool(np.isfinite(a) and np.isfinite(b)) and abs(a - b) <= COST_RTOL * max(abs(a), abs(b))
+
+
 def _cost(v) -> float:
     return float(v.cost if hasattr(v, "cost") else v)
 
@@ -68,7 +83,8 @@ def recovered_fraction(nominal, compensated, oracle, *, warn: bool = True) -> fl
     """``(J_nom - J_comp) / (J_nom - J_oracle)`` of three closed loops: their
     :class:`~mpc.Trajectory` s, or their costs.
 
-    ``None`` where a loop diverged (an infinite cost), where there is no gap, and where the oracle
+    ``None`` where a loop diverged (an infinite cost), where there is no gap (the two costs the same
+    to :data:`COST_RTOL`, rounding), and where the oracle
     costs more than the nominal controller (its sign would make a loop worse than the nominal
     one look like a gain). With ``warn``, a :class:`ResultWarning` says why a fraction is ``None``
     or means little: the oracle lost, or the nominal controller is within
@@ -79,7 +95,7 @@ def recovered_fraction(nominal, compensated, oracle, *, warn: bool = True) -> fl
     why = missing_yardstick(J_nom, J_orc)
     if why == "close" and J_orc > J_nom:                                  # lost, by however little
         why = "lost"
-    if why == "missing" or not np.isfinite(J_comp) or J_nom == J_orc:
+    if why == "missing" or not np.isfinite(J_comp) or same_cost(J_nom, J_orc):
         if warn and why != "missing" and np.isfinite(J_comp):
             warnings.warn("the nominal controller and the oracle cost the same: there is no gap to close",
                           ResultWarning, stacklevel=2)

@@ -179,7 +179,7 @@ def test_a_scenario_takes_its_matrices_in_any_float_form_and_checks_its_weights_
         replace(sc, settings=replace(sc.settings, Q=np.eye(3)))
     with pytest.raises(ConfigError, match=r"^u_min 5.0 exceeds u_max -5.0$"):           # by the settings themselves
         replace(sc.settings, u_min=5.0, u_max=-5.0)
-    with pytest.raises(ConfigError, match=r"^R and u_min disagree on the number of inputs \(R 1, as by default, "
+    with pytest.raises(ConfigError, match=r"^R and u_min disagree on the number of inputs \(R 1 \(the default value\), "
                                           r"u_min 2\)$"):                                   # by the settings too
         replace(sc.settings, u_min=[1.0, 2.0])
     with pytest.raises(ConfigError, match=r"Q and x_max disagree on the number of states \(Q 3, x_max 2\)"):

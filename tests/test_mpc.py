@@ -440,6 +440,9 @@ def test_recovered_fraction_by_hand_and_its_warnings():
         assert recovered_fraction(100.0, 90.0, 100.0) is None
     with pytest.warns(ResultWarning, match=r"the oracle .* costs more"):    # by less than 1 %: still no yardstick
         assert recovered_fraction(100.0, 110.0, 100.5) is None
+    J = 67071.37                                                         # three loops held at one bound, whose
+    with pytest.warns(ResultWarning, match="no gap to close"):           # costs differ by rounding alone
+        assert recovered_fraction(J, J * (1 + 2e-14), J * (1 + 3e-14)) is None
     x = np.array([[0.0, 0.0], [1.0, 2.0], [2.0, 4.0]])
     loop = lambda cost, viol: SimpleNamespace(cost=cost, x=x, bound_violation_by_state=np.array(viol))
     with pytest.warns(ResultWarning, match=r"recovered 1.500, more than the oracle, and left the state bounds farther "

@@ -47,6 +47,9 @@ def test_summarise_against_hand_computed_means_and_counts():
     assert summarise(far)["far_above_oracle"] == [1]
     worse = [dict(r, compensated=25.0) if r.get("state") == 1 and r.get("seed") == 2 else r for r in results]
     assert summarise(worse)["worse_than_nominal"] == 1                  # 25 against the nominal 20
+    tie = [dict(r, compensated=20.0 * (1 + 3e-14)) if r.get("state") == 1 and r.get("seed") == 2 else r
+           for r in results]
+    assert summarise(tie)["worse_than_nominal"] == 0                    # rounding's difference is no "worse"
     lost = [dict(r, oracle=30.0) if r.get("state") == 1 else r for r in worse]   # an oracle worse than nominal:
     with pytest.warns(ResultWarning):                                   # the fractions' signs flip, the count
         assert summarise(lost)["worse_than_nominal"] == 1               # by the costs does not

@@ -665,6 +665,8 @@ def test_a_run_the_learned_model_made_worse_says_so():
     assert line.startswith("warning: the compensated controller cost 123.46, 23 % more than the nominal") and \
         "100.00" in line
     assert "0.001 % more than" in evaluate.worse_line(m(100.001, 100.0))      # the size, so a hair reads as one
+    tie = 67071.37 * (1 + 3e-14)                                     # the same inputs, other rounding: no "worse"
+    assert evaluate.worse_line(m(tie, 67071.37)) is None
 
 
 def test_the_trust_line_counts_the_steps_a_check_replaced_a_hybrid():
@@ -796,6 +798,9 @@ def test_a_runs_recovered_fraction_without_a_yardstick_says_so_with_the_cost_rat
     assert "no yardstick: the nominal controller costs less than the oracle" in lost and "0.288 times" in lost
     assert "is within 1 % of the oracle" in evaluate._yardstick_note(run(100.5, 102.0, 100.0))
     assert evaluate._yardstick_note(run(120.0, 110.0, 100.0)) == ""          # a gap of 20 %: nothing to add
+    J = 67071.37                                                             # held at a bound: rounding's tie
+    assert "no gap: the nominal controller and the oracle cost the same" in \
+        evaluate._yardstick_note(run(J, J * (1 + 2e-14), J * (1 - 1e-14)) | {"recovered_fraction": None})
 
 
 def test_a_monte_carlo_worker_warns_in_one_line_and_ends_quietly_on_ctrl_c():

@@ -230,6 +230,10 @@ class ControlConfig:
                              "than this (with --sqp-iters > 1; 0 = no such test)")
     sqp_rel_tol: float = _f(0.05, "as --sqp-tol, in units of each input's range (u_max - u_min): stop iterating "
                                   "once the planned inputs move less than this fraction of it (0 = no such test)")
+    sqp_line_search: bool = _f(False, "the compensated MPC judges a step's further SQP iterations by the problem's "
+                                      "cost along its model's rollout, halving a step that raises it "
+                                      "(mpc.MPCController's line_search); off by default: judged by the learned "
+                                      "model, it took cstr's unseen starts from 0.790 to 0.772 (docs/benchmarks.md)")
     online: bool = _f(True, "update the readout online (RLS) in the compensated closed loop (under measurement "
                             "noise see --online-data)")
     online_data: OnlineData | None = _f(None, "what the online RLS learns from: 'measured' (each transition as "
@@ -274,6 +278,9 @@ class ControlConfig:
                                               "('none' = as learned)", type=float)
     oracle_sqp_iters: int = _f(30, "most SQP iterations per step of the oracle")
     oracle_sqp_tol: float = _f(1e-6, "the oracle iterates until its plan moves less than this")
+    oracle_line_search: bool = _f(True, "the oracle judges its SQP iterations by the problem's cost along the true "
+                                        "plant's rollout, halving a step that raises it and stopping where no part "
+                                        "lowers it (without it, full steps cycled on pendulum, drift and drift_track)")
 
     def __post_init__(self) -> None:
         _optional("horizon", self.horizon, lambda n, v: check_int(n, v, 1))
@@ -289,6 +296,7 @@ class ControlConfig:
         check_int("sqp_iters", self.sqp_iters, 1)
         check_positive("sqp_tol", self.sqp_tol, allow_zero=True)
         check_positive("sqp_rel_tol", self.sqp_rel_tol, allow_zero=True)
+        _bool("sqp_line_search", self.sqp_line_search)
         _bool("online", self.online)
         _optional("online_data", self.online_data, OnlineData.parse)
         if self.online_data == OnlineData.SMOOTHED and not self.online:
@@ -310,6 +318,7 @@ class ControlConfig:
                               f"{self.trust!r}", field="trust_leverage")
         check_int("oracle_sqp_iters", self.oracle_sqp_iters, 1)
         check_positive("oracle_sqp_tol", self.oracle_sqp_tol, allow_zero=True)
+        _bool("oracle_line_search", self.oracle_line_search)
         if self.prepare_ahead is True and not SHOOTINGS[self.shooting].preparable:
             raise ConfigError("prepare_ahead needs shooting 'multiple': a single-shooting rollout of the compensated "
                               "model depends on the readout, which the update after each measurement changes",

@@ -36,7 +36,7 @@ from esn_torch import DataWarning
 from esn_torch.validate import Mode
 
 from ..loop import run_closed_loop, trust_summary, violation_scale, violation_summary
-from ..metrics import FAR_ABOVE_ORACLE, MORE_VIOLATION, ORACLE_LOST, VIOLATION_FLOOR, farther_out  # noqa: F401 - evaluate.py names them here
+from ..metrics import FAR_ABOVE_ORACLE, MORE_VIOLATION, ORACLE_LOST, VIOLATION_FLOOR, costs_more, farther_out  # noqa: F401 - evaluate.py names them here
 from ..qp.settings import state_box
 from .config import ExperimentConfig
 from .pipeline import (
@@ -293,7 +293,7 @@ def summarise(results: list[dict]) -> dict:
         rf = [v for v in rf if v is not None] if why != "lost" else []     # a lost oracle flips its sign
         ok = [c for c in comp if c is not None]
         if base[i]["nominal"] is not None:                                # by the costs: a fraction's sign
-            worse += sum(c > base[i]["nominal"] for c in ok)
+            worse += sum(costs_more(c, base[i]["nominal"]) for c in ok)
         if why is None:
             all_rf += rf
             closed += sum(base[i]["nominal"] - c for c in ok)

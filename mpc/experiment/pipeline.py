@@ -30,7 +30,7 @@ from esn_torch.validate import check_int
 from ..controller import MPCController
 from ..errors import ConfigError
 from ..loop import OK, Trajectory, reference_rows, run_closed_loop
-from ..metrics import MIN_RELATIVE_GAP, ResultWarning, missing_yardstick  # noqa: F401 - the harness names them here too
+from ..metrics import MIN_RELATIVE_GAP, ResultWarning, costs_more, missing_yardstick, same_cost  # noqa: F401 - the harness names them here too
 from ..models import ClosedFormJacobians, CompensatedModel, ResidualModel
 from ..models.trust import make_trust
 from ..smoothing import record_windows, smooth_measurements
@@ -413,7 +413,7 @@ def build_residual(cfg: ExperimentConfig, sc: Scenario, Z, *, quiet: bool = Fals
     with warnings.catch_warnings():
         if quiet:                                                      # said when the run was trained
             warnings.simplefilter("ignore", DataWarning)
-        learner.set_input_normalisation_from(Z)
+        learner.set_input_normalisation_from(Z, names=sc.z_names)
     return learner
 
 
@@ -787,6 +787,7 @@ def make_baselines(cfg: ExperimentConfig, sc: Scenario) -> Baselines:
         oracle=MPCController(sc.plant, sc.settings, sc.reference, terminal_model=sc.nominal,
                              input_reference=sc.input_reference,
                              sqp_iters=c.oracle_sqp_iters, sqp_tol=c.oracle_sqp_tol, prepare_ahead=c.prepares,
+                             line_search=c.oracle_line_search,
                              name="oracle"),
     )
 
@@ -829,7 +830,7 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
             model.learn_from_smoothed(windows, input_response(sc), sensor_noise(sc), cfg.fitting.denoise_gain_prior)
     return MPCController(model, sc.settings, sc.reference, sqp_iters=c.sqp_iters, sqp_tol=c.sqp_tol,
                          input_reference=sc.input_reference,
-                         sqp_rel_tol=c.sqp_rel_tol, terminal_model=sc.nominal,
+                         sqp_rel_tol=c.sqp_rel_tol, terminal_model=sc.nominal, line_search=c.sqp_line_search,
                          fallback=nominal_controller(sc, name="compensated's fallback"), prepare_ahead=c.prepares,
                          learn_after_input=c.learn_after_input, jacobians_ahead=c.jacobians_ahead,
                          fold_ahead=c.folds_ahead and cfg.fitting.residual == Residual.ESN, name="compensated")
@@ -837,13 +838,13 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
 
 def recovered_fraction(nominal: float, compensated: float, oracle: float) -> float | None:
     """``(J_nom - J_comp) / (J_nom - J_oracle)`` as it is: 1 = the whole gap closed, 0 = none; ``None``
-    when a loop diverged (an infinite cost) or there is no gap. The yardstick is judged apart
+    when a loop diverged (an infinite cost) or there is no gap (the two baselines' costs the same to
+    :data:`~mpc.metrics.COST_RTOL`, rounding). The yardstick is judged apart
     (:func:`~mpc.metrics.missing_yardstick`), over a test set's starts; :func:`mpc.recovered_fraction`
     is the one that warns of it."""
-    if not all(np.isfinite([nominal, compensated, oracle])):
+    if not all(np.isfinite([nominal, compensated, oracle])) or same_cost(nominal, oracle):
         return None
-    gap = nominal - oracle
-    return None if gap == 0 else (nominal - compensated) / gap
+    return (nominal - compensated) / (nominal - oracle)
 
 
 def _why_the_oracle_lost(ctrl) -> str:
@@ -946,7 +947,7 @@ def evaluate(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | 
             progress.update(1)
     warn_if_no_gap(out["nominal"].cost, out["oracle"].cost, f"scenario {sc.name}: ", b.oracle)
     nom, comp = out["nominal"], out["compensated"]
-    if not (nom.diverged or comp.diverged) and comp.cost > nom.cost:
+    if not (nom.diverged or comp.diverged) and costs_more(comp.cost, nom.cost):
         warnings.warn(f"scenario {sc.name}: the compensated controller cost {comp.cost:.2f}, more than the nominal "
                       f"controller's {nom.cost:.2f}: the learned model made control worse on this run",
                       WorseThanNominal, stacklevel=2)

@@ -237,6 +237,17 @@ class Scenario:
             object.__setattr__(self, "_checked", True)
             raise
 
+    @property
+    def z_names(self) -> tuple[str, ...]:
+        """A name for each of the network's inputs ``z = B_z [x; u]``: a row of ``B_z`` that picks one
+        state or input is named by it (``"2 u"`` where it scales it by 2), any other row ``z<i>``."""
+        names = self.state_names + self.input_names
+        out = []
+        for i, row in enumerate(self.B_z.tolist()):
+            nz = [j for j, v in enumerate(row) if v != 0]
+            out.append(f"z{i}" if len(nz) != 1 else names[nz[0]] if row[nz[0]] == 1 else f"{row[nz[0]]:g} {names[nz[0]]}")
+        return tuple(out)
+
     def starts_outside_bounds(self) -> list[str]:
         """Each start (``x0``, ``train_x0[i]``, ``test_x0[i]``) outside the MPC's state bounds, with the
         states it leaves them on: ``["x0: r = 0.8 > x_max 0.5", ...]`` (empty where none is, or without

@@ -127,7 +127,7 @@ class MPCSettings:
             if len(set(sizes.values())) > 1:
                 defaults = {f.name: f.default_factory() for f in fields(self) if f.default_factory is not MISSING}
                 given = lambda n: n not in defaults or not np.array_equal(np.asarray(getattr(self, n)), defaults[n])
-                what = ", ".join(f"{n} {sizes[n]}" + ("" if given(n) else ", as by default") for n in sizes)
+                what = ", ".join(f"{n} {sizes[n]}" + ("" if given(n) else " (the default value)") for n in sizes)
                 names = list(sizes)
                 raise ConfigError(f"{', '.join(names[:-1])} and {names[-1]} disagree on the number of "
                                   f"{'inputs' if group[0] == 'R' else 'states'} ({what})", field=next(iter(sizes)))
