@@ -732,6 +732,10 @@ def test_an_input_that_did_not_move_is_held_not_blown_up():
     with pytest.warns(DataWarning, match="input 2 did not move"):
         held = esn.set_input_normalisation_from(z)
     assert held == [2]
+    with pytest.warns(DataWarning, match=r"input 2 \(vent opening\) did not move"):   # by the names given
+        esn.set_input_normalisation_from(z, names=["T_a", "T_m", "vent opening"])
+    with pytest.raises(ShapeError, match="names must name the 3 inputs, got 2"):
+        esn.set_input_normalisation_from(z, names=["T_a", "T_m"])
     torch.testing.assert_close(esn.z_scale, torch.cat([z[:, :2].std(0), torch.tensor([3.7], dtype=f64)]))
     torch.testing.assert_close(esn.z_center, z.mean(0))
     esn.fit(z, y)

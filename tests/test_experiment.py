@@ -994,3 +994,10 @@ def test_the_test_set_figure_goes_symmetric_log_where_one_start_is_far_below_zer
     assert calm.axes[0].get_yscale() == "linear"
     wild = plotting.test_set({"states": [state(0.9), state(-786.0)], "recovered_fraction_mean": None})
     assert wild.axes[0].get_yscale() == "symlog" and "symmetric log" in wild.axes[0].get_ylabel()
+
+
+def test_the_networks_inputs_are_named_by_the_states_and_inputs_that_b_z_picks():
+    sc = get_scenario("cstr")
+    assert sc.z_names == ("concentration C_A", "temperature T", "coolant T_c")
+    mixed = replace(sc, B_z=torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.5, 0.5], [0.0, 0.0, 2.0]], dtype=torch.float64))
+    assert mixed.z_names == ("concentration C_A", "z1", "2 coolant T_c")
