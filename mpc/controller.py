@@ -679,6 +679,8 @@ class MPCController:
                 if step[0] is not U_new:                                    # a part of it
                     moved = self._moved(step[0], U)
                 U_new, X_new, cost = step
+            else:
+                cost = None                                                 # the new plan's, not judged
             if moved is not None:
                 last_move = moved[1]
             done = iters == self.sqp_iters or ((self.sqp_tol > 0 or self.sqp_rel_tol > 0) and self._settled(moved))
