@@ -21,7 +21,8 @@ judged by the problem's cost (:func:`mpc.qp.cost.plan_cost`) along the model's o
 from the measured state: the step is taken whole where it does not raise that cost, else
 halved up to :data:`LINE_SEARCH_HALVINGS` times, and where no part of it lowers the cost the
 iterations stop at the plan before it. The rollout is sequential (``N`` calls of the model), so
-only such steps pay for it. A step taken whole gives the plan it gave without
+only such steps pay for it, and they pay once: the whole step and its halvings are rolled out
+together (a memoryless model's stages batched over them). A step taken whole gives the plan it gave without
 the search (the iterations of a step whose plans keep lowering the cost are unchanged; a whole
 step within :data:`LINE_SEARCH_RTOL` of the cost, rounding, is taken too).
 
@@ -608,32 +609,41 @@ class MPCController:
         big, rel = moved
         return (self.sqp_tol > 0 and big < self.sqp_tol) or (self.sqp_rel_tol > 0 and rel < self.sqp_rel_tol)
 
-    def _rollout_cost(self, x: torch.Tensor, U: np.ndarray) -> tuple[float, np.ndarray]:
-        """The problem's cost (:func:`~mpc.qp.cost.plan_cost`) of the plan ``U (N, n_u)`` along the
-        model's rollout from ``x``, and the rollout's states ``(N+1, n_x)``."""
+    def _rollout_costs(self, x: torch.Tensor, plans: np.ndarray) -> tuple[list[float], np.ndarray]:
+        """The problem's cost (:func:`~mpc.qp.cost.plan_cost`) of each plan of ``plans (P, N, n_u)``
+        along the model's rollout from ``x``, and the rollouts' states ``(P, N+1, n_x)``. A model
+        that rolls out by :meth:`DynamicsModel.rollout` (a memoryless plant) is rolled out once
+        for all of them, its stages batched over the plans; another, plan by plan."""
+        Ut = torch.from_numpy(plans).to(x.dtype)
         with torch.no_grad():
-            X, _ = self.model.rollout(x, torch.from_numpy(U).to(x.dtype))
+            if type(self.model).rollout is DynamicsModel.rollout:
+                xs = [x.expand(len(plans), -1)]
+                for k in range(Ut.shape[1]):
+                    xs.append(self.model.stage(xs[-1], Ut[:, k], None))
+                X = torch.stack(xs, dim=1)
+            else:
+                X = torch.stack([self.model.rollout(x, U)[0] for U in Ut])
         X = np.asarray(as_array(X), dtype=np.float64)
         u_ref = self.input_reference_at(np.arange(self.k, self.k + self.N))
-        s = self.settings
-        return plan_cost(self.qp.weights, X, U, self._ref_window(), u_ref, self.u_last, s.slack_l1, s.slack_l2), X
+        r, s, w = self._ref_window(), self.settings, self.qp.weights
+        return [plan_cost(w, Xp, Up, r, u_ref, self.u_last, s.slack_l1, s.slack_l2) for Xp, Up in zip(X, plans)], X
 
     def _searched(self, x: torch.Tensor, U: np.ndarray, U_new: np.ndarray, X_new: np.ndarray,
                   cost: float | None) -> tuple[np.ndarray, np.ndarray, float] | None:
         """The line search of the module docstring from the plan ``U`` (its cost ``cost``, or ``None``:
         not judged yet) toward the QP's ``U_new, X_new``: the step's plan, the states to linearise at
         next (the QP's for a whole step, the rollout's for a part) and its cost; ``None`` where no
-        part of the step lowers the cost."""
+        part of the step lowers the cost. Every candidate (``U`` where not judged yet, the
+        whole step and its halvings) is rolled out in one call."""
+        dU = U_new - U
+        parts = [U + dU / 2 ** (h + 1) for h in range(LINE_SEARCH_HALVINGS)]   # between two plans within the bounds
+        plans = ([U] if cost is None else []) + [U_new] + parts
+        costs, X = self._rollout_costs(x, np.stack(plans))
         if cost is None:
-            cost = self._rollout_cost(x, U)[0]
-        new = self._rollout_cost(x, U_new)[0]
-        if new <= cost + LINE_SEARCH_RTOL * abs(cost):
-            return U_new, X_new, new
-        dU, alpha = U_new - U, 1.0
-        for _ in range(LINE_SEARCH_HALVINGS):
-            alpha /= 2
-            U_a = U + alpha * dU                                            # between two plans within the bounds
-            new, X_a = self._rollout_cost(x, U_a)
+            cost, costs, X = costs[0], costs[1:], X[1:]
+        if costs[0] <= cost + LINE_SEARCH_RTOL * abs(cost):
+            return U_new, X_new, costs[0]
+        for new, U_a, X_a in zip(costs[1:], parts, X[1:]):
             if new < cost:
                 return U_a, X_a, new
         return None

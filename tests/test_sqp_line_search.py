@@ -57,7 +57,7 @@ def _plan_costs(line_search: bool) -> tuple[list[float], MPCController]:
 
     def recorded(x0, lin):
         U, X = solve(x0, lin)
-        costs.append(ctrl._rollout_cost(x, U)[0])
+        costs.append(ctrl._rollout_costs(x, U[None])[0][0])
         return U, X
 
     ctrl._solve_qp = recorded
@@ -69,7 +69,7 @@ def test_the_line_search_keeps_the_cost_from_rising_where_full_steps_raise_it():
     full, _ = _plan_costs(False)
     assert max(full[1:]) > full[0] * 1.5, "full steps must raise the cost for the test to mean anything"
     searched, ctrl = _plan_costs(True)
-    kept = ctrl._rollout_cost(torch.zeros(1, dtype=f64), ctrl.plan.numpy())[0]
+    kept = ctrl._rollout_costs(torch.zeros(1, dtype=f64), ctrl.plan.numpy()[None])[0][0]
     assert kept <= searched[0] and kept < min(full[1:])
 
 
@@ -93,3 +93,35 @@ def test_a_step_that_lowers_the_cost_gives_the_same_plan_with_or_without_the_sea
     assert np.array_equal(plans[0][0], plans[1][0]) and plans[0][1] == plans[1][1] == [5, 5, 5]
     with pytest.raises(ConfigError, match="line_search must be a bool"):
         MPCController(Stiff(), settings, np.zeros(2), line_search="yes")
+
+
+def test_plans_rolled_out_together_cost_what_each_costs_alone():
+    """The line search's batched rollout (a memoryless model's stages over every candidate at once)
+    gives each plan the states and the cost of its own rollout, and a model that rolls out by a
+    method of its own is rolled out plan by plan, to the same figures."""
+    class OwnRollout(SineInput):
+        def rollout(self, x0, U):
+            return DynamicsModel.rollout(self, x0, U)
+
+    settings = MPCSettings(horizon=4, Q=np.array([[1.0]]), R=np.array([[0.1]]), u_min=-3.0, u_max=3.0,
+                           x_min=[-1.0], x_max=[2.5], R_delta=np.array([[0.2]]))
+    x = torch.tensor([0.3], dtype=f64)
+    plans = np.random.default_rng(0).uniform(-3.0, 3.0, (5, 4, 1))
+    figures = []
+    for model in (SineInput(), OwnRollout()):
+        ctrl = MPCController(model, settings, np.array([2.0]), line_search=True,
+                             terminal_model=LinearModel(torch.eye(1, dtype=f64), torch.eye(1, dtype=f64)))
+        costs, X = ctrl._rollout_costs(x, plans)
+        assert ((X > 2.5) | (X < -1.0)).any(), "some rollout must leave the bounds for the slack to count"
+        figures.append((costs, X))
+        for U, c, Xp in zip(plans, costs, X):
+            alone = [x]
+            for u in torch.from_numpy(U):
+                alone.append(model.stage(alone[-1], u))
+            alone = torch.stack(alone).numpy()
+            assert np.allclose(Xp, alone, rtol=1e-14, atol=1e-14)
+            u_ref = np.zeros((4, 1))
+            r = np.full((5, 1), 2.0)
+            assert c == pytest.approx(plan_cost(ctrl.qp.weights, alone, U, r, u_ref, ctrl.u_last,
+                                                settings.slack_l1, settings.slack_l2), rel=1e-12)
+    assert np.allclose(figures[0][1], figures[1][1], rtol=1e-14) and np.allclose(figures[0][0], figures[1][0], rtol=1e-12)
