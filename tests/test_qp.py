@@ -296,8 +296,8 @@ def test_bad_mpc_settings_raise():
         MPCSettings(u_min=3.0, u_max=1.0)                                # refused when made, before any model
     with pytest.raises(ConfigError, match=r"^x_min \[0. 2.\] exceeds x_max 1.0$"):
         MPCSettings(x_min=[0.0, 2.0], x_max=1.0)
-    with pytest.raises(ConfigError, match=r"^R, u_min and u_max disagree on the number of inputs \(R 1, as by "
-                                          r"default, u_min 2, u_max 3\)$"):            # sizes that disagree: when made
+    with pytest.raises(ConfigError, match=r"^R, u_min and u_max disagree on the number of inputs \(R 1 \(the "
+                                          r"default value\), u_min 2, u_max 3\)$"):            # sizes that disagree: when made
         MPCSettings(u_min=[0.0, 0.0], u_max=[1.0, 2.0, 3.0])
     MPCSettings(R=np.eye(3), u_min=0.0, u_max=[1.0, 2.0, 3.0])          # agreeing: checked with the model's sizes
     with pytest.raises(ConfigError, match="positive semidefinite"):
