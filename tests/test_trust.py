@@ -682,3 +682,21 @@ def test_what_replaces_the_trust_between_expect_and_observe_is_what_observe_lear
     a, b = (m.trust for m in models)
     assert a.raw.tolist() == b.raw.tolist() and a.dd.tolist() == b.dd.tolist() and torch.equal(a.tau, b.tau)
     torch.testing.assert_close(models[0].esn.w_out, models[1].esn.w_out, rtol=1e-13, atol=1e-15)
+
+
+def test_the_scripts_leverage_is_on_where_the_learner_learns_from_measured_transitions(fitted):
+    """``trust_leverage`` unset: :data:`~mpc.models.trust.LEVERAGE` for an online learner of the
+    measured transitions under a one-step rule, off for a learner of smoothed targets (whose
+    covariance is not the live transition's), another rule or no online learning; set, as set."""
+    from mpc.experiment.pipeline import trust_leverage
+    from mpc.models.trust import LEVERAGE
+    cfg, sc, esn, stats, Ys, _ = fitted
+    cfg = cfg.replace(online=True)                                          # the fixture's learner is off
+    assert cfg.control.trust_leverage is None and LEVERAGE > 0
+    assert make_compensated(cfg, sc, copy.deepcopy(esn), stats, Ys).model.trust.inner.leverage == LEVERAGE
+    noisy = cfg.replace(measurement_noise=0.01)
+    assert trust_leverage(noisy, scenario_for(noisy)) == 0.0
+    assert trust_leverage(cfg.replace(trust="horizon"), sc) == 0.0
+    assert trust_leverage(cfg.replace(online=False), sc) == 0.0
+    assert trust_leverage(cfg.replace(trust_leverage=0.5), sc) == 0.5
+    assert trust_leverage(cfg.replace(trust_leverage=0.0), sc) == 0.0

@@ -268,8 +268,10 @@ class ControlConfig:
     trust_tolerance: float = _f(0.1, "'checked' trust: keep one-step weights that drop an output while their "
                                      "open-loop error over the last N steps is at most 1 + this times that of the "
                                      "better of one weight for every output, their largest or their smallest (>= 0)")
-    trust_leverage: float = _f(0.0, "'one_step' trust: divide the weight by 1 + this x phi' P phi, the readout's "
-                                    "covariance at the live features (needs --online; 0 = off)")
+    trust_leverage: float | None = _f(None, "'one_step' trust: divide the weight by 1 + this x phi' P phi, the "
+                                           "readout's covariance at the live features (needs --online; 0 = off; "
+                                           "'none', the default: 0.001 where the online learner learns from the "
+                                           "measured transitions, off where it learns from smoothed ones)", type=float)
     input_gain_floor: float | None = _f(0.7, "keep each input gain of the compensated model's linearisation at "
                                               "least this times the nominal model's, in its direction, so the plan "
                                               "never believes an input acts against the nominal model's sign, nor "
@@ -308,7 +310,8 @@ class ControlConfig:
         _bool("trust_shared", self.trust_shared)
         check_number("trust_init", self.trust_init, low=0.0, high=1.0)
         check_number("trust_memory", self.trust_memory, low=1.0)
-        check_positive("trust_leverage", self.trust_leverage, allow_zero=True)
+        if self.trust_leverage is not None:
+            check_positive("trust_leverage", self.trust_leverage, allow_zero=True)
         check_positive("trust_gain", self.trust_gain)
         _optional("trust_prior", self.trust_prior, check_positive)
         check_positive("trust_tolerance", self.trust_tolerance, allow_zero=True)

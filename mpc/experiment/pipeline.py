@@ -32,7 +32,7 @@ from ..errors import ConfigError
 from ..loop import OK, Trajectory, reference_rows, run_closed_loop
 from ..metrics import MIN_RELATIVE_GAP, ResultWarning, costs_more, missing_yardstick, same_cost  # noqa: F401 - the harness names them here too
 from ..models import ClosedFormJacobians, CompensatedModel, ResidualModel
-from ..models.trust import make_trust
+from ..models.trust import LEVERAGE, TrustRule, make_trust
 from ..smoothing import record_windows, smooth_measurements
 from .config import ExperimentConfig, Fit, InputRidgeSelect, OnlineData, ReservoirSelect, Residual, RidgeSelect
 from .scenarios import Scenario, get_scenario
@@ -93,11 +93,23 @@ def outside_bounds_line(sc: Scenario) -> str | None:
 
 
 def check_leverage(cfg: ExperimentConfig, sc: Scenario) -> None:
-    """Refuse ``trust_leverage`` where the online learner learns from smoothed targets."""
+    """Refuse a ``trust_leverage`` set where the online learner learns from smoothed targets."""
     if cfg.control.trust_leverage and online_data(cfg, sc) == OnlineData.SMOOTHED:
         raise ConfigError("trust_leverage weighs the trust by the RLS covariance at the live transition's features, "
                           "which a learner of smoothed targets takes later: set --online-data measured with it",
                           field="trust_leverage")
+
+
+def trust_leverage(cfg: ExperimentConfig, sc: Scenario) -> float:
+    """The one-step trust's ``leverage``: ``cfg.control.trust_leverage`` where set, else
+    :data:`mpc.models.trust.LEVERAGE` where the online learner learns from the measured
+    transitions (the covariance at the live features is then the one it learns at) under a rule
+    that weighs the one-step trust, and 0 elsewhere."""
+    c = cfg.control
+    if c.trust_leverage is not None:
+        return c.trust_leverage
+    one_step = c.trust in (TrustRule.ONE_STEP, TrustRule.BOTH, TrustRule.CHECKED)
+    return LEVERAGE if c.online and one_step and online_data(cfg, sc) == OnlineData.MEASURED else 0.0
 
 
 def sensor_noise(sc: Scenario) -> np.ndarray:
@@ -804,7 +816,7 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
     c = cfg.control
     learner = esn.make_rls(stats, forgetting=c.forgetting) if c.online else None
     trust = make_trust(c.trust, init=c.trust_init, memory=c.trust_memory, horizon=sc.settings.horizon,
-                       shared=c.trust_shared, leverage=c.trust_leverage, gain=c.trust_gain, weight=sc.settings.Q,
+                       shared=c.trust_shared, leverage=trust_leverage(cfg, sc), gain=c.trust_gain, weight=sc.settings.Q,
                        tolerance=c.trust_tolerance, prior=c.trust_prior)
     if esn.memoryless:
         model = ResidualModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y), learner=learner,

@@ -76,6 +76,13 @@ from ..errors import ConfigError
 #: :class:`OneStepTrust`'s default ``gain`` (see the module docstring).
 DEFAULT_GAIN = 1.25
 
+#: The scripts' ``leverage`` where the online learner learns from measured transitions: small
+#: enough to leave weights alone where the live features lie near the fitted data (``phi' P phi``
+#: of 0.02-0.09 along the default readouts' loops), large enough to hold back a readout that
+#: interpolates its data, whose loop transitions lie far outside it (the paper's own settings on
+#: ``paper``: a median of 215; docs/benchmarks.md, *Never worse than nominal*).
+LEVERAGE = 1e-3
+
 #: :class:`OneStepTrust`'s default ``prior``: the width of the prior ``beta ~ N(1, prior^2)`` on its
 #: coefficient under sensor noise (the same width as the smoothing's prior on its input gain,
 #: :data:`mpc.smoothing.GAIN_PRIOR`).
