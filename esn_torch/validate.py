@@ -158,6 +158,8 @@ def set_input_normalisation_from(module, Z, names=None) -> list[int]:
     per input, where given): the readout learns nothing of it from ``Z``, and online learning only
     once it moves. Returns those inputs' indices."""
     Z = check_tensor("Z", Z, last=module.input_size)
+    if names is not None and len(names) != module.input_size:
+        raise ShapeError(f"names must name the {module.input_size} inputs, got {len(names)}")
     flat = Z.reshape(-1, module.input_size)
     if flat.shape[0] < 2:
         raise ShapeError(f"Z must have at least 2 rows to take a standard deviation from, got shape {tuple(Z.shape)}")
@@ -165,8 +167,6 @@ def set_input_normalisation_from(module, Z, names=None) -> list[int]:
     still = std < scale_floor(center)
     held = torch.nonzero(still).flatten().tolist()
     if held:
-        if names is not None and len(names) != module.input_size:
-            raise ShapeError(f"names must name the {module.input_size} inputs, got {len(names)}")
         which = ", ".join(str(i) if names is None else f"{i} ({names[i]})" for i in held)
         warnings.warn(f"input{'s' if len(held) > 1 else ''} {which} did not move in the data "
                       f"(std {', '.join(f'{float(std[i]):.2g}' for i in held)}): scale held at max(1, |center|); "

@@ -31,7 +31,7 @@ from esn_torch.validate import Mode, check_choice, check_int, check_number, chec
 from esn_torch.validate import setting as _f
 
 from ..models import JACOBIANS, SHOOTINGS
-from ..models.trust import DEFAULT_GAIN, TRUST_PRIOR, TrustRule
+from ..models.trust import DEFAULT_GAIN, ONE_STEP_RULES, TRUST_PRIOR, TrustRule
 from ..qp import Backend
 from ..smoothing import GAIN_PRIOR
 from .scenarios import TrainStates
@@ -316,7 +316,7 @@ class ControlConfig:
         _optional("trust_prior", self.trust_prior, check_positive)
         check_positive("trust_tolerance", self.trust_tolerance, allow_zero=True)
         _optional("input_gain_floor", self.input_gain_floor, lambda n, v: check_positive(n, v, allow_zero=True))
-        if self.trust_leverage and self.trust not in (TrustRule.ONE_STEP, TrustRule.BOTH, TrustRule.CHECKED):
+        if self.trust_leverage and self.trust not in ONE_STEP_RULES:
             raise ConfigError("trust_leverage weighs the 'one_step' trust; got trust "
                               f"{self.trust!r}", field="trust_leverage")
         check_int("oracle_sqp_iters", self.oracle_sqp_iters, 1)

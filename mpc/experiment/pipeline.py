@@ -32,7 +32,7 @@ from ..errors import ConfigError
 from ..loop import OK, Trajectory, reference_rows, run_closed_loop
 from ..metrics import MIN_RELATIVE_GAP, ResultWarning, costs_more, missing_yardstick, same_cost  # noqa: F401 - the harness names them here too
 from ..models import ClosedFormJacobians, CompensatedModel, ResidualModel
-from ..models.trust import LEVERAGE, TrustRule, make_trust
+from ..models.trust import LEVERAGE, ONE_STEP_RULES, make_trust
 from ..smoothing import record_windows, smooth_measurements
 from .config import ExperimentConfig, Fit, InputRidgeSelect, OnlineData, ReservoirSelect, Residual, RidgeSelect
 from .scenarios import Scenario, get_scenario
@@ -108,8 +108,7 @@ def trust_leverage(cfg: ExperimentConfig, sc: Scenario) -> float:
     c = cfg.control
     if c.trust_leverage is not None:
         return c.trust_leverage
-    one_step = c.trust in (TrustRule.ONE_STEP, TrustRule.BOTH, TrustRule.CHECKED)
-    return LEVERAGE if c.online and one_step and online_data(cfg, sc) == OnlineData.MEASURED else 0.0
+    return LEVERAGE if c.online and c.trust in ONE_STEP_RULES and online_data(cfg, sc) == OnlineData.MEASURED else 0.0
 
 
 def sensor_noise(sc: Scenario) -> np.ndarray:

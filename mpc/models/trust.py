@@ -113,6 +113,10 @@ class TrustRule(Mode):
     OFF = "off"
 
 
+#: The rules that weigh the one-step trust (and so take its ``leverage``).
+ONE_STEP_RULES = frozenset({TrustRule.ONE_STEP, TrustRule.BOTH, TrustRule.CHECKED})
+
+
 #: The trust rules' classes by name.
 TRUST_RULES: dict[TrustRule, type] = {}
 
