@@ -26,7 +26,7 @@ from esn_torch import Start
 from mpc.errors import EsnMpcError
 from mpc.experiment.checkpoint import save_checkpoint
 from mpc.experiment.cli import add_threads_arg, cli_config_error, run_main
-from mpc.experiment.config import OneLineParser, OnlineData, Residual, add_config_args, parse_config
+from mpc.experiment.config import OneLineParser, OnlineData, Residual, add_config_args, floor_pairs, parse_config
 from mpc.experiment.pipeline import (
     build_residual,
     collect_all,
@@ -61,12 +61,14 @@ WEAK_COUPLING = 0.1
 OUTSIZED_GAIN = 10.0
 
 
-def gain_report(gains: dict, floor: float | None, trust: bool = True, excitation: float = 0.0) -> list[str]:
+def gain_report(gains: dict, floor: float | None, trust: bool = True, excitation: float = 0.0,
+                held: str | None = None) -> list[str]:
     """The lines ``train.py`` prints of :func:`mpc.experiment.pipeline.input_gains`: the strong pairs'
     ratios, a warning for a strong pair whose effect the learned model reverses (saying what keeps
     the plan from it: the input-gain ``floor``, the ``trust`` weights, or nothing; a dither suggested
-    only where phase 1 had none, ``excitation`` 0), and a note for weak ones (under ``WEAK_COUPLING`` of
-    the input's largest nominal gain), whose reversal moves the plan little."""
+    only where phase 1 had none, ``excitation`` 0), a note for weak ones (under ``WEAK_COUPLING`` of
+    the input's largest nominal gain), whose reversal moves the plan little, and which pairs the
+    floor holds where phase 2 chose them (``held``, the config's ``input_gain_floor_pairs``)."""
     if not gains["pairs"]:
         return ["input gains of the learned model along the data: nothing to check, since no input moves a state "
                 "the residual enters within one step in the nominal model (an input acting through a delay or "
@@ -85,7 +87,7 @@ def gain_report(gains: dict, floor: float | None, trust: bool = True, excitation
             kept = ("the trust weights alone will have to catch it online (--input-gain-floor is off)" if trust
                     else "nothing keeps the plan from believing it (--input-gain-floor and --trust are off)")
         else:
-            kept = (f"the plan does not believe it, since --input-gain-floor keeps each input gain at least {floor:g} "
+            kept = (f"the plan does not believe it, since --input-gain-floor keeps such a gain at least {floor:g} "
                     "times the nominal model's" + (", and the trust weights shrink what mispredicts online" if trust
                                                    else ""))
         why = "feedback-correlated data? try --excitation" if not excitation else \
@@ -102,6 +104,14 @@ def gain_report(gains: dict, floor: float | None, trust: bool = True, excitation
         lines.append(f"note: the learned model also reverses {weak_flipped} weaker coupling{'s' * (weak_flipped > 1)} "
                      f"(under {WEAK_COUPLING:.0%} of the input's largest nominal gain; train.json has them), "
                      "which move the plan little")
+    chosen = None if held is None or floor is None else floor_pairs(held)
+    if isinstance(chosen, list):
+        names = {tuple(p["index"]): f"{p['state']} / {p['input']}" for p in gains["pairs"] if "index" in p}
+        listed = [names.get(ij, f"{ij[0]}:{ij[1]}") for ij in chosen]
+        lines.append(f"the plan holds {', '.join(listed)} at least {floor:g} times the nominal gain (below it along most "
+                     "of the data) and keeps the nominal sign of every other input gain" if listed else
+                     f"no input gain lies below {floor:g} times the nominal one along most of the data: the plan keeps "
+                     "only the nominal sign of each (--input-gain-floor-pairs all holds every one)")
     return lines
 
 
@@ -229,9 +239,9 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
         fig = plotting.episodes(episode_records, title=f"{cfg.scenario}: cost per episode")
         w.add_figure("episodes", fig)
         plotting.save(fig, run_dir / "episodes.png")
-    # The checkpoint's config carries what was chosen (penalty, reservoir settings), so that
-    # evaluate.py rebuilds the same network and its RLS uses the same penalty.
-    cfg = config_of(cfg, esn)
+    # The checkpoint's config carries what was chosen (penalty, reservoir settings, the floor's
+    # pairs), so that evaluate.py rebuilds the same network and its RLS uses the same penalty.
+    cfg = ep.config if cfg.episodes else fitted.config
     pred_all = esn.predict_sequence(Z, None if start is None else start[0])
     train_rmse = rmse(pred_all[wo:], Y[wo:])
     zero_rmse = rmse(torch.zeros_like(Y[wo:]), Y[wo:])
@@ -302,7 +312,7 @@ def train(cfg, sc, run_dir: Path, runs_root: Path, split: int) -> int:
               "from raw ones, whose noise biases it (--online-data smoothed, or --no-online)")
     if gains is not None:
         print("\n".join(gain_report(gains, cfg.control.input_gain_floor, cfg.control.trust != TrustRule.OFF,
-                                     cfg.excitation)))
+                                     cfg.excitation, cfg.control.input_gain_floor_pairs)))
     return 0
 
 

@@ -727,6 +727,14 @@ def test_the_gain_report_warns_of_a_reversed_strong_coupling_and_notes_a_weak_on
     assert "b / u" not in lines[1]                                       # a weak coupling's ratio means little
     nothing = train.gain_report({"pairs": [], "flipped": []}, 0.5)      # the input acts through a delay only
     assert nothing == [nothing[0]] and "nothing to check" in nothing[0] and not nothing[0].endswith(": ")
+    indexed = {"pairs": [pair("a", 1.0, 0.2) | {"index": [0, 0]}, pair("b", 1.0, 1.0) | {"index": [1, 0]}],
+               "flipped": ["a / u"]}
+    held = train.gain_report(indexed, 0.7, held="0:0")[-1]              # the pairs phase 2 chose
+    assert held.startswith("the plan holds a / u at least 0.7 times the nominal gain") and "b / u" not in held
+    assert "keeps only the nominal sign of each" in train.gain_report(indexed, 0.7, held="")[-1]
+    for unchosen in ("all", "data", None):                              # nothing chosen: no such line
+        assert len(train.gain_report(indexed, 0.7, held=unchosen)) == 2
+    assert len(train.gain_report(indexed, None, held="0:0")) == 2       # no floor
 
 
 def test_optional_settings_take_none_on_the_command_line():

@@ -7,7 +7,7 @@ import pytest
 import torch
 from conftest import compensated_model
 
-from mpc import ConfigError, run_closed_loop
+from mpc import ConfigError, ShapeError, run_closed_loop
 from mpc.experiment import ExperimentConfig
 from mpc.experiment.pipeline import collect_all, fit_esn, make_baselines, make_compensated, scenario_for
 from mpc.models.trust import (
@@ -394,6 +394,71 @@ def test_input_gain_floor_keeps_the_nominal_direction():
     assert torch.allclose(fa, fb, atol=1e-12)                                 # the same prediction at the point
     with pytest.raises(ConfigError, match="input_gain_floor"):
         compensated_model(30, input_gain_floor=-1.0)
+
+
+@pytest.mark.parametrize("jacobians", ["autograd", "analytic"])
+def test_the_floor_holds_the_listed_pairs_and_the_sign_of_the_rest(monkeypatch, jacobians):
+    """``floored_pairs``: a listed pair is held at ``f`` times the nominal gain, an unlisted one only to its
+    sign (a reversed gain becomes 0, a weakened one stays), on the plain and the compiled paths."""
+    from mpc.models import kernels
+    b0 = 0.1                                                                   # the nominal dv/dF, dt / m
+    for compiled, weight in ((True, -0.3), (True, -0.07), (False, -0.3), (False, -0.07)):   # reversed, weakened
+        monkeypatch.setattr(kernels, "ENABLED", compiled)
+        lins = {}
+        for name, kw in (("plain", {}), ("all", {"floored_pairs": None}),
+                         ("none", {"floored_pairs": torch.zeros(2, 1, dtype=torch.bool)})):
+            torch.manual_seed(3)                                               # the same readout and state
+            model = compensated_model(30, jacobians=jacobians, shooting="multiple",
+                                      **({} if name == "plain" else {"input_gain_floor": 0.5, **kw}))
+            model.esn.w_out[:, -1] = weight                                    # the readout's input column
+            x0, U = torch.tensor([0.5, -0.2], dtype=f64), torch.linspace(-3, 3, 8, dtype=f64)[:, None]
+            lins[name] = model.linearize(x0, U)
+        plain, held, signed = (lins[n].B[:, 1, 0] for n in ("plain", "all", "none"))
+        assert bool((plain < 0).all()) if weight < -0.2 else bool(((plain > 0) & (plain < 0.5 * b0)).all())
+        torch.testing.assert_close(held, plain.clamp_min(0.5 * b0), rtol=0, atol=1e-15)
+        torch.testing.assert_close(signed, plain.clamp_min(0.0), rtol=0, atol=1e-15)
+    with pytest.raises(ShapeError, match="floored_pairs"):
+        compensated_model(30, input_gain_floor=0.5, floored_pairs=torch.ones(1, 2, dtype=torch.bool))
+
+
+def test_floored_pairs_are_those_below_the_floor_on_most_of_the_data():
+    from mpc.models import floored_pairs
+    B0 = torch.tensor([[0.0, 2.0], [1.0, -1.0]], dtype=f64)
+    B = B0.expand(10, 2, 2).clone()
+    B[:6, 1, 0] = 0.5                                                          # below 0.7 x 1 on 6 of 10 steps
+    B[:4, 1, 1] = 2.0                                                          # reversed on 4 of 10 steps
+    B[:, 0, 0] = -5.0                                                          # no nominal gain: never held
+    mask = floored_pairs(B, B0, 0.7)
+    assert mask.tolist() == [[False, False], [True, False]]
+    assert floored_pairs(B, B0, 0.7, share=0.3).tolist() == [[False, False], [True, True]]
+    with pytest.raises(ShapeError, match="gains along the data"):
+        floored_pairs(B[0], B0, 0.7)
+
+
+def test_phase_2_writes_the_floored_pairs_into_the_config(fitted):
+    """'data' resolves to the pairs :func:`floored_pairs` finds along phase 1's records, and the
+    compensated controller holds those (here none at 0.7, the velocity's force gain at 5)."""
+    from mpc.experiment.config import floor_pairs
+    from mpc.experiment.pipeline import gains_along, recorded
+    from mpc.models import floored_pairs
+    cfg, sc, esn, stats, Ys, nominal = fitted
+    base = ExperimentConfig(scenario="physical").replace(reservoir_size=60, steps=60, online=False, backend="osqp")
+    trajs, Zs, Ys = collect_all(base, sc)
+    for floor, expect in ((0.7, ""), (5.0, "1:0")):
+        out = fit_esn(base.replace(input_gain_floor=floor), sc, Zs, Ys, trajs=trajs)
+        B = gains_along(out.config, sc, out.net, Ys, recorded(trajs))
+        assert out.config.control.input_gain_floor_pairs == expect
+        assert floor_pairs(expect) == [tuple(p) for p in floored_pairs(B, sc.nominal.B, floor).nonzero().tolist()]
+        model = make_compensated(out.config, sc, out.net, out.stats, Ys).model
+        assert model.floored_pairs.tolist() == [[False], [expect == "1:0"]]
+    all_pairs = fit_esn(base.replace(input_gain_floor_pairs="all"), sc, Zs, Ys, trajs=trajs).config
+    assert all_pairs.control.input_gain_floor_pairs == "all"
+    assert make_compensated(all_pairs, sc, esn, stats, Ys).model.floored_pairs.tolist() == [[False], [True]]
+    for bad in ("x", "1-0", "0:a"):
+        with pytest.raises(ConfigError, match="input_gain_floor_pairs must be"):
+            base.replace(input_gain_floor_pairs=bad)
+    with pytest.raises(ConfigError, match="2 states and 1 inputs; got 2:0"):
+        scenario_for(base.replace(input_gain_floor_pairs="2:0"))
 
 
 @pytest.mark.parametrize("grad", [True, False])

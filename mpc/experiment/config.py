@@ -26,6 +26,8 @@ import sys
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
+import numpy as np
+
 from esn_torch import ConfigError, ESNConfig
 from esn_torch.validate import Mode, check_choice, check_int, check_number, check_positive, mode_of, plain
 from esn_torch.validate import setting as _f
@@ -44,6 +46,39 @@ class OnlineData(Mode):
 
     MEASURED = "measured"
     SMOOTHED = "smoothed"
+
+
+class FloorPairs(Mode):
+    """Which input gains the input-gain floor holds, where the config does not list them: every pair
+    with a nominal gain ('all'), or those phase 2 finds biased along the data ('data', see
+    :func:`mpc.models.floored_pairs`)."""
+
+    ALL = "all"
+    DATA = "data"
+
+
+def floor_pairs(text) -> FloorPairs | list[tuple[int, int]]:
+    """``input_gain_floor_pairs`` as its mode or its list of ``(state, input)`` index pairs
+    (``"0:1,2:0"`` -> ``[(0, 1), (2, 0)]``; ``""`` -> ``[]``); :class:`ConfigError` with what it takes
+    otherwise."""
+    if isinstance(text, FloorPairs) or text in FloorPairs.names():
+        return FloorPairs(text)
+    if not isinstance(text, str):
+        raise ConfigError(f"input_gain_floor_pairs must be 'data', 'all' or 'state:input' index pairs separated by "
+                          f"commas, got {text!r}", field="input_gain_floor_pairs")
+    pairs = []
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        m = re.fullmatch(r"(\d+):(\d+)", item)
+        if m is None:
+            raise ConfigError(f"input_gain_floor_pairs must be 'data', 'all' or 'state:input' index pairs separated "
+                              f"by commas, such as '0:1,2:0'; got {text!r}", field="input_gain_floor_pairs")
+        pairs.append((int(m[1]), int(m[2])))
+    return pairs
+
+
+def floor_pairs_text(mask) -> str:
+    """The ``input_gain_floor_pairs`` value listing the pairs of a bool ``(n_x, n_u)`` mask."""
+    return ",".join(f"{i}:{j}" for i, j in zip(*np.nonzero(np.asarray(mask))))
 
 
 class RidgeSelect(Mode):
@@ -278,6 +313,13 @@ class ControlConfig:
                                               "that it is so weak that MPC must push far harder than the nominal "
                                               "controller did (a car's saturating tyres: docs/benchmarks.md) "
                                               "('none' = as learned)", type=float)
+    input_gain_floor_pairs: str = _f(FloorPairs.DATA.value, "the (state, input) pairs --input-gain-floor holds: "
+                                     "'data' (phase 2 keeps those whose learned gain lies below the floor on more "
+                                     "than half of phase 1's steps, a bias in the input's whole effect, and writes "
+                                     "them here; a gain below it on part of the data only is the state-dependent "
+                                     "gain the residual learns: vandevusse, docs/benchmarks.md), 'all' (every pair "
+                                     "with a nominal gain), or the pairs as 'state:input' indices, comma-separated "
+                                     "('' for none). Every other pair keeps the nominal model's sign")
     oracle_sqp_iters: int = _f(30, "most SQP iterations per step of the oracle")
     oracle_sqp_tol: float = _f(1e-6, "the oracle iterates until its plan moves less than this")
     oracle_line_search: bool = _f(True, "the oracle judges its SQP iterations by the problem's cost along the true "
@@ -316,6 +358,7 @@ class ControlConfig:
         _optional("trust_prior", self.trust_prior, check_positive)
         check_positive("trust_tolerance", self.trust_tolerance, allow_zero=True)
         _optional("input_gain_floor", self.input_gain_floor, lambda n, v: check_positive(n, v, allow_zero=True))
+        floor_pairs(self.input_gain_floor_pairs)
         if self.trust_leverage and self.trust not in ONE_STEP_RULES:
             raise ConfigError("trust_leverage weighs the 'one_step' trust; got trust "
                               f"{self.trust!r}", field="trust_leverage")

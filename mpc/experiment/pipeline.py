@@ -31,10 +31,21 @@ from ..controller import MPCController
 from ..errors import ConfigError
 from ..loop import OK, Trajectory, reference_rows, run_closed_loop
 from ..metrics import MIN_RELATIVE_GAP, ResultWarning, costs_more, missing_yardstick, same_cost  # noqa: F401 - the harness names them here too
-from ..models import ClosedFormJacobians, CompensatedModel, ResidualModel
+from ..models import ClosedFormJacobians, CompensatedModel, ResidualModel, floored_pairs
 from ..models.trust import LEVERAGE, ONE_STEP_RULES, make_trust
 from ..smoothing import record_windows, smooth_measurements
-from .config import ExperimentConfig, Fit, InputRidgeSelect, OnlineData, ReservoirSelect, Residual, RidgeSelect
+from .config import (
+    ExperimentConfig,
+    Fit,
+    FloorPairs,
+    InputRidgeSelect,
+    OnlineData,
+    ReservoirSelect,
+    Residual,
+    RidgeSelect,
+    floor_pairs,
+    floor_pairs_text,
+)
 from .scenarios import Scenario, get_scenario
 
 #: Floor on the per-input standard deviation used to normalise ESN inputs, so
@@ -77,6 +88,7 @@ def scenario_for(cfg: ExperimentConfig) -> Scenario:
                               "needs measurement_noise > 0 (a fraction of each state's range)",
                               field=name.split()[0])
     check_leverage(cfg, sc)
+    floor_mask(cfg, sc)                                                     # its pairs within the plant's
     return sc
 
 
@@ -724,7 +736,12 @@ def fit_esn(cfg: ExperimentConfig, sc: Scenario, Zs, Ys, *, trajs=None, x0s=None
             best = (score, esn, fit, cand)
     _, esn, fit, chosen = best
     selection = dict(fit.selection) | ({"reservoir_cv": rows} if rows else {})
-    return Fitted(esn, fit.stats, config_of(chosen, esn), selection)
+    chosen = config_of(chosen, esn)
+    pairs = floor_pairs_of(chosen, sc, esn, Ys, xus)
+    if pairs != chosen.control.input_gain_floor_pairs:
+        chosen = chosen.replace(input_gain_floor_pairs=pairs)
+        selection["floored_pairs"] = pairs
+    return Fitted(esn, fit.stats, chosen, selection)
 
 
 def config_of(cfg: ExperimentConfig, esn) -> ExperimentConfig:
@@ -747,16 +764,7 @@ def input_gains(cfg: ExperimentConfig, sc: Scenario, esn, Y, trajs) -> dict | No
     (the 'mlp' baseline)."""
     if esn.memoryless:
         return None
-    model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y),
-                             u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64))
-    gains = []
-    for X, U in recorded(trajs):
-        X, U = torch.as_tensor(X, dtype=torch.float64), torch.as_tensor(U, dtype=torch.float64)
-        model.reset(X[0])
-        rec = model.read_out(model.stages_along(X[:U.shape[0] + 1], U))
-        J, _ = ClosedFormJacobians()(model, rec)
-        gains.append(J[..., sc.plant.n_x:])                                # (T, n_x, n_u)
-    B = torch.cat(gains)
+    B = gains_along(cfg, sc, esn, Y, recorded(trajs))
     B0 = sc.nominal.B
     learned = [i for i in range(sc.plant.n_x) if bool((sc.B_n[i] != 0).any())]   # the rows the residual enters
     pairs = []
@@ -766,10 +774,57 @@ def input_gains(cfg: ExperimentConfig, sc: Scenario, esn, Y, trajs) -> dict | No
             if abs(b0) <= 1e-9 * float(B0.abs().max()):
                 continue
             r = B[:, i, j] / b0
-            pairs.append({"state": sc.state_names[i], "input": sc.input_names[j], "nominal": b0,
+            pairs.append({"state": sc.state_names[i], "input": sc.input_names[j], "index": [i, j], "nominal": b0,
                           "strength": abs(b0) / float(B0[learned, j].abs().max()),
                           "median_ratio": float(np.median(r.numpy())), "same_sign": float((r > 0).double().mean())})
     return {"pairs": pairs, "flipped": [f"{p['state']} / {p['input']}" for p in pairs if p["same_sign"] < 0.5]}
+
+
+@torch.no_grad()
+def gains_along(cfg: ExperimentConfig, sc: Scenario, esn: ESN, Y, xus) -> torch.Tensor:
+    """The compensated model's input gains ``B_k = d x_{k+1} / d u_k`` ``(T, n_x, n_u)`` along the
+    recorded ``(X (T + 1, n_x), U (T, n_u))`` of ``xus``, the reservoir driven by each from its start as
+    in training (with the guard of the targets ``Y``), all records one after another."""
+    model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y),
+                             u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64))
+    gains = []
+    for X, U in xus:
+        X, U = torch.as_tensor(X, dtype=torch.float64), torch.as_tensor(U, dtype=torch.float64)
+        model.reset(X[0])
+        rec = model.read_out(model.stages_along(X[:U.shape[0] + 1], U))
+        J, _ = ClosedFormJacobians()(model, rec)
+        gains.append(J[..., sc.plant.n_x:])                                # (T, n_x, n_u)
+    return torch.cat(gains)
+
+
+def floor_pairs_of(cfg: ExperimentConfig, sc: Scenario, esn, Y, xus) -> str:
+    """``cfg``'s ``input_gain_floor_pairs`` as phase 2 resolves it: with 'data', a floor and a
+    reservoir, the pairs :func:`mpc.models.floored_pairs` finds along the records ``xus``
+    (:func:`floor_pairs_text`); as configured otherwise (also without records: 'data' then holds
+    every pair, as 'all')."""
+    c = cfg.control
+    if (floor_pairs(c.input_gain_floor_pairs) != FloorPairs.DATA or c.input_gain_floor is None or esn.memoryless
+            or xus is None):
+        return c.input_gain_floor_pairs
+    B = gains_along(cfg, sc, esn, Y, xus)
+    return floor_pairs_text(floored_pairs(B, sc.nominal.B.to(B.dtype), c.input_gain_floor))
+
+
+def floor_mask(cfg: ExperimentConfig, sc: Scenario) -> torch.Tensor | None:
+    """The ``(n_x, n_u)`` bool mask of ``cfg``'s ``input_gain_floor_pairs`` (``None``: every pair, for
+    'all' and for 'data' not resolved by phase 2); :class:`ConfigError` for a pair out of range."""
+    pairs = floor_pairs(cfg.control.input_gain_floor_pairs)
+    if isinstance(pairs, FloorPairs):
+        return None
+    n_x, n_u = sc.plant.n_x, sc.plant.n_u
+    bad = [f"{i}:{j}" for i, j in pairs if i >= n_x or j >= n_u]
+    if bad:
+        raise ConfigError(f"input_gain_floor_pairs names (state, input) pairs of a plant with {n_x} states and {n_u} "
+                          f"inputs; got {', '.join(bad)}", field="input_gain_floor_pairs")
+    mask = torch.zeros(n_x, n_u, dtype=torch.bool)
+    for i, j in pairs:
+        mask[i, j] = True
+    return mask
 
 
 def residual_bound(cfg: ExperimentConfig, Y) -> torch.Tensor | None:
@@ -824,7 +879,7 @@ def make_compensated(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Stati
         model = CompensatedModel(sc.nominal, esn, sc.B_n, sc.B_z, residual_bound=residual_bound(cfg, Y),
                                  jacobians=c.jacobians, shooting=c.shooting, learner=learner,
                                  u_rest=torch.as_tensor(sc.u_rest, dtype=torch.float64), trust=trust,
-                                 input_gain_floor=c.input_gain_floor)
+                                 input_gain_floor=c.input_gain_floor, floored_pairs=floor_mask(cfg, sc))
     if sc.measurement_noise:                                                # what the one-step trust weighs against:
         model.expect_noise(sensor_noise(sc), at=(sc.x0, sc.u_rest))        # the sensors' noise (docs/benchmarks.md)
     if learner is not None and online_data(cfg, sc) == OnlineData.SMOOTHED:
@@ -969,7 +1024,8 @@ def evaluate(cfg: ExperimentConfig, sc: Scenario, esn: ESN, stats: Statistics | 
 class Episodes:
     """What :func:`learn_over_episodes` gives: the per-episode records (total closed-loop cost over
     the starts, each start's cost, samples the fit used), the final refit on all data (``net``,
-    ``stats``) and that data (``Zs``, ``Ys``, each sequence's first state ``x0s``)."""
+    ``stats``, and ``config``, what it chose) and that data (``Zs``, ``Ys``, each sequence's first
+    state ``x0s``)."""
 
     records: list[dict]
     net: ResidualNet
@@ -977,6 +1033,7 @@ class Episodes:
     Zs: list
     Ys: list
     x0s: list
+    config: ExperimentConfig | None = None
 
 
 def learn_over_episodes(cfg: ExperimentConfig, sc: Scenario, episodes: int, progress=None) -> Episodes:
@@ -1014,4 +1071,4 @@ def learn_over_episodes(cfg: ExperimentConfig, sc: Scenario, episodes: int, prog
         if progress is not None:
             progress.update(1)
     fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
-    return Episodes(records, fitted.net, fitted.stats, Zs, Ys, first_states(trajs))
+    return Episodes(records, fitted.net, fitted.stats, Zs, Ys, first_states(trajs), fitted.config)

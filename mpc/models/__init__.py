@@ -16,6 +16,7 @@ from .compensated import (
     SingleShooting,
     Stages,
     affine_jacobian,
+    floored_pairs,
 )
 from .fused import FusedStage, stage_jacobian
 from .linear import LinearModel, linearize_at
@@ -26,4 +27,4 @@ __all__ = ["JACOBIANS", "SHOOTINGS", "AutogradJacobians", "CheckedTrust", "Close
            "DynamicsModel", "Folded", "FusedFunctionJacobians", "FusedStage", "GraphJacobians", "HorizonTrust",
            "Jacobians", "LinearModel", "Linearization", "MemoryJacobians", "MultipleShooting", "OneStepTrust",
            "ResidualModel", "Shooting", "SingleShooting", "Stages", "Trust", "affine_jacobian", "affine_stages",
-           "linearize_at", "rk4", "stage_jacobian", "stage_jacobians"]
+           "floored_pairs", "linearize_at", "rk4", "stage_jacobian", "stage_jacobians"]

@@ -483,6 +483,9 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
             or ``None`` (full weight always).
         input_gain_floor: keep every input gain of the linearisation at least this times the
             nominal model's, in its direction (``_sign_kept``), or ``None`` (as learned).
+        floored_pairs: ``(n_x, n_u)`` bool, the (state, input) pairs the floor holds (``None``: every
+            pair with a nominal gain); every other pair with a nominal gain keeps its sign (a floor of
+            0). :func:`floored_pairs` chooses them from the gains along data.
     """
 
     memoryless = False
@@ -491,7 +494,7 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
     def __init__(self, nominal: LinearModel, esn: ESN, B_n: torch.Tensor, B_z: torch.Tensor,
                  residual_bound: torch.Tensor | None = None, *, jacobians="autograd", shooting="single",
                  learner: RLS | None = None, u_rest: torch.Tensor | None = None, trust: Trust | None = None,
-                 input_gain_floor: float | None = None) -> None:
+                 input_gain_floor: float | None = None, floored_pairs: torch.Tensor | None = None) -> None:
         if not isinstance(esn, ESN):
             raise ConfigError(f"CompensatedModel takes an esn_torch.ESN (a reservoir, with memory), got "
                               f"{type(esn).__name__}; a memoryless residual of your own (features(z), w_out, ...) "
@@ -507,8 +510,16 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
                               field="input_gain_floor")
         self.input_gain_floor = None if input_gain_floor is None else float(input_gain_floor)
         B0 = self.nominal.B.to(dt)
-        self._gain_floor = (torch.sign(B0), torch.where(B0 != 0, B0.abs() * (self.input_gain_floor or 0.0),
-                                                        torch.full_like(B0, -float("inf"))))
+        held = B0 != 0
+        if floored_pairs is not None:
+            floored_pairs = torch.as_tensor(floored_pairs)
+            if floored_pairs.shape != B0.shape or floored_pairs.dtype != torch.bool:
+                raise ShapeError(f"floored_pairs must be a bool ({self.n_x}, {self.n_u}) mask of (state, input) pairs, "
+                                 f"got {floored_pairs.dtype} {tuple(floored_pairs.shape)}")
+            held = held & floored_pairs.to(B0.device)
+        self.floored_pairs = held
+        floor = torch.where(held, B0.abs() * (self.input_gain_floor or 0.0), torch.zeros_like(B0))   # the rest: the sign
+        self._gain_floor = (torch.sign(B0), torch.where(B0 != 0, floor, torch.full_like(B0, -float("inf"))))
         self.jacobians = _resolve(jacobians, JACOBIANS, "jacobians", Jacobians)
         self.shooting = _resolve(shooting, SHOOTINGS, "shooting", Shooting)
         self.u_rest = torch.zeros(self.n_u, dtype=dt) if u_rest is None else torch.as_tensor(u_rest, dtype=dt)
@@ -948,8 +959,8 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
     def _sign_kept(self, J: torch.Tensor, fx: torch.Tensor, *rest):
         """With ``input_gain_floor = f``: each input gain ``B_k[i, j]`` of the stage Jacobians ``J (N, n_x,
         n_xu)`` at least ``f`` times the nominal model's ``B[i, j]`` in its direction (where that is
-        nonzero), so the plan never believes an input acts against the way the nominal model says
-        it does; the offsets are then formed with the kept gains, so each stage's prediction at
+        nonzero; 0 times, the sign alone, for a pair not in :attr:`floored_pairs`), so the plan never
+        believes an input acts against the way the nominal model says it does; the offsets are then formed with the kept gains, so each stage's prediction at
         its linearisation point is unchanged."""
         if self.input_gain_floor is None:
             return (J, fx, *rest)
@@ -1005,3 +1016,28 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
 
     def _readout(self) -> torch.Tensor:
         return self.esn.w_out
+
+
+#: :func:`floored_pairs` holds a pair to the floor where its learned gain lies below it on more than
+#: this share of the data's steps.
+FLOOR_SHARE = 0.5
+
+
+def floored_pairs(B: torch.Tensor, B0: torch.Tensor, floor: float, share: float = FLOOR_SHARE) -> torch.Tensor:
+    """The ``(n_x, n_u)`` bool mask of the (state, input) pairs an input-gain floor should hold
+    (:class:`CompensatedModel`'s ``floored_pairs``): those with a nominal gain ``B0[i, j] != 0`` whose
+    learned gains ``B (T, n_x, n_u)`` along data (the linearisation's, one per step) lie below
+    ``floor |B0[i, j]|`` in ``B0``'s direction on more than ``share`` of the steps.
+
+    A learned gain that stays away from the nominal one along most of the data is a bias in the
+    input's whole effect, which feedback-correlated data produce (a reactor whose coolant's effect
+    the readout reverses) and which makes MPC push far harder than the nominal controller did (a
+    car whose steering it learns weak); one that drops below the floor only on part of the data is
+    the state-dependent gain the residual is there to learn (a reactor whose feed rate acts the
+    other way far from its operating point), and flooring it costs what the residual had learned."""
+    if B.dim() != 3 or B.shape[1:] != B0.shape:
+        raise ShapeError(f"B must be (T, {B0.shape[0]}, {B0.shape[1]}) gains along the data, got {tuple(B.shape)}")
+    if not 0.0 <= share < 1.0:
+        raise ConfigError(f"share must be in [0, 1), got {share!r}", field="share")
+    below = (B * torch.sign(B0) < floor * B0.abs()).to(torch.float64).mean(0)   # (n_x, n_u)
+    return (B0 != 0) & (below > share)
