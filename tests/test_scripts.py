@@ -71,6 +71,9 @@ def test_a_trained_run_loads_into_a_loop_of_ones_own_as_evaluate_runs_it(trained
     want = json.loads((run_dir / "metrics.json").read_text())["compensated"]["cost"]
     r = load_run(latest_run(cwd / "runs"))
     assert r.scenario.name == "physical" and r.config.esn.reservoir_size == 40
+    pairs = json.loads((run_dir / "train.json").read_text())["config"]["control"]["input_gain_floor_pairs"]
+    assert pairs in ("", "1:0") and r.config.control.input_gain_floor_pairs == pairs    # chosen by phase 2, kept
+    assert r.controller().model.floored_pairs.tolist() == [[False], [pairs == "1:0"]]
     fitted = r.esn.w_out.clone()
     torch.manual_seed(r.config.seed)                                    # as evaluate.py seeds its loops
     traj = mpc.run_closed_loop(r.scenario.plant, r.controller(), r.scenario.x0, r.scenario.steps)
