@@ -1051,10 +1051,9 @@ def learn_over_episodes(cfg: ExperimentConfig, sc: Scenario, episodes: int, prog
     starts = sc.training_states(cfg.train_states)
     records = [{"episode": 0, "controller": "nominal", "cost": float(sum(t.cost for t in whole)),
                 "costs": [t.cost for t in whole], "samples": int(sum(z.shape[0] for z in Zs))}]
-    no_online = replace(cfg, control=replace(cfg.control, online=False))
     for ep in range(1, episodes + 1):
         fitted = fit_esn(cfg, sc, Zs, Ys, trajs=trajs)
-        ctrl = make_compensated(no_online, sc, fitted.net, fitted.stats, Ys)
+        ctrl = make_compensated(fitted.config.replace(online=False), sc, fitted.net, fitted.stats, Ys)   # its choices
         costs, fitted_on = [], int(sum(z.shape[0] for z in Zs))
         for i, x0 in enumerate(starts):
             tr = run_closed_loop(sc.plant, ctrl, x0, sc.steps, **noise(sc, training_noise_seed(cfg.seed, i, ep)))
