@@ -960,8 +960,8 @@ class CompensatedModel(LearnsResidual, DynamicsModel):
         """With ``input_gain_floor = f``: each input gain ``B_k[i, j]`` of the stage Jacobians ``J (N, n_x,
         n_xu)`` at least ``f`` times the nominal model's ``B[i, j]`` in its direction (where that is
         nonzero; 0 times, the sign alone, for a pair not in :attr:`floored_pairs`), so the plan never
-        believes an input acts against the way the nominal model says it does; the offsets are then formed with the kept gains, so each stage's prediction at
-        its linearisation point is unchanged."""
+        believes an input acts against the way the nominal model says it does; the offsets are then
+        formed with the kept gains, so each stage's prediction at its linearisation point is unchanged."""
         if self.input_gain_floor is None:
             return (J, fx, *rest)
         sign, floor = self._gain_floor                                      # sign(B), f |B| (-inf where B = 0)
